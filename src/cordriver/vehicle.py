@@ -1,0 +1,59 @@
+"""Vehicle parameters: one dataclass with the sources of its numbers.
+
+The ego reference point is the origin of the ego frame: for nuScenes and the ScenarioNet
+conversion of it, the ego pose (midpoint of the rear axle, "IMU" frame). The footprint is
+a rectangle of ``length_m`` x ``width_m`` whose centre lies ``center_offset_m`` ahead of
+the reference point along the heading.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Geometry and control limits of the ego vehicle (metres, seconds, radians)."""
+
+    length_m: float = 4.084  # Renault Zoe, nuScenes ego (ST-P3 / BEV-Planner value)
+    width_m: float = 1.85  # Renault Zoe incl. mirrors (ST-P3 / BEV-Planner value)
+    center_offset_m: float = 1.485793  # footprint centre ahead of the rear axle (BEV-Planner)
+    wheelbase_m: float = 2.588  # Renault Zoe specification sheet
+    max_accel_mps2: float = 4.0  # |a| bound (CorDriver official QP)
+    max_steer_rad: float = 1.0  # |delta| bound (CorDriver official QP)
+    max_steer_rate_radps: float = 1.0  # |d delta / dt| bound (CorDriver official QP)
+    min_speed_mps: float = -0.1  # speed lower bound (CorDriver official QP)
+    max_speed_mps: float = 15.0  # speed upper bound (CorDriver official QP)
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "width_m", "wheelbase_m", "max_accel_mps2", "max_steer_rad"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"VehicleParams.{name} must be positive and finite, got {value}")
+        if not self.min_speed_mps < self.max_speed_mps:
+            raise ValueError(
+                f"VehicleParams: min_speed_mps {self.min_speed_mps} must be < max_speed_mps {self.max_speed_mps}"
+            )
+
+    @property
+    def rear_overhang_m(self) -> float:
+        """Distance from the rear end of the footprint to the reference point."""
+        return self.length_m / 2 - self.center_offset_m
+
+    def footprint_box(self) -> np.ndarray:
+        """The footprint as a box ``[cx, cy, yaw, length, width]`` in the ego frame, ``(5,)``."""
+        return np.array([self.center_offset_m, 0.0, 0.0, self.length_m, self.width_m])
+
+    def footprint_extent(self) -> tuple[float, float, float, float]:
+        """Footprint bounds ``(x_rear, x_front, y_right, y_left)`` in the vehicle's own frame."""
+        half_w = self.width_m / 2
+        return (self.center_offset_m - self.length_m / 2, self.center_offset_m + self.length_m / 2, -half_w, half_w)
+
+
+NUSCENES_EGO = VehicleParams()
+"""nuScenes ego (Renault Zoe) with the reference point at the rear axle."""
+
+CORDRIVER_OFFICIAL_QP = VehicleParams(wheelbase_m=2.0)
+"""The official CorDriver QP settings (wheelbase 2.0 m), otherwise the nuScenes ego."""
