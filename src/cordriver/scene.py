@@ -1,0 +1,568 @@
+"""Scene model: a driving log in its global frame, and samples seen from the ego at a keyframe.
+
+A :class:`Scene` holds full-rate tracks (for nuScenes-in-ScenarioNet: 10 Hz) and map layers in
+the dataset's global frame. A :class:`Sample` is one keyframe (every 0.5 s) expressed in the
+ego frame at that keyframe (origin at the ego reference point, x forward, y left).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from cordriver.errors import InputError
+from cordriver.geometry import (
+    global_from_local_points,
+    global_from_local_poses,
+    local_from_global_points,
+    local_from_global_poses,
+    wrap_angle,
+)
+from cordriver.vehicle import NUSCENES_EGO, VehicleParams
+
+
+class AgentCategory(enum.IntEnum):
+    """Unified agent category shared by all sources."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    CYCLIST = 2
+    STATIC = 3  # static obstacles: traffic cones, barriers, debris
+    OTHER = 4
+
+
+class DrivingCommand(enum.IntEnum):
+    """High-level command in VAD's one-hot order (``ego_fut_cmd``: right, left, straight)."""
+
+    RIGHT = 0
+    LEFT = 1
+    STRAIGHT = 2
+
+
+class MapLayer(enum.StrEnum):
+    """Map layers that every source maps its feature types into."""
+
+    ROAD_BOUNDARY = "road_boundary"  # curbs: outline of the drivable area
+    LANE_DIVIDER = "lane_divider"  # painted road and lane dividers
+    LANE_CENTERLINE = "lane_centerline"
+    CROSSWALK = "crosswalk"  # closed polygon outlines
+
+
+# --------------------------------------------------------------------------------------------
+# Map geometry
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Polylines:
+    """A set of polylines stored flat (CSR layout), so that many fit in two arrays.
+
+    Attributes:
+        points: ``(P, 2)`` float64, all vertices one after another, metres.
+        offsets: ``(K + 1,)`` int64, polyline ``k`` is ``points[offsets[k]:offsets[k + 1]]``.
+        ids: ``K`` source feature ids.
+        closed: ``(K,)`` bool, True for polygon outlines (last vertex joins the first).
+    """
+
+    points: np.ndarray
+    offsets: np.ndarray
+    ids: tuple[str, ...] = ()
+    closed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+    @staticmethod
+    def empty() -> Polylines:
+        return Polylines(np.zeros((0, 2)), np.zeros(1, np.int64), (), np.zeros(0, bool))
+
+    @staticmethod
+    def from_list(
+        lines: list[np.ndarray], ids: list[str] | None = None, closed: list[bool] | None = None
+    ) -> Polylines:
+        """Build from a list of ``(K_i, 2)`` arrays."""
+        if not lines:
+            return Polylines.empty()
+        lengths = [len(line) for line in lines]
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        points = np.concatenate([np.asarray(line, np.float64)[:, :2] for line in lines], 0)
+        ids_t = tuple(ids) if ids is not None else tuple(str(i) for i in range(len(lines)))
+        closed_a = np.asarray(closed if closed is not None else [False] * len(lines), bool)
+        return Polylines(points, offsets, ids_t, closed_a)
+
+    @property
+    def num_lines(self) -> int:
+        return len(self.offsets) - 1
+
+    def __len__(self) -> int:
+        return self.num_lines
+
+    def line(self, k: int) -> np.ndarray:
+        """Vertices of polyline ``k``, ``(K_k, 2)``."""
+        return self.points[self.offsets[k] : self.offsets[k + 1]]
+
+    def lines(self) -> list[np.ndarray]:
+        return [self.line(k) for k in range(self.num_lines)]
+
+    def transformed(self, fn) -> Polylines:
+        """Apply a point transform ``(P, 2) -> (P, 2)`` to every vertex."""
+        return replace(self, points=fn(self.points))
+
+    def select(self, keep: np.ndarray) -> Polylines:
+        """The polylines where ``keep`` (``(K,)`` bool) is True."""
+        keep = np.asarray(keep, bool)
+        idx = np.flatnonzero(keep)
+        return Polylines.from_list(
+            [self.line(k) for k in idx], [self.ids[k] for k in idx], [bool(self.closed[k]) for k in idx]
+        )
+
+    def crop(self, half_x: float, half_y: float) -> Polylines:
+        """Keep polylines with a vertex or a segment's bounding box in ``|x| <= half_x, |y| <= half_y``.
+
+        Whole polylines are kept (not clipped) so that downstream sampling sees true geometry.
+        """
+        if self.num_lines == 0:
+            return self
+        p = self.points
+        line_of_point = np.repeat(np.arange(self.num_lines), np.diff(self.offsets))
+        hit = (np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 1]) <= half_y)
+        if len(p) > 1:
+            lo, hi = np.minimum(p[:-1], p[1:]), np.maximum(p[:-1], p[1:])
+            seg_hit = (lo[:, 0] <= half_x) & (hi[:, 0] >= -half_x) & (lo[:, 1] <= half_y) & (hi[:, 1] >= -half_y)
+            seg_hit &= line_of_point[:-1] == line_of_point[1:]
+            hit[:-1] |= seg_hit
+        keep = np.zeros(self.num_lines, bool)
+        keep[line_of_point[hit]] = True
+        return self.select(keep)
+
+
+@dataclass(frozen=True)
+class MapLayers:
+    """Map layers of a scene (global frame) or a sample (ego frame).
+
+    Attributes:
+        road_boundary: curbs, the outline of the drivable area.
+        lane_divider: painted road and lane dividers.
+        lane_centerline: lane centre lines.
+        crosswalk: crosswalk outlines (closed).
+    """
+
+    road_boundary: Polylines = field(default_factory=Polylines.empty)
+    lane_divider: Polylines = field(default_factory=Polylines.empty)
+    lane_centerline: Polylines = field(default_factory=Polylines.empty)
+    crosswalk: Polylines = field(default_factory=Polylines.empty)
+
+    def layers(self) -> dict[str, Polylines]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def map_each(self, fn) -> MapLayers:
+        return MapLayers(**{name: fn(pl) for name, pl in self.layers().items()})
+
+    def counts(self) -> dict[str, int]:
+        return {name: pl.num_lines for name, pl in self.layers().items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Tracks and scenes
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentTracks:
+    """Tracks of the non-ego objects of a scene.
+
+    Attributes:
+        ids: ``A`` object ids.
+        category: ``(A,)`` int64 :class:`AgentCategory`.
+        source_category: ``A`` the source's own category names (e.g. ``vehicle.car``).
+        boxes: ``(A, T, 5)`` float64 ``[x, y, yaw, length, width]``, global frame.
+        velocity: ``(A, T, 2)`` float64, m/s, global frame.
+        valid: ``(A, T)`` bool.
+    """
+
+    ids: tuple[str, ...]
+    category: np.ndarray
+    source_category: tuple[str, ...]
+    boxes: np.ndarray
+    velocity: np.ndarray
+    valid: np.ndarray
+
+    @staticmethod
+    def empty(num_steps: int) -> AgentTracks:
+        return AgentTracks((), np.zeros(0, np.int64), (), np.zeros((0, num_steps, 5)), np.zeros((0, num_steps, 2)), np.zeros((0, num_steps), bool))
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.ids)
+
+    @property
+    def num_steps(self) -> int:
+        return self.boxes.shape[1]
+
+    def category_counts(self) -> dict[str, int]:
+        counts = np.bincount(self.category, minlength=len(AgentCategory))
+        return {c.name.lower(): int(counts[c]) for c in AgentCategory}
+
+    def validate(self) -> None:
+        a, t = self.num_agents, self.boxes.shape[1] if self.boxes.ndim == 3 else -1
+        expected = {"boxes": (a, t, 5), "velocity": (a, t, 2), "valid": (a, t), "category": (a,)}
+        for name, shape in expected.items():
+            if getattr(self, name).shape != shape:
+                raise InputError(f"AgentTracks.{name}: expected shape {shape}, got {getattr(self, name).shape}")
+        if len(self.source_category) != a:
+            raise InputError(f"AgentTracks.source_category: expected {a} names, got {len(self.source_category)}")
+
+
+@dataclass(frozen=True)
+class EgoTrack:
+    """The ego vehicle's track.
+
+    Attributes:
+        poses: ``(T, 3)`` float64 ``[x, y, yaw]`` of the ego reference point, global frame.
+        velocity: ``(T, 2)`` float64, m/s, global frame.
+        valid: ``(T,)`` bool.
+    """
+
+    poses: np.ndarray
+    velocity: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.poses)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One driving log in its global frame.
+
+    Attributes:
+        scene_id: unique id within its source.
+        source: the dataset the log came from (``nuscenes``, ``waymo``, ``synthetic``, ...).
+        dt_s: time between consecutive steps, seconds.
+        timestamps_s: ``(T,)`` seconds from the start of the log.
+        ego: ego track, ``T`` steps.
+        agents: other objects, ``T`` steps.
+        map: map layers, global frame.
+        keyframes: ``(K,)`` int64 step indices of the 2 Hz keyframes.
+        keyframe_tokens: ``K`` source sample tokens, or empty when the source has none.
+        vehicle: ego vehicle parameters.
+        city: map / city name, may be empty.
+        warnings: human-readable notes on quirks found and fixed while reading.
+        path: the file the scene was read from, may be empty.
+    """
+
+    scene_id: str
+    source: str
+    dt_s: float
+    timestamps_s: np.ndarray
+    ego: EgoTrack
+    agents: AgentTracks
+    map: MapLayers
+    keyframes: np.ndarray
+    keyframe_tokens: tuple[str, ...] = ()
+    vehicle: VehicleParams = NUSCENES_EGO
+    city: str = ""
+    warnings: tuple[str, ...] = ()
+    path: str = ""
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.timestamps_s)
+
+    @property
+    def num_keyframes(self) -> int:
+        return len(self.keyframes)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.timestamps_s[-1] - self.timestamps_s[0]) if self.num_steps else 0.0
+
+    def ego_distance_m(self) -> float:
+        """Distance the ego travelled along its valid poses, metres."""
+        xy = self.ego.poses[self.ego.valid, :2]
+        return float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0
+
+    def validate(self) -> None:
+        """Check shapes and consistency; raise :class:`InputError` on the first problem."""
+        t = self.num_steps
+        if self.ego.poses.shape != (t, 3) or self.ego.velocity.shape != (t, 2) or self.ego.valid.shape != (t,):
+            raise InputError(f"Scene {self.scene_id}: ego arrays do not match {t} steps")
+        self.agents.validate()
+        if self.agents.num_steps != t:
+            raise InputError(f"Scene {self.scene_id}: agents have {self.agents.num_steps} steps, expected {t}")
+        if len(self.keyframes) and (self.keyframes.min() < 0 or self.keyframes.max() >= t):
+            raise InputError(f"Scene {self.scene_id}: keyframe index out of range [0, {t})")
+        if self.keyframe_tokens and len(self.keyframe_tokens) != len(self.keyframes):
+            raise InputError(f"Scene {self.scene_id}: {len(self.keyframe_tokens)} tokens for {len(self.keyframes)} keyframes")
+        if not (np.isfinite(self.dt_s) and self.dt_s > 0):
+            raise InputError(f"Scene {self.scene_id}: dt_s must be positive, got {self.dt_s}")
+
+    def planning_keyframes(self, num_future: int = 6) -> np.ndarray:
+        """Positions (into :attr:`keyframes`) of keyframes with ``num_future`` valid future keyframes."""
+        kf = self.keyframes
+        ok = []
+        for i in range(len(kf) - num_future):
+            steps = kf[i : i + num_future + 1]
+            if self.ego.valid[steps].all():
+                ok.append(i)
+        return np.asarray(ok, np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# Samples
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    """How a :class:`Sample` is cut from a scene."""
+
+    num_future: int = 6  # planning horizon in keyframes, 0.5 ... 3.0 s (VAD, CorDriver)
+    num_history: int = 4  # past keyframes, -2.0 ... -0.5 s (VAD ego history)
+    map_half_length_m: float = 50.0  # map crop along ego x, metres
+    map_half_width_m: float = 50.0  # map crop along ego y, metres
+    path_window_s: tuple[float, float] = (-5.0, 5.0)  # full-rate ego path kept (paper T_ego)
+    command_threshold_m: float = 2.0  # lateral offset at 3 s for a turn command (VAD converter)
+
+    def __post_init__(self) -> None:
+        if self.num_future < 1 or self.num_history < 0:
+            raise ValueError(f"SampleConfig: num_future >= 1 and num_history >= 0 required, got {self.num_future}, {self.num_history}")
+        if self.path_window_s[0] > 0 or self.path_window_s[1] < 0:
+            raise ValueError(f"SampleConfig.path_window_s must contain 0, got {self.path_window_s}")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One keyframe of a scene in the ego frame at that keyframe (x forward, y left, metres).
+
+    Step 0 is the current keyframe, steps ``1..F`` the future keyframes (0.5 s apart),
+    steps ``-H..-1`` the past ones.
+
+    Attributes:
+        scene_id, keyframe: the scene and the position of this keyframe in ``scene.keyframes``.
+        token: the source's sample token, or ``""``.
+        timestamp_s: time of the keyframe in the log.
+        ego_pose_global: ``(3,)`` ``[x, y, yaw]`` of the ego in the global frame (the frame origin).
+        ego_future: ``(F, 3)`` ``[x, y, yaw]`` at future keyframes; ego_future_valid ``(F,)`` bool.
+        ego_history: ``(H, 3)`` at past keyframes, oldest first; ego_history_valid ``(H,)`` bool.
+        ego_path: ``(W, 3)`` full-rate ego poses in ``path_window_s``; ego_path_valid ``(W,)``;
+            ego_path_time_s ``(W,)`` relative to the keyframe.
+        speed_mps, accel_mps2, yaw_rate_radps: ego status at the keyframe, from the log.
+        command: :class:`DrivingCommand` from the logged future.
+        agent_ids, agent_category ``(A,)``, agent_source_category: agents valid at step 0.
+        agent_boxes: ``(A, F + 1, 5)`` boxes at steps 0..F; agent_valid ``(A, F + 1)`` bool.
+        agent_velocity: ``(A, 2)`` m/s at step 0, ego frame.
+        map: map layers cropped to the configured range, ego frame.
+        vehicle: ego vehicle parameters.
+    """
+
+    scene_id: str
+    keyframe: int
+    token: str
+    timestamp_s: float
+    ego_pose_global: np.ndarray
+    ego_future: np.ndarray
+    ego_future_valid: np.ndarray
+    ego_history: np.ndarray
+    ego_history_valid: np.ndarray
+    ego_path: np.ndarray
+    ego_path_valid: np.ndarray
+    ego_path_time_s: np.ndarray
+    speed_mps: float
+    accel_mps2: float
+    yaw_rate_radps: float
+    command: DrivingCommand
+    agent_ids: tuple[str, ...]
+    agent_category: np.ndarray
+    agent_source_category: tuple[str, ...]
+    agent_boxes: np.ndarray
+    agent_valid: np.ndarray
+    agent_velocity: np.ndarray
+    map: MapLayers
+    vehicle: VehicleParams = NUSCENES_EGO
+
+    @property
+    def sample_id(self) -> str:
+        """``"{scene_id}/{keyframe}"``: the key used in annotation and prediction files."""
+        return f"{self.scene_id}/{self.keyframe}"
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def num_future(self) -> int:
+        return len(self.ego_future)
+
+    @property
+    def has_full_future(self) -> bool:
+        return bool(self.ego_future_valid.all())
+
+    def ego_footprints(self) -> np.ndarray:
+        """Logged ego footprints at future steps, ``(F, 5)`` boxes in the sample's ego frame."""
+        off = self.vehicle.center_offset_m
+        yaw = self.ego_future[:, 2]
+        cx = self.ego_future[:, 0] + off * np.cos(yaw)
+        cy = self.ego_future[:, 1] + off * np.sin(yaw)
+        n = len(yaw)
+        return np.stack([cx, cy, yaw, np.full(n, self.vehicle.length_m), np.full(n, self.vehicle.width_m)], -1)
+
+
+def ego_from_global(x: np.ndarray, ego_pose: np.ndarray, kind: str = "points") -> np.ndarray:
+    """Express global geometry in the ego frame of ``ego_pose = [x, y, yaw]``.
+
+    Args:
+        x: points / polyline vertices ``(..., 2)`` (``kind="points"``), poses ``(..., 3)`` or
+            boxes ``(..., 5)`` (``kind="poses"`` or ``"boxes"``).
+        ego_pose: ``(3,)`` global pose of the ego frame's origin.
+    """
+    if kind == "points":
+        return local_from_global_points(x, ego_pose)
+    if kind in ("poses", "boxes"):
+        return local_from_global_poses(x, ego_pose)
+    raise InputError(f"ego_from_global: kind must be points, poses or boxes, got {kind!r}")
+
+
+def global_from_ego(x: np.ndarray, ego_pose: np.ndarray, kind: str = "points") -> np.ndarray:
+    """Inverse of :func:`ego_from_global`."""
+    if kind == "points":
+        return global_from_local_points(x, ego_pose)
+    if kind in ("poses", "boxes"):
+        return global_from_local_poses(x, ego_pose)
+    raise InputError(f"global_from_ego: kind must be points, poses or boxes, got {kind!r}")
+
+
+def driving_command(future_xy: np.ndarray, valid: np.ndarray, threshold_m: float = 2.0) -> DrivingCommand:
+    """VAD's command rule on the logged future in the ego frame (x forward, y left).
+
+    VAD's converter looks at the last future point in the LiDAR frame (x right): x >= 2 m is
+    "right", x <= -2 m is "left", else "straight". In our axes that is y <= -2 m right,
+    y >= 2 m left. When the future is cut short, the last valid point is used.
+    """
+    idx = np.flatnonzero(valid)
+    if len(idx) == 0:
+        return DrivingCommand.STRAIGHT
+    lateral = float(future_xy[idx[-1], 1])
+    if lateral <= -threshold_m:
+        return DrivingCommand.RIGHT
+    if lateral >= threshold_m:
+        return DrivingCommand.LEFT
+    return DrivingCommand.STRAIGHT
+
+
+def _finite_difference(values: np.ndarray, valid: np.ndarray, i: int, dt: float) -> float:
+    """Central difference of ``values`` at step ``i`` over valid neighbours (one-sided at ends)."""
+    lo = i - 1 if i > 0 and valid[i - 1] else i
+    hi = i + 1 if i + 1 < len(values) and valid[i + 1] else i
+    if hi == lo:
+        return 0.0
+    return float((values[hi] - values[lo]) / ((hi - lo) * dt))
+
+
+def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig()) -> Sample:
+    """Cut the sample at position ``keyframe`` of ``scene.keyframes``.
+
+    Raises:
+        InputError: keyframe out of range or the ego invalid at that keyframe.
+    """
+    if not 0 <= keyframe < scene.num_keyframes:
+        raise InputError(f"Scene {scene.scene_id}: keyframe {keyframe} out of range [0, {scene.num_keyframes})")
+    kf = scene.keyframes
+    step = int(kf[keyframe])
+    if not scene.ego.valid[step]:
+        raise InputError(f"Scene {scene.scene_id}: ego not valid at keyframe {keyframe} (step {step})")
+    pose = scene.ego.poses[step].copy()
+
+    def keyframe_poses(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        inside = (positions >= 0) & (positions < len(kf))
+        steps = kf[np.clip(positions, 0, len(kf) - 1)]
+        valid = inside & scene.ego.valid[steps]
+        local = ego_from_global(scene.ego.poses[steps], pose, "poses")
+        return np.where(valid[:, None], local, 0.0), valid
+
+    fut_pos = keyframe + np.arange(1, config.num_future + 1)
+    ego_future, ego_future_valid = keyframe_poses(fut_pos)
+    hist_pos = keyframe + np.arange(-config.num_history, 0)
+    ego_history, ego_history_valid = keyframe_poses(hist_pos)
+
+    lo = max(0, step + int(np.floor(config.path_window_s[0] / scene.dt_s + 1e-9)))
+    hi = min(scene.num_steps - 1, step + int(np.floor(config.path_window_s[1] / scene.dt_s + 1e-9)))
+    path_steps = np.arange(lo, hi + 1)
+    ego_path = ego_from_global(scene.ego.poses[path_steps], pose, "poses")
+    ego_path_valid = scene.ego.valid[path_steps].copy()
+    ego_path_time = scene.timestamps_s[path_steps] - scene.timestamps_s[step]
+
+    vel = scene.ego.velocity
+    speeds = np.hypot(vel[:, 0], vel[:, 1])
+    speed = float(speeds[step])
+    accel = _finite_difference(speeds, scene.ego.valid, step, scene.dt_s)
+    yaw_unwrapped = np.unwrap(scene.ego.poses[:, 2])
+    yaw_rate = _finite_difference(yaw_unwrapped, scene.ego.valid, step, scene.dt_s)
+
+    agents = scene.agents
+    fut_steps_all = kf[np.clip(keyframe + np.arange(0, config.num_future + 1), 0, len(kf) - 1)]
+    in_scene = (keyframe + np.arange(0, config.num_future + 1)) < len(kf)
+    present = agents.valid[:, step] if agents.num_agents else np.zeros(0, bool)
+    idx = np.flatnonzero(present)
+    boxes = ego_from_global(agents.boxes[idx][:, fut_steps_all], pose, "boxes")
+    valid = agents.valid[idx][:, fut_steps_all] & in_scene[None, :]
+    boxes = np.where(valid[..., None], boxes, 0.0)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    v = agents.velocity[idx, step]
+    agent_velocity = np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1) if len(idx) else np.zeros((0, 2))
+
+    local_map = scene.map.map_each(lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(config.map_half_length_m, config.map_half_width_m))
+    return Sample(
+        scene_id=scene.scene_id,
+        keyframe=keyframe,
+        token=scene.keyframe_tokens[keyframe] if scene.keyframe_tokens else "",
+        timestamp_s=float(scene.timestamps_s[step]),
+        ego_pose_global=pose,
+        ego_future=ego_future,
+        ego_future_valid=ego_future_valid,
+        ego_history=ego_history,
+        ego_history_valid=ego_history_valid,
+        ego_path=ego_path,
+        ego_path_valid=ego_path_valid,
+        ego_path_time_s=ego_path_time,
+        speed_mps=speed,
+        accel_mps2=accel,
+        yaw_rate_radps=yaw_rate,
+        command=driving_command(ego_future[:, :2], ego_future_valid, config.command_threshold_m),
+        agent_ids=tuple(agents.ids[i] for i in idx),
+        agent_category=agents.category[idx].copy(),
+        agent_source_category=tuple(agents.source_category[i] for i in idx),
+        agent_boxes=boxes,
+        agent_valid=valid,
+        agent_velocity=agent_velocity,
+        map=local_map,
+        vehicle=scene.vehicle,
+    )
+
+
+def iter_samples(scene: Scene, config: SampleConfig = SampleConfig(), full_future_only: bool = False):
+    """Yield the samples of every keyframe where the ego is valid (optionally with a full future)."""
+    positions = scene.planning_keyframes(config.num_future) if full_future_only else range(scene.num_keyframes)
+    for k in positions:
+        if scene.ego.valid[scene.keyframes[k]]:
+            yield make_sample(scene, int(k), config)
+
+
+__all__ = [
+    "AgentCategory",
+    "AgentTracks",
+    "DrivingCommand",
+    "EgoTrack",
+    "MapLayer",
+    "MapLayers",
+    "Polylines",
+    "Sample",
+    "SampleConfig",
+    "Scene",
+    "driving_command",
+    "ego_from_global",
+    "global_from_ego",
+    "iter_samples",
+    "make_sample",
+    "wrap_angle",
+]
