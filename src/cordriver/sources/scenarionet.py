@@ -1,0 +1,328 @@
+"""ScenarioNet scenario pickles (nuScenes, Waymo, nuPlan, Argoverse 2, Lyft) -> :class:`Scene`.
+
+Read with plain ``pickle`` + numpy; MetaDrive is not imported. Known quirks of the
+conversions are fixed with a :class:`~cordriver.errors.DataQualityWarning` and a note in
+``Scene.warnings``; a file that cannot be read raises :class:`~cordriver.errors.SourceReadError`.
+"""
+
+from __future__ import annotations
+
+import glob
+import logging
+import os
+import pickle
+import warnings
+from collections.abc import Iterable, Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from cordriver.errors import DataQualityWarning, SourceReadError
+from cordriver.geometry import wrap_angle
+from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Polylines, Scene
+from cordriver.vehicle import NUSCENES_EGO, VehicleParams
+
+logger = logging.getLogger(__name__)
+
+KEYFRAME_INTERVAL_S = 0.5  # nuScenes keyframes come at 2 Hz; planning samples use the same spacing
+DEFAULT_SAMPLE_RATE_S = 0.1  # ScenarioNet's common rate (Waymo 91 steps, nuScenes 10 Hz)
+
+# ScenarioNet object types -> unified category.
+TRACK_TYPES: dict[str, AgentCategory] = {
+    "VEHICLE": AgentCategory.VEHICLE,
+    "PEDESTRIAN": AgentCategory.PEDESTRIAN,
+    "CYCLIST": AgentCategory.CYCLIST,
+    "TRAFFIC_CONE": AgentCategory.STATIC,
+    "TRAFFIC_BARRIER": AgentCategory.STATIC,
+    "TRAFFIC_OBJECT": AgentCategory.STATIC,
+}
+
+# Files in ScenarioNet dataset folders that are indexes, not scenarios.
+_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
+
+
+def map_layer_of(feature_id: str, feature_type: str) -> str | None:
+    """The :class:`~cordriver.scene.MapLayers` field a ScenarioNet map feature belongs to.
+
+    nuScenes road boundaries are written as ``ROAD_LINE_SOLID_SINGLE_WHITE`` with an id
+    starting with ``boundary_``, so the id is checked before the type. Other sources mark
+    curbs as ``ROAD_EDGE_*`` (Waymo, nuPlan, Argoverse 2) or ``BOUNDARY_LINE``.
+    Returns None for features with no layer here (stop signs, speed bumps, driveways).
+    """
+    t = str(feature_type).upper()
+    if str(feature_id).startswith("boundary_") or t.startswith("ROAD_EDGE") or t == "BOUNDARY_LINE":
+        return "road_boundary"
+    if t.startswith("ROAD_LINE"):
+        return "lane_divider"
+    if t.startswith("LANE"):
+        return "lane_centerline"
+    if t == "CROSSWALK":
+        return "crosswalk"
+    return None
+
+
+def expand_paths(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
+    """Files named by ``paths``: files as given, directories searched for ``*.pkl``, globs expanded.
+
+    Raises:
+        SourceReadError: a path that names nothing.
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    out: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if p.is_dir():
+            found = sorted(f for f in p.rglob("*.pkl") if f.name not in _INDEX_FILES)
+            if not found:
+                raise SourceReadError(p, "directory contains no scenario .pkl files")
+            out.extend(found)
+        elif p.is_file():
+            out.append(p)
+        else:
+            matches = sorted(Path(m) for m in glob.glob(str(raw), recursive=True))
+            matches = [m for m in matches if m.is_file() and m.name not in _INDEX_FILES]
+            if not matches:
+                raise SourceReadError(raw, "no such file, directory or glob match")
+            out.extend(matches)
+    return out
+
+
+def _as_float_array(value, shape_tail: tuple[int, ...], num_steps: int, what: str, path: Path) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise SourceReadError(path, f"{what} is not numeric ({exc})") from None
+    if arr.ndim == 0:
+        arr = np.full((num_steps, *shape_tail), float(arr))
+    if shape_tail == () and arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    if arr.shape[0] != num_steps:
+        raise SourceReadError(path, f"{what} has {arr.shape[0]} steps, expected {num_steps}")
+    return arr
+
+
+def _infer_dt(meta: dict, num_steps: int, notes: list[str]) -> float:
+    rate = meta.get("sample_rate")
+    if rate is not None:
+        try:
+            rate = float(rate)
+        except (TypeError, ValueError):
+            rate = None
+    if rate is not None and np.isfinite(rate) and rate > 0:
+        return rate
+    ts = meta.get("ts")
+    if ts is not None:
+        ts = np.asarray(ts, dtype=np.float64)
+        diffs = np.diff(ts[np.isfinite(ts)])
+        if len(diffs) and np.median(diffs) > 0:
+            dt = float(np.round(np.median(diffs), 6))
+            notes.append(f"sample_rate missing: inferred {dt} s from the timestamps")
+            return dt
+    notes.append(f"sample_rate and timestamps missing: assumed {DEFAULT_SAMPLE_RATE_S} s per step ({num_steps} steps)")
+    return DEFAULT_SAMPLE_RATE_S
+
+
+def _read_state(state: dict, num_steps: int, path: Path, obj: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Boxes ``(T, 5)``, velocity ``(T, 2)``, valid ``(T,)``, and the number of non-finite steps dropped."""
+    if "position" not in state:
+        raise SourceReadError(path, f"track {obj!r} has no state.position")
+    pos = _as_float_array(state["position"], (), num_steps, f"track {obj!r} position", path)
+    if pos.ndim != 2 or pos.shape[1] < 2:
+        raise SourceReadError(path, f"track {obj!r} position has shape {pos.shape}, expected (T, 2) or (T, 3)")
+    heading = _as_float_array(state.get("heading", 0.0), (), num_steps, f"track {obj!r} heading", path)
+    length = _as_float_array(state.get("length", 0.0), (), num_steps, f"track {obj!r} length", path)
+    width = _as_float_array(state.get("width", 0.0), (), num_steps, f"track {obj!r} width", path)
+    valid = np.asarray(state.get("valid", np.ones(num_steps)), dtype=bool).reshape(-1)
+    if len(valid) != num_steps:
+        raise SourceReadError(path, f"track {obj!r} valid has {len(valid)} steps, expected {num_steps}")
+    if "velocity" in state:
+        vel = _as_float_array(state["velocity"], (2,), num_steps, f"track {obj!r} velocity", path)[:, :2]
+    else:
+        vel = np.zeros((num_steps, 2))
+    boxes = np.stack([pos[:, 0], pos[:, 1], heading, length, width], -1)
+    finite = np.isfinite(boxes).all(1)
+    bad = valid & ~finite
+    valid = valid & finite
+    boxes = np.where(finite[:, None], boxes, 0.0)
+    boxes[:, 2] = wrap_angle(boxes[:, 2])
+    vel = np.where(np.isfinite(vel), vel, 0.0)
+    return boxes, vel, valid, int(bad.sum())
+
+
+def _read_map(features: dict, path: Path, notes: list[str]) -> MapLayers:
+    lines: dict[str, list[np.ndarray]] = {"road_boundary": [], "lane_divider": [], "lane_centerline": [], "crosswalk": []}
+    ids: dict[str, list[str]] = {k: [] for k in lines}
+    closed: dict[str, list[bool]] = {k: [] for k in lines}
+    dropped_vertices = 0
+    for fid, feat in features.items():
+        if not isinstance(feat, dict):
+            continue
+        layer = map_layer_of(fid, feat.get("type", ""))
+        if layer is None:
+            continue
+        is_polygon = layer == "crosswalk"
+        geom = feat.get("polygon") if is_polygon and feat.get("polygon") is not None else feat.get("polyline")
+        if geom is None:
+            continue
+        try:
+            pts = np.asarray(geom, dtype=np.float64)
+        except (TypeError, ValueError):
+            continue
+        if pts.ndim != 2 or pts.shape[1] < 2:
+            continue
+        pts = pts[:, :2]
+        ok = np.isfinite(pts).all(1)
+        dropped_vertices += int((~ok).sum())
+        pts = pts[ok]
+        if len(pts) < 2:
+            continue
+        lines[layer].append(pts)
+        ids[layer].append(str(fid))
+        closed[layer].append(is_polygon)
+    if dropped_vertices:
+        notes.append(f"map: dropped {dropped_vertices} non-finite vertices")
+    return MapLayers(**{k: Polylines.from_list(lines[k], ids[k], closed[k]) for k in lines})
+
+
+def read_scenario(path: str | os.PathLike) -> Scene:
+    """Read one ScenarioNet scenario pickle into a :class:`Scene`.
+
+    Quirks fixed (each adds a note to ``Scene.warnings`` and a :class:`DataQualityWarning`):
+    ego length and width swapped; ``sample_rate`` missing (inferred from ``ts`` or assumed);
+    objects valid for a single step (kept, counted); non-finite values (that step is marked
+    invalid, counted); missing map features (empty map).
+
+    Raises:
+        SourceReadError: the file is missing, truncated, not a scenario dict, or lacks ``tracks``.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            data = pickle.load(fh)
+    except FileNotFoundError:
+        raise SourceReadError(path, "file not found") from None
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, ValueError, TypeError) as exc:
+        raise SourceReadError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict):
+        raise SourceReadError(path, f"expected a scenario dict, got {type(data).__name__}")
+    tracks = data.get("tracks")
+    if not isinstance(tracks, dict) or not tracks:
+        raise SourceReadError(path, "missing or empty 'tracks'")
+    meta = data.get("metadata") or {}
+    if not isinstance(meta, dict):
+        raise SourceReadError(path, f"'metadata' is a {type(meta).__name__}, expected a dict")
+    notes: list[str] = []
+
+    sdc_id = str(meta.get("sdc_id", "ego"))
+    if sdc_id not in tracks:
+        raise SourceReadError(path, f"ego track {sdc_id!r} (metadata.sdc_id) not in tracks")
+    try:
+        num_steps = int(data.get("length") or len(np.asarray(tracks[sdc_id]["state"]["position"])))
+    except (KeyError, TypeError) as exc:
+        raise SourceReadError(path, f"ego track has no state.position ({exc})") from None
+    if num_steps < 1:
+        raise SourceReadError(path, "scenario has no steps")
+    dt = _infer_dt(meta, num_steps, notes)
+    ts = meta.get("ts")
+    timestamps = np.asarray(ts, np.float64) if ts is not None and len(ts) == num_steps else np.arange(num_steps) * dt
+    if not np.isfinite(timestamps).all():
+        timestamps = np.arange(num_steps) * dt
+    timestamps = timestamps - timestamps[0]
+
+    # Ego.
+    ego_state = tracks[sdc_id].get("state", {})
+    ego_boxes, ego_vel, ego_valid, ego_bad = _read_state(ego_state, num_steps, path, sdc_id)
+    if ego_bad:
+        notes.append(f"ego: {ego_bad} steps with non-finite values marked invalid")
+    dataset = str(meta.get("dataset", "unknown")).lower()
+    ego_len = float(np.median(ego_boxes[ego_valid, 3])) if ego_valid.any() else 0.0
+    ego_wid = float(np.median(ego_boxes[ego_valid, 4])) if ego_valid.any() else 0.0
+    if ego_len > 0 and ego_wid > ego_len:
+        notes.append(f"ego length {ego_len:.2f} m and width {ego_wid:.2f} m are swapped: fixed")
+        ego_len, ego_wid = ego_wid, ego_len
+    if dataset == "nuscenes" or ego_len <= 0 or ego_wid <= 0:
+        vehicle = NUSCENES_EGO
+    else:
+        # Other conversions place the ego at its box centre.
+        vehicle = replace(VehicleParams(), length_m=ego_len, width_m=ego_wid, center_offset_m=0.0)
+    ego = EgoTrack(poses=ego_boxes[:, :3].copy(), velocity=ego_vel, valid=ego_valid)
+
+    # Agents.
+    ids, cats, src_cats, boxes, vels, valids = [], [], [], [], [], []
+    bad_steps = single = 0
+    for obj_id, track in tracks.items():
+        if obj_id == sdc_id:
+            continue
+        if not isinstance(track, dict) or "state" not in track:
+            raise SourceReadError(path, f"track {obj_id!r} has no 'state'")
+        b, v, ok, bad = _read_state(track["state"], num_steps, path, str(obj_id))
+        bad_steps += bad
+        if not ok.any():
+            continue
+        if ok.sum() == 1:
+            single += 1
+        ids.append(str(obj_id))
+        cats.append(TRACK_TYPES.get(str(track.get("type", "")).upper(), AgentCategory.OTHER))
+        src_meta = track.get("metadata") or {}
+        src_cats.append(str(src_meta.get("type", track.get("type", ""))))
+        boxes.append(b)
+        vels.append(v)
+        valids.append(ok)
+    if bad_steps:
+        notes.append(f"agents: {bad_steps} steps with non-finite values marked invalid")
+    if single:
+        notes.append(f"agents: {single} objects valid for a single step (kept as obstacles at that step)")
+    if ids:
+        agents = AgentTracks(tuple(ids), np.asarray(cats, np.int64), tuple(src_cats), np.stack(boxes), np.stack(vels), np.stack(valids))
+    else:
+        agents = AgentTracks.empty(num_steps)
+
+    features = data.get("map_features")
+    if not isinstance(features, dict) or not features:
+        notes.append("map_features missing or empty: the scene has no map")
+        features = {}
+    map_layers = _read_map(features, path, notes)
+    if features and map_layers.road_boundary.num_lines == 0:
+        notes.append("map has no road boundaries (curbs)")
+
+    stride = max(1, int(round(KEYFRAME_INTERVAL_S / dt)))
+    keyframes = np.arange(0, num_steps, stride, dtype=np.int64)
+    tokens = meta.get("sample_tokens")
+    keyframe_tokens = tuple(str(t) for t in tokens) if tokens is not None and len(tokens) == len(keyframes) else ()
+
+    scene_id = str(data.get("id") or meta.get("scenario_id") or path.stem)
+    for note in notes:
+        warnings.warn(f"{path.name}: {note}", DataQualityWarning, stacklevel=2)
+    scene = Scene(
+        scene_id=scene_id,
+        source=dataset,
+        dt_s=dt,
+        timestamps_s=timestamps,
+        ego=ego,
+        agents=agents,
+        map=map_layers,
+        keyframes=keyframes,
+        keyframe_tokens=keyframe_tokens,
+        vehicle=vehicle,
+        city=str(meta.get("map", "")),
+        warnings=tuple(notes),
+        path=str(path),
+    )
+    scene.validate()
+    return scene
+
+
+def iter_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> Iterator[Scene]:
+    """Yield scenes from files, directories or globs, one file at a time."""
+    for p in expand_paths(paths):
+        yield read_scenario(p)
+
+
+def load_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Scene]:
+    """All scenes named by ``paths`` (files, directories searched for ``*.pkl``, or globs)."""
+    return list(iter_scenes(paths))
+
+
+__all__ = ["expand_paths", "iter_scenes", "load_scenes", "map_layer_of", "read_scenario"]
