@@ -1,0 +1,48 @@
+"""``cordriver viz scene PATH --keyframe K -o out.png`` (and the other ``viz`` figures)."""
+
+from __future__ import annotations
+
+import importlib
+
+from cordriver.cli._common import err, read_scenes
+from cordriver.errors import CordriverError
+
+# Modules adding more ``viz`` sub-commands through ``register(viz_subparsers)``.
+VIZ_MODULES: tuple[str, ...] = ()
+
+
+def run_scene(args) -> int:
+    from cordriver import viz
+    from cordriver.scene import make_sample
+
+    try:
+        scenes = read_scenes([args.path])
+        if args.scene:
+            scenes = [s for s in scenes if s.scene_id == args.scene]
+            if not scenes:
+                err(f"error: no scene {args.scene!r} in {args.path}")
+                return 1
+        scene = scenes[0]
+        sample = make_sample(scene, args.keyframe)
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    fig, ax = viz.new_figure()
+    viz.draw_sample(ax, sample, view_range_m=(-args.range / 3, args.range, -args.range / 2, args.range / 2))
+    path = viz.save_figure(fig, args.output)
+    print(f"wrote {path}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("viz", help="draw figures")
+    viz_sub = p.add_subparsers(dest="figure", metavar="FIGURE", required=True)
+    s = viz_sub.add_parser("scene", help="BEV of one sample: map, agents and their futures, ego path and footprint")
+    s.add_argument("path", help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    s.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
+    s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
+    s.add_argument("--range", type=float, default=45.0, help="metres shown ahead of the ego (default 45)")
+    s.add_argument("-o", "--output", default="scene.png", help="output PNG (default scene.png)")
+    s.set_defaults(func=run_scene)
+    for name in VIZ_MODULES:
+        importlib.import_module(f"cordriver.cli.{name}").register(viz_sub)
