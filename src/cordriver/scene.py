@@ -450,13 +450,37 @@ def driving_command(future_xy: np.ndarray, valid: np.ndarray, threshold_m: float
     return DrivingCommand.STRAIGHT
 
 
-def _finite_difference(values: np.ndarray, valid: np.ndarray, i: int, dt: float) -> float:
-    """Central difference of ``values`` at step ``i`` over valid neighbours (one-sided at ends)."""
-    lo = i - 1 if i > 0 and valid[i - 1] else i
-    hi = i + 1 if i + 1 < len(values) and valid[i + 1] else i
-    if hi == lo:
-        return 0.0
-    return float((values[hi] - values[lo]) / ((hi - lo) * dt))
+def ego_status(scene: Scene, keyframe: int) -> tuple[float, float, float]:
+    """Speed (m/s), acceleration (m/s^2) and yaw rate (rad/s) of the ego at a keyframe.
+
+    Derived from the keyframe poses (0.5 s apart), not from the full-rate velocity field:
+    ScenarioNet's nuScenes conversion differentiates 10 Hz poses whose timing jitters, so
+    its velocities jump by up to 2 m/s between steps. Speed is the mean over the
+    neighbouring keyframe intervals, acceleration the change between them, yaw rate the
+    mean heading change; one-sided at the ends of the log.
+    """
+    kf = scene.keyframes
+    ok = scene.ego.valid
+    t = scene.timestamps_s
+    here = int(kf[keyframe])
+    prev = int(kf[keyframe - 1]) if keyframe > 0 and ok[kf[keyframe - 1]] else None
+    nxt = int(kf[keyframe + 1]) if keyframe + 1 < len(kf) and ok[kf[keyframe + 1]] else None
+
+    def interval(a: int, b: int) -> tuple[float, float]:
+        dt = float(t[b] - t[a])
+        d = scene.ego.poses[b, :2] - scene.ego.poses[a, :2]
+        return float(np.hypot(*d) / dt), float(wrap_angle(scene.ego.poses[b, 2] - scene.ego.poses[a, 2]) / dt)
+
+    spans = [(a, b) for a, b in ((prev, here), (here, nxt)) if a is not None and b is not None]
+    if not spans:
+        return float(np.hypot(*scene.ego.velocity[here])), 0.0, 0.0
+    rates = [interval(a, b) for a, b in spans]
+    speed = float(np.mean([r[0] for r in rates]))
+    yaw_rate = float(np.mean([r[1] for r in rates]))
+    accel = 0.0
+    if len(rates) == 2:
+        accel = (rates[1][0] - rates[0][0]) / (0.5 * float(t[nxt] - t[prev]))
+    return speed, accel, yaw_rate
 
 
 def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig()) -> Sample:
@@ -492,12 +516,7 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     ego_path_valid = scene.ego.valid[path_steps].copy()
     ego_path_time = scene.timestamps_s[path_steps] - scene.timestamps_s[step]
 
-    vel = scene.ego.velocity
-    speeds = np.hypot(vel[:, 0], vel[:, 1])
-    speed = float(speeds[step])
-    accel = _finite_difference(speeds, scene.ego.valid, step, scene.dt_s)
-    yaw_unwrapped = np.unwrap(scene.ego.poses[:, 2])
-    yaw_rate = _finite_difference(yaw_unwrapped, scene.ego.valid, step, scene.dt_s)
+    speed, accel, yaw_rate = ego_status(scene, keyframe)
 
     agents = scene.agents
     fut_steps_all = kf[np.clip(keyframe + np.arange(0, config.num_future + 1), 0, len(kf) - 1)]
@@ -560,6 +579,7 @@ __all__ = [
     "SampleConfig",
     "Scene",
     "driving_command",
+    "ego_status",
     "ego_from_global",
     "global_from_ego",
     "iter_samples",
