@@ -1,0 +1,37 @@
+"""The README's quick start runs as written, and so does the demo it names."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from cordriver.cli.main import main
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_has_two_setup_commands_and_demo():
+    text = README.read_text()
+    setup = text.split("## Set up", 1)[1].split("##", 1)[0]
+    commands = re.findall(r"```bash\n(.*?)```", setup, flags=re.S)
+    assert commands[0].split("\n")[:2] == ['pip install -e ".[dev]"', "pytest -q"]
+    assert "cordriver demo" in commands[1]
+
+
+def test_readme_python_blocks_run(capsys):
+    blocks = python_blocks()
+    assert blocks, "README has no python block"
+    for block in blocks:
+        exec(compile(block, str(README), "exec"), {"__name__": "__readme__"})
+    assert capsys.readouterr().out.strip()
+
+
+def test_demo_runs(tmp_path, capsys):
+    assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "demo finished" in out
+    assert (tmp_path / "demo" / "scene.png").stat().st_size > 10_000
