@@ -1,0 +1,438 @@
+"""Exact maximum empty rectangle (MER) that contains a required box.
+
+The problem, in a local frame (for the annotation: the ego frame at step t, x forward):
+given obstacle points, bounds ``B = [xmin, xmax] x [ymin, ymax]`` and a required box
+``Q = [qx0, qx1] x [qy0, qy1]``, find the axis-aligned rectangle ``R = [x0, x1] x [y0, y1]``
+of largest area with
+
+* ``R`` inside ``B`` (closed: ``R`` may touch the bounds);
+* ``R`` contains ``Q`` (closed: an edge of ``Q`` may lie on an edge of ``R``); along an
+  axis where ``Q`` has zero extent (a point or a segment), ``Q`` must lie strictly inside
+  ``R`` along that axis, so that a required point is never on the rectangle's edge
+  (formally: ``R ⊇ Q`` and ``interior(R) ⊇ relative interior(Q)``);
+* no obstacle point strictly inside ``R`` (``x0 < px < x1 and y0 < py < y1``): points on
+  the edges of ``R`` are allowed, which is what makes the maximum attained.
+
+Algorithm. Points whose x lies in the span of ``Q`` and whose y lies above (below) ``Q``
+cap the top (floor the bottom) edge; points beside ``Q`` cap the left/right edges; a point
+inside ``Q`` makes the problem infeasible. Only the remaining "quadrant" points that lie
+inside these caps can still bound the rectangle, and of those only the points on the four
+staircases nearest ``Q`` (Pareto-nearest per quadrant): walking the left points from ``Q``
+outwards, a candidate left edge is kept only where the running top cap or bottom floor
+changes; the same on the right. Every pair of kept left/right candidates gives the
+tallest feasible rectangle in O(1), so the cost is O(n) for the scans, O(m log m) to sort
+the m quadrant points inside the caps, and O(k_left * k_right) for the staircase pairs.
+The result's area equals a brute-force enumeration (see ``tests/test_mer.py``).
+
+Statuses of :func:`max_empty_rectangle` (see :class:`MerStatus`): the required box (the
+ego footprint) is tried first; if it cannot be covered, the largest rectangle containing
+only the reference point is returned (fallback); if even that is impossible (an obstacle
+point exactly at the reference point, or the reference point not strictly inside the
+bounds) the zero-size rectangle at the reference point is returned (blocked).
+
+The numba kernels are compiled on first use and cached on disk (``cache=True``), so a
+second process loads them in well under a second; :func:`compile_kernels` compiles (or
+loads) them explicitly and returns the seconds it took.
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from cordriver.errors import InputError
+
+
+class MerStatus(enum.IntEnum):
+    """How a rectangle was obtained (stored as int8 in arrays)."""
+
+    OK = 0  # the rectangle contains the required box (the ego footprint)
+    EMPTY = 1  # no obstacle point strictly inside the bounds: the rectangle is the bounds
+    FALLBACK = 2  # the required box cannot be covered: largest rectangle containing the reference point
+    BLOCKED = 3  # the reference point cannot be contained: zero-size rectangle at the reference point
+    MISSING = 4  # not computed (annotation: no ego pose at this step); never returned by the solver
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels
+# --------------------------------------------------------------------------------------------
+
+
+@nb.njit(cache=True, nogil=True)
+def _axis_class(v: float, q0: float, q1: float) -> int:
+    """-1 before the required interval, +1 after it, 0 in its relative interior."""
+    if q0 == q1:
+        if v < q0:
+            return -1
+        if v > q1:
+            return 1
+        return 0
+    if v <= q0:
+        return -1
+    if v >= q1:
+        return 1
+    return 0
+
+
+@nb.njit(cache=True, nogil=True)
+def _staircase_candidates(xs, ys, up, num, descending, x_end, cap0, flo0, cand_x, cand_cap, cand_flo):
+    """Candidate edges on one side, walking the side's quadrant points from ``Q`` outwards.
+
+    ``cand_*[k]``: an edge at ``cand_x[k]`` (the point there is on the edge, not inside)
+    with the top cap and bottom floor set by the points strictly nearer to ``Q``. A
+    candidate is kept only where the points at that coordinate tighten the cap or the
+    floor (a staircase step); otherwise the next candidate is as tall and wider. The last
+    candidate is the side's outer limit ``x_end``. Returns the number of candidates.
+    """
+    order = np.argsort(xs[:num])
+    cap = cap0
+    flo = flo0
+    k = 0
+    i = 0
+    while i < num:
+        j = order[num - 1 - i] if descending else order[i]
+        c = xs[j]
+        ncap = cap
+        nflo = flo
+        while i < num:
+            j = order[num - 1 - i] if descending else order[i]
+            if xs[j] != c:
+                break
+            if up[j]:
+                if ys[j] < ncap:
+                    ncap = ys[j]
+            elif ys[j] > nflo:
+                nflo = ys[j]
+            i += 1
+        if ncap != cap or nflo != flo:
+            cand_x[k] = c
+            cand_cap[k] = cap
+            cand_flo[k] = flo
+            k += 1
+            cap = ncap
+            flo = nflo
+    cand_x[k] = x_end
+    cand_cap[k] = cap
+    cand_flo[k] = flo
+    return k + 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags):
+    """Largest empty rectangle inside the bounds containing ``Q``; see the module docstring.
+
+    Args:
+        pts: ``(>= num, 2)`` float64 points. work: ``(10, >= num + 1)`` float64 scratch;
+            flags: ``(2, >= num + 1)`` bool scratch.
+    Returns:
+        ``(feasible, x0, x1, y0, y1)``.
+    """
+    if qx0 < xmin or qx1 > xmax or qy0 < ymin or qy1 > ymax:
+        return False, 0.0, 0.0, 0.0, 0.0
+    if qx0 == qx1 and not (xmin < qx0 < xmax):
+        return False, 0.0, 0.0, 0.0, 0.0
+    if qy0 == qy1 and not (ymin < qy0 < ymax):
+        return False, 0.0, 0.0, 0.0, 0.0
+    # Pass 1: points in Q's x span cap top/bottom, points in Q's y span cap left/right.
+    lim_x0 = xmin
+    lim_x1 = xmax
+    lim_y0 = ymin
+    lim_y1 = ymax
+    for i in range(num):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        if not (xmin < x < xmax and ymin < y < ymax):
+            continue
+        cx = _axis_class(x, qx0, qx1)
+        cy = _axis_class(y, qy0, qy1)
+        if cx == 0:
+            if cy == 0:
+                return False, 0.0, 0.0, 0.0, 0.0
+            if cy > 0:
+                if y < lim_y1:
+                    lim_y1 = y
+            elif y > lim_y0:
+                lim_y0 = y
+        elif cy == 0:
+            if cx < 0:
+                if x > lim_x0:
+                    lim_x0 = x
+            elif x < lim_x1:
+                lim_x1 = x
+    # Pass 2: quadrant points that can still bound the rectangle (strictly inside the caps).
+    lx = work[0]
+    ly = work[1]
+    rx = work[2]
+    ry = work[3]
+    lup = flags[0]
+    rup = flags[1]
+    num_l = 0
+    num_r = 0
+    for i in range(num):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        if not (lim_x0 < x < lim_x1 and lim_y0 < y < lim_y1):
+            continue
+        cx = _axis_class(x, qx0, qx1)
+        cy = _axis_class(y, qy0, qy1)
+        if cx == 0 or cy == 0:
+            continue
+        if cx < 0:
+            lx[num_l] = x
+            ly[num_l] = y
+            lup[num_l] = cy > 0
+            num_l += 1
+        else:
+            rx[num_r] = x
+            ry[num_r] = y
+            rup[num_r] = cy > 0
+            num_r += 1
+    cl_x = work[4]
+    cl_cap = work[5]
+    cl_flo = work[6]
+    cr_x = work[7]
+    cr_cap = work[8]
+    cr_flo = work[9]
+    k_l = _staircase_candidates(lx, ly, lup, num_l, True, lim_x0, lim_y1, lim_y0, cl_x, cl_cap, cl_flo)
+    k_r = _staircase_candidates(rx, ry, rup, num_r, False, lim_x1, lim_y1, lim_y0, cr_x, cr_cap, cr_flo)
+    best = -1.0
+    bx0 = bx1 = by0 = by1 = 0.0
+    for a in range(k_l):
+        x0 = cl_x[a]
+        cap_a = cl_cap[a]
+        flo_a = cl_flo[a]
+        if (lim_x1 - x0) * (cap_a - flo_a) <= best:
+            continue
+        for b in range(k_r):
+            top = cap_a if cap_a < cr_cap[b] else cr_cap[b]
+            bottom = flo_a if flo_a > cr_flo[b] else cr_flo[b]
+            area = (cr_x[b] - x0) * (top - bottom)
+            if area > best:
+                best = area
+                bx0 = x0
+                bx1 = cr_x[b]
+                by0 = bottom
+                by1 = top
+    return True, bx0, bx1, by0, by1
+
+
+@nb.njit(cache=True, nogil=True)
+def _mer_batch_kernel(points, counts, bounds, required, reference, use_required, out_rect, out_status):
+    """Loop of :func:`max_empty_rectangles` over the batch (see there for the arguments)."""
+    batch = points.shape[0]
+    work = np.empty((10, points.shape[1] + 1))
+    flags = np.empty((2, points.shape[1] + 1), np.bool_)
+    for b in range(batch):
+        num = counts[b]
+        pts = points[b]
+        xmin, xmax, ymin, ymax = bounds[b, 0], bounds[b, 1], bounds[b, 2], bounds[b, 3]
+        rx = reference[b, 0]
+        ry = reference[b, 1]
+        if use_required:
+            ok, x0, x1, y0, y1 = _solve_box(
+                pts, num, xmin, xmax, ymin, ymax, required[b, 0], required[b, 1], required[b, 2], required[b, 3], work, flags
+            )
+            if ok:
+                inside = 0
+                for i in range(num):
+                    if xmin < pts[i, 0] < xmax and ymin < pts[i, 1] < ymax:
+                        inside += 1
+                        break
+                out_status[b] = 0 if inside else 1
+            else:
+                ok, x0, x1, y0, y1 = _solve_box(pts, num, xmin, xmax, ymin, ymax, rx, rx, ry, ry, work, flags)
+                out_status[b] = 2
+        else:
+            ok, x0, x1, y0, y1 = _solve_box(pts, num, xmin, xmax, ymin, ymax, rx, rx, ry, ry, work, flags)
+            if ok:
+                inside = 0
+                for i in range(num):
+                    if xmin < pts[i, 0] < xmax and ymin < pts[i, 1] < ymax:
+                        inside += 1
+                        break
+                out_status[b] = 0 if inside else 1
+        if not ok:
+            x0 = x1 = rx
+            y0 = y1 = ry
+            out_status[b] = 3
+        out_rect[b, 0] = x0
+        out_rect[b, 1] = x1
+        out_rect[b, 2] = y0
+        out_rect[b, 3] = y1
+
+
+# --------------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MerResult:
+    """Maximum empty rectangles of a batch, each in the local frame of its point set.
+
+    Attributes:
+        rects: ``(B, 4)`` float64 ``[x0, x1, y0, y1]``, metres, local frame.
+        status: ``(B,)`` int8 :class:`MerStatus`.
+    """
+
+    rects: np.ndarray
+    status: np.ndarray
+
+    @property
+    def num_rects(self) -> int:
+        return len(self.rects)
+
+    @property
+    def area(self) -> np.ndarray:
+        """``(B,)`` rectangle areas, square metres."""
+        return (self.rects[:, 1] - self.rects[:, 0]) * (self.rects[:, 3] - self.rects[:, 2])
+
+    def boxes(self) -> np.ndarray:
+        """The rectangles as boxes ``[cx, cy, yaw=0, length, width]``, ``(B, 5)``, local frame."""
+        return rects_to_boxes(self.rects)
+
+
+def rects_to_boxes(rects: np.ndarray) -> np.ndarray:
+    """``[x0, x1, y0, y1]`` ``(..., 4)`` -> axis-aligned boxes ``[cx, cy, 0, length, width]`` ``(..., 5)``."""
+    r = np.asarray(rects, np.float64)
+    return np.stack(
+        [(r[..., 0] + r[..., 1]) / 2, (r[..., 2] + r[..., 3]) / 2, np.zeros(r.shape[:-1]), r[..., 1] - r[..., 0], r[..., 3] - r[..., 2]],
+        -1,
+    )
+
+
+def pad_point_sets(point_sets: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack ``B`` point sets ``(N_i, 2)`` into a zero-padded ``(B, max N_i, 2)`` array and ``(B,)`` counts."""
+    counts = np.array([len(p) for p in point_sets], np.int64)
+    out = np.zeros((len(point_sets), int(counts.max()) if len(counts) else 0, 2))
+    for i, p in enumerate(point_sets):
+        if len(p):
+            out[i, : len(p)] = np.asarray(p, np.float64).reshape(-1, 2)
+    return out, counts
+
+
+def _per_item(value, batch: int, width: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, np.float64)
+    if arr.shape == (width,):
+        arr = np.broadcast_to(arr, (batch, width))
+    if arr.shape != (batch, width):
+        raise InputError(f"max_empty_rectangles: {name} must have shape ({width},) or ({batch}, {width}), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise InputError(f"max_empty_rectangles: {name} contains non-finite values")
+    return np.ascontiguousarray(arr)
+
+
+def max_empty_rectangles(
+    points: np.ndarray | Sequence[np.ndarray],
+    counts: np.ndarray | None = None,
+    *,
+    bounds: np.ndarray,
+    required: np.ndarray | None = None,
+    reference: np.ndarray = (0.0, 0.0),
+) -> MerResult:
+    """Maximum empty rectangles of many point sets at once (the batched entry point).
+
+    Args:
+        points: ``(B, P, 2)`` float points, local frame of each item, metres, with ``counts``
+            giving how many of the ``P`` rows of each item are real (the rest is padding,
+            never read); or a list of ``B`` arrays ``(N_i, 2)`` with ``counts=None``.
+        counts: ``(B,)`` int, ``0 <= counts[b] <= P``.
+        bounds: ``(4,)`` or ``(B, 4)`` ``[xmin, xmax, ymin, ymax]`` with ``xmin < xmax``, ``ymin < ymax``.
+        required: ``(4,)`` or ``(B, 4)`` required box ``[x0, x1, y0, y1]`` (the ego footprint);
+            ``None``: only the reference point is required (refinement around a seed).
+        reference: ``(2,)`` or ``(B, 2)`` the reference point (the ego reference point, or the
+            seed), inside ``required`` where that is given.
+
+    Returns:
+        :class:`MerResult` with ``(B, 4)`` rectangles and ``(B,)`` statuses.
+
+    Raises:
+        InputError: wrong shapes, non-finite values, empty bounds, a reference point outside
+            the required box.
+
+    Example:
+        >>> pts = np.array([[5.0, 1.0], [-3.0, -2.0]])
+        >>> res = max_empty_rectangles([pts], bounds=(-15, 15, -7.5, 7.5), required=(-1, 3, -1, 1))
+        >>> res.rects[0].tolist(), MerStatus(res.status[0]).name
+        ([-15.0, 5.0, -2.0, 7.5], 'OK')
+    """
+    if counts is None:
+        if isinstance(points, np.ndarray) and points.ndim == 3:
+            counts = np.full(points.shape[0], points.shape[1], np.int64)
+        else:
+            points, counts = pad_point_sets(list(points))
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    if pts.ndim != 3 or pts.shape[2] != 2:
+        raise InputError(f"max_empty_rectangles: points must have shape (B, P, 2), got {pts.shape}")
+    batch = pts.shape[0]
+    cnt = np.ascontiguousarray(counts, dtype=np.int64)
+    if cnt.shape != (batch,) or (batch and (cnt.min() < 0 or cnt.max() > pts.shape[1])):
+        raise InputError(f"max_empty_rectangles: counts must be ({batch},) in [0, {pts.shape[1]}], got {cnt!r}")
+    for b in np.flatnonzero(~np.isfinite(pts).all(axis=(1, 2))):
+        if not np.isfinite(pts[b, : cnt[b]]).all():
+            raise InputError(f"max_empty_rectangles: point set {b} contains non-finite coordinates")
+    bnd = _per_item(bounds, batch, 4, "bounds")
+    if batch and not ((bnd[:, 0] < bnd[:, 1]).all() and (bnd[:, 2] < bnd[:, 3]).all()):
+        raise InputError("max_empty_rectangles: bounds must satisfy xmin < xmax and ymin < ymax")
+    ref = _per_item(reference, batch, 2, "reference")
+    use_required = required is not None
+    if use_required:
+        req = _per_item(required, batch, 4, "required")
+        if batch and not ((req[:, 0] <= req[:, 1]).all() and (req[:, 2] <= req[:, 3]).all()):
+            raise InputError("max_empty_rectangles: required boxes must satisfy x0 <= x1 and y0 <= y1")
+        inside = (req[:, 0] <= ref[:, 0]) & (ref[:, 0] <= req[:, 1]) & (req[:, 2] <= ref[:, 1]) & (ref[:, 1] <= req[:, 3])
+        if not inside.all():
+            raise InputError(f"max_empty_rectangles: reference point outside the required box at items {np.flatnonzero(~inside)[:5].tolist()}")
+    else:
+        req = np.zeros((batch, 4))
+    rects = np.empty((batch, 4))
+    status = np.empty(batch, np.int8)
+    if batch:
+        _mer_batch_kernel(pts, cnt, bnd, req, ref, use_required, rects, status)
+    return MerResult(rects, status)
+
+
+def max_empty_rectangle(
+    points: np.ndarray,
+    bounds: np.ndarray,
+    required: np.ndarray | None = None,
+    reference: np.ndarray = (0.0, 0.0),
+) -> tuple[np.ndarray, MerStatus]:
+    """Maximum empty rectangle of one point set; see :func:`max_empty_rectangles`.
+
+    Args:
+        points: ``(N, 2)`` points, local frame, metres.
+        bounds: ``[xmin, xmax, ymin, ymax]``.
+        required: required box ``[x0, x1, y0, y1]``, or ``None`` for the reference point only.
+        reference: ``(2,)`` reference point.
+
+    Returns:
+        ``(rect, status)``: ``(4,)`` ``[x0, x1, y0, y1]`` and its :class:`MerStatus`.
+    """
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    res = max_empty_rectangles(pts[None], np.array([len(pts)]), bounds=bounds, required=required, reference=reference)
+    return res.rects[0], MerStatus(int(res.status[0]))
+
+
+def compile_kernels() -> float:
+    """Compile (or load from numba's on-disk cache) the MER kernels; returns the seconds taken."""
+    start = time.perf_counter()
+    max_empty_rectangles(np.zeros((1, 2, 2)), np.array([2]), bounds=(-1.0, 1.0, -1.0, 1.0), required=(0.0, 0.5, -0.1, 0.1))
+    max_empty_rectangles(np.zeros((1, 2, 2)), np.array([2]), bounds=(-1.0, 1.0, -1.0, 1.0))
+    return time.perf_counter() - start
+
+
+__all__ = [
+    "MerResult",
+    "MerStatus",
+    "compile_kernels",
+    "max_empty_rectangle",
+    "max_empty_rectangles",
+    "pad_point_sets",
+    "rects_to_boxes",
+]
