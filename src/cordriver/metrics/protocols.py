@@ -1,0 +1,335 @@
+"""Open-loop metric protocols as frozen config values.
+
+A :class:`Protocol` fixes every choice that changes an L2 / ACR / CCR number: the working
+frame, the footprint, the heading rule, which obstacles count, how they are rasterised, and
+how per-step flags become a per-sample value per horizon. Each quirk of the official code is
+one named field with its source, so a preset can be changed one quirk at a time
+(``dataclasses.replace(CORDRIVER, obstacle_categories=None)``).
+
+Presets (``../shared/metrics-protocol.md`` is the specification of B and C):
+
+* :data:`BEVPLANNER` -- variant B, BEV-Planner's ``metric_stp3.py`` and data pipeline.
+* :data:`CORDRIVER` -- variant C, the metric CorDriver's code actually ran (``metric_bp.py``).
+* :data:`CORDRIVER_LIDARSEG` -- variant C with category ids read as lidarseg indices (Q1's
+  intended reading).
+* :data:`VAD` -- the C pipeline with VAD's original metric: 0.5 m grid, no footprint rotation,
+  L2 and collision averaged over the steps up to the horizon.
+* :data:`UNIAD` -- as :data:`VAD`, but L2 and collision taken at the horizon step.
+* :data:`EXACT` -- ours: continuous geometry, the true footprint at the logged or predicted
+  heading, all agent categories, curb polylines as given.
+
+Numbers from different protocols are not comparable (see ``docs/metrics.md``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from cordriver.scene import AgentCategory
+from cordriver.vehicle import NUSCENES_EGO
+
+# nuScenes v1.0 category.json order: CorDriver's converter stores an agent's category as its
+# position in this list (``cat2idx``), which is what variant C's id table is applied to (Q1).
+NUSCENES_CATEGORIES: tuple[str, ...] = (
+    "human.pedestrian.adult",
+    "human.pedestrian.child",
+    "human.pedestrian.wheelchair",
+    "human.pedestrian.stroller",
+    "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer",
+    "human.pedestrian.construction_worker",
+    "animal",
+    "vehicle.car",
+    "vehicle.motorcycle",
+    "vehicle.bicycle",
+    "vehicle.bus.bendy",
+    "vehicle.bus.rigid",
+    "vehicle.truck",
+    "vehicle.construction",
+    "vehicle.emergency.ambulance",
+    "vehicle.emergency.police",
+    "vehicle.trailer",
+    "movable_object.barrier",
+    "movable_object.trafficcone",
+    "movable_object.pushable_pullable",
+    "movable_object.debris",
+    "static_object.bicycle_rack",
+)
+
+# nuScenes-lidarseg class indices (1..23 are the annotation categories above, 0 is noise).
+NUSCENES_LIDARSEG_INDEX: dict[str, int] = {
+    "animal": 1,
+    "human.pedestrian.adult": 2,
+    "human.pedestrian.child": 3,
+    "human.pedestrian.construction_worker": 4,
+    "human.pedestrian.personal_mobility": 5,
+    "human.pedestrian.police_officer": 6,
+    "human.pedestrian.stroller": 7,
+    "human.pedestrian.wheelchair": 8,
+    "movable_object.barrier": 9,
+    "movable_object.debris": 10,
+    "movable_object.pushable_pullable": 11,
+    "movable_object.trafficcone": 12,
+    "static_object.bicycle_rack": 13,
+    "vehicle.bicycle": 14,
+    "vehicle.bus.bendy": 15,
+    "vehicle.bus.rigid": 16,
+    "vehicle.car": 17,
+    "vehicle.construction": 18,
+    "vehicle.emergency.ambulance": 19,
+    "vehicle.emergency.police": 20,
+    "vehicle.motorcycle": 21,
+    "vehicle.trailer": 22,
+    "vehicle.truck": 23,
+}
+
+# mmdet3d ``NuScenesDataset.NameMapping``: only these categories become one of the 10
+# detection classes; every other category is dropped by both data pipelines.
+NUSCENES_DETECTION_CLASS: dict[str, str] = {
+    "movable_object.barrier": "barrier",
+    "vehicle.bicycle": "bicycle",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer",
+    "vehicle.truck": "truck",
+}
+
+# A source without nuScenes names (synthetic, other datasets) is read as the most common
+# nuScenes category of its unified class, so that presets still select sensibly.
+FALLBACK_CATEGORY: dict[AgentCategory, str] = {
+    AgentCategory.VEHICLE: "vehicle.car",
+    AgentCategory.PEDESTRIAN: "human.pedestrian.adult",
+    AgentCategory.CYCLIST: "vehicle.bicycle",
+    AgentCategory.STATIC: "movable_object.barrier",
+    AgentCategory.OTHER: "movable_object.debris",
+}
+
+# The id table of metric_bp.py / metric_stp3.py (ST-P3, written for lidarseg indices).
+_STP3_IDS = frozenset(range(2, 9)) | frozenset(range(14, 24))
+
+
+def _cordriver_categories(lidarseg: bool) -> frozenset[str]:
+    index = NUSCENES_LIDARSEG_INDEX if lidarseg else {n: i for i, n in enumerate(NUSCENES_CATEGORIES)}
+    return frozenset(n for n in NUSCENES_DETECTION_CLASS if index[n] in _STP3_IDS)
+
+
+# Variant C, standard category.json order (Q1): police officer, construction worker, car,
+# construction vehicle, trailer, barrier, traffic cone.
+CORDRIVER_CATEGORIES = _cordriver_categories(lidarseg=False)
+# Variant C with lidarseg indices: every detection class except barrier and traffic cone.
+CORDRIVER_LIDARSEG_CATEGORIES = _cordriver_categories(lidarseg=True)
+# Variant B: detection labels {0,1,2,3,4,6,7} = car, truck, construction_vehicle, bus, trailer,
+# motorcycle, bicycle (Q2: no pedestrians, barriers or cones).
+BEVPLANNER_CATEGORIES = frozenset(
+    n
+    for n, c in NUSCENES_DETECTION_CLASS.items()
+    if c in {"car", "truck", "construction_vehicle", "bus", "trailer", "motorcycle", "bicycle"}
+)
+
+HORIZONS_S: tuple[float, ...] = (1.0, 2.0, 3.0)
+STEP_S = 0.5  # keyframe spacing, treated as exact by both official codes
+
+# nuScenes LIDAR_TOP ahead of the ego reference point (rear axle), metres (BEV-Planner's comment
+# "0.985793 is the distance between the LiDAR and the IMU(ego)").
+NUSCENES_LIDAR_OFFSET_M = 0.985793
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """One way of computing L2, agent collision (ACR) and curb collision (CCR).
+
+    Lengths are metres in the protocol's working frame; "step" is one 0.5 s keyframe.
+    Fields marked [B] / [C] cite the variant of ``metrics-protocol.md`` they reproduce and
+    the quirk number (Qn) they implement.
+    """
+
+    name: str
+    geometry: Literal["raster", "exact"]  # lattice-vs-raster tests (B, C) or polygon overlap (ours)
+
+    # Frame (section 2). "ego": x forward, y left, origin at the reference point [B].
+    # "lidar": x right, y forward, origin at the LiDAR [C]; inputs are rotated into it and
+    # shifted by the batch's lidar_offset_m.
+    working_frame: Literal["ego", "lidar"] = "ego"
+
+    # Footprint along the heading / across it, relative to the trajectory point (section 5).
+    footprint_rear_m: float = -0.556207  # [B] -L/2 + 0.5 + 0.985793; [C] -1.542
+    footprint_front_m: float = 3.527793  # [B] +L/2 + 0.5 + 0.985793; [C] +2.542
+    footprint_half_width_m: float = 0.925  # W/2 with W = 1.85 (both)
+
+    # Heading rule (section 6, Q5): atan2 of the step displacement when it is at least
+    # heading_min_step_m long, otherwise "zero" (reset to straight ahead) [B] or "previous" [C].
+    rotate_footprint: bool = True  # False: the footprint always points straight ahead (VAD/UniAD)
+    heading_min_step_m: float = 1.0  # [B] 1.0, [C] 0.5
+    heading_fallback: Literal["zero", "previous"] = "zero"  # [B] zero, [C] previous
+
+    # Obstacles (section 8).
+    obstacle_categories: frozenset[str] | None = BEVPLANNER_CATEGORIES  # None: every category
+    agent_size: Literal["per_step", "t0"] = "per_step"  # [C] t0 size for all steps (Q4)
+    # Strict range filter on the t0 box centre, working frame (x_min, x_max, y_min, y_max) [C] (Q3).
+    agent_t0_range_m: tuple[float, float, float, float] | None = None
+    # Agents need at least this many lidar points at t0 [C: 1]. Applied only when the batch
+    # carries point counts (``agent_num_lidar_points``); ScenarioNet's nuScenes pickles do not,
+    # so on them every agent passes. B's lidar+radar > 0 rule is handled the same way.
+    min_lidar_points: int = 0
+    # Agent vertex to cell: "round": round((c - bx + dx/2)/dx) [C]; "trunc": trunc((c - bx)/dx) [B] (Q9).
+    agent_vertex_rule: Literal["round", "trunc"] = "trunc"
+
+    # Road boundaries (section 9). "raw": polylines drawn as given (the golden cases);
+    # "official": clipped to the map patch and resampled to map_points_per_piece points (Q10).
+    map_mode: Literal["raw", "official"] = "raw"
+    map_half_extent_m: tuple[float, float] = (51.0, 24.8)  # |x|, |y| of the patch, working frame
+    map_points_per_piece: int = 20
+
+    # Grid (section 4): [grid_min_m, grid_max_m) with cells of cell_m.
+    grid_min_m: float = -50.0
+    grid_max_m: float = 50.0
+    cell_m: float = 0.1
+    # Pixel arithmetic in float32 as the official tensors (Q8); False computes it in float64.
+    float32: bool = True
+
+    # Aggregation (sections 3, 10). "max": cumulative, any counted collision up to the horizon
+    # [B, C]; "mean": mean over steps up to the horizon (VAD); "at": at the horizon step (UniAD).
+    collision_reduce: Literal["max", "mean", "at"] = "max"
+    l2_reduce: Literal["mean", "at"] = "mean"  # "mean": VAD/ST-P3 style [B, C]; "at": UniAD style
+    exclude_gt_collisions: bool = True  # hit = pred AND NOT gt per step (Q13)
+
+    # Exact protocol only: heading of a prediction without explicit yaw is the motion direction
+    # of the central difference; displacements shorter than this keep the previous heading, and
+    # motion opposite to the previous heading counts as reversing (the box does not flip).
+    exact_min_motion_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.geometry not in ("raster", "exact"):
+            raise ValueError(f"Protocol.geometry must be 'raster' or 'exact', got {self.geometry!r}")
+        if self.working_frame not in ("ego", "lidar"):
+            raise ValueError(f"Protocol.working_frame must be 'ego' or 'lidar', got {self.working_frame!r}")
+        if not self.footprint_rear_m < self.footprint_front_m or self.footprint_half_width_m <= 0:
+            raise ValueError(
+                f"Protocol {self.name}: footprint needs rear < front and half width > 0, got "
+                f"{self.footprint_rear_m}, {self.footprint_front_m}, {self.footprint_half_width_m}"
+            )
+        if self.heading_fallback not in ("zero", "previous"):
+            raise ValueError(f"Protocol.heading_fallback must be 'zero' or 'previous', got {self.heading_fallback!r}")
+        if self.agent_vertex_rule not in ("round", "trunc"):
+            raise ValueError(f"Protocol.agent_vertex_rule must be 'round' or 'trunc', got {self.agent_vertex_rule!r}")
+        if self.map_mode not in ("raw", "official"):
+            raise ValueError(f"Protocol.map_mode must be 'raw' or 'official', got {self.map_mode!r}")
+        if self.collision_reduce not in ("max", "mean", "at") or self.l2_reduce not in ("mean", "at"):
+            raise ValueError(f"Protocol {self.name}: bad reduce {self.collision_reduce!r} / {self.l2_reduce!r}")
+        if not (self.cell_m > 0 and self.grid_max_m > self.grid_min_m):
+            raise ValueError(f"Protocol {self.name}: bad grid [{self.grid_min_m}, {self.grid_max_m}) / {self.cell_m}")
+        if self.map_points_per_piece < 2:
+            raise ValueError(f"Protocol.map_points_per_piece must be >= 2, got {self.map_points_per_piece}")
+
+    @property
+    def grid_size(self) -> int:
+        """Cells per axis (1000 for the official 0.1 m grid)."""
+        return int(round((self.grid_max_m - self.grid_min_m) / self.cell_m))
+
+    @property
+    def initial_heading_rad(self) -> float:
+        """Straight ahead in the working frame: 0 in ego axes, pi/2 in LiDAR axes."""
+        return 0.0 if self.working_frame == "ego" else 1.5707963267948966
+
+
+BEVPLANNER = Protocol(name="bevplanner", geometry="raster")
+"""Variant B: BEV-Planner (NVlabs/BEV-Planner @ 01c28d6, ``metric_stp3.py``)."""
+
+CORDRIVER = Protocol(
+    name="cordriver",
+    geometry="raster",
+    working_frame="lidar",
+    footprint_rear_m=-1.542,  # -L/2 + 0.5 (ST-P3 / UniAD centre 0.5 m ahead of the LiDAR)
+    footprint_front_m=2.542,
+    heading_min_step_m=0.5,
+    heading_fallback="previous",
+    obstacle_categories=CORDRIVER_CATEGORIES,
+    agent_size="t0",
+    agent_t0_range_m=(-15.0, 15.0, -30.0, 30.0),  # VAD's point-cloud range filter, LiDAR axes
+    min_lidar_points=1,
+    agent_vertex_rule="round",
+    map_half_extent_m=(14.8, 29.8),  # 30 m x 60 m patch shrunk by 0.2 m
+)
+"""Variant C: CorDriver's official metric (Drive-in-Corridors @ 5a0ef06, ``metric_bp.py``)."""
+
+CORDRIVER_LIDARSEG = replace(CORDRIVER, name="cordriver_lidarseg", obstacle_categories=CORDRIVER_LIDARSEG_CATEGORIES)
+"""Variant C with the category ids read as lidarseg indices (the intent of ST-P3's id table)."""
+
+VAD = replace(
+    CORDRIVER,
+    name="vad",
+    cell_m=0.5,  # VAD's metric_stp3.py: [-50, 50, 0.5] grid
+    rotate_footprint=False,  # VAD's original metric does not rotate the footprint
+    collision_reduce="mean",
+)
+"""VAD's metric on the CorDriver data pipeline: 0.5 m grid, no rotation, means over steps.
+
+VAD reports no curb metric; CCR under this preset uses the same reductions. Not verified
+against official outputs (no golden data).
+"""
+
+UNIAD = replace(VAD, name="uniad", collision_reduce="at", l2_reduce="at")
+"""UniAD-style reductions (value at the horizon step) on the :data:`VAD` geometry. Not verified."""
+
+EXACT = Protocol(
+    name="exact",
+    geometry="exact",
+    working_frame="ego",
+    footprint_rear_m=-NUSCENES_EGO.rear_overhang_m,
+    footprint_front_m=NUSCENES_EGO.length_m - NUSCENES_EGO.rear_overhang_m,
+    footprint_half_width_m=NUSCENES_EGO.width_m / 2,
+    obstacle_categories=None,
+    agent_size="per_step",
+    min_lidar_points=0,
+    map_mode="raw",
+)
+"""Ours: the nuScenes ego rectangle at the logged (GT) or predicted heading, polygon overlap
+with every agent box and intersection with curb polylines; no grid, no category filter."""
+
+PROTOCOLS: dict[str, Protocol] = {
+    p.name: p for p in (BEVPLANNER, CORDRIVER, CORDRIVER_LIDARSEG, VAD, UNIAD, EXACT)
+}
+
+
+def get_protocol(name: str) -> Protocol:
+    """The preset called ``name``.
+
+    Raises:
+        KeyError: unknown name; the message lists the presets.
+    """
+    try:
+        return PROTOCOLS[name]
+    except KeyError:
+        raise KeyError(f"unknown protocol {name!r}; choose from {sorted(PROTOCOLS)}") from None
+
+
+__all__ = [
+    "BEVPLANNER",
+    "BEVPLANNER_CATEGORIES",
+    "CORDRIVER",
+    "CORDRIVER_CATEGORIES",
+    "CORDRIVER_LIDARSEG",
+    "CORDRIVER_LIDARSEG_CATEGORIES",
+    "EXACT",
+    "FALLBACK_CATEGORY",
+    "HORIZONS_S",
+    "NUSCENES_CATEGORIES",
+    "NUSCENES_DETECTION_CLASS",
+    "NUSCENES_LIDARSEG_INDEX",
+    "NUSCENES_LIDAR_OFFSET_M",
+    "PROTOCOLS",
+    "Protocol",
+    "STEP_S",
+    "UNIAD",
+    "VAD",
+    "get_protocol",
+]

@@ -1,0 +1,350 @@
+"""Exact re-implementations of the OpenCV / skimage drawing the official metrics rely on.
+
+The official codes draw obstacles into ``6 x 1000 x 1000`` grids with ``cv2.fillPoly`` and
+road boundaries with ``cv2.line`` (``LINE_8``, 1 px), then look the ego footprint's lattice
+cells up. Here nothing is drawn into a full grid: for each footprint a window around its
+cells is marked, and obstacles are rasterised only where they overlap that window, pixel
+for pixel as OpenCV would draw them (fixed-point scanline fill with 16 fractional bits,
+Bresenham lines with OpenCV's ``LineIterator`` stepping and ``clipLine``).
+
+Pixel coordinates are ``(x, y) = (col, row)`` like OpenCV points.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+XY_SHIFT = 16  # OpenCV drawing.cpp fixed-point precision
+XY_ONE = 1 << XY_SHIFT
+
+
+@numba.njit(cache=True)
+def clip_line(w: int, h: int, x1: int, y1: int, x2: int, y2: int):
+    """OpenCV ``clipLine`` for an image of ``w x h``: returns (inside, x1, y1, x2, y2)."""
+    right = w - 1
+    bottom = h - 1
+    c1 = (x1 < 0) + (x1 > right) * 2 + (y1 < 0) * 4 + (y1 > bottom) * 8
+    c2 = (x2 < 0) + (x2 > right) * 2 + (y2 < 0) * 4 + (y2 > bottom) * 8
+    if (c1 & c2) == 0 and (c1 | c2) != 0:
+        if c1 & 12:
+            a = 0 if c1 < 8 else bottom
+            x1 += np.int64(float(a - y1) * (x2 - x1) / (y2 - y1))
+            y1 = a
+            c1 = (x1 < 0) + (x1 > right) * 2
+        if c2 & 12:
+            a = 0 if c2 < 8 else bottom
+            x2 += np.int64(float(a - y2) * (x2 - x1) / (y2 - y1))
+            y2 = a
+            c2 = (x2 < 0) + (x2 > right) * 2
+        if (c1 & c2) == 0 and (c1 | c2) != 0:
+            if c1:
+                a = 0 if c1 == 1 else right
+                y1 += np.int64(float(a - x1) * (y2 - y1) / (x2 - x1))
+                x1 = a
+                c1 = 0
+            if c2:
+                a = 0 if c2 == 1 else right
+                y2 += np.int64(float(a - x2) * (y2 - y1) / (x2 - x1))
+                x2 = a
+                c2 = 0
+    return (c1 | c2) == 0, x1, y1, x2, y2
+
+
+@numba.njit(cache=True)
+def line_hits(w, h, x1, y1, x2, y2, mask, ox, oy, out):
+    """Walk ``cv2.line(img, p1, p2, 1, thickness=1, lineType=LINE_8)``.
+
+    Each drawn pixel ``(x, y)`` is tested against ``mask[y - oy, x - ox]`` (a window of the
+    image); returns True at the first hit. When ``out`` is non-empty (same shape as the image)
+    the pixels are also written into it (reference drawing for tests).
+    """
+    if x1 < 0 or x1 >= w or x2 < 0 or x2 >= w or y1 < 0 or y1 >= h or y2 < 0 or y2 >= h:
+        ok, x1, y1, x2, y2 = clip_line(w, h, x1, y1, x2, y2)
+        if not ok:
+            return False
+    # left_to_right: start at the left end
+    if x2 < x1:
+        x1, y1, x2, y2 = x2, y2, x1, y1
+    dx = x2 - x1
+    dy = y2 - y1
+    sy = 1
+    if dy < 0:
+        dy = -dy
+        sy = -1
+    y_major = dy > dx
+    if y_major:
+        major, minor = dy, dx
+    else:
+        major, minor = dx, dy
+    err = major - 2 * minor
+    plus_delta = 2 * major
+    minus_delta = -2 * minor
+    mh, mw = mask.shape
+    draw = out.shape[0] > 0
+    x, y = x1, y1
+    for _ in range(major + 1):
+        if draw:
+            out[y, x] = 1
+        lx, ly = x - ox, y - oy
+        if 0 <= lx < mw and 0 <= ly < mh and mask[ly, lx]:
+            return True
+        neg = err < 0
+        err += minus_delta + (plus_delta if neg else 0)
+        if y_major:
+            y += sy
+            if neg:
+                x += 1
+        else:
+            x += 1
+            if neg:
+                y += sy
+    return False
+
+
+@numba.njit(cache=True)
+def fill_poly_hits(w, h, xs, ys, mask, ox, oy, out):
+    """``cv2.fillPoly(img, [pts], 1)`` for one polygon with integer vertices ``xs, ys``.
+
+    Edges are drawn as LINE_8 lines, then the interior is filled scanline by scanline with
+    OpenCV's 16-bit fixed-point edge walk (``CollectPolyEdges`` / ``FillEdgeCollection``).
+    Returns True as soon as a drawn pixel falls on ``mask`` (window at ``ox, oy``).
+    """
+    n = xs.shape[0]
+    mh, mw = mask.shape
+    draw = out.shape[0] > 0
+    # window bounds, for skipping work outside the mask
+    wx0, wy0, wx1, wy1 = ox, oy, ox + mw - 1, oy + mh - 1
+    for i in range(n):
+        j = (i - 1) % n
+        if line_hits(w, h, xs[j], ys[j], xs[i], ys[i], mask, ox, oy, out):
+            return True
+    # edges: (y0, y1, x_fixed at y0, dx_fixed)
+    ey0 = np.empty(n, np.int64)
+    ey1 = np.empty(n, np.int64)
+    ex = np.empty(n, np.int64)
+    edx = np.empty(n, np.int64)
+    ne = 0
+    y_min = 1 << 62
+    y_max = -(1 << 62)
+    for i in range(n):
+        j = (i - 1) % n
+        x0f = np.int64(xs[j]) << XY_SHIFT
+        x1f = np.int64(xs[i]) << XY_SHIFT
+        y0 = np.int64(ys[j])
+        y1 = np.int64(ys[i])
+        if y0 == y1:
+            continue
+        num = x1f - x0f
+        den = y1 - y0
+        # C++ integer division truncates toward zero
+        q = abs(num) // abs(den)
+        if (num < 0) != (den < 0):
+            q = -q
+        if y0 < y1:
+            ey0[ne], ey1[ne], ex[ne] = y0, y1, x0f
+        else:
+            ey0[ne], ey1[ne], ex[ne] = y1, y0, x1f
+        edx[ne] = q
+        y_min = min(y_min, ey0[ne])
+        y_max = max(y_max, ey1[ne])
+        ne += 1
+    if ne < 2:
+        return False
+    xcur = np.empty(ne, np.int64)
+    row_lo = max(y_min, 0)
+    row_hi = min(y_max, h)  # exclusive
+    if not draw:
+        row_lo = max(row_lo, wy0)
+        row_hi = min(row_hi, wy1 + 1)
+    for y in range(row_lo, row_hi):
+        m = 0
+        for e in range(ne):
+            if ey0[e] <= y < ey1[e]:
+                xcur[m] = ex[e] + (y - ey0[e]) * edx[e]
+                m += 1
+        if m < 2:
+            continue
+        xv = np.sort(xcur[:m])
+        for p in range(0, m - 1, 2):
+            xa = (xv[p] + XY_ONE - 1) >> XY_SHIFT
+            xb = xv[p + 1] >> XY_SHIFT
+            if xa >= w or xb < 0:
+                continue
+            xa = max(xa, 0)
+            xb = min(xb, w - 1)
+            if draw:
+                for x in range(xa, xb + 1):
+                    out[y, x] = 1
+            lo = max(xa, wx0)
+            hi = min(xb, wx1)
+            for x in range(lo, hi + 1):
+                if mask[y - oy, x - ox]:
+                    return True
+    return False
+
+
+_NO_OUT = np.zeros((0, 0), np.uint8)
+
+
+def fill_poly(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Reference drawing: ``cv2.fillPoly(img, [pts], 1)`` into a copy of ``img`` (uint8, H x W)."""
+    out = np.array(img, np.uint8, copy=True)
+    pts = np.asarray(pts, np.int64).reshape(-1, 2)
+    empty = np.zeros((1, 1), np.bool_)
+    fill_poly_hits(out.shape[1], out.shape[0], pts[:, 0].copy(), pts[:, 1].copy(), empty, -10, -10, out)
+    return out
+
+
+def draw_line(img: np.ndarray, p1: tuple[int, int], p2: tuple[int, int]) -> np.ndarray:
+    """Reference drawing: ``cv2.line(img, p1, p2, 1, 1, cv2.LINE_8)`` into a copy of ``img``."""
+    out = np.array(img, np.uint8, copy=True)
+    empty = np.zeros((1, 1), np.bool_)
+    line_hits(out.shape[1], out.shape[0], int(p1[0]), int(p1[1]), int(p2[0]), int(p2[1]), empty, -10, -10, out)
+    return out
+
+
+@numba.njit(cache=True)
+def raster_flags(cells, n_cells, poly_x, poly_y, poly_on, seg_pts, line_off, sample_line_off, grid):
+    """Per-step collision flags of footprint lattices against obstacle and boundary rasters.
+
+    Args:
+        cells: ``(B, J, T, N, 2)`` int64 ``(col, row)`` of each footprint lattice sample
+            (J trajectories per sample, e.g. prediction and GT), already clipped to the grid.
+        n_cells: number of valid lattice samples ``N`` (all are used).
+        poly_x, poly_y: ``(B, A, T, 4)`` int64 vertex cells of the obstacle boxes per step.
+        poly_on: ``(B, A, T)`` bool, obstacle drawn at that step.
+        seg_pts: ``(P, 2)`` int64 boundary vertex cells; polyline ``l`` is
+            ``seg_pts[line_off[l]:line_off[l + 1]]``; sample ``b`` owns lines
+            ``sample_line_off[b]:sample_line_off[b + 1]``.
+        grid: cells per axis.
+
+    Returns:
+        ``(agent, curb)``, each ``(B, J, T)`` bool.
+    """
+    nb, nj, nt = cells.shape[0], cells.shape[1], cells.shape[2]
+    na = poly_x.shape[1]
+    agent = np.zeros((nb, nj, nt), np.bool_)
+    curb = np.zeros((nb, nj, nt), np.bool_)
+    no_out = np.zeros((0, 0), np.uint8)
+    for b in range(nb):
+        for j in range(nj):
+            for t in range(nt):
+                c = cells[b, j, t]
+                cx0 = c[:n_cells, 0].min()
+                cx1 = c[:n_cells, 0].max()
+                cy0 = c[:n_cells, 1].min()
+                cy1 = c[:n_cells, 1].max()
+                mask = np.zeros((cy1 - cy0 + 1, cx1 - cx0 + 1), np.bool_)
+                for k in range(n_cells):
+                    mask[c[k, 1] - cy0, c[k, 0] - cx0] = True
+                # agents at step t
+                for a in range(na):
+                    if not poly_on[b, a, t]:
+                        continue
+                    px = poly_x[b, a, t]
+                    py = poly_y[b, a, t]
+                    if px.max() < cx0 or px.min() > cx1 or py.max() < cy0 or py.min() > cy1:
+                        continue
+                    if fill_poly_hits(grid, grid, px, py, mask, cx0, cy0, no_out):
+                        agent[b, j, t] = True
+                        break
+                # boundaries (one static raster)
+                hit = False
+                for ln in range(sample_line_off[b], sample_line_off[b + 1]):
+                    for s in range(line_off[ln], line_off[ln + 1] - 1):
+                        x1, y1 = seg_pts[s, 0], seg_pts[s, 1]
+                        x2, y2 = seg_pts[s + 1, 0], seg_pts[s + 1, 1]
+                        if max(x1, x2) < cx0 or min(x1, x2) > cx1 or max(y1, y2) < cy0 or min(y1, y2) > cy1:
+                            continue
+                        if line_hits(grid, grid, x1, y1, x2, y2, mask, cx0, cy0, no_out):
+                            hit = True
+                            break
+                    if hit:
+                        break
+                curb[b, j, t] = hit
+    return agent, curb
+
+
+@numba.njit(cache=True)
+def _sat_overlap(ax, ay, bx, by) -> bool:
+    """Separating-axis test of two convex polygons (vertex arrays, any winding); touching is no overlap."""
+    for poly in range(2):
+        px = ax if poly == 0 else bx
+        py = ay if poly == 0 else by
+        n = px.shape[0]
+        for i in range(n):
+            j = (i + 1) % n
+            nx = -(py[j] - py[i])
+            ny = px[j] - px[i]
+            if nx == 0.0 and ny == 0.0:
+                continue
+            amin = 1e300
+            amax = -1e300
+            for k in range(ax.shape[0]):
+                v = ax[k] * nx + ay[k] * ny
+                amin = min(amin, v)
+                amax = max(amax, v)
+            bmin = 1e300
+            bmax = -1e300
+            for k in range(bx.shape[0]):
+                v = bx[k] * nx + by[k] * ny
+                bmin = min(bmin, v)
+                bmax = max(bmax, v)
+            if amax <= bmin or bmax <= amin:
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def exact_flags(ego_x, ego_y, agent_x, agent_y, agent_on, seg_pts, line_off, sample_line_off):
+    """Per-step flags of footprint rectangles against agent boxes and boundary segments.
+
+    Args:
+        ego_x, ego_y: ``(B, J, T, 4)`` float64 footprint corners.
+        agent_x, agent_y: ``(B, A, T, 4)`` float64 agent box corners; agent_on ``(B, A, T)``.
+        seg_pts, line_off, sample_line_off: boundary polylines as in :func:`raster_flags` (float64).
+
+    Returns:
+        ``(agent, curb)``, each ``(B, J, T)`` bool; a segment that only touches the footprint's
+        boundary does not count.
+    """
+    nb, nj, nt = ego_x.shape[0], ego_x.shape[1], ego_x.shape[2]
+    na = agent_x.shape[1]
+    agent = np.zeros((nb, nj, nt), np.bool_)
+    curb = np.zeros((nb, nj, nt), np.bool_)
+    sx = np.empty(2)
+    sy = np.empty(2)
+    for b in range(nb):
+        for j in range(nj):
+            for t in range(nt):
+                ex, ey = ego_x[b, j, t], ego_y[b, j, t]
+                exmin, exmax, eymin, eymax = ex.min(), ex.max(), ey.min(), ey.max()
+                for a in range(na):
+                    if not agent_on[b, a, t]:
+                        continue
+                    qx, qy = agent_x[b, a, t], agent_y[b, a, t]
+                    if qx.max() <= exmin or qx.min() >= exmax or qy.max() <= eymin or qy.min() >= eymax:
+                        continue
+                    if _sat_overlap(ex, ey, qx, qy):
+                        agent[b, j, t] = True
+                        break
+                hit = False
+                for ln in range(sample_line_off[b], sample_line_off[b + 1]):
+                    for s in range(line_off[ln], line_off[ln + 1] - 1):
+                        sx[0], sy[0] = seg_pts[s, 0], seg_pts[s, 1]
+                        sx[1], sy[1] = seg_pts[s + 1, 0], seg_pts[s + 1, 1]
+                        if max(sx[0], sx[1]) <= exmin or min(sx[0], sx[1]) >= exmax:
+                            continue
+                        if max(sy[0], sy[1]) <= eymin or min(sy[0], sy[1]) >= eymax:
+                            continue
+                        if _sat_overlap(ex, ey, sx, sy):
+                            hit = True
+                            break
+                    if hit:
+                        break
+                curb[b, j, t] = hit
+    return agent, curb
+
+
+__all__ = ["clip_line", "draw_line", "exact_flags", "fill_poly", "fill_poly_hits", "line_hits", "raster_flags"]
