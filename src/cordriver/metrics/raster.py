@@ -129,22 +129,30 @@ def fill_poly_hits(w, h, xs, ys, mask, ox, oy, out):
     y_max = -(1 << 62)
     for i in range(n):
         j = (i - 1) % n
-        x0f = np.int64(xs[j]) << XY_SHIFT
-        x1f = np.int64(xs[i]) << XY_SHIFT
         y0 = np.int64(ys[j])
         y1 = np.int64(ys[i])
+        # OpenCV >= 4.x: edges with an end outside the image use the clipped end points for
+        # their slope and start ("a more accurate PolyEdge"), extrapolated to the original rows
+        tx0, ty0, tx1, ty1 = np.int64(xs[j]), y0, np.int64(xs[i]), y1
+        cy0, cy1 = y0, y1
+        if tx0 < 0 or tx0 >= w or tx1 < 0 or tx1 >= w or ty0 < 0 or ty0 >= h or ty1 < 0 or ty1 >= h:
+            _, tx0, ty0, tx1, ty1 = clip_line(w, h, tx0, ty0, tx1, ty1)
+            if ty0 != ty1:
+                cy0, cy1 = ty0, ty1
         if y0 == y1:
             continue
-        num = x1f - x0f
-        den = y1 - y0
+        x0c = tx0 << XY_SHIFT
+        x1c = tx1 << XY_SHIFT
+        num = x1c - x0c
+        den = cy1 - cy0
         # C++ integer division truncates toward zero
         q = abs(num) // abs(den)
         if (num < 0) != (den < 0):
             q = -q
         if y0 < y1:
-            ey0[ne], ey1[ne], ex[ne] = y0, y1, x0f
+            ey0[ne], ey1[ne], ex[ne] = y0, y1, x0c + (y0 - cy0) * q
         else:
-            ey0[ne], ey1[ne], ex[ne] = y1, y0, x1f
+            ey0[ne], ey1[ne], ex[ne] = y1, y0, x1c + (y1 - cy1) * q
         edx[ne] = q
         y_min = min(y_min, ey0[ne])
         y_max = max(y_max, ey1[ne])
