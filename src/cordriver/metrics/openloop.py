@@ -30,7 +30,7 @@ from cordriver.metrics.protocols import (
     STEP_S,
     Protocol,
 )
-from cordriver.metrics.raster import exact_flags, raster_flags
+from cordriver.metrics.raster import clip_resample_lines, exact_flags, lattice_cells, raster_flags
 from cordriver.scene import AgentCategory, Sample
 
 logger = logging.getLogger(__name__)
@@ -537,28 +537,27 @@ def footprint_cells(xy: np.ndarray, heading: np.ndarray, protocol: Protocol, lat
     bx = f(protocol.grid_min_m + protocol.cell_m / 2)
     ratio = float(bx / dx)
     ox, oy = lattice[:, 0], lattice[:, 1]
+    b, t = heading.shape
     if protocol.rotate_footprint:
-        # rot_mat built from -theta, cos/sin in the working dtype; rc_ori @ rot_mat in float64
-        neg = (-heading).astype(f)
-        c = np.cos(neg.astype(np.float64)).astype(f).astype(np.float64)[..., None]
-        s = np.sin(neg.astype(np.float64)).astype(f).astype(np.float64)[..., None]
-        rx = ox * c + oy * s
-        ry = ox * (-s) + oy * c
+        # rot_mat built from -theta with cos/sin in the working dtype; rc_ori @ rot_mat in float64
+        # (products of a half-integer and a float32 are exact, so BLAS FMA cannot change it)
+        neg = (-heading).astype(f).astype(np.float64)
+        c = np.cos(neg).astype(f).astype(np.float64)
+        s = np.sin(neg).astype(f).astype(np.float64)
     else:  # the unrotated lattice, pointing straight ahead in the working frame
-        b, t = heading.shape
-        if protocol.working_frame == "ego":
-            rx, ry = np.broadcast_to(ox, (b, t, len(ox))), np.broadcast_to(oy, (b, t, len(oy)))
-        else:
-            rx, ry = np.broadcast_to(-oy, (b, t, len(ox))), np.broadcast_to(ox, (b, t, len(oy)))
-    qx = np.round(rx - ratio)
-    qy = np.round(ry - ratio)
+        c, s = np.ones((b, t)), np.zeros((b, t))
+        if protocol.working_frame == "lidar":
+            ox, oy = -oy, ox
     p = xy.astype(f)
-    px = (p[..., 0] / dx).astype(np.float64)[..., None]
-    py = (p[..., 1] / dx).astype(np.float64)[..., None]
-    g = protocol.grid_size
-    col = np.clip(np.trunc(px + qx), 0, g - 1).astype(np.int64)
-    row = np.clip(np.trunc(py + qy), 0, g - 1).astype(np.int64)
-    return np.stack([col, row], -1)
+    # trunc(p/dx + q) with integer q equals floor(p/dx) + q wherever the result is >= 0, and
+    # both clip to 0 below: the per-step base cell is shared by every lattice sample
+    lim = 4 * protocol.grid_size  # far outside the grid either way; avoids int overflow
+    base_x = np.clip(np.floor((p[..., 0] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
+    base_y = np.clip(np.floor((p[..., 1] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
+    return lattice_cells(
+        np.ascontiguousarray(ox, np.float64), np.ascontiguousarray(oy, np.float64), np.ascontiguousarray(c),
+        np.ascontiguousarray(s), ratio, base_x, base_y, protocol.grid_size,
+    )
 
 
 def _box_corners(boxes: np.ndarray, f) -> tuple[np.ndarray, np.ndarray]:
@@ -604,54 +603,14 @@ def boundary_vertex_cells(points: np.ndarray, protocol: Protocol) -> np.ndarray:
     return np.trunc(v).astype(np.int64)
 
 
-def official_map(lines: list[np.ndarray], half_x: float, half_y: float, num_points: int) -> list[np.ndarray]:
-    """The official map preprocessing of one sample's boundaries (section 9, Q10).
-
-    Each polyline is clipped to ``|x| <= half_x, |y| <= half_y``, the pieces are line-merged
-    and each resampled to ``num_points`` equidistant points (both ends included), then clamped
-    to the patch.
-    """
-    import shapely
-    from shapely.geometry import LineString, box
-
-    patch = box(-half_x, -half_y, half_x, half_y)
-    geoms = []
-    for line in lines:
-        if len(line) < 2:
-            continue
-        inter = LineString(line).intersection(patch)
-        if inter.is_empty:
-            continue
-        for g in getattr(inter, "geoms", [inter]):
-            if g.geom_type == "LineString" and g.length > 0:
-                geoms.append(g)
-    if not geoms:
-        return []
-    merged = shapely.line_merge(shapely.MultiLineString(geoms)) if len(geoms) > 1 else geoms[0]
-    out = []
-    for g in getattr(merged, "geoms", [merged]):
-        d = np.linspace(0.0, g.length, num_points)
-        pts = shapely.get_coordinates(shapely.line_interpolate_point(g, d))
-        pts[:, 0] = np.clip(pts[:, 0], -half_x, half_x)
-        pts[:, 1] = np.clip(pts[:, 1], -half_y, half_y)
-        out.append(pts)
-    return out
-
-
 def _prepare_boundaries(batch: OpenLoopBatch, protocol: Protocol, frame: _Frame):
     lo, so = batch.boundary_line_offsets, batch.boundary_sample_offsets
-    if protocol.map_mode == "raw" or batch.num_samples == 0:
+    if protocol.map_mode == "raw" or len(frame.boundary_points) == 0:
         return frame.boundary_points, lo, so
     hx, hy = protocol.map_half_extent_m
-    lines: list[np.ndarray] = []
-    sample_off = [0]
-    for b in range(batch.num_samples):
-        own = [frame.boundary_points[lo[k] : lo[k + 1]] for k in range(so[b], so[b + 1])]
-        lines.extend(official_map(own, hx, hy, protocol.map_points_per_piece))
-        sample_off.append(len(lines))
-    line_off = np.concatenate([[0], np.cumsum([len(x) for x in lines])]).astype(np.int64)
-    pts = np.concatenate(lines, 0) if lines else np.zeros((0, 2))
-    return pts, line_off, np.asarray(sample_off, np.int64)
+    return clip_resample_lines(
+        np.ascontiguousarray(frame.boundary_points, np.float64), lo, so, float(hx), float(hy), protocol.map_points_per_piece
+    )
 
 
 def _exact_footprint_corners(xy: np.ndarray, heading: np.ndarray, protocol: Protocol):
@@ -724,7 +683,9 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
             ],
             1,
         )
-        vx, vy = agent_vertex_cells(boxes, protocol)
+        vx = np.zeros(boxes.shape[:-1] + (4,), np.int64)
+        vy = np.zeros_like(vx)
+        vx[on], vy[on] = agent_vertex_cells(boxes[on], protocol)
         seg = boundary_vertex_cells(bpts, protocol) if len(bpts) else np.zeros((0, 2), np.int64)
         agent, curb = raster_flags(
             np.ascontiguousarray(cells), len(lattice), np.ascontiguousarray(vx), np.ascontiguousarray(vy),
@@ -735,7 +696,9 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
         gh = _motion_heading(frame.gt, batch.gt_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad)
         px, py = _exact_footprint_corners(frame.pred, ph, protocol)
         gx, gy = _exact_footprint_corners(frame.gt, gh, protocol)
-        ax, ay = _box_corners(boxes, np.float64)
+        ax = np.zeros(boxes.shape[:-1] + (4,))
+        ay = np.zeros_like(ax)
+        ax[on], ay[on] = _box_corners(boxes[on], np.float64)
         agent, curb = exact_flags(
             np.ascontiguousarray(np.stack([px, gx], 1)), np.ascontiguousarray(np.stack([py, gy], 1)),
             np.ascontiguousarray(ax), np.ascontiguousarray(ay), np.ascontiguousarray(on),
@@ -781,6 +744,5 @@ __all__ = [
     "evaluate",
     "footprint_cells",
     "footprint_lattice",
-    "official_map",
     "protocol_headings",
 ]

@@ -183,9 +183,10 @@ class Protocol:
     # Agent vertex to cell: "round": round((c - bx + dx/2)/dx) [C]; "trunc": trunc((c - bx)/dx) [B] (Q9).
     agent_vertex_rule: Literal["round", "trunc"] = "trunc"
 
-    # Road boundaries (section 9). "raw": polylines drawn as given (the golden cases);
-    # "official": clipped to the map patch and resampled to map_points_per_piece points (Q10).
-    map_mode: Literal["raw", "official"] = "raw"
+    # Road boundaries (section 9). "official": each polyline clipped to the map patch and every
+    # piece inside resampled to map_points_per_piece equidistant points (Q10, Q12); pieces of
+    # different polylines are not line-merged. "raw": drawn as given (the golden cases).
+    map_mode: Literal["raw", "official"] = "official"
     map_half_extent_m: tuple[float, float] = (51.0, 24.8)  # |x|, |y| of the patch, working frame
     map_points_per_piece: int = 20
 
@@ -290,7 +291,7 @@ EXACT = Protocol(
     obstacle_categories=None,
     agent_size="per_step",
     min_lidar_points=0,
-    map_mode="raw",
+    map_mode="raw",  # curb polylines as the map gives them
 )
 """Ours: the nuScenes ego rectangle at the logged (GT) or predicted heading, polygon overlap
 with every agent box and intersection with curb polylines; no grid, no category filter."""

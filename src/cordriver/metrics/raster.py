@@ -235,7 +235,26 @@ def raster_flags(cells, n_cells, poly_x, poly_y, poly_on, seg_pts, line_off, sam
     agent = np.zeros((nb, nj, nt), np.bool_)
     curb = np.zeros((nb, nj, nt), np.bool_)
     no_out = np.zeros((0, 0), np.uint8)
+    seg_idx = np.empty(seg_pts.shape[0], np.int64)
     for b in range(nb):
+        # segments near any footprint of this sample (one pass), then per-window tests on those
+        bx0, bx1, by0, by1 = grid, -1, grid, -1
+        for j in range(nj):
+            for t in range(nt):
+                c = cells[b, j, t]
+                bx0 = min(bx0, c[:n_cells, 0].min())
+                bx1 = max(bx1, c[:n_cells, 0].max())
+                by0 = min(by0, c[:n_cells, 1].min())
+                by1 = max(by1, c[:n_cells, 1].max())
+        ns = 0
+        for ln in range(sample_line_off[b], sample_line_off[b + 1]):
+            for s in range(line_off[ln], line_off[ln + 1] - 1):
+                x1, y1 = seg_pts[s, 0], seg_pts[s, 1]
+                x2, y2 = seg_pts[s + 1, 0], seg_pts[s + 1, 1]
+                if max(x1, x2) < bx0 or min(x1, x2) > bx1 or max(y1, y2) < by0 or min(y1, y2) > by1:
+                    continue
+                seg_idx[ns] = s
+                ns += 1
         for j in range(nj):
             for t in range(nt):
                 c = cells[b, j, t]
@@ -259,19 +278,46 @@ def raster_flags(cells, n_cells, poly_x, poly_y, poly_on, seg_pts, line_off, sam
                         break
                 # boundaries (one static raster)
                 hit = False
-                for ln in range(sample_line_off[b], sample_line_off[b + 1]):
-                    for s in range(line_off[ln], line_off[ln + 1] - 1):
-                        x1, y1 = seg_pts[s, 0], seg_pts[s, 1]
-                        x2, y2 = seg_pts[s + 1, 0], seg_pts[s + 1, 1]
-                        if max(x1, x2) < cx0 or min(x1, x2) > cx1 or max(y1, y2) < cy0 or min(y1, y2) > cy1:
-                            continue
-                        if line_hits(grid, grid, x1, y1, x2, y2, mask, cx0, cy0, no_out):
-                            hit = True
-                            break
-                    if hit:
+                for q in range(ns):
+                    s = seg_idx[q]
+                    x1, y1 = seg_pts[s, 0], seg_pts[s, 1]
+                    x2, y2 = seg_pts[s + 1, 0], seg_pts[s + 1, 1]
+                    if max(x1, x2) < cx0 or min(x1, x2) > cx1 or max(y1, y2) < cy0 or min(y1, y2) > cy1:
+                        continue
+                    if line_hits(grid, grid, x1, y1, x2, y2, mask, cx0, cy0, no_out):
+                        hit = True
                         break
                 curb[b, j, t] = hit
     return agent, curb
+
+
+@numba.njit(cache=True)
+def lattice_cells(ox, oy, cos, sin, ratio, base_x, base_y, grid):
+    """Cells of the rotated footprint lattice (``metrics-protocol.md`` section 7).
+
+    ``q = rint(R(theta) o - bx/dx)`` per lattice offset ``o`` (``(N,)`` each axis, float64) and
+    step (``cos``, ``sin`` ``(B, T)`` of ``-theta``, float32 values), plus the step's base cell
+    ``floor(p / dx)`` (``(B, T)`` int64 each axis); clipped to ``[0, grid - 1]``.
+
+    Returns:
+        ``(B, T, N, 2)`` int64 ``(col, row)``.
+    """
+    nb, nt = cos.shape
+    n = ox.shape[0]
+    out = np.empty((nb, nt, n, 2), np.int64)
+    for b in range(nb):
+        for t in range(nt):
+            c = cos[b, t]
+            s = sin[b, t]
+            bxc = base_x[b, t]
+            byc = base_y[b, t]
+            for k in range(n):
+                # rc_ori @ [[c, -s], [s, c]]
+                qx = np.int64(np.rint(ox[k] * c + oy[k] * s - ratio))
+                qy = np.int64(np.rint(ox[k] * (-s) + oy[k] * c - ratio))
+                out[b, t, k, 0] = min(max(bxc + qx, 0), grid - 1)
+                out[b, t, k, 1] = min(max(byc + qy, 0), grid - 1)
+    return out
 
 
 @numba.njit(cache=True)
@@ -355,4 +401,100 @@ def exact_flags(ego_x, ego_y, agent_x, agent_y, agent_on, seg_pts, line_off, sam
     return agent, curb
 
 
-__all__ = ["clip_line", "draw_line", "exact_flags", "fill_poly", "fill_poly_hits", "line_hits", "raster_flags"]
+@numba.njit(cache=True)
+def _clip_segment(x0, y0, x1, y1, hx, hy):
+    """Liang-Barsky clip of a segment to ``|x| <= hx, |y| <= hy``: (inside, t0, t1)."""
+    t0, t1 = 0.0, 1.0
+    dx, dy = x1 - x0, y1 - y0
+    for k in range(4):
+        if k == 0:
+            p, q = -dx, x0 + hx
+        elif k == 1:
+            p, q = dx, hx - x0
+        elif k == 2:
+            p, q = -dy, y0 + hy
+        else:
+            p, q = dy, hy - y0
+        if p == 0.0:
+            if q < 0.0:
+                return False, 0.0, 0.0
+        else:
+            r = q / p
+            if p < 0.0:
+                if r > t1:
+                    return False, 0.0, 0.0
+                t0 = max(t0, r)
+            else:
+                if r < t0:
+                    return False, 0.0, 0.0
+                t1 = min(t1, r)
+    return t0 <= t1, t0, t1
+
+
+@numba.njit(cache=True)
+def clip_resample_lines(points, line_off, sample_line_off, hx, hy, num_points):
+    """Clip polylines to the patch ``|x| <= hx, |y| <= hy`` and resample each piece.
+
+    Every connected piece inside the patch becomes ``num_points`` points equidistant along
+    it (both ends included), clamped to the patch. Pieces of zero length are dropped.
+
+    Returns:
+        ``(points, line_off, sample_line_off)`` of the resampled polylines.
+    """
+    nb = sample_line_off.shape[0] - 1
+    cap = points.shape[0] * 2 + 2
+    piece = np.empty((cap, 2))
+    out_pts = np.empty((0, 2))
+    out_chunks = []
+    out_lines = [0]
+    out_samples = [0]
+    total = 0
+    for b in range(nb):
+        for ln in range(sample_line_off[b], sample_line_off[b + 1]):
+            npc = 0
+            for s in range(line_off[ln], line_off[ln + 1] - 1):
+                x0, y0 = points[s, 0], points[s, 1]
+                x1, y1 = points[s + 1, 0], points[s + 1, 1]
+                ok, ta, tb = _clip_segment(x0, y0, x1, y1, hx, hy)
+                last_seg = s == line_off[ln + 1] - 2
+                if ok:
+                    ax, ay = x0 + ta * (x1 - x0), y0 + ta * (y1 - y0)
+                    bx, by = x0 + tb * (x1 - x0), y0 + tb * (y1 - y0)
+                    if npc == 0:
+                        piece[0, 0], piece[0, 1] = ax, ay
+                        npc = 1
+                    piece[npc, 0], piece[npc, 1] = bx, by
+                    npc += 1
+                # a piece ends where the polyline leaves the patch, or at its last vertex
+                if npc > 0 and (not ok or tb < 1.0 or last_seg):
+                    seg_len = np.empty(npc - 1)
+                    length = 0.0
+                    for k in range(npc - 1):
+                        seg_len[k] = np.hypot(piece[k + 1, 0] - piece[k, 0], piece[k + 1, 1] - piece[k, 1])
+                        length += seg_len[k]
+                    if length > 0.0:
+                        res = np.empty((num_points, 2))
+                        k = 0
+                        acc = 0.0
+                        for m in range(num_points):
+                            d = length * m / (num_points - 1)
+                            while k < npc - 2 and acc + seg_len[k] < d:
+                                acc += seg_len[k]
+                                k += 1
+                            f = 0.0 if seg_len[k] == 0.0 else min(max((d - acc) / seg_len[k], 0.0), 1.0)
+                            res[m, 0] = min(max(piece[k, 0] + f * (piece[k + 1, 0] - piece[k, 0]), -hx), hx)
+                            res[m, 1] = min(max(piece[k, 1] + f * (piece[k + 1, 1] - piece[k, 1]), -hy), hy)
+                        out_chunks.append(res)
+                        total += num_points
+                        out_lines.append(total)
+                    npc = 0
+        out_samples.append(len(out_lines) - 1)
+    out_pts = np.empty((total, 2))
+    pos = 0
+    for ch in out_chunks:
+        out_pts[pos : pos + ch.shape[0]] = ch
+        pos += ch.shape[0]
+    return out_pts, np.array(out_lines, np.int64), np.array(out_samples, np.int64)
+
+
+__all__ = ["clip_line", "clip_resample_lines", "draw_line", "exact_flags", "fill_poly", "fill_poly_hits", "lattice_cells", "line_hits", "raster_flags"]
