@@ -605,7 +605,7 @@ def annotate_to_file(
     for report in _execute(jobs(), done_keys, config, parts_dir, workers):
         reports.append(report)
         if report.error:
-            logger.warning("%s: %s", report.input, report.error)
+            logger.info("failed: %s: %s", report.input, report.error)
         if progress:
             progress(report, len(reports), total)
 

@@ -1,0 +1,110 @@
+"""``cordriver annotate INPUT... -o OUT``: corridor annotation of whole datasets."""
+
+from __future__ import annotations
+
+import glob
+import sys
+from pathlib import Path
+
+from cordriver.cli._common import err
+from cordriver.errors import CordriverError
+
+
+def expand_inputs(inputs: list[str]) -> list:
+    """Files (folders and globs expanded) and in-memory scenes for ``synthetic:N[:SEED]``.
+
+    An input that names nothing is passed on as it is, so that the run reports it as a
+    failed input and goes on with the others.
+    """
+    from cordriver.cli._common import read_scenes
+    from cordriver.sources.scenarionet import expand_paths
+
+    out: list = []
+    for item in inputs:
+        if item.startswith("synthetic"):
+            out.extend(read_scenes([item]))
+            continue
+        p = Path(item)
+        if p.is_file() or (not p.exists() and not glob.has_magic(item)):
+            out.append(item)
+            continue
+        try:
+            out.extend(expand_paths([item]))
+        except CordriverError:
+            out.append(item)
+    return out
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from cordriver.corridor.annotate import annotate_to_file
+    from cordriver.corridor.obstacles import PRESETS, load_config
+
+    try:
+        config = load_config(args.config) if args.config else PRESETS[args.preset]
+        inputs = expand_inputs(args.inputs)
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    bar = None
+
+    def progress(report, done, total):
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(total=total, initial=done, unit="scene", desc="annotate", file=sys.stderr, disable=args.quiet)
+            return
+        bar.update(1)
+        if report is not None and report.error and not args.quiet:
+            bar.write(f"failed: {report.input}: {report.error}", file=sys.stderr)
+        elif report is not None:
+            bar.set_postfix_str(report.scene_id or Path(report.input).name, refresh=False)
+
+    try:
+        summary = annotate_to_file(
+            inputs, args.output, config, workers=args.workers, resume=args.resume, overwrite=args.overwrite, progress=progress
+        )
+    except CordriverError as exc:
+        if bar is not None:
+            bar.close()
+        err(f"error: {exc}")
+        return 1
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        err("interrupted: finished scenes are kept; run again with --resume to continue")
+        return 130
+    if bar is not None:
+        bar.close()
+    d = summary.data
+    statuses = ", ".join(f"{k} {v}" for k, v in d["statuses"].items())
+    err(
+        f"annotated {d['num_annotated_this_run']} scenes ({d['num_skipped']} skipped, {d['num_failed']} failed) in "
+        f"{d['timings_s']['wall']:.1f} s; {Path(summary.output)} holds {d['num_scenes']} scenes, {d['num_samples']} samples, "
+        f"{d['num_rectangles']} rectangles ({statuses}); summary: {summary.summary_path}"
+    )
+    if args.quiet:  # otherwise they were reported as they happened
+        for f in d["failed"]:
+            err(f"failed: {f['input']}: {f['reason']}")
+    return 3 if d["num_failed"] else 0
+
+
+def register(subparsers) -> None:
+    from cordriver.corridor.obstacles import PRESETS
+
+    p = subparsers.add_parser(
+        "annotate",
+        help="annotate corridors (largest empty rectangles per future step) for every keyframe",
+        description="Annotate corridors for every keyframe of every scene. Exit status: 0 all scenes done, "
+        "1 error, 3 some scenes failed (they are listed; the others are written).",
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]")
+    p.add_argument("-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)")
+    p.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--resume", action="store_true", help="keep the scenes already in OUTPUT (or left by a killed run) and skip them")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--config", default=None, help="CorridorConfig as JSON (keys as in docs/corridors.md; may name a preset)")
+    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="named config (default paper)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
