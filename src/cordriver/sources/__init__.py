@@ -17,6 +17,7 @@ from cordriver.scene import Scene
 SOURCES: dict[str, str] = {
     "scenarionet": "cordriver.sources.scenarionet:iter_scenes",
     "synthetic": "cordriver.sources.synthetic:generate_scenes",
+    "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
 }
 
 

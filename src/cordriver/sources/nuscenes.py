@@ -433,10 +433,7 @@ class NuScenesReader:
         lidar_in_ego = np.stack(
             [lidar_pose_in_ego(tb.calibrated_sensor[sd["calibrated_sensor_token"]]["translation"], tb.calibrated_sensor[sd["calibrated_sensor_token"]]["rotation"]) for sd in lidar_sd]
         )
-        if num > 1:
-            ego_vel = np.stack([np.gradient(ego_poses[:, 0], timestamps), np.gradient(ego_poses[:, 1], timestamps)], -1)
-        else:
-            ego_vel = np.zeros((1, 2))
+        ego_vel = _centred_velocity(ego_poses[:, :2], timestamps)
         ego = EgoTrack(poses=ego_poses, velocity=ego_vel, valid=np.ones(num, bool))
 
         agents, lidar_pts, radar_pts, ann_tokens, no_velocity = self._agents(samples, sample_tokens)
@@ -553,6 +550,15 @@ class NuScenesReader:
         if not (0 < dt <= max_dt):
             return None
         return (np.asarray(last["translation"][:2], np.float64) - np.asarray(first["translation"][:2], np.float64)) / dt
+
+
+def _centred_velocity(xy: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(K, 2)`` velocity: centred differences inside, one-sided at the ends (like ``box_velocity``)."""
+    if len(t) < 2:
+        return np.zeros((len(t), 2))
+    lo = np.maximum(np.arange(len(t)) - 1, 0)
+    hi = np.minimum(np.arange(len(t)) + 1, len(t) - 1)
+    return (xy[hi] - xy[lo]) / (t[hi] - t[lo])[:, None]
 
 
 def iter_scenes(
