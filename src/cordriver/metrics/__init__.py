@@ -8,10 +8,12 @@ the OpenCV drawing the official codes use, ``corridor`` the corridor metrics.
 from cordriver.metrics.openloop import (
     HORIZON_STEPS,
     NUM_STEPS,
+    MetricSummary,
     OpenLoopBatch,
     OpenLoopResult,
     category_code,
     evaluate,
+    summarize,
 )
 from cordriver.metrics.protocols import (
     BEVPLANNER,
@@ -34,6 +36,7 @@ __all__ = [
     "EXACT",
     "HORIZONS_S",
     "HORIZON_STEPS",
+    "MetricSummary",
     "NUM_STEPS",
     "NUSCENES_LIDAR_OFFSET_M",
     "OpenLoopBatch",
@@ -45,4 +48,5 @@ __all__ = [
     "category_code",
     "evaluate",
     "get_protocol",
+    "summarize",
 ]
