@@ -218,10 +218,20 @@ def test_per_item_bounds_and_reference_for_refinement():
     "testcase_name, pts, expected_rect, expected_status",
     [
         ("no_points", np.zeros((0, 2)), BOUNDS, MerStatus.EMPTY),
-        ("points_only_outside_or_on_bounds", [[20.0, 0.0], [15.0, 1.0], [0.0, -7.5]], BOUNDS, MerStatus.EMPTY),
+        (
+            "points_only_outside_or_on_bounds",
+            [[20.0, 0.0], [15.0, 1.0], [0.0, -7.5]],
+            BOUNDS,
+            MerStatus.EMPTY,
+        ),
         ("car_ahead", [[10.0, 0.0]], (-15.0, 10.0, -7.5, 7.5), MerStatus.OK),
         ("curbs_both_sides", [[0.0, 3.0], [1.0, -2.0]], (-15.0, 15.0, -2.0, 3.0), MerStatus.OK),
-        ("point_on_footprint_front_edge", [[FOOTPRINT[1], 0.0]], (-15.0, FOOTPRINT[1], -7.5, 7.5), MerStatus.OK),
+        (
+            "point_on_footprint_front_edge",
+            [[FOOTPRINT[1], 0.0]],
+            (-15.0, FOOTPRINT[1], -7.5, 7.5),
+            MerStatus.OK,
+        ),
         ("duplicates", [[10.0, 0.0]] * 5 + [[0.0, 3.0]] * 3, (-15.0, 10.0, -7.5, 3.0), MerStatus.OK),
     ],
 )
@@ -264,7 +274,9 @@ def test_all_directions_blocked_gives_small_rectangle():
 
 
 def test_rects_to_boxes():
-    np.testing.assert_allclose(rects_to_boxes(np.array([[-1.0, 3.0, -2.0, 1.0]])), [[1.0, -0.5, 0.0, 4.0, 3.0]])
+    np.testing.assert_allclose(
+        rects_to_boxes(np.array([[-1.0, 3.0, -2.0, 1.0]])), [[1.0, -0.5, 0.0, 4.0, 3.0]]
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,4 +311,3 @@ def test_brute_force_is_not_vacuous():
     assert not is_valid((-1.0, 2.0, -1.0, 1.0), pts, (-2, 2, -2, 2), (0.0, 0.0, 0.0, 0.0))
     assert is_valid((-2.0, 1.0, -2.0, 2.0), pts, (-2, 2, -2, 2), (0.0, 0.0, 0.0, 0.0))
     assert brute_force_area(pts, (-2, 2, -2, 2), (0.0, 0.0, 0.0, 0.0)) == 12.0
-

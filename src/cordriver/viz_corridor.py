@@ -74,14 +74,38 @@ def draw_corridor(
                 if sel.any():
                     label = style["label"] if k not in seen else None
                     seen.add(k)
-                    ax.scatter(pts[sel, 0], pts[sel, 1], s=3, color=style["color"], label=label, zorder=3, alpha=0.7, lw=0)
+                    ax.scatter(
+                        pts[sel, 0],
+                        pts[sel, 1],
+                        s=3,
+                        color=style["color"],
+                        label=label,
+                        zorder=3,
+                        alpha=0.7,
+                        lw=0,
+                    )
     for t in valid_steps:
         corners = to_plot(box_corners(corridor[t - 1]))
-        st = f" ({MerStatus(int(status[t - 1])).name.lower()})" if status is not None and status[t - 1] != MerStatus.OK else ""
-        ax.add_patch(
-            Polygon(corners, closed=True, facecolor=colors[t - 1], edgecolor=colors[t - 1], alpha=0.18, lw=1.5, zorder=2, label=f"t = {0.5 * t:.1f} s{st}")
+        st = (
+            f" ({MerStatus(int(status[t - 1])).name.lower()})"
+            if status is not None and status[t - 1] != MerStatus.OK
+            else ""
         )
-        ax.add_patch(Polygon(corners, closed=True, facecolor="none", edgecolor=colors[t - 1], lw=1.2, zorder=2))
+        ax.add_patch(
+            Polygon(
+                corners,
+                closed=True,
+                facecolor=colors[t - 1],
+                edgecolor=colors[t - 1],
+                alpha=0.18,
+                lw=1.5,
+                zorder=2,
+                label=f"t = {0.5 * t:.1f} s{st}",
+            )
+        )
+        ax.add_patch(
+            Polygon(corners, closed=True, facecolor="none", edgecolor=colors[t - 1], lw=1.2, zorder=2)
+        )
     # Ego: logged path in the window, footprint now and at each step.
     path = sample.ego_path[sample.ego_path_valid]
     if len(path):
@@ -109,7 +133,9 @@ def draw_corridor(
     return ax
 
 
-def draw_corridor_3d(ax3d, sample: Sample, corridor: np.ndarray, valid: np.ndarray, obstacles: SampleObstacles | None = None):
+def draw_corridor_3d(
+    ax3d, sample: Sample, corridor: np.ndarray, valid: np.ndarray, obstacles: SampleObstacles | None = None
+):
     """The corridor stacked in 3-D with time as height (``ax3d``: a ``projection="3d"`` axes).
 
     Each rectangle is drawn at height ``t * 0.5 s``; the obstacle points of each step at the
@@ -124,7 +150,11 @@ def draw_corridor_3d(ax3d, sample: Sample, corridor: np.ndarray, valid: np.ndarr
             continue
         z = 0.5 * t
         c = to_plot(box_corners(corridor[t - 1]))
-        ax3d.add_collection3d(Poly3DCollection([np.c_[c, np.full(4, z)]], facecolor=colors[t - 1], alpha=0.35, edgecolor=colors[t - 1]))
+        ax3d.add_collection3d(
+            Poly3DCollection(
+                [np.c_[c, np.full(4, z)]], facecolor=colors[t - 1], alpha=0.35, edgecolor=colors[t - 1]
+            )
+        )
         if obstacles is not None and obstacles.step_valid[t - 1]:
             p = to_plot(obstacles.step_points_in_sample_frame(t))
             ax3d.scatter(p[:, 0], p[:, 1], np.full(len(p), z), s=1, color="black", alpha=0.4)

@@ -52,7 +52,9 @@ def run(args) -> int:
     def progress(report, done, total):
         nonlocal bar
         if bar is None:
-            bar = tqdm(total=total, initial=done, unit="scene", desc="annotate", file=sys.stderr, disable=args.quiet)
+            bar = tqdm(
+                total=total, initial=done, unit="scene", desc="annotate", file=sys.stderr, disable=args.quiet
+            )
             return
         bar.update(1)
         if report is not None and report.error and not args.quiet:
@@ -62,7 +64,13 @@ def run(args) -> int:
 
     try:
         summary = annotate_to_file(
-            inputs, args.output, config, workers=args.workers, resume=args.resume, overwrite=args.overwrite, progress=progress
+            inputs,
+            args.output,
+            config,
+            workers=args.workers,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            progress=progress,
         )
     except CordriverError as exc:
         if bar is not None:
@@ -79,8 +87,9 @@ def run(args) -> int:
     d = summary.data
     statuses = ", ".join(f"{k} {v}" for k, v in d["statuses"].items())
     err(
-        f"annotated {d['num_annotated_this_run']} scenes ({d['num_skipped']} skipped, {d['num_failed']} failed) in "
-        f"{d['timings_s']['wall']:.1f} s; {Path(summary.output)} holds {d['num_scenes']} scenes, {d['num_samples']} samples, "
+        f"annotated {d['num_annotated_this_run']} scenes ({d['num_skipped']} skipped, "
+        f"{d['num_failed']} failed) in {d['timings_s']['wall']:.1f} s; {Path(summary.output)} holds "
+        f"{d['num_scenes']} scenes, {d['num_samples']} samples, "
         f"{d['num_rectangles']} rectangles ({statuses}); summary: {summary.summary_path}"
     )
     if args.quiet:  # otherwise they were reported as they happened
@@ -98,13 +107,28 @@ def register(subparsers) -> None:
         description="Annotate corridors for every keyframe of every scene. Exit status: 0 all scenes done, "
         "1 error, 3 some scenes failed (they are listed; the others are written).",
     )
-    p.add_argument("inputs", nargs="+", metavar="INPUT", help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]")
-    p.add_argument("-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)")
+    p.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
+    )
+    p.add_argument(
+        "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"
+    )
     p.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--resume", action="store_true", help="keep the scenes already in OUTPUT (or left by a killed run) and skip them")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the scenes already in OUTPUT (or left by a killed run) and skip them",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--config", default=None, help="CorridorConfig as JSON (keys as in docs/corridors.md; may name a preset)")
+    g.add_argument(
+        "--config",
+        default=None,
+        help="CorridorConfig as JSON (keys as in docs/corridors.md; may name a preset)",
+    )
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="named config (default paper)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -21,7 +21,10 @@ def run(args) -> int:
         scene_ids = ann.scene_ids()
         scene_id = args.scene or (scene_ids[0] if len(scene_ids) == 1 else None)
         if scene_id is None:
-            err(f"error: {args.annotation} holds {len(scene_ids)} scenes; pick one with --scene ({', '.join(scene_ids[:8])} ...)")
+            err(
+                f"error: {args.annotation} holds {len(scene_ids)} scenes; "
+                f"pick one with --scene ({', '.join(scene_ids[:8])} ...)"
+            )
             return 1
         row = ann.index(scene_id, args.keyframe)
         source = args.input or ann.scene_inputs().get(scene_id, "")
@@ -43,7 +46,10 @@ def run(args) -> int:
     corridor, valid, status = ann.corridor[row], ann.valid[row], ann.status[row]
     again = annotate_sample(sample, ann.config)
     if not (np.array_equal(again.valid[0], valid) and np.allclose(again.corridor[0], corridor, atol=1e-6)):
-        err(f"warning: the scene's corridor recomputed now differs from the file (input changed, or another code version: file {ann.metadata.get('cordriver.version')})")
+        err(
+            "warning: the scene's corridor recomputed now differs from the file (input changed, "
+            f"or another code version: file {ann.metadata.get('cordriver.version')})"
+        )
     fig = corridor_figure(sample, corridor, valid, status, obstacles, three_d=args.three_d)
     path = viz.save_figure(fig, args.output)
     print(f"wrote {path}")
@@ -52,11 +58,17 @@ def run(args) -> int:
 
 def register(viz_subparsers) -> None:
     """Add ``corridor`` to the ``viz`` sub-commands."""
-    p = viz_subparsers.add_parser("corridor", help="a sample's corridor: stacked rectangles coloured by time, obstacle points, ego")
+    p = viz_subparsers.add_parser(
+        "corridor", help="a sample's corridor: stacked rectangles coloured by time, obstacle points, ego"
+    )
     p.add_argument("annotation", help="annotation file written by 'cordriver annotate'")
     p.add_argument("--scene", default=None, help="scene id (needed when the file holds several scenes)")
     p.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
-    p.add_argument("--input", default=None, help="scene file to read, when not the one recorded in the annotation")
-    p.add_argument("--3d", dest="three_d", action="store_true", help="add a 3-D stacked view with time as height")
+    p.add_argument(
+        "--input", default=None, help="scene file to read, when not the one recorded in the annotation"
+    )
+    p.add_argument(
+        "--3d", dest="three_d", action="store_true", help="add a 3-D stacked view with time as height"
+    )
     p.add_argument("-o", "--output", default="corridor.png", help="output PNG (default corridor.png)")
     p.set_defaults(func=run)

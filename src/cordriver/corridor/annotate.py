@@ -143,7 +143,9 @@ def corridor_from_local(rects: np.ndarray, ego_poses: np.ndarray) -> np.ndarray:
     )
 
 
-def annotate_samples(samples: Sequence[Sample], config: CorridorConfig = PAPER, timings: dict | None = None) -> SceneCorridors:
+def annotate_samples(
+    samples: Sequence[Sample], config: CorridorConfig = PAPER, timings: dict | None = None
+) -> SceneCorridors:
     """Corridors of a list of samples (one batched MER call for all their steps).
 
     Args:
@@ -209,7 +211,9 @@ def annotate_sample(sample: Sample, config: CorridorConfig = PAPER) -> SceneCorr
     return annotate_samples([sample], config)
 
 
-def annotate_scene(scene: Scene, config: CorridorConfig = PAPER, timings: dict | None = None) -> SceneCorridors:
+def annotate_scene(
+    scene: Scene, config: CorridorConfig = PAPER, timings: dict | None = None
+) -> SceneCorridors:
     """Corridors of every keyframe of ``scene`` where the ego is valid.
 
     Steps past the end of the log are not valid (status ``MISSING``); the official code
@@ -231,8 +235,16 @@ def annotate_scene(scene: Scene, config: CorridorConfig = PAPER, timings: dict |
 
 def _empty_corridors(f: int) -> SceneCorridors:
     return SceneCorridors(
-        (), np.zeros(0, np.int32), (), np.zeros(0), np.zeros((0, 3)), np.zeros((0, f, 5)), np.zeros((0, f), bool),
-        np.zeros((0, f), np.int8), np.zeros((0, f), np.int32), np.zeros((0, f, 4)),
+        (),
+        np.zeros(0, np.int32),
+        (),
+        np.zeros(0),
+        np.zeros((0, 3)),
+        np.zeros((0, f, 5)),
+        np.zeros((0, f), bool),
+        np.zeros((0, f), np.int8),
+        np.zeros((0, f), np.int32),
+        np.zeros((0, f, 4)),
     )
 
 
@@ -294,9 +306,13 @@ def _read_meta(schema: pa.Schema, path: Path) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise SourceReadError(path, f"corrupt cordriver metadata ({exc})") from None
     if meta.get("cordriver.format") != FORMAT_NAME:
-        raise SourceReadError(path, f"not a cordriver corridor file (format {meta.get('cordriver.format')!r})")
+        raise SourceReadError(
+            path, f"not a cordriver corridor file (format {meta.get('cordriver.format')!r})"
+        )
     if meta.get("cordriver.format_version") != FORMAT_VERSION:
-        raise SourceReadError(path, f"format version {meta.get('cordriver.format_version')!r}, this code reads {FORMAT_VERSION}")
+        raise SourceReadError(
+            path, f"format version {meta.get('cordriver.format_version')!r}, this code reads {FORMAT_VERSION}"
+        )
     return meta
 
 
@@ -338,7 +354,9 @@ class CorridorAnnotations:
     def _rows(self) -> dict[tuple[str, int], int]:
         cache = self.__dict__.get("_row_cache")
         if cache is None:
-            cache = {(s, int(k)): i for i, (s, k) in enumerate(zip(self.scene_id, self.keyframe, strict=True))}
+            cache = {
+                (s, int(k)): i for i, (s, k) in enumerate(zip(self.scene_id, self.keyframe, strict=True))
+            }
             object.__setattr__(self, "_row_cache", cache)
         return cache
 
@@ -461,12 +479,21 @@ def _run_job(job: _Job, config: CorridorConfig, parts_dir: str) -> SceneReport:
         }
         _atomic_write_table(_meta(_to_table(res), meta), _part_path(Path(parts_dir), job.key))
         timings["write"] = time.perf_counter() - t1
-        return SceneReport(job.key, scene_id, ok=True, num_samples=res.num_samples, status_counts=res.status_counts(), timings_s=timings)
+        return SceneReport(
+            job.key,
+            scene_id,
+            ok=True,
+            num_samples=res.num_samples,
+            status_counts=res.status_counts(),
+            timings_s=timings,
+        )
     except CordriverError as exc:
         return SceneReport(job.key, scene_id, error=f"{type(exc).__name__}: {exc}", timings_s=timings)
     except Exception as exc:  # noqa: BLE001 - one broken scene must not end a long run; reported per scene
         logger.exception("annotating %s failed", job.key)
-        return SceneReport(job.key, scene_id, error=f"unexpected {type(exc).__name__}: {exc}", timings_s=timings)
+        return SceneReport(
+            job.key, scene_id, error=f"unexpected {type(exc).__name__}: {exc}", timings_s=timings
+        )
 
 
 def _read_part(path: Path, config_hash: str) -> tuple[pa.Table, dict] | None:
@@ -477,7 +504,10 @@ def _read_part(path: Path, config_hash: str) -> tuple[pa.Table, dict] | None:
     except Exception as exc:  # noqa: BLE001 - a damaged part is simply recomputed
         logger.warning("ignoring unreadable part file %s (%s)", path, exc)
         return None
-    if meta.get("cordriver.format_version") != FORMAT_VERSION or meta.get("cordriver.config_hash") != config_hash:
+    if (
+        meta.get("cordriver.format_version") != FORMAT_VERSION
+        or meta.get("cordriver.config_hash") != config_hash
+    ):
         return None
     return table.replace_schema_metadata(None), meta["cordriver.scene"]
 
@@ -571,12 +601,17 @@ def annotate_to_file(
     if workers < 1:
         raise InputError(f"annotate: workers must be >= 1, got {workers}")
     if output.exists() and not (resume or overwrite):
-        raise InputError(f"{output} exists; pass resume=True (--resume) to continue it or overwrite=True (--overwrite)")
+        raise InputError(
+            f"{output} exists; pass resume=True (--resume) to continue it or overwrite=True (--overwrite)"
+        )
     previous: CorridorAnnotations | None = None
     if resume and output.exists():
         previous = load_annotations(output)
         if previous.metadata.get("cordriver.config_hash") != config_hash:
-            raise InputError(f"{output} was written with another config ({previous.metadata.get('cordriver.config')}); resume needs the same config")
+            raise InputError(
+                f"{output} was written with another config ({previous.metadata.get('cordriver.config')}); "
+                "resume needs the same config"
+            )
     if not resume and parts_dir.exists():
         shutil.rmtree(parts_dir)
     parts_dir.mkdir(parents=True, exist_ok=True)
@@ -648,11 +683,17 @@ def annotate_to_file(
     return AnnotationSummary(str(output), str(summary_path), tuple(reports), data)
 
 
-def _execute(jobs: Iterator[_Job], done_keys: set[str], config: CorridorConfig, parts_dir: Path, workers: int) -> Iterator[SceneReport]:
+def _execute(
+    jobs: Iterator[_Job], done_keys: set[str], config: CorridorConfig, parts_dir: Path, workers: int
+) -> Iterator[SceneReport]:
     """Run the jobs (skipping ``done_keys``), at most ``2 * workers`` submitted at a time."""
     if workers == 1:
         for job in jobs:
-            yield SceneReport(job.key, skipped=True) if job.key in done_keys else _run_job(job, config, str(parts_dir))
+            yield (
+                SceneReport(job.key, skipped=True)
+                if job.key in done_keys
+                else _run_job(job, config, str(parts_dir))
+            )
         return
     # fork shares the already compiled numba kernels and imported modules with the workers.
     ctx = multiprocessing.get_context("fork") if sys.platform.startswith("linux") else None
@@ -692,7 +733,9 @@ def _execute(jobs: Iterator[_Job], done_keys: set[str], config: CorridorConfig, 
     pool.shutdown(wait=True)
 
 
-def _summary_data(ann: CorridorAnnotations, reports: list[SceneReport], compile_s: float, merge_s: float, wall_s: float) -> dict:
+def _summary_data(
+    ann: CorridorAnnotations, reports: list[SceneReport], compile_s: float, merge_s: float, wall_s: float
+) -> dict:
     timings = dict.fromkeys(STAGES, 0.0)
     for r in reports:
         for k, v in r.timings_s.items():

@@ -235,7 +235,18 @@ def _mer_batch_kernel(points, counts, bounds, required, reference, use_required,
         ry = reference[b, 1]
         if use_required:
             ok, x0, x1, y0, y1 = _solve_box(
-                pts, num, xmin, xmax, ymin, ymax, required[b, 0], required[b, 1], required[b, 2], required[b, 3], work, flags
+                pts,
+                num,
+                xmin,
+                xmax,
+                ymin,
+                ymax,
+                required[b, 0],
+                required[b, 1],
+                required[b, 2],
+                required[b, 3],
+                work,
+                flags,
             )
             if ok:
                 inside = 0
@@ -301,13 +312,19 @@ def rects_to_boxes(rects: np.ndarray) -> np.ndarray:
     """``[x0, x1, y0, y1]`` ``(..., 4)`` -> axis-aligned boxes ``[cx, cy, 0, length, width]`` ``(..., 5)``."""
     r = np.asarray(rects, np.float64)
     return np.stack(
-        [(r[..., 0] + r[..., 1]) / 2, (r[..., 2] + r[..., 3]) / 2, np.zeros(r.shape[:-1]), r[..., 1] - r[..., 0], r[..., 3] - r[..., 2]],
+        [
+            (r[..., 0] + r[..., 1]) / 2,
+            (r[..., 2] + r[..., 3]) / 2,
+            np.zeros(r.shape[:-1]),
+            r[..., 1] - r[..., 0],
+            r[..., 3] - r[..., 2],
+        ],
         -1,
     )
 
 
 def pad_point_sets(point_sets: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Stack ``B`` point sets ``(N_i, 2)`` into a zero-padded ``(B, max N_i, 2)`` array and ``(B,)`` counts."""
+    """Stack ``B`` point sets ``(N_i, 2)`` into a zero-padded ``(B, max N_i, 2)`` array + ``(B,)`` counts."""
     counts = np.array([len(p) for p in point_sets], np.int64)
     out = np.zeros((len(point_sets), int(counts.max()) if len(counts) else 0, 2))
     for i, p in enumerate(point_sets):
@@ -321,7 +338,9 @@ def _per_item(value, batch: int, width: int, name: str) -> np.ndarray:
     if arr.shape == (width,):
         arr = np.broadcast_to(arr, (batch, width))
     if arr.shape != (batch, width):
-        raise InputError(f"max_empty_rectangles: {name} must have shape ({width},) or ({batch}, {width}), got {arr.shape}")
+        raise InputError(
+            f"max_empty_rectangles: {name} must have shape ({width},) or ({batch}, {width}), got {arr.shape}"
+        )
     if not np.isfinite(arr).all():
         raise InputError(f"max_empty_rectangles: {name} contains non-finite values")
     return np.ascontiguousarray(arr)
@@ -372,7 +391,9 @@ def max_empty_rectangles(
     batch = pts.shape[0]
     cnt = np.ascontiguousarray(counts, dtype=np.int64)
     if cnt.shape != (batch,) or (batch and (cnt.min() < 0 or cnt.max() > pts.shape[1])):
-        raise InputError(f"max_empty_rectangles: counts must be ({batch},) in [0, {pts.shape[1]}], got {cnt!r}")
+        raise InputError(
+            f"max_empty_rectangles: counts must be ({batch},) in [0, {pts.shape[1]}], got {cnt!r}"
+        )
     for b in np.flatnonzero(~np.isfinite(pts).all(axis=(1, 2))):
         if not np.isfinite(pts[b, : cnt[b]]).all():
             raise InputError(f"max_empty_rectangles: point set {b} contains non-finite coordinates")
@@ -385,9 +406,17 @@ def max_empty_rectangles(
         req = _per_item(required, batch, 4, "required")
         if batch and not ((req[:, 0] <= req[:, 1]).all() and (req[:, 2] <= req[:, 3]).all()):
             raise InputError("max_empty_rectangles: required boxes must satisfy x0 <= x1 and y0 <= y1")
-        inside = (req[:, 0] <= ref[:, 0]) & (ref[:, 0] <= req[:, 1]) & (req[:, 2] <= ref[:, 1]) & (ref[:, 1] <= req[:, 3])
+        inside = (
+            (req[:, 0] <= ref[:, 0])
+            & (ref[:, 0] <= req[:, 1])
+            & (req[:, 2] <= ref[:, 1])
+            & (ref[:, 1] <= req[:, 3])
+        )
         if not inside.all():
-            raise InputError(f"max_empty_rectangles: reference point outside the required box at items {np.flatnonzero(~inside)[:5].tolist()}")
+            raise InputError(
+                "max_empty_rectangles: reference point outside the required box at items "
+                f"{np.flatnonzero(~inside)[:5].tolist()}"
+            )
     else:
         req = np.zeros((batch, 4))
     rects = np.empty((batch, 4))
@@ -415,14 +444,18 @@ def max_empty_rectangle(
         ``(rect, status)``: ``(4,)`` ``[x0, x1, y0, y1]`` and its :class:`MerStatus`.
     """
     pts = np.asarray(points, np.float64).reshape(-1, 2)
-    res = max_empty_rectangles(pts[None], np.array([len(pts)]), bounds=bounds, required=required, reference=reference)
+    res = max_empty_rectangles(
+        pts[None], np.array([len(pts)]), bounds=bounds, required=required, reference=reference
+    )
     return res.rects[0], MerStatus(int(res.status[0]))
 
 
 def compile_kernels() -> float:
     """Compile (or load from numba's on-disk cache) the MER kernels; returns the seconds taken."""
     start = time.perf_counter()
-    max_empty_rectangles(np.zeros((1, 2, 2)), np.array([2]), bounds=(-1.0, 1.0, -1.0, 1.0), required=(0.0, 0.5, -0.1, 0.1))
+    max_empty_rectangles(
+        np.zeros((1, 2, 2)), np.array([2]), bounds=(-1.0, 1.0, -1.0, 1.0), required=(0.0, 0.5, -0.1, 0.1)
+    )
     max_empty_rectangles(np.zeros((1, 2, 2)), np.array([2]), bounds=(-1.0, 1.0, -1.0, 1.0))
     return time.perf_counter() - start
 

@@ -57,7 +57,9 @@ class CorridorConfig:
     use_curbs: bool = True  # road boundaries (paper, official)
     use_lane_dividers: bool = True  # dividers the ego does not touch (paper, official)
     use_crosswalks: bool = False  # paper: "can be extended to pedestrian crossings"; off in both
-    sweep_footprint: bool = True  # test dividers against the hull of consecutive footprints, not only the footprints
+    sweep_footprint: bool = (
+        True  # test dividers against the hull of consecutive footprints, not only the footprints
+    )
     num_future: int = 6  # future keyframes, 0.5 ... 3.0 s (paper N = 6)
 
     def __post_init__(self) -> None:
@@ -72,7 +74,9 @@ class CorridorConfig:
         cats = tuple(str(c).lower() for c in self.agent_categories)
         unknown = sorted(set(cats) - set(ALL_AGENT_CATEGORIES))
         if unknown:
-            raise InputError(f"CorridorConfig.agent_categories: unknown {unknown}; known: {list(ALL_AGENT_CATEGORIES)}")
+            raise InputError(
+                f"CorridorConfig.agent_categories: unknown {unknown}; known: {list(ALL_AGENT_CATEGORIES)}"
+            )
         object.__setattr__(self, "agent_categories", cats)
         if self.num_future < 1:
             raise InputError(f"CorridorConfig.num_future must be >= 1, got {self.num_future}")
@@ -119,7 +123,7 @@ class CorridorConfig:
 
 
 PAPER = CorridorConfig()
-"""The paper's values: delta_obs 0.5 m, l_max 30 m, w_max 15 m, T_ego [-5 s, 5 s], all agents, curbs, lanes."""
+"""The paper's values: delta_obs 0.5 m, l_max 30 m, w_max 15 m, T_ego [-5, 5] s, all agents, curbs, lanes."""
 
 OFFICIAL = CorridorConfig(t_ego_s=(-2.0, 5.0))
 """The official code's values: as the paper, but the lane-selection window is [-2 s, 5 s]."""
@@ -149,7 +153,9 @@ def load_config(path: str | os.PathLike) -> CorridorConfig:
         try:
             import yaml
         except ImportError:
-            raise InputError(f"{text_path}: YAML configs need PyYAML (pip install pyyaml); or use JSON") from None
+            raise InputError(
+                f"{text_path}: YAML configs need PyYAML (pip install pyyaml); or use JSON"
+            ) from None
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as exc:
@@ -215,7 +221,7 @@ def sample_polylines(lines: Polylines, step_m: float, keep: np.ndarray | None = 
 
 
 def box_outline_points(boxes: np.ndarray, step_m: float) -> np.ndarray:
-    """Points every ``step_m`` (at most) along the outlines of boxes ``(M, 5)``, ``(P, 2)``, corners included."""
+    """Points at most ``step_m`` apart along the outlines of boxes ``(M, 5)``, ``(P, 2)``; corners kept."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
     if len(boxes) == 0:
         return np.zeros((0, 2))
@@ -357,7 +363,9 @@ class SampleObstacles:
         return np.stack([c * p[:, 0] - s * p[:, 1] + pose[0], s * p[:, 0] + c * p[:, 1] + pose[1]], -1)
 
 
-def map_obstacle_points(sample: Sample, config: CorridorConfig = PAPER, touched: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def map_obstacle_points(
+    sample: Sample, config: CorridorConfig = PAPER, touched: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Static obstacle points (curbs, untouched dividers, crosswalks if on), sample's ego frame.
 
     Returns:
@@ -400,8 +408,14 @@ def sample_obstacles(sample: Sample, config: CorridorConfig = PAPER) -> SampleOb
     """
     num_future = config.num_future
     if sample.num_future != num_future or sample.agent_boxes.shape[1] != num_future + 1:
-        raise InputError(f"sample {sample.sample_id}: has {sample.num_future} future steps, config expects {num_future}")
-    touched = touched_lane_dividers(sample, config) if (config.use_lane_dividers and sample.map.lane_divider.num_lines) else np.zeros(sample.map.lane_divider.num_lines, bool)
+        raise InputError(
+            f"sample {sample.sample_id}: has {sample.num_future} future steps, config expects {num_future}"
+        )
+    touched = (
+        touched_lane_dividers(sample, config)
+        if (config.use_lane_dividers and sample.map.lane_divider.num_lines)
+        else np.zeros(sample.map.lane_divider.num_lines, bool)
+    )
     map_pts, map_kind = map_obstacle_points(sample, config, touched)
     bounds = config.bounds
     half_diag = float(np.hypot(bounds[1], bounds[3]))
@@ -427,7 +441,12 @@ def sample_obstacles(sample: Sample, config: CorridorConfig = PAPER) -> SampleOb
         pts = np.concatenate([agent_pts, map_pts], 0)
         kind = np.concatenate([np.full(len(agent_pts), ObstacleKind.AGENT, np.int8), map_kind])
         local = local_from_global_points(pts, poses[t - 1])
-        inside = (local[:, 0] > bounds[0]) & (local[:, 0] < bounds[1]) & (local[:, 1] > bounds[2]) & (local[:, 1] < bounds[3])
+        inside = (
+            (local[:, 0] > bounds[0])
+            & (local[:, 0] < bounds[1])
+            & (local[:, 1] > bounds[2])
+            & (local[:, 1] < bounds[3])
+        )
         out_pts.append(local[inside])
         out_kind.append(kind[inside])
         counts.append(int(inside.sum()))

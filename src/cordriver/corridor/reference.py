@@ -81,7 +81,9 @@ def max_empty_rectangle_reference(
     xmin, xmax, ymin, ymax = (float(v) for v in bounds)
     rx, ry = (float(v) for v in reference)
     solve = _scan_box if compiled else _scan_box_py
-    any_inside = bool(((pts[:, 0] > xmin) & (pts[:, 0] < xmax) & (pts[:, 1] > ymin) & (pts[:, 1] < ymax)).any())
+    any_inside = bool(
+        ((pts[:, 0] > xmin) & (pts[:, 0] < xmax) & (pts[:, 1] > ymin) & (pts[:, 1] < ymax)).any()
+    )
     if required is not None:
         q = [float(v) for v in required]
         ok, x0, x1, y0, y1 = solve(pts, len(pts), xmin, xmax, ymin, ymax, q[0], q[1], q[2], q[3])
