@@ -16,7 +16,13 @@ from cordriver.scene import AgentCategory, make_sample
 from cordriver.sources import SOURCES
 from cordriver.sources._nuscenes_geometry import arcline_poses, quaternion_matrix, quaternion_yaw
 from cordriver.sources.nuscenes import NuScenesReader, NuScenesScene, category_of, iter_scenes, load_scenes
-from cordriver.testing.nuscenes_mini import MAP_ORIGIN, TURN_CENTER, TURN_RADIUS_M, quaternion, write_nuscenes_mini
+from cordriver.testing.nuscenes_mini import (
+    MAP_ORIGIN,
+    TURN_CENTER,
+    TURN_RADIUS_M,
+    quaternion,
+    write_nuscenes_mini,
+)
 
 
 @pytest.fixture(scope="module")
