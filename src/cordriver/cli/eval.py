@@ -1,0 +1,335 @@
+"""``cordriver eval [PREDICTIONS] --data INPUT... [--protocol NAME]... [--annotations FILE]``.
+
+Open-loop evaluation of predicted ego trajectories on the keyframes of the given scenes,
+printed in the layout of the paper's Table II (L2, ACR, CCR at 1 / 2 / 3 s and "Avg.") for
+each protocol, with bootstrap 95 % intervals over samples, and optionally written as JSON.
+
+Predictions file (``PREDICTIONS``), keyed by sample id ``"{scene_id}/{keyframe}"`` (keyframe =
+position in ``Scene.keyframes``), everything in the sample's ego frame (x forward, y left,
+origin at the ego reference point = rear axle for nuScenes, metres, radians):
+
+* ``.npz``: ``sample_id`` ``(N,)`` str, ``trajectory`` ``(N, 6, 2)`` positions at 0.5 ... 3.0 s,
+  optional ``yaw`` ``(N, 6)`` and ``corridor`` ``(N, 6, 5)`` ``[cx, cy, yaw, length, width]``.
+* ``.json``: ``{"format": "cordriver.predictions", "version": 1, "predictions": {ID:
+  {"trajectory": [[x, y] x 6], "yaw": [6 values] (optional), "corridor": [[5 values] x 6]
+  (optional)}}}``; a bare ``{ID: {...}}`` mapping is accepted too.
+
+Samples of the data without a prediction count as invalid (``missing_prediction``);
+predictions for unknown ids are reported. ``--baseline`` replaces the file by a built-in
+predictor: ``logged`` (the logged future), ``constant-velocity`` (logged speed along the
+heading), ``constant-turn-rate`` (logged speed and yaw rate).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cordriver.cli._common import err, format_table, read_scenes
+from cordriver.errors import CordriverError, InputError, SourceReadError
+from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
+from cordriver.metrics.openloop import NUM_STEPS, OpenLoopBatch, evaluate, summarize
+from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, STEP_S, get_protocol
+from cordriver.scene import Sample, iter_samples
+
+logger = logging.getLogger(__name__)
+
+PREDICTIONS_FORMAT = "cordriver.predictions"
+PREDICTIONS_VERSION = 1
+BASELINES = ("logged", "constant-velocity", "constant-turn-rate")
+DEFAULT_PROTOCOLS = ("exact", "bevplanner", "cordriver")
+
+
+# --------------------------------------------------------------------------------------------
+# Predictions
+# --------------------------------------------------------------------------------------------
+
+
+def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
+    """Read a predictions file: sample id -> ``{"trajectory": (6, 2), "yaw"?: (6,), "corridor"?: (6, 5)}``.
+
+    Raises:
+        SourceReadError: missing or unreadable file, wrong layout or shapes.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SourceReadError(path, "file not found")
+    out: dict[str, dict[str, np.ndarray]] = {}
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                if "sample_id" not in z.files or "trajectory" not in z.files:
+                    raise SourceReadError(path, f"expected arrays sample_id and trajectory, found {sorted(z.files)}")
+                ids = [str(s) for s in z["sample_id"]]
+                arrays = {k: z[k] for k in ("trajectory", "yaw", "corridor") if k in z.files}
+            for k, a in arrays.items():
+                if len(a) != len(ids):
+                    raise SourceReadError(path, f"{k} has {len(a)} rows for {len(ids)} sample ids")
+            for i, sid in enumerate(ids):
+                out[sid] = {k: np.asarray(a[i], np.float64) for k, a in arrays.items()}
+        else:
+            data = json.loads(path.read_text())
+            if isinstance(data, dict) and "predictions" in data:
+                if data.get("format", PREDICTIONS_FORMAT) != PREDICTIONS_FORMAT:
+                    raise SourceReadError(path, f"format {data.get('format')!r}, expected {PREDICTIONS_FORMAT!r}")
+                data = data["predictions"]
+            if not isinstance(data, dict):
+                raise SourceReadError(path, "expected a mapping of sample id -> prediction")
+            for sid, entry in data.items():
+                if not isinstance(entry, dict) or "trajectory" not in entry:
+                    raise SourceReadError(path, f"sample {sid}: expected an object with 'trajectory'")
+                out[str(sid)] = {k: np.asarray(entry[k], np.float64) for k in ("trajectory", "yaw", "corridor") if entry.get(k) is not None}
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, SourceReadError):
+            raise
+        raise SourceReadError(path, f"cannot read predictions ({exc})") from None
+    shapes = {"trajectory": (NUM_STEPS, 2), "yaw": (NUM_STEPS,), "corridor": (NUM_STEPS, 5)}
+    for sid, entry in out.items():
+        for k, a in entry.items():
+            if a.shape != shapes[k]:
+                raise SourceReadError(path, f"sample {sid}: {k} has shape {a.shape}, expected {shapes[k]}")
+    return out
+
+
+def save_predictions(path: str | os.PathLike, predictions: dict[str, dict[str, np.ndarray]]) -> None:
+    """Write predictions in the JSON format :func:`load_predictions` reads."""
+    body = {sid: {k: np.asarray(v).tolist() for k, v in entry.items()} for sid, entry in predictions.items()}
+    doc = {"format": PREDICTIONS_FORMAT, "version": PREDICTIONS_VERSION, "predictions": body}
+    Path(path).write_text(json.dumps(doc))
+
+
+def baseline_prediction(sample: Sample, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A built-in prediction ``(6, 2)`` positions and ``(6,)`` yaw for one sample.
+
+    Raises:
+        InputError: unknown baseline name.
+    """
+    t = STEP_S * np.arange(1, sample.num_future + 1)
+    if name == "logged":
+        xy = np.where(sample.ego_future_valid[:, None], sample.ego_future[:, :2], np.nan)
+        return xy, np.where(sample.ego_future_valid, sample.ego_future[:, 2], np.nan)
+    v = float(sample.speed_mps)
+    if name == "constant-velocity":
+        return np.stack([v * t, np.zeros_like(t)], -1), np.zeros_like(t)
+    if name == "constant-turn-rate":
+        w = float(sample.yaw_rate_radps)
+        if abs(w) < 1e-4:
+            return np.stack([v * t, 0.5 * v * w * t * t], -1), w * t
+        return np.stack([v / w * np.sin(w * t), v / w * (1 - np.cos(w * t))], -1), w * t
+    raise InputError(f"unknown baseline {name!r}; choose from {BASELINES}")
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+# --------------------------------------------------------------------------------------------
+
+
+def _fmt(x: float, digits: int) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def table_ii(summaries: list) -> str:
+    """Table II layout: one row per protocol, L2 (m), ACR (%), CCR (%) at 1/2/3 s and Avg.,
+    with the bootstrap interval on the row below."""
+    cols = ["1s", "2s", "3s", "Avg."]
+    header = ["protocol"] + [f"L2 {c}" for c in cols] + [f"ACR {c}" for c in cols] + [f"CCR {c}" for c in cols]
+    rows = []
+    for s in summaries:
+        rows.append([s.protocol] + [_fmt(v, 2 if m != "l2" else 3) for m in ("l2", "acr", "ccr") for v in s.values[m]])
+        ci = [f"{_fmt(lo, 2 if m != 'l2' else 3)}-{_fmt(hi, 2 if m != 'l2' else 3)}" for m in ("l2", "acr", "ccr") for lo, hi in zip(s.ci_low[m], s.ci_high[m], strict=True)]
+        rows.append([f"  {int(round(100 * s.confidence))}% CI"] + ci)
+    return format_table(header, rows)
+
+
+def _corridor_report(samples: list[Sample], preds: dict, batch: OpenLoopBatch, annotations_path: str) -> dict:
+    from cordriver.corridor import load_annotations
+    from cordriver.corridor.obstacles import sample_obstacles
+
+    ann = load_annotations(annotations_path)
+    gt_rect, gt_valid, pred_fp, rows, logged_fp = [], [], [], [], []
+    pred_corridor_stats = []
+    for i, s in enumerate(samples):
+        try:
+            row = ann.index(s.scene_id, s.keyframe)
+        except KeyError:
+            continue
+        if not batch.gt_valid[i].all() or not np.isfinite(batch.pred_xy[i]).all():
+            continue
+        rows.append(i)
+        gt_rect.append(ann.corridor[row])
+        gt_valid.append(ann.valid[row])
+        yaw = None if batch.pred_yaw is None else batch.pred_yaw[i]
+        pred_fp.append(trajectory_footprints(batch.pred_xy[i], None if yaw is None or not np.isfinite(yaw).all() else yaw, s.vehicle))
+        logged_fp.append(s.ego_footprints())
+        entry = preds.get(s.sample_id, {})
+        if "corridor" in entry:
+            try:
+                obs = sample_obstacles(s, ann.config)
+                pts = [obs.step_points_in_sample_frame(t) for t in range(1, obs.num_steps + 1)]
+            except CordriverError as exc:
+                logger.warning("%s: no obstacle points (%s)", s.sample_id, exc)
+                pts = []
+            m = corridor_sample_metrics(entry["corridor"], np.ones(NUM_STEPS, bool), s.ego_footprints(), pts)
+            pred_corridor_stats.append(m)
+    out: dict = {"annotations": str(annotations_path), "num_samples": len(rows)}
+    if not rows:
+        return out
+    gt_rect_a, gt_valid_a = np.stack(gt_rect), np.stack(gt_valid)
+    traj = trajectory_in_corridor(gt_rect_a, gt_valid_a, np.stack(pred_fp))
+    logged = trajectory_in_corridor(gt_rect_a, gt_valid_a, np.stack(logged_fp))
+    out["prediction_in_gt_corridor"] = {
+        "mean_fraction_inside": float(np.nanmean(traj.fraction_inside)),
+        "mean_max_violation_m": float(traj.max_violation_m.mean()),
+        "max_violation_m": float(traj.max_violation_m.max()),
+    }
+    out["logged_in_gt_corridor"] = {"mean_fraction_inside": float(np.nanmean(logged.fraction_inside))}
+    out["gt_corridor_mean_area_m2"] = float((gt_rect_a[..., 3] * gt_rect_a[..., 4])[gt_valid_a].mean())
+    if pred_corridor_stats:
+        v = np.concatenate([m.valid for m in pred_corridor_stats])
+        out["predicted_corridor"] = {
+            "num_samples": len(pred_corridor_stats),
+            "mean_area_m2": float(np.concatenate([m.area_m2 for m in pred_corridor_stats])[v].mean()),
+            "logged_footprint_inside_fraction": float(np.concatenate([m.footprint_inside for m in pred_corridor_stats])[v].mean()),
+            "steps_with_obstacles_inside_fraction": float((np.concatenate([m.num_obstacles_inside for m in pred_corridor_stats])[v] > 0).mean()),
+            "max_obstacle_depth_m": float(np.concatenate([m.max_obstacle_depth_m for m in pred_corridor_stats])[v].max()),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Command
+# --------------------------------------------------------------------------------------------
+
+
+def run(args) -> int:
+    if (args.predictions is None) == (args.baseline is None):
+        err("error: give either a PREDICTIONS file or --baseline")
+        return 2
+    try:
+        protocols = [get_protocol(n) for n in (args.protocol or DEFAULT_PROTOCOLS)]
+    except KeyError as exc:
+        err(f"error: {exc.args[0]}")
+        return 2
+    t0 = time.perf_counter()
+    try:
+        scenes = read_scenes(args.data)
+        preds = load_predictions(args.predictions) if args.predictions else {}
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    samples = [s for scene in scenes for s in iter_samples(scene)]
+    if not samples:
+        err("error: no samples in the data")
+        return 1
+    xy = np.full((len(samples), NUM_STEPS, 2), np.nan)
+    yaw = np.full((len(samples), NUM_STEPS), np.nan)
+    missing = 0
+    for i, s in enumerate(samples):
+        if args.baseline:
+            xy[i], yaw[i] = baseline_prediction(s, args.baseline)
+        elif s.sample_id in preds:
+            xy[i] = preds[s.sample_id]["trajectory"]
+            yaw[i] = preds[s.sample_id].get("yaw", np.full(NUM_STEPS, np.nan))
+        else:
+            missing += 1
+    known = {s.sample_id for s in samples}
+    unknown = sorted(set(preds) - known)
+    if unknown:
+        err(f"warning: {len(unknown)} predictions for samples not in the data, e.g. {unknown[:3]}")
+    batch = OpenLoopBatch.from_samples(samples, xy, yaw)
+    t_load = time.perf_counter() - t0
+    summaries, per_sample = [], {}
+    t1 = time.perf_counter()
+    for p in protocols:
+        r = evaluate(batch, p)
+        s = summarize(r, num_bootstrap=args.bootstrap, seed=args.seed)
+        invalid = dict(s.invalid)
+        if missing:  # no prediction reads as a non-finite prediction; name it
+            invalid["missing_prediction"] = missing
+            invalid["nonfinite_prediction"] = invalid.get("nonfinite_prediction", 0) - missing
+            invalid = {k: v for k, v in invalid.items() if v}
+        summaries.append(s)
+        d = s.to_dict()
+        d["invalid"] = invalid
+        per_sample[p.name] = (r, d)
+    t_eval = time.perf_counter() - t1
+    label = args.baseline or str(args.predictions)
+    print(f"{label}: {len(samples)} samples from {len(scenes)} scenes, horizons {', '.join(f'{h:g}s' for h in HORIZONS_S)}")
+    print(table_ii(summaries))
+    for p in protocols:
+        _, d = per_sample[p.name]
+        gt = d["values"]
+        print(
+            f"{p.name}: {d['num_valid']} valid, left out {d['invalid'] or 'none'}; logged trajectory itself: "
+            f"ACR {_fmt(gt['gt_acr']['3s'], 2)} %, CCR {_fmt(gt['gt_ccr']['3s'], 2)} % at 3 s"
+        )
+    print("numbers from different protocols are not comparable (docs/metrics.md)")
+    doc: dict = {
+        "predictions": label,
+        "data": list(args.data),
+        "num_samples": len(samples),
+        "missing_predictions": missing,
+        "unknown_predictions": len(unknown),
+        "protocols": {name: d for name, (_, d) in per_sample.items()},
+        "timing_s": {"load": t_load, "evaluate": t_eval},
+    }
+    if args.annotations:
+        try:
+            doc["corridor"] = _corridor_report(samples, preds, batch, args.annotations)
+        except CordriverError as exc:
+            err(f"error: {exc}")
+            return 1
+        c = doc["corridor"]
+        if c.get("num_samples"):
+            pc = c["prediction_in_gt_corridor"]
+            print(
+                f"corridor ({c['num_samples']} samples): prediction inside GT corridor {100 * pc['mean_fraction_inside']:.1f} % "
+                f"of steps, mean max violation {pc['mean_max_violation_m']:.2f} m"
+            )
+    if args.per_sample:
+        doc["per_sample"] = {
+            name: {
+                "sample_id": list(r.sample_ids),
+                "valid": r.valid.tolist(),
+                "l2": r.l2.tolist(),
+                "agent_collision": r.agent_collision.tolist(),
+                "curb_collision": r.curb_collision.tolist(),
+                "pred_agent": r.pred_agent.tolist(),
+                "gt_agent": r.gt_agent.tolist(),
+                "pred_curb": r.pred_curb.tolist(),
+                "gt_curb": r.gt_curb.tolist(),
+            }
+            for name, (r, _) in per_sample.items()
+        }
+    if args.output:
+        out = Path(args.output)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=1))
+        os.replace(tmp, out)
+        print(f"wrote {out}")
+    sys.stdout.flush()
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="open-loop L2 / agent collision / curb collision of predictions (Table II layout)",
+        description=__doc__.split("\n\n")[1],
+    )
+    p.add_argument("predictions", nargs="?", help="predictions file (.npz or .json, see docs/metrics.md)")
+    p.add_argument("--data", nargs="+", required=True, metavar="INPUT", help="ScenarioNet files, folders or globs")
+    p.add_argument("--protocol", action="append", choices=sorted(PROTOCOLS), help=f"repeatable; default {', '.join(DEFAULT_PROTOCOLS)}")
+    p.add_argument("--baseline", choices=BASELINES, help="evaluate a built-in predictor instead of a file")
+    p.add_argument("--annotations", metavar="FILE", help="corridor annotation file: corridor metrics of the predictions")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--per-sample", action="store_true", help="also write per-sample flags into the JSON")
+    p.add_argument("-o", "--output", metavar="JSON", help="write the results as JSON")
+    p.set_defaults(func=run)
