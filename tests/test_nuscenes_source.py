@@ -254,3 +254,22 @@ def test_broken_files_are_reported(tmp_path):
     (truth.dataroot / truth.version / "sample.json").write_text("[{]")
     with pytest.raises(SourceReadError, match="sample.json: not a readable nuScenes table"):
         NuScenesReader(truth.dataroot, truth.version)
+
+
+def test_cli_arguments_front_end(tiny):
+    import argparse
+
+    from cordriver.sources.nuscenes import add_cli_arguments, scenes_from_cli_args
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("inputs", nargs="*")
+    add_cli_arguments(parser)
+    assert scenes_from_cli_args(parser.parse_args(["a.pkl"])) is None
+    args = parser.parse_args(["--source", "nuscenes", "--dataroot", str(tiny.dataroot), "--version", tiny.version, "--split", "mini_val"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataQualityWarning)
+        assert [s.scene_id for s in scenes_from_cli_args(args)] == ["scene-0103"]
+    with pytest.raises(InputError, match="needs --dataroot"):
+        scenes_from_cli_args(parser.parse_args(["--source", "nuscenes"]))
+    with pytest.raises(InputError, match="do not give INPUT files"):
+        scenes_from_cli_args(parser.parse_args(["x.pkl", "--source", "nuscenes", "--dataroot", str(tiny.dataroot)]))

@@ -227,12 +227,13 @@ class NuScenesTables:
             raise SourceReadError(self.table_dir, f"inconsistent nuScenes tables: missing field or token {exc}") from None
 
     def _index(self, raw: dict[str, list[dict]]) -> None:
-        by_token = {name: {r["token"]: r for r in recs} for name, recs in raw.items() if name != "sample_data"}
+        # sample_data and ego_pose are the big tables (2.6 M records each in v1.0-trainval): keep
+        # only the LIDAR_TOP key frames and their ego poses.
+        by_token = {name: {r["token"]: r for r in recs} for name, recs in raw.items() if name not in ("sample_data", "ego_pose")}
         self.scene = by_token["scene"]
         self.scene_by_name = {r["name"]: r for r in raw["scene"]}
         self.scene_names: tuple[str, ...] = tuple(r["name"] for r in raw["scene"])
         self.sample = by_token["sample"]
-        self.ego_pose = by_token["ego_pose"]
         self.calibrated_sensor = by_token["calibrated_sensor"]
         self.log = by_token["log"]
         self.sample_annotation = by_token["sample_annotation"]
@@ -243,6 +244,10 @@ class NuScenesTables:
         for sd in raw["sample_data"]:
             if sd.get("is_key_frame") and sd["calibrated_sensor_token"] in lidar_calibs:
                 self.lidar_keyframe[sd["sample_token"]] = sd
+        needed = {sd["ego_pose_token"] for sd in self.lidar_keyframe.values()}
+        self.ego_pose = {r["token"]: r for r in raw["ego_pose"] if r["token"] in needed}
+        raw["sample_data"].clear()
+        raw["ego_pose"].clear()
         category = {t: r["name"] for t, r in by_token["category"].items()}
         self.instance_category = {t: category[r["category_token"]] for t, r in by_token["instance"].items()}
         self.annotations_of_sample: dict[str, list[dict]] = {}
@@ -594,6 +599,45 @@ def load_scenes(dataroot: str | os.PathLike, version: str = "v1.0-trainval", spl
     return list(iter_scenes(dataroot, version, split, **kwargs))
 
 
+# --------------------------------------------------------------------------------------------
+# Command-line front end (used by ``cordriver annotate --source nuscenes``)
+# --------------------------------------------------------------------------------------------
+
+
+def add_cli_arguments(parser) -> None:
+    """Add ``--source``, ``--dataroot``, ``--version``, ``--split`` and ``--can-bus`` to an argparse parser."""
+    g = parser.add_argument_group("nuScenes dataroot input (with --source nuscenes, instead of INPUT files)")
+    g.add_argument("--source", choices=("files", "nuscenes"), default="files",
+                   help="files: INPUT are ScenarioNet files / synthetic:N (default); nuscenes: read --dataroot")
+    g.add_argument("--dataroot", default=None, help="nuScenes folder holding <version>/ and maps/expansion/")
+    g.add_argument("--version", dest="nuscenes_version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
+    g.add_argument("--split", default=None, help="devkit split (mini_train, mini_val, train, val, test, ...); default all scenes")
+    g.add_argument("--can-bus", default=None, help="CAN bus folder (default: <dataroot>/can_bus or <dataroot>/../can_bus if present)")
+
+
+def scenes_from_cli_args(args) -> Iterator[NuScenesScene] | None:
+    """The scenes named by :func:`add_cli_arguments`' options, or None when ``--source`` is not nuscenes.
+
+    Tables are read and map expansions checked before the first scene is yielded.
+
+    Raises:
+        InputError: ``--source nuscenes`` without ``--dataroot``, or INPUT files given as well.
+        SourceReadError: missing dataroot, version, table or map expansion.
+    """
+    if getattr(args, "source", "files") != "nuscenes":
+        return None
+    if not args.dataroot:
+        raise InputError("--source nuscenes needs --dataroot DIR")
+    if getattr(args, "inputs", None):
+        raise InputError(f"--source nuscenes reads --dataroot; do not give INPUT files too (got {args.inputs})")
+    reader = NuScenesReader(args.dataroot, args.nuscenes_version, can_bus=args.can_bus)
+    names = reader.scene_names(args.split)
+    if not names:
+        raise InputError(f"no scenes of split {args.split!r} in {reader.tables.table_dir}")
+    reader.check_maps(names)
+    return (reader.read_scene(n) for n in names)
+
+
 def lidar_from_ego_pose(lidar_in_ego: np.ndarray) -> np.ndarray:
     """The inverse of ``lidar_in_ego``: the ego BEV frame expressed in the LiDAR BEV frame, ``(..., 3)``."""
     return invert_pose(lidar_in_ego)
@@ -610,6 +654,7 @@ __all__ = [
     "SCENE_SPLITS",
     "VERSIONS",
     "VERSION_SPLITS",
+    "add_cli_arguments",
     "category_of",
     "check_dataroot",
     "iter_scenes",
@@ -617,4 +662,5 @@ __all__ = [
     "lidar_pose_in_ego",
     "load_scenes",
     "quaternion_yaw",
+    "scenes_from_cli_args",
 ]
