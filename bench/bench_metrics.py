@@ -91,13 +91,21 @@ def _one(batch, i):
     pick = lambda x: None if x is None else x[i : i + 1]  # noqa: E731
     return replace(
         batch,
-        pred_xy=batch.pred_xy[i : i + 1], gt_xy=batch.gt_xy[i : i + 1], gt_valid=batch.gt_valid[i : i + 1],
-        agent_boxes=batch.agent_boxes[i : i + 1], agent_valid=batch.agent_valid[i : i + 1],
-        agent_box_t0=batch.agent_box_t0[i : i + 1], agent_valid_t0=batch.agent_valid_t0[i : i + 1],
-        agent_category=batch.agent_category[i : i + 1], gt_yaw=pick(batch.gt_yaw), pred_yaw=pick(batch.pred_yaw),
+        pred_xy=batch.pred_xy[i : i + 1],
+        gt_xy=batch.gt_xy[i : i + 1],
+        gt_valid=batch.gt_valid[i : i + 1],
+        agent_boxes=batch.agent_boxes[i : i + 1],
+        agent_valid=batch.agent_valid[i : i + 1],
+        agent_box_t0=batch.agent_box_t0[i : i + 1],
+        agent_valid_t0=batch.agent_valid_t0[i : i + 1],
+        agent_category=batch.agent_category[i : i + 1],
+        gt_yaw=pick(batch.gt_yaw),
+        pred_yaw=pick(batch.pred_yaw),
         agent_num_lidar_points=pick(batch.agent_num_lidar_points),
-        boundary_points=batch.boundary_points[p0:p1], boundary_line_offsets=lo[l0 : l1 + 1] - p0,
-        boundary_sample_offsets=np.array([0, l1 - l0]), sample_ids=(batch.sample_ids[i],),
+        boundary_points=batch.boundary_points[p0:p1],
+        boundary_line_offsets=lo[l0 : l1 + 1] - p0,
+        boundary_sample_offsets=np.array([0, l1 - l0]),
+        sample_ids=(batch.sample_ids[i],),
     )
 
 
@@ -130,16 +138,21 @@ def main() -> None:
         use_cv2 = True
     except ImportError:
         use_cv2 = False
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}; "
-          f"{len(scenes)} scenes, {n} keyframes, {batch.num_agents} agent slots, "
-          f"{len(batch.boundary_points)} boundary vertices")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}; "
+        f"{len(scenes)} scenes, {n} keyframes, {batch.num_agents} agent slots, "
+        f"{len(batch.boundary_points)} boundary vertices"
+    )
     print(f"building the batch from samples: {1e3 * t_batch / n:.3f} ms/sample")
     t = time.perf_counter()
     for p in PROTOCOLS.values():
         evaluate(batch, p)  # compile / load numba caches
     print(f"first calls (numba cache load or compile): {time.perf_counter() - t:.2f} s")
     print()
-    print(f"{'protocol':<20}{'batched ms/sample':>18}{'samples/s':>12}{'naive ms/sample':>17}{'ratio':>8}  flags")
+    print(
+        f"{'protocol':<20}{'batched ms/sample':>18}{'samples/s':>12}"
+        f"{'naive ms/sample':>17}{'ratio':>8}  flags"
+    )
     valid = np.flatnonzero(batch.gt_valid.all(1))[: args.naive]
     for name, p in PROTOCOLS.items():
         best = np.inf
@@ -153,10 +166,17 @@ def main() -> None:
             t = time.perf_counter()
             ref = naive_flags(batch, p, valid, use_cv2)
             naive = 1e3 * (time.perf_counter() - t) / len(valid)
-            ours = np.stack([np.stack([r.pred_agent[valid], r.gt_agent[valid]], 1), np.stack([r.pred_curb[valid], r.gt_curb[valid]], 1)], 1)
+            ours = np.stack(
+                [
+                    np.stack([r.pred_agent[valid], r.gt_agent[valid]], 1),
+                    np.stack([r.pred_curb[valid], r.gt_curb[valid]], 1),
+                ],
+                1,
+            )
             same = np.array_equal(ref, ours)
             assert same, f"{name}: batched flags differ from the naive full-grid loop"
-            line += f"{naive:>17.1f}{naive / per:>8.0f}  equal on {len(valid)} ({'cv2' if use_cv2 else 'own drawing'})"
+            drawer = "cv2" if use_cv2 else "own drawing"
+            line += f"{naive:>17.1f}{naive / per:>8.0f}  equal on {len(valid)} ({drawer})"
         print(line)
 
 

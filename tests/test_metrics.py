@@ -71,7 +71,12 @@ def test_golden_flags_and_l2(golden, key):
     mismatches = []
     for i, case in enumerate(expected):
         g = case[key]
-        ours = {"pred_agent": result.pred_agent[i], "gt_agent": result.gt_agent[i], "pred_curb": result.pred_curb[i], "gt_curb": result.gt_curb[i]}
+        ours = {
+            "pred_agent": result.pred_agent[i],
+            "gt_agent": result.gt_agent[i],
+            "pred_curb": result.pred_curb[i],
+            "gt_curb": result.gt_curb[i],
+        }
         for name in STEPS:
             if [bool(v) for v in ours[name]] != g["per_step"][name]:
                 mismatches.append((case["file"], name, ours[name].astype(int).tolist(), g["per_step"][name]))
@@ -110,18 +115,30 @@ def test_lattice_sizes_match_protocol():
     assert len(footprint_lattice(CORDRIVER)) == 720
     assert len(footprint_lattice(BEVPLANNER)) == 738
     lat = footprint_lattice(CORDRIVER) + 499.5
-    assert lat[:, 0].min() == 485 and lat[:, 0].max() == 524 and lat[:, 1].min() == 491 and lat[:, 1].max() == 508
+    assert (
+        lat[:, 0].min() == 485
+        and lat[:, 0].max() == 524
+        and lat[:, 1].min() == 491
+        and lat[:, 1].max() == 508
+    )
     assert len(footprint_lattice(VAD)) == 32  # ST-P3's (n_future, 32, 2)
 
 
 def test_category_sets():
     assert CORDRIVER_CATEGORIES == {
-        "human.pedestrian.police_officer", "human.pedestrian.construction_worker", "vehicle.car",
-        "vehicle.construction", "vehicle.trailer", "movable_object.barrier", "movable_object.trafficcone",
+        "human.pedestrian.police_officer",
+        "human.pedestrian.construction_worker",
+        "vehicle.car",
+        "vehicle.construction",
+        "vehicle.trailer",
+        "movable_object.barrier",
+        "movable_object.trafficcone",
     }
     assert "human.pedestrian.adult" in CORDRIVER_LIDARSEG_CATEGORIES
     assert "movable_object.trafficcone" not in CORDRIVER_LIDARSEG_CATEGORIES
-    assert "human.pedestrian.adult" not in BEVPLANNER_CATEGORIES and "vehicle.bicycle" in BEVPLANNER_CATEGORIES
+    assert (
+        "human.pedestrian.adult" not in BEVPLANNER_CATEGORIES and "vehicle.bicycle" in BEVPLANNER_CATEGORIES
+    )
     assert get_protocol("exact") is EXACT
     with pytest.raises(KeyError, match="choose from"):
         get_protocol("nope")
@@ -156,7 +173,9 @@ STOP_AT_20 = np.stack([np.minimum(5.0 * np.arange(1, 7), 20.0), np.zeros(6)], -1
 def test_straight_into_parked_car_at_2_5_s(protocol):
     # car rear bumper at x = 27.0: the ego front (3.53 m ahead of the reference point for B and
     # exact, 2.54 m ahead of the LiDAR point for C) passes it between 2.0 s (x = 20) and 2.5 s
-    batch = OpenLoopBatch.from_arrays([_case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])])
+    batch = OpenLoopBatch.from_arrays(
+        [_case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])]
+    )
     r = evaluate(batch, protocol)
     assert r.pred_agent[0].tolist() == [False, False, False, False, True, True]
     assert not r.gt_agent[0].any()
@@ -165,7 +184,9 @@ def test_straight_into_parked_car_at_2_5_s(protocol):
 
 
 def test_vad_and_uniad_reductions_on_parked_car():
-    batch = OpenLoopBatch.from_arrays([_case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])])
+    batch = OpenLoopBatch.from_arrays(
+        [_case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])]
+    )
     vad, uniad = evaluate(batch, VAD), evaluate(batch, UNIAD)
     np.testing.assert_allclose(vad.agent_collision[0], [0.0, 0.0, 2 / 6])  # mean over steps <= h
     np.testing.assert_allclose(uniad.agent_collision[0], [0.0, 0.0, 1.0])  # at the horizon step
@@ -228,7 +249,9 @@ def test_reversing_trajectory_flips_the_official_footprint():
 
 
 def test_gt_colliding_steps_are_excluded():
-    batch = OpenLoopBatch.from_arrays([_case(STRAIGHT_10MPS, STRAIGHT_10MPS, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])])
+    batch = OpenLoopBatch.from_arrays(
+        [_case(STRAIGHT_10MPS, STRAIGHT_10MPS, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])]
+    )
     for protocol in (BEVPLANNER, EXACT):
         r = evaluate(batch, protocol)
         assert r.pred_agent[0, 4] and r.gt_agent[0, 4]
@@ -243,8 +266,12 @@ def test_cordriver_range_filter_uses_t0_box():
     # a car that is 40 m ahead at t0 (outside C's +-30 m) and then comes to the ego
     boxes = np.tile([[6.0, 0.0, 0.0, 4.6, 1.9]], (6, 1))
     case = _case(STRAIGHT_10MPS * 0, STRAIGHT_10MPS * 0, [])
-    case.update(agent_boxes=boxes[None], agent_mask=np.ones((1, 6)), agent_category=np.array(["vehicle.car"]),
-                agent_t0=np.array([[40.0, 0.0, 0.0, 4.6, 1.9]]))
+    case.update(
+        agent_boxes=boxes[None],
+        agent_mask=np.ones((1, 6)),
+        agent_category=np.array(["vehicle.car"]),
+        agent_t0=np.array([[40.0, 0.0, 0.0, 4.6, 1.9]]),
+    )
     case["pred_traj"] = np.stack([np.linspace(0.3, 1.8, 6), np.zeros(6)], -1)
     batch = OpenLoopBatch.from_arrays([case])
     assert evaluate(batch, BEVPLANNER).pred_agent[0].any()
@@ -281,7 +308,9 @@ def test_wrong_shapes_raise_clear_errors():
 
 
 def test_nan_predictions_are_counted_as_invalid():
-    cases = [_case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")]) for _ in range(3)]
+    cases = [
+        _case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")]) for _ in range(3)
+    ]
     cases[1]["pred_traj"] = cases[1]["pred_traj"].copy()
     cases[1]["pred_traj"][3, 0] = np.nan
     for protocol in PROTOCOLS.values():

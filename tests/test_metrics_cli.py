@@ -19,8 +19,23 @@ def scene_file(nuscenes_mini_dir):
 
 def test_baseline_logged_table_and_json(scene_file, tmp_path, capsys):
     out = tmp_path / "r.json"
-    code = main(["eval", "--baseline", "logged", "--data", scene_file, "--protocol", "exact", "--protocol", "cordriver",
-                 "--bootstrap", "100", "-o", str(out)])
+    code = main(
+        [
+            "eval",
+            "--baseline",
+            "logged",
+            "--data",
+            scene_file,
+            "--protocol",
+            "exact",
+            "--protocol",
+            "cordriver",
+            "--bootstrap",
+            "100",
+            "-o",
+            str(out),
+        ]
+    )
     assert code == 0
     text = capsys.readouterr().out
     assert "L2 Avg." in text and "ACR 3s" in text and "CCR Avg." in text and "95% CI" in text
@@ -45,7 +60,23 @@ def test_prediction_file_roundtrip_and_missing_samples(scene_file, tmp_path, cap
     np.savez(npz, sample_id=np.array(ids), trajectory=np.stack([preds[i]["trajectory"] for i in ids]))
     for f in (path, npz):
         out = tmp_path / "r.json"
-        assert main(["eval", str(f), "--data", scene_file, "--protocol", "bevplanner", "--bootstrap", "0", "-o", str(out)]) == 0
+        assert (
+            main(
+                [
+                    "eval",
+                    str(f),
+                    "--data",
+                    scene_file,
+                    "--protocol",
+                    "bevplanner",
+                    "--bootstrap",
+                    "0",
+                    "-o",
+                    str(out),
+                ]
+            )
+            == 0
+        )
         d = json.loads(out.read_text())["protocols"]["bevplanner"]
         assert d["invalid"].get("missing_prediction") == 3
         np.testing.assert_allclose(d["values"]["l2"]["1s"], 1.0, atol=1e-5)

@@ -31,10 +31,14 @@ def random_case(seed: int, num_agents: int = 6, num_lines: int = 3) -> dict:
     xy = np.stack([np.cumsum(speed * 0.5 * np.cos(yaw)), np.cumsum(speed * 0.5 * np.sin(yaw))], -1)
     pred = xy + rng.normal(0, 0.8, (6, 2)).cumsum(0)
     boxes = np.zeros((num_agents, 6, 5))
-    boxes[:, :, :2] = rng.uniform([-5, -12], [35, 12], (num_agents, 1, 2)) + rng.normal(0, 1, (num_agents, 6, 2)).cumsum(1)
+    boxes[:, :, :2] = rng.uniform([-5, -12], [35, 12], (num_agents, 1, 2)) + rng.normal(
+        0, 1, (num_agents, 6, 2)
+    ).cumsum(1)
     boxes[:, :, 2] = rng.uniform(-np.pi, np.pi, (num_agents, 1))
     boxes[:, :, 3:5] = rng.uniform([0.5, 0.5], [6, 2.5], (num_agents, 1, 2))
-    lines = [np.cumsum(rng.normal(0, 5, (5, 2)), 0) + rng.uniform([-10, -15], [30, 15]) for _ in range(num_lines)]
+    lines = [
+        np.cumsum(rng.normal(0, 5, (5, 2)), 0) + rng.uniform([-10, -15], [30, 15]) for _ in range(num_lines)
+    ]
     return dict(
         pred_traj=pred,
         gt_traj=xy,
@@ -116,7 +120,11 @@ def test_batched_equals_one_by_one():
         for i, c in enumerate(cases):
             one = evaluate(OpenLoopBatch.from_arrays([c]), protocol)
             for name in ("pred_agent", "gt_agent", "pred_curb", "gt_curb", "l2"):
-                assert np.array_equal(getattr(batch, name)[i], getattr(one, name)[0]), (protocol.name, i, name)
+                assert np.array_equal(getattr(batch, name)[i], getattr(one, name)[0]), (
+                    protocol.name,
+                    i,
+                    name,
+                )
 
 
 def test_random_cases_collide_sometimes():
@@ -141,10 +149,15 @@ def test_exact_agrees_with_shapely():
     length = EXACT.footprint_front_m - EXACT.footprint_rear_m
     for i in range(len(cases)):
         for t in range(6):
-            c = batch.pred_xy[i, t] + (length / 2 - off) * np.array([np.cos(heading[i, t]), np.sin(heading[i, t])])
-            ego = shapely.Polygon(box_corners(np.array([c[0], c[1], heading[i, t], length, 2 * EXACT.footprint_half_width_m])))
+            c = batch.pred_xy[i, t] + (length / 2 - off) * np.array(
+                [np.cos(heading[i, t]), np.sin(heading[i, t])]
+            )
+            ego = shapely.Polygon(
+                box_corners(np.array([c[0], c[1], heading[i, t], length, 2 * EXACT.footprint_half_width_m]))
+            )
             hit = any(
-                batch.agent_valid[i, a, t] and ego.intersection(shapely.Polygon(box_corners(batch.agent_boxes[i, a, t]))).area > 1e-9
+                batch.agent_valid[i, a, t]
+                and ego.intersection(shapely.Polygon(box_corners(batch.agent_boxes[i, a, t]))).area > 1e-9
                 for a in range(batch.num_agents)
             )
             curb = any(ego.intersection(shapely.LineString(x)).length > 1e-9 for x in batch.boundary_lines(i))
@@ -160,9 +173,13 @@ def test_exact_agrees_with_shapely():
 def test_point_depth_rectangle():
     rect = np.array([1.0, 2.0, 0.0, 4.0, 2.0])  # x in [-1, 3], y in [1, 3]
     pts = np.array([[1.0, 2.0], [2.5, 2.0], [1.0, 2.9], [4.0, 2.0], [4.0, 5.0], [3.0, 3.0]])
-    np.testing.assert_allclose(point_depth(rect, pts), [1.0, 0.5, 0.1, -1.0, -np.hypot(1, 2), 0.0], atol=1e-12)
+    np.testing.assert_allclose(
+        point_depth(rect, pts), [1.0, 0.5, 0.1, -1.0, -np.hypot(1, 2), 0.0], atol=1e-12
+    )
     rotated = np.array([0.0, 0.0, np.pi / 2, 4.0, 2.0])  # x in [-1, 1], y in [-2, 2]
-    np.testing.assert_allclose(point_depth(rotated, np.array([[0.0, 1.5], [1.5, 0.0]])), [0.5, -0.5], atol=1e-12)
+    np.testing.assert_allclose(
+        point_depth(rotated, np.array([[0.0, 1.5], [1.5, 0.0]])), [0.5, -0.5], atol=1e-12
+    )
 
 
 def test_corridor_sample_metrics_by_hand():
@@ -171,7 +188,11 @@ def test_corridor_sample_metrics_by_hand():
     footprints[4, 1] = 1.5  # sticks out by 0.5 m on the left
     footprints[5, 0] = 21.0  # front at 23: 3 m out
     valid = np.array([1, 1, 1, 1, 1, 0], bool)
-    obstacles = [np.zeros((0, 2))] * 3 + [np.array([[15.0, 1.0], [15.0, 3.0]]), np.array([[19.0, 0.0]]), np.array([[1.0, 0.0]])]
+    obstacles = [np.zeros((0, 2))] * 3 + [
+        np.array([[15.0, 1.0], [15.0, 3.0]]),
+        np.array([[19.0, 0.0]]),
+        np.array([[1.0, 0.0]]),
+    ]
     m = corridor_sample_metrics(corridor, valid, footprints, obstacles)
     assert m.footprint_inside.tolist() == [True, True, True, True, False, False]
     np.testing.assert_allclose(m.footprint_violation_m[:5], [0, 0, 0, 0, 0.5])

@@ -43,7 +43,10 @@ def test_line_matches_cv2_including_clipping():
     for _ in range(1500):
         p1 = tuple(int(v) for v in rng.integers(-25, H + 25, 2))
         p2 = tuple(int(v) for v in rng.integers(-25, H + 25, 2))
-        assert np.array_equal(cv2.line(img.copy(), p1, p2, 1, 1, cv2.LINE_8), draw_line(img, p1, p2)), (p1, p2)
+        assert np.array_equal(cv2.line(img.copy(), p1, p2, 1, 1, cv2.LINE_8), draw_line(img, p1, p2)), (
+            p1,
+            p2,
+        )
 
 
 def test_line_is_8_connected_with_one_pixel_per_major_step():
@@ -114,7 +117,9 @@ def test_windowed_hit_test_equals_full_raster_lookup(seed):
 def test_lattice_cells_unrotated_is_translation():
     ox = np.array([-14.5, 0.5, 24.5])
     oy = np.array([-8.5, 0.5, 8.5])
-    out = lattice_cells(ox, oy, np.ones((1, 1)), np.zeros((1, 1)), -499.5, np.array([[10]]), np.array([[-3]]), 1000)
+    out = lattice_cells(
+        ox, oy, np.ones((1, 1)), np.zeros((1, 1)), -499.5, np.array([[10]]), np.array([[-3]]), 1000
+    )
     assert out[0, 0, :, 0].tolist() == [10 + 485, 10 + 500, 10 + 524]
     assert out[0, 0, :, 1].tolist() == [-3 + 491, -3 + 500, -3 + 508]
 
@@ -139,7 +144,9 @@ def test_clip_resample_matches_shapely():
         inter = LineString(line).intersection(patch)
         for g in getattr(inter, "geoms", [inter]):
             if g.geom_type == "LineString" and g.length > 0:
-                ref.append(shapely.get_coordinates(shapely.line_interpolate_point(g, np.linspace(0, g.length, 20))))
+                ref.append(
+                    shapely.get_coordinates(shapely.line_interpolate_point(g, np.linspace(0, g.length, 20)))
+                )
     assert so.tolist() == [0, len(ours)] and len(ours) == len(ref) > 5
     key = lambda a: tuple(np.round(a[0], 6)) + tuple(np.round(a[-1], 6))  # noqa: E731
     for a, b in zip(sorted(ours, key=key), sorted(ref, key=key), strict=True):

@@ -65,7 +65,9 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 if "sample_id" not in z.files or "trajectory" not in z.files:
-                    raise SourceReadError(path, f"expected arrays sample_id and trajectory, found {sorted(z.files)}")
+                    raise SourceReadError(
+                        path, f"expected arrays sample_id and trajectory, found {sorted(z.files)}"
+                    )
                 ids = [str(s) for s in z["sample_id"]]
                 arrays = {k: z[k] for k in ("trajectory", "yaw", "corridor") if k in z.files}
             for k, a in arrays.items():
@@ -77,14 +79,20 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
             data = json.loads(path.read_text())
             if isinstance(data, dict) and "predictions" in data:
                 if data.get("format", PREDICTIONS_FORMAT) != PREDICTIONS_FORMAT:
-                    raise SourceReadError(path, f"format {data.get('format')!r}, expected {PREDICTIONS_FORMAT!r}")
+                    raise SourceReadError(
+                        path, f"format {data.get('format')!r}, expected {PREDICTIONS_FORMAT!r}"
+                    )
                 data = data["predictions"]
             if not isinstance(data, dict):
                 raise SourceReadError(path, "expected a mapping of sample id -> prediction")
             for sid, entry in data.items():
                 if not isinstance(entry, dict) or "trajectory" not in entry:
                     raise SourceReadError(path, f"sample {sid}: expected an object with 'trajectory'")
-                out[str(sid)] = {k: np.asarray(entry[k], np.float64) for k in ("trajectory", "yaw", "corridor") if entry.get(k) is not None}
+                out[str(sid)] = {
+                    k: np.asarray(entry[k], np.float64)
+                    for k in ("trajectory", "yaw", "corridor")
+                    if entry.get(k) is not None
+                }
     except (OSError, ValueError) as exc:
         if isinstance(exc, SourceReadError):
             raise
@@ -138,11 +146,19 @@ def table_ii(summaries: list) -> str:
     """Table II layout: one row per protocol, L2 (m), ACR (%), CCR (%) at 1/2/3 s and Avg.,
     with the bootstrap interval on the row below."""
     cols = ["1s", "2s", "3s", "Avg."]
-    header = ["protocol"] + [f"L2 {c}" for c in cols] + [f"ACR {c}" for c in cols] + [f"CCR {c}" for c in cols]
+    header = (
+        ["protocol"] + [f"L2 {c}" for c in cols] + [f"ACR {c}" for c in cols] + [f"CCR {c}" for c in cols]
+    )
     rows = []
     for s in summaries:
-        rows.append([s.protocol] + [_fmt(v, 2 if m != "l2" else 3) for m in ("l2", "acr", "ccr") for v in s.values[m]])
-        ci = [f"{_fmt(lo, 2 if m != 'l2' else 3)}-{_fmt(hi, 2 if m != 'l2' else 3)}" for m in ("l2", "acr", "ccr") for lo, hi in zip(s.ci_low[m], s.ci_high[m], strict=True)]
+        rows.append(
+            [s.protocol] + [_fmt(v, 2 if m != "l2" else 3) for m in ("l2", "acr", "ccr") for v in s.values[m]]
+        )
+        ci = [
+            f"{_fmt(lo, 2 if m != 'l2' else 3)}-{_fmt(hi, 2 if m != 'l2' else 3)}"
+            for m in ("l2", "acr", "ccr")
+            for lo, hi in zip(s.ci_low[m], s.ci_high[m], strict=True)
+        ]
         rows.append([f"  {int(round(100 * s.confidence))}% CI"] + ci)
     return format_table(header, rows)
 
@@ -165,7 +181,11 @@ def _corridor_report(samples: list[Sample], preds: dict, batch: OpenLoopBatch, a
         gt_rect.append(ann.corridor[row])
         gt_valid.append(ann.valid[row])
         yaw = None if batch.pred_yaw is None else batch.pred_yaw[i]
-        pred_fp.append(trajectory_footprints(batch.pred_xy[i], None if yaw is None or not np.isfinite(yaw).all() else yaw, s.vehicle))
+        pred_fp.append(
+            trajectory_footprints(
+                batch.pred_xy[i], None if yaw is None or not np.isfinite(yaw).all() else yaw, s.vehicle
+            )
+        )
         logged_fp.append(s.ego_footprints())
         entry = preds.get(s.sample_id, {})
         if "corridor" in entry:
@@ -195,9 +215,15 @@ def _corridor_report(samples: list[Sample], preds: dict, batch: OpenLoopBatch, a
         out["predicted_corridor"] = {
             "num_samples": len(pred_corridor_stats),
             "mean_area_m2": float(np.concatenate([m.area_m2 for m in pred_corridor_stats])[v].mean()),
-            "logged_footprint_inside_fraction": float(np.concatenate([m.footprint_inside for m in pred_corridor_stats])[v].mean()),
-            "steps_with_obstacles_inside_fraction": float((np.concatenate([m.num_obstacles_inside for m in pred_corridor_stats])[v] > 0).mean()),
-            "max_obstacle_depth_m": float(np.concatenate([m.max_obstacle_depth_m for m in pred_corridor_stats])[v].max()),
+            "logged_footprint_inside_fraction": float(
+                np.concatenate([m.footprint_inside for m in pred_corridor_stats])[v].mean()
+            ),
+            "steps_with_obstacles_inside_fraction": float(
+                (np.concatenate([m.num_obstacles_inside for m in pred_corridor_stats])[v] > 0).mean()
+            ),
+            "max_obstacle_depth_m": float(
+                np.concatenate([m.max_obstacle_depth_m for m in pred_corridor_stats])[v].max()
+            ),
         }
     return out
 
@@ -260,7 +286,10 @@ def run(args) -> int:
         per_sample[p.name] = (r, d)
     t_eval = time.perf_counter() - t1
     label = args.baseline or str(args.predictions)
-    print(f"{label}: {len(samples)} samples from {len(scenes)} scenes, horizons {', '.join(f'{h:g}s' for h in HORIZONS_S)}")
+    print(
+        f"{label}: {len(samples)} samples from {len(scenes)} scenes, "
+        f"horizons {', '.join(f'{h:g}s' for h in HORIZONS_S)}"
+    )
     print(table_ii(summaries))
     for p in protocols:
         _, d = per_sample[p.name]
@@ -289,7 +318,8 @@ def run(args) -> int:
         if c.get("num_samples"):
             pc = c["prediction_in_gt_corridor"]
             print(
-                f"corridor ({c['num_samples']} samples): prediction inside GT corridor {100 * pc['mean_fraction_inside']:.1f} % "
+                f"corridor ({c['num_samples']} samples): prediction inside GT corridor "
+                f"{100 * pc['mean_fraction_inside']:.1f} % "
                 f"of steps, mean max violation {pc['mean_max_violation_m']:.2f} m"
             )
     if args.per_sample:
@@ -324,11 +354,22 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("predictions", nargs="?", help="predictions file (.npz or .json, see docs/metrics.md)")
-    p.add_argument("--data", nargs="+", required=True, metavar="INPUT", help="ScenarioNet files, folders or globs")
-    p.add_argument("--protocol", action="append", choices=sorted(PROTOCOLS), help=f"repeatable; default {', '.join(DEFAULT_PROTOCOLS)}")
+    p.add_argument(
+        "--data", nargs="+", required=True, metavar="INPUT", help="ScenarioNet files, folders or globs"
+    )
+    p.add_argument(
+        "--protocol",
+        action="append",
+        choices=sorted(PROTOCOLS),
+        help=f"repeatable; default {', '.join(DEFAULT_PROTOCOLS)}",
+    )
     p.add_argument("--baseline", choices=BASELINES, help="evaluate a built-in predictor instead of a file")
-    p.add_argument("--annotations", metavar="FILE", help="corridor annotation file: corridor metrics of the predictions")
-    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)")
+    p.add_argument(
+        "--annotations", metavar="FILE", help="corridor annotation file: corridor metrics of the predictions"
+    )
+    p.add_argument(
+        "--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)"
+    )
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--per-sample", action="store_true", help="also write per-sample flags into the JSON")
     p.add_argument("-o", "--output", metavar="JSON", help="write the results as JSON")

@@ -63,7 +63,10 @@ def footprint_violation(rects: np.ndarray, footprints: np.ndarray) -> np.ndarray
 
 
 def trajectory_footprints(
-    xy: np.ndarray, yaw: np.ndarray | None = None, vehicle: VehicleParams = NUSCENES_EGO, min_motion_m: float = 0.05
+    xy: np.ndarray,
+    yaw: np.ndarray | None = None,
+    vehicle: VehicleParams = NUSCENES_EGO,
+    min_motion_m: float = 0.05,
 ) -> np.ndarray:
     """Footprints ``(..., F, 5)`` of reference-point positions ``(..., F, 2)`` (ego frame at t0).
 
@@ -148,7 +151,9 @@ def corridor_sample_metrics(
     if len(obstacle_points) not in (0, f):
         raise InputError(f"obstacle_points: expected {f} per-step arrays, got {len(obstacle_points)}")
     ok = ok & np.isfinite(rect).all(-1) & np.isfinite(fp).all(-1)
-    viol = np.where(ok, footprint_violation(np.where(ok[:, None], rect, 0.0), np.where(ok[:, None], fp, 0.0)), 0.0)
+    viol = np.where(
+        ok, footprint_violation(np.where(ok[:, None], rect, 0.0), np.where(ok[:, None], fp, 0.0)), 0.0
+    )
     count = np.zeros(f, np.int64)
     depth = np.zeros(f)
     for t, pts in enumerate(obstacle_points):
@@ -188,7 +193,9 @@ class CorridorTrajectoryMetrics:
     max_violation_m: np.ndarray
 
 
-def trajectory_in_corridor(corridor: np.ndarray, valid: np.ndarray, footprints: np.ndarray) -> CorridorTrajectoryMetrics:
+def trajectory_in_corridor(
+    corridor: np.ndarray, valid: np.ndarray, footprints: np.ndarray
+) -> CorridorTrajectoryMetrics:
     """Per step, whether footprints ``(B, F, 5)`` stay inside corridors ``(B, F, 5)``.
 
     Raises:
@@ -208,7 +215,9 @@ def trajectory_in_corridor(corridor: np.ndarray, valid: np.ndarray, footprints: 
     n = ok.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(n > 0, inside.sum(1) / np.maximum(n, 1), np.nan)
-    return CorridorTrajectoryMetrics(ok, inside, viol, frac, viol.max(1) if viol.shape[1] else np.zeros(len(viol)))
+    return CorridorTrajectoryMetrics(
+        ok, inside, viol, frac, viol.max(1) if viol.shape[1] else np.zeros(len(viol))
+    )
 
 
 __all__ = [

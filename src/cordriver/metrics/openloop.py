@@ -169,7 +169,9 @@ class OpenLoopBatch:
         pred = np.asarray(pred_xy, np.float64)
         if pred.shape != self.pred_xy.shape:
             raise InputError(f"with_prediction: expected shape {self.pred_xy.shape}, got {pred.shape}")
-        return replace(self, pred_xy=pred, pred_yaw=None if pred_yaw is None else np.asarray(pred_yaw, np.float64))
+        return replace(
+            self, pred_xy=pred, pred_yaw=None if pred_yaw is None else np.asarray(pred_yaw, np.float64)
+        )
 
     @staticmethod
     def from_arrays(cases: Sequence[dict], lidar_offset_m: float = 0.0) -> OpenLoopBatch:
@@ -212,13 +214,21 @@ class OpenLoopBatch:
         """
         pred = np.asarray(pred_xy, np.float64)
         if pred.shape != (len(samples), NUM_STEPS, 2):
-            raise InputError(f"from_samples: pred_xy expected shape ({len(samples)}, {NUM_STEPS}, 2), got {pred.shape}")
+            raise InputError(
+                f"from_samples: pred_xy expected shape ({len(samples)}, {NUM_STEPS}, 2), got {pred.shape}"
+            )
         if pred_yaw is not None and np.shape(pred_yaw) != (len(samples), NUM_STEPS):
-            raise InputError(f"from_samples: pred_yaw expected shape ({len(samples)}, {NUM_STEPS}), got {np.shape(pred_yaw)}")
+            raise InputError(
+                f"from_samples: pred_yaw expected shape ({len(samples)}, {NUM_STEPS}), "
+                f"got {np.shape(pred_yaw)}"
+            )
         parts = []
         for i, s in enumerate(samples):
             if s.num_future != NUM_STEPS:
-                raise InputError(f"from_samples: sample {s.sample_id} has {s.num_future} future steps, expected {NUM_STEPS}")
+                raise InputError(
+                    f"from_samples: sample {s.sample_id} has {s.num_future} future steps, "
+                    f"expected {NUM_STEPS}"
+                )
             lines = []
             for k in range(s.map.road_boundary.num_lines):
                 line = s.map.road_boundary.line(k)
@@ -237,7 +247,10 @@ class OpenLoopBatch:
                     t0=np.asarray(s.agent_boxes[:, 0], np.float64),
                     valid_t0=np.asarray(s.agent_valid[:, 0], bool),
                     category=np.array(
-                        [category_code(n, c) for n, c in zip(s.agent_source_category, s.agent_category, strict=True)],
+                        [
+                            category_code(n, c)
+                            for n, c in zip(s.agent_source_category, s.agent_category, strict=True)
+                        ],
                         np.int64,
                     ),
                     lidar_points=None,
@@ -253,15 +266,24 @@ def _case_arrays(c: dict) -> dict:
     gt = np.asarray(c["gt_traj"], np.float64)
     if pred.shape != (NUM_STEPS, 2) or gt.shape != (NUM_STEPS, 2):
         raise ValueError(f"pred_traj / gt_traj: expected ({NUM_STEPS}, 2), got {pred.shape} / {gt.shape}")
-    boxes = np.asarray(c.get("agent_boxes", np.zeros((0, NUM_STEPS, 5))), np.float64).reshape(-1, NUM_STEPS, 5)
+    boxes = np.asarray(c.get("agent_boxes", np.zeros((0, NUM_STEPS, 5))), np.float64).reshape(
+        -1, NUM_STEPS, 5
+    )
     a = len(boxes)
     mask = np.asarray(c.get("agent_mask", np.zeros((a, NUM_STEPS))), np.float64) > 0
     t0 = np.asarray(c.get("agent_t0", boxes[:, 0] if a else np.zeros((0, 5))), np.float64).reshape(-1, 5)
     cats = list(np.asarray(c.get("agent_category", np.zeros(0))).reshape(-1))
     if mask.shape != (a, NUM_STEPS) or t0.shape != (a, 5) or len(cats) != a:
-        raise ValueError(f"agent arrays disagree: boxes {boxes.shape}, mask {mask.shape}, t0 {t0.shape}, {len(cats)} categories")
+        raise ValueError(
+            f"agent arrays disagree: boxes {boxes.shape}, mask {mask.shape}, t0 {t0.shape}, "
+            f"{len(cats)} categories"
+        )
     codes = np.array(
-        [category_code("", int(x)) if isinstance(x, (int, np.integer)) else category_code(str(x)) for x in cats], np.int64
+        [
+            category_code("", int(x)) if isinstance(x, (int, np.integer)) else category_code(str(x))
+            for x in cats
+        ],
+        np.int64,
     )
     bnd = c.get("boundaries", [])
     if isinstance(bnd, np.ndarray) and bnd.ndim == 3:
@@ -276,7 +298,9 @@ def _case_arrays(c: dict) -> dict:
         gt=gt,
         gt_valid=np.asarray(c.get("gt_traj_mask", np.ones(NUM_STEPS)), np.float64).reshape(NUM_STEPS) > 0,
         gt_yaw=None if c.get("gt_yaw") is None else np.asarray(c["gt_yaw"], np.float64).reshape(NUM_STEPS),
-        pred_yaw=None if c.get("pred_yaw") is None else np.asarray(c["pred_yaw"], np.float64).reshape(NUM_STEPS),
+        pred_yaw=None
+        if c.get("pred_yaw") is None
+        else np.asarray(c["pred_yaw"], np.float64).reshape(NUM_STEPS),
         boxes=boxes,
         valid=mask,
         t0=t0,
@@ -306,7 +330,11 @@ def _stack(parts: list[dict], lidar_offset_m: float) -> OpenLoopBatch:
     for i, p in enumerate(parts):
         n = len(p["boxes"])
         boxes[i, :n], valid[i, :n], t0[i, :n], valid_t0[i, :n], cat[i, :n] = (
-            p["boxes"], p["valid"], p["t0"], p["valid_t0"], p["category"]
+            p["boxes"],
+            p["valid"],
+            p["t0"],
+            p["valid_t0"],
+            p["category"],
         )
         if npts is not None and p["lidar_points"] is not None:
             npts[i, :n] = p["lidar_points"]
@@ -405,7 +433,9 @@ class OpenLoopResult:
 # --------------------------------------------------------------------------------------------
 
 
-def _motion_heading(xy: np.ndarray, yaw: np.ndarray | None, min_motion_m: float, initial: float) -> np.ndarray:
+def _motion_heading(
+    xy: np.ndarray, yaw: np.ndarray | None, min_motion_m: float, initial: float
+) -> np.ndarray:
     """Vehicle heading per step ``(B, T)`` from logged yaw where known, else from the motion.
 
     The motion direction at step k is that of ``p[k+1] - p[k-1]`` (one-sided at the last
@@ -530,7 +560,9 @@ def protocol_headings(xy: np.ndarray, protocol: Protocol) -> np.ndarray:
     return out
 
 
-def footprint_cells(xy: np.ndarray, heading: np.ndarray, protocol: Protocol, lattice: np.ndarray) -> np.ndarray:
+def footprint_cells(
+    xy: np.ndarray, heading: np.ndarray, protocol: Protocol, lattice: np.ndarray
+) -> np.ndarray:
     """Grid cells ``(col, row)`` of the footprint lattice, ``(B, T, N, 2)`` int64 (section 7)."""
     f = np.float32 if protocol.float32 else np.float64
     dx = f(protocol.cell_m)
@@ -555,8 +587,14 @@ def footprint_cells(xy: np.ndarray, heading: np.ndarray, protocol: Protocol, lat
     base_x = np.clip(np.floor((p[..., 0] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
     base_y = np.clip(np.floor((p[..., 1] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
     return lattice_cells(
-        np.ascontiguousarray(ox, np.float64), np.ascontiguousarray(oy, np.float64), np.ascontiguousarray(c),
-        np.ascontiguousarray(s), ratio, base_x, base_y, protocol.grid_size,
+        np.ascontiguousarray(ox, np.float64),
+        np.ascontiguousarray(oy, np.float64),
+        np.ascontiguousarray(c),
+        np.ascontiguousarray(s),
+        ratio,
+        base_x,
+        base_y,
+        protocol.grid_size,
     )
 
 
@@ -609,7 +647,12 @@ def _prepare_boundaries(batch: OpenLoopBatch, protocol: Protocol, frame: _Frame)
         return frame.boundary_points, lo, so
     hx, hy = protocol.map_half_extent_m
     return clip_resample_lines(
-        np.ascontiguousarray(frame.boundary_points, np.float64), lo, so, float(hx), float(hy), protocol.map_points_per_piece
+        np.ascontiguousarray(frame.boundary_points, np.float64),
+        lo,
+        so,
+        float(hx),
+        float(hy),
+        protocol.map_points_per_piece,
     )
 
 
@@ -653,7 +696,10 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     if batch.pred_yaw is not None:
         finite_pred &= ~np.isinf(batch.pred_yaw).any(1)
     valid = full & finite_pred
-    reason = tuple("" if v else ("incomplete_future" if not f else "nonfinite_prediction") for v, f in zip(valid, full, strict=True))
+    reason = tuple(
+        "" if v else ("incomplete_future" if not f else "nonfinite_prediction")
+        for v, f in zip(valid, full, strict=True)
+    )
     pred = np.where(valid[:, None, None], batch.pred_xy, 0.0)
     gt = np.where(valid[:, None, None], np.nan_to_num(batch.gt_xy), 0.0)
     frame = _to_working_frame(batch, protocol, pred, gt)
@@ -689,21 +735,37 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
         vx[on], vy[on] = agent_vertex_cells(boxes[on], protocol)
         seg = boundary_vertex_cells(bpts, protocol) if len(bpts) else np.zeros((0, 2), np.int64)
         agent, curb = raster_flags(
-            np.ascontiguousarray(cells), len(lattice), np.ascontiguousarray(vx), np.ascontiguousarray(vy),
-            np.ascontiguousarray(on), np.ascontiguousarray(seg), line_off, sample_off, protocol.grid_size,
+            np.ascontiguousarray(cells),
+            len(lattice),
+            np.ascontiguousarray(vx),
+            np.ascontiguousarray(vy),
+            np.ascontiguousarray(on),
+            np.ascontiguousarray(seg),
+            line_off,
+            sample_off,
+            protocol.grid_size,
         )
     else:
-        ph = _motion_heading(frame.pred, batch.pred_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad)
-        gh = _motion_heading(frame.gt, batch.gt_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad)
+        ph = _motion_heading(
+            frame.pred, batch.pred_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad
+        )
+        gh = _motion_heading(
+            frame.gt, batch.gt_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad
+        )
         px, py = _exact_footprint_corners(frame.pred, ph, protocol)
         gx, gy = _exact_footprint_corners(frame.gt, gh, protocol)
         ax = np.zeros(boxes.shape[:-1] + (4,))
         ay = np.zeros_like(ax)
         ax[on], ay[on] = _box_corners(boxes[on], np.float64)
         agent, curb = exact_flags(
-            np.ascontiguousarray(np.stack([px, gx], 1)), np.ascontiguousarray(np.stack([py, gy], 1)),
-            np.ascontiguousarray(ax), np.ascontiguousarray(ay), np.ascontiguousarray(on),
-            np.ascontiguousarray(bpts, dtype=np.float64), line_off, sample_off,
+            np.ascontiguousarray(np.stack([px, gx], 1)),
+            np.ascontiguousarray(np.stack([py, gy], 1)),
+            np.ascontiguousarray(ax),
+            np.ascontiguousarray(ay),
+            np.ascontiguousarray(on),
+            np.ascontiguousarray(bpts, dtype=np.float64),
+            line_off,
+            sample_off,
         )
     pa, ga, pc, gc = agent[:, 0], agent[:, 1], curb[:, 0], curb[:, 1]
     keep = valid[:, None]
@@ -772,7 +834,10 @@ class MetricSummary:
         cols = ("1s", "2s", "3s", "avg")
 
         def row(d: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
-            return {m: {c: (None if not np.isfinite(v) else float(v)) for c, v in zip(cols, d[m], strict=True)} for m in d}
+            return {
+                m: {c: (None if not np.isfinite(v) else float(v)) for c, v in zip(cols, d[m], strict=True)}
+                for m in d
+            }
 
         return {
             "protocol": self.protocol,
@@ -813,7 +878,9 @@ def summarize(
         InputError: ``confidence`` outside (0, 1) or negative ``num_bootstrap``.
     """
     if not 0.0 < confidence < 1.0 or num_bootstrap < 0:
-        raise InputError(f"summarize: need 0 < confidence < 1 and num_bootstrap >= 0, got {confidence}, {num_bootstrap}")
+        raise InputError(
+            f"summarize: need 0 < confidence < 1 and num_bootstrap >= 0, got {confidence}, {num_bootstrap}"
+        )
     per = per_sample_values(result)
     n = result.num_valid
     values, lo, hi = {}, {}, {}

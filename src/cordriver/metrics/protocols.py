@@ -219,15 +219,23 @@ class Protocol:
                 f"{self.footprint_rear_m}, {self.footprint_front_m}, {self.footprint_half_width_m}"
             )
         if self.heading_fallback not in ("zero", "previous"):
-            raise ValueError(f"Protocol.heading_fallback must be 'zero' or 'previous', got {self.heading_fallback!r}")
+            raise ValueError(
+                f"Protocol.heading_fallback must be 'zero' or 'previous', got {self.heading_fallback!r}"
+            )
         if self.agent_vertex_rule not in ("round", "trunc"):
-            raise ValueError(f"Protocol.agent_vertex_rule must be 'round' or 'trunc', got {self.agent_vertex_rule!r}")
+            raise ValueError(
+                f"Protocol.agent_vertex_rule must be 'round' or 'trunc', got {self.agent_vertex_rule!r}"
+            )
         if self.map_mode not in ("raw", "official"):
             raise ValueError(f"Protocol.map_mode must be 'raw' or 'official', got {self.map_mode!r}")
         if self.collision_reduce not in ("max", "mean", "at") or self.l2_reduce not in ("mean", "at"):
-            raise ValueError(f"Protocol {self.name}: bad reduce {self.collision_reduce!r} / {self.l2_reduce!r}")
+            raise ValueError(
+                f"Protocol {self.name}: bad reduce {self.collision_reduce!r} / {self.l2_reduce!r}"
+            )
         if not (self.cell_m > 0 and self.grid_max_m > self.grid_min_m):
-            raise ValueError(f"Protocol {self.name}: bad grid [{self.grid_min_m}, {self.grid_max_m}) / {self.cell_m}")
+            raise ValueError(
+                f"Protocol {self.name}: bad grid [{self.grid_min_m}, {self.grid_max_m}) / {self.cell_m}"
+            )
         if self.map_points_per_piece < 2:
             raise ValueError(f"Protocol.map_points_per_piece must be >= 2, got {self.map_points_per_piece}")
 
@@ -262,7 +270,9 @@ CORDRIVER = Protocol(
 )
 """Variant C: CorDriver's official metric (Drive-in-Corridors @ 5a0ef06, ``metric_bp.py``)."""
 
-CORDRIVER_LIDARSEG = replace(CORDRIVER, name="cordriver_lidarseg", obstacle_categories=CORDRIVER_LIDARSEG_CATEGORIES)
+CORDRIVER_LIDARSEG = replace(
+    CORDRIVER, name="cordriver_lidarseg", obstacle_categories=CORDRIVER_LIDARSEG_CATEGORIES
+)
 """Variant C with the category ids read as lidarseg indices (the intent of ST-P3's id table)."""
 
 VAD = replace(

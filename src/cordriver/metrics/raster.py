@@ -208,7 +208,9 @@ def draw_line(img: np.ndarray, p1: tuple[int, int], p2: tuple[int, int]) -> np.n
     """Reference drawing: ``cv2.line(img, p1, p2, 1, 1, cv2.LINE_8)`` into a copy of ``img``."""
     out = np.array(img, np.uint8, copy=True)
     empty = np.zeros((1, 1), np.bool_)
-    line_hits(out.shape[1], out.shape[0], int(p1[0]), int(p1[1]), int(p2[0]), int(p2[1]), empty, -10, -10, out)
+    line_hits(
+        out.shape[1], out.shape[0], int(p1[0]), int(p1[1]), int(p2[0]), int(p2[1]), empty, -10, -10, out
+    )
     return out
 
 
@@ -497,4 +499,14 @@ def clip_resample_lines(points, line_off, sample_line_off, hx, hy, num_points):
     return out_pts, np.array(out_lines, np.int64), np.array(out_samples, np.int64)
 
 
-__all__ = ["clip_line", "clip_resample_lines", "draw_line", "exact_flags", "fill_poly", "fill_poly_hits", "lattice_cells", "line_hits", "raster_flags"]
+__all__ = [
+    "clip_line",
+    "clip_resample_lines",
+    "draw_line",
+    "exact_flags",
+    "fill_poly",
+    "fill_poly_hits",
+    "lattice_cells",
+    "line_hits",
+    "raster_flags",
+]
