@@ -92,3 +92,35 @@ def test_bad_inputs(scene_file, tmp_path, capsys):
     assert main(["eval", str(bad), "--data", scene_file]) == 1
     assert main(["eval", str(tmp_path / "none.json"), "--data", scene_file]) == 1
     assert "file not found" in capsys.readouterr().err
+
+
+def test_corridor_metrics_with_annotations(scene_file, tmp_path, capsys):
+    """Annotate one scene, then: the logged footprint lies in its own GT corridor."""
+    ann = tmp_path / "ann.parquet"
+    assert main(["annotate", scene_file, "-o", str(ann), "--workers", "1", "--quiet"]) == 0
+    out = tmp_path / "r.json"
+    assert (
+        main(
+            [
+                "eval",
+                "--baseline",
+                "logged",
+                "--data",
+                scene_file,
+                "--protocol",
+                "exact",
+                "--bootstrap",
+                "0",
+                "--annotations",
+                str(ann),
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    c = json.loads(out.read_text())["corridor"]
+    assert c["num_samples"] > 20
+    assert c["logged_in_gt_corridor"]["mean_fraction_inside"] == 1.0
+    assert c["prediction_in_gt_corridor"]["mean_fraction_inside"] == 1.0
+    assert "prediction inside GT corridor 100.0 %" in capsys.readouterr().out

@@ -22,7 +22,9 @@ from cordriver.errors import InputError
 from cordriver.geometry import box_corners
 from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
-INSIDE_TOLERANCE_M = 1e-6  # corners this close outside still count as inside (rounding)
+INSIDE_TOLERANCE_M = (
+    1e-6  # rounding margin: corners this far outside count as inside, points this deep as outside
+)
 
 
 def _check_boxes(name: str, x: np.ndarray, lead: tuple[int, ...] | None = None) -> np.ndarray:
@@ -97,7 +99,8 @@ class CorridorSampleMetrics:
         area_m2: ``(F,)`` rectangle area, square metres (0 where not valid).
         footprint_inside: ``(F,)`` bool, the logged footprint lies inside the rectangle.
         footprint_violation_m: ``(F,)`` how far the logged footprint sticks out, metres.
-        num_obstacles_inside: ``(F,)`` int64 obstacle points strictly inside the rectangle.
+        num_obstacles_inside: ``(F,)`` int64 obstacle points inside the rectangle by more than
+            :data:`INSIDE_TOLERANCE_M` (points on its boundary do not count).
         max_obstacle_depth_m: ``(F,)`` deepest obstacle point inside, metres (0 if none).
     """
 
@@ -161,7 +164,7 @@ def corridor_sample_metrics(
         if not ok[t] or len(p) == 0:
             continue
         d = point_depth(rect[t], p)
-        inside = d > 0
+        inside = d > INSIDE_TOLERANCE_M  # MER rectangles touch their obstacles by construction
         count[t] = int(inside.sum())
         depth[t] = float(d[inside].max()) if count[t] else 0.0
     return CorridorSampleMetrics(
