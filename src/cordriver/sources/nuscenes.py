@@ -618,7 +618,8 @@ def add_cli_arguments(parser) -> None:
 def scenes_from_cli_args(args) -> Iterator[NuScenesScene] | None:
     """The scenes named by :func:`add_cli_arguments`' options, or None when ``--source`` is not nuscenes.
 
-    Tables are read and map expansions checked before the first scene is yielded.
+    Tables are read and map expansions checked before the first scene is yielded; quirk
+    warnings are not shown (they stay in ``Scene.warnings``).
 
     Raises:
         InputError: ``--source nuscenes`` without ``--dataroot``, or INPUT files given as well.
@@ -635,7 +636,16 @@ def scenes_from_cli_args(args) -> Iterator[NuScenesScene] | None:
     if not names:
         raise InputError(f"no scenes of split {args.split!r} in {reader.tables.table_dir}")
     reader.check_maps(names)
-    return (reader.read_scene(n) for n in names)
+
+    def quiet_scenes() -> Iterator[NuScenesScene]:
+        # Like the other CLI inputs: quirk notes stay in Scene.warnings instead of stderr.
+        for n in names:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DataQualityWarning)
+                scene = reader.read_scene(n)
+            yield scene
+
+    return quiet_scenes()
 
 
 def lidar_from_ego_pose(lidar_in_ego: np.ndarray) -> np.ndarray:
