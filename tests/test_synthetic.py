@@ -55,6 +55,37 @@ def overlapping_pairs(boxes: np.ndarray, margin_m: float = 0.0) -> list[tuple[in
     return list(zip(i[hit].tolist(), j[hit].tolist()))
 
 
+def overlaps_over_time(boxes: np.ndarray, valid: np.ndarray) -> list[tuple[int, int, int]]:
+    """``(t, i, j)`` with boxes ``i < j`` overlapping at step ``t``; boxes ``(N, T, 5)``, valid ``(N, T)``.
+
+    Pairs whose circumscribed circles are apart cannot overlap; only the others get the SAT test.
+    """
+    radius = 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])  # (N, T)
+    d = np.linalg.norm(boxes[:, None, :, :2] - boxes[None, :, :, :2], axis=-1)  # (N, N, T)
+    near = (d < radius[:, None] + radius[None, :]) & valid[:, None] & valid[None, :]
+    near &= np.triu(np.ones(near.shape[:2], bool), 1)[..., None]
+    i, j, t = np.nonzero(near)
+    hit = sat_overlap(boxes[i, t], boxes[j, t])
+    return list(zip(t[hit].tolist(), i[hit].tolist(), j[hit].tolist()))
+
+
+def scene_boxes(s) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Ego footprint (row 0) and agent boxes of a scene, ``(1 + A, T, 5)``, their validity and names."""
+    boxes = np.concatenate([ego_boxes(s)[None], s.agents.boxes], 0)
+    valid = np.concatenate([s.ego.valid[None], s.agents.valid], 0)
+    return boxes, valid, ["ego", *s.agents.ids]
+
+
+def test_overlaps_over_time_matches_pairwise():
+    rng = np.random.default_rng(1)
+    boxes = np.concatenate([rng.uniform(0, 12, (15, 6, 2)), rng.uniform(-3, 3, (15, 6, 1)), rng.uniform(0.5, 5, (15, 6, 2))], -1)
+    valid = rng.random((15, 6)) < 0.8
+    got = sorted(overlaps_over_time(boxes, valid))
+    want = sorted((t, i, j) for t in range(6) for i, j in overlapping_pairs(boxes[:, t])
+                  if valid[i, t] and valid[j, t])
+    assert want and got == want
+
+
 @pytest.fixture(scope="module")
 def scenes():
     return generate_scenes(NUM_SANITY, seed=0)
@@ -197,23 +228,19 @@ def test_bad_seed_raises(seed):
 
 def test_nobody_starts_inside_anyone(scenes):
     for s in scenes:
-        for t in range(0, s.num_steps, 10):
-            # at t = 0 everything; later, whoever appears (enters the sensor range or the map)
-            idx = np.flatnonzero(s.agents.valid[:, t])
-            boxes = np.concatenate([ego_boxes(s)[t : t + 1], s.agents.boxes[idx, t]], 0)
-            pairs = overlapping_pairs(boxes)
-            assert not pairs, (s.scene_id, t, [(("ego" if i == 0 else s.agents.ids[idx[i - 1]]), s.agents.ids[idx[j - 1]]) for i, j in pairs])
+        boxes, valid, names = scene_boxes(s)
+        # at t = 0 everybody, later whoever appears (enters the sensor range or the map)
+        appears = valid & ~np.concatenate([np.zeros((len(valid), 1), bool), valid[:, :-1]], 1)
+        hits = [(t, names[i], names[j]) for t, i, j in overlaps_over_time(boxes, valid) if appears[i, t] or appears[j, t]]
+        assert not hits, (s.scene_id, hits[:5])
 
 
 def test_no_collisions_during_the_scene(scenes):
-    """Stronger than the brief asks: no two boxes overlap at any step (the logs are collision-free)."""
+    """Stronger than asked: no two boxes overlap at any step (the logs are collision-free)."""
     for s in scenes:
-        eb = ego_boxes(s)
-        for t in range(s.num_steps):
-            idx = np.flatnonzero(s.agents.valid[:, t])
-            boxes = np.concatenate([eb[t : t + 1], s.agents.boxes[idx, t]], 0)
-            pairs = overlapping_pairs(boxes)
-            assert not pairs, (s.scene_id, t, [(("ego" if i == 0 else s.agents.ids[idx[i - 1]]), s.agents.ids[idx[j - 1]]) for i, j in pairs])
+        boxes, valid, names = scene_boxes(s)
+        hits = [(t, names[i], names[j]) for t, i, j in overlaps_over_time(boxes, valid)]
+        assert not hits, (s.scene_id, hits[:5])
 
 
 def test_ego_stays_on_the_road(scenes):
@@ -284,15 +311,22 @@ def test_scenes_contain_the_promised_traffic(scenes):
         samples = list(iter_samples(s, full_future_only=True))
         cmds = {int(sm.command) for sm in samples}
         turns += road_kind(s) == "intersection" and len(cmds) > 1
-        # a lane change: the ego's lateral offset in its own start frame moves by about a lane
-        if road_kind(s) == "straight":
-            p0 = s.ego.poses[0]
-            lat = -np.sin(p0[2]) * (s.ego.poses[:, 0] - p0[0]) + np.cos(p0[2]) * (s.ego.poses[:, 1] - p0[1])
-            lane_changes += np.abs(lat).max() > 2.5
+        # a lane change on a road: the nearest forward-lane centreline of the ego changes
+        if road_kind(s) != "intersection":
+            fwd = [k for k, i in enumerate(s.map.lane_centerline.ids) if i.startswith("lane_fwd")]
+            lines = [LineString(s.map.lane_centerline.line(k)) for k in fwd]
+            pts = shapely.points(s.ego.poses[:, :2])
+            nearest = np.stack([shapely.distance(pts, line) for line in lines], 1).argmin(1)
+            lane_changes += int((np.diff(nearest) != 0).sum())
+        # parked vehicles stand still next to a curb
+        curbs = shapely.union_all([LineString(line) for line in s.map.road_boundary.lines()])
+        for k in [k for k, i in enumerate(a.ids) if i.startswith("parked")]:
+            assert np.ptp(a.boxes[k, a.valid[k], :3], axis=0).max() == 0.0
+            assert shapely.distance(shapely.points(a.boxes[k, a.valid[k]][0, :2]), curbs) < 2.0, (s.scene_id, a.ids[k])
     assert moving_veh > 10 * len(scenes) / 3
     assert parked > len(scenes)
     assert crossing >= 5
-    assert lane_changes >= 2
+    assert lane_changes >= 5
     assert turns >= 3
 
 

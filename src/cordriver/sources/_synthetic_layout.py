@@ -16,6 +16,7 @@ Two families of layouts:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,10 +65,10 @@ def speed_cap(kappa: np.ndarray, step_m: float, v_max: float) -> np.ndarray:
     """Speed limit from curvature, lowered ahead of curves so braking stays gentle, m/s."""
     v = np.minimum(v_max, np.sqrt(LAT_ACCEL_MPS2 / np.maximum(np.abs(kappa), 1e-6)))
     # backward pass: v(s)^2 <= v(s + ds)^2 + 2 b ds
-    v2 = v**2
-    for i in range(len(v2) - 2, -1, -1):
-        v2[i] = min(v2[i], v2[i + 1] + 2 * CURVE_DECEL_MPS2 * step_m)
-    return np.sqrt(v2)
+    # (as a reverse running minimum of v(j)^2 + 2 b ds j)
+    ramp = 2 * CURVE_DECEL_MPS2 * step_m * np.arange(len(v))
+    v2 = np.minimum.accumulate((v**2 + ramp)[::-1])[::-1] - ramp
+    return np.sqrt(np.maximum(v2, 0.0))
 
 
 def turn_connector(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step_m: float = 0.5) -> np.ndarray:
@@ -147,13 +148,27 @@ class Crosswalk:
     a: np.ndarray  # (2,) waiting point on one side
     b: np.ndarray  # (2,) waiting point on the other side
     along: np.ndarray  # (2,) unit vector along the road (the crosswalk's width direction)
-    legs_a: tuple[np.ndarray, ...]  # unit directions along the sidewalk a pedestrian may come from / go to at a
-    legs_b: tuple[np.ndarray, ...]
+    leg_signs: tuple[int, ...] = (1,)  # directions (along ``along``) the sidewalk legs may take
     active: bool = True  # pedestrians cross it (False: they only wait at it)
+    leg: Callable[[str, int, float, float, float], np.ndarray] | None = None  # curved roads: see leg_points
 
     @property
     def width_m(self) -> float:
         return float(np.hypot(*(self.b - self.a)))
+
+    def leg_points(self, end: str, sign: int, shift: float, offset: float, length: float) -> np.ndarray:
+        """Sidewalk polyline from the crosswalk end ``end`` ("a" or "b") outward, ``(K, 2)``.
+
+        ``shift`` moves the start along the road, ``offset`` is the distance outside the curb,
+        ``sign`` picks the direction along ``along``; the line follows the curb (curved on curves).
+        """
+        if self.leg is not None:
+            return self.leg(end, sign, shift, offset, length)
+        p, q = (self.a, self.b) if end == "a" else (self.b, self.a)
+        out = (p - q) / np.hypot(*(p - q))
+        base = p + out * (offset - KERB_OFFSET_M)
+        t = np.linspace(0.0, length, max(int(np.ceil(length)), 1) + 1)
+        return base + self.along * (shift + sign * t[:, None])
 
 
 @dataclass
@@ -322,7 +337,15 @@ def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int,
         t = np.array([np.cos(theta[i_c]), np.sin(theta[i_c])])
         a = ref[i_c] + (d_right - KERB_OFFSET_M) * normal[i_c]
         b = ref[i_c] + (d_left + KERB_OFFSET_M) * normal[i_c]
-        crosswalks.append(Crosswalk(poly, a, b, t, (t, -t), (t, -t)))
+
+        def leg(end: str, sign: int, shift: float, off: float, span: float, sc: float = sc) -> np.ndarray:
+            d = d_right - off if end == "a" else d_left + off
+            ss = np.clip(sc + shift + sign * np.linspace(0.0, span, max(int(np.ceil(span)), 1) + 1), 0.0, sigma[-1])
+            px = np.interp(ss, sigma, ref[:, 0]) + d * np.interp(ss, sigma, normal[:, 0])
+            py = np.interp(ss, sigma, ref[:, 1]) + d * np.interp(ss, sigma, normal[:, 1])
+            return np.stack([px, py], -1)
+
+        crosswalks.append(Crosswalk(poly, a, b, t, (1, -1), leg=leg))
         d_a = d_right - KERB_OFFSET_M
         for li, lane in enumerate(lanes):
             if lane.forward:
@@ -463,18 +486,14 @@ def intersection_layout(rng: np.random.Generator, num_ns: int, num_ew: int, lane
     crosswalks = [
         # east and west arms: pedestrians cross (walking north-south, parallel to the ego's green)
         Crosswalk(rect_polygon(ex_in, ex_in + cw, -hb, hb), np.array([ex_in + cw / 2, -hb - KERB_OFFSET_M]),
-                  np.array([ex_in + cw / 2, hb + KERB_OFFSET_M]), np.array([1.0, 0.0]),
-                  (np.array([1.0, 0.0]),), (np.array([1.0, 0.0]),)),
+                  np.array([ex_in + cw / 2, hb + KERB_OFFSET_M]), np.array([1.0, 0.0])),
         Crosswalk(rect_polygon(-ex_in - cw, -ex_in, -hb, hb), np.array([-ex_in - cw / 2, -hb - KERB_OFFSET_M]),
-                  np.array([-ex_in - cw / 2, hb + KERB_OFFSET_M]), np.array([-1.0, 0.0]),
-                  (np.array([-1.0, 0.0]),), (np.array([-1.0, 0.0]),)),
+                  np.array([-ex_in - cw / 2, hb + KERB_OFFSET_M]), np.array([-1.0, 0.0])),
         # north and south arms: red for pedestrians, they wait
         Crosswalk(rect_polygon(-ha, ha, ey_in, ey_in + cw), np.array([-ha - KERB_OFFSET_M, ey_in + cw / 2]),
-                  np.array([ha + KERB_OFFSET_M, ey_in + cw / 2]), np.array([0.0, 1.0]),
-                  (np.array([0.0, 1.0]),), (np.array([0.0, 1.0]),), active=False),
+                  np.array([ha + KERB_OFFSET_M, ey_in + cw / 2]), np.array([0.0, 1.0]), active=False),
         Crosswalk(rect_polygon(-ha, ha, -ey_in - cw, -ey_in), np.array([-ha - KERB_OFFSET_M, -ey_in - cw / 2]),
-                  np.array([ha + KERB_OFFSET_M, -ey_in - cw / 2]), np.array([0.0, -1.0]),
-                  (np.array([0.0, -1.0]),), (np.array([0.0, -1.0]),), active=False),
+                  np.array([ha + KERB_OFFSET_M, -ey_in - cw / 2]), np.array([0.0, -1.0]), active=False),
     ]
 
     # Ego route.

@@ -14,6 +14,7 @@ at ``dt`` and vectorised over agents:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,6 +92,12 @@ def idm(v, v0, gap, dv, a_max, t_headway, s0):
     s_star = s0 + np.maximum(0.0, v * t_headway + v * dv / (2.0 * np.sqrt(a_max * IDM_B_MPS2)))
     free = (v / np.maximum(v0, 0.1)) ** IDM_DELTA
     return a_max * (1.0 - free - (s_star / np.maximum(gap, 0.1)) ** 2)
+
+
+def idm_scalar(v: float, v0: float, gap: float, dv: float, a_max: float, t_headway: float, s0: float) -> float:
+    """:func:`idm` for one vehicle (the ego), without numpy overhead."""
+    s_star = s0 + max(0.0, v * t_headway + v * dv / (2.0 * math.sqrt(a_max * IDM_B_MPS2)))
+    return a_max * (1.0 - (v / max(v0, 0.1)) ** IDM_DELTA - (s_star / max(gap, 0.1)) ** 2)
 
 
 def _interp_rows(table: np.ndarray, row: np.ndarray, pos: np.ndarray, step: float) -> np.ndarray:
@@ -391,19 +398,24 @@ def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
     """Parked vehicles along the parking strips, clear of crosswalks and the map ends."""
     boxes, cats = [], []
     cw_centres = [c.polygon.mean(0) for c in layout.crosswalks]
-    for xy, yaw in layout.parking_strips:
-        total = (len(xy) - 1) * DU_M
+    for strip_xy, strip_yaw in layout.parking_strips:
+        # place by arc length along the strip itself (on curves it is shorter or longer than the station)
+        xy, arc = resample(strip_xy, DU_M)
+        yaw = np.interp(arc, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(strip_xy, axis=0).T))]), strip_yaw)
+        total = arc[-1]
         u = rng.uniform(2.0, 8.0)
         while u < total - 10.0:
             kind, length, width = _sample_vehicle_types(rng, 1)
             length, width = float(length[0]), float(min(width[0], 2.0))
             if kind[0] == 2:  # no parked buses
                 length = 5.0
-            c = u + length / 2
-            i = int(round(c / DU_M))
-            p = xy[i]
+            i0, i1 = int(round(u / DU_M)), int(round((u + length) / DU_M))
+            p = 0.5 * (xy[i0] + xy[i1])  # the box spans the chord between its ends
             if rng.random() < fraction and all(np.hypot(*(p - q)) > 10.0 for q in cw_centres):
-                boxes.append([p[0], p[1], yaw[i], length, width])
+                heading = float(np.arctan2(*(xy[i1] - xy[i0])[::-1]))
+                if np.cos(heading - yaw[i0]) < 0:
+                    heading += np.pi
+                boxes.append([p[0], p[1], heading, length, width])
                 cats.append(VEHICLE_TYPES[int(kind[0])][0] if kind[0] != 2 else "vehicle.car")
             u += length + rng.uniform(0.8, 3.0)
     return np.asarray(boxes, np.float64).reshape(-1, 5), cats
@@ -436,24 +448,22 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
     num_cross = min(int(rng.integers(p.num_crossing_pedestrians[0], p.num_crossing_pedestrians[1] + 1)), len(slots))
     for ci, dirn in slots[:num_cross]:
         c = layout.crosswalks[ci]
-        a, b = (c.a, c.b) if dirn > 0 else (c.b, c.a)
-        legs_in = c.legs_a if dirn > 0 else c.legs_b
-        legs_out = c.legs_b if dirn > 0 else c.legs_a
-        across = (b - a) / np.hypot(*(b - a))
-        shift = c.along * (-1.0 if dirn > 0 else 1.0)  # the two directions keep to their own half
-        leg_in = legs_in[int(rng.integers(len(legs_in)))]
-        leg_out = legs_out[int(rng.integers(len(legs_out)))]
+        end_in, end_out = ("a", "b") if dirn > 0 else ("b", "a")
+        shift = -1.0 if dirn > 0 else 1.0  # the two directions keep to their own half of the crosswalk
+        sign_in = c.leg_signs[int(rng.integers(len(c.leg_signs)))]
+        sign_out = c.leg_signs[int(rng.integers(len(c.leg_signs)))]
         v = rng.uniform(1.0, 1.5)
         arrive_s = rng.uniform(-1.0, 10.0)
         approach = max(v * arrive_s, 0.0) + 0.5
-        a_s, b_s = a + shift, b + shift
-        b_exit = b_s + across * (EXIT_OFFSET_M - KERB_OFFSET_M)
-        pts = np.stack([a_s + leg_in * approach, a_s, b_s, b_exit, b_exit + leg_out * 40.0])
-        paths.append(pts)
-        s0.append(0.0 if arrive_s > 0 else approach - 0.01)
+        leg_in = c.leg_points(end_in, sign_in, shift, KERB_OFFSET_M, approach)[::-1]
+        far_kerb = c.leg_points(end_out, sign_out, shift, KERB_OFFSET_M, 0.0)[:1]
+        leg_out = c.leg_points(end_out, sign_out, shift, EXIT_OFFSET_M, 40.0)
+        hold_s = float(np.hypot(*np.diff(leg_in, axis=0).T).sum())
+        paths.append(np.concatenate([leg_in, far_kerb, leg_out]))
+        s0.append(0.0 if arrive_s > 0 else hold_s - 0.01)
         speed.append(v)
-        hold.append(approach)
-        width.append(float(np.hypot(*(b - a))))
+        hold.append(hold_s)
+        width.append(float(np.hypot(*(far_kerb[0] - leg_in[-1]))))
         cw.append(ci)
         direction.append(dirn)
     # Waiting pedestrians at crosswalks nobody may cross now (junction, red for them).
@@ -624,12 +634,12 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         present, _ = ego.occupancy()
         g_lead, v_lead = ego.leader(lane, rear, v, present)
         e_v0 = min(ego_v0, ego.vcap())
-        a_e = idm(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M)
+        a_e = idm_scalar(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M)
         for c, stop, _, u_r in ego_cross:
             g = stop - ego_front
             if g > -0.5 and blocked(c, u_r):
-                a_e = min(a_e, idm(ego_v, e_v0, g, ego_v, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M))
-        a_e = float(np.clip(a_e, *EGO_ACCEL_RANGE_MPS2))
+                a_e = min(a_e, idm_scalar(ego_v, e_v0, g, ego_v, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M))
+        a_e = min(max(a_e, EGO_ACCEL_RANGE_MPS2[0]), EGO_ACCEL_RANGE_MPS2[1])
 
         # Pedestrians reaching their waiting point decide whether to cross now.
         nxt = ps + peds.speed * dt
