@@ -28,8 +28,16 @@ def ego_boxes(scene) -> np.ndarray:
     p, veh = scene.ego.poses, scene.vehicle
     off = veh.center_offset_m
     n = len(p)
-    return np.stack([p[:, 0] + off * np.cos(p[:, 2]), p[:, 1] + off * np.sin(p[:, 2]), p[:, 2],
-                     np.full(n, veh.length_m), np.full(n, veh.width_m)], -1)
+    return np.stack(
+        [
+            p[:, 0] + off * np.cos(p[:, 2]),
+            p[:, 1] + off * np.sin(p[:, 2]),
+            p[:, 2],
+            np.full(n, veh.length_m),
+            np.full(n, veh.width_m),
+        ],
+        -1,
+    )
 
 
 def sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -52,7 +60,7 @@ def overlapping_pairs(boxes: np.ndarray, margin_m: float = 0.0) -> list[tuple[in
     if len(i) == 0:
         return []
     hit = sat_overlap(shrunk[i], shrunk[j])
-    return list(zip(i[hit].tolist(), j[hit].tolist()))
+    return list(zip(i[hit].tolist(), j[hit].tolist(), strict=True))
 
 
 def overlaps_over_time(boxes: np.ndarray, valid: np.ndarray) -> list[tuple[int, int, int]]:
@@ -66,7 +74,7 @@ def overlaps_over_time(boxes: np.ndarray, valid: np.ndarray) -> list[tuple[int, 
     near &= np.triu(np.ones(near.shape[:2], bool), 1)[..., None]
     i, j, t = np.nonzero(near)
     hit = sat_overlap(boxes[i, t], boxes[j, t])
-    return list(zip(t[hit].tolist(), i[hit].tolist(), j[hit].tolist()))
+    return list(zip(t[hit].tolist(), i[hit].tolist(), j[hit].tolist(), strict=True))
 
 
 def scene_boxes(s) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -78,11 +86,14 @@ def scene_boxes(s) -> tuple[np.ndarray, np.ndarray, list[str]]:
 
 def test_overlaps_over_time_matches_pairwise():
     rng = np.random.default_rng(1)
-    boxes = np.concatenate([rng.uniform(0, 12, (15, 6, 2)), rng.uniform(-3, 3, (15, 6, 1)), rng.uniform(0.5, 5, (15, 6, 2))], -1)
+    boxes = np.concatenate(
+        [rng.uniform(0, 12, (15, 6, 2)), rng.uniform(-3, 3, (15, 6, 1)), rng.uniform(0.5, 5, (15, 6, 2))], -1
+    )
     valid = rng.random((15, 6)) < 0.8
     got = sorted(overlaps_over_time(boxes, valid))
-    want = sorted((t, i, j) for t in range(6) for i, j in overlapping_pairs(boxes[:, t])
-                  if valid[i, t] and valid[j, t])
+    want = sorted(
+        (t, i, j) for t in range(6) for i, j in overlapping_pairs(boxes[:, t]) if valid[i, t] and valid[j, t]
+    )
     assert want and got == want
 
 
@@ -115,8 +126,12 @@ def test_sat_overlap_golden(testcase_name, a, b, expected):
 def test_sat_overlap_matches_shapely_on_random_boxes():
     rng = np.random.default_rng(0)
     n = 400
-    a = np.column_stack([rng.uniform(-3, 3, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 5, (n, 2))])
-    b = np.column_stack([rng.uniform(-3, 3, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 5, (n, 2))])
+    a = np.column_stack(
+        [rng.uniform(-3, 3, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 5, (n, 2))]
+    )
+    b = np.column_stack(
+        [rng.uniform(-3, 3, (n, 2)), rng.uniform(-np.pi, np.pi, n), rng.uniform(0.5, 5, (n, 2))]
+    )
     got = sat_overlap(a, b)
     pa = shapely.polygons(box_corners(a))
     pb = shapely.polygons(box_corners(b))
@@ -131,9 +146,15 @@ def test_sat_overlap_matches_shapely_on_random_boxes():
 
 
 def _arrays(scene) -> dict[str, np.ndarray]:
-    out = {"ego_poses": scene.ego.poses, "ego_velocity": scene.ego.velocity, "boxes": scene.agents.boxes,
-           "velocity": scene.agents.velocity, "valid": scene.agents.valid, "category": scene.agents.category,
-           "keyframes": scene.keyframes}
+    out = {
+        "ego_poses": scene.ego.poses,
+        "ego_velocity": scene.ego.velocity,
+        "boxes": scene.agents.boxes,
+        "velocity": scene.agents.velocity,
+        "valid": scene.agents.valid,
+        "category": scene.agents.category,
+        "keyframes": scene.keyframes,
+    }
     for name, pl in scene.map.layers().items():
         out[f"{name}.points"] = pl.points
         out[f"{name}.offsets"] = pl.offsets
@@ -231,7 +252,11 @@ def test_nobody_starts_inside_anyone(scenes):
         boxes, valid, names = scene_boxes(s)
         # at t = 0 everybody, later whoever appears (enters the sensor range or the map)
         appears = valid & ~np.concatenate([np.zeros((len(valid), 1), bool), valid[:, :-1]], 1)
-        hits = [(t, names[i], names[j]) for t, i, j in overlaps_over_time(boxes, valid) if appears[i, t] or appears[j, t]]
+        hits = [
+            (t, names[i], names[j])
+            for t, i, j in overlaps_over_time(boxes, valid)
+            if appears[i, t] or appears[j, t]
+        ]
         assert not hits, (s.scene_id, hits[:5])
 
 
@@ -291,7 +316,9 @@ def test_agents_move_plausibly(scenes):
         dv = np.diff(speed, axis=1) / s.dt_s
         assert (np.abs(dv[veh][both[veh]]) <= 6.0 + 1e-6).all(), s.scene_id
         # sizes are constant and realistic
-        assert (a.boxes[veh][..., 3][a.valid[veh]] >= 3.5).all() and (a.boxes[ped][..., 3][a.valid[ped]] <= 1.0).all()
+        assert (a.boxes[veh][..., 3][a.valid[veh]] >= 3.5).all() and (
+            a.boxes[ped][..., 3][a.valid[ped]] <= 1.0
+        ).all()
 
 
 def test_scenes_contain_the_promised_traffic(scenes):
@@ -322,7 +349,10 @@ def test_scenes_contain_the_promised_traffic(scenes):
         curbs = shapely.union_all([LineString(line) for line in s.map.road_boundary.lines()])
         for k in [k for k, i in enumerate(a.ids) if i.startswith("parked")]:
             assert np.ptp(a.boxes[k, a.valid[k], :3], axis=0).max() == 0.0
-            assert shapely.distance(shapely.points(a.boxes[k, a.valid[k]][0, :2]), curbs) < 2.0, (s.scene_id, a.ids[k])
+            assert shapely.distance(shapely.points(a.boxes[k, a.valid[k]][0, :2]), curbs) < 2.0, (
+                s.scene_id,
+                a.ids[k],
+            )
     assert moving_veh > 10 * len(scenes) / 3
     assert parked > len(scenes)
     assert crossing >= 5

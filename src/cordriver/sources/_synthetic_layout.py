@@ -72,7 +72,10 @@ def speed_cap(kappa: np.ndarray, step_m: float, v_max: float) -> np.ndarray:
 
 
 def turn_connector(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step_m: float = 0.5) -> np.ndarray:
-    """Straight, circular arc, straight from ``p0`` heading ``h0`` to ``p1`` heading ``h1`` (a right angle turn)."""
+    """Straight, circular arc, straight from ``p0`` heading ``h0`` to ``p1`` heading ``h1``.
+
+    The two headings are at a right angle; the arc has the largest radius that fits.
+    """
     u0 = np.array([np.cos(h0), np.sin(h0)])
     u1 = np.array([np.cos(h1), np.sin(h1)])
     # intersection of the two heading lines: p0 + a u0 = p1 - b u1
@@ -80,7 +83,6 @@ def turn_connector(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step_m:
     a, b = np.linalg.solve(mat, p1 - p0)
     radius = min(a, b)
     t0 = p0 + (a - radius) * u0
-    t1 = p1 - (b - radius) * u1
     left = u0[0] * u1[1] - u0[1] * u1[0] > 0
     normal = np.array([-u0[1], u0[0]]) if left else np.array([u0[1], -u0[0]])
     centre = t0 + radius * normal
@@ -207,7 +209,9 @@ class RoadEgo:
     lane_d: np.ndarray  # (F,) their offsets
     start_lane: int  # position in lane_ids
     start_sigma: float
-    crosswalk_sigma: list[tuple[int, float, float, float]]  # (crosswalk, stop sigma, exit sigma, d of its a end)
+    crosswalk_sigma: list[
+        tuple[int, float, float, float]
+    ]  # (crosswalk, stop sigma, exit sigma, d of its a end)
 
 
 @dataclass
@@ -220,7 +224,9 @@ class PathEgo:
     manoeuvre: str
     start_s: float
     lanes_used: list[int] = field(default_factory=list)
-    crossings: list[tuple[int, float, float, float]] = field(default_factory=list)  # (crosswalk, stop s, exit s, u_r)
+    crossings: list[tuple[int, float, float, float]] = field(
+        default_factory=list
+    )  # (crosswalk, stop s, exit s, u_r)
 
     @property
     def length(self) -> float:
@@ -259,8 +265,17 @@ def _curvature_profile(kind: str, num: int, start_sigma: float, rng: np.random.G
     return kappa
 
 
-def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int, lane_w: float,
-                road_length: float, ego_start: float, v_max: float, crosswalk_prob: float) -> Layout:
+def road_layout(
+    kind: str,
+    rng: np.random.Generator,
+    num_fwd: int,
+    num_bwd: int,
+    lane_w: float,
+    road_length: float,
+    ego_start: float,
+    v_max: float,
+    crosswalk_prob: float,
+) -> Layout:
     """A straight or curved road with ``num_fwd`` lanes along the ego's direction and ``num_bwd`` against."""
     num = int(np.ceil(road_length / DU_M)) + 1
     sigma = np.arange(num) * DU_M
@@ -320,7 +335,10 @@ def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int,
         dividers.append(offset(num_bwd * lane_w))
         divider_ids.append("edge_left")
     centre = [lane.xy[:: int(MAP_STEP_M / DU_M)] for lane in lanes]
-    centre = [np.concatenate([c, lane.xy[-1:]]) if not np.array_equal(c[-1], lane.xy[-1]) else c for c, lane in zip(centre, lanes)]
+    centre = [
+        np.concatenate([c, lane.xy[-1:]]) if not np.array_equal(c[-1], lane.xy[-1]) else c
+        for c, lane in zip(centre, lanes, strict=True)
+    ]
 
     # Crosswalks.
     crosswalks: list[Crosswalk] = []
@@ -332,15 +350,23 @@ def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int,
     for c, sc in enumerate(cw_stations):
         lo, hi = sc - CROSSWALK_WIDTH_M / 2, sc + CROSSWALK_WIDTH_M / 2
         i_lo, i_hi, i_c = int(round(lo / DU_M)), int(round(hi / DU_M)), int(round(sc / DU_M))
-        poly = np.stack([ref[i_lo] + d_right * normal[i_lo], ref[i_hi] + d_right * normal[i_hi],
-                         ref[i_hi] + d_left * normal[i_hi], ref[i_lo] + d_left * normal[i_lo]])
+        poly = np.stack(
+            [
+                ref[i_lo] + d_right * normal[i_lo],
+                ref[i_hi] + d_right * normal[i_hi],
+                ref[i_hi] + d_left * normal[i_hi],
+                ref[i_lo] + d_left * normal[i_lo],
+            ]
+        )
         t = np.array([np.cos(theta[i_c]), np.sin(theta[i_c])])
         a = ref[i_c] + (d_right - KERB_OFFSET_M) * normal[i_c]
         b = ref[i_c] + (d_left + KERB_OFFSET_M) * normal[i_c]
 
         def leg(end: str, sign: int, shift: float, off: float, span: float, sc: float = sc) -> np.ndarray:
             d = d_right - off if end == "a" else d_left + off
-            ss = np.clip(sc + shift + sign * np.linspace(0.0, span, max(int(np.ceil(span)), 1) + 1), 0.0, sigma[-1])
+            ss = np.clip(
+                sc + shift + sign * np.linspace(0.0, span, max(int(np.ceil(span)), 1) + 1), 0.0, sigma[-1]
+            )
             px = np.interp(ss, sigma, ref[:, 0]) + d * np.interp(ss, sigma, normal[:, 0])
             py = np.interp(ss, sigma, ref[:, 1]) + d * np.interp(ss, sigma, normal[:, 1])
             return np.stack([px, py], -1)
@@ -371,12 +397,17 @@ def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int,
         road_boundary=Polylines.from_list(boundaries, boundary_ids),
         lane_divider=Polylines.from_list(dividers, divider_ids),
         lane_centerline=Polylines.from_list(centre, [lane.lane_id for lane in lanes]),
-        crosswalk=Polylines.from_list([c.polygon for c in crosswalks], [f"crosswalk_{i}" for i in range(len(crosswalks))],
-                                      [True] * len(crosswalks)),
+        crosswalk=Polylines.from_list(
+            [c.polygon for c in crosswalks],
+            [f"crosswalk_{i}" for i in range(len(crosswalks))],
+            [True] * len(crosswalks),
+        ),
     )
     start_lane = int(rng.integers(num_fwd))
     ego = RoadEgo(ref, theta, kappa, vcap_ref, fwd_ids, np.asarray(fwd_d), start_lane, ego_start, cw_sigma)
-    layout = Layout(kind, lanes, map_layers, crosswalks, obstacles, sidewalks, parking_strips=parking_strips, ego=ego)
+    layout = Layout(
+        kind, lanes, map_layers, crosswalks, obstacles, sidewalks, parking_strips=parking_strips, ego=ego
+    )
     layout.no_spawn = [(o.lane, o.stop_u - 4.0, o.exit_u + 1.0) for o in obstacles]
     return layout
 
@@ -386,8 +417,15 @@ def road_layout(kind: str, rng: np.random.Generator, num_fwd: int, num_bwd: int,
 # --------------------------------------------------------------------------------------------
 
 
-def intersection_layout(rng: np.random.Generator, num_ns: int, num_ew: int, lane_w: float, arm_m: float,
-                        ego_approach_m: float, v_max: float) -> Layout:
+def intersection_layout(
+    rng: np.random.Generator,
+    num_ns: int,
+    num_ew: int,
+    lane_w: float,
+    arm_m: float,
+    ego_approach_m: float,
+    v_max: float,
+) -> Layout:
     """A 4-way intersection; the ego comes from the south on a green light and goes straight, left or right.
 
     The east-west road has a red light for the whole scene; with a left turn the ego has a
@@ -485,15 +523,33 @@ def intersection_layout(rng: np.random.Generator, num_ns: int, num_ew: int, lane
 
     crosswalks = [
         # east and west arms: pedestrians cross (walking north-south, parallel to the ego's green)
-        Crosswalk(rect_polygon(ex_in, ex_in + cw, -hb, hb), np.array([ex_in + cw / 2, -hb - KERB_OFFSET_M]),
-                  np.array([ex_in + cw / 2, hb + KERB_OFFSET_M]), np.array([1.0, 0.0])),
-        Crosswalk(rect_polygon(-ex_in - cw, -ex_in, -hb, hb), np.array([-ex_in - cw / 2, -hb - KERB_OFFSET_M]),
-                  np.array([-ex_in - cw / 2, hb + KERB_OFFSET_M]), np.array([-1.0, 0.0])),
+        Crosswalk(
+            rect_polygon(ex_in, ex_in + cw, -hb, hb),
+            np.array([ex_in + cw / 2, -hb - KERB_OFFSET_M]),
+            np.array([ex_in + cw / 2, hb + KERB_OFFSET_M]),
+            np.array([1.0, 0.0]),
+        ),
+        Crosswalk(
+            rect_polygon(-ex_in - cw, -ex_in, -hb, hb),
+            np.array([-ex_in - cw / 2, -hb - KERB_OFFSET_M]),
+            np.array([-ex_in - cw / 2, hb + KERB_OFFSET_M]),
+            np.array([-1.0, 0.0]),
+        ),
         # north and south arms: red for pedestrians, they wait
-        Crosswalk(rect_polygon(-ha, ha, ey_in, ey_in + cw), np.array([-ha - KERB_OFFSET_M, ey_in + cw / 2]),
-                  np.array([ha + KERB_OFFSET_M, ey_in + cw / 2]), np.array([0.0, 1.0]), active=False),
-        Crosswalk(rect_polygon(-ha, ha, -ey_in - cw, -ey_in), np.array([-ha - KERB_OFFSET_M, -ey_in - cw / 2]),
-                  np.array([ha + KERB_OFFSET_M, -ey_in - cw / 2]), np.array([0.0, -1.0]), active=False),
+        Crosswalk(
+            rect_polygon(-ha, ha, ey_in, ey_in + cw),
+            np.array([-ha - KERB_OFFSET_M, ey_in + cw / 2]),
+            np.array([ha + KERB_OFFSET_M, ey_in + cw / 2]),
+            np.array([0.0, 1.0]),
+            active=False,
+        ),
+        Crosswalk(
+            rect_polygon(-ha, ha, -ey_in - cw, -ey_in),
+            np.array([-ha - KERB_OFFSET_M, -ey_in - cw / 2]),
+            np.array([ha + KERB_OFFSET_M, -ey_in - cw / 2]),
+            np.array([0.0, -1.0]),
+            active=False,
+        ),
     ]
 
     # Ego route.
@@ -568,15 +624,17 @@ def intersection_layout(rng: np.random.Generator, num_ns: int, num_ew: int, lane
         road_boundary=Polylines.from_list(boundaries, boundary_ids),
         lane_divider=Polylines.from_list(dividers, divider_ids),
         lane_centerline=Polylines.from_list(centre, centre_ids),
-        crosswalk=Polylines.from_list([c.polygon for c in crosswalks], [f"crosswalk_{n}" for n in ("east", "west", "north", "south")],
-                                      [True] * 4),
+        crosswalk=Polylines.from_list(
+            [c.polygon for c in crosswalks],
+            [f"crosswalk_{n}" for n in ("east", "west", "north", "south")],
+            [True] * 4,
+        ),
     )
     layout = Layout("intersection", lanes, map_layers, crosswalks, obstacles, sidewalks, ego=ego)
     # At t0 nobody of the red approaches stands in the junction or on its crosswalks.
-    for name, (t, r, n, e) in specs.items():
+    for name in red:
         h_in = ey_in if name in ("north", "south") else ex_in
-        for k in range(n):
+        for k in range(specs[name][2]):
             li = lane_index[(name, k)]
-            if name in red:
-                layout.no_spawn.append((li, ext - h_in - cw - 3.0, ext + h_in + cw + 4.0))
+            layout.no_spawn.append((li, ext - h_in - cw - 3.0, ext + h_in + cw + 4.0))
     return layout

@@ -26,7 +26,6 @@ from cordriver.sources._synthetic_layout import (
     Layout,
     PathEgo,
     RoadEgo,
-    heading_of,
     resample,
 )
 from cordriver.vehicle import VehicleParams
@@ -94,7 +93,9 @@ def idm(v, v0, gap, dv, a_max, t_headway, s0):
     return a_max * (1.0 - free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
-def idm_scalar(v: float, v0: float, gap: float, dv: float, a_max: float, t_headway: float, s0: float) -> float:
+def idm_scalar(
+    v: float, v0: float, gap: float, dv: float, a_max: float, t_headway: float, s0: float
+) -> float:
     """:func:`idm` for one vehicle (the ego), without numpy overhead."""
     s_star = s0 + max(0.0, v * t_headway + v * dv / (2.0 * math.sqrt(a_max * IDM_B_MPS2)))
     return a_max * (1.0 - (v / max(v0, 0.1)) ** IDM_DELTA - (s_star / max(gap, 0.1)) ** 2)
@@ -139,14 +140,22 @@ class _EgoModel:
 class _RoadEgoModel(_EgoModel):
     """Ego on a road layout: state ``(sigma, d)``; lane changes with gap acceptance."""
 
-    def __init__(self, ego: RoadEgo, layout: Layout, veh: VehicleParams, rng: np.random.Generator,
-                 num_steps: int, dt: float, lane_change_prob: float) -> None:
+    def __init__(
+        self,
+        ego: RoadEgo,
+        layout: Layout,
+        veh: VehicleParams,
+        rng: np.random.Generator,
+        num_steps: int,
+        dt: float,
+        lane_change_prob: float,
+    ) -> None:
         self.ego, self.veh = ego, veh
         self.front_m = veh.center_offset_m + veh.length_m / 2
         self.rear_m = veh.length_m / 2 - veh.center_offset_m
         num_lanes = len(layout.lanes)
         self.lane_d = np.full(num_lanes, np.inf)
-        for li, d in zip(ego.lane_ids, ego.lane_d):
+        for li, d in zip(ego.lane_ids, ego.lane_d, strict=True):
             self.lane_d[li] = d
         self.reach = veh.width_m / 2 + LANE_LATERAL_REACH_M + 0.15
         self.pos = ego.start_lane  # position in ego.lane_ids
@@ -201,7 +210,9 @@ class _RoadEgoModel(_EgoModel):
             return
         order = (self.pos + self.dirs[0], self.pos - self.dirs[0])
         for target in order:
-            if 0 <= target < len(self.ego.lane_ids) and self._gap_ok(target, v, lane, front_a, rear_a, v_a, params):
+            if 0 <= target < len(self.ego.lane_ids) and self._gap_ok(
+                target, v, lane, front_a, rear_a, v_a, params
+            ):
                 break
         else:
             return
@@ -227,7 +238,10 @@ class _RoadEgoModel(_EgoModel):
         if behind.any():
             j = np.flatnonzero(behind)[np.argmax(front_a[behind])]
             gap = rear - front_a[j]
-            if gap < 5.0 or idm(v_a[j], params[0][j], gap, v_a[j] - v, params[1][j], params[2][j], IDM_S0_M) < -2.0:
+            if (
+                gap < 5.0
+                or idm(v_a[j], params[0][j], gap, v_a[j] - v, params[1][j], params[2][j], IDM_S0_M) < -2.0
+            ):
                 return False
         return True
 
@@ -294,7 +308,12 @@ class _PathEgoModel(_EgoModel):
             plon = (cx - p0[0]) * t[0] + (cy - p0[1]) * t[1]
             plat = -(cx - p0[0]) * t[1] + (cy - p0[1]) * t[0]
             reach = LANE_LATERAL_REACH_M + 0.15
-            pres = (plat.min(1) < reach) & (plat.max(1) > -reach) & (plon.max(1) > 0) & (plon.min(1) < lane.length)
+            pres = (
+                (plat.min(1) < reach)
+                & (plat.max(1) > -reach)
+                & (plon.max(1) > 0)
+                & (plon.min(1) < lane.length)
+            )
             self.present[:, li] = pres
             self.rear[:, li] = plon.min(1)
             self.front[:, li] = plon.max(1)
@@ -325,8 +344,7 @@ class _PathEgoModel(_EgoModel):
         return float(gaps[j]), float(v[j])
 
     def crossings(self):
-        for c, stop, exit_, u_r in self.ego.crossings:
-            yield c, stop, exit_, u_r
+        yield from self.ego.crossings
 
     def maybe_change_lane(self, *args) -> None:
         return
@@ -376,11 +394,15 @@ def _place_lane_vehicles(layout: Layout, ego: _EgoModel, rng: np.random.Generato
         if present0[li]:
             margin_b = 6.0 + 1.2 * v_lane
             margin_f = 6.0 + 0.5 * v_lane
-            keep &= (centre + length / 2 < rear0[li] - margin_b) | (centre - length / 2 > front0[li] + margin_f)
+            keep &= (centre + length / 2 < rear0[li] - margin_b) | (
+                centre - length / 2 > front0[li] + margin_f
+            )
         idx = np.flatnonzero(keep)
         v0 = np.minimum(v_lane * rng.uniform(0.85, 1.1, len(idx)), 15.5)
         a_max = rng.uniform(1.0, 1.8, len(idx))
-        rows.append((np.full(len(idx), li), kind[idx], length[idx], width[idx], headway[idx], centre[idx], v0, a_max))
+        rows.append(
+            (np.full(len(idx), li), kind[idx], length[idx], width[idx], headway[idx], centre[idx], v0, a_max)
+        )
     cat = [np.concatenate([r[k] for r in rows]) for k in range(8)]
     return cat
 
@@ -401,7 +423,9 @@ def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
     for strip_xy, strip_yaw in layout.parking_strips:
         # place by arc length along the strip itself (on curves it is shorter or longer than the station)
         xy, arc = resample(strip_xy, DU_M)
-        yaw = np.interp(arc, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(strip_xy, axis=0).T))]), strip_yaw)
+        yaw = np.interp(
+            arc, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(strip_xy, axis=0).T))]), strip_yaw
+        )
         total = arc[-1]
         u = rng.uniform(2.0, 8.0)
         while u < total - 10.0:
@@ -445,7 +469,9 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
     active = [i for i, c in enumerate(layout.crosswalks) if c.active]
     slots = [(i, d) for i in active for d in (1, -1)]
     rng.shuffle(slots)
-    num_cross = min(int(rng.integers(p.num_crossing_pedestrians[0], p.num_crossing_pedestrians[1] + 1)), len(slots))
+    num_cross = min(
+        int(rng.integers(p.num_crossing_pedestrians[0], p.num_crossing_pedestrians[1] + 1)), len(slots)
+    )
     for ci, dirn in slots[:num_cross]:
         c = layout.crosswalks[ci]
         end_in, end_out = ("a", "b") if dirn > 0 else ("b", "a")
@@ -502,8 +528,18 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         cw.append(-1)
         direction.append(1)
     if not paths:
-        return _Pedestrians(np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
-                            np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+        return _Pedestrians(
+            np.zeros((0, 2, 2)),
+            np.zeros((0, 2)),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+        )
     tables, yaws, lengths = [], [], []
     for pts in paths:
         xy, s = resample(pts, PED_DU_M)
@@ -515,13 +551,29 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         lengths.append(s[-1])
     n = len(paths)
     size = np.stack([rng.uniform(0.55, 0.8, n), rng.uniform(0.55, 0.75, n)], -1)
-    return _Pedestrians(_pad(tables), _pad(yaws), np.asarray(lengths), np.asarray(s0), np.asarray(speed),
-                        np.asarray(hold), np.asarray(width), np.asarray(cw, np.int64), np.asarray(direction, np.int64), size)
+    return _Pedestrians(
+        _pad(tables),
+        _pad(yaws),
+        np.asarray(lengths),
+        np.asarray(s0),
+        np.asarray(speed),
+        np.asarray(hold),
+        np.asarray(width),
+        np.asarray(cw, np.int64),
+        np.asarray(direction, np.int64),
+        size,
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # The simulation
 # --------------------------------------------------------------------------------------------
+
+
+def _blocked(peds: _Pedestrians, on_road: np.ndarray, u_p: np.ndarray, c: int, u_r: float) -> bool:
+    """Is the crossing point ``u_r`` of crosswalk ``c`` blocked by a pedestrian who has not passed it?"""
+    sel = on_road & (peds.crosswalk == c)
+    return bool(np.any(sel & (peds.direction * (u_p - u_r) < PED_CLEAR_M)))
 
 
 def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traffic:
@@ -577,8 +629,14 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     gap = np.where(behind_ego, np.minimum(gap, ego_rear0[lane] - front), gap)
     red = ob_cw < 0 if len(obs) else np.zeros(0, bool)
     gap_red = lane_obstacle_gap(front, red)
-    v = np.minimum.reduce([v0, vcap0, np.maximum(0.0, (gap - IDM_S0_M) / headway),
-                           np.sqrt(2.0 * 1.5 * np.maximum(0.0, gap_red - IDM_S0_M - 1.0))])
+    v = np.minimum.reduce(
+        [
+            v0,
+            vcap0,
+            np.maximum(0.0, (gap - IDM_S0_M) / headway),
+            np.sqrt(2.0 * 1.5 * np.maximum(0.0, gap_red - IDM_S0_M - 1.0)),
+        ]
+    )
     ego_gap0, _ = ego.leader(lane, rear, v, present0)
     ego_v = float(min(ego_v0, ego.vcap(), max(0.0, (ego_gap0 - EGO_S0_M) / EGO_T_S)))
 
@@ -608,13 +666,12 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         on_road = accepted & (rel >= 0) & (rel <= peds.width_m)
         u_p = np.where(peds.direction > 0, rel, peds.width_m - rel)
 
-        def blocked(c: int, u_r: float) -> bool:
-            sel = on_road & (peds.crosswalk == c)
-            return bool(np.any(sel & (peds.direction * (u_p - u_r) < PED_CLEAR_M)))
-
         if len(obs):
-            blk = (peds.crosswalk[None, :] == ob_cw[:, None]) & on_road[None, :] & (
-                peds.direction[None, :] * (u_p[None, :] - ob_ur[:, None]) < PED_CLEAR_M)
+            blk = (
+                (peds.crosswalk[None, :] == ob_cw[:, None])
+                & on_road[None, :]
+                & (peds.direction[None, :] * (u_p[None, :] - ob_ur[:, None]) < PED_CLEAR_M)
+            )
             active = (ob_cw < 0) | blk.any(1)
         else:
             active = np.zeros(0, bool)
@@ -625,7 +682,15 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         gap = np.where(has_leader, rear[lead] - front, np.inf)
         acc = idm(v, v0_eff, gap, v - v[lead], a_max, headway, IDM_S0_M)
         behind_ego = present[lane] & (ego_rear[lane] > front)
-        acc_e = idm(v, v0_eff, np.where(behind_ego, ego_rear[lane] - front, np.inf), v - ego_v, a_max, headway, IDM_S0_M)
+        acc_e = idm(
+            v,
+            v0_eff,
+            np.where(behind_ego, ego_rear[lane] - front, np.inf),
+            v - ego_v,
+            a_max,
+            headway,
+            IDM_S0_M,
+        )
         acc_o = idm(v, v0_eff, lane_obstacle_gap(front, active), v, a_max, headway, IDM_S0_M)
         acc = np.clip(np.minimum.reduce([acc, acc_e, acc_o]), AGENT_MIN_ACCEL_MPS2, a_max)
 
@@ -637,7 +702,7 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         a_e = idm_scalar(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M)
         for c, stop, _, u_r in ego_cross:
             g = stop - ego_front
-            if g > -0.5 and blocked(c, u_r):
+            if g > -0.5 and _blocked(peds, on_road, u_p, c, u_r):
                 a_e = min(a_e, idm_scalar(ego_v, e_v0, g, ego_v, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M))
         a_e = min(max(a_e, EGO_ACCEL_RANGE_MPS2[0]), EGO_ACCEL_RANGE_MPS2[1])
 
@@ -651,7 +716,11 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
             for o in np.flatnonzero(sel):
                 in_l = lane == ob_lane[o]
                 on_cw = in_l & (front > ob_stop[o]) & (rear < ob_exit[o])
-                cant = in_l & (front <= ob_stop[o]) & (v**2 / (2 * PED_ACCEPT_DECEL_MPS2) > ob_stop[o] - front - 1.0)
+                cant = (
+                    in_l
+                    & (front <= ob_stop[o])
+                    & (v**2 / (2 * PED_ACCEPT_DECEL_MPS2) > ob_stop[o] - front - 1.0)
+                )
                 if on_cw.any() or cant.any():
                     ok = False
                     break
@@ -660,7 +729,8 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
                     if ce != c:
                         continue
                     if (ego_front > stop and ego.s - ego.rear_m < exit_) or (
-                            ego_front <= stop and ego_v**2 / (2 * PED_ACCEPT_DECEL_MPS2) > stop - ego_front - 2.0):
+                        ego_front <= stop and ego_v**2 / (2 * PED_ACCEPT_DECEL_MPS2) > stop - ego_front - 2.0
+                    ):
                         ok = False
             accepted[k] = ok
         wait = ~accepted & (nxt >= peds.hold)
@@ -682,8 +752,15 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     xy = _interp_rows(xy_t, lane, uu, DU_M)
     yaw = _interp_rows(yaw_t, lane, uu, DU_M)
     vv = v_hist.T
-    veh_boxes = np.concatenate([xy, yaw[..., None], np.broadcast_to(length[:, None, None], (m, t_steps, 1)),
-                                np.broadcast_to(width[:, None, None], (m, t_steps, 1))], -1)
+    veh_boxes = np.concatenate(
+        [
+            xy,
+            yaw[..., None],
+            np.broadcast_to(length[:, None, None], (m, t_steps, 1)),
+            np.broadcast_to(width[:, None, None], (m, t_steps, 1)),
+        ],
+        -1,
+    )
     veh_vel = vv[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
     veh_valid = (uu >= 0.0) & (uu <= lane_len[lane][:, None])
 
@@ -695,16 +772,29 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     ped_rows = np.arange(num_p)
     pxy = _interp_rows(peds.path_xy, ped_rows, pss, PED_DU_M)
     pyaw = _interp_rows(peds.path_yaw, ped_rows, pss, PED_DU_M)
-    ped_boxes = np.concatenate([pxy, pyaw[..., None], np.broadcast_to(peds.size[:, None, :], (num_p, t_steps, 2))], -1)
+    ped_boxes = np.concatenate(
+        [pxy, pyaw[..., None], np.broadcast_to(peds.size[:, None, :], (num_p, t_steps, 2))], -1
+    )
     # speed along the path from the positions (central differences), so stops and starts are consistent
     ped_speed = np.gradient(pss, dt, axis=1) if t_steps > 1 else np.zeros_like(pss)
     ped_vel = ped_speed[..., None] * np.stack([np.cos(pyaw), np.sin(pyaw)], -1)
 
-    ids = [f"vehicle-{i:03d}" for i in range(m)] + [f"parked-{i:03d}" for i in range(npk)] + [
-        f"pedestrian-{i:03d}" for i in range(num_p)]
+    ids = (
+        [f"vehicle-{i:03d}" for i in range(m)]
+        + [f"parked-{i:03d}" for i in range(npk)]
+        + [f"pedestrian-{i:03d}" for i in range(num_p)]
+    )
     kinds = ["vehicle"] * (m + npk) + ["pedestrian"] * num_p
     src = [VEHICLE_TYPES[k][0] for k in kind] + pcat + ["human.pedestrian.adult"] * num_p
-    boxes = np.concatenate([veh_boxes, parked_boxes, ped_boxes], 0) if (m + npk + num_p) else np.zeros((0, t_steps, 5))
-    velocity = np.concatenate([veh_vel, np.zeros((npk, t_steps, 2)), ped_vel], 0) if len(boxes) else np.zeros((0, t_steps, 2))
+    boxes = (
+        np.concatenate([veh_boxes, parked_boxes, ped_boxes], 0)
+        if (m + npk + num_p)
+        else np.zeros((0, t_steps, 5))
+    )
+    velocity = (
+        np.concatenate([veh_vel, np.zeros((npk, t_steps, 2)), ped_vel], 0)
+        if len(boxes)
+        else np.zeros((0, t_steps, 2))
+    )
     valid = np.concatenate([veh_valid, np.ones((npk, t_steps), bool), np.ones((num_p, t_steps), bool)], 0)
     return Traffic(ego_poses, ego_vel, ids, kinds, src, boxes, velocity, valid)

@@ -93,19 +93,39 @@ class SyntheticConfig:
             raise ValueError(f"SyntheticConfig.keyframe_every must be >= 1, got {self.keyframe_every}")
         unknown = [k for k in self.road_kinds if k not in ROAD_KINDS]
         if not self.road_kinds or unknown:
-            raise ValueError(f"SyntheticConfig.road_kinds must be a non-empty subset of {ROAD_KINDS}, got {self.road_kinds}")
-        if len(self.road_kind_weights) != len(self.road_kinds) or min(self.road_kind_weights) < 0 or sum(self.road_kind_weights) <= 0:
             raise ValueError(
-                f"SyntheticConfig.road_kind_weights must be {len(self.road_kinds)} non-negative weights with a positive sum, "
-                f"got {self.road_kind_weights}")
-        for name, lo_min in (("num_lanes", 1), ("num_crossing_pedestrians", 0), ("num_sidewalk_pedestrians", 0)):
+                f"SyntheticConfig.road_kinds must be a non-empty subset of {ROAD_KINDS}, "
+                f"got {self.road_kinds}"
+            )
+        if (
+            len(self.road_kind_weights) != len(self.road_kinds)
+            or min(self.road_kind_weights) < 0
+            or sum(self.road_kind_weights) <= 0
+        ):
+            raise ValueError(
+                f"SyntheticConfig.road_kind_weights must be {len(self.road_kinds)} non-negative weights "
+                f"with a positive sum, got {self.road_kind_weights}"
+            )
+        for name, lo_min in (
+            ("num_lanes", 1),
+            ("num_crossing_pedestrians", 0),
+            ("num_sidewalk_pedestrians", 0),
+        ):
             lo, hi = getattr(self, name)
             if not (lo_min <= lo <= hi) or (name == "num_lanes" and hi > 4):
-                raise ValueError(f"SyntheticConfig.{name} must be a range ({lo_min} <= low <= high), got {(lo, hi)}")
-        for name, lo_min, hi_max in (("lane_width_m", 2.8, 4.5), ("traffic_speed_mps", 1.0, 16.0), ("ego_speed_mps", 1.0, 16.0)):
+                raise ValueError(
+                    f"SyntheticConfig.{name} must be a range ({lo_min} <= low <= high), got {(lo, hi)}"
+                )
+        for name, lo_min, hi_max in (
+            ("lane_width_m", 2.8, 4.5),
+            ("traffic_speed_mps", 1.0, 16.0),
+            ("ego_speed_mps", 1.0, 16.0),
+        ):
             lo, hi = getattr(self, name)
             if not (lo_min <= lo <= hi <= hi_max):
-                raise ValueError(f"SyntheticConfig.{name} must satisfy {lo_min} <= low <= high <= {hi_max}, got {(lo, hi)}")
+                raise ValueError(
+                    f"SyntheticConfig.{name} must satisfy {lo_min} <= low <= high <= {hi_max}, got {(lo, hi)}"
+                )
         for name in ("lane_change_prob", "parked_fraction", "crosswalk_prob"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
@@ -113,7 +133,9 @@ class SyntheticConfig:
         if not self.vehicle_gap_m >= 0:
             raise ValueError(f"SyntheticConfig.vehicle_gap_m must be >= 0, got {self.vehicle_gap_m}")
         if self.visibility_range_m is not None and not self.visibility_range_m > 0:
-            raise ValueError(f"SyntheticConfig.visibility_range_m must be positive or None, got {self.visibility_range_m}")
+            raise ValueError(
+                f"SyntheticConfig.visibility_range_m must be positive or None, got {self.visibility_range_m}"
+            )
 
     @property
     def num_steps(self) -> int:
@@ -174,8 +196,17 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
         r = rng.random()
         num_bwd = num_fwd if r < 0.65 else (max(num_fwd - 1, 1) if r < 0.85 else 0)
         ego_start = float(rng.uniform(70.0, 100.0))
-        layout = road_layout(kind, rng, num_fwd, num_bwd, lane_w, ego_start + travel + 120.0, ego_start, v_max,
-                             config.crosswalk_prob)
+        layout = road_layout(
+            kind,
+            rng,
+            num_fwd,
+            num_bwd,
+            lane_w,
+            ego_start + travel + 120.0,
+            ego_start,
+            v_max,
+            config.crosswalk_prob,
+        )
     params = TrafficParams(
         num_steps=num_steps,
         dt_s=config.dt_s,
@@ -206,7 +237,9 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
     c, s = np.cos(yaw0), np.sin(yaw0)
 
     def to_global(p: np.ndarray) -> np.ndarray:
-        return np.stack([c * p[..., 0] - s * p[..., 1] + origin[0], s * p[..., 0] + c * p[..., 1] + origin[1]], -1)
+        return np.stack(
+            [c * p[..., 0] - s * p[..., 1] + origin[0], s * p[..., 0] + c * p[..., 1] + origin[1]], -1
+        )
 
     def rotate(v: np.ndarray) -> np.ndarray:
         return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
@@ -222,7 +255,11 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
     a_valid = valid[idx]
     boxes = np.where(a_valid[..., None], boxes, 0.0)
     velocity = np.where(a_valid[..., None], rotate(traffic.velocity[idx]), 0.0)
-    category_of = {"vehicle": AgentCategory.VEHICLE, "pedestrian": AgentCategory.PEDESTRIAN, "static": AgentCategory.STATIC}
+    category_of = {
+        "vehicle": AgentCategory.VEHICLE,
+        "pedestrian": AgentCategory.PEDESTRIAN,
+        "static": AgentCategory.STATIC,
+    }
     agents = AgentTracks(
         ids=tuple(traffic.ids[i] for i in idx),
         category=np.asarray([category_of[traffic.kinds[i]] for i in idx], np.int64).reshape(-1),
@@ -266,7 +303,7 @@ def road_kind(scene: Scene) -> str:
     prefix = f"{SOURCE_NAME}-"
     if scene.source != SOURCE_NAME or not scene.city.startswith(prefix):
         raise InputError(f"road_kind: {scene.scene_id} is not a synthetic scene (source {scene.source!r})")
-    return scene.city[len(prefix):]
+    return scene.city[len(prefix) :]
 
 
 __all__ = [
