@@ -194,6 +194,10 @@ def test_batch_equals_single_calls_and_ignores_padding():
         assert res.status[b] == status
     listed = max_empty_rectangles(sets, bounds=BOUNDS, required=FOOTPRINT)
     np.testing.assert_array_equal(listed.rects, res.rects)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    flat = max_empty_rectangles(np.concatenate(sets), offsets=offsets, bounds=BOUNDS, required=FOOTPRINT)
+    np.testing.assert_array_equal(flat.rects, res.rects)
+    np.testing.assert_array_equal(flat.status, res.status)
     assert res.num_rects == 50 and res.area.shape == (50,)
 
 
@@ -296,6 +300,10 @@ def test_input_errors():
         max_empty_rectangles(pts, np.array([3]), bounds=(1.0, 1.0, -1.0, 1.0))
     with pytest.raises(InputError, match="bounds must have shape"):
         max_empty_rectangles(pts, np.array([3]), bounds=(1.0, 2.0))
+    with pytest.raises(InputError, match="offsets must rise"):
+        max_empty_rectangles(np.zeros((3, 2)), offsets=np.array([0, 2, 1, 3]), bounds=BOUNDS)
+    with pytest.raises(InputError, match="point set 1 has non-finite"):
+        max_empty_rectangles([np.zeros((2, 2)), np.array([[0.0, np.inf]])], bounds=BOUNDS)
     with pytest.raises(InputError, match="reference point outside"):
         max_empty_rectangles(pts, np.array([3]), bounds=BOUNDS, required=(1.0, 2.0, 1.0, 2.0))
 

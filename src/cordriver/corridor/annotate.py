@@ -162,17 +162,20 @@ def annotate_samples(
     obstacles = [sample_obstacles(s, config) for s in samples]
     t1 = time.perf_counter()
     valid = np.array([ob.step_valid for ob in obstacles], bool).reshape(num, f)
-    sets, required = [], []
-    for s, ob in zip(samples, obstacles, strict=True):
-        fp = s.vehicle.footprint_extent()
-        for t in range(1, f + 1):
-            if ob.step_valid[t - 1]:
-                sets.append(ob.step_points(t))
-                required.append(fp)
+    # One flat point array for every valid step of every sample (steps past the log's end
+    # own no points, so the valid steps' start offsets are the CSR offsets of the batch).
+    flat = np.concatenate([ob.points for ob in obstacles], 0) if obstacles else np.zeros((0, 2))
+    base = np.cumsum([0] + [len(ob.points) for ob in obstacles])
+    starts = np.concatenate(
+        [ob.offsets[:-1][ob.step_valid] + base[i] for i, ob in enumerate(obstacles)] + [[]]
+    )
+    offsets = np.append(starts, len(flat)).astype(np.int64)
+    required = np.array([s.vehicle.footprint_extent() for s in samples]).reshape(num, 4)
+    required = np.repeat(required, valid.sum(1), axis=0)
     rects = np.zeros((num, f, 4))
     status = np.full((num, f), MerStatus.MISSING, np.int8)
-    if sets:
-        res = max_empty_rectangles(sets, bounds=config.bounds, required=np.array(required))
+    if len(starts):
+        res = max_empty_rectangles(flat, offsets=offsets, bounds=config.bounds, required=required)
         rects[valid] = res.rects
         status[valid] = res.status
     t2 = time.perf_counter()

@@ -164,7 +164,33 @@ def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags
                     lim_x0 = x
             elif x < lim_x1:
                 lim_x1 = x
-    # Pass 2: quadrant points that can still bound the rectangle (strictly inside the caps).
+    # Pass 2: per quadrant, the pivot nearest to Q (smallest max(dx, dy)). A point that is
+    # no nearer than the pivot in both x and y is dominated: whenever it is inside the
+    # rectangle's x span the pivot is too, with a tighter y. Dropping those leaves
+    # (about) the staircases, so the sort below stays small.
+    piv_i = np.full(4, -1)
+    piv_dx = np.full(4, np.inf)
+    piv_dy = np.full(4, np.inf)
+    piv_s = np.full(4, np.inf)
+    for i in range(num):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        if not (lim_x0 < x < lim_x1 and lim_y0 < y < lim_y1):
+            continue
+        cx = _axis_class(x, qx0, qx1)
+        cy = _axis_class(y, qy0, qy1)
+        if cx == 0 or cy == 0:
+            continue
+        qd = (0 if cx < 0 else 1) + (0 if cy > 0 else 2)
+        dx = qx0 - x if cx < 0 else x - qx1
+        dy = y - qy1 if cy > 0 else qy0 - y
+        score = dx if dx > dy else dy
+        if score < piv_s[qd]:
+            piv_s[qd] = score
+            piv_dx[qd] = dx
+            piv_dy[qd] = dy
+            piv_i[qd] = i
+    # Pass 3: the quadrant points that can still bound the rectangle.
     lx = work[0]
     ly = work[1]
     rx = work[2]
@@ -181,6 +207,11 @@ def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags
         cx = _axis_class(x, qx0, qx1)
         cy = _axis_class(y, qy0, qy1)
         if cx == 0 or cy == 0:
+            continue
+        qd = (0 if cx < 0 else 1) + (0 if cy > 0 else 2)
+        dx = qx0 - x if cx < 0 else x - qx1
+        dy = y - qy1 if cy > 0 else qy0 - y
+        if i != piv_i[qd] and dx >= piv_dx[qd] and dy >= piv_dy[qd]:
             continue
         if cx < 0:
             lx[num_l] = x
@@ -222,14 +253,26 @@ def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags
 
 
 @nb.njit(cache=True, nogil=True)
-def _mer_batch_kernel(points, counts, bounds, required, reference, use_required, out_rect, out_status):
-    """Loop of :func:`max_empty_rectangles` over the batch (see there for the arguments)."""
-    batch = points.shape[0]
-    work = np.empty((10, points.shape[1] + 1))
-    flags = np.empty((2, points.shape[1] + 1), np.bool_)
+def _all_finite(points) -> bool:
+    for i in range(points.shape[0]):
+        if not (np.isfinite(points[i, 0]) and np.isfinite(points[i, 1])):
+            return False
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _mer_batch_kernel(points, offsets, bounds, required, reference, use_required, out_rect, out_status):
+    """Loop of :func:`max_empty_rectangles` over the batch; item ``b`` owns
+    ``points[offsets[b]:offsets[b + 1]]`` (see there for the other arguments)."""
+    batch = len(offsets) - 1
+    longest = 0
     for b in range(batch):
-        num = counts[b]
-        pts = points[b]
+        longest = max(longest, offsets[b + 1] - offsets[b])
+    work = np.empty((10, longest + 1))
+    flags = np.empty((2, longest + 1), np.bool_)
+    for b in range(batch):
+        num = offsets[b + 1] - offsets[b]
+        pts = points[offsets[b] : offsets[b + 1]]
         xmin, xmax, ymin, ymax = bounds[b, 0], bounds[b, 1], bounds[b, 2], bounds[b, 3]
         rx = reference[b, 0]
         ry = reference[b, 1]
@@ -325,11 +368,11 @@ def rects_to_boxes(rects: np.ndarray) -> np.ndarray:
 
 def pad_point_sets(point_sets: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Stack ``B`` point sets ``(N_i, 2)`` into a zero-padded ``(B, max N_i, 2)`` array + ``(B,)`` counts."""
-    counts = np.array([len(p) for p in point_sets], np.int64)
-    out = np.zeros((len(point_sets), int(counts.max()) if len(counts) else 0, 2))
-    for i, p in enumerate(point_sets):
-        if len(p):
-            out[i, : len(p)] = np.asarray(p, np.float64).reshape(-1, 2)
+    arrays = [np.asarray(p, np.float64).reshape(-1, 2) for p in point_sets]
+    counts = np.array([len(p) for p in arrays], np.int64)
+    out = np.zeros((len(arrays), int(counts.max()) if len(counts) else 0, 2))
+    if counts.sum():
+        out[np.arange(out.shape[1])[None, :] < counts[:, None]] = np.concatenate(arrays, 0)
     return out, counts
 
 
@@ -343,13 +386,20 @@ def _per_item(value, batch: int, width: int, name: str) -> np.ndarray:
         )
     if not np.isfinite(arr).all():
         raise InputError(f"max_empty_rectangles: {name} contains non-finite values")
-    return np.ascontiguousarray(arr)
+    return _kernel_array(arr, np.float64)
+
+
+def _kernel_array(arr, dtype) -> np.ndarray:
+    """C-contiguous and writable, so that every call hits the one compiled (and cached) signature."""
+    arr = np.ascontiguousarray(arr, dtype=dtype)
+    return arr if arr.flags.writeable else arr.copy()
 
 
 def max_empty_rectangles(
     points: np.ndarray | Sequence[np.ndarray],
     counts: np.ndarray | None = None,
     *,
+    offsets: np.ndarray | None = None,
     bounds: np.ndarray,
     required: np.ndarray | None = None,
     reference: np.ndarray = (0.0, 0.0),
@@ -357,10 +407,13 @@ def max_empty_rectangles(
     """Maximum empty rectangles of many point sets at once (the batched entry point).
 
     Args:
-        points: ``(B, P, 2)`` float points, local frame of each item, metres, with ``counts``
-            giving how many of the ``P`` rows of each item are real (the rest is padding,
-            never read); or a list of ``B`` arrays ``(N_i, 2)`` with ``counts=None``.
-        counts: ``(B,)`` int, ``0 <= counts[b] <= P``.
+        points: the ``B`` point sets (local frame of each item, metres), in one of three layouts:
+            a list of ``(N_i, 2)`` arrays; a padded ``(B, P, 2)`` array with ``counts``
+            (rows past ``counts[b]`` are padding and never read); or a flat ``(N, 2)``
+            array with ``offsets`` (item ``b`` is ``points[offsets[b]:offsets[b + 1]]``, the
+            layout of :class:`~cordriver.corridor.obstacles.SampleObstacles`; no copy).
+        counts: ``(B,)`` int, ``0 <= counts[b] <= P``, for the padded layout.
+        offsets: ``(B + 1,)`` int, non-decreasing from 0 to ``N``, for the flat layout.
         bounds: ``(4,)`` or ``(B, 4)`` ``[xmin, xmax, ymin, ymax]`` with ``xmin < xmax``, ``ymin < ymax``.
         required: ``(4,)`` or ``(B, 4)`` required box ``[x0, x1, y0, y1]`` (the ego footprint);
             ``None``: only the reference point is required (refinement around a seed).
@@ -380,23 +433,37 @@ def max_empty_rectangles(
         >>> res.rects[0].tolist(), MerStatus(res.status[0]).name
         ([-15.0, 5.0, -2.0, 7.5], 'OK')
     """
-    if counts is None:
-        if isinstance(points, np.ndarray) and points.ndim == 3:
-            counts = np.full(points.shape[0], points.shape[1], np.int64)
-        else:
-            points, counts = pad_point_sets(list(points))
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    if pts.ndim != 3 or pts.shape[2] != 2:
-        raise InputError(f"max_empty_rectangles: points must have shape (B, P, 2), got {pts.shape}")
-    batch = pts.shape[0]
-    cnt = np.ascontiguousarray(counts, dtype=np.int64)
-    if cnt.shape != (batch,) or (batch and (cnt.min() < 0 or cnt.max() > pts.shape[1])):
-        raise InputError(
-            f"max_empty_rectangles: counts must be ({batch},) in [0, {pts.shape[1]}], got {cnt!r}"
+    if offsets is not None:
+        flat = _kernel_array(points, np.float64)
+        if flat.ndim != 2 or flat.shape[1] != 2:
+            raise InputError(f"max_empty_rectangles: with offsets, points must be (N, 2), got {flat.shape}")
+        off = _kernel_array(offsets, np.int64)
+        if off.ndim != 1 or len(off) < 1 or off[0] != 0 or off[-1] != len(flat) or (np.diff(off) < 0).any():
+            raise InputError(f"max_empty_rectangles: offsets must rise from 0 to {len(flat)}, got {off!r}")
+    elif counts is None and not (isinstance(points, np.ndarray) and points.ndim == 3):
+        arrays = [np.asarray(p, np.float64).reshape(-1, 2) for p in points]
+        off = np.zeros(len(arrays) + 1, np.int64)
+        np.cumsum([len(a) for a in arrays], out=off[1:])
+        flat = np.concatenate(arrays, 0) if arrays else np.zeros((0, 2))
+    else:
+        pts = np.asarray(points, np.float64)
+        if pts.ndim != 3 or pts.shape[2] != 2:
+            raise InputError(f"max_empty_rectangles: points must have shape (B, P, 2), got {pts.shape}")
+        cnt = (
+            np.full(pts.shape[0], pts.shape[1], np.int64) if counts is None else np.asarray(counts, np.int64)
         )
-    for b in np.flatnonzero(~np.isfinite(pts).all(axis=(1, 2))):
-        if not np.isfinite(pts[b, : cnt[b]]).all():
-            raise InputError(f"max_empty_rectangles: point set {b} contains non-finite coordinates")
+        if cnt.shape != (pts.shape[0],) or (len(cnt) and (cnt.min() < 0 or cnt.max() > pts.shape[1])):
+            raise InputError(
+                f"max_empty_rectangles: counts must be ({pts.shape[0]},) in [0, {pts.shape[1]}], got {cnt!r}"
+            )
+        flat = pts[np.arange(pts.shape[1])[None, :] < cnt[:, None]]  # padding is never read
+        off = np.zeros(len(cnt) + 1, np.int64)
+        np.cumsum(cnt, out=off[1:])
+    flat = _kernel_array(flat, np.float64)
+    batch = len(off) - 1
+    if not _all_finite(flat):
+        first = int(np.searchsorted(off, np.flatnonzero(~np.isfinite(flat).all(1))[0], side="right") - 1)
+        raise InputError(f"max_empty_rectangles: point set {first} has non-finite coordinates")
     bnd = _per_item(bounds, batch, 4, "bounds")
     if batch and not ((bnd[:, 0] < bnd[:, 1]).all() and (bnd[:, 2] < bnd[:, 3]).all()):
         raise InputError("max_empty_rectangles: bounds must satisfy xmin < xmax and ymin < ymax")
@@ -422,7 +489,7 @@ def max_empty_rectangles(
     rects = np.empty((batch, 4))
     status = np.empty(batch, np.int8)
     if batch:
-        _mer_batch_kernel(pts, cnt, bnd, req, ref, use_required, rects, status)
+        _mer_batch_kernel(flat, off, bnd, req, ref, use_required, rects, status)
     return MerResult(rects, status)
 
 
