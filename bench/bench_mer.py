@@ -134,7 +134,7 @@ def main() -> int:
             _mer_batch_kernel(pts, cnt, b1, req, zero_ref, True, rect, status)
             ours[i] = min(ours[i], time.perf_counter() - t0)
             ours_rects[i] = rect[0]
-    # Ours, batched public entry point (padding + validation + kernel) over all rectangles.
+    # Ours, batched public entry point (list input: concatenation + validation + kernel).
     t0 = time.perf_counter()
     batch = max_empty_rectangles(sets, bounds=bounds, required=np.array(required))
     batch_s = time.perf_counter() - t0
@@ -178,9 +178,8 @@ def main() -> int:
         f"{'ours: same, on the reference subsample':58s} {np.median(ours[idx]) * us:8.1f}us "
         f"{pct(ours[idx], 95) * us:8.1f}us {ours[idx].max() * us:8.1f}us"
     )
-    print(
-        f"{'ours: batched max_empty_rectangles, per rectangle (mean)':58s} {batch_s / len(sets) * us:8.1f}us"
-    )
+    print(f"{'ours: batched max_empty_rectangles (list input), mean':58s} {batch_s / len(sets) * us:8.1f}us")
+    print(f"{'ours: batched kernel alone (flat input), mean':58s} {kernel_s / len(sets) * us:8.1f}us")
     print(
         f"{f'reference: O(n^3) enumeration, numba ({len(idx)} rectangles)':58s} {np.median(ref) * us:8.0f}us "
         f"{pct(ref, 95) * us:8.0f}us {ref.max() * us:8.0f}us"
