@@ -178,7 +178,9 @@ def load_config(path: str | os.PathLike) -> CorridorConfig:
 # --------------------------------------------------------------------------------------------
 
 
-def sample_polylines(lines: Polylines, step_m: float, keep: np.ndarray | None = None) -> np.ndarray:
+def sample_polylines(
+    lines: Polylines, step_m: float, keep: np.ndarray | None = None, window: np.ndarray | None = None
+) -> np.ndarray:
     """Points every ``step_m`` along many polylines at once, ``(P, 2)``.
 
     Each segment is split into ``ceil(length / step_m)`` equal parts (so samples are never
@@ -187,6 +189,8 @@ def sample_polylines(lines: Polylines, step_m: float, keep: np.ndarray | None = 
 
     Args:
         lines: the polylines (CSR layout). keep: ``(K,)`` bool, the lines to sample (default all).
+        window: ``[xmin, xmax, ymin, ymax]``: only segments whose bounding box meets it are
+            sampled (the points inside the window are the same as without it).
     """
     if lines.num_lines == 0:
         return np.zeros((0, 2))
@@ -212,19 +216,31 @@ def sample_polylines(lines: Polylines, step_m: float, keep: np.ndarray | None = 
     last_vertices = [pts[off[op + 1] - 1]]
     s = np.concatenate(starts, 0)
     e = np.concatenate(ends, 0)
+    last = np.concatenate(last_vertices, 0)
+    if window is not None:
+        x0, x1, y0, y1 = window
+        lo, hi = np.minimum(s, e), np.maximum(s, e)
+        meets = (lo[:, 0] <= x1) & (hi[:, 0] >= x0) & (lo[:, 1] <= y1) & (hi[:, 1] >= y0)
+        s, e = s[meets], e[meets]
+        last = last[(last[:, 0] >= x0) & (last[:, 0] <= x1) & (last[:, 1] >= y0) & (last[:, 1] <= y1)]
     seg = e - s
     num = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / step_m).astype(np.int64), 1)
     idx = np.repeat(np.arange(len(s)), num)
     frac = (np.arange(len(idx)) - np.repeat(np.cumsum(num) - num, num)) / np.repeat(num, num)
     out = s[idx] + seg[idx] * frac[:, None]
-    return np.concatenate([out, *last_vertices], 0)
+    return np.concatenate([out, last], 0)
 
 
 def box_outline_points(boxes: np.ndarray, step_m: float) -> np.ndarray:
     """Points at most ``step_m`` apart along the outlines of boxes ``(M, 5)``, ``(P, 2)``; corners kept."""
+    return _box_outline_points(boxes, step_m)[0]
+
+
+def _box_outline_points(boxes: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`box_outline_points` and the ``(P,)`` index of the box each point belongs to."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
     if len(boxes) == 0:
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros(0, np.int64)
     corners = box_corners(boxes)  # (M, 4, 2)
     s = corners.reshape(-1, 2)
     e = np.roll(corners, -1, axis=1).reshape(-1, 2)
@@ -232,7 +248,7 @@ def box_outline_points(boxes: np.ndarray, step_m: float) -> np.ndarray:
     num = np.maximum(np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / step_m).astype(np.int64), 1)
     idx = np.repeat(np.arange(len(s)), num)
     frac = (np.arange(len(idx)) - np.repeat(np.cumsum(num) - num, num)) / np.repeat(num, num)
-    return s[idx] + seg[idx] * frac[:, None]
+    return s[idx] + seg[idx] * frac[:, None], idx // 4
 
 
 # --------------------------------------------------------------------------------------------
@@ -364,9 +380,16 @@ class SampleObstacles:
 
 
 def map_obstacle_points(
-    sample: Sample, config: CorridorConfig = PAPER, touched: np.ndarray | None = None
+    sample: Sample,
+    config: CorridorConfig = PAPER,
+    touched: np.ndarray | None = None,
+    window: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Static obstacle points (curbs, untouched dividers, crosswalks if on), sample's ego frame.
+
+    Args:
+        touched: the result of :func:`touched_lane_dividers`, when already known.
+        window: only map segments meeting this box ``[xmin, xmax, ymin, ymax]`` are sampled.
 
     Returns:
         ``(points (M, 2), kind (M,) int8)``.
@@ -374,17 +397,17 @@ def map_obstacle_points(
     parts, kinds = [], []
     step = config.delta_obs_m
     if config.use_curbs:
-        p = sample_polylines(sample.map.road_boundary, step)
+        p = sample_polylines(sample.map.road_boundary, step, window=window)
         parts.append(p)
         kinds.append(np.full(len(p), ObstacleKind.CURB, np.int8))
     if config.use_lane_dividers and sample.map.lane_divider.num_lines:
         if touched is None:
             touched = touched_lane_dividers(sample, config)
-        p = sample_polylines(sample.map.lane_divider, step, keep=~touched)
+        p = sample_polylines(sample.map.lane_divider, step, keep=~touched, window=window)
         parts.append(p)
         kinds.append(np.full(len(p), ObstacleKind.LANE_DIVIDER, np.int8))
     if config.use_crosswalks:
-        p = sample_polylines(sample.map.crosswalk, step)
+        p = sample_polylines(sample.map.crosswalk, step, window=window)
         parts.append(p)
         kinds.append(np.full(len(p), ObstacleKind.CROSSWALK, np.int8))
     if not parts:
@@ -416,28 +439,34 @@ def sample_obstacles(sample: Sample, config: CorridorConfig = PAPER) -> SampleOb
         if (config.use_lane_dividers and sample.map.lane_divider.num_lines)
         else np.zeros(sample.map.lane_divider.num_lines, bool)
     )
-    map_pts, map_kind = map_obstacle_points(sample, config, touched)
     bounds = config.bounds
-    half_diag = float(np.hypot(bounds[1], bounds[3]))
     valid = sample.ego_future_valid.copy()
     poses = sample.ego_future
-    if valid.any() and len(map_pts):
-        # Keep map points that can be in some step's region (cheap pre-crop).
+    if valid.any():
+        # Only map segments that can reach some step's region are sampled.
+        half_diag = float(np.hypot(bounds[1] - bounds[0], bounds[3] - bounds[2]) / 2)
         lo = poses[valid, :2].min(0) - half_diag
         hi = poses[valid, :2].max(0) + half_diag
-        near = (map_pts >= lo).all(1) & (map_pts <= hi).all(1)
-        map_pts, map_kind = map_pts[near], map_kind[near]
+        window = np.array([lo[0], hi[0], lo[1], hi[1]])
+        map_pts, map_kind = map_obstacle_points(sample, config, touched, window)
+    else:
+        map_pts, map_kind = np.zeros((0, 2)), np.zeros(0, np.int8)
     if config.use_agents and sample.num_agents:
         use_agent = np.isin(sample.agent_category, config.agent_category_ids())
     else:
         use_agent = np.zeros(sample.num_agents, bool)
+    # Agent outlines of all steps at once; ``box_step`` says which step each box is at.
+    sel_agent, sel_step = np.nonzero(use_agent[:, None] & sample.agent_valid[:, 1:] & valid[None, :])
+    agent_pts_all, owner = _box_outline_points(
+        sample.agent_boxes[sel_agent, sel_step + 1], config.delta_obs_m
+    )
+    point_step = sel_step[owner] + 1
     out_pts, out_kind, counts = [], [], []
     for t in range(1, num_future + 1):
         if not valid[t - 1]:
             counts.append(0)
             continue
-        sel = use_agent & sample.agent_valid[:, t]
-        agent_pts = box_outline_points(sample.agent_boxes[sel, t], config.delta_obs_m)
+        agent_pts = agent_pts_all[point_step == t]
         pts = np.concatenate([agent_pts, map_pts], 0)
         kind = np.concatenate([np.full(len(agent_pts), ObstacleKind.AGENT, np.int8), map_kind])
         local = local_from_global_points(pts, poses[t - 1])
