@@ -207,6 +207,16 @@ def test_corrupt_and_missing_inputs_are_reported_and_skipped(scenario_files, tmp
     ]
 
 
+def test_duplicate_scene_ids_are_reported(scenario_files, tmp_path):
+    twin = tmp_path / "twin.pkl"
+    twin.write_bytes(scenario_files[0].read_bytes())  # same scene id, another file
+    out = tmp_path / "dup.parquet"
+    summary = annotate_to_file([scenario_files[0], twin, scenario_files[0]], out, PAPER)
+    assert [Path(f["input"]).name for f in summary.data["failed"]] == ["twin.pkl"]
+    assert "duplicate scene id" in summary.data["failed"][0]["reason"]
+    assert load_annotations(out).num_samples == 41
+
+
 def test_output_guard_and_config_mismatch(clean_run, scenario_files, tmp_path):
     out = tmp_path / "o.parquet"
     annotate_to_file(scenario_files[:1], out, PAPER)

@@ -632,11 +632,15 @@ def annotate_to_file(
         progress(None, 0, total)
 
     def jobs() -> Iterator[_Job]:
+        seen: set[str] = set()
         for item in inputs:  # consumed lazily: a scene stream is never held in memory at once
             if isinstance(item, Scene):
-                yield _Job(key=f"scene:{item.scene_id}", scene=item)
+                job = _Job(key=f"scene:{item.scene_id}", scene=item)
             else:
-                yield _Job(key=str(Path(item).resolve()), path=str(item))
+                job = _Job(key=str(Path(item).resolve()), path=str(item))
+            if job.key not in seen:  # the same input twice is annotated once
+                seen.add(job.key)
+                yield job
 
     compile_s = compile_kernels()  # before forking, so workers share the compiled kernels
     reports: list[SceneReport] = []
@@ -649,20 +653,30 @@ def annotate_to_file(
 
     # Merge: previous rows + every part file with this config.
     t_merge = time.perf_counter()
-    tables, scenes_meta = [], {}
+    tables, scenes_meta, merged_ids = [], {}, {}
     if previous is not None:
         tables.append(pq.read_table(output).replace_schema_metadata(None))
         for s in previous.metadata.get("cordriver.scenes", []):
             scenes_meta[s["input"]] = s
-    for part in sorted(parts_dir.glob("*.parquet")):
-        got = _read_part(part, config_hash)
-        if got is None:
-            continue
-        table, smeta = got
+            merged_ids[s["scene_id"]] = s["input"]
+    parts = [
+        got for part in parts_dir.glob("*.parquet") if (got := _read_part(part, config_hash)) is not None
+    ]
+    for table, smeta in sorted(parts, key=lambda got: (got[1]["scene_id"], got[1]["input"])):
         if smeta["input"] in scenes_meta:  # already merged from the previous output
+            continue
+        if smeta["scene_id"] in merged_ids:  # rows are keyed by scene id: keep the input sorting first
+            reports.append(
+                SceneReport(
+                    smeta["input"],
+                    smeta["scene_id"],
+                    error=f"duplicate scene id {smeta['scene_id']!r}, kept {merged_ids[smeta['scene_id']]}",
+                )
+            )
             continue
         tables.append(table)
         scenes_meta[smeta["input"]] = smeta
+        merged_ids[smeta["scene_id"]] = smeta["input"]
     merged = pa.concat_tables(tables) if tables else _to_table(_empty_corridors(config.num_future))
     if merged.num_rows:
         merged = merged.sort_by([("scene_id", "ascending"), ("keyframe", "ascending")])
