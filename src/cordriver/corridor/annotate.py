@@ -577,7 +577,8 @@ def annotate_to_file(
 
     Args:
         inputs: file paths (already expanded; see ``cordriver.sources.scenarionet.expand_paths``)
-            and/or scenes.
+            and/or scenes; the same input twice is annotated once; of two inputs with the same
+            scene id the one whose input sorts first is kept and the other reported as failed.
         output: the ``.parquet`` file to write.
         config: the annotation config; resuming with a different config is an error.
         workers: processes; 1 runs in this process.
@@ -627,6 +628,8 @@ def annotate_to_file(
             got = _read_part(part, config_hash)
             if got is not None:
                 done_keys.add(got[1]["input"])
+    if isinstance(inputs, (str, os.PathLike, Scene)):
+        inputs = [inputs]
     total = len(inputs) if hasattr(inputs, "__len__") else None
     if progress:
         progress(None, 0, total)
