@@ -40,10 +40,15 @@ def run(args) -> int:
 
     from cordriver.corridor.annotate import annotate_to_file
     from cordriver.corridor.obstacles import PRESETS, load_config
+    from cordriver.sources.nuscenes import scenes_from_cli_args
 
     try:
         config = load_config(args.config) if args.config else PRESETS[args.preset]
-        inputs = expand_inputs(args.inputs)
+        nuscenes = scenes_from_cli_args(args)  # None unless --source nuscenes
+        if nuscenes is None and not args.inputs:
+            err("error: give INPUT files (or --source nuscenes --dataroot DIR)")
+            return 1
+        inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
@@ -109,7 +114,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "inputs",
-        nargs="+",
+        nargs="*",
         metavar="INPUT",
         help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
     )
@@ -131,4 +136,7 @@ def register(subparsers) -> None:
     )
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="named config (default paper)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    from cordriver.sources.nuscenes import add_cli_arguments
+
+    add_cli_arguments(p)  # --source nuscenes --dataroot DIR --version V --split S
     p.set_defaults(func=run)
