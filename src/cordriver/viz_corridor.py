@@ -115,10 +115,14 @@ def draw_corridor(
     for t, box in enumerate(sample.ego_footprints(), start=1):
         if sample.ego_future_valid[t - 1]:
             draw_box(ax, box, colors[t - 1], alpha=0.9, fill=False, lw=1.0, zorder=5)
-    if view_range_m is None:
+    if view_range_m is None:  # fit the rectangles, the ego, and the drawn obstacle points
         pts = [np.zeros((1, 2))] + [box_corners(corridor[t - 1]) for t in valid_steps]
+        if obstacles is not None:
+            pts += [
+                obstacles.step_points_in_sample_frame(t) for t in steps or () if obstacles.step_valid[t - 1]
+            ]
         allp = np.concatenate(pts, 0)
-        lo, hi = allp.min(0) - 5.0, allp.max(0) + 5.0
+        lo, hi = allp.min(0) - 2.0, allp.max(0) + 2.0
         view_range_m = (lo[0], hi[0], lo[1], hi[1])
     x0, x1, y0, y1 = view_range_m
     ax.set_xlim(-y1, -y0)
@@ -129,7 +133,7 @@ def draw_corridor(
     ax.set_title(title or f"corridor of {sample.sample_id}")
     handles, labels = ax.get_legend_handles_labels()
     unique = dict(zip(labels, handles, strict=False))
-    ax.legend(unique.values(), unique.keys(), loc="upper left", fontsize=7, framealpha=0.8)
+    ax.legend(unique.values(), unique.keys(), loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     return ax
 
 
