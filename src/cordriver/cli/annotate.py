@@ -57,6 +57,7 @@ def run(args) -> int:
     def progress(report, done, total):
         nonlocal bar
         if bar is None:
+            tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked after this
             bar = tqdm(
                 total=total, initial=done, unit="scene", desc="annotate", file=sys.stderr, disable=args.quiet
             )
