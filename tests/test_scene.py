@@ -132,9 +132,9 @@ def test_real_samples_are_plausible(real_scenes):
             # Moving forward: the path heads along +x (nuScenes ego never reverses here).
             if sample.speed_mps > 3.0:
                 assert fut[-1, 0] > 0
-            # Agents at t0 are valid and boxes have positive size.
-            assert sample.agent_valid[:, 0].all()
-            assert (sample.agent_boxes[:, 0, 3:] > 0).all()
+            # Every kept agent exists at some step, and valid boxes have positive size.
+            assert sample.agent_valid.any(1).all()
+            assert (sample.agent_boxes[sample.agent_valid][:, 3:] > 0).all()
             # The map is cropped to the configured range around the ego.
             if sample.map.road_boundary.num_lines:
                 assert np.abs(sample.map.road_boundary.points).min() < 100
@@ -156,3 +156,22 @@ def test_sample_future_matches_scene(real_scenes):
 def test_make_sample_rejects_bad_keyframe(real_scenes):
     with pytest.raises(InputError, match="out of range"):
         make_sample(real_scenes[0], 999)
+
+
+def test_agents_appearing_later_are_kept(real_scenes):
+    from cordriver.scene import SampleConfig
+
+    appearing = 0
+    for scene in real_scenes:
+        for k in scene.planning_keyframes():
+            every = make_sample(scene, int(k))
+            current = make_sample(scene, int(k), SampleConfig(agents="current"))
+            assert current.agent_valid[:, 0].all()
+            assert set(current.agent_ids) == {a for a, v in zip(every.agent_ids, every.agent_valid[:, 0], strict=True) if v}
+            appearing += int((~every.agent_valid[:, 0]).sum())
+            # The scene's own validity decides: an agent kept for a later step is valid there.
+            steps = scene.keyframes[k : k + 7]
+            for a, agent_id in enumerate(every.agent_ids):
+                i = scene.agents.ids.index(agent_id)
+                assert every.agent_valid[a].tolist() == scene.agents.valid[i, steps].tolist()
+    assert appearing > 0

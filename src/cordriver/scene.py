@@ -323,10 +323,16 @@ class SampleConfig:
     map_half_width_m: float = 50.0  # map crop along ego y, metres
     path_window_s: tuple[float, float] = (-5.0, 5.0)  # full-rate ego path kept (paper T_ego)
     command_threshold_m: float = 2.0  # lateral offset at 3 s for a turn command (VAD converter)
+    # Which agents a sample keeps: "any" = valid at some step 0..F (objects that appear later
+    # are obstacles too, as the paper's annotation and BEV-Planner's metric need), or
+    # "current" = valid at step 0 only (VAD's and CorDriver's t0 agent set).
+    agents: str = "any"
 
     def __post_init__(self) -> None:
         if self.num_future < 1 or self.num_history < 0:
             raise ValueError(f"SampleConfig: num_future >= 1 and num_history >= 0 required, got {self.num_future}, {self.num_history}")
+        if self.agents not in ("any", "current"):
+            raise ValueError(f"SampleConfig.agents must be 'any' or 'current', got {self.agents!r}")
         if self.path_window_s[0] > 0 or self.path_window_s[1] < 0:
             raise ValueError(f"SampleConfig.path_window_s must contain 0, got {self.path_window_s}")
 
@@ -349,9 +355,11 @@ class Sample:
             ego_path_time_s ``(W,)`` relative to the keyframe.
         speed_mps, accel_mps2, yaw_rate_radps: ego status at the keyframe, from the log.
         command: :class:`DrivingCommand` from the logged future.
-        agent_ids, agent_category ``(A,)``, agent_source_category: agents valid at step 0.
-        agent_boxes: ``(A, F + 1, 5)`` boxes at steps 0..F; agent_valid ``(A, F + 1)`` bool.
-        agent_velocity: ``(A, 2)`` m/s at step 0, ego frame.
+        agent_ids, agent_category ``(A,)``, agent_source_category: agents valid at some step
+            0..F (``SampleConfig.agents="any"``) or at step 0 (``"current"``).
+        agent_boxes: ``(A, F + 1, 5)`` boxes at steps 0..F, zeros where invalid;
+            agent_valid ``(A, F + 1)`` bool (``agent_valid[:, 0]`` is the t0 agent set).
+        agent_velocity: ``(A, 2)`` m/s at step 0, ego frame (zeros for agents absent at t0).
         map: map layers cropped to the configured range, ego frame.
         vehicle: ego vehicle parameters.
     """
@@ -521,13 +529,14 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     agents = scene.agents
     fut_steps_all = kf[np.clip(keyframe + np.arange(0, config.num_future + 1), 0, len(kf) - 1)]
     in_scene = (keyframe + np.arange(0, config.num_future + 1)) < len(kf)
-    present = agents.valid[:, step] if agents.num_agents else np.zeros(0, bool)
+    valid_all = agents.valid[:, fut_steps_all] & in_scene[None, :]
+    present = valid_all.any(1) if config.agents == "any" else valid_all[:, 0]
     idx = np.flatnonzero(present)
     boxes = ego_from_global(agents.boxes[idx][:, fut_steps_all], pose, "boxes")
-    valid = agents.valid[idx][:, fut_steps_all] & in_scene[None, :]
+    valid = valid_all[idx]
     boxes = np.where(valid[..., None], boxes, 0.0)
     c, s = np.cos(pose[2]), np.sin(pose[2])
-    v = agents.velocity[idx, step]
+    v = np.where(valid[:, :1], agents.velocity[idx, step], 0.0)
     agent_velocity = np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1) if len(idx) else np.zeros((0, 2))
 
     local_map = scene.map.map_each(lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(config.map_half_length_m, config.map_half_width_m))
