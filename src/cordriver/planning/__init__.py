@@ -1,0 +1,43 @@
+"""Planning: kinematic bicycle dynamics and the differentiable corridor QP layer."""
+
+from cordriver.planning.dynamics import (
+    LinearModel,
+    Nominal,
+    constant_control_nominal,
+    linearize,
+    nominal_from_controls,
+    reference_nominal,
+    rollout,
+    step,
+)
+from cordriver.planning.qp import (
+    OFFICIAL,
+    PAPER,
+    CorridorQP,
+    CorridorQPConfig,
+    CorridorQPInfo,
+    CorridorQPOutput,
+    ExportedQP,
+    Status,
+    row_layout,
+)
+
+__all__ = [
+    "OFFICIAL",
+    "PAPER",
+    "CorridorQP",
+    "CorridorQPConfig",
+    "CorridorQPInfo",
+    "CorridorQPOutput",
+    "ExportedQP",
+    "LinearModel",
+    "Nominal",
+    "Status",
+    "constant_control_nominal",
+    "linearize",
+    "nominal_from_controls",
+    "reference_nominal",
+    "rollout",
+    "row_layout",
+    "step",
+]

@@ -1,0 +1,351 @@
+"""Pure-torch backend of :class:`~cordriver.planning.qp.CorridorQP` (batched, CPU or CUDA).
+
+The QP data is built with differentiable torch operations (autograd carries the gradient
+from ``P, q, G, h`` back to the layer inputs); the QP itself is solved by a batched
+primal-dual interior-point method with the same algorithm as the numba backend, wrapped in
+:class:`QPFunction` whose backward is the active-set implicit-KKT adjoint with minimum-norm
+multipliers. All arithmetic is float64 (the caller casts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from cordriver.planning import _ipm_numba as nb
+from cordriver.planning.dynamics import Nominal, linearize
+
+IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER, IPM_NUMERICAL = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class TorchStructure:
+    """Problem structure as tensors on one device (float64 / int64)."""
+
+    N: int
+    dt: float
+    L: float
+    amax: float
+    dmax: float
+    rate: float
+    vmin: float
+    vmax: float
+    rate_first: bool
+    yaw_mode: int
+    rate_weight: tuple[float, float]
+    track_steps: torch.Tensor  # (T,)
+    knot_w: torch.Tensor  # (T,)
+    track_comps: tuple[int, ...]
+    corr_steps: torch.Tensor  # (Kc,)
+    corners: torch.Tensor  # (4, 2)
+
+
+def condense(nominal: Nominal, s: TorchStructure):
+    """``Sx (B, N+1, 4, 4)``, ``Su (B, N+1, 4, 2N)``, ``w (B, N+1, 4)`` of the affine model."""
+    lin = linearize(nominal, s.dt, s.L)
+    Bsz = lin.A.shape[0]
+    n = 2 * s.N
+    dtype, dev = lin.A.dtype, lin.A.device
+    Sx = [torch.eye(4, dtype=dtype, device=dev).expand(Bsz, 4, 4)]
+    Su = [torch.zeros(Bsz, 4, n, dtype=dtype, device=dev)]
+    w = [torch.zeros(Bsz, 4, dtype=dtype, device=dev)]
+    for t in range(s.N):
+        A = lin.A[:, t]
+        Sx.append(A @ Sx[-1])
+        Su.append(A @ Su[-1] + F.pad(lin.B[:, t], (2 * t, n - 2 * t - 2)))
+        w.append((A @ w[-1].unsqueeze(-1)).squeeze(-1) + lin.c[:, t])
+    return torch.stack(Sx, 1), torch.stack(Su, 1), torch.stack(w, 1)
+
+
+def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
+    """QP data ``(P, q, G, h, const, Sx, Su, Xc)`` of a batch; differentiable in every input."""
+    Sx, Su, w = condense(nominal, s)
+    Bsz = x0.shape[0]
+    n = 2 * s.N
+    dtype, dev = x0.dtype, x0.device
+    Xc = (Sx @ x0[:, None, :, None]).squeeze(-1) + w  # (B, N+1, 4)
+    comps = [c for c in s.track_comps if c < ref.shape[-1]]
+    ts = s.track_steps
+    M = Su[:, ts][:, :, comps]  # (B, T, C, n)
+    e0 = Xc[:, ts][:, :, comps] - ref[..., comps]
+    W = s.knot_w[None, :, None] * Qw[:, None, comps]
+    P = 2.0 * torch.einsum("btc,btca,btcd->bad", W, M, M)
+    q = 2.0 * torch.einsum("btc,btc,btca->ba", W, e0, M)
+    const = (W * e0 * e0).sum((1, 2))
+    P = P + torch.diag_embed(2.0 * Rw.repeat(1, s.N))
+    rw = torch.tensor(s.rate_weight, dtype=dtype, device=dev)
+    if bool((rw != 0).any()):
+        Dm = torch.eye(n, dtype=dtype, device=dev) - torch.diag(torch.ones(n - 2, dtype=dtype, device=dev), -2)
+        Wr = torch.diag(rw.repeat(s.N))
+        P = P + 2.0 * Dm.T @ Wr @ Dm
+        q = q - 2.0 * F.pad(rw * uprev, (0, n - 2))
+        const = const + (rw * uprev * uprev).sum(-1)
+    # constant rows: box and steering rate
+    eye = torch.eye(n, dtype=dtype, device=dev)
+    acc_rows, st_rows = eye[0::2], eye[1::2]
+    t_first = 0 if s.rate_first else 1
+    rate_rows = st_rows[t_first:] - torch.cat([torch.zeros(1, n, dtype=dtype, device=dev), st_rows[:-1]])[t_first:]
+    Gc = torch.cat([acc_rows, -acc_rows, st_rows, -st_rows, rate_rows, -rate_rows]).expand(Bsz, -1, -1)
+    N = s.N
+    nr = N - t_first
+    dr = s.rate * s.dt
+    box_h = torch.tensor([s.amax] * 2 * N + [s.dmax] * 2 * N, dtype=dtype, device=dev).expand(Bsz, -1)
+    rate_h = torch.full((Bsz, nr), dr, dtype=dtype, device=dev)
+    if t_first == 0:
+        first = F.pad(uprev[:, 1:2], (0, nr - 1))
+        h_rate = torch.cat([rate_h + first, rate_h - first], 1)
+    else:
+        h_rate = torch.cat([rate_h, rate_h], 1)
+    G_speed = torch.cat([Su[:, 1:, 3], -Su[:, 1:, 3]], 1)
+    h_speed = torch.cat([s.vmax - Xc[:, 1:, 3], -s.vmin + Xc[:, 1:, 3]], 1)
+    # corridor rows
+    cs = s.corr_steps
+    if s.yaw_mode == 0:
+        th = nominal.states[:, cs, 2]
+    else:
+        th = torch.zeros(Bsz, cs.numel(), dtype=dtype, device=dev)
+    ct, st = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (B, Kc, 1)
+    lx, ly = s.corners[:, 0], s.corners[:, 1]
+    Rc = torch.stack([ct * lx - st * ly, st * lx + ct * ly], -1)  # (B, Kc, 4, 2)
+    dRc = torch.stack([-st * lx - ct * ly, ct * lx - st * ly], -1)
+    Xk = Xc[:, cs]  # (B, Kc, 4)
+    pt = Xk[:, :, None, :2] + Rc + dRc * (Xk[:, :, None, 2:3] - th[..., None, None])
+    psi = corr[..., 2]
+    c, sn = torch.cos(psi), torch.sin(psi)
+    nrm = torch.stack(
+        [torch.stack([c, sn], -1), torch.stack([-c, -sn], -1), torch.stack([-sn, c], -1), torch.stack([sn, -c], -1)],
+        -2,
+    )  # (B, Kc, 4, 2)
+    half = torch.stack([corr[..., 3], corr[..., 3], corr[..., 4], corr[..., 4]], -1) * 0.5
+    b = (nrm * corr[..., None, :2]).sum(-1) + half  # (B, Kc, 4)
+    Suk = Su[:, cs]  # (B, Kc, 4, n)
+    E = Suk[:, :, None, 0:2, :] + dRc[..., None] * Suk[:, :, None, 2:3, :]  # (B, Kc, 4c, 2, n)
+    G_corr = torch.einsum("bkjx,bkcxa->bkcja", nrm, E).reshape(Bsz, -1, n)
+    h_corr = (b[:, :, None, :] - torch.einsum("bkjx,bkcx->bkcj", nrm, pt)).reshape(Bsz, -1)
+    G = torch.cat([Gc, G_speed, G_corr], 1)
+    h = torch.cat([box_h, h_rate, h_speed, h_corr], 1)
+    return P, q, G, h, const, Sx, Su, Xc
+
+
+# ----------------------------------------------------------------------------------------------
+# batched interior point
+# ----------------------------------------------------------------------------------------------
+def _chol_factor(M):
+    L, info = torch.linalg.cholesky_ex(M)
+    bad = info != 0
+    if bool(bad.any()):
+        reg = 1e-12 * M.diagonal(dim1=-2, dim2=-1).amax(-1)
+        M2 = M + torch.diag_embed(reg[:, None].expand(-1, M.shape[-1]) * bad[:, None])
+        L, info = torch.linalg.cholesky_ex(M2)
+        bad = info != 0
+        if bool(bad.any()):
+            eye = torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+            L = torch.where(bad[:, None, None], eye, L)
+    return L, bad
+
+
+def _max_step(x, dx, mask=None):
+    ratio = torch.where(dx < 0, -x / torch.where(dx < 0, dx, -torch.ones_like(dx)), torch.full_like(x, 1e300))
+    if mask is not None:
+        ratio = torch.where(mask, ratio, torch.full_like(ratio, 1e300))
+    return ratio.amin(-1)
+
+
+def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int):
+    """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve`.
+
+    Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
+    """
+    Bsz, m, n = G.shape
+    dtype, dev = G.dtype, G.device
+    Gt = G.transpose(1, 2)
+    sm = soft[None, :].expand(Bsz, m) if use_soft else torch.zeros(Bsz, m, dtype=torch.bool, device=dev)
+    smf = sm.to(dtype)
+    ms = smf.sum(-1)
+    hn = h.abs().amax(-1)
+    qn = q.abs().amax(-1)
+
+    def bmv(A, x):
+        return (A @ x.unsqueeze(-1)).squeeze(-1)
+
+    L, bad = _chol_factor(P + Gt @ G)
+    z = torch.cholesky_solve((bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
+    r = h - bmv(G, z)
+    sig = torch.where(sm, r.neg().clamp_min(0) + 1.0, torch.zeros_like(r))
+    s = r + sig
+    lam = -r
+    smin = s.amin(-1, keepdim=True)
+    s = s + torch.where(smin <= 1e-8, 1.0 - smin, torch.zeros_like(smin))
+    lmin = lam.amin(-1, keepdim=True)
+    lam = lam + torch.where(lmin <= 1e-8, 1.0 - lmin, torch.zeros_like(lmin))
+    lsig = torch.where(sm, (rho + mus * sig - lam).clamp_min(1.0), torch.zeros_like(lam))
+    one = torch.ones_like(sig)
+    status = torch.full((Bsz,), IPM_MAX_ITER, dtype=torch.int64, device=dev)
+    status[bad] = IPM_NUMERICAL
+    iters = torch.full((Bsz,), max_iter, dtype=torch.int64, device=dev)
+    done = bad.clone()
+    for it in range(max_iter + 1):
+        Gz = bmv(G, z)
+        Pz = bmv(P, z)
+        Gl = bmv(Gt, lam)
+        rz = Pz + q + Gl
+        dscale = torch.maximum(qn, torch.maximum(Pz.abs().amax(-1), Gl.abs().amax(-1)))
+        rp = Gz + s - h - smf * sig
+        rsg = smf * (rho + mus * sig - lam - lsig)
+        gap = (s * lam).sum(-1) + (smf * sig * lsig).sum(-1)
+        obj = (z * (0.5 * Pz + q)).sum(-1) + (smf * sig * (rho + 0.5 * mus * sig)).sum(-1)
+        pres, dres, sres = rp.abs().amax(-1), rz.abs().amax(-1), rsg.abs().amax(-1)
+        finite = torch.isfinite(gap) & torch.isfinite(pres) & torch.isfinite(dres)
+        numfail = ~finite & ~done
+        status[numfail] = IPM_NUMERICAL
+        iters[numfail] = it
+        done = done | numfail
+        conv = (
+            (pres <= tol * (1 + hn))
+            & (dres <= tol * (1 + dscale))
+            & (sres <= tol * (1 + rho))
+            & (gap <= tol)
+            & ~done
+        )
+        status[conv] = IPM_CONVERGED
+        iters[conv] = it
+        done = done | conv
+        if not use_soft and it >= 2:
+            lsum = lam.sum(-1)
+            cert = (h * lam).sum(-1) + (bmv(Gt, lam).abs() * zb).sum(-1)
+            inf = (cert < -1e-9 * lsum * (1 + hn)) & ~done
+            status[inf] = IPM_INFEASIBLE
+            iters[inf] = it
+            done = done | inf
+        if bool(done.all()) or it == max_iter:
+            break
+        mu = gap / (m + ms)
+        D = lam / s
+        sig_safe = torch.where(sm, sig, one)
+        dsg = torch.where(sm, lsig / sig_safe, torch.zeros_like(sig))
+        kap = mus + dsg + D
+        Dt = torch.where(sm, D * (mus + dsg) / kap, D)
+        L, bad = _chol_factor(P + Gt @ (Dt.unsqueeze(-1) * G))
+        nb_ = bad & ~done
+        status[nb_] = IPM_NUMERICAL
+        iters[nb_] = it
+        done = done | nb_
+
+        def newton(rc1, rc2):
+            base = D * rp - rc1 / s
+            tt = base - rsg - rc2 / sig_safe
+            xi = torch.where(sm, base - D * tt / kap, base)
+            dz = torch.cholesky_solve((-rz - bmv(Gt, xi)).unsqueeze(-1), L).squeeze(-1)
+            Gdz = bmv(G, dz)
+            dsig = torch.where(sm, (D * Gdz + tt) / kap, torch.zeros_like(tt))
+            dlam = D * (Gdz - dsig + rp) - rc1 / s
+            dlsig = torch.where(sm, (-rc2 - lsig * dsig) / sig_safe, torch.zeros_like(tt))
+            ds = (-rc1 - s * dlam) / lam
+            return dz, dlam, ds, dsig, dlsig
+
+        def step_len(ds, dlam, dsig, dlsig):
+            a = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+            if use_soft:
+                a = torch.minimum(a, torch.minimum(_max_step(sig, dsig, sm), _max_step(lsig, dlsig, sm)))
+            return a
+
+        rc1 = s * lam
+        rc2 = smf * sig * lsig
+        dz_a, dlam_a, ds_a, dsig_a, dlsig_a = newton(rc1, rc2)
+        alpha = step_len(ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
+        gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
+            smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
+        ).sum(-1)
+        sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(0.0, 1.0)
+        rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
+        rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
+        dz, dlam, ds, dsig, dlsig = newton(rc1, rc2)
+        eta = (1.0 - 10.0 * mu / (1.0 + obj.abs() / (m + ms))).clamp(0.99, 0.9999)
+        alpha = (eta * step_len(ds, dlam, dsig, dlsig)).clamp(max=1.0)
+        alpha = torch.where(done, torch.zeros_like(alpha), alpha)[:, None]
+        z = z + alpha * dz
+        s = s + alpha * ds
+        lam = lam + alpha * dlam
+        sig = sig + alpha * dsig
+        lsig = lsig + alpha * dlsig
+    return z, s, lam, sig, lsig, status, iters
+
+
+def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float, n_refine: int):
+    """Batched twin of :func:`cordriver.planning._ipm_numba.kkt_backward`; returns ``(dz, nu, lam_eff)``."""
+    Bsz, m, n = G.shape
+    typ2 = soft_used & (sig > lsig)
+    typ1 = ~typ2 & (s <= lam)
+    dmax = P.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
+    eps = eps_rel * dmax
+    d = torch.where(typ1, 1.0 / eps[:, None], torch.where(typ2, torch.full_like(s, mus), torch.zeros_like(s)))
+    Gt = G.transpose(1, 2)
+    L, _ = _chol_factor(P + Gt @ (d.unsqueeze(-1) * G))
+    nu = torch.zeros_like(s)
+    t1 = typ1.to(s.dtype)
+    dz = torch.zeros_like(g)
+    for _ in range(n_refine):
+        dz = torch.cholesky_solve((-g - (Gt @ nu.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L).squeeze(-1)
+        nu = nu + t1 * (G @ dz.unsqueeze(-1)).squeeze(-1) / eps[:, None]
+    Gdz = (G @ dz.unsqueeze(-1)).squeeze(-1)
+    nu = torch.where(typ2, mus * Gdz, torch.where(typ1, nu, torch.zeros_like(nu)))
+    lam_eff = torch.where(typ1 | typ2, lam, torch.zeros_like(lam))
+    return dz, nu, lam_eff
+
+
+class QPFunction(torch.autograd.Function):
+    """``z*(P, q, G, h)`` with hard rows, re-solved with slack on ``soft`` rows where needed.
+
+    ``forward(P, q, G, h, soft, zb, settings)`` returns ``(z, status, iters, used_soft, sig)``;
+    only ``z`` is differentiable. ``settings = (rho, mus, tol, max_iter, eps_rel, n_refine)``.
+    """
+
+    @staticmethod
+    def forward(ctx, P, q, G, h, soft, zb, settings):
+        rho, mus, tol, max_iter, eps_rel, n_refine = settings
+        z, s, lam, sig, lsig, st, it = ipm_solve(P, q, G, h, soft, zb, False, rho, mus, tol, max_iter)
+        status = torch.where(st == IPM_CONVERGED, nb.ST_SOLVED, nb.ST_FAILED)
+        used_soft = st != IPM_CONVERGED
+        if bool(used_soft.any()):
+            idx = used_soft.nonzero().squeeze(-1)
+            z2, s2, lam2, sig2, lsig2, st2, it2 = ipm_solve(
+                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter
+            )
+            z, s, lam, sig, lsig = (a.index_copy(0, idx, b) for a, b in ((z, z2), (s, s2), (lam, lam2),
+                                                                         (sig, sig2), (lsig, lsig2)))
+            it = it.index_add(0, idx, it2)
+            viol = ((G[idx] @ z2.unsqueeze(-1)).squeeze(-1) - h[idx]).amax(-1)
+            maxsig = torch.where(soft[None, :], sig2, torch.zeros_like(sig2)).amax(-1)
+            st_soft = torch.where(
+                st2 == IPM_CONVERGED,
+                torch.where((viol <= 1e-7) & (maxsig <= 1e-7), nb.ST_SOLVED, nb.ST_SLACK),
+                nb.ST_FAILED,
+            )
+            status = status.index_copy(0, idx, st_soft)
+        failed = status == nb.ST_FAILED
+        if bool(failed.any()):
+            z = torch.where(failed[:, None], torch.nan_to_num(z, 0.0, 0.0, 0.0).clamp(-zb, zb), z)
+        soft_used = used_soft[:, None] & soft[None, :]
+        ctx.save_for_backward(P, G, z, s, lam, sig, lsig, soft_used, failed)
+        ctx.mus, ctx.eps_rel, ctx.n_refine = mus, eps_rel, n_refine
+        ctx.mark_non_differentiable(status, it, used_soft)
+        return z, status, it, used_soft
+
+    @staticmethod
+    def backward(ctx, gz, _gs, _gi, _gu):
+        P, G, z, s, lam, sig, lsig, soft_used, failed = ctx.saved_tensors
+        if gz is None:
+            return (None,) * 7
+        dz, nu, lam_eff = kkt_adjoint(P, G, soft_used, ctx.mus, z, s, lam, sig, lsig, gz, ctx.eps_rel,
+                                      ctx.n_refine)
+        keep = (~failed).to(dz.dtype)
+        dz = dz * keep[:, None]
+        nu = nu * keep[:, None]
+        lam_eff = lam_eff * keep[:, None]
+        dP = 0.5 * (dz.unsqueeze(-1) * z.unsqueeze(-2) + z.unsqueeze(-1) * dz.unsqueeze(-2))
+        dq = dz
+        dG = lam_eff.unsqueeze(-1) * dz.unsqueeze(-2) + nu.unsqueeze(-1) * z.unsqueeze(-2)
+        dh = -nu
+        return dP, dq, dG, dh, None, None, None
