@@ -38,6 +38,7 @@ LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certifi
 TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and not worse
 POLISH_EPS = 1e-9  # proximal regularization of the polish, relative to max diag P
 POLISH_ITERS = 12
+POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
 
 # layer status codes (kept in sync with qp.Status)
 ST_SOLVED = 0
@@ -481,29 +482,13 @@ def _classify(soft, use_soft, s, lam, sig, lsig, typ):
 
 
 @njit(cache=True)
-def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter):
-    """Active-set polish: solve the equality-constrained QP of the identified active set.
-
-    Active rows become equalities, violated soft rows their local penalty, the rest are
-    dropped; the KKT system is solved by the same proximal iteration as the backward. The
-    result replaces ``z`` only if every hard row holds (to 1e-10 relative), violated rows stay
-    violated and the objective is not worse than the interior-point iterate's.
-
-    Returns:
-        ``(accepted, certified)``; certified: the polish multipliers also satisfy the sign
-        conditions (``0 <= nu``, and ``nu <= rho`` on soft rows), i.e. the polished point
-        meets the KKT conditions up to rounding and is optimal on its own.
-    """
+def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, eps, n_iter, zp, nu, S, d, qe, w, rhs, Gz):
+    """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
+    as their penalty ``rho v + mus/2 v^2``; proximal iteration, ``nu`` tends to the
+    minimum-norm multipliers. Returns False if the matrix is not positive definite."""
     n = P.shape[0]
     m = G.shape[0]
-    typ = np.zeros(m, np.int64)
-    _classify(soft, use_soft, s, lam, sig, lsig, typ)
-    dmax = 1.0
-    for a in range(n):
-        dmax = max(dmax, P[a, a])
-    eps = eps_rel * dmax
-    d = np.zeros(m)
-    qe = q.copy()
+    qe[:] = q
     for i in range(m):
         if typ[i] == 1:
             d[i] = 1.0 / eps
@@ -512,15 +497,13 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
             c = rho - mus * h[i]
             for a in range(lo[i], hi[i]):
                 qe[a] += c * G[i, a]
-    S = np.empty((n, n))
+        else:
+            d[i] = 0.0
     _form_normal(P, G, lo, hi, d, S)
     if not _chol(S, n):
-        return False, False
-    nu = np.zeros(m)
-    w = np.zeros(m)
-    rhs = np.empty(n)
-    zp = np.empty(n)
-    Gz = np.empty(m)
+        return False
+    for i in range(m):
+        nu[i] = 0.0
     for _k in range(n_iter):
         for i in range(m):
             w[i] = nu[i] - h[i] / eps if typ[i] == 1 else 0.0
@@ -532,45 +515,112 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
         for i in range(m):
             if typ[i] == 1:
                 nu[i] += (Gz[i] - h[i]) / eps
+    return True
+
+
+@njit(cache=True)
+def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter):
+    """Active-set polish of an interior-point iterate (a few primal-dual active-set rounds).
+
+    Start from the iterate's active set (``s <= lam``; violated soft rows ``sig > lsig``),
+    solve the equality-constrained QP, and move rows that contradict the KKT conditions
+    (violated inactive rows in, negative multipliers out, soft rows with multiplier above
+    ``rho`` to the penalty, penalty rows no longer violated back to equalities) until the
+    set is consistent: then the polished point satisfies the KKT conditions up to rounding
+    (certified). Otherwise the best feasible candidate that is not worse than the iterate
+    is kept (not certified).
+
+    Returns:
+        ``(accepted, certified)``; ``z`` is overwritten when accepted.
+    """
+    n = P.shape[0]
+    m = G.shape[0]
+    typ = np.zeros(m, np.int64)
+    _classify(soft, use_soft, s, lam, sig, lsig, typ)
+    dmax = 1.0
+    for a in range(n):
+        dmax = max(dmax, P[a, a])
+    eps = eps_rel * dmax
     hn = 0.0
     for i in range(m):
         hn = max(hn, abs(h[i]))
     ptol = 1e-10 * (1.0 + hn)
-    _gemv_rows(G, lo, hi, zp, Gz)
-    for i in range(m):
-        v = Gz[i] - h[i]
-        if not np.isfinite(v):
-            return False, False
-        if typ[i] == 2:
-            if v < -ptol:
-                return False, False
-        elif v > ptol:
-            return False, False
-    f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
+    S = np.empty((n, n))
+    d = np.zeros(m)
+    qe = np.empty(n)
+    w = np.zeros(m)
+    rhs = np.empty(n)
+    zp = np.empty(n)
+    nu = np.zeros(m)
+    Gz = np.empty(m)
+    zbest = np.empty(n)
     f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
-    if f_new > f_old + 1e-12 * (1.0 + abs(f_old)):
-        return False, False
-    numax = 0.0
-    for i in range(m):
-        if typ[i] == 1:
-            numax = max(numax, abs(nu[i]))
-    ntol = 1e-8 * (1.0 + numax)
-    certified = True
-    for i in range(m):
-        if typ[i] == 1:
-            if nu[i] < -ntol or (use_soft and soft[i] and nu[i] > rho + ntol):
-                certified = False
-    z[:] = zp
-    return True, certified
+    f_best = f_old + 1e-12 * (1.0 + abs(f_old))
+    have_best = False
+    certified = False
+    for _round in range(POLISH_ROUNDS):
+        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, eps, n_iter, zp, nu, S, d, qe, w, rhs, Gz):
+            break
+        numax = 0.0
+        for i in range(m):
+            if typ[i] == 1:
+                numax = max(numax, abs(nu[i]))
+        ntol = 1e-8 * (1.0 + numax)
+        _gemv_rows(G, lo, hi, zp, Gz)
+        feasible = True
+        changed = False
+        finite = True
+        for i in range(m):
+            v = Gz[i] - h[i]
+            if not np.isfinite(v):
+                finite = False
+                break
+            is_soft = use_soft and soft[i]
+            if typ[i] == 0:
+                if v > ptol:
+                    if not is_soft:
+                        feasible = False
+                    typ[i] = 1
+                    changed = True
+            elif typ[i] == 1:
+                if v > ptol and not is_soft:
+                    feasible = False
+                if nu[i] < -ntol:
+                    typ[i] = 0
+                    changed = True
+                elif is_soft and nu[i] > rho + ntol:
+                    typ[i] = 2
+                    changed = True
+            else:
+                if v < -ptol:
+                    typ[i] = 1
+                    changed = True
+        if not finite:
+            break
+        if feasible:
+            f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
+            if f_new <= f_best:
+                f_best = f_new
+                zbest[:] = zp
+                have_best = True
+                certified = not changed
+        if not changed:
+            break
+    if have_best:
+        z[:] = zbest
+        return True, certified
+    return False, False
 
 
 @njit(cache=True)
-def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig):
+def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig,
+              accept_loose=False):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
 
     Returns:
         ``(status, iterations)``: ``IPM_CONVERGED`` when the merit reached ``tol``, or when it
-        reached ``LOOSE_TOL`` and the polish is certified (or ``TIGHT_LOOSE_TOL`` and accepted).
+        reached ``LOOSE_TOL`` and the polish is certified (or ``TIGHT_LOOSE_TOL`` and accepted);
+        ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below ``LOOSE_TOL`` otherwise.
     """
     st, it, _merit = _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig,
                                lsig)
@@ -578,7 +628,10 @@ def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, POLISH_EPS,
                           POLISH_ITERS)
         if st == IPM_LOOSE:
-            st = IPM_CONVERGED if (ok and (cert or _merit <= TIGHT_LOOSE_TOL)) else IPM_MAX_ITER
+            if ok and (cert or _merit <= TIGHT_LOOSE_TOL):
+                st = IPM_CONVERGED
+            elif not accept_loose:
+                st = IPM_MAX_ITER
     return st, it
 
 
@@ -973,10 +1026,11 @@ def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_s
         if st == IPM_CONVERGED:
             status = ST_SOLVED
         else:
-            st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig)
+            st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig,
+                               True)
             iters += it
             used_soft = True
-            if st == IPM_CONVERGED:
+            if st == IPM_CONVERGED or st == IPM_LOOSE:
                 status = ST_SLACK
             else:
                 status = ST_FAILED

@@ -17,7 +17,14 @@ import torch.nn.functional as F
 from cordriver.planning import _ipm_numba as nb
 from cordriver.planning.dynamics import Nominal, linearize
 
-IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER, IPM_NUMERICAL = 0, 1, 2, 3
+IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER, IPM_NUMERICAL, IPM_LOOSE = 0, 1, 2, 3, 4
+LOOSE_TOL = nb.LOOSE_TOL
+TIGHT_LOOSE_TOL = nb.TIGHT_LOOSE_TOL
+STALL_ITERS = nb.STALL_ITERS
+POLISH_EPS = nb.POLISH_EPS
+POLISH_ITERS = nb.POLISH_ITERS
+POLISH_ROUNDS = nb.POLISH_ROUNDS
+N_NEWTON_REFINE = nb.N_NEWTON_REFINE
 
 
 @dataclass(frozen=True)
@@ -147,32 +154,105 @@ def _chol_factor(M):
 
 
 def _max_step(x, dx, mask=None):
-    ratio = torch.where(dx < 0, -x / torch.where(dx < 0, dx, -torch.ones_like(dx)), torch.full_like(x, 1e300))
+    neg = dx < 0
+    ratio = torch.where(neg, -x / torch.where(neg, dx, -torch.ones_like(dx)), torch.full_like(x, 1e300))
     if mask is not None:
         ratio = torch.where(mask, ratio, torch.full_like(ratio, 1e300))
     return ratio.amin(-1)
 
 
-def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int):
-    """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve`.
+def _bmv(A, x):
+    return (A @ x.unsqueeze(-1)).squeeze(-1)
+
+
+def _soft_objective(P, q, G, h, sm, rho, mus, z):
+    v = torch.where(sm, (_bmv(G, z) - h).clamp_min(0.0), torch.zeros_like(h))
+    return (z * (0.5 * _bmv(P, z) + q)).sum(-1) + (v * (rho + 0.5 * mus * v)).sum(-1)
+
+
+def classify(sm, s, lam, sig, lsig):
+    """Row types at an iterate: 0 inactive, 1 active, 2 violated soft row (as the numba twin)."""
+    typ2 = sm & (sig > lsig)
+    typ1 = ~typ2 & (s <= lam)
+    return torch.where(typ2, 2, torch.where(typ1, 1, 0))
+
+
+def _eq_solve(P, q, G, h, typ, rho, mus, eps, n_iter):
+    t1 = typ == 1
+    t2 = typ == 2
+    d = torch.where(t1, 1.0 / eps[:, None], torch.where(t2, torch.full_like(h, mus), torch.zeros_like(h)))
+    Gt = G.transpose(1, 2)
+    qe = q + _bmv(Gt, torch.where(t2, rho - mus * h, torch.zeros_like(h)))
+    L, bad = _chol_factor(P + Gt @ (d.unsqueeze(-1) * G))
+    nu = torch.zeros_like(h)
+    zp = torch.zeros_like(q)
+    for _ in range(n_iter):
+        w = torch.where(t1, nu - h / eps[:, None], torch.zeros_like(h))
+        zp = torch.cholesky_solve((-qe - _bmv(Gt, w)).unsqueeze(-1), L).squeeze(-1)
+        nu = nu + torch.where(t1, (_bmv(G, zp) - h) / eps[:, None], torch.zeros_like(h))
+    return zp, nu, bad
+
+
+def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, rounds):
+    """Batched twin of :func:`cordriver.planning._ipm_numba.polish`; returns ``(z, accepted, certified)``."""
+    typ = classify(sm, s, lam, sig, lsig)
+    eps = eps_rel * P.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
+    ptol = (1e-10 * (1.0 + h.abs().amax(-1)))[:, None]
+    f_old = _soft_objective(P, q, G, h, sm, rho, mus, z)
+    f_best = f_old + 1e-12 * (1.0 + f_old.abs())
+    zbest = z.clone()
+    have = torch.zeros_like(f_old, dtype=torch.bool)
+    cert = torch.zeros_like(have)
+    active = torch.ones_like(have)
+    for _ in range(rounds):
+        zp, nu, bad = _eq_solve(P, q, G, h, typ, rho, mus, eps, n_iter)
+        active = active & ~bad
+        v = _bmv(G, zp) - h
+        finite = torch.isfinite(v).all(-1)
+        active = active & finite
+        numax = torch.where(typ == 1, nu.abs(), torch.zeros_like(nu)).amax(-1, keepdim=True)
+        ntol = 1e-8 * (1.0 + numax)
+        viol_hard = (v > ptol) & ~sm & (typ != 2)
+        feasible = ~viol_hard.any(-1)
+        to1_from0 = (typ == 0) & (v > ptol)
+        to0 = (typ == 1) & (nu < -ntol)
+        to2 = (typ == 1) & ~to0 & sm & (nu > rho + ntol)
+        to1_from2 = (typ == 2) & (v < -ptol)
+        changed = (to1_from0 | to0 | to2 | to1_from2).any(-1)
+        f_new = _soft_objective(P, q, G, h, sm, rho, mus, torch.nan_to_num(zp))
+        better = active & feasible & (f_new <= f_best)
+        zbest = torch.where(better[:, None], zp, zbest)
+        f_best = torch.where(better, f_new, f_best)
+        cert = torch.where(better, ~changed, cert)
+        have = have | better
+        upd = active & changed
+        typ = torch.where(upd[:, None] & (to1_from0 | to1_from2), 1, typ)
+        typ = torch.where(upd[:, None] & to0, 0, typ)
+        typ = torch.where(upd[:, None] & to2, 2, typ)
+        active = active & changed
+        if not bool(active.any()):
+            break
+    return torch.where(have[:, None], zbest, z), have, cert & have
+
+
+def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int,
+              accept_loose: bool = False):
+    """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve` (interior point + polish).
 
     Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
     """
     Bsz, m, n = G.shape
-    dtype, dev = G.dtype, G.device
+    dev = G.device
     Gt = G.transpose(1, 2)
     sm = soft[None, :].expand(Bsz, m) if use_soft else torch.zeros(Bsz, m, dtype=torch.bool, device=dev)
-    smf = sm.to(dtype)
+    smf = sm.to(G.dtype)
     ms = smf.sum(-1)
     hn = h.abs().amax(-1)
     qn = q.abs().amax(-1)
 
-    def bmv(A, x):
-        return (A @ x.unsqueeze(-1)).squeeze(-1)
-
     L, bad = _chol_factor(P + Gt @ G)
-    z = torch.cholesky_solve((bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
-    r = h - bmv(G, z)
+    z = torch.cholesky_solve((_bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
+    r = h - _bmv(G, z)
     sig = torch.where(sm, r.neg().clamp_min(0) + 1.0, torch.zeros_like(r))
     s = r + sig
     lam = -r
@@ -186,10 +266,13 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
     status[bad] = IPM_NUMERICAL
     iters = torch.full((Bsz,), max_iter, dtype=torch.int64, device=dev)
     done = bad.clone()
+    best = torch.full((Bsz,), 1e300, dtype=G.dtype, device=dev)
+    best_it = torch.zeros(Bsz, dtype=torch.int64, device=dev)
+    zB, sB, lB, gB, lgB = z.clone(), s.clone(), lam.clone(), sig.clone(), lsig.clone()
     for it in range(max_iter + 1):
-        Gz = bmv(G, z)
-        Pz = bmv(P, z)
-        Gl = bmv(Gt, lam)
+        Gz = _bmv(G, z)
+        Pz = _bmv(P, z)
+        Gl = _bmv(Gt, lam)
         rz = Pz + q + Gl
         dscale = torch.maximum(qn, torch.maximum(Pz.abs().amax(-1), Gl.abs().amax(-1)))
         rp = Gz + s - h - smf * sig
@@ -202,19 +285,23 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         status[numfail] = IPM_NUMERICAL
         iters[numfail] = it
         done = done | numfail
-        conv = (
-            (pres <= tol * (1 + hn))
-            & (dres <= tol * (1 + dscale))
-            & (sres <= tol * (1 + rho))
-            & (gap <= tol)
-            & ~done
-        )
-        status[conv] = IPM_CONVERGED
-        iters[conv] = it
-        done = done | conv
+        merit = torch.maximum(torch.maximum(pres / (1 + hn), dres / (1 + dscale)),
+                              torch.maximum(sres / (1 + rho), gap))
+        merit = torch.where(finite, merit, torch.full_like(merit, 1e300))
+        imp = (merit < best) & ~done
+        best = torch.where(imp, merit, best)
+        best_it = torch.where(imp, torch.full_like(best_it, it), best_it)
+        zB = torch.where(imp[:, None], z, zB)
+        sB = torch.where(imp[:, None], s, sB)
+        lB = torch.where(imp[:, None], lam, lB)
+        gB = torch.where(imp[:, None], sig, gB)
+        lgB = torch.where(imp[:, None], lsig, lgB)
+        stop = ((merit <= tol) | ((best <= LOOSE_TOL) & (it - best_it >= STALL_ITERS))) & ~done
+        iters[stop] = it
+        done = done | stop
         if not use_soft and it >= 2:
             lsum = lam.sum(-1)
-            cert = (h * lam).sum(-1) + (bmv(Gt, lam).abs() * zb).sum(-1)
+            cert = (h * lam).sum(-1) + (Gl.abs() * zb).sum(-1)
             inf = (cert < -1e-9 * lsum * (1 + hn)) & ~done
             status[inf] = IPM_INFEASIBLE
             iters[inf] = it
@@ -226,7 +313,9 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         sig_safe = torch.where(sm, sig, one)
         dsg = torch.where(sm, lsig / sig_safe, torch.zeros_like(sig))
         kap = mus + dsg + D
-        Dt = torch.where(sm, D * (mus + dsg) / kap, D)
+        ra = (mus + dsg) / kap
+        rb = D / kap
+        Dt = torch.where(sm, D * ra, D)
         L, bad = _chol_factor(P + Gt @ (Dt.unsqueeze(-1) * G))
         nb_ = bad & ~done
         status[nb_] = IPM_NUMERICAL
@@ -235,12 +324,18 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
 
         def newton(rc1, rc2):
             base = D * rp - rc1 / s
-            tt = base - rsg - rc2 / sig_safe
-            xi = torch.where(sm, base - D * tt / kap, base)
-            dz = torch.cholesky_solve((-rz - bmv(Gt, xi)).unsqueeze(-1), L).squeeze(-1)
-            Gdz = bmv(G, dz)
-            dsig = torch.where(sm, (D * Gdz + tt) / kap, torch.zeros_like(tt))
-            dlam = D * (Gdz - dsig + rp) - rc1 / s
+            other = rsg + rc2 / sig_safe
+            xi = torch.where(sm, base * ra + other * rb, base)
+            tt = rb * rp - (rc1 / s + other) / kap
+            dz = torch.cholesky_solve((-rz - _bmv(Gt, xi)).unsqueeze(-1), L).squeeze(-1)
+            dlam = Dt * _bmv(G, dz) + xi
+            for _r in range(N_NEWTON_REFINE):
+                e1 = -rz - _bmv(P, dz) - _bmv(Gt, dlam)
+                ddz = torch.cholesky_solve(e1.unsqueeze(-1), L).squeeze(-1)
+                dz = dz + ddz
+                dlam = dlam + Dt * _bmv(G, ddz)
+            Gdz = _bmv(G, dz)
+            dsig = torch.where(sm, rb * Gdz + tt, torch.zeros_like(tt))
             dlsig = torch.where(sm, (-rc2 - lsig * dsig) / sig_safe, torch.zeros_like(tt))
             ds = (-rc1 - s * dlam) / lam
             return dz, dlam, ds, dsig, dlsig
@@ -270,6 +365,26 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         lam = lam + alpha * dlam
         sig = sig + alpha * dsig
         lsig = lsig + alpha * dlsig
+    have = best < 1e300
+    z = torch.where(have[:, None], zB, z)
+    s = torch.where(have[:, None], sB, s)
+    lam = torch.where(have[:, None], lB, lam)
+    sig = torch.where(have[:, None], gB, sig)
+    lsig = torch.where(have[:, None], lgB, lsig)
+    keep = (status == IPM_INFEASIBLE) | (status == IPM_NUMERICAL)
+    conv = (best <= tol) & ~keep
+    loose = (best > tol) & (best <= LOOSE_TOL) & ~keep
+    cand = conv | loose
+    if bool(cand.any()):
+        zp, ok, cert = polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_EPS, POLISH_ITERS,
+                              POLISH_ROUNDS)
+        z = torch.where(cand[:, None], zp, z)
+        loose_ok = loose & ok & (cert | (best <= TIGHT_LOOSE_TOL))
+        conv = conv | loose_ok
+        loose = loose & ~loose_ok
+    status = torch.where(conv, IPM_CONVERGED, status)
+    status = torch.where(loose, IPM_LOOSE if accept_loose else IPM_MAX_ITER, status)
+    status = torch.where(~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status)
     return z, s, lam, sig, lsig, status, iters
 
 
@@ -311,7 +426,7 @@ class QPFunction(torch.autograd.Function):
         if bool(used_soft.any()):
             idx = used_soft.nonzero().squeeze(-1)
             z2, s2, lam2, sig2, lsig2, st2, it2 = ipm_solve(
-                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter
+                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter, accept_loose=True
             )
             z, s, lam, sig, lsig = (a.index_copy(0, idx, b) for a, b in ((z, z2), (s, s2), (lam, lam2),
                                                                          (sig, sig2), (lsig, lsig2)))
@@ -319,7 +434,7 @@ class QPFunction(torch.autograd.Function):
             viol = ((G[idx] @ z2.unsqueeze(-1)).squeeze(-1) - h[idx]).amax(-1)
             maxsig = torch.where(soft[None, :], sig2, torch.zeros_like(sig2)).amax(-1)
             st_soft = torch.where(
-                st2 == IPM_CONVERGED,
+                (st2 == IPM_CONVERGED) | (st2 == IPM_LOOSE),
                 torch.where((viol <= 1e-7) & (maxsig <= 1e-7), nb.ST_SOLVED, nb.ST_SLACK),
                 nb.ST_FAILED,
             )
