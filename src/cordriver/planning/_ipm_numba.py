@@ -36,8 +36,10 @@ IPM_LOOSE = 4
 STALL_ITERS = 3  # stop when the merit has not improved for this many iterations
 LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certified optimal
 TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and not worse
-POLISH_EPS = 1e-9  # proximal regularization of the polish, relative to max diag P
-POLISH_ITERS = 12
+POLISH_EPS = 0.0  # unused (kept for the signature)
+POLISH_ITERS = 0
+RANGE_REG = 1e-13  # diagonal shift of the dual Schur complement, relative to its largest entry
+RANGE_REFINE = 4  # refinement steps of the dual solve
 POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
 
 # layer status codes (kept in sync with qp.Status)
@@ -482,39 +484,111 @@ def _classify(soft, use_soft, s, lam, sig, lsig, typ):
 
 
 @njit(cache=True)
-def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, eps, n_iter, zp, nu, S, d, qe, w, rhs, Gz):
+def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine):
+    """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method.
+
+    ``Pf`` is the Cholesky factor of ``P`` (positive definite). With ``W = P^-1 G_A'`` the dual
+    Schur complement ``S = G_A W`` is singular when the rows of ``G_A`` are dependent (LICQ
+    failing); it is solved with a tiny diagonal shift and refined, which converges to the
+    minimum-norm ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and
+    insensitive to the multiplier ambiguity. Returns False if ``S`` cannot be factored.
+    """
+    n = Pf.shape[0]
+    _chol_solve(Pf, r, y, n)
+    if k == 0:
+        z[:] = y
+        return True
+    for j in range(k):
+        i = Aidx[j]
+        W[j, :] = 0.0
+        for a in range(lo[i], hi[i]):
+            W[j, a] = G[i, a]
+        _chol_solve(Pf, W[j], W[j], n)
+    dmax = 0.0
+    for j in range(k):
+        i = Aidx[j]
+        for l in range(j + 1):
+            acc = 0.0
+            for a in range(lo[i], hi[i]):
+                acc += G[i, a] * W[l, a]
+            S[j, l] = acc
+            S[l, j] = acc
+        dmax = max(dmax, S[j, j])
+    Sf = S[:k, :k].copy()
+    for j in range(k):
+        Sf[j, j] += RANGE_REG * dmax + 1e-300
+    if not _chol(Sf, k):
+        return False
+    # rhs of the dual system: G_A y - c
+    for j in range(k):
+        i = Aidx[j]
+        acc = 0.0
+        for a in range(lo[i], hi[i]):
+            acc += G[i, a] * y[a]
+        t[j] = acc - c[j]
+    for j in range(k):
+        nu[j] = 0.0
+    for _it in range(n_refine):
+        for j in range(k):
+            acc = t[j]
+            for l in range(k):
+                acc -= S[j, l] * nu[l]
+            dnu[j] = acc
+        _chol_solve(Sf, dnu[:k], dnu[:k], k)
+        for j in range(k):
+            nu[j] += dnu[j]
+    for a in range(n):
+        acc = y[a]
+        for j in range(k):
+            acc -= W[j, a] * nu[j]
+        z[a] = acc
+    return True
+
+
+@njit(cache=True)
+def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
     """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
-    as their penalty ``rho v + mus/2 v^2``; proximal iteration, ``nu`` tends to the
-    minimum-norm multipliers. Returns False if the matrix is not positive definite."""
+    as their penalty ``rho v + mus/2 v^2``; ``nu`` (per row) gets the minimum-norm multipliers.
+    Returns False if a factorization failed."""
     n = P.shape[0]
     m = G.shape[0]
-    qe[:] = q
+    qe = q.copy()
+    d = np.zeros(m)
+    k = 0
     for i in range(m):
         if typ[i] == 1:
-            d[i] = 1.0 / eps
+            k += 1
         elif typ[i] == 2:
             d[i] = mus
-            c = rho - mus * h[i]
+            cc = rho - mus * h[i]
             for a in range(lo[i], hi[i]):
-                qe[a] += c * G[i, a]
-        else:
-            d[i] = 0.0
-    _form_normal(P, G, lo, hi, d, S)
-    if not _chol(S, n):
+                qe[a] += cc * G[i, a]
+    Pf = np.empty((n, n))
+    _form_normal(P, G, lo, hi, d, Pf)
+    if not _chol(Pf, n):
+        return False
+    Aidx = np.empty(k, np.int64)
+    c = np.empty(k)
+    j = 0
+    for i in range(m):
+        if typ[i] == 1:
+            Aidx[j] = i
+            c[j] = h[i]
+            j += 1
+    for a in range(n):
+        qe[a] = -qe[a]
+    nuA = np.empty(k)
+    W = np.empty((k, n))
+    S = np.empty((k, k))
+    y = np.empty(n)
+    t = np.empty(k)
+    dnu = np.empty(k)
+    if not _range_solve(Pf, G, lo, hi, Aidx, k, qe, c, zp, nuA, W, S, y, t, dnu, RANGE_REFINE):
         return False
     for i in range(m):
         nu[i] = 0.0
-    for _k in range(n_iter):
-        for i in range(m):
-            w[i] = nu[i] - h[i] / eps if typ[i] == 1 else 0.0
-        _gemv_t_rows(G, lo, hi, w, rhs)
-        for a in range(n):
-            rhs[a] = -qe[a] - rhs[a]
-        _chol_solve(S, rhs, zp, n)
-        _gemv_rows(G, lo, hi, zp, Gz)
-        for i in range(m):
-            if typ[i] == 1:
-                nu[i] += (Gz[i] - h[i]) / eps
+    for j in range(k):
+        nu[Aidx[j]] = nuA[j]
     return True
 
 
@@ -537,19 +611,10 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
     m = G.shape[0]
     typ = np.zeros(m, np.int64)
     _classify(soft, use_soft, s, lam, sig, lsig, typ)
-    dmax = 1.0
-    for a in range(n):
-        dmax = max(dmax, P[a, a])
-    eps = eps_rel * dmax
     hn = 0.0
     for i in range(m):
         hn = max(hn, abs(h[i]))
     ptol = 1e-10 * (1.0 + hn)
-    S = np.empty((n, n))
-    d = np.zeros(m)
-    qe = np.empty(n)
-    w = np.zeros(m)
-    rhs = np.empty(n)
     zp = np.empty(n)
     nu = np.zeros(m)
     Gz = np.empty(m)
@@ -559,7 +624,7 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
     have_best = False
     certified = False
     for _round in range(POLISH_ROUNDS):
-        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, eps, n_iter, zp, nu, S, d, qe, w, rhs, Gz):
+        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
             break
         numax = 0.0
         for i in range(m):
@@ -645,10 +710,10 @@ def kkt_backward(P, G, lo, hi, soft, use_soft, mus, z, s, lam, sig, lsig, g, eps
     Rows are classified at the final iterate: *violated* (soft row with ``sig > lsig``; locally
     the penalty ``rho*v + mus/2*v^2`` of ``v = G_i z - h_i``), *active* (``s <= lam``) or
     inactive. With ``A`` the active rows and ``P_eff = P + mus * sum_violated g_i g_i'`` this
-    solves ``[P_eff G_A'; G_A 0] [dz; nu_A] = [-g; 0]``. ``dz`` is unique (``P_eff`` is
-    positive definite); when the active rows are linearly dependent (LICQ fails) ``nu_A`` is
-    not, and the proximal-point iteration below converges to the minimum-norm ``nu_A``
-    (every update lies in the range of ``G_A``). Violated rows get ``nu_i = mus * g_i'dz``.
+    solves ``[P_eff G_A'; G_A 0] [dz; nu_A] = [-g; 0]`` by the range-space method
+    (:func:`_range_solve`): ``dz`` is unique; when the active rows are linearly dependent
+    (LICQ fails) ``nu_A`` is not, and the minimum-norm ``nu_A`` is returned. Violated rows get
+    ``nu_i = mus * g_i'dz``.
 
     The gradients of the loss are then ``dP = (dz z' + z dz')/2``, ``dq = dz``,
     ``dG_i = lam_eff_i dz + nu_i z`` and ``dh_i = -nu_i``.
@@ -657,50 +722,47 @@ def kkt_backward(P, G, lo, hi, soft, use_soft, mus, z, s, lam, sig, lsig, g, eps
     m = G.shape[0]
     typ = np.zeros(m, np.int64)
     _classify(soft, use_soft, s, lam, sig, lsig, typ)
-    S = np.empty((n, n))
     d = np.zeros(m)
-    dmax = 1.0
-    for a in range(n):
-        dmax = max(dmax, P[a, a])
+    k = 0
     for i in range(m):
         if typ[i] == 2:
             d[i] = mus
-    eps = eps_rel * dmax
+        elif typ[i] == 1:
+            k += 1
+    Pf = np.empty((n, n))
+    _form_normal(P, G, lo, hi, d, Pf)
+    if not _chol(Pf, n):
+        return False
+    Aidx = np.empty(k, np.int64)
+    j = 0
     for i in range(m):
         if typ[i] == 1:
-            d[i] = 1.0 / eps
-        elif typ[i] == 2:
-            d[i] = mus
-        else:
-            d[i] = 0.0
-    _form_normal(P, G, lo, hi, d, S)
-    ok = _chol(S, n)
-    if not ok:
+            Aidx[j] = i
+            j += 1
+    r = np.empty(n)
+    for a in range(n):
+        r[a] = -g[a]
+    c = np.zeros(k)
+    nuA = np.empty(k)
+    W = np.empty((k, n))
+    S = np.empty((k, k))
+    y = np.empty(n)
+    t = np.empty(k)
+    dnu = np.empty(k)
+    if not _range_solve(Pf, G, lo, hi, Aidx, k, r, c, dz, nuA, W, S, y, t, dnu, RANGE_REFINE):
         return False
-    rhs = np.empty(n)
-    tmp = np.empty(n)
     Gdz = np.empty(m)
+    _gemv_rows(G, lo, hi, dz, Gdz)
     for i in range(m):
         nu[i] = 0.0
-    for _k in range(n_refine):
-        _gemv_t_rows(G, lo, hi, nu, tmp)
-        for a in range(n):
-            rhs[a] = -g[a] - tmp[a]
-        _chol_solve(S, rhs, dz, n)
-        _gemv_rows(G, lo, hi, dz, Gdz)
-        for i in range(m):
-            if typ[i] == 1:
-                nu[i] += Gdz[i] / eps
-    _gemv_rows(G, lo, hi, dz, Gdz)
+        lam_eff[i] = 0.0
+    for jj in range(k):
+        nu[Aidx[jj]] = nuA[jj]
+        lam_eff[Aidx[jj]] = lam[Aidx[jj]]
     for i in range(m):
         if typ[i] == 2:
             nu[i] = mus * Gdz[i]
             lam_eff[i] = lam[i]
-        elif typ[i] == 1:
-            lam_eff[i] = lam[i]
-        else:
-            nu[i] = 0.0
-            lam_eff[i] = 0.0
     return True
 
 

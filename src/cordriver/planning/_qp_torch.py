@@ -177,26 +177,50 @@ def classify(sm, s, lam, sig, lsig):
     return torch.where(typ2, 2, torch.where(typ1, 1, 0))
 
 
-def _eq_solve(P, q, G, h, typ, rho, mus, eps, n_iter):
+def range_solve(P_eff, G, act, r, c):
+    """Batched twin of :func:`cordriver.planning._ipm_numba._range_solve`.
+
+    Solves ``[P_eff G_A'; G_A 0] [z; nu] = [r; c_A]`` with ``A = act (B, m)``; returns
+    ``(z, nu (B, m), bad)`` with the minimum-norm ``nu`` on the active rows and 0 elsewhere.
+    """
+    Bsz, m, n = G.shape
+    Pf, bad = _chol_factor(P_eff)
+    y = torch.cholesky_solve(r.unsqueeze(-1), Pf).squeeze(-1)
+    k = int(act.sum(-1).max()) if act.numel() else 0
+    if k == 0:
+        return y, torch.zeros_like(c), bad
+    # gather the active rows (padded with zero rows)
+    order = torch.argsort((~act).to(torch.int8), dim=-1, stable=True)[:, :k]
+    valid = torch.gather(act, 1, order)
+    GA = torch.gather(G, 1, order[..., None].expand(-1, -1, n)) * valid[..., None]
+    cA = torch.gather(c, 1, order) * valid
+    W = torch.cholesky_solve(GA.transpose(1, 2), Pf)  # (B, n, k)
+    S = GA @ W
+    dmax = S.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
+    shift = nb.RANGE_REG * dmax[:, None] + (~valid).to(S.dtype)
+    Sf, bad2 = _chol_factor(S + torch.diag_embed(shift))
+    t = _bmv(GA, y) - cA
+    nu = torch.zeros_like(t)
+    for _ in range(nb.RANGE_REFINE):
+        nu = nu + torch.cholesky_solve((t - _bmv(S, nu)).unsqueeze(-1), Sf).squeeze(-1)
+    nu = nu * valid
+    z = y - _bmv(W, nu)
+    nu_full = torch.zeros_like(c).scatter_add(1, order, nu)
+    return z, nu_full, bad | bad2
+
+
+def _eq_solve(P, q, G, h, typ, rho, mus):
     t1 = typ == 1
     t2 = typ == 2
-    d = torch.where(t1, 1.0 / eps[:, None], torch.where(t2, torch.full_like(h, mus), torch.zeros_like(h)))
+    d = torch.where(t2, torch.full_like(h, mus), torch.zeros_like(h))
     Gt = G.transpose(1, 2)
     qe = q + _bmv(Gt, torch.where(t2, rho - mus * h, torch.zeros_like(h)))
-    L, bad = _chol_factor(P + Gt @ (d.unsqueeze(-1) * G))
-    nu = torch.zeros_like(h)
-    zp = torch.zeros_like(q)
-    for _ in range(n_iter):
-        w = torch.where(t1, nu - h / eps[:, None], torch.zeros_like(h))
-        zp = torch.cholesky_solve((-qe - _bmv(Gt, w)).unsqueeze(-1), L).squeeze(-1)
-        nu = nu + torch.where(t1, (_bmv(G, zp) - h) / eps[:, None], torch.zeros_like(h))
-    return zp, nu, bad
+    return range_solve(P + Gt @ (d.unsqueeze(-1) * G), G, t1, -qe, h)
 
 
 def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, rounds):
     """Batched twin of :func:`cordriver.planning._ipm_numba.polish`; returns ``(z, accepted, certified)``."""
     typ = classify(sm, s, lam, sig, lsig)
-    eps = eps_rel * P.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
     ptol = (1e-10 * (1.0 + h.abs().amax(-1)))[:, None]
     f_old = _soft_objective(P, q, G, h, sm, rho, mus, z)
     f_best = f_old + 1e-12 * (1.0 + f_old.abs())
@@ -205,7 +229,7 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
     cert = torch.zeros_like(have)
     active = torch.ones_like(have)
     for _ in range(rounds):
-        zp, nu, bad = _eq_solve(P, q, G, h, typ, rho, mus, eps, n_iter)
+        zp, nu, bad = _eq_solve(P, q, G, h, typ, rho, mus)
         active = active & ~bad
         v = _bmv(G, zp) - h
         finite = torch.isfinite(v).all(-1)
@@ -388,25 +412,17 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
     return z, s, lam, sig, lsig, status, iters
 
 
-def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float, n_refine: int):
+def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float = 0.0, n_refine: int = 0):
     """Batched twin of :func:`cordriver.planning._ipm_numba.kkt_backward`; returns ``(dz, nu, lam_eff)``."""
-    Bsz, m, n = G.shape
-    typ2 = soft_used & (sig > lsig)
-    typ1 = ~typ2 & (s <= lam)
-    dmax = P.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1.0)
-    eps = eps_rel * dmax
-    d = torch.where(typ1, 1.0 / eps[:, None], torch.where(typ2, torch.full_like(s, mus), torch.zeros_like(s)))
+    typ = classify(soft_used, s, lam, sig, lsig)
+    t1 = typ == 1
+    t2 = typ == 2
     Gt = G.transpose(1, 2)
-    L, _ = _chol_factor(P + Gt @ (d.unsqueeze(-1) * G))
-    nu = torch.zeros_like(s)
-    t1 = typ1.to(s.dtype)
-    dz = torch.zeros_like(g)
-    for _ in range(n_refine):
-        dz = torch.cholesky_solve((-g - (Gt @ nu.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1), L).squeeze(-1)
-        nu = nu + t1 * (G @ dz.unsqueeze(-1)).squeeze(-1) / eps[:, None]
-    Gdz = (G @ dz.unsqueeze(-1)).squeeze(-1)
-    nu = torch.where(typ2, mus * Gdz, torch.where(typ1, nu, torch.zeros_like(nu)))
-    lam_eff = torch.where(typ1 | typ2, lam, torch.zeros_like(lam))
+    d = torch.where(t2, torch.full_like(s, mus), torch.zeros_like(s))
+    dz, nu, _ = range_solve(P + Gt @ (d.unsqueeze(-1) * G), G, t1, -g, torch.zeros_like(s))
+    Gdz = _bmv(G, dz)
+    nu = torch.where(t2, mus * Gdz, nu)
+    lam_eff = torch.where(t1 | t2, lam, torch.zeros_like(lam))
     return dz, nu, lam_eff
 
 

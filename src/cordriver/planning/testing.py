@@ -42,62 +42,79 @@ class Instances:
         return self.x0, self.reference, self.corridor
 
 
-def _arc(v0: np.ndarray, accel: np.ndarray, curv: np.ndarray, times: np.ndarray, yaw0: np.ndarray):
-    """Positions and headings of a constant-acceleration, constant-curvature path (B, T)."""
-    # distance travelled with speed clipped at 0
-    t = times[None, :]
-    v = np.maximum(v0[:, None] + accel[:, None] * t, 0.0)
-    t_stop = np.where(accel < 0, -v0 / np.minimum(accel, -1e-9), np.inf)[:, None]
-    te = np.minimum(t, t_stop)
-    dist = v0[:, None] * te + 0.5 * accel[:, None] * te**2
-    yaw = yaw0[:, None] + curv[:, None] * dist
-    # integrate finely for the position
-    fine = 200
-    tau = np.linspace(0, 1, fine + 1)[None, None, :] * t[..., None]
-    tau_e = np.minimum(tau, t_stop[..., None])
-    d_f = v0[:, None, None] * tau_e + 0.5 * accel[:, None, None] * tau_e**2
-    yaw_f = yaw0[:, None, None] + curv[:, None, None] * d_f
-    dd = np.diff(d_f, axis=-1)
-    ym = 0.5 * (yaw_f[..., 1:] + yaw_f[..., :-1])
-    x = (dd * np.cos(ym)).sum(-1)
-    y = (dd * np.sin(ym)).sum(-1)
-    return x, y, yaw, v
-
-
 def realistic_instances(
     num: int, config: CorridorQPConfig, seed: int = 0, tight_fraction: float = 0.5
 ) -> Instances:
-    """Plausible driving instances: ego at the origin with speed 0-15 m/s, a straight or curved
-    reference with mild acceleration, and corridors around the reference (a fraction tight
-    and offset so that corridor rows are active)."""
+    """Plausible driving instances.
+
+    The ego starts at the origin (speed 0-15 m/s, small heading noise) and drives a smooth
+    control sequence (acceleration around a random level, steering around a random
+    curvature, within the limits); the exact rollout gives the "true" path. Each corridor
+    rectangle is aligned with the true heading (plus noise) and contains the true footprint
+    with margins: loose (0.3-3 m sideways, 1-8 m lengthwise) or, for ``tight_fraction`` of the
+    samples, tight (0.02-0.3 m). The reference is the true path pushed sideways and along
+    (up to about 1 m at the horizon), so tight corridors make corridor rows active.
+    ``u_prev`` is the first true control, as a planner that knows its current control would
+    give.
+    """
     rng = np.random.default_rng(seed)
+    veh = config.vehicle
+    N, dt = config.num_steps, config.dt_s
     v0 = rng.uniform(0.0, 15.0, num)
-    accel = rng.uniform(-2.0, 1.5, num)
-    curv = rng.choice([0.0, 1.0], num, p=[0.3, 0.7]) * rng.uniform(-0.08, 0.08, num)
-    knot_t = np.array(config.track_steps, dtype=np.float64) * config.dt_s
-    corr_t = np.array(config.corridor_steps, dtype=np.float64) * config.dt_s
+    a_lvl = rng.uniform(-2.0, 1.5, num)
+    curv = rng.choice([0.0, 1.0], num, p=[0.3, 0.7]) * rng.uniform(-0.1, 0.1, num)
+    steer0 = np.arctan(veh.wheelbase_m * curv)
+    t = np.arange(N) * dt
+    accel = a_lvl[:, None] + rng.normal(0, 0.3, (num, 1)) * np.sin(t[None] * rng.uniform(0.5, 2.0, (num, 1)))
+    steer = steer0[:, None] + rng.normal(0, 0.02, (num, 1)) * t[None]
+    accel = np.clip(accel, -0.9 * veh.max_accel_mps2, 0.9 * veh.max_accel_mps2)
+    steer = np.clip(steer, -0.9 * veh.max_steer_rad, 0.9 * veh.max_steer_rad)
     yaw0 = rng.normal(0.0, 0.02, num)
-    rx, ry, _, _ = _arc(v0, accel, curv, knot_t, yaw0)
-    # the planner's reference deviates from the ego's actual arc
-    rx = rx + rng.normal(0, 0.3, rx.shape) * knot_t[None] / knot_t[-1]
-    ry = ry + rng.normal(0, 0.5, ry.shape) * knot_t[None] / knot_t[-1]
-    cx, cy, cyaw, _ = _arc(v0, accel, curv * rng.uniform(0.6, 1.4, num), corr_t, yaw0)
+    x = np.zeros((num, N + 1, 4))
+    x[:, 0] = np.stack([np.zeros(num), np.zeros(num), yaw0, v0], -1)
+    for k in range(N):
+        px, py, yw, v = x[:, k].T
+        # keep the speed inside the limits: no braking below 0.5 m/s, no speeding above 14.5 m/s
+        a = np.where((v + dt * accel[:, k] < 0.5) & (accel[:, k] < 0), 0.0, accel[:, k])
+        a = np.where((v + dt * a > 14.5) & (a > 0), 0.0, a)
+        accel[:, k] = a
+        x[:, k + 1] = np.stack(
+            [px + dt * v * np.cos(yw), py + dt * v * np.sin(yw), yw + dt * v * np.tan(steer[:, k]) / veh.wheelbase_m,
+             v + dt * a], -1)
+    x_rear, x_front, y_right, y_left = veh.footprint_extent()
+    cs = np.array(config.corridor_steps)
+    K = cs.size
     tight = rng.uniform(size=num) < tight_fraction
-    K = corr_t.size
-    length = np.where(tight[:, None], rng.uniform(4.3, 7.0, (num, K)), rng.uniform(6.0, 25.0, (num, K)))
-    width = np.where(tight[:, None], rng.uniform(1.95, 2.6, (num, K)), rng.uniform(2.5, 8.0, (num, K)))
-    # rectangle centred near the footprint centre (1.5 m ahead of the rear axle), shifted
-    fx = cx + 1.5 * np.cos(cyaw)
-    fy = cy + 1.5 * np.sin(cyaw)
-    shift_lat = np.where(tight[:, None], rng.uniform(-0.25, 0.25, (num, K)), rng.uniform(-1.5, 1.5, (num, K)))
-    shift_lon = np.where(tight[:, None], rng.uniform(-1.0, 1.0, (num, K)), rng.uniform(-3.0, 3.0, (num, K)))
-    ccx = fx + shift_lon * np.cos(cyaw) - shift_lat * np.sin(cyaw)
-    ccy = fy + shift_lon * np.sin(cyaw) + shift_lat * np.cos(cyaw)
-    crect = np.stack([ccx, ccy, cyaw + rng.normal(0, 0.03, (num, K)), length, width], -1)
-    x0 = np.stack([np.zeros(num), np.zeros(num), yaw0, v0], -1)
-    u_prev = np.stack([rng.uniform(-1.5, 1.5, num), rng.uniform(-0.05, 0.05, num)], -1)
-    ref = np.stack([rx, ry], -1)
-    return Instances(*(torch.tensor(a, dtype=torch.float64) for a in (x0, ref, crect, u_prev)))
+    shape = (num, K)
+    m_lat = np.where(tight[:, None], rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
+                     rng.uniform(0.3, 3.0, (num, K, 2)).transpose(2, 0, 1))
+    m_lon = np.where(tight[:, None], rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
+                     rng.uniform(1.0, 8.0, (num, K, 2)).transpose(2, 0, 1))
+    xs = x[:, cs]
+    ryaw = xs[..., 2] + rng.normal(0, 0.02, shape)
+    # footprint corners of the true state, expressed in the rectangle's axes
+    cx_l = np.array([x_front, x_rear, x_rear, x_front])
+    cy_l = np.array([y_left, y_left, y_right, y_right])
+    cyw, syw = np.cos(xs[..., 2])[..., None], np.sin(xs[..., 2])[..., None]
+    px = xs[..., 0:1] + cyw * cx_l - syw * cy_l
+    py = xs[..., 1:2] + syw * cx_l + cyw * cy_l
+    cr, sr = np.cos(ryaw)[..., None], np.sin(ryaw)[..., None]
+    u = cr * px + sr * py
+    w = -sr * px + cr * py
+    u_lo, u_hi = u.min(-1) - m_lon[0], u.max(-1) + m_lon[1]
+    w_lo, w_hi = w.min(-1) - m_lat[0], w.max(-1) + m_lat[1]
+    uc, wc = 0.5 * (u_lo + u_hi), 0.5 * (w_lo + w_hi)
+    rect = np.stack([np.cos(ryaw) * uc - np.sin(ryaw) * wc, np.sin(ryaw) * uc + np.cos(ryaw) * wc, ryaw,
+                     u_hi - u_lo, w_hi - w_lo], -1)
+    ts = np.array(config.track_steps)
+    frac = (ts / ts[-1])[None]
+    xr = x[:, ts]
+    lat = rng.normal(0, 0.7, (num, 1)) * frac
+    lon = rng.normal(0, 0.5, (num, 1)) * frac
+    ref = np.stack([xr[..., 0] + lon * np.cos(xr[..., 2]) - lat * np.sin(xr[..., 2]),
+                    xr[..., 1] + lon * np.sin(xr[..., 2]) + lat * np.cos(xr[..., 2])], -1)
+    u_prev = np.stack([accel[:, 0], steer[:, 0]], -1)
+    return Instances(*(torch.tensor(a, dtype=torch.float64) for a in (x[:, 0], ref, rect, u_prev)))
 
 
 def random_instances(num: int, config: CorridorQPConfig, seed: int = 0) -> Instances:
