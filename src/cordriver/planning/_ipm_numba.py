@@ -619,6 +619,8 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
     nu = np.zeros(m)
     Gz = np.empty(m)
     zbest = np.empty(n)
+    typ_best = np.zeros(m, np.int64)
+    nu_best = np.zeros(m)
     f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
     f_best = f_old + 1e-12 * (1.0 + abs(f_old))
     have_best = False
@@ -632,6 +634,7 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
                 numax = max(numax, abs(nu[i]))
         ntol = 1e-8 * (1.0 + numax)
         _gemv_rows(G, lo, hi, zp, Gz)
+        typ_prev = typ.copy()
         feasible = True
         changed = False
         finite = True
@@ -667,12 +670,38 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
             if f_new <= f_best:
                 f_best = f_new
                 zbest[:] = zp
+                nu_best[:] = nu
+                typ_best[:] = typ_prev
                 have_best = True
                 certified = not changed
         if not changed:
             break
     if have_best:
         z[:] = zbest
+        # interior-point variables consistent with the polished active set, so that the
+        # backward classifies the rows as the polish did; multipliers: the polish's
+        # (minimum-norm) ones
+        _gemv_rows(G, lo, hi, z, Gz)
+        for i in range(m):
+            v = Gz[i] - h[i]
+            is_soft = use_soft and soft[i]
+            if typ_best[i] == 1:
+                s[i] = 0.0
+                lam[i] = max(nu_best[i], 0.0)
+                if is_soft:
+                    sig[i] = 0.0
+                    lsig[i] = max(rho - lam[i], 0.0)
+            elif typ_best[i] == 2:
+                s[i] = 0.0
+                sig[i] = max(v, 0.0)
+                lam[i] = rho + mus * sig[i]
+                lsig[i] = 0.0
+            else:
+                s[i] = max(-v, 1e-300)
+                lam[i] = 0.0
+                if is_soft:
+                    sig[i] = 0.0
+                    lsig[i] = rho
         return True, certified
     return False, False
 

@@ -225,6 +225,8 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
     f_old = _soft_objective(P, q, G, h, sm, rho, mus, z)
     f_best = f_old + 1e-12 * (1.0 + f_old.abs())
     zbest = z.clone()
+    typ_best = typ.clone()
+    nu_best = torch.zeros_like(h)
     have = torch.zeros_like(f_old, dtype=torch.bool)
     cert = torch.zeros_like(have)
     active = torch.ones_like(have)
@@ -246,6 +248,8 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
         f_new = _soft_objective(P, q, G, h, sm, rho, mus, torch.nan_to_num(zp))
         better = active & feasible & (f_new <= f_best)
         zbest = torch.where(better[:, None], zp, zbest)
+        typ_best = torch.where(better[:, None], typ, typ_best)
+        nu_best = torch.where(better[:, None], nu, nu_best)
         f_best = torch.where(better, f_new, f_best)
         cert = torch.where(better, ~changed, cert)
         have = have | better
@@ -256,7 +260,19 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
         active = active & changed
         if not bool(active.any()):
             break
-    return torch.where(have[:, None], zbest, z), have, cert & have
+    # interior-point variables consistent with the polished active set (see the numba twin)
+    zf = torch.where(have[:, None], zbest, z)
+    v = _bmv(G, zf) - h
+    zero = torch.zeros_like(h)
+    t1, t2 = typ_best == 1, typ_best == 2
+    s_n = torch.where(t1 | t2, zero, (-v).clamp_min(1e-300))
+    sig_n = torch.where(t2, v.clamp_min(0.0), zero)
+    lam_n = torch.where(t1, nu_best.clamp_min(0.0), torch.where(t2, rho + mus * sig_n, zero))
+    lsig_n = torch.where(sm, torch.where(t1, (rho - lam_n).clamp_min(0.0), torch.where(t2, zero, zero + rho)), zero)
+    hv = have[:, None]
+    s, lam = torch.where(hv, s_n, s), torch.where(hv, lam_n, lam)
+    sig, lsig = torch.where(hv, sig_n, sig), torch.where(hv, lsig_n, lsig)
+    return zf, have, cert & have, s, lam, sig, lsig
 
 
 def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int,
@@ -400,9 +416,12 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
     loose = (best > tol) & (best <= LOOSE_TOL) & ~keep
     cand = conv | loose
     if bool(cand.any()):
-        zp, ok, cert = polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_EPS, POLISH_ITERS,
-                              POLISH_ROUNDS)
-        z = torch.where(cand[:, None], zp, z)
+        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig,
+                                                          POLISH_EPS, POLISH_ITERS, POLISH_ROUNDS)
+        cm = cand[:, None]
+        z = torch.where(cm, zp, z)
+        s, lam = torch.where(cm, s_p, s), torch.where(cm, lam_p, lam)
+        sig, lsig = torch.where(cm, sig_p, sig), torch.where(cm, lsig_p, lsig)
         loose_ok = loose & ok & (cert | (best <= TIGHT_LOOSE_TOL))
         conv = conv | loose_ok
         loose = loose & ~loose_ok
