@@ -667,7 +667,9 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
             break
         if feasible:
             f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
-            if f_new <= f_best:
+            # a consistent active set satisfies the KKT conditions: optimal, whatever the
+            # objective of the (possibly slightly infeasible) interior-point iterate
+            if f_new <= f_best or not changed:
                 f_best = f_new
                 zbest[:] = zp
                 nu_best[:] = nu

@@ -246,7 +246,7 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
         to1_from2 = (typ == 2) & (v < -ptol)
         changed = (to1_from0 | to0 | to2 | to1_from2).any(-1)
         f_new = _soft_objective(P, q, G, h, sm, rho, mus, torch.nan_to_num(zp))
-        better = active & feasible & (f_new <= f_best)
+        better = active & feasible & ((f_new <= f_best) | ~changed)
         zbest = torch.where(better[:, None], zp, zbest)
         typ_best = torch.where(better[:, None], typ, typ_best)
         nu_best = torch.where(better[:, None], nu, nu_best)
