@@ -33,7 +33,9 @@ def test_iou_closed_forms():
     # Disjoint, and a rectangle and the same one described with yaw + pi/2 and swapped sides.
     far = np.array([100.0, 0.0, 0.0, 2.0, 2.0])
     same = np.array([0.0, 0.0, 0.3 + math.pi / 2, 4.0, 10.0])
-    np.testing.assert_allclose(rectangle_iou(np.stack([sq, a]), np.stack([far, same])), [0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(
+        rectangle_iou(np.stack([sq, a]), np.stack([far, same])), [0.0, 1.0], atol=1e-12
+    )
 
 
 def test_iou_shape_errors():
@@ -42,13 +44,20 @@ def test_iou_shape_errors():
 
 
 def _set(keys, corridor, valid, poses):
-    return CorridorSet(tuple(keys), np.asarray(corridor, float), np.asarray(valid, bool), np.asarray(poses, float))
+    return CorridorSet(
+        tuple(keys), np.asarray(corridor, float), np.asarray(valid, bool), np.asarray(poses, float)
+    )
 
 
 def test_compare_matches_keys_and_moves_b_into_a_frames():
     rng = np.random.default_rng(0)
-    rects = np.c_[rng.uniform(0, 20, (3, 6, 1)), rng.uniform(-3, 3, (3, 6, 1)), rng.uniform(-0.2, 0.2, (3, 6, 1)),
-                  rng.uniform(5, 30, (3, 6, 1)), rng.uniform(3, 10, (3, 6, 1))]
+    rects = np.c_[
+        rng.uniform(0, 20, (3, 6, 1)),
+        rng.uniform(-3, 3, (3, 6, 1)),
+        rng.uniform(-0.2, 0.2, (3, 6, 1)),
+        rng.uniform(5, 30, (3, 6, 1)),
+        rng.uniform(3, 10, (3, 6, 1)),
+    ]
     poses_a = np.array([[100.0, 50.0, 0.3], [110.0, 52.0, 0.35], [120.0, 55.0, 0.4]])
     valid = np.ones((3, 6), bool)
     valid[2, 4:] = False
@@ -59,8 +68,12 @@ def test_compare_matches_keys_and_moves_b_into_a_frames():
     from cordriver.export.vad import _rebase
 
     rects_b = np.stack([_rebase(rects[i], poses_a[i], poses_b[i]) for i in range(3)])
-    b = _set(["t2", "t1", "t0", "t9"], np.concatenate([rects_b[::-1], rects_b[:1]]), np.concatenate([valid[::-1], valid[:1]]),
-             np.concatenate([poses_b[::-1], poses_b[:1]]))
+    b = _set(
+        ["t2", "t1", "t0", "t9"],
+        np.concatenate([rects_b[::-1], rects_b[:1]]),
+        np.concatenate([valid[::-1], valid[:1]]),
+        np.concatenate([poses_b[::-1], poses_b[:1]]),
+    )
     res = compare_corridors(a, b)
     assert res.keys == ("t0", "t1", "t2") and res.only_b == ("t9",) and res.only_a == ()
     ok = res.both_valid
@@ -81,7 +94,9 @@ def test_compare_scaled_rectangles():
     np.testing.assert_allclose(res.iou, 0.5)
     np.testing.assert_allclose(res.area_ratio, 2.0)
     with pytest.raises(InputError, match="horizons differ"):
-        compare_corridors(_set(["t"], base[:, :3], np.ones((1, 3)), pose), _set(["t"], base, np.ones((1, 6)), pose))
+        compare_corridors(
+            _set(["t"], base[:, :3], np.ones((1, 3)), pose), _set(["t"], base, np.ones((1, 6)), pose)
+        )
 
 
 def test_compare_cli_on_official_style_pickles(tmp_path, capsys):
@@ -92,9 +107,14 @@ def test_compare_cli_on_official_style_pickles(tmp_path, capsys):
     shifted[:, 0] += 4.0  # 4 m further ahead: IoU (20 - 4) / (20 + 4)
     records = []
     for rects in (ours, shifted):
-        rec = {"token": "s1", "lidar2ego_translation": calib_t, "lidar2ego_rotation": calib_q,
-               "ego2global_translation": [300.0, 200.0, 0.0], "ego2global_rotation": quaternion(1.0),
-               CORRIDOR_KEY: lidar_from_ego_rectangles(rects, np.array([0.94, 0.0, -math.pi / 2]))}
+        rec = {
+            "token": "s1",
+            "lidar2ego_translation": calib_t,
+            "lidar2ego_rotation": calib_q,
+            "ego2global_translation": [300.0, 200.0, 0.0],
+            "ego2global_rotation": quaternion(1.0),
+            CORRIDOR_KEY: lidar_from_ego_rectangles(rects, np.array([0.94, 0.0, -math.pi / 2])),
+        }
         records.append(rec)
     pa, pb = tmp_path / "a.pkl", tmp_path / "b.pkl"
     for path, rec in ((pa, records[0]), (pb, records[1])):

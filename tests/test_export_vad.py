@@ -141,7 +141,18 @@ def test_export_cli_round_trip_equals_ours(pipeline, capsys):
     truth, _, ann, infos, root = pipeline
     before = infos.read_bytes()
     out = root / "infos_corridor.pkl"
-    code = main(["export", "vad", "--infos", str(infos), "--annotations", str(root / "corridors.parquet"), "-o", str(out)])
+    code = main(
+        [
+            "export",
+            "vad",
+            "--infos",
+            str(infos),
+            "--annotations",
+            str(root / "corridors.parquet"),
+            "-o",
+            str(out),
+        ]
+    )
     printed = capsys.readouterr().out
     assert code == 0
     assert "without annotation: 1" in printed and "not_annotated_token" in printed
@@ -190,7 +201,19 @@ def test_exported_rectangles_are_in_the_lidar_frame(pipeline):
 def test_export_never_overwrites_its_input(pipeline, capsys):
     _, _, _, infos, root = pipeline
     before = infos.read_bytes()
-    code = main(["export", "vad", "--infos", str(infos), "--annotations", str(root / "corridors.parquet"), "-o", str(infos), "--overwrite"])
+    code = main(
+        [
+            "export",
+            "vad",
+            "--infos",
+            str(infos),
+            "--annotations",
+            str(root / "corridors.parquet"),
+            "-o",
+            str(infos),
+            "--overwrite",
+        ]
+    )
     assert code == 1 and "refusing to overwrite the input" in capsys.readouterr().err
     assert infos.read_bytes() == before
 
@@ -212,8 +235,13 @@ def test_filled_steps_repeat_the_last_rectangle():
     rects[3:] = 0.0
     valid = np.array([True, True, True, False, False, False])
     cs = CorridorSet(("tok",), rects[None], valid[None], np.zeros((1, 3)))
-    rec = {"token": "tok", "lidar2ego_translation": [0.94, 0, 1.8], "lidar2ego_rotation": quaternion(-math.pi / 2),
-           "ego2global_translation": [0, 0, 0], "ego2global_rotation": [1, 0, 0, 0]}
+    rec = {
+        "token": "tok",
+        "lidar2ego_translation": [0.94, 0, 1.8],
+        "lidar2ego_rotation": quaternion(-math.pi / 2),
+        "ego2global_translation": [0, 0, 0],
+        "ego2global_rotation": [1, 0, 0, 0],
+    }
     data, report = export_vad({"infos": [rec]}, cs)
     out = data["infos"][0][CORRIDOR_KEY]
     assert report.num_filled_steps == 3
@@ -227,8 +255,22 @@ def test_annotate_cli_with_nuscenes_source(pipeline, tmp_path):
     if "dataroot" not in actions:
         pytest.skip("cordriver annotate has no --source nuscenes yet (the change is in docs/nuscenes.md)")
     out = tmp_path / "cli.parquet"
-    code = main(["annotate", "--source", "nuscenes", "--dataroot", str(truth.dataroot), "--version", truth.version,
-                 "--split", "mini_val", "-o", str(out), "-q"])
+    code = main(
+        [
+            "annotate",
+            "--source",
+            "nuscenes",
+            "--dataroot",
+            str(truth.dataroot),
+            "--version",
+            truth.version,
+            "--split",
+            "mini_val",
+            "-o",
+            str(out),
+            "-q",
+        ]
+    )
     assert code == 0
     from cordriver.corridor.annotate import load_annotations
 

@@ -63,12 +63,18 @@ def test_scenes_samples_and_ego_poses_match_the_devkit(tiny):
             assert ours.lidar_tokens[k] == sd["token"]
             ep = nusc.get("ego_pose", sd["ego_pose_token"])
             np.testing.assert_allclose(ours.ego.poses[k, :2], ep["translation"][:2], atol=1e-9)
-            assert ours.ego.poses[k, 2] == pytest.approx(devkit_quaternion_yaw(Quaternion(ep["rotation"])), abs=1e-12)
+            assert ours.ego.poses[k, 2] == pytest.approx(
+                devkit_quaternion_yaw(Quaternion(ep["rotation"])), abs=1e-12
+            )
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
             ego_from_lidar = Quaternion(cs["rotation"]).rotation_matrix
             np.testing.assert_allclose(ours.lidar_in_ego[k, :2], cs["translation"][:2], atol=1e-12)
-            assert ours.lidar_in_ego[k, 2] == pytest.approx(np.arctan2(ego_from_lidar[1, 0], ego_from_lidar[0, 0]), abs=1e-12)
-            assert ours.timestamps_s[k] == pytest.approx((sample["timestamp"] - nusc.get("sample", rec["first_sample_token"])["timestamp"]) * 1e-6)
+            assert ours.lidar_in_ego[k, 2] == pytest.approx(
+                np.arctan2(ego_from_lidar[1, 0], ego_from_lidar[0, 0]), abs=1e-12
+            )
+            assert ours.timestamps_s[k] == pytest.approx(
+                (sample["timestamp"] - nusc.get("sample", rec["first_sample_token"])["timestamp"]) * 1e-6
+            )
             tok = sample["next"]
             k += 1
         assert k == ours.num_keyframes
@@ -88,8 +94,12 @@ def test_agents_match_the_devkit(tiny):
                 a = row[ann["instance_token"]]
                 box = nusc.get_box(ann_tok)
                 np.testing.assert_allclose(ours.agents.boxes[a, k, :2], box.center[:2], atol=1e-9)
-                assert ours.agents.boxes[a, k, 2] == pytest.approx(devkit_quaternion_yaw(box.orientation), abs=1e-12)
-                assert (ours.agents.boxes[a, k, 3], ours.agents.boxes[a, k, 4]) == pytest.approx((box.wlh[1], box.wlh[0]))
+                assert ours.agents.boxes[a, k, 2] == pytest.approx(
+                    devkit_quaternion_yaw(box.orientation), abs=1e-12
+                )
+                assert (ours.agents.boxes[a, k, 3], ours.agents.boxes[a, k, 4]) == pytest.approx(
+                    (box.wlh[1], box.wlh[0])
+                )
                 assert ours.agents.source_category[a] == ann["category_name"]
                 assert ours.agent_num_lidar_pts[a, k] == ann["num_lidar_pts"]
                 assert ours.agent_num_radar_pts[a, k] == ann["num_radar_pts"]
@@ -103,14 +113,23 @@ def test_agents_match_the_devkit(tiny):
 
 def _patch(scene, margin):
     xy = scene.ego.poses[:, :2]
-    return (xy[:, 0].min() - margin, xy[:, 1].min() - margin, xy[:, 0].max() + margin, xy[:, 1].max() + margin)
+    return (
+        xy[:, 0].min() - margin,
+        xy[:, 1].min() - margin,
+        xy[:, 0].max() + margin,
+        xy[:, 1].max() + margin,
+    )
 
 
 def test_map_records_in_patch_match_the_devkit(tiny):
     _, _, nmap, scenes = tiny
     margin = MapConfig().patch_margin_m
     for scene in scenes.values():
-        recs = nmap.explorer.get_records_in_patch(_patch(scene, margin), ["road_divider", "lane_divider", "ped_crossing", "lane", "lane_connector"], mode="intersect")
+        recs = nmap.explorer.get_records_in_patch(
+            _patch(scene, margin),
+            ["road_divider", "lane_divider", "ped_crossing", "lane", "lane_connector"],
+            mode="intersect",
+        )
         assert sorted(scene.map.lane_divider.ids) == sorted(recs["road_divider"] + recs["lane_divider"])
         assert sorted(scene.map.crosswalk.ids) == sorted(recs["ped_crossing"])
         with_arcline = [t for t in recs["lane"] + recs["lane_connector"] if nmap.arcline_path_3.get(t)]
@@ -132,10 +151,19 @@ def test_curbs_match_the_devkit_union_outline(tiny):
     for scene in scenes.values():
         bounds = _patch(scene, margin)
         recs = nmap.explorer.get_records_in_patch(bounds, ["road_segment", "lane"], mode="intersect")
-        polys = [nmap.extract_polygon(nmap.get(layer, t)["polygon_token"]) for layer in ("road_segment", "lane") for t in recs[layer]]
+        polys = [
+            nmap.extract_polygon(nmap.get(layer, t)["polygon_token"])
+            for layer in ("road_segment", "lane")
+            for t in recs[layer]
+        ]
         expected = shapely.union_all(polys).boundary.intersection(shapely.box(*bounds))
         ours = shapely.MultiLineString(
-            [np.vstack([pl, pl[:1]]) if closed else pl for pl, closed in zip(scene.map.road_boundary.lines(), scene.map.road_boundary.closed, strict=True)]
+            [
+                np.vstack([pl, pl[:1]]) if closed else pl
+                for pl, closed in zip(
+                    scene.map.road_boundary.lines(), scene.map.road_boundary.closed, strict=True
+                )
+            ]
         )
         assert ours.hausdorff_distance(expected) < 1e-6
         assert ours.length == pytest.approx(expected.length, rel=1e-9)

@@ -56,7 +56,9 @@ def test_scenes_keyframes_tokens_and_ego_poses(tiny, scenes):
         np.testing.assert_array_equal(s.keyframes, np.arange(s.num_keyframes))
         assert list(s.keyframe_tokens) == truth.sample_tokens
         assert list(s.lidar_tokens) == truth.lidar_tokens
-        np.testing.assert_allclose(s.timestamps_s, (np.array(truth.timestamps_us) - truth.timestamps_us[0]) * 1e-6)
+        np.testing.assert_allclose(
+            s.timestamps_s, (np.array(truth.timestamps_us) - truth.timestamps_us[0]) * 1e-6
+        )
         # The ego poses carry pitch and roll: the BEV yaw is still the written heading.
         np.testing.assert_allclose(s.ego.poses[:, :2], truth.ego_xy_yaw[:, :2], atol=1e-9)
         np.testing.assert_allclose(s.ego.poses[:, 2], truth.ego_xy_yaw[:, 2], atol=1e-12)
@@ -237,7 +239,11 @@ def test_missing_dataroot_version_table_and_map(tmp_path):
     with pytest.raises(SourceReadError) as exc:
         next(iter_scenes(truth.dataroot, truth.version))
     msg = str(exc.value)
-    assert "maps/expansion/singapore-onenorth.json" in msg and "Map expansion pack" in msg and "nuscenes.org/download" in msg
+    assert (
+        "maps/expansion/singapore-onenorth.json" in msg
+        and "Map expansion pack" in msg
+        and "nuscenes.org/download" in msg
+    )
     (truth.dataroot / truth.version / "sample_annotation.json").unlink()
     with pytest.raises(SourceReadError, match="missing table.*sample_annotation.json"):
         NuScenesReader(truth.dataroot, truth.version)
@@ -248,7 +254,9 @@ def test_broken_files_are_reported(tmp_path):
     (truth.dataroot / "maps" / "expansion" / "singapore-onenorth.json").write_text("{not json")
     with pytest.raises(SourceReadError, match="not a readable map expansion"):
         next(iter_scenes(truth.dataroot, truth.version))
-    (truth.dataroot / "maps" / "expansion" / "singapore-onenorth.json").write_text(json.dumps({"version": "1.0"}))
+    (truth.dataroot / "maps" / "expansion" / "singapore-onenorth.json").write_text(
+        json.dumps({"version": "1.0"})
+    )
     with pytest.raises(SourceReadError, match="older than 1.3"):
         next(iter_scenes(truth.dataroot, truth.version))
     (truth.dataroot / truth.version / "sample.json").write_text("[{]")
@@ -265,11 +273,24 @@ def test_cli_arguments_front_end(tiny):
     parser.add_argument("inputs", nargs="*")
     add_cli_arguments(parser)
     assert scenes_from_cli_args(parser.parse_args(["a.pkl"])) is None
-    args = parser.parse_args(["--source", "nuscenes", "--dataroot", str(tiny.dataroot), "--version", tiny.version, "--split", "mini_val"])
+    args = parser.parse_args(
+        [
+            "--source",
+            "nuscenes",
+            "--dataroot",
+            str(tiny.dataroot),
+            "--version",
+            tiny.version,
+            "--split",
+            "mini_val",
+        ]
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataQualityWarning)
         assert [s.scene_id for s in scenes_from_cli_args(args)] == ["scene-0103"]
     with pytest.raises(InputError, match="needs --dataroot"):
         scenes_from_cli_args(parser.parse_args(["--source", "nuscenes"]))
     with pytest.raises(InputError, match="do not give INPUT files"):
-        scenes_from_cli_args(parser.parse_args(["x.pkl", "--source", "nuscenes", "--dataroot", str(tiny.dataroot)]))
+        scenes_from_cli_args(
+            parser.parse_args(["x.pkl", "--source", "nuscenes", "--dataroot", str(tiny.dataroot)])
+        )

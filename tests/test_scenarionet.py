@@ -14,7 +14,9 @@ from cordriver.sources import open_scenes
 from cordriver.sources.scenarionet import expand_paths, load_scenes, map_layer_of, read_scenario
 
 
-def track(num_steps: int, kind: str, category: str, x0: float = 0.0, length=4.5, width=1.9, valid=None) -> dict:
+def track(
+    num_steps: int, kind: str, category: str, x0: float = 0.0, length=4.5, width=1.9, valid=None
+) -> dict:
     pos = np.zeros((num_steps, 3))
     pos[:, 0] = x0 + np.arange(num_steps) * 0.5
     return {
@@ -33,23 +35,45 @@ def track(num_steps: int, kind: str, category: str, x0: float = 0.0, length=4.5,
 
 
 def scenario(num_steps: int = 41, dataset: str = "nuscenes", **meta) -> dict:
-    metadata = {"sdc_id": "ego", "sample_rate": 0.1, "ts": np.arange(num_steps) * 0.1, "dataset": dataset, "map": "test-city"}
+    metadata = {
+        "sdc_id": "ego",
+        "sample_rate": 0.1,
+        "ts": np.arange(num_steps) * 0.1,
+        "dataset": dataset,
+        "map": "test-city",
+    }
     metadata.update(meta)
     return {
         "id": "test-scene",
         "length": num_steps,
         "metadata": metadata,
         "tracks": {
-            "ego": track(num_steps, "VEHICLE", "vehicle.car", length=1.73, width=4.08),  # swapped, as in the real files
+            "ego": track(
+                num_steps, "VEHICLE", "vehicle.car", length=1.73, width=4.08
+            ),  # swapped, as in the real files
             "car": track(num_steps, "VEHICLE", "vehicle.car", x0=20.0),
-            "cone": track(num_steps, "TRAFFIC_CONE", "movable_object.trafficcone", x0=30.0, length=0.4, width=0.4),
+            "cone": track(
+                num_steps, "TRAFFIC_CONE", "movable_object.trafficcone", x0=30.0, length=0.4, width=0.4
+            ),
         },
         "map_features": {
-            "boundary_0": {"type": "ROAD_LINE_SOLID_SINGLE_WHITE", "polyline": np.array([[0.0, -5.0], [100.0, -5.0]])},
-            "edge": {"type": "ROAD_EDGE_BOUNDARY", "polyline": np.array([[0.0, 5.0, 0.0], [100.0, 5.0, 0.0]])},
-            "divider": {"type": "ROAD_LINE_BROKEN_SINGLE_WHITE", "polyline": np.array([[0.0, 0.0], [100.0, 0.0]])},
+            "boundary_0": {
+                "type": "ROAD_LINE_SOLID_SINGLE_WHITE",
+                "polyline": np.array([[0.0, -5.0], [100.0, -5.0]]),
+            },
+            "edge": {
+                "type": "ROAD_EDGE_BOUNDARY",
+                "polyline": np.array([[0.0, 5.0, 0.0], [100.0, 5.0, 0.0]]),
+            },
+            "divider": {
+                "type": "ROAD_LINE_BROKEN_SINGLE_WHITE",
+                "polyline": np.array([[0.0, 0.0], [100.0, 0.0]]),
+            },
             "lane": {"type": "LANE_SURFACE_STREET", "polyline": np.array([[0.0, -2.5], [100.0, -2.5]])},
-            "xwalk": {"type": "CROSSWALK", "polygon": np.array([[50.0, -5.0], [53.0, -5.0], [53.0, 5.0], [50.0, 5.0]])},
+            "xwalk": {
+                "type": "CROSSWALK",
+                "polygon": np.array([[50.0, -5.0], [53.0, -5.0], [53.0, 5.0], [50.0, 5.0]]),
+            },
             "stop": {"type": "STOP_SIGN", "position": np.array([1.0, 1.0])},
         },
     }
@@ -73,7 +97,13 @@ def test_clean_file_reads_without_warnings(tmp_path, recwarn):
     assert scene.warnings == ()
     assert not [w for w in recwarn if issubclass(w.category, DataQualityWarning)]
     assert scene.num_steps == 41 and scene.dt_s == 0.1 and scene.keyframes.tolist() == list(range(0, 41, 5))
-    assert scene.agents.category_counts() == {"vehicle": 1, "pedestrian": 0, "cyclist": 0, "static": 1, "other": 0}
+    assert scene.agents.category_counts() == {
+        "vehicle": 1,
+        "pedestrian": 0,
+        "cyclist": 0,
+        "static": 1,
+        "other": 0,
+    }
     assert scene.map.counts() == {"road_boundary": 2, "lane_divider": 1, "lane_centerline": 1, "crosswalk": 1}
     assert scene.map.crosswalk.closed.tolist() == [True]
     assert scene.city == "test-city" and scene.source == "nuscenes"

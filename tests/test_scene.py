@@ -73,7 +73,11 @@ def test_sample_polyline_spacing():
 
 def test_polylines_crop_keeps_crossing_segments():
     pl = Polylines.from_list(
-        [np.array([[-100.0, 0.0], [100.0, 0.0]]), np.array([[60.0, 60.0], [70.0, 70.0]]), np.array([[1.0, 1.0], [2.0, 2.0]])],
+        [
+            np.array([[-100.0, 0.0], [100.0, 0.0]]),
+            np.array([[60.0, 60.0], [70.0, 70.0]]),
+            np.array([[1.0, 1.0], [2.0, 2.0]]),
+        ],
         ids=["crossing", "far", "inside"],
     )
     assert pl.crop(50, 50).ids == ("crossing", "inside")
@@ -81,7 +85,12 @@ def test_polylines_crop_keeps_crossing_segments():
 
 @pytest.mark.parametrize(
     ("lateral", "expected"),
-    [(0.0, DrivingCommand.STRAIGHT), (2.5, DrivingCommand.LEFT), (-2.0, DrivingCommand.RIGHT), (1.99, DrivingCommand.STRAIGHT)],
+    [
+        (0.0, DrivingCommand.STRAIGHT),
+        (2.5, DrivingCommand.LEFT),
+        (-2.0, DrivingCommand.RIGHT),
+        (1.99, DrivingCommand.STRAIGHT),
+    ],
 )
 def test_driving_command_rule(lateral, expected):
     fut = np.stack([np.linspace(2, 12, 6), np.linspace(0, lateral, 6)], -1)
@@ -167,7 +176,9 @@ def test_agents_appearing_later_are_kept(real_scenes):
             every = make_sample(scene, int(k))
             current = make_sample(scene, int(k), SampleConfig(agents="current"))
             assert current.agent_valid[:, 0].all()
-            assert set(current.agent_ids) == {a for a, v in zip(every.agent_ids, every.agent_valid[:, 0], strict=True) if v}
+            assert set(current.agent_ids) == {
+                a for a, v in zip(every.agent_ids, every.agent_valid[:, 0], strict=True) if v
+            }
             appearing += int((~every.agent_valid[:, 0]).sum())
             # The scene's own validity decides: an agent kept for a later step is valid there.
             steps = scene.keyframes[k : k + 7]

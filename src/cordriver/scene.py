@@ -127,7 +127,9 @@ class Polylines:
         hit = (np.abs(p[:, 0]) <= half_x) & (np.abs(p[:, 1]) <= half_y)
         if len(p) > 1:
             lo, hi = np.minimum(p[:-1], p[1:]), np.maximum(p[:-1], p[1:])
-            seg_hit = (lo[:, 0] <= half_x) & (hi[:, 0] >= -half_x) & (lo[:, 1] <= half_y) & (hi[:, 1] >= -half_y)
+            seg_hit = (
+                (lo[:, 0] <= half_x) & (hi[:, 0] >= -half_x) & (lo[:, 1] <= half_y) & (hi[:, 1] >= -half_y)
+            )
             seg_hit &= line_of_point[:-1] == line_of_point[1:]
             hit[:-1] |= seg_hit
         keep = np.zeros(self.num_lines, bool)
@@ -188,7 +190,14 @@ class AgentTracks:
 
     @staticmethod
     def empty(num_steps: int) -> AgentTracks:
-        return AgentTracks((), np.zeros(0, np.int64), (), np.zeros((0, num_steps, 5)), np.zeros((0, num_steps, 2)), np.zeros((0, num_steps), bool))
+        return AgentTracks(
+            (),
+            np.zeros(0, np.int64),
+            (),
+            np.zeros((0, num_steps, 5)),
+            np.zeros((0, num_steps, 2)),
+            np.zeros((0, num_steps), bool),
+        )
 
     @property
     def num_agents(self) -> int:
@@ -207,9 +216,13 @@ class AgentTracks:
         expected = {"boxes": (a, t, 5), "velocity": (a, t, 2), "valid": (a, t), "category": (a,)}
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
-                raise InputError(f"AgentTracks.{name}: expected shape {shape}, got {getattr(self, name).shape}")
+                raise InputError(
+                    f"AgentTracks.{name}: expected shape {shape}, got {getattr(self, name).shape}"
+                )
         if len(self.source_category) != a:
-            raise InputError(f"AgentTracks.source_category: expected {a} names, got {len(self.source_category)}")
+            raise InputError(
+                f"AgentTracks.source_category: expected {a} names, got {len(self.source_category)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -285,15 +298,23 @@ class Scene:
     def validate(self) -> None:
         """Check shapes and consistency; raise :class:`InputError` on the first problem."""
         t = self.num_steps
-        if self.ego.poses.shape != (t, 3) or self.ego.velocity.shape != (t, 2) or self.ego.valid.shape != (t,):
+        if (
+            self.ego.poses.shape != (t, 3)
+            or self.ego.velocity.shape != (t, 2)
+            or self.ego.valid.shape != (t,)
+        ):
             raise InputError(f"Scene {self.scene_id}: ego arrays do not match {t} steps")
         self.agents.validate()
         if self.agents.num_steps != t:
-            raise InputError(f"Scene {self.scene_id}: agents have {self.agents.num_steps} steps, expected {t}")
+            raise InputError(
+                f"Scene {self.scene_id}: agents have {self.agents.num_steps} steps, expected {t}"
+            )
         if len(self.keyframes) and (self.keyframes.min() < 0 or self.keyframes.max() >= t):
             raise InputError(f"Scene {self.scene_id}: keyframe index out of range [0, {t})")
         if self.keyframe_tokens and len(self.keyframe_tokens) != len(self.keyframes):
-            raise InputError(f"Scene {self.scene_id}: {len(self.keyframe_tokens)} tokens for {len(self.keyframes)} keyframes")
+            raise InputError(
+                f"Scene {self.scene_id}: {len(self.keyframe_tokens)} tokens for {len(self.keyframes)} keyframes"
+            )
         if not (np.isfinite(self.dt_s) and self.dt_s > 0):
             raise InputError(f"Scene {self.scene_id}: dt_s must be positive, got {self.dt_s}")
 
@@ -330,7 +351,9 @@ class SampleConfig:
 
     def __post_init__(self) -> None:
         if self.num_future < 1 or self.num_history < 0:
-            raise ValueError(f"SampleConfig: num_future >= 1 and num_history >= 0 required, got {self.num_future}, {self.num_history}")
+            raise ValueError(
+                f"SampleConfig: num_future >= 1 and num_history >= 0 required, got {self.num_future}, {self.num_history}"
+            )
         if self.agents not in ("any", "current"):
             raise ValueError(f"SampleConfig.agents must be 'any' or 'current', got {self.agents!r}")
         if self.path_window_s[0] > 0 or self.path_window_s[1] < 0:
@@ -413,7 +436,9 @@ class Sample:
         cx = self.ego_future[:, 0] + off * np.cos(yaw)
         cy = self.ego_future[:, 1] + off * np.sin(yaw)
         n = len(yaw)
-        return np.stack([cx, cy, yaw, np.full(n, self.vehicle.length_m), np.full(n, self.vehicle.width_m)], -1)
+        return np.stack(
+            [cx, cy, yaw, np.full(n, self.vehicle.length_m), np.full(n, self.vehicle.width_m)], -1
+        )
 
 
 def ego_from_global(x: np.ndarray, ego_pose: np.ndarray, kind: str = "points") -> np.ndarray:
@@ -498,7 +523,9 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
         InputError: keyframe out of range or the ego invalid at that keyframe.
     """
     if not 0 <= keyframe < scene.num_keyframes:
-        raise InputError(f"Scene {scene.scene_id}: keyframe {keyframe} out of range [0, {scene.num_keyframes})")
+        raise InputError(
+            f"Scene {scene.scene_id}: keyframe {keyframe} out of range [0, {scene.num_keyframes})"
+        )
     kf = scene.keyframes
     step = int(kf[keyframe])
     if not scene.ego.valid[step]:
@@ -537,9 +564,17 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     boxes = np.where(valid[..., None], boxes, 0.0)
     c, s = np.cos(pose[2]), np.sin(pose[2])
     v = np.where(valid[:, :1], agents.velocity[idx, step], 0.0)
-    agent_velocity = np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1) if len(idx) else np.zeros((0, 2))
+    agent_velocity = (
+        np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1)
+        if len(idx)
+        else np.zeros((0, 2))
+    )
 
-    local_map = scene.map.map_each(lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(config.map_half_length_m, config.map_half_width_m))
+    local_map = scene.map.map_each(
+        lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(
+            config.map_half_length_m, config.map_half_width_m
+        )
+    )
     return Sample(
         scene_id=scene.scene_id,
         keyframe=keyframe,
@@ -570,7 +605,9 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
 
 def iter_samples(scene: Scene, config: SampleConfig = SampleConfig(), full_future_only: bool = False):
     """Yield the samples of every keyframe where the ego is valid (optionally with a full future)."""
-    positions = scene.planning_keyframes(config.num_future) if full_future_only else range(scene.num_keyframes)
+    positions = (
+        scene.planning_keyframes(config.num_future) if full_future_only else range(scene.num_keyframes)
+    )
     for k in positions:
         if scene.ego.valid[scene.keyframes[k]]:
             yield make_sample(scene, int(k), config)

@@ -49,7 +49,12 @@ class VehicleParams:
     def footprint_extent(self) -> tuple[float, float, float, float]:
         """Footprint bounds ``(x_rear, x_front, y_right, y_left)`` in the vehicle's own frame."""
         half_w = self.width_m / 2
-        return (self.center_offset_m - self.length_m / 2, self.center_offset_m + self.length_m / 2, -half_w, half_w)
+        return (
+            self.center_offset_m - self.length_m / 2,
+            self.center_offset_m + self.length_m / 2,
+            -half_w,
+            half_w,
+        )
 
 
 NUSCENES_EGO = VehicleParams()

@@ -43,10 +43,24 @@ def to_plot(xy: np.ndarray) -> np.ndarray:
 def draw_box(ax, box: np.ndarray, color: str, alpha: float = 1.0, fill: bool = True, lw: float = 1.0, **kw):
     """One oriented box ``[cx, cy, yaw, length, width]`` in the ego frame."""
     corners = to_plot(box_corners(box))
-    ax.add_patch(Polygon(corners, closed=True, facecolor=color if fill else "none", edgecolor=color, alpha=alpha, lw=lw, **kw))
+    ax.add_patch(
+        Polygon(
+            corners,
+            closed=True,
+            facecolor=color if fill else "none",
+            edgecolor=color,
+            alpha=alpha,
+            lw=lw,
+            **kw,
+        )
+    )
 
 
-def draw_map(ax, sample: Sample, layers: tuple[str, ...] = ("lane_centerline", "crosswalk", "lane_divider", "road_boundary")):
+def draw_map(
+    ax,
+    sample: Sample,
+    layers: tuple[str, ...] = ("lane_centerline", "crosswalk", "lane_divider", "road_boundary"),
+):
     """Map polylines of a sample."""
     for name in layers:
         pl = getattr(sample.map, name)
@@ -69,7 +83,15 @@ def draw_agents(ax, sample: Sample, show_future: bool = True):
         if show_future:
             for t in range(1, steps):
                 if sample.agent_valid[a, t]:
-                    draw_box(ax, sample.agent_boxes[a, t], color, alpha=0.25 * (1 - t / steps) + 0.05, fill=False, lw=0.6, zorder=2)
+                    draw_box(
+                        ax,
+                        sample.agent_boxes[a, t],
+                        color,
+                        alpha=0.25 * (1 - t / steps) + 0.05,
+                        fill=False,
+                        lw=0.6,
+                        zorder=2,
+                    )
         if sample.agent_valid[a, 0]:
             draw_box(ax, sample.agent_boxes[a, 0], color, alpha=0.8, zorder=3)
     return ax
@@ -91,7 +113,12 @@ def draw_ego(ax, sample: Sample):
     return ax
 
 
-def draw_sample(ax, sample: Sample, view_range_m: tuple[float, float, float, float] = (-15.0, 45.0, -25.0, 25.0), title: str | None = None):
+def draw_sample(
+    ax,
+    sample: Sample,
+    view_range_m: tuple[float, float, float, float] = (-15.0, 45.0, -25.0, 25.0),
+    title: str | None = None,
+):
     """The BEV of one sample: map, agents with faded futures, ego past, future and footprint.
 
     Args:
@@ -100,16 +127,31 @@ def draw_sample(ax, sample: Sample, view_range_m: tuple[float, float, float, flo
     draw_map(ax, sample)
     draw_agents(ax, sample)
     draw_ego(ax, sample)
+    title = (
+        title
+        or f"{sample.sample_id}  speed {sample.speed_mps:.1f} m/s  command {sample.command.name.lower()}"
+    )
+    return finish_axes(ax, view_range_m, title, legend_kw={"loc": "lower right"})
+
+
+def finish_axes(
+    ax, view_range_m: tuple[float, float, float, float], title: str, legend_kw: dict | None = None
+):
+    """Limits, equal aspect, axis labels, title and a de-duplicated legend of an ego-frame BEV.
+
+    Args:
+        view_range_m: ``(x_min, x_max, y_min, y_max)`` in the ego frame (x forward, y left).
+    """
     x0, x1, y0, y1 = view_range_m
     ax.set_xlim(-y1, -y0)
     ax.set_ylim(x0, x1)
     ax.set_aspect("equal")
     ax.set_xlabel("-y (right) [m]")
     ax.set_ylabel("x (forward) [m]")
-    ax.set_title(title or f"{sample.sample_id}  speed {sample.speed_mps:.1f} m/s  command {sample.command.name.lower()}")
+    ax.set_title(title)
     handles, labels = ax.get_legend_handles_labels()
     unique = dict(zip(labels, handles, strict=False))
-    ax.legend(unique.values(), unique.keys(), loc="lower right", fontsize=7)
+    ax.legend(unique.values(), unique.keys(), fontsize=7, **(legend_kw or {}))
     return ax
 
 
@@ -127,4 +169,14 @@ def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
     return path
 
 
-__all__ = ["draw_agents", "draw_box", "draw_ego", "draw_map", "draw_sample", "new_figure", "save_figure", "to_plot"]
+__all__ = [
+    "draw_agents",
+    "draw_box",
+    "draw_ego",
+    "draw_map",
+    "draw_sample",
+    "finish_axes",
+    "new_figure",
+    "save_figure",
+    "to_plot",
+]

@@ -18,7 +18,7 @@ from cordriver.corridor.mer import MerStatus  # noqa: E402
 from cordriver.corridor.obstacles import ObstacleKind, SampleObstacles  # noqa: E402
 from cordriver.geometry import box_corners  # noqa: E402
 from cordriver.scene import Sample  # noqa: E402
-from cordriver.viz import draw_box, to_plot  # noqa: E402
+from cordriver.viz import draw_box, finish_axes, to_plot  # noqa: E402
 
 KIND_STYLES = {
     ObstacleKind.AGENT: {"color": "#d62728", "label": "agent points"},
@@ -124,16 +124,12 @@ def draw_corridor(
         allp = np.concatenate(pts, 0)
         lo, hi = allp.min(0) - 2.0, allp.max(0) + 2.0
         view_range_m = (lo[0], hi[0], lo[1], hi[1])
-    x0, x1, y0, y1 = view_range_m
-    ax.set_xlim(-y1, -y0)
-    ax.set_ylim(x0, x1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("-y (right) [m]")
-    ax.set_ylabel("x (forward) [m]")
-    ax.set_title(title or f"corridor of {sample.sample_id}")
-    handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles, strict=False))
-    ax.legend(unique.values(), unique.keys(), loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    finish_axes(
+        ax,
+        view_range_m,
+        title or f"corridor of {sample.sample_id}",
+        {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0)},
+    )
     return ax
 
 

@@ -5,8 +5,19 @@ from __future__ import annotations
 from cordriver.cli._common import err, format_table
 from cordriver.errors import CordriverError
 
-COLUMNS = ("step", "n", "iou_mean", "iou_p10", "iou_median", "iou_p90", "iou_ge_0.5",
-           "area_ratio_p10", "area_ratio_median", "area_ratio_p90", "center_dist_median_m")
+COLUMNS = (
+    "step",
+    "n",
+    "iou_mean",
+    "iou_p10",
+    "iou_median",
+    "iou_p90",
+    "iou_ge_0.5",
+    "area_ratio_p10",
+    "area_ratio_median",
+    "area_ratio_p90",
+    "center_dist_median_m",
+)
 
 
 def _fmt(value) -> str:
@@ -27,7 +38,9 @@ def run(args) -> int:
         err(f"error: {exc}")
         return 1
     print(f"A: {args.a} ({a.num_samples} samples)  B: {args.b} ({b.num_samples} samples)")
-    print(f"matched {result.num_matched}, only in A {len(result.only_a)}, only in B {len(result.only_b)}; area ratio = area(A) / area(B)")
+    print(
+        f"matched {result.num_matched}, only in A {len(result.only_a)}, only in B {len(result.only_b)}; area ratio = area(A) / area(B)"
+    )
     if result.num_matched == 0:
         err("error: no sample is in both sets (keys are sample tokens)")
         return 1
@@ -35,8 +48,19 @@ def run(args) -> int:
     print(format_table(COLUMNS, [[_fmt(r.get(c, "-")) for c in COLUMNS] for r in rows]))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"a": str(args.a), "b": str(args.b), "matched": result.num_matched, "only_a": len(result.only_a),
-                       "only_b": len(result.only_b), "per_step": result.per_step(), "overall": result.overall()}, fh, indent=2)
+            json.dump(
+                {
+                    "a": str(args.a),
+                    "b": str(args.b),
+                    "matched": result.num_matched,
+                    "only_a": len(result.only_a),
+                    "only_b": len(result.only_b),
+                    "per_step": result.per_step(),
+                    "overall": result.overall(),
+                },
+                fh,
+                indent=2,
+            )
         print(f"wrote {args.json}")
     return 0
 
@@ -50,6 +74,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("a", help="corridor set A (annotation file or .pkl with gt_corridor)")
     p.add_argument("b", help="corridor set B")
-    p.add_argument("--layout", choices=("official", "heading"), default="official", help="gt_corridor layout of .pkl inputs")
+    p.add_argument(
+        "--layout",
+        choices=("official", "heading"),
+        default="official",
+        help="gt_corridor layout of .pkl inputs",
+    )
     p.add_argument("--json", default=None, help="also write the statistics as JSON here")
     p.set_defaults(func=run)

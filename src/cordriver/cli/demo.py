@@ -41,5 +41,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="run the main job on generated scenes (no data needed)")
     p.add_argument("--scenes", type=int, default=4, help="number of synthetic scenes (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
-    p.add_argument("-o", "--output-dir", default="cordriver-demo", help="folder for the outputs (default cordriver-demo)")
+    p.add_argument(
+        "-o", "--output-dir", default="cordriver-demo", help="folder for the outputs (default cordriver-demo)"
+    )
     p.set_defaults(func=run)

@@ -41,13 +41,27 @@ def register(subparsers) -> None:
         "record of a VAD / CorDriver info pickle, matched by sample token. The input is never modified. "
         "Exit status: 0 done, 1 error, 3 with --strict when records had no annotation.",
     )
-    v.add_argument("--infos", required=True, help="VAD-style info pickle (e.g. vad_nuscenes_infos_temporal_val.pkl)")
-    v.add_argument("--annotations", required=True, help="cordriver annotation file (cordriver annotate --source nuscenes)")
+    v.add_argument(
+        "--infos", required=True, help="VAD-style info pickle (e.g. vad_nuscenes_infos_temporal_val.pkl)"
+    )
+    v.add_argument(
+        "--annotations",
+        required=True,
+        help="cordriver annotation file (cordriver annotate --source nuscenes)",
+    )
     v.add_argument("-o", "--output", required=True, help="output pickle (must differ from --infos)")
-    v.add_argument("--layout", choices=("official", "heading"), default="official",
-                   help="official: [cx, cy, theta, w, l] as the official code reads it (default); heading: [cx, cy, yaw, length, width]")
-    v.add_argument("--missing", choices=("zeros", "drop", "error"), default="zeros",
-                   help="records without annotation: zeros with an all-False mask (default), drop them, or fail")
+    v.add_argument(
+        "--layout",
+        choices=("official", "heading"),
+        default="official",
+        help="official: [cx, cy, theta, w, l] as the official code reads it (default); heading: [cx, cy, yaw, length, width]",
+    )
+    v.add_argument(
+        "--missing",
+        choices=("zeros", "drop", "error"),
+        default="zeros",
+        help="records without annotation: zeros with an all-False mask (default), drop them, or fail",
+    )
     v.add_argument("--strict", action="store_true", help="exit with status 3 when records had no annotation")
     v.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT (never the input)")
     v.set_defaults(func=run_vad)

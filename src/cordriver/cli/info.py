@@ -8,7 +8,12 @@ from cordriver.scene import AgentCategory, Scene
 
 CATEGORY_HEADS = [c.name.lower() for c in AgentCategory]
 LAYER_HEADS = ["road_boundary", "lane_divider", "lane_centerline", "crosswalk"]
-LAYER_SHORT = {"road_boundary": "curbs", "lane_divider": "dividers", "lane_centerline": "lanes", "crosswalk": "xwalks"}
+LAYER_SHORT = {
+    "road_boundary": "curbs",
+    "lane_divider": "dividers",
+    "lane_centerline": "lanes",
+    "crosswalk": "xwalks",
+}
 
 
 def scene_row(scene: Scene) -> dict[str, object]:
@@ -42,7 +47,11 @@ def run(args) -> int:
     total: dict[str, object] = {h: "" for h in header}
     total["scene"] = f"total ({len(rows)})"
     for h in ["duration_s", "keyframes", "planning", *CATEGORY_HEADS, *LAYER_SHORT.values(), "ego_m"]:
-        total[h] = round(sum(float(r[h]) for r in rows), 1) if h in ("duration_s", "ego_m") else sum(int(r[h]) for r in rows)
+        total[h] = (
+            round(sum(float(r[h]) for r in rows), 1)
+            if h in ("duration_s", "ego_m")
+            else sum(int(r[h]) for r in rows)
+        )
     total["warnings"] = f"{sum(len(s.warnings) for s in scenes)} notes"
     table_rows = [[r[h] for h in header] for r in rows] + [[total[h] for h in header]]
     print(format_table(header, table_rows, align_left=2, last_left=True))
@@ -50,6 +59,8 @@ def run(args) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("info", help="summarise scenes: keyframes, agents per category, map layers, warnings")
+    p = subparsers.add_parser(
+        "info", help="summarise scenes: keyframes, agents per category, map layers, warnings"
+    )
     p.add_argument("paths", nargs="+", help="ScenarioNet files, folders or globs, or synthetic:N[:SEED]")
     p.set_defaults(func=run)

@@ -37,7 +37,9 @@ def run_scene(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("viz", help="draw figures")
     viz_sub = p.add_subparsers(dest="figure", metavar="FIGURE", required=True)
-    s = viz_sub.add_parser("scene", help="BEV of one sample: map, agents and their futures, ego path and footprint")
+    s = viz_sub.add_parser(
+        "scene", help="BEV of one sample: map, agents and their futures, ego path and footprint"
+    )
     s.add_argument("path", help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED]")
     s.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")

@@ -26,7 +26,9 @@ def rectangle_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     if a.shape != b.shape or a.shape[-1:] != (5,):
-        raise InputError(f"rectangle_iou: expected two (..., 5) arrays of one shape, got {a.shape} and {b.shape}")
+        raise InputError(
+            f"rectangle_iou: expected two (..., 5) arrays of one shape, got {a.shape} and {b.shape}"
+        )
     pa = shapely.polygons(box_corners(a.reshape(-1, 5)))
     pb = shapely.polygons(box_corners(b.reshape(-1, 5)))
     inter = shapely.area(shapely.intersection(pa, pb))
@@ -110,9 +112,16 @@ def compare_corridors(a: CorridorSet, b: CorridorSet) -> Comparison:
     f = a.num_future
     if not keys:
         empty = np.zeros((0, f))
-        return Comparison((), empty, empty.copy(), empty.copy(), np.zeros((0, f), bool), tuple(a.keys), tuple(b.keys))
+        return Comparison(
+            (), empty, empty.copy(), empty.copy(), np.zeros((0, f), bool), tuple(a.keys), tuple(b.keys)
+        )
     ca = a.corridor[ra]
-    cb = np.stack([_rebase(b.corridor[j], b.ego_pose_global[j], a.ego_pose_global[i]) for i, j in zip(ra, rb, strict=True)])
+    cb = np.stack(
+        [
+            _rebase(b.corridor[j], b.ego_pose_global[j], a.ego_pose_global[i])
+            for i, j in zip(ra, rb, strict=True)
+        ]
+    )
     both = a.valid[ra] & b.valid[rb]
     iou = np.where(both, rectangle_iou(ca, cb), np.nan)
     area_a = ca[..., 3] * ca[..., 4]

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cordriver._io import read_pickle
 from cordriver.errors import InputError, SourceReadError
 from cordriver.geometry import wrap_angle
 from cordriver.sources._nuscenes_geometry import bev_pose, compose_poses, invert_pose, lidar_pose_in_ego
@@ -56,7 +57,9 @@ MISSING_POLICIES = ("zeros", "drop", "error")
 # --------------------------------------------------------------------------------------------
 
 
-def lidar_from_ego_rectangles(rects: np.ndarray, lidar_in_ego: np.ndarray, layout: str = "official") -> np.ndarray:
+def lidar_from_ego_rectangles(
+    rects: np.ndarray, lidar_in_ego: np.ndarray, layout: str = "official"
+) -> np.ndarray:
     """Rectangles in the ego frame (x forward, y left) -> the LiDAR BEV frame (x right, y forward).
 
     Args:
@@ -78,7 +81,9 @@ def lidar_from_ego_rectangles(rects: np.ndarray, lidar_in_ego: np.ndarray, layou
     return np.stack([pose[..., 0], pose[..., 1], theta, rects[..., 4], rects[..., 3]], -1)
 
 
-def ego_from_lidar_rectangles(rects: np.ndarray, lidar_in_ego: np.ndarray, layout: str = "official") -> np.ndarray:
+def ego_from_lidar_rectangles(
+    rects: np.ndarray, lidar_in_ego: np.ndarray, layout: str = "official"
+) -> np.ndarray:
     """Inverse of :func:`lidar_from_ego_rectangles`: LiDAR BEV frame -> ``[cx, cy, yaw, length, width]`` ego frame."""
     rects = _check_rects(rects, "rects")
     if layout not in LAYOUTS:
@@ -87,7 +92,9 @@ def ego_from_lidar_rectangles(rects: np.ndarray, lidar_in_ego: np.ndarray, layou
         heading, length, width = rects[..., 2], rects[..., 3], rects[..., 4]
     else:
         heading, length, width = rects[..., 2] + math.pi / 2, rects[..., 4], rects[..., 3]
-    pose = compose_poses(np.asarray(lidar_in_ego, np.float64), np.stack([rects[..., 0], rects[..., 1], heading], -1))
+    pose = compose_poses(
+        np.asarray(lidar_in_ego, np.float64), np.stack([rects[..., 0], rects[..., 1], heading], -1)
+    )
     return np.stack([pose[..., 0], pose[..., 1], pose[..., 2], length, width], -1)
 
 
@@ -108,7 +115,9 @@ def record_frames(record: dict) -> tuple[np.ndarray, np.ndarray]:
         ego = bev_pose(record["ego2global_translation"], record["ego2global_rotation"])
         lidar = lidar_pose_in_ego(record["lidar2ego_translation"], record["lidar2ego_rotation"])
     except (KeyError, TypeError, IndexError, ValueError) as exc:
-        raise InputError(f"info record {record.get('token', '?')!r}: no usable lidar2ego / ego2global ({type(exc).__name__}: {exc})") from None
+        raise InputError(
+            f"info record {record.get('token', '?')!r}: no usable lidar2ego / ego2global ({type(exc).__name__}: {exc})"
+        ) from None
     return ego, lidar
 
 
@@ -132,13 +141,7 @@ def read_infos(path: str | os.PathLike) -> dict:
         SourceReadError: missing or unreadable file, or not ``{"infos": [dict, ...]}``.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            data = pickle.load(fh)
-    except FileNotFoundError:
-        raise SourceReadError(path, "file not found") from None
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, ValueError, TypeError) as exc:
-        raise SourceReadError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    data = read_pickle(path)
     if not isinstance(data, dict) or not isinstance(data.get("infos"), list):
         raise SourceReadError(path, "expected a VAD info pickle: a dict with an 'infos' list")
     if any(not isinstance(r, dict) or "token" not in r for r in data["infos"]):
@@ -227,8 +230,16 @@ class CorridorSet:
 
 def annotations_as_set(ann, source: str = "") -> CorridorSet:
     """A :class:`~cordriver.corridor.annotate.CorridorAnnotations` as a :class:`CorridorSet`."""
-    keys = tuple(t if t else f"{s}/{int(k)}" for t, s, k in zip(ann.token, ann.scene_id, ann.keyframe, strict=True))
-    return CorridorSet(keys, np.asarray(ann.corridor, np.float64), np.asarray(ann.valid, bool), np.asarray(ann.ego_pose_global, np.float64), source)
+    keys = tuple(
+        t if t else f"{s}/{int(k)}" for t, s, k in zip(ann.token, ann.scene_id, ann.keyframe, strict=True)
+    )
+    return CorridorSet(
+        keys,
+        np.asarray(ann.corridor, np.float64),
+        np.asarray(ann.valid, bool),
+        np.asarray(ann.ego_pose_global, np.float64),
+        source,
+    )
 
 
 def export_vad(
@@ -353,7 +364,9 @@ def import_vad(infos: dict, layout: str = "official", source: str = "") -> Corri
     return CorridorSet(tuple(keys), np.stack(rects), np.stack(valids), np.stack(poses), source)
 
 
-def write_infos_atomic(data: dict, path: str | os.PathLike, protect: Sequence[str | os.PathLike] = ()) -> Path:
+def write_infos_atomic(
+    data: dict, path: str | os.PathLike, protect: Sequence[str | os.PathLike] = ()
+) -> Path:
     """Pickle ``data`` to ``path`` through a temporary file in the same folder, then rename.
 
     Raises:

@@ -43,7 +43,9 @@ def bev_pose(translation: Sequence[float], rotation: Sequence[float]) -> np.ndar
     return np.array([float(translation[0]), float(translation[1]), quaternion_yaw(rotation)])
 
 
-def lidar_pose_in_ego(lidar2ego_translation: Sequence[float], lidar2ego_rotation: Sequence[float]) -> np.ndarray:
+def lidar_pose_in_ego(
+    lidar2ego_translation: Sequence[float], lidar2ego_rotation: Sequence[float]
+) -> np.ndarray:
     """The LIDAR_TOP BEV frame in the ego BEV frame, ``[x, y, yaw]``, from its calibrated_sensor record.
 
     For the nuScenes Renault Zoe this is close to ``[0.94, 0.0, -pi/2]``: the LiDAR sits about
@@ -109,7 +111,9 @@ def arcline_poses(path: dict, step_m: float) -> np.ndarray:
     pose = (x0, y0, yaw0)
     for k, (sign, length) in enumerate(zip(signs, lengths, strict=True)):
         last = k == len(lengths) - 1
-        in_seg = (s_all >= seg_start) & ((s_all <= seg_start + length) if last else (s_all < seg_start + length))
+        in_seg = (s_all >= seg_start) & (
+            (s_all <= seg_start + length) if last else (s_all < seg_start + length)
+        )
         ds = s_all[in_seg] - seg_start
         out[in_seg] = _advance(pose, ds, sign / radius if radius > 0 else 0.0)
         pose = tuple(_advance(pose, np.array([length]), sign / radius if radius > 0 else 0.0)[0])
@@ -124,7 +128,9 @@ def _advance(pose: tuple[float, float, float], ds: np.ndarray, curvature: float)
         return np.stack([x + ds * math.cos(yaw), y + ds * math.sin(yaw), np.full_like(ds, yaw)], -1)
     r = 1.0 / curvature
     new_yaw = yaw + curvature * ds
-    return np.stack([x + r * (np.sin(new_yaw) - math.sin(yaw)), y - r * (np.cos(new_yaw) - math.cos(yaw)), new_yaw], -1)
+    return np.stack(
+        [x + r * (np.sin(new_yaw) - math.sin(yaw)), y - r * (np.cos(new_yaw) - math.cos(yaw)), new_yaw], -1
+    )
 
 
 def discretize_arclines(paths: list[dict], step_m: float) -> np.ndarray:

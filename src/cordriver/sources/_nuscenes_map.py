@@ -31,7 +31,9 @@ LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queens
 class MapConfig:
     """How map layers are cut from the expansion for one scene."""
 
-    patch_margin_m: float = 80.0  # patch = bounding box of the ego path grown by this (> the 50 m sample crop)
+    patch_margin_m: float = (
+        80.0  # patch = bounding box of the ego path grown by this (> the 50 m sample crop)
+    )
     centerline_step_m: float = 1.0  # arcline discretisation step for lane centre lines, metres
     min_ring_length_m: float = 0.5  # curb pieces shorter than this are dropped (slivers of the union)
 
@@ -92,8 +94,20 @@ class MapExpansion:
             raise SourceReadError(path, f"not a readable map expansion JSON ({exc})") from None
         version = str(data.get("version", "1.0"))
         if _version_tuple(version) < _version_tuple(MIN_MAP_VERSION):
-            raise SourceReadError(path, f"map expansion version {version} is older than {MIN_MAP_VERSION}; download the current one from {MAP_EXPANSION_URL}")
-        for key in ("node", "line", "polygon", "road_segment", "lane", "road_divider", "lane_divider", "ped_crossing"):
+            raise SourceReadError(
+                path,
+                f"map expansion version {version} is older than {MIN_MAP_VERSION}; download the current one from {MAP_EXPANSION_URL}",
+            )
+        for key in (
+            "node",
+            "line",
+            "polygon",
+            "road_segment",
+            "lane",
+            "road_divider",
+            "lane_divider",
+            "ped_crossing",
+        ):
             if not isinstance(data.get(key), list):
                 raise SourceReadError(path, f"map expansion has no {key!r} table")
         try:
@@ -112,7 +126,9 @@ class MapExpansion:
             self._trees[name] = shapely.STRtree(geoms)
         return self._trees[name]
 
-    def layers_in_patch(self, bounds: tuple[float, float, float, float], config: MapConfig = DEFAULT_MAP_CONFIG) -> MapLayers:
+    def layers_in_patch(
+        self, bounds: tuple[float, float, float, float], config: MapConfig = DEFAULT_MAP_CONFIG
+    ) -> MapLayers:
         """Map layers of the records that intersect the axis-aligned patch ``(x_min, y_min, x_max, y_max)``.
 
         Curbs are the outline of the union of the whole road-segment and lane polygons that
@@ -127,9 +143,12 @@ class MapExpansion:
         return MapLayers(
             road_boundary=curbs,
             lane_divider=Polylines.from_list(
-                [np.asarray(self.dividers[i][1].coords)[:, :2] for i in div_idx], [self.dividers[i][0] for i in div_idx]
+                [np.asarray(self.dividers[i][1].coords)[:, :2] for i in div_idx],
+                [self.dividers[i][0] for i in div_idx],
             ),
-            lane_centerline=Polylines.from_list([self.centerlines[i][1] for i in cl_idx], [self.centerlines[i][0] for i in cl_idx]),
+            lane_centerline=Polylines.from_list(
+                [self.centerlines[i][1] for i in cl_idx], [self.centerlines[i][0] for i in cl_idx]
+            ),
             crosswalk=Polylines.from_list(
                 [_ring(self.crosswalks[i][1].exterior) for i in xw_idx],
                 [self.crosswalks[i][0] for i in xw_idx],
@@ -138,7 +157,9 @@ class MapExpansion:
         )
 
     def _query(self, name: str, patch: Polygon) -> list[int]:
-        items = {"dividers": self.dividers, "crosswalks": self.crosswalks, "centerlines": self.centerlines}[name]
+        items = {"dividers": self.dividers, "crosswalks": self.crosswalks, "centerlines": self.centerlines}[
+            name
+        ]
         if not items:
             return []
         return sorted(int(i) for i in self._tree(name).query(patch, predicate="intersects"))
@@ -185,7 +206,11 @@ def _ring(ring) -> np.ndarray:
 
 
 def _rings(geom):
-    polys = [geom] if isinstance(geom, Polygon) else [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+    polys = (
+        [geom]
+        if isinstance(geom, Polygon)
+        else [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon)]
+    )
     for p in polys:
         if p.is_empty:
             continue

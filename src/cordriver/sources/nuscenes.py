@@ -162,10 +162,14 @@ class NuScenesScene(Scene):
         super().validate()
         k, a, t = self.num_keyframes, self.agents.num_agents, self.num_steps
         if len(self.lidar_tokens) != k or self.lidar_in_ego.shape != (k, 3):
-            raise InputError(f"NuScenesScene {self.scene_id}: LiDAR tokens / calibration do not match {k} keyframes")
+            raise InputError(
+                f"NuScenesScene {self.scene_id}: LiDAR tokens / calibration do not match {k} keyframes"
+            )
         for name in ("agent_num_lidar_pts", "agent_num_radar_pts"):
             if getattr(self, name).shape != (a, t):
-                raise InputError(f"NuScenesScene {self.scene_id}: {name} has shape {getattr(self, name).shape}, expected {(a, t)}")
+                raise InputError(
+                    f"NuScenesScene {self.scene_id}: {name} has shape {getattr(self, name).shape}, expected {(a, t)}"
+                )
 
     def lidar_pose_global(self, keyframe: int) -> np.ndarray:
         """``[x, y, yaw]`` of the LIDAR_TOP BEV frame in the global frame at a keyframe position."""
@@ -193,11 +197,15 @@ def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
         hint = f"; versions here: {', '.join(found)}" if found else ""
         raise SourceReadError(
-            table_dir, f"nuScenes version {version!r} not found{hint} (download the '{version}' metadata from {DOWNLOAD_URL})"
+            table_dir,
+            f"nuScenes version {version!r} not found{hint} (download the '{version}' metadata from {DOWNLOAD_URL})",
         )
     missing = [f"{t}.json" for t in REQUIRED_TABLES if not (table_dir / f"{t}.json").is_file()]
     if missing:
-        raise SourceReadError(table_dir, f"missing table(s) {', '.join(missing)}; the {version} metadata is incomplete (re-download it from {DOWNLOAD_URL})")
+        raise SourceReadError(
+            table_dir,
+            f"missing table(s) {', '.join(missing)}; the {version} metadata is incomplete (re-download it from {DOWNLOAD_URL})",
+        )
     return table_dir
 
 
@@ -224,12 +232,18 @@ class NuScenesTables:
         try:
             self._index(raw)
         except KeyError as exc:
-            raise SourceReadError(self.table_dir, f"inconsistent nuScenes tables: missing field or token {exc}") from None
+            raise SourceReadError(
+                self.table_dir, f"inconsistent nuScenes tables: missing field or token {exc}"
+            ) from None
 
     def _index(self, raw: dict[str, list[dict]]) -> None:
         # sample_data and ego_pose are the big tables (2.6 M records each in v1.0-trainval): keep
         # only the LIDAR_TOP key frames and their ego poses.
-        by_token = {name: {r["token"]: r for r in recs} for name, recs in raw.items() if name not in ("sample_data", "ego_pose")}
+        by_token = {
+            name: {r["token"]: r for r in recs}
+            for name, recs in raw.items()
+            if name not in ("sample_data", "ego_pose")
+        }
         self.scene = by_token["scene"]
         self.scene_by_name = {r["name"]: r for r in raw["scene"]}
         self.scene_names: tuple[str, ...] = tuple(r["name"] for r in raw["scene"])
@@ -238,7 +252,11 @@ class NuScenesTables:
         self.log = by_token["log"]
         self.sample_annotation = by_token["sample_annotation"]
         channel_of_sensor = {t: r["channel"] for t, r in by_token["sensor"].items()}
-        lidar_calibs = {t for t, r in self.calibrated_sensor.items() if channel_of_sensor.get(r["sensor_token"]) == LIDAR_CHANNEL}
+        lidar_calibs = {
+            t
+            for t, r in self.calibrated_sensor.items()
+            if channel_of_sensor.get(r["sensor_token"]) == LIDAR_CHANNEL
+        }
         # sample token -> the LIDAR_TOP key-frame sample_data (the devkit's sample['data']['LIDAR_TOP']).
         self.lidar_keyframe: dict[str, dict] = {}
         for sd in raw["sample_data"]:
@@ -270,7 +288,9 @@ class NuScenesTables:
         if split in SCENE_SPLITS:
             allowed = VERSION_SPLITS.get(self.version)
             if allowed is not None and split not in allowed:
-                raise InputError(f"split {split!r} is not part of {self.version}; use one of {', '.join(allowed)}")
+                raise InputError(
+                    f"split {split!r} is not part of {self.version}; use one of {', '.join(allowed)}"
+                )
             wanted = set(SCENE_SPLITS[split])
         else:
             custom = self.table_dir / "splits.json"
@@ -282,11 +302,15 @@ class NuScenesTables:
                     raise SourceReadError(custom, f"not a readable splits file ({exc})") from None
             if not isinstance(names, list):
                 known = ", ".join(VERSION_SPLITS.get(self.version, tuple(SCENE_SPLITS)))
-                raise InputError(f"unknown split {split!r} for {self.version}; known: {known} (or a key of {custom})")
+                raise InputError(
+                    f"unknown split {split!r} for {self.version}; known: {known} (or a key of {custom})"
+                )
             wanted = {str(n) for n in names}
         found = tuple(n for n in self.scene_names if n in wanted)
         if len(found) < len(wanted):
-            logger.info("split %s: %d of %d scenes present in %s", split, len(found), len(wanted), self.table_dir)
+            logger.info(
+                "split %s: %d of %d scenes present in %s", split, len(found), len(wanted), self.table_dir
+            )
         return found
 
 
@@ -304,7 +328,9 @@ def find_can_bus_dir(dataroot: Path, can_bus: str | os.PathLike | bool | None) -
         for cand in (base / "can_bus", base):
             if cand.is_dir():
                 return cand
-        raise SourceReadError(base, f"CAN bus folder not found (download 'CAN bus expansion' from {DOWNLOAD_URL})")
+        raise SourceReadError(
+            base, f"CAN bus folder not found (download 'CAN bus expansion' from {DOWNLOAD_URL})"
+        )
     for cand in (dataroot / "can_bus", dataroot.parent / "can_bus"):
         if cand.is_dir():
             return cand
@@ -331,12 +357,17 @@ def read_can_bus(can_dir: Path, scene_name: str, start_utime: int) -> CanBus | N
         if steer_path.is_file():
             steer = json.loads(steer_path.read_text())
             cb = CanBus(
-                **{k: getattr(cb, k) for k in ("pose_time_s", "position", "orientation", "velocity", "accel", "rotation_rate")},
+                **{
+                    k: getattr(cb, k)
+                    for k in ("pose_time_s", "position", "orientation", "velocity", "accel", "rotation_rate")
+                },
                 steer_time_s=(np.array([m["utime"] for m in steer], np.float64) - start_utime) * 1e-6,
                 steer_rad=np.array([m["value"] for m in steer], np.float64),
             )
     except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise SourceReadError(pose_path, f"not a readable CAN bus file ({type(exc).__name__}: {exc})") from None
+        raise SourceReadError(
+            pose_path, f"not a readable CAN bus file ({type(exc).__name__}: {exc})"
+        ) from None
     return cb
 
 
@@ -411,7 +442,9 @@ class NuScenesReader:
         try:
             return self._read(rec)
         except KeyError as exc:
-            raise SourceReadError(tb.table_dir, f"scene {rec.get('name')}: broken table link, token {exc} not found") from None
+            raise SourceReadError(
+                tb.table_dir, f"scene {rec.get('name')}: broken table link, token {exc} not found"
+            ) from None
 
     def _read(self, rec: dict) -> NuScenesScene:
         tb = self.tables
@@ -429,33 +462,58 @@ class NuScenesReader:
         for s in samples:
             sd = tb.lidar_keyframe.get(s["token"])
             if sd is None:
-                raise SourceReadError(tb.table_dir, f"scene {rec['name']}: sample {s['token']} has no {LIDAR_CHANNEL} key frame")
+                raise SourceReadError(
+                    tb.table_dir, f"scene {rec['name']}: sample {s['token']} has no {LIDAR_CHANNEL} key frame"
+                )
             lidar_sd.append(sd)
         utime = np.array([s["timestamp"] for s in samples], np.int64)
         timestamps = (utime - utime[0]) * 1e-6
 
-        ego_poses = np.stack([bev_pose(tb.ego_pose[sd["ego_pose_token"]]["translation"], tb.ego_pose[sd["ego_pose_token"]]["rotation"]) for sd in lidar_sd])
+        ego_poses = np.stack(
+            [
+                bev_pose(
+                    tb.ego_pose[sd["ego_pose_token"]]["translation"],
+                    tb.ego_pose[sd["ego_pose_token"]]["rotation"],
+                )
+                for sd in lidar_sd
+            ]
+        )
         lidar_in_ego = np.stack(
-            [lidar_pose_in_ego(tb.calibrated_sensor[sd["calibrated_sensor_token"]]["translation"], tb.calibrated_sensor[sd["calibrated_sensor_token"]]["rotation"]) for sd in lidar_sd]
+            [
+                lidar_pose_in_ego(
+                    tb.calibrated_sensor[sd["calibrated_sensor_token"]]["translation"],
+                    tb.calibrated_sensor[sd["calibrated_sensor_token"]]["rotation"],
+                )
+                for sd in lidar_sd
+            ]
         )
         ego_vel = _centred_velocity(ego_poses[:, :2], timestamps)
         ego = EgoTrack(poses=ego_poses, velocity=ego_vel, valid=np.ones(num, bool))
 
         agents, lidar_pts, radar_pts, ann_tokens, no_velocity = self._agents(samples, sample_tokens)
         if no_velocity:
-            notes.append(f"agents: velocity not estimable for {no_velocity} annotations (single or sparse); set to 0")
+            notes.append(
+                f"agents: velocity not estimable for {no_velocity} annotations (single or sparse); set to 0"
+            )
 
         location = self._location(rec)
         if location not in LOCATIONS:
             notes.append(f"unknown map location {location!r}")
         expansion = self.map_expansion(location)
         m = self.map_config.patch_margin_m
-        bounds = (ego_poses[:, 0].min() - m, ego_poses[:, 1].min() - m, ego_poses[:, 0].max() + m, ego_poses[:, 1].max() + m)
+        bounds = (
+            ego_poses[:, 0].min() - m,
+            ego_poses[:, 1].min() - m,
+            ego_poses[:, 0].max() + m,
+            ego_poses[:, 1].max() + m,
+        )
         map_layers = expansion.layers_in_patch(bounds, self.map_config)
         if map_layers.road_boundary.num_lines == 0:
             notes.append("map has no road boundaries (curbs) near the ego path")
         if expansion.num_lanes_without_arcline:
-            notes.append(f"map {location}: {expansion.num_lanes_without_arcline} lanes without arcline path have no centre line")
+            notes.append(
+                f"map {location}: {expansion.num_lanes_without_arcline} lanes without arcline path have no centre line"
+            )
 
         can = read_can_bus(self.can_dir, rec["name"], int(utime[0])) if self.can_dir is not None else None
 
@@ -521,7 +579,13 @@ class NuScenesReader:
                     continue
                 toks.append(ann["token"])
                 w, length = float(ann["size"][0]), float(ann["size"][1])  # nuScenes size is [w, l, h]
-                boxes[a, k] = [ann["translation"][0], ann["translation"][1], quaternion_yaw(ann["rotation"]), length, w]
+                boxes[a, k] = [
+                    ann["translation"][0],
+                    ann["translation"][1],
+                    quaternion_yaw(ann["rotation"]),
+                    length,
+                    w,
+                ]
                 valid[a, k] = True
                 lidar_pts[a, k] = int(ann.get("num_lidar_pts", -1))
                 radar_pts[a, k] = int(ann.get("num_radar_pts", -1))
@@ -554,7 +618,9 @@ class NuScenesReader:
         max_dt = VELOCITY_MAX_TIME_DIFF_S * (2 if prev_t and next_t else 1)
         if not (0 < dt <= max_dt):
             return None
-        return (np.asarray(last["translation"][:2], np.float64) - np.asarray(first["translation"][:2], np.float64)) / dt
+        return (
+            np.asarray(last["translation"][:2], np.float64) - np.asarray(first["translation"][:2], np.float64)
+        ) / dt
 
 
 def _centred_velocity(xy: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -594,7 +660,9 @@ def iter_scenes(
     yield from NuScenesReader(dataroot, version, map_config, can_bus).iter_scenes(split)
 
 
-def load_scenes(dataroot: str | os.PathLike, version: str = "v1.0-trainval", split: str | None = None, **kwargs) -> list[NuScenesScene]:
+def load_scenes(
+    dataroot: str | os.PathLike, version: str = "v1.0-trainval", split: str | None = None, **kwargs
+) -> list[NuScenesScene]:
     """All scenes of :func:`iter_scenes` in a list."""
     return list(iter_scenes(dataroot, version, split, **kwargs))
 
@@ -607,12 +675,29 @@ def load_scenes(dataroot: str | os.PathLike, version: str = "v1.0-trainval", spl
 def add_cli_arguments(parser) -> None:
     """Add ``--source``, ``--dataroot``, ``--version``, ``--split`` and ``--can-bus`` to an argparse parser."""
     g = parser.add_argument_group("nuScenes dataroot input (with --source nuscenes, instead of INPUT files)")
-    g.add_argument("--source", choices=("files", "nuscenes"), default="files",
-                   help="files: INPUT are ScenarioNet files / synthetic:N (default); nuscenes: read --dataroot")
+    g.add_argument(
+        "--source",
+        choices=("files", "nuscenes"),
+        default="files",
+        help="files: INPUT are ScenarioNet files / synthetic:N (default); nuscenes: read --dataroot",
+    )
     g.add_argument("--dataroot", default=None, help="nuScenes folder holding <version>/ and maps/expansion/")
-    g.add_argument("--version", dest="nuscenes_version", default="v1.0-trainval", help="nuScenes version (default v1.0-trainval)")
-    g.add_argument("--split", default=None, help="devkit split (mini_train, mini_val, train, val, test, ...); default all scenes")
-    g.add_argument("--can-bus", default=None, help="CAN bus folder (default: <dataroot>/can_bus or <dataroot>/../can_bus if present)")
+    g.add_argument(
+        "--version",
+        dest="nuscenes_version",
+        default="v1.0-trainval",
+        help="nuScenes version (default v1.0-trainval)",
+    )
+    g.add_argument(
+        "--split",
+        default=None,
+        help="devkit split (mini_train, mini_val, train, val, test, ...); default all scenes",
+    )
+    g.add_argument(
+        "--can-bus",
+        default=None,
+        help="CAN bus folder (default: <dataroot>/can_bus or <dataroot>/../can_bus if present)",
+    )
 
 
 def scenes_from_cli_args(args) -> Iterator[NuScenesScene] | None:
@@ -630,7 +715,9 @@ def scenes_from_cli_args(args) -> Iterator[NuScenesScene] | None:
     if not args.dataroot:
         raise InputError("--source nuscenes needs --dataroot DIR")
     if getattr(args, "inputs", None):
-        raise InputError(f"--source nuscenes reads --dataroot; do not give INPUT files too (got {args.inputs})")
+        raise InputError(
+            f"--source nuscenes reads --dataroot; do not give INPUT files too (got {args.inputs})"
+        )
     reader = NuScenesReader(args.dataroot, args.nuscenes_version, can_bus=args.can_bus)
     names = reader.scene_names(args.split)
     if not names:

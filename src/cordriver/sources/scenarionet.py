@@ -10,7 +10,6 @@ from __future__ import annotations
 import glob
 import logging
 import os
-import pickle
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import replace
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cordriver._io import read_pickle
 from cordriver.errors import DataQualityWarning, SourceReadError
 from cordriver.geometry import wrap_angle
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Polylines, Scene
@@ -120,17 +120,23 @@ def _infer_dt(meta: dict, num_steps: int, notes: list[str]) -> float:
             dt = float(np.round(np.median(diffs), 6))
             notes.append(f"sample_rate missing: inferred {dt} s from the timestamps")
             return dt
-    notes.append(f"sample_rate and timestamps missing: assumed {DEFAULT_SAMPLE_RATE_S} s per step ({num_steps} steps)")
+    notes.append(
+        f"sample_rate and timestamps missing: assumed {DEFAULT_SAMPLE_RATE_S} s per step ({num_steps} steps)"
+    )
     return DEFAULT_SAMPLE_RATE_S
 
 
-def _read_state(state: dict, num_steps: int, path: Path, obj: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def _read_state(
+    state: dict, num_steps: int, path: Path, obj: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Boxes ``(T, 5)``, velocity ``(T, 2)``, valid ``(T,)``, and the number of non-finite steps dropped."""
     if "position" not in state:
         raise SourceReadError(path, f"track {obj!r} has no state.position")
     pos = _as_float_array(state["position"], (), num_steps, f"track {obj!r} position", path)
     if pos.ndim != 2 or pos.shape[1] < 2:
-        raise SourceReadError(path, f"track {obj!r} position has shape {pos.shape}, expected (T, 2) or (T, 3)")
+        raise SourceReadError(
+            path, f"track {obj!r} position has shape {pos.shape}, expected (T, 2) or (T, 3)"
+        )
     heading = _as_float_array(state.get("heading", 0.0), (), num_steps, f"track {obj!r} heading", path)
     length = _as_float_array(state.get("length", 0.0), (), num_steps, f"track {obj!r} length", path)
     width = _as_float_array(state.get("width", 0.0), (), num_steps, f"track {obj!r} width", path)
@@ -152,7 +158,12 @@ def _read_state(state: dict, num_steps: int, path: Path, obj: str) -> tuple[np.n
 
 
 def _read_map(features: dict, path: Path, notes: list[str]) -> MapLayers:
-    lines: dict[str, list[np.ndarray]] = {"road_boundary": [], "lane_divider": [], "lane_centerline": [], "crosswalk": []}
+    lines: dict[str, list[np.ndarray]] = {
+        "road_boundary": [],
+        "lane_divider": [],
+        "lane_centerline": [],
+        "crosswalk": [],
+    }
     ids: dict[str, list[str]] = {k: [] for k in lines}
     closed: dict[str, list[bool]] = {k: [] for k in lines}
     dropped_vertices = 0
@@ -198,13 +209,7 @@ def read_scenario(path: str | os.PathLike) -> Scene:
         SourceReadError: the file is missing, truncated, not a scenario dict, or lacks ``tracks``.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            data = pickle.load(fh)
-    except FileNotFoundError:
-        raise SourceReadError(path, "file not found") from None
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, ValueError, TypeError) as exc:
-        raise SourceReadError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+    data = read_pickle(path)
     if not isinstance(data, dict):
         raise SourceReadError(path, f"expected a scenario dict, got {type(data).__name__}")
     tracks = data.get("tracks")
@@ -226,7 +231,9 @@ def read_scenario(path: str | os.PathLike) -> Scene:
         raise SourceReadError(path, "scenario has no steps")
     dt = _infer_dt(meta, num_steps, notes)
     ts = meta.get("ts")
-    timestamps = np.asarray(ts, np.float64) if ts is not None and len(ts) == num_steps else np.arange(num_steps) * dt
+    timestamps = (
+        np.asarray(ts, np.float64) if ts is not None and len(ts) == num_steps else np.arange(num_steps) * dt
+    )
     if not np.isfinite(timestamps).all():
         timestamps = np.arange(num_steps) * dt
     timestamps = timestamps - timestamps[0]
@@ -275,7 +282,14 @@ def read_scenario(path: str | os.PathLike) -> Scene:
     if single:
         notes.append(f"agents: {single} objects valid for a single step (kept as obstacles at that step)")
     if ids:
-        agents = AgentTracks(tuple(ids), np.asarray(cats, np.int64), tuple(src_cats), np.stack(boxes), np.stack(vels), np.stack(valids))
+        agents = AgentTracks(
+            tuple(ids),
+            np.asarray(cats, np.int64),
+            tuple(src_cats),
+            np.stack(boxes),
+            np.stack(vels),
+            np.stack(valids),
+        )
     else:
         agents = AgentTracks.empty(num_steps)
 
@@ -290,7 +304,9 @@ def read_scenario(path: str | os.PathLike) -> Scene:
     stride = max(1, int(round(KEYFRAME_INTERVAL_S / dt)))
     keyframes = np.arange(0, num_steps, stride, dtype=np.int64)
     tokens = meta.get("sample_tokens")
-    keyframe_tokens = tuple(str(t) for t in tokens) if tokens is not None and len(tokens) == len(keyframes) else ()
+    keyframe_tokens = (
+        tuple(str(t) for t in tokens) if tokens is not None and len(tokens) == len(keyframes) else ()
+    )
 
     scene_id = str(data.get("id") or meta.get("scenario_id") or path.stem)
     for note in notes:
