@@ -38,8 +38,8 @@ LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certifi
 TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and not worse
 POLISH_EPS = 0.0  # unused (kept for the signature)
 POLISH_ITERS = 0
-RANGE_REG = 1e-13  # diagonal shift of the dual Schur complement, relative to its largest entry
-RANGE_REFINE = 4  # refinement steps of the dual solve
+RANGE_REG = 1e-9  # diagonal shift of the dual Schur complement, relative to its largest entry
+RANGE_REFINE = 6  # refinement steps of the dual solve
 POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
 
 # layer status codes (kept in sync with qp.Status)

@@ -1,0 +1,65 @@
+"""Property test of CorridorQP on adversarial inputs: a status for every sample, no NaN,
+slack exactly where the hard problem is infeasible (Clarabel's verdict). The 10^5-case
+seeded sweep lives in bench/fuzz_qp.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cordriver.planning import OFFICIAL, CorridorQP, Status
+from cordriver.planning.testing import clarabel_solve, random_instances, realistic_instances
+
+pytest.importorskip("clarabel")
+
+LAYER = CorridorQP(OFFICIAL)
+
+
+def _feasibility_margin(G, h):
+    """max_z min_i (h_i - G_i z): > 0 strictly feasible, < 0 infeasible (an LP, via Clarabel)."""
+    n = G.shape[1]
+    # variables [z, t]: maximize t s.t. G z + t <= h, |t| <= 100
+    Gt = np.hstack([G, np.ones((G.shape[0], 1))])
+    Gt = np.vstack([Gt, np.eye(1, n + 1, n), -np.eye(1, n + 1, n)])
+    ht = np.concatenate([h, [100.0, 100.0]])
+    P = np.zeros((n + 1, n + 1))
+    P[:n, :n] = 1e-9 * np.eye(n)
+    q = np.zeros(n + 1)
+    q[n] = -1.0
+    status, x, _ = clarabel_solve(P, q, Gt, ht)
+    return x[n] if status == "solved" else np.nan
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["realistic", "random"]),
+    speed_scale=st.floats(0.0, 3.0),
+    shrink=st.floats(0.0, 1.2),
+    rotate=st.sampled_from([0.0, np.pi / 2, np.pi]),
+    shift=st.floats(-10.0, 10.0),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+)
+def test_fuzz_statuses(seed, kind, speed_scale, shrink, rotate, shift, dtype):
+    gen = realistic_instances if kind == "realistic" else random_instances
+    inst = gen(6, OFFICIAL, seed=seed % 100000)
+    x0 = inst.x0.clone()
+    x0[:, 3] *= speed_scale
+    corr = inst.corridor.clone()
+    corr[0, :, 3:] *= shrink
+    corr[1, :, 2] += rotate
+    corr[2, :, 1] += shift
+    out = LAYER(x0.to(dtype), inst.reference.to(dtype), corr.to(dtype), u_prev=inst.u_prev.to(dtype))
+    for t in (out.trajectory, out.controls, out.states, out.info.objective, out.info.max_violation):
+        assert torch.isfinite(t).all()
+    assert set(out.info.status.tolist()) <= {Status.SOLVED, Status.SOLVED_WITH_SLACK}
+    qp = LAYER.export_qp(x0.to(dtype), inst.reference.to(dtype), corr.to(dtype), u_prev=inst.u_prev.to(dtype))
+    for b in range(6):
+        margin = _feasibility_margin(qp.G[b], qp.h[b])
+        if not np.isfinite(margin) or abs(margin) < 1e-6:
+            continue  # numerically ambiguous: either answer is acceptable
+        expected = Status.SOLVED if margin > 0 else Status.SOLVED_WITH_SLACK
+        assert out.info.status[b] == expected, (b, margin)
