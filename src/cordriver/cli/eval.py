@@ -32,17 +32,17 @@ from pathlib import Path
 import numpy as np
 
 from cordriver.cli._common import err, format_table, read_scenes
-from cordriver.errors import CordriverError, InputError, SourceReadError
+from cordriver.errors import CordriverError, SourceReadError
+from cordriver.metrics.baselines import BASELINES, baseline_prediction
 from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
 from cordriver.metrics.openloop import NUM_STEPS, OpenLoopBatch, evaluate, summarize
-from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, STEP_S, get_protocol
+from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, get_protocol
 from cordriver.scene import Sample, iter_samples
 
 logger = logging.getLogger(__name__)
 
 PREDICTIONS_FORMAT = "cordriver.predictions"
 PREDICTIONS_VERSION = 1
-BASELINES = ("logged", "constant-velocity", "constant-turn-rate")
 DEFAULT_PROTOCOLS = ("exact", "bevplanner", "cordriver")
 
 
@@ -110,27 +110,6 @@ def save_predictions(path: str | os.PathLike, predictions: dict[str, dict[str, n
     body = {sid: {k: np.asarray(v).tolist() for k, v in entry.items()} for sid, entry in predictions.items()}
     doc = {"format": PREDICTIONS_FORMAT, "version": PREDICTIONS_VERSION, "predictions": body}
     Path(path).write_text(json.dumps(doc))
-
-
-def baseline_prediction(sample: Sample, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """A built-in prediction ``(6, 2)`` positions and ``(6,)`` yaw for one sample.
-
-    Raises:
-        InputError: unknown baseline name.
-    """
-    t = STEP_S * np.arange(1, sample.num_future + 1)
-    if name == "logged":
-        xy = np.where(sample.ego_future_valid[:, None], sample.ego_future[:, :2], np.nan)
-        return xy, np.where(sample.ego_future_valid, sample.ego_future[:, 2], np.nan)
-    v = float(sample.speed_mps)
-    if name == "constant-velocity":
-        return np.stack([v * t, np.zeros_like(t)], -1), np.zeros_like(t)
-    if name == "constant-turn-rate":
-        w = float(sample.yaw_rate_radps)
-        if abs(w) < 1e-4:
-            return np.stack([v * t, 0.5 * v * w * t * t], -1), w * t
-        return np.stack([v / w * np.sin(w * t), v / w * (1 - np.cos(w * t))], -1), w * t
-    raise InputError(f"unknown baseline {name!r}; choose from {BASELINES}")
 
 
 # --------------------------------------------------------------------------------------------
