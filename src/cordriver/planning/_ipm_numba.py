@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+FM = {"reassoc", "contract", "nsz"}  # fastmath flags that keep NaN / inf semantics
+
 # indices into the float parameter vector
 F_DT, F_L, F_AMAX, F_DMAX, F_RATE, F_VMIN, F_VMAX, F_RHO, F_MUS, F_TOL, F_RW0, F_RW1, F_EPS = range(13)
 NUM_F = 13
@@ -32,6 +34,8 @@ IPM_INFEASIBLE = 1
 IPM_MAX_ITER = 2
 IPM_NUMERICAL = 3
 IPM_LOOSE = 4
+IPM_POLISHED = 5  # internal: converged through a certified early polish
+EARLY_POLISH_TOL = 1e-3  # first polish attempt once the merit is below this (then every 1e-3)
 
 STALL_ITERS = 3  # stop when the merit has not improved for this many iterations
 LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certified optimal
@@ -47,7 +51,7 @@ ST_SOLVED = 0
 ST_SLACK = 1
 ST_FAILED = 2
 
-N_NEWTON_REFINE = 3
+N_NEWTON_REFINE = 1  # refinement steps of each Newton solve
 MIN_NOMINAL_SPEED = 1.0
 MIN_SEGMENT_SPEED = 0.1
 
@@ -75,7 +79,7 @@ def _chol(M, n):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _chol_solve(Lf, b, x, n):
     """Solve ``L L' x = b`` (``x`` may alias ``b``)."""
     for i in range(n):
@@ -104,7 +108,7 @@ def _row_ranges(G, lo, hi):
         hi[i] = b
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _gemv_rows(G, lo, hi, z, out):
     for i in range(G.shape[0]):
         acc = 0.0
@@ -113,7 +117,7 @@ def _gemv_rows(G, lo, hi, z, out):
         out[i] = acc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _gemv_t_rows(G, lo, hi, y, out):
     out[:] = 0.0
     for i in range(G.shape[0]):
@@ -123,7 +127,7 @@ def _gemv_t_rows(G, lo, hi, y, out):
                 out[a] += G[i, a] * yi
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _form_normal(P, G, lo, hi, d, M):
     """Lower triangle of ``P + G' diag(d) G``."""
     n = P.shape[0]
@@ -136,31 +140,30 @@ def _form_normal(P, G, lo, hi, d, M):
             continue
         for a in range(lo[i], hi[i]):
             ga = di * G[i, a]
-            if ga != 0.0:
-                for b in range(lo[i], a + 1):
-                    M[a, b] += ga * G[i, b]
+            for b in range(lo[i], a + 1):
+                M[a, b] += ga * G[i, b]
 
 
 # ----------------------------------------------------------------------------------------------
 # interior point
 # ----------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _newton(P, G, lo, hi, soft, use_soft, mus, s, lam, sig, lsig, D, rz, rp, rsg, rc1, rc2, Lf,
-            dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, n_ref):
+@njit(cache=True, fastmath=FM)
+def _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
+            rc2, Lf, dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, ddz, n_ref):
+    """Newton direction for the complementarity right-hand sides ``rc1, rc2``.
+
+    ``isv, ilv, isg`` are ``1/s, 1/lam, 1/sig``; for soft rows ``ikap = 1/(mus + lsig/sig + D)``,
+    ``ra = (mus + lsig/sig) * ikap`` and ``rb = D * ikap`` (the slack is eliminated in a form
+    free of cancellation: D can reach 1e15 while ``G_i dz - dsig_i -> 0`` on violated rows).
+    """
     n = P.shape[0]
     m = G.shape[0]
     for i in range(m):
-        base = D[i] * rp[i] - rc1[i] / s[i]
+        base = D[i] * rp[i] - rc1[i] * isv[i]
         if use_soft and soft[i]:
-            # slack eliminated in a form free of cancellation (D can reach 1e15 while
-            # G_i dz - dsig_i -> 0 on violated rows)
-            dsg = lsig[i] / sig[i]
-            kap = mus + dsg + D[i]
-            r1 = (mus + dsg) / kap
-            r2 = D[i] / kap
-            other = rsg[i] + rc2[i] / sig[i]
-            xi[i] = base * r1 + other * r2
-            tt[i] = r2 * rp[i] - (rc1[i] / s[i] + other) / kap
+            other = rsg[i] + rc2[i] * isg[i]
+            xi[i] = base * ra[i] + other * rb[i]
+            tt[i] = rb[i] * rp[i] - (rc1[i] * isv[i] + other) * ikap[i]
         else:
             xi[i] = base
     _gemv_t_rows(G, lo, hi, xi, rhs)
@@ -170,16 +173,9 @@ def _newton(P, G, lo, hi, soft, use_soft, mus, s, lam, sig, lsig, D, rz, rp, rsg
     _gemv_rows(G, lo, hi, dz, Gdz)
     for i in range(m):
         if use_soft and soft[i]:
-            dsg = lsig[i] / sig[i]
-            kap = mus + dsg + D[i]
-            dsig[i] = D[i] / kap * Gdz[i] + tt[i]
-            dlam[i] = D[i] * ((mus + dsg) / kap) * Gdz[i] + xi[i]
-            dlsig[i] = (-rc2[i] - lsig[i] * dsig[i]) / sig[i]
+            dlam[i] = D[i] * ra[i] * Gdz[i] + xi[i]
         else:
-            dsig[i] = 0.0
-            dlsig[i] = 0.0
-            dlam[i] = D[i] * (Gdz[i] + rp[i]) - rc1[i] / s[i]
-        ds[i] = (-rc1[i] - s[i] * dlam[i]) / lam[i]
+            dlam[i] = D[i] * (Gdz[i] + rp[i]) - rc1[i] * isv[i]
     # iterative refinement of the unreduced first block  P dz + G'dlam = -rz  (the reduced
     # solve leaves a residual amplified by the large entries of D near convergence)
     for _r in range(n_ref):
@@ -189,22 +185,24 @@ def _newton(P, G, lo, hi, soft, use_soft, mus, s, lam, sig, lsig, D, rz, rp, rsg
             for b in range(n):
                 acc += P[a, b] * dz[b]
             rhs[a] = -acc
-        _chol_solve(Lf, rhs, xi[:n], n)
+        _chol_solve(Lf, rhs, ddz, n)
         for a in range(n):
-            dz[a] += xi[a]
-        _gemv_rows(G, lo, hi, xi[:n], Gdz)
+            dz[a] += ddz[a]
+        _gemv_rows(G, lo, hi, ddz, xi)
         for i in range(m):
+            Gdz[i] += xi[i]
             if use_soft and soft[i]:
-                dsg = lsig[i] / sig[i]
-                kap = mus + dsg + D[i]
-                ddsig = D[i] / kap * Gdz[i]
-                ddlam = D[i] * ((mus + dsg) / kap) * Gdz[i]
-                dsig[i] += ddsig
-                dlsig[i] -= lsig[i] * ddsig / sig[i]
+                dlam[i] += D[i] * ra[i] * xi[i]
             else:
-                ddlam = D[i] * Gdz[i]
-            dlam[i] += ddlam
-            ds[i] -= s[i] * ddlam / lam[i]
+                dlam[i] += D[i] * xi[i]
+    for i in range(m):
+        if use_soft and soft[i]:
+            dsig[i] = rb[i] * Gdz[i] + tt[i]
+            dlsig[i] = (-rc2[i] - lsig[i] * dsig[i]) * isg[i]
+        else:
+            dsig[i] = 0.0
+            dlsig[i] = 0.0
+        ds[i] = (-rc1[i] - s[i] * dlam[i]) * ilv[i]
 
 
 @njit(cache=True)
@@ -264,6 +262,13 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
     xi = np.empty(m)
     tt = np.zeros(m)
     Gdz = np.empty(m)
+    ddz = np.empty(n)
+    isv = np.empty(m)
+    ilv = np.empty(m)
+    isg = np.ones(m)
+    ikap = np.zeros(m)
+    ra = np.zeros(m)
+    rb = np.zeros(m)
     hn = 0.0
     for i in range(m):
         hn = max(hn, abs(h[i]))
@@ -320,6 +325,12 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
     best = 1.0e300
     best_it = 0
     status = IPM_MAX_ITER
+    next_polish = EARLY_POLISH_TOL
+    zP = np.empty(n)
+    sP = np.empty(m)
+    lP = np.empty(m)
+    gP = np.empty(m)
+    lgP = np.empty(m)
     it = 0
     for it in range(max_iter + 1):
         _gemv_rows(G, lo, hi, z, Gz)
@@ -363,6 +374,22 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
             lgB[:] = lsig
         if merit <= tol:
             break
+        if merit <= next_polish:
+            # early exit: an active-set polish that certifies itself (KKT signs) is exact
+            zP[:] = z
+            sP[:] = s
+            lP[:] = lam
+            gP[:] = sig
+            lgP[:] = lsig
+            ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zP, sP, lP, gP, lgP, 0.0, 0)
+            if ok and cert:
+                z[:] = zP
+                s[:] = sP
+                lam[:] = lP
+                sig[:] = gP
+                lsig[:] = lgP
+                return IPM_POLISHED, it, merit
+            next_polish = merit * 1e-3
         if it == max_iter or (best <= LOOSE_TOL and it - best_it >= STALL_ITERS):
             break
         if not use_soft and it >= 2:
@@ -380,11 +407,17 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
                 return IPM_INFEASIBLE, it, best
         mu = gap / (m + ms)
         for i in range(m):
-            D[i] = lam[i] / s[i]
+            isv[i] = 1.0 / s[i]
+            ilv[i] = 1.0 / lam[i]
+            D[i] = lam[i] * isv[i]
             if use_soft and soft[i]:
-                dsg = lsig[i] / sig[i]
-                kap = mus + dsg + D[i]
-                Dt[i] = D[i] * (mus + dsg) / kap
+                isg[i] = 1.0 / sig[i]
+                dsg = lsig[i] * isg[i]
+                ik = 1.0 / (mus + dsg + D[i])
+                ikap[i] = ik
+                ra[i] = (mus + dsg) * ik
+                rb[i] = D[i] * ik
+                Dt[i] = D[i] * ra[i]
             else:
                 Dt[i] = D[i]
         _form_normal(P, G, lo, hi, Dt, M)
@@ -403,8 +436,8 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         for i in range(m):
             rc1[i] = s[i] * lam[i]
             rc2[i] = sig[i] * lsig[i] if (use_soft and soft[i]) else 0.0
-        _newton(P, G, lo, hi, soft, use_soft, mus, s, lam, sig, lsig, D, rz, rp, rsg, rc1, rc2, M,
-                dz_a, dlam_a, ds_a, dsig_a, dlsig_a, xi, tt, Gdz, rhs, N_NEWTON_REFINE)
+        _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
+                rc2, M, dz_a, dlam_a, ds_a, dsig_a, dlsig_a, xi, tt, Gdz, rhs, ddz, 0)
         alpha = min(1.0, _max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
         if use_soft:
             alpha = min(alpha, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
@@ -420,8 +453,8 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
             rc1[i] = s[i] * lam[i] + ds_a[i] * dlam_a[i] - sigma * mu
             if use_soft and soft[i]:
                 rc2[i] = sig[i] * lsig[i] + dsig_a[i] * dlsig_a[i] - sigma * mu
-        _newton(P, G, lo, hi, soft, use_soft, mus, s, lam, sig, lsig, D, rz, rp, rsg, rc1, rc2, M,
-                dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, N_NEWTON_REFINE)
+        _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
+                rc2, M, dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, ddz, N_NEWTON_REFINE)
         alpha = min(_max_step(s, ds, soft, False), _max_step(lam, dlam, soft, False))
         if use_soft:
             alpha = min(alpha, _max_step(sig, dsig, soft, True), _max_step(lsig, dlsig, soft, True))
@@ -720,6 +753,8 @@ def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
     """
     st, it, _merit = _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig,
                                lsig)
+    if st == IPM_POLISHED:
+        return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
         ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, POLISH_EPS,
                           POLISH_ITERS)
