@@ -454,28 +454,33 @@ class CorridorQP(nn.Module):
             Q, R = Q.detach(), R.detach()
         f64 = torch.float64
         x0, reference, corridor, u_prev = (t.to(dtype=f64, device=dev) for t in (x0, reference, corridor, u_prev))
-        # validation, per sample
-        bad = ~torch.isfinite(x0).all(-1)
-        bad |= ~torch.isfinite(reference).flatten(1).all(-1)
-        bad |= ~torch.isfinite(corridor).flatten(1).all(-1)
-        bad |= (corridor[..., 3:] < 0).flatten(1).any(-1)
-        bad |= ~torch.isfinite(u_prev).all(-1)
-        bad |= ~(torch.isfinite(Q).all(-1) & (Q > 0).all(-1) & torch.isfinite(R).all(-1) & (R > 0).all(-1))
-        if nominal is not None:
-            nominal.validate()
-            if nominal.controls.shape[:2] != (Bsz, cfg.num_steps):
-                raise InputError(
-                    f"nominal: expected controls ({Bsz}, {cfg.num_steps}, 2), got {tuple(nominal.controls.shape)}"
-                )
-            nominal = nominal.to(dtype=f64, device=dev)
-            bad |= ~torch.isfinite(nominal.states).flatten(1).all(-1) | ~torch.isfinite(nominal.controls).flatten(
-                1
-            ).all(-1)
+        # validation, per sample (one cheap whole-batch check first: this runs on every call)
+        with torch.no_grad():
+            flat = [x0.reshape(Bsz, -1), reference.reshape(Bsz, -1), corridor.reshape(Bsz, -1),
+                    u_prev.reshape(Bsz, -1), Q, R]
+            if nominal is not None:
+                nominal.validate()
+                if nominal.controls.shape[:2] != (Bsz, cfg.num_steps):
+                    raise InputError(
+                        f"nominal: expected controls ({Bsz}, {cfg.num_steps}, 2), got "
+                        f"{tuple(nominal.controls.shape)}"
+                    )
+                nominal = nominal.to(dtype=f64, device=dev)
+                flat += [nominal.states.reshape(Bsz, -1), nominal.controls.reshape(Bsz, -1)]
+            allv = torch.cat(flat, 1)
+            sizes_ok = bool((corridor[..., 3:] >= 0).all()) and bool((Q > 0).all()) and bool((R > 0).all())
+            if bool(torch.isfinite(allv).all()) and sizes_ok:
+                bad = None
+            else:
+                bad = ~torch.isfinite(allv).all(-1)
+                bad |= (corridor[..., 3:] < 0).flatten(1).any(-1)
+                bad |= ~((Q > 0).all(-1) & (R > 0).all(-1))
         # a steering state outside the box would make the steering-rate rows infeasible: clip it
         dmax = cfg.vehicle.max_steer_rad
-        u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
+        if bool((u_prev[:, 1].abs() > dmax).any()):
+            u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
         bad_idx = None
-        if bool(bad.any()):
+        if bad is not None and bool(bad.any()):
             bad_idx = bad.nonzero().squeeze(-1)
             shown = bad_idx[:20].tolist()
             msg = (
@@ -578,8 +583,8 @@ class CorridorQP(nn.Module):
                 t[bad_idx] = 0.0
             Xr = Xr.clone()
             Xr[bad_idx] = 0.0
-        knots = torch.tensor([s - 1 for s in self.config.knot_steps], device=X.device)
-        traj = X[:, knots, :2]
+        ke = self.config.knot_every
+        traj = X[:, ke - 1::ke, :2]
         dev = x0.device
         info = CorridorQPInfo(
             status=status.to(dev),
