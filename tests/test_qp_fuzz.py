@@ -21,16 +21,19 @@ LAYER = CorridorQP(OFFICIAL)
 def _feasibility_margin(G, h):
     """max_z min_i (h_i - G_i z): > 0 strictly feasible, < 0 infeasible (an LP, via Clarabel)."""
     n = G.shape[1]
-    # variables [z, t]: maximize t s.t. G z + t <= h, |t| <= 100
-    Gt = np.hstack([G, np.ones((G.shape[0], 1))])
+    # rows scaled to unit norm (margin in distance units), t capped at +-1e4: a capped-out
+    # infeasible LP means a margin below -1e4
+    norms = np.maximum(np.linalg.norm(G, axis=1), 1e-12)
+    Gt = np.hstack([G / norms[:, None], np.ones((G.shape[0], 1))])
     Gt = np.vstack([Gt, np.eye(1, n + 1, n), -np.eye(1, n + 1, n)])
-    ht = np.concatenate([h, [100.0, 100.0]])
+    ht = np.concatenate([h / norms, [1e4, 1e4]])
     P = np.zeros((n + 1, n + 1))
-    P[:n, :n] = 1e-9 * np.eye(n)
     q = np.zeros(n + 1)
     q[n] = -1.0
     status, x, _ = clarabel_solve(P, q, Gt, ht)
-    return x[n] if status == "solved" else np.nan
+    if status == "infeasible":
+        return -np.inf
+    return float(x[n]) if status == "solved" else float("nan")
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
