@@ -126,7 +126,7 @@ def test_gradient_matches_finite_differences_of_exported_qp(official_cases):
         out = layer(one.x0, ref, corr, u_prev=one.u_prev, Q=Q, nominal=nom)
         (out.controls * w).sum().backward()
 
-        def clarabel_value(ref_, corr_, Q_):
+        def clarabel_value(ref_, corr_, Q_, one=one, nom=nom, w=w):
             qp = layer.export_qp(one.x0, ref_, corr_, u_prev=one.u_prev, Q=Q_, nominal=nom)
             verdict, z, _ = polished_reference(qp.P[0], qp.q[0], qp.G[0], qp.h[0])
             assert verdict == "solved"
@@ -190,7 +190,7 @@ def test_degenerate_case_gradients_along_well_defined_directions(official_cases)
         out = layer(one.x0, ref, corr, u_prev=one.u_prev, nominal=nom)
         (out.controls * w).sum().backward()
 
-        def val(ref_, corr_):
+        def val(ref_, corr_, one=one, nom=nom, w=w):
             with torch.no_grad():
                 return float((layer(one.x0, ref_, corr_, u_prev=one.u_prev, nominal=nom).controls * w).sum())
 

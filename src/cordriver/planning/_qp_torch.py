@@ -275,6 +275,33 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
     return zf, have, cert & have, s, lam, sig, lsig
 
 
+def _newton(P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg, rc1, rc2, n_ref):
+    """Batched Newton direction (twin of the numba ``_newton``)."""
+    base = D * rp - rc1 / s
+    other = rsg + rc2 / sig_safe
+    xi = torch.where(sm, base * ra + other * rb, base)
+    tt = rb * rp - (rc1 / s + other) / kap
+    dz = torch.cholesky_solve((-rz - _bmv(Gt, xi)).unsqueeze(-1), L).squeeze(-1)
+    dlam = Dt * _bmv(G, dz) + xi
+    for _r in range(n_ref):
+        e1 = -rz - _bmv(P, dz) - _bmv(Gt, dlam)
+        ddz = torch.cholesky_solve(e1.unsqueeze(-1), L).squeeze(-1)
+        dz = dz + ddz
+        dlam = dlam + Dt * _bmv(G, ddz)
+    Gdz = _bmv(G, dz)
+    dsig = torch.where(sm, rb * Gdz + tt, torch.zeros_like(tt))
+    dlsig = torch.where(sm, (-rc2 - lsig * dsig) / sig_safe, torch.zeros_like(tt))
+    ds = (-rc1 - s * dlam) / lam
+    return dz, dlam, ds, dsig, dlsig
+
+
+def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
+    a = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
+    if use_soft:
+        a = torch.minimum(a, torch.minimum(_max_step(sig, dsig, sm), _max_step(lsig, dlsig, sm)))
+    return a
+
+
 def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int,
               accept_loose: bool = False):
     """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve` (interior point + polish).
@@ -362,43 +389,21 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         iters[nb_] = it
         done = done | nb_
 
-        def newton(rc1, rc2):
-            base = D * rp - rc1 / s
-            other = rsg + rc2 / sig_safe
-            xi = torch.where(sm, base * ra + other * rb, base)
-            tt = rb * rp - (rc1 / s + other) / kap
-            dz = torch.cholesky_solve((-rz - _bmv(Gt, xi)).unsqueeze(-1), L).squeeze(-1)
-            dlam = Dt * _bmv(G, dz) + xi
-            for _r in range(N_NEWTON_REFINE):
-                e1 = -rz - _bmv(P, dz) - _bmv(Gt, dlam)
-                ddz = torch.cholesky_solve(e1.unsqueeze(-1), L).squeeze(-1)
-                dz = dz + ddz
-                dlam = dlam + Dt * _bmv(G, ddz)
-            Gdz = _bmv(G, dz)
-            dsig = torch.where(sm, rb * Gdz + tt, torch.zeros_like(tt))
-            dlsig = torch.where(sm, (-rc2 - lsig * dsig) / sig_safe, torch.zeros_like(tt))
-            ds = (-rc1 - s * dlam) / lam
-            return dz, dlam, ds, dsig, dlsig
-
-        def step_len(ds, dlam, dsig, dlsig):
-            a = torch.minimum(_max_step(s, ds), _max_step(lam, dlam))
-            if use_soft:
-                a = torch.minimum(a, torch.minimum(_max_step(sig, dsig, sm), _max_step(lsig, dlsig, sm)))
-            return a
-
         rc1 = s * lam
         rc2 = smf * sig * lsig
-        dz_a, dlam_a, ds_a, dsig_a, dlsig_a = newton(rc1, rc2)
-        alpha = step_len(ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
+        nargs = (P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg)
+        sargs = (s, lam, sig, lsig, sm, use_soft)
+        dz_a, dlam_a, ds_a, dsig_a, dlsig_a = _newton(*nargs, rc1, rc2, 0)
+        alpha = _step_len(*sargs, ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
         gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
             smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
         ).sum(-1)
         sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(0.0, 1.0)
         rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
         rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
-        dz, dlam, ds, dsig, dlsig = newton(rc1, rc2)
+        dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
         eta = (1.0 - 10.0 * mu / (1.0 + obj.abs() / (m + ms))).clamp(0.99, 0.9999)
-        alpha = (eta * step_len(ds, dlam, dsig, dlsig)).clamp(max=1.0)
+        alpha = (eta * _step_len(*sargs, ds, dlam, dsig, dlsig)).clamp(max=1.0)
         alpha = torch.where(done, torch.zeros_like(alpha), alpha)[:, None]
         z = z + alpha * dz
         s = s + alpha * ds

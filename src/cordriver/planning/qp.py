@@ -755,6 +755,7 @@ class CorridorQP(nn.Module):
         settings = (cfg.slack_l1_weight, cfg.slack_quad_weight, cfg.tol, cfg.max_iter, cfg.grad_eps_rel,
                     cfg.grad_refine_iters)
         iters_total = torch.zeros(x0.shape[0], dtype=torch.int64, device=x0.device)
+        z = None
         for it in range(cfg.num_sqp_iters + 1):
             if it > 0:
                 with torch.no_grad():
