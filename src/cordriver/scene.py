@@ -488,7 +488,7 @@ def ego_status(scene: Scene, keyframe: int) -> tuple[float, float, float]:
 
     Derived from the keyframe poses (0.5 s apart), not from the full-rate velocity field:
     ScenarioNet's nuScenes conversion differentiates 10 Hz poses whose timing jitters, so
-    its velocities jump by up to 2 m/s between steps. Speed is the mean over the
+    its velocities jump by up to 2.7 m/s between steps, and it writes zero at the last step. Speed is the mean over the
     neighbouring keyframe intervals, acceleration the change between them, yaw rate the
     mean heading change; one-sided at the ends of the log.
     """
