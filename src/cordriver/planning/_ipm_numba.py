@@ -37,6 +37,8 @@ IPM_LOOSE = 4
 IPM_POLISHED = 5  # internal: converged through a certified early polish
 EARLY_POLISH_TOL = 1e-3  # first polish attempt once the merit is below this (then every 1e-3)
 
+SHORT_STEP = 0.1  # below this step length the centring direction is tried as well
+CENTRING = 0.5
 STALL_ITERS = 3  # stop when the merit has not improved for this many iterations
 LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certified optimal
 TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and not worse
@@ -219,7 +221,7 @@ def _max_step(x, dx, mask, use_mask):
 
 
 @njit(cache=True)
-def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig):
+def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode=0):
     """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
 
     With ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
@@ -316,6 +318,21 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
             lsig[i] = max(rho + mus * sig[i] - lam[i], 1.0)
         else:
             lsig[i] = 0.0
+    if init_mode == 1:
+        # alternative start: z = 0 (inside the control box), unit slacks and multipliers on
+        # hard rows, soft rows' multiplier split evenly between the row and its slack
+        for a in range(n):
+            z[a] = 0.0
+        for i in range(m):
+            r = h[i]
+            if use_soft and soft[i]:
+                sig[i] = max(-r, 0.0) + 1.0
+                s[i] = max(r + sig[i], 1.0)
+                lam[i] = 0.5 * rho
+                lsig[i] = 0.5 * rho + mus * sig[i]
+            else:
+                s[i] = max(r, 1.0)
+                lam[i] = 1.0
 
     zB = np.empty(n)
     sB = np.empty(m)
@@ -458,6 +475,25 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         alpha = min(_max_step(s, ds, soft, False), _max_step(lam, dlam, soft, False))
         if use_soft:
             alpha = min(alpha, _max_step(sig, dsig, soft, True), _max_step(lsig, dlsig, soft, True))
+        if alpha < SHORT_STEP:
+            # safeguard: a pair far off the central path can block Mehrotra's direction;
+            # try a centring direction (no second-order term, target CENTRING * mu)
+            for i in range(m):
+                rc1[i] = s[i] * lam[i] - CENTRING * mu
+                if use_soft and soft[i]:
+                    rc2[i] = sig[i] * lsig[i] - CENTRING * mu
+            _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg,
+                    rc1, rc2, M, dz_a, dlam_a, ds_a, dsig_a, dlsig_a, xi, tt, Gdz, rhs, ddz, N_NEWTON_REFINE)
+            alpha_c = min(_max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
+            if use_soft:
+                alpha_c = min(alpha_c, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
+            if alpha_c > alpha:
+                alpha = alpha_c
+                dz[:] = dz_a
+                dlam[:] = dlam_a
+                ds[:] = ds_a
+                dsig[:] = dsig_a
+                dlsig[:] = dlsig_a
         # fraction to the boundary: 0.99 far from the solution, closer to 1 near it
         eta = max(0.99, 1.0 - 10.0 * mu / (1.0 + abs(obj) / (m + ms)))
         eta = min(eta, 0.9999)
@@ -743,7 +779,7 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
 
 @njit(cache=True)
 def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig,
-              accept_loose=False):
+              accept_loose=False, init_mode=0):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
 
     Returns:
@@ -752,7 +788,7 @@ def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below ``LOOSE_TOL`` otherwise.
     """
     st, it, _merit = _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig,
-                               lsig)
+                               lsig, init_mode)
     if st == IPM_POLISHED:
         return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
@@ -1155,8 +1191,13 @@ def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_s
             status = ST_SOLVED
         else:
             st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig,
-                               True)
+                               True, 1)
             iters += it
+            if st != IPM_CONVERGED and st != IPM_LOOSE:
+                # rare stalls of the slack solve: retry from the other start
+                st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig,
+                                   lsig, True, 0)
+                iters += it
             used_soft = True
             if st == IPM_CONVERGED or st == IPM_LOOSE:
                 status = ST_SLACK

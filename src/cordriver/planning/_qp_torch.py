@@ -303,7 +303,7 @@ def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
 
 
 def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int,
-              accept_loose: bool = False):
+              accept_loose: bool = False, init_mode: int = 0):
     """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve` (interior point + polish).
 
     Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
@@ -328,6 +328,12 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
     lmin = lam.amin(-1, keepdim=True)
     lam = lam + torch.where(lmin <= 1e-8, 1.0 - lmin, torch.zeros_like(lmin))
     lsig = torch.where(sm, (rho + mus * sig - lam).clamp_min(1.0), torch.zeros_like(lam))
+    if init_mode == 1:
+        z = torch.zeros_like(z)
+        sig = torch.where(sm, h.neg().clamp_min(0) + 1.0, torch.zeros_like(h))
+        s = torch.where(sm, (h + sig).clamp_min(1.0), h.clamp_min(1.0))
+        lam = torch.where(sm, torch.full_like(h, 0.5 * rho), torch.ones_like(h))
+        lsig = torch.where(sm, 0.5 * rho + mus * sig, torch.zeros_like(h))
     one = torch.ones_like(sig)
     status = torch.full((Bsz,), IPM_MAX_ITER, dtype=torch.int64, device=dev)
     status[bad] = IPM_NUMERICAL
@@ -402,8 +408,20 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
         rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
         dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
+        amax = _step_len(*sargs, ds, dlam, dsig, dlsig)
+        short = (amax < nb.SHORT_STEP) & ~done
+        if bool(short.any()):
+            # safeguard (numba twin): centring direction where Mehrotra's step is short
+            rc1c = s * lam - nb.CENTRING * mu[:, None]
+            rc2c = smf * (sig * lsig - nb.CENTRING * mu[:, None])
+            cz, cl, cs, cg, clg = _newton(*nargs, rc1c, rc2c, N_NEWTON_REFINE)
+            ac = _step_len(*sargs, cs, cl, cg, clg)
+            take = (short & (ac > amax))[:, None]
+            dz, dlam, ds = torch.where(take, cz, dz), torch.where(take, cl, dlam), torch.where(take, cs, ds)
+            dsig, dlsig = torch.where(take, cg, dsig), torch.where(take, clg, dlsig)
+            amax = torch.where(take[:, 0], ac, amax)
         eta = (1.0 - 10.0 * mu / (1.0 + obj.abs() / (m + ms))).clamp(0.99, 0.9999)
-        alpha = (eta * _step_len(*sargs, ds, dlam, dsig, dlsig)).clamp(max=1.0)
+        alpha = (eta * amax).clamp(max=1.0)
         alpha = torch.where(done, torch.zeros_like(alpha), alpha)[:, None]
         z = z + alpha * dz
         s = s + alpha * ds
@@ -466,8 +484,21 @@ class QPFunction(torch.autograd.Function):
         if bool(used_soft.any()):
             idx = used_soft.nonzero().squeeze(-1)
             z2, s2, lam2, sig2, lsig2, st2, it2 = ipm_solve(
-                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter, accept_loose=True
+                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter, accept_loose=True,
+                init_mode=1,
             )
+            retry = (st2 != IPM_CONVERGED) & (st2 != IPM_LOOSE)
+            if bool(retry.any()):
+                r = retry.nonzero().squeeze(-1)
+                ri = idx[r]
+                z3, s3, lam3, sig3, lsig3, st3, it3 = ipm_solve(
+                    P[ri], q[ri], G[ri], h[ri], soft, zb[ri], True, rho, mus, tol, max_iter, accept_loose=True,
+                    init_mode=0,
+                )
+                z2, s2, lam2, sig2, lsig2 = (a.index_copy(0, r, b) for a, b in ((z2, z3), (s2, s3), (lam2, lam3),
+                                                                                (sig2, sig3), (lsig2, lsig3)))
+                st2 = st2.index_copy(0, r, st3)
+                it2 = it2.index_add(0, r, it3)
             z, s, lam, sig, lsig = (a.index_copy(0, idx, b) for a, b in ((z, z2), (s, s2), (lam, lam2),
                                                                          (sig, sig2), (lsig, lsig2)))
             it = it.index_add(0, idx, it2)
