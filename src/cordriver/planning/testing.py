@@ -200,8 +200,10 @@ def polished_reference(P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarra
     Clarabel's stopping rules are relative to the objective, which carries the tracking
     constant here (often 1e3-1e4), so its solutions can be off by 1e-5..1e-3 in flat
     directions of ``P``. The polish solves the equality-constrained QP of Clarabel's active
-    set (``slack < multiplier``) and is kept only if it is feasible to 1e-11 and its objective
-    is not above Clarabel's. Clarabel runs at ``tol`` (1e-12), or 1e-10 if that fails.
+    set (``slack < multiplier``) by least squares on the KKT matrix and corrects the set for
+    up to 10 rounds (violated rows in, negative multipliers out); a candidate is kept if it is
+    feasible to 1e-11 and either satisfies the KKT sign conditions or is not worse than
+    Clarabel's point. Clarabel runs at ``tol`` (1e-12), or 1e-10 if that fails.
 
     Returns:
         ``(status, z, lam)`` as :func:`clarabel_solve`.
@@ -212,19 +214,32 @@ def polished_reference(P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarra
     if status != "solved":
         return status, z, lam
     slack = h - G @ z
-    act = np.flatnonzero(slack < lam)
+    act = slack < lam
     n = q.shape[0]
-    k = act.size
-    K = np.zeros((n + k, n + k))
-    K[:n, :n] = P
-    K[:n, n:] = G[act].T
-    K[n:, :n] = G[act]
-    sol = np.linalg.lstsq(K, np.concatenate([-q, h[act]]), rcond=1e-13)[0]
-    zp = sol[:n]
+    htol = 1e-11 * (1 + np.abs(h).max())
 
     def f(x):
         return 0.5 * x @ P @ x + q @ x
 
-    if (G @ zp - h).max() <= 1e-11 * (1 + np.abs(h).max()) and f(zp) <= f(z) + 1e-12 * (1 + abs(f(z))):
-        return status, zp, lam
-    return status, z, lam
+    best_z, best_f = z, f(z) + 1e-12 * (1 + abs(f(z)))
+    for _round in range(10):
+        idx = np.flatnonzero(act)
+        k = idx.size
+        K = np.zeros((n + k, n + k))
+        K[:n, :n] = P
+        K[:n, n:] = G[idx].T
+        K[n:, :n] = G[idx]
+        sol = np.linalg.lstsq(K, np.concatenate([-q, h[idx]]), rcond=1e-13)[0]
+        zp, nu = sol[:n], sol[n:]
+        viol = G @ zp - h
+        feasible = viol.max() <= htol
+        add = ~act & (viol > htol)
+        drop = np.zeros_like(act)
+        drop[idx] = nu < -1e-8 * (1 + np.abs(nu).max(initial=0.0))
+        consistent = not add.any() and not drop.any()
+        if feasible and (consistent or f(zp) <= best_f):
+            best_z, best_f = zp, f(zp)
+            if consistent:
+                break
+        act = (act | add) & ~drop
+    return status, best_z, lam
