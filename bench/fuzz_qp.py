@@ -20,27 +20,9 @@ import numpy as np
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.planning.testing import clarabel_solve, random_instances, realistic_instances
+from cordriver.planning.testing import feasibility_margin, random_instances, realistic_instances
 
 AMBIGUOUS = 1e-6
-
-
-def feasibility_margin(G: np.ndarray, h: np.ndarray) -> float:
-    """``max_z min_i (h_i - G_i z) / |G_i|`` (Clarabel LP), -inf below -1e4, NaN if Clarabel fails."""
-    n = G.shape[1]
-    # rows scaled to unit norm (margin in distance units), t capped at +-1e4: a capped-out
-    # infeasible LP means a margin below -1e4
-    norms = np.maximum(np.linalg.norm(G, axis=1), 1e-12)
-    Gt = np.hstack([G / norms[:, None], np.ones((G.shape[0], 1))])
-    Gt = np.vstack([Gt, np.eye(1, n + 1, n), -np.eye(1, n + 1, n)])
-    ht = np.concatenate([h / norms, [1e4, 1e4]])
-    P = np.zeros((n + 1, n + 1))
-    q = np.zeros(n + 1)
-    q[n] = -1.0
-    status, x, _ = clarabel_solve(P, q, Gt, ht)
-    if status == "infeasible":
-        return -np.inf
-    return float(x[n]) if status == "solved" else float("nan")
 
 
 def make_batch(rng: np.random.Generator, size: int, seed: int):

@@ -11,29 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.planning.testing import clarabel_solve, random_instances, realistic_instances
+from cordriver.planning.testing import feasibility_margin, random_instances, realistic_instances
 
 pytest.importorskip("clarabel")
 
 LAYER = CorridorQP(OFFICIAL)
-
-
-def _feasibility_margin(G, h):
-    """max_z min_i (h_i - G_i z): > 0 strictly feasible, < 0 infeasible (an LP, via Clarabel)."""
-    n = G.shape[1]
-    # rows scaled to unit norm (margin in distance units), t capped at +-1e4: a capped-out
-    # infeasible LP means a margin below -1e4
-    norms = np.maximum(np.linalg.norm(G, axis=1), 1e-12)
-    Gt = np.hstack([G / norms[:, None], np.ones((G.shape[0], 1))])
-    Gt = np.vstack([Gt, np.eye(1, n + 1, n), -np.eye(1, n + 1, n)])
-    ht = np.concatenate([h / norms, [1e4, 1e4]])
-    P = np.zeros((n + 1, n + 1))
-    q = np.zeros(n + 1)
-    q[n] = -1.0
-    status, x, _ = clarabel_solve(P, q, Gt, ht)
-    if status == "infeasible":
-        return -np.inf
-    return float(x[n]) if status == "solved" else float("nan")
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -61,7 +43,7 @@ def test_fuzz_statuses(seed, kind, speed_scale, shrink, rotate, shift, dtype):
     assert set(out.info.status.tolist()) <= {Status.SOLVED, Status.SOLVED_WITH_SLACK}
     qp = LAYER.export_qp(x0.to(dtype), inst.reference.to(dtype), corr.to(dtype), u_prev=inst.u_prev.to(dtype))
     for b in range(6):
-        margin = _feasibility_margin(qp.G[b], qp.h[b])
+        margin = feasibility_margin(qp.G[b], qp.h[b])
         if not np.isfinite(margin) or abs(margin) < 1e-6:
             continue  # numerically ambiguous: either answer is acceptable
         expected = Status.SOLVED if margin > 0 else Status.SOLVED_WITH_SLACK

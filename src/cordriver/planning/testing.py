@@ -12,7 +12,15 @@ import torch
 
 from cordriver.planning.qp import CorridorQPConfig, ExportedQP
 
-__all__ = ["Instances", "clarabel_solve", "clarabel_solve_exported", "random_instances", "realistic_instances"]
+__all__ = [
+    "Instances",
+    "clarabel_solve",
+    "clarabel_solve_exported",
+    "feasibility_margin",
+    "polished_reference",
+    "random_instances",
+    "realistic_instances",
+]
 
 
 @dataclass(frozen=True)
@@ -243,3 +251,21 @@ def polished_reference(P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarra
                 break
         act = (act | add) & ~drop
     return status, best_z, lam
+
+
+def feasibility_margin(G: np.ndarray, h: np.ndarray) -> float:
+    """``max_z min_i (h_i - G_i z) / |G_i|`` (Clarabel LP), -inf below -1e4, NaN if Clarabel fails."""
+    n = G.shape[1]
+    # rows scaled to unit norm (margin in distance units), t capped at +-1e4: a capped-out
+    # infeasible LP means a margin below -1e4
+    norms = np.maximum(np.linalg.norm(G, axis=1), 1e-12)
+    Gt = np.hstack([G / norms[:, None], np.ones((G.shape[0], 1))])
+    Gt = np.vstack([Gt, np.eye(1, n + 1, n), -np.eye(1, n + 1, n)])
+    ht = np.concatenate([h / norms, [1e4, 1e4]])
+    P = np.zeros((n + 1, n + 1))
+    q = np.zeros(n + 1)
+    q[n] = -1.0
+    status, x, _ = clarabel_solve(P, q, Gt, ht)
+    if status == "infeasible":
+        return -np.inf
+    return float(x[n]) if status == "solved" else float("nan")
