@@ -1456,3 +1456,53 @@ def solve_generic_batch(P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter,
                            s[b], lam[b], sig[b], lsig[b])
         status[b] = st
         iters[b] = it
+
+
+
+@njit(cache=True)
+def _finite2(a):
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if not np.isfinite(a[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True)
+def _finite3(a):
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            for k in range(a.shape[2]):
+                if not np.isfinite(a[i, j, k]):
+                    return False
+    return True
+
+
+@njit(cache=True)
+def inputs_ok(x0, uprev, ref, corr, Qw, Rw, dmax):
+    """Fused whole-batch input check of the layer's fast path (any strides).
+
+    ``x0, uprev, Qw, Rw`` 2-D, ``ref, corr`` 3-D. Returns 0 when some entry is non-finite,
+    a corridor size is negative or a weight is not positive (the caller then runs the
+    per-sample validation), else 1, or 2 when additionally some ``|uprev[b, 1]| > dmax``.
+    """
+    if not (_finite2(x0) and _finite2(uprev) and _finite2(Qw) and _finite2(Rw) and _finite3(ref)
+            and _finite3(corr)):
+        return 0
+    for b in range(corr.shape[0]):
+        for k in range(corr.shape[1]):
+            if not (corr[b, k, 3] >= 0.0 and corr[b, k, 4] >= 0.0):
+                return 0
+    for b in range(Qw.shape[0]):
+        for j in range(Qw.shape[1]):
+            if not (Qw[b, j] > 0.0):
+                return 0
+    for b in range(Rw.shape[0]):
+        for j in range(Rw.shape[1]):
+            if not (Rw[b, j] > 0.0):
+                return 0
+    clip = False
+    for b in range(uprev.shape[0]):
+        if abs(uprev[b, 1]) > dmax:
+            clip = True
+    return 2 if clip else 1

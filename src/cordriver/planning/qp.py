@@ -420,8 +420,8 @@ class CorridorQP(nn.Module):
         if x0.ndim != 2 or x0.shape[-1] != 4:
             raise InputError(f"x0: expected (B, 4) [px, py, yaw, v], got {tuple(x0.shape)}")
         Bsz = x0.shape[0]
-        T = len(cfg.track_steps)
-        Kc = len(cfg.corridor_steps)
+        T = self._track_steps.shape[0]
+        Kc = self._corr_steps.shape[0]
         if reference.ndim != 3 or reference.shape[:2] != (Bsz, T) or reference.shape[-1] not in (2, 4):
             raise InputError(f"reference: expected ({Bsz}, {T}, 2 or 4), got {tuple(reference.shape)}")
         if reference.shape[-1] == 2 and any(cfg.tracked_states[2:]):
@@ -454,7 +454,18 @@ class CorridorQP(nn.Module):
             Q, R = Q.detach(), R.detach()
         f64 = torch.float64
         x0, reference, corridor, u_prev = (t.to(dtype=f64, device=dev) for t in (x0, reference, corridor, u_prev))
-        # validation, per sample (one cheap whole-batch check first: this runs on every call)
+        dmax = cfg.vehicle.max_steer_rad
+        # validation, per sample (one cheap whole-batch check first: this runs on every call). On
+        # the CPU without a nominal the whole-batch check is one fused compiled pass over numpy
+        # views (0: something is off, run the per-sample check; 1: valid; 2: valid, clip u_prev)
+        fast = 0
+        if nominal is None and dev.type == "cpu":
+            fast = nb.inputs_ok(x0.detach().numpy(), u_prev.detach().numpy(), reference.detach().numpy(),
+                                corridor.detach().numpy(), Q.detach().numpy(), R.detach().numpy(), float(dmax))
+        if fast:
+            if fast == 2:
+                u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
+            return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None
         with torch.no_grad():
             flat = [x0.reshape(Bsz, -1), reference.reshape(Bsz, -1), corridor.reshape(Bsz, -1),
                     u_prev.reshape(Bsz, -1), Q, R]
@@ -476,7 +487,6 @@ class CorridorQP(nn.Module):
                 bad |= (corridor[..., 3:] < 0).flatten(1).any(-1)
                 bad |= ~((Q > 0).all(-1) & (R > 0).all(-1))
         # a steering state outside the box would make the steering-rate rows infeasible: clip it
-        dmax = cfg.vehicle.max_steer_rad
         if bool((u_prev[:, 1].abs() > dmax).any()):
             u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
         bad_idx = None
@@ -586,20 +596,25 @@ class CorridorQP(nn.Module):
         ke = self.config.knot_every
         traj = X[:, ke - 1::ke, :2]
         dev = x0.device
-        info = CorridorQPInfo(
-            status=status.to(dev),
-            iterations=iters.to(dev),
-            objective=obj.to(dev),
-            max_violation=viol.to(dev),
-            model_deviation_m=dev_m.to(dev),
-            rollout_states=Xr.to(device=dev, dtype=dtype),
-        )
-        out = CorridorQPOutput(
-            trajectory=traj.to(dtype),
-            controls=controls.to(dtype),
-            states=X.to(dtype),
-            info=info,
-        )
+        if backend == "numba" and dtype == torch.float64:
+            # already float64 on the CPU: the conversions below would return the tensors themselves
+            info = CorridorQPInfo(status, iters, obj, viol, dev_m, Xr)
+            out = CorridorQPOutput(trajectory=traj, controls=controls, states=X, info=info)
+        else:
+            info = CorridorQPInfo(
+                status=status.to(dev),
+                iterations=iters.to(dev),
+                objective=obj.to(dev),
+                max_violation=viol.to(dev),
+                model_deviation_m=dev_m.to(dev),
+                rollout_states=Xr.to(device=dev, dtype=dtype),
+            )
+            out = CorridorQPOutput(
+                trajectory=traj.to(dtype),
+                controls=controls.to(dtype),
+                states=X.to(dtype),
+                info=info,
+            )
         if unbatched:
             out = CorridorQPOutput(
                 trajectory=out.trajectory[0],
@@ -609,7 +624,10 @@ class CorridorQP(nn.Module):
                                                      info.max_violation, info.model_deviation_m,
                                                      info.rollout_states))),
             )
-        n_bad = int((status != Status.SOLVED).sum())
+        if logger.isEnabledFor(logging.DEBUG):
+            n_bad = int((status != Status.SOLVED).sum())
+        else:
+            n_bad = 0
         if n_bad:
             logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
         return out
@@ -684,7 +702,7 @@ class CorridorQP(nn.Module):
             gX = np.zeros((Bsz, N, 4))
         gU = np.ascontiguousarray(gU.reshape(Bsz, n))
         gX = np.ascontiguousarray(gX.reshape(Bsz, N, 4))
-        g = [np.zeros_like(a) for a in (x0, uprev, ref, corr, Qw, Rw)]
+        g = [np.zeros(a.shape) for a in (x0, uprev, ref, corr, Qw, Rw)]
         ok = np.empty(Bsz, np.bool_)
         fn = nb.backward_batch_parallel if Bsz >= cfg.parallel_min_batch else nb.backward_batch_serial
         fn(x0, uprev, ref, corr, Qw, Rw, o["xbar"], self._fpar, o["ipar"], self._track_steps, self._knot_w,
