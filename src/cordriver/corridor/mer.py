@@ -79,6 +79,23 @@ def _axis_class(v: float, q0: float, q1: float) -> int:
     return 0
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _quadrant_offsets(x: float, y: float, qx0: float, qx1: float, qy0: float, qy1: float):
+    """Quadrant of a point around the required box Q and its x / y gaps to Q.
+
+    Returns ``(qd, dx, dy)``: ``qd`` 0 = left-above, 1 = right-above, 2 = left-below,
+    3 = right-below, or -1 for a point beside, above, below or inside Q (not a quadrant point).
+    """
+    cx = _axis_class(x, qx0, qx1)
+    cy = _axis_class(y, qy0, qy1)
+    if cx == 0 or cy == 0:
+        return -1, 0.0, 0.0
+    qd = (0 if cx < 0 else 1) + (0 if cy > 0 else 2)
+    dx = qx0 - x if cx < 0 else x - qx1
+    dy = y - qy1 if cy > 0 else qy0 - y
+    return qd, dx, dy
+
+
 @nb.njit(cache=True, nogil=True)
 def _staircase_candidates(xs, ys, up, num, descending, x_end, cap0, flo0, cand_x, cand_cap, cand_flo):
     """Candidate edges on one side, walking the side's quadrant points from ``Q`` outwards.
@@ -177,13 +194,9 @@ def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags
         y = pts[i, 1]
         if not (lim_x0 < x < lim_x1 and lim_y0 < y < lim_y1):
             continue
-        cx = _axis_class(x, qx0, qx1)
-        cy = _axis_class(y, qy0, qy1)
-        if cx == 0 or cy == 0:
+        qd, dx, dy = _quadrant_offsets(x, y, qx0, qx1, qy0, qy1)
+        if qd < 0:
             continue
-        qd = (0 if cx < 0 else 1) + (0 if cy > 0 else 2)
-        dx = qx0 - x if cx < 0 else x - qx1
-        dy = y - qy1 if cy > 0 else qy0 - y
         score = dx if dx > dy else dy
         if score < piv_s[qd]:
             piv_s[qd] = score
@@ -204,24 +217,20 @@ def _solve_box(pts, num, xmin, xmax, ymin, ymax, qx0, qx1, qy0, qy1, work, flags
         y = pts[i, 1]
         if not (lim_x0 < x < lim_x1 and lim_y0 < y < lim_y1):
             continue
-        cx = _axis_class(x, qx0, qx1)
-        cy = _axis_class(y, qy0, qy1)
-        if cx == 0 or cy == 0:
+        qd, dx, dy = _quadrant_offsets(x, y, qx0, qx1, qy0, qy1)
+        if qd < 0:
             continue
-        qd = (0 if cx < 0 else 1) + (0 if cy > 0 else 2)
-        dx = qx0 - x if cx < 0 else x - qx1
-        dy = y - qy1 if cy > 0 else qy0 - y
         if i != piv_i[qd] and dx >= piv_dx[qd] and dy >= piv_dy[qd]:
             continue
-        if cx < 0:
+        if qd % 2 == 0:  # left of Q
             lx[num_l] = x
             ly[num_l] = y
-            lup[num_l] = cy > 0
+            lup[num_l] = qd < 2
             num_l += 1
         else:
             rx[num_r] = x
             ry[num_r] = y
-            rup[num_r] = cy > 0
+            rup[num_r] = qd < 2
             num_r += 1
     cl_x = work[4]
     cl_cap = work[5]
