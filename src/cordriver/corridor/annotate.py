@@ -73,11 +73,11 @@ STAGES = ("load", "samples", "obstacles", "mer", "write")
 
 
 @dataclass(frozen=True)
-class SceneCorridors:
-    """Corridors of the samples of one scene (or of any list of samples).
+class CorridorRows:
+    """Corridors of a set of samples, one row per sample; the columns of the annotation file.
 
     Attributes:
-        scene_id: ``S`` scene ids (all equal for one scene).
+        scene_id: ``S`` scene ids.
         keyframe: ``(S,)`` int32 positions in ``Scene.keyframes``.
         token: ``S`` sample tokens (``""`` when the source has none).
         timestamp_s: ``(S,)`` float64 keyframe times in the log.
@@ -87,7 +87,6 @@ class SceneCorridors:
         valid: ``(S, F)`` bool, False where the log has no ego pose at the step.
         status: ``(S, F)`` int8 :class:`MerStatus` (``MISSING`` where not valid).
         num_points: ``(S, F)`` int32 obstacle points inside the step's search region.
-        rect_local: ``(S, F, 4)`` ``[x0, x1, y0, y1]`` in the ego frame at each step.
     """
 
     scene_id: tuple[str, ...]
@@ -99,7 +98,6 @@ class SceneCorridors:
     valid: np.ndarray
     status: np.ndarray
     num_points: np.ndarray
-    rect_local: np.ndarray
 
     @property
     def num_samples(self) -> int:
@@ -116,6 +114,18 @@ class SceneCorridors:
     def status_counts(self) -> dict[str, int]:
         counts = np.bincount(self.status.ravel().astype(np.int64), minlength=len(MerStatus))
         return {s.name.lower(): int(counts[s]) for s in MerStatus}
+
+
+@dataclass(frozen=True)
+class SceneCorridors(CorridorRows):
+    """Corridors of the samples of one scene (or of any list of samples), as computed.
+
+    Attributes:
+        (those of :class:`CorridorRows`), and
+        rect_local: ``(S, F, 4)`` ``[x0, x1, y0, y1]`` in the ego frame at each step.
+    """
+
+    rect_local: np.ndarray
 
 
 def corridor_from_local(rects: np.ndarray, ego_poses: np.ndarray) -> np.ndarray:
@@ -320,31 +330,17 @@ def _read_meta(schema: pa.Schema, path: Path) -> dict:
 
 
 @dataclass(frozen=True)
-class CorridorAnnotations:
-    """A loaded annotation file: the columns of :class:`SceneCorridors` (without ``rect_local``).
+class CorridorAnnotations(CorridorRows):
+    """A loaded annotation file: :class:`CorridorRows` sorted by (scene_id, keyframe).
 
     Attributes:
-        scene_id, keyframe, token, timestamp_s, ego_pose_global, corridor, valid, status,
-        num_points: as in :class:`SceneCorridors`, ``N`` rows sorted by (scene_id, keyframe).
+        (those of :class:`CorridorRows`), and
         config: the :class:`CorridorConfig` the file was made with.
         metadata: the file's ``cordriver.*`` metadata (decoded JSON).
     """
 
-    scene_id: tuple[str, ...]
-    keyframe: np.ndarray
-    token: tuple[str, ...]
-    timestamp_s: np.ndarray
-    ego_pose_global: np.ndarray
-    corridor: np.ndarray
-    valid: np.ndarray
-    status: np.ndarray
-    num_points: np.ndarray
     config: CorridorConfig
     metadata: dict = field(repr=False)
-
-    @property
-    def num_samples(self) -> int:
-        return len(self.keyframe)
 
     def index(self, scene_id: str, keyframe: int) -> int:
         """Row of ``(scene_id, keyframe)``; raises :class:`KeyError` when absent."""
@@ -790,6 +786,7 @@ __all__ = [
     "FORMAT_VERSION",
     "AnnotationSummary",
     "CorridorAnnotations",
+    "CorridorRows",
     "SceneCorridors",
     "SceneReport",
     "annotate_sample",
