@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from cordriver.cli.eval import load_predictions, save_predictions
 from cordriver.cli.main import main
 from cordriver.errors import SourceReadError
+from cordriver.metrics.predictions import load_predictions, save_predictions
 
 
 @pytest.fixture(scope="module")

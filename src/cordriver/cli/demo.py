@@ -25,11 +25,12 @@ def run(args) -> int:
     import torch
 
     from cordriver import viz
-    from cordriver.cli.eval import save_predictions, table_ii
+    from cordriver.cli.eval import table_ii
     from cordriver.cli.info import scene_row
     from cordriver.corridor import PAPER, MerStatus, annotate_scene, sample_config, sample_obstacles
     from cordriver.metrics import OpenLoopBatch, evaluate, get_protocol, summarize
     from cordriver.metrics.baselines import baseline_prediction
+    from cordriver.metrics.predictions import save_predictions
     from cordriver.planning import OFFICIAL, CorridorQP
     from cordriver.scene import iter_samples
     from cordriver.sources.synthetic import generate_scenes

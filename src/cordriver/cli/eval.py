@@ -4,15 +4,8 @@ Open-loop evaluation of predicted ego trajectories on the keyframes of the given
 printed in the layout of the paper's Table II (L2, ACR, CCR at 1 / 2 / 3 s and "Avg.") for
 each protocol, with bootstrap 95 % intervals over samples, and optionally written as JSON.
 
-Predictions file (``PREDICTIONS``), keyed by sample id ``"{scene_id}/{keyframe}"`` (keyframe =
-position in ``Scene.keyframes``), everything in the sample's ego frame (x forward, y left,
-origin at the ego reference point = rear axle for nuScenes, metres, radians):
-
-* ``.npz``: ``sample_id`` ``(N,)`` str, ``trajectory`` ``(N, 6, 2)`` positions at 0.5 ... 3.0 s,
-  optional ``yaw`` ``(N, 6)`` and ``corridor`` ``(N, 6, 5)`` ``[cx, cy, yaw, length, width]``.
-* ``.json``: ``{"format": "cordriver.predictions", "version": 1, "predictions": {ID:
-  {"trajectory": [[x, y] x 6], "yaw": [6 values] (optional), "corridor": [[5 values] x 6]
-  (optional)}}}``; a bare ``{ID: {...}}`` mapping is accepted too.
+The predictions file (``PREDICTIONS``, ``.npz`` or ``.json`` keyed by ``"{scene_id}/{keyframe}"``)
+is described in :mod:`cordriver.metrics.predictions`.
 
 Samples of the data without a prediction count as invalid (``missing_prediction``);
 predictions for unknown ids are reported. ``--baseline`` replaces the file by a built-in
@@ -32,84 +25,17 @@ from pathlib import Path
 import numpy as np
 
 from cordriver.cli._common import err, format_table, read_scenes
-from cordriver.errors import CordriverError, SourceReadError
+from cordriver.errors import CordriverError
 from cordriver.metrics.baselines import BASELINES, baseline_prediction
 from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
 from cordriver.metrics.openloop import NUM_STEPS, OpenLoopBatch, evaluate, summarize
+from cordriver.metrics.predictions import load_predictions
 from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, get_protocol
 from cordriver.scene import Sample, iter_samples
 
 logger = logging.getLogger(__name__)
 
-PREDICTIONS_FORMAT = "cordriver.predictions"
-PREDICTIONS_VERSION = 1
 DEFAULT_PROTOCOLS = ("exact", "bevplanner", "cordriver")
-
-
-# --------------------------------------------------------------------------------------------
-# Predictions
-# --------------------------------------------------------------------------------------------
-
-
-def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
-    """Read a predictions file: sample id -> ``{"trajectory": (6, 2), "yaw"?: (6,), "corridor"?: (6, 5)}``.
-
-    Raises:
-        SourceReadError: missing or unreadable file, wrong layout or shapes.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise SourceReadError(path, "file not found")
-    out: dict[str, dict[str, np.ndarray]] = {}
-    try:
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                if "sample_id" not in z.files or "trajectory" not in z.files:
-                    raise SourceReadError(
-                        path, f"expected arrays sample_id and trajectory, found {sorted(z.files)}"
-                    )
-                ids = [str(s) for s in z["sample_id"]]
-                arrays = {k: z[k] for k in ("trajectory", "yaw", "corridor") if k in z.files}
-            for k, a in arrays.items():
-                if len(a) != len(ids):
-                    raise SourceReadError(path, f"{k} has {len(a)} rows for {len(ids)} sample ids")
-            for i, sid in enumerate(ids):
-                out[sid] = {k: np.asarray(a[i], np.float64) for k, a in arrays.items()}
-        else:
-            data = json.loads(path.read_text())
-            if isinstance(data, dict) and "predictions" in data:
-                if data.get("format", PREDICTIONS_FORMAT) != PREDICTIONS_FORMAT:
-                    raise SourceReadError(
-                        path, f"format {data.get('format')!r}, expected {PREDICTIONS_FORMAT!r}"
-                    )
-                data = data["predictions"]
-            if not isinstance(data, dict):
-                raise SourceReadError(path, "expected a mapping of sample id -> prediction")
-            for sid, entry in data.items():
-                if not isinstance(entry, dict) or "trajectory" not in entry:
-                    raise SourceReadError(path, f"sample {sid}: expected an object with 'trajectory'")
-                out[str(sid)] = {
-                    k: np.asarray(entry[k], np.float64)
-                    for k in ("trajectory", "yaw", "corridor")
-                    if entry.get(k) is not None
-                }
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, SourceReadError):
-            raise
-        raise SourceReadError(path, f"cannot read predictions ({exc})") from None
-    shapes = {"trajectory": (NUM_STEPS, 2), "yaw": (NUM_STEPS,), "corridor": (NUM_STEPS, 5)}
-    for sid, entry in out.items():
-        for k, a in entry.items():
-            if a.shape != shapes[k]:
-                raise SourceReadError(path, f"sample {sid}: {k} has shape {a.shape}, expected {shapes[k]}")
-    return out
-
-
-def save_predictions(path: str | os.PathLike, predictions: dict[str, dict[str, np.ndarray]]) -> None:
-    """Write predictions in the JSON format :func:`load_predictions` reads."""
-    body = {sid: {k: np.asarray(v).tolist() for k, v in entry.items()} for sid, entry in predictions.items()}
-    doc = {"format": PREDICTIONS_FORMAT, "version": PREDICTIONS_VERSION, "predictions": body}
-    Path(path).write_text(json.dumps(doc))
 
 
 # --------------------------------------------------------------------------------------------
