@@ -2,6 +2,9 @@
 
 ``open_scenes`` is the one front end the CLI uses. An input is a ScenarioNet file, folder or
 glob, or ``synthetic:N`` (``N`` generated scenes, seeds 0..N-1) or ``synthetic:N:SEED``.
+
+:mod:`cordriver.sources.traffic` holds the traffic models of the synthetic source (IDM, path
+following, leader search) for other simulators.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cordriver.scene import MapLayers, Polylines
+from cordriver.sources.traffic import resample_polyline, vertex_headings
 
 DU_M = 0.5  # table resolution along lanes and routes, metres
 MAP_STEP_M = 2.0  # vertex spacing of curved map polylines, metres
@@ -38,26 +39,9 @@ SIDEWALK_SLOTS_M = (2.0, 2.8, 3.6)  # lateral offsets of sidewalk walkers outsid
 # --------------------------------------------------------------------------------------------
 
 
-def resample(points: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points every ``step_m`` along a polyline ``(K, 2)`` and their arc lengths (end included)."""
-    pts = np.asarray(points, np.float64)
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    total = cum[-1]
-    num = max(int(np.ceil(total / step_m)), 1)
-    s = np.linspace(0.0, total, num + 1)
-    return np.stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])], -1), s
-
-
-def heading_of(points: np.ndarray) -> np.ndarray:
-    """Unwrapped tangent angle at each vertex of a polyline ``(K, 2)``."""
-    d = np.gradient(points, axis=0)
-    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-
-
 def curvature_of(points: np.ndarray, step_m: float) -> np.ndarray:
     """Signed curvature at each vertex of a polyline resampled at ``step_m``, 1/m."""
-    th = heading_of(points)
+    th = vertex_headings(points)
     return np.gradient(th) / step_m
 
 
@@ -234,9 +218,9 @@ class PathEgo:
 
 
 def _lane_from_polyline(lane_id: str, pts: np.ndarray, v_max: float) -> Lane:
-    xy, _ = resample(pts, DU_M)
+    xy, _ = resample_polyline(pts, DU_M)
     kappa = curvature_of(xy, DU_M)
-    return Lane(lane_id, xy, heading_of(xy), np.ones(len(xy)), speed_cap(kappa, DU_M, v_max))
+    return Lane(lane_id, xy, vertex_headings(xy), np.ones(len(xy)), speed_cap(kappa, DU_M, v_max))
 
 
 # --------------------------------------------------------------------------------------------
@@ -568,8 +552,8 @@ def intersection_layout(
         end = np.array([-ext, conn[-1][1]])
         exit_lane = lane_index[("west", 0)]
     route = np.concatenate([start[None], conn, end[None]])
-    r_xy, _ = resample(route, DU_M)
-    r_yaw = heading_of(r_xy)
+    r_xy, _ = resample_polyline(route, DU_M)
+    r_yaw = vertex_headings(r_xy)
     r_vcap = speed_cap(curvature_of(r_xy, DU_M), DU_M, v_max)
     start_s = ext - ey_in - ego_approach_m
     ego = PathEgo(r_xy, r_yaw, r_vcap, manoeuvre, start_s, [lane_index[("north", k_in)], exit_lane])

@@ -14,7 +14,6 @@ at ``dt`` and vectorised over agents:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,19 +25,26 @@ from cordriver.sources._synthetic_layout import (
     Layout,
     PathEgo,
     RoadEgo,
-    resample,
+)
+from cordriver.sources.traffic import (
+    IDMConfig,
+    Paths,
+    idm_acceleration,
+    idm_acceleration_scalar,
+    integrate_speed,
+    lane_leaders,
+    pad_edge,
+    resample_polyline,
+    segment_headings,
 )
 from cordriver.vehicle import VehicleParams
 
-# IDM parameters (Treiber & Kesting, "Traffic Flow Dynamics", city traffic values).
-IDM_S0_M = 2.0  # minimum standstill gap
-IDM_B_MPS2 = 2.0  # comfortable deceleration
-IDM_DELTA = 4.0
+# IDM parameters (Treiber & Kesting, "Traffic Flow Dynamics", city traffic values); the
+# acceleration and time gap of lane vehicles are drawn per vehicle and override the config's.
+AGENT_IDM = IDMConfig(min_gap_m=2.0, comfort_decel_mps2=2.0, accel_exponent=4.0)
+EGO_IDM = IDMConfig(max_accel_mps2=1.5, time_headway_s=1.3, min_gap_m=2.5, comfort_decel_mps2=2.0)
 AGENT_MIN_ACCEL_MPS2 = -6.0  # emergency braking bound of other vehicles
 EGO_ACCEL_RANGE_MPS2 = (-3.0, 2.0)  # the ego's comfort bounds (urban driving logs stay within +-3)
-EGO_A_MAX_MPS2 = 1.5
-EGO_T_S = 1.3
-EGO_S0_M = 2.5
 PED_CLEAR_M = 2.5  # a vehicle waits until the pedestrian is this far past its path
 PED_ACCEPT_DECEL_MPS2 = 1.5  # pedestrians only step out when everybody can stop with this
 LANE_LATERAL_REACH_M = 1.25  # half the widest agent (buses): lateral reach into a lane
@@ -84,39 +90,6 @@ class Traffic:
     boxes: np.ndarray
     velocity: np.ndarray
     valid: np.ndarray
-
-
-def idm(v, v0, gap, dv, a_max, t_headway, s0):
-    """IDM acceleration; ``gap`` may be inf (free road), ``dv = v - v_leader``."""
-    s_star = s0 + np.maximum(0.0, v * t_headway + v * dv / (2.0 * np.sqrt(a_max * IDM_B_MPS2)))
-    free = (v / np.maximum(v0, 0.1)) ** IDM_DELTA
-    return a_max * (1.0 - free - (s_star / np.maximum(gap, 0.1)) ** 2)
-
-
-def idm_scalar(
-    v: float, v0: float, gap: float, dv: float, a_max: float, t_headway: float, s0: float
-) -> float:
-    """:func:`idm` for one vehicle (the ego), without numpy overhead."""
-    s_star = s0 + max(0.0, v * t_headway + v * dv / (2.0 * math.sqrt(a_max * IDM_B_MPS2)))
-    return a_max * (1.0 - (v / max(v0, 0.1)) ** IDM_DELTA - (s_star / max(gap, 0.1)) ** 2)
-
-
-def _interp_rows(table: np.ndarray, row: np.ndarray, pos: np.ndarray, step: float) -> np.ndarray:
-    """Linear interpolation of ``table (R, U, ...)`` at row ``row (N,)``, coordinate ``pos (N, ...)``."""
-    n = table.shape[1]
-    x = np.clip(pos / step, 0.0, n - 1.0)
-    i0 = np.minimum(np.floor(x).astype(np.int64), n - 2)
-    w = x - i0
-    r = np.broadcast_to(row.reshape(row.shape + (1,) * (pos.ndim - row.ndim)), pos.shape)
-    lo, hi = table[r, i0], table[r, i0 + 1]
-    if table.ndim == 3:
-        w = w[..., None]
-    return lo + (hi - lo) * w
-
-
-def _pad(arrays: list[np.ndarray], fill: str = "edge") -> np.ndarray:
-    n = max(len(a) for a in arrays)
-    return np.stack([np.pad(a, [(0, n - len(a))] + [(0, 0)] * (a.ndim - 1), mode=fill) for a in arrays])
 
 
 def _sample_vehicle_types(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -232,7 +205,7 @@ class _RoadEgoModel(_EgoModel):
         if ahead.any():
             j = np.flatnonzero(ahead)[np.argmin(rear_a[ahead])]
             gap = rear_a[j] - front
-            if gap < 8.0 or idm(v, 15.0, gap, v - v_a[j], EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M) < -1.0:
+            if gap < 8.0 or idm_acceleration(v, 15.0, gap, v - v_a[j], EGO_IDM) < -1.0:
                 return False
         behind = in_lane & (front_a <= rear - 3.0)
         if behind.any():
@@ -240,7 +213,16 @@ class _RoadEgoModel(_EgoModel):
             gap = rear - front_a[j]
             if (
                 gap < 5.0
-                or idm(v_a[j], params[0][j], gap, v_a[j] - v, params[1][j], params[2][j], IDM_S0_M) < -2.0
+                or idm_acceleration(
+                    v_a[j],
+                    params[0][j],
+                    gap,
+                    v_a[j] - v,
+                    AGENT_IDM,
+                    max_accel_mps2=params[1][j],
+                    time_headway_s=params[2][j],
+                )
+                < -2.0
             ):
                 return False
         return True
@@ -385,7 +367,11 @@ def _place_lane_vehicles(layout: Layout, ego: _EgoModel, rng: np.random.Generato
         n = int(lane.length / 10.0) + 8
         kind, length, width = _sample_vehicle_types(rng, n)
         headway = rng.uniform(1.0, 1.8, n)
-        gaps = IDM_S0_M + v_lane * headway * rng.uniform(0.8, 1.4, n) + rng.exponential(p.vehicle_gap_m, n)
+        gaps = (
+            AGENT_IDM.min_gap_m
+            + v_lane * headway * rng.uniform(0.8, 1.4, n)
+            + rng.exponential(p.vehicle_gap_m, n)
+        )
         centre = -40.0 + rng.uniform(0, 20.0) + np.cumsum(gaps + length) - length / 2
         keep = centre - length / 2 < lane.length
         for lane_id, u0, u1 in layout.no_spawn:
@@ -407,22 +393,13 @@ def _place_lane_vehicles(layout: Layout, ego: _EgoModel, rng: np.random.Generato
     return cat
 
 
-def _leaders(lane: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Index of the next vehicle ahead in the same lane, -1 if none (fixed: nobody overtakes)."""
-    order = np.lexsort((centre, lane))
-    leader = np.full(len(lane), -1)
-    same = lane[order[1:]] == lane[order[:-1]]
-    leader[order[:-1][same]] = order[1:][same]
-    return leader
-
-
 def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
     """Parked vehicles along the parking strips, clear of crosswalks and the map ends."""
     boxes, cats = [], []
     cw_centres = [c.polygon.mean(0) for c in layout.crosswalks]
     for strip_xy, strip_yaw in layout.parking_strips:
         # place by arc length along the strip itself (on curves it is shorter or longer than the station)
-        xy, arc = resample(strip_xy, DU_M)
+        xy, arc = resample_polyline(strip_xy, DU_M)
         yaw = np.interp(
             arc, np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(strip_xy, axis=0).T))]), strip_yaw
         )
@@ -452,9 +429,7 @@ def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
 
 @dataclass
 class _Pedestrians:
-    path_xy: np.ndarray  # (P, U, 2)
-    path_yaw: np.ndarray  # (P, U)
-    length: np.ndarray  # (P,)
+    path: Paths  # P paths; the coordinate is the table index times PED_DU_M
     s0: np.ndarray  # (P,)
     speed: np.ndarray  # (P,)
     hold: np.ndarray  # (P,) arc length of the waiting point, inf for walkers
@@ -513,7 +488,7 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         line = layout.sidewalks[int(k)]
         if rng.random() < 0.5:
             line = line[::-1]
-        xy, s = resample(line, 2.0)
+        xy, s = resample_polyline(line, 2.0)
         start = rng.uniform(0.0, max(s[-1] - 40.0, 1.0))
         i0 = int(np.searchsorted(s, start))
         i1 = min(int(np.searchsorted(s, start + 45.0)) + 1, len(s))
@@ -529,9 +504,7 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         direction.append(1)
     if not paths:
         return _Pedestrians(
-            np.zeros((0, 2, 2)),
-            np.zeros((0, 2)),
-            np.zeros(0),
+            Paths(np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0), PED_DU_M),
             np.zeros(0),
             np.zeros(0),
             np.zeros(0),
@@ -542,19 +515,14 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         )
     tables, yaws, lengths = [], [], []
     for pts in paths:
-        xy, s = resample(pts, PED_DU_M)
+        xy, s = resample_polyline(pts, PED_DU_M)
         tables.append(xy)
-        # the heading of the segment ahead, so a waiting pedestrian faces the road
-        seg = np.diff(xy, axis=0)
-        yaw = np.arctan2(seg[:, 1], seg[:, 0])
-        yaws.append(np.unwrap(np.concatenate([yaw, yaw[-1:]])))
+        yaws.append(segment_headings(xy))  # the segment ahead: a waiting pedestrian faces the road
         lengths.append(s[-1])
     n = len(paths)
     size = np.stack([rng.uniform(0.55, 0.8, n), rng.uniform(0.55, 0.75, n)], -1)
     return _Pedestrians(
-        _pad(tables),
-        _pad(yaws),
-        np.asarray(lengths),
+        Paths(pad_edge(tables), pad_edge(yaws), np.asarray(lengths), PED_DU_M),
         np.asarray(s0),
         np.asarray(speed),
         np.asarray(hold),
@@ -588,13 +556,13 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     kind = kind.astype(np.int64)
     m = len(lane)
     half = length / 2
-    leader = _leaders(lane, u)
+    leader = lane_leaders(lane, u)
     has_leader = leader >= 0
     lead = np.where(has_leader, leader, 0)
 
     lanes = layout.lanes
-    rate_t = _pad([ln.rate for ln in lanes])
-    vcap_t = _pad([ln.vcap for ln in lanes])
+    rate_t = pad_edge([ln.rate for ln in lanes])
+    vcap_t = pad_edge([ln.vcap for ln in lanes])
     lane_len = np.array([ln.length for ln in lanes])
 
     obs = layout.obstacles
@@ -633,12 +601,12 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         [
             v0,
             vcap0,
-            np.maximum(0.0, (gap - IDM_S0_M) / headway),
-            np.sqrt(2.0 * 1.5 * np.maximum(0.0, gap_red - IDM_S0_M - 1.0)),
+            np.maximum(0.0, (gap - AGENT_IDM.min_gap_m) / headway),
+            np.sqrt(2.0 * 1.5 * np.maximum(0.0, gap_red - AGENT_IDM.min_gap_m - 1.0)),
         ]
     )
     ego_gap0, _ = ego.leader(lane, rear, v, present0)
-    ego_v = float(min(ego_v0, ego.vcap(), max(0.0, (ego_gap0 - EGO_S0_M) / EGO_T_S)))
+    ego_v = float(min(ego_v0, ego.vcap(), max(0.0, (ego_gap0 - EGO_IDM.min_gap_m) / EGO_IDM.time_headway_s)))
 
     t_steps = p.num_steps
     dt = p.dt_s
@@ -680,18 +648,18 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         k_idx = np.clip(np.rint(u / DU_M).astype(np.int64), 0, vcap_t.shape[1] - 1)
         v0_eff = np.minimum(v0, vcap_t[lane, k_idx])
         gap = np.where(has_leader, rear[lead] - front, np.inf)
-        acc = idm(v, v0_eff, gap, v - v[lead], a_max, headway, IDM_S0_M)
+        per_vehicle = {"max_accel_mps2": a_max, "time_headway_s": headway}
+        acc = idm_acceleration(v, v0_eff, gap, v - v[lead], AGENT_IDM, **per_vehicle)
         behind_ego = present[lane] & (ego_rear[lane] > front)
-        acc_e = idm(
+        acc_e = idm_acceleration(
             v,
             v0_eff,
             np.where(behind_ego, ego_rear[lane] - front, np.inf),
             v - ego_v,
-            a_max,
-            headway,
-            IDM_S0_M,
+            AGENT_IDM,
+            **per_vehicle,
         )
-        acc_o = idm(v, v0_eff, lane_obstacle_gap(front, active), v, a_max, headway, IDM_S0_M)
+        acc_o = idm_acceleration(v, v0_eff, lane_obstacle_gap(front, active), v, AGENT_IDM, **per_vehicle)
         acc = np.clip(np.minimum.reduce([acc, acc_e, acc_o]), AGENT_MIN_ACCEL_MPS2, a_max)
 
         # Ego.
@@ -699,11 +667,11 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         present, _ = ego.occupancy()
         g_lead, v_lead = ego.leader(lane, rear, v, present)
         e_v0 = min(ego_v0, ego.vcap())
-        a_e = idm_scalar(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M)
+        a_e = idm_acceleration_scalar(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_IDM)
         for c, stop, _, u_r in ego_cross:
             g = stop - ego_front
             if g > -0.5 and _blocked(peds, on_road, u_p, c, u_r):
-                a_e = min(a_e, idm_scalar(ego_v, e_v0, g, ego_v, EGO_A_MAX_MPS2, EGO_T_S, EGO_S0_M))
+                a_e = min(a_e, idm_acceleration_scalar(ego_v, e_v0, g, ego_v, EGO_IDM))
         a_e = min(max(a_e, EGO_ACCEL_RANGE_MPS2[0]), EGO_ACCEL_RANGE_MPS2[1])
 
         # Pedestrians reaching their waiting point decide whether to cross now.
@@ -734,23 +702,19 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
                         ok = False
             accepted[k] = ok
         wait = ~accepted & (nxt >= peds.hold)
-        ps = np.minimum(np.where(wait, peds.hold, nxt), peds.length)
+        ps = np.minimum(np.where(wait, peds.hold, nxt), peds.path.length_m)
 
         # Integrate (semi-implicit; speeds never negative).
-        v_new = np.maximum(v + acc * dt, 0.0)
-        u = u + 0.5 * (v + v_new) * dt * rate_t[lane, k_idx]
-        v = v_new
+        u, v = integrate_speed(u, v, acc, dt, rate_t[lane, k_idx])
         ego_v_new = max(ego_v + a_e * dt, 0.0)
         ego.advance(0.5 * (ego_v + ego_v_new), dt)
         ego_v = ego_v_new
 
     # Poses.
     ego_poses, ego_vel = ego.poses(ego_rec, ego_speed)
-    xy_t = _pad([ln.xy for ln in lanes])
-    yaw_t = _pad([ln.yaw for ln in lanes])
+    lane_paths = Paths(pad_edge([ln.xy for ln in lanes]), pad_edge([ln.yaw for ln in lanes]), lane_len, DU_M)
     uu = u_hist.T  # (M, T)
-    xy = _interp_rows(xy_t, lane, uu, DU_M)
-    yaw = _interp_rows(yaw_t, lane, uu, DU_M)
+    xy, yaw = lane_paths.pose_at(lane, uu)
     vv = v_hist.T
     veh_boxes = np.concatenate(
         [
@@ -770,8 +734,7 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
 
     pss = ps_hist.T
     ped_rows = np.arange(num_p)
-    pxy = _interp_rows(peds.path_xy, ped_rows, pss, PED_DU_M)
-    pyaw = _interp_rows(peds.path_yaw, ped_rows, pss, PED_DU_M)
+    pxy, pyaw = peds.path.pose_at(ped_rows, pss)
     ped_boxes = np.concatenate(
         [pxy, pyaw[..., None], np.broadcast_to(peds.size[:, None, :], (num_p, t_steps, 2))], -1
     )
