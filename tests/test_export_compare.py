@@ -13,7 +13,7 @@ from cordriver.cli.main import main
 from cordriver.errors import InputError
 from cordriver.export.compare import compare_corridors, rectangle_iou
 from cordriver.export.vad import CORRIDOR_KEY, CorridorSet, lidar_from_ego_rectangles
-from cordriver.sources._nuscenes_geometry import compose_poses
+from cordriver.geometry import compose_poses, rebase_poses
 from cordriver.testing.nuscenes_mini import quaternion
 
 
@@ -65,9 +65,7 @@ def test_compare_matches_keys_and_moves_b_into_a_frames():
     # B: the same rectangles seen from ego frames 1 m behind and turned by 0.1 rad, plus one extra sample.
     offset = np.array([-1.0, 0.0, 0.1])
     poses_b = compose_poses(poses_a, offset)
-    from cordriver.export.vad import _rebase
-
-    rects_b = np.stack([_rebase(rects[i], poses_a[i], poses_b[i]) for i in range(3)])
+    rects_b = np.stack([rebase_poses(rects[i], poses_a[i], poses_b[i]) for i in range(3)])
     b = _set(
         ["t2", "t1", "t0", "t9"],
         np.concatenate([rects_b[::-1], rects_b[:1]]),

@@ -25,8 +25,7 @@ from cordriver.export.vad import (
     read_infos,
 )
 from cordriver.geometry import box_corners, wrap_angle
-from cordriver.sources._nuscenes_geometry import quaternion_matrix
-from cordriver.sources.nuscenes import iter_scenes
+from cordriver.sources.nuscenes import iter_scenes, quaternion_matrix
 from cordriver.testing.nuscenes_mini import (
     LIDAR_CALIBRATIONS,
     quaternion,

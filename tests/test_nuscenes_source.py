@@ -14,8 +14,16 @@ import shapely
 from cordriver.errors import DataQualityWarning, InputError, SourceReadError
 from cordriver.scene import AgentCategory, make_sample
 from cordriver.sources import SOURCES
-from cordriver.sources._nuscenes_geometry import arcline_poses, quaternion_matrix, quaternion_yaw
-from cordriver.sources.nuscenes import NuScenesReader, NuScenesScene, category_of, iter_scenes, load_scenes
+from cordriver.sources.nuscenes import (
+    NuScenesReader,
+    NuScenesScene,
+    arcline_poses,
+    category_of,
+    iter_scenes,
+    load_scenes,
+    quaternion_matrix,
+    quaternion_yaw,
+)
 from cordriver.testing.nuscenes_mini import (
     MAP_ORIGIN,
     TURN_CENTER,

@@ -13,13 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from cordriver.errors import InputError
-from cordriver.geometry import (
-    global_from_local_points,
-    global_from_local_poses,
-    local_from_global_points,
-    local_from_global_poses,
-    wrap_angle,
-)
+from cordriver.geometry import ego_from_global, footprint_boxes, global_from_ego, wrap_angle
 from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
 
@@ -431,38 +425,7 @@ class Sample:
 
     def ego_footprints(self) -> np.ndarray:
         """Logged ego footprints at future steps, ``(F, 5)`` boxes in the sample's ego frame."""
-        off = self.vehicle.center_offset_m
-        yaw = self.ego_future[:, 2]
-        cx = self.ego_future[:, 0] + off * np.cos(yaw)
-        cy = self.ego_future[:, 1] + off * np.sin(yaw)
-        n = len(yaw)
-        return np.stack(
-            [cx, cy, yaw, np.full(n, self.vehicle.length_m), np.full(n, self.vehicle.width_m)], -1
-        )
-
-
-def ego_from_global(x: np.ndarray, ego_pose: np.ndarray, kind: str = "points") -> np.ndarray:
-    """Express global geometry in the ego frame of ``ego_pose = [x, y, yaw]``.
-
-    Args:
-        x: points / polyline vertices ``(..., 2)`` (``kind="points"``), poses ``(..., 3)`` or
-            boxes ``(..., 5)`` (``kind="poses"`` or ``"boxes"``).
-        ego_pose: ``(3,)`` global pose of the ego frame's origin.
-    """
-    if kind == "points":
-        return local_from_global_points(x, ego_pose)
-    if kind in ("poses", "boxes"):
-        return local_from_global_poses(x, ego_pose)
-    raise InputError(f"ego_from_global: kind must be points, poses or boxes, got {kind!r}")
-
-
-def global_from_ego(x: np.ndarray, ego_pose: np.ndarray, kind: str = "points") -> np.ndarray:
-    """Inverse of :func:`ego_from_global`."""
-    if kind == "points":
-        return global_from_local_points(x, ego_pose)
-    if kind in ("poses", "boxes"):
-        return global_from_local_poses(x, ego_pose)
-    raise InputError(f"global_from_ego: kind must be points, poses or boxes, got {kind!r}")
+        return footprint_boxes(self.ego_future, self.vehicle)
 
 
 def driving_command(future_xy: np.ndarray, valid: np.ndarray, threshold_m: float = 2.0) -> DrivingCommand:
@@ -562,13 +525,8 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     boxes = ego_from_global(agents.boxes[idx][:, fut_steps_all], pose, "boxes")
     valid = valid_all[idx]
     boxes = np.where(valid[..., None], boxes, 0.0)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
     v = np.where(valid[:, :1], agents.velocity[idx, step], 0.0)
-    agent_velocity = (
-        np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], -1)
-        if len(idx)
-        else np.zeros((0, 2))
-    )
+    agent_velocity = ego_from_global(v, pose, "vectors")
 
     local_map = scene.map.map_each(
         lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(

@@ -25,7 +25,12 @@ import numpy as np
 import shapely
 
 from cordriver.errors import InputError
-from cordriver.geometry import box_corners, local_from_global_points
+from cordriver.geometry import (
+    box_corners,
+    footprint_boxes,
+    global_from_local_points,
+    local_from_global_points,
+)
 from cordriver.scene import AgentCategory, Polylines, Sample
 
 ALL_AGENT_CATEGORIES: tuple[str, ...] = tuple(c.name.lower() for c in AgentCategory)
@@ -260,19 +265,7 @@ def ego_path_footprints(sample: Sample, window_s: tuple[float, float]) -> np.nda
     """Footprint boxes ``(W', 5)`` of the valid logged ego poses in ``window_s``, sample's ego frame."""
     t = sample.ego_path_time_s
     sel = sample.ego_path_valid & (t >= window_s[0] - 1e-9) & (t <= window_s[1] + 1e-9)
-    poses = sample.ego_path[sel]
-    off = sample.vehicle.center_offset_m
-    n = len(poses)
-    return np.stack(
-        [
-            poses[:, 0] + off * np.cos(poses[:, 2]),
-            poses[:, 1] + off * np.sin(poses[:, 2]),
-            poses[:, 2],
-            np.full(n, sample.vehicle.length_m),
-            np.full(n, sample.vehicle.width_m),
-        ],
-        -1,
-    ).reshape(-1, 5)
+    return footprint_boxes(sample.ego_path[sel], sample.vehicle)
 
 
 def _polyline_geometries(lines: Polylines) -> np.ndarray:
@@ -373,10 +366,7 @@ class SampleObstacles:
 
     def step_points_in_sample_frame(self, t: int) -> np.ndarray:
         """Points of step ``t`` expressed in the sample's ego frame, ``(N_t, 2)``."""
-        pose = self.ego_poses[t - 1]
-        p = self.step_points(t)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        return np.stack([c * p[:, 0] - s * p[:, 1] + pose[0], s * p[:, 0] + c * p[:, 1] + pose[1]], -1)
+        return global_from_local_points(self.step_points(t), self.ego_poses[t - 1])
 
 
 def map_obstacle_points(

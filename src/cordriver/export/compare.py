@@ -14,8 +14,8 @@ import numpy as np
 import shapely
 
 from cordriver.errors import InputError
-from cordriver.export.vad import CorridorSet, _rebase
-from cordriver.geometry import box_corners
+from cordriver.export.vad import CorridorSet
+from cordriver.geometry import box_corners, rebase_poses
 
 
 def rectangle_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -118,7 +118,7 @@ def compare_corridors(a: CorridorSet, b: CorridorSet) -> Comparison:
     ca = a.corridor[ra]
     cb = np.stack(
         [
-            _rebase(b.corridor[j], b.ego_pose_global[j], a.ego_pose_global[i])
+            rebase_poses(b.corridor[j], b.ego_pose_global[j], a.ego_pose_global[i])
             for i, j in zip(ra, rb, strict=True)
         ]
     )

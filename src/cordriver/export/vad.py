@@ -41,8 +41,8 @@ import numpy as np
 
 from cordriver._io import read_pickle
 from cordriver.errors import InputError, SourceReadError
-from cordriver.geometry import wrap_angle
-from cordriver.sources._nuscenes_geometry import bev_pose, compose_poses, invert_pose, lidar_pose_in_ego
+from cordriver.geometry import compose_poses, invert_pose, rebase_poses, wrap_angle
+from cordriver.sources.nuscenes import bev_pose, lidar_pose_in_ego
 
 logger = logging.getLogger(__name__)
 
@@ -119,14 +119,6 @@ def record_frames(record: dict) -> tuple[np.ndarray, np.ndarray]:
             f"info record {record.get('token', '?')!r}: no usable lidar2ego / ego2global ({type(exc).__name__}: {exc})"
         ) from None
     return ego, lidar
-
-
-def _rebase(rects: np.ndarray, from_pose: np.ndarray, to_pose: np.ndarray) -> np.ndarray:
-    """Rectangles in the frame of global pose ``from_pose`` -> the frame of global pose ``to_pose``."""
-    rel = compose_poses(invert_pose(to_pose), from_pose)
-    out = rects.copy()
-    out[..., :3] = compose_poses(rel, rects[..., :3])
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -308,7 +300,7 @@ def export_vad(
                 rects[k] = last
                 filled += 1
             # Steps before the first valid one (not produced by the annotator) stay as they are.
-        in_record_ego = _rebase(rects, ann_pose, ego_pose)
+        in_record_ego = rebase_poses(rects, ann_pose, ego_pose)
         new[CORRIDOR_KEY] = lidar_from_ego_rectangles(in_record_ego, lidar_in_ego, layout)
         new[MASK_KEY] = valid
         out_records.append(new)

@@ -55,25 +55,6 @@ def lidar_pose_in_ego(
     return bev_pose(lidar2ego_translation, lidar2ego_rotation)
 
 
-def compose_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose ``b`` (given in frame ``a``) expressed in ``a``'s parent frame; ``(..., 3)``."""
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], -1)
-
-
-def invert_pose(a: np.ndarray) -> np.ndarray:
-    """The inverse rigid transform of a BEV pose ``(..., 3)``."""
-    a = np.asarray(a, np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = -(c * a[..., 0] + s * a[..., 1])
-    y = -(-s * a[..., 0] + c * a[..., 1])
-    return np.stack([x, y, wrap_angle(-a[..., 2])], -1)
-
-
 # --------------------------------------------------------------------------------------------
 # Arcline paths (map expansion ``arcline_path_3``)
 # --------------------------------------------------------------------------------------------

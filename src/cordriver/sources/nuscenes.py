@@ -38,12 +38,13 @@ from pathlib import Path
 import numpy as np
 
 from cordriver.errors import DataQualityWarning, InputError, SourceReadError
+from cordriver.geometry import compose_poses, invert_pose
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, Scene
 from cordriver.sources._nuscenes_geometry import (
+    arcline_poses,
     bev_pose,
-    compose_poses,
-    invert_pose,
     lidar_pose_in_ego,
+    quaternion_matrix,
     quaternion_yaw,
 )
 from cordriver.sources._nuscenes_map import (
@@ -752,12 +753,15 @@ __all__ = [
     "VERSIONS",
     "VERSION_SPLITS",
     "add_cli_arguments",
+    "arcline_poses",
+    "bev_pose",
     "category_of",
     "check_dataroot",
     "iter_scenes",
     "lidar_from_ego_pose",
     "lidar_pose_in_ego",
     "load_scenes",
+    "quaternion_matrix",
     "quaternion_yaw",
     "scenes_from_cli_args",
 ]
