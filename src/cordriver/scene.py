@@ -379,6 +379,10 @@ class Sample:
         agent_velocity: ``(A, 2)`` m/s at step 0, ego frame (zeros for agents absent at t0).
         map: map layers cropped to the configured range, ego frame.
         vehicle: ego vehicle parameters.
+        agent_history_boxes: ``(A, H, 5)`` boxes of the same agents at the past keyframes
+            ``-H..-1`` (oldest first), ego frame, zeros where invalid;
+            agent_history_velocity ``(A, H, 2)`` m/s, ego frame; agent_history_valid ``(A, H)``.
+            Empty (``A = 0`` rows) on samples built by hand without history.
     """
 
     scene_id: str
@@ -405,6 +409,9 @@ class Sample:
     agent_velocity: np.ndarray
     map: MapLayers
     vehicle: VehicleParams = NUSCENES_EGO
+    agent_history_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 5)))
+    agent_history_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
+    agent_history_valid: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
 
     @property
     def sample_id(self) -> str:
@@ -528,6 +535,13 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     v = np.where(valid[:, :1], agents.velocity[idx, step], 0.0)
     agent_velocity = ego_from_global(v, pose, "vectors")
 
+    hist_steps = kf[np.clip(hist_pos, 0, len(kf) - 1)]
+    hist_valid = agents.valid[idx][:, hist_steps] & (hist_pos >= 0)[None, :]
+    hist_boxes = ego_from_global(agents.boxes[idx][:, hist_steps], pose, "boxes")
+    hist_boxes = np.where(hist_valid[..., None], hist_boxes, 0.0)
+    hv = np.where(hist_valid[..., None], agents.velocity[idx][:, hist_steps], 0.0)
+    hist_velocity = np.stack([c * hv[..., 0] + s * hv[..., 1], -s * hv[..., 0] + c * hv[..., 1]], -1)
+
     local_map = scene.map.map_each(
         lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(
             config.map_half_length_m, config.map_half_width_m
@@ -558,6 +572,9 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
         agent_velocity=agent_velocity,
         map=local_map,
         vehicle=scene.vehicle,
+        agent_history_boxes=hist_boxes.reshape(len(idx), len(hist_pos), 5),
+        agent_history_velocity=hist_velocity.reshape(len(idx), len(hist_pos), 2),
+        agent_history_valid=hist_valid.reshape(len(idx), len(hist_pos)),
     )
 
 
