@@ -540,7 +540,7 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     hist_boxes = ego_from_global(agents.boxes[idx][:, hist_steps], pose, "boxes")
     hist_boxes = np.where(hist_valid[..., None], hist_boxes, 0.0)
     hv = np.where(hist_valid[..., None], agents.velocity[idx][:, hist_steps], 0.0)
-    hist_velocity = np.stack([c * hv[..., 0] + s * hv[..., 1], -s * hv[..., 0] + c * hv[..., 1]], -1)
+    hist_velocity = ego_from_global(hv, pose, "vectors")
 
     local_map = scene.map.map_each(
         lambda pl: pl.transformed(lambda p: ego_from_global(p, pose)).crop(
