@@ -510,8 +510,17 @@ def _rank_within(owner: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.nda
     return order, np.arange(len(order)) - first
 
 
+def num_parts(length: np.ndarray, max_part_m: float) -> np.ndarray:
+    """Equal parts of at most ``max_part_m`` per run length: ``ceil(length / max_part_m)``, at least 1.
+
+    A run within a micrometre of a multiple of ``max_part_m`` counts as that multiple, so
+    rounding in the clipped lengths never adds a part.
+    """
+    return np.maximum(np.ceil(np.asarray(length) / max_part_m - 1e-6 / max_part_m), 1).astype(np.int64)
+
+
 def _num_pieces(length: np.ndarray, config: FeatureConfig) -> np.ndarray:
-    return np.maximum(np.ceil(length / config.polyline_max_length_m), 1).astype(np.int64)
+    return num_parts(length, config.polyline_max_length_m)
 
 
 def _fill_map(
@@ -552,7 +561,7 @@ def _fill_curbs(out: dict, runs: _Runs, config: FeatureConfig) -> None:
     curb = np.flatnonzero(runs.layer == MAP_LAYERS.index("road_boundary"))
     if len(curb) == 0:
         return
-    n = np.maximum(np.ceil(runs.length[curb] / config.curb_step_m), 1).astype(np.int64)
+    n = num_parts(runs.length[curb], config.curb_step_m)
     count = n + 1
     run = np.repeat(curb, count)
     k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)

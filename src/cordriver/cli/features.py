@@ -1,0 +1,180 @@
+"""``cordriver features build --data ... -o DIR`` and ``cordriver features info DIR``: the feature cache."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from cordriver.cli._common import err
+from cordriver.errors import CordriverError
+
+
+def _config(args):
+    from cordriver.model.config import FEATURE_PRESETS, NOISE_PRESETS, FeatureConfig, PerceptionNoise
+
+    config = FeatureConfig.from_dict(json.loads(args.config)) if args.config else FEATURE_PRESETS[args.preset]
+    noise = NOISE_PRESETS[args.noise]
+    if args.noise_seed is not None:
+        noise = PerceptionNoise.from_dict(noise.to_dict() | {"seed": args.noise_seed})
+    return config, noise
+
+
+def run_build(args) -> int:
+    from tqdm import tqdm
+
+    from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
+    from cordriver.sources.nuscenes import scenes_from_cli_args
+
+    try:
+        config, noise = _config(args)
+        nuscenes = scenes_from_cli_args(args)
+        if nuscenes is None and not args.data:
+            err(
+                "error: give --data INPUT (ScenarioNet files / folders / globs, synthetic:N[:SEED]) "
+                "or --source nuscenes --dataroot DIR"
+            )
+            return 1
+        inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else args.data)
+        if args.annotations:
+            corridors = CorridorSource("file", args.annotations)
+        else:
+            corridors = CorridorSource(args.corridors)
+    except (CordriverError, ValueError) as exc:
+        err(f"error: {exc}")
+        return 1
+    bar = None
+
+    def progress(report, done, total):
+        nonlocal bar
+        if bar is None:
+            tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked after this
+            bar = tqdm(
+                total=total, initial=done, unit="scene", desc="features", file=sys.stderr, disable=args.quiet
+            )
+            return
+        bar.update(1)
+        if report is not None and report.error:
+            bar.write(f"skipped: {report.input}: {report.error}", file=sys.stderr)
+
+    try:
+        summary = build_cache(
+            inputs,
+            args.output,
+            config,
+            noise=noise,
+            corridors=corridors,
+            full_future_only=args.full_future_only,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            strict=args.strict,
+            progress=progress,
+        )
+    except CordriverError as exc:
+        if bar is not None:
+            bar.close()
+        err(f"error: {exc}")
+        return 1
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        err("interrupted: finished scenes are kept; run the same command again to continue")
+        return 130
+    if bar is not None:
+        bar.close()
+    if summary.up_to_date:
+        err(
+            f"{summary.path} is up to date (key {summary.key[:12]}): {summary.num_scenes} scenes, "
+            f"{summary.num_samples} samples"
+        )
+        return 0
+    failed = summary.failed
+    err(
+        f"built {summary.num_samples} samples of {summary.num_scenes} scenes in {summary.wall_s:.1f} s "
+        f"({summary.samples_per_s:.0f} samples/s, {args.workers} workers); {len(failed)} inputs skipped; "
+        f"key {summary.key[:12]}; cache: {summary.path}"
+    )
+    return 3 if failed else 0
+
+
+def run_info(args) -> int:
+    import numpy as np
+
+    from cordriver.model.config import PerceptionNoise
+    from cordriver.model.data import read_manifest
+
+    try:
+        m = read_manifest(args.cache)
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    size = sum(int(np.prod(f["shape"])) * np.dtype(f["dtype"]).itemsize for f in m["fields"].values())
+    noise = PerceptionNoise.from_dict(m["noise"])
+    print(f"cache       {args.cache}")
+    print(f"key         {m['key']}")
+    print(f"format      {m['format']} v{m['format_version']} (cordriver {m['cordriver_version']})")
+    print(f"samples     {m['num_samples']} of {len(m['scenes'])} scenes, {size / 2**20:.1f} MiB")
+    print(f"corridors   {m['corridors']['mode']}")
+    print(f"noise       {json.dumps(m['noise']) if noise.enabled else 'off'}")
+    print(f"config      {json.dumps(m['feature_config'])}")
+    for name, f in m["fields"].items():
+        print(f"  {name:<20} {f['dtype']:<8} {tuple(f['shape'])}")
+    return 0
+
+
+def register(subparsers) -> None:
+    from cordriver.model.config import FEATURE_PRESETS, NOISE_PRESETS
+
+    p = subparsers.add_parser("features", help="build or inspect a planner feature cache")
+    sub = p.add_subparsers(dest="features_command", metavar="ACTION")
+    b = sub.add_parser(
+        "build",
+        help="turn scenes into a versioned, memory-mappable feature cache",
+        description="Build the planner features of every keyframe into DIR (one .npy per field). "
+        "A DIR that already holds the same key is left as it is. Exit status: 0 done, 1 error, "
+        "3 some inputs were skipped (unreadable; listed).",
+    )
+    b.add_argument(
+        "--data",
+        nargs="+",
+        default=[],
+        metavar="INPUT",
+        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
+    )
+    b.add_argument("-o", "--output", required=True, help="cache folder")
+    b.add_argument(
+        "--annotations", default=None, help="corridor annotation file (cordriver annotate) for the targets"
+    )
+    b.add_argument(
+        "--corridors",
+        choices=("none", "compute"),
+        default="none",
+        help="without --annotations: no corridor targets (default) or annotate on the fly (slow)",
+    )
+    g = b.add_mutually_exclusive_group()
+    g.add_argument(
+        "--preset", default="default", choices=sorted(FEATURE_PRESETS), help="feature config preset"
+    )
+    g.add_argument(
+        "--config",
+        default=None,
+        help="FeatureConfig as JSON (keys as in docs/features.md; may name a preset)",
+    )
+    b.add_argument(
+        "--noise", default="off", choices=sorted(NOISE_PRESETS), help="perception-noise preset (default off)"
+    )
+    b.add_argument("--noise-seed", type=int, default=None, help="seed of the perception noise")
+    b.add_argument("--full-future-only", action="store_true", help="only keyframes with a full 3 s future")
+    b.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
+    b.add_argument("--overwrite", action="store_true", help="replace a cache with another key in DIR")
+    b.add_argument(
+        "--strict", action="store_true", help="stop at the first unreadable input instead of skipping it"
+    )
+    b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    from cordriver.sources.nuscenes import add_cli_arguments
+
+    add_cli_arguments(b)
+    b.set_defaults(func=run_build, inputs=None)
+    i = sub.add_parser("info", help="show a feature cache's manifest")
+    i.add_argument("cache", help="cache folder")
+    i.set_defaults(func=run_info)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

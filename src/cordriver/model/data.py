@@ -1,0 +1,741 @@
+"""Datasets of planner features: the versioned on-disk feature cache, its torch Dataset, splits.
+
+Cache layout (format ``cordriver.features``, version :data:`CACHE_FORMAT_VERSION`), one folder:
+
+* ``manifest.json``: format, version, the cache ``key``, the :class:`FeatureConfig` and
+  :class:`PerceptionNoise`, the corridor source, the inputs' identities, per scene its id,
+  input, first row and sample count, and per field its dtype and shape;
+* ``<field>.npy``: one array per :data:`~cordriver.model.features.FIELDS` entry, leading axis
+  = samples, sorted by ``(scene_id, keyframe)``; plain ``.npy`` files, opened with
+  ``np.load(mmap_mode="r")``;
+* ``sample_id.npy``: ``(N,)`` unicode ``"{scene_id}/{keyframe}"``.
+
+The key is a hash of the data identity (the SHA-256 of every input file, or the content of
+in-memory scenes, or the synthetic seeds and generator config), the feature config and noise
+hashes, the corridor source (the annotation file's SHA-256, or the annotation config when
+computed on the fly), the sample selection and the format version. The same key always gives
+the same bytes, whatever the number of workers; a build whose key matches the folder's is a
+no-op, and a folder with another key is only replaced with ``overwrite=True``.
+
+:class:`FeatureDataset` reads a cache (memory-mapped) for ``torch.utils.data.DataLoader``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cordriver._version import __version__
+from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
+from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
+from cordriver.model.features import FIELDS, FeatureBatch, build_feature_arrays, field_shape
+from cordriver.scene import Sample, SampleConfig, Scene, iter_samples
+
+logger = logging.getLogger(__name__)
+
+CACHE_FORMAT = "cordriver.features"
+CACHE_FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+ProgressFn = Callable[["JobReport | None", int, "int | None"], None]
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs and their identity
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SceneInput:
+    """One unit of work: a scene file read in the worker, a synthetic seed, or a scene in memory.
+
+    Attributes:
+        identity: what the cache key records for it (file SHA-256, seed + generator hash, or a
+            content hash of the scene); also the order of the scenes in the cache.
+        label: the input as a user would name it (path, ``synthetic:SEED``, ``scene:<id>``).
+        path: ScenarioNet file to read, or ``""``.
+        synthetic_seed: seed of a synthetic scene, or -1.
+        scene: an in-memory scene, or None.
+    """
+
+    identity: str
+    label: str
+    path: str = ""
+    synthetic_seed: int = -1
+    scene: Scene | None = None
+
+    def load(self) -> Scene:
+        if self.scene is not None:
+            return self.scene
+        if self.synthetic_seed >= 0:
+            from cordriver.sources.synthetic import generate_scene
+
+            return generate_scene(self.synthetic_seed)
+        from cordriver.sources.scenarionet import read_scenario
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DataQualityWarning)
+            return read_scenario(self.path)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def scene_fingerprint(scene: Scene) -> str:
+    """SHA-256 of a scene's content (ids, tracks, map, keyframes, vehicle): its data identity."""
+    h = hashlib.sha256()
+    h.update(
+        json.dumps([scene.scene_id, scene.source, scene.dt_s, dataclasses.asdict(scene.vehicle)]).encode()
+    )
+    arrays = [
+        scene.timestamps_s,
+        scene.ego.poses,
+        scene.ego.velocity,
+        scene.ego.valid,
+        scene.agents.category,
+        scene.agents.boxes,
+        scene.agents.velocity,
+        scene.agents.valid,
+        scene.keyframes,
+    ]
+    for pl in scene.map.layers().values():
+        arrays += [pl.points, pl.offsets, pl.closed]
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    h.update("\0".join(scene.agents.ids).encode())
+    h.update("\0".join(scene.keyframe_tokens).encode())
+    return h.hexdigest()
+
+
+def resolve_inputs(inputs: Iterable[str | os.PathLike | Scene]) -> list[SceneInput]:
+    """Inputs -> :class:`SceneInput` list (files hashed, folders and globs expanded).
+
+    Each input is a ScenarioNet file, folder or glob, ``synthetic:N[:SEED]`` (scenes with
+    seeds ``SEED .. SEED + N - 1``, generated in the workers) or a :class:`Scene` (any
+    source, for example ``cordriver.sources.nuscenes.iter_scenes``). The same input twice is
+    kept once.
+
+    Raises:
+        InputError: a bad ``synthetic:`` spec; SourceReadError: a path that names no file.
+    """
+    from cordriver.sources import parse_synthetic
+    from cordriver.sources.scenarionet import expand_paths
+    from cordriver.sources.synthetic import SYNTHETIC_DEFAULT
+
+    if isinstance(inputs, (str, os.PathLike, Scene)):
+        inputs = [inputs]
+    out: list[SceneInput] = []
+    seen: set[str] = set()
+    synth_hash = hashlib.sha256(repr(SYNTHETIC_DEFAULT).encode()).hexdigest()[:16]
+    for item in inputs:
+        if isinstance(item, Scene):
+            items = [SceneInput(f"scene:{scene_fingerprint(item)}", f"scene:{item.scene_id}", scene=item)]
+        elif str(item).startswith("synthetic"):
+            num, seed = parse_synthetic(str(item))
+            items = [
+                SceneInput(f"synthetic:{s}:{synth_hash}", f"synthetic:{s}", synthetic_seed=s)
+                for s in range(seed, seed + num)
+            ]
+        else:
+            items = [SceneInput(f"file:{file_sha256(p)}", str(p), path=str(p)) for p in expand_paths([item])]
+        for si in items:
+            if si.identity not in seen:
+                seen.add(si.identity)
+                out.append(si)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Corridor source
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CorridorSource:
+    """Where the ``corridor`` targets come from.
+
+    Attributes:
+        mode: ``"none"`` (no targets, ``corridor_valid`` False), ``"file"`` (an annotation
+            file written by ``cordriver annotate``) or ``"compute"`` (annotated on the fly with
+            :func:`cordriver.corridor.annotate_samples`; slow, the MER runs per sample).
+        path: the annotation file for ``"file"``.
+        config: the :class:`~cordriver.corridor.CorridorConfig` for ``"compute"`` (None: PAPER).
+    """
+
+    mode: str = "none"
+    path: str = ""
+    config: object | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("none", "file", "compute"):
+            raise InputError(f"CorridorSource.mode must be none, file or compute, got {self.mode!r}")
+        if self.mode == "file" and not self.path:
+            raise InputError("CorridorSource: mode 'file' needs a path")
+
+    def corridor_config(self):
+        from cordriver.corridor import PAPER
+
+        return self.config if self.config is not None else PAPER
+
+    def identity(self) -> str:
+        if self.mode == "file":
+            if not Path(self.path).is_file():
+                raise SourceReadError(self.path, "annotation file not found")
+            return f"file:{file_sha256(self.path)}"
+        if self.mode == "compute":
+            return f"compute:{self.corridor_config().config_hash()}"
+        return "none"
+
+    def load(self):
+        """The loaded annotation file (``"file"``), else None."""
+        if self.mode != "file":
+            return None
+        from cordriver.corridor import load_annotations
+
+        return load_annotations(self.path)
+
+
+# --------------------------------------------------------------------------------------------
+# Building
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class JobReport:
+    """What happened to one input."""
+
+    input: str
+    scene_id: str = ""
+    num_samples: int = 0
+    error: str = ""
+    build_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class CacheSummary:
+    """Result of :func:`build_cache`.
+
+    Attributes:
+        path: the cache folder. key: its key. up_to_date: the folder already held this key
+        (nothing was built). num_scenes / num_samples: in the cache. reports: one per input
+        built this time (failures carry ``error``). wall_s: seconds for the whole call.
+    """
+
+    path: str
+    key: str
+    up_to_date: bool
+    num_scenes: int
+    num_samples: int
+    reports: tuple[JobReport, ...] = ()
+    wall_s: float = 0.0
+
+    @property
+    def failed(self) -> list[JobReport]:
+        return [r for r in self.reports if r.error]
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.num_samples / self.wall_s if self.wall_s > 0 and not self.up_to_date else 0.0
+
+
+def cache_key(
+    identities: Sequence[str],
+    config: FeatureConfig,
+    noise: PerceptionNoise,
+    corridor_identity: str,
+    full_future_only: bool,
+) -> str:
+    """The cache key: SHA-256 over the sorted data identities, config hashes and format version."""
+    payload = {
+        "format": CACHE_FORMAT,
+        "format_version": CACHE_FORMAT_VERSION,
+        "data": sorted(identities),
+        "features": config.config_hash(),
+        "noise": noise.config_hash() if noise.enabled else "off",
+        "corridors": corridor_identity,
+        "full_future_only": bool(full_future_only),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class _BuildSpec:
+    config: FeatureConfig
+    noise: PerceptionNoise
+    corridors: CorridorSource
+    full_future_only: bool
+    parts_dir: str
+
+
+_ANNOTATIONS: dict[str, object] = {}  # path -> loaded annotations, shared with forked workers
+
+
+def _annotations(source: CorridorSource):
+    if source.mode != "file":
+        return None
+    if source.path not in _ANNOTATIONS:
+        _ANNOTATIONS[source.path] = source.load()
+    return _ANNOTATIONS[source.path]
+
+
+def _sample_config(spec: _BuildSpec) -> SampleConfig:
+    sc = spec.config.sample_config()
+    if spec.corridors.mode == "compute":
+        cc = spec.corridors.corridor_config()
+        sc = dataclasses.replace(sc, num_future=max(sc.num_future, cc.num_future), path_window_s=cc.t_ego_s)
+    return sc
+
+
+def samples_of(scene: Scene, config: FeatureConfig, full_future_only: bool = False) -> list[Sample]:
+    """The samples of a scene as the cache cuts them (every keyframe where the ego is valid)."""
+    return list(iter_samples(scene, config.sample_config(), full_future_only))
+
+
+def _part_path(parts_dir: str, identity: str) -> Path:
+    return Path(parts_dir) / (hashlib.sha256(identity.encode()).hexdigest()[:24] + ".npz")
+
+
+def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
+    """Build one input's features into its part file (runs in a worker)."""
+    t0 = time.perf_counter()
+    scene_id = job.scene.scene_id if job.scene is not None else ""
+    try:
+        scene = job.load()
+        scene_id = scene.scene_id
+        samples = list(iter_samples(scene, _sample_config(spec), spec.full_future_only))
+        corridors = _annotations(spec.corridors)
+        if spec.corridors.mode == "compute" and samples:
+            from cordriver.corridor import annotate_samples
+
+            corridors = annotate_samples(samples, spec.corridors.corridor_config())
+        arrays = build_feature_arrays(samples, spec.config, corridors, spec.noise)
+        arrays["sample_id"] = np.array([s.sample_id for s in samples], dtype=str)
+        meta = json.dumps({"scene_id": scene_id, "input": job.label, "identity": job.identity})
+        arrays["meta"] = np.array(meta)
+        path = _part_path(spec.parts_dir, job.identity)
+        tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        return JobReport(job.label, scene_id, len(samples), build_s=time.perf_counter() - t0)
+    except CordriverError as exc:
+        return JobReport(job.label, scene_id, error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # noqa: BLE001 - one broken input must not end a long run; reported per input
+        logger.exception("features of %s failed", job.label)
+        return JobReport(job.label, scene_id, error=f"unexpected {type(exc).__name__}: {exc}")
+
+
+def _execute(jobs: list[SceneInput], spec: _BuildSpec, workers: int) -> Iterator[JobReport]:
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield _run_job(job, spec)
+        return
+    # fork shares the compiled kernels and the loaded annotation file with the workers.
+    ctx = multiprocessing.get_context("fork") if sys.platform.startswith("linux") else None
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(_run_job, job, spec): job for job in jobs}
+        for fut in cf.as_completed(futures):
+            try:
+                yield fut.result()
+            except cf.process.BrokenProcessPool:
+                yield JobReport(
+                    futures[fut].label, error="worker process died while this input was in flight"
+                )
+
+
+def read_manifest(path: str | os.PathLike) -> dict:
+    """The manifest of a cache folder.
+
+    Raises:
+        SourceReadError: no readable manifest, or another format or format version.
+    """
+    mpath = Path(path) / MANIFEST
+    try:
+        manifest = json.loads(mpath.read_text())
+    except FileNotFoundError:
+        raise SourceReadError(mpath, "no feature cache here (manifest.json missing)") from None
+    except (OSError, ValueError) as exc:
+        raise SourceReadError(mpath, f"unreadable manifest ({exc})") from None
+    if manifest.get("format") != CACHE_FORMAT:
+        raise SourceReadError(mpath, f"not a {CACHE_FORMAT} cache (format {manifest.get('format')!r})")
+    if manifest.get("format_version") != CACHE_FORMAT_VERSION:
+        raise SourceReadError(
+            mpath,
+            f"cache format version {manifest.get('format_version')}, this code reads {CACHE_FORMAT_VERSION}; "
+            "rebuild it with `cordriver features build`",
+        )
+    return manifest
+
+
+def build_cache(
+    inputs: Iterable[str | os.PathLike | Scene] | Sequence[SceneInput],
+    output: str | os.PathLike,
+    config: FeatureConfig = FEATURES_DEFAULT,
+    *,
+    noise: PerceptionNoise = NOISE_OFF,
+    corridors: CorridorSource = CorridorSource(),
+    full_future_only: bool = False,
+    workers: int = 1,
+    overwrite: bool = False,
+    strict: bool = False,
+    progress: ProgressFn | None = None,
+) -> CacheSummary:
+    """Build the feature cache of ``inputs`` in the folder ``output`` (format: module docstring).
+
+    Every input is turned into features in a worker process (part files under
+    ``output/.parts-<key>/``, kept when a run is interrupted and reused by the next one with
+    the same key); then the parts are merged, in ``(scene_id, identity)`` order, into one
+    ``.npy`` per field, and the manifest is written last.
+
+    Args:
+        inputs: see :func:`resolve_inputs` (or already resolved :class:`SceneInput` items).
+        output: the cache folder.
+        config: feature sizes and ranges. noise: perception noise on the inputs (off).
+        corridors: where the corridor targets come from (none by default).
+        full_future_only: keep only keyframes with a full logged future.
+        workers: processes; 1 builds in this process.
+        overwrite: replace a cache with another key in ``output``.
+        strict: raise on the first input that fails instead of skipping it.
+        progress: ``progress(None, 0, total)`` once, then ``progress(report, done, total)``.
+
+    Returns:
+        :class:`CacheSummary`.
+
+    Raises:
+        InputError: ``output`` holds a cache with another key (and not ``overwrite``), or
+            ``workers < 1``; SourceReadError / InputError with ``strict`` on a failed input;
+            CordriverError: every input failed.
+    """
+    wall0 = time.perf_counter()
+    if workers < 1:
+        raise InputError(f"build_cache: workers must be >= 1, got {workers}")
+    output = Path(output)
+    items = list(inputs) if not isinstance(inputs, (str, os.PathLike, Scene)) else [inputs]
+    jobs = items if items and all(isinstance(i, SceneInput) for i in items) else resolve_inputs(items)
+    if not jobs:
+        raise InputError("build_cache: no inputs")
+    key = cache_key([j.identity for j in jobs], config, noise, corridors.identity(), full_future_only)
+    if (output / MANIFEST).exists():
+        try:
+            old = read_manifest(output)
+        except SourceReadError:
+            old = {}
+        if old.get("key") == key:
+            return CacheSummary(str(output), key, True, len(old["scenes"]), old["num_samples"], (), 0.0)
+        if not overwrite:
+            raise InputError(
+                f"{output} holds a feature cache with another key ({old.get('key', '?')[:12]}...); "
+                "pass overwrite=True (--overwrite) to replace it"
+            )
+    output.mkdir(parents=True, exist_ok=True)
+    parts_dir = output / f".parts-{key[:16]}"
+    parts_dir.mkdir(exist_ok=True)
+    spec = _BuildSpec(config, noise, corridors, full_future_only, str(parts_dir))
+    _annotations(corridors)  # load once before forking
+    from cordriver.model._polyline_kernels import clip_runs  # noqa: F401 - compiled before forking
+
+    todo = [j for j in jobs if not _part_path(str(parts_dir), j.identity).exists()]
+    total = len(jobs)
+    done = total - len(todo)
+    if progress:
+        progress(None, done, total)
+    reports: list[JobReport] = []
+    for report in _execute(todo, spec, workers):
+        reports.append(report)
+        done += 1
+        if report.error:
+            if strict:
+                raise InputError(f"features of {report.input} failed: {report.error}")
+            logger.warning("skipping %s: %s", report.input, report.error)
+        if progress:
+            progress(report, done, total)
+
+    # Merge the parts in a deterministic order into one .npy per field.
+    parts = []
+    for job in jobs:
+        path = _part_path(str(parts_dir), job.identity)
+        if path.exists():
+            with np.load(path) as z:
+                meta = json.loads(str(z["meta"]))
+                parts.append((meta["scene_id"], job.identity, job.label, path, len(z["sample_id"])))
+    if not parts:
+        raise CordriverError(f"build_cache: every input failed ({len(reports)} reports)")
+    parts.sort(key=lambda p: (p[0], p[1]))
+    kept, seen_ids = [], {}
+    for p in parts:
+        if p[0] in seen_ids:
+            reports.append(JobReport(p[2], p[0], error=f"duplicate scene id {p[0]!r}, kept {seen_ids[p[0]]}"))
+            logger.warning("skipping %s: duplicate scene id %s", p[2], p[0])
+            continue
+        seen_ids[p[0]] = p[2]
+        kept.append(p)
+    num = sum(p[4] for p in kept)
+    tmp_dir = output / f".tmp-{key[:16]}"
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+    tmp_dir.mkdir()
+    outs = {
+        name: np.lib.format.open_memmap(
+            tmp_dir / f"{name}.npy", mode="w+", dtype=spec_.dtype, shape=field_shape(name, num, config)
+        )
+        for name, spec_ in FIELDS.items()
+    }
+    ids: list[str] = []
+    scenes_meta = []
+    row = 0
+    for scene_id, identity, label, path, n in kept:
+        with np.load(path) as z:
+            for name in FIELDS:
+                outs[name][row : row + n] = z[name]
+            ids.extend(str(s) for s in z["sample_id"])
+        scenes_meta.append(
+            {"scene_id": scene_id, "input": label, "identity": identity, "first": row, "num_samples": n}
+        )
+        row += n
+    for arr in outs.values():
+        arr.flush()
+    del outs
+    np.save(tmp_dir / "sample_id.npy", np.array(ids, dtype=str))
+    manifest = {
+        "format": CACHE_FORMAT,
+        "format_version": CACHE_FORMAT_VERSION,
+        "key": key,
+        "cordriver_version": __version__,
+        "feature_config": config.to_dict(),
+        "noise": noise.to_dict(),
+        "corridors": {"mode": corridors.mode, "identity": corridors.identity()},
+        "full_future_only": bool(full_future_only),
+        "num_samples": num,
+        "scenes": scenes_meta,
+        "fields": {
+            name: {"dtype": s.dtype, "shape": list(field_shape(name, num, config))}
+            for name, s in FIELDS.items()
+        },
+    }
+    (output / MANIFEST).unlink(missing_ok=True)  # an old cache is invalid from here on
+    for f in tmp_dir.iterdir():
+        os.replace(f, output / f.name)
+    tmp_dir.rmdir()
+    tmp = output / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, output / MANIFEST)
+    shutil.rmtree(parts_dir, ignore_errors=True)
+    return CacheSummary(str(output), key, False, len(kept), num, tuple(reports), time.perf_counter() - wall0)
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+
+class FeatureDataset(torch.utils.data.Dataset):
+    """The samples of a feature cache as a map-style torch Dataset.
+
+    ``dataset[i]`` is a one-sample :class:`FeatureBatch`; ``dataset.__getitems__(indices)``
+    (which ``DataLoader`` calls with a batch sampler) reads a whole batch with one
+    fancy-index per field, and :meth:`collate` is the matching ``collate_fn``::
+
+        ds = FeatureDataset("cache/")
+        loader = DataLoader(ds, batch_size=64, shuffle=True, collate_fn=FeatureDataset.collate)
+        batch = next(iter(loader))  # FeatureBatch, B = 64
+
+    Args:
+        path: the cache folder (written by :func:`build_cache` / ``cordriver features build``).
+        indices: the samples of the cache this dataset exposes (default all), e.g. a split
+            from :func:`split_indices`.
+        mmap: memory-map the arrays (default); False reads them into memory.
+        expected_key: raise if the cache's key differs (a stale cache).
+
+    Raises:
+        SourceReadError: no cache, another format version, or a key mismatch.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        indices: Sequence[int] | np.ndarray | None = None,
+        *,
+        mmap: bool = True,
+        expected_key: str | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path)
+        if expected_key is not None and self.manifest["key"] != expected_key:
+            raise SourceReadError(
+                self.path, f"cache key {self.manifest['key'][:12]}... is not {expected_key[:12]}..."
+            )
+        self.config = FeatureConfig.from_dict(self.manifest["feature_config"])
+        mode = "r" if mmap else None
+        try:
+            self.arrays = {name: np.load(self.path / f"{name}.npy", mmap_mode=mode) for name in FIELDS}
+            self._ids = np.load(self.path / "sample_id.npy")
+        except (OSError, ValueError) as exc:
+            raise SourceReadError(self.path, f"unreadable cache field ({exc})") from None
+        n = int(self.manifest["num_samples"])
+        for name, arr in self.arrays.items():
+            if arr.shape[:1] != (n,):
+                raise SourceReadError(self.path, f"{name}.npy has {arr.shape[0]} rows, manifest says {n}")
+        self.indices = np.arange(n) if indices is None else np.asarray(indices, np.int64)
+        if len(self.indices) and (self.indices.min() < 0 or self.indices.max() >= n):
+            raise InputError(f"FeatureDataset: indices outside [0, {n})")
+
+    @property
+    def key(self) -> str:
+        return self.manifest["key"]
+
+    @property
+    def num_cached(self) -> int:
+        """Samples in the whole cache (``len(self)`` counts this dataset's indices)."""
+        return int(self.manifest["num_samples"])
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def sample_ids(self) -> list[str]:
+        return [str(s) for s in self._ids[self.indices]]
+
+    def scene_ids(self) -> np.ndarray:
+        """``(len(self),)`` scene id of every sample of this dataset."""
+        per_row = np.empty(self.num_cached, dtype=object)
+        for s in self.manifest["scenes"]:
+            per_row[s["first"] : s["first"] + s["num_samples"]] = s["scene_id"]
+        return per_row[self.indices]
+
+    def subset(self, indices: Sequence[int] | np.ndarray) -> FeatureDataset:
+        """A dataset of ``self[indices]`` sharing the same memory maps."""
+        new = object.__new__(FeatureDataset)
+        new.__dict__.update(self.__dict__)
+        new.indices = self.indices[np.asarray(indices, np.int64)]
+        return new
+
+    def batch(self, positions: Sequence[int] | np.ndarray) -> FeatureBatch:
+        """The samples at ``positions`` (of this dataset) as one :class:`FeatureBatch`."""
+        rows = self.indices[np.asarray(positions, np.int64)]
+        order = np.argsort(rows, kind="stable")
+        sorted_rows = rows[order]  # sorted reads are sequential in the memory map
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        arrays = {name: arr[sorted_rows][inverse] for name, arr in self.arrays.items()}
+        return FeatureBatch.from_arrays(arrays, [str(s) for s in self._ids[rows]])
+
+    def __getitem__(self, i: int) -> FeatureBatch:
+        return self.batch([int(i)])
+
+    def __getitems__(self, positions: list[int]) -> FeatureBatch:
+        return self.batch(positions)
+
+    @staticmethod
+    def collate(items: FeatureBatch | Sequence[FeatureBatch]) -> FeatureBatch:
+        """``collate_fn`` for DataLoader: a batch from ``__getitems__`` as is, else concatenated."""
+        if isinstance(items, FeatureBatch):
+            return items
+        return FeatureBatch.concat(list(items))
+
+
+def open_cache(path: str | os.PathLike, **kwargs) -> FeatureDataset:
+    """:class:`FeatureDataset` of a cache folder (same arguments)."""
+    return FeatureDataset(path, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# Splits
+# --------------------------------------------------------------------------------------------
+
+
+def split_scenes(
+    scene_ids: Iterable[str],
+    fractions: Sequence[float] = (0.8, 0.1, 0.1),
+    seed: int = 0,
+    names: Sequence[str] = ("train", "val", "test"),
+) -> dict[str, list[str]]:
+    """Seeded scene-level split: the distinct ids, shuffled with ``seed``, cut by ``fractions``.
+
+    Each split gets ``round`` of its share, the last one the rest; with at least as many
+    scenes as splits, every split with a positive fraction gets one scene or more. The
+    result depends only on the set of ids and the seed (not on their order).
+
+    Raises:
+        InputError: fractions negative, not summing to 1, or not one per name.
+    """
+    fractions = [float(f) for f in fractions]
+    if len(fractions) != len(names) or any(f < 0 for f in fractions) or not np.isclose(sum(fractions), 1.0):
+        raise InputError(
+            f"split_scenes: fractions {fractions} must be >= 0, sum to 1, one per name {list(names)}"
+        )
+    ids = sorted(set(scene_ids))
+    perm = [ids[i] for i in np.random.default_rng(seed).permutation(len(ids))]
+    counts = [int(round(f * len(ids))) for f in fractions]
+    if len(ids) >= sum(f > 0 for f in fractions):
+        for i, f in enumerate(fractions):
+            if f > 0 and counts[i] == 0:
+                counts[i] = 1
+        while sum(counts) > len(ids):
+            i = int(np.argmax(counts))
+            counts[i] -= 1
+    counts[-1] = len(ids) - sum(counts[:-1])
+    out, start = {}, 0
+    for name, c in zip(names, counts, strict=True):
+        out[name] = sorted(perm[start : start + c])
+        start += c
+    return out
+
+
+def nuscenes_official_split(scene_ids: Iterable[str]) -> dict[str, list[str]]:
+    """The official nuScenes ``train`` / ``val`` / ``test`` membership of scene names (``scene-0061``).
+
+    Ids of no official split (other sources) are left out.
+    """
+    from cordriver.sources.nuscenes import SCENE_SPLITS
+
+    ids = set(scene_ids)
+    return {name: sorted(ids & set(SCENE_SPLITS[name])) for name in ("train", "val", "test")}
+
+
+def split_indices(dataset: FeatureDataset, splits: dict[str, Sequence[str]]) -> dict[str, np.ndarray]:
+    """Positions in ``dataset`` of the samples of each split's scenes."""
+    scenes = dataset.scene_ids()
+    return {name: np.flatnonzero(np.isin(scenes, list(ids))) for name, ids in splits.items()}
+
+
+__all__ = [
+    "CACHE_FORMAT",
+    "CACHE_FORMAT_VERSION",
+    "CacheSummary",
+    "CorridorSource",
+    "FeatureDataset",
+    "JobReport",
+    "SceneInput",
+    "build_cache",
+    "cache_key",
+    "file_sha256",
+    "nuscenes_official_split",
+    "open_cache",
+    "read_manifest",
+    "resolve_inputs",
+    "samples_of",
+    "scene_fingerprint",
+    "split_indices",
+    "split_scenes",
+]
