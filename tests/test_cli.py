@@ -25,7 +25,9 @@ def test_info_bad_file_is_reported(tmp_path, capsys):
     bad = tmp_path / "bad.pkl"
     bad.write_bytes(pickle.dumps([1]))
     assert main(["info", str(bad)]) == 1
-    assert "bad.pkl: expected a scenario dict" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "bad.pkl" in captured.out and "UNREADABLE: expected a scenario dict" in captured.out
+    assert "bad.pkl: expected a scenario dict" in captured.err
 
 
 def test_viz_scene(nuscenes_mini_dir, tmp_path):

@@ -1,8 +1,18 @@
-"""Small file helpers shared by sources and exporters."""
+"""Small file helpers shared by sources, stores, exporters and the CLI.
+
+Atomic writes: :func:`atomic_path` gives a temporary path beside the target; whatever is
+written there replaces the target in one rename (``os.replace``) when the block ends without
+an error and is removed otherwise, so a reader never sees a half-written file and a killed
+job leaves either the old file or the new one (plus, at worst, a ``.NAME.*.tmp`` file).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import pickle
+import secrets
+from collections.abc import Iterator
 from pathlib import Path
 
 from cordriver.errors import SourceReadError
@@ -26,5 +36,46 @@ def read_pickle(path: str | Path) -> object:
             return pickle.load(fh)
     except FileNotFoundError:
         raise SourceReadError(path, "file not found") from None
+    except OSError as exc:  # a directory, no permission, an I/O error
+        raise SourceReadError(path, f"cannot be read ({type(exc).__name__}: {exc.strerror})") from None
     except _PICKLE_ERRORS as exc:
         raise SourceReadError(path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path in ``path``'s folder that replaces ``path`` when the block succeeds.
+
+    The temporary name is ``.<name>.<pid>.<random>.tmp`` (unique across processes and
+    threads); it is created by whoever writes it, with the usual permissions. On an error
+    (or ``KeyboardInterrupt``) inside the block the temporary file is removed and the error
+    propagates; ``path`` is left as it was.
+
+    Example:
+        >>> with atomic_path("table.parquet") as tmp:  # doctest: +SKIP
+        ...     pyarrow.parquet.write_table(table, tmp)
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`); returns ``path``."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_path`); returns ``path``."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return path

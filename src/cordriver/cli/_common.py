@@ -1,21 +1,57 @@
-"""Helpers shared by the CLI commands (printing tables, reading inputs quietly)."""
+"""Helpers shared by the CLI commands (printing tables, reading inputs under one policy)."""
 
 from __future__ import annotations
 
 import sys
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 
 from cordriver.errors import DataQualityWarning
 from cordriver.scene import Scene
-from cordriver.sources import open_scenes
+from cordriver.sources import ReadResult, expand_inputs, load_ref
 
 
-def read_scenes(inputs: Iterable[str]) -> list[Scene]:
-    """Scenes of all inputs; quirk warnings are kept in ``Scene.warnings`` instead of stderr."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DataQualityWarning)
-        return list(open_scenes(list(inputs)))
+def read_results(inputs: Iterable, *, strict: bool = False) -> Iterator[ReadResult]:
+    """:func:`cordriver.sources.read_inputs`, with quirk warnings kept in ``Scene.warnings``."""
+    for ref in expand_inputs(list(inputs)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DataQualityWarning)
+            result = load_ref(ref, strict=strict)
+        yield result
+
+
+def read_scenes(inputs: Iterable) -> list[Scene]:
+    """Scenes of all inputs; the first unreadable one raises ``SourceReadError``."""
+    return [r.scene for r in read_results(inputs, strict=True)]
+
+
+def read_scenes_skipping(inputs: Iterable, *, strict: bool = False) -> tuple[list[Scene], list[ReadResult]]:
+    """The bad-input policy of the commands that use scenes (``eval``, ``train``, ...).
+
+    Unreadable inputs are skipped, each with a ``warning: skipped INPUT: REASON`` line on
+    stderr, and returned so that the command can count them in its summary; with
+    ``strict`` the first one raises ``SourceReadError`` (``--strict``).
+
+    Returns:
+        ``(scenes, failed)``: the scenes read, and a failed :class:`ReadResult` per skipped input.
+    """
+    scenes, failed = [], []
+    for r in read_results(inputs, strict=strict):
+        if r.ok:
+            scenes.append(r.scene)
+        else:
+            failed.append(r)
+            err(f"warning: skipped {r.key}: {r.error}")
+    return scenes, failed
+
+
+def add_strict_argument(parser) -> None:
+    """``--strict``: stop at the first unreadable input (default: skip it with a warning)."""
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="stop at the first unreadable input (default: skip it with a warning and count it)",
+    )
 
 
 def format_table(

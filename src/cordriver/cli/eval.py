@@ -11,20 +11,22 @@ Samples of the data without a prediction count as invalid (``missing_prediction`
 predictions for unknown ids are reported. ``--baseline`` replaces the file by a built-in
 predictor: ``logged`` (the logged future), ``constant-velocity`` (logged speed along the
 heading), ``constant-turn-rate`` (logged speed and yaw rate).
+
+Data inputs that cannot be read are skipped with a warning and counted in the summary
+(``skipped_inputs`` in the JSON); ``--strict`` stops at the first one instead.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-from cordriver.cli._common import err, format_table, read_scenes
+from cordriver._io import atomic_write_text
+from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
 from cordriver.errors import CordriverError
 from cordriver.metrics.baselines import BASELINES, baseline_prediction
 from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
@@ -149,14 +151,17 @@ def run(args) -> int:
         return 2
     t0 = time.perf_counter()
     try:
-        scenes = read_scenes(args.data)
+        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
         preds = load_predictions(args.predictions) if args.predictions else {}
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
     samples = [s for scene in scenes for s in iter_samples(scene)]
     if not samples:
-        err("error: no samples in the data")
+        err(
+            "error: no samples in the data"
+            + (f" ({len(skipped)} unreadable inputs skipped)" if skipped else "")
+        )
         return 1
     xy = np.full((len(samples), NUM_STEPS, 2), np.nan)
     yaw = np.full((len(samples), NUM_STEPS), np.nan)
@@ -194,6 +199,7 @@ def run(args) -> int:
     print(
         f"{label}: {len(samples)} samples from {len(scenes)} scenes, "
         f"horizons {', '.join(f'{h:g}s' for h in HORIZONS_S)}"
+        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
     )
     print(table_ii(summaries))
     for p in protocols:
@@ -208,6 +214,8 @@ def run(args) -> int:
         "predictions": label,
         "data": list(args.data),
         "num_samples": len(samples),
+        "num_scenes": len(scenes),
+        "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
         "missing_predictions": missing,
         "unknown_predictions": len(unknown),
         "protocols": {name: d for name, (_, d) in per_sample.items()},
@@ -243,10 +251,7 @@ def run(args) -> int:
             for name, (r, _) in per_sample.items()
         }
     if args.output:
-        out = Path(args.output)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=1))
-        os.replace(tmp, out)
+        out = atomic_write_text(args.output, json.dumps(doc, indent=1))
         print(f"wrote {out}")
     sys.stdout.flush()
     return 0
@@ -278,4 +283,5 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--per-sample", action="store_true", help="also write per-sample flags into the JSON")
     p.add_argument("-o", "--output", metavar="JSON", help="write the results as JSON")
+    add_strict_argument(p)
     p.set_defaults(func=run)

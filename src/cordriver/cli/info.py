@@ -1,8 +1,15 @@
-"""``cordriver info PATH...``: one row per scene and a total."""
+"""``cordriver info PATH...``: one row per scene and a total.
+
+``info`` exists to diagnose data: every input gets a row, an unreadable one with
+``UNREADABLE: <reason>`` in its warnings column, and the exit status is 1 when any input
+could not be read (after the whole table is printed).
+"""
 
 from __future__ import annotations
 
-from cordriver.cli._common import format_table, read_scenes
+from pathlib import Path
+
+from cordriver.cli._common import err, format_table, read_results
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
 
@@ -33,29 +40,65 @@ def scene_row(scene: Scene) -> dict[str, object]:
     return row
 
 
+def failed_row(key: str, reason: str, header: list[str]) -> dict[str, object]:
+    """The row of an input that could not be read: its name and the reason."""
+    row: dict[str, object] = dict.fromkeys(header, "-")
+    row["scene"] = Path(key).name if not key.startswith("scene:") else key
+    row["warnings"] = f"UNREADABLE: {reason}"
+    return row
+
+
 def run(args) -> int:
+    scenes, results = [], []
     try:
-        scenes = read_scenes(args.paths)
-    except CordriverError as exc:
-        print(f"error: {exc}")
+        for r in read_results(args.paths):
+            results.append(r)
+            if r.ok:
+                scenes.append(r.scene)
+    except CordriverError as exc:  # a usage error (a malformed synthetic:N), not a bad file
+        err(f"error: {exc}")
         return 1
-    rows = [scene_row(s) for s in scenes]
-    if not rows:
+    if not results:
         print("no scenes")
         return 1
-    header = list(rows[0].keys())
+    good = [scene_row(s) for s in scenes]
+    header = scene_row_keys()
+    rows = [scene_row(r.scene) if r.ok else failed_row(r.key, r.error, header) for r in results]
     total: dict[str, object] = {h: "" for h in header}
-    total["scene"] = f"total ({len(rows)})"
+    total["scene"] = f"total ({len(good)})"
     for h in ["duration_s", "keyframes", "planning", *CATEGORY_HEADS, *LAYER_SHORT.values(), "ego_m"]:
         total[h] = (
-            round(sum(float(r[h]) for r in rows), 1)
+            round(sum(float(r[h]) for r in good), 1)
             if h in ("duration_s", "ego_m")
-            else sum(int(r[h]) for r in rows)
+            else sum(int(r[h]) for r in good)
         )
-    total["warnings"] = f"{sum(len(s.warnings) for s in scenes)} notes"
+    failed = [r for r in results if not r.ok]
+    total["warnings"] = f"{sum(len(s.warnings) for s in scenes)} notes" + (
+        f", {len(failed)} unreadable" if failed else ""
+    )
     table_rows = [[r[h] for h in header] for r in rows] + [[total[h] for h in header]]
     print(format_table(header, table_rows, align_left=2, last_left=True))
+    if failed:
+        err(f"{len(failed)} of {len(results)} inputs could not be read:")
+        for r in failed:
+            err(f"  {r.key}: {r.error}")
+        return 1
     return 0
+
+
+def scene_row_keys() -> list[str]:
+    """The columns of :func:`scene_row` (for a table without any readable scene)."""
+    return [
+        "scene",
+        "source",
+        "duration_s",
+        "keyframes",
+        "planning",
+        *CATEGORY_HEADS,
+        *LAYER_SHORT.values(),
+        "ego_m",
+        "warnings",
+    ]
 
 
 def register(subparsers) -> None:

@@ -54,6 +54,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cordriver._io import atomic_path, atomic_write_text
 from cordriver._version import __version__
 from cordriver.corridor.mer import MerStatus, compile_kernels, max_empty_rectangles
 from cordriver.corridor.obstacles import PAPER, CorridorConfig, sample_obstacles
@@ -289,23 +290,8 @@ def _to_table(res: SceneCorridors) -> pa.Table:
 
 
 def _atomic_write_table(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _atomic_write_text(text: str, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _meta(table: pa.Table, meta: dict) -> pa.Table:
@@ -695,7 +681,7 @@ def annotate_to_file(
 
     data = _summary_data(load_annotations(output), reports, compile_s, merge_s, time.perf_counter() - wall0)
     summary_path = summary_path_for(output)
-    _atomic_write_text(json.dumps(data, indent=2) + "\n", summary_path)
+    atomic_write_text(summary_path, json.dumps(data, indent=2) + "\n")
     return AnnotationSummary(str(output), str(summary_path), tuple(reports), data)
 
 

@@ -32,14 +32,13 @@ import logging
 import math
 import os
 import pickle
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cordriver._io import read_pickle
+from cordriver._io import atomic_path, read_pickle
 from cordriver.errors import InputError, SourceReadError
 from cordriver.geometry import compose_poses, invert_pose, rebase_poses, wrap_angle
 from cordriver.sources.nuscenes import bev_pose, lidar_pose_in_ego
@@ -370,15 +369,8 @@ def write_infos_atomic(
         if path.resolve() == p.resolve() or (path.exists() and p.exists() and os.path.samefile(path, p)):
             raise InputError(f"refusing to overwrite the input {p}; choose another output path")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            pickle.dump(data, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(data, fh, protocol=pickle.HIGHEST_PROTOCOL)
     return path
 
 

@@ -1,7 +1,10 @@
 """Data sources: each turns its input into :class:`~cordriver.scene.Scene` objects.
 
-``open_scenes`` is the one front end the CLI uses. An input is a ScenarioNet file, folder or
-glob, or ``synthetic:N`` (``N`` generated scenes, seeds 0..N-1) or ``synthetic:N:SEED``.
+An input is a ScenarioNet file, folder or glob, ``synthetic:N`` (``N`` generated scenes,
+seeds 0..N-1) or ``synthetic:N:SEED``, or an in-memory scene. :func:`read_inputs` is the one
+front end of the commands: one :class:`ReadResult` per scene, the scene or why it could not
+be read (:mod:`cordriver.sources.inputs` describes the bad-input policy); :func:`open_scenes`
+yields the scenes and raises at the first unreadable input.
 
 :mod:`cordriver.sources.traffic` holds the traffic models of the synthetic source (IDM, path
 following, leader search) for other simulators.
@@ -15,6 +18,18 @@ from collections.abc import Iterable, Iterator
 
 from cordriver.errors import InputError
 from cordriver.scene import Scene
+from cordriver.sources.inputs import (
+    InMemoryScene,
+    ReadResult,
+    ScenarioNetFile,
+    SceneRef,
+    SyntheticSeed,
+    UnreadableInput,
+    expand_inputs,
+    load_ref,
+    parse_synthetic,
+    read_inputs,
+)
 
 # name -> "module:function"; modules are imported only when used (devkits are optional).
 SOURCES: dict[str, str] = {
@@ -24,37 +39,36 @@ SOURCES: dict[str, str] = {
 }
 
 
-def _loader(name: str):
+def get_source(name: str):
+    """The loader function of source ``name`` (imported on first use)."""
     if name not in SOURCES:
         raise InputError(f"unknown source {name!r}; known: {', '.join(sorted(SOURCES))}")
     module, func = SOURCES[name].split(":")
     return getattr(importlib.import_module(module), func)
 
 
-def parse_synthetic(spec: str) -> tuple[int, int]:
-    """``synthetic:N[:SEED]`` -> ``(N, SEED)``."""
-    parts = spec.split(":")
-    try:
-        num = int(parts[1]) if len(parts) > 1 and parts[1] else 4
-        seed = int(parts[2]) if len(parts) > 2 else 0
-    except ValueError:
-        raise InputError(f"bad synthetic input {spec!r}: expected synthetic:N or synthetic:N:SEED") from None
-    if num < 1:
-        raise InputError(f"bad synthetic input {spec!r}: N must be >= 1")
-    return num, seed
-
-
 def open_scenes(inputs: str | os.PathLike | Iterable[str | os.PathLike]) -> Iterator[Scene]:
-    """Yield the scenes of every input, in order (see the module docstring for the forms)."""
-    if isinstance(inputs, (str, os.PathLike)):
-        inputs = [inputs]
-    for item in inputs:
-        text = str(item)
-        if text.startswith("synthetic"):
-            num, seed = parse_synthetic(text)
-            yield from _loader("synthetic")(num, seed=seed)
-        else:
-            yield from _loader("scenarionet")(item)
+    """Yield the scenes of every input, in order; the first unreadable input raises.
+
+    Raises:
+        SourceReadError: an input that cannot be read (use :func:`read_inputs` to go on).
+    """
+    for result in read_inputs(inputs, strict=True):
+        yield result.scene
 
 
-__all__ = ["SOURCES", "open_scenes", "parse_synthetic"]
+__all__ = [
+    "SOURCES",
+    "InMemoryScene",
+    "ReadResult",
+    "ScenarioNetFile",
+    "SceneRef",
+    "SyntheticSeed",
+    "UnreadableInput",
+    "expand_inputs",
+    "get_source",
+    "load_ref",
+    "open_scenes",
+    "parse_synthetic",
+    "read_inputs",
+]

@@ -154,6 +154,11 @@ def _kind_of(rng: np.random.Generator, config: SyntheticConfig) -> str:
     return str(config.road_kinds[int(rng.choice(len(w), p=w / w.sum()))])
 
 
+def scene_id_of(seed: int) -> str:
+    """The id of the scene of ``seed``: ``synthetic-{seed:05d}``."""
+    return f"{SOURCE_NAME}-{int(seed):05d}"
+
+
 def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Scene:
     """Generate one synthetic scene; the same seed and config always give the same arrays.
 
@@ -270,7 +275,7 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
     )
     map_layers = MapLayers(**{name: pl.transformed(to_global) for name, pl in layout.map.layers().items()})
     scene = Scene(
-        scene_id=f"synthetic-{seed:05d}",
+        scene_id=scene_id_of(seed),
         source=SOURCE_NAME,
         dt_s=config.dt_s,
         timestamps_s=np.arange(num_steps) * config.dt_s,
@@ -314,4 +319,5 @@ __all__ = [
     "generate_scene",
     "generate_scenes",
     "road_kind",
+    "scene_id_of",
 ]
