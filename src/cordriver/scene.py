@@ -16,6 +16,10 @@ from cordriver.errors import InputError
 from cordriver.geometry import ego_from_global, footprint_boxes, global_from_ego, wrap_angle
 from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
+KEYFRAME_INTERVAL_S = 0.5  # keyframes (nuScenes samples) are 2 Hz; treated as exact (metrics-protocol.md 1)
+NUM_FUTURE_STEPS = 6  # planning horizon in keyframes, 0.5 ... 3.0 s (paper N = 6; VAD, UniAD, CorDriver)
+"""The one horizon setting: samples, corridors, metrics and the predictions format read it."""
+
 
 class AgentCategory(enum.IntEnum):
     """Unified agent category shared by all sources."""
@@ -173,6 +177,8 @@ class AgentTracks:
         boxes: ``(A, T, 5)`` float64 ``[x, y, yaw, length, width]``, global frame.
         velocity: ``(A, T, 2)`` float64, m/s, global frame.
         valid: ``(A, T)`` bool.
+        num_lidar_points: ``(A, T)`` int64 lidar points inside each box, ``-1`` where not
+            annotated; ``None`` when the source has no such field (ScenarioNet, synthetic).
     """
 
     ids: tuple[str, ...]
@@ -181,6 +187,7 @@ class AgentTracks:
     boxes: np.ndarray
     velocity: np.ndarray
     valid: np.ndarray
+    num_lidar_points: np.ndarray | None = None
 
     @staticmethod
     def empty(num_steps: int) -> AgentTracks:
@@ -208,6 +215,8 @@ class AgentTracks:
     def validate(self) -> None:
         a, t = self.num_agents, self.boxes.shape[1] if self.boxes.ndim == 3 else -1
         expected = {"boxes": (a, t, 5), "velocity": (a, t, 2), "valid": (a, t), "category": (a,)}
+        if self.num_lidar_points is not None:
+            expected["num_lidar_points"] = (a, t)
         for name, shape in expected.items():
             if getattr(self, name).shape != shape:
                 raise InputError(
@@ -312,7 +321,7 @@ class Scene:
         if not (np.isfinite(self.dt_s) and self.dt_s > 0):
             raise InputError(f"Scene {self.scene_id}: dt_s must be positive, got {self.dt_s}")
 
-    def planning_keyframes(self, num_future: int = 6) -> np.ndarray:
+    def planning_keyframes(self, num_future: int = NUM_FUTURE_STEPS) -> np.ndarray:
         """Positions (into :attr:`keyframes`) of keyframes with ``num_future`` valid future keyframes."""
         kf = self.keyframes
         ok = []
@@ -332,7 +341,7 @@ class Scene:
 class SampleConfig:
     """How a :class:`Sample` is cut from a scene."""
 
-    num_future: int = 6  # planning horizon in keyframes, 0.5 ... 3.0 s (VAD, CorDriver)
+    num_future: int = NUM_FUTURE_STEPS  # planning horizon in keyframes, 0.5 ... 3.0 s
     num_history: int = 4  # past keyframes, -2.0 ... -0.5 s (VAD ego history)
     map_half_length_m: float = 50.0  # map crop along ego x, metres
     map_half_width_m: float = 50.0  # map crop along ego y, metres
@@ -378,7 +387,11 @@ class Sample:
             agent_valid ``(A, F + 1)`` bool (``agent_valid[:, 0]`` is the t0 agent set).
         agent_velocity: ``(A, 2)`` m/s at step 0, ego frame (zeros for agents absent at t0).
         map: map layers cropped to the configured range, ego frame.
-        vehicle: ego vehicle parameters.
+        vehicle: ego vehicle parameters (the source's own dimensions: nuScenes Renault Zoe,
+            Waymo / nuPlan from the log's ego box).
+        agent_num_lidar_points: ``(A, F + 1)`` int64 lidar points in each box at steps 0..F,
+            ``-1`` where not annotated; ``None`` when the source has none (the nuScenes source
+            has them, ScenarioNet does not). The metrics' ``min_lidar_points`` rule reads step 0.
         agent_history_boxes: ``(A, H, 5)`` boxes of the same agents at the past keyframes
             ``-H..-1`` (oldest first), ego frame, zeros where invalid;
             agent_history_velocity ``(A, H, 2)`` m/s, ego frame; agent_history_valid ``(A, H)``.
@@ -412,6 +425,7 @@ class Sample:
     agent_history_boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 5)))
     agent_history_velocity: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2)))
     agent_history_valid: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    agent_num_lidar_points: np.ndarray | None = None
 
     @property
     def sample_id(self) -> str:
@@ -532,6 +546,9 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
     boxes = ego_from_global(agents.boxes[idx][:, fut_steps_all], pose, "boxes")
     valid = valid_all[idx]
     boxes = np.where(valid[..., None], boxes, 0.0)
+    lidar_points = None
+    if agents.num_lidar_points is not None:
+        lidar_points = np.where(valid, agents.num_lidar_points[idx][:, fut_steps_all], -1).astype(np.int64)
     v = np.where(valid[:, :1], agents.velocity[idx, step], 0.0)
     agent_velocity = ego_from_global(v, pose, "vectors")
 
@@ -575,6 +592,7 @@ def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig
         agent_history_boxes=hist_boxes.reshape(len(idx), len(hist_pos), 5),
         agent_history_velocity=hist_velocity.reshape(len(idx), len(hist_pos), 2),
         agent_history_valid=hist_valid.reshape(len(idx), len(hist_pos)),
+        agent_num_lidar_points=lidar_points,
     )
 
 
@@ -593,8 +611,10 @@ __all__ = [
     "AgentTracks",
     "DrivingCommand",
     "EgoTrack",
+    "KEYFRAME_INTERVAL_S",
     "MapLayer",
     "MapLayers",
+    "NUM_FUTURE_STEPS",
     "Polylines",
     "Sample",
     "SampleConfig",

@@ -31,7 +31,7 @@ from cordriver.geometry import (
     global_from_local_points,
     local_from_global_points,
 )
-from cordriver.scene import AgentCategory, Polylines, Sample
+from cordriver.scene import NUM_FUTURE_STEPS, AgentCategory, Polylines, Sample
 
 ALL_AGENT_CATEGORIES: tuple[str, ...] = tuple(c.name.lower() for c in AgentCategory)
 
@@ -65,7 +65,7 @@ class CorridorConfig:
     sweep_footprint: bool = (
         True  # test dividers against the hull of consecutive footprints, not only the footprints
     )
-    num_future: int = 6  # future keyframes, 0.5 ... 3.0 s (paper N = 6)
+    num_future: int = NUM_FUTURE_STEPS  # future keyframes, 0.5 ... 3.0 s (paper N = 6)
 
     def __post_init__(self) -> None:
         for name in ("delta_obs_m", "region_length_m", "region_width_m"):

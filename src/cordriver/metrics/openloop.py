@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cordriver.batch import SampleBatch, collate
 from cordriver.errors import InputError
 from cordriver.metrics.protocols import (
     FALLBACK_CATEGORY,
@@ -31,11 +32,11 @@ from cordriver.metrics.protocols import (
     Protocol,
 )
 from cordriver.metrics.raster import clip_resample_lines, exact_flags, lattice_cells, raster_flags
-from cordriver.scene import AgentCategory, Sample
+from cordriver.scene import NUM_FUTURE_STEPS, AgentCategory, Sample
 
 logger = logging.getLogger(__name__)
 
-NUM_STEPS = 6  # future keyframes, 0.5 ... 3.0 s
+NUM_STEPS = NUM_FUTURE_STEPS  # future keyframes, 0.5 ... 3.0 s (the official protocols need 6)
 HORIZON_STEPS: tuple[int, ...] = tuple(int(round(h / STEP_S)) for h in HORIZONS_S)  # (2, 4, 6)
 UNKNOWN_CATEGORY = -1
 _CATEGORY_CODE = {name: i for i, name in enumerate(NUSCENES_CATEGORIES)}
@@ -204,61 +205,98 @@ class OpenLoopBatch:
     ) -> OpenLoopBatch:
         """A batch from :class:`~cordriver.scene.Sample` objects and predictions ``(B, 6, 2)``.
 
-        Agents are the sample's agents (valid at t0) with their boxes at steps 1..6; road
-        boundaries are ``sample.map.road_boundary`` (closed outlines are closed). ScenarioNet
-        samples carry no lidar point counts, so ``agent_num_lidar_points`` is ``None``.
+        The same as ``from_sample_batch(collate(samples), ...)`` (only the road boundaries of
+        the maps are stacked).
 
         Raises:
             InputError: ``pred_xy`` does not have shape ``(len(samples), 6, 2)`` or a sample
                 does not have 6 future steps.
         """
-        pred = np.asarray(pred_xy, np.float64)
-        if pred.shape != (len(samples), NUM_STEPS, 2):
-            raise InputError(
-                f"from_samples: pred_xy expected shape ({len(samples)}, {NUM_STEPS}, 2), got {pred.shape}"
-            )
-        if pred_yaw is not None and np.shape(pred_yaw) != (len(samples), NUM_STEPS):
-            raise InputError(
-                f"from_samples: pred_yaw expected shape ({len(samples)}, {NUM_STEPS}), "
-                f"got {np.shape(pred_yaw)}"
-            )
-        parts = []
-        for i, s in enumerate(samples):
+        for s in samples:
             if s.num_future != NUM_STEPS:
                 raise InputError(
                     f"from_samples: sample {s.sample_id} has {s.num_future} future steps, "
                     f"expected {NUM_STEPS}"
                 )
-            lines = []
-            for k in range(s.map.road_boundary.num_lines):
-                line = s.map.road_boundary.line(k)
-                if len(s.map.road_boundary.closed) > k and s.map.road_boundary.closed[k] and len(line) > 2:
-                    line = np.concatenate([line, line[:1]], 0)
-                lines.append(line)
-            parts.append(
-                dict(
-                    pred=pred[i],
-                    gt=np.asarray(s.ego_future[:, :2], np.float64),
-                    gt_valid=np.asarray(s.ego_future_valid, bool),
-                    gt_yaw=np.where(s.ego_future_valid, s.ego_future[:, 2], np.nan),
-                    pred_yaw=None if pred_yaw is None else np.asarray(pred_yaw[i], np.float64),
-                    boxes=np.asarray(s.agent_boxes[:, 1:], np.float64),
-                    valid=np.asarray(s.agent_valid[:, 1:], bool),
-                    t0=np.asarray(s.agent_boxes[:, 0], np.float64),
-                    valid_t0=np.asarray(s.agent_valid[:, 0], bool),
-                    category=np.array(
-                        [
-                            category_code(n, c)
-                            for n, c in zip(s.agent_source_category, s.agent_category, strict=True)
-                        ],
-                        np.int64,
-                    ),
-                    lidar_points=None,
-                    lines=lines,
-                    sample_id=s.sample_id,
-                )
+        _check_prediction(len(samples), pred_xy, pred_yaw, "from_samples")
+        if not samples:
+            return _stack([], lidar_offset_m)
+        batch = collate(samples, map_layers=("road_boundary",))  # the only layer the metrics read
+        return OpenLoopBatch.from_sample_batch(batch, pred_xy, pred_yaw, lidar_offset_m)
+
+    @staticmethod
+    def from_sample_batch(
+        batch: SampleBatch,
+        pred_xy: np.ndarray,
+        pred_yaw: np.ndarray | None = None,
+        lidar_offset_m: float = NUSCENES_LIDAR_OFFSET_M,
+    ) -> OpenLoopBatch:
+        """A metric batch from a :class:`~cordriver.batch.SampleBatch` and predictions ``(B, 6, 2)``.
+
+        Agents are all the batch's agents: their boxes at steps 1..6 (each step's own size),
+        and at t0 (``agent_valid_t0``: the t0 agent set). Objects that appear after t0 are in
+        the batch when the samples were cut with ``SampleConfig(agents="any")`` (the default,
+        for every source), so the protocols that count them (``bevplanner``, ``uniad``) see them.
+        Road boundaries are ``map.road_boundary`` (closed outlines are closed). Lidar point
+        counts at t0 come from ``agent_num_lidar_points`` (the nuScenes source); unknown counts
+        (-1, or none in the batch) pass ``Protocol.min_lidar_points``. The ego dimensions of
+        each sample go to ``ego_dims`` (``exact`` uses them).
+
+        Raises:
+            InputError: ``pred_xy`` does not have shape ``(B, 6, 2)`` or the batch does not have
+                6 future steps.
+        """
+        sb = batch.numpy()
+        if sb.num_future != NUM_STEPS:
+            raise InputError(
+                f"from_sample_batch: batch has {sb.num_future} future steps, expected {NUM_STEPS}"
             )
-        return _stack(parts, lidar_offset_m)
+        pred, yaw = _check_prediction(sb.num_samples, pred_xy, pred_yaw, "from_sample_batch")
+        category = np.full(sb.agent_category.shape, UNKNOWN_CATEGORY, np.int64)
+        codes: dict[tuple[str, int], int] = {}
+        for i, names in enumerate(sb.agent_source_category):
+            row = []
+            for key in zip(names, sb.agent_category[i, : len(names)].tolist(), strict=True):
+                code = codes.get(key)
+                if code is None:
+                    code = codes[key] = category_code(*key)
+                row.append(code)
+            category[i, : len(row)] = row
+        points = None
+        if sb.agent_num_lidar_points is not None:
+            points = sb.agent_num_lidar_points[:, :, 0].copy()
+            points[points < 0] = np.iinfo(np.int64).max  # unknown: the filter does not apply
+        rb = sb.map.road_boundary.open_rings(min_points=2)
+        return OpenLoopBatch(
+            pred_xy=pred,
+            # views into the sample batch: evaluate never writes into its inputs
+            gt_xy=sb.ego_future[:, :, :2],
+            gt_valid=sb.ego_future_valid,
+            agent_boxes=sb.agent_boxes[:, :, 1:],
+            agent_valid=sb.agent_valid[:, :, 1:],
+            agent_box_t0=sb.agent_boxes[:, :, 0],
+            agent_valid_t0=sb.agent_valid[:, :, 0],
+            agent_category=category,
+            boundary_points=rb.points,
+            boundary_line_offsets=rb.line_offsets,
+            boundary_sample_offsets=rb.sample_offsets,
+            gt_yaw=np.where(sb.ego_future_valid, sb.ego_future[:, :, 2], np.nan),
+            pred_yaw=yaw,
+            agent_num_lidar_points=points,
+            sample_ids=sb.sample_ids,
+            lidar_offset_m=float(lidar_offset_m),
+        )
+
+
+def _check_prediction(
+    b: int, pred_xy: np.ndarray, pred_yaw: np.ndarray | None, where: str
+) -> tuple[np.ndarray, np.ndarray | None]:
+    pred = np.asarray(pred_xy, np.float64)
+    if pred.shape != (b, NUM_STEPS, 2):
+        raise InputError(f"{where}: pred_xy expected shape ({b}, {NUM_STEPS}, 2), got {pred.shape}")
+    if pred_yaw is not None and np.shape(pred_yaw) != (b, NUM_STEPS):
+        raise InputError(f"{where}: pred_yaw expected shape ({b}, {NUM_STEPS}), got {np.shape(pred_yaw)}")
+    return pred, None if pred_yaw is None else np.asarray(pred_yaw, np.float64)
 
 
 def _case_arrays(c: dict) -> dict:

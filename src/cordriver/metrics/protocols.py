@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from cordriver.scene import AgentCategory
+from cordriver.scene import KEYFRAME_INTERVAL_S, AgentCategory
 from cordriver.vehicle import NUSCENES_EGO
 
 # nuScenes v1.0 category.json order: CorDriver's converter stores an agent's category as its
@@ -136,7 +136,7 @@ BEVPLANNER_CATEGORIES = frozenset(
 )
 
 HORIZONS_S: tuple[float, ...] = (1.0, 2.0, 3.0)
-STEP_S = 0.5  # keyframe spacing, treated as exact by both official codes
+STEP_S = KEYFRAME_INTERVAL_S  # keyframe spacing, treated as exact by the official codes
 
 # nuScenes LIDAR_TOP ahead of the ego reference point (rear axle), metres (BEV-Planner's comment
 # "0.985793 is the distance between the LiDAR and the IMU(ego)").

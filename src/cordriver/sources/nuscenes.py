@@ -12,7 +12,8 @@ What a scene holds:
 * ego: the ``ego_pose`` of the sample's LIDAR_TOP key-frame sample_data (the frame VAD uses);
 * agents: ``sample_annotation`` records chained by instance (ids are instance tokens),
   velocity as the devkit's ``box_velocity``; lidar / radar point counts in
-  :attr:`NuScenesScene.agent_num_lidar_pts` / ``agent_num_radar_pts``;
+  :attr:`NuScenesScene.agent_num_lidar_pts` / ``agent_num_radar_pts`` (the lidar counts also in
+  ``AgentTracks.num_lidar_points``, so that samples keep them);
 * map: curbs (outline of the union of road_segment and lane polygons), road and lane
   dividers, pedestrian crossings, lane and lane-connector centre lines (``arcline_path_3``
   discretised), cut to a patch around the ego path;
@@ -32,7 +33,7 @@ import logging
 import os
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -562,7 +563,8 @@ class NuScenesReader:
         num_agents = len(rows)
         if num_agents == 0:
             empty = np.zeros((0, num), np.int64)
-            return AgentTracks.empty(num), empty, empty.copy(), (), 0
+            tracks = replace(AgentTracks.empty(num), num_lidar_points=empty.copy())
+            return tracks, empty, empty.copy(), (), 0
         boxes = np.zeros((num_agents, num, 5))
         vel = np.zeros((num_agents, num, 2))
         valid = np.zeros((num_agents, num), bool)
@@ -599,7 +601,7 @@ class NuScenesReader:
         ids = tuple(rows)
         src_cat = tuple(tb.instance_category[i] for i in ids)
         cats = np.array([category_of(c) for c in src_cat], np.int64)
-        tracks = AgentTracks(ids, cats, src_cat, boxes, vel, valid)
+        tracks = AgentTracks(ids, cats, src_cat, boxes, vel, valid, num_lidar_points=lidar_pts)
         return tracks, lidar_pts, radar_pts, tuple(ann_tokens), no_velocity
 
     def _box_velocity(self, ann: dict, sample_time: dict[str, float]) -> np.ndarray | None:
