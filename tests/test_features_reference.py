@@ -18,20 +18,33 @@ from cordriver.testing.features import clip_to_disk, reference_features
 MAP_FIELDS = ("map_points", "map_dir", "map_layer", "map_valid")
 
 
-def _canonical_map(arr: dict, b: int) -> list:
-    """Map pieces of sample b as a list sorted by (distance, first point), tie-proof."""
-    rows = []
-    for m in np.flatnonzero(arr["map_valid"][b]):
-        pts = arr["map_points"][b, m].astype(np.float64)
-        rows.append(
-            (
-                round(float(np.hypot(pts[:, 0], pts[:, 1]).min()), 3),
-                *np.round(pts[0], 3),
-                int(arr["map_layer"][b, m]),
-                m,
-            )
-        )
-    return sorted(rows)
+def _pieces(arr: dict, b: int) -> list:
+    valid = np.flatnonzero(arr["map_valid"][b])
+    pts = arr["map_points"][b].astype(np.float64)
+    return [
+        (float(np.hypot(*pts[m].T).min()), pts[m], arr["map_dir"][b, m], int(arr["map_layer"][b, m]))
+        for m in valid
+    ]
+
+
+def assert_same_pieces(fast: dict, ref: dict, b: int, num_slots: int) -> None:
+    """The same pieces nearest first; at a truncation boundary, equally distant pieces may swap."""
+    got, want = _pieces(fast, b), _pieces({k: v[None] for k, v in ref.items()}, 0)
+    assert len(got) == len(want)
+    d = np.array([g[0] for g in got])
+    assert np.all(np.diff(d) >= -1e-4), "pieces not nearest first"
+    boundary = d.max() - 1e-4 if len(got) == num_slots else np.inf
+    rest = list(want)
+    for dist, pts, dirs, layer in got:
+        if dist >= boundary:
+            continue
+        match = [i for i, w in enumerate(rest) if w[3] == layer and np.allclose(w[1], pts, atol=2e-4)]
+        assert match, f"piece at {dist:.3f} m (layer {layer}) not in the reference"
+        w = rest.pop(match[0])
+        # the tangent is the one of a segment the point lies on (at a vertex either neighbour)
+        np.testing.assert_allclose(np.linalg.norm(dirs, axis=-1), 1.0, atol=1e-5)
+        assert np.all(np.abs(dirs - w[2]) < 1e-4, -1).mean() > 0.8, "tangents differ from the reference"
+    assert all(abs(w[0] - d.max()) < 2e-4 for w in rest if w[0] >= boundary) or not np.isfinite(boundary)
 
 
 def assert_matches_reference(samples, config: FeatureConfig) -> None:
@@ -42,21 +55,7 @@ def assert_matches_reference(samples, config: FeatureConfig) -> None:
             if name in MAP_FIELDS or name.startswith("curb") or name.startswith("corridor"):
                 continue
             np.testing.assert_allclose(fast[name][b], ref[name], atol=2e-5, rtol=1e-6, err_msg=name)
-        # Map pieces: the same set, nearest first (ties may swap between equal distances).
-        ref_b = {k: v[None] for k, v in ref.items()}
-        got, want = _canonical_map(fast, b), _canonical_map(ref_b, 0)
-        assert len(got) == len(want)
-        d = [r[0] for r in got]
-        assert d == sorted(d) or np.allclose(np.sort(d), d, atol=1e-3)
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_allclose(g[:3], w[:3], atol=2e-3)
-            assert g[3] == w[3]
-            np.testing.assert_allclose(fast["map_points"][b, g[4]], ref["map_points"][w[4]], atol=2e-4)
-            # the tangent is the one of a segment the point lies on (at a vertex either neighbour)
-            fd, rd = fast["map_dir"][b, g[4]], ref["map_dir"][w[4]]
-            np.testing.assert_allclose(np.linalg.norm(fd, axis=-1), 1.0, atol=1e-5)
-            same = np.all(np.abs(fd - rd) < 1e-4, -1)
-            assert same.mean() > 0.8, "tangents differ from the reference"
+        assert_same_pieces(fast, ref, b, config.num_polylines)
         # Curb points: the same count and the same sorted distances.
         k = int(fast["curb_valid"][b].sum())
         assert k == int(ref["curb_valid"].sum())

@@ -633,11 +633,7 @@ class FeatureDataset(torch.utils.data.Dataset):
     def batch(self, positions: Sequence[int] | np.ndarray) -> FeatureBatch:
         """The samples at ``positions`` (of this dataset) as one :class:`FeatureBatch`."""
         rows = self.indices[np.asarray(positions, np.int64)]
-        order = np.argsort(rows, kind="stable")
-        sorted_rows = rows[order]  # sorted reads are sequential in the memory map
-        inverse = np.empty_like(order)
-        inverse[order] = np.arange(len(order))
-        arrays = {name: arr[sorted_rows][inverse] for name, arr in self.arrays.items()}
+        arrays = {name: arr[rows] for name, arr in self.arrays.items()}  # one copy per field
         return FeatureBatch.from_arrays(arrays, [str(s) for s in self._ids[rows]])
 
     def __getitem__(self, i: int) -> FeatureBatch:

@@ -27,7 +27,12 @@ import numpy as np
 import torch
 
 from cordriver.errors import InputError
-from cordriver.model._polyline_kernels import clip_runs, points_on_runs
+from cordriver.model._polyline_kernels import (
+    clip_runs,
+    rank_within_groups,
+    resample_pieces,
+    sample_runs,
+)
 from cordriver.model.config import FEATURES_DEFAULT, MAP_LAYERS, NOISE_OFF, FeatureConfig, PerceptionNoise
 from cordriver.scene import AgentCategory, Sample
 
@@ -444,22 +449,99 @@ def _agent_noise(
     return boxes, vel, valid, category, fut, fvalid
 
 
-def _fill_agents(out: dict, b: int, config: FeatureConfig, boxes, vel, valid, category, fut, fvalid) -> None:
-    """Write one sample's agents, nearest first within the radius, into row ``b`` of ``out``."""
+def _agent_inputs_batched(samples: Sequence[Sample], config: FeatureConfig):
+    """:func:`_agent_inputs` of all samples at once: ``owner (N,)`` and the six arrays, concatenated.
+
+    Samples whose history or future arrays do not have the usual shapes (built by hand) go
+    through :func:`_agent_inputs` one by one.
+    """
+    h, f = config.num_agent_history, config.num_future
+    regular = [
+        s.agent_boxes.shape[1] >= f + 1
+        and (
+            h == 0 or (s.agent_history_boxes.shape[0] == s.num_agents and s.agent_history_boxes.shape[1] >= h)
+        )
+        for s in samples
+    ]
+    if not all(regular):
+        groups = [_agent_inputs(s, config) for s in samples]
+        owner = np.repeat(np.arange(len(samples)), [len(g[3]) for g in groups])
+        return owner, tuple(np.concatenate([g[i] for g in groups]) for i in range(6))
+    num_agents = [s.num_agents for s in samples]
+    valid0 = np.concatenate([s.agent_valid[:, 0] for s in samples] + [np.zeros(0, bool)])
+    sel = np.flatnonzero(valid0)
+    owner = np.repeat(np.arange(len(samples)), num_agents)[sel]
+    n = len(sel)
+    t = h + 1
+    boxes = np.zeros((n, t, 5))
+    vel = np.zeros((n, t, 2))
+    valid = np.zeros((n, t), bool)
+    boxes[:, -1] = np.concatenate([s.agent_boxes[:, 0] for s in samples] + [np.zeros((0, 5))])[sel]
+    vel[:, -1] = np.concatenate([s.agent_velocity for s in samples] + [np.zeros((0, 2))])[sel]
+    valid[:, -1] = True
+    if h:
+        hl = [s.agent_history_boxes.shape[1] for s in samples]
+        boxes[:, :h] = np.concatenate(
+            [s.agent_history_boxes[:, k - h :] for s, k in zip(samples, hl, strict=True)]
+            + [np.zeros((0, h, 5))]
+        )[sel]
+        vel[:, :h] = np.concatenate(
+            [s.agent_history_velocity[:, k - h :] for s, k in zip(samples, hl, strict=True)]
+            + [np.zeros((0, h, 2))]
+        )[sel]
+        valid[:, :h] = np.concatenate(
+            [s.agent_history_valid[:, k - h :] for s, k in zip(samples, hl, strict=True)]
+            + [np.zeros((0, h), bool)]
+        )[sel]
+    fut = np.concatenate([s.agent_boxes[:, 1 : 1 + f] for s in samples] + [np.zeros((0, f, 5))])[sel]
+    fvalid = np.concatenate([s.agent_valid[:, 1 : 1 + f] for s in samples] + [np.zeros((0, f), bool)])[sel]
+    category = np.concatenate(
+        [np.asarray(s.agent_category, np.int64) for s in samples] + [np.zeros(0, np.int64)]
+    )[sel]
+    return owner, (boxes, vel, valid, category, fut, fvalid)
+
+
+def _fill_agents(out: dict, config: FeatureConfig, owner, boxes, vel, valid, category, fut, fvalid) -> None:
+    """Write the t0 agents of all samples (``owner`` = sample of each, non-decreasing), K nearest first."""
+    if len(owner) == 0:
+        return
     dist = np.hypot(boxes[:, -1, 0], boxes[:, -1, 1])
     inside = np.flatnonzero(dist <= config.agent_radius_m)
-    order = inside[np.argsort(dist[inside], kind="stable")][: config.num_agents]
-    k = len(order)
-    if k == 0:
+    order, rank = _nearest(owner[inside], dist[inside], config.num_agents)
+    idx = inside[order]
+    rows = owner[idx]
+    bx, v, ok = boxes[idx], vel[idx], valid[idx]
+    yaw = bx[..., 2:3]
+    hist = np.concatenate([bx[..., :2], np.cos(yaw), np.sin(yaw), v, bx[..., 3:5]], -1)
+    out["agent_history"][rows, rank] = np.where(ok[..., None], hist, 0.0)
+    out["agent_history_valid"][rows, rank] = ok
+    out["agent_category"][rows, rank] = category[idx]
+    out["agent_valid"][rows, rank] = True
+    out["agent_future"][rows, rank] = np.where(fvalid[idx][..., None], fut[idx], 0.0)
+    out["agent_future_valid"][rows, rank] = fvalid[idx]
+
+
+def _fill_ego(out: dict, samples: Sequence[Sample], config: FeatureConfig) -> None:
+    """Ego pose, size, status, command, logged future and (if enabled) history of every sample."""
+    num = len(samples)
+    if num == 0:
         return
-    bx, v, ok = boxes[order], vel[order], valid[order]
-    hist = np.concatenate([bx[..., :2], np.cos(bx[..., 2:3]), np.sin(bx[..., 2:3]), v, bx[..., 3:5]], -1)
-    out["agent_history"][b, :k] = np.where(ok[..., None], hist, 0.0)
-    out["agent_history_valid"][b, :k] = ok
-    out["agent_category"][b, :k] = category[order]
-    out["agent_valid"][b, :k] = True
-    out["agent_future"][b, :k] = np.where(fvalid[order][..., None], fut[order], 0.0)
-    out["agent_future_valid"][b, :k] = fvalid[order]
+    f = config.num_future
+    out["ego_pose_global"][:] = np.array([s.ego_pose_global for s in samples]).reshape(num, 3)
+    out["ego_dims"][:] = [(s.vehicle.length_m, s.vehicle.width_m, s.vehicle.center_offset_m) for s in samples]
+    out["ego_status"][:] = [(s.speed_mps, s.accel_mps2, s.yaw_rate_radps) for s in samples]
+    out["command"][:] = [int(s.command) for s in samples]
+    for b, s in enumerate(samples):
+        take = min(f, s.num_future)
+        fv = s.ego_future_valid[:take]
+        out["ego_future"][b, :take] = np.where(fv[:, None], s.ego_future[:take], 0.0)
+        out["ego_future_valid"][b, :take] = fv
+        h = config.num_ego_history
+        if config.use_ego_history and h:
+            hist, hv = s.ego_history[-h:], s.ego_history_valid[-h:]
+            feats = np.concatenate([hist[:, :2], np.cos(hist[:, 2:3]), np.sin(hist[:, 2:3])], -1)
+            out["ego_history"][b, h - len(hist) :] = np.where(hv[:, None], feats, 0.0)
+            out["ego_history_valid"][b, h - len(hist) :] = hv
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,32 +564,41 @@ class _Runs:
         return len(self.length)
 
 
-def _lines_to_runs(lines: list[tuple], radius: float) -> _Runs:
-    """Clip line groups ``(points, lengths, closed, owner, layer)`` to the disk, as runs."""
-    if not lines:
+def _lines_to_runs(groups: list[tuple], radius: float) -> _Runs:
+    """Clip groups ``(points, offsets, closed, owner, layer)`` (one layer of one sample) to the disk.
+
+    Each group is clipped by its own kernel call, so the long polylines of a map crop are
+    never copied; only the clipped segments are concatenated.
+    """
+    segs, runs, lengths, owners, layers = [], [], [], [], []
+    num_segs = 0
+    for points, offsets, closed, owner, layer in groups:
+        seg, run, length = clip_runs(points, offsets, closed, radius, num_segs)
+        if len(length):
+            num_segs += len(seg)
+            segs.append(seg)
+            runs.append(run)
+            lengths.append(length)
+            owners.append(owner)
+            layers.append(layer)
+    if not segs:
         empty = np.zeros(0, np.int64)
         return _Runs(np.zeros((0, 6)), np.zeros((0, 4), np.int64), np.zeros(0), empty, empty)
-    points, lengths, closed, owner, layer = (np.concatenate(parts) for parts in zip(*lines, strict=True))
-    lengths = lengths.astype(np.int64)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    seg, run, length = clip_runs(np.ascontiguousarray(points, np.float64), starts, lengths, closed, radius)
-    line = run[:, 2]
-    return _Runs(seg, run, length, owner[line], layer[line])
+    counts = [len(x) for x in lengths]
+    return _Runs(
+        np.concatenate(segs),
+        np.concatenate(runs),
+        np.concatenate(lengths),
+        np.repeat(np.array(owners, np.int64), counts),
+        np.repeat(np.array(layers, np.int64), counts),
+    )
 
 
-def _points_at(runs: _Runs, run: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points and unit tangents ``(..., 2)`` at arc positions ``s`` on runs ``run`` (same shape)."""
-    res = points_on_runs(runs.seg, runs.run, run.ravel(), s.ravel())
-    shape = s.shape + (2,)
-    return res[:, :2].reshape(shape), res[:, 2:].reshape(shape)
-
-
-def _rank_within(owner: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Order by (owner, key) (stable) and the rank of each item within its owner."""
-    order = np.lexsort((key, owner))
-    own = owner[order]
-    first = np.searchsorted(own, own, side="left")
-    return order, np.arange(len(order)) - first
+def _nearest(owner: np.ndarray, key: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` items of smallest ``key`` per owner (``owner`` non-decreasing): index and rank."""
+    if len(owner) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return rank_within_groups(np.ascontiguousarray(owner, np.int64), np.ascontiguousarray(key, np.float64), k)
 
 
 def num_parts(length: np.ndarray, max_part_m: float) -> np.ndarray:
@@ -531,48 +622,33 @@ def _fill_map(
     ``use`` ``(R,)`` selects the runs of the input layers; ``drop`` (one flag per piece of
     the used runs, in order) removes pieces before the M nearest are chosen.
     """
-    runs_idx = np.flatnonzero(use)
-    if len(runs_idx) == 0:
+    if not use.any():
         return
-    p = config.num_polyline_points
-    num_pieces = _num_pieces(runs.length[runs_idx], config)
-    piece_run = np.repeat(runs_idx, num_pieces)
-    piece_n = np.repeat(num_pieces, num_pieces)
-    piece_j = np.arange(len(piece_run)) - np.repeat(np.cumsum(num_pieces) - num_pieces, num_pieces)
-    u = np.linspace(0.0, 1.0, p)
-    s = runs.length[piece_run][:, None] * ((piece_j[:, None] + u[None, :]) / piece_n[:, None])
-    pts, dirs = _points_at(runs, np.broadcast_to(piece_run[:, None], s.shape), s)
-    dist = np.sqrt(np.einsum("npk,npk->np", pts, pts).min(1))
-    owner = runs.owner[piece_run]
-    alive = np.ones(len(piece_run), bool) if drop is None else ~drop
-    order, rank = _rank_within(owner[alive], dist[alive])
-    idx = np.flatnonzero(alive)[order]
-    sel = rank < config.num_polylines
-    idx, rank = idx[sel], rank[sel]
-    rows = owner[idx]
-    out["map_points"][rows, rank] = pts[idx]
-    out["map_dir"][rows, rank] = dirs[idx]
-    out["map_layer"][rows, rank] = runs.layer[piece_run[idx]]
-    out["map_valid"][rows, rank] = True
+    num_pieces = np.where(use, _num_pieces(runs.length, config), 0)
+    u = np.linspace(0.0, 1.0, config.num_polyline_points)
+    resample_pieces(
+        runs.seg,
+        runs.run,
+        runs.length,
+        runs.owner,
+        runs.layer,
+        num_pieces,
+        u,
+        np.zeros(0, bool) if drop is None else drop,
+        out["map_points"],
+        out["map_dir"],
+        out["map_layer"],
+        out["map_valid"],
+    )
 
 
 def _fill_curbs(out: dict, runs: _Runs, config: FeatureConfig) -> None:
     """Curb points every ``curb_step_m`` (at most) along each road-boundary run, both ends kept."""
-    curb = np.flatnonzero(runs.layer == MAP_LAYERS.index("road_boundary"))
-    if len(curb) == 0:
+    curb = runs.layer == MAP_LAYERS.index("road_boundary")
+    if not curb.any():
         return
-    n = num_parts(runs.length[curb], config.curb_step_m)
-    count = n + 1
-    run = np.repeat(curb, count)
-    k = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
-    s = runs.length[run] * (k / np.repeat(n, count))
-    pts, _ = _points_at(runs, run, s)
-    owner = runs.owner[run]
-    order, rank = _rank_within(owner, np.hypot(pts[:, 0], pts[:, 1]))
-    sel = rank < config.num_curb_points
-    idx, rank = order[sel], rank[sel]
-    out["curb_points"][owner[idx], rank] = pts[idx]
-    out["curb_valid"][owner[idx], rank] = True
+    n = np.where(curb, num_parts(runs.length, config.curb_step_m), 0)
+    sample_runs(runs.seg, runs.run, runs.length, runs.owner, n, out["curb_points"], out["curb_valid"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -609,56 +685,42 @@ def build_feature_arrays(
     samples = list(samples)
     num = len(samples)
     out = empty_arrays(num, config)
-    f = config.num_future
     use_noise = noise.enabled
     rngs = [sample_rng(noise, s.sample_id) for s in samples] if use_noise else None
     curb_id = MAP_LAYERS.index("road_boundary")
     input_ids = {MAP_LAYERS.index(name) for name in config.map_layers}
     jitter = use_noise and noise.map_xy_std_m > 0
-    # Lines: (points, lengths, closed, owner, layer); with map jitter the inputs are
+    # Line groups: (points, offsets, closed, sample, layer); with map jitter the inputs are
     # perturbed copies and the curb targets keep their own clean lines.
+    _fill_ego(out, samples, config)
+    if use_noise:
+        groups = [
+            _agent_noise(rngs[b], noise, config, *_agent_inputs(s, config)) for b, s in enumerate(samples)
+        ]
+        owner = np.repeat(np.arange(num), [len(g[3]) for g in groups])
+        agents = tuple(np.concatenate([g[i] for g in groups]) for i in range(6))
+    else:
+        owner, agents = _agent_inputs_batched(samples, config)
+    _fill_agents(out, config, owner, *agents)
     inputs: list[tuple] = []
     curbs: list[tuple] = []
     for b, sample in enumerate(samples):
-        out["ego_pose_global"][b] = sample.ego_pose_global
-        out["ego_dims"][b] = (sample.vehicle.length_m, sample.vehicle.width_m, sample.vehicle.center_offset_m)
-        out["ego_status"][b] = (sample.speed_mps, sample.accel_mps2, sample.yaw_rate_radps)
-        out["command"][b] = int(sample.command)
-        take_f = min(f, sample.num_future)
-        fv = sample.ego_future_valid[:take_f]
-        out["ego_future"][b, :take_f] = np.where(fv[:, None], sample.ego_future[:take_f], 0.0)
-        out["ego_future_valid"][b, :take_f] = fv
-        if config.use_ego_history and config.num_ego_history:
-            hist = sample.ego_history[-config.num_ego_history :]
-            hv = sample.ego_history_valid[-config.num_ego_history :]
-            h = len(hist)
-            feats = np.concatenate([hist[:, :2], np.cos(hist[:, 2:3]), np.sin(hist[:, 2:3])], -1)
-            out["ego_history"][b, config.num_ego_history - h :] = np.where(hv[:, None], feats, 0.0)
-            out["ego_history_valid"][b, config.num_ego_history - h :] = hv
-        agents = _agent_inputs(sample, config)
-        if use_noise:
-            agents = _agent_noise(rngs[b], noise, config, *agents)
-        _fill_agents(out, b, config, *agents)
         for lid, name in enumerate(MAP_LAYERS):
             pl = getattr(sample.map, name)
             if pl.num_lines == 0 or (lid not in input_ids and lid != curb_id):
                 continue
-            line = (
-                pl.points,
-                np.diff(pl.offsets),
-                np.asarray(pl.closed, bool),
-                np.full(pl.num_lines, b, np.int64),
-                np.full(pl.num_lines, lid, np.int64),
-            )
+            points = np.ascontiguousarray(pl.points, np.float64)
+            offsets = np.ascontiguousarray(pl.offsets, np.int64)
+            closed = np.ascontiguousarray(pl.closed, np.bool_)
             if jitter and lid in input_ids:
-                noisy = pl.points + rngs[b].normal(0.0, noise.map_xy_std_m, pl.points.shape)
-                inputs.append((noisy,) + line[1:])
+                noisy = points + rngs[b].normal(0.0, noise.map_xy_std_m, points.shape)
+                inputs.append((noisy, offsets, closed, b, lid))
                 if lid == curb_id:
-                    curbs.append(line)
+                    curbs.append((points, offsets, closed, b, lid))
             elif jitter:
-                curbs.append(line)
+                curbs.append((points, offsets, closed, b, lid))
             else:
-                inputs.append(line)
+                inputs.append((points, offsets, closed, b, lid))
     runs = _lines_to_runs(inputs, config.map_radius_m)
     if runs.num_runs:
         use = np.isin(runs.layer, list(input_ids))
@@ -667,7 +729,7 @@ def build_feature_arrays(
             drop = _piece_drops(runs, use, config, rngs, noise.polyline_drop_prob, num)
         _fill_map(out, runs, use, config, drop)
     _fill_curbs(out, _lines_to_runs(curbs, config.map_radius_m) if jitter else runs, config)
-    out["corridor"][:], out["corridor_valid"][:] = corridor_lookup(corridors, samples, f)
+    out["corridor"][:], out["corridor_valid"][:] = corridor_lookup(corridors, samples, config.num_future)
     return out
 
 
@@ -694,15 +756,20 @@ def build_features(
 ) -> FeatureBatch:
     """Features of ``samples`` as a :class:`FeatureBatch` (see :func:`build_feature_arrays`).
 
-        Example:
-            >>> from cordriver.sources.synthetic import generate_scene
-            >>> from cordriver.scene import iter_samples
-            >>> from cordriver.model._polyline_kernels import clip_runs, points_on_runs
-    from cordriver.model.config import FEATURES_DEFAULT
-            >>> samples = list(iter_samples(generate_scene(0), FEATURES_DEFAULT.sample_config()))
-            >>> batch = build_features(samples[:4])
-            >>> tuple(batch.agent_history.shape)
-            (4, 48, 5, 8)
+            Example:
+                >>> from cordriver.sources.synthetic import generate_scene
+                >>> from cordriver.scene import iter_samples
+                >>> from cordriver.model._polyline_kernels import (
+        clip_runs,
+        rank_within_groups,
+        resample_pieces,
+        sample_runs,
+    )
+        from cordriver.model.config import FEATURES_DEFAULT
+                >>> samples = list(iter_samples(generate_scene(0), FEATURES_DEFAULT.sample_config()))
+                >>> batch = build_features(samples[:4])
+                >>> tuple(batch.agent_history.shape)
+                (4, 48, 5, 8)
     """
     samples = list(samples)
     arrays = build_feature_arrays(samples, config, corridors, noise)
