@@ -50,6 +50,8 @@ def naive_flags(batch, protocol, indices, use_cv2: bool):
         boxes = frame.boxes.copy()
         if protocol.agent_size == "t0":
             boxes[..., 3:5] = frame.t0[:, :, None, 3:5]
+        if protocol.agent_swap_length_width:
+            boxes = boxes[..., [0, 1, 2, 4, 3]]
         vx, vy = ol.agent_vertex_cells(boxes, protocol)
         grids = np.zeros((6, g, g))  # as the official code: fresh float64 grids per sample
         for t in range(6):

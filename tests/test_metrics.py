@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,9 @@ from cordriver.metrics import (
     EXACT,
     PROTOCOLS,
     UNIAD,
+    UNIAD_V2,
     VAD,
+    VAD_LIDARSEG,
     OpenLoopBatch,
     evaluate,
     get_protocol,
@@ -27,6 +30,7 @@ from cordriver.metrics.protocols import (
     BEVPLANNER_CATEGORIES,
     CORDRIVER_CATEGORIES,
     CORDRIVER_LIDARSEG_CATEGORIES,
+    NUSCENES_CATEGORIES,
 )
 
 STEPS = ("pred_agent", "gt_agent", "pred_curb", "gt_curb")
@@ -36,6 +40,13 @@ GOLDEN_PROTOCOLS = {
     "bevplanner": replace(BEVPLANNER, map_mode="raw"),
     "cordriver": replace(CORDRIVER, map_mode="raw"),
     "cordriver_lidarseg_categories": replace(CORDRIVER_LIDARSEG, map_mode="raw"),
+}
+# golden_vad_uniad.json readings -> presets (agent collision and L2 only: no curb metric)
+GOLDEN_VAD_UNIAD = {
+    "vad": VAD,
+    "vad_lidarseg_categories": VAD_LIDARSEG,
+    "uniad": UNIAD,
+    "uniad_v2": UNIAD_V2,
 }
 
 
@@ -88,6 +99,128 @@ def test_golden_flags_and_l2(golden, key):
                 mismatches.append((case["file"], "ccr", hk))
         assert bool(result.valid[i]) == g["fut_valid_flag"]
     assert not mismatches
+
+
+@pytest.fixture(scope="module")
+def golden_vad_uniad(metric_golden_dir):
+    meta = json.loads((metric_golden_dir / "golden_vad_uniad.json").read_text())
+    cases = []
+    for c in meta["cases"]:
+        with np.load(metric_golden_dir / "cases" / c["file"]) as z:
+            d = {k: z[k] for k in z.files}
+        assert str(d["frame"]) == "ego"
+        d["sample_id"] = c["file"]
+        cases.append(d)
+    assert sorted(meta["meta"]["readings"]) == sorted(GOLDEN_VAD_UNIAD)
+    return meta["cases"], OpenLoopBatch.from_arrays(cases)
+
+
+@pytest.mark.parametrize("key", sorted(GOLDEN_VAD_UNIAD))
+def test_golden_vad_uniad_flags_and_l2(golden_vad_uniad, key):
+    """Official VAD / UniAD outputs: every per-step flag, the reported values and L2."""
+    expected, batch = golden_vad_uniad
+    assert len(expected) == 25
+    r = evaluate(batch, GOLDEN_VAD_UNIAD[key])
+    counted = r.pred_agent & ~r.gt_agent
+    mismatches = []
+    for i, case in enumerate(expected):
+        g = case[key]
+        for name, ours in (("pred_agent", r.pred_agent), ("gt_agent", r.gt_agent), ("counted", counted)):
+            if [bool(v) for v in ours[i]] != g["per_step"][name]:
+                mismatches.append((case["file"], name, ours[i].astype(int).tolist(), g["per_step"][name]))
+        np.testing.assert_allclose(r.l2_step[i], g["per_step"]["L2"], atol=1e-5, err_msg=case["file"])
+        for h, hk in enumerate(HORIZONS):
+            assert abs(r.l2[i, h] - g["L2"][hk]) <= 1e-5, (case["file"], hk)
+            # VAD's values are float32 means over steps (1/6 = 0.16666667), UniAD's are 0 / 1
+            if abs(r.agent_collision[i, h] - g["agent_collision"][hk]) > 1e-6:
+                mismatches.append((case["file"], "agent_collision", hk))
+        assert bool(r.valid[i]) == g["fut_valid_flag"]
+    assert not mismatches
+
+
+def test_golden_vad_uniad_readings_differ(golden_vad_uniad):
+    """The readings are told apart by the golden cases, so each preset's fields matter."""
+    expected, batch = golden_vad_uniad
+    ids = [c["file"] for c in expected]
+    for key in GOLDEN_VAD_UNIAD:
+        assert any(any(c[key]["per_step"]["counted"]) for c in expected), key
+        assert any(any(c[key]["per_step"]["gt_agent"]) for c in expected), key
+    uniad = evaluate(batch, UNIAD)
+    # case 12: UniAD's per-keyframe vehicle set hits where VAD's t0 set does not
+    i12 = ids.index("case_12_turning.npz")
+    assert uniad.pred_agent[i12].any() and not evaluate(batch, VAD).pred_agent[i12].any()
+    # v1.0 vs v2.0: the length / width swap changes flags (case 20)
+    i20 = ids.index("case_20_near_collision.npz")
+    assert not np.array_equal(uniad.pred_agent[i20], evaluate(batch, UNIAD_V2).pred_agent[i20])
+    # the ego snapping (raster_flip_y) matters for UniAD on case 18
+    i18 = ids.index("case_18_turning.npz")
+    flipped = evaluate(batch, replace(UNIAD, raster_flip_y=True))
+    assert not np.array_equal(uniad.gt_agent[i18], flipped.gt_agent[i18])
+
+
+def _bar_hit(protocol, ego_lidar, bar_lidar, along: bool) -> bool:
+    """Static ego at a LiDAR-frame point (x right, y forward) against a 0.02 m thick, 20 m long bar."""
+    ex, ey = ego_lidar
+    bx, by = bar_lidar
+    box = [by, -bx, 0.0, 20.0, 0.02] if along else [by, -bx, 0.0, 0.02, 20.0]  # case frame
+    boxes = np.tile(np.asarray(box), (6, 1))[None]
+    case = dict(
+        pred_traj=np.tile([ey, -ex], (6, 1)),
+        gt_traj=np.tile([40.0, 40.0], (6, 1)),
+        gt_traj_mask=np.ones(6),
+        agent_boxes=boxes,
+        agent_mask=np.ones((1, 6)),
+        agent_category=np.array(["vehicle.car"]),
+        agent_t0=boxes[:, 0],
+    )
+    r = evaluate(OpenLoopBatch.from_arrays([case]), replace(protocol, agent_t0_range_m=None))
+    return bool(r.pred_agent[0, 0])
+
+
+@pytest.mark.parametrize(
+    ("protocol", "forward_hit", "backward_hit"),
+    [(VAD, (0.50, 0.51), (-1.49, -1.50)), (UNIAD, (0.99, 1.00), (-1.00, -1.01))],
+    ids=["vad", "uniad"],
+)
+def test_thin_bar_probe_of_the_official_codes(protocol, forward_hit, backward_hit):
+    """The effective footprints measured with the official codes (protocol file, section 5).
+
+    An ego moved forward first touches a bar 3 m ahead at 0.51 m (VAD: y snaps up) or 1.00 m
+    (UniAD: y snaps down), and one 3 m behind at -1.50 / -1.01 m; both see a bar across the
+    lane for bar positions -1.75 ... 2.26 m and reach a bar 2 m to the side at 1.50 m.
+    """
+    no, yes = forward_hit
+    assert not _bar_hit(protocol, (0.0, no), (0.0, 3.0), False) and _bar_hit(
+        protocol, (0.0, yes), (0.0, 3.0), False
+    )
+    no, yes = backward_hit
+    assert not _bar_hit(protocol, (0.0, no), (0.0, -3.0), False)
+    assert _bar_hit(protocol, (0.0, yes), (0.0, -3.0), False)
+    for pos, hit in ((-1.76, False), (-1.75, True), (2.26, True), (2.27, False)):
+        assert _bar_hit(protocol, (0.0, 0.0), (0.0, pos), False) == hit, pos
+    assert not _bar_hit(protocol, (1.49, 0.0), (2.0, 0.0), True) and _bar_hit(
+        protocol, (1.50, 0.0), (2.0, 0.0), True
+    )
+    assert _bar_hit(protocol, (-0.51, 0.0), (-2.0, 0.0), True) and not _bar_hit(
+        protocol, (-0.50, 0.0), (-2.0, 0.0), True
+    )
+
+
+def test_uniad_counts_incomplete_futures_with_masked_steps():
+    """U2: UniAD divides by all samples; steps past the log end add 0 and never count."""
+    short = _case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])
+    short["gt_traj_mask"] = np.array([1, 1, 1, 1, 0, 0.0])
+    full = _case(STRAIGHT_10MPS, STOP_AT_20, [([29.3, 0.0, 0.0, 4.6, 1.9], "vehicle.car")])
+    batch = OpenLoopBatch.from_arrays([short, full])
+    vad, uniad = evaluate(batch, VAD), evaluate(batch, UNIAD)
+    assert vad.valid.tolist() == [False, True] and vad.invalid_counts() == {"incomplete_future": 1}
+    assert uniad.valid.tolist() == [True, True] and uniad.invalid_counts() == {}
+    assert uniad.l2_step[0, 4:].tolist() == [0.0, 0.0] and uniad.l2[0, 2] == 0.0
+    assert uniad.pred_agent[0, 4:].all() and uniad.gt_agent[0, 4:].all()  # the ignore-filled frames
+    assert uniad.agent_collision[0].tolist() == [0.0, 0.0, 0.0]
+    assert uniad.agent_collision[1].tolist() == [0.0, 0.0, 1.0]  # the full one hits at 2.5 and 3 s
+    s = summarize(uniad, num_bootstrap=0)
+    assert s.num_valid == 2 and s.values["acr"][2] == 50.0  # 1 of all 2 samples
 
 
 def test_golden_cases_exercise_every_flag(golden):
@@ -331,6 +464,9 @@ def test_incomplete_future_is_invalid_and_empty_agents_work():
     assert batch.num_agents == 0
     for protocol in PROTOCOLS.values():
         r = evaluate(batch, protocol)
+        if protocol.incomplete_future == "mask_steps":  # UniAD counts it (U2)
+            assert r.valid.tolist() == [True, True] and r.pred_agent[0].tolist() == [0, 0, 0, 0, 1, 1]
+            continue
         assert r.valid.tolist() == [False, True]
         assert r.invalid_reason == ("incomplete_future", "")
         assert not r.pred_agent.any() and not r.pred_curb.any()
@@ -372,7 +508,10 @@ def test_logged_trajectory_on_real_scenes(real_batch):
     assert batch.num_samples == 323
     for protocol in PROTOCOLS.values():
         r = evaluate(batch, protocol)
-        assert r.num_valid == 275 and r.invalid_counts() == {"incomplete_future": 48}
+        if protocol.incomplete_future == "mask_steps":  # UniAD: every sample counts (U2)
+            assert r.num_valid == 323 and r.invalid_counts() == {}
+        else:
+            assert r.num_valid == 275 and r.invalid_counts() == {"incomplete_future": 48}
         assert np.all(r.l2[r.valid] < 1e-4)  # prediction == GT
         assert not r.agent_collision.any() and not r.curb_collision.any()  # GT steps excluded
     exact = evaluate(batch, EXACT)
@@ -384,3 +523,64 @@ def test_from_samples_rejects_bad_predictions(real_batch):
     samples, _ = real_batch
     with pytest.raises(InputError, match=r"pred_xy expected shape \(3, 6, 2\)"):
         OpenLoopBatch.from_samples(samples[:3], np.zeros((3, 5, 2)))
+
+
+def _scenes_of(source: str, real_scenes_factory):
+    if source == "nuscenes-scenarionet":
+        return real_scenes_factory()
+    if source == "waymo-scenarionet":
+        from conftest import require_data_dir
+
+        from cordriver.sources.scenarionet import load_scenes
+
+        return load_scenes(require_data_dir("waymo-scenarionet"))
+    if source == "synthetic":
+        from cordriver.sources.synthetic import generate_scenes
+
+        return generate_scenes(2, seed=0)
+    import tempfile
+
+    from cordriver.sources.nuscenes import load_scenes
+    from cordriver.testing.nuscenes_mini import write_nuscenes_mini
+
+    tiny = write_nuscenes_mini(Path(tempfile.mkdtemp()) / "nuscenes")
+    return load_scenes(tiny.dataroot, tiny.version)
+
+
+@pytest.mark.parametrize(
+    "source", ["nuscenes-scenarionet", "waymo-scenarionet", "nuscenes-dataroot", "synthetic"]
+)
+def test_objects_appearing_after_t0_count_for_uniad_from_every_source(source, request):
+    """UniAD draws every vehicle annotation of each future keyframe: samples from every source
+    carry the objects that appear after t0 (SampleConfig(agents="any"), the default)."""
+    import warnings
+
+    from cordriver.errors import DataQualityWarning
+    from cordriver.metrics.protocols import UNIAD_CATEGORIES
+    from cordriver.scene import iter_samples
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataQualityWarning)
+        scenes = _scenes_of(source, lambda: request.getfixturevalue("real_scenes"))
+    found = None
+    for scene in scenes:
+        for s in iter_samples(scene, full_future_only=True):
+            batch = OpenLoopBatch.from_samples([s], s.ego_future[None, :, :2])
+            table = np.array([n in UNIAD_CATEGORIES for n in NUSCENES_CATEGORIES] + [False])
+            late = ~batch.agent_valid_t0[0] & table[batch.agent_category[0]]
+            for a in np.flatnonzero(late):
+                steps = np.flatnonzero(batch.agent_valid[0, a])
+                if len(steps) and np.abs(batch.agent_boxes[0, a, steps[0], :2]).max() < 140:
+                    found = (s, batch, a, int(steps[0]))
+                    break
+            if found:
+                break
+        if found:
+            break
+    assert found is not None, f"{source}: no sample with a vehicle appearing after t0"
+    s, batch, a, k = found
+    pred = s.ego_future[None, :, :2].copy()
+    pred[0, k] = batch.agent_boxes[0, a, k, :2]  # drive through it at the step it appears
+    wide = replace(UNIAD, grid_min_m=-150.0, grid_max_m=150.0)  # synthetic traffic enters ~80 m out
+    r = evaluate(OpenLoopBatch.from_samples([s], pred, np.zeros((1, 6))), wide)
+    assert r.pred_agent[0, k]

@@ -1,6 +1,6 @@
 """Open-loop planning metrics (L2, agent and curb collision) and corridor quality metrics.
 
-``protocols`` holds the presets (``bevplanner``, ``cordriver``, ``vad``, ``uniad``, ``exact``),
+``protocols`` holds the presets (``bevplanner``, ``cordriver``, ``vad``, ``uniad``, ``exact``, ...),
 ``openloop`` the batched evaluation and aggregation, ``raster`` the exact re-implementation of
 the OpenCV drawing the official codes use, ``corridor`` the corridor metrics.
 """
@@ -24,7 +24,9 @@ from cordriver.metrics.protocols import (
     NUSCENES_LIDAR_OFFSET_M,
     PROTOCOLS,
     UNIAD,
+    UNIAD_V2,
     VAD,
+    VAD_LIDARSEG,
     Protocol,
     get_protocol,
 )
@@ -44,7 +46,9 @@ __all__ = [
     "PROTOCOLS",
     "Protocol",
     "UNIAD",
+    "UNIAD_V2",
     "VAD",
+    "VAD_LIDARSEG",
     "category_code",
     "evaluate",
     "get_protocol",

@@ -537,7 +537,16 @@ def _to_working_frame(batch: OpenLoopBatch, protocol: Protocol, pred: np.ndarray
     boxes[..., 2] += np.pi / 2
     t0[..., :2] = axes(t0[..., :2])
     t0[..., 2] += np.pi / 2
-    return _Frame(axes(pred), axes(gt), boxes, t0, axes(bpts) if len(bpts) else bpts)
+    pred, gt = axes(pred), axes(gt)
+    bpts = axes(bpts) if len(bpts) else bpts
+    if protocol.raster_flip_y:
+        # VAD's image rows run against y: draw the mirrored world (t0 stays unmirrored for the
+        # range filter); footprint_cells mirrors the lattice the way VAD indexes it
+        pred, gt = pred * [1.0, -1.0], gt * [1.0, -1.0]
+        boxes[..., 1] *= -1.0
+        boxes[..., 2] *= -1.0
+        bpts = bpts * [1.0, -1.0] if len(bpts) else bpts
+    return _Frame(pred, gt, boxes, t0, bpts)
 
 
 def _obstacle_mask(batch: OpenLoopBatch, protocol: Protocol, frame: _Frame) -> np.ndarray:
@@ -618,6 +627,9 @@ def footprint_cells(
         c, s = np.ones((b, t)), np.zeros((b, t))
         if protocol.working_frame == "lidar":
             ox, oy = -oy, ox
+        if protocol.raster_flip_y:
+            # VAD: row = G - y/dx - rr, i.e. floor(-y/dx) + (G - rr) in the mirrored frame
+            oy = protocol.grid_size + 2 * ratio - oy
     p = xy.astype(f)
     # trunc(p/dx + q) with integer q equals floor(p/dx) + q wherever the result is >= 0, and
     # both clip to 0 below: the per-step base cell is shared by every lattice sample
@@ -733,13 +745,23 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     finite_pred = np.isfinite(batch.pred_xy).all((1, 2))
     if batch.pred_yaw is not None:
         finite_pred &= ~np.isinf(batch.pred_yaw).any(1)
-    valid = full & finite_pred
-    reason = tuple(
-        "" if v else ("incomplete_future" if not f else "nonfinite_prediction")
-        for v, f in zip(valid, full, strict=True)
-    )
+    masking = protocol.incomplete_future == "mask_steps"
+    # masked: steps without a logged future in a counted sample (UniAD's ignore-filled frames)
+    if masking:
+        valid = finite_pred
+        masked = valid[:, None] & ~batch.gt_valid
+        reason = tuple("" if v else "nonfinite_prediction" for v in valid)
+    else:
+        valid = full & finite_pred
+        masked = np.zeros_like(batch.gt_valid)
+        reason = tuple(
+            "" if v else ("incomplete_future" if not f else "nonfinite_prediction")
+            for v, f in zip(valid, full, strict=True)
+        )
     pred = np.where(valid[:, None, None], batch.pred_xy, 0.0)
     gt = np.where(valid[:, None, None], np.nan_to_num(batch.gt_xy), 0.0)
+    if masking:
+        gt = np.where(masked[..., None], 0.0, gt)  # UniAD's GT is zero where its mask is 0
     frame = _to_working_frame(batch, protocol, pred, gt)
     on = _obstacle_mask(batch, protocol, frame)
 
@@ -748,6 +770,7 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     f = np.float32 if (protocol.float32 and protocol.geometry == "raster") else np.float64
     diff = pred.astype(f) - gt.astype(f)
     l2_step = np.sqrt((diff * diff).sum(-1)).astype(np.float64)
+    l2_step[masked] = 0.0  # the masked steps add 0 (UniAD multiplies by its mask)
     if protocol.l2_reduce == "mean":
         l2 = np.stack([l2_step[:, :n].astype(f).mean(1) for n in HORIZON_STEPS], 1).astype(np.float64)
     else:
@@ -758,6 +781,8 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     if protocol.agent_size == "t0":
         boxes = boxes.copy()
         boxes[..., 3:5] = frame.t0[:, :, None, 3:5]
+    if protocol.agent_swap_length_width:
+        boxes = boxes[..., [0, 1, 2, 4, 3]]
     boxes = np.where(on[..., None], boxes, 0.0)
     if protocol.geometry == "raster":
         lattice = footprint_lattice(protocol)
@@ -808,6 +833,8 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     pa, ga, pc, gc = agent[:, 0], agent[:, 1], curb[:, 0], curb[:, 1]
     keep = valid[:, None]
     pa, ga, pc, gc = pa & keep, ga & keep, pc & keep, gc & keep
+    # a masked step is filled with the ignore value: both trajectories "collide", nothing counts
+    pa, ga, pc, gc = pa | masked, ga | masked, pc | masked, gc | masked
     hit_a = pa & ~ga if protocol.exclude_gt_collisions else pa
     hit_c = pc & ~gc if protocol.exclude_gt_collisions else pc
     red = protocol.collision_reduce

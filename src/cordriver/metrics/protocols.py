@@ -6,15 +6,19 @@ how per-step flags become a per-sample value per horizon. Each quirk of the offi
 one named field with its source, so a preset can be changed one quirk at a time
 (``dataclasses.replace(CORDRIVER, obstacle_categories=None)``).
 
-Presets (``../shared/metrics-protocol.md`` is the specification of B and C):
+Presets (``../shared/metrics-protocol.md`` specifies B and C, ``metrics-protocol-vad-uniad.md``
+VAD [V] and UniAD [U]):
 
 * :data:`BEVPLANNER` -- variant B, BEV-Planner's ``metric_stp3.py`` and data pipeline.
 * :data:`CORDRIVER` -- variant C, the metric CorDriver's code actually ran (``metric_bp.py``).
 * :data:`CORDRIVER_LIDARSEG` -- variant C with category ids read as lidarseg indices (Q1's
   intended reading).
-* :data:`VAD` -- the C pipeline with VAD's original metric: 0.5 m grid, no footprint rotation,
-  L2 and collision averaged over the steps up to the horizon.
-* :data:`UNIAD` -- as :data:`VAD`, but L2 and collision taken at the horizon step.
+* :data:`VAD` -- VAD's official metric (``metric_stp3.py``, the C data pipeline): 0.5 m grid,
+  no footprint rotation, L2 and collision averaged over the steps up to the horizon;
+  :data:`VAD_LIDARSEG` with the lidarseg reading of the id table.
+* :data:`UNIAD` -- UniAD's official metric (v1.0, the paper's code): vehicles of every future
+  keyframe, values at the horizon step, all samples in the denominator; :data:`UNIAD_V2` with
+  the v2.0 data path (box length and width swapped).
 * :data:`EXACT` -- ours: continuous geometry, the true footprint at the logged or predicted
   heading, all agent categories, curb polylines as given.
 
@@ -149,7 +153,8 @@ class Protocol:
 
     Lengths are metres in the protocol's working frame; "step" is one 0.5 s keyframe.
     Fields marked [B] / [C] cite the variant of ``metrics-protocol.md`` they reproduce and
-    the quirk number (Qn) they implement.
+    the quirk number (Qn) they implement; [V] / [U] / [U2] cite VAD, UniAD v1.0 and UniAD
+    v2.0 in ``metrics-protocol-vad-uniad.md`` (quirks Vn, Un).
     """
 
     name: str
@@ -180,8 +185,11 @@ class Protocol:
     # carries point counts (``agent_num_lidar_points``); ScenarioNet's nuScenes pickles do not,
     # so on them every agent passes. B's lidar+radar > 0 rule is handled the same way.
     min_lidar_points: int = 0
-    # Agent vertex to cell: "round": round((c - bx + dx/2)/dx) [C]; "trunc": trunc((c - bx)/dx) [B] (Q9).
+    # Agent vertex to cell: "round": round((c - bx + dx/2)/dx) [C, V, U]; "trunc": trunc((c - bx)/dx) [B] (Q9).
     agent_vertex_rule: Literal["round", "trunc"] = "trunc"
+    # Box length along the heading (False) or across it (True): UniAD v2.0's converter stores
+    # [w, l, h] and mmdet3d 1.0 reads size[0] along the heading, turning boxes by 90 deg [U2] (U5).
+    agent_swap_length_width: bool = False
 
     # Road boundaries (section 9). "official": each polyline clipped to the map patch and every
     # piece inside resampled to map_points_per_piece equidistant points (Q10, Q12); pieces of
@@ -196,12 +204,22 @@ class Protocol:
     cell_m: float = 0.1
     # Pixel arithmetic in float32 as the official tensors (Q8); False computes it in float64.
     float32: bool = True
+    # Image rows run against the working frame's y axis [V]: VAD draws obstacles at (x, -y) and
+    # looks the ego up at row = G - y/dx - rr, so its forward position snaps up to the next cell
+    # (ceil) where UniAD's (no flip, row = y/dx + rr) snaps down (floor); protocol file, sec. 2.1
+    # / 3.2. Only for the unrotated footprint (rotate_footprint=False).
+    raster_flip_y: bool = False
 
     # Aggregation (sections 3, 10). "max": cumulative, any counted collision up to the horizon
     # [B, C]; "mean": mean over steps up to the horizon (VAD); "at": at the horizon step (UniAD).
     collision_reduce: Literal["max", "mean", "at"] = "max"
     l2_reduce: Literal["mean", "at"] = "mean"  # "mean": VAD/ST-P3 style [B, C]; "at": UniAD style
     exclude_gt_collisions: bool = True  # hit = pred AND NOT gt per step (Q13)
+    # Samples whose logged future is shorter than 6 steps: "invalid" leaves them out of the
+    # means [B, C, V]; "mask_steps" counts them [U] (U2: UniAD divides by all samples): the
+    # missing steps add 0 to L2 and are never counted as collisions (UniAD fills those frames
+    # with its ignore value, so the GT "collides" there and every flag of the step is set).
+    incomplete_future: Literal["invalid", "mask_steps"] = "invalid"
 
     # Exact protocol only: heading of a prediction without explicit yaw is the motion direction
     # of the central difference; displacements shorter than this keep the previous heading, and
@@ -235,6 +253,14 @@ class Protocol:
         if not (self.cell_m > 0 and self.grid_max_m > self.grid_min_m):
             raise ValueError(
                 f"Protocol {self.name}: bad grid [{self.grid_min_m}, {self.grid_max_m}) / {self.cell_m}"
+            )
+        if self.incomplete_future not in ("invalid", "mask_steps"):
+            raise ValueError(
+                f"Protocol.incomplete_future must be 'invalid' or 'mask_steps', got {self.incomplete_future!r}"
+            )
+        if self.raster_flip_y and (self.rotate_footprint or self.geometry != "raster"):
+            raise ValueError(
+                f"Protocol {self.name}: raster_flip_y needs geometry='raster', rotate_footprint=False"
             )
         if self.map_points_per_piece < 2:
             raise ValueError(f"Protocol.map_points_per_piece must be >= 2, got {self.map_points_per_piece}")
@@ -278,18 +304,56 @@ CORDRIVER_LIDARSEG = replace(
 VAD = replace(
     CORDRIVER,
     name="vad",
-    cell_m=0.5,  # VAD's metric_stp3.py: [-50, 50, 0.5] grid
-    rotate_footprint=False,  # VAD's original metric does not rotate the footprint
-    collision_reduce="mean",
+    cell_m=0.5,  # metric_stp3.py: [-50, 50, 0.5] grid
+    rotate_footprint=False,  # the footprint always points straight ahead (+y, LiDAR forward)
+    raster_flip_y=True,  # image rows flipped: the ego's forward position snaps up
+    collision_reduce="mean",  # plan_obj_box_col_{h}s: mean over steps 1..2h
 )
-"""VAD's metric on the CorDriver data pipeline: 0.5 m grid, no rotation, means over steps.
+"""VAD's official metric (hustvl/VAD @ 1688c4b, ``metric_stp3.py`` via ``VAD.py``), on VAD's data
+pipeline (which CorDriver's reuses): t0 agents with >= 1 lidar point inside +-15 / +-30 m, the
+category-id bug (V1 = Q1), t0 sizes, 0.5 m grid, unrotated footprint, L2 and collision averaged
+over the steps up to the horizon. Flag-exact on the VAD golden cases.
 
-VAD reports no curb metric; CCR under this preset uses the same reductions. Not verified
-against official outputs (no golden data).
+VAD reports no curb metric; CCR under this preset uses the same grid and reductions.
 """
 
-UNIAD = replace(VAD, name="uniad", collision_reduce="at", l2_reduce="at")
-"""UniAD-style reductions (value at the horizon step) on the :data:`VAD` geometry. Not verified."""
+VAD_LIDARSEG = replace(VAD, name="vad_lidarseg", obstacle_categories=CORDRIVER_LIDARSEG_CATEGORIES)
+""":data:`VAD` with the category ids read as lidarseg indices (golden reading
+``vad_lidarseg_categories``): every detection class except barrier and traffic cone."""
+
+# UniAD (GenerateOccFlowLabels, only_vehicle=True): NameMapping to the 10 detection classes,
+# then vehicles only -- car, bus, construction_vehicle, bicycle, motorcycle, truck, trailer (U1);
+# the same set as variant B's labels {0,1,2,3,4,6,7}.
+UNIAD_CATEGORIES = frozenset(
+    n
+    for n, c in NUSCENES_DETECTION_CLASS.items()
+    if c in {"car", "bus", "construction_vehicle", "bicycle", "motorcycle", "truck", "trailer"}
+)
+
+UNIAD = replace(
+    VAD,
+    name="uniad",
+    # Obstacles: every vehicle annotation of each future keyframe with its own box; no t0 set,
+    # no range, lidar-point or visibility filter (protocol file sec. 3.3, U1).
+    obstacle_categories=UNIAD_CATEGORIES,
+    agent_size="per_step",
+    agent_t0_range_m=None,
+    min_lidar_points=0,
+    raster_flip_y=False,  # rows follow +y: the forward position snaps down (sec. 3.2)
+    collision_reduce="at",  # planning_evaluation_strategy "uniad": the value at step 2h (U4)
+    l2_reduce="at",
+    incomplete_future="mask_steps",  # all samples in the denominator (U2)
+)
+"""UniAD's official metric (OpenDriveLab/UniAD @ 532fc33, branch main = v1.0, the paper's code:
+``planning_metrics.py`` with the occupancy of ``occflow_label.py``). Differences from
+:data:`VAD`, each a field: ``obstacle_categories`` (vehicles only), ``agent_size`` (each
+keyframe's box), no ``agent_t0_range_m`` / ``min_lidar_points`` (objects appearing after t0
+count), ``raster_flip_y`` (ego snapping), ``collision_reduce`` / ``l2_reduce`` (at the step),
+``incomplete_future`` (all-samples denominator). Flag-exact on the UniAD golden cases."""
+
+UNIAD_V2 = replace(UNIAD, name="uniad_v2", agent_swap_length_width=True)
+"""UniAD's v2.0 branch (@ dd161b2, the repository's default): the same metric files, but its data
+path swaps box length and width in the obstacle raster (U5). Flag-exact on its golden reading."""
 
 EXACT = Protocol(
     name="exact",
@@ -307,7 +371,7 @@ EXACT = Protocol(
 with every agent box and intersection with curb polylines; no grid, no category filter."""
 
 PROTOCOLS: dict[str, Protocol] = {
-    p.name: p for p in (BEVPLANNER, CORDRIVER, CORDRIVER_LIDARSEG, VAD, UNIAD, EXACT)
+    p.name: p for p in (BEVPLANNER, CORDRIVER, CORDRIVER_LIDARSEG, VAD, VAD_LIDARSEG, UNIAD, UNIAD_V2, EXACT)
 }
 
 
@@ -341,6 +405,9 @@ __all__ = [
     "Protocol",
     "STEP_S",
     "UNIAD",
+    "UNIAD_CATEGORIES",
+    "UNIAD_V2",
     "VAD",
+    "VAD_LIDARSEG",
     "get_protocol",
 ]
