@@ -584,3 +584,76 @@ def test_objects_appearing_after_t0_count_for_uniad_from_every_source(source, re
     wide = replace(UNIAD, grid_min_m=-150.0, grid_max_m=150.0)  # synthetic traffic enters ~80 m out
     r = evaluate(OpenLoopBatch.from_samples([s], pred, np.zeros((1, 6))), wide)
     assert r.pred_agent[0, k]
+
+
+# --------------------------------------------------------------------------------------------
+# exact: each sample's own vehicle
+# --------------------------------------------------------------------------------------------
+
+WAYMO_LIKE = [
+    5.286,
+    2.332,
+    0.0,
+]  # [length, width, centre offset]: Waymo ego, reference point at the box centre
+
+
+def test_exact_uses_each_samples_own_vehicle():
+    # thin obstacles ahead (x 3.0 ... 3.2), behind (x -2.0 ... -1.2) and beside (y 1.0 ... 1.2)
+    # of a static ego: the nuScenes ego (rear -0.556, front 3.528, half width 0.925 about the
+    # rear axle) reaches only the first; a 5.286 x 2.332 m ego about its centre
+    # (+-2.643, +-1.166) only the other two
+    obstacles = [
+        ([3.1, 0.0, 0.0, 0.2, 1.0], "vehicle.car"),
+        ([-1.6, 0.0, 0.0, 0.8, 1.0], "vehicle.car"),
+        ([0.0, 1.1, 0.0, 1.0, 0.2], "vehicle.car"),
+    ]
+    still = np.zeros((6, 2))
+    far = np.full((6, 2), 40.0)
+    cases = [_case(still, far, [o]) for o in obstacles]
+    nus = evaluate(OpenLoopBatch.from_arrays(cases), EXACT).pred_agent[:, 0].tolist()
+    own = [dict(c, ego_dims=np.array(WAYMO_LIKE)) for c in cases]
+    waymo = evaluate(OpenLoopBatch.from_arrays(own), EXACT).pred_agent[:, 0].tolist()
+    assert nus == [True, False, False]
+    assert waymo == [False, True, True]
+    # mixed batch: a case without dimensions falls back to the nuScenes ego
+    mixed = evaluate(OpenLoopBatch.from_arrays([own[0], cases[0]]), EXACT).pred_agent[:, 0].tolist()
+    assert mixed == [False, True]
+    # the official protocols keep their fixed footprints
+    for protocol in (BEVPLANNER, CORDRIVER, VAD, UNIAD):
+        a = evaluate(OpenLoopBatch.from_arrays(cases), protocol)
+        b = evaluate(OpenLoopBatch.from_arrays(own), protocol)
+        assert np.array_equal(a.pred_agent, b.pred_agent) and np.array_equal(a.gt_agent, b.gt_agent)
+    with pytest.raises(ValueError, match="footprint_from_batch"):
+        replace(CORDRIVER, footprint_from_batch=True)
+    with pytest.raises(InputError, match="ego_dims"):
+        OpenLoopBatch.from_arrays([dict(cases[0], ego_dims=np.array([0.0, 2.0, 0.0]))])
+
+
+def test_exact_footprint_of_real_samples_comes_from_their_source(real_batch):
+    import warnings
+
+    from conftest import require_data_dir
+
+    from cordriver.errors import DataQualityWarning
+    from cordriver.metrics.openloop import footprint_extents
+    from cordriver.scene import iter_samples
+    from cordriver.sources.scenarionet import load_scenes
+
+    samples, batch = real_batch
+    # nuScenes: the Renault Zoe, exactly the preset's fixed footprint, so nothing changes
+    np.testing.assert_array_equal(
+        footprint_extents(batch, EXACT)[0],
+        [EXACT.footprint_rear_m, EXACT.footprint_front_m, EXACT.footprint_half_width_m],
+    )
+    a, b = evaluate(batch, EXACT), evaluate(replace(batch, ego_dims=None), EXACT)
+    assert np.array_equal(a.pred_agent, b.pred_agent) and np.array_equal(a.gt_curb, b.gt_curb)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataQualityWarning)
+        scene = load_scenes(require_data_dir("waymo-scenarionet"))[0]
+    waymo = list(iter_samples(scene, full_future_only=True))[:5]
+    wb = OpenLoopBatch.from_samples(waymo, np.stack([s.ego_future[:, :2] for s in waymo]))
+    v = scene.vehicle
+    assert v.center_offset_m == 0.0 and v.length_m > 4.5  # the logged ego box, about its centre
+    np.testing.assert_allclose(
+        footprint_extents(wb, EXACT), [[-v.length_m / 2, v.length_m / 2, v.width_m / 2]] * 5
+    )

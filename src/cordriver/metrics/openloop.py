@@ -88,6 +88,10 @@ class OpenLoopBatch:
             vehicle's x axis. Protocols in the LiDAR frame (``cordriver``, ``vad``, ``uniad``)
             move the origin there. 0 when the inputs are already about the protocol's reference
             point (the golden cases); :data:`NUSCENES_LIDAR_OFFSET_M` for nuScenes samples.
+        ego_dims: ``(B, 3)`` float64 ``[length_m, width_m, center_offset_m]`` of each sample's
+            ego vehicle (footprint centre ``center_offset_m`` ahead of the reference point), NaN
+            rows where unknown, or ``None``. Protocols with ``footprint_from_batch`` (``exact``)
+            use it; the official ones keep their fixed footprints.
     """
 
     pred_xy: np.ndarray
@@ -106,6 +110,7 @@ class OpenLoopBatch:
     agent_num_lidar_points: np.ndarray | None = None
     sample_ids: tuple[str, ...] = ()
     lidar_offset_m: float = 0.0
+    ego_dims: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -140,6 +145,8 @@ class OpenLoopBatch:
                 expected[name] = (b, NUM_STEPS)
         if self.agent_num_lidar_points is not None:
             expected["agent_num_lidar_points"] = (b, a)
+        if self.ego_dims is not None:
+            expected["ego_dims"] = (b, 3)
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
             if got != shape:
@@ -155,6 +162,12 @@ class OpenLoopBatch:
             raise InputError("OpenLoopBatch.boundary_sample_offsets: must rise from 0 to the number of lines")
         if self.sample_ids and len(self.sample_ids) != b:
             raise InputError(f"OpenLoopBatch.sample_ids: expected {b} ids, got {len(self.sample_ids)}")
+        if self.ego_dims is not None:
+            known = np.isfinite(self.ego_dims).all(1)
+            if np.any(self.ego_dims[known, :2] <= 0):
+                raise InputError(
+                    f"OpenLoopBatch.ego_dims: length and width must be positive, got {self.ego_dims[known]}"
+                )
         if not math.isfinite(self.lidar_offset_m):
             raise InputError(f"OpenLoopBatch.lidar_offset_m must be finite, got {self.lidar_offset_m}")
 
@@ -183,7 +196,8 @@ class OpenLoopBatch:
         ``(A_i,)`` nuScenes names (or int :class:`AgentCategory`), ``agent_t0`` ``(A_i, 5)``, and
         ``boundaries`` as a list of ``(K, 2)`` arrays or a padded ``(N, K, 2)`` array with
         ``boundary_counts``. Optional: ``gt_yaw``, ``pred_yaw`` ``(6,)``, ``agent_valid_t0``
-        ``(A_i,)``, ``agent_num_lidar_points`` ``(A_i,)``, ``sample_id``.
+        ``(A_i,)``, ``agent_num_lidar_points`` ``(A_i,)``, ``ego_dims`` ``(3,)`` ``[length_m,
+        width_m, center_offset_m]``, ``sample_id``.
 
         Raises:
             InputError: a wrong shape; the message names the case and the key.
@@ -285,6 +299,7 @@ class OpenLoopBatch:
             agent_num_lidar_points=points,
             sample_ids=sb.sample_ids,
             lidar_offset_m=float(lidar_offset_m),
+            ego_dims=np.asarray(sb.ego_dims, np.float64),
         )
 
 
@@ -331,6 +346,7 @@ def _case_arrays(c: dict) -> dict:
         lines = [np.asarray(x, np.float64).reshape(-1, 2) for x in bnd]
     valid_t0 = np.asarray(c.get("agent_valid_t0", np.ones(a, bool)), bool).reshape(a)
     pts = c.get("agent_num_lidar_points")
+    dims = c.get("ego_dims")
     return dict(
         pred=pred,
         gt=gt,
@@ -345,6 +361,7 @@ def _case_arrays(c: dict) -> dict:
         valid_t0=valid_t0,
         category=codes,
         lidar_points=None if pts is None else np.asarray(pts, np.int64).reshape(a),
+        ego_dims=None if dims is None else np.asarray(dims, np.float64).reshape(3),
         lines=lines,
         sample_id=str(c.get("sample_id", c.get("file", ""))),
     )
@@ -363,6 +380,8 @@ def _stack(parts: list[dict], lidar_offset_m: float) -> OpenLoopBatch:
     gt_yaw = np.full((b, NUM_STEPS), np.nan)
     pred_yaw = np.full((b, NUM_STEPS), np.nan)
     have_pred_yaw = False
+    have_dims = any(p.get("ego_dims") is not None for p in parts)
+    dims = np.full((b, 3), np.nan) if have_dims else None
     lines: list[np.ndarray] = []
     sample_off = [0]
     for i, p in enumerate(parts):
@@ -381,6 +400,8 @@ def _stack(parts: list[dict], lidar_offset_m: float) -> OpenLoopBatch:
         if p["pred_yaw"] is not None:
             pred_yaw[i] = p["pred_yaw"]
             have_pred_yaw = True
+        if dims is not None and p.get("ego_dims") is not None:
+            dims[i] = p["ego_dims"]
         good = [np.asarray(x, np.float64).reshape(-1, 2) for x in p["lines"] if len(x) >= 2]
         lines.extend(good)
         sample_off.append(len(lines))
@@ -403,6 +424,7 @@ def _stack(parts: list[dict], lidar_offset_m: float) -> OpenLoopBatch:
         agent_num_lidar_points=npts,
         sample_ids=tuple(p["sample_id"] for p in parts),
         lidar_offset_m=float(lidar_offset_m),
+        ego_dims=dims,
     )
 
 
@@ -706,10 +728,27 @@ def _prepare_boundaries(batch: OpenLoopBatch, protocol: Protocol, frame: _Frame)
     )
 
 
-def _exact_footprint_corners(xy: np.ndarray, heading: np.ndarray, protocol: Protocol):
-    r, fr, hw = protocol.footprint_rear_m, protocol.footprint_front_m, protocol.footprint_half_width_m
-    lx = np.array([fr, r, r, fr])
-    ly = np.array([hw, hw, -hw, -hw])
+def footprint_extents(batch: OpenLoopBatch, protocol: Protocol) -> np.ndarray:
+    """Footprint ``[rear_m, front_m, half_width_m]`` per sample, ``(B, 3)``, about the trajectory point.
+
+    The protocol's fixed footprint, or with ``footprint_from_batch`` each sample's own vehicle
+    (``batch.ego_dims``) where the batch knows it.
+    """
+    fixed = [protocol.footprint_rear_m, protocol.footprint_front_m, protocol.footprint_half_width_m]
+    out = np.tile(np.asarray(fixed, np.float64), (batch.num_samples, 1))
+    if protocol.footprint_from_batch and batch.ego_dims is not None:
+        d = batch.ego_dims
+        known = np.isfinite(d).all(1)
+        own = np.stack([d[:, 2] - d[:, 0] / 2, d[:, 2] + d[:, 0] / 2, d[:, 1] / 2], -1)
+        out[known] = own[known]
+    return out
+
+
+def _exact_footprint_corners(xy: np.ndarray, heading: np.ndarray, extents: np.ndarray):
+    """Corners ``(B, T, 4)`` x and y of footprints with per-sample ``extents`` ``(B, 3)``."""
+    r, fr, hw = (extents[:, k, None, None] for k in range(3))
+    lx = np.concatenate([fr, r, r, fr], -1)
+    ly = np.concatenate([hw, hw, -hw, -hw], -1)
     c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
     return xy[..., 0:1] + c * lx - s * ly, xy[..., 1:2] + s * lx + c * ly
 
@@ -815,8 +854,9 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
         gh = _motion_heading(
             frame.gt, batch.gt_yaw, protocol.exact_min_motion_m, protocol.initial_heading_rad
         )
-        px, py = _exact_footprint_corners(frame.pred, ph, protocol)
-        gx, gy = _exact_footprint_corners(frame.gt, gh, protocol)
+        extents = footprint_extents(batch, protocol)
+        px, py = _exact_footprint_corners(frame.pred, ph, extents)
+        gx, gy = _exact_footprint_corners(frame.gt, gh, extents)
         ax = np.zeros(boxes.shape[:-1] + (4,))
         ay = np.zeros_like(ax)
         ax[on], ay[on] = _box_corners(boxes[on], np.float64)
@@ -992,6 +1032,7 @@ __all__ = [
     "category_code",
     "evaluate",
     "footprint_cells",
+    "footprint_extents",
     "footprint_lattice",
     "per_sample_values",
     "protocol_headings",

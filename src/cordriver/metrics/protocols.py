@@ -169,6 +169,10 @@ class Protocol:
     footprint_rear_m: float = -0.556207  # [B] -L/2 + 0.5 + 0.985793; [C] -1.542
     footprint_front_m: float = 3.527793  # [B] +L/2 + 0.5 + 0.985793; [C] +2.542
     footprint_half_width_m: float = 0.925  # W/2 with W = 1.85 (both)
+    # Use each sample's own vehicle (OpenLoopBatch.ego_dims: Waymo / nuPlan logs carry the ego's
+    # size) instead of the fields above, which stay the fallback where a batch has none.
+    # Ours (exact) only: the official protocols fix the nuScenes Renault Zoe.
+    footprint_from_batch: bool = False
 
     # Heading rule (section 6, Q5): atan2 of the step displacement when it is at least
     # heading_min_step_m long, otherwise "zero" (reset to straight ahead) [B] or "previous" [C].
@@ -262,6 +266,8 @@ class Protocol:
             raise ValueError(
                 f"Protocol {self.name}: raster_flip_y needs geometry='raster', rotate_footprint=False"
             )
+        if self.footprint_from_batch and self.geometry != "exact":
+            raise ValueError(f"Protocol {self.name}: footprint_from_batch needs geometry='exact'")
         if self.map_points_per_piece < 2:
             raise ValueError(f"Protocol.map_points_per_piece must be >= 2, got {self.map_points_per_piece}")
 
@@ -362,13 +368,16 @@ EXACT = Protocol(
     footprint_rear_m=-NUSCENES_EGO.rear_overhang_m,
     footprint_front_m=NUSCENES_EGO.length_m - NUSCENES_EGO.rear_overhang_m,
     footprint_half_width_m=NUSCENES_EGO.width_m / 2,
+    footprint_from_batch=True,  # each sample's own vehicle; the nuScenes ego where unknown
     obstacle_categories=None,
     agent_size="per_step",
     min_lidar_points=0,
     map_mode="raw",  # curb polylines as the map gives them
 )
-"""Ours: the nuScenes ego rectangle at the logged (GT) or predicted heading, polygon overlap
-with every agent box and intersection with curb polylines; no grid, no category filter."""
+"""Ours: each sample's own ego rectangle (``Sample.vehicle``: the Renault Zoe on nuScenes, the
+logged ego box on Waymo / nuPlan; the nuScenes ego where a batch has no dimensions) at the
+logged (GT) or predicted heading, polygon overlap with every agent box and intersection with
+curb polylines; no grid, no category filter."""
 
 PROTOCOLS: dict[str, Protocol] = {
     p.name: p for p in (BEVPLANNER, CORDRIVER, CORDRIVER_LIDARSEG, VAD, VAD_LIDARSEG, UNIAD, UNIAD_V2, EXACT)
