@@ -17,24 +17,18 @@ import pyarrow.parquet as pq
 import pytest
 from _corridor_scenes import make_scene, write_scenarios
 
-from cordriver.corridor.annotate import (
-    FORMAT_VERSION,
-    annotate_scene,
-    annotate_to_file,
-    corridor_from_local,
-    load_annotations,
-    parts_dir_for,
-    sample_config,
-    summary_path_for,
-)
+from cordriver.corridor.annotate import annotate_scene, corridor_from_local, sample_config
 from cordriver.corridor.mer import MerStatus
 from cordriver.corridor.obstacles import OFFICIAL, PAPER, sample_obstacles
 from cordriver.corridor.reference import max_empty_rectangle_reference
+from cordriver.corridor.store import FORMAT_VERSION, load_annotations
 from cordriver.errors import InputError, SourceReadError
 from cordriver.geometry import local_from_global_points
+from cordriver.jobs.annotate import annotate_to_file, parts_dir_for, summary_path_for
 from cordriver.scene import iter_samples
 
 REPO = Path(__file__).resolve().parents[1]
+MANIFESTS = "*.manifest.json"
 
 
 def points_strictly_inside_box(points: np.ndarray, box: np.ndarray, tol: float = 1e-7) -> np.ndarray:
@@ -253,13 +247,13 @@ def test_kill_and_resume_equals_clean_run(tmp_path):
     )
     parts = parts_dir_for(out)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and proc.poll() is None and len(list(parts.glob("*.parquet"))) < 2:
+    while time.monotonic() < deadline and proc.poll() is None and len(list(parts.glob(MANIFESTS))) < 2:
         time.sleep(0.005)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = len(list(parts.glob("*.parquet")))
+    done = len(list(parts.glob(MANIFESTS)))  # a shard is finished when its manifest is written
     assert not out.exists() and 2 <= done < 10, (
-        f"the kill came too late ({done} parts, output exists: {out.exists()})"
+        f"the kill came too late ({done} finished shards, output exists: {out.exists()})"
     )
     summary = annotate_to_file(paths, out, PAPER, resume=True)
     assert summary.data["num_skipped"] == done and summary.data["num_annotated_this_run"] == 10 - done

@@ -111,7 +111,8 @@ def test_bad_shapes_and_layouts():
 
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
-    from cordriver.corridor.annotate import annotate_to_file, load_annotations
+    from cordriver.corridor.store import load_annotations
+    from cordriver.jobs import annotate_to_file
 
     root = tmp_path_factory.mktemp("vad")
     truth = write_nuscenes_mini(root / "nuscenes")
@@ -271,6 +272,6 @@ def test_annotate_cli_with_nuscenes_source(pipeline, tmp_path):
         ]
     )
     assert code == 0
-    from cordriver.corridor.annotate import load_annotations
+    from cordriver.corridor.store import load_annotations
 
     assert set(load_annotations(out).token) == set(truth.scenes["scene-0103"].sample_tokens)

@@ -96,7 +96,8 @@ def test_stale_or_foreign_caches_are_refused(cache_dir, tmp_path):
 
 
 def test_corridor_targets_from_a_file_and_on_the_fly(tmp_path):
-    from cordriver.corridor import annotate_to_file, load_annotations
+    from cordriver.corridor import load_annotations
+    from cordriver.jobs import annotate_to_file
 
     scene = generate_scene(4)
     ann = tmp_path / "ann.parquet"

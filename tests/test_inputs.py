@@ -47,7 +47,7 @@ def test_read_inputs_reports_each_bad_file_and_goes_on(mixed_dir):
     assert "not a readable pickle" in truncated.error and truncated.key.endswith("b_truncated.pkl")
     assert "not a readable pickle" in text.error
     assert "not a readable pickle" in readme.error
-    assert nope.key == str(missing) and "no such file" in nope.error
+    assert nope.key == str(missing.resolve()) and nope.error == "file not found"
     assert synthetic.key == "scene:synthetic-00003" == f"scene:{synthetic.scene.scene_id}"
 
 
@@ -70,7 +70,7 @@ def test_expand_inputs_reads_nothing_and_refs_pickle(mixed_dir):
     refs = expand_inputs([mixed_dir, "synthetic:2:5", scene, "missing.pkl"])
     assert [type(r) for r in refs] == [ScenarioNetFile] * 3 + [SyntheticSeed] * 2 + [
         InMemoryScene,
-        UnreadableInput,
+        ScenarioNetFile,
     ]
     assert [r.key for r in refs[3:6]] == [
         "scene:synthetic-00005",
@@ -79,6 +79,10 @@ def test_expand_inputs_reads_nothing_and_refs_pickle(mixed_dir):
     ]
     assert pickle.loads(pickle.dumps(refs[:5])) == refs[:5]
     assert expand_inputs(refs[3]) == [refs[3]]
+    assert expand_inputs(str(mixed_dir / "*.txt")) == [ScenarioNetFile(str(mixed_dir / "README.txt"))]
+    assert expand_inputs(str(mixed_dir / "*.none")) == [
+        UnreadableInput(str(mixed_dir / "*.none"), "no such file, directory or glob match")
+    ]
 
 
 @pytest.mark.parametrize("spec", ["synthetic:x", "synthetic:0", "synthetic:2:-1", "synthetic:1:2:3"])

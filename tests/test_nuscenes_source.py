@@ -275,12 +275,12 @@ def test_broken_files_are_reported(tmp_path):
 def test_cli_arguments_front_end(tiny):
     import argparse
 
-    from cordriver.sources.nuscenes import add_cli_arguments, scenes_from_cli_args
+    from cordriver.cli._nuscenes import add_nuscenes_arguments, nuscenes_scenes_from_args
 
     parser = argparse.ArgumentParser()
     parser.add_argument("inputs", nargs="*")
-    add_cli_arguments(parser)
-    assert scenes_from_cli_args(parser.parse_args(["a.pkl"])) is None
+    add_nuscenes_arguments(parser)
+    assert nuscenes_scenes_from_args(parser.parse_args(["a.pkl"])) is None
     args = parser.parse_args(
         [
             "--source",
@@ -295,10 +295,10 @@ def test_cli_arguments_front_end(tiny):
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataQualityWarning)
-        assert [s.scene_id for s in scenes_from_cli_args(args)] == ["scene-0103"]
+        assert [s.scene_id for s in nuscenes_scenes_from_args(args)] == ["scene-0103"]
     with pytest.raises(InputError, match="needs --dataroot"):
-        scenes_from_cli_args(parser.parse_args(["--source", "nuscenes"]))
+        nuscenes_scenes_from_args(parser.parse_args(["--source", "nuscenes"]))
     with pytest.raises(InputError, match="do not give INPUT files"):
-        scenes_from_cli_args(
+        nuscenes_scenes_from_args(
             parser.parse_args(["x.pkl", "--source", "nuscenes", "--dataroot", str(tiny.dataroot)])
         )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import glob
 import sys
 from pathlib import Path
 
@@ -10,44 +9,24 @@ from cordriver.cli._common import err
 from cordriver.errors import CordriverError
 
 
-def expand_inputs(inputs: list[str]) -> list:
-    """Files (folders and globs expanded) and in-memory scenes for ``synthetic:N[:SEED]``.
-
-    An input that names nothing is passed on as it is, so that the run reports it as a
-    failed input and goes on with the others.
-    """
-    from cordriver.cli._common import read_scenes
-    from cordriver.sources.scenarionet import expand_paths
-
-    out: list = []
-    for item in inputs:
-        if item.startswith("synthetic"):
-            out.extend(read_scenes([item]))
-            continue
-        p = Path(item)
-        if p.is_file() or (not p.exists() and not glob.has_magic(item)):
-            out.append(item)
-            continue
-        try:
-            out.extend(expand_paths([item]))
-        except CordriverError:
-            out.append(item)
-    return out
-
-
 def run(args) -> int:
     from tqdm import tqdm
 
-    from cordriver.corridor.annotate import annotate_to_file
+    from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
-    from cordriver.sources.nuscenes import scenes_from_cli_args
+    from cordriver.jobs.annotate import annotate_to_file
+    from cordriver.runner import LocalExecutor
+    from cordriver.sources import expand_inputs
 
     try:
         config = load_config(args.config) if args.config else PRESETS[args.preset]
-        nuscenes = scenes_from_cli_args(args)  # None unless --source nuscenes
+        executor = LocalExecutor(args.workers)
+        nuscenes = nuscenes_scenes_from_args(args)  # None unless --source nuscenes
         if nuscenes is None and not args.inputs:
             err("error: give INPUT files (or --source nuscenes --dataroot DIR)")
             return 1
+        # Files, folders, globs and synthetic:N become scene refs (nothing is read here); an
+        # input that names nothing is reported as a failed input and the others go on.
         inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
     except CordriverError as exc:
         err(f"error: {exc}")
@@ -73,7 +52,8 @@ def run(args) -> int:
             inputs,
             args.output,
             config,
-            workers=args.workers,
+            executor=executor,
+            scenes_per_shard=args.scenes_per_shard,
             resume=args.resume,
             overwrite=args.overwrite,
             progress=progress,
@@ -117,12 +97,19 @@ def register(subparsers) -> None:
         "inputs",
         nargs="*",
         metavar="INPUT",
-        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
+        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
     )
     p.add_argument(
         "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"
     )
     p.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--scenes-per-shard",
+        type=int,
+        default=1,
+        metavar="K",
+        help="scenes annotated and written together by one worker task (default 1)",
+    )
     p.add_argument(
         "--resume",
         action="store_true",
@@ -137,7 +124,7 @@ def register(subparsers) -> None:
     )
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="named config (default paper)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    from cordriver.sources.nuscenes import add_cli_arguments
+    from cordriver.cli._nuscenes import add_nuscenes_arguments
 
-    add_cli_arguments(p)  # --source nuscenes --dataroot DIR --version V --split S
+    add_nuscenes_arguments(p)  # --source nuscenes --dataroot DIR --version V --split S
     p.set_defaults(func=run)

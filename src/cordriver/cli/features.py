@@ -22,12 +22,12 @@ def _config(args):
 def run_build(args) -> int:
     from tqdm import tqdm
 
+    from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
-    from cordriver.sources.nuscenes import scenes_from_cli_args
 
     try:
         config, noise = _config(args)
-        nuscenes = scenes_from_cli_args(args)
+        nuscenes = nuscenes_scenes_from_args(args)
         if nuscenes is None and not args.data:
             err(
                 "error: give --data INPUT (ScenarioNet files / folders / globs, synthetic:N[:SEED]) "
@@ -170,9 +170,9 @@ def register(subparsers) -> None:
         "--strict", action="store_true", help="stop at the first unreadable input instead of skipping it"
     )
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    from cordriver.sources.nuscenes import add_cli_arguments
+    from cordriver.cli._nuscenes import add_nuscenes_arguments
 
-    add_cli_arguments(b)
+    add_nuscenes_arguments(b)
     b.set_defaults(func=run_build, inputs=None)
     i = sub.add_parser("info", help="show a feature cache's manifest")
     i.add_argument("cache", help="cache folder")

@@ -11,8 +11,9 @@ from cordriver.errors import CordriverError
 def run(args) -> int:
     from cordriver import viz
     from cordriver.cli._common import read_scenes
-    from cordriver.corridor.annotate import annotate_sample, load_annotations, sample_config
+    from cordriver.corridor.annotate import annotate_sample, sample_config
     from cordriver.corridor.obstacles import sample_obstacles
+    from cordriver.corridor.store import load_annotations
     from cordriver.scene import make_sample
     from cordriver.viz_corridor import corridor_figure
 

@@ -1,19 +1,15 @@
-"""Corridor annotation: obstacle points, the exact maximum empty rectangle, the dataset runner."""
+"""Corridor annotation: obstacle points, the exact maximum empty rectangle, in-memory annotation, the file.
+
+Whole datasets in parallel: :func:`cordriver.jobs.annotate_to_file`.
+"""
 
 from cordriver.corridor.annotate import (
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    AnnotationSummary,
-    CorridorAnnotations,
     CorridorRows,
     SceneCorridors,
-    SceneReport,
     annotate_sample,
     annotate_samples,
     annotate_scene,
-    annotate_to_file,
     corridor_from_local,
-    load_annotations,
     sample_config,
 )
 from cordriver.corridor.mer import (
@@ -36,6 +32,7 @@ from cordriver.corridor.obstacles import (
     sample_obstacles,
     touched_lane_dividers,
 )
+from cordriver.corridor.store import FORMAT_NAME, FORMAT_VERSION, CorridorAnnotations, load_annotations
 
 __all__ = [
     "FORMAT_NAME",
@@ -43,7 +40,6 @@ __all__ = [
     "OFFICIAL",
     "PAPER",
     "PRESETS",
-    "AnnotationSummary",
     "CorridorAnnotations",
     "CorridorConfig",
     "CorridorRows",
@@ -52,11 +48,9 @@ __all__ = [
     "ObstacleKind",
     "SampleObstacles",
     "SceneCorridors",
-    "SceneReport",
     "annotate_sample",
     "annotate_samples",
     "annotate_scene",
-    "annotate_to_file",
     "compile_kernels",
     "corridor_from_local",
     "load_annotations",

@@ -383,7 +383,7 @@ def load_corridor_set(path: str | os.PathLike, layout: str = "official") -> Corr
     path = Path(path)
     if path.suffix in (".pkl", ".pickle"):
         return import_vad(read_infos(path), layout, source=str(path))
-    from cordriver.corridor.annotate import load_annotations
+    from cordriver.corridor.store import load_annotations
 
     return annotations_as_set(load_annotations(path), source=str(path))
 

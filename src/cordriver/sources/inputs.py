@@ -165,9 +165,10 @@ def _is_synthetic(text: str) -> bool:
 def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> list[SceneRef]:
     """One :class:`SceneRef` per scene named by ``inputs``, in order; no file is read.
 
-    Files stay as given, folders are searched recursively for scenario ``*.pkl`` (ScenarioNet
-    index files excluded), globs are expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds. An
-    input that names nothing becomes an :class:`UnreadableInput` (reported when read).
+    Files stay as given (a missing one too: reading it reports "file not found"), folders are
+    searched recursively for scenario ``*.pkl`` (ScenarioNet index files excluded), globs are
+    expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds. A folder without scenarios or a glob
+    without matches becomes an :class:`UnreadableInput` (reported when read).
 
     Raises:
         InputError: a malformed ``synthetic:`` input (a usage error, not a data problem).
@@ -193,8 +194,8 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
         if path.is_file():
             refs.append(ScenarioNetFile(text))
             continue
-        if not path.exists() and not glob.has_magic(text):
-            refs.append(UnreadableInput(text, "no such file, directory or glob match"))
+        if not path.exists() and not glob.has_magic(text):  # reading it says "file not found"
+            refs.append(ScenarioNetFile(text))
             continue
         try:
             refs.extend(ScenarioNetFile(str(p)) for p in expand_paths([text]))
