@@ -123,8 +123,11 @@ def test_unreadable_inputs_are_skipped_or_strict(tmp_path):
     inputs = resolve_inputs(["synthetic:1", str(broken)])
     summary = build_cache(inputs, tmp_path / "c", CFG)
     assert summary.num_scenes == 1 and len(summary.failed) == 1 and "broken.pkl" in summary.failed[0].input
-    with pytest.raises(InputError, match="broken.pkl"):
+    with pytest.raises(SourceReadError, match="broken.pkl"):
         build_cache(inputs, tmp_path / "d", CFG, strict=True)
+    missing = resolve_inputs(["synthetic:1", str(tmp_path / "nothing-here")])
+    summary = build_cache(missing, tmp_path / "e", CFG)
+    assert summary.num_scenes == 1 and "nothing-here" in summary.failed[0].input
 
 
 def test_scene_splits_are_seeded_disjoint_and_complete(cache_dir):
@@ -153,4 +156,18 @@ def test_cli_build_and_info(tmp_path, capsys):
     assert "up to date" in capsys.readouterr().err
     assert main(["features", "info", str(out)]) == 0
     assert "agent_history" in capsys.readouterr().out
-    assert main(["features", "build", "--data", str(tmp_path / "missing"), "-o", str(tmp_path / "x")]) == 1
+    assert (
+        main(["features", "build", "--data", str(tmp_path / "missing"), "-o", str(tmp_path / "x"), "-q"]) == 1
+    )
+    args = [
+        "features",
+        "build",
+        "--data",
+        "synthetic:1",
+        str(tmp_path / "missing"),
+        "-o",
+        str(tmp_path / "y"),
+    ]
+    assert main(args + ["--preset", "tiny", "-q"]) == 3  # one input skipped
+    assert "skipped" in capsys.readouterr().err
+    assert main(args + ["--preset", "tiny", "-q", "--strict", "--overwrite"]) == 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from cordriver.cli._common import err
+from cordriver.cli._common import add_strict_argument, err
 from cordriver.errors import CordriverError
 
 
@@ -54,7 +54,7 @@ def run_build(args) -> int:
             return
         bar.update(1)
         if report is not None and report.error:
-            bar.write(f"skipped: {report.input}: {report.error}", file=sys.stderr)
+            bar.write(f"warning: skipped {report.input}: {report.error}", file=sys.stderr)
 
     try:
         summary = build_cache(
@@ -84,13 +84,13 @@ def run_build(args) -> int:
     if summary.up_to_date:
         err(
             f"{summary.path} is up to date (key {summary.key[:12]}): {summary.num_scenes} scenes, "
-            f"{summary.num_samples} samples"
+            f"{summary.num_samples} samples; {len(summary.failed)} inputs were skipped when it was built"
         )
-        return 0
+        return 3 if summary.failed else 0
     failed = summary.failed
     err(
         f"built {summary.num_samples} samples of {summary.num_scenes} scenes in {summary.wall_s:.1f} s "
-        f"({summary.samples_per_s:.0f} samples/s, {args.workers} workers); {len(failed)} inputs skipped; "
+        f"({summary.samples_per_s:.0f} samples/s, {args.workers} workers); {len(failed)} inputs skipped (unreadable); "
         f"key {summary.key[:12]}; cache: {summary.path}"
     )
     return 3 if failed else 0
@@ -166,9 +166,7 @@ def register(subparsers) -> None:
     b.add_argument("--full-future-only", action="store_true", help="only keyframes with a full 3 s future")
     b.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
     b.add_argument("--overwrite", action="store_true", help="replace a cache with another key in DIR")
-    b.add_argument(
-        "--strict", action="store_true", help="stop at the first unreadable input instead of skipping it"
-    )
+    add_strict_argument(b)
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     from cordriver.cli._nuscenes import add_nuscenes_arguments
 

@@ -62,35 +62,30 @@ ProgressFn = Callable[["JobReport | None", int, "int | None"], None]
 
 @dataclass(frozen=True)
 class SceneInput:
-    """One unit of work: a scene file read in the worker, a synthetic seed, or a scene in memory.
+    """One unit of work: a :class:`~cordriver.sources.SceneRef` and its data identity.
 
     Attributes:
-        identity: what the cache key records for it (file SHA-256, seed + generator hash, or a
-            content hash of the scene); also the order of the scenes in the cache.
-        label: the input as a user would name it (path, ``synthetic:SEED``, ``scene:<id>``).
-        path: ScenarioNet file to read, or ``""``.
-        synthetic_seed: seed of a synthetic scene, or -1.
-        scene: an in-memory scene, or None.
+        identity: what the cache key records for the input (the SHA-256 of a file, the seed
+            and generator config of a synthetic scene, a content hash of an in-memory scene);
+            also the tie-break of the scene order in the cache.
+        ref: the scene reference (loaded in the worker; picklable).
     """
 
     identity: str
-    label: str
-    path: str = ""
-    synthetic_seed: int = -1
-    scene: Scene | None = None
+    ref: object
 
-    def load(self) -> Scene:
-        if self.scene is not None:
-            return self.scene
-        if self.synthetic_seed >= 0:
-            from cordriver.sources.synthetic import generate_scene
+    @property
+    def label(self) -> str:
+        """The input as reported (the ref's key: a resolved path or ``scene:<id>``)."""
+        return self.ref.key
 
-            return generate_scene(self.synthetic_seed)
-        from cordriver.sources.scenarionet import read_scenario
+    def read(self, strict: bool = False):
+        """The :class:`~cordriver.sources.ReadResult` of loading the ref (the bad-input policy)."""
+        from cordriver.sources import load_ref
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DataQualityWarning)
-            return read_scenario(self.path)
+            return load_ref(self.ref, strict=strict)
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -131,40 +126,42 @@ def scene_fingerprint(scene: Scene) -> str:
 
 
 def resolve_inputs(inputs: Iterable[str | os.PathLike | Scene]) -> list[SceneInput]:
-    """Inputs -> :class:`SceneInput` list (files hashed, folders and globs expanded).
+    """Inputs -> :class:`SceneInput` list (files hashed; folders, globs and ``synthetic:N`` expanded).
 
-    Each input is a ScenarioNet file, folder or glob, ``synthetic:N[:SEED]`` (scenes with
-    seeds ``SEED .. SEED + N - 1``, generated in the workers) or a :class:`Scene` (any
-    source, for example ``cordriver.sources.nuscenes.iter_scenes``). The same input twice is
-    kept once.
+    Inputs are those of :func:`cordriver.sources.expand_inputs`: ScenarioNet files, folders,
+    globs, ``synthetic:N[:SEED]`` (generated in the workers), in-memory scenes (any source,
+    e.g. ``cordriver.sources.nuscenes.iter_scenes``) or scene refs. An input that names
+    nothing is kept (it fails when read, and is skipped or stops a strict run). The same
+    input twice is kept once.
 
     Raises:
-        InputError: a bad ``synthetic:`` spec; SourceReadError: a path that names no file.
+        InputError: a malformed ``synthetic:`` input.
     """
-    from cordriver.sources import parse_synthetic
-    from cordriver.sources.scenarionet import expand_paths
-    from cordriver.sources.synthetic import SYNTHETIC_DEFAULT
+    from cordriver.sources import expand_inputs
+    from cordriver.sources.inputs import InMemoryScene, ScenarioNetFile, SyntheticSeed
 
     if isinstance(inputs, (str, os.PathLike, Scene)):
         inputs = [inputs]
     out: list[SceneInput] = []
     seen: set[str] = set()
-    synth_hash = hashlib.sha256(repr(SYNTHETIC_DEFAULT).encode()).hexdigest()[:16]
-    for item in inputs:
-        if isinstance(item, Scene):
-            items = [SceneInput(f"scene:{scene_fingerprint(item)}", f"scene:{item.scene_id}", scene=item)]
-        elif str(item).startswith("synthetic"):
-            num, seed = parse_synthetic(str(item))
-            items = [
-                SceneInput(f"synthetic:{s}:{synth_hash}", f"synthetic:{s}", synthetic_seed=s)
-                for s in range(seed, seed + num)
-            ]
+    for ref in expand_inputs(list(inputs)):
+        if isinstance(ref, ScenarioNetFile):
+            try:
+                identity = f"file:{file_sha256(ref.path)}"
+            except OSError as exc:
+                identity = f"unreadable:{ref.key}:{type(exc).__name__}"
+        elif isinstance(ref, SyntheticSeed):
+            from cordriver.sources.synthetic import SYNTHETIC_DEFAULT
+
+            config = ref.config or SYNTHETIC_DEFAULT
+            identity = f"synthetic:{ref.seed}:{hashlib.sha256(repr(config).encode()).hexdigest()[:16]}"
+        elif isinstance(ref, InMemoryScene):
+            identity = f"scene:{scene_fingerprint(ref.scene)}"
         else:
-            items = [SceneInput(f"file:{file_sha256(p)}", str(p), path=str(p)) for p in expand_paths([item])]
-        for si in items:
-            if si.identity not in seen:
-                seen.add(si.identity)
-                out.append(si)
+            identity = f"ref:{ref.key}"
+        if identity not in seen:
+            seen.add(identity)
+            out.append(SceneInput(identity, ref))
     return out
 
 
@@ -321,9 +318,12 @@ def _part_path(parts_dir: str, identity: str) -> Path:
 def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
     """Build one input's features into its part file (runs in a worker)."""
     t0 = time.perf_counter()
-    scene_id = job.scene.scene_id if job.scene is not None else ""
+    scene_id = ""
     try:
-        scene = job.load()
+        result = job.read()
+        if not result.ok:
+            return JobReport(job.label, error=result.error)
+        scene = result.scene
         scene_id = scene.scene_id
         samples = list(iter_samples(scene, _sample_config(spec), spec.full_future_only))
         corridors = _annotations(spec.corridors)
@@ -417,7 +417,8 @@ def build_cache(
         full_future_only: keep only keyframes with a full logged future.
         workers: processes; 1 builds in this process.
         overwrite: replace a cache with another key in ``output``.
-        strict: raise on the first input that fails instead of skipping it.
+        strict: raise on the first input that fails instead of skipping it (the bad-input
+            policy of :func:`cordriver.sources.read_inputs`).
         progress: ``progress(None, 0, total)`` once, then ``progress(report, done, total)``.
 
     Returns:
@@ -425,7 +426,7 @@ def build_cache(
 
     Raises:
         InputError: ``output`` holds a cache with another key (and not ``overwrite``), or
-            ``workers < 1``; SourceReadError / InputError with ``strict`` on a failed input;
+            ``workers < 1``; SourceReadError: with ``strict``, the first input that failed;
             CordriverError: every input failed.
     """
     wall0 = time.perf_counter()
@@ -443,7 +444,10 @@ def build_cache(
         except SourceReadError:
             old = {}
         if old.get("key") == key:
-            return CacheSummary(str(output), key, True, len(old["scenes"]), old["num_samples"], (), 0.0)
+            skipped = tuple(JobReport(r["input"], error=r["reason"]) for r in old.get("skipped", []))
+            if strict and skipped:
+                raise SourceReadError(skipped[0].input, skipped[0].error)
+            return CacheSummary(str(output), key, True, len(old["scenes"]), old["num_samples"], skipped, 0.0)
         if not overwrite:
             raise InputError(
                 f"{output} holds a feature cache with another key ({old.get('key', '?')[:12]}...); "
@@ -467,7 +471,7 @@ def build_cache(
         done += 1
         if report.error:
             if strict:
-                raise InputError(f"features of {report.input} failed: {report.error}")
+                raise SourceReadError(report.input, report.error)
             logger.warning("skipping %s: %s", report.input, report.error)
         if progress:
             progress(report, done, total)
@@ -528,6 +532,9 @@ def build_cache(
         "full_future_only": bool(full_future_only),
         "num_samples": num,
         "scenes": scenes_meta,
+        "skipped": sorted(
+            ({"input": r.input, "reason": r.error} for r in reports if r.error), key=lambda r: r["input"]
+        ),
         "fields": {
             name: {"dtype": s.dtype, "shape": list(field_shape(name, num, config))}
             for name, s in FIELDS.items()

@@ -1,6 +1,7 @@
 """Planner features: samples -> fixed-size, batch-first tensors with masks.
 
-:func:`build_features` turns a list of :class:`~cordriver.scene.Sample` (any source) into a
+:func:`build_features` turns a :class:`~cordriver.batch.SampleBatch` (or a list of
+:class:`~cordriver.scene.Sample` from any source, collated first) into a
 :class:`FeatureBatch`; :func:`build_feature_arrays` is the same as numpy arrays, the form the
 feature cache stores. Everything is in each sample's ego frame at t0 (x forward, y left,
 metres, radians). The fields, their shapes and the rules (nearest-first agents, polyline
@@ -10,8 +11,9 @@ Axis names in shapes: ``B`` samples, ``K`` agents (``FeatureConfig.num_agents``)
 agent steps (``num_agent_history + 1``, oldest first, the last is t0), ``F`` future steps,
 ``M`` map pieces, ``P`` points per piece, ``C`` curb points, ``H`` ego history steps.
 
-The builder is batched: the map of all samples is clipped, split and resampled in one
-vectorized pass, so its cost per sample is small. A plain per-sample reference lives in
+The builder is batched: the agents of all samples are ranked at once, and each map layer of
+the whole batch is clipped, split and resampled by one compiled call, so its cost per sample
+is small. A plain per-sample reference lives in
 :mod:`cordriver.testing.features` and the tests compare the two.
 """
 
@@ -26,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cordriver.batch import PolylineBatch, SampleBatch, collate
 from cordriver.errors import InputError
 from cordriver.model._polyline_kernels import (
     clip_runs,
@@ -323,22 +326,22 @@ class FeatureBatch:
 # --------------------------------------------------------------------------------------------
 
 
-def corridor_lookup(corridors, samples: Sequence[Sample], num_future: int) -> tuple[np.ndarray, np.ndarray]:
-    """Corridor targets of ``samples`` from corridor rows, matched by ``(scene_id, keyframe)``.
+def corridor_lookup(corridors, sample_ids: Sequence[str], num_future: int) -> tuple[np.ndarray, np.ndarray]:
+    """Corridor targets of samples from corridor rows, matched by ``(scene_id, keyframe)``.
 
     Args:
         corridors: an object with the columns of :class:`cordriver.corridor.CorridorRows`
             (``scene_id``, ``keyframe``, ``corridor (S, F, 5)``, ``valid (S, F)``): a loaded
             annotation file or the result of ``annotate_samples`` / ``annotate_scene``.
-        samples: the samples to look up.
+        sample_ids: ``B`` ids ``"{scene_id}/{keyframe}"``.
         num_future: ``F`` of the features; the rows must have at least that many steps.
 
     Returns:
         ``corridor (B, F, 5)`` float64 and ``valid (B, F)`` bool; samples without a row get
         zeros and False (their count is logged).
     """
-    out = np.zeros((len(samples), num_future, 5))
-    valid = np.zeros((len(samples), num_future), bool)
+    out = np.zeros((len(sample_ids), num_future, 5))
+    valid = np.zeros((len(sample_ids), num_future), bool)
     if corridors is None:
         return out, valid
     if corridors.corridor.shape[1] < num_future:
@@ -346,18 +349,19 @@ def corridor_lookup(corridors, samples: Sequence[Sample], num_future: int) -> tu
             f"corridors have {corridors.corridor.shape[1]} steps, the features need {num_future}"
         )
     rows = {
-        (s, int(k)): i for i, (s, k) in enumerate(zip(corridors.scene_id, corridors.keyframe, strict=True))
+        f"{s}/{int(k)}": i
+        for i, (s, k) in enumerate(zip(corridors.scene_id, corridors.keyframe, strict=True))
     }
     missing = 0
-    for b, sample in enumerate(samples):
-        i = rows.get((sample.scene_id, int(sample.keyframe)))
+    for b, sid in enumerate(sample_ids):
+        i = rows.get(sid)
         if i is None:
             missing += 1
             continue
         out[b] = corridors.corridor[i, :num_future]
         valid[b] = corridors.valid[i, :num_future]
     if missing:
-        logger.info("corridor targets: %d of %d samples have no annotation row", missing, len(samples))
+        logger.info("corridor targets: %d of %d samples have no annotation row", missing, len(sample_ids))
     return out, valid
 
 
@@ -369,39 +373,6 @@ def corridor_lookup(corridors, samples: Sequence[Sample], num_future: int) -> tu
 def sample_rng(noise: PerceptionNoise, sample_id: str) -> np.random.Generator:
     """The noise generator of one sample: seeded by ``(noise.seed, crc32(sample_id))``."""
     return np.random.default_rng([int(noise.seed), zlib.crc32(sample_id.encode())])
-
-
-# --------------------------------------------------------------------------------------------
-# Agents
-# --------------------------------------------------------------------------------------------
-
-
-def _agent_inputs(sample: Sample, config: FeatureConfig):
-    """t0 agents of a sample: boxes / velocity / valid over the T history steps, category, futures."""
-    t = config.num_agent_steps
-    f = config.num_future
-    cur = np.flatnonzero(sample.agent_valid[:, 0])
-    n = len(cur)
-    boxes = np.zeros((n, t, 5))
-    vel = np.zeros((n, t, 2))
-    valid = np.zeros((n, t), bool)
-    boxes[:, -1] = sample.agent_boxes[cur, 0]
-    vel[:, -1] = sample.agent_velocity[cur]
-    valid[:, -1] = True
-    h = t - 1
-    hb = sample.agent_history_boxes
-    if h and hb.shape[0] == sample.num_agents and hb.shape[1]:
-        take = min(h, hb.shape[1])
-        boxes[:, h - take : h] = hb[cur, hb.shape[1] - take :]
-        vel[:, h - take : h] = sample.agent_history_velocity[cur, hb.shape[1] - take :]
-        valid[:, h - take : h] = sample.agent_history_valid[cur, hb.shape[1] - take :]
-    fut = np.zeros((n, f, 5))
-    fvalid = np.zeros((n, f), bool)
-    take_f = min(f, sample.agent_boxes.shape[1] - 1)
-    fut[:, :take_f] = sample.agent_boxes[cur, 1 : 1 + take_f]
-    fvalid[:, :take_f] = sample.agent_valid[cur, 1 : 1 + take_f]
-    category = np.asarray(sample.agent_category, np.int64)[cur]
-    return boxes, vel, valid, category, fut, fvalid
 
 
 def _agent_noise(
@@ -449,60 +420,55 @@ def _agent_noise(
     return boxes, vel, valid, category, fut, fvalid
 
 
-def _agent_inputs_batched(samples: Sequence[Sample], config: FeatureConfig):
-    """:func:`_agent_inputs` of all samples at once: ``owner (N,)`` and the six arrays, concatenated.
+def _piece_drops(
+    runs: _Runs, use: np.ndarray, config: FeatureConfig, rngs, prob: float, num: int
+) -> np.ndarray:
+    """Per-piece drop flags of the used runs (in piece order), from each sample's generator."""
+    num_pieces = _num_pieces(runs.length[use], config)
+    per_sample = np.bincount(runs.owner[use], weights=num_pieces, minlength=num).astype(np.int64)
+    return np.concatenate([rngs[b].random(per_sample[b]) < prob for b in range(num)] + [np.zeros(0, bool)])
 
-    Samples whose history or future arrays do not have the usual shapes (built by hand) go
-    through :func:`_agent_inputs` one by one.
+
+# --------------------------------------------------------------------------------------------
+# Agents
+# --------------------------------------------------------------------------------------------
+
+
+def _agents(batch: SampleBatch, config: FeatureConfig):
+    """The t0 agents of every sample as flat arrays, sample by sample, slot order within a sample.
+
+    Returns:
+        ``owner (N,)`` sample of each agent, and ``boxes (N, T, 5)``, ``vel (N, T, 2)``,
+        ``valid (N, T)`` over the history steps and t0, ``category (N,)``, ``fut (N, F, 5)``,
+        ``fvalid (N, F)`` logged futures.
     """
     h, f = config.num_agent_history, config.num_future
-    regular = [
-        s.agent_boxes.shape[1] >= f + 1
-        and (
-            h == 0 or (s.agent_history_boxes.shape[0] == s.num_agents and s.agent_history_boxes.shape[1] >= h)
-        )
-        for s in samples
-    ]
-    if not all(regular):
-        groups = [_agent_inputs(s, config) for s in samples]
-        owner = np.repeat(np.arange(len(samples)), [len(g[3]) for g in groups])
-        return owner, tuple(np.concatenate([g[i] for g in groups]) for i in range(6))
-    num_agents = [s.num_agents for s in samples]
-    valid0 = np.concatenate([s.agent_valid[:, 0] for s in samples] + [np.zeros(0, bool)])
-    sel = np.flatnonzero(valid0)
-    owner = np.repeat(np.arange(len(samples)), num_agents)[sel]
-    n = len(sel)
-    t = h + 1
-    boxes = np.zeros((n, t, 5))
-    vel = np.zeros((n, t, 2))
-    valid = np.zeros((n, t), bool)
-    boxes[:, -1] = np.concatenate([s.agent_boxes[:, 0] for s in samples] + [np.zeros((0, 5))])[sel]
-    vel[:, -1] = np.concatenate([s.agent_velocity for s in samples] + [np.zeros((0, 2))])[sel]
+    t0 = batch.agent_mask & batch.agent_valid[..., 0]
+    owner, slot = np.nonzero(t0)
+    n = len(owner)
+    boxes = np.zeros((n, h + 1, 5))
+    vel = np.zeros((n, h + 1, 2))
+    valid = np.zeros((n, h + 1), bool)
+    boxes[:, -1] = batch.agent_boxes[owner, slot, 0]
+    vel[:, -1] = batch.agent_velocity[owner, slot]
     valid[:, -1] = True
-    if h:
-        hl = [s.agent_history_boxes.shape[1] for s in samples]
-        boxes[:, :h] = np.concatenate(
-            [s.agent_history_boxes[:, k - h :] for s, k in zip(samples, hl, strict=True)]
-            + [np.zeros((0, h, 5))]
-        )[sel]
-        vel[:, :h] = np.concatenate(
-            [s.agent_history_velocity[:, k - h :] for s, k in zip(samples, hl, strict=True)]
-            + [np.zeros((0, h, 2))]
-        )[sel]
-        valid[:, :h] = np.concatenate(
-            [s.agent_history_valid[:, k - h :] for s, k in zip(samples, hl, strict=True)]
-            + [np.zeros((0, h), bool)]
-        )[sel]
-    fut = np.concatenate([s.agent_boxes[:, 1 : 1 + f] for s in samples] + [np.zeros((0, f, 5))])[sel]
-    fvalid = np.concatenate([s.agent_valid[:, 1 : 1 + f] for s in samples] + [np.zeros((0, f), bool)])[sel]
-    category = np.concatenate(
-        [np.asarray(s.agent_category, np.int64) for s in samples] + [np.zeros(0, np.int64)]
-    )[sel]
-    return owner, (boxes, vel, valid, category, fut, fvalid)
+    take = min(h, batch.agent_history_boxes.shape[2])
+    if take:
+        src = slice(batch.agent_history_boxes.shape[2] - take, None)
+        boxes[:, h - take : h] = batch.agent_history_boxes[owner, slot, src]
+        vel[:, h - take : h] = batch.agent_history_velocity[owner, slot, src]
+        valid[:, h - take : h] = batch.agent_history_valid[owner, slot, src]
+    fut = np.zeros((n, f, 5))
+    fvalid = np.zeros((n, f), bool)
+    take_f = min(f, batch.agent_boxes.shape[2] - 1)
+    fut[:, :take_f] = batch.agent_boxes[owner, slot, 1 : 1 + take_f]
+    fvalid[:, :take_f] = batch.agent_valid[owner, slot, 1 : 1 + take_f]
+    category = batch.agent_category[owner, slot].astype(np.int64)
+    return owner.astype(np.int64), (boxes, vel, valid, category, fut, fvalid)
 
 
 def _fill_agents(out: dict, config: FeatureConfig, owner, boxes, vel, valid, category, fut, fvalid) -> None:
-    """Write the t0 agents of all samples (``owner`` = sample of each, non-decreasing), K nearest first."""
+    """Write the t0 agents of all samples (``owner`` non-decreasing), the K nearest first."""
     if len(owner) == 0:
         return
     dist = np.hypot(boxes[:, -1, 0], boxes[:, -1, 1])
@@ -521,42 +487,37 @@ def _fill_agents(out: dict, config: FeatureConfig, owner, boxes, vel, valid, cat
     out["agent_future_valid"][rows, rank] = fvalid[idx]
 
 
-def _fill_ego(out: dict, samples: Sequence[Sample], config: FeatureConfig) -> None:
-    """Ego pose, size, status, command, logged future and (if enabled) history of every sample."""
-    num = len(samples)
-    if num == 0:
-        return
-    f = config.num_future
-    out["ego_pose_global"][:] = np.array([s.ego_pose_global for s in samples]).reshape(num, 3)
-    out["ego_dims"][:] = [(s.vehicle.length_m, s.vehicle.width_m, s.vehicle.center_offset_m) for s in samples]
-    out["ego_status"][:] = [(s.speed_mps, s.accel_mps2, s.yaw_rate_radps) for s in samples]
-    out["command"][:] = [int(s.command) for s in samples]
-    for b, s in enumerate(samples):
-        take = min(f, s.num_future)
-        fv = s.ego_future_valid[:take]
-        out["ego_future"][b, :take] = np.where(fv[:, None], s.ego_future[:take], 0.0)
-        out["ego_future_valid"][b, :take] = fv
-        h = config.num_ego_history
-        if config.use_ego_history and h:
-            hist, hv = s.ego_history[-h:], s.ego_history_valid[-h:]
-            feats = np.concatenate([hist[:, :2], np.cos(hist[:, 2:3]), np.sin(hist[:, 2:3])], -1)
-            out["ego_history"][b, h - len(hist) :] = np.where(hv[:, None], feats, 0.0)
-            out["ego_history_valid"][b, h - len(hist) :] = hv
+def _fill_ego(out: dict, batch: SampleBatch, config: FeatureConfig) -> None:
+    """Ego pose, size, status, command, logged future and (if enabled) history."""
+    f = min(config.num_future, batch.num_future)
+    out["ego_pose_global"][:] = batch.ego_pose_global
+    out["ego_dims"][:] = batch.ego_dims
+    out["ego_status"][:] = np.stack([batch.speed_mps, batch.accel_mps2, batch.yaw_rate_radps], -1)
+    out["command"][:] = batch.command
+    fv = batch.ego_future_valid[:, :f]
+    out["ego_future"][:, :f] = np.where(fv[..., None], batch.ego_future[:, :f], 0.0)
+    out["ego_future_valid"][:, :f] = fv
+    h = min(config.num_ego_history, batch.num_history)
+    if config.use_ego_history and h:
+        hist, hv = batch.ego_history[:, -h:], batch.ego_history_valid[:, -h:]
+        feats = np.concatenate([hist[..., :2], np.cos(hist[..., 2:3]), np.sin(hist[..., 2:3])], -1)
+        out["ego_history"][:, config.num_ego_history - h :] = np.where(hv[..., None], feats, 0.0)
+        out["ego_history_valid"][:, config.num_ego_history - h :] = hv
 
 
 # --------------------------------------------------------------------------------------------
-# Map: clip to the disk, split into pieces, resample (all samples at once)
+# Map: clip to the disk, split into pieces, resample (one compiled call per layer)
 # --------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class _Runs:
-    """Polyline runs inside the map disk (see :func:`_polyline_kernels.clip_runs`)."""
+    """Polyline runs inside the map disk, grouped by sample (see ``_polyline_kernels.clip_runs``)."""
 
     seg: np.ndarray  # (S, 6) [x0, y0, dx, dy, length, local_start]
     run: np.ndarray  # (R, 4) [first_segment, last_segment, line, 0]
     length: np.ndarray  # (R,) run length, metres
-    owner: np.ndarray  # (R,) sample index
+    owner: np.ndarray  # (R,) sample index, non-decreasing
     layer: np.ndarray  # (R,) layer id
 
     @property
@@ -564,33 +525,37 @@ class _Runs:
         return len(self.length)
 
 
-def _lines_to_runs(groups: list[tuple], radius: float) -> _Runs:
-    """Clip groups ``(points, offsets, closed, owner, layer)`` (one layer of one sample) to the disk.
-
-    Each group is clipped by its own kernel call, so the long polylines of a map crop are
-    never copied; only the clipped segments are concatenated.
-    """
-    segs, runs, lengths, owners, layers = [], [], [], [], []
+def _runs(layers: list[tuple[int, PolylineBatch, np.ndarray]], radius: float) -> _Runs:
+    """Clip ``(layer_id, polylines, points)`` of the whole batch to the disk; runs by (sample, layer, line)."""
+    segs, runs, lengths, owners, ids = [], [], [], [], []
     num_segs = 0
-    for points, offsets, closed, owner, layer in groups:
-        seg, run, length = clip_runs(points, offsets, closed, radius, num_segs)
-        if len(length):
-            num_segs += len(seg)
-            segs.append(seg)
-            runs.append(run)
-            lengths.append(length)
-            owners.append(owner)
-            layers.append(layer)
+    for layer_id, pl, points in layers:
+        if pl.num_lines == 0:
+            continue
+        seg, run, length = clip_runs(
+            np.ascontiguousarray(points, np.float64),
+            np.ascontiguousarray(pl.line_offsets, np.int64),
+            np.ascontiguousarray(pl.closed, np.bool_),
+            radius,
+            num_segs,
+        )
+        num_segs += len(seg)
+        segs.append(seg)
+        runs.append(run)
+        lengths.append(length)
+        owners.append(np.searchsorted(pl.sample_offsets, run[:, 2], side="right") - 1)
+        ids.append(np.full(len(length), layer_id, np.int64))
     if not segs:
         empty = np.zeros(0, np.int64)
         return _Runs(np.zeros((0, 6)), np.zeros((0, 4), np.int64), np.zeros(0), empty, empty)
-    counts = [len(x) for x in lengths]
+    owner = np.concatenate(owners).astype(np.int64)
+    order = np.argsort(owner, kind="stable")  # group by sample; layers then lines within it
     return _Runs(
         np.concatenate(segs),
-        np.concatenate(runs),
-        np.concatenate(lengths),
-        np.repeat(np.array(owners, np.int64), counts),
-        np.repeat(np.array(layers, np.int64), counts),
+        np.concatenate(runs)[order],
+        np.concatenate(lengths)[order],
+        owner[order],
+        np.concatenate(ids)[order],
     )
 
 
@@ -624,16 +589,14 @@ def _fill_map(
     """
     if not use.any():
         return
-    num_pieces = np.where(use, _num_pieces(runs.length, config), 0)
-    u = np.linspace(0.0, 1.0, config.num_polyline_points)
     resample_pieces(
         runs.seg,
         runs.run,
         runs.length,
         runs.owner,
         runs.layer,
-        num_pieces,
-        u,
+        np.where(use, _num_pieces(runs.length, config), 0),
+        np.linspace(0.0, 1.0, config.num_polyline_points),
         np.zeros(0, bool) if drop is None else drop,
         out["map_points"],
         out["map_dir"],
@@ -651,6 +614,16 @@ def _fill_curbs(out: dict, runs: _Runs, config: FeatureConfig) -> None:
     sample_runs(runs.seg, runs.run, runs.length, runs.owner, n, out["curb_points"], out["curb_valid"])
 
 
+def _jittered(pl: PolylineBatch, rngs, std: float) -> np.ndarray:
+    """The vertices of ``pl`` with Gaussian noise from each sample's generator."""
+    pts = np.array(pl.points, np.float64)
+    lo, so = np.asarray(pl.line_offsets), np.asarray(pl.sample_offsets)
+    for b, rng in enumerate(rngs):
+        a, e = lo[so[b]], lo[so[b + 1]]
+        pts[a:e] += rng.normal(0.0, std, (e - a, 2))
+    return pts
+
+
 # --------------------------------------------------------------------------------------------
 # Builder
 # --------------------------------------------------------------------------------------------
@@ -663,117 +636,100 @@ def empty_arrays(num_samples: int, config: FeatureConfig) -> dict[str, np.ndarra
     }
 
 
+def _as_sample_batch(data: SampleBatch | Sequence[Sample], config: FeatureConfig) -> SampleBatch:
+    if isinstance(data, SampleBatch):
+        return data.numpy()
+    samples = list(data)
+    if not samples:
+        raise InputError("build_features: no samples")
+    layers = sorted(set(config.map_layers) | {"road_boundary"})
+    return collate(samples, map_layers=layers)
+
+
 def build_feature_arrays(
-    samples: Sequence[Sample],
+    data: SampleBatch | Sequence[Sample],
     config: FeatureConfig = FEATURES_DEFAULT,
     corridors=None,
     noise: PerceptionNoise = NOISE_OFF,
 ) -> dict[str, np.ndarray]:
-    """Features of ``samples`` as numpy arrays, one per :data:`FIELDS` entry (leading axis ``B``).
+    """Features as numpy arrays, one per :data:`FIELDS` entry (leading axis ``B``).
 
     Args:
-        samples: cut with ``config.sample_config()`` (or any config whose map crop covers
-            ``map_radius_m`` and whose history covers ``num_agent_history``).
+        data: a :class:`~cordriver.batch.SampleBatch`, or samples (collated here), cut with
+            ``config.sample_config()`` or any config whose map crop covers ``map_radius_m``
+            (shorter agent or ego histories are padded as invalid).
         config: sizes and ranges.
         corridors: corridor rows for the ``corridor`` targets (see :func:`corridor_lookup`),
             or None (``corridor_valid`` all False).
-        noise: perception noise on the inputs; off by default.
+        noise: perception noise on the inputs; off by default (see :class:`PerceptionNoise`).
 
     Returns:
         dict name -> array with the shapes and dtypes of :data:`FIELDS`.
     """
-    samples = list(samples)
-    num = len(samples)
+    batch = _as_sample_batch(data, config)
+    num = batch.num_samples
     out = empty_arrays(num, config)
-    use_noise = noise.enabled
-    rngs = [sample_rng(noise, s.sample_id) for s in samples] if use_noise else None
-    curb_id = MAP_LAYERS.index("road_boundary")
-    input_ids = {MAP_LAYERS.index(name) for name in config.map_layers}
-    jitter = use_noise and noise.map_xy_std_m > 0
-    # Line groups: (points, offsets, closed, sample, layer); with map jitter the inputs are
-    # perturbed copies and the curb targets keep their own clean lines.
-    _fill_ego(out, samples, config)
-    if use_noise:
+    rngs = [sample_rng(noise, sid) for sid in batch.sample_ids] if noise.enabled else None
+    _fill_ego(out, batch, config)
+
+    owner, agents = _agents(batch, config)
+    if rngs is not None:
+        bounds = np.searchsorted(owner, np.arange(num + 1))
         groups = [
-            _agent_noise(rngs[b], noise, config, *_agent_inputs(s, config)) for b, s in enumerate(samples)
+            _agent_noise(rngs[b], noise, config, *(a[bounds[b] : bounds[b + 1]] for a in agents))
+            for b in range(num)
         ]
-        owner = np.repeat(np.arange(num), [len(g[3]) for g in groups])
+        owner = np.repeat(np.arange(num), [len(g[3]) for g in groups]).astype(np.int64)
         agents = tuple(np.concatenate([g[i] for g in groups]) for i in range(6))
-    else:
-        owner, agents = _agent_inputs_batched(samples, config)
     _fill_agents(out, config, owner, *agents)
-    inputs: list[tuple] = []
-    curbs: list[tuple] = []
-    for b, sample in enumerate(samples):
-        for lid, name in enumerate(MAP_LAYERS):
-            pl = getattr(sample.map, name)
-            if pl.num_lines == 0 or (lid not in input_ids and lid != curb_id):
-                continue
-            points = np.ascontiguousarray(pl.points, np.float64)
-            offsets = np.ascontiguousarray(pl.offsets, np.int64)
-            closed = np.ascontiguousarray(pl.closed, np.bool_)
-            if jitter and lid in input_ids:
-                noisy = points + rngs[b].normal(0.0, noise.map_xy_std_m, points.shape)
-                inputs.append((noisy, offsets, closed, b, lid))
-                if lid == curb_id:
-                    curbs.append((points, offsets, closed, b, lid))
-            elif jitter:
-                curbs.append((points, offsets, closed, b, lid))
-            else:
-                inputs.append((points, offsets, closed, b, lid))
-    runs = _lines_to_runs(inputs, config.map_radius_m)
-    if runs.num_runs:
-        use = np.isin(runs.layer, list(input_ids))
-        drop = None
-        if use_noise and noise.polyline_drop_prob:
-            drop = _piece_drops(runs, use, config, rngs, noise.polyline_drop_prob, num)
-        _fill_map(out, runs, use, config, drop)
-    _fill_curbs(out, _lines_to_runs(curbs, config.map_radius_m) if jitter else runs, config)
-    out["corridor"][:], out["corridor_valid"][:] = corridor_lookup(corridors, samples, config.num_future)
+
+    input_ids = [MAP_LAYERS.index(name) for name in config.map_layers]
+    curb_id = MAP_LAYERS.index("road_boundary")
+    jitter = rngs is not None and noise.map_xy_std_m > 0
+    layers = batch.map.layers()
+    inputs = []
+    for lid, name in enumerate(MAP_LAYERS):
+        pl = layers[name]
+        if lid in input_ids or lid == curb_id:
+            points = _jittered(pl, rngs, noise.map_xy_std_m) if jitter and lid in input_ids else pl.points
+            inputs.append((lid, pl, points))
+    runs = _runs(inputs, config.map_radius_m)
+    use = np.isin(runs.layer, input_ids)
+    drop = None
+    if rngs is not None and noise.polyline_drop_prob and use.any():
+        drop = _piece_drops(runs, use, config, rngs, noise.polyline_drop_prob, num)
+    _fill_map(out, runs, use, config, drop)
+    if jitter and curb_id in input_ids:  # the curb targets stay clean
+        runs = _runs(
+            [(curb_id, layers["road_boundary"], layers["road_boundary"].points)], config.map_radius_m
+        )
+    _fill_curbs(out, runs, config)
+    out["corridor"][:], out["corridor_valid"][:] = corridor_lookup(
+        corridors, batch.sample_ids, config.num_future
+    )
     return out
 
 
-def _piece_drops(
-    runs: _Runs, use: np.ndarray, config: FeatureConfig, rngs, prob: float, num: int
-) -> np.ndarray:
-    """Per-piece drop decisions of the used runs, drawn from each sample's generator in piece order."""
-    run_owner = runs.owner[use]
-    num_pieces = _num_pieces(runs.length[use], config)
-    per_sample = np.bincount(run_owner, weights=num_pieces, minlength=num).astype(np.int64)
-    owner = np.repeat(run_owner, num_pieces)
-    drop = np.zeros(len(owner), bool)
-    order = np.argsort(owner, kind="stable")
-    draws = np.concatenate([rngs[b].random(per_sample[b]) < prob for b in range(num)])
-    drop[order] = draws
-    return drop
-
-
 def build_features(
-    samples: Sequence[Sample],
+    data: SampleBatch | Sequence[Sample],
     config: FeatureConfig = FEATURES_DEFAULT,
     corridors=None,
     noise: PerceptionNoise = NOISE_OFF,
 ) -> FeatureBatch:
-    """Features of ``samples`` as a :class:`FeatureBatch` (see :func:`build_feature_arrays`).
+    """Features as a :class:`FeatureBatch` of CPU tensors (see :func:`build_feature_arrays`).
 
-            Example:
-                >>> from cordriver.sources.synthetic import generate_scene
-                >>> from cordriver.scene import iter_samples
-                >>> from cordriver.model._polyline_kernels import (
-        clip_runs,
-        rank_within_groups,
-        resample_pieces,
-        sample_runs,
-    )
-        from cordriver.model.config import FEATURES_DEFAULT
-                >>> samples = list(iter_samples(generate_scene(0), FEATURES_DEFAULT.sample_config()))
-                >>> batch = build_features(samples[:4])
-                >>> tuple(batch.agent_history.shape)
-                (4, 48, 5, 8)
+    Example:
+        >>> from cordriver.sources.synthetic import generate_scene
+        >>> from cordriver.scene import iter_samples
+        >>> from cordriver.model.config import FEATURES_DEFAULT
+        >>> samples = list(iter_samples(generate_scene(0), FEATURES_DEFAULT.sample_config()))
+        >>> batch = build_features(samples[:4])
+        >>> tuple(batch.agent_history.shape)
+        (4, 48, 5, 8)
     """
-    samples = list(samples)
-    arrays = build_feature_arrays(samples, config, corridors, noise)
-    return FeatureBatch.from_arrays(arrays, [s.sample_id for s in samples])
+    batch = _as_sample_batch(data, config)
+    arrays = build_feature_arrays(batch, config, corridors, noise)
+    return FeatureBatch.from_arrays(arrays, batch.sample_ids)
 
 
 __all__ = [
@@ -787,5 +743,6 @@ __all__ = [
     "corridor_lookup",
     "empty_arrays",
     "field_shape",
+    "num_parts",
     "sample_rng",
 ]
