@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from cordriver.corridor.losses import CorridorLossConfig
 from cordriver.errors import InputError
 from cordriver.scene import MapLayer, SampleConfig
 
@@ -247,3 +248,279 @@ NOISE_STRONG = PerceptionNoise(
 """A poor perception stack (illustrative values, for robustness experiments)."""
 
 NOISE_PRESETS: dict[str, PerceptionNoise] = {"off": NOISE_OFF, "mild": NOISE_MILD, "strong": NOISE_STRONG}
+
+
+# --------------------------------------------------------------------------------------------
+# Planner, baseline and training configs (model/planner.py, model/baselines.py, training/)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CorridorHeadConfig:
+    """How the corridor head decodes ``(cx, cy, cos, sin, l, w)`` (the official decoder, ego frame).
+
+    The centre is a sigmoid scaled to ``[-half_range, +half_range]`` and the sizes a sigmoid
+    times the largest size, so that both stay in the perception range and the sizes are
+    positive; cos and sin are unconstrained (the losses take ``atan2``). The official values
+    (LiDAR x in [-15, 15] m, y in [-30, 30] m, width < 18 m, length < 32 m) read in this ego
+    frame (x forward) as the defaults below.
+    """
+
+    num_commands: int = 3  # VAD's commands: right, left, straight
+    num_steps: int = 6  # future keyframes, 0.5 ... 3.0 s
+    hidden_dim: int = 256
+    half_range_x_m: float = 30.0  # centre x in [-30, 30] m (official: the LiDAR y range)
+    half_range_y_m: float = 15.0  # centre y in [-15, 15] m (official: the LiDAR x range)
+    max_length_m: float = 32.0  # official decoder: sigmoid x 32 m
+    max_width_m: float = 18.0  # official decoder: sigmoid x 18 m
+
+    def __post_init__(self) -> None:
+        for name in ("num_commands", "num_steps", "hidden_dim"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"CorridorHeadConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("half_range_x_m", "half_range_y_m", "max_length_m", "max_width_m"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"CorridorHeadConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Sizes and switches of :class:`~cordriver.model.planner.Planner`.
+
+    Attributes:
+        dim: token width ``D``.
+        num_layers, num_heads, ff_mult: transformer encoder depth, heads, feed-forward width
+            as a multiple of ``dim``.
+        dropout: dropout inside the transformer.
+        head_hidden_dim: hidden width of the plan / corridor / motion MLPs.
+        num_future: ``N`` planned steps (0.5 s apart).
+        num_modes: motion modes per agent.
+        ego_dropout: probability of hiding each ego status channel in training (PlanTF's state
+            dropout); 0 turns it off.
+        head_ego_status: append the (dropped-out) ego status to the ego query for the plan and
+            corridor heads (the official heads append the ego status).
+        corridor_head, motion_head: build those heads.
+        input_scale_m: positions are divided by this before the first layers (a length scale).
+        corridor: the corridor decoder.
+    """
+
+    dim: int = 64
+    num_layers: int = 2
+    num_heads: int = 4
+    ff_mult: int = 2
+    dropout: float = 0.0  # dropout costs more than the matmuls on a CPU (random draws)
+    head_hidden_dim: int = 256
+    num_future: int = 6
+    num_modes: int = 6
+    ego_dropout: float = 0.5  # PlanTF uses 0.75 on nuPlan; 0.5 here (small data, short training)
+    head_ego_status: bool = True
+    corridor_head: bool = True
+    motion_head: bool = True
+    input_scale_m: float = 10.0
+    corridor: CorridorHeadConfig = CorridorHeadConfig()
+
+    def __post_init__(self) -> None:
+        for name in (
+            "dim",
+            "num_layers",
+            "num_heads",
+            "ff_mult",
+            "head_hidden_dim",
+            "num_future",
+            "num_modes",
+        ):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.dim % self.num_heads:
+            raise InputError(
+                f"PlannerConfig: dim {self.dim} must be a multiple of num_heads {self.num_heads}"
+            )
+        for name in ("dropout", "ego_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise InputError(f"PlannerConfig.{name} must be in [0, 1), got {getattr(self, name)}")
+        if not self.input_scale_m > 0:
+            raise InputError(f"PlannerConfig.input_scale_m must be > 0, got {self.input_scale_m}")
+        if isinstance(self.corridor, dict):
+            object.__setattr__(self, "corridor", CorridorHeadConfig(**self.corridor))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> PlannerConfig:
+        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset."""
+        return _from_dict(PlannerConfig, data, PLANNER_PRESETS)
+
+
+PLANNER_CPU = PlannerConfig()
+"""CPU default: D = 64, 3 layers, 4 heads (about 0.33 M parameters with all heads)."""
+
+PLANNER_GPU = PlannerConfig(
+    dim=256,
+    ff_mult=4,
+    dropout=0.1,
+    num_layers=6,
+    num_heads=8,
+    head_hidden_dim=512,
+    corridor=CorridorHeadConfig(hidden_dim=512),
+)
+"""A larger model for a GPU: D = 256, 6 layers, 8 heads (about 6 M parameters)."""
+
+PLANNER_TINY = PlannerConfig(
+    dim=16,
+    num_layers=1,
+    num_heads=2,
+    ff_mult=2,
+    head_hidden_dim=16,
+    num_modes=2,
+    corridor=CorridorHeadConfig(hidden_dim=16),
+)
+"""Tests and smoke runs only."""
+
+PLANNER_PRESETS: dict[str, PlannerConfig] = {"cpu": PLANNER_CPU, "gpu": PLANNER_GPU, "tiny": PLANNER_TINY}
+
+
+@dataclass(frozen=True)
+class EgoMLPConfig:
+    """The ego-status MLP baseline (AD-MLP style): ego status (and history) and the command only.
+
+    Attributes:
+        hidden_dim, num_layers: the MLP.
+        num_future: ``N`` planned steps.
+        use_ego_history: feed the ego history as well (AD-MLP does; the features must have
+            ``FeatureConfig.use_ego_history``).
+        corridor_head: put a :class:`~cordriver.model.planner.CorridorHead` on the hidden
+            layer (shows the head-only interface; the MLP sees no scene).
+    """
+
+    hidden_dim: int = 256
+    num_layers: int = 3
+    num_future: int = 6
+    use_ego_history: bool = False
+    corridor_head: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_dim", "num_layers", "num_future"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"EgoMLPConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> EgoMLPConfig:
+        return _from_dict(EgoMLPConfig, data, {})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Stage-1 training: which losses with which weights, optimisation, splits and seeds.
+
+    The presets are the paper's ablation (Table II): ``M0`` plans only (plus the motion head,
+    as the base VAD planner), ``M1`` adds ``L_cor``, ``M2`` adds ``L_map``, ``L_agent`` and
+    ``L_area``. The corridor head is built only when a corridor weight is non-zero.
+
+    Attributes:
+        name: preset name, written into logs and checkpoints.
+        model: ``"planner"`` (:class:`~cordriver.model.planner.Planner`) or ``"ego_mlp"``
+            (:class:`~cordriver.model.baselines.EgoStatusMLP`).
+        plan_weight: planning L1 weight (VAD, official: 1.0).
+        plan_reduction: ``"all"`` (mean over all commands' entries with the one-hot weight,
+            as VAD's ``L1Loss``) or ``"supervised"`` (mean over the logged command's entries).
+        motion_reg_weight, motion_cls_weight: winner-takes-all regression and mode
+            classification of the motion head (VAD's configs: 0.2 and 0.2).
+        corridor: weights and reductions of the four corridor losses.
+        batch_size, lr, weight_decay, max_epochs, warmup_fraction, grad_clip_norm: AdamW with
+            a linear warm-up over ``warmup_fraction`` of the steps, then cosine decay to 0.
+        val_fraction, test_fraction: scene-level split fractions (when no official split applies).
+        split_seed: seed of the scene-level split.
+        seed: seed of weights, dropout and shuffling (``lightning.seed_everything``).
+        early_stopping_patience: epochs without a better validation loss before stopping (0: off).
+        num_workers: DataLoader workers.
+    """
+
+    name: str = "M2"
+    model: str = "planner"
+    plan_weight: float = 1.0
+    plan_reduction: str = "all"
+    motion_reg_weight: float = 0.2  # VAD loss_traj weight
+    motion_cls_weight: float = 0.2  # VAD loss_traj_cls weight
+    corridor: CorridorLossConfig = CorridorLossConfig()
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    max_epochs: int = 20
+    warmup_fraction: float = 0.05
+    grad_clip_norm: float = 5.0
+    val_fraction: float = 0.1
+    test_fraction: float = 0.0
+    split_seed: int = 0
+    seed: int = 0
+    early_stopping_patience: int = 5
+    num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.corridor, dict):
+            object.__setattr__(self, "corridor", CorridorLossConfig(**self.corridor))
+        if self.model not in ("planner", "ego_mlp"):
+            raise InputError(f"TrainConfig.model must be 'planner' or 'ego_mlp', got {self.model!r}")
+        if self.plan_reduction not in ("all", "supervised"):
+            raise InputError(
+                f"TrainConfig.plan_reduction must be 'all' or 'supervised', got {self.plan_reduction!r}"
+            )
+        for name in ("batch_size", "max_epochs"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in (
+            "plan_weight",
+            "motion_reg_weight",
+            "motion_cls_weight",
+            "lr",
+            "weight_decay",
+            "grad_clip_norm",
+        ):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise InputError(f"TrainConfig.{name} must be finite and >= 0, got {value}")
+        if not (
+            0 <= self.val_fraction < 1
+            and 0 <= self.test_fraction < 1
+            and self.val_fraction + self.test_fraction < 1
+        ):
+            raise InputError(
+                f"TrainConfig: val_fraction {self.val_fraction} and test_fraction {self.test_fraction} must be in [0, 1) and sum below 1"
+            )
+        if not 0 <= self.warmup_fraction < 1:
+            raise InputError(f"TrainConfig.warmup_fraction must be in [0, 1), got {self.warmup_fraction}")
+        if self.early_stopping_patience < 0 or self.num_workers < 0:
+            raise InputError("TrainConfig: early_stopping_patience and num_workers must be >= 0")
+
+    @property
+    def uses_corridor(self) -> bool:
+        """True when any corridor loss has a non-zero weight (the corridor head is then built)."""
+        c = self.corridor
+        return any(w > 0 for w in (c.cor_weight, c.map_weight, c.agent_weight, c.area_weight))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> TrainConfig:
+        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset."""
+        return _from_dict(TrainConfig, data, TRAIN_PRESETS)
+
+
+_NO_CORRIDOR = CorridorLossConfig(cor_weight=0.0, map_weight=0.0, agent_weight=0.0, area_weight=0.0)
+
+TRAIN_M0 = TrainConfig(name="M0", corridor=_NO_CORRIDOR)
+"""Planning only (paper Table II, M0)."""
+
+TRAIN_M1 = TrainConfig(
+    name="M1", corridor=CorridorLossConfig(map_weight=0.0, agent_weight=0.0, area_weight=0.0)
+)
+"""Planning + ``L_cor`` (M1)."""
+
+TRAIN_M2 = TrainConfig(name="M2")
+"""Planning + ``L_cor`` + ``L_map`` + ``L_agent`` + ``L_area``, all weights 1.0 (M2)."""
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {"M0": TRAIN_M0, "M1": TRAIN_M1, "M2": TRAIN_M2}
