@@ -339,3 +339,13 @@ def test_corridor_losses_front_end_and_config():
         corridor_losses(T(c["per_command"]))
     with pytest.raises(InputError, match="pred must be"):
         corridor_l1_loss(torch.zeros(2, 6, 5), T(c["target"])[:2], T(c["target_valid"])[:2])
+
+
+def test_max_penetration_agrees_with_the_numpy_twin():
+    from cordriver.geometry import rect_penetration_depth
+
+    c = random_case(np.random.default_rng(9), b=2, n=6, p=40)
+    got = max_penetration(T(c["pred"]), T(c["curbs"])).numpy()
+    rects = params_to_corridor(T(c["pred"])).numpy()  # (B, N, 5)
+    want = rect_penetration_depth(np.broadcast_to(c["curbs"][:, None], (2, 6, 40, 2)), rects).max(-1)
+    assert np.allclose(got, want, atol=1e-12)

@@ -10,7 +10,17 @@ from collections.abc import Sequence
 
 # Each module defines ``register(subparsers)``, adding its command(s) with
 # ``set_defaults(func=...)``; ``func(args) -> int`` is the exit code.
-COMMAND_MODULES: tuple[str, ...] = ("demo", "info", "viz", "annotate", "export", "compare", "eval", "features")
+COMMAND_MODULES: tuple[str, ...] = (
+    "demo",
+    "info",
+    "viz",
+    "annotate",
+    "export",
+    "compare",
+    "eval",
+    "features",
+)
+COMMAND_MODULES += ("train", "predict")  # learning (issue 15)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -28,8 +28,9 @@ class EgoStatusMLP(nn.Module):
         num_ego_history: ``H`` history steps used when ``config.use_ego_history``.
     """
 
-    def __init__(self, config: EgoMLPConfig = EgoMLPConfig(), num_ego_history: int = 0) -> None:
+    def __init__(self, config: EgoMLPConfig | None = None, num_ego_history: int = 0) -> None:
         super().__init__()
+        config = config if config is not None else EgoMLPConfig()
         self.config = config
         self.num_ego_history = num_ego_history if config.use_ego_history else 0
         in_dim = NUM_EGO_STATUS + NUM_COMMANDS + 4 * self.num_ego_history

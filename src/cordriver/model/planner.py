@@ -84,8 +84,9 @@ class CorridorHead(nn.Module):
     :func:`cordriver.corridor.losses.corridor_losses`.
     """
 
-    def __init__(self, in_dim: int, config: CorridorHeadConfig = CorridorHeadConfig()) -> None:
+    def __init__(self, in_dim: int, config: CorridorHeadConfig | None = None) -> None:
         super().__init__()
+        config = config if config is not None else CorridorHeadConfig()
         self.config = config
         out = config.num_commands * config.num_steps * NUM_CORRIDOR_PARAMS
         self.net = mlp(in_dim, config.hidden_dim, out)
