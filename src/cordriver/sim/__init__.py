@@ -1,0 +1,85 @@
+"""Closed-loop evaluation by log replay: a batched simulator, nuPlan / NAVSIM / Waymax-style scores.
+
+* :func:`simulate` / :func:`simulate_scene`: the ego (kinematic bicycle, LQR tracker) driven by
+  a planner at 2 Hz, agents replayed (``agents="log"``) or reactive (``"idm"``).
+* :func:`nuplan_scores`: CLS and every sub-score of a rollout; :func:`pdm_scores`: NAVSIM's
+  PDMS per sample; :func:`waymax_metrics`: per-step extras.
+* Planners: :func:`make_planner` (``logged``, ``constant-velocity``, ``idm``, ``corridor``), the
+  :class:`Planner` protocol and :class:`FunctionPlanner` for any ``Sample -> trajectory`` callable.
+
+Definitions and departures from nuPlan / NAVSIM: docs/closedloop.md.
+"""
+
+from cordriver.sim.agents import AgentSimulator, idm_acceleration
+from cordriver.sim.config import (
+    CLS_NR,
+    CLS_R,
+    NAVSIM,
+    NUPLAN,
+    ComfortBounds,
+    IDMParams,
+    LQRConfig,
+    NuPlanMetricsConfig,
+    PDMSConfig,
+    ReactiveAgentsConfig,
+    SimConfig,
+)
+from cordriver.sim.controller import LQRTracker, fit_profiles
+from cordriver.sim.navsim import PDMSResult, pdm_scores
+from cordriver.sim.nuplan import Collision, CollisionType, NuPlanScores, nuplan_scores
+from cordriver.sim.planner import FunctionPlanner, Plan, Planner, PlannerInput
+from cordriver.sim.planners import (
+    PLANNER_NAMES,
+    ConstantVelocityPlanner,
+    CorridorPlanner,
+    IDMPlanner,
+    LoggedPlanner,
+    make_planner,
+)
+from cordriver.sim.report import Aggregate, aggregate, bootstrap_mean
+from cordriver.sim.rollout import Rollout, simulate, simulate_scene
+from cordriver.sim.waymax import WaymaxMetrics, waymax_metrics
+from cordriver.sim.world import SceneWorld
+
+__all__ = [
+    "CLS_NR",
+    "CLS_R",
+    "NAVSIM",
+    "NUPLAN",
+    "PLANNER_NAMES",
+    "Aggregate",
+    "AgentSimulator",
+    "Collision",
+    "CollisionType",
+    "ComfortBounds",
+    "ConstantVelocityPlanner",
+    "CorridorPlanner",
+    "FunctionPlanner",
+    "IDMParams",
+    "IDMPlanner",
+    "LQRConfig",
+    "LQRTracker",
+    "LoggedPlanner",
+    "NuPlanMetricsConfig",
+    "NuPlanScores",
+    "PDMSConfig",
+    "PDMSResult",
+    "Plan",
+    "Planner",
+    "PlannerInput",
+    "ReactiveAgentsConfig",
+    "Rollout",
+    "SceneWorld",
+    "SimConfig",
+    "WaymaxMetrics",
+    "aggregate",
+    "bootstrap_mean",
+    "fit_profiles",
+    "idm_acceleration",
+    "make_planner",
+    "nuplan_scores",
+    "pdm_scores",
+    "simulate",
+    "simulate_scene",
+    "waymax_metrics",
+]

@@ -1,0 +1,329 @@
+"""Planners to compare out of the box: ``logged``, ``constant-velocity``, ``idm``, ``corridor``.
+
+* ``logged``: the expert's logged poses from the current log time on (log replay; privileged).
+* ``constant-velocity``: the current speed held along the current heading.
+* ``idm``: nuPlan's IDM planner on our map: it follows lane centrelines (at a fork, the
+  successor nearest the expert's route, as nuPlan follows the mission's route) at the IDM
+  speed behind the nearest object whose box touches its path.
+* ``corridor``: the ``idm`` plan as the reference of :class:`~cordriver.planning.CorridorQP`
+  under a corridor annotated online (:func:`cordriver.corridor.annotate_samples`) from the
+  simulated scene, agents predicted at constant velocity: a rule-based privileged planner in
+  the spirit of PDM-Closed. Its plan carries the QP's controls and the corridor.
+
+:func:`make_planner` maps a ``--planner`` name to a planner.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from cordriver.errors import InputError
+from cordriver.geometry import global_from_local_poses, local_from_global_poses
+from cordriver.sim.agents import first_obstacle_on_path, idm_acceleration_scalar
+from cordriver.sim.config import NUPLAN_IDM_PLANNER, IDMParams
+from cordriver.sim.planner import Plan, PlannerInput
+from cordriver.sim.world import Route, SceneWorld, make_route
+
+logger = logging.getLogger(__name__)
+
+PLANNER_NAMES = ("logged", "constant-velocity", "idm", "corridor")
+HORIZON_S = 4.0  # rule-based plans cover NAVSIM's 4 s
+STEP_S = 0.5
+
+
+def _hold(num: int = 1) -> Plan:
+    return Plan(np.zeros((num, 3)), STEP_S * np.arange(1, num + 1))
+
+
+class LoggedPlanner:
+    """Log replay: the expert's poses at the next log steps, in the ego frame (privileged)."""
+
+    name = "logged"
+
+    def __init__(self, horizon_s: float = HORIZON_S) -> None:
+        self.horizon_s = horizon_s
+
+    def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        out = []
+        for inp in inputs:
+            w = inp.world
+            n = int(round(self.horizon_s / w.dt_s))
+            steps = inp.step + np.arange(1, n + 1)
+            steps = steps[steps < w.num_steps]
+            steps = steps[w.expert_valid[steps]]
+            if len(steps) == 0:
+                out.append(_hold())
+                continue
+            poses = local_from_global_poses(w.expert_poses[steps], inp.ego_pose)
+            out.append(Plan(poses, (steps - inp.step) * w.dt_s))
+        return out
+
+
+class ConstantVelocityPlanner:
+    """The current speed along the current heading."""
+
+    name = "constant-velocity"
+
+    def __init__(self, horizon_s: float = HORIZON_S, step_s: float = STEP_S) -> None:
+        self.time_s = step_s * np.arange(1, int(round(horizon_s / step_s)) + 1)
+
+    def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        out = []
+        for inp in inputs:
+            x = inp.speed_mps * self.time_s
+            out.append(Plan(np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1), self.time_s.copy()))
+        return out
+
+
+class IDMPlanner:
+    """IDM lane follower (see the module docstring).
+
+    Args:
+        params: IDM parameters (nuPlan's IDM planner by default).
+        horizon_s, step_s: plan horizon and spacing.
+        lookahead_m: how far along its path the planner looks for a leader.
+        route_length_m: length of the centreline path built at once.
+    """
+
+    name = "idm"
+
+    def __init__(
+        self,
+        params: IDMParams = NUPLAN_IDM_PLANNER,
+        horizon_s: float = HORIZON_S,
+        step_s: float = STEP_S,
+        lookahead_m: float = 50.0,
+        route_length_m: float = 250.0,
+        integration_dt_s: float = 0.1,
+    ) -> None:
+        self.params = params
+        self.time_s = step_s * np.arange(1, int(round(horizon_s / step_s)) + 1)
+        self.lookahead_m = lookahead_m
+        self.route_length_m = route_length_m
+        self.integration_dt_s = integration_dt_s
+        self._routes: dict[int, Route] = {}
+
+    def reset(self) -> None:
+        self._routes.clear()
+
+    def route(self, inp: PlannerInput) -> Route:
+        """The centreline path the ego follows, rebuilt when the ego has left it."""
+        key = id(inp.world)
+        pose = inp.ego_pose
+        route = self._routes.get(key)
+        if route is not None:
+            s, lat = route.project(pose[None, :2])
+            here = route.interpolate(s)[0]
+            heading_ok = abs(np.arctan2(np.sin(here[2] - pose[2]), np.cos(here[2] - pose[2]))) < np.pi / 3
+            if abs(lat[0]) < 3.0 and heading_ok and route.length_m - s[0] > 60.0:
+                return route
+        route = self._build_route(inp.world, pose)
+        self._routes[key] = route
+        return route
+
+    def _build_route(self, world: SceneWorld, pose: np.ndarray) -> Route:
+        lane = world.lane_route(pose, self.route_length_m, prefer=world.expert_rear_route)
+        if lane is not None and lane.length_m > 1.0:
+            return lane
+        expert = world.expert_rear_route
+        if expert.length_m > 5.0:
+            s, lat = expert.project(pose[None, :2])
+            if abs(lat[0]) < 5.0:
+                rest = expert.xy[expert.s >= s[0]]
+                return make_route(np.concatenate([pose[None, :2], rest]), fallback_yaw=float(pose[2]))
+        ahead = pose[:2] + np.outer(
+            np.linspace(0.0, self.route_length_m, 11), [np.cos(pose[2]), np.sin(pose[2])]
+        )
+        return make_route(ahead, fallback_yaw=float(pose[2]))
+
+    def leader(self, inp: PlannerInput, route: Route, s0: float) -> tuple[float, float]:
+        """Gap (m, from the front bumper) and speed along the path of the first object on the path."""
+        veh = inp.world.vehicle
+        front = veh.center_offset_m + veh.length_m / 2
+        k = int(np.ceil(self.lookahead_m)) + 1
+        pts = route.interpolate(s0 + front + np.arange(k, dtype=np.float64))
+        ok = inp.agent_valid
+        if not ok.any():
+            return np.inf, 0.0
+        boxes, vel = inp.agent_boxes[ok], inp.agent_velocity[ok]
+        d = boxes[:, :2] - inp.ego_pose[:2]
+        radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+        near = np.hypot(d[:, 0], d[:, 1]) <= self.lookahead_m + front + radius
+        if not near.any():
+            return np.inf, 0.0
+        boxes, vel = boxes[near], vel[near]
+        gap, speed = first_obstacle_on_path(
+            pts[None, :, :2],
+            pts[None, :, 2],
+            np.array([veh.width_m / 2]),
+            np.zeros(len(boxes), np.int64),
+            boxes,
+            vel,
+            np.arange(len(boxes)),
+            1.0,
+        )
+        return float(gap[0]), float(speed[0])
+
+    def plan_one(self, inp: PlannerInput) -> Plan:
+        route = self.route(inp)
+        s_proj, _ = route.project(inp.ego_pose[None, :2])
+        s0 = float(s_proj[0])
+        gap0, lead_v = self.leader(inp, route, s0)
+        dt = self.integration_dt_s
+        n = int(round(self.time_s[-1] / dt))
+        v = inp.speed_mps
+        s = s0
+        gap = gap0
+        s_at = np.empty(n + 1)
+        s_at[0] = s0
+        for i in range(n):
+            a = idm_acceleration_scalar(v, self.params.target_speed_mps, gap, v - lead_v, self.params)
+            v_new = max(v + a * dt, 0.0)
+            step = 0.5 * (v + v_new) * dt
+            s += step
+            gap = gap + lead_v * dt - step if np.isfinite(gap) else gap
+            v = v_new
+            s_at[i + 1] = s
+        idx = np.round(self.time_s / dt).astype(np.int64)
+        poses = route.interpolate(s_at[idx])
+        return Plan(local_from_global_poses(poses, inp.ego_pose), self.time_s.copy())
+
+    def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        return [self.plan_one(inp) for inp in inputs]
+
+
+class CorridorPlanner:
+    """The IDM plan refined by :class:`~cordriver.planning.CorridorQP` in an online corridor.
+
+    Args:
+        reference: the planner giving the reference (default :class:`IDMPlanner`).
+        corridor_config: :class:`~cordriver.corridor.CorridorConfig` of the online annotation.
+    """
+
+    name = "corridor"
+
+    def __init__(self, reference: IDMPlanner | None = None, corridor_config=None) -> None:
+        from cordriver.corridor import PAPER
+
+        self.reference = reference or IDMPlanner()
+        self.corridor_config = corridor_config or PAPER
+        self._layers: dict = {}
+
+    def reset(self) -> None:
+        self.reference.reset()
+
+    def _layer(self, vehicle):
+        from cordriver.planning import OFFICIAL, CorridorQP
+
+        if vehicle not in self._layers:
+            self._layers[vehicle] = CorridorQP(dataclasses.replace(OFFICIAL, vehicle=vehicle))
+        return self._layers[vehicle]
+
+    def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        import torch
+
+        from cordriver.corridor import annotate_samples, sample_config
+        from cordriver.sim.observation import planner_sample
+
+        refs = self.reference.plan(inputs)
+        cfg = self.corridor_config
+        samples = []
+        for inp, ref in zip(inputs, refs, strict=True):
+            dt = inp.world.dt_s
+            t_fine = dt * np.arange(1, int(round(ref.horizon_s / dt)) + 1)
+            fine = np.stack(
+                [np.interp(t_fine, np.r_[0.0, ref.time_s], np.r_[0.0, ref.poses[:, j]]) for j in range(3)], -1
+            )
+            samples.append(
+                planner_sample(
+                    inp,
+                    ego_future_global=global_from_local_poses(fine, inp.ego_pose),
+                    agent_future="constant-velocity",
+                    config=sample_config(cfg),
+                )
+            )
+        corr = annotate_samples(samples, cfg)
+        out: list[Plan] = list(refs)
+        knots = 0.5 * np.arange(1, cfg.num_future + 1)
+        by_vehicle: dict = {}
+        for i, inp in enumerate(inputs):
+            if corr.valid[i].all():
+                by_vehicle.setdefault(inp.world.vehicle, []).append(i)
+        for vehicle, idx in by_vehicle.items():
+            layer = self._layer(vehicle)
+            x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
+            u_prev = torch.tensor(
+                [
+                    [
+                        float(
+                            np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)
+                        ),
+                        float(inputs[i].ego_state[4]),
+                    ]
+                    for i in idx
+                ],
+                dtype=torch.float64,
+            )
+            ref_xy = np.stack(
+                [
+                    np.stack([np.interp(knots, refs[i].time_s, refs[i].poses[:, j]) for j in range(2)], -1)
+                    for i in idx
+                ]
+            )
+            with torch.no_grad():
+                res = layer(x0, torch.from_numpy(ref_xy), torch.from_numpy(corr.corridor[idx]), u_prev=u_prev)
+            states = res.info.rollout_states.numpy()
+            controls = res.controls.numpy()
+            status = res.info.status.numpy()
+            dt_qp = layer.config.dt_s
+            for j, i in enumerate(idx):
+                if status[j] >= 2:  # FAILED / INVALID_INPUT: keep the reference
+                    logger.info(
+                        "corridor planner: QP status %d at %s step %d",
+                        status[j],
+                        inputs[i].scene_id,
+                        inputs[i].step,
+                    )
+                    continue
+                t = dt_qp * np.arange(1, states.shape[1] + 1)
+                out[i] = Plan(
+                    states[j, :, :3].copy(),
+                    t,
+                    corridor=corr.corridor[i].copy(),
+                    controls=controls[j].copy(),
+                    controls_dt_s=dt_qp,
+                )
+        return out
+
+
+def make_planner(name: str):
+    """The planner called ``name`` (one of :data:`PLANNER_NAMES`).
+
+    Raises:
+        InputError: unknown name.
+    """
+    table = {
+        "logged": LoggedPlanner,
+        "constant-velocity": ConstantVelocityPlanner,
+        "idm": IDMPlanner,
+        "corridor": CorridorPlanner,
+    }
+    if name not in table:
+        raise InputError(
+            f"unknown planner {name!r}; choose from {', '.join(PLANNER_NAMES)} or a checkpoint path"
+        )
+    return table[name]()
+
+
+__all__ = [
+    "PLANNER_NAMES",
+    "ConstantVelocityPlanner",
+    "CorridorPlanner",
+    "IDMPlanner",
+    "LoggedPlanner",
+    "make_planner",
+]
