@@ -10,14 +10,13 @@
 Definitions and departures from nuPlan / NAVSIM: docs/closedloop.md.
 """
 
-from cordriver.sim.agents import AgentSimulator, idm_acceleration
+from cordriver.sim.agents import AgentSimulator
 from cordriver.sim.config import (
     CLS_NR,
     CLS_R,
     NAVSIM,
     NUPLAN,
     ComfortBounds,
-    IDMParams,
     LQRConfig,
     NuPlanMetricsConfig,
     PDMSConfig,
@@ -37,7 +36,7 @@ from cordriver.sim.planners import (
     make_planner,
 )
 from cordriver.sim.report import Aggregate, aggregate, bootstrap_mean
-from cordriver.sim.rollout import Rollout, simulate, simulate_scene
+from cordriver.sim.rollout import Rollout, expert_rollout, simulate, simulate_scene
 from cordriver.sim.waymax import WaymaxMetrics, waymax_metrics
 from cordriver.sim.world import SceneWorld
 
@@ -55,7 +54,6 @@ __all__ = [
     "ConstantVelocityPlanner",
     "CorridorPlanner",
     "FunctionPlanner",
-    "IDMParams",
     "IDMPlanner",
     "LQRConfig",
     "LQRTracker",
@@ -74,8 +72,8 @@ __all__ = [
     "WaymaxMetrics",
     "aggregate",
     "bootstrap_mean",
+    "expert_rollout",
     "fit_profiles",
-    "idm_acceleration",
     "make_planner",
     "nuplan_scores",
     "pdm_scores",

@@ -15,7 +15,6 @@ static objects and vehicles that never move replay their log.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,46 +22,14 @@ import numpy as np
 from cordriver.geometry import wrap_angle
 from cordriver.scene import AgentCategory
 from cordriver.sim.collision import point_box_distance
-from cordriver.sim.config import IDMParams, SimConfig
+from cordriver.sim.config import SimConfig
 from cordriver.sim.world import SceneWorld
+from cordriver.sources.traffic import Paths, idm_acceleration, integrate_speed
 
 MIN_MOVING_SPEED_MPS = 0.5  # vehicles slower than this all along their log replay it
+MIN_PATH_M = 1.0  # and so do vehicles whose logged path is shorter than this
 PATH_STEP_M = 0.5  # arc-length resolution of the agents' paths
 PATH_EXTENSION_M = 150.0  # paths continue straight this far past their last logged point
-
-
-def idm_acceleration(
-    speed: np.ndarray, target_speed: np.ndarray, gap: np.ndarray, closing_speed: np.ndarray, params: IDMParams
-) -> np.ndarray:
-    """IDM acceleration (Treiber et al. 2000), clipped to ``[-hard_decel, accel_max]``.
-
-    ``gap`` may be ``inf`` (free road); ``closing_speed = v - v_leader``.
-    """
-    v = np.maximum(speed, 0.0)
-    s_star = params.min_gap_m + np.maximum(
-        0.0,
-        v * params.headway_s + v * closing_speed / (2.0 * np.sqrt(params.accel_max_mps2 * params.decel_mps2)),
-    )
-    free = (v / np.maximum(target_speed, 0.1)) ** params.exponent
-    interaction = (s_star / np.maximum(gap, 0.1)) ** 2
-    a = params.accel_max_mps2 * (1.0 - free - interaction)
-    return np.clip(a, -params.hard_decel_mps2, params.accel_max_mps2)
-
-
-def idm_acceleration_scalar(
-    speed: float, target_speed: float, gap: float, closing_speed: float, params: IDMParams
-) -> float:
-    """:func:`idm_acceleration` for one vehicle, in plain Python (a planner's inner loop)."""
-    v = max(speed, 0.0)
-    s_star = params.min_gap_m + max(
-        0.0,
-        v * params.headway_s
-        + v * closing_speed / (2.0 * math.sqrt(params.accel_max_mps2 * params.decel_mps2)),
-    )
-    free = (v / max(target_speed, 0.1)) ** params.exponent
-    interaction = (s_star / max(gap, 0.1)) ** 2
-    a = params.accel_max_mps2 * (1.0 - free - interaction)
-    return min(max(a, -params.hard_decel_mps2), params.accel_max_mps2)
 
 
 def first_obstacle_on_path(
@@ -176,71 +143,50 @@ class AgentSimulator:
         cats = np.array([AgentCategory[c.upper()].value for c in cfg.categories], np.int64)
         speed = np.hypot(self.log_velocity[..., 0], self.log_velocity[..., 1]) * self.log_valid
         max_speed = speed.max(1) if self.max_steps else np.zeros(self.num_agents)
-        is_idm = np.isin(self.category, cats) & (max_speed >= MIN_MOVING_SPEED_MPS)
-        self.idm_ids = np.flatnonzero(is_idm)
-        self.target_speed = (
-            max_speed[self.idm_ids]
-            if cfg.target_speed == "logged-max"
-            else np.full(len(self.idm_ids), cfg.idm.target_speed_mps)
-        )
         first = np.argmax(self.log_valid, axis=1)
         last = self.max_steps - 1 - np.argmax(self.log_valid[:, ::-1], axis=1)
         self.first_step, self.last_step = first, last
-        # arc-length paths of the logged centres, padded with a straight extension
-        paths_xy, paths_yaw, s_log = [], [], []
-        for a in self.idm_ids:
+        # logged centres without repeats; a reactive agent needs a path of some length
+        tracks, s_log, candidates = (
+            [],
+            [],
+            np.flatnonzero(np.isin(self.category, cats) & (max_speed >= MIN_MOVING_SPEED_MPS)),
+        )
+        ids = []
+        for a in candidates:
             ok = np.flatnonzero(self.log_valid[a])
             xy = self.log_boxes[a, ok, :2]
-            yaw = np.unwrap(self.log_boxes[a, ok, 2])
-            seg = np.hypot(*np.diff(xy, axis=0).T) if len(xy) > 1 else np.zeros(0)
+            seg = np.hypot(*np.diff(xy, axis=0).T)
             s = np.concatenate([[0.0], np.cumsum(seg)])
-            grid = np.arange(0.0, s[-1] + PATH_STEP_M, PATH_STEP_M)
-            inc = np.concatenate([[True], np.diff(s) > 1e-6])
-            su, xu, yu = s[inc], xy[inc], yaw[inc]
-            pxy = np.stack([np.interp(grid, su, xu[:, 0]), np.interp(grid, su, xu[:, 1])], -1)
-            pyaw = np.interp(grid, su, yu)
-            paths_xy.append(pxy)
-            paths_yaw.append(pyaw)
-            full = np.zeros(self.max_steps)
+            if s[-1] < MIN_PATH_M:
+                continue
+            keep = np.concatenate([[True], seg > 1e-6])
+            pts = xy[keep]
+            d = pts[-1] - pts[-2]
+            ext = pts[-1] + PATH_EXTENSION_M * d / np.hypot(*d)
+            tracks.append(np.concatenate([pts, ext[None]]))
+            full = np.full(self.max_steps, -np.inf)
             full[ok] = s
-            # steps between valid ones keep the last logged arc length
-            full = np.maximum.accumulate(np.where(self.log_valid[a], full, -np.inf))
-            s_log.append(np.where(np.isfinite(full), full, 0.0))
-        ext = int(np.ceil(PATH_EXTENSION_M / PATH_STEP_M))
-        kmax = max((len(p) for p in paths_xy), default=1) + ext
+            s_log.append(np.maximum(np.maximum.accumulate(full), 0.0))
+            ids.append(a)
+        self.idm_ids = np.asarray(ids, np.int64)
         n = len(self.idm_ids)
-        self.path_xy = np.zeros((n, kmax, 2))
-        self.path_yaw = np.zeros((n, kmax))
-        for i, (pxy, pyaw) in enumerate(zip(paths_xy, paths_yaw, strict=True)):
-            m = len(pxy)
-            self.path_xy[i, :m] = pxy
-            self.path_yaw[i, :m] = pyaw
-            extra = PATH_STEP_M * np.arange(1, kmax - m + 1)
-            self.path_xy[i, m:] = pxy[-1] + extra[:, None] * np.array([np.cos(pyaw[-1]), np.sin(pyaw[-1])])
-            self.path_yaw[i, m:] = pyaw[-1]
+        self.paths = Paths.from_polylines(tracks, step_m=PATH_STEP_M) if n else None
         self.s_log = np.array(s_log).reshape(n, self.max_steps)
-        self.idm_size = np.zeros((n, 2))
-        for i, a in enumerate(self.idm_ids):
-            self.idm_size[i] = self.log_boxes[a, self.first_step[a], 3:5]
-        self.is_idm = is_idm
-        self.idm_slot = np.full(self.num_agents, -1, np.int64)
-        self.idm_slot[self.idm_ids] = np.arange(n)
+        self.target_speed = (
+            max_speed[self.idm_ids] if cfg.target_speed == "logged-max" else np.full(n, cfg.target_speed_mps)
+        )
+        self.idm_size = self.log_boxes[self.idm_ids, self.first_step[self.idm_ids], 3:5].reshape(n, 2)
 
     def _pose_at(self, slots: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """Poses ``(..., 3)`` of IDM agents ``slots`` at arc lengths ``s`` (broadcast)."""
-        kmax = self.path_xy.shape[1]
-        x = np.clip(s / PATH_STEP_M, 0.0, kmax - 1.000001)
-        i0 = np.floor(x).astype(np.int64)
-        w = x - i0
-        slots_b = np.broadcast_to(slots.reshape(slots.shape + (1,) * (np.ndim(s) - slots.ndim)), np.shape(s))
-        p0, p1 = self.path_xy[slots_b, i0], self.path_xy[slots_b, i0 + 1]
-        y0, y1 = self.path_yaw[slots_b, i0], self.path_yaw[slots_b, i0 + 1]
-        xy = p0 + (p1 - p0) * w[..., None]
-        yaw = y0 + (y1 - y0) * w
+        """Poses ``(..., 3)`` of IDM agents ``slots`` at arc lengths ``s`` along their paths."""
+        xy, yaw = self.paths.pose_at(slots, s)
         return np.concatenate([xy, wrap_angle(yaw)[..., None]], -1)
 
     def _init_idm(self) -> None:
         n = len(self.idm_ids)
+        self.idm_slot = np.full(self.num_agents, -1, np.int64)
+        self.idm_slot[self.idm_ids] = np.arange(n)
         self.idm_s = np.zeros(n)
         self.idm_v = np.zeros(n)
         self.idm_alive = np.zeros(n, bool)
@@ -326,10 +272,8 @@ class AgentSimulator:
         gap = np.maximum(gap_path - self.idm_size[alive, 0] / 2, 0.0)
         v = self.idm_v[alive]
         a = idm_acceleration(v, self.target_speed[alive], gap, v - lead_speed, cfg.idm)
-        h = dt[own_scene]
-        v_new = np.maximum(v + a * h, 0.0)
-        self.idm_s[alive] += 0.5 * (v + v_new) * h
-        self.idm_v[alive] = v_new
+        a = np.maximum(a, -cfg.hard_decel_mps2)
+        self.idm_s[alive], self.idm_v[alive] = integrate_speed(self.idm_s[alive], v, a, dt[own_scene])
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, ego_boxes: np.ndarray, ego_velocity: np.ndarray, ego_valid: np.ndarray) -> AgentsState:
@@ -348,10 +292,4 @@ class AgentSimulator:
         return slice(int(self.offsets[b]), int(self.offsets[b + 1]))
 
 
-__all__ = [
-    "AgentSimulator",
-    "AgentsState",
-    "first_obstacle_on_path",
-    "idm_acceleration",
-    "idm_acceleration_scalar",
-]
+__all__ = ["AgentSimulator", "AgentsState", "first_obstacle_on_path"]

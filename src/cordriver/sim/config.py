@@ -11,6 +11,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 from cordriver.errors import InputError
+from cordriver.sources.traffic import IDMConfig
 
 AGENT_MODES = ("log", "idm")
 TRACKERS = ("lqr", "perfect", "plan-controls")
@@ -62,47 +63,26 @@ class LQRConfig:
             )
 
 
-@dataclass(frozen=True)
-class IDMParams:
-    """Intelligent Driver Model parameters (Treiber et al. 2000)."""
+NUPLAN_IDM_PLANNER = IDMConfig(max_accel_mps2=1.0, comfort_decel_mps2=3.0, time_headway_s=1.5, min_gap_m=1.0)
+"""nuPlan's IDM planner (accel_max 1, decel_max 3, headway_time 1.5, min_gap_to_lead_agent 1)."""
 
-    target_speed_mps: float = 10.0  # v0 (nuPlan IDM planner and IDM agents: target_velocity 10)
-    min_gap_m: float = 1.0  # s0 (nuPlan: min_gap_to_lead_agent)
-    headway_s: float = 1.5  # T (nuPlan: headway_time)
-    accel_max_mps2: float = 1.0  # a (nuPlan: accel_max)
-    decel_mps2: float = 3.0  # b, comfortable deceleration (nuPlan IDM planner: decel_max 3; agents: 2)
-    exponent: float = 4.0  # delta
-    hard_decel_mps2: float = 6.0  # clip of the IDM output below -b (emergency braking bound)
+NUPLAN_IDM_AGENTS = IDMConfig(max_accel_mps2=1.0, comfort_decel_mps2=2.0, time_headway_s=1.5, min_gap_m=1.0)
+"""nuPlan's reactive IDM agents (accel_max 1, decel_max 2, headway_time 1.5, min_gap_to_lead_agent 1)."""
 
-    def __post_init__(self) -> None:
-        _positive(
-            "IDMParams",
-            target_speed_mps=self.target_speed_mps,
-            min_gap_m=self.min_gap_m,
-            headway_s=self.headway_s,
-            accel_max_mps2=self.accel_max_mps2,
-            decel_mps2=self.decel_mps2,
-            exponent=self.exponent,
-            hard_decel_mps2=self.hard_decel_mps2,
-        )
-
-
-NUPLAN_IDM_PLANNER = IDMParams()
-"""nuPlan's IDM planner parameters."""
-
-NUPLAN_IDM_AGENTS = IDMParams(decel_mps2=2.0)
-"""nuPlan's reactive IDM agents (decel_max 2 m/s^2); the target speed is replaced per agent."""
+NUPLAN_TARGET_SPEED_MPS = 10.0  # target_velocity of nuPlan's IDM planner and agents
+HARD_DECEL_MPS2 = 6.0  # the IDM output is clipped here below (emergency braking bound)
 
 
 @dataclass(frozen=True)
 class ReactiveAgentsConfig:
     """Reactive agents: vehicles drive their logged paths under IDM, yielding to whatever is on it."""
 
-    idm: IDMParams = NUPLAN_IDM_AGENTS
+    idm: IDMConfig = NUPLAN_IDM_AGENTS
     categories: tuple[str, ...] = ("vehicle",)  # IDM-driven categories; the others replay the log (nuPlan)
-    target_speed: str = (
-        "logged-max"  # "logged-max": v0 = the agent's fastest logged speed; "fixed": idm.target_speed_mps
-    )
+    # "logged-max": v0 is the agent's fastest logged speed; "fixed": v0 is target_speed_mps
+    target_speed: str = "logged-max"
+    target_speed_mps: float = NUPLAN_TARGET_SPEED_MPS
+    hard_decel_mps2: float = HARD_DECEL_MPS2
     lookahead_m: float = 40.0  # how far along its path an agent looks for a leader
     path_step_m: float = 1.0  # resolution of the path lookahead
     lateral_margin_m: float = 0.3  # extra half-width of the path tube beyond the agent's own
@@ -112,6 +92,8 @@ class ReactiveAgentsConfig:
             "ReactiveAgentsConfig",
             lookahead_m=self.lookahead_m,
             path_step_m=self.path_step_m,
+            target_speed_mps=self.target_speed_mps,
+            hard_decel_mps2=self.hard_decel_mps2,
         )
         if self.lateral_margin_m < 0:
             raise InputError(
@@ -261,13 +243,14 @@ __all__ = [
     "CLS_NR",
     "CLS_R",
     "DEFAULT_LQR",
+    "HARD_DECEL_MPS2",
     "NAVSIM",
     "NUPLAN",
     "NUPLAN_IDM_AGENTS",
     "NUPLAN_IDM_PLANNER",
+    "NUPLAN_TARGET_SPEED_MPS",
     "TRACKERS",
     "ComfortBounds",
-    "IDMParams",
     "LQRConfig",
     "NuPlanMetricsConfig",
     "PDMSConfig",

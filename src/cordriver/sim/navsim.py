@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from cordriver.geometry import footprint_boxes
 from cordriver.sim.config import DEFAULT_LQR, NAVSIM, NUPLAN, LQRConfig, NuPlanMetricsConfig, PDMSConfig
 from cordriver.sim.controller import LQRTracker
 from cordriver.sim.ego import step_ego
@@ -39,7 +40,7 @@ from cordriver.sim.nuplan import (
 )
 from cordriver.sim.planner import Planner, PlannerInput
 from cordriver.sim.rollout import logged_accel, logged_state, reference_poses
-from cordriver.sim.world import SceneWorld, footprints
+from cordriver.sim.world import SceneWorld
 
 HISTORY_S = 5.0  # logged history given to the planner
 
@@ -168,7 +169,7 @@ def score_sample(
     dt = world.dt_s
     n = len(states)
     veh = world.vehicle
-    fp = footprints(states[:, :3], veh)
+    fp = footprint_boxes(states[:, :3], veh)
     ag = world.agents
     offsets = np.round(np.asarray(config.ttc_offsets_s) / dt).astype(np.int64)
     span = n + int(offsets.max())
@@ -207,7 +208,7 @@ def score_sample(
         hits[:, :, o] = overlap_matrix(
             proj, boxes[:, off : off + n], valid[:, off : off + n] & moving[None, :]
         )
-    flat = hits.reshape(ag.num_agents, -1)
+    flat = hits.reshape(ag.num_agents, n * len(offsets))
     for a in np.flatnonzero(flat.any(1)):
         t, o = divmod(int(np.argmax(flat[a])), len(offsets))
         ang = float(angle_to(states[t, :3], boxes[a, t + offsets[o], :2]))
@@ -220,7 +221,7 @@ def score_sample(
     # ego progress, normalised by the best of the plan and the expert
     s_plan = progress_along_route(world, fp[[0, -1], :2])
     raw = max(0.0, float(s_plan[1] - s_plan[0]))
-    expert_fp = footprints(world.expert_poses[[step, min(step + n - 1, world.num_steps - 1)]], veh)
+    expert_fp = footprint_boxes(world.expert_poses[[step, min(step + n - 1, world.num_steps - 1)]], veh)
     s_exp = progress_along_route(world, expert_fp[:, :2])
     raw_expert = max(0.0, float(s_exp[1] - s_exp[0]))
     multiplier = nc * dac

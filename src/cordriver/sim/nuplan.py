@@ -18,13 +18,13 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.signal import savgol_filter
 
-from cordriver.geometry import box_corners
+from cordriver.geometry import box_corners, footprint_boxes
 from cordriver.scene import AgentCategory
 from cordriver.sim.collision import boxes_overlap, segments_hit_boxes
 from cordriver.sim.config import NUPLAN, ComfortBounds, NuPlanMetricsConfig
 from cordriver.sim.ego import yaw_rate as ego_yaw_rate
 from cordriver.sim.rollout import Rollout
-from cordriver.sim.world import SceneWorld, footprints
+from cordriver.sim.world import SceneWorld
 
 
 class CollisionType(enum.IntEnum):
@@ -111,6 +111,8 @@ def not_in_single_lane(world: SceneWorld, fp: np.ndarray, config: NuPlanMetricsC
     """
     idx, dist = world.lanes.nearest(fp[:, :2], fp[:, 2])
     none = (idx < 0) | (dist > config.lane_assign_m)
+    if world.lanes.num_lanes == 0:
+        return none
     safe = np.maximum(idx, 0)
     corners = box_corners(fp)  # (T, 4, 2)
     _, lat = world.lanes.offsets(corners.reshape(-1, 2), np.repeat(safe, 4))
@@ -298,7 +300,7 @@ def direction_progress(world: SceneWorld, centres: np.ndarray, config: NuPlanMet
     idx, dist = world.lanes.nearest(centres)
     on = (idx >= 0) & (dist <= config.lane_assign_m)
     out = np.zeros(len(centres))
-    if len(centres) > 1:
+    if len(centres) > 1 and world.lanes.num_lanes:
         d = np.diff(centres, axis=0)
         yaw = world.lanes.yaw[np.maximum(idx[1:], 0)]
         out[1:] = np.where(on[1:], d[:, 0] * np.cos(yaw) + d[:, 1] * np.sin(yaw), 0.0)
@@ -454,7 +456,7 @@ def nuplan_scores(rollout: Rollout, world: SceneWorld, config: NuPlanMetricsConf
     veh = world.vehicle
     dt = world.dt_s
     ego = rollout.ego
-    fp = footprints(ego[:, :3], veh)
+    fp = footprint_boxes(ego[:, :3], veh)
     off_road_any = drivable_violation(world, fp, 0.0)
     lateral = not_in_single_lane(world, fp, config) | off_road_any
     collisions = find_collisions(
@@ -473,7 +475,7 @@ def nuplan_scores(rollout: Rollout, world: SceneWorld, config: NuPlanMetricsConf
     ddc, worst = driving_direction_score(direction_progress(world, centres, config), dt, config)
 
     s_ego = progress_along_route(world, centres)
-    expert_fp = footprints(world.expert_poses[rollout.steps], veh)
+    expert_fp = footprint_boxes(world.expert_poses[rollout.steps], veh)
     s_exp = progress_along_route(world, expert_fp[:, :2])
     ego_prog = float(s_ego[-1] - s_ego[0])
     exp_prog = float(s_exp[-1] - s_exp[0])

@@ -4,7 +4,8 @@
 * ``constant-velocity``: the current speed held along the current heading.
 * ``idm``: nuPlan's IDM planner on our map: it follows lane centrelines (at a fork, the
   successor nearest the expert's route, as nuPlan follows the mission's route) at the IDM
-  speed behind the nearest object whose box touches its path.
+  speed behind the nearest object whose box touches its path, and stops where the mapped
+  lanes end.
 * ``corridor``: the ``idm`` plan as the reference of :class:`~cordriver.planning.CorridorQP`
   under a corridor annotated online (:func:`cordriver.corridor.annotate_samples`) from the
   simulated scene, agents predicted at constant velocity: a rule-based privileged planner in
@@ -23,10 +24,11 @@ import numpy as np
 
 from cordriver.errors import InputError
 from cordriver.geometry import global_from_local_poses, local_from_global_poses
-from cordriver.sim.agents import first_obstacle_on_path, idm_acceleration_scalar
-from cordriver.sim.config import NUPLAN_IDM_PLANNER, IDMParams
+from cordriver.sim.agents import first_obstacle_on_path
+from cordriver.sim.config import HARD_DECEL_MPS2, NUPLAN_IDM_PLANNER, NUPLAN_TARGET_SPEED_MPS
 from cordriver.sim.planner import Plan, PlannerInput
 from cordriver.sim.world import Route, SceneWorld, make_route
+from cordriver.sources.traffic import IDMConfig, idm_acceleration_scalar
 
 logger = logging.getLogger(__name__)
 
@@ -83,7 +85,9 @@ class IDMPlanner:
     """IDM lane follower (see the module docstring).
 
     Args:
-        params: IDM parameters (nuPlan's IDM planner by default).
+        idm: IDM parameters (nuPlan's IDM planner by default).
+        target_speed_mps: the desired speed ``v0`` (nuPlan: 10 m/s, or the lane's limit).
+        hard_decel_mps2: the IDM output is clipped here below.
         horizon_s, step_s: plan horizon and spacing.
         lookahead_m: how far along its path the planner looks for a leader.
         route_length_m: length of the centreline path built at once.
@@ -93,14 +97,18 @@ class IDMPlanner:
 
     def __init__(
         self,
-        params: IDMParams = NUPLAN_IDM_PLANNER,
+        idm: IDMConfig = NUPLAN_IDM_PLANNER,
+        target_speed_mps: float = NUPLAN_TARGET_SPEED_MPS,
+        hard_decel_mps2: float = HARD_DECEL_MPS2,
         horizon_s: float = HORIZON_S,
         step_s: float = STEP_S,
         lookahead_m: float = 50.0,
         route_length_m: float = 250.0,
         integration_dt_s: float = 0.1,
     ) -> None:
-        self.params = params
+        self.idm = idm
+        self.target_speed_mps = target_speed_mps
+        self.hard_decel_mps2 = hard_decel_mps2
         self.time_s = step_s * np.arange(1, int(round(horizon_s / step_s)) + 1)
         self.lookahead_m = lookahead_m
         self.route_length_m = route_length_m
@@ -173,6 +181,11 @@ class IDMPlanner:
         s_proj, _ = route.project(inp.ego_pose[None, :2])
         s0 = float(s_proj[0])
         gap0, lead_v = self.leader(inp, route, s0)
+        if route.terminal:  # the mapped lanes end: stop there
+            veh = inp.world.vehicle
+            end_gap = route.length_m - s0 - (veh.center_offset_m + veh.length_m / 2)
+            if end_gap < gap0:
+                gap0, lead_v = max(end_gap, 0.0), 0.0
         dt = self.integration_dt_s
         n = int(round(self.time_s[-1] / dt))
         v = inp.speed_mps
@@ -181,7 +194,8 @@ class IDMPlanner:
         s_at = np.empty(n + 1)
         s_at[0] = s0
         for i in range(n):
-            a = idm_acceleration_scalar(v, self.params.target_speed_mps, gap, v - lead_v, self.params)
+            a = idm_acceleration_scalar(v, self.target_speed_mps, gap, v - lead_v, self.idm)
+            a = max(a, -self.hard_decel_mps2)
             v_new = max(v + a * dt, 0.0)
             step = 0.5 * (v + v_new) * dt
             s += step

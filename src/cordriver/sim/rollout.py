@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cordriver.errors import InputError
-from cordriver.geometry import global_from_local_poses, wrap_angle
+from cordriver.geometry import footprint_boxes, global_from_local_poses, wrap_angle
 from cordriver.scene import Scene
 from cordriver.sim.agents import AgentSimulator
 from cordriver.sim.config import CLS_NR, SimConfig
@@ -187,7 +187,6 @@ def simulate(
     replan_every = max(1, int(round(config.replan_interval_s / dt)))
     hist = max(1, int(round(config.history_s / dt)) + 1)
     vehicles = [w.vehicle for w in worlds]
-    size = np.array([[v.center_offset_m, v.length_m, v.width_m] for v in vehicles])
 
     ego = np.zeros((b, t_max, 5))
     accel = np.zeros((b, t_max))
@@ -281,7 +280,9 @@ def simulate(
             accel[:, t] = (nxt[:, 3] - state[:, 3]) / dt
         ego[:, t + 1] = np.where(active[:, None], nxt, state)
 
-        ego_boxes = _footprints(ego[:, t], size)
+        ego_boxes = np.empty((b, 5))
+        for v, (members, _) in references.items():
+            ego_boxes[members] = footprint_boxes(ego[members, t, :3], v)
         ego_vel = ego[:, t, 3:4] * np.stack([np.cos(ego[:, t, 2]), np.sin(ego[:, t, 2])], -1)
         st = agents.step(ego_boxes, ego_vel, active)
         agent_boxes[:, t + 1], agent_vel[:, t + 1], agent_valid[:, t + 1] = st.boxes, st.velocity, st.valid
@@ -315,14 +316,6 @@ def simulate(
     return rollouts
 
 
-def _footprints(poses: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Footprints ``(B, 5)`` of poses ``(B, 3+)`` with per-row ``[centre offset, length, width]``."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    return np.stack(
-        [poses[:, 0] + size[:, 0] * c, poses[:, 1] + size[:, 0] * s, poses[:, 2], size[:, 1], size[:, 2]], -1
-    )
-
-
 def _perfect_step(ref, index: np.ndarray, vehicle) -> np.ndarray:
     """The ego put on its reference: pose at ``index``, speed and steering from the profiles."""
     rows = np.arange(len(index))
@@ -351,9 +344,55 @@ def _plan_controls(plans, state, index, dt, a_lqr, rate_lqr):
     return a_out, r_out
 
 
+def expert_rollout(scene: Scene | SceneWorld, planner_name: str = "expert") -> Rollout:
+    """The log itself as a :class:`Rollout` (the expert's own scores; no simulation).
+
+    Speed and acceleration are central differences of the logged poses, the steering angle
+    the one giving the logged yaw rate; agents as logged. Spans the ego's valid steps.
+    """
+    world = scene if isinstance(scene, SceneWorld) else SceneWorld(scene)
+    valid = np.flatnonzero(world.expert_valid)
+    steps = np.arange(valid[0], valid[-1] + 1)
+    t = world.scene.timestamps_s[steps]
+    poses = world.expert_poses[steps]
+    if len(steps) > 1:
+        speed = np.hypot(np.gradient(poses[:, 0], t), np.gradient(poses[:, 1], t))
+        rate = np.gradient(np.unwrap(poses[:, 2]), t)
+        accel = np.gradient(speed, t)
+    else:
+        speed = rate = accel = np.zeros(1)
+    steer = steer_from_yaw_rate(speed, rate, world.vehicle)
+    ag = world.agents
+    return Rollout(
+        scene_id=world.scene.scene_id,
+        planner=planner_name,
+        agents="log",
+        tracker="log",
+        steps=steps,
+        time_s=t - t[0],
+        ego=np.concatenate([poses, speed[:, None], steer[:, None]], -1),
+        ego_accel=accel,
+        agent_boxes=ag.boxes[:, steps].copy(),
+        agent_velocity=ag.velocity[:, steps].copy(),
+        agent_valid=ag.valid[:, steps].copy(),
+        agent_category=ag.category.copy(),
+        plan_index=np.zeros(0, np.int64),
+        plans=(),
+        plan_poses=(),
+    )
+
+
 def simulate_scene(scene: Scene | SceneWorld, planner: Planner, config: SimConfig = CLS_NR) -> Rollout:
     """One scene's rollout (the same as that scene inside :func:`simulate`)."""
     return simulate([scene], planner, config)[0]
 
 
-__all__ = ["Rollout", "logged_accel", "logged_state", "reference_poses", "simulate", "simulate_scene"]
+__all__ = [
+    "Rollout",
+    "expert_rollout",
+    "logged_accel",
+    "logged_state",
+    "reference_poses",
+    "simulate",
+    "simulate_scene",
+]

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cordriver.geometry import footprint_boxes
 from cordriver.sim.nuplan import drivable_violation, overlap_matrix, progress_along_route
 from cordriver.sim.rollout import Rollout
-from cordriver.sim.world import SceneWorld, footprints
+from cordriver.sim.world import SceneWorld
 
 
 @dataclass(frozen=True)
@@ -43,13 +44,13 @@ class WaymaxMetrics:
 
 def waymax_metrics(rollout: Rollout, world: SceneWorld) -> WaymaxMetrics:
     """The per-step extras of ``rollout``."""
-    fp = footprints(rollout.ego[:, :3], world.vehicle)
+    fp = footprint_boxes(rollout.ego[:, :3], world.vehicle)
     overlap = overlap_matrix(fp, rollout.agent_boxes, rollout.agent_valid).any(0)
     offroad = drivable_violation(world, fp, 0.0)
     expert = world.expert_poses[rollout.steps]
     divergence = np.hypot(*(rollout.ego[:, :2] - expert[:, :2]).T)
     s = progress_along_route(world, fp[:, :2])
-    s_exp = progress_along_route(world, footprints(expert, world.vehicle)[:, :2])
+    s_exp = progress_along_route(world, footprint_boxes(expert, world.vehicle)[:, :2])
     span = s_exp[-1] - s_exp[0]
     progression = np.ones(len(s)) if abs(span) < 1e-9 else (s - s_exp[0]) / span
     return WaymaxMetrics(rollout.scene_id, overlap, offroad, divergence, progression)

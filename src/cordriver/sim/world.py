@@ -16,10 +16,9 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from cordriver.geometry import wrap_angle
+from cordriver.geometry import footprint_boxes, wrap_angle
 from cordriver.scene import AgentCategory, MapLayers, Polylines, Scene
 from cordriver.sim.collision import segments_hit_boxes, shrink_boxes
-from cordriver.vehicle import VehicleParams
 
 logger = logging.getLogger(__name__)
 
@@ -28,23 +27,6 @@ ROUTE_STEP_M = 0.5  # resolution of route and lane paths
 SUCCESSOR_GAP_M = 1.5  # a lane starting this close to another's end continues it
 SUCCESSOR_ANGLE_RAD = np.deg2rad(60.0)
 PLANNER_MAP_RADIUS_M = 100.0  # the planner's map keeps polylines this close to the expert route
-
-
-def footprints(poses: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
-    """Ego footprints ``(..., 5)`` of reference-point poses ``(..., 3)`` (same frame)."""
-    poses = np.asarray(poses, np.float64)
-    off = vehicle.center_offset_m
-    shape = poses.shape[:-1]
-    return np.stack(
-        [
-            poses[..., 0] + off * np.cos(poses[..., 2]),
-            poses[..., 1] + off * np.sin(poses[..., 2]),
-            poses[..., 2],
-            np.full(shape, vehicle.length_m),
-            np.full(shape, vehicle.width_m),
-        ],
-        -1,
-    )
 
 
 def resample_path(xy: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -77,11 +59,15 @@ def path_headings(xy: np.ndarray, fallback: float = 0.0) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Route:
-    """A path with arc length: points ``(M, 2)``, ``s (M,)`` metres, ``yaw (M,)`` radians."""
+    """A path with arc length: points ``(M, 2)``, ``s (M,)`` metres, ``yaw (M,)`` radians.
+
+    ``terminal``: the path ends where the map's lanes end (nothing continues it).
+    """
 
     xy: np.ndarray
     s: np.ndarray
     yaw: np.ndarray
+    terminal: bool = False
 
     @property
     def length_m(self) -> float:
@@ -107,7 +93,7 @@ class Route:
         rows = np.arange(len(points))
         s = self.s[k] + t[rows, k] * np.sqrt(len2[k])
         cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
-        lateral = np.sign(cross) * np.sqrt(dist2[rows, k])
+        lateral = np.where(cross >= 0, 1.0, -1.0) * np.sqrt(dist2[rows, k])
         return s, lateral
 
     def interpolate(self, s: np.ndarray) -> np.ndarray:
@@ -127,10 +113,12 @@ class Route:
         return np.stack([x, y, self.yaw[idx]], -1)
 
 
-def make_route(xy: np.ndarray, step_m: float = ROUTE_STEP_M, fallback_yaw: float = 0.0) -> Route:
+def make_route(
+    xy: np.ndarray, step_m: float = ROUTE_STEP_M, fallback_yaw: float = 0.0, terminal: bool = False
+) -> Route:
     """A :class:`Route` through the points ``(K, 2)``."""
     pts, s = resample_path(xy, step_m)
-    return Route(pts, s, path_headings(pts, fallback_yaw))
+    return Route(pts, s, path_headings(pts, fallback_yaw), terminal)
 
 
 def _flat_lines(lines: Polylines, min_points: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -356,7 +344,7 @@ class SceneWorld:
         valid = scene.ego.valid.astype(bool)
         self.expert_valid = valid
         self.expert_poses = scene.ego.poses.astype(np.float64)
-        centres = footprints(self.expert_poses[valid], self.vehicle)[:, :2]
+        centres = footprint_boxes(self.expert_poses[valid], self.vehicle)[:, :2]
         first_yaw = float(self.expert_poses[valid][0, 2]) if valid.any() else 0.0
         self.expert_route = make_route(centres, fallback_yaw=first_yaw)
         self.expert_rear_route = make_route(self.expert_poses[valid, :2], fallback_yaw=first_yaw)
@@ -384,7 +372,7 @@ class SceneWorld:
         """
         if not self.curbs.has_rings or not self.expert_valid.any():
             return False
-        first = footprints(self.expert_poses[self.expert_valid][:1], self.vehicle)[:, :2]
+        first = footprint_boxes(self.expert_poses[self.expert_valid][:1], self.vehicle)[:, :2]
         return bool(self.curbs.points_inside(first)[0])
 
     @cached_property
@@ -423,7 +411,8 @@ class SceneWorld:
 
         The start is the nearest centreline point within 3 m heading within 45 degrees of
         ``pose``; at each fork the successor closest to ``prefer`` (the expert's route) is
-        taken. ``None`` when no lane is near.
+        taken; the route is ``terminal`` when the lanes end before ``min_length_m``. ``None``
+        when no lane is near.
         """
         lanes = self.lanes
         if lanes.num_lanes == 0:
@@ -435,9 +424,11 @@ class SceneWorld:
         pts = [lanes.xy[idx[0] : lanes.ends[lane] + 1]]
         length = float(np.hypot(*np.diff(pts[0], axis=0).T).sum()) if len(pts[0]) > 1 else 0.0
         seen = {lane}
+        terminal = False
         while length < min_length_m:
             succ = [int(s) for s in lanes.successors[lane] if int(s) not in seen]
             if not succ:
+                terminal = True
                 break
             if len(succ) > 1 and prefer is not None and len(prefer.xy) > 1:
                 cost = []
@@ -452,7 +443,7 @@ class SceneWorld:
             seg = lanes.lane_points(lane)
             pts.append(seg)
             length += float(np.hypot(*np.diff(seg, axis=0).T).sum())
-        return make_route(np.concatenate(pts), fallback_yaw=float(pose[2]))
+        return make_route(np.concatenate(pts), fallback_yaw=float(pose[2]), terminal=terminal)
 
 
 __all__ = [
@@ -461,7 +452,6 @@ __all__ = [
     "LoggedAgents",
     "Route",
     "SceneWorld",
-    "footprints",
     "make_route",
     "path_headings",
     "resample_path",
