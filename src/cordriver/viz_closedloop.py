@@ -55,14 +55,20 @@ def _plan_at(rollout: Rollout, t: int) -> int | None:
     return int(k) if k >= 0 else None
 
 
-def draw_rollout_frame(ax, rollout: Rollout, world: SceneWorld, t: int, view_m: float = 60.0, hits=None):
-    """Draw step ``t`` of ``rollout`` into ``ax`` (global frame, centred on the ego)."""
-    ax.clear()
+def _draw_static(ax, world: SceneWorld) -> None:
     for name in ("lane_centerline", "crosswalk", "lane_divider", "road_boundary"):
         ax.add_collection(_map_collection(world, name))
     exp = world.expert_poses[world.expert_valid]
     ax.plot(exp[:, 0], exp[:, 1], color="#555555", ls="--", lw=0.8, zorder=2, label="expert (log)")
-    ax.plot(
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _draw_dynamic(ax, rollout: Rollout, world: SceneWorld, t: int, view_m: float, hit: bool) -> list:
+    """The artists of step ``t`` that change from frame to frame (returned, to be removed later)."""
+    artists = []
+    (trail,) = ax.plot(
         rollout.ego[: t + 1, 0],
         rollout.ego[: t + 1, 1],
         color=EGO_COLOR,
@@ -70,50 +76,69 @@ def draw_rollout_frame(ax, rollout: Rollout, world: SceneWorld, t: int, view_m: 
         zorder=5,
         label="ego driven",
     )
+    artists.append(trail)
     valid = rollout.agent_valid[:, t]
     if valid.any():
-        boxes = rollout.agent_boxes[valid, t]
         colors = [CATEGORY_COLORS[AgentCategory(int(c))] for c in rollout.agent_category[valid]]
-        ax.add_collection(
-            PolyCollection(box_corners(boxes), facecolors=colors, edgecolors=colors, alpha=0.8, zorder=3)
+        artists.append(
+            ax.add_collection(
+                PolyCollection(
+                    box_corners(rollout.agent_boxes[valid, t]),
+                    facecolors=colors,
+                    edgecolors=colors,
+                    alpha=0.8,
+                    zorder=3,
+                )
+            )
         )
     k = _plan_at(rollout, t)
     if k is not None:
         plan = rollout.plans[k]
-        origin = rollout.ego[rollout.plan_index[k], :3]
         poses = rollout.plan_poses[k]
-        ax.plot(poses[:, 0], poses[:, 1], "o-", color=PLAN_COLOR, ms=2, lw=1.2, zorder=6, label="plan")
+        (line,) = ax.plot(
+            poses[:, 0], poses[:, 1], "o-", color=PLAN_COLOR, ms=2, lw=1.2, zorder=6, label="plan"
+        )
+        artists.append(line)
         if plan.corridor is not None:
-            rects = global_from_local_poses(plan.corridor, origin)
-            ax.add_collection(
-                PolyCollection(
-                    box_corners(rects),
-                    facecolors="none",
-                    edgecolors=CORRIDOR_COLOR,
-                    linewidths=0.7,
-                    alpha=0.8,
-                    zorder=4,
+            rects = global_from_local_poses(plan.corridor, rollout.ego[rollout.plan_index[k], :3])
+            artists.append(
+                ax.add_collection(
+                    PolyCollection(
+                        box_corners(rects),
+                        facecolors="none",
+                        edgecolors=CORRIDOR_COLOR,
+                        linewidths=0.7,
+                        alpha=0.8,
+                        zorder=4,
+                    )
                 )
             )
-            ax.plot([], [], color=CORRIDOR_COLOR, lw=0.7, label="corridor")
+            (legend_line,) = ax.plot([], [], color=CORRIDOR_COLOR, lw=0.7, label="corridor")
+            artists.append(legend_line)
     fp = footprint_boxes(rollout.ego[t, :3], world.vehicle)
-    hit = bool(hits[t]) if hits is not None else False
     color = "#d62728" if hit else EGO_COLOR
-    ax.add_patch(
-        plt.Polygon(box_corners(fp), closed=True, facecolor=color, edgecolor=color, alpha=0.9, zorder=7)
+    artists.append(
+        ax.add_patch(
+            plt.Polygon(box_corners(fp), closed=True, facecolor=color, edgecolor=color, alpha=0.9, zorder=7)
+        )
     )
     cx, cy = rollout.ego[t, 0], rollout.ego[t, 1]
     ax.set_xlim(cx - view_m / 2, cx + view_m / 2)
     ax.set_ylim(cy - view_m / 2, cy + view_m / 2)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
     ax.set_title(
         f"{rollout.scene_id}  {rollout.planner} / agents {rollout.agents}  t={rollout.time_s[t]:.1f}s  "
         f"v={rollout.ego[t, 3]:.1f} m/s" + ("  COLLISION" if hit else ""),
         fontsize=8,
     )
-    ax.legend(loc="lower right", fontsize=6)
+    artists.append(ax.legend(loc="lower right", fontsize=6))
+    return artists
+
+
+def draw_rollout_frame(ax, rollout: Rollout, world: SceneWorld, t: int, view_m: float = 60.0, hits=None):
+    """Draw step ``t`` of ``rollout`` into ``ax`` (global frame, north up, centred on the ego)."""
+    ax.clear()
+    _draw_static(ax, world)
+    _draw_dynamic(ax, rollout, world, t, view_m, bool(hits[t]) if hits is not None else False)
     return ax
 
 
@@ -133,10 +158,13 @@ def render_rollout(
     fig, ax = plt.subplots(figsize=(size_in, size_in), dpi=dpi)
     frames = []
     try:
+        _draw_static(ax, world)
         for t in range(0, rollout.num_steps, stride):
-            draw_rollout_frame(ax, rollout, world, t, view_m, hits)
+            artists = _draw_dynamic(ax, rollout, world, t, view_m, bool(hits[t]))
             fig.canvas.draw()
             frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+            for a in artists:
+                a.remove()
     finally:
         plt.close(fig)
     return frames

@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "features",
 )
 COMMAND_MODULES += ("train", "predict")  # learning (issue 15)
+COMMAND_MODULES += ("closedloop",)  # closed-loop log replay (issue 14)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,7 +8,7 @@ from cordriver.cli._common import err, read_scenes
 from cordriver.errors import CordriverError
 
 # Modules adding more ``viz`` sub-commands through ``register(viz_subparsers)``.
-VIZ_MODULES: tuple[str, ...] = ("viz_corridor",)
+VIZ_MODULES: tuple[str, ...] = ("viz_corridor", "viz_closedloop")
 
 
 def run_scene(args) -> int:

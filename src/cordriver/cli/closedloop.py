@@ -1,0 +1,358 @@
+"""``cordriver closedloop --data INPUT... --planner NAME --agents log|idm [--workers N] -o report/``.
+
+Simulates every scene in closed loop by log replay with the chosen planner, once per agent
+mode (``log``: non-reactive, CLS-NR; ``idm``: reactive, CLS-R), scores it with nuPlan's
+closed-loop score and every sub-score, computes NAVSIM's PDMS on the non-reactive samples,
+and writes into the output folder:
+
+* ``closedloop.txt``: the per-scenario table and the aggregate scores with bootstrap 95 %
+  intervals (also printed);
+* ``closedloop.json``: the same, every collision and comfort check, the Waymax-style extras,
+  each PDMS sample, the configs, versions and timings;
+* ``animations/SCENE_AGENTS.gif``: the first ``--animate`` scenarios (or ``--animate-scenes``).
+
+Data inputs that cannot be read are skipped with a warning and counted (``skipped_inputs`` in
+the JSON); ``--strict`` stops at the first one.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.errors import CordriverError, InputError
+
+MODES = {"log": "CLS-NR", "idm": "CLS-R"}
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    return f"{x:.{digits}f}"
+
+
+def _run_chunk(args: tuple) -> object:
+    from cordriver.sim.evaluate import evaluate_scenes
+
+    scenes, job = args
+    return evaluate_scenes(scenes, job)
+
+
+def _versions() -> dict:
+    import numpy
+    import scipy
+    import torch
+
+    from cordriver import __version__
+
+    return {
+        "cordriver": __version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "torch": torch.__version__,
+    }
+
+
+def _planner_factory(name: str, mode: str | None):
+    from cordriver.sim.planners import PLANNER_NAMES
+
+    if name in PLANNER_NAMES:
+        return name
+    if Path(name).exists():
+        raise InputError(
+            f"{name}: learned planners from a checkpoint (--mode {mode or 'reference'}) need the model's "
+            "predict API (cordriver.model / cordriver.training), which this version does not have yet; "
+            "plug a model in from Python with cordriver.sim.FunctionPlanner (docs/closedloop.md)"
+        )
+    raise InputError(f"unknown planner {name!r}; choose from {', '.join(PLANNER_NAMES)} or a checkpoint path")
+
+
+def _scenario_rows(scenarios, pdms_by_scene) -> list[list[str]]:
+    rows = []
+    for r in scenarios:
+        s = r.nuplan
+        p = pdms_by_scene.get(r.scene_id)
+        rows.append(
+            [
+                r.scene_id,
+                r.agents,
+                _fmt(s.score),
+                _fmt(s.no_at_fault_collisions, 2),
+                _fmt(s.drivable_area_compliance, 2),
+                _fmt(s.driving_direction_compliance, 2),
+                _fmt(s.making_progress, 2),
+                _fmt(s.progress, 2),
+                _fmt(s.ttc_within_bound, 2),
+                _fmt(s.speed_limit_compliance, 2),
+                _fmt(s.comfort, 2),
+                str(s.num_at_fault),
+                f"{s.ego_progress_m:.0f}/{s.expert_progress_m:.0f}",
+                "-" if p is None or r.agents != "log" else _fmt(p),
+            ]
+        )
+    return rows
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from cordriver.sim.config import NAVSIM, NUPLAN, PDMSConfig, SimConfig
+    from cordriver.sim.evaluate import EvaluationJob, ScenarioResult
+    from cordriver.sim.navsim import PDMSResult
+    from cordriver.sim.nuplan import NuPlanScores
+    from cordriver.sim.report import aggregate
+
+    t_start = time.perf_counter()
+    try:
+        planner = _planner_factory(args.planner, args.mode)
+        agents = tuple(dict.fromkeys(args.agents))
+        sim = SimConfig(agents=agents[0], tracker=args.tracker, max_duration_s=args.max_duration)
+        metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
+        pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
+        job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
+        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 2
+    if not scenes:
+        err("error: no readable scene in the inputs")
+        return 1
+    out_dir = Path(args.output)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    from tqdm import tqdm
+
+    workers = max(1, args.workers)
+    chunk = max(1, args.batch_size)
+    chunks = [scenes[i : i + chunk] for i in range(0, len(scenes), chunk)]
+    results: list[ScenarioResult] = []
+    samples: list[PDMSResult] = []
+    timings: dict[str, float] = {}
+    simulated = 0.0
+    bar = tqdm(
+        total=len(scenes), desc=f"closedloop {args.planner}", unit="scene", disable=not sys.stderr.isatty()
+    )
+    try:
+        if workers == 1:
+            outputs = (_run_chunk((c, job)) for c in chunks)
+            for c, o in zip(chunks, outputs, strict=True):
+                results += o.scenarios
+                samples += o.pdms
+                simulated += o.simulated_s
+                for k, v in o.timings_s.items():
+                    timings[k] = timings.get(k, 0.0) + v
+                bar.update(len(c))
+        else:
+            with cf.ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = {pool.submit(_run_chunk, (c, job)): c for c in chunks}
+                for fut in cf.as_completed(futures):
+                    o = fut.result()
+                    results += o.scenarios
+                    samples += o.pdms
+                    simulated += o.simulated_s
+                    for k, v in o.timings_s.items():
+                        timings[k] = timings.get(k, 0.0) + v
+                    bar.update(len(futures[fut]))
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    finally:
+        bar.close()
+    order = {s.scene_id: i for i, s in enumerate(scenes)}
+    results.sort(key=lambda r: (agents.index(r.agents), order.get(r.scene_id, 0)))
+    samples.sort(key=lambda p: (order.get(p.scene_id, 0), p.step))
+
+    pdms_by_scene: dict[str, float] = {}
+    for sid in dict.fromkeys(p.scene_id for p in samples):
+        pdms_by_scene[sid] = float(np.mean([p.score for p in samples if p.scene_id == sid]))
+    header = [
+        "scene",
+        "agents",
+        "score",
+        "NC",
+        "DAC",
+        "DDC",
+        "MP",
+        "EP",
+        "TTC",
+        "SL",
+        "C",
+        "#fault",
+        "prog m",
+        "PDMS",
+    ]
+    table = format_table(header, _scenario_rows(results, pdms_by_scene), align_left=2)
+
+    agg: dict[str, dict] = {}
+    lines = []
+    for mode in agents:
+        rows = [r.nuplan for r in results if r.agents == mode]
+        a = aggregate(rows, NuPlanScores.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
+        agg[MODES[mode]] = {k: v.to_dict() for k, v in a.items()}
+        lines.append(
+            [
+                MODES[mode],
+                _fmt(a["score"].mean),
+                f"[{_fmt(a['score'].ci_low)}, {_fmt(a['score'].ci_high)}]",
+                str(len(rows)),
+            ]
+        )
+    if samples:
+        a = aggregate(samples, PDMSResult.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
+        agg["PDMS"] = {k: v.to_dict() for k, v in a.items()}
+        lines.append(
+            [
+                "PDMS",
+                _fmt(a["score"].mean),
+                f"[{_fmt(a['score'].ci_low)}, {_fmt(a['score'].ci_high)}]",
+                str(len(samples)),
+            ]
+        )
+    summary_table = format_table(["score", "mean", "95% CI", "n"], lines)
+    sub_lines = []
+    for name, sub in agg.items():
+        sub_lines.append(
+            [name]
+            + [_fmt(v["mean"], 3) if v["mean"] is not None else "-" for k, v in sub.items() if k != "score"]
+        )
+    sub_header_nuplan = ["", "NC", "DAC", "DDC", "MP", "EP", "TTC", "SL", "C"]
+    subs = [r for r in sub_lines if r[0] != "PDMS"]
+    sub_table = format_table(sub_header_nuplan, subs) if subs else ""
+    pdms_sub = [r for r in sub_lines if r[0] == "PDMS"]
+    pdms_table = format_table(["", "NC", "DAC", "TTC", "EP", "C"], pdms_sub) if pdms_sub else ""
+
+    wall = time.perf_counter() - t_start
+    summary = (
+        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
+        f"in {wall:.1f} s wall ({simulated / max(timings.get('simulate', 1e-9), 1e-9):.0f}x real time in the simulator)"
+        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
+    )
+    text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
+    print(text, end="")
+
+    anim_paths = []
+    to_animate = (
+        list(args.animate_scenes) if args.animate_scenes else [s.scene_id for s in scenes[: args.animate]]
+    )
+    if to_animate:
+        from cordriver.sim.rollout import simulate_scene
+        from cordriver.sim.world import SceneWorld
+        from cordriver.viz_closedloop import animate_rollout
+
+        by_id = {s.scene_id: s for s in scenes}
+        for sid in to_animate:
+            if sid not in by_id:
+                err(f"warning: --animate-scenes: no scene {sid!r}")
+                continue
+            world = SceneWorld(by_id[sid])
+            for mode in agents:
+                rollout = simulate_scene(world, job.make_planner(), dataclasses.replace(sim, agents=mode))
+                path = out_dir / "animations" / f"{sid}_{mode}.{args.format}"
+                try:
+                    anim_paths.append(
+                        str(animate_rollout(rollout, world, path, fps=args.fps, stride=args.stride))
+                    )
+                except CordriverError as exc:
+                    err(f"warning: animation not written: {exc}")
+
+    report = {
+        "planner": args.planner,
+        "agents": list(agents),
+        "inputs": list(args.data),
+        "aggregate": agg,
+        "scenarios": [r.to_dict() for r in results],
+        "pdms_samples": [p.to_dict() for p in samples],
+        "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
+        "config": {
+            "sim": dataclasses.asdict(sim),
+            "nuplan": dataclasses.asdict(metrics),
+            "pdms": None if pdms is None else dataclasses.asdict(pdms),
+        },
+        "versions": _versions(),
+        "timing_s": {"wall": wall, **timings},
+        "simulated_s": simulated,
+        "workers": workers,
+        "animations": anim_paths,
+    }
+    from cordriver._io import atomic_write_text
+
+    atomic_write_text(out_dir / "closedloop.json", json.dumps(report, indent=1, default=_json_default))
+    atomic_write_text(out_dir / "closedloop.txt", text)
+    print(
+        f"wrote {out_dir / 'closedloop.txt'}, {out_dir / 'closedloop.json'}"
+        + (f" and {len(anim_paths)} animations" if anim_paths else "")
+    )
+    return 0
+
+
+def _json_default(obj):
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "closedloop",
+        help="closed-loop log replay: nuPlan CLS-NR / CLS-R, NAVSIM PDMS, per scenario and aggregated",
+        description=__doc__,
+    )
+    p.add_argument(
+        "--data", nargs="+", required=True, help="ScenarioNet files / folders / globs, or synthetic:N[:SEED]"
+    )
+    p.add_argument(
+        "--planner",
+        default="idm",
+        help="logged, constant-velocity, idm, corridor (default idm), or a checkpoint",
+    )
+    p.add_argument(
+        "--mode", choices=("reference", "qp", "qp-refined"), default=None, help="output of a learned planner"
+    )
+    p.add_argument(
+        "--agents", nargs="+", choices=tuple(MODES), default=["log"], help="log (CLS-NR) and/or idm (CLS-R)"
+    )
+    p.add_argument("--tracker", choices=("lqr", "perfect", "plan-controls"), default="lqr")
+    p.add_argument(
+        "--max-duration", type=float, default=None, help="simulate at most this many seconds per scene"
+    )
+    p.add_argument(
+        "--speed-limit",
+        type=float,
+        default=None,
+        help="a speed limit (m/s) for every lane (the data has none)",
+    )
+    p.add_argument("--no-pdms", action="store_true", help="skip NAVSIM's PDMS")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--batch-size", type=int, default=8, help="scenes simulated together (default 8)")
+    p.add_argument(
+        "--animate", type=int, default=1, help="animate the first N scenarios (default 1; 0: none)"
+    )
+    p.add_argument("--animate-scenes", nargs="*", default=None, help="scene ids to animate instead")
+    p.add_argument(
+        "--format", choices=("gif", "mp4"), default="gif", help="animation format (mp4 needs imageio-ffmpeg)"
+    )
+    p.add_argument("--fps", type=float, default=5.0, help="animation frames per second (default 5)")
+    p.add_argument(
+        "--stride", type=int, default=2, help="simulation steps per frame (default 2: real time at 5 fps)"
+    )
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    add_strict_argument(p)
+    p.add_argument(
+        "-o", "--output", default="closedloop-report", help="output folder (default closedloop-report)"
+    )
+    p.set_defaults(func=run)
+
+
+__all__ = ["register", "run"]
