@@ -30,6 +30,7 @@ MIN_MOVING_SPEED_MPS = 0.5  # vehicles slower than this all along their log repl
 MIN_PATH_M = 1.0  # and so do vehicles whose logged path is shorter than this
 PATH_STEP_M = 0.5  # arc-length resolution of the agents' paths
 PATH_EXTENSION_M = 150.0  # paths continue straight this far past their last logged point
+COARSE_STEP_M = 5.0  # the leader search first checks path points this far apart
 
 
 def first_obstacle_on_path(
@@ -118,6 +119,7 @@ class AgentSimulator:
             self.log_valid[sl, :n] = w.agents.valid
             self.category[sl] = w.agents.category
         self.reactive = config.agents == "idm"
+        self._aligned = None
         self._build_idm() if self.reactive else None
         self.index = 0
         self.state = self._log_state(0)
@@ -126,16 +128,25 @@ class AgentSimulator:
 
     # ----------------------------------------------------------------------------- log replay
     def _log_state(self, index: int) -> AgentsState:
-        steps = self.start_steps[self.scene_of] + index
-        inside = steps < self.max_steps
-        s = np.minimum(steps, self.max_steps - 1)
-        rows = np.arange(self.num_agents)
-        valid = self.log_valid[rows, s] & inside
-        return AgentsState(
-            np.where(valid[:, None], self.log_boxes[rows, s], 0.0),
-            np.where(valid[:, None], self.log_velocity[rows, s], 0.0),
-            valid,
-        )
+        if self._aligned is None:
+            # the logged tracks re-indexed by rollout step, once: every step is then a view
+            steps = self.start_steps[self.scene_of][:, None] + np.arange(self.max_steps)[None, :]
+            inside = steps < self.max_steps
+            s = np.minimum(steps, self.max_steps - 1)
+            rows = np.arange(self.num_agents)[:, None]
+            valid = self.log_valid[rows, s] & inside
+            self._aligned = (
+                np.where(valid[..., None], self.log_boxes[rows, s], 0.0),
+                np.where(valid[..., None], self.log_velocity[rows, s], 0.0),
+                valid,
+            )
+        boxes, velocity, valid = self._aligned
+        i = min(index, self.max_steps - 1)
+        if index >= self.max_steps:
+            return AgentsState(
+                np.zeros_like(boxes[:, 0]), np.zeros_like(velocity[:, 0]), np.zeros_like(valid[:, 0])
+            )
+        return AgentsState(boxes[:, i], velocity[:, i], valid[:, i])
 
     # ----------------------------------------------------------------------------- reactive
     def _build_idm(self) -> None:
@@ -259,6 +270,17 @@ class AgentSimulator:
             cols.append(c[ci])
         rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
         cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        # coarse pass: keep the pairs whose candidate comes near a path point every few metres
+        coarse = max(1, int(round(COARSE_STEP_M / cfg.path_step_m)))
+        pts = path[rows][:, ::coarse, :2]  # (C, Kc, 2)
+        d = np.hypot(pts[..., 0] - cand_boxes[cols, None, 0], pts[..., 1] - cand_boxes[cols, None, 1])
+        reach_c = (
+            half_width[rows]
+            + 0.5 * np.hypot(cand_boxes[cols, 3], cand_boxes[cols, 4])
+            + coarse * cfg.path_step_m
+        )
+        near = (d <= reach_c[:, None]).any(1)
+        rows, cols = rows[near], cols[near]
         gap_path, lead_speed = first_obstacle_on_path(
             path[..., :2],
             path[..., 2],

@@ -158,23 +158,25 @@ class LQRTracker:
         v_pred = v0[:, None] + dt * accel[:, None] * np.arange(h)[None, :]
 
         # lateral: x_{i+1} = F_i x_i + [0, 0, dt] u + [0, -v_i kappa_i dt, 0] composed over the
-        # horizon, F_i = [[1, v_i dt, 0], [0, 1, v_i dt / L], [0, 0, 1]]; "free" is the state
-        # reached with u = 0, "gain" the state's sensitivity to u
-        free = [lat_err, head_err, state[:, 4].copy()]
-        gain = [np.zeros(num), np.zeros(num), np.zeros(num)]
-        for i in range(h):
-            vdt = v_pred[:, i] * dt
-            for vec, offset in ((free, -vdt * kappa[:, i]), (gain, 0.0)):
-                e, psi, delta = vec
-                vec[0] = e + vdt * psi
-                vec[1] = psi + vdt / self.wheelbase_m * delta + offset
-            gain[2] = gain[2] + dt
-        free[1] = wrap_angle(free[1])
-        free[2] = wrap_angle(free[2])
+        # horizon, F_i = [[1, v_i dt, 0], [0, 1, v_i dt / L], [0, 0, 1]]. F_i is unipotent upper
+        # triangular, so the composition has a closed form in prefix sums: with
+        # delta_i = delta_0 + i dt u, psi_{i+1} = psi_i + b_i delta_i + c_i, e_{i+1} = e_i + a_i psi_i.
+        a_i = v_pred * dt
+        b_i = a_i / self.wheelbase_m
+        c_i = -a_i * kappa
+        psi_free = head_err[:, None] + np.cumsum(b_i * state[:, 4:5] + c_i, axis=1)  # psi_{i+1}
+        psi_free_i = np.concatenate([head_err[:, None], psi_free[:, :-1]], 1)  # psi_i, i < h
+        e_free = lat_err + (a_i * psi_free_i).sum(1)
+        ramp = dt * np.arange(h)[None, :]
+        psi_gain = np.cumsum(b_i * ramp, axis=1)
+        psi_gain_i = np.concatenate([np.zeros((num, 1)), psi_gain[:, :-1]], 1)
+        e_gain = (a_i * psi_gain_i).sum(1)
+        free = (e_free, wrap_angle(psi_free[:, -1]), wrap_angle(state[:, 4]))
+        gain = (e_gain, psi_gain[:, -1], np.full(num, h * dt))
         q = cfg.q_lateral
-        num_ = sum(q[j] * gain[j] * free[j] for j in range(3))
-        den = sum(q[j] * gain[j] * gain[j] for j in range(3)) + cfg.r_lateral
-        steer_rate = -num_ / den
+        numerator = q[0] * gain[0] * free[0] + q[1] * gain[1] * free[1] + q[2] * gain[2] * free[2]
+        denominator = q[0] * gain[0] ** 2 + q[1] * gain[1] ** 2 + q[2] * gain[2] ** 2 + cfg.r_lateral
+        steer_rate = -numerator / denominator
 
         stopping = (v_ref <= cfg.stopping_speed_mps) & (v0 <= cfg.stopping_speed_mps)
         accel = np.where(stopping, -cfg.stopping_gain * (v0 - v_ref), accel)

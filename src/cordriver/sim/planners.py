@@ -118,8 +118,8 @@ class IDMPlanner:
     def reset(self) -> None:
         self._routes.clear()
 
-    def route(self, inp: PlannerInput) -> Route:
-        """The centreline path the ego follows, rebuilt when the ego has left it."""
+    def route(self, inp: PlannerInput) -> tuple[Route, float]:
+        """The centreline path the ego follows (rebuilt when the ego has left it) and the ego's arc length on it."""
         key = id(inp.world)
         pose = inp.ego_pose
         route = self._routes.get(key)
@@ -127,11 +127,11 @@ class IDMPlanner:
             s, lat = route.project(pose[None, :2])
             here = route.interpolate(s)[0]
             heading_ok = abs(np.arctan2(np.sin(here[2] - pose[2]), np.cos(here[2] - pose[2]))) < np.pi / 3
-            if abs(lat[0]) < 3.0 and heading_ok and route.length_m - s[0] > 60.0:
-                return route
+            if abs(lat[0]) < 3.0 and heading_ok and (route.terminal or route.length_m - s[0] > 60.0):
+                return route, float(s[0])
         route = self._build_route(inp.world, pose)
         self._routes[key] = route
-        return route
+        return route, float(route.project(pose[None, :2])[0][0])
 
     def _build_route(self, world: SceneWorld, pose: np.ndarray) -> Route:
         lane = world.lane_route(pose, self.route_length_m, prefer=world.expert_rear_route)
@@ -177,9 +177,7 @@ class IDMPlanner:
         return float(gap[0]), float(speed[0])
 
     def plan_one(self, inp: PlannerInput) -> Plan:
-        route = self.route(inp)
-        s_proj, _ = route.project(inp.ego_pose[None, :2])
-        s0 = float(s_proj[0])
+        route, s0 = self.route(inp)
         gap0, lead_v = self.leader(inp, route, s0)
         if route.terminal:  # the mapped lanes end: stop there
             veh = inp.world.vehicle
