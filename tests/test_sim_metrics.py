@@ -316,3 +316,17 @@ def test_map_without_lanes_counts_as_not_in_a_lane():
     bare = dataclasses.replace(scene, map=MapLayers(road_boundary=scene.map.road_boundary))
     s = _scores(bare)
     assert s.driving_direction_compliance == 1.0  # no lane, no direction to violate
+
+
+@pytest.mark.parametrize(
+    "n, window, poly, deriv", [(41, 8, 2, 0), (41, 41, 2, 1), (200, 5, 3, 2), (6, 15, 2, 1)]
+)
+def test_savgol_operator_equals_scipy(n, window, poly, deriv):
+    from scipy.signal import savgol_filter
+
+    from cordriver.sim.nuplan import savgol
+
+    y = np.random.default_rng(n).normal(size=n).cumsum()
+    w = min(window, n)
+    expected = savgol_filter(y, window_length=w, polyorder=poly, deriv=deriv, delta=0.1)
+    assert np.allclose(savgol(y, window, poly, deriv, 0.1), expected, atol=1e-9)

@@ -13,6 +13,7 @@ rollouts (:mod:`cordriver.sim.report`).
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -323,14 +324,25 @@ def driving_direction_score(
     return 0.0, worst
 
 
+@functools.lru_cache(maxsize=64)
+def _savgol_operator(n: int, window: int, poly: int, deriv: int, delta: float) -> np.ndarray:
+    """The ``(n, n)`` matrix of scipy's Savitzky-Golay filter (mode ``interp``): a linear map."""
+    return savgol_filter(np.eye(n), window_length=window, polyorder=poly, deriv=deriv, delta=delta, axis=0)
+
+
 def savgol(y: np.ndarray, window: int, poly: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
-    """Savitzky-Golay filter (or derivative) with the window cut to the signal, as nuPlan's extractors."""
+    """Savitzky-Golay filter (or derivative) with the window cut to the signal, as nuPlan's extractors.
+
+    Applied as the filter's matrix (cached per length and settings), the same linear map
+    as ``scipy.signal.savgol_filter``.
+    """
+    y = np.asarray(y, np.float64)
     window = min(window, len(y))
     if window <= poly:
         if deriv == 0:
             return y.copy()
         return np.gradient(y, delta) if deriv == 1 and len(y) > 1 else np.zeros_like(y)
-    return savgol_filter(y, window_length=window, polyorder=poly, deriv=deriv, delta=delta)
+    return _savgol_operator(len(y), window, poly, deriv, float(delta)) @ y
 
 
 def comfort_signals(ego: np.ndarray, accel: np.ndarray, dt_s: float, vehicle) -> dict[str, np.ndarray]:

@@ -26,6 +26,7 @@ CURB_PIECE_M = 2.0  # curb segments are split into pieces of at most this length
 ROUTE_STEP_M = 0.5  # resolution of route and lane paths
 SUCCESSOR_GAP_M = 1.5  # a lane starting this close to another's end continues it
 SUCCESSOR_ANGLE_RAD = np.deg2rad(60.0)
+LANE_POINT_STEP_M = 1.0  # centreline vertices at most this far apart for the nearest-lane queries
 PLANNER_MAP_RADIUS_M = 100.0  # the planner's map keeps polylines this close to the expert route
 
 
@@ -121,9 +122,12 @@ def make_route(
     return Route(pts, s, path_headings(pts, fallback_yaw), terminal)
 
 
-def _flat_lines(lines: Polylines, min_points: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def _flat_lines(
+    lines: Polylines, min_points: int = 2, max_step_m: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Vertices ``(P, 2)`` and line ids ``(P,)`` of the polylines with at least ``min_points`` vertices,
-    consecutive repeated vertices dropped."""
+    consecutive repeated vertices dropped; with ``max_step_m``, segments longer than that are split
+    into equal pieces (the shape is unchanged)."""
     counts = np.diff(lines.offsets)
     line_of = np.repeat(np.arange(lines.num_lines), counts)
     pts = lines.points
@@ -135,11 +139,24 @@ def _flat_lines(lines: Polylines, min_points: int = 2) -> tuple[np.ndarray, np.n
     pts, line_of = pts[keep], line_of[keep]
     sizes = np.bincount(line_of, minlength=lines.num_lines)
     ok = sizes[line_of] >= min_points
-    return pts[ok], line_of[ok]
+    pts, line_of = pts[ok], line_of[ok]
+    if max_step_m is None or len(pts) < 2:
+        return pts, line_of
+    # pieces per segment leaving each vertex (the last vertex of a line leaves none)
+    same = np.append(line_of[1:] == line_of[:-1], False)
+    seg = np.zeros(len(pts))
+    seg[:-1] = np.hypot(*(pts[1:] - pts[:-1]).T)
+    pieces = np.where(same, np.maximum(np.ceil(seg / max_step_m).astype(np.int64), 1), 1)
+    idx = np.repeat(np.arange(len(pts)), pieces)
+    first = np.repeat(np.cumsum(pieces) - pieces, pieces)
+    frac = (np.arange(len(idx)) - first) / pieces[idx]
+    nxt = np.minimum(idx + 1, len(pts) - 1)
+    d = np.where(same[idx, None], pts[nxt] - pts[idx], 0.0)
+    return pts[idx] + d * frac[:, None], line_of[idx]
 
 
 class LaneIndex:
-    """Lane centreline vertices with their direction, a KD-tree and a successor graph.
+    """Lane centreline vertices (at most 1 m apart) with their direction, a KD-tree and a successor graph.
 
     Attributes:
         xy: ``(P, 2)`` vertices; yaw: ``(P,)`` lane direction at the vertex (of the segment
@@ -149,7 +166,7 @@ class LaneIndex:
     """
 
     def __init__(self, centerlines: Polylines) -> None:
-        pts, line_of = _flat_lines(centerlines)
+        pts, line_of = _flat_lines(centerlines, max_step_m=LANE_POINT_STEP_M)
         if len(pts):
             _, lane = np.unique(line_of, return_inverse=True)
         else:

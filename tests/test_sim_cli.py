@@ -1,0 +1,112 @@
+"""``cordriver closedloop`` and ``cordriver viz closedloop`` end to end on small synthetic scenes."""
+
+from __future__ import annotations
+
+import json
+
+from cordriver.cli.main import main
+
+
+def test_closedloop_writes_table_json_and_animation(tmp_path, capsys):
+    out = tmp_path / "report"
+    code = main(
+        [
+            "closedloop",
+            "--data",
+            "synthetic:2",
+            "--planner",
+            "idm",
+            "--agents",
+            "idm",
+            "log",
+            "--max-duration",
+            "3",
+            "--stride",
+            "10",
+            "--bootstrap",
+            "50",
+            "-o",
+            str(out),
+        ]
+    )
+    assert code == 0
+    text = (out / "closedloop.txt").read_text()
+    assert "CLS-R" in text and "CLS-NR" in text and "PDMS" in text and "synthetic-00000" in text
+    report = json.loads((out / "closedloop.json").read_text())
+    assert set(report["aggregate"]) == {"CLS-NR", "CLS-R", "PDMS"}
+    assert len(report["scenarios"]) == 4 and report["pdms_samples"]
+    assert 0.0 <= report["aggregate"]["CLS-R"]["score"]["mean"] <= 1.0
+    gifs = list((out / "animations").glob("*.gif"))
+    assert len(gifs) == 2 and all(g.stat().st_size > 0 for g in gifs)
+    assert "CLS-R" in capsys.readouterr().out
+
+
+def test_closedloop_skips_unreadable_inputs(tmp_path, capsys):
+    bad = tmp_path / "broken.pkl"
+    bad.write_bytes(b"not a pickle")
+    out = tmp_path / "report"
+    code = main(
+        [
+            "closedloop",
+            "--data",
+            str(bad),
+            "synthetic:1",
+            "--max-duration",
+            "1",
+            "--no-pdms",
+            "--animate",
+            "0",
+            "-o",
+            str(out),
+        ]
+    )
+    assert code == 0
+    report = json.loads((out / "closedloop.json").read_text())
+    assert [s["input"] for s in report["skipped_inputs"]] == [str(bad)]
+    assert "skipped" in capsys.readouterr().err
+    assert main(["closedloop", "--data", str(bad), "synthetic:1", "--strict", "-o", str(out)]) != 0
+
+
+def test_closedloop_refuses_unknown_planners(tmp_path):
+    assert main(["closedloop", "--data", "synthetic:1", "--planner", "nonsense", "-o", str(tmp_path)]) == 2
+    ckpt = tmp_path / "model.ckpt"
+    ckpt.write_bytes(b"")
+    assert (
+        main(
+            [
+                "closedloop",
+                "--data",
+                "synthetic:1",
+                "--planner",
+                str(ckpt),
+                "--mode",
+                "qp",
+                "-o",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
+
+
+def test_viz_closedloop(tmp_path):
+    path = tmp_path / "anim.gif"
+    assert (
+        main(
+            [
+                "viz",
+                "closedloop",
+                "synthetic:1",
+                "--planner",
+                "idm",
+                "--max-duration",
+                "1",
+                "--stride",
+                "5",
+                "-o",
+                str(path),
+            ]
+        )
+        == 0
+    )
+    assert path.stat().st_size > 0
