@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import re
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,11 +29,30 @@ _PICKLE_ERRORS = (
 )
 
 
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+
+
+def is_url(path: object) -> bool:
+    """Whether ``path`` is an fsspec URL (``s3://``, ``gs://``, ``file://``, ``memory://`` ...)."""
+    return isinstance(path, str) and _URL.match(path) is not None
+
+
+def open_binary(path: str | os.PathLike):
+    """``open(path, "rb")``, or ``fsspec.open(url, "rb")`` for a URL (credentials come from the
+    file system's own configuration: environment, config files, instance roles)."""
+    if is_url(path):
+        import fsspec
+
+        return fsspec.open(path, "rb").open()
+    return open(path, "rb")
+
+
 def read_pickle(path: str | Path) -> object:
-    """Unpickle ``path``; a missing, truncated or foreign file raises :class:`SourceReadError`."""
-    path = Path(path)
+    """Unpickle ``path`` (a local path or an fsspec URL); a missing, truncated or foreign file
+    raises :class:`SourceReadError`."""
+    path = path if is_url(path) else Path(path)
     try:
-        with open(path, "rb") as fh:
+        with open_binary(path) as fh:
             return pickle.load(fh)
     except FileNotFoundError:
         raise SourceReadError(path, "file not found") from None

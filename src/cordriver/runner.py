@@ -21,7 +21,8 @@ per scene. It must be picklable (a frozen dataclass of plain data).
 Executors implement one method, ``map_unordered(fn, items)``: results in completion order,
 each paired with its item, an exception in ``fn`` returned (not raised) as the result.
 :class:`LocalExecutor` is a process pool on this machine (``workers=1`` runs in this
-process); an executor for a cluster (Ray) plugs in the same way.
+process); :class:`cordriver.runner_ray.RayExecutor` runs the same tasks on a Ray cluster
+(optional extra ``cordriver[ray]``). :func:`make_executor` picks one by name.
 
 Example:
     >>> from cordriver.runner import LocalExecutor, run_shards
@@ -38,7 +39,7 @@ import multiprocessing
 import os
 import sys
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol, TypeVar, runtime_checkable
 
@@ -75,6 +76,7 @@ class SceneReport:
         num_samples: samples (rows) written for the scene.
         status_counts: job-specific counts (the annotation job: rectangles per MER status).
         timings_s: seconds per stage of the job.
+        shard_id: the shard it ran in (``""`` when skipped).
     """
 
     input: str
@@ -85,6 +87,7 @@ class SceneReport:
     num_samples: int = 0
     status_counts: dict = field(default_factory=dict)
     timings_s: dict = field(default_factory=dict)
+    shard_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -188,7 +191,7 @@ def completed_shards(parts_dir: str | os.PathLike, job_hash: str) -> list[ShardM
 
 def _run_and_record(job: ShardJob, shard: Shard, parts_dir: str) -> list[SceneReport]:
     """The task an executor runs: the job's shard, then its manifest (in the worker)."""
-    reports = job.run_shard(shard, Path(parts_dir))
+    reports = [replace(r, shard_id=shard.shard_id) for r in job.run_shard(shard, Path(parts_dir))]
     manifest = ShardManifest(shard.shard_id, job.name, job.job_hash, __version__, tuple(reports))
     atomic_write_text(manifest_path(parts_dir, shard.shard_id), manifest.to_json())
     return reports
@@ -303,6 +306,30 @@ class LocalExecutor:
 
 _END = object()
 
+EXECUTORS = ("local", "ray")
+
+
+def make_executor(name: str = "local", workers: int | None = None, *, address: str | None = None, **options):
+    """The executor called ``name``: ``"local"`` (:class:`LocalExecutor`, ``workers`` processes,
+    default 1) or ``"ray"`` (:class:`cordriver.runner_ray.RayExecutor`: a Ray instance started
+    here with ``workers`` CPUs, default all cores, or the cluster at ``address``; ``options``
+    go to it).
+
+    Raises:
+        InputError: an unknown name, ``address`` without ``"ray"``, or Ray not installed.
+    """
+    if name == "local":
+        if address is not None:
+            raise InputError(f"make_executor: address={address!r} needs the ray executor")
+        if options:
+            raise InputError(f"make_executor: {sorted(options)} are options of the ray executor")
+        return LocalExecutor(1 if workers is None else workers)
+    if name == "ray":
+        from cordriver.runner_ray import RayExecutor
+
+        return RayExecutor(address, workers, **options)
+    raise InputError(f"make_executor: unknown executor {name!r}; expected one of {EXECUTORS}")
+
 
 # --------------------------------------------------------------------------------------------
 # Running a job
@@ -373,13 +400,14 @@ def run_shards(
         if isinstance(result, BaseException):
             reason = str(result) if isinstance(result, WorkerLost) else f"{type(result).__name__}: {result}"
             for key in shard.keys:
-                yield SceneReport(key, error=reason)
+                yield SceneReport(key, error=reason, shard_id=shard.shard_id)
         else:
             yield from result
     yield from drain()
 
 
 __all__ = [
+    "EXECUTORS",
     "MANIFEST_FORMAT",
     "Executor",
     "LocalExecutor",
@@ -389,6 +417,7 @@ __all__ = [
     "ShardManifest",
     "WorkerLost",
     "completed_shards",
+    "make_executor",
     "manifest_path",
     "run_shards",
 ]

@@ -6,21 +6,19 @@ import sys
 from pathlib import Path
 
 from cordriver.cli._common import err
+from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
     from cordriver.jobs.annotate import annotate_to_file
-    from cordriver.runner import LocalExecutor
     from cordriver.sources import expand_inputs
 
     try:
         config = load_config(args.config) if args.config else PRESETS[args.preset]
-        executor = LocalExecutor(args.workers)
+        executor = executor_from_args(args)
         nuscenes = nuscenes_scenes_from_args(args)  # None unless --source nuscenes
         if nuscenes is None and not args.inputs:
             err("error: give INPUT files (or --source nuscenes --dataroot DIR)")
@@ -31,22 +29,7 @@ def run(args) -> int:
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
-    bar = None
-
-    def progress(report, done, total):
-        nonlocal bar
-        if bar is None:
-            tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked after this
-            bar = tqdm(
-                total=total, initial=done, unit="scene", desc="annotate", file=sys.stderr, disable=args.quiet
-            )
-            return
-        bar.update(1)
-        if report is not None and report.error and not args.quiet:
-            bar.write(f"failed: {report.input}: {report.error}", file=sys.stderr)
-        elif report is not None:
-            bar.set_postfix_str(report.scene_id or Path(report.input).name, refresh=False)
-
+    progress = JobProgress("annotate", quiet=args.quiet)
     try:
         summary = annotate_to_file(
             inputs,
@@ -59,22 +42,20 @@ def run(args) -> int:
             progress=progress,
         )
     except CordriverError as exc:
-        if bar is not None:
-            bar.close()
         err(f"error: {exc}")
         return 1
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
         err("interrupted: finished scenes are kept; run again with --resume to continue")
         return 130
-    if bar is not None:
-        bar.close()
+    finally:
+        progress.close()
+        close_executor(executor)
     d = summary.data
     statuses = ", ".join(f"{k} {v}" for k, v in d["statuses"].items())
     err(
         f"annotated {d['num_annotated_this_run']} scenes ({d['num_skipped']} skipped, "
-        f"{d['num_failed']} failed) in {d['timings_s']['wall']:.1f} s; {Path(summary.output)} holds "
+        f"{d['num_failed']} failed) in {d['timings_s']['wall']:.1f} s ({d['samples_per_s'] or 0:.0f} samples/s, "
+        f"{d['num_shards_this_run']} shards, {d['executor']}); {Path(summary.output)} holds "
         f"{d['num_scenes']} scenes, {d['num_samples']} samples, "
         f"{d['num_rectangles']} rectangles ({statuses}); summary: {summary.summary_path}"
     )
@@ -102,7 +83,14 @@ def register(subparsers) -> None:
     p.add_argument(
         "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"
     )
-    p.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--workers",
+        "-j",
+        type=int,
+        default=None,
+        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
+    )
+    add_executor_arguments(p)  # --executor local|ray, --ray-address, --ray-memory-mb
     p.add_argument(
         "--scenes-per-shard",
         type=int,

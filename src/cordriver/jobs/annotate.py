@@ -189,7 +189,8 @@ def annotate_to_file(
         has ``num_scenes``, ``num_failed``, ``failed`` (input, scene_id, reason),
         ``num_samples``, ``num_rectangles`` (valid steps), ``statuses``, ``area_m2`` and
         ``points_per_rectangle`` percentiles, ``timings_s`` (per stage, summed over workers,
-        plus ``compile``, ``merge`` and ``wall``) and ``samples_per_s``.
+        plus ``compile``, ``merge`` and ``wall``), ``samples_per_s``, ``executor`` and
+        ``num_shards_this_run``.
 
     Raises:
         InputError: ``output`` exists and neither ``resume`` nor ``overwrite`` is set, or it
@@ -247,12 +248,8 @@ def annotate_to_file(
             progress(report, len(reports), total)
 
     t_merge = time.perf_counter()
-    parts = []
-    for manifest in completed_shards(parts_dir, job.job_hash):
-        got = read_part(job.part_path(parts_dir, manifest.shard_id), config.config_hash())
-        if got is None:
-            continue
-        parts.extend(p for p in got if p.meta["input"] in manifest.done_keys)
+    parts, invalid = validate_shards(job, parts_dir)
+    reports.extend(invalid)
     merged = merge_parts(
         parts,
         config.num_future,
@@ -267,9 +264,45 @@ def annotate_to_file(
     merge_s = time.perf_counter() - t_merge
 
     data = _summary_data(load_annotations(output), reports, compile_s, merge_s, time.perf_counter() - wall0)
+    data["executor"] = repr(executor)
+    data["num_shards_this_run"] = len({r.shard_id for r in reports if r.shard_id})
     summary_path = summary_path_for(output)
     atomic_write_text(summary_path, json.dumps(data, indent=2) + "\n")
     return AnnotationSummary(str(output), str(summary_path), tuple(reports), data)
+
+
+def validate_shards(job: AnnotationJob, parts_dir: str | os.PathLike) -> tuple[list, list[SceneReport]]:
+    """Check every finished shard of ``parts_dir`` against its manifest before the merge.
+
+    A shard counts only if its part file is readable, has the job's config and holds, for
+    every scene its manifest reports done, a scene of the same input with the same number of
+    rows. A scene that fails this check gets an error report (the merge leaves it out, so
+    ``--resume`` annotates it again).
+
+    Returns:
+        ``(parts, problems)``: the :class:`~cordriver.corridor.store.PartScene` of every
+        valid scene, and one failed report per scene that did not check out.
+    """
+    parts, problems = [], []
+    config_hash = job.config.config_hash()
+    for manifest in completed_shards(parts_dir, job.job_hash):
+        got = read_part(job.part_path(parts_dir, manifest.shard_id), config_hash)
+        in_part = {p.meta["input"]: p for p in got or ()}
+        for r in manifest.reports:
+            if not r.ok:
+                continue
+            part = in_part.get(r.input)
+            if part is None or part.table.num_rows != r.num_samples:
+                found = "missing" if part is None else f"{part.table.num_rows} rows"
+                reason = (
+                    f"shard {manifest.shard_id}: the manifest records {r.num_samples} rows, the part file has "
+                    f"{found} (damaged or missing part file); rerun with --resume"
+                )
+                logger.warning("%s: %s", r.input, reason)
+                problems.append(SceneReport(r.input, r.scene_id, error=reason, shard_id=manifest.shard_id))
+            else:
+                parts.append(part)
+    return parts, problems
 
 
 def _percentiles(values: np.ndarray, qs=(0, 5, 25, 50, 75, 95, 100)) -> dict:
@@ -318,4 +351,5 @@ __all__ = [
     "annotate_to_file",
     "parts_dir_for",
     "summary_path_for",
+    "validate_shards",
 ]

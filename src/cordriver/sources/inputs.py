@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
+from cordriver._io import is_url
 from cordriver.errors import CordriverError, InputError, SourceReadError
 from cordriver.scene import Scene
 
@@ -58,13 +59,13 @@ class SceneRef(Protocol):
 
 @dataclass(frozen=True)
 class ScenarioNetFile:
-    """A ScenarioNet scenario pickle; ``key`` is its resolved path."""
+    """A ScenarioNet scenario pickle; ``key`` is its resolved path (a URL stays as it is)."""
 
     path: str
 
     @property
     def key(self) -> str:
-        return str(Path(self.path).resolve())
+        return self.path if is_url(self.path) else str(Path(self.path).resolve())
 
     def load(self) -> Scene:
         from cordriver.sources.scenarionet import read_scenario
@@ -167,13 +168,16 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
 
     Files stay as given (a missing one too: reading it reports "file not found"), folders are
     searched recursively for scenario ``*.pkl`` (ScenarioNet index files excluded), globs are
-    expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds. A folder without scenarios or a glob
-    without matches becomes an :class:`UnreadableInput` (reported when read).
+    expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds. An fsspec URL (``s3://bucket/scenes/``,
+    ``gs://...``, ``file:///data/x.pkl``, ``memory://...``; the file system's package installed
+    and configured as usual) is a file, a folder or a glob too, listed through fsspec (the
+    only remote call here) and read through it in the worker. A folder without scenarios or a
+    glob without matches becomes an :class:`UnreadableInput` (reported when read).
 
     Raises:
         InputError: a malformed ``synthetic:`` input (a usage error, not a data problem).
     """
-    from cordriver.sources.scenarionet import expand_paths
+    from cordriver.sources.scenarionet import expand_paths, expand_url
 
     if isinstance(inputs, (str, os.PathLike, Scene)) or isinstance(inputs, SceneRef):
         inputs = [inputs]
@@ -186,6 +190,12 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
             refs.append(item)
             continue
         text = os.fspath(item)
+        if is_url(text):  # read through fsspec: s3://, gs://, file://, memory:// ...
+            try:
+                refs.extend(ScenarioNetFile(url) for url in expand_url(text))
+            except SourceReadError as exc:
+                refs.append(UnreadableInput(text, exc.reason))
+            continue
         if _is_synthetic(text) and not Path(text).exists():
             num, seed = parse_synthetic(text)
             refs.extend(SyntheticSeed(seed + i) for i in range(num))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cordriver._io import read_pickle
+from cordriver._io import is_url, read_pickle
 from cordriver.errors import DataQualityWarning, SourceReadError
 from cordriver.geometry import wrap_angle
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Polylines, Scene
@@ -87,6 +87,31 @@ def expand_paths(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
                 raise SourceReadError(raw, "no such file, directory or glob match")
             out.extend(matches)
     return out
+
+
+def expand_url(url: str) -> list[str]:
+    """Scenario files named by an fsspec URL: the file itself, the ``*.pkl`` under a folder
+    (index files excluded), or a glob's matches; sorted, as URLs with their protocol.
+
+    Raises:
+        SourceReadError: the URL names nothing (or its file system cannot be listed).
+    """
+    import fsspec
+
+    try:
+        fs, path = fsspec.core.url_to_fs(url)
+        if fs.isfile(path):
+            return [url]
+        if fs.isdir(path):
+            found = [p for p in fs.find(path) if p.endswith(".pkl")]
+        else:
+            found = [p for p in fs.glob(path) if fs.isfile(p)]
+    except (OSError, ValueError, ImportError) as exc:
+        raise SourceReadError(url, f"cannot be listed ({type(exc).__name__}: {exc})") from None
+    found = sorted(p for p in found if p.rsplit("/", 1)[-1] not in _INDEX_FILES)
+    if not found:
+        raise SourceReadError(url, "no such file, directory or glob match")
+    return [fs.unstrip_protocol(p) for p in found]
 
 
 def _as_float_array(value, shape_tail: tuple[int, ...], num_steps: int, what: str, path: Path) -> np.ndarray:
@@ -208,7 +233,7 @@ def read_scenario(path: str | os.PathLike) -> Scene:
     Raises:
         SourceReadError: the file is missing, truncated, not a scenario dict, or lacks ``tracks``.
     """
-    path = Path(path)
+    path = path if is_url(path) else Path(path)  # a URL is read through fsspec
     data = read_pickle(path)
     if not isinstance(data, dict):
         raise SourceReadError(path, f"expected a scenario dict, got {type(data).__name__}")

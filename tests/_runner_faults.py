@@ -1,0 +1,51 @@
+"""Jobs that fail on request, for the executor tests (importable by Ray and spawned workers)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from _runner_jobs import EchoJob
+
+from cordriver.jobs.annotate import AnnotationJob
+from cordriver.runner import SceneReport, Shard
+
+
+def _maybe_die(keys: list[str], die_on: tuple[str, ...], once_dir: str) -> None:
+    """Exit the worker process on a key of ``die_on``; with ``once_dir``, only the first time."""
+    for key in keys:
+        if key not in die_on:
+            continue
+        if once_dir:
+            marker = Path(once_dir) / (key.replace("/", "_").replace(":", "_") + ".died")
+            if marker.exists():
+                continue
+            marker.write_text("died here once\n")
+        os._exit(3)
+
+
+@dataclass(frozen=True)
+class FlakyEchoJob(EchoJob):
+    """:class:`EchoJob` whose worker exits on ``die_once`` keys the first time only."""
+
+    die_once: tuple[str, ...] = ()
+    marker_dir: str = ""
+
+    def run_shard(self, shard: Shard, parts_dir: Path) -> list[SceneReport]:
+        _maybe_die(shard.keys, self.die_once, self.marker_dir)
+        return super().run_shard(shard, parts_dir)
+
+
+@dataclass(frozen=True)
+class FaultyAnnotationJob(AnnotationJob):
+    """The real annotation job (same job hash, same parts), with a dead worker or an exception."""
+
+    die_on: tuple[str, ...] = ()
+    raise_on: tuple[str, ...] = ()
+
+    def run_shard(self, shard: Shard, parts_dir: Path) -> list[SceneReport]:
+        _maybe_die(shard.keys, self.die_on, "")
+        if any(k in self.raise_on for k in shard.keys):
+            raise RuntimeError(f"injected failure in shard {shard.shard_id}")
+        return super().run_shard(shard, parts_dir)

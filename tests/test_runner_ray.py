@@ -1,0 +1,230 @@
+"""The Ray executor on a local 2-CPU Ray instance: same output as the local executor, failures,
+lost workers and resume; fsspec inputs; the ``--executor`` option.
+
+Ray starts once for the module (``ray_instance``); the tests skip when Ray is not installed
+(``pip install "cordriver[ray]"``; the dev extra has it, so CI runs them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from _corridor_scenes import scenario_dict, write_scenarios
+from _runner_faults import FaultyAnnotationJob, FlakyEchoJob
+from _runner_jobs import EchoJob, KeyRef
+
+from cordriver.cli.main import main
+from cordriver.errors import InputError
+from cordriver.jobs.annotate import annotate_to_file, parts_dir_for
+from cordriver.runner import LocalExecutor, completed_shards, make_executor, run_shards
+from cordriver.sources import SyntheticSeed, expand_inputs
+from cordriver.sources.synthetic import SyntheticConfig
+
+TESTS_DIR = Path(__file__).resolve().parent
+KEYS = [f"k{i:02d}" for i in range(6)]
+SHORT = SyntheticConfig(duration_s=8.0)  # 81 steps: a few samples per scene, fast to annotate
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance with 2 CPUs for the module; workers can import the test helpers."""
+    ray = pytest.importorskip("ray", reason='Ray is not installed (pip install "cordriver[ray]")')
+    paths = [str(TESTS_DIR), *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            num_cpus=2,
+            include_dashboard=False,
+            logging_level="WARNING",
+            object_store_memory=100 * 2**20,
+            runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(paths)}},
+        )
+    yield ray
+    if started:
+        ray.shutdown()
+
+
+def ray_executor(**kw):
+    from cordriver.runner_ray import RayExecutor
+
+    return RayExecutor(**kw)
+
+
+def by_key(reports):
+    return {r.input: r for r in reports}
+
+
+def same_file(a: Path, b: Path) -> bool:
+    return a.read_bytes() == b.read_bytes()
+
+
+# --------------------------------------------------------------------------------------------
+# Without a Ray instance
+# --------------------------------------------------------------------------------------------
+
+
+def test_executor_names_and_bad_options():
+    assert repr(make_executor("local", 2)).startswith("LocalExecutor(workers=2")
+    with pytest.raises(InputError, match="unknown executor 'spark'"):
+        make_executor("spark")
+    with pytest.raises(InputError, match="needs the ray executor"):
+        make_executor("local", address="auto")
+    with pytest.raises(InputError, match="workers must be >= 1"):
+        make_executor("local", 0)
+
+
+def test_a_missing_ray_gives_the_install_hint(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
+    with pytest.raises(InputError, match=r"pip install \"cordriver\[ray\]\""):
+        make_executor("ray")
+
+
+def test_ray_executor_checks_its_arguments():
+    pytest.importorskip("ray")
+    with pytest.raises(InputError, match="cluster's CPUs"):
+        ray_executor(address="auto", workers=4)
+    for bad in ({"workers": 0}, {"cpus_per_task": 0}, {"memory_mb": -1}, {"max_retries": -1}):
+        with pytest.raises(InputError):
+            ray_executor(**bad)
+
+
+def test_scenes_by_fsspec_url_give_the_rows_of_local_paths(tmp_path):
+    fsspec = pytest.importorskip("fsspec")
+    paths = write_scenarios(tmp_path / "scenes", 2, num_steps=61)
+    fs = fsspec.filesystem("memory")
+    root = "memory://cordriver-test-urls"
+    for p in paths:
+        with fs.open(f"{root}/scenes/{p.name}", "wb") as fh:
+            pickle.dump(scenario_dict(int(p.stem[-3:]), num_steps=61), fh)
+    fs.pipe(f"{root}/scenes/dataset_summary.pkl", pickle.dumps({}))  # an index file, not a scene
+    try:
+        refs = expand_inputs([f"{root}/scenes", f"{root}/nothing-here"])
+        assert [r.key for r in refs[:2]] == [f"memory:///cordriver-test-urls/scenes/{p.name}" for p in paths]
+        by_url = annotate_to_file(refs, tmp_path / "url.parquet")  # in this process: memory:// is per process
+        glob = expand_inputs([f"{root}/scenes/*-001.pkl"])
+        assert [r.key for r in glob] == [refs[1].key]
+    finally:
+        fs.rm(root, recursive=True)
+    by_path = annotate_to_file(paths, tmp_path / "path.parquet")
+    assert [f["input"] for f in by_url.data["failed"]] == [f"{root}/nothing-here"]
+    assert "no such file" in by_url.data["failed"][0]["reason"]
+    a = pq.read_table(tmp_path / "url.parquet").replace_schema_metadata(None)
+    b = pq.read_table(tmp_path / "path.parquet").replace_schema_metadata(None)
+    assert a.num_rows > 0 and a.equals(b)
+
+
+# --------------------------------------------------------------------------------------------
+# On the local Ray instance
+# --------------------------------------------------------------------------------------------
+
+
+def test_ray_runs_shards_like_the_local_executor(ray_instance, tmp_path):
+    refs = [KeyRef(k) for k in KEYS]
+    local = list(run_shards(EchoJob(), refs, tmp_path / "a", LocalExecutor(1), scenes_per_shard=2))
+    on_ray = list(run_shards(EchoJob(), refs, tmp_path / "b", ray_executor(), scenes_per_shard=2))
+    assert sorted(on_ray, key=lambda r: r.input) == local
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(p.name for p in (tmp_path / "b").iterdir())
+    for p in (tmp_path / "a").glob("*.txt"):
+        assert same_file(p, tmp_path / "b" / p.name)
+
+
+def test_a_raising_task_and_a_dead_worker_then_a_rerun_lose_and_duplicate_nothing(ray_instance, tmp_path):
+    refs = [KeyRef(k) for k in KEYS]
+    job = EchoJob(raise_on=("k04",), die_on=("k01",))
+    first = by_key(run_shards(job, refs, tmp_path, ray_executor(max_retries=0)))
+    assert set(first) == set(KEYS)
+    assert {k for k, r in first.items() if not r.ok} == {"k01", "k04"}  # only the two broken tasks
+    assert "worker process died" in first["k01"].error and "WorkerCrashedError" in first["k01"].error
+    assert "RuntimeError: broken shard" in first["k04"].error
+    again = by_key(run_shards(EchoJob(), refs, tmp_path, ray_executor()))
+    assert {k for k, r in again.items() if r.ok} == {"k01", "k04"}
+    assert {k for k, r in again.items() if r.skipped} == set(KEYS) - {"k01", "k04"}
+    done = sorted(k for m in completed_shards(tmp_path, "echo-1") for k in m.done_keys)
+    assert done == KEYS  # every key finished exactly once
+
+
+def test_ray_retries_a_task_whose_worker_died(ray_instance, tmp_path):
+    job = FlakyEchoJob(die_once=("k02",), marker_dir=str(tmp_path))
+    reports = list(run_shards(job, [KeyRef(k) for k in KEYS], tmp_path / "parts", ray_executor(max_retries=1)))
+    assert all(r.ok for r in reports) and len(reports) == len(KEYS)
+    assert (tmp_path / "k02.died").exists()  # it did die once
+
+
+def test_annotation_on_ray_equals_local_on_synthetic_scenes(ray_instance, tmp_path):
+    refs = [SyntheticSeed(s, SHORT) for s in range(5)]
+    local = annotate_to_file(refs, tmp_path / "local.parquet", executor=LocalExecutor(1))
+    on_ray = annotate_to_file(refs, tmp_path / "ray.parquet", executor=ray_executor(), scenes_per_shard=2)
+    assert on_ray.data["num_failed"] == 0 and on_ray.data["num_scenes"] == 5 and on_ray.data["num_samples"] > 0
+    assert same_file(tmp_path / "local.parquet", tmp_path / "ray.parquet")
+    assert on_ray.data["executor"].startswith("RayExecutor") and on_ray.data["num_shards_this_run"] == 3
+    for key in ("num_samples", "num_rectangles", "statuses", "area_m2", "points_per_rectangle"):
+        assert on_ray.data[key] == local.data[key]
+
+
+@pytest.mark.slow
+def test_annotation_on_ray_equals_local_on_the_real_scenes(ray_instance, nuscenes_mini_dir, tmp_path):
+    local = annotate_to_file([nuscenes_mini_dir], tmp_path / "local.parquet", executor=LocalExecutor(1))
+    on_ray = annotate_to_file(
+        [nuscenes_mini_dir], tmp_path / "ray.parquet", executor=ray_executor(), scenes_per_shard=3
+    )
+    assert on_ray.data["num_scenes"] == 8 and on_ray.data["num_failed"] == 0
+    assert on_ray.data["num_samples"] == local.data["num_samples"] > 0
+    assert same_file(tmp_path / "local.parquet", tmp_path / "ray.parquet")
+
+
+def test_an_annotation_job_killed_mid_run_resumes_with_nothing_lost_or_duplicated(ray_instance, tmp_path):
+    refs = expand_inputs(write_scenarios(tmp_path / "scenes", 5, num_steps=61))
+    keys = [r.key for r in refs]
+    expected = tmp_path / "expected.parquet"
+    annotate_to_file(refs, expected)  # uninterrupted, local
+    out = tmp_path / "out.parquet"
+    # The first run loses a worker and a task, then the driver "dies" before merging: only
+    # the parts folder is left, as after a killed job.
+    faulty = FaultyAnnotationJob(die_on=(keys[1],), raise_on=(keys[3],))
+    first = by_key(run_shards(faulty, refs, parts_dir_for(out), ray_executor(max_retries=0)))
+    assert {k for k, r in first.items() if not r.ok} == {keys[1], keys[3]}
+    resumed = annotate_to_file(refs, out, executor=ray_executor(), resume=True)
+    assert resumed.data["num_skipped"] == 3 and resumed.data["num_annotated_this_run"] == 2
+    assert resumed.data["num_failed"] == 0
+    assert same_file(out, expected)
+
+
+def test_a_corrupt_input_file_is_reported_and_skipped_on_ray(ray_instance, tmp_path):
+    paths = write_scenarios(tmp_path / "scenes", 2, num_steps=61)
+    bad = tmp_path / "scenes" / "truncated.pkl"
+    bad.write_bytes(paths[0].read_bytes()[:200])
+    summary = annotate_to_file([paths[0], bad, paths[1]], tmp_path / "out.parquet", executor=ray_executor())
+    assert summary.data["num_scenes"] == 2 and summary.data["num_failed"] == 1
+    (failed,) = summary.data["failed"]
+    assert failed["input"] == str(bad.resolve()) and "not a readable pickle" in failed["reason"]
+
+
+def test_file_urls_on_ray(ray_instance, tmp_path):
+    paths = write_scenarios(tmp_path / "scenes", 2, num_steps=61)
+    by_url = annotate_to_file([(tmp_path / "scenes").as_uri()], tmp_path / "url.parquet", executor=ray_executor())
+    annotate_to_file(paths, tmp_path / "path.parquet")
+    assert by_url.data["num_scenes"] == 2 and by_url.data["num_failed"] == 0
+    assert sorted(r.input for r in by_url.reports) == [p.as_uri() for p in paths]
+    a = pq.read_table(tmp_path / "url.parquet").replace_schema_metadata(None)
+    b = pq.read_table(tmp_path / "path.parquet").replace_schema_metadata(None)
+    assert a.equals(b)
+
+
+def test_cli_annotate_with_the_ray_executor(ray_instance, tmp_path, capsys):
+    out = tmp_path / "out.parquet"
+    assert main(["annotate", "synthetic:2:7", "-o", str(out), "--executor", "ray", "-q"]) == 0
+    summary = json.loads((tmp_path / "out.parquet.summary.json").read_text())
+    assert summary["executor"].startswith("RayExecutor") and summary["num_scenes"] == 2
+    stderr = capsys.readouterr().err
+    assert "samples/s" in stderr and "2 shards" in stderr
+    local = tmp_path / "local.parquet"
+    assert main(["annotate", "synthetic:2:7", "-o", str(local), "-q"]) == 0
+    assert same_file(out, local)
+    assert main(["annotate", "synthetic:1", "-o", str(tmp_path / "x.parquet"), "--ray-address", "auto"]) == 1
+    assert "needs the ray executor" in capsys.readouterr().err
