@@ -18,6 +18,7 @@ import pytest
 from _corridor_scenes import scenario_dict, write_scenarios
 from _runner_faults import FaultyAnnotationJob, FlakyEchoJob
 from _runner_jobs import EchoJob, KeyRef
+from conftest import require_data_dir
 
 from cordriver.cli.main import main
 from cordriver.errors import InputError
@@ -111,7 +112,7 @@ def test_scenes_by_fsspec_url_give_the_rows_of_local_paths(tmp_path):
         assert [r.key for r in glob] == [refs[1].key]
     finally:
         fs.rm(root, recursive=True)
-    by_path = annotate_to_file(paths, tmp_path / "path.parquet")
+    annotate_to_file(paths, tmp_path / "path.parquet")
     assert [f["input"] for f in by_url.data["failed"]] == [f"{root}/nothing-here"]
     assert "no such file" in by_url.data["failed"][0]["reason"]
     a = pq.read_table(tmp_path / "url.parquet").replace_schema_metadata(None)
@@ -129,7 +130,9 @@ def test_ray_runs_shards_like_the_local_executor(ray_instance, tmp_path):
     local = list(run_shards(EchoJob(), refs, tmp_path / "a", LocalExecutor(1), scenes_per_shard=2))
     on_ray = list(run_shards(EchoJob(), refs, tmp_path / "b", ray_executor(), scenes_per_shard=2))
     assert sorted(on_ray, key=lambda r: r.input) == local
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(p.name for p in (tmp_path / "b").iterdir())
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(
+        p.name for p in (tmp_path / "b").iterdir()
+    )
     for p in (tmp_path / "a").glob("*.txt"):
         assert same_file(p, tmp_path / "b" / p.name)
 
@@ -151,7 +154,9 @@ def test_a_raising_task_and_a_dead_worker_then_a_rerun_lose_and_duplicate_nothin
 
 def test_ray_retries_a_task_whose_worker_died(ray_instance, tmp_path):
     job = FlakyEchoJob(die_once=("k02",), marker_dir=str(tmp_path))
-    reports = list(run_shards(job, [KeyRef(k) for k in KEYS], tmp_path / "parts", ray_executor(max_retries=1)))
+    reports = list(
+        run_shards(job, [KeyRef(k) for k in KEYS], tmp_path / "parts", ray_executor(max_retries=1))
+    )
     assert all(r.ok for r in reports) and len(reports) == len(KEYS)
     assert (tmp_path / "k02.died").exists()  # it did die once
 
@@ -160,7 +165,9 @@ def test_annotation_on_ray_equals_local_on_synthetic_scenes(ray_instance, tmp_pa
     refs = [SyntheticSeed(s, SHORT) for s in range(5)]
     local = annotate_to_file(refs, tmp_path / "local.parquet", executor=LocalExecutor(1))
     on_ray = annotate_to_file(refs, tmp_path / "ray.parquet", executor=ray_executor(), scenes_per_shard=2)
-    assert on_ray.data["num_failed"] == 0 and on_ray.data["num_scenes"] == 5 and on_ray.data["num_samples"] > 0
+    assert (
+        on_ray.data["num_failed"] == 0 and on_ray.data["num_scenes"] == 5 and on_ray.data["num_samples"] > 0
+    )
     assert same_file(tmp_path / "local.parquet", tmp_path / "ray.parquet")
     assert on_ray.data["executor"].startswith("RayExecutor") and on_ray.data["num_shards_this_run"] == 3
     for key in ("num_samples", "num_rectangles", "statuses", "area_m2", "points_per_rectangle"):
@@ -169,11 +176,10 @@ def test_annotation_on_ray_equals_local_on_synthetic_scenes(ray_instance, tmp_pa
 
 @pytest.mark.slow
 def test_annotation_on_ray_equals_local_on_the_real_scenes(ray_instance, nuscenes_mini_dir, tmp_path):
-    local = annotate_to_file([nuscenes_mini_dir], tmp_path / "local.parquet", executor=LocalExecutor(1))
-    on_ray = annotate_to_file(
-        [nuscenes_mini_dir], tmp_path / "ray.parquet", executor=ray_executor(), scenes_per_shard=3
-    )
-    assert on_ray.data["num_scenes"] == 8 and on_ray.data["num_failed"] == 0
+    inputs = [nuscenes_mini_dir, require_data_dir("waymo-scenarionet")]  # 8 nuScenes-mini + 1 Waymo
+    local = annotate_to_file(inputs, tmp_path / "local.parquet", executor=LocalExecutor(1))
+    on_ray = annotate_to_file(inputs, tmp_path / "ray.parquet", executor=ray_executor(), scenes_per_shard=3)
+    assert on_ray.data["num_scenes"] == 9 and on_ray.data["num_failed"] == 0
     assert on_ray.data["num_samples"] == local.data["num_samples"] > 0
     assert same_file(tmp_path / "local.parquet", tmp_path / "ray.parquet")
 
@@ -207,7 +213,9 @@ def test_a_corrupt_input_file_is_reported_and_skipped_on_ray(ray_instance, tmp_p
 
 def test_file_urls_on_ray(ray_instance, tmp_path):
     paths = write_scenarios(tmp_path / "scenes", 2, num_steps=61)
-    by_url = annotate_to_file([(tmp_path / "scenes").as_uri()], tmp_path / "url.parquet", executor=ray_executor())
+    by_url = annotate_to_file(
+        [(tmp_path / "scenes").as_uri()], tmp_path / "url.parquet", executor=ray_executor()
+    )
     annotate_to_file(paths, tmp_path / "path.parquet")
     assert by_url.data["num_scenes"] == 2 and by_url.data["num_failed"] == 0
     assert sorted(r.input for r in by_url.reports) == [p.as_uri() for p in paths]
@@ -228,3 +236,27 @@ def test_cli_annotate_with_the_ray_executor(ray_instance, tmp_path, capsys):
     assert same_file(out, local)
     assert main(["annotate", "synthetic:1", "-o", str(tmp_path / "x.parquet"), "--ray-address", "auto"]) == 1
     assert "needs the ray executor" in capsys.readouterr().err
+
+
+def test_feature_cache_on_ray_has_the_bytes_of_a_local_build(ray_instance, tmp_path):
+    from cordriver.model.config import FEATURE_PRESETS
+    from cordriver.model.data import build_cache
+
+    refs = [SyntheticSeed(s, SHORT) for s in range(3)]
+    tiny = FEATURE_PRESETS["tiny"]
+    local = build_cache(refs, tmp_path / "local", tiny, executor=LocalExecutor(1))
+    on_ray = build_cache(refs, tmp_path / "ray", tiny, executor=ray_executor())
+    assert on_ray.key == local.key and on_ray.num_samples == local.num_samples > 0 and not on_ray.failed
+    names = sorted(p.name for p in (tmp_path / "local").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "ray").iterdir()) and "manifest.json" in names
+    for name in names:
+        assert same_file(tmp_path / "local" / name, tmp_path / "ray" / name), name
+
+
+def test_cli_features_build_with_the_ray_executor(ray_instance, tmp_path, capsys):
+    out = tmp_path / "cache"
+    args = ["features", "build", "--data", "synthetic:1:3", "--preset", "tiny", "-q"]
+    assert main([*args, "-o", str(out), "--executor", "ray"]) == 0
+    assert "RayExecutor" in capsys.readouterr().err
+    assert main([*args, "-o", str(tmp_path / "local")]) == 0
+    assert same_file(out / "manifest.json", tmp_path / "local" / "manifest.json")

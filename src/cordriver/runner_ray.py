@@ -175,7 +175,8 @@ class RayExecutor:
         }
         if self.memory_mb is not None:
             options["memory"] = int(self.memory_mb * 2**20)
-        task = ray.remote(fn).options(**options)
+        task = ray.remote(_call).options(**options)
+        fn_ref = ray.put(fn)  # any picklable callable (a function, a functools.partial), sent once
         limit = self.max_in_flight or 2 * self.num_slots()
         items = iter(items)
         pending: dict[Any, T] = {}
@@ -187,7 +188,7 @@ class RayExecutor:
                     if item is _END:
                         exhausted = True
                     else:
-                        pending[task.remote(item)] = item
+                        pending[task.remote(fn_ref, item)] = item
                 if not pending:
                     return
                 ready, _ = ray.wait(list(pending), num_returns=1)
@@ -200,6 +201,11 @@ class RayExecutor:
 
 
 _END = object()
+
+
+def _call(fn, item):
+    """The Ray task: ``fn(item)`` in a worker."""
+    return fn(item)
 
 
 def _result(ray, ref) -> Any:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
-import sys
 
 from cordriver.cli._common import add_strict_argument, err
+from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError
 
 
@@ -20,8 +20,6 @@ def _config(args):
 
 
 def run_build(args) -> int:
-    from tqdm import tqdm
-
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
 
@@ -34,6 +32,7 @@ def run_build(args) -> int:
                 "or --source nuscenes --dataroot DIR"
             )
             return 1
+        executor = executor_from_args(args)
         inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else args.data)
         if args.annotations:
             corridors = CorridorSource("file", args.annotations)
@@ -42,19 +41,7 @@ def run_build(args) -> int:
     except (CordriverError, ValueError) as exc:
         err(f"error: {exc}")
         return 1
-    bar = None
-
-    def progress(report, done, total):
-        nonlocal bar
-        if bar is None:
-            tqdm.monitor_interval = 0  # no monitor thread: worker processes are forked after this
-            bar = tqdm(
-                total=total, initial=done, unit="scene", desc="features", file=sys.stderr, disable=args.quiet
-            )
-            return
-        bar.update(1)
-        if report is not None and report.error:
-            bar.write(f"warning: skipped {report.input}: {report.error}", file=sys.stderr)
+    progress = JobProgress("features", quiet=args.quiet, verb="warning: skipped")
 
     try:
         summary = build_cache(
@@ -64,23 +51,20 @@ def run_build(args) -> int:
             noise=noise,
             corridors=corridors,
             full_future_only=args.full_future_only,
-            workers=args.workers,
+            executor=executor,
             overwrite=args.overwrite,
             strict=args.strict,
             progress=progress,
         )
     except CordriverError as exc:
-        if bar is not None:
-            bar.close()
         err(f"error: {exc}")
         return 1
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
         err("interrupted: finished scenes are kept; run the same command again to continue")
         return 130
-    if bar is not None:
-        bar.close()
+    finally:
+        progress.close()
+        close_executor(executor)
     if summary.up_to_date:
         err(
             f"{summary.path} is up to date (key {summary.key[:12]}): {summary.num_scenes} scenes, "
@@ -90,7 +74,7 @@ def run_build(args) -> int:
     failed = summary.failed
     err(
         f"built {summary.num_samples} samples of {summary.num_scenes} scenes in {summary.wall_s:.1f} s "
-        f"({summary.samples_per_s:.0f} samples/s, {args.workers} workers); {len(failed)} inputs skipped (unreadable); "
+        f"({summary.samples_per_s:.0f} samples/s, {executor!r}); {len(failed)} inputs skipped (unreadable); "
         f"key {summary.key[:12]}; cache: {summary.path}"
     )
     return 3 if failed else 0
@@ -164,7 +148,14 @@ def register(subparsers) -> None:
     )
     b.add_argument("--noise-seed", type=int, default=None, help="seed of the perception noise")
     b.add_argument("--full-future-only", action="store_true", help="only keyframes with a full 3 s future")
-    b.add_argument("--workers", "-j", type=int, default=1, help="worker processes (default 1)")
+    b.add_argument(
+        "--workers",
+        "-j",
+        type=int,
+        default=None,
+        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
+    )
+    add_executor_arguments(b)  # --executor local|ray, --ray-address, --ray-memory-mb
     b.add_argument("--overwrite", action="store_true", help="replace a cache with another key in DIR")
     add_strict_argument(b)
     b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

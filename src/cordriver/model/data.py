@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -40,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cordriver._io import open_binary
 from cordriver._version import __version__
 from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
 from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
@@ -91,7 +93,7 @@ class SceneInput:
 def file_sha256(path: str | os.PathLike) -> str:
     """SHA-256 of a file's bytes (hex)."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_binary(path) as f:  # a local path or an fsspec URL
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
@@ -347,7 +349,13 @@ def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
         return JobReport(job.label, scene_id, error=f"unexpected {type(exc).__name__}: {exc}")
 
 
-def _execute(jobs: list[SceneInput], spec: _BuildSpec, workers: int) -> Iterator[JobReport]:
+def _execute(jobs: list[SceneInput], spec: _BuildSpec, workers: int, executor=None) -> Iterator[JobReport]:
+    if executor is not None:  # a cordriver.runner executor (LocalExecutor, RayExecutor)
+        for job, result in executor.map_unordered(functools.partial(_run_job, spec=spec), jobs):
+            if isinstance(result, BaseException):  # a lost worker (or a bug outside _run_job's guard)
+                result = JobReport(job.label, error=f"{type(result).__name__}: {result}")
+            yield result
+        return
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             yield _run_job(job, spec)
@@ -398,6 +406,7 @@ def build_cache(
     corridors: CorridorSource = CorridorSource(),
     full_future_only: bool = False,
     workers: int = 1,
+    executor=None,
     overwrite: bool = False,
     strict: bool = False,
     progress: ProgressFn | None = None,
@@ -415,7 +424,9 @@ def build_cache(
         config: feature sizes and ranges. noise: perception noise on the inputs (off).
         corridors: where the corridor targets come from (none by default).
         full_future_only: keep only keyframes with a full logged future.
-        workers: processes; 1 builds in this process.
+        workers: processes; 1 builds in this process (ignored when ``executor`` is given).
+        executor: where the inputs are built instead: an executor of :mod:`cordriver.runner`
+            (``LocalExecutor``, ``RayExecutor``; its workers must see ``output``).
         overwrite: replace a cache with another key in ``output``.
         strict: raise on the first input that fails instead of skipping it (the bad-input
             policy of :func:`cordriver.sources.read_inputs`).
@@ -466,7 +477,7 @@ def build_cache(
     if progress:
         progress(None, done, total)
     reports: list[JobReport] = []
-    for report in _execute(todo, spec, workers):
+    for report in _execute(todo, spec, workers, executor):
         reports.append(report)
         done += 1
         if report.error:
