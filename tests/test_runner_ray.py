@@ -260,3 +260,15 @@ def test_cli_features_build_with_the_ray_executor(ray_instance, tmp_path, capsys
     assert "RayExecutor" in capsys.readouterr().err
     assert main([*args, "-o", str(tmp_path / "local")]) == 0
     assert same_file(out / "manifest.json", tmp_path / "local" / "manifest.json")
+
+
+def test_cli_closedloop_with_the_ray_executor(ray_instance, tmp_path):
+    args = ["closedloop", "--data", "synthetic:1:4", "--max-duration", "2", "--no-pdms", "--animate", "0"]
+    args += ["--bootstrap", "20", "--batch-size", "1"]
+    assert main([*args, "-o", str(tmp_path / "ray"), "--executor", "ray"]) == 0
+    assert main([*args, "-o", str(tmp_path / "local")]) == 0
+    on_ray = json.loads((tmp_path / "ray" / "closedloop.json").read_text())
+    local = json.loads((tmp_path / "local" / "closedloop.json").read_text())
+    assert on_ray["executor"].startswith("RayExecutor") and not on_ray["failed"]
+    assert len(on_ray["scenarios"]) == 1 and on_ray["scenarios"] == local["scenarios"]
+    assert on_ray["aggregate"] == local["aggregate"]

@@ -17,7 +17,6 @@ the JSON); ``--strict`` stops at the first one.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import json
 import platform
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.cli._runner import add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError, InputError
 
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
@@ -116,6 +116,7 @@ def run(args) -> int:
         pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
         job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
         scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
+        executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
         err(f"error: {exc}")
         return 2
@@ -127,7 +128,7 @@ def run(args) -> int:
 
     from tqdm import tqdm
 
-    workers = max(1, args.workers)
+    workers = max(1, args.workers or 1)
     chunk = max(1, args.batch_size)
     chunks = [scenes[i : i + chunk] for i in range(0, len(scenes), chunk)]
     results: list[ScenarioResult] = []
@@ -137,32 +138,26 @@ def run(args) -> int:
     bar = tqdm(
         total=len(scenes), desc=f"closedloop {args.planner}", unit="scene", disable=not sys.stderr.isatty()
     )
+    failed_chunks: list[dict] = []
     try:
-        if workers == 1:
-            outputs = (_run_chunk((c, job)) for c in chunks)
-            for c, o in zip(chunks, outputs, strict=True):
-                results += o.scenarios
-                samples += o.pdms
-                simulated += o.simulated_s
-                for k, v in o.timings_s.items():
-                    timings[k] = timings.get(k, 0.0) + v
-                bar.update(len(c))
-        else:
-            with cf.ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = {pool.submit(_run_chunk, (c, job)): c for c in chunks}
-                for fut in cf.as_completed(futures):
-                    o = fut.result()
-                    results += o.scenarios
-                    samples += o.pdms
-                    simulated += o.simulated_s
-                    for k, v in o.timings_s.items():
-                        timings[k] = timings.get(k, 0.0) + v
-                    bar.update(len(futures[fut]))
+        for (c, _), o in executor.map_unordered(_run_chunk, ((c, job) for c in chunks)):
+            bar.update(len(c))
+            if isinstance(o, BaseException):  # reported and counted; the other chunks go on
+                reason = f"{type(o).__name__}: {o}"
+                err(f"warning: failed: {', '.join(s.scene_id for s in c)}: {reason}")
+                failed_chunks.append({"scenes": [s.scene_id for s in c], "reason": reason})
+                continue
+            results += o.scenarios
+            samples += o.pdms
+            simulated += o.simulated_s
+            for k, v in o.timings_s.items():
+                timings[k] = timings.get(k, 0.0) + v
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
     finally:
         bar.close()
+        close_executor(executor)
     order = {s.scene_id: i for i, s in enumerate(scenes)}
     results.sort(key=lambda r: (agents.index(r.agents), order.get(r.scene_id, 0)))
     samples.sort(key=lambda p: (order.get(p.scene_id, 0), p.step))
@@ -231,6 +226,7 @@ def run(args) -> int:
         f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
         f"in {wall:.1f} s wall ({simulated / max(timings.get('simulate', 1e-9), 1e-9):.0f}x real time in the simulator)"
         + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
+        + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
     )
     text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
     print(text, end="")
@@ -277,6 +273,8 @@ def run(args) -> int:
         "timing_s": {"wall": wall, **timings},
         "simulated_s": simulated,
         "workers": workers,
+        "executor": repr(executor),
+        "failed": failed_chunks,
         "animations": anim_paths,
     }
     from cordriver._io import atomic_write_text
@@ -287,7 +285,7 @@ def run(args) -> int:
         f"wrote {out_dir / 'closedloop.txt'}, {out_dir / 'closedloop.json'}"
         + (f" and {len(anim_paths)} animations" if anim_paths else "")
     )
-    return 0
+    return 3 if failed_chunks else 0
 
 
 def _json_default(obj):
@@ -333,7 +331,13 @@ def register(subparsers) -> None:
         help="a speed limit (m/s) for every lane (the data has none)",
     )
     p.add_argument("--no-pdms", action="store_true", help="skip NAVSIM's PDMS")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
+    )
+    add_executor_arguments(p)  # --executor local|ray, --ray-address, --ray-memory-mb
     p.add_argument("--batch-size", type=int, default=8, help="scenes simulated together (default 8)")
     p.add_argument(
         "--animate", type=int, default=1, help="animate the first N scenarios (default 1; 0: none)"
