@@ -1,0 +1,254 @@
+"""Stage-1 quality table: constant velocity, the ego-status MLP and the planner M0 / M1 / M2.
+
+Protocol (rerun with the same arguments to get the same table; the seeds are fixed):
+
+* train: ``synthetic:N_TRAIN:0`` plus 6 of the 8 real nuScenes-mini scenes; validate on
+  ``synthetic:N_VAL:5000`` (early stopping, best checkpoint);
+* test: the other 2 real scenes, and held-out synthetic seeds ``synthetic:N_TEST:10000``;
+* corridor targets computed on the fly (paper preset) for training; the test sets are
+  annotated with ``cordriver annotate`` for the corridor metrics;
+* every row evaluated with ``cordriver eval`` under ``exact`` and ``cordriver`` with 1000
+  bootstrap resamples (95 % intervals), plus for M1 / M2 the corridor quality of the
+  predicted corridor of the logged command: IoU with the annotation
+  (``export.compare.rectangle_iou``), the fraction of steps whose logged footprint it covers,
+  and the fraction of steps with an obstacle point inside (``metrics.corridor``).
+
+Usage::
+
+    python bench/quality_stage1.py -o out/quality [--epochs 6] [--train-scenes 60]
+
+Writes ``OUT/quality.json`` and ``OUT/quality.md`` (the table), and the runs under ``OUT/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REAL_TEST = ("scene-0553", "scene-1077")  # two of the eight scenes, fixed for comparability
+
+
+def cli(*argv: str) -> str:
+    """Run a cordriver command in this process; return its stdout (fail loudly on an error)."""
+    from cordriver.cli.main import main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(list(argv))
+    if rc != 0:
+        raise SystemExit(f"cordriver {' '.join(argv)} failed with exit code {rc}\n{buf.getvalue()}")
+    return buf.getvalue()
+
+
+def corridor_quality(preds_path: Path, data: list[str], annotations: Path) -> dict:
+    """IoU with the annotation, logged footprint covered, obstacle overlap of predicted corridors."""
+    from cordriver.cli._common import read_scenes
+    from cordriver.corridor import load_annotations
+    from cordriver.corridor.obstacles import sample_obstacles
+    from cordriver.export.compare import rectangle_iou
+    from cordriver.metrics.corridor import corridor_sample_metrics
+    from cordriver.metrics.predictions import load_predictions
+    from cordriver.scene import iter_samples
+
+    preds = load_predictions(preds_path)
+    ann = load_annotations(annotations)
+    ious, covered, obstacle, areas = [], [], [], []
+    for scene in read_scenes(data):
+        for s in iter_samples(scene):
+            p = preds.get(s.sample_id, {})
+            if "corridor" not in p or not s.has_full_future:
+                continue
+            try:
+                row = ann.index(s.scene_id, s.keyframe)
+            except KeyError:
+                continue
+            valid = ann.valid[row]
+            iou = rectangle_iou(p["corridor"], ann.corridor[row])
+            ious.extend(iou[valid].tolist())
+            obs = sample_obstacles(s, ann.config)
+            pts = [obs.step_points_in_sample_frame(t) for t in range(1, obs.num_steps + 1)]
+            m = corridor_sample_metrics(p["corridor"], np.ones(6, bool), s.ego_footprints(), pts)
+            covered.extend(m.footprint_inside.tolist())
+            obstacle.extend((m.num_obstacles_inside > 0).tolist())
+            areas.extend(m.area_m2.tolist())
+    return {
+        "num_steps": len(covered),
+        "iou_mean": float(np.mean(ious)) if ious else None,
+        "footprint_covered": float(np.mean(covered)) if covered else None,
+        "steps_with_obstacle_inside": float(np.mean(obstacle)) if obstacle else None,
+        "mean_area_m2": float(np.mean(areas)) if areas else None,
+    }
+
+
+def fmt_row(name: str, d: dict, protocol: str) -> str:
+    p = d["protocols"][protocol]
+    cells = []
+    for metric, digits in (("l2", 3), ("acr", 2), ("ccr", 2)):
+        v, lo, hi = p["values"][metric]["avg"], p["ci_low"][metric]["avg"], p["ci_high"][metric]["avg"]
+        cells.append("-" if v is None else f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]")
+    l2_3s = p["values"]["l2"]["3s"]
+    return f"| {name} | {protocol} | {cells[0]} | {l2_3s:.3f} | {cells[1]} | {cells[2]} |"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("-o", "--output", default="out/quality", help="output folder")
+    ap.add_argument("--data-dir", default=None, help="folder of the 8 nuScenes-mini ScenarioNet pickles")
+    ap.add_argument(
+        "--train-scenes", type=int, default=60, help="synthetic training scenes (about 34 samples each)"
+    )
+    ap.add_argument("--val-scenes", type=int, default=6, help="synthetic validation scenes")
+    ap.add_argument("--test-scenes", type=int, default=12, help="held-out synthetic test scenes")
+    ap.add_argument("--epochs", type=int, default=6, help="epochs per model (early stopping on the val set)")
+    ap.add_argument("--size", default="cpu", help="planner size preset")
+    ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch threads (0: torch's default; 1 is faster on a loaded machine)",
+    )
+    ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples of cordriver eval")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")
+    import os
+
+    import torch
+
+    import cordriver
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data_dir = (
+        Path(args.data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data"))
+        / "nuscenes-mini-scenarionet"
+    )
+    real = sorted(data_dir.glob("*.pkl"))
+    if len(real) != 8:
+        raise SystemExit(f"expected the 8 nuScenes-mini scenes in {data_dir}, found {len(real)}")
+    real_test = [str(p) for p in real if any(s in p.name for s in REAL_TEST)]
+    real_train = [str(p) for p in real if str(p) not in real_test]
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    train = [f"synthetic:{args.train_scenes}:0", *real_train]
+    val = [f"synthetic:{args.val_scenes}:5000"]
+    tests = {"real (2 scenes)": real_test, "synthetic (held out)": [f"synthetic:{args.test_scenes}:10000"]}
+    common = ["--max-epochs", str(args.epochs), "--seed", str(args.seed), "--cache", str(out / "cache"), "-q"]
+    t_start = time.perf_counter()
+    timings = {}
+
+    # annotations of the test sets (corridor metrics)
+    ann = {}
+    for name, data in tests.items():
+        path = out / f"annotations-{'real' if name.startswith('real') else 'synthetic'}.parquet"
+        if not path.exists():
+            cli("annotate", *data, "-o", str(path))
+        ann[name] = path
+
+    runs = {
+        "ego-status MLP (M0)": ["--preset", "M0", "--model", "ego-mlp", "--corridors", "compute"],
+        "planner M0": ["--preset", "M0", "--size", args.size, "--corridors", "compute"],
+        "planner M1": ["--preset", "M1", "--size", args.size],
+        "planner M2": ["--preset", "M2", "--size", args.size],
+    }
+    checkpoints = {}
+    for name, extra in runs.items():
+        run_dir = out / name.split(" (")[0].replace(" ", "-")
+        t0 = time.perf_counter()
+        if not (run_dir / "train.json").exists():
+            print(
+                cli(
+                    "train", "--data", *train, "--val-data", *val, "-o", str(run_dir), *extra, *common
+                ).strip()
+            )
+        doc = json.loads((run_dir / "train.json").read_text())
+        checkpoints[name] = doc["result"]["best_checkpoint"] or doc["result"]["last_checkpoint"]
+        timings[name] = {
+            "train_wall_s": doc["result"]["wall_s"],
+            "epochs": doc["result"]["epochs"],
+            "steps": doc["result"]["steps"],
+            "num_parameters": doc["num_parameters"],
+            "num_train_samples": doc["num_train_samples"],
+            "total_s": time.perf_counter() - t0,
+        }
+
+    results: dict = {}
+    for test_name, data in tests.items():
+        tag = "real" if test_name.startswith("real") else "synthetic"
+        rows = {}
+        ev = ["--protocol", "exact", "--protocol", "cordriver", "--bootstrap", str(args.bootstrap)]
+        path = out / f"eval-cv-{tag}.json"
+        cli("eval", "--data", *data, "--baseline", "constant-velocity", *ev, "-o", str(path))
+        rows["constant velocity"] = {"eval": json.loads(path.read_text())}
+        for name, ckpt in checkpoints.items():
+            slug = name.split(" (")[0].replace(" ", "-")
+            preds = out / f"pred-{slug}-{tag}.json"
+            cli("predict", ckpt, "--data", *data, "-o", str(preds), "-q")
+            path = out / f"eval-{slug}-{tag}.json"
+            cli("eval", str(preds), "--data", *data, *ev, "-o", str(path))
+            rows[name] = {"eval": json.loads(path.read_text())}
+            if "M1" in name or "M2" in name:
+                rows[name]["corridor"] = corridor_quality(preds, data, ann[test_name])
+        results[test_name] = rows
+
+    header = (
+        f"Stage-1 quality (bench/quality_stage1.py): train synthetic:{args.train_scenes}:0 + 6 real scenes, "
+        f"val synthetic:{args.val_scenes}:5000, {args.epochs} epochs max, planner size {args.size}, seed {args.seed}; "
+        f"test real {', '.join(REAL_TEST)} and synthetic:{args.test_scenes}:10000; bootstrap {args.bootstrap} "
+        f"(95 % intervals); cordriver {cordriver.__version__}, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
+        f"torch threads {torch.get_num_threads()}, "
+        f"total {time.perf_counter() - t_start:.0f} s"
+    )
+    lines = [header, ""]
+    for test_name, rows in results.items():
+        n = next(iter(rows.values()))["eval"]["num_samples"]
+        lines += [f"**{test_name}** ({n} samples)", ""]
+        lines += [
+            "| model | protocol | L2 Avg. (m) | L2 3 s (m) | ACR Avg. (%) | CCR Avg. (%) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for protocol in ("exact", "cordriver"):
+            for name, r in rows.items():
+                lines.append(fmt_row(name, r["eval"], protocol))
+        lines.append("")
+        corr = {k: v["corridor"] for k, v in rows.items() if "corridor" in v}
+        if corr:
+            lines += [
+                "| corridor of | steps | IoU with annotation | logged footprint covered | steps with an obstacle inside | mean area (m2) |",
+                "| --- | --- | --- | --- | --- | --- |",
+            ]
+            for name, c in corr.items():
+                lines.append(
+                    f"| {name} | {c['num_steps']} | {c['iou_mean']:.3f} | {100 * c['footprint_covered']:.1f} % | "
+                    f"{100 * c['steps_with_obstacle_inside']:.1f} % | {c['mean_area_m2']:.0f} |"
+                )
+            lines.append("")
+    lines += [
+        "| run | parameters | train samples | epochs | steps | train wall (s) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, t in timings.items():
+        lines.append(
+            f"| {name} | {t['num_parameters']} | {t['num_train_samples']} | {t['epochs']} | {t['steps']} | {t['train_wall_s']:.0f} |"
+        )
+    table = "\n".join(lines)
+    (out / "quality.md").write_text(table + "\n")
+    (out / "quality.json").write_text(
+        json.dumps({"header": header, "results": results, "timings": timings}, indent=1)
+    )
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
