@@ -34,25 +34,26 @@ DEFAULT_DATA = REPO.parent / "shared" / "data" / "nuscenes-mini-scenarionet"
 
 def naive_flags(batch, protocol, indices, use_cv2: bool):
     """Per-step (pred, gt) agent and curb flags, one sample at a time, full grids."""
-    from cordriver.metrics import openloop as ol
+    from cordriver.metrics import evaluation as ev
+    from cordriver.metrics import raster as ras
     from cordriver.metrics.raster import draw_line, fill_poly
 
     cv2 = None
     if use_cv2:
         import cv2  # type: ignore[import-not-found]
     g = protocol.grid_size
-    lattice = ol.footprint_lattice(protocol)
+    lattice = ras.footprint_lattice(protocol)
     out = []
     for i in indices:
         one = _one(batch, i)
-        frame = ol._to_working_frame(one, protocol, one.pred_xy, np.nan_to_num(one.gt_xy))
-        on = ol._obstacle_mask(one, protocol, frame)
+        frame = ev._to_working_frame(one, protocol, one.pred_xy, np.nan_to_num(one.gt_xy))
+        on = ev._obstacle_mask(one, protocol, frame)
         boxes = frame.boxes.copy()
         if protocol.agent_size == "t0":
             boxes[..., 3:5] = frame.t0[:, :, None, 3:5]
         if protocol.agent_swap_length_width:
             boxes = boxes[..., [0, 1, 2, 4, 3]]
-        vx, vy = ol.agent_vertex_cells(boxes, protocol)
+        vx, vy = ras.agent_vertex_cells(boxes, protocol)
         grids = np.zeros((6, g, g))  # as the official code: fresh float64 grids per sample
         for t in range(6):
             for a in range(one.num_agents):
@@ -62,8 +63,8 @@ def naive_flags(batch, protocol, indices, use_cv2: bool):
                         cv2.fillPoly(grids[t], [pts], 1)
                     else:
                         grids[t] = np.maximum(grids[t], fill_poly(np.zeros((g, g), np.uint8), pts))
-        bpts, lo, so = ol._prepare_boundaries(one, protocol, frame)
-        seg = ol.boundary_vertex_cells(bpts, protocol) if len(bpts) else np.zeros((0, 2), np.int64)
+        bpts, lo, so = ev._prepare_boundaries(one, protocol, frame)
+        seg = ras.boundary_vertex_cells(bpts, protocol) if len(bpts) else np.zeros((0, 2), np.int64)
         curb = np.zeros((g, g))
         for k in range(len(lo) - 1):
             for s in range(lo[k], lo[k + 1] - 1):
@@ -74,7 +75,7 @@ def naive_flags(batch, protocol, indices, use_cv2: bool):
                     curb = np.maximum(curb, draw_line(np.zeros((g, g), np.uint8), p1, p2))
         flags = np.zeros((2, 2, 6), bool)
         for j, xy in enumerate((frame.pred, frame.gt)):
-            cells = ol.footprint_cells(xy, ol.protocol_headings(xy, protocol), protocol, lattice)[0]
+            cells = ras.footprint_cells(xy, ras.protocol_headings(xy, protocol), protocol, lattice)[0]
             for t in range(6):
                 c = cells[t]
                 flags[0, j, t] = grids[t][c[:, 1], c[:, 0]].any()
@@ -104,6 +105,7 @@ def _one(batch, i):
         gt_yaw=pick(batch.gt_yaw),
         pred_yaw=pick(batch.pred_yaw),
         agent_num_lidar_points=pick(batch.agent_num_lidar_points),
+        ego_dims=pick(batch.ego_dims),
         boundary_points=batch.boundary_points[p0:p1],
         boundary_line_offsets=lo[l0 : l1 + 1] - p0,
         boundary_sample_offsets=np.array([0, l1 - l0]),

@@ -25,13 +25,13 @@ from cordriver.metrics import (
     get_protocol,
     summarize,
 )
-from cordriver.metrics.openloop import footprint_lattice
 from cordriver.metrics.protocols import (
     BEVPLANNER_CATEGORIES,
     CORDRIVER_CATEGORIES,
     CORDRIVER_LIDARSEG_CATEGORIES,
     NUSCENES_CATEGORIES,
 )
+from cordriver.metrics.raster import footprint_lattice
 
 STEPS = ("pred_agent", "gt_agent", "pred_curb", "gt_curb")
 HORIZONS = ("1s", "2s", "3s")
@@ -635,7 +635,7 @@ def test_exact_footprint_of_real_samples_comes_from_their_source(real_batch):
     from conftest import require_data_dir
 
     from cordriver.errors import DataQualityWarning
-    from cordriver.metrics.openloop import footprint_extents
+    from cordriver.metrics.evaluation import footprint_extents
     from cordriver.scene import iter_samples
     from cordriver.sources.scenarionet import load_scenes
 

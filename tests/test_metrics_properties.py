@@ -138,13 +138,12 @@ def test_random_cases_collide_sometimes():
 def test_exact_agrees_with_shapely():
     import shapely
 
-    from cordriver.geometry import box_corners
-    from cordriver.metrics.openloop import _motion_heading
+    from cordriver.geometry import box_corners, motion_heading
 
     cases = [random_case(s) for s in range(40)]
     batch = OpenLoopBatch.from_arrays(cases)
     r = evaluate(batch, EXACT)
-    heading = _motion_heading(batch.pred_xy, batch.pred_yaw, EXACT.exact_min_motion_m, 0.0)
+    heading = motion_heading(batch.pred_xy, batch.pred_yaw, EXACT.exact_min_motion_m, 0.0)
     off = -EXACT.footprint_rear_m
     length = EXACT.footprint_front_m - EXACT.footprint_rear_m
     for i in range(len(cases)):

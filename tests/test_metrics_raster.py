@@ -151,3 +151,23 @@ def test_clip_resample_matches_shapely():
     key = lambda a: tuple(np.round(a[0], 6)) + tuple(np.round(a[-1], 6))  # noqa: E731
     for a, b in zip(sorted(ours, key=key), sorted(ref, key=key), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 100_000))
+def test_official_box_corners_are_geometry_box_corners_rounded(seed):
+    """One corner geometry: in float64 the official-rounding corners equal geometry.box_corners
+    bit for bit; in float32 they stay within float32 rounding of it."""
+    from cordriver.geometry import box_corners
+    from cordriver.metrics.raster import official_box_corners
+
+    rng = np.random.default_rng(seed)
+    boxes = np.concatenate(
+        [rng.uniform(-60, 60, (40, 2)), rng.uniform(-7, 7, (40, 1)), rng.uniform(0.1, 20, (40, 2))], -1
+    )
+    ref = box_corners(boxes)
+    x, y = official_box_corners(boxes, np.float64)
+    np.testing.assert_array_equal(np.stack([x, y], -1), ref)
+    x32, y32 = official_box_corners(boxes, np.float32)
+    assert x32.dtype == np.float32
+    np.testing.assert_allclose(np.stack([x32, y32], -1), ref, atol=2e-5)

@@ -28,9 +28,9 @@ import numpy as np
 from cordriver._io import atomic_write_text
 from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
 from cordriver.errors import CordriverError
+from cordriver.metrics import NUM_STEPS, OpenLoopBatch, evaluate, summarize
 from cordriver.metrics.baselines import BASELINES, baseline_prediction
 from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
-from cordriver.metrics.openloop import NUM_STEPS, OpenLoopBatch, evaluate, summarize
 from cordriver.metrics.predictions import load_predictions
 from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, get_protocol
 from cordriver.scene import Sample, iter_samples

@@ -1,20 +1,15 @@
 """Open-loop planning metrics (L2, agent and curb collision) and corridor quality metrics.
 
 ``protocols`` holds the presets (``bevplanner``, ``cordriver``, ``vad``, ``uniad``, ``exact``, ...),
-``openloop`` the batched evaluation and aggregation, ``raster`` the exact re-implementation of
-the OpenCV drawing the official codes use, ``corridor`` the corridor metrics.
+``batch`` the metric batch (:class:`OpenLoopBatch`), ``evaluation`` the batched evaluation
+(:func:`evaluate`), ``summary`` the aggregation (:func:`summarize`), ``raster`` the raster rules
+and the exact re-implementation of the OpenCV drawing the official codes use, ``corridor`` the
+corridor metrics, ``predictions`` the predictions file. (``openloop`` re-exports the first three
+for older imports.)
 """
 
-from cordriver.metrics.openloop import (
-    HORIZON_STEPS,
-    NUM_STEPS,
-    MetricSummary,
-    OpenLoopBatch,
-    OpenLoopResult,
-    category_code,
-    evaluate,
-    summarize,
-)
+from cordriver.metrics.batch import HORIZON_STEPS, NUM_STEPS, OpenLoopBatch, category_code
+from cordriver.metrics.evaluation import OpenLoopResult, evaluate
 from cordriver.metrics.protocols import (
     BEVPLANNER,
     CORDRIVER,
@@ -30,6 +25,7 @@ from cordriver.metrics.protocols import (
     Protocol,
     get_protocol,
 )
+from cordriver.metrics.summary import MetricSummary, summarize
 
 __all__ = [
     "BEVPLANNER",

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cordriver.errors import InputError
-from cordriver.geometry import box_corners
+from cordriver.geometry import box_corners, footprint_boxes, local_from_global_points, motion_heading
 from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
 INSIDE_TOLERANCE_M = (
@@ -37,9 +37,7 @@ def _check_boxes(name: str, x: np.ndarray, lead: tuple[int, ...] | None = None) 
 
 def local_coordinates(rects: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Points ``(..., P, 2)`` in the frames of rectangles ``(..., 5)``: ``(..., P, 2)``."""
-    d = points - rects[..., None, :2]
-    c, s = np.cos(rects[..., 2])[..., None], np.sin(rects[..., 2])[..., None]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+    return local_from_global_points(points, np.asarray(rects, np.float64)[..., None, :3])
 
 
 def point_depth(rects: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -75,19 +73,10 @@ def trajectory_footprints(
     Without ``yaw`` the heading is the motion direction (central differences from the origin,
     kept below ``min_motion_m``, reversing keeps the orientation), as the ``exact`` protocol.
     """
-    from cordriver.metrics.openloop import _motion_heading
-
     p = np.asarray(xy, np.float64)
-    lead = p.shape[:-2]
-    flat = p.reshape(-1, p.shape[-2], 2)
-    y = None if yaw is None else np.asarray(yaw, np.float64).reshape(flat.shape[:2])
-    heading = _motion_heading(flat, y, min_motion_m, 0.0).reshape(lead + (p.shape[-2],))
-    off = vehicle.center_offset_m
-    cx = p[..., 0] + off * np.cos(heading)
-    cy = p[..., 1] + off * np.sin(heading)
-    return np.stack(
-        [cx, cy, heading, np.full_like(cx, vehicle.length_m), np.full_like(cx, vehicle.width_m)], -1
-    )
+    y = None if yaw is None else np.asarray(yaw, np.float64).reshape(p.shape[:-1])
+    heading = motion_heading(p, y, min_motion_m, 0.0)
+    return footprint_boxes(np.concatenate([p, heading[..., None]], -1), vehicle)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cordriver.errors import SourceReadError
-from cordriver.metrics.openloop import NUM_STEPS
+from cordriver.metrics.batch import NUM_STEPS
 
 PREDICTIONS_FORMAT = "cordriver.predictions"
 PREDICTIONS_VERSION = 1

@@ -8,12 +8,20 @@ for pixel as OpenCV would draw them (fixed-point scanline fill with 16 fractiona
 Bresenham lines with OpenCV's ``LineIterator`` stepping and ``clipLine``).
 
 Pixel coordinates are ``(x, y) = (col, row)`` like OpenCV points.
+
+The raster rules of the protocols sit here too (``metrics-protocol.md`` sections 4-9): the
+footprint lattice, the heading rule, the footprint cells per step, and the agent / boundary
+vertex cells, each in the protocol's float32 arithmetic.
 """
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
+
+from cordriver.metrics.protocols import Protocol
 
 XY_SHIFT = 16  # OpenCV drawing.cpp fixed-point precision
 XY_ONE = 1 << XY_SHIFT
@@ -499,14 +507,156 @@ def clip_resample_lines(points, line_off, sample_line_off, hx, hy, num_points):
     return out_pts, np.array(out_lines, np.int64), np.array(out_samples, np.int64)
 
 
+# --------------------------------------------------------------------------------------------
+# The official raster rules (metrics-protocol.md sections 4-9): lattice, headings, cells
+# --------------------------------------------------------------------------------------------
+
+
+def footprint_lattice(protocol: Protocol) -> np.ndarray:
+    """Footprint lattice offsets ``o = (i, j) + bx/dx`` in cells, ``(N, 2)`` float64 (section 7).
+
+    ``(i, j)`` are the integer points strictly inside the footprint rectangle mapped to pixel
+    space by ``v -> (v - bx) / dx`` (``skimage.draw.polygon``), i along the heading.
+    """
+    f = np.float32 if protocol.float32 else np.float64
+    dx = f(protocol.cell_m)
+    bx = f(protocol.grid_min_m + protocol.cell_m / 2)
+    lo_x = (protocol.footprint_rear_m - float(bx)) / float(dx)
+    hi_x = (protocol.footprint_front_m - float(bx)) / float(dx)
+    lo_y = (-protocol.footprint_half_width_m - float(bx)) / float(dx)
+    hi_y = (protocol.footprint_half_width_m - float(bx)) / float(dx)
+    ii = np.arange(math.floor(lo_x) + 1, math.ceil(hi_x))
+    jj = np.arange(math.floor(lo_y) + 1, math.ceil(hi_y))
+    gi, gj = np.meshgrid(ii, jj, indexing="ij")
+    ratio = float(bx / dx)  # float32 / float32: -499.5 exactly for the official grid
+    return np.stack([gi.ravel(), gj.ravel()], -1).astype(np.float64) + ratio
+
+
+def protocol_headings(xy: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """Footprint heading per step ``(B, T)`` by the protocol's rule (section 6), in its dtype."""
+    f = np.float32 if protocol.float32 else np.float64
+    p = xy.astype(f)
+    b, t, _ = p.shape
+    prev = np.full(b, f(protocol.initial_heading_rad))
+    out = np.empty((b, t), f)
+    last = np.zeros((b, 2), f)
+    thr = f(protocol.heading_min_step_m)
+    for k in range(t):
+        d = p[:, k] - last
+        last = p[:, k]
+        norm = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]).astype(f)
+        ang = np.arctan2(d[:, 1].astype(np.float64), d[:, 0].astype(np.float64)).astype(f)
+        fallback = prev if protocol.heading_fallback == "previous" else np.zeros(b, f)
+        h = np.where(norm >= thr, ang, fallback) if protocol.rotate_footprint else prev
+        out[:, k] = h
+        prev = h
+    return out
+
+
+def footprint_cells(
+    xy: np.ndarray, heading: np.ndarray, protocol: Protocol, lattice: np.ndarray
+) -> np.ndarray:
+    """Grid cells ``(col, row)`` of the footprint lattice, ``(B, T, N, 2)`` int64 (section 7)."""
+    f = np.float32 if protocol.float32 else np.float64
+    dx = f(protocol.cell_m)
+    bx = f(protocol.grid_min_m + protocol.cell_m / 2)
+    ratio = float(bx / dx)
+    ox, oy = lattice[:, 0], lattice[:, 1]
+    b, t = heading.shape
+    if protocol.rotate_footprint:
+        # rot_mat built from -theta with cos/sin in the working dtype; rc_ori @ rot_mat in float64
+        # (products of a half-integer and a float32 are exact, so BLAS FMA cannot change it)
+        neg = (-heading).astype(f).astype(np.float64)
+        c = np.cos(neg).astype(f).astype(np.float64)
+        s = np.sin(neg).astype(f).astype(np.float64)
+    else:  # the unrotated lattice, pointing straight ahead in the working frame
+        c, s = np.ones((b, t)), np.zeros((b, t))
+        if protocol.working_frame == "lidar":
+            ox, oy = -oy, ox
+        if protocol.raster_flip_y:
+            # VAD: row = G - y/dx - rr, i.e. floor(-y/dx) + (G - rr) in the mirrored frame
+            oy = protocol.grid_size + 2 * ratio - oy
+    p = xy.astype(f)
+    # trunc(p/dx + q) with integer q equals floor(p/dx) + q wherever the result is >= 0, and
+    # both clip to 0 below: the per-step base cell is shared by every lattice sample
+    lim = 4 * protocol.grid_size  # far outside the grid either way; avoids int overflow
+    base_x = np.clip(np.floor((p[..., 0] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
+    base_y = np.clip(np.floor((p[..., 1] / dx).astype(np.float64)), -lim, lim).astype(np.int64)
+    return lattice_cells(
+        np.ascontiguousarray(ox, np.float64),
+        np.ascontiguousarray(oy, np.float64),
+        np.ascontiguousarray(c),
+        np.ascontiguousarray(s),
+        ratio,
+        base_x,
+        base_y,
+        protocol.grid_size,
+    )
+
+
+def official_box_corners(boxes: np.ndarray, f) -> tuple[np.ndarray, np.ndarray]:
+    """Corners ``(..., 4)`` x and y of boxes ``(..., 5)`` with the official codes' rounding.
+
+    :func:`cordriver.geometry.box_corners` (same corners, same order) with every operation
+    rounded to ``f``: the official codes compute agent corners on float32 tensors (Q8), and
+    the vertex cells depend on that rounding. With ``f = float64`` both functions agree
+    bit for bit (tested).
+    """
+    b = boxes.astype(f)
+    c = np.cos(boxes[..., 2]).astype(f)[..., None]
+    s = np.sin(boxes[..., 2]).astype(f)[..., None]
+    hl = (b[..., 3] / f(2))[..., None]
+    hw = (b[..., 4] / f(2))[..., None]
+    lx = np.concatenate([hl, -hl, -hl, hl], -1)
+    ly = np.concatenate([hw, hw, -hw, -hw], -1)
+    x = (c * lx + (-s) * ly).astype(f) + b[..., 0:1]
+    y = (s * lx + c * ly).astype(f) + b[..., 1:2]
+    return x.astype(f), y.astype(f)
+
+
+def agent_vertex_cells(boxes: np.ndarray, protocol: Protocol) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex cells ``(..., 4)`` (x, y) of agent boxes ``(..., 5)`` in the working frame (section 8)."""
+    f = np.float32 if protocol.float32 else np.float64
+    dx = f(protocol.cell_m)
+    bx = f(protocol.grid_min_m + protocol.cell_m / 2)
+    x, y = official_box_corners(boxes, f)
+    big = 1 << 40
+    if protocol.agent_vertex_rule == "round":
+        half = dx / f(2)
+        cx = np.round(((x - bx) + half) / dx)
+        cy = np.round(((y - bx) + half) / dx)
+    else:
+        cx = np.trunc((x - bx) / dx)
+        cy = np.trunc((y - bx) / dx)
+    cx = np.nan_to_num(cx.astype(np.float64), nan=-big, posinf=big, neginf=-big)
+    cy = np.nan_to_num(cy.astype(np.float64), nan=-big, posinf=big, neginf=-big)
+    return np.clip(cx, -big, big).astype(np.int64), np.clip(cy, -big, big).astype(np.int64)
+
+
+def boundary_vertex_cells(points: np.ndarray, protocol: Protocol) -> np.ndarray:
+    """Boundary vertex cells ``(P, 2)``: trunc(clip((v - bx)/dx, 0, G - 1)) (section 9)."""
+    f = np.float32 if protocol.float32 else np.float64
+    dx = f(protocol.cell_m)
+    bx = f(protocol.grid_min_m + protocol.cell_m / 2)
+    v = (points.astype(f) - bx) / dx
+    v = np.clip(np.nan_to_num(v, nan=0.0), 0, protocol.grid_size - 1)
+    return np.trunc(v).astype(np.int64)
+
+
 __all__ = [
+    "agent_vertex_cells",
+    "boundary_vertex_cells",
     "clip_line",
     "clip_resample_lines",
     "draw_line",
     "exact_flags",
     "fill_poly",
     "fill_poly_hits",
+    "footprint_cells",
+    "footprint_lattice",
     "lattice_cells",
     "line_hits",
+    "official_box_corners",
+    "protocol_headings",
     "raster_flags",
 ]
