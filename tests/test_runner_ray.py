@@ -22,7 +22,7 @@ from conftest import require_data_dir
 
 from cordriver.cli.main import main
 from cordriver.errors import InputError
-from cordriver.jobs.annotate import annotate_to_file, parts_dir_for
+from cordriver.jobs.annotate import AnnotationJob, annotate_to_file, parts_dir_for
 from cordriver.runner import LocalExecutor, completed_shards, make_executor, run_shards
 from cordriver.sources import SyntheticSeed, expand_inputs
 from cordriver.sources.synthetic import SyntheticConfig
@@ -118,6 +118,40 @@ def test_scenes_by_fsspec_url_give_the_rows_of_local_paths(tmp_path):
     a = pq.read_table(tmp_path / "url.parquet").replace_schema_metadata(None)
     b = pq.read_table(tmp_path / "path.parquet").replace_schema_metadata(None)
     assert a.num_rows > 0 and a.equals(b)
+
+
+def test_a_damaged_part_file_is_reported_at_the_merge_and_redone_by_resume(tmp_path):
+    paths = write_scenarios(tmp_path / "scenes", 3, num_steps=61)
+    refs = expand_inputs(paths)
+    out = tmp_path / "out.parquet"
+    parts = parts_dir_for(out)
+    assert all(r.ok for r in run_shards(AnnotationJob(), refs, parts))  # a job killed before its merge
+    victim = completed_shards(parts, AnnotationJob().job_hash)[0]
+    (parts / f"{victim.shard_id}.parquet").write_bytes(b"not a parquet file")
+    first = annotate_to_file(refs, out, resume=True)
+    assert first.data["num_scenes"] == 2 and first.data["num_failed"] == 1
+    (failed,) = first.data["failed"]
+    assert failed["input"] == victim.reports[0].input and "damaged or missing part file" in failed["reason"]
+    second = annotate_to_file(refs, out, resume=True)
+    assert second.data["num_failed"] == 0 and second.data["num_annotated_this_run"] == 1
+    annotate_to_file(paths, tmp_path / "expected.parquet")
+    assert same_file(out, tmp_path / "expected.parquet")
+
+
+def test_job_progress_counts_shards_samples_and_failures(capsys):
+    from cordriver.cli._runner import JobProgress
+    from cordriver.runner import SceneReport
+
+    progress = JobProgress("annotate")
+    progress(None, 0, 4)
+    progress(SceneReport("a", skipped=True), 1, 4)
+    progress(SceneReport("b", ok=True, num_samples=30, shard_id="s1"), 2, 4)
+    progress(SceneReport("c", ok=True, num_samples=10, shard_id="s1"), 3, 4)
+    progress(SceneReport("d", error="broken file", shard_id="s2"), 4, 4)
+    progress.close()
+    assert (progress.num_shards, progress.num_samples, progress.num_failed) == (2, 40, 1)
+    err = capsys.readouterr().err
+    assert "failed: d: broken file" in err and "4/4" in err
 
 
 # --------------------------------------------------------------------------------------------
