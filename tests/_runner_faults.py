@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,4 +49,17 @@ class FaultyAnnotationJob(AnnotationJob):
         _maybe_die(shard.keys, self.die_on, "")
         if any(k in self.raise_on for k in shard.keys):
             raise RuntimeError(f"injected failure in shard {shard.shard_id}")
+        return super().run_shard(shard, parts_dir)
+
+
+@dataclass(frozen=True)
+class SlowEchoJob(EchoJob):
+    """:class:`EchoJob` that marks each shard as started (``<key>.started``) and then takes a while."""
+
+    seconds: float = 0.2
+
+    def run_shard(self, shard: Shard, parts_dir: Path) -> list[SceneReport]:
+        for key in shard.keys:
+            (Path(parts_dir) / f"{key}.started").touch()
+        time.sleep(self.seconds)
         return super().run_shard(shard, parts_dir)

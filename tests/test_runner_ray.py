@@ -306,3 +306,42 @@ def test_cli_closedloop_with_the_ray_executor(ray_instance, tmp_path):
     assert on_ray["executor"].startswith("RayExecutor") and not on_ray["failed"]
     assert len(on_ray["scenarios"]) == 1 and on_ray["scenarios"] == local["scenarios"]
     assert on_ray["aggregate"] == local["aggregate"]
+
+
+KILL_SCRIPT = """
+import sys
+sys.path[:0] = sys.argv[3:]
+from _runner_faults import SlowEchoJob
+from _runner_jobs import KeyRef
+from cordriver.runner import LocalExecutor, run_shards
+keys = [f"k{i:02d}" for i in range(int(sys.argv[2]))]
+for _ in run_shards(SlowEchoJob(), [KeyRef(k) for k in keys], sys.argv[1], LocalExecutor(2, max_in_flight=2)):
+    pass
+"""
+
+
+def test_a_killed_job_redoes_at_most_the_shards_in_flight(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    parts, num = tmp_path / "parts", 40
+    paths = [str(TESTS_DIR), *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILL_SCRIPT, str(parts), str(num), *paths], start_new_session=True
+    )
+    deadline = time.monotonic() + 120
+    while (
+        len(list(parts.glob("*.manifest.json"))) < 3 and proc.poll() is None and time.monotonic() < deadline
+    ):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers, as when a machine is lost
+    proc.wait()
+    done = {k for m in completed_shards(parts, "echo-1") for k in m.done_keys}
+    started = {p.name.removesuffix(".started") for p in parts.glob("*.started")}
+    assert 3 <= len(done) < num
+    assert len(started - done) <= 2  # in flight when killed (max_in_flight=2)
+    again = by_key(run_shards(EchoJob(), [KeyRef(f"k{i:02d}") for i in range(num)], parts, LocalExecutor(1)))
+    assert {k for k, r in again.items() if r.skipped} == done
+    assert {k for k, r in again.items() if r.ok} == set(again) - done
+    assert sorted(k for m in completed_shards(parts, "echo-1") for k in m.done_keys) == sorted(again)

@@ -85,7 +85,8 @@ class RayExecutor:
             ``{"env_vars": {...}}``), used when this executor connects or starts Ray.
 
     Raises:
-        InputError: Ray is not installed, or a bad argument.
+        InputError: Ray is not installed, or a bad argument; when the first job starts,
+            no Ray cluster at ``address``.
     """
 
     def __init__(
@@ -147,7 +148,11 @@ class RayExecutor:
         else:
             kwargs["address"] = self.address
         logger.info("ray.init(%s)", kwargs)
-        ray.init(**kwargs)
+        try:
+            ray.init(**kwargs)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            where = f"the Ray cluster at {self.address!r}" if self.address else "a local Ray instance"
+            raise InputError(f"cannot start or reach {where}: {type(exc).__name__}: {exc}") from None
         self._started = True
         return ray
 
