@@ -16,6 +16,7 @@ from cordriver.model.data import (
     CorridorSource,
     FeatureDataset,
     build_cache,
+    nuscenes_official_split,
     read_manifest,
     resolve_inputs,
     samples_of,
@@ -146,6 +147,8 @@ def test_scene_splits_are_seeded_disjoint_and_complete(cache_dir):
     assert sorted(np.concatenate(list(parts.values())).tolist()) == list(range(len(ds)))
     train = ds.subset(parts["train"])
     assert len(set(train.scene_ids())) == 1
+    official = nuscenes_official_split(["scene-0061", "scene-0103", "synthetic-00000"])
+    assert official == {"train": ["scene-0061"], "val": ["scene-0103"], "test": []}
 
 
 def test_cli_build_and_info(tmp_path, capsys):

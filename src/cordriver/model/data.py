@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cordriver._io import open_binary
+from cordriver._io import atomic_path, atomic_write_text, open_binary
 from cordriver._version import __version__
 from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
 from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
@@ -337,10 +337,8 @@ def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
         arrays["sample_id"] = np.array([s.sample_id for s in samples], dtype=str)
         meta = json.dumps({"scene_id": scene_id, "input": job.label, "identity": job.identity})
         arrays["meta"] = np.array(meta)
-        path = _part_path(spec.parts_dir, job.identity)
-        tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        with atomic_path(_part_path(spec.parts_dir, job.identity)) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
         return JobReport(job.label, scene_id, len(samples), build_s=time.perf_counter() - t0)
     except CordriverError as exc:
         return JobReport(job.label, scene_id, error=f"{type(exc).__name__}: {exc}")
@@ -555,9 +553,7 @@ def build_cache(
     for f in tmp_dir.iterdir():
         os.replace(f, output / f.name)
     tmp_dir.rmdir()
-    tmp = output / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, output / MANIFEST)
+    atomic_write_text(output / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     shutil.rmtree(parts_dir, ignore_errors=True)
     return CacheSummary(str(output), key, False, len(kept), num, tuple(reports), time.perf_counter() - wall0)
 
