@@ -7,7 +7,6 @@ meant to be obviously right; the tests compare the batched builder with it.
 
 from __future__ import annotations
 
-import bisect
 import math
 
 import numpy as np
@@ -23,18 +22,18 @@ def clip_to_disk(polyline: np.ndarray, closed: bool, radius: float) -> list[np.n
     Each segment is clipped to the disk by solving ``|p0 + t d|^2 = radius^2``; consecutive
     clipped segments that meet inside the disk form one run; zero-length segments are skipped.
     """
-    pts = [np.asarray(p, np.float64) for p in polyline]
+    pts = [(float(x), float(y)) for x, y in np.asarray(polyline, np.float64)]
     if closed and len(pts) >= 2:
         pts.append(pts[0])
-    runs: list[list[np.ndarray]] = []
+    runs: list[list[tuple[float, float]]] = []
     chain = False
-    for p0, p1 in zip(pts[:-1], pts[1:], strict=True):
-        d = p1 - p0
-        a = float(d @ d)
+    for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:], strict=True):
+        dx, dy = x1 - x0, y1 - y0
+        a = dx * dx + dy * dy
         if a <= 0:
             continue
-        b = float(p0 @ d)
-        c = float(p0 @ p0) - radius * radius
+        b = x0 * dx + y0 * dy
+        c = x0 * x0 + y0 * y0 - radius * radius
         disc = b * b - a * c
         if disc <= 0:
             chain = False
@@ -44,7 +43,8 @@ def clip_to_disk(polyline: np.ndarray, closed: bool, radius: float) -> list[np.n
         if not t_out > t_in:
             chain = False
             continue
-        q0, q1 = p0 + t_in * d, p0 + t_out * d
+        q0 = (x0 + t_in * dx, y0 + t_in * dy)
+        q1 = (x0 + t_out * dx, y0 + t_out * dy)
         if chain and t_in == 0.0:
             runs[-1].append(q1)
         else:
@@ -66,12 +66,10 @@ def points_along(run: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """Points at arc positions ``s`` on a run and the tangent of the segment under each point."""
     arc = _arc(run)
     pts = np.stack([np.interp(s, arc, run[:, 0]), np.interp(s, arc, run[:, 1])], -1)
-    dirs = []
-    for si in s:
-        g = min(max(bisect.bisect_right(list(arc), si) - 1, 0), len(run) - 2)
-        d = run[g + 1] - run[g]
-        dirs.append(d / np.hypot(*d))
-    return pts, np.array(dirs).reshape(len(s), 2)
+    # the segment under each point: the last one starting at or before it (bisect right)
+    g = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(run) - 2)
+    d = run[g + 1] - run[g]
+    return pts, d / np.hypot(d[:, 0], d[:, 1])[:, None]
 
 
 def reference_features(sample: Sample, config: FeatureConfig) -> dict[str, np.ndarray]:
