@@ -196,11 +196,15 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     batches = (1, 8, 64) if args.quick else BATCHES
     budget = 0.5 if args.quick else 1.5
-    print(f"# corridor QP benchmark: official size (24 vars, 192 rows); torch {torch.__version__}, "
-          f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}")
+    print(
+        f"# corridor QP benchmark: official size (24 vars, 192 rows); torch {torch.__version__}, "
+        f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}"
+    )
     t0 = time.perf_counter()
     inst, qp, refs, refs32 = build_instances(max(batches), args.seed)
-    print(f"# {inst.num_samples} realistic feasible instances, references in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"# {inst.num_samples} realistic feasible instances, references in {time.perf_counter() - t0:.1f} s"
+    )
     rows = []
     for name, factory, note in METHODS:
         try:
@@ -234,13 +238,18 @@ def main(argv=None) -> int:
                 if bad:
                     notes.append(f"B={B}: {bad} not solved/finite")
             worst = float(np.max(np.concatenate(errs))) if errs else float("nan")
-            n_over = int((np.concatenate(errs) > (1e-5 if dtype == torch.float32 else 1e-6)).sum()) if errs else 0
+            n_over = (
+                int((np.concatenate(errs) > (1e-5 if dtype == torch.float32 else 1e-6)).sum()) if errs else 0
+            )
             rows.append((name, str(dtype).replace("torch.", ""), res, worst, n_over, "; ".join(notes)))
             print(f"# done {name} {dtype} in {time.perf_counter() - t0:.0f} s", flush=True)
     # table
     print()
-    print("| method | dtype | B=1 (ms) | " + " | ".join(f"B={b} (ms/sample)" for b in batches[1:])
-          + " | max rel. err vs Clarabel | # over 1e-6 (f64) / 1e-5 (f32) | notes |")
+    print(
+        "| method | dtype | B=1 (ms) | "
+        + " | ".join(f"B={b} (ms/sample)" for b in batches[1:])
+        + " | max rel. err vs Clarabel | # over 1e-6 (f64) / 1e-5 (f32) | notes |"
+    )
     print("| --- | --- | " + " | ".join("---" for _ in batches) + " | --- | --- | --- |")
     for name, dt, res, worst, n_over, note in rows:
         cells = []

@@ -60,8 +60,10 @@ def main(argv=None) -> int:
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
+
         def tqdm(x, **_):
             return x
+
     layer = CorridorQP(OFFICIAL)
     rng = np.random.default_rng(args.seed)
     counts = {s.name: 0 for s in Status}
@@ -102,10 +104,14 @@ def main(argv=None) -> int:
     total = time.perf_counter() - t0
     print(f"cases: {done}  statuses: {counts}")
     print(f"non-finite outputs: {nonfinite}")
-    print(f"slack vs Clarabel verdict: judged {judged}, ambiguous (|margin| < {AMBIGUOUS:g}) {ambiguous}, "
-          f"mismatches {mismatches}" + (f" e.g. {mismatch_examples}" if mismatch_examples else ""))
-    print(f"time: layer {t_layer:.1f} s ({t_layer / done * 1e3:.3f} ms/case), Clarabel verdicts {t_clar:.1f} s, "
-          f"total {total:.1f} s")
+    print(
+        f"slack vs Clarabel verdict: judged {judged}, ambiguous (|margin| < {AMBIGUOUS:g}) {ambiguous}, "
+        f"mismatches {mismatches}" + (f" e.g. {mismatch_examples}" if mismatch_examples else "")
+    )
+    print(
+        f"time: layer {t_layer:.1f} s ({t_layer / done * 1e3:.3f} ms/case), Clarabel verdicts {t_clar:.1f} s, "
+        f"total {total:.1f} s"
+    )
     ok = nonfinite == 0 and mismatches == 0 and counts["FAILED"] == 0 and counts["INVALID_INPUT"] == 0
     return 0 if ok else 1
 

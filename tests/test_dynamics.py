@@ -55,12 +55,16 @@ def test_circle_closes_with_constant_steering():
     centre = torch.tensor([0.0, radius], dtype=torch.float64)
     r = torch.linalg.vector_norm(xs[0, :, :2] - centre, dim=-1)
     assert torch.allclose(r, torch.full_like(r, radius), rtol=2e-3)
-    torch.testing.assert_close(xs[0, -1, 2], torch.tensor(n * dt * 5.0 * math.tan(steer) / L, dtype=torch.float64))
+    torch.testing.assert_close(
+        xs[0, -1, 2], torch.tensor(n * dt * 5.0 * math.tan(steer) / L, dtype=torch.float64)
+    )
 
 
 def _random_nominal(B=5, N=7, seed=0):
     g = torch.Generator().manual_seed(seed)
-    x0 = torch.randn(B, 4, generator=g, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.5, 3.0], dtype=torch.float64)
+    x0 = torch.randn(B, 4, generator=g, dtype=torch.float64) * torch.tensor(
+        [1.0, 1.0, 0.5, 3.0], dtype=torch.float64
+    )
     x0[:, 3] = x0[:, 3].abs() + 2
     u = torch.randn(B, N, 2, generator=g, dtype=torch.float64) * torch.tensor([1.0, 0.3], dtype=torch.float64)
     return x0, u, nominal_from_controls(x0, u, DT, L)
@@ -104,7 +108,9 @@ def test_constant_control_nominal():
 def test_reference_nominal_on_a_straight_reference():
     x0 = torch.tensor([[0.0, 0.0, 0.0, 4.0]], dtype=torch.float64)
     steps = torch.tensor([2, 4, 6, 8, 10, 12])
-    ref = torch.stack([4.0 * 0.5 * torch.arange(1, 7, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)], -1)
+    ref = torch.stack(
+        [4.0 * 0.5 * torch.arange(1, 7, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)], -1
+    )
     nom = reference_nominal(x0, ref[None], steps, 12, DT, CORDRIVER_OFFICIAL_QP)
     torch.testing.assert_close(nom.states[0, :, 3], torch.full((13,), 4.0, dtype=torch.float64))
     torch.testing.assert_close(nom.states[0, :, 0], 4.0 * DT * torch.arange(13, dtype=torch.float64))
@@ -117,9 +123,24 @@ def test_numba_twins_match_torch():
     struct_N = 12
     Sx_t, Su_t, w_t = tq.condense(
         nom,
-        tq.TorchStructure(N=12, dt=DT, L=L, amax=4, dmax=1, rate=1, vmin=-0.1, vmax=15, rate_first=True, yaw_mode=0,
-                          rate_weight=(0.0, 0.0), track_steps=torch.arange(1, 13), knot_w=torch.ones(12),
-                          track_comps=(0, 1), corr_steps=torch.arange(1, 13), corners=torch.zeros(4, 2)),
+        tq.TorchStructure(
+            N=12,
+            dt=DT,
+            L=L,
+            amax=4,
+            dmax=1,
+            rate=1,
+            vmin=-0.1,
+            vmax=15,
+            rate_first=True,
+            yaw_mode=0,
+            rate_weight=(0.0, 0.0),
+            track_steps=torch.arange(1, 13),
+            knot_w=torch.ones(12),
+            track_comps=(0, 1),
+            corr_steps=torch.arange(1, 13),
+            corners=torch.zeros(4, 2),
+        ),
     )
     for b in range(4):
         Sx = np.empty((13, 4, 4))
@@ -142,8 +163,18 @@ def test_numba_twins_match_torch():
     for b in range(2):
         xbar = np.empty((13, 4))
         ubar = np.empty((12, 2))
-        nb.reference_nominal_sample(x0r[b].numpy(), ref[b].numpy(), steps.numpy(), 12, DT, cfg.wheelbase_m,
-                                    cfg.max_accel_mps2, cfg.max_steer_rad, xbar, ubar)
+        nb.reference_nominal_sample(
+            x0r[b].numpy(),
+            ref[b].numpy(),
+            steps.numpy(),
+            12,
+            DT,
+            cfg.wheelbase_m,
+            cfg.max_accel_mps2,
+            cfg.max_steer_rad,
+            xbar,
+            ubar,
+        )
         np.testing.assert_allclose(xbar, nom_t.states[b].numpy(), atol=1e-12)
         np.testing.assert_allclose(ubar, nom_t.controls[b].numpy(), atol=1e-12)
 

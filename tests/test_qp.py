@@ -74,12 +74,20 @@ def test_paper_preset_and_options_against_clarabel():
         PAPER,
         CorridorQPConfig(nominal="reference", num_sqp_iters=1),
         CorridorQPConfig(corridor_every_step=True, track_every_step=True, control_rate_weight=(0.5, 2.0)),
-        CorridorQPConfig(corner_yaw="zero", steer_rate_first_step=False, tracked_states=(True, True, False, True)),
+        CorridorQPConfig(
+            corner_yaw="zero", steer_rate_first_step=False, tracked_states=(True, True, False, True)
+        ),
     ):
         layer = CorridorQP(cfg)
         inst = realistic_instances(40, cfg, seed=13)
         if cfg.tracked_states[3]:
-            ref = torch.cat([inst.reference, torch.zeros_like(inst.reference), ], -1)
+            ref = torch.cat(
+                [
+                    inst.reference,
+                    torch.zeros_like(inst.reference),
+                ],
+                -1,
+            )
             ref[..., 3] = 8.0
             inst = type(inst)(inst.x0, ref, inst.corridor, inst.u_prev)
         _check_against_clarabel(layer, inst, "numba")
@@ -104,7 +112,9 @@ def test_float32_matches_float64():
     assert out32.trajectory.dtype == torch.float32
     # reference: the float64 solve of the float32-rounded data
     out64 = layer(*(t.double() for t in i32.args()), u_prev=i32.u_prev.double())
-    err = (out32.controls.double() - out64.controls).abs().amax((1, 2)) / out64.controls.abs().amax((1, 2)).clamp_min(1)
+    err = (out32.controls.double() - out64.controls).abs().amax((1, 2)) / out64.controls.abs().amax(
+        (1, 2)
+    ).clamp_min(1)
     assert err.max() <= 1e-5
     assert torch.equal(out32.info.status, out64.info.status)
 
@@ -128,7 +138,9 @@ def test_shapes_and_unbatched_input():
 def test_loose_corridor_tracks_a_feasible_reference():
     layer = CorridorQP(OFFICIAL)
     x0 = torch.tensor([[0.0, 0.0, 0.0, 5.0]], dtype=torch.float64)
-    ref = torch.stack([torch.linspace(2.5, 15, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)], -1)[None]
+    ref = torch.stack(
+        [torch.linspace(2.5, 15, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)], -1
+    )[None]
     corr = torch.tensor([[[2.5 * k + 1.5, 0.0, 0.0, 12.0, 4.0] for k in range(1, 7)]], dtype=torch.float64)
     out = layer(x0, ref, corr)
     assert out.info.status.item() == Status.SOLVED
@@ -151,7 +163,9 @@ def test_infeasible_corridor_uses_slack_and_never_nan():
     assert torch.all(out.info.max_violation > 1e-3)
     for t in (out.trajectory, out.controls, out.states):
         assert torch.isfinite(t).all()
-    assert (out.controls[..., 0].abs() <= 4.0 + 1e-9).all() and (out.controls[..., 1].abs() <= 1.0 + 1e-9).all()
+    assert (out.controls[..., 0].abs() <= 4.0 + 1e-9).all() and (
+        out.controls[..., 1].abs() <= 1.0 + 1e-9
+    ).all()
 
 
 def test_non_finite_input_raises_with_sample_indices():

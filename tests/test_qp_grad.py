@@ -19,9 +19,13 @@ def _classify_instances(layer, inst):
     """Per solved sample: (strictly complementary with active corridor rows, LICQ fails)."""
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     B = inst.num_samples
-    o = layer._numba_forward(*(t.numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
-                             np.tile(layer.Q.detach().numpy(), (B, 1)), np.tile(layer.R.detach().numpy(), (B, 1)),
-                             None, None)
+    o = layer._numba_forward(
+        *(t.numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
+        np.tile(layer.Q.detach().numpy(), (B, 1)),
+        np.tile(layer.R.detach().numpy(), (B, 1)),
+        None,
+        None,
+    )
     r0 = [a for name, a, _ in qp.rows if name == "corridor"][0]
     nice, degenerate = [], []
     for b in range(B):
@@ -52,7 +56,9 @@ def official_cases():
 
 
 def _fixed_nominal(inst, idx, cfg=OFFICIAL):
-    nom = constant_control_nominal(inst.x0[idx], inst.u_prev[idx], cfg.num_steps, cfg.dt_s, cfg.vehicle.wheelbase_m)
+    nom = constant_control_nominal(
+        inst.x0[idx], inst.u_prev[idx], cfg.num_steps, cfg.dt_s, cfg.vehicle.wheelbase_m
+    )
     return Nominal(nom.states.detach(), nom.controls.detach())
 
 
@@ -117,7 +123,7 @@ def test_gradient_matches_finite_differences_of_exported_qp(official_cases):
     layer, inst, nice, _, _ = official_cases
     rng = np.random.default_rng(2)
     for b in nice[:3]:
-        one = inst[b:b + 1]
+        one = inst[b : b + 1]
         nom = _fixed_nominal(inst, [b])
         w = torch.tensor(rng.normal(size=(1, 12, 2)))
         ref = one.reference.clone().requires_grad_(True)
@@ -133,16 +139,21 @@ def test_gradient_matches_finite_differences_of_exported_qp(official_cases):
             return float(z @ w.reshape(-1).numpy())
 
         d = 1e-5
-        for name, tensor, grad in (("ref", one.reference, ref.grad), ("corr", one.corridor, corr.grad),
-                                   ("Q", Q.detach(), Q.grad)):
+        for name, tensor, grad in (
+            ("ref", one.reference, ref.grad),
+            ("corr", one.corridor, corr.grad),
+            ("Q", Q.detach(), Q.grad),
+        ):
             flat_idx = [0, 5, 7, tensor.numel() - 1] if name != "Q" else [0, 1]
             for k in flat_idx:
                 e = torch.zeros_like(tensor).reshape(-1)
                 e[k] = d
                 e = e.reshape(tensor.shape)
-                args_p = {"ref": (one.reference, one.corridor, Q.detach()), "corr": (one.reference, one.corridor,
-                                                                                      Q.detach()),
-                          "Q": (one.reference, one.corridor, Q.detach())}[name]
+                args_p = {
+                    "ref": (one.reference, one.corridor, Q.detach()),
+                    "corr": (one.reference, one.corridor, Q.detach()),
+                    "Q": (one.reference, one.corridor, Q.detach()),
+                }[name]
                 plus = list(args_p)
                 minus = list(args_p)
                 pos = {"ref": 0, "corr": 1, "Q": 2}[name]
@@ -157,14 +168,36 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
     adjoint nu is the minimum-norm solution, checked against a pseudo-inverse."""
     layer, inst, _, degenerate, qp = official_cases
     for b in degenerate[:3]:
-        o = layer._numba_forward(*(t[b:b + 1].numpy() for t in (inst.x0, inst.u_prev, inst.reference,
-                                                                   inst.corridor)),
-                                 layer.Q.detach().numpy()[None], layer.R.detach().numpy()[None], None, None)
+        o = layer._numba_forward(
+            *(t[b : b + 1].numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
+            layer.Q.detach().numpy()[None],
+            layer.R.detach().numpy()[None],
+            None,
+            None,
+        )
         P, G, z, s, lam = (o[k][0] for k in ("P", "G", "U", "s", "lam"))
         g = np.random.default_rng(b).normal(size=24)
         dz, nu, le = np.zeros(24), np.zeros(G.shape[0]), np.zeros(G.shape[0])
-        assert nb.kkt_backward(P, G, o["lo"][0], o["hi"][0], layer._soft, False, 1.0, z, o["s"][0], o["lam"][0],
-                               o["sig"][0], o["lsig"][0], g, 0.0, 0, dz, nu, le)
+        assert nb.kkt_backward(
+            P,
+            G,
+            o["lo"][0],
+            o["hi"][0],
+            layer._soft,
+            False,
+            1.0,
+            z,
+            o["s"][0],
+            o["lam"][0],
+            o["sig"][0],
+            o["lsig"][0],
+            g,
+            0.0,
+            0,
+            dz,
+            nu,
+            le,
+        )
         act = o["s"][0] <= o["lam"][0]
         GA = G[act]
         assert np.linalg.matrix_rank(GA, tol=1e-9) < act.sum()
@@ -182,7 +215,7 @@ def test_degenerate_case_gradients_along_well_defined_directions(official_cases)
     whole corridor rectangle), it matches central differences of the layer."""
     layer, inst, _, degenerate, _ = official_cases
     for b in degenerate[:2]:
-        one = inst[b:b + 1]
+        one = inst[b : b + 1]
         nom = _fixed_nominal(inst, [b])
         w = torch.randn(1, 12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(b))
         ref = one.reference.clone().requires_grad_(True)
@@ -218,15 +251,39 @@ def test_generic_qp_backward_closed_form():
         G = rng.normal(size=(m, n))
         q = rng.normal(size=n) * 5
         h = rng.uniform(0.1, 1.0, m)
-        z, s, lam, sig, lsig = np.zeros((1, n)), np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
+        z, s, lam, sig, lsig = (
+            np.zeros((1, n)),
+            np.zeros((1, m)),
+            np.zeros((1, m)),
+            np.zeros((1, m)),
+            np.zeros((1, m)),
+        )
         st, it = np.zeros(1, np.int64), np.zeros(1, np.int64)
-        nb.solve_generic_batch(P[None], q[None], G[None], h[None], np.zeros(m, np.bool_), np.full((1, n), 1e3),
-                               False, 1e3, 1.0, 1e-10, 80, z, s, lam, sig, lsig, st, it)
+        nb.solve_generic_batch(
+            P[None],
+            q[None],
+            G[None],
+            h[None],
+            np.zeros(m, np.bool_),
+            np.full((1, n), 1e3),
+            False,
+            1e3,
+            1.0,
+            1e-10,
+            80,
+            z,
+            s,
+            lam,
+            sig,
+            lsig,
+            st,
+            it,
+        )
         assert st[0] == nb.IPM_CONVERGED
         act = s[0] <= lam[0]
         assert act.any()
         _, _, vt = np.linalg.svd(G[act])
-        Z = vt[act.sum():].T
+        Z = vt[act.sum() :].T
         J = -Z @ np.linalg.solve(Z.T @ P @ Z, Z.T)
         lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
         nb._row_ranges(G, lo, hi)
@@ -234,8 +291,26 @@ def test_generic_qp_backward_closed_form():
             g = np.zeros(n)
             g[j] = 1.0
             dz, nu, le = np.zeros(n), np.zeros(m), np.zeros(m)
-            nb.kkt_backward(P, G, lo, hi, np.zeros(m, np.bool_), False, 1.0, z[0], s[0], lam[0], sig[0], lsig[0], g,
-                            0.0, 0, dz, nu, le)
+            nb.kkt_backward(
+                P,
+                G,
+                lo,
+                hi,
+                np.zeros(m, np.bool_),
+                False,
+                1.0,
+                z[0],
+                s[0],
+                lam[0],
+                sig[0],
+                lsig[0],
+                g,
+                0.0,
+                0,
+                dz,
+                nu,
+                le,
+            )
             np.testing.assert_allclose(dz, J[:, j], atol=1e-9)
 
 
@@ -246,7 +321,7 @@ def test_slack_sample_gradient_matches_finite_differences():
     slack = torch.nonzero(out.info.status == Status.SOLVED_WITH_SLACK).squeeze(-1).tolist()
     assert slack
     b = slack[0]
-    one = inst[b:b + 1]
+    one = inst[b : b + 1]
     nom = _fixed_nominal(inst, [b])
     ref = one.reference.clone().requires_grad_(True)
     w = torch.randn(1, 12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(3))

@@ -38,5 +38,17 @@ def test_demo_runs(tmp_path, capsys):
         assert (tmp_path / "demo" / figure).stat().st_size > 10_000
     assert "[5/5]" in out and "solved" in out
     # The predictions it writes are read back by the eval command.
-    assert main(["eval", str(tmp_path / "demo" / "predictions.json"), "--data", "synthetic:4:0", "--protocol", "exact"]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(tmp_path / "demo" / "predictions.json"),
+                "--data",
+                "synthetic:4:0",
+                "--protocol",
+                "exact",
+            ]
+        )
+        == 0
+    )
     assert "exact" in capsys.readouterr().out

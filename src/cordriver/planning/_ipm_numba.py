@@ -150,8 +150,42 @@ def _form_normal(P, G, lo, hi, d, M):
 # interior point
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True, fastmath=FM)
-def _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
-            rc2, Lf, dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, ddz, n_ref):
+def _newton(
+    P,
+    G,
+    lo,
+    hi,
+    soft,
+    use_soft,
+    s,
+    lam,
+    sig,
+    lsig,
+    D,
+    isv,
+    ilv,
+    isg,
+    ikap,
+    ra,
+    rb,
+    rz,
+    rp,
+    rsg,
+    rc1,
+    rc2,
+    Lf,
+    dz,
+    dlam,
+    ds,
+    dsig,
+    dlsig,
+    xi,
+    tt,
+    Gdz,
+    rhs,
+    ddz,
+    n_ref,
+):
     """Newton direction for the complementarity right-hand sides ``rc1, rc2``.
 
     ``isv, ilv, isg`` are ``1/s, 1/lam, 1/sig``; for soft rows ``ikap = 1/(mus + lsig/sig + D)``,
@@ -221,7 +255,9 @@ def _max_step(x, dx, mask, use_mask):
 
 
 @njit(cache=True)
-def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode=0):
+def _ipm_core(
+    P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode=0
+):
     """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
 
     With ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
@@ -453,8 +489,42 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         for i in range(m):
             rc1[i] = s[i] * lam[i]
             rc2[i] = sig[i] * lsig[i] if (use_soft and soft[i]) else 0.0
-        _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
-                rc2, M, dz_a, dlam_a, ds_a, dsig_a, dlsig_a, xi, tt, Gdz, rhs, ddz, 0)
+        _newton(
+            P,
+            G,
+            lo,
+            hi,
+            soft,
+            use_soft,
+            s,
+            lam,
+            sig,
+            lsig,
+            D,
+            isv,
+            ilv,
+            isg,
+            ikap,
+            ra,
+            rb,
+            rz,
+            rp,
+            rsg,
+            rc1,
+            rc2,
+            M,
+            dz_a,
+            dlam_a,
+            ds_a,
+            dsig_a,
+            dlsig_a,
+            xi,
+            tt,
+            Gdz,
+            rhs,
+            ddz,
+            0,
+        )
         alpha = min(1.0, _max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
         if use_soft:
             alpha = min(alpha, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
@@ -470,8 +540,42 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
             rc1[i] = s[i] * lam[i] + ds_a[i] * dlam_a[i] - sigma * mu
             if use_soft and soft[i]:
                 rc2[i] = sig[i] * lsig[i] + dsig_a[i] * dlsig_a[i] - sigma * mu
-        _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg, rc1,
-                rc2, M, dz, dlam, ds, dsig, dlsig, xi, tt, Gdz, rhs, ddz, N_NEWTON_REFINE)
+        _newton(
+            P,
+            G,
+            lo,
+            hi,
+            soft,
+            use_soft,
+            s,
+            lam,
+            sig,
+            lsig,
+            D,
+            isv,
+            ilv,
+            isg,
+            ikap,
+            ra,
+            rb,
+            rz,
+            rp,
+            rsg,
+            rc1,
+            rc2,
+            M,
+            dz,
+            dlam,
+            ds,
+            dsig,
+            dlsig,
+            xi,
+            tt,
+            Gdz,
+            rhs,
+            ddz,
+            N_NEWTON_REFINE,
+        )
         alpha = min(_max_step(s, ds, soft, False), _max_step(lam, dlam, soft, False))
         if use_soft:
             alpha = min(alpha, _max_step(sig, dsig, soft, True), _max_step(lsig, dlsig, soft, True))
@@ -482,11 +586,47 @@ def _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
                 rc1[i] = s[i] * lam[i] - CENTRING * mu
                 if use_soft and soft[i]:
                     rc2[i] = sig[i] * lsig[i] - CENTRING * mu
-            _newton(P, G, lo, hi, soft, use_soft, s, lam, sig, lsig, D, isv, ilv, isg, ikap, ra, rb, rz, rp, rsg,
-                    rc1, rc2, M, dz_a, dlam_a, ds_a, dsig_a, dlsig_a, xi, tt, Gdz, rhs, ddz, N_NEWTON_REFINE)
+            _newton(
+                P,
+                G,
+                lo,
+                hi,
+                soft,
+                use_soft,
+                s,
+                lam,
+                sig,
+                lsig,
+                D,
+                isv,
+                ilv,
+                isg,
+                ikap,
+                ra,
+                rb,
+                rz,
+                rp,
+                rsg,
+                rc1,
+                rc2,
+                M,
+                dz_a,
+                dlam_a,
+                ds_a,
+                dsig_a,
+                dlsig_a,
+                xi,
+                tt,
+                Gdz,
+                rhs,
+                ddz,
+                N_NEWTON_REFINE,
+            )
             alpha_c = min(_max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
             if use_soft:
-                alpha_c = min(alpha_c, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
+                alpha_c = min(
+                    alpha_c, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True)
+                )
             if alpha_c > alpha:
                 alpha = alpha_c
                 dz[:] = dz_a
@@ -778,8 +918,28 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, e
 
 
 @njit(cache=True)
-def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig,
-              accept_loose=False, init_mode=0):
+def ipm_solve(
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    soft,
+    zb,
+    use_soft,
+    rho,
+    mus,
+    tol,
+    max_iter,
+    z,
+    s,
+    lam,
+    sig,
+    lsig,
+    accept_loose=False,
+    init_mode=0,
+):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
 
     Returns:
@@ -787,13 +947,15 @@ def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
         reached ``LOOSE_TOL`` and the polish is certified (or ``TIGHT_LOOSE_TOL`` and accepted);
         ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below ``LOOSE_TOL`` otherwise.
     """
-    st, it, _merit = _ipm_core(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig,
-                               lsig, init_mode)
+    st, it, _merit = _ipm_core(
+        P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode
+    )
     if st == IPM_POLISHED:
         return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
-        ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, POLISH_EPS,
-                          POLISH_ITERS)
+        ok, cert = polish(
+            P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, POLISH_EPS, POLISH_ITERS
+        )
         if st == IPM_LOOSE:
             if ok and (cert or _merit <= TIGHT_LOOSE_TOL):
                 st = IPM_CONVERGED
@@ -802,11 +964,10 @@ def ipm_solve(P, q, G, h, lo, hi, soft, zb, use_soft, rho, mus, tol, max_iter, z
     return st, it
 
 
-
-
 @njit(cache=True)
-def kkt_backward(P, G, lo, hi, soft, use_soft, mus, z, s, lam, sig, lsig, g, eps_rel, n_refine,
-                 dz, nu, lam_eff):
+def kkt_backward(
+    P, G, lo, hi, soft, use_soft, mus, z, s, lam, sig, lsig, g, eps_rel, n_refine, dz, nu, lam_eff
+):
     """Implicit-KKT adjoint at a solution (OptNet), active-set form with minimum-norm adjoint.
 
     Rows are classified at the final iterate: *violated* (soft row with ``sig > lsig``; locally
@@ -885,7 +1046,7 @@ def rollout_sample(x0, U, N, dt, L, X):
     """Exact rollout into ``X (N + 1, 4)`` of controls ``U (2N,)``."""
     X[0, :] = x0
     for t in range(N):
-        _step(X[t], U[2 * t:2 * t + 2], dt, L, X[t + 1])
+        _step(X[t], U[2 * t : 2 * t + 2], dt, L, X[t + 1])
 
 
 @njit(cache=True)
@@ -1019,8 +1180,30 @@ def _half_plane(rect, j):
 
 
 @njit(cache=True)
-def build_sample(x0, uprev, ref, corr, Qw, Rw, xbar, Sx, Su, w, Xc, fpar, ipar, track_steps, knot_w,
-                 track_mask, corr_steps, corners, P, q, G, h):
+def build_sample(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    Sx,
+    Su,
+    w,
+    Xc,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    P,
+    q,
+    G,
+    h,
+):
     """QP data of one sample about a condensed affine model; returns the objective constant.
 
     Row order (see ``qp.row_layout``): accel max/min, steer max/min (N each), steer-rate
@@ -1146,9 +1329,42 @@ def soft_mask_sample(N, num_rate, num_corr_rows, soft):
 # one sample: forward (with SQP) and backward
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
-def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_steps, knot_w, track_mask,
-                   corr_steps, corners, soft, zb,
-                   U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam, sig, lsig, Xr):
+def forward_sample(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+):
     """Solve one sample; returns ``(status, iterations, objective, max_violation, deviation, used_soft)``.
 
     ``xbar/ubar`` hold the nominal on entry when ``ipar[I_NOMINAL] == NOMINAL_GIVEN``; on exit
@@ -1181,8 +1397,30 @@ def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_s
                 ubar[t, 0] = U[2 * t]
                 ubar[t, 1] = U[2 * t + 1]
         condense_sample(xbar, ubar, N, dt, L, Sx, Su, w)
-        const = build_sample(x0, uprev, ref, corr, Qw, Rw, xbar, Sx, Su, w, Xc, fpar, ipar, track_steps,
-                             knot_w, track_mask, corr_steps, corners, P, q, G, h)
+        const = build_sample(
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            Sx,
+            Su,
+            w,
+            Xc,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            P,
+            q,
+            G,
+            h,
+        )
         _row_ranges(G, lo, hi)
         st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig)
         iters += it
@@ -1190,13 +1428,15 @@ def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_s
         if st == IPM_CONVERGED:
             status = ST_SOLVED
         else:
-            st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig,
-                               True, 1)
+            st, it = ipm_solve(
+                P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 1
+            )
             iters += it
             if st != IPM_CONVERGED and st != IPM_LOOSE:
                 # rare stalls of the slack solve: retry from the other start
-                st, it = ipm_solve(P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig,
-                                   lsig, True, 0)
+                st, it = ipm_solve(
+                    P, q, G, h, lo, hi, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 0
+                )
                 iters += it
             used_soft = True
             if st == IPM_CONVERGED or st == IPM_LOOSE:
@@ -1250,9 +1490,44 @@ def forward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_s
 
 
 @njit(cache=True)
-def backward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask,
-                    corr_steps, corners, soft, used_soft, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig, lsig,
-                    gU, gX, gx0, guprev, gref, gcorr, gQ, gR):
+def backward_sample(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+):
     """Adjoint of one solved sample: gradients of the loss w.r.t. the layer inputs.
 
     ``gU (2N,)`` and ``gX (N, 4)`` are the output gradients (controls, linear-model states of
@@ -1276,8 +1551,26 @@ def backward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps,
     dz = np.zeros(n)
     nu = np.zeros(m)
     lam_eff = np.zeros(m)
-    ok = kkt_backward(P, G, lo, hi, soft, used_soft, mus, U, s, lam, sig, lsig, g, fpar[F_EPS], ipar[I_REFINE],
-                      dz, nu, lam_eff)
+    ok = kkt_backward(
+        P,
+        G,
+        lo,
+        hi,
+        soft,
+        used_soft,
+        mus,
+        U,
+        s,
+        lam,
+        sig,
+        lsig,
+        g,
+        fpar[F_EPS],
+        ipar[I_REFINE],
+        dz,
+        nu,
+        lam_eff,
+    )
     if not ok:
         return False
     # tracking cost
@@ -1377,14 +1670,85 @@ def backward_sample(x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps,
 # batch drivers
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True, parallel=True)
-def forward_batch_parallel(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_steps, knot_w, track_mask,
-                           corr_steps, corners, soft, zb, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam, sig,
-                           lsig, Xr, status, iters, obj, viol, dev, used_soft):
+def forward_batch_parallel(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+    status,
+    iters,
+    obj,
+    viol,
+    dev,
+    used_soft,
+):
     for b in prange(x0.shape[0]):
         st, it, ob, vi, de, us = forward_sample(
-            x0[b], uprev[b], ref[b], corr[b], Qw[b], Rw[b], xbar[b], ubar[b], fpar, ipar, track_steps, knot_w,
-            track_mask, corr_steps, corners, soft, zb, U[b], X[b], Sx[b], Su[b], w[b], Xc[b], P[b], q[b], G[b],
-            h[b], lo[b], hi[b], s[b], lam[b], sig[b], lsig[b], Xr[b])
+            x0[b],
+            uprev[b],
+            ref[b],
+            corr[b],
+            Qw[b],
+            Rw[b],
+            xbar[b],
+            ubar[b],
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            zb,
+            U[b],
+            X[b],
+            Sx[b],
+            Su[b],
+            w[b],
+            Xc[b],
+            P[b],
+            q[b],
+            G[b],
+            h[b],
+            lo[b],
+            hi[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+            Xr[b],
+        )
         status[b] = st
         iters[b] = it
         obj[b] = ob
@@ -1394,14 +1758,85 @@ def forward_batch_parallel(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar,
 
 
 @njit(cache=True)
-def forward_batch_serial(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, track_steps, knot_w, track_mask,
-                         corr_steps, corners, soft, zb, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam, sig,
-                         lsig, Xr, status, iters, obj, viol, dev, used_soft):
+def forward_batch_serial(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+    status,
+    iters,
+    obj,
+    viol,
+    dev,
+    used_soft,
+):
     for b in range(x0.shape[0]):
         st, it, ob, vi, de, us = forward_sample(
-            x0[b], uprev[b], ref[b], corr[b], Qw[b], Rw[b], xbar[b], ubar[b], fpar, ipar, track_steps, knot_w,
-            track_mask, corr_steps, corners, soft, zb, U[b], X[b], Sx[b], Su[b], w[b], Xc[b], P[b], q[b], G[b],
-            h[b], lo[b], hi[b], s[b], lam[b], sig[b], lsig[b], Xr[b])
+            x0[b],
+            uprev[b],
+            ref[b],
+            corr[b],
+            Qw[b],
+            Rw[b],
+            xbar[b],
+            ubar[b],
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            zb,
+            U[b],
+            X[b],
+            Sx[b],
+            Su[b],
+            w[b],
+            Xc[b],
+            P[b],
+            q[b],
+            G[b],
+            h[b],
+            lo[b],
+            hi[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+            Xr[b],
+        )
         status[b] = st
         iters[b] = it
         obj[b] = ob
@@ -1411,52 +1846,292 @@ def forward_batch_serial(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, fpar, ipar, t
 
 
 @njit(cache=True)
-def _backward_one(b, x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask, corr_steps,
-                  corners, soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig, lsig, gU, gX,
-                  gx0, guprev, gref, gcorr, gQ, gR, ok):
+def _backward_one(
+    b,
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
     if status[b] == ST_FAILED:
         ok[b] = True
         return
     ok[b] = backward_sample(
-        x0[b], uprev[b], ref[b], corr[b], Qw[b], Rw[b], xbar[b], fpar, ipar, track_steps, knot_w, track_mask,
-        corr_steps, corners, soft, used_soft[b], Sx[b], Su[b], Xc[b], P[b], G[b], lo[b], hi[b], U[b], s[b],
-        lam[b], sig[b], lsig[b], gU[b], gX[b], gx0[b], guprev[b], gref[b], gcorr[b], gQ[b], gR[b])
+        x0[b],
+        uprev[b],
+        ref[b],
+        corr[b],
+        Qw[b],
+        Rw[b],
+        xbar[b],
+        fpar,
+        ipar,
+        track_steps,
+        knot_w,
+        track_mask,
+        corr_steps,
+        corners,
+        soft,
+        used_soft[b],
+        Sx[b],
+        Su[b],
+        Xc[b],
+        P[b],
+        G[b],
+        lo[b],
+        hi[b],
+        U[b],
+        s[b],
+        lam[b],
+        sig[b],
+        lsig[b],
+        gU[b],
+        gX[b],
+        gx0[b],
+        guprev[b],
+        gref[b],
+        gcorr[b],
+        gQ[b],
+        gR[b],
+    )
 
 
 @njit(cache=True, parallel=True)
-def backward_batch_parallel(x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask,
-                            corr_steps, corners, soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam,
-                            sig, lsig, gU, gX, gx0, guprev, gref, gcorr, gQ, gR, ok):
+def backward_batch_parallel(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
     for b in prange(x0.shape[0]):
-        _backward_one(b, x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask,
-                      corr_steps, corners, soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig,
-                      lsig, gU, gX, gx0, guprev, gref, gcorr, gQ, gR, ok)
+        _backward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            used_soft,
+            status,
+            Sx,
+            Su,
+            Xc,
+            P,
+            G,
+            lo,
+            hi,
+            U,
+            s,
+            lam,
+            sig,
+            lsig,
+            gU,
+            gX,
+            gx0,
+            guprev,
+            gref,
+            gcorr,
+            gQ,
+            gR,
+            ok,
+        )
 
 
 @njit(cache=True)
-def backward_batch_serial(x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask,
-                          corr_steps, corners, soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam,
-                          sig, lsig, gU, gX, gx0, guprev, gref, gcorr, gQ, gR, ok):
+def backward_batch_serial(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
     for b in range(x0.shape[0]):
-        _backward_one(b, x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask,
-                      corr_steps, corners, soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig,
-                      lsig, gU, gX, gx0, guprev, gref, gcorr, gQ, gR, ok)
+        _backward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            used_soft,
+            status,
+            Sx,
+            Su,
+            Xc,
+            P,
+            G,
+            lo,
+            hi,
+            U,
+            s,
+            lam,
+            sig,
+            lsig,
+            gU,
+            gX,
+            gx0,
+            guprev,
+            gref,
+            gcorr,
+            gQ,
+            gR,
+            ok,
+        )
 
 
 @njit(cache=True)
-def solve_generic_batch(P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status,
-                        iters):
+def solve_generic_batch(
+    P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters
+):
     """IPM on given QP data (tests and the export path); ``zb (B, n)``."""
     Bn, m, n = G.shape
     lo = np.empty(m, np.int64)
     hi = np.empty(m, np.int64)
     for b in range(Bn):
         _row_ranges(G[b], lo, hi)
-        st, it = ipm_solve(P[b], q[b], G[b], h[b], lo, hi, soft, zb[b], use_soft, rho, mus, tol, max_iter, z[b],
-                           s[b], lam[b], sig[b], lsig[b])
+        st, it = ipm_solve(
+            P[b],
+            q[b],
+            G[b],
+            h[b],
+            lo,
+            hi,
+            soft,
+            zb[b],
+            use_soft,
+            rho,
+            mus,
+            tol,
+            max_iter,
+            z[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+        )
         status[b] = st
         iters[b] = it
-
 
 
 @njit(cache=True)
@@ -1486,8 +2161,14 @@ def inputs_ok(x0, uprev, ref, corr, Qw, Rw, dmax):
     a corridor size is negative or a weight is not positive (the caller then runs the
     per-sample validation), else 1, or 2 when additionally some ``|uprev[b, 1]| > dmax``.
     """
-    if not (_finite2(x0) and _finite2(uprev) and _finite2(Qw) and _finite2(Rw) and _finite3(ref)
-            and _finite3(corr)):
+    if not (
+        _finite2(x0)
+        and _finite2(uprev)
+        and _finite2(Qw)
+        and _finite2(Rw)
+        and _finite3(ref)
+        and _finite3(corr)
+    ):
         return 0
     for b in range(corr.shape[0]):
         for k in range(corr.shape[1]):

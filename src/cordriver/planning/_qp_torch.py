@@ -84,7 +84,9 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
     P = P + torch.diag_embed(2.0 * Rw.repeat(1, s.N))
     rw = torch.tensor(s.rate_weight, dtype=dtype, device=dev)
     if bool((rw != 0).any()):
-        Dm = torch.eye(n, dtype=dtype, device=dev) - torch.diag(torch.ones(n - 2, dtype=dtype, device=dev), -2)
+        Dm = torch.eye(n, dtype=dtype, device=dev) - torch.diag(
+            torch.ones(n - 2, dtype=dtype, device=dev), -2
+        )
         Wr = torch.diag(rw.repeat(s.N))
         P = P + 2.0 * Dm.T @ Wr @ Dm
         q = q - 2.0 * F.pad(rw * uprev, (0, n - 2))
@@ -93,7 +95,9 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
     eye = torch.eye(n, dtype=dtype, device=dev)
     acc_rows, st_rows = eye[0::2], eye[1::2]
     t_first = 0 if s.rate_first else 1
-    rate_rows = st_rows[t_first:] - torch.cat([torch.zeros(1, n, dtype=dtype, device=dev), st_rows[:-1]])[t_first:]
+    rate_rows = (
+        st_rows[t_first:] - torch.cat([torch.zeros(1, n, dtype=dtype, device=dev), st_rows[:-1]])[t_first:]
+    )
     Gc = torch.cat([acc_rows, -acc_rows, st_rows, -st_rows, rate_rows, -rate_rows]).expand(Bsz, -1, -1)
     N = s.N
     nr = N - t_first
@@ -122,7 +126,12 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
     psi = corr[..., 2]
     c, sn = torch.cos(psi), torch.sin(psi)
     nrm = torch.stack(
-        [torch.stack([c, sn], -1), torch.stack([-c, -sn], -1), torch.stack([-sn, c], -1), torch.stack([sn, -c], -1)],
+        [
+            torch.stack([c, sn], -1),
+            torch.stack([-c, -sn], -1),
+            torch.stack([-sn, c], -1),
+            torch.stack([sn, -c], -1),
+        ],
         -2,
     )  # (B, Kc, 4, 2)
     half = torch.stack([corr[..., 3], corr[..., 3], corr[..., 4], corr[..., 4]], -1) * 0.5
@@ -268,7 +277,9 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, roun
     s_n = torch.where(t1 | t2, zero, (-v).clamp_min(1e-300))
     sig_n = torch.where(t2, v.clamp_min(0.0), zero)
     lam_n = torch.where(t1, nu_best.clamp_min(0.0), torch.where(t2, rho + mus * sig_n, zero))
-    lsig_n = torch.where(sm, torch.where(t1, (rho - lam_n).clamp_min(0.0), torch.where(t2, zero, zero + rho)), zero)
+    lsig_n = torch.where(
+        sm, torch.where(t1, (rho - lam_n).clamp_min(0.0), torch.where(t2, zero, zero + rho)), zero
+    )
     hv = have[:, None]
     s, lam = torch.where(hv, s_n, s), torch.where(hv, lam_n, lam)
     sig, lsig = torch.where(hv, sig_n, sig), torch.where(hv, lsig_n, lsig)
@@ -302,8 +313,21 @@ def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
     return a
 
 
-def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol: float, max_iter: int,
-              accept_loose: bool = False, init_mode: int = 0):
+def ipm_solve(
+    P,
+    q,
+    G,
+    h,
+    soft,
+    zb,
+    use_soft: bool,
+    rho: float,
+    mus: float,
+    tol: float,
+    max_iter: int,
+    accept_loose: bool = False,
+    init_mode: int = 0,
+):
     """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve` (interior point + polish).
 
     Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
@@ -358,8 +382,9 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         status[numfail] = IPM_NUMERICAL
         iters[numfail] = it
         done = done | numfail
-        merit = torch.maximum(torch.maximum(pres / (1 + hn), dres / (1 + dscale)),
-                              torch.maximum(sres / (1 + rho), gap))
+        merit = torch.maximum(
+            torch.maximum(pres / (1 + hn), dres / (1 + dscale)), torch.maximum(sres / (1 + rho), gap)
+        )
         merit = torch.where(finite, merit, torch.full_like(merit, 1e300))
         imp = (merit < best) & ~done
         best = torch.where(imp, merit, best)
@@ -404,7 +429,9 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
             smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
         ).sum(-1)
-        sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(0.0, 1.0)
+        sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(
+            0.0, 1.0
+        )
         rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
         rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
         dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
@@ -439,8 +466,9 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
     loose = (best > tol) & (best <= LOOSE_TOL) & ~keep
     cand = conv | loose
     if bool(cand.any()):
-        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig,
-                                                          POLISH_EPS, POLISH_ITERS, POLISH_ROUNDS)
+        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
+            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_EPS, POLISH_ITERS, POLISH_ROUNDS
+        )
         cm = cand[:, None]
         z = torch.where(cm, zp, z)
         s, lam = torch.where(cm, s_p, s), torch.where(cm, lam_p, lam)
@@ -450,7 +478,9 @@ def ipm_solve(P, q, G, h, soft, zb, use_soft: bool, rho: float, mus: float, tol:
         loose = loose & ~loose_ok
     status = torch.where(conv, IPM_CONVERGED, status)
     status = torch.where(loose, IPM_LOOSE if accept_loose else IPM_MAX_ITER, status)
-    status = torch.where(~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status)
+    status = torch.where(
+        ~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status
+    )
     return z, s, lam, sig, lsig, status, iters
 
 
@@ -484,7 +514,18 @@ class QPFunction(torch.autograd.Function):
         if bool(used_soft.any()):
             idx = used_soft.nonzero().squeeze(-1)
             z2, s2, lam2, sig2, lsig2, st2, it2 = ipm_solve(
-                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, rho, mus, tol, max_iter, accept_loose=True,
+                P[idx],
+                q[idx],
+                G[idx],
+                h[idx],
+                soft,
+                zb[idx],
+                True,
+                rho,
+                mus,
+                tol,
+                max_iter,
+                accept_loose=True,
                 init_mode=1,
             )
             retry = (st2 != IPM_CONVERGED) & (st2 != IPM_LOOSE)
@@ -492,15 +533,30 @@ class QPFunction(torch.autograd.Function):
                 r = retry.nonzero().squeeze(-1)
                 ri = idx[r]
                 z3, s3, lam3, sig3, lsig3, st3, it3 = ipm_solve(
-                    P[ri], q[ri], G[ri], h[ri], soft, zb[ri], True, rho, mus, tol, max_iter, accept_loose=True,
+                    P[ri],
+                    q[ri],
+                    G[ri],
+                    h[ri],
+                    soft,
+                    zb[ri],
+                    True,
+                    rho,
+                    mus,
+                    tol,
+                    max_iter,
+                    accept_loose=True,
                     init_mode=0,
                 )
-                z2, s2, lam2, sig2, lsig2 = (a.index_copy(0, r, b) for a, b in ((z2, z3), (s2, s3), (lam2, lam3),
-                                                                                (sig2, sig3), (lsig2, lsig3)))
+                z2, s2, lam2, sig2, lsig2 = (
+                    a.index_copy(0, r, b)
+                    for a, b in ((z2, z3), (s2, s3), (lam2, lam3), (sig2, sig3), (lsig2, lsig3))
+                )
                 st2 = st2.index_copy(0, r, st3)
                 it2 = it2.index_add(0, r, it3)
-            z, s, lam, sig, lsig = (a.index_copy(0, idx, b) for a, b in ((z, z2), (s, s2), (lam, lam2),
-                                                                         (sig, sig2), (lsig, lsig2)))
+            z, s, lam, sig, lsig = (
+                a.index_copy(0, idx, b)
+                for a, b in ((z, z2), (s, s2), (lam, lam2), (sig, sig2), (lsig, lsig2))
+            )
             it = it.index_add(0, idx, it2)
             viol = ((G[idx] @ z2.unsqueeze(-1)).squeeze(-1) - h[idx]).amax(-1)
             maxsig = torch.where(soft[None, :], sig2, torch.zeros_like(sig2)).amax(-1)
@@ -524,8 +580,9 @@ class QPFunction(torch.autograd.Function):
         P, G, z, s, lam, sig, lsig, soft_used, failed = ctx.saved_tensors
         if gz is None:
             return (None,) * 7
-        dz, nu, lam_eff = kkt_adjoint(P, G, soft_used, ctx.mus, z, s, lam, sig, lsig, gz, ctx.eps_rel,
-                                      ctx.n_refine)
+        dz, nu, lam_eff = kkt_adjoint(
+            P, G, soft_used, ctx.mus, z, s, lam, sig, lsig, gz, ctx.eps_rel, ctx.n_refine
+        )
         keep = (~failed).to(dz.dtype)
         dz = dz * keep[:, None]
         nu = nu * keep[:, None]

@@ -100,7 +100,11 @@ class LinearModel:
 
     def step(self, t: int, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One affine step from ``x (B, 4)`` with ``u (B, 2)`` at step ``t``."""
-        return (self.A[:, t] @ x.unsqueeze(-1)).squeeze(-1) + (self.B[:, t] @ u.unsqueeze(-1)).squeeze(-1) + self.c[:, t]
+        return (
+            (self.A[:, t] @ x.unsqueeze(-1)).squeeze(-1)
+            + (self.B[:, t] @ u.unsqueeze(-1)).squeeze(-1)
+            + self.c[:, t]
+        )
 
     def rollout(self, x0: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """Affine rollout, ``(B, N + 1, 4)`` including ``x0``."""
@@ -181,7 +185,9 @@ def linearize(nominal: Nominal, dt_s: float, wheelbase_m: float) -> LinearModel:
     return LinearModel(A=A, B=B, c=c)
 
 
-def nominal_from_controls(x0: torch.Tensor, controls: torch.Tensor, dt_s: float, wheelbase_m: float) -> Nominal:
+def nominal_from_controls(
+    x0: torch.Tensor, controls: torch.Tensor, dt_s: float, wheelbase_m: float
+) -> Nominal:
     """The nominal given by rolling out ``controls (B, N, 2)`` from ``x0 (B, 4)`` (SQP step)."""
     return Nominal(states=rollout(x0, controls, dt_s, wheelbase_m), controls=controls)
 
@@ -204,7 +210,9 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
-def reference_positions(x0: torch.Tensor, reference_xy: torch.Tensor, reference_steps: torch.Tensor, num_steps: int):
+def reference_positions(
+    x0: torch.Tensor, reference_xy: torch.Tensor, reference_steps: torch.Tensor, num_steps: int
+):
     """Piecewise-linear positions at steps ``0..N`` through ``x0``'s position and the reference.
 
     Args:
@@ -271,5 +279,7 @@ def reference_nominal(
     yaw_rate = (yaw[:, 1:] - yaw[:, :-1]) / dt_s
     steer = torch.atan(vehicle.wheelbase_m * yaw_rate / speed[:, :-1].clamp_min(MIN_NOMINAL_SPEED_MPS))
     steer = steer.clamp(-vehicle.max_steer_rad, vehicle.max_steer_rad)
-    states = torch.cat([x0[:, None, :], torch.stack([pos[:, 1:, 0], pos[:, 1:, 1], yaw[:, 1:], speed[:, 1:]], -1)], 1)
+    states = torch.cat(
+        [x0[:, None, :], torch.stack([pos[:, 1:, 0], pos[:, 1:, 1], yaw[:, 1:], speed[:, 1:]], -1)], 1
+    )
     return Nominal(states=states, controls=torch.stack([accel, steer], -1))

@@ -119,7 +119,9 @@ class CorridorQPConfig:
             if any(not (v > 0 and math.isfinite(v)) for v in getattr(self, name)):
                 raise InputError(f"CorridorQPConfig.{name} must be positive, got {getattr(self, name)}")
         if any(v < 0 for v in self.control_rate_weight):
-            raise InputError(f"CorridorQPConfig.control_rate_weight must be >= 0, got {self.control_rate_weight}")
+            raise InputError(
+                f"CorridorQPConfig.control_rate_weight must be >= 0, got {self.control_rate_weight}"
+            )
         if self.nominal not in ("constant_control", "reference"):
             raise InputError(f"CorridorQPConfig.nominal: unknown {self.nominal!r}")
         if self.corner_yaw not in ("nominal", "zero"):
@@ -156,7 +158,9 @@ class CorridorQPConfig:
 
     @property
     def num_rows(self) -> int:
-        return 4 * self.num_steps + 2 * self.num_rate_rows + 2 * self.num_steps + 16 * len(self.corridor_steps)
+        return (
+            4 * self.num_steps + 2 * self.num_rate_rows + 2 * self.num_steps + 16 * len(self.corridor_steps)
+        )
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
@@ -408,8 +412,19 @@ class CorridorQP(nn.Module):
         return f"dt_s={c.dt_s}, num_steps={c.num_steps}, rows={c.num_rows}, nominal={c.nominal}"
 
     # ---------------------------------------------------------------- inputs
-    def _prepare(self, x0, reference, corridor, u_prev, Q, R, nominal, detach_reference, detach_corridor,
-                 detach_weights):
+    def _prepare(
+        self,
+        x0,
+        reference,
+        corridor,
+        u_prev,
+        Q,
+        R,
+        nominal,
+        detach_reference,
+        detach_corridor,
+        detach_weights,
+    ):
         cfg = self.config
         unbatched = x0.ndim == 1
         if unbatched:
@@ -443,7 +458,9 @@ class CorridorQP(nn.Module):
         Q = Q.to(device=dev, dtype=torch.float64)
         R = R.to(device=dev, dtype=torch.float64)
         if Q.shape[-1] != 4 or R.shape[-1] != 2:
-            raise InputError(f"Q, R: expected (4,)/(B, 4) and (2,)/(B, 2), got {tuple(Q.shape)}, {tuple(R.shape)}")
+            raise InputError(
+                f"Q, R: expected (4,)/(B, 4) and (2,)/(B, 2), got {tuple(Q.shape)}, {tuple(R.shape)}"
+            )
         Q = Q.expand(Bsz, 4)
         R = R.expand(Bsz, 2)
         if detach_reference:
@@ -453,22 +470,37 @@ class CorridorQP(nn.Module):
         if detach_weights:
             Q, R = Q.detach(), R.detach()
         f64 = torch.float64
-        x0, reference, corridor, u_prev = (t.to(dtype=f64, device=dev) for t in (x0, reference, corridor, u_prev))
+        x0, reference, corridor, u_prev = (
+            t.to(dtype=f64, device=dev) for t in (x0, reference, corridor, u_prev)
+        )
         dmax = cfg.vehicle.max_steer_rad
         # validation, per sample (one cheap whole-batch check first: this runs on every call). On
         # the CPU without a nominal the whole-batch check is one fused compiled pass over numpy
         # views (0: something is off, run the per-sample check; 1: valid; 2: valid, clip u_prev)
         fast = 0
         if nominal is None and dev.type == "cpu":
-            fast = nb.inputs_ok(x0.detach().numpy(), u_prev.detach().numpy(), reference.detach().numpy(),
-                                corridor.detach().numpy(), Q.detach().numpy(), R.detach().numpy(), float(dmax))
+            fast = nb.inputs_ok(
+                x0.detach().numpy(),
+                u_prev.detach().numpy(),
+                reference.detach().numpy(),
+                corridor.detach().numpy(),
+                Q.detach().numpy(),
+                R.detach().numpy(),
+                float(dmax),
+            )
         if fast:
             if fast == 2:
                 u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
             return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None
         with torch.no_grad():
-            flat = [x0.reshape(Bsz, -1), reference.reshape(Bsz, -1), corridor.reshape(Bsz, -1),
-                    u_prev.reshape(Bsz, -1), Q, R]
+            flat = [
+                x0.reshape(Bsz, -1),
+                reference.reshape(Bsz, -1),
+                corridor.reshape(Bsz, -1),
+                u_prev.reshape(Bsz, -1),
+                Q,
+                R,
+            ]
             if nominal is not None:
                 nominal.validate()
                 if nominal.controls.shape[:2] != (Bsz, cfg.num_steps):
@@ -594,7 +626,7 @@ class CorridorQP(nn.Module):
             Xr = Xr.clone()
             Xr[bad_idx] = 0.0
         ke = self.config.knot_every
-        traj = X[:, ke - 1::ke, :2]
+        traj = X[:, ke - 1 :: ke, :2]
         dev = x0.device
         if backend == "numba" and dtype == torch.float64:
             # already float64 on the CPU: the conversions below would return the tensors themselves
@@ -620,9 +652,19 @@ class CorridorQP(nn.Module):
                 trajectory=out.trajectory[0],
                 controls=out.controls[0],
                 states=out.states[0],
-                info=CorridorQPInfo(*(t[0] for t in (info.status, info.iterations, info.objective,
-                                                     info.max_violation, info.model_deviation_m,
-                                                     info.rollout_states))),
+                info=CorridorQPInfo(
+                    *(
+                        t[0]
+                        for t in (
+                            info.status,
+                            info.iterations,
+                            info.objective,
+                            info.max_violation,
+                            info.model_deviation_m,
+                            info.rollout_states,
+                        )
+                    )
+                ),
             )
         if logger.isEnabledFor(logging.DEBUG):
             n_bad = int((status != Status.SOLVED).sum())
@@ -684,10 +726,48 @@ class CorridorQP(nn.Module):
             "ipar": ipar,
         }
         fn = nb.forward_batch_parallel if Bsz >= cfg.parallel_min_batch else nb.forward_batch_serial
-        fn(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, self._fpar, ipar, self._track_steps, self._knot_w,
-           self._track_mask, self._corr_steps, self._corners, self._soft, self._zb, o["U"], o["X"], o["Sx"],
-           o["Su"], o["w"], o["Xc"], o["P"], o["q"], o["G"], o["h"], o["lo"], o["hi"], o["s"], o["lam"],
-           o["sig"], o["lsig"], o["Xr"], o["status"], o["iters"], o["obj"], o["viol"], o["dev"], o["used_soft"])
+        fn(
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            ubar,
+            self._fpar,
+            ipar,
+            self._track_steps,
+            self._knot_w,
+            self._track_mask,
+            self._corr_steps,
+            self._corners,
+            self._soft,
+            self._zb,
+            o["U"],
+            o["X"],
+            o["Sx"],
+            o["Su"],
+            o["w"],
+            o["Xc"],
+            o["P"],
+            o["q"],
+            o["G"],
+            o["h"],
+            o["lo"],
+            o["hi"],
+            o["s"],
+            o["lam"],
+            o["sig"],
+            o["lsig"],
+            o["Xr"],
+            o["status"],
+            o["iters"],
+            o["obj"],
+            o["viol"],
+            o["dev"],
+            o["used_soft"],
+        )
         o["status_t"] = torch.from_numpy(o["status"])
         return o
 
@@ -705,14 +785,47 @@ class CorridorQP(nn.Module):
         g = [np.zeros(a.shape) for a in (x0, uprev, ref, corr, Qw, Rw)]
         ok = np.empty(Bsz, np.bool_)
         fn = nb.backward_batch_parallel if Bsz >= cfg.parallel_min_batch else nb.backward_batch_serial
-        fn(x0, uprev, ref, corr, Qw, Rw, o["xbar"], self._fpar, o["ipar"], self._track_steps, self._knot_w,
-           self._track_mask, self._corr_steps, self._corners, self._soft, o["used_soft"], o["status"], o["Sx"],
-           o["Su"], o["Xc"], o["P"], o["G"], o["lo"], o["hi"], o["U"], o["s"], o["lam"], o["sig"], o["lsig"],
-           gU, gX, *g, ok)
+        fn(
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            o["xbar"],
+            self._fpar,
+            o["ipar"],
+            self._track_steps,
+            self._knot_w,
+            self._track_mask,
+            self._corr_steps,
+            self._corners,
+            self._soft,
+            o["used_soft"],
+            o["status"],
+            o["Sx"],
+            o["Su"],
+            o["Xc"],
+            o["P"],
+            o["G"],
+            o["lo"],
+            o["hi"],
+            o["U"],
+            o["s"],
+            o["lam"],
+            o["sig"],
+            o["lsig"],
+            gU,
+            gX,
+            *g,
+            ok,
+        )
         if not ok.all():
             bad = np.flatnonzero(~ok)
-            logger.warning("CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
-                           bad[:20].tolist())
+            logger.warning(
+                "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
+                bad[:20].tolist(),
+            )
             for a in g:
                 a[bad] = 0.0
         return g
@@ -770,15 +883,23 @@ class CorridorQP(nn.Module):
             nom = nom.detach()
         soft = torch.from_numpy(self._soft).to(x0.device)
         zb = torch.from_numpy(self._zb).to(x0.device).expand(x0.shape[0], -1)
-        settings = (cfg.slack_l1_weight, cfg.slack_quad_weight, cfg.tol, cfg.max_iter, cfg.grad_eps_rel,
-                    cfg.grad_refine_iters)
+        settings = (
+            cfg.slack_l1_weight,
+            cfg.slack_quad_weight,
+            cfg.tol,
+            cfg.max_iter,
+            cfg.grad_eps_rel,
+            cfg.grad_refine_iters,
+        )
         iters_total = torch.zeros(x0.shape[0], dtype=torch.int64, device=x0.device)
         z = None
         for it in range(cfg.num_sqp_iters + 1):
             if it > 0:
                 with torch.no_grad():
                     Uprev = z.detach().reshape(-1, cfg.num_steps, 2)
-                nom = nominal_from_controls(x0 if diff_nom else x0.detach(), Uprev, cfg.dt_s, cfg.vehicle.wheelbase_m)
+                nom = nominal_from_controls(
+                    x0 if diff_nom else x0.detach(), Uprev, cfg.dt_s, cfg.vehicle.wheelbase_m
+                )
                 if not diff_nom:
                     nom = nom.detach()
             P, q, G, h, const, Sx, Su, Xc = tq.build(x0, u_prev, ref, corr, Q, R, nom, s)
@@ -792,9 +913,13 @@ class CorridorQP(nn.Module):
         X = Xc[:, 1:] + (Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
         with torch.no_grad():
             zd = z.detach()
-            obj = (zd * (0.5 * (P.detach() @ zd[..., None]).squeeze(-1) + q.detach())).sum(-1) + const.detach()
+            obj = (zd * (0.5 * (P.detach() @ zd[..., None]).squeeze(-1) + q.detach())).sum(
+                -1
+            ) + const.detach()
             viol = ((G.detach() @ zd[..., None]).squeeze(-1) - h.detach()).amax(-1).clamp_min(0.0)
-            Xr = rollout(x0.detach(), zd.reshape(-1, cfg.num_steps, 2), cfg.dt_s, cfg.vehicle.wheelbase_m)[:, 1:]
+            Xr = rollout(x0.detach(), zd.reshape(-1, cfg.num_steps, 2), cfg.dt_s, cfg.vehicle.wheelbase_m)[
+                :, 1:
+            ]
             dev_m = torch.linalg.vector_norm(Xr[..., :2] - X.detach()[..., :2], dim=-1).amax(-1)
         return z, X, status, iters, obj, viol, dev_m, Xr
 
@@ -817,7 +942,11 @@ class CorridorQP(nn.Module):
         Inputs as :meth:`forward` (batched). Samples with invalid input raise regardless of
         ``on_invalid``.
         """
-        layer = self if self.config.on_invalid == "raise" else CorridorQP(replace(self.config, on_invalid="raise"))
+        layer = (
+            self
+            if self.config.on_invalid == "raise"
+            else CorridorQP(replace(self.config, on_invalid="raise"))
+        )
         if layer is not self:
             layer.load_state_dict(self.state_dict())
         _, _, x0, ref, corr, u_prev, Q, R, nominal, _ = layer._prepare(
@@ -837,9 +966,16 @@ class CorridorQP(nn.Module):
             P, q, G, h, const, *_ = layer._torch_qp(x0, u_prev, ref, corr, Q, R, nominal)
             P, q, G, h, const = (t.cpu().numpy() for t in (P, q, G, h, const))
         return ExportedQP(
-            P=np.array(P), q=np.array(q), G=np.array(G), h=np.array(h), const=np.array(const),
-            soft=self._soft.copy(), zbound=self._zb.copy(), rho=self.config.slack_l1_weight,
-            mus=self.config.slack_quad_weight, rows=row_layout(self.config),
+            P=np.array(P),
+            q=np.array(q),
+            G=np.array(G),
+            h=np.array(h),
+            const=np.array(const),
+            soft=self._soft.copy(),
+            zbound=self._zb.copy(),
+            rho=self.config.slack_l1_weight,
+            mus=self.config.slack_quad_weight,
+            rows=row_layout(self.config),
         )
 
 

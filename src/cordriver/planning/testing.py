@@ -87,17 +87,29 @@ def realistic_instances(
         a = np.where((v + dt * a > 14.5) & (a > 0), 0.0, a)
         accel[:, k] = a
         x[:, k + 1] = np.stack(
-            [px + dt * v * np.cos(yw), py + dt * v * np.sin(yw), yw + dt * v * np.tan(steer[:, k]) / veh.wheelbase_m,
-             v + dt * a], -1)
+            [
+                px + dt * v * np.cos(yw),
+                py + dt * v * np.sin(yw),
+                yw + dt * v * np.tan(steer[:, k]) / veh.wheelbase_m,
+                v + dt * a,
+            ],
+            -1,
+        )
     x_rear, x_front, y_right, y_left = veh.footprint_extent()
     cs = np.array(config.corridor_steps)
     K = cs.size
     tight = rng.uniform(size=num) < tight_fraction
     shape = (num, K)
-    m_lat = np.where(tight[:, None], rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
-                     rng.uniform(0.3, 3.0, (num, K, 2)).transpose(2, 0, 1))
-    m_lon = np.where(tight[:, None], rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
-                     rng.uniform(1.0, 8.0, (num, K, 2)).transpose(2, 0, 1))
+    m_lat = np.where(
+        tight[:, None],
+        rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
+        rng.uniform(0.3, 3.0, (num, K, 2)).transpose(2, 0, 1),
+    )
+    m_lon = np.where(
+        tight[:, None],
+        rng.uniform(0.02, 0.3, (num, K, 2)).transpose(2, 0, 1),
+        rng.uniform(1.0, 8.0, (num, K, 2)).transpose(2, 0, 1),
+    )
     xs = x[:, cs]
     ryaw = xs[..., 2] + rng.normal(0, 0.02, shape)
     # footprint corners of the true state, expressed in the rectangle's axes
@@ -112,15 +124,28 @@ def realistic_instances(
     u_lo, u_hi = u.min(-1) - m_lon[0], u.max(-1) + m_lon[1]
     w_lo, w_hi = w.min(-1) - m_lat[0], w.max(-1) + m_lat[1]
     uc, wc = 0.5 * (u_lo + u_hi), 0.5 * (w_lo + w_hi)
-    rect = np.stack([np.cos(ryaw) * uc - np.sin(ryaw) * wc, np.sin(ryaw) * uc + np.cos(ryaw) * wc, ryaw,
-                     u_hi - u_lo, w_hi - w_lo], -1)
+    rect = np.stack(
+        [
+            np.cos(ryaw) * uc - np.sin(ryaw) * wc,
+            np.sin(ryaw) * uc + np.cos(ryaw) * wc,
+            ryaw,
+            u_hi - u_lo,
+            w_hi - w_lo,
+        ],
+        -1,
+    )
     ts = np.array(config.track_steps)
     frac = (ts / ts[-1])[None]
     xr = x[:, ts]
     lat = rng.normal(0, 0.7, (num, 1)) * frac
     lon = rng.normal(0, 0.5, (num, 1)) * frac
-    ref = np.stack([xr[..., 0] + lon * np.cos(xr[..., 2]) - lat * np.sin(xr[..., 2]),
-                    xr[..., 1] + lon * np.sin(xr[..., 2]) + lat * np.cos(xr[..., 2])], -1)
+    ref = np.stack(
+        [
+            xr[..., 0] + lon * np.cos(xr[..., 2]) - lat * np.sin(xr[..., 2]),
+            xr[..., 1] + lon * np.sin(xr[..., 2]) + lat * np.cos(xr[..., 2]),
+        ],
+        -1,
+    )
     u_prev = np.stack([accel[:, 0], steer[:, 0]], -1)
     return Instances(*(torch.tensor(a, dtype=torch.float64) for a in (x[:, 0], ref, rect, u_prev)))
 
@@ -137,7 +162,10 @@ def random_instances(num: int, config: CorridorQPConfig, seed: int = 0) -> Insta
     step = rng.uniform(0, 8.0, (num, 1, 1)) * np.stack([np.ones((num, T)), rng.normal(0, 0.2, (num, T))], -1)
     ref = np.cumsum(step, axis=1) + rng.normal(0, 0.5, (num, T, 2))
     ct = np.array(config.corridor_steps, dtype=np.float64) * config.dt_s
-    base = x0[:, None, :2] + v0[:, None, None] * ct[None, :, None] * np.stack([np.cos(yaw0), np.sin(yaw0)], -1)[:, None]
+    base = (
+        x0[:, None, :2]
+        + v0[:, None, None] * ct[None, :, None] * np.stack([np.cos(yaw0), np.sin(yaw0)], -1)[:, None]
+    )
     kind = rng.integers(0, 6, num)
     cx = base[..., 0] + rng.normal(0, 1.0, (num, K))
     cy = base[..., 1] + rng.normal(0, 1.0, (num, K))
@@ -181,7 +209,9 @@ def clarabel_solve(P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, t
     settings.tol_ktratio = 1e-8
     settings.max_iter = 400
     Ps = sp.csc_matrix(np.triu(0.5 * (P + P.T)))
-    solver = clarabel.DefaultSolver(Ps, q, sp.csc_matrix(G), h, [clarabel.NonnegativeConeT(h.shape[0])], settings)
+    solver = clarabel.DefaultSolver(
+        Ps, q, sp.csc_matrix(G), h, [clarabel.NonnegativeConeT(h.shape[0])], settings
+    )
     sol = solver.solve()
     name = str(sol.status)
     if name.endswith("Solved") and not name.endswith("AlmostSolved"):
