@@ -60,6 +60,10 @@ def run(args) -> int:
     from cordriver.model.planner import num_parameters
     from cordriver.training import PlannerDataModule, Stage1Module, fit_stage1
 
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         train, model_config, features = _configs(args)
         if args.annotations:
@@ -224,5 +228,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("--tensorboard", action="store_true", help="TensorBoard logs as well (needs tensorboard)")
     p.add_argument("--limit-train-batches", type=float, help="Lightning limit_train_batches (<= 1: fraction)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch CPU threads (0: torch's default; 1 is faster on a loaded machine)",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
