@@ -13,14 +13,6 @@ from cordriver.model.config import (
     FeatureConfig,
     PerceptionNoise,
 )
-from cordriver.model.features import (
-    AGENT_CHANNELS,
-    EGO_STATUS_CHANNELS,
-    FIELDS,
-    FeatureBatch,
-    build_feature_arrays,
-    build_features,
-)
 
 __all__ = [
     "AGENT_CHANNELS",
@@ -41,3 +33,25 @@ __all__ = [
     "build_feature_arrays",
     "build_features",
 ]
+
+
+# The feature builder needs torch; it is imported on first use so that the configs (and the
+# command line, which lists their presets) load without torch.
+_FEATURE_NAMES = frozenset(
+    {
+        "AGENT_CHANNELS",
+        "EGO_STATUS_CHANNELS",
+        "FIELDS",
+        "FeatureBatch",
+        "build_feature_arrays",
+        "build_features",
+    }
+)
+
+
+def __getattr__(name: str):
+    if name in _FEATURE_NAMES:
+        from cordriver.model import features
+
+        return getattr(features, name)
+    raise AttributeError(f"module 'cordriver.model' has no attribute {name!r}")

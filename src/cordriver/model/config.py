@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from cordriver.corridor.losses import CorridorLossConfig
+from cordriver.corridor.loss_config import CorridorLossConfig
 from cordriver.errors import InputError
 from cordriver.scene import MapLayer, SampleConfig
 
