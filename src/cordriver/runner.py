@@ -366,7 +366,7 @@ def run_shards(
     if scenes_per_shard < 1:
         raise InputError(f"run_shards: scenes_per_shard must be >= 1, got {scenes_per_shard}")
     executor = executor or LocalExecutor(1)
-    parts_dir = Path(parts_dir)
+    parts_dir = Path(parts_dir).absolute()  # workers elsewhere (Ray) resolve paths in their own cwd
     parts_dir.mkdir(parents=True, exist_ok=True)
     done = set(skip_keys)
     for manifest in completed_shards(parts_dir, job.job_hash):
