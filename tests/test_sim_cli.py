@@ -89,6 +89,42 @@ def test_closedloop_refuses_unknown_planners(tmp_path):
     )
 
 
+def test_closedloop_runs_a_checkpoint(tmp_path):
+    import pytorch_lightning as pl
+    import torch
+
+    from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
+    from cordriver.training.stage1 import Stage1Module
+
+    module = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
+    ckpt = tmp_path / "tiny.ckpt"
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": pl.__version__,
+        },
+        ckpt,
+    )
+    out = tmp_path / "report"
+    args = [
+        "closedloop",
+        "--data",
+        "synthetic:1",
+        "--planner",
+        str(ckpt),
+        "--max-duration",
+        "1",
+        "--animate",
+        "0",
+        "--no-pdms",
+    ]
+    assert main(args + ["--mode", "qp", "--tracker", "plan-controls", "-o", str(out)]) == 0
+    report = json.loads((out / "closedloop.json").read_text())
+    assert report["scenarios"][0]["nuplan"]["score"] >= 0.0
+    assert main(args + ["--mode", "qp-refined", "-o", str(out)]) == 2
+
+
 def test_viz_closedloop(tmp_path):
     path = tmp_path / "anim.gif"
     assert (

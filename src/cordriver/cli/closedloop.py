@@ -58,18 +58,49 @@ def _versions() -> dict:
     }
 
 
-def _planner_factory(name: str, mode: str | None):
+class CheckpointPlanner:
+    """A picklable factory of the closed-loop planner of a ``cordriver train`` checkpoint."""
+
+    def __init__(self, path: str, mode: str, device: str = "cpu") -> None:
+        self.path, self.mode, self.device = path, mode, device
+
+    def __call__(self):
+        from cordriver.errors import SourceReadError
+        from cordriver.sim.learned import LearnedPlanner
+        from cordriver.training import load_stage1
+
+        try:
+            module = load_stage1(self.path, map_location=self.device)
+        except CordriverError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - torch / lightning raise many kinds on a bad file
+            raise SourceReadError(
+                self.path, f"not a readable checkpoint ({type(exc).__name__}: {exc})"
+            ) from None
+        return LearnedPlanner(
+            module.model, module.feature_config, self.mode, self.device, name=Path(self.path).stem
+        )
+
+
+def _planner_factory(name: str, mode: str | None, device: str = "cpu"):
+    from cordriver.sim.learned import LEARNED_MODES
     from cordriver.sim.planners import PLANNER_NAMES
 
     if name in PLANNER_NAMES:
+        if mode is not None:
+            raise InputError(f"--mode is for checkpoints; {name!r} is a built-in planner")
         return name
-    if Path(name).exists():
-        raise InputError(
-            f"{name}: learned planners from a checkpoint (--mode {mode or 'reference'}) need the model's "
-            "predict API (cordriver.model / cordriver.training), which this version does not have yet; "
-            "plug a model in from Python with cordriver.sim.FunctionPlanner (docs/closedloop.md)"
-        )
-    raise InputError(f"unknown planner {name!r}; choose from {', '.join(PLANNER_NAMES)} or a checkpoint path")
+    if Path(name).is_file():
+        mode = mode or "reference"
+        if mode not in LEARNED_MODES[:2]:
+            raise InputError(
+                f"--mode {mode}: CorDriver+ corridor refinement (cordriver.corridor.refine) is not in this version; "
+                "use reference or qp"
+            )
+        factory = CheckpointPlanner(name, mode, device)
+        factory()  # fail here, with the reason, rather than in every worker
+        return factory
+    raise InputError(f"unknown planner {name!r}; choose from {', '.join(PLANNER_NAMES)} or a checkpoint file")
 
 
 def _scenario_rows(scenarios, pdms_by_scene) -> list[list[str]]:
@@ -109,7 +140,7 @@ def run(args) -> int:
 
     t_start = time.perf_counter()
     try:
-        planner = _planner_factory(args.planner, args.mode)
+        planner = _planner_factory(args.planner, args.mode, args.device)
         agents = tuple(dict.fromkeys(args.agents))
         sim = SimConfig(agents=agents[0], tracker=args.tracker, max_duration_s=args.max_duration)
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
@@ -315,8 +346,12 @@ def register(subparsers) -> None:
         help="logged, constant-velocity, idm, corridor (default idm), or a checkpoint",
     )
     p.add_argument(
-        "--mode", choices=("reference", "qp", "qp-refined"), default=None, help="output of a learned planner"
+        "--mode",
+        choices=("reference", "qp", "qp-refined"),
+        default=None,
+        help="a checkpoint's output (default reference)",
     )
+    p.add_argument("--device", default="cpu", help="torch device of a checkpoint's model (default cpu)")
     p.add_argument(
         "--agents", nargs="+", choices=tuple(MODES), default=["log"], help="log (CLS-NR) and/or idm (CLS-R)"
     )

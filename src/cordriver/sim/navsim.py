@@ -88,6 +88,7 @@ def logged_input(world: SceneWorld, step: int, history_s: float = HISTORY_S) -> 
         agent_valid=ag.valid[:, step].copy(),
         agent_history=ag.boxes[:, idx].copy(),
         agent_history_valid=ag.valid[:, idx] & ok[None, :],
+        agent_history_velocity=ag.velocity[:, idx] * ok[None, :, None],
     )
 
 

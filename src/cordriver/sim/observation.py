@@ -88,6 +88,8 @@ def planner_sample(
     boxes[:, :num_hist] = inp.agent_history
     valid[:, :num_hist] = inp.agent_history_valid
     velocity = np.zeros((num_agents, width, 2))
+    if inp.agent_history_velocity is not None:
+        velocity[:, :num_hist] = inp.agent_history_velocity
     velocity[:, here] = inp.agent_velocity
     if agent_future == "constant-velocity":
         k = np.arange(1, num_fut + 1) * dt

@@ -116,7 +116,7 @@ class PlannerInput:
         agent_boxes: ``(A, 5)`` current boxes (global); agent_velocity ``(A, 2)``;
             agent_valid ``(A,)``; the scene's agents in log order.
         agent_history: ``(A, H, 5)`` boxes at the same steps as ``ego_history``;
-            agent_history_valid ``(A, H)``.
+            agent_history_valid ``(A, H)``; agent_history_velocity ``(A, H, 2)`` (empty: zeros).
     """
 
     world: SceneWorld
@@ -131,6 +131,7 @@ class PlannerInput:
     agent_valid: np.ndarray
     agent_history: np.ndarray
     agent_history_valid: np.ndarray
+    agent_history_velocity: np.ndarray | None = None
     extras: dict = field(default_factory=dict, compare=False)
 
     @property

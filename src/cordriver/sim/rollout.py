@@ -236,6 +236,7 @@ def simulate(
                         agent_valid=agents.state.valid[sl].copy(),
                         agent_history=agent_boxes[sl][:, h_idx].copy(),
                         agent_history_valid=agent_valid[sl][:, h_idx] & h_ok[None, :],
+                        agent_history_velocity=agent_vel[sl][:, h_idx] * h_ok[None, :, None],
                     )
                 )
             plans = planner.plan(inputs)

@@ -1,0 +1,132 @@
+"""A trained planner of :mod:`cordriver.model` in closed loop.
+
+At each replanning step the simulated state is cut into the model's samples
+(:func:`cordriver.sim.observation.planner_sample` with the model's
+``FeatureConfig.sample_config()``), turned into features, and the plan of each sample's
+driving command is taken:
+
+* ``mode="reference"``: the predicted trajectory (0.5 ... 3 s), with the predicted corridor
+  attached when the model has a corridor head;
+* ``mode="qp"``: that trajectory refined by :class:`~cordriver.planning.CorridorQP` (the
+  official preset with the scene's vehicle) under the predicted corridor; the plan carries
+  the QP's controls (``tracker="plan-controls"`` applies them);
+* ``mode="qp-refined"`` (CorDriver+: the corridor refined before the QP) needs the corridor
+  refinement module, which this version does not have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from cordriver.errors import InputError
+from cordriver.sim.observation import planner_sample
+from cordriver.sim.planner import Plan, PlannerInput
+
+LEARNED_MODES = ("reference", "qp", "qp-refined")
+STEP_S = 0.5  # the model's trajectory points are keyframes 0.5 s apart
+
+
+class LearnedPlanner:
+    """Closed-loop adapter of a model ``batch -> PlannerOutput`` (see the module docstring).
+
+    Args:
+        model: a :class:`cordriver.model.planner.Planner` (or anything with the same output).
+        feature_config: the :class:`~cordriver.model.config.FeatureConfig` it was trained on.
+        mode: ``"reference"`` or ``"qp"``.
+        device: where the model runs.
+        name: the planner's name in reports.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        feature_config,
+        mode: str = "reference",
+        device: str = "cpu",
+        name: str = "learned",
+    ) -> None:
+        if mode not in LEARNED_MODES:
+            raise InputError(f"LearnedPlanner: mode must be one of {LEARNED_MODES}, got {mode!r}")
+        if mode == "qp-refined":
+            raise InputError(
+                "LearnedPlanner: mode 'qp-refined' (CorDriver+ corridor refinement) needs cordriver.corridor.refine, "
+                "which this version does not have; use 'reference' or 'qp'"
+            )
+        self.model = model.to(device).eval()
+        self.feature_config = feature_config
+        self.mode = mode
+        self.device = device
+        self.name = f"{name}:{mode}"
+        self._layers: dict = {}
+
+    def _layer(self, vehicle):
+        from cordriver.planning import OFFICIAL, CorridorQP
+
+        if vehicle not in self._layers:
+            self._layers[vehicle] = CorridorQP(dataclasses.replace(OFFICIAL, vehicle=vehicle))
+        return self._layers[vehicle]
+
+    @torch.no_grad()
+    def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        from cordriver.corridor.losses import params_to_corridor
+        from cordriver.model.features import build_features
+
+        config = self.feature_config.sample_config()
+        samples = [planner_sample(inp, config=config) for inp in inputs]
+        batch = build_features(samples, self.feature_config).to(self.device)
+        out = self.model(batch)
+        traj = out.plan_for(batch.command).double().cpu().numpy()  # (B, N, 2)
+        corridor = None
+        if out.corridor is not None:
+            corridor = params_to_corridor(out.corridor_for(batch.command)).double().cpu().numpy()
+        t = STEP_S * np.arange(1, traj.shape[1] + 1)
+        plans = [
+            Plan.from_positions(traj[i], t, corridor=None if corridor is None else corridor[i])
+            for i in range(len(inputs))
+        ]
+        if self.mode == "reference":
+            return plans
+        if corridor is None:
+            raise InputError(f"LearnedPlanner: mode 'qp' needs a model with a corridor head ({self.name})")
+        by_vehicle: dict = {}
+        for i, inp in enumerate(inputs):
+            by_vehicle.setdefault(inp.world.vehicle, []).append(i)
+        for vehicle, idx in by_vehicle.items():
+            layer = self._layer(vehicle)
+            x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
+            u_prev = torch.tensor(
+                [
+                    [
+                        float(
+                            np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)
+                        ),
+                        float(inputs[i].ego_state[4]),
+                    ]
+                    for i in idx
+                ],
+                dtype=torch.float64,
+            )
+            res = layer(x0, torch.from_numpy(traj[idx]), torch.from_numpy(corridor[idx]), u_prev=u_prev)
+            states = res.info.rollout_states.numpy()
+            controls = res.controls.numpy()
+            status = res.info.status.numpy()
+            dt_qp = layer.config.dt_s
+            for j, i in enumerate(idx):
+                if status[j] >= 2:  # failed or invalid: keep the reference
+                    continue
+                plans[i] = Plan(
+                    states[j, :, :3].copy(),
+                    dt_qp * np.arange(1, states.shape[1] + 1),
+                    corridor=corridor[i].copy(),
+                    controls=controls[j].copy(),
+                    controls_dt_s=dt_qp,
+                )
+        return plans
+
+
+__all__ = ["LEARNED_MODES", "LearnedPlanner"]
