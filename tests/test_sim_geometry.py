@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -70,3 +71,54 @@ def test_route_projection_matches_a_dense_brute_force(points, query):
     dense = route.interpolate(np.linspace(0.0, route.length_m, 20001))
     d = np.hypot(dense[:, 0] - query[0], dense[:, 1] - query[1])
     assert abs(abs(lat[0]) - d.min()) < 1e-3
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000))
+def test_compiled_leader_search_matches_the_numpy_reference(seed):
+    from cordriver.sim._leaders import first_hits
+    from cordriver.sim.agents import first_obstacle_on_path
+    from cordriver.sources.traffic import Paths
+
+    rng = np.random.default_rng(seed)
+    num_paths, num_pairs, step, k = 3, 12, 1.0, 21
+    polylines = [np.cumsum(rng.normal([1.0, 0.0], [0.2, 0.6], size=(30, 2)), 0) for _ in range(num_paths)]
+    paths = Paths.from_polylines(polylines, step_m=0.5)
+    s0 = rng.uniform(0.0, 5.0, num_paths)
+    owner = np.sort(rng.integers(0, num_paths, num_pairs))
+    boxes = np.stack(
+        [
+            rng.uniform(-2, 25, num_pairs),
+            rng.uniform(-5, 5, num_pairs),
+            rng.uniform(-3, 3, num_pairs),
+            rng.uniform(0.5, 5, num_pairs),
+            rng.uniform(0.5, 2.5, num_pairs),
+        ],
+        -1,
+    )
+    vel = rng.normal(size=(num_pairs, 2))
+    half = rng.uniform(0.5, 1.5, num_paths)
+    got_d, got_v = first_hits(
+        paths.xy,
+        paths.yaw,
+        np.asarray(paths.step_m, np.float64),
+        np.arange(num_paths),
+        s0,
+        half,
+        owner,
+        boxes,
+        vel,
+        step,
+        k,
+    )
+    xy, yaw = paths.pose_at(np.arange(num_paths), s0[:, None] + step * np.arange(k)[None, :])
+    ref_d, ref_v = first_obstacle_on_path(xy, yaw, half, owner, boxes, vel, np.arange(num_pairs), step)
+    assert np.array_equal(np.isfinite(got_d), np.isfinite(ref_d))
+    ok = np.isfinite(ref_d)
+    assert np.allclose(got_d[ok], ref_d[ok])
+    # the leader's speed where one box alone is first (a tie may name either leader)
+    per_pair = point_box_distance(xy[owner], boxes[:, None, :]) <= half[owner, None]
+    first = np.where(per_pair.any(1), step * np.argmax(per_pair, 1), np.inf)
+    for p in np.flatnonzero(ok):
+        if np.sum((owner == p) & np.isclose(first, ref_d[p])) == 1:
+            assert got_v[p] == pytest.approx(ref_v[p])

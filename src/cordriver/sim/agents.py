@@ -18,9 +18,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from cordriver.geometry import wrap_angle
 from cordriver.scene import AgentCategory
+from cordriver.sim._leaders import first_hits
 from cordriver.sim.collision import point_box_distance
 from cordriver.sim.config import SimConfig
 from cordriver.sim.world import SceneWorld
@@ -30,7 +32,7 @@ MIN_MOVING_SPEED_MPS = 0.5  # vehicles slower than this all along their log repl
 MIN_PATH_M = 1.0  # and so do vehicles whose logged path is shorter than this
 PATH_STEP_M = 0.5  # arc-length resolution of the agents' paths
 PATH_EXTENSION_M = 150.0  # paths continue straight this far past their last logged point
-COARSE_STEP_M = 5.0  # the leader search first checks path points this far apart
+SCENE_SEPARATION_M = 1e6  # scenes of a batch are shifted this far apart in one KD-tree
 
 
 def first_obstacle_on_path(
@@ -230,6 +232,29 @@ class AgentSimulator:
         velocity[ids] = np.where(self.idm_alive[:, None], velocity[ids], 0.0)
         return AgentsState(boxes, velocity, valid)
 
+    def _candidate_pairs(self, ids, centre, heading, reach, cand_boxes, cand_valid, cand_scene):
+        """(follower, candidate) pairs of the same scene: candidate within reach and not behind."""
+        cand = np.flatnonzero(cand_valid)
+        if len(cand) == 0 or len(ids) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        radius = 0.5 * np.hypot(cand_boxes[cand, 3], cand_boxes[cand, 4])
+        # one KD-tree for the whole batch: scenes are moved apart so that no pair spans two
+        shift = SCENE_SEPARATION_M * np.stack([cand_scene[cand], np.zeros(len(cand))], -1)
+        own = SCENE_SEPARATION_M * np.stack([self.scene_of[ids], np.zeros(len(ids))], -1)
+        tree_c = cKDTree(cand_boxes[cand, :2] + shift)
+        tree_f = cKDTree(centre + own)
+        pairs = tree_f.sparse_distance_matrix(
+            tree_c, float(reach.max() + radius.max()), output_type="ndarray"
+        )
+        rows, ci = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+        cols = cand[ci]
+        d = cand_boxes[cols, :2] - centre[rows]
+        along = d[:, 0] * np.cos(heading[rows]) + d[:, 1] * np.sin(heading[rows])
+        ok = (pairs["v"] <= reach[rows] + radius[ci]) & (along > -radius[ci]) & (cols != ids[rows])
+        rows, cols, dist = rows[ok], cols[ok], pairs["v"][ok]
+        order = np.lexsort((dist, rows))  # nearest first: the search stops early once one hits
+        return rows[order], cols[order]
+
     def _idm_step(self, ego_boxes: np.ndarray, ego_velocity: np.ndarray, ego_valid: np.ndarray) -> None:
         cfg = self.config.reactive
         dt = np.array([w.dt_s for w in self.worlds])
@@ -238,64 +263,39 @@ class AgentSimulator:
             return
         ids = self.idm_ids[alive]
         st = self.state
-        k = int(np.ceil(cfg.lookahead_m / cfg.path_step_m)) + 1
-        ahead = self.idm_s[alive, None] + cfg.path_step_m * np.arange(k)[None, :]
-        path = self._pose_at(alive, ahead)  # (P, K, 3)
         half_width = self.idm_size[alive, 1] / 2 + cfg.lateral_margin_m
-        # candidates: every valid agent of the same scene but itself, and the scene's ego
         num_scenes = len(self.worlds)
+        # candidates: every valid agent of the follower's scene but itself, and the scene's ego
         cand_boxes = np.concatenate([st.boxes, ego_boxes])
         cand_vel = np.concatenate([st.velocity, ego_velocity])
         cand_valid = np.concatenate([st.valid, ego_valid])
         cand_scene = np.concatenate([self.scene_of, np.arange(num_scenes)])
-        cand_ids = np.arange(len(cand_boxes))
-        own_scene = self.scene_of[ids]
-        centre = st.boxes[ids, :2]
-        heading = st.boxes[ids, 2]
         reach = cfg.lookahead_m + self.idm_size[alive, 0] / 2
-        rows, cols = [], []
-        for b in np.unique(own_scene):
-            p = np.flatnonzero(own_scene == b)
-            c = cand_ids[(cand_scene == b) & cand_valid]
-            if len(c) == 0:
-                continue
-            d = cand_boxes[c, None, :2] - centre[None, p, :]  # (C, P, 2)
-            dist = np.hypot(d[..., 0], d[..., 1])
-            along = d[..., 0] * np.cos(heading[p]) + d[..., 1] * np.sin(heading[p])
-            radius = 0.5 * np.hypot(cand_boxes[c, 3], cand_boxes[c, 4])
-            ok = (dist <= reach[p][None, :] + radius[:, None]) & (along > -radius[:, None])
-            ok &= c[:, None] != ids[p][None, :]
-            ci, pi = np.nonzero(ok)
-            rows.append(p[pi])
-            cols.append(c[ci])
-        rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
-        cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
-        # coarse pass: keep the pairs whose candidate comes near a path point every few metres
-        coarse = max(1, int(round(COARSE_STEP_M / cfg.path_step_m)))
-        pts = path[rows][:, ::coarse, :2]  # (C, Kc, 2)
-        d = np.hypot(pts[..., 0] - cand_boxes[cols, None, 0], pts[..., 1] - cand_boxes[cols, None, 1])
-        reach_c = (
-            half_width[rows]
-            + 0.5 * np.hypot(cand_boxes[cols, 3], cand_boxes[cols, 4])
-            + coarse * cfg.path_step_m
+        rows, cols = self._candidate_pairs(
+            ids, st.boxes[ids, :2], st.boxes[ids, 2], reach, cand_boxes, cand_valid, cand_scene
         )
-        near = (d <= reach_c[:, None]).any(1)
-        rows, cols = rows[near], cols[near]
-        gap_path, lead_speed = first_obstacle_on_path(
-            path[..., :2],
-            path[..., 2],
+        k = int(np.ceil(cfg.lookahead_m / cfg.path_step_m)) + 1
+        step = np.broadcast_to(np.asarray(self.paths.step_m, np.float64), (self.paths.num_paths,))
+        gap_path, lead_speed = first_hits(
+            self.paths.xy,
+            self.paths.yaw,
+            np.ascontiguousarray(step),
+            alive,
+            self.idm_s[alive],
             half_width,
             rows,
-            cand_boxes[cols],
-            cand_vel[cols],
-            cols,
+            np.ascontiguousarray(cand_boxes[cols]),
+            np.ascontiguousarray(cand_vel[cols]),
             cfg.path_step_m,
+            k,
         )
         gap = np.maximum(gap_path - self.idm_size[alive, 0] / 2, 0.0)
         v = self.idm_v[alive]
         a = idm_acceleration(v, self.target_speed[alive], gap, v - lead_speed, cfg.idm)
         a = np.maximum(a, -cfg.hard_decel_mps2)
-        self.idm_s[alive], self.idm_v[alive] = integrate_speed(self.idm_s[alive], v, a, dt[own_scene])
+        self.idm_s[alive], self.idm_v[alive] = integrate_speed(
+            self.idm_s[alive], v, a, dt[self.scene_of[ids]]
+        )
 
     # ----------------------------------------------------------------------------- stepping
     def step(self, ego_boxes: np.ndarray, ego_velocity: np.ndarray, ego_valid: np.ndarray) -> AgentsState:

@@ -68,8 +68,8 @@ def fit_profiles(
     a_mat = a_mat.reshape(b, 2 * n, n)
     y = disp.reshape(b, 2 * n)
     reg = np.concatenate([np.zeros((n - 2, 1)), _difference_matrix(n - 2)], 1) if n > 2 else np.zeros((0, n))
-    lhs = np.einsum("bki,bkj->bij", a_mat, a_mat) + jerk_penalty * (reg.T @ reg)[None]
-    rhs = np.einsum("bki,bk->bi", a_mat, y)
+    lhs = np.matmul(a_mat.transpose(0, 2, 1), a_mat) + jerk_penalty * (reg.T @ reg)[None]
+    rhs = np.matmul(a_mat.transpose(0, 2, 1), y[..., None])[..., 0]
     x = np.linalg.solve(lhs, rhs[..., None])[..., 0]
     velocity = x[:, :1] + dt_s * np.concatenate([np.zeros((b, 1)), np.cumsum(x[:, 1:], axis=1)], 1)
 
@@ -78,8 +78,8 @@ def fit_profiles(
     c_mat = c_mat * velocity[:, :, None]
     q = curvature_rate_penalty * np.eye(n)
     q[0, 0] = INITIAL_CURVATURE_PENALTY
-    lhs = np.einsum("bki,bkj->bij", c_mat, c_mat) + q[None]
-    rhs = np.einsum("bki,bk->bi", c_mat, dyaw)
+    lhs = np.matmul(c_mat.transpose(0, 2, 1), c_mat) + q[None]
+    rhs = np.matmul(c_mat.transpose(0, 2, 1), dyaw[..., None])[..., 0]
     z = np.linalg.solve(lhs, rhs[..., None])[..., 0]
     curvature = z[:, :1] + dt_s * np.concatenate([np.zeros((b, 1)), np.cumsum(z[:, 1:], axis=1)], 1)
     return velocity, curvature

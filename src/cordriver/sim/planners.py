@@ -114,9 +114,11 @@ class IDMPlanner:
         self.route_length_m = route_length_m
         self.integration_dt_s = integration_dt_s
         self._routes: dict[int, Route] = {}
+        self._s_hint: dict[int, float] = {}
 
     def reset(self) -> None:
         self._routes.clear()
+        self._s_hint.clear()
 
     def route(self, inp: PlannerInput) -> tuple[Route, float]:
         """The centreline path the ego follows (rebuilt when the ego has left it) and the ego's arc length on it."""
@@ -124,14 +126,19 @@ class IDMPlanner:
         pose = inp.ego_pose
         route = self._routes.get(key)
         if route is not None:
-            s, lat = route.project(pose[None, :2])
+            hint = self._s_hint.get(key)
+            window = None if hint is None else (hint - 20.0, hint + 60.0)
+            s, lat = route.project(pose[None, :2], window)
             here = route.interpolate(s)[0]
             heading_ok = abs(np.arctan2(np.sin(here[2] - pose[2]), np.cos(here[2] - pose[2]))) < np.pi / 3
             if abs(lat[0]) < 3.0 and heading_ok and (route.terminal or route.length_m - s[0] > 60.0):
+                self._s_hint[key] = float(s[0])
                 return route, float(s[0])
         route = self._build_route(inp.world, pose)
         self._routes[key] = route
-        return route, float(route.project(pose[None, :2])[0][0])
+        s0 = float(route.project(pose[None, :2])[0][0])
+        self._s_hint[key] = s0
+        return route, s0
 
     def _build_route(self, world: SceneWorld, pose: np.ndarray) -> Route:
         lane = world.lane_route(pose, self.route_length_m, prefer=world.expert_rear_route)

@@ -222,6 +222,15 @@ def simulate(
                 h_idx = np.arange(t - hist + 1, t + 1)
                 h_ok = h_idx >= 0
                 h_idx = np.maximum(h_idx, 0)
+                if h_ok.all():  # a slice: read-only views of steps that no longer change
+                    h_sel = slice(t - hist + 1, t + 1)
+                    a_hist, a_vel, a_ok = (
+                        _read_only(x[sl, h_sel]) for x in (agent_boxes, agent_vel, agent_valid)
+                    )
+                else:
+                    a_hist = agent_boxes[sl][:, h_idx]
+                    a_vel = agent_vel[sl][:, h_idx] * h_ok[None, :, None]
+                    a_ok = agent_valid[sl][:, h_idx] & h_ok[None, :]
                 inputs.append(
                     PlannerInput(
                         world=worlds[i],
@@ -234,9 +243,9 @@ def simulate(
                         agent_boxes=agents.state.boxes[sl].copy(),
                         agent_velocity=agents.state.velocity[sl].copy(),
                         agent_valid=agents.state.valid[sl].copy(),
-                        agent_history=agent_boxes[sl][:, h_idx].copy(),
-                        agent_history_valid=agent_valid[sl][:, h_idx] & h_ok[None, :],
-                        agent_history_velocity=agent_vel[sl][:, h_idx] * h_ok[None, :, None],
+                        agent_history=a_hist,
+                        agent_history_valid=a_ok,
+                        agent_history_velocity=a_vel,
                     )
                 )
             plans = planner.plan(inputs)
@@ -315,6 +324,12 @@ def simulate(
             )
         )
     return rollouts
+
+
+def _read_only(x: np.ndarray) -> np.ndarray:
+    view = x.view()
+    view.flags.writeable = False
+    return view
 
 
 def _perfect_step(ref, index: np.ndarray, vehicle) -> np.ndarray:

@@ -74,16 +74,26 @@ class Route:
     def length_m(self) -> float:
         return float(self.s[-1]) if len(self.s) else 0.0
 
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def project(
+        self, points: np.ndarray, window_m: tuple[float, float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Arc length and signed lateral offset (left positive) of points ``(P, 2)`` on the path.
 
-        Exact projection onto the nearest segment of the polyline.
+        Exact projection onto the nearest segment of the polyline, or of its part with arc
+        length in ``window_m = (s_min, s_max)`` when given.
         """
         points = np.asarray(points, np.float64).reshape(-1, 2)
         if len(self.xy) < 2:
             d = points - self.xy[:1]
             return np.zeros(len(points)), np.hypot(d[:, 0], d[:, 1])
-        a, b = self.xy[:-1], self.xy[1:]
+        lo, hi = 0, len(self.xy)
+        if window_m is not None:
+            lo = max(0, int(np.searchsorted(self.s, window_m[0])) - 1)
+            hi = min(len(self.xy), int(np.searchsorted(self.s, window_m[1])) + 1)
+            if hi - lo < 2:
+                lo, hi = 0, len(self.xy)
+        xy, s_at = self.xy[lo:hi], self.s[lo:hi]
+        a, b = xy[:-1], xy[1:]
         ab = b - a
         len2 = np.maximum((ab**2).sum(-1), 1e-12)
         ap = points[:, None, :] - a[None]
@@ -92,7 +102,7 @@ class Route:
         dist2 = ((points[:, None, :] - closest) ** 2).sum(-1)
         k = np.argmin(dist2, axis=1)
         rows = np.arange(len(points))
-        s = self.s[k] + t[rows, k] * np.sqrt(len2[k])
+        s = s_at[k] + t[rows, k] * np.sqrt(len2[k])
         cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
         lateral = np.where(cross >= 0, 1.0, -1.0) * np.sqrt(dist2[rows, k])
         return s, lateral
