@@ -74,11 +74,13 @@ def bench_set(name: str, worlds: list[SceneWorld], repeat: int, batch: int) -> N
             config = SimConfig(agents=agents)
             single, batched, walls = [], [], []
             for _ in range(repeat):
-                _, cpu, _ = _timed(lambda: [simulate([w], make_planner(planner), config) for w in worlds])
+                _, cpu, _ = _timed(
+                    lambda p=planner, c=config: [simulate([w], make_planner(p), c) for w in worlds]
+                )
                 single.append(cpu * per)
                 _, cpu, wall = _timed(
-                    lambda: [
-                        simulate(worlds[i : i + batch], make_planner(planner), config)
+                    lambda p=planner, c=config: [
+                        simulate(worlds[i : i + batch], make_planner(p), c)
                         for i in range(0, len(worlds), batch)
                     ]
                 )
