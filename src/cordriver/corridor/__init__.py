@@ -1,4 +1,5 @@
-"""Corridor annotation: obstacle points, the exact maximum empty rectangle, in-memory annotation, the file.
+"""Corridor annotation: obstacle points, the exact maximum empty rectangle, in-memory annotation, the file;
+refinement of predicted corridors (CorDriver+).
 
 Whole datasets in parallel: :func:`cordriver.jobs.annotate_to_file`.
 """
@@ -32,6 +33,14 @@ from cordriver.corridor.obstacles import (
     sample_obstacles,
     touched_lane_dividers,
 )
+from cordriver.corridor.refine import (
+    REFINE_PAPER,
+    RefineConfig,
+    RefinedCorridor,
+    RefineStatus,
+    refine_corridors,
+    refinement_points,
+)
 from cordriver.corridor.store import FORMAT_NAME, FORMAT_VERSION, CorridorAnnotations, load_annotations
 
 __all__ = [
@@ -40,12 +49,16 @@ __all__ = [
     "OFFICIAL",
     "PAPER",
     "PRESETS",
+    "REFINE_PAPER",
     "CorridorAnnotations",
     "CorridorConfig",
     "CorridorRows",
     "MerResult",
     "MerStatus",
     "ObstacleKind",
+    "RefineConfig",
+    "RefineStatus",
+    "RefinedCorridor",
     "SampleObstacles",
     "SceneCorridors",
     "annotate_sample",
@@ -59,6 +72,8 @@ __all__ = [
     "max_empty_rectangles",
     "pad_point_sets",
     "rects_to_boxes",
+    "refine_corridors",
+    "refinement_points",
     "sample_config",
     "sample_obstacles",
     "touched_lane_dividers",
