@@ -146,3 +146,36 @@ def test_viz_closedloop(tmp_path):
         == 0
     )
     assert path.stat().st_size > 0
+
+
+def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
+    out = tmp_path / "report"
+    argv = [
+        "closedloop",
+        "--data",
+        "synthetic:3",
+        "--planner",
+        "constant-velocity",
+        "--max-duration",
+        "2",
+        "--no-pdms",
+        "--animate",
+        "0",
+        "--bootstrap",
+        "20",
+        "--scenes-per-shard",
+        "1",
+        "-o",
+        str(out),
+    ]
+    assert main(argv) == 0
+    first = json.loads((out / "closedloop.json").read_text())
+    manifests = sorted((out / "parts").glob("*.manifest.json"))
+    assert len(manifests) == 3 and len(list((out / "parts").glob("*.pkl"))) == 3
+    manifests[1].unlink()  # a shard that was in flight when the job was killed
+    assert main([*argv, "--resume"]) == 0
+    resumed = json.loads((out / "closedloop.json").read_text())
+    assert resumed["resumed_scenes"] == 2
+    assert resumed["scenarios"] == first["scenarios"] and resumed["aggregate"] == first["aggregate"]
+    assert main(argv) == 0  # without --resume everything runs again
+    assert json.loads((out / "closedloop.json").read_text())["resumed_scenes"] == 0

@@ -9,7 +9,9 @@ and writes into the output folder:
   intervals (also printed);
 * ``closedloop.json``: the same, every collision and comfort check, the Waymax-style extras,
   each PDMS sample, the configs, versions and timings;
-* ``animations/SCENE_AGENTS.gif``: the first ``--animate`` scenarios (or ``--animate-scenes``).
+* ``animations/SCENE_AGENTS.gif``: the first ``--animate`` scenarios (or ``--animate-scenes``);
+* ``parts/``: each shard's results and manifest (:mod:`cordriver.jobs.closedloop`), written as
+  shards finish: after a killed run, ``--resume`` simulates only the scenes not yet done.
 
 Data inputs that cannot be read are skipped with a warning and counted (``skipped_inputs`` in
 the JSON); ``--strict`` stops at the first one.
@@ -35,13 +37,6 @@ def _fmt(x: float, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
 
 
-def _run_chunk(args: tuple) -> object:
-    from cordriver.sim.evaluate import evaluate_scenes
-
-    scenes, job = args
-    return evaluate_scenes(scenes, job)
-
-
 def _versions() -> dict:
     import numpy
     import scipy
@@ -63,6 +58,12 @@ class CheckpointPlanner:
 
     def __init__(self, path: str, mode: str, device: str = "cpu") -> None:
         self.path, self.mode, self.device = path, mode, device
+
+    @property
+    def identity(self) -> str:
+        """The checkpoint file, its size and modification time (the closed-loop job hash uses it)."""
+        st = Path(self.path).stat()
+        return f"checkpoint:{Path(self.path).resolve()}:{st.st_size}:{st.st_mtime_ns}:{self.mode}"
 
     def __call__(self):
         from cordriver.errors import SourceReadError
@@ -159,9 +160,10 @@ def run(args) -> int:
 
     from tqdm import tqdm
 
+    from cordriver.jobs.closedloop import ClosedLoopJob, evaluate_to_parts
+    from cordriver.sources import InMemoryScene
+
     workers = max(1, args.workers or 1)
-    chunk = max(1, args.batch_size)
-    chunks = [scenes[i : i + chunk] for i in range(0, len(scenes), chunk)]
     results: list[ScenarioResult] = []
     samples: list[PDMSResult] = []
     timings: dict[str, float] = {}
@@ -169,26 +171,42 @@ def run(args) -> int:
     bar = tqdm(
         total=len(scenes), desc=f"closedloop {args.planner}", unit="scene", disable=not sys.stderr.isatty()
     )
-    failed_chunks: list[dict] = []
+    failed: dict[str, list[str]] = {}
+    resumed = 0
+
+    def progress(report) -> None:
+        nonlocal resumed
+        bar.update(1)
+        resumed += report.skipped
+        if report.error:  # reported and counted; the other shards go on
+            failed.setdefault(report.error, []).append(report.scene_id or report.input.removeprefix("scene:"))
+
+    wanted = {s.scene_id for s in scenes}
     try:
-        for (c, _), o in executor.map_unordered(_run_chunk, ((c, job) for c in chunks)):
-            bar.update(len(c))
-            if isinstance(o, BaseException):  # reported and counted; the other chunks go on
-                reason = f"{type(o).__name__}: {o}"
-                err(f"warning: failed: {', '.join(s.scene_id for s in c)}: {reason}")
-                failed_chunks.append({"scenes": [s.scene_id for s in c], "reason": reason})
-                continue
-            results += o.scenarios
-            samples += o.pdms
-            simulated += o.simulated_s
-            for k, v in o.timings_s.items():
-                timings[k] = timings.get(k, 0.0) + v
+        outputs, _ = evaluate_to_parts(
+            ClosedLoopJob(job),
+            [InMemoryScene(s) for s in scenes],
+            out_dir / "parts",
+            executor,
+            scenes_per_shard=args.scenes_per_shard or args.batch_size,
+            resume=args.resume,
+            progress=progress,
+        )
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
     finally:
         bar.close()
         close_executor(executor)
+    for reason, ids in failed.items():
+        err(f"warning: failed: {', '.join(ids)}: {reason}")
+    failed_chunks = [{"scenes": ids, "reason": reason} for reason, ids in failed.items()]
+    for o in outputs:
+        results += [r for r in o.scenarios if r.scene_id in wanted]
+        samples += [p for p in o.pdms if p.scene_id in wanted]
+        simulated += sum(r.duration_s for r in o.scenarios if r.scene_id in wanted)
+        for k, v in o.timings_s.items():
+            timings[k] = timings.get(k, 0.0) + v
     order = {s.scene_id: i for i, s in enumerate(scenes)}
     results.sort(key=lambda r: (agents.index(r.agents), order.get(r.scene_id, 0)))
     samples.sort(key=lambda p: (order.get(p.scene_id, 0), p.step))
@@ -258,6 +276,7 @@ def run(args) -> int:
         f"in {wall:.1f} s wall ({simulated / max(timings.get('simulate', 1e-9), 1e-9):.0f}x real time in the simulator)"
         + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
         + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
+        + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
     )
     text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
     print(text, end="")
@@ -306,6 +325,7 @@ def run(args) -> int:
         "workers": workers,
         "executor": repr(executor),
         "failed": failed_chunks,
+        "resumed_scenes": resumed,
         "animations": anim_paths,
     }
     from cordriver._io import atomic_write_text
@@ -374,6 +394,17 @@ def register(subparsers) -> None:
     )
     add_executor_arguments(p)  # --executor local|ray, --ray-address, --ray-memory-mb
     p.add_argument("--batch-size", type=int, default=8, help="scenes simulated together (default 8)")
+    p.add_argument(
+        "--scenes-per-shard",
+        type=int,
+        default=None,
+        help="scenes per task and per part file in OUTPUT/parts (default: --batch-size)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the scenes a killed run of the same job finished (OUTPUT/parts) and simulate only the others",
+    )
     p.add_argument(
         "--animate", type=int, default=1, help="animate the first N scenarios (default 1; 0: none)"
     )
