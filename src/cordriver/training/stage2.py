@@ -1,0 +1,418 @@
+"""Stage 2 (paper Sec. V-A, Table III): the corridor QP in the training loop.
+
+:class:`Stage2Module` starts from a stage-1 checkpoint (a planner with a corridor head),
+freezes the scene encoders and the motion head (they run in eval mode, without autograd),
+and trains the plan and corridor heads and the QP's diagonal ``Q`` and ``R`` with
+
+``loss = stage-1 losses + imi_weight * L_imi``,  ``L_imi = L1(optimized, logged)``
+
+where the optimized trajectory is :class:`~cordriver.planning.CorridorQP` (preset
+``OFFICIAL`` by default) solved from the ego status (``x0 = [0, 0, 0, speed]``,
+``u_prev = [clipped acceleration, 0]``), the reference trajectory of the logged command
+and its predicted corridor. Samples whose QP fails use the reference trajectory in
+``L_imi`` (the paper's rule; :attr:`Stage2Config.fallback` says what "fails" means).
+
+**Detach switches** (Table III): ``detach_weights``, ``detach_corridor``,
+``detach_reference`` stop the ``L_imi`` gradient to ``Q, R``, to the corridor head and to
+the plan head. :data:`TABLE3_PRESETS` holds the paper's 8 rows (``T3-0`` ... ``T3-7``; a
+check mark in the paper = the gradient flows). The released official code is ``T3-1``
+(weights only), the default.
+
+**Gradient diagnostics.** Each training step solves the QP on detached copies of its inputs,
+takes the ``L_imi`` gradient with respect to the weights (``log Q``, ``log R``), the
+corridor ``(B, 6, 5)`` and the reference ``(B, 6, 2)`` once, and passes it on to the heads
+only where the switches allow (the same gradients as plain backpropagation, and the
+diagnostic is measured whether or not a component is detached). Logged per step:
+``grad/weights``, ``grad/corridor``, ``grad/trajectory`` (L2 norms) and the QP status
+counts ``qp/solved``, ``qp/slack``, ``qp/failed``, ``qp/fallback``; at each epoch end the
+mean and variance of each norm over the epoch (``grad/<name>_mean``, ``grad/<name>_var``).
+:attr:`Stage2Module.grad_history` keeps the per-step values for figures.
+
+Example:
+    >>> from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
+    >>> from cordriver.training.stage1 import Stage1Module
+    >>> s1 = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
+    >>> s2 = Stage2Module.from_stage1(s1, TABLE3_PRESETS["T3-1"])
+    >>> sorted({n.split(".")[0] for n, p in s2.named_parameters() if p.requires_grad})
+    ['model', 'qp']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from cordriver.corridor.losses import params_to_corridor
+from cordriver.errors import InputError, SourceReadError
+from cordriver.model.features import FeatureBatch
+from cordriver.model.losses import stage1_losses
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
+from cordriver.training.stage1 import Stage1Module
+
+logger = logging.getLogger(__name__)
+
+TRAINABLE_HEADS = ("plan_head", "corridor_head")  # everything else of the planner is frozen
+QP_PRESETS: dict[str, CorridorQPConfig] = {"official": OFFICIAL, "paper": PAPER}
+GRAD_NAMES = ("weights", "corridor", "trajectory")
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """Stage-2 training: the QP, the detach switches, the fallback, the optimisation.
+
+    Attributes:
+        name: preset name (``T3-0`` ... ``T3-7``), written into logs and checkpoints.
+        detach_weights: stop the ``L_imi`` gradient to the QP's ``Q`` and ``R``.
+        detach_corridor: stop it to the predicted corridor (the corridor head).
+        detach_reference: stop it to the reference trajectory (the plan head).
+        imi_weight: weight of ``L_imi`` (paper: 1.0).
+        qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``); ``on_invalid``
+            is forced to ``"status"`` (a bad prediction never stops training).
+        fallback: which samples use the reference trajectory in ``L_imi``: ``"not_solved"``
+            (any sample the hard QP did not solve: the slack re-solve counts as a failure,
+            as an exception of the official solver did) or ``"failed"`` (only ``FAILED`` and
+            ``INVALID_INPUT``; slack solutions are imitated).
+        lr: AdamW learning rate of the heads; ``qp_lr`` of ``log Q``, ``log R`` (no decay).
+        weight_decay: AdamW weight decay of the heads.
+        max_epochs: epochs (paper: 12).
+        warmup_fraction: linear warm-up, then cosine decay (as stage 1).
+        grad_clip_norm: gradient clipping (0: off).
+        early_stopping_patience: epochs without a better ``val/loss`` (0: off).
+        seed: seed of shuffling (weights come from the stage-1 checkpoint).
+    """
+
+    name: str = "T3-1"
+    detach_weights: bool = False
+    detach_corridor: bool = True
+    detach_reference: bool = True
+    imi_weight: float = 1.0
+    qp: CorridorQPConfig = field(default_factory=lambda: OFFICIAL)
+    fallback: str = "not_solved"
+    lr: float = 2e-4
+    qp_lr: float = 1e-2
+    weight_decay: float = 1e-4
+    max_epochs: int = 12
+    warmup_fraction: float = 0.0
+    grad_clip_norm: float = 5.0
+    early_stopping_patience: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.qp, str):
+            if self.qp.lower() not in QP_PRESETS:
+                raise InputError(f"Stage2Config.qp: unknown preset {self.qp!r}; known: {sorted(QP_PRESETS)}")
+            object.__setattr__(self, "qp", QP_PRESETS[self.qp.lower()])
+        elif isinstance(self.qp, dict):
+            object.__setattr__(self, "qp", CorridorQPConfig.from_dict(self.qp))
+        if not isinstance(self.qp, CorridorQPConfig):
+            raise InputError(f"Stage2Config.qp must be a CorridorQPConfig, got {type(self.qp).__name__}")
+        if self.fallback not in ("not_solved", "failed"):
+            raise InputError(f"Stage2Config.fallback must be 'not_solved' or 'failed', got {self.fallback!r}")
+        for name in ("imi_weight", "lr", "qp_lr", "weight_decay", "grad_clip_norm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"Stage2Config.{name} must be finite and >= 0, got {value!r}")
+        if int(self.max_epochs) < 1 or self.early_stopping_patience < 0:
+            raise InputError("Stage2Config: max_epochs >= 1 and early_stopping_patience >= 0 required")
+        if not 0 <= self.warmup_fraction < 1:
+            raise InputError(f"Stage2Config.warmup_fraction must be in [0, 1), got {self.warmup_fraction}")
+
+    @property
+    def learnable(self) -> dict[str, bool]:
+        """Which of weights / corridor / trajectory receive the ``L_imi`` gradient."""
+        return {
+            "weights": not self.detach_weights,
+            "corridor": not self.detach_corridor,
+            "trajectory": not self.detach_reference,
+        }
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["qp"] = self.qp.to_dict()
+        return d
+
+    @staticmethod
+    def from_dict(data: dict) -> Stage2Config:
+        """Build from a mapping; a ``"preset"`` key starts from that preset; unknown keys are an error."""
+        data = dict(data)
+        base = data.pop("preset", None)
+        known = {f.name for f in dataclasses.fields(Stage2Config)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"Stage2Config: unknown field(s) {unknown}")
+        if base is not None:
+            if base not in TABLE3_PRESETS:
+                raise InputError(f"Stage2Config: unknown preset {base!r}; known: {sorted(TABLE3_PRESETS)}")
+            return dataclasses.replace(TABLE3_PRESETS[base], **data)
+        return Stage2Config(**data)
+
+
+def _table3_row(i: int, weights: bool, corridor: bool, trajectory: bool) -> Stage2Config:
+    return Stage2Config(
+        name=f"T3-{i}",
+        detach_weights=not weights,
+        detach_corridor=not corridor,
+        detach_reference=not trajectory,
+    )
+
+
+# the paper's Table III, rows 0-7: (weight, corridor, trajectory) learnable
+TABLE3_ROWS: tuple[tuple[bool, bool, bool], ...] = (
+    (False, False, False),
+    (True, False, False),
+    (False, True, False),
+    (False, False, True),
+    (True, True, False),
+    (True, False, True),
+    (False, True, True),
+    (True, True, True),
+)
+TABLE3_PRESETS: dict[str, Stage2Config] = {
+    f"T3-{i}": _table3_row(i, *row) for i, row in enumerate(TABLE3_ROWS)
+}
+STAGE2_DEFAULT = TABLE3_PRESETS["T3-1"]
+
+
+def qp_initial_state(batch: FeatureBatch, config: CorridorQPConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x0 = [0, 0, 0, speed]`` ``(B, 4)`` and ``u_prev = [clipped accel, 0]`` ``(B, 2)`` (float64)."""
+    status = batch.ego_status.detach().to(torch.float64)
+    zeros = torch.zeros_like(status[:, 0])
+    x0 = torch.stack([zeros, zeros, zeros, status[:, 0]], -1)
+    amax = config.vehicle.max_accel_mps2
+    u_prev = torch.stack([status[:, 1].clamp(-amax, amax), zeros], -1)
+    return x0, u_prev
+
+
+class Stage2Module(Stage1Module):
+    """Stage-2 training (see the module docstring); checkpoints rebuild with ``load_from_checkpoint``.
+
+    Args:
+        train, model, features: as :class:`~cordriver.training.stage1.Stage1Module`; the
+            stage-1 :class:`~cordriver.model.config.TrainConfig` keeps the stage-1 loss
+            weights, its optimisation fields are replaced by the stage-2 ones.
+        stage2: ``Stage2Config.to_dict()``.
+    """
+
+    def __init__(self, train: dict, model: dict, features: dict, stage2: dict) -> None:
+        super().__init__(train, model, features)
+        self.save_hyperparameters()
+        self.stage2_config = Stage2Config.from_dict(stage2)
+        s2 = self.stage2_config
+        self.train_config = dataclasses.replace(
+            self.train_config,
+            lr=s2.lr,
+            weight_decay=s2.weight_decay,
+            max_epochs=s2.max_epochs,
+            warmup_fraction=s2.warmup_fraction,
+            grad_clip_norm=s2.grad_clip_norm,
+            early_stopping_patience=s2.early_stopping_patience,
+            seed=s2.seed,
+        )
+        if self.train_config.model != "planner" or getattr(self.model, "corridor_head", None) is None:
+            raise InputError(
+                "stage 2 needs a planner with a corridor head (a stage-1 M1 or M2 checkpoint), got "
+                f"preset {self.train_config.name} ({self.train_config.model})"
+            )
+        self.qp = CorridorQP(dataclasses.replace(s2.qp, on_invalid="status"))
+        for name, p in self.model.named_parameters():
+            p.requires_grad_(name.split(".")[0] in TRAINABLE_HEADS)
+        self.grad_history: list[dict[str, float]] = []
+        self._epoch_grads: list[dict[str, float]] = []
+
+    @staticmethod
+    def from_stage1(stage1: Stage1Module, config: Stage2Config = STAGE2_DEFAULT) -> Stage2Module:
+        """A stage-2 module with the weights of a stage-1 module (copied)."""
+        hp = stage1.hparams
+        module = Stage2Module(dict(hp["train"]), dict(hp["model"]), dict(hp["features"]), config.to_dict())
+        module.model.load_state_dict(stage1.model.state_dict())
+        return module
+
+    def train(self, mode: bool = True):
+        """Frozen parts stay in eval mode (no dropout, no ego-state dropout)."""
+        super().train(mode)
+        for name, child in self.model.named_children():
+            if name not in TRAINABLE_HEADS:
+                child.eval()
+        return self
+
+    # -- the objective ---------------------------------------------------------------------
+    def stage2_terms(self, batch: FeatureBatch, with_grad: bool = True) -> dict[str, torch.Tensor]:
+        """Every term of the stage-2 objective of one batch.
+
+        Returns:
+            The stage-1 terms (``plan``, ``motion_*``, ``cor``, ``map``, ``agent``, ``area``),
+            ``imi`` (``L_imi``, detached), ``l2`` / ``l2_reference`` (mean displacement of the
+            trajectory ``L_imi`` saw / of the reference, metres), ``imi_surrogate`` (a scalar whose gradient is the
+            ``L_imi`` gradient the detach switches allow; equal to ``imi`` in value),
+            ``stage1_total``, ``total``, the QP counts ``qp_solved``, ``qp_slack``,
+            ``qp_failed``, ``qp_fallback`` and, with ``with_grad``, the diagnostic norms
+            ``grad_weights``, ``grad_corridor``, ``grad_trajectory``.
+        """
+        s2 = self.stage2_config
+        out = self.model(batch)
+        terms = stage1_losses(out, batch, self.train_config)
+        stage1_total = terms.pop("total")
+        ref = out.plan_for(batch.command)  # (B, N, 2)
+        corr = params_to_corridor(out.corridor_for(batch.command))  # (B, N, 5)
+        x0, u_prev = qp_initial_state(batch, self.qp.config)
+        with torch.enable_grad() if with_grad else torch.no_grad():
+            ref_in = ref.detach().to(torch.float64).requires_grad_(with_grad)
+            corr_in = corr.detach().to(torch.float64).requires_grad_(with_grad)
+            log_q = self.qp.log_q.detach().clone().requires_grad_(with_grad)
+            log_r = self.qp.log_r.detach().clone().requires_grad_(with_grad)
+            b = ref_in.shape[0]
+            res = self.qp(
+                x0,
+                ref_in,
+                corr_in,
+                u_prev=u_prev,
+                Q=torch.exp(log_q).expand(b, -1),
+                R=torch.exp(log_r).expand(b, -1),
+            )
+            status = res.info.status
+            if s2.fallback == "not_solved":
+                use_ref = status != Status.SOLVED
+            else:
+                use_ref = status >= Status.FAILED
+            traj = torch.where(use_ref[:, None, None], ref_in, res.trajectory)
+            logged = batch.ego_future[..., :2].to(torch.float64)
+            valid = batch.ego_future_valid.to(torch.float64)[..., None]
+            imi = ((traj - logged).abs() * valid).sum() / (2 * valid.sum()).clamp(min=1.0)
+            steps = valid[..., 0].sum().clamp(min=1.0)
+            l2_opt = ((traj.detach() - logged).norm(dim=-1) * valid[..., 0]).sum() / steps
+            l2_ref = ((ref_in.detach() - logged).norm(dim=-1) * valid[..., 0]).sum() / steps
+            grads = (None, None, None, None)
+            if with_grad:
+                grads = torch.autograd.grad(imi, [ref_in, corr_in, log_q, log_r], allow_unused=True)
+        g_ref, g_corr, g_q, g_r = (torch.zeros(()) if g is None else g for g in grads)
+        surrogate = imi.detach().to(stage1_total.dtype)
+        if with_grad:
+            if not s2.detach_reference:
+                surrogate = surrogate + (g_ref.to(ref.dtype) * ref).sum()
+            if not s2.detach_corridor:
+                surrogate = surrogate + (g_corr.to(corr.dtype) * corr).sum()
+            if not s2.detach_weights:
+                if self.qp.log_q.requires_grad:
+                    surrogate = surrogate + (g_q.to(self.qp.log_q.dtype) * self.qp.log_q).sum()
+                if self.qp.log_r.requires_grad:
+                    surrogate = surrogate + (g_r.to(self.qp.log_r.dtype) * self.qp.log_r).sum()
+            # the surrogate's value must stay L_imi: subtract the (detached) value of the added terms
+            surrogate = surrogate - (surrogate.detach() - imi.detach().to(surrogate.dtype))
+        terms["imi"] = imi.detach().to(stage1_total.dtype)
+        terms["l2"] = l2_opt.to(stage1_total.dtype)
+        terms["l2_reference"] = l2_ref.to(stage1_total.dtype)
+        terms["imi_surrogate"] = surrogate
+        terms["stage1_total"] = stage1_total
+        terms["total"] = stage1_total + s2.imi_weight * surrogate
+        counts = {
+            "qp_solved": (status == Status.SOLVED).sum(),
+            "qp_slack": (status == Status.SOLVED_WITH_SLACK).sum(),
+            "qp_failed": (status >= Status.FAILED).sum(),
+            "qp_fallback": use_ref.sum(),
+        }
+        terms.update({k: v.to(stage1_total.dtype) for k, v in counts.items()})
+        if with_grad:
+            used = torch.tensor(self.qp.config.tracked_states, dtype=torch.bool)
+            gw = torch.cat([g_q.reshape(-1)[used] if g_q.numel() == 4 else g_q.reshape(-1), g_r.reshape(-1)])
+            terms["grad_weights"] = torch.linalg.vector_norm(gw.to(torch.float64))
+            terms["grad_corridor"] = torch.linalg.vector_norm(g_corr.to(torch.float64))
+            terms["grad_trajectory"] = torch.linalg.vector_norm(g_ref.to(torch.float64))
+        return terms
+
+    def _step(self, batch: FeatureBatch, prefix: str) -> torch.Tensor:
+        training = prefix == "train"
+        terms = self.stage2_terms(batch, with_grad=training)
+        b = batch.num_samples
+        self.log(
+            f"{prefix}/loss", terms["total"].detach(), prog_bar=True, batch_size=b, sync_dist=not training
+        )
+        logs = {}
+        for k, v in terms.items():
+            if k in ("total", "imi_surrogate"):
+                continue
+            if k.startswith("qp_"):
+                logs[f"{prefix}/{k}"] = v.detach().float()
+            elif k.startswith("grad_"):
+                logs[f"grad/{k[5:]}"] = v.detach().float()
+            else:
+                logs[f"{prefix}/{k}"] = v.detach()
+        self.log_dict(logs, batch_size=b, sync_dist=not training, prog_bar=False)
+        if training:
+            row = {name: float(terms[f"grad_{name}"]) for name in GRAD_NAMES}
+            row["step"] = float(self.global_step)
+            row["epoch"] = float(self.current_epoch)
+            self._epoch_grads.append(row)
+            self.grad_history.append(row)
+        return terms["total"]
+
+    def on_train_epoch_end(self) -> None:
+        if not self._epoch_grads:
+            return
+        for name in GRAD_NAMES:
+            values = torch.tensor([r[name] for r in self._epoch_grads], dtype=torch.float64)
+            self.log(f"grad/{name}_mean", float(values.mean()))
+            self.log(f"grad/{name}_var", float(values.var(unbiased=False)))
+        self._epoch_grads = []
+
+    def configure_optimizers(self):
+        s2 = self.stage2_config
+        heads = [p for n, p in self.model.named_parameters() if p.requires_grad]
+        qp_params = [p for p in self.qp.parameters() if p.requires_grad]
+        groups = [{"params": heads, "lr": s2.lr, "weight_decay": s2.weight_decay}]
+        if qp_params:
+            groups.append({"params": qp_params, "lr": s2.qp_lr, "weight_decay": 0.0})
+        opt = torch.optim.AdamW(groups)
+        total = max(int(self.trainer.estimated_stepping_batches), 1) if self._trainer is not None else 1
+        warmup = int(s2.warmup_fraction * total)
+
+        def factor(step: int) -> float:
+            if step < warmup:
+                return (step + 1) / warmup
+            progress = (step - warmup) / max(total - warmup, 1)
+            return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def load_stage2(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Stage2Module:
+    """A trained :class:`Stage2Module` from a checkpoint, in eval mode."""
+    if not Path(path).is_file():
+        raise SourceReadError(path, "checkpoint not found")
+    module = Stage2Module.load_from_checkpoint(str(path), map_location=map_location)
+    module.eval()
+    return module
+
+
+def load_planner_checkpoint(
+    path: str | os.PathLike, map_location: str | torch.device = "cpu"
+) -> Stage1Module | Stage2Module:
+    """A stage-1 or stage-2 checkpoint (told apart by its hyper-parameters), in eval mode."""
+    if not Path(path).is_file():
+        raise SourceReadError(path, "checkpoint not found")
+    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    if "stage2" in ckpt.get("hyper_parameters", {}):
+        return load_stage2(path, map_location)
+    from cordriver.training.stage1 import load_stage1
+
+    return load_stage1(path, map_location)
+
+
+__all__ = [
+    "GRAD_NAMES",
+    "QP_PRESETS",
+    "STAGE2_DEFAULT",
+    "TABLE3_PRESETS",
+    "TABLE3_ROWS",
+    "Stage2Config",
+    "Stage2Module",
+    "load_planner_checkpoint",
+    "load_stage2",
+    "qp_initial_state",
+]
