@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
-from cordriver.cli._runner import add_executor_arguments, close_executor, executor_from_args
+from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError, InputError
 
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
@@ -158,8 +158,6 @@ def run(args) -> int:
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    from tqdm import tqdm
-
     from cordriver.jobs.closedloop import ClosedLoopJob, evaluate_to_parts
     from cordriver.sources import InMemoryScene
 
@@ -168,15 +166,15 @@ def run(args) -> int:
     samples: list[PDMSResult] = []
     timings: dict[str, float] = {}
     simulated = 0.0
-    bar = tqdm(
-        total=len(scenes), desc=f"closedloop {args.planner}", unit="scene", disable=not sys.stderr.isatty()
-    )
+    bar = JobProgress(f"closedloop {args.planner}", quiet=not sys.stderr.isatty())
     failed: dict[str, list[str]] = {}
     resumed = 0
+    done = 0
 
     def progress(report) -> None:
-        nonlocal resumed
-        bar.update(1)
+        nonlocal resumed, done
+        bar(report, done, len(scenes))
+        done += 1
         resumed += report.skipped
         if report.error:  # reported and counted; the other shards go on
             failed.setdefault(report.error, []).append(report.scene_id or report.input.removeprefix("scene:"))
