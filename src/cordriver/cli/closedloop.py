@@ -68,10 +68,10 @@ class CheckpointPlanner:
     def __call__(self):
         from cordriver.errors import SourceReadError
         from cordriver.sim.learned import LearnedPlanner
-        from cordriver.training import load_stage1
+        from cordriver.training import load_planner_checkpoint
 
         try:
-            module = load_stage1(self.path, map_location=self.device)
+            module = load_planner_checkpoint(self.path, map_location=self.device)
         except CordriverError:
             raise
         except Exception as exc:  # noqa: BLE001 - torch / lightning raise many kinds on a bad file
@@ -79,7 +79,12 @@ class CheckpointPlanner:
                 self.path, f"not a readable checkpoint ({type(exc).__name__}: {exc})"
             ) from None
         return LearnedPlanner(
-            module.model, module.feature_config, self.mode, self.device, name=Path(self.path).stem
+            module.model,
+            module.feature_config,
+            self.mode,
+            self.device,
+            name=Path(self.path).stem,
+            layer=getattr(module, "qp", None),
         )
 
 
@@ -93,11 +98,8 @@ def _planner_factory(name: str, mode: str | None, device: str = "cpu"):
         return name
     if Path(name).is_file():
         mode = mode or "reference"
-        if mode not in LEARNED_MODES[:2]:
-            raise InputError(
-                f"--mode {mode}: CorDriver+ corridor refinement (cordriver.corridor.refine) is not in this version; "
-                "use reference or qp"
-            )
+        if mode not in LEARNED_MODES:
+            raise InputError(f"--mode {mode}: choose from {', '.join(LEARNED_MODES)}")
         factory = CheckpointPlanner(name, mode, device)
         factory()  # fail here, with the reason, rather than in every worker
         return factory

@@ -2,7 +2,11 @@
 
 For every keyframe of the data (as ``cordriver eval`` cuts them): the trajectory and, for
 models with a corridor head, the corridor of the logged driving command, in the predictions
-format ``cordriver eval`` reads (docs/metrics.md).
+format ``cordriver eval`` reads (docs/metrics.md). ``--mode``: ``reference`` (the planner's
+trajectory), ``qp`` (CorDriver: the corridor QP in the predicted corridor; a stage-2
+checkpoint's learned Q and R) or ``qp-refined`` (CorDriver+: the corridor first refined by the
+exact MER against the predicted agents and the curbs). The file records the mode, each
+sample's QP status and both corridors.
 """
 
 from __future__ import annotations
@@ -19,11 +23,11 @@ def run(args) -> int:
 
     from cordriver._io import atomic_path
     from cordriver.metrics.predictions import save_predictions
-    from cordriver.training import load_stage1, predict_scenes
+    from cordriver.training import Stage2Module, load_planner_checkpoint, predict_scenes
 
     t0 = time.perf_counter()
     try:
-        module = load_stage1(args.checkpoint, map_location=args.device)
+        module = load_planner_checkpoint(args.checkpoint, map_location=args.device)
         scenes, failed = read_scenes_skipping(args.data, strict=args.strict)
     except CordriverError as exc:
         err(f"error: {exc}")
@@ -31,7 +35,12 @@ def run(args) -> int:
     if not scenes:
         err("error: no readable scene in the data")
         return 1
-    bar = tqdm(unit="sample", desc="predict", file=sys.stderr, disable=args.quiet)
+    layer = None
+    if args.mode != "reference":
+        from cordriver.planning import OFFICIAL, CorridorQP
+
+        layer = module.qp if isinstance(module, Stage2Module) else CorridorQP(OFFICIAL)
+    bar = tqdm(unit="sample", desc=f"predict ({args.mode})", file=sys.stderr, disable=args.quiet)
     try:
         preds = predict_scenes(
             module.model,
@@ -40,21 +49,50 @@ def run(args) -> int:
             batch_size=args.batch_size,
             device=args.device,
             progress=bar.update,
+            mode=args.mode,
+            layer=layer,
         )
     except CordriverError as exc:
         bar.close()
         err(f"error: {exc}")
         return 1
     bar.close()
+    meta = prediction_meta(preds, args.mode, str(args.checkpoint), module)
     with atomic_path(args.output) as tmp:
-        save_predictions(tmp, preds)
+        save_predictions(tmp, preds, meta)
     with_corridor = sum("corridor" in p for p in preds.values())
+    extra = ""
+    if "qp_status" in meta:
+        extra = "; QP " + ", ".join(f"{k} {v}" for k, v in meta["qp_status"].items() if v)
+    if "refine_status" in meta:
+        extra += "; refined steps " + ", ".join(f"{k} {v}" for k, v in meta["refine_status"].items() if v)
     print(
-        f"wrote {len(preds)} predictions ({with_corridor} with a corridor) of {len(scenes)} scenes to "
-        f"{args.output} in {time.perf_counter() - t0:.1f} s; {len(failed)} inputs skipped; model "
-        f"{module.train_config.name} ({module.train_config.model})"
+        f"wrote {len(preds)} predictions ({with_corridor} with a corridor, mode {args.mode}) of {len(scenes)} "
+        f"scenes to {args.output} in {time.perf_counter() - t0:.1f} s; {len(failed)} inputs skipped; model "
+        f"{meta['model']}{extra}"
     )
     return 0
+
+
+def prediction_meta(preds: dict, mode: str, checkpoint: str, module) -> dict:
+    """The ``meta`` object of the predictions file: mode, model, status counts."""
+    import numpy as np
+
+    from cordriver.corridor.refine import RefineStatus
+    from cordriver.planning import Status
+
+    name = f"{module.train_config.name} ({module.train_config.model})"
+    stage2 = getattr(module, "stage2_config", None)
+    if stage2 is not None:
+        name += f" + stage 2 {stage2.name}"
+    meta: dict = {"mode": mode, "checkpoint": checkpoint, "model": name}
+    if mode != "reference":
+        st = np.array([int(p["qp_status"]) for p in preds.values()], np.int64)
+        meta["qp_status"] = {s.name.lower(): int((st == s).sum()) for s in Status}
+    if mode == "qp-refined":
+        rs = np.concatenate([p["refine_status"] for p in preds.values()]) if preds else np.zeros(0)
+        meta["refine_status"] = {s.name.lower(): int((rs == s).sum()) for s in RefineStatus}
+    return meta
 
 
 def register(subparsers) -> None:
@@ -72,6 +110,13 @@ def register(subparsers) -> None:
         help="ScenarioNet files, folders, globs; synthetic:N[:SEED]",
     )
     p.add_argument("-o", "--output", required=True, metavar="JSON", help="predictions file to write (.json)")
+    p.add_argument(
+        "--mode",
+        choices=("reference", "qp", "qp-refined"),
+        default="reference",
+        help="reference: the planner's trajectory; qp: CorDriver (QP in the predicted corridor); "
+        "qp-refined: CorDriver+ (QP in the refined corridor)",
+    )
     p.add_argument("--batch-size", type=int, default=256, help="samples per forward pass")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

@@ -9,6 +9,13 @@ rear axle for nuScenes, metres, radians):
 * ``.json``: ``{"format": "cordriver.predictions", "version": 1, "predictions": {ID:
   {"trajectory": [[x, y] x 6], "yaw": [6 values] (optional), "corridor": [[5 values] x 6]
   (optional)}}}``; a bare ``{ID: {...}}`` mapping is accepted too.
+
+Optional entries written by ``cordriver predict --mode qp | qp-refined`` (read back, ignored by
+the metrics): ``reference`` ``(6, 2)`` (the planner's trajectory before the QP),
+``corridor_refined`` ``(6, 5)`` (the CorDriver+ corridor the QP was solved in; ``corridor``
+stays the predicted one), ``refine_status`` ``(6,)`` (:class:`cordriver.corridor.RefineStatus`)
+and ``qp_status`` (a scalar :class:`cordriver.planning.Status`). A JSON file may carry a
+top-level ``"meta"`` object (``mode``, the checkpoint, status counts): :func:`load_predictions_meta`.
 """
 
 from __future__ import annotations
@@ -24,6 +31,15 @@ from cordriver.metrics.batch import NUM_STEPS
 
 PREDICTIONS_FORMAT = "cordriver.predictions"
 PREDICTIONS_VERSION = 1
+ENTRY_SHAPES: dict[str, tuple[int, ...]] = {
+    "trajectory": (NUM_STEPS, 2),
+    "yaw": (NUM_STEPS,),
+    "corridor": (NUM_STEPS, 5),
+    "reference": (NUM_STEPS, 2),
+    "corridor_refined": (NUM_STEPS, 5),
+    "refine_status": (NUM_STEPS,),
+    "qp_status": (),
+}
 
 
 def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
@@ -44,7 +60,7 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
                         path, f"expected arrays sample_id and trajectory, found {sorted(z.files)}"
                     )
                 ids = [str(s) for s in z["sample_id"]]
-                arrays = {k: z[k] for k in ("trajectory", "yaw", "corridor") if k in z.files}
+                arrays = {k: z[k] for k in ENTRY_SHAPES if k in z.files}
             for k, a in arrays.items():
                 if len(a) != len(ids):
                     raise SourceReadError(path, f"{k} has {len(a)} rows for {len(ids)} sample ids")
@@ -64,27 +80,56 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
                 if not isinstance(entry, dict) or "trajectory" not in entry:
                     raise SourceReadError(path, f"sample {sid}: expected an object with 'trajectory'")
                 out[str(sid)] = {
-                    k: np.asarray(entry[k], np.float64)
-                    for k in ("trajectory", "yaw", "corridor")
-                    if entry.get(k) is not None
+                    k: np.asarray(entry[k], np.float64) for k in ENTRY_SHAPES if entry.get(k) is not None
                 }
     except (OSError, ValueError) as exc:
         if isinstance(exc, SourceReadError):
             raise
         raise SourceReadError(path, f"cannot read predictions ({exc})") from None
-    shapes = {"trajectory": (NUM_STEPS, 2), "yaw": (NUM_STEPS,), "corridor": (NUM_STEPS, 5)}
     for sid, entry in out.items():
         for k, a in entry.items():
-            if a.shape != shapes[k]:
-                raise SourceReadError(path, f"sample {sid}: {k} has shape {a.shape}, expected {shapes[k]}")
+            if a.shape != ENTRY_SHAPES[k]:
+                raise SourceReadError(
+                    path, f"sample {sid}: {k} has shape {a.shape}, expected {ENTRY_SHAPES[k]}"
+                )
     return out
 
 
-def save_predictions(path: str | os.PathLike, predictions: dict[str, dict[str, np.ndarray]]) -> None:
-    """Write predictions in the JSON format :func:`load_predictions` reads."""
+def load_predictions_meta(path: str | os.PathLike) -> dict:
+    """The top-level ``"meta"`` object of a JSON predictions file (``{}`` when absent or for ``.npz``).
+
+    Raises:
+        SourceReadError: missing or unreadable file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SourceReadError(path, "file not found")
+    if path.suffix == ".npz":
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise SourceReadError(path, f"cannot read predictions ({exc})") from None
+    meta = data.get("meta", {}) if isinstance(data, dict) and "predictions" in data else {}
+    return dict(meta) if isinstance(meta, dict) else {}
+
+
+def save_predictions(
+    path: str | os.PathLike, predictions: dict[str, dict[str, np.ndarray]], meta: dict | None = None
+) -> None:
+    """Write predictions in the JSON format :func:`load_predictions` reads (``meta``: a JSON-able dict)."""
     body = {sid: {k: np.asarray(v).tolist() for k, v in entry.items()} for sid, entry in predictions.items()}
     doc = {"format": PREDICTIONS_FORMAT, "version": PREDICTIONS_VERSION, "predictions": body}
+    if meta:
+        doc["meta"] = meta
     Path(path).write_text(json.dumps(doc))
 
 
-__all__ = ["PREDICTIONS_FORMAT", "PREDICTIONS_VERSION", "load_predictions", "save_predictions"]
+__all__ = [
+    "ENTRY_SHAPES",
+    "PREDICTIONS_FORMAT",
+    "PREDICTIONS_VERSION",
+    "load_predictions",
+    "load_predictions_meta",
+    "save_predictions",
+]

@@ -10,8 +10,9 @@ driving command is taken:
 * ``mode="qp"``: that trajectory refined by :class:`~cordriver.planning.CorridorQP` (the
   official preset with the scene's vehicle) under the predicted corridor; the plan carries
   the QP's controls (``tracker="plan-controls"`` applies them);
-* ``mode="qp-refined"`` (CorDriver+: the corridor refined before the QP) needs the corridor
-  refinement module, which this version does not have.
+* ``mode="qp-refined"`` (CorDriver+): as ``qp``, in the predicted corridor refined per step by
+  the exact MER against the predicted agent boxes (most likely motion mode) and the curb points
+  (:func:`cordriver.model.inference.refine_output`); the plan carries the refined corridor.
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ class LearnedPlanner:
     Args:
         model: a :class:`cordriver.model.planner.Planner` (or anything with the same output).
         feature_config: the :class:`~cordriver.model.config.FeatureConfig` it was trained on.
-        mode: ``"reference"`` or ``"qp"``.
+        mode: ``"reference"``, ``"qp"`` or ``"qp-refined"``.
+        layer: the :class:`~cordriver.planning.CorridorQP` config source for the qp modes (a
+            stage-2 module's learned one); its Q and R are used with each scene's vehicle.
         device: where the model runs.
         name: the planner's name in reports.
     """
@@ -49,26 +52,27 @@ class LearnedPlanner:
         mode: str = "reference",
         device: str = "cpu",
         name: str = "learned",
+        layer=None,
     ) -> None:
         if mode not in LEARNED_MODES:
             raise InputError(f"LearnedPlanner: mode must be one of {LEARNED_MODES}, got {mode!r}")
-        if mode == "qp-refined":
-            raise InputError(
-                "LearnedPlanner: mode 'qp-refined' (CorDriver+ corridor refinement) needs cordriver.corridor.refine, "
-                "which this version does not have; use 'reference' or 'qp'"
-            )
         self.model = model.to(device).eval()
         self.feature_config = feature_config
         self.mode = mode
         self.device = device
         self.name = f"{name}:{mode}"
         self._layers: dict = {}
+        self._base_layer = layer
 
     def _layer(self, vehicle):
         from cordriver.planning import OFFICIAL, CorridorQP
 
         if vehicle not in self._layers:
-            self._layers[vehicle] = CorridorQP(dataclasses.replace(OFFICIAL, vehicle=vehicle))
+            base = self._base_layer.config if self._base_layer is not None else OFFICIAL
+            layer = CorridorQP(dataclasses.replace(base, vehicle=vehicle))
+            if self._base_layer is not None:
+                layer.load_state_dict(self._base_layer.state_dict())
+            self._layers[vehicle] = layer
         return self._layers[vehicle]
 
     @torch.no_grad()
@@ -92,7 +96,13 @@ class LearnedPlanner:
         if self.mode == "reference":
             return plans
         if corridor is None:
-            raise InputError(f"LearnedPlanner: mode 'qp' needs a model with a corridor head ({self.name})")
+            raise InputError(
+                f"LearnedPlanner: mode {self.mode!r} needs a model with a corridor head ({self.name})"
+            )
+        if self.mode == "qp-refined":
+            from cordriver.model.inference import refine_output
+
+            corridor = refine_output(out, batch).corridor
         by_vehicle: dict = {}
         for i, inp in enumerate(inputs):
             by_vehicle.setdefault(inp.world.vehicle, []).append(i)

@@ -4,6 +4,12 @@ For every sample (every keyframe where the ego is valid, as ``cordriver eval`` c
 trajectory and, when the model has a corridor head, the corridor of the **logged** driving
 command, in the sample's ego frame: ``trajectory (6, 2)`` and ``corridor (6, 5)``
 ``[cx, cy, yaw, length, width]`` (:mod:`cordriver.metrics.predictions`).
+
+``mode`` (:data:`cordriver.model.inference.INFERENCE_MODES`): ``reference`` (the planner's
+trajectory), ``qp`` (CorDriver: the corridor QP in the predicted corridor) or ``qp-refined``
+(CorDriver+: the QP in the corridor refined against the predicted agents and the curbs). The qp
+modes add ``reference``, ``qp_status`` and, for ``qp-refined``, ``corridor_refined`` and
+``refine_status`` to each entry; ``corridor`` is always the predicted corridor.
 """
 
 from __future__ import annotations
@@ -16,27 +22,47 @@ import torch
 from torch import nn
 
 from cordriver.corridor.losses import params_to_corridor
+from cordriver.errors import InputError
 from cordriver.model.config import FeatureConfig
 from cordriver.model.data import samples_of
 from cordriver.model.features import FeatureBatch, build_features
+from cordriver.model.inference import INFERENCE_MODES, ModePrediction, plan_in_mode
 from cordriver.scene import Scene
 
 logger = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def predict_batch(model: nn.Module, batch: FeatureBatch) -> dict[str, dict[str, np.ndarray]]:
-    """``{sample_id: {"trajectory": (N, 2), "corridor"?: (N, 5)}}`` for one batch (model in eval mode)."""
+def predict_batch(
+    model: nn.Module, batch: FeatureBatch, mode: str = "reference", layer=None
+) -> dict[str, dict[str, np.ndarray]]:
+    """``{sample_id: {"trajectory": (N, 2), "corridor"?: (N, 5), ...}}`` for one batch (model in eval mode).
+
+    Args:
+        model: the planner. batch: its features.
+        mode: ``reference``, ``qp`` or ``qp-refined`` (see the module docstring).
+        layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes.
+    """
     out = model(batch)
-    plan = out.plan_for(batch.command).double().cpu().numpy()
-    corridor = None
-    if out.corridor is not None:
-        corridor = params_to_corridor(out.corridor_for(batch.command)).double().cpu().numpy()
+    if mode == "reference" and layer is None:
+        plan = out.plan_for(batch.command).double().cpu().numpy()
+        corridor = None
+        if out.corridor is not None:
+            corridor = params_to_corridor(out.corridor_for(batch.command)).double().cpu().numpy()
+        pred = ModePrediction(mode, plan, plan, corridor)
+    else:
+        pred = plan_in_mode(out, batch, mode, layer)
     preds = {}
     for i, sid in enumerate(batch.sample_id):
-        entry = {"trajectory": plan[i]}
-        if corridor is not None:
-            entry["corridor"] = corridor[i]
+        entry = {"trajectory": pred.trajectory[i]}
+        if pred.corridor is not None:
+            entry["corridor"] = pred.corridor[i]
+        if pred.qp_status is not None:
+            entry["reference"] = pred.reference[i]
+            entry["qp_status"] = np.asarray(pred.qp_status[i])
+        if pred.corridor_refined is not None:
+            entry["corridor_refined"] = pred.corridor_refined[i]
+            entry["refine_status"] = pred.refine_status[i].astype(np.int64)
         preds[sid] = entry
     return preds
 
@@ -49,6 +75,8 @@ def predict_scenes(
     batch_size: int = 256,
     device: str | torch.device = "cpu",
     progress: Callable[[int], None] | None = None,
+    mode: str = "reference",
+    layer=None,
 ) -> dict[str, dict[str, np.ndarray]]:
     """Predictions for every sample of ``scenes`` (features built in memory, no cache).
 
@@ -59,14 +87,26 @@ def predict_scenes(
         batch_size: samples per forward pass.
         device: where the model runs.
         progress: called with the number of samples done after each batch.
+        mode: ``reference``, ``qp`` or ``qp-refined``.
+        layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes (a new
+            ``CorridorQP(OFFICIAL)`` when None).
+
+    Raises:
+        InputError: unknown mode, or a qp mode for a model without a corridor head.
     """
+    if mode not in INFERENCE_MODES:
+        raise InputError(f"mode must be one of {INFERENCE_MODES}, got {mode!r}")
+    if mode != "reference" and layer is None:
+        from cordriver.planning import OFFICIAL, CorridorQP
+
+        layer = CorridorQP(OFFICIAL)
     model = model.to(device).eval()
     preds: dict[str, dict[str, np.ndarray]] = {}
     pending = []
 
     def flush() -> None:
         batch = build_features(pending, feature_config).to(device)
-        preds.update(predict_batch(model, batch))
+        preds.update(predict_batch(model, batch, mode, layer))
         if progress:
             progress(len(pending))
         pending.clear()

@@ -1,0 +1,131 @@
+"""Inference modes (reference, qp, qp-refined): the library function and ``cordriver predict --mode``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import pytorch_lightning as pl
+import torch
+
+from cordriver.cli.main import main
+from cordriver.corridor.refine import RefineStatus, refine_corridors
+from cordriver.errors import InputError
+from cordriver.metrics.predictions import load_predictions, load_predictions_meta
+from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M0, TRAIN_M2
+from cordriver.model.features import build_features
+from cordriver.model.inference import plan_in_mode, predicted_agent_boxes
+from cordriver.planning import OFFICIAL, CorridorQP
+from cordriver.scene import iter_samples
+from cordriver.sources.synthetic import generate_scene
+from cordriver.training import Stage1Module
+from cordriver.training.stage2 import TABLE3_PRESETS, Stage2Module
+
+
+@pytest.fixture(scope="module")
+def batch():
+    samples = [s for s in iter_samples(generate_scene(5), FEATURES_TINY.sample_config()) if s.has_full_future]
+    return build_features(samples[:5], FEATURES_TINY)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY).model.eval()
+
+
+def test_modes(model, batch):
+    layer = CorridorQP(OFFICIAL)
+    with torch.no_grad():
+        out = model(batch)
+    ref = plan_in_mode(out, batch, "reference")
+    np.testing.assert_array_equal(ref.trajectory, out.plan_for(batch.command).double().numpy())
+    assert ref.qp_status is None and ref.corridor_refined is None
+
+    qp = plan_in_mode(out, batch, "qp", layer)
+    assert qp.qp_status.shape == (batch.num_samples,) and qp.corridor_refined is None
+    x0 = torch.stack([torch.zeros(5, dtype=torch.float64)] * 3 + [batch.ego_status[:, 0].double()], -1)
+    u_prev = torch.stack(
+        [batch.ego_status[:, 1].double().clamp(-4, 4), torch.zeros(5, dtype=torch.float64)], -1
+    )
+    direct = layer(x0, torch.from_numpy(qp.reference), torch.from_numpy(qp.corridor), u_prev=u_prev)
+    np.testing.assert_allclose(qp.trajectory, direct.trajectory.detach().numpy(), atol=1e-9)
+    np.testing.assert_array_equal(qp.qp_status, direct.info.status.numpy())
+
+    refined = plan_in_mode(out, batch, "qp-refined", layer)
+    boxes, valid = predicted_agent_boxes(out, batch)
+    expected = refine_corridors(
+        refined.corridor, batch.curb_points.double().numpy(), batch.curb_valid.numpy(), boxes, valid
+    )
+    np.testing.assert_array_equal(refined.corridor_refined, expected.corridor)
+    np.testing.assert_array_equal(refined.refine_status, expected.status)
+    shrunk = refined.refine_status == RefineStatus.REFINED
+    area = refined.corridor[..., 3] * refined.corridor[..., 4]
+    new_area = refined.corridor_refined[..., 3] * refined.corridor_refined[..., 4]
+    assert (new_area[shrunk] <= area[shrunk] + 1e-9).all()
+    with pytest.raises(InputError, match="mode must be"):
+        plan_in_mode(out, batch, "oracle", layer)
+    with pytest.raises(InputError, match="CorridorQP layer"):
+        plan_in_mode(out, batch, "qp")
+
+
+def test_qp_mode_needs_a_corridor_head(batch):
+    m0 = Stage1Module.create(TRAIN_M0, PLANNER_TINY, FEATURES_TINY).model.eval()
+    with torch.no_grad():
+        out = m0(batch)
+    with pytest.raises(InputError, match="corridor head"):
+        plan_in_mode(out, batch, "qp", CorridorQP(OFFICIAL))
+
+
+def save_checkpoint(module, path):
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": pl.__version__,
+        },
+        path,
+    )
+
+
+def test_predict_cli_modes_and_eval(tmp_path, capsys):
+    s1 = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
+    s2 = Stage2Module.from_stage1(s1, TABLE3_PRESETS["T3-1"])
+    with torch.no_grad():
+        s2.qp.log_r.add_(0.5)  # a "learned" R that the predictions must use
+    ckpt = tmp_path / "s2.ckpt"
+    save_checkpoint(s2, ckpt)
+    data = ["--data", "synthetic:1:7"]
+    for mode in ("reference", "qp", "qp-refined"):
+        path = tmp_path / f"{mode}.json"
+        assert main(["predict", str(ckpt), *data, "--mode", mode, "-o", str(path), "-q"]) == 0
+        preds = load_predictions(path)
+        meta = load_predictions_meta(path)
+        assert meta["mode"] == mode and "T3-1" in meta["model"]
+        entry = next(iter(preds.values()))
+        assert entry["corridor"].shape == (6, 5)
+        if mode == "reference":
+            assert "qp_status" not in entry and "qp_status" not in meta
+        else:
+            assert entry["reference"].shape == (6, 2) and entry["qp_status"].shape == ()
+            assert sum(meta["qp_status"].values()) == len(preds)
+        if mode == "qp-refined":
+            assert entry["corridor_refined"].shape == (6, 5) and entry["refine_status"].shape == (6,)
+            assert sum(meta["refine_status"].values()) == 6 * len(preds)
+        rc = main(
+            [
+                "eval",
+                str(path),
+                *data,
+                "--protocol",
+                "exact",
+                "--bootstrap",
+                "10",
+                "-o",
+                str(tmp_path / "e.json"),
+            ]
+        )
+        assert rc == 0
+        assert json.loads((tmp_path / "e.json").read_text())["missing_predictions"] == 0
+    out = capsys.readouterr().out
+    assert "mode qp-refined" in out and "refined steps" in out
