@@ -129,3 +129,40 @@ def test_predict_cli_modes_and_eval(tmp_path, capsys):
         assert json.loads((tmp_path / "e.json").read_text())["missing_predictions"] == 0
     out = capsys.readouterr().out
     assert "mode qp-refined" in out and "refined steps" in out
+
+
+def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
+    """The smallest table2 run: trains M0, M1, M2 and stage 2, evaluates four rows; a rerun reuses the runs."""
+    out = tmp_path / "report"
+    args = [
+        "experiment",
+        "table2",
+        "--quick",
+        "--data",
+        "synthetic:3",
+        "--max-epochs",
+        "1",
+        "--limit-train-batches",
+        "1",
+        "--bootstrap",
+        "10",
+        "--protocol",
+        "exact",
+        "-o",
+        str(out),
+    ]
+    assert main(args) == 0
+    doc = json.loads((out / "table2.json").read_text())
+    assert [r["key"] for r in doc["rows"]] == ["M0", "M1", "M2", "M3"]
+    assert (
+        doc["rows"][3]["mode"] == "qp"
+        and sum(doc["rows"][3]["qp_status"].values()) == doc["num_test_samples"]
+    )
+    assert set(doc["split"]["test"]).isdisjoint(doc["split"]["train"])
+    md = (out / "table2.md").read_text()
+    assert all(f"\n| {k} |" in md for k in ("M0", "M1", "M2", "M3")) and "Protocol `exact`" in md
+    assert (out / "figures" / "table2_metrics.png").is_file()
+    capsys.readouterr()
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "reuse M0" in printed and "train M0" not in printed

@@ -1,0 +1,128 @@
+"""``cordriver experiment table1|table2|table3 --data INPUT... -o report/ [--quick]``: the paper's tables.
+
+Trains what the table needs (stage-1 presets, stage 2 from ``M2``; checkpoints and feature
+caches under ``report/`` are reused by later tables), predicts on the test scenes of a seeded
+scene-level split, evaluates under each protocol (``cordriver``: the paper's numbers, and
+``exact``) with bootstrap intervals, and writes ``report/<table>.md`` (the paper's layout),
+``report/<table>.json`` and figures in ``report/figures/``. ``--quick`` is a tiny budget (a
+few minutes on 2 cores) that runs a table end to end; its numbers say nothing about the method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
+from cordriver.errors import CordriverError
+
+
+def run(args) -> int:
+    import torch
+
+    from cordriver import viz_experiments
+    from cordriver._io import atomic_write_text
+    from cordriver.experiments import BUDGET_DEFAULT, BUDGET_QUICK, Experiment, report_markdown, run_table
+
+    t0 = time.perf_counter()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    budget = BUDGET_QUICK if args.quick else BUDGET_DEFAULT
+    overrides = {
+        k: v
+        for k, v in {
+            "size": args.size,
+            "features": args.features,
+            "max_epochs": args.max_epochs,
+            "stage2_epochs": args.stage2_epochs,
+            "batch_size": args.batch_size,
+            "limit_train_batches": args.limit_train_batches,
+            "seed": args.seed,
+            "num_bootstrap": args.bootstrap,
+            "protocols": tuple(args.protocol) if args.protocol else None,
+        }.items()
+        if v is not None
+    }
+    data = args.data or (["synthetic:10"] if args.quick else ["synthetic:40"])
+    out = Path(args.output_dir)
+    try:
+        budget = dataclasses.replace(budget, **overrides)
+        scenes, skipped = read_scenes_skipping(data, strict=args.strict)
+        experiment = Experiment(
+            scenes, out, budget, data_label=data, progress=lambda m: print(f"  {m}", flush=True)
+        )
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    out.mkdir(parents=True, exist_ok=True)
+    print(
+        f"{args.table}: {len(scenes)} scenes ({len(skipped)} inputs skipped), split "
+        f"{len(experiment.split['train'])} / {len(experiment.split.get('val', []))} / "
+        f"{len(experiment.split['test'])} scenes, budget {'quick' if args.quick else 'default'}",
+        flush=True,
+    )
+    try:
+        result = run_table(args.table, experiment)
+    except CordriverError as exc:
+        err(f"error: {exc}")
+        return 1
+    md = report_markdown(result)
+    md_path = atomic_write_text(out / f"{args.table}.md", md)
+    json_path = atomic_write_text(out / f"{args.table}.json", json.dumps(result.to_dict(), indent=1))
+    figures = out / "figures"
+    made = [viz_experiments.metric_bars(result, budget.protocols[0], figures / f"{args.table}_metrics.png")]
+    qp_row = next((r.key for r in result.rows if r.mode != "reference"), None)
+    if qp_row is not None:
+        made.append(
+            viz_experiments.corridor_samples(
+                result,
+                experiment.test_samples,
+                experiment.test_scenes,
+                qp_row,
+                figures / f"{args.table}_corridors.png",
+            )
+        )
+    if args.table == "table3":
+        made.append(viz_experiments.gradient_curves(result, figures / "table3_gradients.png"))
+    print(md)
+    print(
+        f"wrote {md_path}, {json_path} and {len([m for m in made if m])} figures in {figures} "
+        f"in {time.perf_counter() - t0:.0f} s"
+    )
+    sys.stdout.flush()
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "experiment",
+        help="the paper's tables: train, predict, evaluate, tabulate (table1, table2, table3)",
+        description=__doc__.split("\n\n")[1],
+    )
+    p.add_argument("table", choices=("table1", "table2", "table3"))
+    p.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="INPUT",
+        help="ScenarioNet files, folders, globs; synthetic:N[:SEED] (default synthetic:40, quick synthetic:10)",
+    )
+    p.add_argument("-o", "--output-dir", default="report", help="report folder (runs and caches are reused)")
+    p.add_argument("--quick", action="store_true", help="tiny budget: end to end in a few minutes on 2 cores")
+    p.add_argument("--size", default=None, help="planner size preset (tiny, cpu, gpu)")
+    p.add_argument("--features", default=None, help="feature preset (tiny, default, ...)")
+    p.add_argument("--max-epochs", type=int, default=None, help="stage-1 epochs")
+    p.add_argument("--stage2-epochs", type=int, default=None, help="stage-2 epochs")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the intervals")
+    p.add_argument(
+        "--protocol", action="append", default=None, help="protocol(s) (default cordriver and exact)"
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0: torch's default)")
+    add_strict_argument(p)
+    p.set_defaults(func=run)
