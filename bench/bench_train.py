@@ -8,7 +8,7 @@ resident memory of this process is read at the end (it includes the feature buil
 
 Usage::
 
-    python bench/bench_train.py [--repeats 20] [--batch 64]
+    python bench/bench_train.py [--repeats 20] [--batch 64] [--threads 2,1]
 """
 
 from __future__ import annotations
@@ -43,9 +43,10 @@ def load_batches(batch_size: int, data_dir: str):
 
 def time_steps(model, batch, train_config, repeats: int, warmup: int = 3) -> np.ndarray:
     from cordriver.model.losses import stage1_losses
+    from cordriver.training.stage1 import adamw
 
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt = adamw(model.parameters(), train_config)  # the optimizer Stage1Module trains with
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
@@ -56,6 +57,19 @@ def time_steps(model, batch, train_config, repeats: int, warmup: int = 3) -> np.
         if i >= warmup:
             times.append(time.perf_counter() - t0)
     return np.asarray(times)
+
+
+def step_flops(model, batch, train_config) -> float:
+    """FLOPs of one training step (forward + losses + backward), ``torch.utils.flop_counter``."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from cordriver.model.losses import stage1_losses
+
+    model.train()
+    with FlopCounterMode(display=False) as counter:
+        stage1_losses(model(batch), batch, train_config)["total"].backward()
+    model.zero_grad(set_to_none=True)
+    return float(counter.get_total_flops())
 
 
 def main() -> int:
@@ -94,17 +108,30 @@ def main() -> int:
             f"(max {int(b.map_valid.sum(1).max())})"
         )
     torch.manual_seed(0)
+    f = FEATURES_DEFAULT
+    print(
+        f"# planner cpu default: D {PLANNER_CPU.dim}, {PLANNER_CPU.num_layers} layers, "
+        f"nearest {PLANNER_CPU.max_agents} agents and {PLANNER_CPU.max_polylines} map pieces of "
+        f"{PLANNER_CPU.polyline_points} points, {PLANNER_CPU.polyline_encoder} / {PLANNER_CPU.agent_encoder} encoders"
+    )
     models = {
-        "planner cpu default, M2 losses": (Planner(PLANNER_CPU, FEATURES_DEFAULT.num_agent_steps), TRAIN_M2),
+        "planner cpu default, M2 losses": (
+            Planner(PLANNER_CPU, f.num_agent_steps, num_polyline_points=f.num_polyline_points),
+            TRAIN_M2,
+        ),
         "planner cpu default, M0 losses": (
             Planner(
                 PLANNER_CPU.__class__.from_dict(PLANNER_CPU.to_dict() | {"corridor_head": False}),
-                FEATURES_DEFAULT.num_agent_steps,
+                f.num_agent_steps,
+                num_polyline_points=f.num_polyline_points,
             ),
             TRAIN_M0,
         ),
         "ego-status MLP, M0 losses": (EgoStatusMLP(EgoMLPConfig()), TRAIN_M0),
     }
+    for mname, (model, tc) in models.items():
+        flops = {d: step_flops(model, b, tc) / 1e9 for d, b in batches.items()}
+        print(f"# {mname}: GFLOP per step " + ", ".join(f"{d} {v:.2f}" for d, v in flops.items()))
     print(
         f"{'model':32s} {'params':>8s} {'data':>9s} {'threads':>7s} {'median ms':>10s} {'p10-p90 ms':>15s} {'samples/s':>10s}"
     )

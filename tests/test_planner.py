@@ -27,7 +27,7 @@ from cordriver.model.config import (
 )
 from cordriver.model.features import FeatureBatch, build_features
 from cordriver.model.losses import motion_loss, plan_l1_loss, stage1_losses
-from cordriver.model.planner import CorridorHead, Planner, num_parameters
+from cordriver.model.planner import CorridorHead, EncoderLayer, Planner, num_parameters
 from cordriver.scene import iter_samples
 from cordriver.sources.synthetic import generate_scene
 
@@ -41,7 +41,15 @@ def batch() -> FeatureBatch:
 
 def tiny_planner(**kw) -> Planner:
     torch.manual_seed(0)
-    return Planner(dataclasses.replace(PLANNER_TINY, **kw), FEATURES_TINY.num_agent_steps).eval()
+    return Planner(
+        dataclasses.replace(PLANNER_TINY, **kw),
+        FEATURES_TINY.num_agent_steps,
+        num_polyline_points=FEATURES_TINY.num_polyline_points,
+    ).eval()
+
+
+CHEAP = dict(polyline_encoder="flat", agent_encoder="flat", polyline_points=5, max_agents=3, max_polylines=6)
+"""The CPU preset's switches at tiny size (flat encoders, resampled pieces, slot caps)."""
 
 
 def test_corridor_head_alone_on_any_query():
@@ -92,6 +100,105 @@ def test_empty_slots_do_not_change_the_prediction(batch):
     assert float(b.motion[:, batch.num_agents :].abs().max()) == 0.0
 
 
+@pytest.mark.parametrize("kw", [dict(polyline_encoder="flat", agent_encoder="flat", polyline_points=5)])
+def test_empty_slots_do_not_change_the_cheap_encoders(batch, kw):
+    m = tiny_planner(**kw)
+    wider = dataclasses.replace(
+        batch,
+        **{
+            name: torch.cat([t, torch.zeros(t.shape[0], 4, *t.shape[2:], dtype=t.dtype)], 1)
+            for name, t in batch.tensors().items()
+            if name.startswith("agent_") or name.startswith("map_")
+        },
+    )
+    with torch.no_grad():
+        a, b = m(batch), m(wider)
+    assert torch.allclose(a.plan, b.plan, atol=1e-5)
+    assert torch.allclose(a.motion, b.motion[:, : batch.num_agents], atol=1e-5)
+
+
+def test_slot_caps_equal_cut_features(batch):
+    """max_agents / max_polylines / polyline_points give what the cut features give."""
+    capped = tiny_planner(**CHEAP)
+    uncapped = dataclasses.replace(
+        PLANNER_TINY, **(CHEAP | dict(max_agents=0, max_polylines=0, polyline_points=0))
+    )
+    full = Planner(uncapped, FEATURES_TINY.num_agent_steps, num_polyline_points=5).eval()
+    full.load_state_dict(capped.state_dict())
+    idx = torch.linspace(0, FEATURES_TINY.num_polyline_points - 1, 5).round().long()
+    assert idx[0] == 0 and idx[-1] == FEATURES_TINY.num_polyline_points - 1  # end points kept
+    tensors = {}
+    for name, t in batch.tensors().items():
+        if name.startswith("agent_"):
+            tensors[name] = t[:, :3]
+        elif name.startswith("map_"):
+            tensors[name] = t[:, :6, idx] if name in ("map_points", "map_dir") else t[:, :6]
+    cut = dataclasses.replace(batch, **tensors)
+    with torch.no_grad():
+        a, b = capped(batch), full(cut)
+    assert torch.allclose(a.plan, b.plan, atol=1e-5)
+    assert torch.allclose(a.corridor, b.corridor, atol=1e-5)
+    assert torch.allclose(a.motion[:, :3], b.motion, atol=1e-5)
+    # agents past the cap are not predicted, and the losses do not train them
+    assert a.motion.shape[1] == batch.num_agents
+    assert bool((a.motion_valid[:, :3] == batch.agent_valid[:, :3]).all())
+    assert not bool(a.motion_valid[:, 3:].any()) and float(a.motion[:, 3:].abs().max()) == 0.0
+    far = batch.agent_future.clone()
+    far[:, 3:] += 1000.0  # moving un-predicted agents' targets changes nothing
+    moved = dataclasses.replace(batch, agent_future=far)
+    l1, l2 = stage1_losses(a, batch, TRAIN_M2), stage1_losses(a, moved, TRAIN_M2)
+    assert float(l1["motion_reg"]) == pytest.approx(float(l2["motion_reg"]))
+
+
+def test_encoder_layer_matches_torch_reference():
+    """EncoderLayer = nn.TransformerEncoderLayer(norm_first=True); a query prefix gives its rows."""
+    torch.manual_seed(0)
+    d, heads, ff = 16, 4, 32
+    ours = EncoderLayer(d, heads, ff, 0.0).eval()
+    ref = torch.nn.TransformerEncoderLayer(d, heads, ff, 0.0, batch_first=True, norm_first=True).eval()
+    with torch.no_grad():
+        ref.self_attn.in_proj_weight.copy_(ours.qkv.weight)
+        ref.self_attn.in_proj_bias.copy_(ours.qkv.bias)
+        ref.self_attn.out_proj.weight.copy_(ours.proj.weight)
+        ref.self_attn.out_proj.bias.copy_(ours.proj.bias)
+        ref.linear1.load_state_dict(ours.ff[0].state_dict())
+        ref.linear2.load_state_dict(ours.ff[2].state_dict())
+        ref.norm1.load_state_dict(ours.norm1.state_dict())
+        ref.norm2.load_state_dict(ours.norm2.state_dict())
+    x = torch.randn(3, 9, d)
+    valid = torch.rand(3, 9) > 0.4
+    valid[:, 0] = True
+    with torch.no_grad():
+        want = ref(x, src_key_padding_mask=~valid)
+        got = ours(x, valid)
+        prefix = ours(x, valid, num_queries=4)
+    assert torch.allclose(got[valid], want[valid], atol=1e-5)  # padded rows differ (unused)
+    assert torch.allclose(prefix, got[:, :4], atol=1e-5)
+
+
+def test_constant_velocity_prior(batch):
+    m = tiny_planner(plan_prior="constant_velocity", ego_dropout=0.5)
+    with torch.no_grad():
+        m.plan_head.net[-1].weight.zero_()
+        m.plan_head.net[-1].bias.zero_()
+    t = 0.5 * torch.arange(1, 7)
+    v = batch.ego_status[:, 0]
+    plan = m(batch).plan.detach()  # eval: the speed is seen, a zero residual is constant velocity
+    assert torch.allclose(plan[..., 0], (v[:, None] * t)[:, None].expand(-1, 3, -1), atol=1e-5)
+    assert float(plan[..., 1].abs().max()) == 0.0
+    m.train()
+    torch.manual_seed(0)
+    plan = m(batch).plan.detach()  # training: a hidden speed gives a zero prior
+    x3 = plan[:, 0, -1, 0]
+    seen, hidden = (x3 - 3.0 * v).abs() < 1e-4, x3.abs() < 1e-6
+    assert bool((seen | hidden).all()) and bool(hidden.any()) and bool(seen.any())
+    mlp_model = EgoStatusMLP(EgoMLPConfig(hidden_dim=16, plan_prior="constant_velocity")).eval()
+    with torch.no_grad():
+        mlp_model.plan.weight.zero_()
+        mlp_model.plan.bias.zero_()
+    assert torch.allclose(mlp_model(batch).plan[:, 2, :, 0], v[:, None] * t, atol=1e-5)
+
+
 def test_agent_order_does_not_matter(batch):
     m = tiny_planner()
     k = int(batch.agent_valid.sum(1).min())
@@ -126,6 +233,21 @@ def test_sizes_of_the_presets():
     assert gpu > 4e6
     with pytest.raises(InputError, match="multiple of num_heads"):
         PlannerConfig(dim=30, num_heads=4)
+    for bad in (
+        dict(plan_prior="cv"),
+        dict(max_agents=-1),
+        dict(polyline_points=1),
+        dict(polyline_encoder="x"),
+    ):
+        with pytest.raises(InputError):
+            PlannerConfig(**bad)
+    flat = Planner(dataclasses.replace(PLANNER_TINY, polyline_encoder="flat"), 5, num_polyline_points=20)
+    with pytest.raises(InputError, match="points per map piece"):
+        flat(
+            build_features(
+                list(iter_samples(generate_scene(3), FEATURES_TINY.sample_config()))[:2], FEATURES_TINY
+            )
+        )
     assert PlannerConfig.from_dict({"preset": "gpu", "dim": 128}).num_layers == PLANNER_GPU.num_layers
 
 

@@ -184,14 +184,23 @@ def max_penetration(
         )
     if pts.shape[2] == 0:
         return rect5.new_zeros(b, n)
-    depth = rect_penetration_depth(pts, rect5)  # (B, N, P)
+    if point_valid is not None and point_valid.shape != pts.shape[:-1]:
+        raise InputError(
+            f"max_penetration: point_valid {tuple(point_valid.shape)} does not match points {tuple(pts.shape[:-1])}"
+        )
+    # The max passes its gradient to the deepest point only: find it without autograd over
+    # all P points, then recompute that one depth with autograd (same value and gradient,
+    # far less memory and backward work than a differentiable (B, N, P) depth tensor).
+    with torch.no_grad():
+        depth = rect_penetration_depth(pts, rect5.detach())  # (B, N, P)
+        if point_valid is not None:
+            depth = torch.where(point_valid.bool(), depth, torch.zeros_like(depth))
+        best = depth.max(-1).indices  # (B, N)
+    deepest = pts.gather(2, best[..., None, None].expand(b, n, 1, 2))  # (B, N, 1, 2)
+    out = rect_penetration_depth(deepest, rect5)[..., 0]
     if point_valid is not None:
-        if point_valid.shape != depth.shape:
-            raise InputError(
-                f"max_penetration: point_valid {tuple(point_valid.shape)} does not match points {tuple(depth.shape)}"
-            )
-        depth = torch.where(point_valid.bool(), depth, torch.zeros_like(depth))
-    return depth.max(-1).values
+        out = out * point_valid.gather(2, best[..., None])[..., 0].to(out.dtype)
+    return out
 
 
 def map_safety_loss(

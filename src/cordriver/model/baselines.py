@@ -18,6 +18,7 @@ from torch import nn
 from cordriver.model.config import CorridorHeadConfig, EgoMLPConfig
 from cordriver.model.features import FeatureBatch
 from cordriver.model.planner import NUM_COMMANDS, NUM_EGO_STATUS, CorridorHead, PlannerOutput, mlp
+from cordriver.scene import KEYFRAME_INTERVAL_S
 
 
 class EgoStatusMLP(nn.Module):
@@ -42,16 +43,26 @@ class EgoStatusMLP(nn.Module):
             if config.corridor_head
             else None
         )
+        self.register_buffer("status_scale", torch.tensor(config.ego_status_scale), persistent=False)
+        times = KEYFRAME_INTERVAL_S * torch.arange(1, config.num_future + 1, dtype=torch.float32)
+        self.register_buffer("prior_times", times, persistent=False)
 
     def forward(self, batch: FeatureBatch) -> PlannerOutput:
         dtype = self.plan.weight.dtype
-        parts = [batch.ego_status.to(dtype), F.one_hot(batch.command.long(), NUM_COMMANDS).to(dtype)]
+        status = batch.ego_status.to(dtype)
+        parts = [
+            status * self.status_scale.to(dtype),
+            F.one_hot(batch.command.long(), NUM_COMMANDS).to(dtype),
+        ]
         if self.num_ego_history:
             hist = batch.ego_history[:, -self.num_ego_history :].to(dtype)
             parts.append((hist * batch.ego_history_valid[:, -self.num_ego_history :, None]).flatten(1))
         h = self.act(self.body(torch.cat(parts, -1)))
         n = self.config.num_future
-        plan = self.plan(h).view(-1, NUM_COMMANDS, n, 2).cumsum(2)
+        plan = (self.plan(h).view(-1, NUM_COMMANDS, n, 2) * self.config.plan_scale_m).cumsum(2)
+        if self.config.plan_prior == "constant_velocity":
+            cv = status[:, :1] * self.prior_times.to(dtype)  # (B, N)
+            plan = plan + torch.stack([cv, torch.zeros_like(cv)], -1)[:, None]
         corridor = None if self.corridor_head is None else self.corridor_head(h)
         return PlannerOutput(plan=plan, corridor=corridor)
 

@@ -283,6 +283,10 @@ class CorridorHeadConfig:
                 raise InputError(f"CorridorHeadConfig.{name} must be > 0, got {getattr(self, name)}")
 
 
+PLAN_PRIORS: tuple[str, ...] = ("none", "constant_velocity")
+"""What the plan head adds its output to (:attr:`PlannerConfig.plan_prior`)."""
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Sizes and switches of :class:`~cordriver.model.planner.Planner`.
@@ -292,7 +296,10 @@ class PlannerConfig:
         num_layers, num_heads, ff_mult: transformer encoder depth, heads, feed-forward width
             as a multiple of ``dim``.
         dropout: dropout inside the transformer.
-        head_hidden_dim: hidden width of the plan / corridor / motion MLPs.
+        head_hidden_dim: hidden width of the plan MLP (and of the motion MLPs unless
+            ``motion_hidden_dim``).
+        motion_hidden_dim: hidden width of the motion head's MLPs (they run on every agent,
+            the plan head once per sample); 0: ``head_hidden_dim``.
         num_future: ``N`` planned steps (0.5 s apart).
         num_modes: motion modes per agent.
         ego_dropout: probability of hiding each ego status channel in training (PlanTF's state
@@ -301,6 +308,27 @@ class PlannerConfig:
             corridor heads (the official heads append the ego status).
         corridor_head, motion_head: build those heads.
         input_scale_m: positions are divided by this before the first layers (a length scale).
+        ego_status_scale: ``[speed, accel, yaw rate]`` are multiplied by these before the
+            ego encoder and the heads (to about unit range).
+        plan_scale_m: the plan and motion heads' raw outputs are multiplied by this (metres
+            per 0.5 s step), so that a unit output is a typical displacement.
+        plan_prior: ``"none"``: the plan head predicts the positions (summed per-step
+            displacements); ``"constant_velocity"``: it predicts a residual over the
+            constant-velocity rollout ``(v t, 0)`` of the speed the network sees (the
+            dropped-out one in training, so a hidden speed gives a zero prior).
+        max_agents, max_polylines: encode at most this many agent / map slots (the features
+            are nearest first, so these are the nearest ones); 0: every slot. Agents past
+            ``max_agents`` get no motion prediction (``PlannerOutput.motion_valid``).
+        polyline_points: resample every map piece to this many of its points (evenly
+            spaced indices, end points kept); 0: all of them.
+        update_map_tokens: False: the map tokens are keys and values only (context), the
+            encoder layers update the ego and agent tokens (a query-based encoder; far less
+            work with many map pieces). True: every token is updated (PlanTF).
+        polyline_encoder: ``"pointnet"`` (per-point MLPs and max-pools, VectorNet style) or
+            ``"flat"`` (one MLP on the piece's concatenated points: the points are resampled
+            evenly along the piece, so their order is fixed; far cheaper on a CPU).
+        agent_encoder: ``"temporal"`` (per-step MLP and a max-pool over the observed steps)
+            or ``"flat"`` (one MLP on the concatenated steps and their valid flags).
         corridor: the corridor decoder.
     """
 
@@ -310,6 +338,7 @@ class PlannerConfig:
     ff_mult: int = 2
     dropout: float = 0.0  # dropout costs more than the matmuls on a CPU (random draws)
     head_hidden_dim: int = 256
+    motion_hidden_dim: int = 0
     num_future: int = 6
     num_modes: int = 6
     ego_dropout: float = 0.5  # PlanTF uses 0.75 on nuPlan; 0.5 here (small data, short training)
@@ -317,6 +346,15 @@ class PlannerConfig:
     corridor_head: bool = True
     motion_head: bool = True
     input_scale_m: float = 10.0
+    ego_status_scale: tuple[float, ...] = (0.1, 0.5, 2.0)
+    plan_scale_m: float = 4.0
+    plan_prior: str = "none"
+    max_agents: int = 0
+    max_polylines: int = 0
+    polyline_points: int = 0
+    update_map_tokens: bool = True
+    polyline_encoder: str = "pointnet"
+    agent_encoder: str = "temporal"
     corridor: CorridorHeadConfig = CorridorHeadConfig()
 
     def __post_init__(self) -> None:
@@ -338,8 +376,31 @@ class PlannerConfig:
         for name in ("dropout", "ego_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise InputError(f"PlannerConfig.{name} must be in [0, 1), got {getattr(self, name)}")
-        if not self.input_scale_m > 0:
-            raise InputError(f"PlannerConfig.input_scale_m must be > 0, got {self.input_scale_m}")
+        for name in ("input_scale_m", "plan_scale_m"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"PlannerConfig.{name} must be > 0, got {getattr(self, name)}")
+        if len(self.ego_status_scale) != 3 or not all(np.isfinite(v) for v in self.ego_status_scale):
+            raise InputError(
+                f"PlannerConfig.ego_status_scale: expected 3 finite values, got {self.ego_status_scale}"
+            )
+        object.__setattr__(self, "ego_status_scale", tuple(float(v) for v in self.ego_status_scale))
+        if self.plan_prior not in PLAN_PRIORS:
+            raise InputError(
+                f"PlannerConfig.plan_prior must be one of {PLAN_PRIORS}, got {self.plan_prior!r}"
+            )
+        for name in ("max_agents", "max_polylines", "polyline_points", "motion_hidden_dim"):
+            if int(getattr(self, name)) < 0:
+                raise InputError(f"PlannerConfig.{name} must be >= 0 (0: all), got {getattr(self, name)}")
+        if self.polyline_encoder not in ("pointnet", "flat"):
+            raise InputError(
+                f"PlannerConfig.polyline_encoder must be 'pointnet' or 'flat', got {self.polyline_encoder!r}"
+            )
+        if self.agent_encoder not in ("temporal", "flat"):
+            raise InputError(
+                f"PlannerConfig.agent_encoder must be 'temporal' or 'flat', got {self.agent_encoder!r}"
+            )
+        if self.polyline_points == 1:
+            raise InputError("PlannerConfig.polyline_points must be 0 (all) or >= 2, got 1")
         if isinstance(self.corridor, dict):
             object.__setattr__(self, "corridor", CorridorHeadConfig(**self.corridor))
 
@@ -352,8 +413,18 @@ class PlannerConfig:
         return _from_dict(PlannerConfig, data, PLANNER_PRESETS)
 
 
-PLANNER_CPU = PlannerConfig()
-"""CPU default: D = 64, 3 layers, 4 heads (about 0.33 M parameters with all heads)."""
+PLANNER_CPU = PlannerConfig(
+    motion_hidden_dim=64,
+    update_map_tokens=False,
+    max_agents=32,
+    max_polylines=64,
+    polyline_points=10,
+    polyline_encoder="flat",
+    agent_encoder="flat",
+)
+"""CPU default: D = 64, 2 layers, 4 heads, the nearest 32 agents and 64 map pieces of 10
+points, flat (one MLP per token) agent and polyline encoders (about 0.23 M parameters with
+all heads); sized so that a training step costs about 1 GFLOP at batch 64."""
 
 PLANNER_GPU = PlannerConfig(
     dim=256,
@@ -364,7 +435,8 @@ PLANNER_GPU = PlannerConfig(
     head_hidden_dim=512,
     corridor=CorridorHeadConfig(hidden_dim=512),
 )
-"""A larger model for a GPU: D = 256, 6 layers, 8 heads (about 6 M parameters)."""
+"""A larger model for a GPU: D = 256, 6 layers, 8 heads, every agent and map slot of the
+features with PointNet / temporal encoders (about 6 M parameters)."""
 
 PLANNER_TINY = PlannerConfig(
     dim=16,
@@ -391,6 +463,9 @@ class EgoMLPConfig:
             ``FeatureConfig.use_ego_history``).
         corridor_head: put a :class:`~cordriver.model.planner.CorridorHead` on the hidden
             layer (shows the head-only interface; the MLP sees no scene).
+        ego_status_scale, plan_scale_m, plan_prior: as in :class:`PlannerConfig` (input
+            scaling, output scaling in metres per step, and the optional constant-velocity
+            prior the output is a residual over; the MLP has no ego-state dropout).
     """
 
     hidden_dim: int = 256
@@ -398,11 +473,23 @@ class EgoMLPConfig:
     num_future: int = 6
     use_ego_history: bool = False
     corridor_head: bool = False
+    ego_status_scale: tuple[float, ...] = (0.1, 0.5, 2.0)
+    plan_scale_m: float = 4.0
+    plan_prior: str = "none"
 
     def __post_init__(self) -> None:
         for name in ("hidden_dim", "num_layers", "num_future"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"EgoMLPConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.plan_scale_m > 0:
+            raise InputError(f"EgoMLPConfig.plan_scale_m must be > 0, got {self.plan_scale_m}")
+        if len(self.ego_status_scale) != 3 or not all(np.isfinite(v) for v in self.ego_status_scale):
+            raise InputError(
+                f"EgoMLPConfig.ego_status_scale: expected 3 finite values, got {self.ego_status_scale}"
+            )
+        object.__setattr__(self, "ego_status_scale", tuple(float(v) for v in self.ego_status_scale))
+        if self.plan_prior not in PLAN_PRIORS:
+            raise InputError(f"EgoMLPConfig.plan_prior must be one of {PLAN_PRIORS}, got {self.plan_prior!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

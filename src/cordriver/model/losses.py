@@ -128,9 +128,10 @@ def stage1_losses(output: PlannerOutput, batch: FeatureBatch, config: TrainConfi
     )
     total = config.plan_weight * out["plan"]
     if output.motion is not None and output.motion_logits is not None:
-        reg, cls = motion_loss(
-            output.motion, output.motion_logits, batch.agent_future, batch.agent_future_valid
-        )
+        future_valid = batch.agent_future_valid
+        if output.motion_valid is not None:  # agents the model did not predict are not targets
+            future_valid = future_valid & output.motion_valid[..., None]
+        reg, cls = motion_loss(output.motion, output.motion_logits, batch.agent_future, future_valid)
         out["motion_reg"], out["motion_cls"] = reg, cls
         total = total + config.motion_reg_weight * reg + config.motion_cls_weight * cls
     c = config.corridor
@@ -150,7 +151,8 @@ def stage1_losses(output: PlannerOutput, batch: FeatureBatch, config: TrainConfi
                     )
                 size = batch.agent_history[:, :, -1, 6:8]
                 agent_boxes = output.best_motion_boxes(size)
-                agent_valid = batch.agent_valid[..., None].expand(agent_boxes.shape[:3])
+                predicted = batch.agent_valid if output.motion_valid is None else output.motion_valid
+                agent_valid = predicted[..., None].expand(agent_boxes.shape[:3])
         terms = corridor_losses(
             pred,
             command=batch.command,

@@ -38,12 +38,14 @@ import dataclasses
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from cordriver.corridor.losses import NUM_CORRIDOR_PARAMS, select_command
 from cordriver.errors import InputError
 from cordriver.model.config import CorridorHeadConfig, PlannerConfig
 from cordriver.model.features import FeatureBatch
+from cordriver.scene import KEYFRAME_INTERVAL_S
 
 NUM_COMMANDS = 3  # VAD's driving commands: right, left, straight (cordriver.scene.DrivingCommand)
 NUM_AGENT_CATEGORIES = 5  # cordriver.scene.AgentCategory
@@ -115,18 +117,25 @@ class CorridorHead(nn.Module):
 class PlanHead(nn.Module):
     """Ego query ``(B, D)`` -> one trajectory per command ``(B, C, N, 2)``, ego frame, metres.
 
-    The MLP predicts per-step displacements that are summed over the steps (as VAD does).
+    The MLP predicts per-step displacements (its raw outputs times ``scale_m`` metres) that
+    are summed over the steps (as VAD does).
     """
 
     def __init__(
-        self, in_dim: int, hidden_dim: int, num_steps: int = 6, num_commands: int = NUM_COMMANDS
+        self,
+        in_dim: int,
+        hidden_dim: int,
+        num_steps: int = 6,
+        num_commands: int = NUM_COMMANDS,
+        scale_m: float = 1.0,
     ) -> None:
         super().__init__()
-        self.num_steps, self.num_commands = num_steps, num_commands
+        self.num_steps, self.num_commands, self.scale_m = num_steps, num_commands, float(scale_m)
         self.net = mlp(in_dim, hidden_dim, num_commands * num_steps * 2)
 
     def forward(self, query: torch.Tensor) -> torch.Tensor:
-        return self.net(query).view(-1, self.num_commands, self.num_steps, 2).cumsum(2)
+        raw = self.net(query).view(-1, self.num_commands, self.num_steps, 2)
+        return (raw * self.scale_m).cumsum(2)
 
 
 class MotionHead(nn.Module):
@@ -134,19 +143,22 @@ class MotionHead(nn.Module):
 
     Per mode and step ``(x, y, cos yaw, sin yaw)`` of the agent's box centre, ego frame:
     the agent's t0 position plus summed per-step displacements (cumulative offsets, as the
-    official agent loss reads them); the box size is the agent's t0 size.
+    official agent loss reads them, raw outputs times ``scale_m`` metres); the box size is
+    the agent's t0 size.
     """
 
-    def __init__(self, dim: int, hidden_dim: int, num_modes: int = 6, num_steps: int = 6) -> None:
+    def __init__(
+        self, dim: int, hidden_dim: int, num_modes: int = 6, num_steps: int = 6, scale_m: float = 1.0
+    ) -> None:
         super().__init__()
-        self.num_modes, self.num_steps = num_modes, num_steps
+        self.num_modes, self.num_steps, self.scale_m = num_modes, num_steps, float(scale_m)
         self.traj = mlp(dim, hidden_dim, num_modes * num_steps * 4)
         self.score = mlp(dim, hidden_dim, num_modes)
 
     def forward(self, tokens: torch.Tensor, current_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, k, _ = tokens.shape
         raw = self.traj(tokens).view(b, k, self.num_modes, self.num_steps, 4)
-        xy = current_xy[:, :, None, None, :] + raw[..., :2].cumsum(3)
+        xy = current_xy[:, :, None, None, :] + (raw[..., :2] * self.scale_m).cumsum(3)
         return torch.cat([xy, raw[..., 2:]], -1), self.score(tokens)
 
 
@@ -164,12 +176,15 @@ class PlannerOutput:
         corridor: ``(B, C, N, 6)`` ``(cx, cy, cos, sin, l, w)`` per command, or None.
         motion: ``(B, K, M, N, 4)`` agent futures ``(x, y, cos, sin)`` per mode, or None.
         motion_logits: ``(B, K, M)`` mode scores (logits), or None.
+        motion_valid: ``(B, K)`` bool, the agent slots that have a motion prediction (False
+            past ``PlannerConfig.max_agents``: those outputs are zeros), or None: all of them.
     """
 
     plan: torch.Tensor
     corridor: torch.Tensor | None = None
     motion: torch.Tensor | None = None
     motion_logits: torch.Tensor | None = None
+    motion_valid: torch.Tensor | None = None
 
     def plan_for(self, command: torch.Tensor) -> torch.Tensor:
         """``(B, N, 2)`` trajectory of each sample's command ``(B,)``."""
@@ -208,20 +223,32 @@ class EgoEncoder(nn.Module):
 
     In training each status channel is zeroed with probability ``dropout`` (PlanTF's
     state dropout, against the ego-status shortcut); the channel's "known" flag goes in with
-    it, so that a zeroed speed is not read as standing still.
+    it, so that a zeroed speed is not read as standing still. ``scale`` (``(S,)``, optional)
+    multiplies the status before the network (the "known" mask is drawn on the raw channels).
+    :meth:`forward` also returns the mask, so that a prior built from the status uses the
+    same visible channels.
     """
 
-    def __init__(self, num_status: int, dim: int, dropout: float) -> None:
+    def __init__(self, num_status: int, dim: int, dropout: float, scale: torch.Tensor | None = None) -> None:
         super().__init__()
         self.dropout = dropout
         self.net = mlp(2 * num_status, dim, dim)
+        self.register_buffer(
+            "scale", torch.ones(num_status) if scale is None else scale.float(), persistent=False
+        )
 
     def forward(self, status: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, S)`` -> token ``(B, D)`` and head input ``(B, 2 S)`` (scaled status, known flags)."""
+        token, x, _ = self.encode(status)
+        return token, x
+
+    def encode(self, status: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Like :meth:`forward`, plus the ``(B, S)`` known mask (1 where a channel is visible)."""
         known = torch.ones_like(status)
         if self.training and self.dropout > 0:
             known = (torch.rand_like(status) >= self.dropout).to(status.dtype)
-        x = torch.cat([status * known, known], -1)
-        return self.net(x), x
+        x = torch.cat([status * self.scale.to(status.dtype) * known, known], -1)
+        return self.net(x), x, known
 
 
 class AgentEncoder(nn.Module):
@@ -262,11 +289,79 @@ class PolylineEncoder(nn.Module):
         return self.out(h.max(1).values)
 
 
+class FlatAgentEncoder(nn.Module):
+    """Cheap agent encoder: ``(A, T, F)`` histories with ``(A, T)`` masks -> ``(A, D)`` by one MLP.
+
+    The steps (zeroed where not observed) and their valid flags are concatenated: one row per
+    agent instead of one per step.
+    """
+
+    def __init__(self, in_dim: int, num_steps: int, dim: int) -> None:
+        super().__init__()
+        self.net = mlp(num_steps * (in_dim + 1), 2 * dim, dim)
+
+    def forward(self, history: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        v = valid[..., None].to(history.dtype)
+        return self.net(torch.cat([history * v, v], -1).flatten(1))
+
+
+class FlatPolylineEncoder(nn.Module):
+    """Cheap polyline encoder: ``(L, P, F)`` points -> ``(L, D)`` by one MLP on the concatenated points.
+
+    The features resample every piece evenly along its length, so the point order is fixed
+    and a plain MLP sees the shape; one row per piece instead of one per point.
+    """
+
+    def __init__(self, in_dim: int, num_points: int, dim: int) -> None:
+        super().__init__()
+        self.net = mlp(num_points * in_dim, 2 * dim, dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.net(points.flatten(1))
+
+
 def scatter_valid(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Put ``(V, D)`` rows back into the ``True`` slots of ``valid (B, S)``: ``(B, S, D)``, zeros elsewhere."""
     out = values.new_zeros(*valid.shape, values.shape[-1])
     out[valid] = values
     return out
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm transformer encoder layer whose queries may be a prefix of the tokens.
+
+    ``x + attn(norm(x))`` then ``x + ff(norm(x))``, as ``nn.TransformerEncoderLayer`` with
+    ``norm_first=True``; with ``num_queries = Q`` only the first ``Q`` tokens are updated (they
+    still attend to every valid token) and ``(B, Q, D)`` comes back. The last layer of the
+    planner uses that: only the ego and agent outputs are read, so the map tokens' last update
+    would be wasted work.
+    """
+
+    def __init__(self, dim: int, num_heads: int, ff_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.num_heads, self.dropout = num_heads, dropout
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.ff = nn.Sequential(nn.Linear(dim, ff_dim), nn.ReLU(inplace=True), nn.Linear(ff_dim, dim))
+        self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor, num_queries: int | None = None) -> torch.Tensor:
+        """``x (B, S, D)``, ``valid (B, S)`` bool (keys to attend to) -> ``(B, Q, D)``."""
+        b, n, d = x.shape
+        q_len = n if num_queries is None else num_queries
+        h = self.norm1(x)
+        w, bias = self.qkv.weight, self.qkv.bias
+        q = F.linear(h[:, :q_len], w[:d], bias[:d])
+        kv = F.linear(h, w[d:], bias[d:])
+        heads, hd = self.num_heads, d // self.num_heads
+        q = q.view(b, q_len, heads, hd).transpose(1, 2)
+        k, v = kv.view(b, n, 2, heads, hd).permute(2, 0, 3, 1, 4)
+        o = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=valid[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
+        )
+        x = x[:, :q_len] + self.drop(self.proj(o.transpose(1, 2).reshape(b, q_len, d)))
+        return x + self.drop(self.ff(self.norm2(x)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -281,50 +376,85 @@ class Planner(nn.Module):
         config: sizes (:data:`~cordriver.model.config.PLANNER_CPU` by default).
         num_agent_steps: ``T`` of the features (``FeatureConfig.num_agent_steps``).
         num_ego_history: ``H`` ego history steps fed to the ego token (0: none, the default).
+        num_polyline_points: ``P`` of the features (``FeatureConfig.num_polyline_points``);
+            the flat polyline encoder is built for it.
     """
 
     # agent channels (x, y, cos, sin, vx, vy, length, width) -> about unit range; x and y are
     # divided by input_scale_m as well
     AGENT_CHANNEL_SCALE = (1.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.2, 0.5)
 
-    def __init__(self, config: PlannerConfig, num_agent_steps: int = 5, num_ego_history: int = 0) -> None:
+    def __init__(
+        self,
+        config: PlannerConfig,
+        num_agent_steps: int = 5,
+        num_ego_history: int = 0,
+        num_polyline_points: int = 20,
+    ) -> None:
         super().__init__()
         self.config = config
         self.num_ego_history = num_ego_history
         d = config.dim
         num_status = NUM_EGO_STATUS + 4 * num_ego_history
-        self.ego = EgoEncoder(num_status, d, config.ego_dropout)
-        self.agents = AgentEncoder(8, num_agent_steps, d)
-        self.polylines = PolylineEncoder(6, d)
+        status_scale = torch.tensor(list(config.ego_status_scale) + [1.0] * (4 * num_ego_history))
+        self.ego = EgoEncoder(num_status, d, config.ego_dropout, status_scale)
+        if config.agent_encoder == "flat":
+            self.agents: nn.Module = FlatAgentEncoder(8, num_agent_steps, d)
+        else:
+            self.agents = AgentEncoder(8, num_agent_steps, d)
+        self.num_polyline_points = num_polyline_points
+        if config.polyline_encoder == "flat":
+            p = min(config.polyline_points or num_polyline_points, num_polyline_points)
+            self.polylines: nn.Module = FlatPolylineEncoder(6, p, d)
+        else:
+            self.polylines = PolylineEncoder(6, d)
         self.agent_category = nn.Embedding(NUM_AGENT_CATEGORIES, d)
         self.map_layer = nn.Embedding(NUM_MAP_LAYERS, d)
         self.token_type = nn.Embedding(3, d)  # ego, agent, map
         self.position = mlp(4, d, d)
-        layer = nn.TransformerEncoderLayer(
-            d, config.num_heads, config.ff_mult * d, config.dropout, batch_first=True, norm_first=True
+        self.layers = nn.ModuleList(
+            EncoderLayer(d, config.num_heads, config.ff_mult * d, config.dropout)
+            for _ in range(config.num_layers)
         )
-        self.encoder = nn.TransformerEncoder(layer, config.num_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
         head_in = d + 2 * num_status if config.head_ego_status else d
         hidden = config.head_hidden_dim
-        self.plan_head = PlanHead(head_in, hidden, config.num_future)
+        self.plan_head = PlanHead(head_in, hidden, config.num_future, scale_m=config.plan_scale_m)
         self.corridor_head = (
             CorridorHead(head_in, dataclasses.replace(config.corridor, num_steps=config.num_future))
             if config.corridor_head
             else None
         )
         self.motion_head = (
-            MotionHead(d, hidden, config.num_modes, config.num_future) if config.motion_head else None
+            MotionHead(
+                d,
+                config.motion_hidden_dim or hidden,
+                config.num_modes,
+                config.num_future,
+                scale_m=config.plan_scale_m,
+            )
+            if config.motion_head
+            else None
         )
+        times = KEYFRAME_INTERVAL_S * torch.arange(1, config.num_future + 1, dtype=torch.float32)
+        self.register_buffer("prior_times", times, persistent=False)
+
+    def _slots(self, valid: torch.Tensor, limit: int) -> int:
+        """Slots to encode: up to the largest count in the batch, at most ``limit`` (0: no limit)."""
+        n = max(int(valid.sum(1).max()), 1) if valid.shape[0] else 1
+        n = min(n, valid.shape[1])
+        return min(n, limit) if limit else n
 
     def forward(self, batch: FeatureBatch) -> PlannerOutput:
         """Predict for a :class:`~cordriver.model.features.FeatureBatch` of ``B`` samples.
 
         Agents and map pieces are nearest first with the empty slots last, so the slots past
         the largest count in the batch are cut before encoding (exact: they are masked
-        anyway) and the motion outputs are padded back with zeros.
+        anyway), and past ``max_agents`` / ``max_polylines`` (the nearest are kept); the
+        motion outputs are padded back with zeros (``motion_valid`` False there).
         """
-        scale = 1.0 / self.config.input_scale_m
+        cfg = self.config
+        scale = 1.0 / cfg.input_scale_m
         dtype = self.position[0].weight.dtype
         b, num_slots = batch.num_samples, batch.num_agents
 
@@ -333,9 +463,9 @@ class Planner(nn.Module):
             hist = batch.ego_history[:, -self.num_ego_history :].to(dtype)
             hist = hist * batch.ego_history_valid[:, -self.num_ego_history :, None]
             status = torch.cat([status, (hist * hist.new_tensor([scale, scale, 1, 1])).flatten(1)], -1)
-        ego_token, ego_status = self.ego(status)
+        ego_token, ego_status, known = self.ego.encode(status)
 
-        k = max(int(batch.agent_valid.sum(1).max()), 1) if b else 1
+        k = self._slots(batch.agent_valid, cfg.max_agents)
         agent_valid = batch.agent_valid[:, :k]
         ah = batch.agent_history[:, :k].to(dtype)
         channel_scale = ah.new_tensor(self.AGENT_CHANNEL_SCALE) * ah.new_tensor([scale, scale] + [1.0] * 6)
@@ -346,13 +476,23 @@ class Planner(nn.Module):
         agent_tokens = agent_tokens + self.agent_category(batch.agent_category[:, :k])
         agent_pose = ah[:, :, -1, :4]  # t0 (x, y, cos, sin)
 
-        m = max(int(batch.map_valid.sum(1).max()), 1) if b else 1
+        m = self._slots(batch.map_valid, cfg.max_polylines)
         map_valid = batch.map_valid[:, :m]
         pts = batch.map_points[:, :m].to(dtype)
         direction = batch.map_dir[:, :m].to(dtype)
+        p = pts.shape[2]
+        if cfg.polyline_encoder == "flat" and p != self.num_polyline_points:
+            raise InputError(
+                f"Planner: built for {self.num_polyline_points} points per map piece (flat encoder), "
+                f"the features have {p}"
+            )
+        if cfg.polyline_points and cfg.polyline_points < p:
+            idx = torch.linspace(0, p - 1, cfg.polyline_points, device=pts.device).round().long()
+            pts, direction = pts[:, :, idx], direction[:, :, idx]
         centre = pts.mean(2)  # (B, M, 2)
-        local = torch.cat([(pts - centre[:, :, None]) * scale, direction, pts * scale], -1)
-        map_tokens = scatter_valid(self.polylines(local[map_valid]), map_valid)
+        pv, dv = pts[map_valid], direction[map_valid]  # (V, P, 2): only the filled pieces
+        local = torch.cat([(pv - centre[map_valid][:, None]) * scale, dv, pv * scale], -1)
+        map_tokens = scatter_valid(self.polylines(local), map_valid)
         map_tokens = map_tokens + self.map_layer(batch.map_layer[:, :m])
         heading = direction.mean(2)
         heading = heading / heading.norm(dim=-1, keepdim=True).clamp(min=1e-6)
@@ -362,27 +502,45 @@ class Planner(nn.Module):
         poses = torch.cat([ego_pose, agent_pose, map_pose], 1)
         tokens = torch.cat([ego_token[:, None], agent_tokens, map_tokens], 1)
         types = torch.cat([tokens.new_zeros(1), tokens.new_ones(k), tokens.new_full((m,), 2)]).long()
-        tokens = (
-            tokens + self.position(poses * poses.new_tensor([scale, scale, 1, 1])) + self.token_type(types)
-        )
+        x = tokens + self.position(poses * poses.new_tensor([scale, scale, 1, 1])) + self.token_type(types)
         valid = torch.cat([agent_valid.new_ones(b, 1), agent_valid, map_valid], 1)
-        out = self.norm(self.encoder(tokens, src_key_padding_mask=~valid))
+        # the last layer updates only the tokens the heads read: ego (+ agents for motion);
+        # without update_map_tokens no layer updates the map tokens (keys and values only)
+        num_out = 1 + k if self.motion_head is not None else 1
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if cfg.update_map_tokens:
+                x = layer(x, valid, num_out if i == last else None)
+            else:
+                q = layer(x, valid, num_out if i == last else 1 + k)
+                x = q if i == last else torch.cat([q, x[:, 1 + k :]], 1)
+        out = self.norm(x)
 
         query = out[:, 0]
-        if self.config.head_ego_status:
+        if cfg.head_ego_status:
             query = torch.cat([query, ego_status], -1)
-        motion = logits = None
+        plan = self.plan_head(query)
+        if cfg.plan_prior == "constant_velocity":  # (v t, 0) of the speed the network sees
+            speed = status[:, 0] * known[:, 0]
+            prior = torch.stack(
+                [speed[:, None] * self.prior_times.to(dtype), torch.zeros_like(plan[:, 0, :, 0])], -1
+            )
+            plan = plan + prior[:, None]
+        motion = logits = motion_valid = None
         if self.motion_head is not None:
             motion, logits = self.motion_head(out[:, 1 : 1 + k], agent_pose[..., :2])
             pad = num_slots - k
+            motion_valid = batch.agent_valid.clone()
+            motion_valid[:, k:] = False
             if pad > 0:
                 motion = torch.cat([motion, motion.new_zeros(b, pad, *motion.shape[2:])], 1)
                 logits = torch.cat([logits, logits.new_zeros(b, pad, logits.shape[-1])], 1)
         return PlannerOutput(
-            plan=self.plan_head(query),
+            plan=plan,
             corridor=None if self.corridor_head is None else self.corridor_head(query),
             motion=motion,
             motion_logits=logits,
+            motion_valid=motion_valid,
         )
 
 
@@ -397,6 +555,9 @@ __all__ = [
     "CorridorHead",
     "CorridorHeadConfig",
     "EgoEncoder",
+    "EncoderLayer",
+    "FlatAgentEncoder",
+    "FlatPolylineEncoder",
     "MotionHead",
     "PlanHead",
     "Planner",

@@ -51,7 +51,7 @@ def build_model(
         if not isinstance(model, PlannerConfig):
             raise InputError(f"TrainConfig.model 'planner' needs a PlannerConfig, got {type(model).__name__}")
         num_hist = features.num_ego_history if features.use_ego_history else 0
-        return Planner(model, features.num_agent_steps, num_hist)
+        return Planner(model, features.num_agent_steps, num_hist, features.num_polyline_points)
     if not isinstance(model, EgoMLPConfig):
         raise InputError(f"TrainConfig.model 'ego_mlp' needs an EgoMLPConfig, got {type(model).__name__}")
     return EgoStatusMLP(model, features.num_ego_history)
@@ -69,6 +69,19 @@ def resolve_model_config(
         corridor_head=train.uses_corridor,
         use_ego_history=model.use_ego_history and features.use_ego_history,
     )
+
+
+def adamw(params, train: TrainConfig, mixed_precision: bool = False) -> torch.optim.AdamW:
+    """AdamW of ``train``; the fused implementation (one kernel for all parameters, several
+    times faster on a CPU) unless mixed precision is on (Lightning's gradient clipping cannot
+    unscale inside a fused step)."""
+    if not mixed_precision:
+        params = list(params)
+        try:
+            return torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay, fused=True)
+        except (RuntimeError, TypeError):  # a device / dtype without a fused kernel
+            pass
+    return torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay)
 
 
 class Stage1Module(pl.LightningModule):
@@ -146,7 +159,9 @@ class Stage1Module(pl.LightningModule):
 
     def configure_optimizers(self):
         t = self.train_config
-        opt = torch.optim.AdamW(self.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        opt = adamw(
+            self.parameters(), t, mixed_precision="mixed" in str(getattr(self._trainer, "precision", ""))
+        )
         total = max(int(self.trainer.estimated_stepping_batches), 1) if self._trainer is not None else 1
         warmup = int(t.warmup_fraction * total)
 
@@ -296,4 +311,12 @@ def load_stage1(path: str | os.PathLike, map_location: str | torch.device = "cpu
     return module
 
 
-__all__ = ["FitResult", "Stage1Module", "build_model", "fit_stage1", "load_stage1", "resolve_model_config"]
+__all__ = [
+    "FitResult",
+    "Stage1Module",
+    "adamw",
+    "build_model",
+    "fit_stage1",
+    "load_stage1",
+    "resolve_model_config",
+]
