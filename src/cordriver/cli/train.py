@@ -49,7 +49,12 @@ def _configs(args):
     if args.config:
         overrides |= json.loads(args.config)
     train = TrainConfig.from_dict(overrides)
-    model = PLANNER_PRESETS[args.size] if train.model == "planner" else EgoMLPConfig()
+    if train.model == "planner":
+        model = PLANNER_PRESETS[args.size]
+        if args.model_config:
+            model = model.from_dict(model.to_dict() | json.loads(args.model_config))
+    else:
+        model = EgoMLPConfig.from_dict(json.loads(args.model_config) if args.model_config else {})
     return train, model, FEATURE_PRESETS[args.features]
 
 
@@ -219,6 +224,11 @@ def register(subparsers) -> None:
     p.add_argument("--num-workers", type=int, help="DataLoader workers")
     p.add_argument("--build-workers", type=int, default=1, help="processes building the feature cache")
     p.add_argument("--config", metavar="JSON", help="TrainConfig fields as JSON (override the preset)")
+    p.add_argument(
+        "--model-config",
+        metavar="JSON",
+        help='PlannerConfig (over --size) or EgoMLPConfig fields as JSON, e.g. \'{"plan_prior": "constant_velocity"}\'',
+    )
     p.add_argument("--accelerator", default="cpu", help="Lightning accelerator (cpu, gpu, auto, ...)")
     p.add_argument("--devices", default="1", help="Lightning devices (a count, a list or auto)")
     p.add_argument("--strategy", default="auto", help="Lightning strategy (auto, ddp, ddp_spawn, fsdp, ...)")
