@@ -2,7 +2,7 @@
 
 Forward + backward time per batch (B = 1) and per sample (B = 8, 64, 512) on the official
 problem size (24 variables, 192 rows), float64 and float32, all in one process, and each
-method's largest error against Clarabel (polished, see ``cordriver.planning.testing``) on the
+method's largest error against Clarabel (polished, see ``cordriver.testing.qp``) on the
 instances it solved. Methods whose package is missing are skipped with a note.
 
 * ours (numba / torch): the whole layer -- QP data from (x0, reference, corridor), solve,
@@ -11,13 +11,18 @@ instances it solved. Methods whose package is missing are skipped with a note.
   qpth PDIPM batched, qpth with its CVXPY backend (the official configuration, one cvxpy
   solve per sample), cvxpylayers (Clarabel through diffcp), proxsuite's torch QPLayer.
 
-Usage: ``python bench/bench_qp.py [--quick] [--threads N]``. Timings are medians; the
-machine may be shared, so they are noisy.
+Each timing is measured in ``--repeats`` rounds (default 5; the methods take turns, so a
+burst of load from other jobs hits them alike); a round's value is the median over its
+calls, and the table shows the median over the rounds with the range (min-max over the
+rounds) next to it. The header prints the library versions and the load average.
+
+Usage: ``python bench/bench_qp.py [--quick] [--repeats 5] [--methods ours,official,...] [--threads N]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import os
 import sys
 import time
@@ -27,12 +32,20 @@ import numpy as np
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.planning.testing import polished_reference, realistic_instances
+from cordriver.testing.qp import polished_reference, realistic_instances
 
 BATCHES = (1, 8, 64, 512)
 
 
+def _version(name: str) -> str:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return "-"
+
+
 def _median_time(fn, budget_s: float, min_reps: int = 3, max_reps: int = 50) -> float:
+    """Median wall time of ``fn`` over calls filling ``budget_s`` (after one warm-up call)."""
     fn()  # warm-up
     times = []
     t_start = time.perf_counter()
@@ -176,73 +189,133 @@ def method_proxsuite():
 
 
 METHODS = [
-    ("ours: CorridorQP numba", lambda: method_ours("numba"), "whole layer, backward to inputs"),
-    ("ours: CorridorQP torch (CPU)", lambda: method_ours("torch"), "whole layer, backward to inputs"),
-    ("qpth PDIPM batched", lambda: method_qpth("pdipm"), "given P, q, G, h"),
-    ("official: qpth CVXPY backend", lambda: method_qpth("cvxpy"), "given P, q, G, h; one solve per sample"),
-    ("cvxpylayers (Clarabel)", method_cvxpylayers, "given sqrt(P), q, G, h"),
-    ("proxsuite QPLayer", method_proxsuite, "given P, q, G, h"),
+    ("ours", "ours: CorridorQP numba", lambda: method_ours("numba"), "whole layer, backward to inputs"),
+    (
+        "ours-torch",
+        "ours: CorridorQP torch (CPU)",
+        lambda: method_ours("torch"),
+        "whole layer, backward to inputs",
+    ),
+    ("qpth", "qpth PDIPM batched", lambda: method_qpth("pdipm"), "given P, q, G, h"),
+    (
+        "official",
+        "official: qpth CVXPY backend",
+        lambda: method_qpth("cvxpy"),
+        "given P, q, G, h; one solve per sample",
+    ),
+    ("cvxpylayers", "cvxpylayers (Clarabel)", method_cvxpylayers, "given sqrt(P), q, G, h"),
+    ("proxsuite", "proxsuite QPLayer", method_proxsuite, "given P, q, G, h"),
 ]
+
+
+def _header(args) -> str:
+    import numba
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    versions = ", ".join(
+        f"{k} {v}"
+        for k, v in (
+            ("torch", torch.__version__),
+            ("numba", numba.__version__),
+            ("numpy", np.__version__),
+            ("clarabel", _version("clarabel")),
+            ("qpth", _version("qpth")),
+            ("cvxpylayers", _version("cvxpylayers")),
+            ("proxsuite", _version("proxsuite")),
+        )
+    )
+    return (
+        f"# corridor QP benchmark: official size (24 vars, 192 rows); {versions}\n"
+        f"# {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
+        f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min); "
+        f"{args.repeats} rounds per cell: median (min-max over the rounds)"
+    )
+
+
+def _cell(times: list[float], B: int) -> str:
+    if not times:
+        return "-"
+    scale = 1e3 / (1 if B == 1 else B)
+    t = np.asarray(times) * scale
+    return f"{np.median(t):.3f} ({t.min():.3f}-{t.max():.3f})"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small budget, B up to 64")
+    ap.add_argument(
+        "--repeats", type=int, default=5, help="timing rounds per cell (median and range reported)"
+    )
+    ap.add_argument(
+        "--methods",
+        default=",".join(k for k, *_ in METHODS),
+        help="comma-separated subset of: " + ", ".join(k for k, *_ in METHODS),
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: leave)")
     ap.add_argument("--seed", type=int, default=2025)
     ap.add_argument("--slow-cap-s", type=float, default=25.0, help="skip a run predicted to exceed this")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    wanted = set(args.methods.split(","))
+    unknown = wanted - {k for k, *_ in METHODS}
+    if unknown:
+        ap.error(f"unknown methods {sorted(unknown)}")
     batches = (1, 8, 64) if args.quick else BATCHES
-    budget = 0.5 if args.quick else 1.5
-    print(
-        f"# corridor QP benchmark: official size (24 vars, 192 rows); torch {torch.__version__}, "
-        f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}"
-    )
+    budget = 0.3 if args.quick else 1.0
+    print(_header(args))
     t0 = time.perf_counter()
     inst, qp, refs, refs32 = build_instances(max(batches), args.seed)
     print(
         f"# {inst.num_samples} realistic feasible instances, references in {time.perf_counter() - t0:.1f} s"
     )
-    rows = []
-    for name, factory, note in METHODS:
+    # set up every (method, dtype, B) cell; the first round also measures the errors and skips slow cells
+    cells = []  # [key, name, dtype, B, run, holder]
+    rows = {}  # (name, dtype) -> dict
+    for key, name, factory, note in METHODS:
+        if key not in wanted:
+            continue
         try:
             make = factory()
         except ImportError as exc:
             print(f"# skipped {name}: {exc.name or exc} not installed")
             continue
         for dtype in (torch.float64, torch.float32):
-            res = {}
-            errs = []
-            notes = [note]
-            last_per_sample = None
+            row = rows[(name, dtype)] = {"times": {}, "errs": [], "notes": [note]}
             for B in batches:
-                if last_per_sample is not None and last_per_sample * B > args.slow_cap_s / 3:
-                    res[B] = None
-                    notes.append(f"B={B} skipped (slow)")
-                    continue
                 try:
                     run, holder = make(inst, qp, B, dtype)
-                    t = _median_time(run, budget if B < 512 else budget * 2)
                 except Exception as exc:  # a comparison method failing is reported, not fatal
-                    res[B] = None
-                    notes.append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
+                    row["notes"].append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
                     continue
-                res[B] = t
-                last_per_sample = t / B
-                ref = refs32 if (dtype == torch.float32 and name.startswith("ours")) else refs
-                e = _rel_err(holder["z"], ref[:B])
-                errs.append(e)
+                cells.append([key, name, dtype, B, run, holder])
+    skipped: set = set()
+    for rnd in range(args.repeats):
+        last_per_sample: dict = {}
+        for key, name, dtype, B, run, holder in cells:
+            row = rows[(name, dtype)]
+            if (name, dtype, B) in skipped:
+                continue
+            lp = last_per_sample.get((name, dtype))
+            if rnd == 0 and lp is not None and lp * B > args.slow_cap_s / 3:
+                skipped.add((name, dtype, B))
+                row["notes"].append(f"B={B} skipped (slow)")
+                continue
+            try:
+                t = _median_time(run, budget if B < 512 else budget * 2)
+            except Exception as exc:  # a comparison method failing is reported, not fatal
+                skipped.add((name, dtype, B))
+                row["notes"].append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
+                continue
+            row["times"].setdefault(B, []).append(t)
+            last_per_sample[(name, dtype)] = t / B
+            if rnd == 0:
+                ref = refs32 if (dtype == torch.float32 and key == "ours") else refs
+                row["errs"].append(_rel_err(holder["z"], ref[:B]))
                 bad = int((~holder["ok"]).sum())
                 if bad:
-                    notes.append(f"B={B}: {bad} not solved/finite")
-            worst = float(np.max(np.concatenate(errs))) if errs else float("nan")
-            n_over = (
-                int((np.concatenate(errs) > (1e-5 if dtype == torch.float32 else 1e-6)).sum()) if errs else 0
-            )
-            rows.append((name, str(dtype).replace("torch.", ""), res, worst, n_over, "; ".join(notes)))
-            print(f"# done {name} {dtype} in {time.perf_counter() - t0:.0f} s", flush=True)
+                    row["notes"].append(f"B={B}: {bad} not solved/finite")
+        print(f"# round {rnd + 1}/{args.repeats} done in {time.perf_counter() - t0:.0f} s", flush=True)
     # table
     print()
     print(
@@ -251,23 +324,29 @@ def main(argv=None) -> int:
         + " | max rel. err vs Clarabel | # over 1e-6 (f64) / 1e-5 (f32) | notes |"
     )
     print("| --- | --- | " + " | ".join("---" for _ in batches) + " | --- | --- | --- |")
-    for name, dt, res, worst, n_over, note in rows:
-        cells = []
-        for b in batches:
-            t = res.get(b)
-            cells.append("-" if t is None else f"{t * 1e3 / (1 if b == 1 else b):.3f}")
-        print(f"| {name} | {dt} | " + " | ".join(cells) + f" | {worst:.1e} | {n_over} | {note} |")
-    # ratios against the official configuration in the same process
-    off = {r[1]: r[2] for r in rows if r[0].startswith("official")}
-    ours = {r[1]: r[2] for r in rows if r[0] == "ours: CorridorQP numba"}
-    if off and ours:
-        print()
-        for dt in ours:
-            parts = []
-            for b in batches:
-                if off.get(dt, {}).get(b) and ours[dt].get(b):
-                    parts.append(f"B={b}: {off[dt][b] / ours[dt][b]:.0f}x")
-            print(f"# speed-up of ours (numba) over the official configuration, {dt}: " + ", ".join(parts))
+    for (name, dtype), row in rows.items():
+        errs = np.concatenate(row["errs"]) if row["errs"] else np.zeros(0)
+        worst = float(errs.max()) if errs.size else float("nan")
+        n_over = int((errs > (1e-5 if dtype == torch.float32 else 1e-6)).sum())
+        cells_txt = " | ".join(_cell(row["times"].get(b, []), b) for b in batches)
+        print(
+            f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} | {worst:.1e} | {n_over} | "
+            f"{'; '.join(row['notes'])} |"
+        )
+    # ratios of medians against the official configuration, same process
+    for dtype in (torch.float64, torch.float32):
+        off = rows.get(("official: qpth CVXPY backend", dtype), {}).get("times", {})
+        ours = rows.get(("ours: CorridorQP numba", dtype), {}).get("times", {})
+        parts = [
+            f"B={b}: {np.median(off[b]) / np.median(ours[b]):.0f}x"
+            for b in batches
+            if off.get(b) and ours.get(b)
+        ]
+        if parts:
+            print(
+                f"# speed-up of ours (numba) over the official configuration, {str(dtype)[6:]}: "
+                + ", ".join(parts)
+            )
     return 0
 
 

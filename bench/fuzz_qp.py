@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.planning.testing import feasibility_margin, random_instances, realistic_instances
+from cordriver.testing.qp import feasibility_margin, random_instances, realistic_instances
 
 AMBIGUOUS = 1e-6
 

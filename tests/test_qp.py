@@ -8,7 +8,7 @@ import torch
 
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status, row_layout
-from cordriver.planning.testing import polished_reference, random_instances, realistic_instances
+from cordriver.testing.qp import polished_reference, random_instances, realistic_instances
 
 pytest.importorskip("clarabel")
 
@@ -54,7 +54,7 @@ def test_official_realistic_against_clarabel(backend):
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(160, OFFICIAL, seed=11)
     n, worst, out = _check_against_clarabel(layer, inst, backend)
-    assert n >= 120
+    assert n >= 80  # the rest is infeasible (tight corridors, corner rows linearized at yaw 0)
     # the instances exercise active corridor rows
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     U = out.controls.detach().reshape(inst.num_samples, -1).numpy()
@@ -136,7 +136,8 @@ def test_shapes_and_unbatched_input():
 
 
 def test_loose_corridor_tracks_a_feasible_reference():
-    layer = CorridorQP(OFFICIAL)
+    # the clean structure (OFFICIAL's terminal speed term would pull the speed towards 0)
+    layer = CorridorQP(CorridorQPConfig())
     x0 = torch.tensor([[0.0, 0.0, 0.0, 5.0]], dtype=torch.float64)
     ref = torch.stack(
         [torch.linspace(2.5, 15, 6, dtype=torch.float64), torch.zeros(6, dtype=torch.float64)], -1
@@ -219,11 +220,13 @@ def test_export_matches_solution():
     U = out.controls.detach().reshape(6, -1).numpy()
     obj = np.einsum("ba,bac,bc->b", U, qp.P, U) * 0.5 + np.einsum("ba,ba->b", qp.q, U) + qp.const
     np.testing.assert_allclose(obj, out.info.objective.numpy(), rtol=1e-10, atol=1e-10)
-    # the tracking cost is the paper's: sum over knots of w_t |p_t - ref_t|^2 + u'Ru
+    # the tracking cost is the paper's: sum over knots of w_t |p_t - ref_t|^2 + u'Ru, plus the
+    # official terminal yaw_N^2 + v_N^2
     w = np.array([1, 1, 1, 1, 1, 5.0])
     X = out.states.detach().numpy()[:, 1::2, :2]
     cost = (w[None, :, None] * (X - inst.reference.numpy()) ** 2).sum((1, 2))
     cost += (0.1 * U**2).sum(-1)
+    cost += (out.states.detach().numpy()[:, -1, 2:] ** 2).sum(-1)
     np.testing.assert_allclose(cost, out.info.objective.numpy(), rtol=1e-9, atol=1e-9)
 
 

@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.planning.testing import feasibility_margin, random_instances, realistic_instances
+from cordriver.testing.qp import feasibility_margin, random_instances, realistic_instances
 
 pytest.importorskip("clarabel")
 

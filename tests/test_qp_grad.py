@@ -10,7 +10,7 @@ import torch
 from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, Status
 from cordriver.planning import _ipm_numba as nb
 from cordriver.planning.dynamics import constant_control_nominal
-from cordriver.planning.testing import Instances, polished_reference, realistic_instances
+from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 
 pytest.importorskip("clarabel")
 
@@ -19,8 +19,9 @@ def _classify_instances(layer, inst):
     """Per solved sample: (strictly complementary with active corridor rows, LICQ fails)."""
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     B = inst.num_samples
+    x0, ref = _moved(layer, inst)
     o = layer._numba_forward(
-        *(t.numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
+        *(t.numpy() for t in (x0, inst.u_prev, ref, inst.corridor)),
         np.tile(layer.Q.detach().numpy(), (B, 1)),
         np.tile(layer.R.detach().numpy(), (B, 1)),
         None,
@@ -44,6 +45,15 @@ def _classify_instances(layer, inst):
         if verdict == "solved" and lam[act_c].min() > 1e-3 and slack[~act_c].min() > 1e-4:
             nice.append(b)
     return nice, degenerate, qp
+
+
+def _moved(layer, inst):
+    """``x0`` and the reference moved to the state point (what the kernels see)."""
+    offset = layer._state_offset(inst.x0)
+    if offset is None:
+        return inst.x0, inst.reference
+    x0, ref, _ = layer._to_state_origin(inst.x0, inst.reference, None, offset)
+    return x0, ref
 
 
 @pytest.fixture(scope="module")
@@ -168,8 +178,9 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
     adjoint nu is the minimum-norm solution, checked against a pseudo-inverse."""
     layer, inst, _, degenerate, qp = official_cases
     for b in degenerate[:3]:
+        x0, ref = _moved(layer, inst)
         o = layer._numba_forward(
-            *(t[b : b + 1].numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
+            *(t[b : b + 1].numpy() for t in (x0, inst.u_prev, ref, inst.corridor)),
             layer.Q.detach().numpy()[None],
             layer.R.detach().numpy()[None],
             None,
@@ -326,7 +337,9 @@ def test_slack_sample_gradient_matches_finite_differences():
     ref = one.reference.clone().requires_grad_(True)
     w = torch.randn(1, 12, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     (layer(one.x0, ref, one.corridor, u_prev=one.u_prev, nominal=nom).controls * w).sum().backward()
-    d = 1e-6
+    # the slack re-solve converges to about 1e-11: a step of 1e-6 would leave 1e-5 of noise
+    # in the quotient; the solution is piecewise linear in the reference, so a larger step is exact
+    d = 1e-4
     for k in range(6):
         e = torch.zeros_like(one.reference)
         e[0, k, 0] = d

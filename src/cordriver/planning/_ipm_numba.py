@@ -18,8 +18,10 @@ from numba import njit, prange
 FM = {"reassoc", "contract", "nsz"}  # fastmath flags that keep NaN / inf semantics
 
 # indices into the float parameter vector
-F_DT, F_L, F_AMAX, F_DMAX, F_RATE, F_VMIN, F_VMAX, F_RHO, F_MUS, F_TOL, F_RW0, F_RW1, F_EPS = range(13)
-NUM_F = 13
+F_DT, F_L, F_AMAX, F_DMAX, F_RATE, F_VMIN, F_VMAX, F_RHO, F_MUS, F_TOL, F_RW0, F_RW1, F_EPS, F_TW0, F_TW1 = (
+    range(15)
+)
+NUM_F = 15
 # indices into the int parameter vector
 I_N, I_RATE_FIRST, I_YAW_MODE, I_MAX_ITER, I_NOMINAL, I_SQP, I_REFINE = range(7)
 NUM_I = 7
@@ -1237,6 +1239,19 @@ def build_sample(
                     q[a] += ma * e0
                     for b in range(2 * t):
                         P[a, b] += ma * Su[t, c, b]
+    # terminal yaw / speed towards 0 (the official code's terminal_yaw_speed_weights)
+    for j in range(2):
+        wgt = fpar[F_TW0 + j]
+        if wgt == 0.0:
+            continue
+        e0 = Xc[N, 2 + j]
+        const += wgt * e0 * e0
+        for a in range(n):
+            ma = 2.0 * wgt * Su[N, 2 + j, a]
+            if ma != 0.0:
+                q[a] += ma * e0
+                for b in range(n):
+                    P[a, b] += ma * Su[N, 2 + j, b]
     for t in range(N):
         P[2 * t, 2 * t] += 2.0 * Rw[0]
         P[2 * t + 1, 2 * t + 1] += 2.0 * Rw[1]
@@ -1591,6 +1606,13 @@ def backward_sample(
             gQ[c] += knot_w[k] * 2.0 * md * (mz + e0)
             gref[k, c] += -2.0 * wgt * md
             gXc[t, c] += 2.0 * wgt * md
+    for j in range(2):
+        wgt = fpar[F_TW0 + j]
+        if wgt != 0.0:
+            md = 0.0
+            for a in range(n):
+                md += Su[N, 2 + j, a] * dz[a]
+            gXc[N, 2 + j] += 2.0 * wgt * md
     for t in range(N):
         gR[0] += 2.0 * dz[2 * t] * U[2 * t]
         gR[1] += 2.0 * dz[2 * t + 1] * U[2 * t + 1]

@@ -47,6 +47,7 @@ class TorchStructure:
     track_comps: tuple[int, ...]
     corr_steps: torch.Tensor  # (Kc,)
     corners: torch.Tensor  # (4, 2)
+    terminal_weights: tuple[float, float] = (0.0, 0.0)  # yaw_N^2, v_N^2 (target 0)
 
 
 def condense(nominal: Nominal, s: TorchStructure):
@@ -81,6 +82,13 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
     P = 2.0 * torch.einsum("btc,btca,btcd->bad", W, M, M)
     q = 2.0 * torch.einsum("btc,btc,btca->ba", W, e0, M)
     const = (W * e0 * e0).sum((1, 2))
+    if any(s.terminal_weights):
+        tw = torch.tensor(s.terminal_weights, dtype=dtype, device=dev)
+        MN = Su[:, s.N, 2:4]  # (B, 2, n)
+        eN = Xc[:, s.N, 2:4]
+        P = P + 2.0 * torch.einsum("c,bca,bcd->bad", tw, MN, MN)
+        q = q + 2.0 * torch.einsum("c,bc,bca->ba", tw, eN, MN)
+        const = const + (tw * eN * eN).sum(-1)
     P = P + torch.diag_embed(2.0 * Rw.repeat(1, s.N))
     rw = torch.tensor(s.rate_weight, dtype=dtype, device=dev)
     if bool((rw != 0).any()):

@@ -7,6 +7,7 @@ Decision variables are the controls ``U = [a_0, delta_0, ..., a_{N-1}, delta_{N-
 
     min_U   sum_{tracked t} w_t sum_c Q_c (X_{t,c} - ref_{t,c})^2 + sum_t u_t' R u_t
             + sum_t (u_t - u_{t-1})' R_rate (u_t - u_{t-1})          (u_{-1} = u_prev)
+            + w_yaw yaw_N^2 + w_v v_N^2                              (terminal_yaw_speed_weights)
     s.t.    |a_t| <= a_max, |delta_t| <= delta_max,
             |delta_t - delta_{t-1}| <= rate_max * dt                 (delta_{-1} = u_prev steer)
             v_min <= v_t <= v_max                                    (t = 1..N)
@@ -29,6 +30,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from cordriver.errors import InputError
@@ -71,10 +73,31 @@ class Status(IntEnum):
 class CorridorQPConfig:
     """Structure of the corridor QP, fixed when the layer is built.
 
-    Defaults are the official CorDriver settings (REFERENCE.md Sec. 3): dt 0.25 s, 12 steps,
-    24 variables, x/y tracked at the 0.5 s knots with terminal weight 5, corridor rows at
-    the knots, |a| <= 4, |steer| <= 1 rad, |steer rate| <= 1 rad/s, speed in [-0.1, 15],
-    wheelbase 2.0 m, constant-control nominal.
+    Defaults are the official CorDriver problem structure (REFERENCE.md Sec. 3): dt 0.25 s,
+    12 steps, 24 variables, x/y tracked at the 0.5 s knots with terminal weight 5, corridor
+    rows at the knots, |a| <= 4, |steer| <= 1 rad, |steer rate| <= 1 rad/s, speed in
+    [-0.1, 15], wheelbase 2.0 m, constant-control nominal; without the official code's
+    quirks, which :data:`OFFICIAL` switches on:
+
+    * ``terminal_yaw_speed_weights = (w_yaw, w_v)`` adds ``w_yaw yaw_N^2 + w_v v_N^2`` to the
+      cost (target 0, not scaled by Q, not learned). The official code has ``(1, 1)``
+      ("to make Q semi positive definite"): it pulls the terminal heading to the heading of
+      the ego frame (the current one) and the terminal speed towards standstill.
+    * ``state_origin_m = d`` puts the model's state point (the point whose position the
+      kinematic bicycle propagates, tracks and builds the footprint around) ``d`` ahead of
+      the rear axle. The official code starts its state at the LiDAR position,
+      ``d = 0.943713`` m, and adds the predicted displacements to it. The call semantics do
+      not change: ``x0`` and the reference are in the sample's ego frame with the rear axle
+      as the reference point (``x0 = [0, 0, 0, v]``). The layer moves ``x0``'s position and
+      the reference positions by ``o = d (cos yaw0, sin yaw0)`` (an explicit
+      :class:`Nominal` too) and moves the returned positions (``trajectory``, ``states``,
+      ``info.rollout_states``) back by ``-o``; corridors are not moved. :meth:`CorridorQP.export_qp`
+      gives the QP in the moved coordinates (the one the official code solves).
+    * ``footprint_offset_m``: footprint centre ahead of the state point (length and width
+      from ``vehicle``); ``None`` uses the vehicle's true footprint,
+      ``vehicle.center_offset_m - state_origin_m``. The official corners are
+      ``4.084 / 2 + 0.5`` m ahead of and ``4.084 / 2 - 0.5`` m behind the LiDAR position,
+      width 1.85 m: ``footprint_offset_m = 0.5`` (the true footprint is 0.04 m further ahead).
     """
 
     dt_s: float = 0.25  # internal time step (official code)
@@ -104,6 +127,10 @@ class CorridorQPConfig:
     backend: Literal["auto", "numba", "torch"] = "auto"
     parallel_min_batch: int = 8  # numba: prange over the batch from this size on
     differentiate_linearization: bool = False  # torch backend only: gradient through the nominal
+    # quirks of the official code (REFERENCE.md Sec. 3); the defaults switch them off
+    terminal_yaw_speed_weights: tuple[float, float] = (0.0, 0.0)  # weights of yaw_N^2 and v_N^2 (target 0)
+    state_origin_m: float = 0.0  # the model's state point, this far ahead of the rear axle (official: LiDAR)
+    footprint_offset_m: float | None = None  # footprint centre ahead of the state point (None: the vehicle's)
 
     def __post_init__(self) -> None:
         if not (self.dt_s > 0 and math.isfinite(self.dt_s)):
@@ -134,6 +161,19 @@ class CorridorQPConfig:
             raise InputError("CorridorQPConfig: slack weights must be positive")
         if self.num_sqp_iters < 0 or self.max_iter < 1:
             raise InputError("CorridorQPConfig: num_sqp_iters >= 0 and max_iter >= 1 required")
+        if len(self.terminal_yaw_speed_weights) != 2 or any(
+            not (v >= 0 and math.isfinite(v)) for v in self.terminal_yaw_speed_weights
+        ):
+            raise InputError(
+                f"CorridorQPConfig.terminal_yaw_speed_weights must be two weights >= 0, got "
+                f"{self.terminal_yaw_speed_weights}"
+            )
+        if not math.isfinite(self.state_origin_m):
+            raise InputError(f"CorridorQPConfig.state_origin_m must be finite, got {self.state_origin_m}")
+        if self.footprint_offset_m is not None and not math.isfinite(self.footprint_offset_m):
+            raise InputError(
+                f"CorridorQPConfig.footprint_offset_m must be finite, got {self.footprint_offset_m}"
+            )
 
     @property
     def num_vars(self) -> int:
@@ -162,6 +202,17 @@ class CorridorQPConfig:
             4 * self.num_steps + 2 * self.num_rate_rows + 2 * self.num_steps + 16 * len(self.corridor_steps)
         )
 
+    def footprint_extent(self) -> tuple[float, float, float, float]:
+        """Footprint bounds ``(x_rear, x_front, y_right, y_left)`` relative to the state point, metres."""
+        veh = self.vehicle
+        offset = (
+            veh.center_offset_m - self.state_origin_m
+            if self.footprint_offset_m is None
+            else self.footprint_offset_m
+        )
+        half_w = veh.width_m / 2
+        return (offset - veh.length_m / 2, offset + veh.length_m / 2, -half_w, half_w)
+
     def to_dict(self) -> dict:
         from dataclasses import asdict
 
@@ -172,14 +223,21 @@ class CorridorQPConfig:
         d = dict(d)
         if isinstance(d.get("vehicle"), dict):
             d["vehicle"] = VehicleParams(**d["vehicle"])
-        for k in ("tracked_states", "q_init", "r_init", "control_rate_weight"):
+        for k in ("tracked_states", "q_init", "r_init", "control_rate_weight", "terminal_yaw_speed_weights"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
 
 
-OFFICIAL = CorridorQPConfig()
-"""Official CorDriver QP: dt 0.25 s x 12 steps (24 variables), corridor rows at the 0.5 s knots."""
+OFFICIAL = CorridorQPConfig(
+    terminal_yaw_speed_weights=(1.0, 1.0),
+    state_origin_m=0.943713,  # nuScenes LIDAR_TOP, ahead of the rear axle (calibrated_sensor)
+    footprint_offset_m=0.5,
+    corner_yaw="zero",
+)
+"""Official CorDriver QP: dt 0.25 s x 12 steps (24 variables), corridor rows at the 0.5 s knots,
+with the official code's quirks: terminal yaw and speed weight 1 (target 0), state at the
+LiDAR position, footprint 0.5 m ahead of it, corner rotation linearized at yaw 0."""
 
 PAPER = CorridorQPConfig(dt_s=0.5, num_steps=6, knot_every=1)
 """The paper's text: dt 0.5 s x 6 steps (12 variables)."""
@@ -360,7 +418,7 @@ class CorridorQP(nn.Module):
         else:
             self.register_buffer("log_r", log_r)
         veh = config.vehicle
-        x_rear, x_front, y_right, y_left = veh.footprint_extent()
+        x_rear, x_front, y_right, y_left = config.footprint_extent()
         self._corners = np.array([[x_front, y_left], [x_rear, y_left], [x_rear, y_right], [x_front, y_right]])
         self._track_steps = np.array(config.track_steps, dtype=np.int64)
         self._corr_steps = np.array(config.corridor_steps, dtype=np.int64)
@@ -381,6 +439,7 @@ class CorridorQP(nn.Module):
         self._fpar[nb.F_TOL] = config.tol
         self._fpar[nb.F_RW0], self._fpar[nb.F_RW1] = config.control_rate_weight
         self._fpar[nb.F_EPS] = config.grad_eps_rel
+        self._fpar[nb.F_TW0], self._fpar[nb.F_TW1] = config.terminal_yaw_speed_weights
         self._ipar = np.zeros(nb.NUM_I, dtype=np.int64)
         self._ipar[nb.I_N] = config.num_steps
         self._ipar[nb.I_RATE_FIRST] = int(config.steer_rate_first_step)
@@ -603,6 +662,9 @@ class CorridorQP(nn.Module):
             x0, reference, corridor, u_prev, Q, R, nominal, detach_reference, detach_corridor, detach_weights
         )
         backend = self._pick_backend(x0.device, backend)
+        offset = self._state_offset(x0)
+        if offset is not None:
+            x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
         if backend == "numba":
             U, X, status, info_np = self._run_numba(x0, u_prev, ref, corr, Q, R, nominal)
             iters = torch.from_numpy(info_np["iters"])
@@ -612,6 +674,10 @@ class CorridorQP(nn.Module):
             Xr = torch.from_numpy(info_np["Xr"][:, 1:])
         else:
             U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(x0, u_prev, ref, corr, Q, R, nominal)
+        if offset is not None:
+            back = F.pad(offset, (0, 2))[:, None]
+            X = X - back
+            Xr = Xr - back.detach()
         N = self.config.num_steps
         controls = U.reshape(-1, N, 2)
         if bad_idx is not None:
@@ -673,6 +739,23 @@ class CorridorQP(nn.Module):
         if n_bad:
             logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
         return out
+
+    # ---------------------------------------------------------------- state origin
+    def _state_offset(self, x0: torch.Tensor) -> torch.Tensor | None:
+        """``(B, 2)`` offset ``o = d (cos yaw0, sin yaw0)`` of the state point, or None for ``d = 0``."""
+        d = self.config.state_origin_m
+        if d == 0.0:
+            return None
+        return d * torch.stack([torch.cos(x0[:, 2]), torch.sin(x0[:, 2])], -1)
+
+    @staticmethod
+    def _to_state_origin(x0, ref, nominal, offset):
+        """Inputs in the rear-axle convention moved to the state point (see ``CorridorQPConfig``)."""
+        x0 = x0 + F.pad(offset, (0, 2))
+        ref = ref + F.pad(offset, (0, ref.shape[-1] - 2))[:, None]
+        if nominal is not None:
+            nominal = Nominal(nominal.states + F.pad(offset, (0, 2))[:, None], nominal.controls)
+        return x0, ref, nominal
 
     # ---------------------------------------------------------------- numba path
     def _nominal_mode_arrays(self, Bsz, nominal):
@@ -860,6 +943,7 @@ class CorridorQP(nn.Module):
                 track_comps=tuple(i for i, t in enumerate(cfg.tracked_states) if t),
                 corr_steps=torch.tensor(self._corr_steps, device=device),
                 corners=torch.tensor(self._corners, device=device),
+                terminal_weights=tuple(cfg.terminal_yaw_speed_weights),
             )
         return self._torch_struct[key]
 
@@ -952,6 +1036,9 @@ class CorridorQP(nn.Module):
         _, _, x0, ref, corr, u_prev, Q, R, nominal, _ = layer._prepare(
             x0, reference, corridor, u_prev, Q, R, nominal, False, False, False
         )
+        offset = layer._state_offset(x0)
+        if offset is not None:
+            x0, ref, nominal = layer._to_state_origin(x0, ref, nominal, offset)
         backend = layer._pick_backend(x0.device, backend)
         if backend == "numba":
             ns = None if nominal is None else nominal.states

@@ -63,7 +63,9 @@ def realistic_instances(
     samples, tight (0.02-0.3 m). The reference is the true path pushed sideways and along
     (up to about 1 m at the horizon), so tight corridors make corridor rows active.
     ``u_prev`` is the first true control, as a planner that knows its current control would
-    give.
+    give. The path is that of the config's state point (``state_origin_m`` ahead of the rear
+    axle) with the config's footprint around it; ``x0`` and the reference are returned in the
+    layer's rear-axle convention (see :class:`~cordriver.planning.CorridorQPConfig`).
     """
     rng = np.random.default_rng(seed)
     veh = config.vehicle
@@ -79,7 +81,8 @@ def realistic_instances(
     steer = np.clip(steer, -0.9 * veh.max_steer_rad, 0.9 * veh.max_steer_rad)
     yaw0 = rng.normal(0.0, 0.02, num)
     x = np.zeros((num, N + 1, 4))
-    x[:, 0] = np.stack([np.zeros(num), np.zeros(num), yaw0, v0], -1)
+    d = config.state_origin_m
+    x[:, 0] = np.stack([d * np.cos(yaw0), d * np.sin(yaw0), yaw0, v0], -1)
     for k in range(N):
         px, py, yw, v = x[:, k].T
         # keep the speed inside the limits: no braking below 0.5 m/s, no speeding above 14.5 m/s
@@ -95,7 +98,7 @@ def realistic_instances(
             ],
             -1,
         )
-    x_rear, x_front, y_right, y_left = veh.footprint_extent()
+    x_rear, x_front, y_right, y_left = config.footprint_extent()
     cs = np.array(config.corridor_steps)
     K = cs.size
     tight = rng.uniform(size=num) < tight_fraction
@@ -147,7 +150,10 @@ def realistic_instances(
         -1,
     )
     u_prev = np.stack([accel[:, 0], steer[:, 0]], -1)
-    return Instances(*(torch.tensor(a, dtype=torch.float64) for a in (x[:, 0], ref, rect, u_prev)))
+    x0 = x[:, 0].copy()
+    ref = ref - x0[:, None, :2]  # back to the rear-axle convention (a no-op for state_origin_m = 0)
+    x0[:, :2] = 0.0
+    return Instances(*(torch.tensor(a, dtype=torch.float64) for a in (x0, ref, rect, u_prev)))
 
 
 def random_instances(num: int, config: CorridorQPConfig, seed: int = 0) -> Instances:
