@@ -27,6 +27,7 @@ from torch import nn
 from cordriver.errors import InputError
 from cordriver.sim.observation import planner_sample
 from cordriver.sim.planner import Plan, PlannerInput
+from cordriver.sim.planners import qp_start
 
 LEARNED_MODES = ("reference", "qp", "qp-refined")
 STEP_S = 0.5  # the model's trajectory points are keyframes 0.5 s apart
@@ -108,19 +109,7 @@ class LearnedPlanner:
             by_vehicle.setdefault(inp.world.vehicle, []).append(i)
         for vehicle, idx in by_vehicle.items():
             layer = self._layer(vehicle)
-            x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
-            u_prev = torch.tensor(
-                [
-                    [
-                        float(
-                            np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)
-                        ),
-                        float(inputs[i].ego_state[4]),
-                    ]
-                    for i in idx
-                ],
-                dtype=torch.float64,
-            )
+            x0, u_prev = qp_start(inputs, idx, vehicle)
             res = layer(x0, torch.from_numpy(traj[idx]), torch.from_numpy(corridor[idx]), u_prev=u_prev)
             states = res.info.rollout_states.numpy()
             controls = res.controls.numpy()

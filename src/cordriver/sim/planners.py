@@ -215,6 +215,22 @@ class IDMPlanner:
         return [self.plan_one(inp) for inp in inputs]
 
 
+def qp_start(inputs: Sequence[PlannerInput], idx: Sequence[int], vehicle) -> tuple:
+    """The QP's start of the planner inputs ``idx``: ``x0 (n, 4)`` and ``u_prev (n, 2)``, float64.
+
+    ``x0 = [0, 0, 0, v]`` in each sample's ego frame (rear axle); ``u_prev`` is the ego's
+    acceleration, clipped to the vehicle's limits, and its current steering angle.
+    """
+    import torch
+
+    x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
+    accel = [
+        float(np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)) for i in idx
+    ]
+    steer = [float(inputs[i].ego_state[4]) for i in idx]
+    return x0, torch.tensor(list(zip(accel, steer, strict=True)), dtype=torch.float64)
+
+
 class CorridorPlanner:
     """The IDM plan refined by :class:`~cordriver.planning.CorridorQP` in an online corridor.
 
@@ -274,19 +290,7 @@ class CorridorPlanner:
                 by_vehicle.setdefault(inp.world.vehicle, []).append(i)
         for vehicle, idx in by_vehicle.items():
             layer = self._layer(vehicle)
-            x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
-            u_prev = torch.tensor(
-                [
-                    [
-                        float(
-                            np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)
-                        ),
-                        float(inputs[i].ego_state[4]),
-                    ]
-                    for i in idx
-                ],
-                dtype=torch.float64,
-            )
+            x0, u_prev = qp_start(inputs, idx, vehicle)
             ref_xy = np.stack(
                 [
                     np.stack([np.interp(knots, refs[i].time_s, refs[i].poses[:, j]) for j in range(2)], -1)
