@@ -19,6 +19,7 @@ import numpy as np
 
 from cordriver.corridor.mer import MerStatus, max_empty_rectangles
 from cordriver.corridor.obstacles import PAPER, CorridorConfig, sample_obstacles
+from cordriver.geometry import global_from_local_points
 from cordriver.scene import Sample, SampleConfig, Scene, iter_samples
 
 logger = logging.getLogger(__name__)
@@ -95,13 +96,12 @@ def corridor_from_local(rects: np.ndarray, ego_poses: np.ndarray) -> np.ndarray:
     Returns:
         ``(..., 5)`` ``[cx, cy, yaw, length, width]`` with ``yaw`` the ego yaw at the step.
     """
-    cx_l = (rects[..., 0] + rects[..., 1]) / 2
-    cy_l = (rects[..., 2] + rects[..., 3]) / 2
-    c, s = np.cos(ego_poses[..., 2]), np.sin(ego_poses[..., 2])
+    centre_local = np.stack([(rects[..., 0] + rects[..., 1]) / 2, (rects[..., 2] + rects[..., 3]) / 2], -1)
+    centre = global_from_local_points(centre_local, ego_poses)
     return np.stack(
         [
-            ego_poses[..., 0] + c * cx_l - s * cy_l,
-            ego_poses[..., 1] + s * cx_l + c * cy_l,
+            centre[..., 0],
+            centre[..., 1],
             ego_poses[..., 2],
             rects[..., 1] - rects[..., 0],
             rects[..., 3] - rects[..., 2],

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cordriver.errors import InputError
-from cordriver.geometry import wrap_angle
+from cordriver.geometry import global_from_local_points, global_from_local_vectors, wrap_angle
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Scene
 from cordriver.sources._synthetic_layout import intersection_layout, road_layout
 from cordriver.sources._synthetic_traffic import TrafficParams, simulate
@@ -239,15 +239,13 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
         origin = rng.uniform(200.0, 2000.0, 2)
     else:
         yaw0, origin = 0.0, np.zeros(2)
-    c, s = np.cos(yaw0), np.sin(yaw0)
+    layout_pose = np.array([origin[0], origin[1], yaw0])
 
     def to_global(p: np.ndarray) -> np.ndarray:
-        return np.stack(
-            [c * p[..., 0] - s * p[..., 1] + origin[0], s * p[..., 0] + c * p[..., 1] + origin[1]], -1
-        )
+        return global_from_local_points(p, layout_pose)
 
     def rotate(v: np.ndarray) -> np.ndarray:
-        return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+        return global_from_local_vectors(v, yaw0)
 
     ego_poses = traffic.ego_poses.copy()
     ego_poses[:, :2] = to_global(ego_poses[:, :2])

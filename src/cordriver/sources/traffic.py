@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cordriver.geometry import local_from_global_vectors
+
 # --------------------------------------------------------------------------------------------
 # Intelligent Driver Model
 # --------------------------------------------------------------------------------------------
@@ -349,7 +351,7 @@ class Paths:
         d = np.where(
             norm > 0,
             cross / np.where(norm > 0, norm, 1.0),
-            np.cos(yaw_k) * off_k[..., 1] - np.sin(yaw_k) * off_k[..., 0],
+            local_from_global_vectors(off_k, yaw_k)[..., 1],
         )
         step = self.step_m if np.ndim(self.step_m) == 0 else np.asarray(self.step_m)[r]
         s = np.minimum((k[..., 0] + t_k) * step, self.length_m[r])
