@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cordriver.geometry import box_corners
+from cordriver.geometry import box_corners, local_from_global_points
 
 _EPS = 1e-9
 
@@ -49,10 +49,9 @@ def point_box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """Euclidean distance from points ``(..., 2)`` to oriented boxes ``(..., 5)`` (0 inside)."""
     points = np.asarray(points, np.float64)
     boxes = np.asarray(boxes, np.float64)
-    d = points - boxes[..., :2]
-    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-    lx = np.abs(c * d[..., 0] + s * d[..., 1]) - boxes[..., 3] / 2
-    ly = np.abs(-s * d[..., 0] + c * d[..., 1]) - boxes[..., 4] / 2
+    local = local_from_global_points(points, boxes[..., :3])
+    lx = np.abs(local[..., 0]) - boxes[..., 3] / 2
+    ly = np.abs(local[..., 1]) - boxes[..., 4] / 2
     return np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0))
 
 

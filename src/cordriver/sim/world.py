@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from cordriver.geometry import footprint_boxes, wrap_angle
+from cordriver.geometry import footprint_boxes, local_from_global_vectors, wrap_angle
 from cordriver.scene import AgentCategory, MapLayers, Polylines, Scene
 from cordriver.sim.collision import segments_hit_boxes, shrink_boxes
 
@@ -248,8 +248,8 @@ class LaneIndex:
         """Along- and across-lane offsets (left positive) of points ``(P, 2)`` from vertices ``idx (P,)``,
         in the frame of the lane direction at the vertex."""
         d = np.asarray(xy, np.float64).reshape(-1, 2) - self.xy[idx]
-        c, s = np.cos(self.yaw[idx]), np.sin(self.yaw[idx])
-        return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        local = local_from_global_vectors(d, self.yaw[idx])
+        return local[:, 0], local[:, 1]
 
     def lane_points(self, lane: int) -> np.ndarray:
         return self.xy[self.starts[lane] : self.ends[lane] + 1]
