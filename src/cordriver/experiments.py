@@ -44,6 +44,7 @@ class ExperimentBudget:
         size: planner preset (``tiny``, ``cpu``, ``gpu``). features: feature preset (``tiny``, ``default``).
         max_epochs: stage-1 epochs. stage2_epochs: stage-2 epochs.
         batch_size: samples per step. limit_train_batches: cap on steps per epoch (None: all).
+        lr: stage-1 learning rate (None: the preset's, 1e-3).
         val_fraction, test_fraction: scene-level split fractions; split_seed its seed.
         seed: training seed. num_bootstrap: bootstrap resamples of the intervals.
         protocols: metric protocols (``cordriver`` first: the paper's numbers).
@@ -56,6 +57,7 @@ class ExperimentBudget:
     stage2_epochs: int = 4
     batch_size: int = 64
     limit_train_batches: int | None = None
+    lr: float | None = None
     val_fraction: float = 0.15
     test_fraction: float = 0.25
     split_seed: int = 0
@@ -76,9 +78,9 @@ class ExperimentBudget:
 
 
 BUDGET_QUICK = ExperimentBudget(
-    size="tiny", features="tiny", max_epochs=4, stage2_epochs=1, batch_size=32, num_bootstrap=200
+    size="tiny", features="tiny", max_epochs=12, stage2_epochs=2, batch_size=32, lr=3e-3, num_bootstrap=200
 )
-"""A few minutes on 2 cores: tiny model and features, 4 + 1 epochs (CI; numbers are not meaningful)."""
+"""A few minutes on 2 cores: tiny model and features, 12 + 2 epochs (CI; the numbers show the pipeline runs)."""
 
 BUDGET_DEFAULT = ExperimentBudget()
 """The CPU-default planner, 20 + 4 epochs."""
@@ -229,6 +231,8 @@ class Experiment:
                 raise InputError(f"unknown planner size {b.size!r}; known: {sorted(PLANNER_PRESETS)}")
             model = PLANNER_PRESETS[b.size]
         train = dataclasses.replace(train, seed=b.seed, batch_size=b.batch_size, max_epochs=b.max_epochs)
+        if b.lr is not None:
+            train = dataclasses.replace(train, lr=b.lr)
         spec = {"train": train.to_dict(), "model": model.to_dict(), "features": self.feature_config.to_dict()}
         run = self._run_dir(preset, spec)
         done = run / "done.json"
