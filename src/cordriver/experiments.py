@@ -45,6 +45,8 @@ class ExperimentBudget:
         max_epochs: stage-1 epochs. stage2_epochs: stage-2 epochs.
         batch_size: samples per step. limit_train_batches: cap on steps per epoch (None: all).
         lr: stage-1 learning rate (None: the preset's, 1e-3).
+        stage2_fallback: :attr:`~cordriver.training.stage2.Stage2Config.fallback` of the stage-2
+            runs (``not_solved``: the paper's rule; ``failed``: slack solutions are imitated).
         val_fraction, test_fraction: scene-level split fractions; split_seed its seed.
         seed: training seed. num_bootstrap: bootstrap resamples of the intervals.
         protocols: metric protocols (``cordriver`` first: the paper's numbers).
@@ -58,6 +60,7 @@ class ExperimentBudget:
     batch_size: int = 64
     limit_train_batches: int | None = None
     lr: float | None = None
+    stage2_fallback: str = "not_solved"
     val_fraction: float = 0.15
     test_fraction: float = 0.25
     split_seed: int = 0
@@ -264,7 +267,9 @@ class Experiment:
         if preset not in TABLE3_PRESETS:
             raise InputError(f"unknown stage-2 preset {preset!r}; known: {sorted(TABLE3_PRESETS)}")
         base = self.stage1(stage1_preset)
-        config = dataclasses.replace(TABLE3_PRESETS[preset], max_epochs=b.stage2_epochs, seed=b.seed)
+        config = dataclasses.replace(
+            TABLE3_PRESETS[preset], max_epochs=b.stage2_epochs, seed=b.seed, fallback=b.stage2_fallback
+        )
         run = self._run_dir(f"{stage1_preset}+{preset}", {"stage2": config.to_dict(), "base": base})
         done = run / "done.json"
         if done.is_file():
@@ -517,7 +522,8 @@ def report_markdown(result: TableResult) -> str:
         f"Data: {', '.join(result.data) or '(scenes given in memory)'}; scene-level split (seed {b['split_seed']}): "
         f"{len(result.split['train'])} train / {len(result.split.get('val', []))} val / {len(result.split['test'])} "
         f"test scenes, {result.num_test_samples} test samples. Budget: planner `{b['size']}`, features "
-        f"`{b['features']}`, stage 1 {b['max_epochs']} epochs, stage 2 {b['stage2_epochs']} epochs, batch "
+        f"`{b['features']}`, stage 1 {b['max_epochs']} epochs, stage 2 {b['stage2_epochs']} epochs (fallback "
+        f"`{b['stage2_fallback']}`), batch "
         f"{b['batch_size']}, seed {b['seed']}; {result.wall_s:.0f} s. Avg. with its 95 % bootstrap interval "
         f"({b['num_bootstrap']} resamples).",
     ]

@@ -41,6 +41,7 @@ def run(args) -> int:
             "batch_size": args.batch_size,
             "limit_train_batches": args.limit_train_batches,
             "seed": args.seed,
+            "stage2_fallback": args.stage2_fallback,
             "num_bootstrap": args.bootstrap,
             "protocols": tuple(args.protocol) if args.protocol else None,
         }.items()
@@ -116,6 +117,12 @@ def register(subparsers) -> None:
     p.add_argument("--features", default=None, help="feature preset (tiny, default, ...)")
     p.add_argument("--max-epochs", type=int, default=None, help="stage-1 epochs")
     p.add_argument("--stage2-epochs", type=int, default=None, help="stage-2 epochs")
+    p.add_argument(
+        "--stage2-fallback",
+        choices=("not_solved", "failed"),
+        default=None,
+        help="stage-2 samples imitated with the reference: not_solved (paper) or only failed (slack imitated)",
+    )
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
     p.add_argument("--seed", type=int, default=None)

@@ -290,7 +290,8 @@ class Stage2Module(Stage1Module):
             grads = (None, None, None, None)
             if with_grad:
                 grads = torch.autograd.grad(imi, [ref_in, corr_in, log_q, log_r], allow_unused=True)
-        g_ref, g_corr, g_q, g_r = (torch.zeros(()) if g is None else g for g in grads)
+        zero = torch.zeros((), dtype=torch.float64, device=ref.device)
+        g_ref, g_corr, g_q, g_r = (zero if g is None else g for g in grads)
         surrogate = imi.detach().to(stage1_total.dtype)
         if with_grad:
             if not s2.detach_reference:
@@ -318,7 +319,7 @@ class Stage2Module(Stage1Module):
         }
         terms.update({k: v.to(stage1_total.dtype) for k, v in counts.items()})
         if with_grad:
-            used = torch.tensor(self.qp.config.tracked_states, dtype=torch.bool)
+            used = torch.tensor(self.qp.config.tracked_states, dtype=torch.bool, device=g_q.device)
             gw = torch.cat([g_q.reshape(-1)[used] if g_q.numel() == 4 else g_q.reshape(-1), g_r.reshape(-1)])
             terms["grad_weights"] = torch.linalg.vector_norm(gw.to(torch.float64))
             terms["grad_corridor"] = torch.linalg.vector_norm(g_corr.to(torch.float64))
