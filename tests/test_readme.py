@@ -31,10 +31,12 @@ def test_readme_python_blocks_run(capsys):
 
 
 def test_demo_runs(tmp_path, capsys):
-    assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
+    args = ["demo", "-o", str(tmp_path / "demo"), "--method-epochs", "2", "--method-scenes", "4"]
+    assert main(args) == 0
     out = capsys.readouterr().out
     assert "demo finished" in out
-    for figure in ("scene.png", "corridor.png"):
+    assert "[6/6]" in out and "CorDriver+ (qp-refined)" in out
+    for figure in ("scene.png", "corridor.png", "method_corridors.png", "method_metrics.png"):
         assert (tmp_path / "demo" / figure).stat().st_size > 10_000
     assert "[5/5]" in out and "solved" in out
     # The predictions it writes are read back by the eval command.

@@ -6,7 +6,10 @@
    annotated corridor (an oracle corridor: a trained planner would predict it);
 4. evaluate both trajectories (L2, ACR, CCR) under the exact and the official protocols;
 5. draw a scene, its corridor and the two trajectories, and write the predictions in the
-   format ``cordriver eval`` reads.
+   format ``cordriver eval`` reads;
+6. the learned method (unless ``--no-method``): train a tiny M2 planner and a short stage 2
+   (T3-1) on more synthetic scenes, predict the test scenes in the three inference modes
+   (reference, qp = CorDriver, qp-refined = CorDriver+), evaluate them and draw the corridors.
 """
 
 from __future__ import annotations
@@ -112,12 +115,78 @@ def run(args) -> int:
     print(
         f"[5/5] drew {sample.sample_id}: {out / 'scene.png'}, {out / 'corridor.png'}; predictions: {out / 'predictions.json'}"
     )
+    if not args.no_method:
+        _method(args, out)
     print(
         f"demo finished in {time.perf_counter() - t_start:.1f} s; "
         f"evaluate the predictions again with: cordriver eval {out / 'predictions.json'} "
         f"--data synthetic:{args.scenes}:{args.seed}"
     )
     return 0
+
+
+def _method(args, out: Path) -> None:
+    """Step 6: tiny M2 + short stage 2, the three inference modes, evaluated and drawn."""
+    import dataclasses
+
+    import torch
+
+    from cordriver import viz_experiments
+    from cordriver.experiments import BUDGET_QUICK, Experiment, TableResult, table_markdown
+    from cordriver.sources.synthetic import generate_scenes
+
+    t = time.perf_counter()
+    torch.set_num_threads(1)
+    budget = dataclasses.replace(
+        BUDGET_QUICK, max_epochs=args.method_epochs, stage2_epochs=max(1, args.method_epochs // 6)
+    )
+    scenes = generate_scenes(args.method_scenes, seed=args.seed + 100)
+    ex = Experiment(
+        scenes,
+        out / "method",
+        budget,
+        data_label=[f"synthetic:{args.method_scenes}:{args.seed + 100}"],
+        progress=lambda m: print(f"      {m}", flush=True),
+    )
+    print(
+        f"[6/6] the learned method on {len(scenes)} more synthetic scenes ({len(ex.split['train'])} train / "
+        f"{len(ex.split.get('val', []))} val / {len(ex.split['test'])} test): tiny M2, {budget.max_epochs} epochs, "
+        f"then stage 2 (T3-1) {budget.stage2_epochs} epoch(s)",
+        flush=True,
+    )
+    m2 = ex.stage1("M2")
+    s2 = ex.stage2("T3-1")
+    rows, preds = [], {}
+    for key, label, ckpt, mode in (
+        ("M2", "M2 (reference)", m2, "reference"),
+        ("cordriver", "CorDriver (qp)", s2, "qp"),
+        ("cordriver+", "CorDriver+ (qp-refined)", s2, "qp-refined"),
+    ):
+        preds[key] = ex.predict(ckpt, mode)
+        rows.append(ex.row(key, label, mode, preds[key], mode, checkpoint=ckpt))
+    result = TableResult(
+        "table1",
+        rows,
+        ex.data_label,
+        ex.split,
+        dataclasses.asdict(budget),
+        len(ex.test_samples),
+        time.perf_counter() - t,
+        predictions=preds,
+    )
+    for protocol in budget.protocols:
+        print(f"  protocol {protocol}:")
+        print("  " + table_markdown(result, protocol).replace("\n", "\n  "))
+    for r in rows[1:]:
+        print(f"  {r.label}: QP " + ", ".join(f"{k} {v}" for k, v in r.qp_status.items() if v))
+    fig = viz_experiments.corridor_samples(
+        result, ex.test_samples, ex.test_scenes, "cordriver+", out / "method_corridors.png"
+    )
+    viz_experiments.metric_bars(result, budget.protocols[0], out / "method_metrics.png")
+    print(
+        f"  drew {fig} and {out / 'method_metrics.png'} in {time.perf_counter() - t:.0f} s "
+        "(a tiny budget: the numbers show that the pipeline runs, not how well the method does)"
+    )
 
 
 def register(subparsers) -> None:
@@ -131,6 +200,9 @@ def register(subparsers) -> None:
         default=None,
         help="metric protocol(s) to report (default: exact and cordriver)",
     )
+    p.add_argument("--no-method", action="store_true", help="skip step 6 (training the learned method)")
+    p.add_argument("--method-scenes", type=int, default=10, help="synthetic scenes of step 6 (default 10)")
+    p.add_argument("--method-epochs", type=int, default=12, help="stage-1 epochs of step 6 (default 12)")
     p.add_argument(
         "-o", "--output-dir", default="cordriver-demo", help="folder for the outputs (default cordriver-demo)"
     )
