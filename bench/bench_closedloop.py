@@ -10,7 +10,7 @@ on a shared machine; wall time is printed beside it with the load average. Then:
 cost per scene (CLS with every sub-score, Waymax extras) and per PDMS sample, and the peak
 memory of simulating all synthetic scenes in one batch.
 
-Usage: python bench/bench_closedloop.py [--num-synthetic 100] [--repeat 3] [--batch 16]
+Usage: python bench/bench_closedloop.py [--num-synthetic 100] [--repeat 3] [--batch 16] [--memory-only]
 """
 
 from __future__ import annotations
@@ -112,6 +112,9 @@ def main() -> None:
     ap.add_argument("--num-synthetic", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument(
+        "--memory-only", action="store_true", help="only the peak memory of all synthetic scenes in one batch"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", DataQualityWarning)
@@ -127,13 +130,13 @@ def main() -> None:
         f"world build (lanes, curbs, routes): {1e3 * (time.perf_counter() - t0) / len(syn_worlds):.1f} ms per synthetic scene"
     )
     simulate(syn_worlds[:2], make_planner("idm"), SimConfig(agents="idm"))  # warm-up
-    if REAL.is_dir():
-        bench_set(
-            "nuScenes-mini (ScenarioNet)", [SceneWorld(s) for s in open_scenes(REAL)], args.repeat, args.batch
-        )
-    else:
-        print(f"(real scenes not found at {REAL}: skipped)")
-    bench_set(f"synthetic:{args.num_synthetic}", syn_worlds, args.repeat, args.batch)
+    if not args.memory_only:
+        if REAL.is_dir():
+            real = [SceneWorld(s) for s in open_scenes(REAL)]
+            bench_set("nuScenes-mini (ScenarioNet)", real, args.repeat, args.batch)
+        else:
+            print(f"(real scenes not found at {REAL}: skipped)")
+        bench_set(f"synthetic:{args.num_synthetic}", syn_worlds, args.repeat, args.batch)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     _, cpu, wall = _timed(lambda: simulate(syn_worlds, make_planner("idm"), SimConfig(agents="idm")))
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
