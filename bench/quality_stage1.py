@@ -118,6 +118,12 @@ def main() -> int:
         help="torch threads (0: torch's default; 1 is faster on a loaded machine)",
     )
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples of cordriver eval")
+    ap.add_argument(
+        "--plan-prior",
+        default="constant_velocity",
+        choices=("constant_velocity", "none"),
+        help="PlannerConfig / EgoMLPConfig.plan_prior of the rows (a 'none' M0 row is added otherwise)",
+    )
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     import os
@@ -154,12 +160,24 @@ def main() -> int:
             cli("annotate", *data, "-o", str(path))
         ann[name] = path
 
+    prior = ["--model-config", json.dumps({"plan_prior": args.plan_prior})]
     runs = {
-        "ego-status MLP (M0)": ["--preset", "M0", "--model", "ego-mlp", "--corridors", "compute"],
-        "planner M0": ["--preset", "M0", "--size", args.size, "--corridors", "compute"],
-        "planner M1": ["--preset", "M1", "--size", args.size],
-        "planner M2": ["--preset", "M2", "--size", args.size],
+        "ego-status MLP (M0)": ["--preset", "M0", "--model", "ego-mlp", "--corridors", "compute", *prior],
+        "planner M0": ["--preset", "M0", "--size", args.size, "--corridors", "compute", *prior],
+        "planner M1": ["--preset", "M1", "--size", args.size, *prior],
+        "planner M2": ["--preset", "M2", "--size", args.size, *prior],
     }
+    if args.plan_prior != "none":  # what the prior contributes: M0 predicting positions directly
+        runs["planner M0-noprior (plan_prior none)"] = [
+            "--preset",
+            "M0",
+            "--size",
+            args.size,
+            "--corridors",
+            "compute",
+            "--model-config",
+            json.dumps({"plan_prior": "none"}),
+        ]
     checkpoints = {}
     for name, extra in runs.items():
         run_dir = out / name.split(" (")[0].replace(" ", "-")
@@ -202,7 +220,8 @@ def main() -> int:
 
     header = (
         f"Stage-1 quality (bench/quality_stage1.py): train synthetic:{args.train_scenes}:0 + 6 real scenes, "
-        f"val synthetic:{args.val_scenes}:5000, {args.epochs} epochs max, planner size {args.size}, seed {args.seed}; "
+        f"val synthetic:{args.val_scenes}:5000, {args.epochs} epochs max, planner size {args.size}, "
+        f"plan_prior {args.plan_prior}, seed {args.seed}; "
         f"test real {', '.join(REAL_TEST)} and synthetic:{args.test_scenes}:10000; bootstrap {args.bootstrap} "
         f"(95 % intervals); cordriver {cordriver.__version__}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "

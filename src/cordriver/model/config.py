@@ -312,10 +312,10 @@ class PlannerConfig:
             ego encoder and the heads (to about unit range).
         plan_scale_m: the plan and motion heads' raw outputs are multiplied by this (metres
             per 0.5 s step), so that a unit output is a typical displacement.
-        plan_prior: ``"none"``: the plan head predicts the positions (summed per-step
-            displacements); ``"constant_velocity"``: it predicts a residual over the
-            constant-velocity rollout ``(v t, 0)`` of the speed the network sees (the
-            dropped-out one in training, so a hidden speed gives a zero prior).
+        plan_prior: ``"constant_velocity"`` (default): the plan head predicts a residual over
+            the constant-velocity rollout ``(v t, 0)`` of the speed the network sees (the
+            dropped-out one in training, so a hidden speed gives a zero prior);
+            ``"none"``: it predicts the positions (summed per-step displacements), as VAD.
         max_agents, max_polylines: encode at most this many agent / map slots (the features
             are nearest first, so these are the nearest ones); 0: every slot. Agents past
             ``max_agents`` get no motion prediction (``PlannerOutput.motion_valid``).
@@ -348,7 +348,7 @@ class PlannerConfig:
     input_scale_m: float = 10.0
     ego_status_scale: tuple[float, ...] = (0.1, 0.5, 2.0)
     plan_scale_m: float = 4.0
-    plan_prior: str = "none"
+    plan_prior: str = "constant_velocity"
     max_agents: int = 0
     max_polylines: int = 0
     polyline_points: int = 0
@@ -475,7 +475,7 @@ class EgoMLPConfig:
     corridor_head: bool = False
     ego_status_scale: tuple[float, ...] = (0.1, 0.5, 2.0)
     plan_scale_m: float = 4.0
-    plan_prior: str = "none"
+    plan_prior: str = "constant_velocity"
 
     def __post_init__(self) -> None:
         for name in ("hidden_dim", "num_layers", "num_future"):
