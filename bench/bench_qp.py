@@ -44,16 +44,18 @@ def _version(name: str) -> str:
         return "-"
 
 
-def _median_time(fn, budget_s: float, min_reps: int = 3, max_reps: int = 50) -> float:
-    """Median wall time of ``fn`` over calls filling ``budget_s`` (after one warm-up call)."""
+def _median_time(fn, budget_s: float, min_reps: int = 3, max_reps: int = 50) -> tuple[float, float]:
+    """Median wall time and median process CPU time of ``fn`` over calls filling ``budget_s``
+    (after one warm-up call). On a loaded machine the CPU time is the steadier of the two."""
     fn()  # warm-up
-    times = []
+    times, cpu = [], []
     t_start = time.perf_counter()
     while len(times) < min_reps or (time.perf_counter() - t_start < budget_s and len(times) < max_reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        cpu.append(time.process_time() - c0)
+    return float(np.median(times)), float(np.median(cpu))
 
 
 def _rel_err(z, ref):
@@ -281,7 +283,7 @@ def main(argv=None) -> int:
             print(f"# skipped {name}: {exc.name or exc} not installed")
             continue
         for dtype in (torch.float64, torch.float32):
-            row = rows[(name, dtype)] = {"times": {}, "errs": [], "notes": [note]}
+            row = rows[(name, dtype)] = {"times": {}, "cpu": {}, "errs": [], "notes": [note]}
             for B in batches:
                 try:
                     run, holder = make(inst, qp, B, dtype)
@@ -302,15 +304,16 @@ def main(argv=None) -> int:
                 row["notes"].append(f"B={B} skipped (slow)")
                 continue
             try:
-                t = _median_time(run, budget if B < 512 else budget * 2)
+                t, tc = _median_time(run, budget if B < 512 else budget * 2)
             except Exception as exc:  # a comparison method failing is reported, not fatal
                 skipped.add((name, dtype, B))
                 row["notes"].append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
                 continue
             row["times"].setdefault(B, []).append(t)
+            row["cpu"].setdefault(B, []).append(tc)
             last_per_sample[(name, dtype)] = t / B
             if rnd == 0:
-                ref = refs32 if (dtype == torch.float32 and key == "ours") else refs
+                ref = refs32 if (dtype == torch.float32 and key in ("ours", "ours-torch")) else refs
                 row["errs"].append(_rel_err(holder["z"], ref[:B]))
                 bad = int((~holder["ok"]).sum())
                 if bad:
@@ -333,6 +336,13 @@ def main(argv=None) -> int:
             f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} | {worst:.1e} | {n_over} | "
             f"{'; '.join(row['notes'])} |"
         )
+    print()
+    print("process CPU time of the same calls (median over the rounds of each round's median; min-max):")
+    print("| method | dtype | " + " | ".join(f"B={b} cpu" for b in batches) + " |")
+    print("| --- | --- | " + " | ".join("---" for _ in batches) + " |")
+    for (name, dtype), row in rows.items():
+        cells_txt = " | ".join(_cell(row["cpu"].get(b, []), b) for b in batches)
+        print(f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} |")
     # ratios of medians against the official configuration, same process
     for dtype in (torch.float64, torch.float32):
         off = rows.get(("official: qpth CVXPY backend", dtype), {}).get("times", {})

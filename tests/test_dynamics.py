@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cordriver.planning import _ipm_numba as nb
+from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
 from cordriver.planning.dynamics import (
     Nominal,

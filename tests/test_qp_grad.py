@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, Status
-from cordriver.planning import _ipm_numba as nb
+from cordriver.planning import _numba as nb
 from cordriver.planning.dynamics import constant_control_nominal
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 

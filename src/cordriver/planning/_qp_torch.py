@@ -14,15 +14,16 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from cordriver.planning import _ipm_numba as nb
+from cordriver.geometry_torch import global_from_local_vectors
+from cordriver.planning import _numba as nb
 from cordriver.planning.dynamics import Nominal, linearize
+from cordriver.planning.status import Status
 
-IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER, IPM_NUMERICAL, IPM_LOOSE = 0, 1, 2, 3, 4
+IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER = nb.IPM_CONVERGED, nb.IPM_INFEASIBLE, nb.IPM_MAX_ITER
+IPM_NUMERICAL, IPM_LOOSE = nb.IPM_NUMERICAL, nb.IPM_LOOSE
 LOOSE_TOL = nb.LOOSE_TOL
 TIGHT_LOOSE_TOL = nb.TIGHT_LOOSE_TOL
 STALL_ITERS = nb.STALL_ITERS
-POLISH_EPS = nb.POLISH_EPS
-POLISH_ITERS = nb.POLISH_ITERS
 POLISH_ROUNDS = nb.POLISH_ROUNDS
 N_NEWTON_REFINE = nb.N_NEWTON_REFINE
 
@@ -125,10 +126,9 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
         th = nominal.states[:, cs, 2]
     else:
         th = torch.zeros(Bsz, cs.numel(), dtype=dtype, device=dev)
-    ct, st = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (B, Kc, 1)
-    lx, ly = s.corners[:, 0], s.corners[:, 1]
-    Rc = torch.stack([ct * lx - st * ly, st * lx + ct * ly], -1)  # (B, Kc, 4, 2)
-    dRc = torch.stack([-st * lx - ct * ly, ct * lx - st * ly], -1)
+    # corner offsets rotated by the linearization yaw, R c, and its derivative R' c = R (-ly, lx)
+    Rc = global_from_local_vectors(s.corners, th[..., None])  # (B, Kc, 4, 2)
+    dRc = global_from_local_vectors(torch.stack([-s.corners[:, 1], s.corners[:, 0]], -1), th[..., None])
     Xk = Xc[:, cs]  # (B, Kc, 4)
     pt = Xk[:, :, None, :2] + Rc + dRc * (Xk[:, :, None, 2:3] - th[..., None, None])
     psi = corr[..., 2]
@@ -195,7 +195,7 @@ def classify(sm, s, lam, sig, lsig):
 
 
 def range_solve(P_eff, G, act, r, c):
-    """Batched twin of :func:`cordriver.planning._ipm_numba._range_solve`.
+    """Batched twin of :func:`cordriver.planning._numba.ipm._range_solve`.
 
     Solves ``[P_eff G_A'; G_A 0] [z; nu] = [r; c_A]`` with ``A = act (B, m)``; returns
     ``(z, nu (B, m), bad)`` with the minimum-norm ``nu`` on the active rows and 0 elsewhere.
@@ -235,8 +235,8 @@ def _eq_solve(P, q, G, h, typ, rho, mus):
     return range_solve(P + Gt @ (d.unsqueeze(-1) * G), G, t1, -qe, h)
 
 
-def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, eps_rel, n_iter, rounds):
-    """Batched twin of :func:`cordriver.planning._ipm_numba.polish`; returns ``(z, accepted, certified)``."""
+def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, rounds):
+    """Batched twin of :func:`cordriver.planning._numba.ipm.polish`; returns ``(z, accepted, certified)``."""
     typ = classify(sm, s, lam, sig, lsig)
     ptol = (1e-10 * (1.0 + h.abs().amax(-1)))[:, None]
     f_old = _soft_objective(P, q, G, h, sm, rho, mus, z)
@@ -336,7 +336,7 @@ def ipm_solve(
     accept_loose: bool = False,
     init_mode: int = 0,
 ):
-    """Batched twin of :func:`cordriver.planning._ipm_numba.ipm_solve` (interior point + polish).
+    """Batched twin of :func:`cordriver.planning._numba.ipm.ipm_solve` (interior point + polish).
 
     Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
     """
@@ -475,7 +475,7 @@ def ipm_solve(
     cand = conv | loose
     if bool(cand.any()):
         zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
-            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_EPS, POLISH_ITERS, POLISH_ROUNDS
+            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_ROUNDS
         )
         cm = cand[:, None]
         z = torch.where(cm, zp, z)
@@ -493,7 +493,7 @@ def ipm_solve(
 
 
 def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float = 0.0, n_refine: int = 0):
-    """Batched twin of :func:`cordriver.planning._ipm_numba.kkt_backward`; returns ``(dz, nu, lam_eff)``."""
+    """Batched twin of :func:`cordriver.planning._numba.kkt.kkt_backward`; returns ``(dz, nu, lam_eff)``."""
     typ = classify(soft_used, s, lam, sig, lsig)
     t1 = typ == 1
     t2 = typ == 2
@@ -517,7 +517,7 @@ class QPFunction(torch.autograd.Function):
     def forward(ctx, P, q, G, h, soft, zb, settings):
         rho, mus, tol, max_iter, eps_rel, n_refine = settings
         z, s, lam, sig, lsig, st, it = ipm_solve(P, q, G, h, soft, zb, False, rho, mus, tol, max_iter)
-        status = torch.where(st == IPM_CONVERGED, nb.ST_SOLVED, nb.ST_FAILED)
+        status = torch.where(st == IPM_CONVERGED, int(Status.SOLVED), int(Status.FAILED))
         used_soft = st != IPM_CONVERGED
         if bool(used_soft.any()):
             idx = used_soft.nonzero().squeeze(-1)
@@ -570,11 +570,13 @@ class QPFunction(torch.autograd.Function):
             maxsig = torch.where(soft[None, :], sig2, torch.zeros_like(sig2)).amax(-1)
             st_soft = torch.where(
                 (st2 == IPM_CONVERGED) | (st2 == IPM_LOOSE),
-                torch.where((viol <= 1e-7) & (maxsig <= 1e-7), nb.ST_SOLVED, nb.ST_SLACK),
-                nb.ST_FAILED,
+                torch.where(
+                    (viol <= 1e-7) & (maxsig <= 1e-7), int(Status.SOLVED), int(Status.SOLVED_WITH_SLACK)
+                ),
+                int(Status.FAILED),
             )
             status = status.index_copy(0, idx, st_soft)
-        failed = status == nb.ST_FAILED
+        failed = status == int(Status.FAILED)
         if bool(failed.any()):
             z = torch.where(failed[:, None], torch.nan_to_num(z, 0.0, 0.0, 0.0).clamp(-zb, zb), z)
         soft_used = used_soft[:, None] & soft[None, :]

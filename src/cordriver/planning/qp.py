@@ -24,8 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
-from enum import IntEnum
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -34,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cordriver.errors import InputError
-from cordriver.planning import _ipm_numba as nb
+from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
 from cordriver.planning.dynamics import (
     Nominal,
@@ -43,6 +42,7 @@ from cordriver.planning.dynamics import (
     reference_nominal,
     rollout,
 )
+from cordriver.planning.status import Status
 from cordriver.vehicle import CORDRIVER_OFFICIAL_QP, VehicleParams
 
 logger = logging.getLogger(__name__)
@@ -58,15 +58,6 @@ __all__ = [
     "Status",
     "row_layout",
 ]
-
-
-class Status(IntEnum):
-    """Per-sample solver status."""
-
-    SOLVED = 0  # the hard QP was solved
-    SOLVED_WITH_SLACK = 1  # hard QP infeasible (or unsolved): slack re-solve on speed + corridor rows
-    FAILED = 2  # even the slack problem did not converge: controls are a finite, clipped iterate
-    INVALID_INPUT = 3  # non-finite or out-of-range input (only with on_invalid="status"): zeros returned
 
 
 @dataclass(frozen=True)
@@ -360,28 +351,81 @@ class ExportedQP:
 # numba autograd function
 # ----------------------------------------------------------------------------------------------
 class _NumbaCorridorQP(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x0, uprev, ref, corr, Qw, Rw, nom_states, nom_controls, layer):
-        np_in = [t.detach().cpu().numpy() for t in (x0, uprev, ref, corr, Qw, Rw)]
-        out = layer._numba_forward(*np_in, nom_states, nom_controls)
-        ctx.layer = layer
-        ctx.np_in = np_in
-        ctx.saved = out
-        U = torch.from_numpy(out["U"])
-        X = torch.from_numpy(out["X"])
-        ctx.mark_non_differentiable(out["status_t"])
-        return U, X, out["status_t"]
+    """The numba path as one autograd node: the weights (log-parameters or per-sample
+    diagonals), the move to the state origin, the solve and the KKT backward, all in numpy.
+
+    Inputs in the layer's convention (rear axle, any float dtype, CPU); returns ``U (B, n)``,
+    ``X (B, N, 4)`` and the rollout ``(B, N, 4)`` moved back, in float64, then the status,
+    iterations, objective, largest violation and model deviation per sample.
+    """
 
     @staticmethod
-    def backward(ctx, gU, gX, _gs):
-        layer = ctx.layer
+    def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, log_weights, nominal):
+        c = np.ascontiguousarray
+        x0n, up, refn, corrn = (c(t.detach().numpy(), dtype=np.float64) for t in (x0, uprev, ref, corr))
+        B = x0n.shape[0]
+        qn, rn = (c(t.detach().numpy(), dtype=np.float64) for t in (qw, rw))
+        if log_weights:
+            qn, rn = np.tile(np.exp(qn), (B, 1)), np.tile(np.exp(rn), (B, 1))
+        ns = nc = None
+        if nominal is not None:
+            ns, nc = (
+                c(t.detach().cpu().numpy(), dtype=np.float64) for t in (nominal.states, nominal.controls)
+            )
+        d = layer.config.state_origin_m
+        offset = None
+        if d != 0.0:
+            offset = d * np.stack([np.cos(x0n[:, 2]), np.sin(x0n[:, 2])], -1)
+            x0n = x0n.copy()
+            x0n[:, :2] += offset
+            refn = refn.copy()
+            refn[..., :2] += offset[:, None]
+            if ns is not None:
+                ns = ns.copy()
+                ns[..., :2] += offset[:, None]
+        out = layer._numba_forward(x0n, up, refn, corrn, qn, rn, ns, nc)
+        X, Xr = out["X"], out["Xr"][:, 1:]
+        if offset is not None:  # the backward does not read X or Xr
+            X[..., :2] -= offset[:, None]
+            Xr[..., :2] -= offset[:, None]
+        ctx.layer, ctx.np_in, ctx.saved, ctx.log_weights = (
+            layer,
+            (x0n, up, refn, corrn, qn, rn),
+            out,
+            log_weights,
+        )
+        ctx.d = d
+        ctx.dtypes = tuple(t.dtype for t in (x0, uprev, ref, corr, qw, rw))
+        info = tuple(
+            torch.from_numpy(a)
+            for a in (Xr, out["status"], out["iters"], out["obj"], out["viol"], out["dev"])
+        )
+        ctx.mark_non_differentiable(*info)
+        return (torch.from_numpy(out["U"]), torch.from_numpy(X), *info)
+
+    @staticmethod
+    def backward(ctx, gU, gX, *_info):
         needs = ctx.needs_input_grad
         if not any(needs[:6]):
             return (None,) * 9
-        gU_np = np.ascontiguousarray(gU.detach().cpu().numpy(), dtype=np.float64) if gU is not None else None
-        gX_np = np.ascontiguousarray(gX.detach().cpu().numpy(), dtype=np.float64) if gX is not None else None
-        grads = layer._numba_backward(ctx.np_in, ctx.saved, gU_np, gX_np)
-        res = [torch.from_numpy(g) if need else None for g, need in zip(grads, needs[:6], strict=True)]
+        gU_np = None if gU is None else np.ascontiguousarray(gU.numpy(), dtype=np.float64)
+        gX_np = None if gX is None else np.ascontiguousarray(gX.numpy(), dtype=np.float64)
+        gx0, gup, gref, gcorr, gq, gr = ctx.layer._numba_backward(ctx.np_in, ctx.saved, gU_np, gX_np)
+        if ctx.d != 0.0 and needs[0]:
+            # x0 and the reference were moved by o(yaw0), the states back by -o
+            x0n = ctx.np_in[0]
+            g_off = gx0[:, :2] + gref[..., :2].sum(1)
+            if gX_np is not None:
+                g_off = g_off - gX_np.reshape(x0n.shape[0], -1, 4)[..., :2].sum(1)
+            yaw = x0n[:, 2]
+            gx0[:, 2] += ctx.d * (g_off[:, 1] * np.cos(yaw) - g_off[:, 0] * np.sin(yaw))
+        if ctx.log_weights:
+            qn, rn = ctx.np_in[4], ctx.np_in[5]
+            gq, gr = (gq * qn).sum(0), (gr * rn).sum(0)
+        res = [
+            torch.from_numpy(g).to(dt) if need else None
+            for g, need, dt in zip((gx0, gup, gref, gcorr, gq, gr), needs[:6], ctx.dtypes, strict=True)
+        ]
         return (*res, None, None, None)
 
 
@@ -453,6 +497,9 @@ class CorridorQP(nn.Module):
             if name.startswith("speed") or name == "corridor":
                 self._soft[a:b] = True
         self._zb = np.tile([veh.max_accel_mps2, veh.max_steer_rad], config.num_steps).astype(np.float64)
+        num_groups = config.num_steps + len(config.corridor_steps)
+        self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
+        nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
         self._torch_struct: dict = {}
 
     # ---------------------------------------------------------------- parameters
@@ -483,8 +530,10 @@ class CorridorQP(nn.Module):
         detach_reference,
         detach_corridor,
         detach_weights,
+        on_invalid: str | None = None,
     ):
         cfg = self.config
+        on_invalid = on_invalid or cfg.on_invalid
         unbatched = x0.ndim == 1
         if unbatched:
             x0, reference, corridor = x0[None], reference[None], corridor[None]
@@ -588,7 +637,7 @@ class CorridorQP(nn.Module):
                 f"CorridorQP: {bad_idx.numel()} sample(s) with non-finite input, negative corridor size or "
                 f"non-positive weights: {shown}{' ...' if bad_idx.numel() > 20 else ''}"
             )
-            if cfg.on_invalid == "raise":
+            if on_invalid == "raise":
                 raise InputError(msg)
             logger.warning(msg)
             keep = (~bad)[:, None]
@@ -605,6 +654,39 @@ class CorridorQP(nn.Module):
                     torch.where(keep[..., None], nominal.controls, torch.zeros_like(nominal.controls)),
                 )
         return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx
+
+    def _prepare_fast(self, x0, reference, corridor, u_prev):
+        """The inputs as they are when they are batched float32 / float64 CPU tensors of the right
+        shapes that pass the compiled validity check (``u_prev`` then given or zero); otherwise
+        None (the caller runs :meth:`_prepare`, which handles and reports everything else)."""
+        dtype = x0.dtype
+        if (
+            x0.ndim != 2
+            or dtype not in (torch.float64, torch.float32)
+            or x0.device.type != "cpu"
+            or x0.shape[1] != 4
+            or reference.dtype != dtype
+            or corridor.dtype != dtype
+        ):
+            return None
+        Bsz = x0.shape[0]
+        if reference.shape != (Bsz, self._track_steps.shape[0], 2) or corridor.shape != (
+            Bsz,
+            self._corr_steps.shape[0],
+            5,
+        ):
+            return None
+        if u_prev is None:
+            u_prev = x0.new_zeros(Bsz, 2)
+        elif u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype:
+            return None
+        c = np.ascontiguousarray
+        arrays = [c(t.detach().numpy(), dtype=np.float64) for t in (x0, u_prev, reference, corridor)]
+        qn = np.exp(self.log_q.detach().numpy())[None]
+        rn = np.exp(self.log_r.detach().numpy())[None]
+        if nb.inputs_ok(*arrays, qn, rn, float(self.config.vehicle.max_steer_rad)) != 1:
+            return None
+        return x0, reference, corridor, u_prev
 
     def _pick_backend(self, device, backend):
         b = backend or self.config.backend
@@ -658,26 +740,47 @@ class CorridorQP(nn.Module):
             InputError: bad shapes, or (with ``on_invalid="raise"``) samples with non-finite
                 input, negative corridor sizes or non-positive weights; the message lists them.
         """
-        unbatched, dtype, x0, ref, corr, u_prev, Q, R, nominal, bad_idx = self._prepare(
-            x0, reference, corridor, u_prev, Q, R, nominal, detach_reference, detach_corridor, detach_weights
-        )
         backend = self._pick_backend(x0.device, backend)
-        offset = self._state_offset(x0)
-        if offset is not None:
-            x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
-        if backend == "numba":
-            U, X, status, info_np = self._run_numba(x0, u_prev, ref, corr, Q, R, nominal)
-            iters = torch.from_numpy(info_np["iters"])
-            obj = torch.from_numpy(info_np["obj"])
-            viol = torch.from_numpy(info_np["viol"])
-            dev_m = torch.from_numpy(info_np["dev"])
-            Xr = torch.from_numpy(info_np["Xr"][:, 1:])
+        fast = None
+        if backend == "numba" and Q is None and R is None and nominal is None:
+            fast = self._prepare_fast(x0, reference, corridor, u_prev)
+        if fast is not None:
+            # common case (valid float CPU input, the layer's weights): no torch work before the solve
+            x0, ref, corr, u_prev = fast
+            Q, R = self.log_q, self.log_r
+            if detach_weights:
+                Q, R = Q.detach(), R.detach()
+            if detach_reference:
+                ref = ref.detach()
+            if detach_corridor:
+                corr = corr.detach()
+            unbatched, dtype, bad_idx = False, x0.dtype, None
         else:
+            unbatched, dtype, x0, ref, corr, u_prev, Q, R, nominal, bad_idx = self._prepare(
+                x0,
+                reference,
+                corridor,
+                u_prev,
+                Q,
+                R,
+                nominal,
+                detach_reference,
+                detach_corridor,
+                detach_weights,
+            )
+        if backend == "numba":
+            U, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(
+                x0, u_prev, ref, corr, Q, R, nominal, fast is not None
+            )
+        else:
+            offset = self._state_offset(x0)
+            if offset is not None:
+                x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
             U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(x0, u_prev, ref, corr, Q, R, nominal)
-        if offset is not None:
-            back = F.pad(offset, (0, 2))[:, None]
-            X = X - back
-            Xr = Xr - back.detach()
+            if offset is not None:
+                back = F.pad(offset, (0, 2))[:, None]
+                X = X - back
+                Xr = Xr - back.detach()
         N = self.config.num_steps
         controls = U.reshape(-1, N, 2)
         if bad_idx is not None:
@@ -758,11 +861,18 @@ class CorridorQP(nn.Module):
         return x0, ref, nominal
 
     # ---------------------------------------------------------------- numba path
-    def _nominal_mode_arrays(self, Bsz, nominal):
+    def _nominal_mode_arrays(self, Bsz, nom_states, nom_controls):
         N = self.config.num_steps
-        if nominal is not None:
-            xbar = np.ascontiguousarray(nominal.states.detach().cpu().numpy(), dtype=np.float64).copy()
-            ubar = np.ascontiguousarray(nominal.controls.detach().cpu().numpy(), dtype=np.float64).copy()
+        if nom_states is not None:
+            # copies: the kernels overwrite them with the last linearization point
+            xbar, ubar = (
+                np.array(
+                    t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else t,
+                    dtype=np.float64,
+                    order="C",
+                )
+                for t in (nom_states, nom_controls)
+            )
             mode = nb.NOMINAL_GIVEN
         else:
             xbar = np.empty((Bsz, N + 1, 4))
@@ -774,8 +884,7 @@ class CorridorQP(nn.Module):
         cfg = self.config
         Bsz = x0.shape[0]
         N, n, m = cfg.num_steps, cfg.num_vars, cfg.num_rows
-        nominal = None if nom_states is None else Nominal(nom_states, nom_controls)
-        xbar, ubar, mode = self._nominal_mode_arrays(Bsz, nominal)
+        xbar, ubar, mode = self._nominal_mode_arrays(Bsz, nom_states, nom_controls)
         ipar = self._ipar.copy()
         ipar[nb.I_NOMINAL] = mode
         c = np.ascontiguousarray
@@ -827,6 +936,7 @@ class CorridorQP(nn.Module):
             self._corners,
             self._soft,
             self._zb,
+            self._groups,
             o["U"],
             o["X"],
             o["Sx"],
@@ -851,7 +961,6 @@ class CorridorQP(nn.Module):
             o["dev"],
             o["used_soft"],
         )
-        o["status_t"] = torch.from_numpy(o["status"])
         return o
 
     def _numba_backward(self, np_in, o, gU, gX):
@@ -913,12 +1022,8 @@ class CorridorQP(nn.Module):
                 a[bad] = 0.0
         return g
 
-    def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal):
-        ns = None if nominal is None else nominal.states.detach()
-        nc = None if nominal is None else nominal.controls.detach()
-        holder: dict = {}
-        U, X, status = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, Q, R, ns, nc, _Capture(self, holder))
-        return U, X, status, holder["out"]
+    def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal, log_weights):
+        return _NumbaCorridorQP.apply(x0, u_prev, ref, corr, Q, R, self, log_weights, nominal)
 
     # ---------------------------------------------------------------- torch path
     def _struct(self, device) -> tq.TorchStructure:
@@ -1026,15 +1131,9 @@ class CorridorQP(nn.Module):
         Inputs as :meth:`forward` (batched). Samples with invalid input raise regardless of
         ``on_invalid``.
         """
-        layer = (
-            self
-            if self.config.on_invalid == "raise"
-            else CorridorQP(replace(self.config, on_invalid="raise"))
-        )
-        if layer is not self:
-            layer.load_state_dict(self.state_dict())
+        layer = self
         _, _, x0, ref, corr, u_prev, Q, R, nominal, _ = layer._prepare(
-            x0, reference, corridor, u_prev, Q, R, nominal, False, False, False
+            x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, on_invalid="raise"
         )
         offset = layer._state_offset(x0)
         if offset is not None:
@@ -1043,7 +1142,9 @@ class CorridorQP(nn.Module):
         if backend == "numba":
             ns = None if nominal is None else nominal.states
             nc = None if nominal is None else nominal.controls
-            o = layer._numba_forward(*(t.cpu().numpy() for t in (x0, u_prev, ref, corr, Q, R)), ns, nc)
+            o = layer._numba_forward(
+                *(t.detach().cpu().numpy() for t in (x0, u_prev, ref, corr, Q, R)), ns, nc
+            )
             # objective constant: recomputed from the returned objective
             P, q, G, h = o["P"], o["q"], o["G"], o["h"]
             U = o["U"]
@@ -1064,19 +1165,3 @@ class CorridorQP(nn.Module):
             mus=self.config.slack_quad_weight,
             rows=row_layout(self.config),
         )
-
-
-class _Capture:
-    """Carries the layer into the autograd function and the forward's numpy results out of it."""
-
-    def __init__(self, layer: CorridorQP, holder: dict) -> None:
-        self.layer = layer
-        self.holder = holder
-
-    def _numba_forward(self, *args):
-        out = self.layer._numba_forward(*args)
-        self.holder["out"] = out
-        return out
-
-    def _numba_backward(self, *args):
-        return self.layer._numba_backward(*args)

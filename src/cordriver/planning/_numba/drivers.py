@@ -1,0 +1,920 @@
+"""Per-sample forward (with SQP) and backward of the compiled QP backend, the batch drivers
+(``prange`` for larger batches), the plain-QP driver and the fused input check.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from cordriver.planning._numba.assembly import (
+    F_AMAX,
+    F_DMAX,
+    F_DT,
+    F_EPS,
+    F_L,
+    F_MUS,
+    F_RHO,
+    F_RW0,
+    F_TOL,
+    F_TW0,
+    I_MAX_ITER,
+    I_N,
+    I_NOMINAL,
+    I_RATE_FIRST,
+    I_REFINE,
+    I_SQP,
+    I_YAW_MODE,
+    NOMINAL_CONSTANT,
+    NOMINAL_REFERENCE,
+    _half_plane,
+    build_sample,
+    condense_sample,
+    reference_nominal_sample,
+    rollout_sample,
+)
+from cordriver.planning._numba.ipm import IPM_CONVERGED, IPM_LOOSE, ipm_solve
+from cordriver.planning._numba.kkt import kkt_backward
+from cordriver.planning._numba.linalg import RowOps, _dense_ops, _row_ranges
+from cordriver.planning.status import Status
+
+# layer status codes (kept in sync with qp.Status)
+ST_SOLVED = int(Status.SOLVED)  # the kernels' status codes: the values of planning.status.Status
+
+
+ST_SLACK = int(Status.SOLVED_WITH_SLACK)
+
+
+ST_FAILED = int(Status.FAILED)
+
+
+@njit(cache=True)
+def forward_sample(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    groups,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+):
+    """Solve one sample; returns ``(status, iterations, objective, max_violation, deviation, used_soft)``.
+
+    ``xbar/ubar`` hold the nominal on entry when ``ipar[I_NOMINAL] == NOMINAL_GIVEN``; on exit
+    they hold the nominal of the last QP (after SQP re-linearization).
+    """
+    N = ipar[I_N]
+    n = 2 * N
+    dt, L = fpar[F_DT], fpar[F_L]
+    rho, mus, tol = fpar[F_RHO], fpar[F_MUS], fpar[F_TOL]
+    max_iter = ipar[I_MAX_ITER]
+    mode = ipar[I_NOMINAL]
+    if mode == NOMINAL_CONSTANT:
+        Ut = np.empty(n)
+        for t in range(N):
+            Ut[2 * t] = uprev[0]
+            Ut[2 * t + 1] = uprev[1]
+            ubar[t, 0] = uprev[0]
+            ubar[t, 1] = uprev[1]
+        rollout_sample(x0, Ut, N, dt, L, xbar)
+    elif mode == NOMINAL_REFERENCE:
+        reference_nominal_sample(x0, ref, track_steps, N, dt, L, fpar[F_AMAX], fpar[F_DMAX], xbar, ubar)
+    grp, gt, gc, gk, gb = groups
+    coef = np.zeros((G.shape[0], 3))
+    ops = RowOps(G, lo, hi, Su, grp, coef, gt, gc, gk, gb)
+    status = ST_FAILED
+    iters = 0
+    used_soft = False
+    const = 0.0
+    for sqp in range(ipar[I_SQP] + 1):
+        if sqp > 0:
+            rollout_sample(x0, U, N, dt, L, xbar)
+            for t in range(N):
+                ubar[t, 0] = U[2 * t]
+                ubar[t, 1] = U[2 * t + 1]
+        condense_sample(xbar, ubar, N, dt, L, Sx, Su, w)
+        const = build_sample(
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            Sx,
+            Su,
+            w,
+            Xc,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            P,
+            q,
+            G,
+            h,
+            coef,
+        )
+        _row_ranges(G, lo, hi)
+        st, it = ipm_solve(P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig)
+        iters += it
+        used_soft = False
+        if st == IPM_CONVERGED:
+            status = ST_SOLVED
+        else:
+            st, it = ipm_solve(
+                P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 1
+            )
+            iters += it
+            if st != IPM_CONVERGED and st != IPM_LOOSE:
+                # rare stalls of the slack solve: retry from the other start
+                st, it = ipm_solve(
+                    P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 0
+                )
+                iters += it
+            used_soft = True
+            if st == IPM_CONVERGED or st == IPM_LOOSE:
+                status = ST_SLACK
+            else:
+                status = ST_FAILED
+        if status == ST_FAILED:
+            break
+    # outputs
+    if status == ST_FAILED:
+        # keep a finite control sequence inside the box
+        for t in range(N):
+            a = U[2 * t]
+            U[2 * t] = min(max(a if np.isfinite(a) else 0.0, -fpar[F_AMAX]), fpar[F_AMAX])
+            d = U[2 * t + 1]
+            U[2 * t + 1] = min(max(d if np.isfinite(d) else 0.0, -fpar[F_DMAX]), fpar[F_DMAX])
+    obj = const
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += P[a, b] * U[b]
+        obj += U[a] * (0.5 * acc + q[a])
+    for t in range(1, N + 1):
+        for i in range(4):
+            acc = Xc[t, i]
+            for a in range(2 * t):
+                acc += Su[t, i, a] * U[a]
+            X[t - 1, i] = acc
+    viol = 0.0
+    m = G.shape[0]
+    for i in range(m):
+        acc = -h[i]
+        for a in range(lo[i], hi[i]):
+            acc += G[i, a] * U[a]
+        viol = max(viol, acc)
+    rollout_sample(x0, U, N, dt, L, Xr)
+    dev = 0.0
+    for t in range(1, N + 1):
+        dx = Xr[t, 0] - X[t - 1, 0]
+        dy = Xr[t, 1] - X[t - 1, 1]
+        dev = max(dev, np.sqrt(dx * dx + dy * dy))
+    if used_soft and status == ST_SLACK:
+        # the soft solve met the hard rows: the problem was feasible after all
+        maxsig = 0.0
+        for i in range(m):
+            if soft[i]:
+                maxsig = max(maxsig, sig[i])
+        if viol <= 1e-7 and maxsig <= 1e-7:
+            status = ST_SOLVED
+    return status, iters, obj, viol, dev, used_soft
+
+
+@njit(cache=True)
+def backward_sample(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+):
+    """Adjoint of one solved sample: gradients of the loss w.r.t. the layer inputs.
+
+    ``gU (2N,)`` and ``gX (N, 4)`` are the output gradients (controls, linear-model states of
+    steps 1..N). The linearization point is held fixed (see docs/qp.md).
+    """
+    N = ipar[I_N]
+    n = 2 * N
+    mus = fpar[F_MUS]
+    m = G.shape[0]
+    g = np.empty(n)
+    for a in range(n):
+        g[a] = gU[a]
+    gXc = np.zeros((N + 1, 4))
+    for t in range(1, N + 1):
+        for i in range(4):
+            gi = gX[t - 1, i]
+            if gi != 0.0:
+                gXc[t, i] += gi
+                for a in range(2 * t):
+                    g[a] += Su[t, i, a] * gi
+    dz = np.zeros(n)
+    nu = np.zeros(m)
+    lam_eff = np.zeros(m)
+    ok = kkt_backward(
+        P,
+        G,
+        lo,
+        hi,
+        soft,
+        used_soft,
+        mus,
+        U,
+        s,
+        lam,
+        sig,
+        lsig,
+        g,
+        fpar[F_EPS],
+        ipar[I_REFINE],
+        dz,
+        nu,
+        lam_eff,
+    )
+    if not ok:
+        return False
+    # tracking cost
+    T = track_steps.shape[0]
+    D = ref.shape[1]
+    for k in range(T):
+        t = track_steps[k]
+        for c in range(4):
+            if track_mask[c] == 0.0 or c >= D:
+                continue
+            wgt = knot_w[k] * Qw[c]
+            md = 0.0
+            mz = 0.0
+            for a in range(2 * t):
+                md += Su[t, c, a] * dz[a]
+                mz += Su[t, c, a] * U[a]
+            e0 = Xc[t, c] - ref[k, c]
+            gQ[c] += knot_w[k] * 2.0 * md * (mz + e0)
+            gref[k, c] += -2.0 * wgt * md
+            gXc[t, c] += 2.0 * wgt * md
+    for j in range(2):
+        wgt = fpar[F_TW0 + j]
+        if wgt != 0.0:
+            md = 0.0
+            for a in range(n):
+                md += Su[N, 2 + j, a] * dz[a]
+            gXc[N, 2 + j] += 2.0 * wgt * md
+    for t in range(N):
+        gR[0] += 2.0 * dz[2 * t] * U[2 * t]
+        gR[1] += 2.0 * dz[2 * t + 1] * U[2 * t + 1]
+    for j in range(2):
+        rw = fpar[F_RW0 + j]
+        if rw != 0.0:
+            guprev[j] += -2.0 * rw * dz[j]
+    # rows: dh_i = -nu_i
+    r = 4 * N
+    t_first = 0 if ipar[I_RATE_FIRST] else 1
+    num_rate = N - t_first
+    if t_first == 0:
+        guprev[1] += -nu[r] + nu[r + num_rate]
+    r += 2 * num_rate
+    for t in range(1, N + 1):
+        gXc[t, 3] += nu[r]  # h = vmax - Xc  -> dL/dXc = -dh = nu
+        r += 1
+    for t in range(1, N + 1):
+        gXc[t, 3] -= nu[r]
+        r += 1
+    yaw_mode = ipar[I_YAW_MODE]
+    for k in range(corr_steps.shape[0]):
+        t = corr_steps[k]
+        th = xbar[t, 2] if yaw_mode == 0 else 0.0
+        ct, st = np.cos(th), np.sin(th)
+        sz0 = 0.0
+        sz1 = 0.0
+        sz2 = 0.0
+        sd0 = 0.0
+        sd1 = 0.0
+        sd2 = 0.0
+        for a in range(2 * t):
+            sz0 += Su[t, 0, a] * U[a]
+            sz1 += Su[t, 1, a] * U[a]
+            sz2 += Su[t, 2, a] * U[a]
+            sd0 += Su[t, 0, a] * dz[a]
+            sd1 += Su[t, 1, a] * dz[a]
+            sd2 += Su[t, 2, a] * dz[a]
+        rect = corr[k]
+        for cc in range(4):
+            lx, ly = corners[cc, 0], corners[cc, 1]
+            rcx, rcy = ct * lx - st * ly, st * lx + ct * ly
+            dcx, dcy = -st * lx - ct * ly, ct * lx - st * ly
+            ptx = Xc[t, 0] + rcx + dcx * (Xc[t, 2] - th)
+            pty = Xc[t, 1] + rcy + dcy * (Xc[t, 2] - th)
+            # E z and E dz, E = Su[0:2] + (R'c) Su[2]
+            ezx, ezy = sz0 + dcx * sz2, sz1 + dcy * sz2
+            edx, edy = sd0 + dcx * sd2, sd1 + dcy * sd2
+            for j in range(4):
+                nx, ny, b, dnx, dny = _half_plane(rect, j)
+                gamma = -nu[r]
+                if gamma != 0.0 or lam_eff[r] != 0.0:
+                    le = lam_eff[r]
+                    gnx = le * edx + nu[r] * ezx - gamma * ptx
+                    gny = le * edy + nu[r] * ezy - gamma * pty
+                    gcorr[k, 0] += gamma * nx
+                    gcorr[k, 1] += gamma * ny
+                    gcorr[k, 2] += (gnx + gamma * rect[0]) * dnx + (gny + gamma * rect[1]) * dny
+                    if j < 2:
+                        gcorr[k, 3] += 0.5 * gamma
+                    else:
+                        gcorr[k, 4] += 0.5 * gamma
+                    gXc[t, 0] += -gamma * nx
+                    gXc[t, 1] += -gamma * ny
+                    gXc[t, 2] += -gamma * (nx * dcx + ny * dcy)
+                r += 1
+    for t in range(N + 1):
+        for j in range(4):
+            acc = 0.0
+            for i in range(4):
+                acc += Sx[t, i, j] * gXc[t, i]
+            gx0[j] += acc
+    return True
+
+
+@njit(cache=True, parallel=True)
+def forward_batch_parallel(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    groups,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+    status,
+    iters,
+    obj,
+    viol,
+    dev,
+    used_soft,
+):
+    for b in prange(x0.shape[0]):
+        st, it, ob, vi, de, us = forward_sample(
+            x0[b],
+            uprev[b],
+            ref[b],
+            corr[b],
+            Qw[b],
+            Rw[b],
+            xbar[b],
+            ubar[b],
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            zb,
+            groups,
+            U[b],
+            X[b],
+            Sx[b],
+            Su[b],
+            w[b],
+            Xc[b],
+            P[b],
+            q[b],
+            G[b],
+            h[b],
+            lo[b],
+            hi[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+            Xr[b],
+        )
+        status[b] = st
+        iters[b] = it
+        obj[b] = ob
+        viol[b] = vi
+        dev[b] = de
+        used_soft[b] = us
+
+
+@njit(cache=True)
+def forward_batch_serial(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    groups,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+    status,
+    iters,
+    obj,
+    viol,
+    dev,
+    used_soft,
+):
+    for b in range(x0.shape[0]):
+        st, it, ob, vi, de, us = forward_sample(
+            x0[b],
+            uprev[b],
+            ref[b],
+            corr[b],
+            Qw[b],
+            Rw[b],
+            xbar[b],
+            ubar[b],
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            zb,
+            groups,
+            U[b],
+            X[b],
+            Sx[b],
+            Su[b],
+            w[b],
+            Xc[b],
+            P[b],
+            q[b],
+            G[b],
+            h[b],
+            lo[b],
+            hi[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+            Xr[b],
+        )
+        status[b] = st
+        iters[b] = it
+        obj[b] = ob
+        viol[b] = vi
+        dev[b] = de
+        used_soft[b] = us
+
+
+@njit(cache=True)
+def _backward_one(
+    b,
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
+    if status[b] == ST_FAILED:
+        ok[b] = True
+        return
+    ok[b] = backward_sample(
+        x0[b],
+        uprev[b],
+        ref[b],
+        corr[b],
+        Qw[b],
+        Rw[b],
+        xbar[b],
+        fpar,
+        ipar,
+        track_steps,
+        knot_w,
+        track_mask,
+        corr_steps,
+        corners,
+        soft,
+        used_soft[b],
+        Sx[b],
+        Su[b],
+        Xc[b],
+        P[b],
+        G[b],
+        lo[b],
+        hi[b],
+        U[b],
+        s[b],
+        lam[b],
+        sig[b],
+        lsig[b],
+        gU[b],
+        gX[b],
+        gx0[b],
+        guprev[b],
+        gref[b],
+        gcorr[b],
+        gQ[b],
+        gR[b],
+    )
+
+
+@njit(cache=True, parallel=True)
+def backward_batch_parallel(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
+    for b in prange(x0.shape[0]):
+        _backward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            used_soft,
+            status,
+            Sx,
+            Su,
+            Xc,
+            P,
+            G,
+            lo,
+            hi,
+            U,
+            s,
+            lam,
+            sig,
+            lsig,
+            gU,
+            gX,
+            gx0,
+            guprev,
+            gref,
+            gcorr,
+            gQ,
+            gR,
+            ok,
+        )
+
+
+@njit(cache=True)
+def backward_batch_serial(
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    gU,
+    gX,
+    gx0,
+    guprev,
+    gref,
+    gcorr,
+    gQ,
+    gR,
+    ok,
+):
+    for b in range(x0.shape[0]):
+        _backward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            fpar,
+            ipar,
+            track_steps,
+            knot_w,
+            track_mask,
+            corr_steps,
+            corners,
+            soft,
+            used_soft,
+            status,
+            Sx,
+            Su,
+            Xc,
+            P,
+            G,
+            lo,
+            hi,
+            U,
+            s,
+            lam,
+            sig,
+            lsig,
+            gU,
+            gX,
+            gx0,
+            guprev,
+            gref,
+            gcorr,
+            gQ,
+            gR,
+            ok,
+        )
+
+
+@njit(cache=True)
+def solve_generic_batch(
+    P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters
+):
+    """IPM on given QP data (tests and the export path); ``zb (B, n)``."""
+    Bn, m, n = G.shape
+    lo = np.empty(m, np.int64)
+    hi = np.empty(m, np.int64)
+    for b in range(Bn):
+        _row_ranges(G[b], lo, hi)
+        st, it = ipm_solve(
+            P[b],
+            q[b],
+            _dense_ops(G[b], lo, hi),
+            h[b],
+            soft,
+            zb[b],
+            use_soft,
+            rho,
+            mus,
+            tol,
+            max_iter,
+            z[b],
+            s[b],
+            lam[b],
+            sig[b],
+            lsig[b],
+        )
+        status[b] = st
+        iters[b] = it
+
+
+@njit(cache=True)
+def _finite2(a):
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if not np.isfinite(a[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True)
+def _finite3(a):
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            for k in range(a.shape[2]):
+                if not np.isfinite(a[i, j, k]):
+                    return False
+    return True
+
+
+@njit(cache=True)
+def inputs_ok(x0, uprev, ref, corr, Qw, Rw, dmax):
+    """Fused whole-batch input check of the layer's fast path (any strides).
+
+    ``x0, uprev, Qw, Rw`` 2-D, ``ref, corr`` 3-D. Returns 0 when some entry is non-finite,
+    a corridor size is negative or a weight is not positive (the caller then runs the
+    per-sample validation), else 1, or 2 when additionally some ``|uprev[b, 1]| > dmax``.
+    """
+    if not (
+        _finite2(x0)
+        and _finite2(uprev)
+        and _finite2(Qw)
+        and _finite2(Rw)
+        and _finite3(ref)
+        and _finite3(corr)
+    ):
+        return 0
+    for b in range(corr.shape[0]):
+        for k in range(corr.shape[1]):
+            if not (corr[b, k, 3] >= 0.0 and corr[b, k, 4] >= 0.0):
+                return 0
+    for b in range(Qw.shape[0]):
+        for j in range(Qw.shape[1]):
+            if not (Qw[b, j] > 0.0):
+                return 0
+    for b in range(Rw.shape[0]):
+        for j in range(Rw.shape[1]):
+            if not (Rw[b, j] > 0.0):
+                return 0
+    clip = False
+    for b in range(uprev.shape[0]):
+        if abs(uprev[b, 1]) > dmax:
+            clip = True
+    return 2 if clip else 1

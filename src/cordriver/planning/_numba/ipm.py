@@ -1,0 +1,880 @@
+"""Primal-dual interior point (Mehrotra predictor-corrector) and the active-set polish of the
+compiled QP backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from cordriver.planning._numba.linalg import (
+    FM,
+    _chol,
+    _chol_solve,
+    _form_normal,
+    _gemv_rows,
+    _ops_form_normal,
+    _ops_gemv,
+    _ops_gemv_t,
+)
+
+# status codes of one IPM run
+IPM_CONVERGED = 0
+
+
+IPM_INFEASIBLE = 1
+
+
+IPM_MAX_ITER = 2
+
+
+IPM_NUMERICAL = 3
+
+
+IPM_LOOSE = 4
+
+
+IPM_POLISHED = 5  # internal: converged through a certified early polish
+
+
+EARLY_POLISH_TOL = 1e-3  # first polish attempt once the merit is below this (then every 1e-3)
+
+
+SHORT_STEP = 0.1  # below this step length the centring direction is tried as well
+
+
+CENTRING = 0.5
+
+
+STALL_ITERS = 3  # stop when the merit has not improved for this many iterations
+
+
+LOOSE_TOL = 1e-4  # a best merit below this is accepted if the polish is certified optimal
+
+
+TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and not worse
+
+
+RANGE_REG = 1e-9  # diagonal shift of the dual Schur complement, relative to its largest entry
+
+
+RANGE_REFINE = 6  # refinement steps of the dual solve
+
+
+POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
+
+
+N_NEWTON_REFINE = 1  # refinement steps of each Newton solve
+
+
+@njit(cache=True, fastmath=FM)
+def _newton(
+    P,
+    ops,
+    soft,
+    use_soft,
+    s,
+    lam,
+    sig,
+    lsig,
+    D,
+    isv,
+    ilv,
+    isg,
+    ikap,
+    ra,
+    rb,
+    rz,
+    rp,
+    rsg,
+    rc1,
+    rc2,
+    Lf,
+    dz,
+    dlam,
+    ds,
+    dsig,
+    dlsig,
+    xi,
+    tt,
+    Gdz,
+    rhs,
+    ddz,
+    bs,
+    n_ref,
+):
+    """Newton direction for the complementarity right-hand sides ``rc1, rc2``.
+
+    ``isv, ilv, isg`` are ``1/s, 1/lam, 1/sig``; for soft rows ``ikap = 1/(mus + lsig/sig + D)``,
+    ``ra = (mus + lsig/sig) * ikap`` and ``rb = D * ikap`` (the slack is eliminated in a form
+    free of cancellation: D can reach 1e15 while ``G_i dz - dsig_i -> 0`` on violated rows).
+    """
+    n = P.shape[0]
+    m = ops.G.shape[0]
+    for i in range(m):
+        base = D[i] * rp[i] - rc1[i] * isv[i]
+        if use_soft and soft[i]:
+            other = rsg[i] + rc2[i] * isg[i]
+            xi[i] = base * ra[i] + other * rb[i]
+            tt[i] = rb[i] * rp[i] - (rc1[i] * isv[i] + other) * ikap[i]
+        else:
+            xi[i] = base
+    _ops_gemv_t(ops, xi, bs, rhs)
+    for a in range(n):
+        rhs[a] = -rz[a] - rhs[a]
+    _chol_solve(Lf, rhs, dz, n)
+    _ops_gemv(ops, dz, bs, Gdz)
+    for i in range(m):
+        if use_soft and soft[i]:
+            dlam[i] = D[i] * ra[i] * Gdz[i] + xi[i]
+        else:
+            dlam[i] = D[i] * (Gdz[i] + rp[i]) - rc1[i] * isv[i]
+    # iterative refinement of the unreduced first block  P dz + G'dlam = -rz  (the reduced
+    # solve leaves a residual amplified by the large entries of D near convergence)
+    for _r in range(n_ref):
+        _ops_gemv_t(ops, dlam, bs, rhs)
+        for a in range(n):
+            acc = rhs[a] + rz[a]
+            for b in range(n):
+                acc += P[a, b] * dz[b]
+            rhs[a] = -acc
+        _chol_solve(Lf, rhs, ddz, n)
+        for a in range(n):
+            dz[a] += ddz[a]
+        _ops_gemv(ops, ddz, bs, xi)
+        for i in range(m):
+            Gdz[i] += xi[i]
+            if use_soft and soft[i]:
+                dlam[i] += D[i] * ra[i] * xi[i]
+            else:
+                dlam[i] += D[i] * xi[i]
+    for i in range(m):
+        if use_soft and soft[i]:
+            dsig[i] = rb[i] * Gdz[i] + tt[i]
+            dlsig[i] = (-rc2[i] - lsig[i] * dsig[i]) * isg[i]
+        else:
+            dsig[i] = 0.0
+            dlsig[i] = 0.0
+        ds[i] = (-rc1[i] - s[i] * dlam[i]) * ilv[i]
+
+
+@njit(cache=True)
+def _max_step(x, dx, mask, use_mask):
+    alpha = 1.0e300
+    for i in range(x.shape[0]):
+        if use_mask and not mask[i]:
+            continue
+        if dx[i] < 0.0:
+            a = -x[i] / dx[i]
+            if a < alpha:
+                alpha = a
+    return alpha
+
+
+@njit(cache=True)
+def _ipm_core(P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode=0):
+    """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
+
+    With ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
+    priced ``rho * sig_i + mus/2 * sig_i^2``; the slack is eliminated row by row in the
+    normal equations so the cost per iteration does not grow. ``zb`` bounds ``|z|`` on the
+    feasible set (the control box) and turns the multipliers into a rigorous infeasibility
+    certificate: ``h'l + sum_j |G'l|_j zb_j < 0`` for some ``l >= 0`` proves ``Gz <= h``
+    has no solution.
+
+    The iteration stops when the merit (largest scaled residual, absolute gap) reaches
+    ``tol`` or has not improved for ``STALL_ITERS`` iterations once below ``LOOSE_TOL`` (near the solution the
+    normal equations lose accuracy as ``lam/s`` spans 1e+-20); the best iterate is returned.
+
+    Returns:
+        ``(status, iterations, merit)`` with status ``IPM_*`` (``IPM_LOOSE``: best merit
+        between ``tol`` and ``LOOSE_TOL``); ``z, s, lam, sig, lsig`` hold the best iterate.
+    """
+    G, lo, hi = ops.G, ops.lo, ops.hi
+    n = P.shape[0]
+    m = G.shape[0]
+    nbas = 1
+    for g in range(ops.gk.shape[0]):
+        nbas += ops.gk[g]
+    bs = np.empty(nbas)
+    Wg = np.empty((nbas, 3))
+    Vg = np.empty((3, n))
+    M = np.empty((n, n))
+    rz = np.empty(n)
+    rhs = np.empty(n)
+    dz = np.empty(n)
+    dz_a = np.empty(n)
+    Gz = np.empty(m)
+    rp = np.empty(m)
+    rsg = np.zeros(m)
+    D = np.empty(m)
+    Dt = np.empty(m)
+    rc1 = np.empty(m)
+    rc2 = np.zeros(m)
+    dlam = np.empty(m)
+    ds = np.empty(m)
+    dsig = np.zeros(m)
+    dlsig = np.zeros(m)
+    dlam_a = np.empty(m)
+    ds_a = np.empty(m)
+    dsig_a = np.zeros(m)
+    dlsig_a = np.zeros(m)
+    xi = np.empty(m)
+    tt = np.zeros(m)
+    Gdz = np.empty(m)
+    ddz = np.empty(n)
+    isv = np.empty(m)
+    ilv = np.empty(m)
+    isg = np.ones(m)
+    ikap = np.zeros(m)
+    ra = np.zeros(m)
+    rb = np.zeros(m)
+    hn = 0.0
+    for i in range(m):
+        hn = max(hn, abs(h[i]))
+    qn = 0.0
+    for a in range(n):
+        qn = max(qn, abs(q[a]))
+    ms = 0
+    if use_soft:
+        for i in range(m):
+            if soft[i]:
+                ms += 1
+
+    # initial point (CVXOPT style): solve (P + G'G) z = -q + G'h, then shift s and lam
+    for i in range(m):
+        D[i] = 1.0
+    _ops_form_normal(P, ops, D, Wg, Vg, M)
+    if not _chol(M, n):
+        return IPM_NUMERICAL, 0, 1.0e300
+    _ops_gemv_t(ops, h, bs, rhs)
+    for a in range(n):
+        rhs[a] -= q[a]
+    _chol_solve(M, rhs, z, n)
+    _ops_gemv(ops, z, bs, Gz)
+    smin = 1.0e300
+    lmin = 1.0e300
+    for i in range(m):
+        r = h[i] - Gz[i]
+        if use_soft and soft[i]:
+            sig[i] = max(-r, 0.0) + 1.0
+            s[i] = r + sig[i]
+        else:
+            sig[i] = 0.0
+            s[i] = r
+        lam[i] = -r
+        smin = min(smin, s[i])
+        lmin = min(lmin, lam[i])
+    if smin <= 1e-8:
+        for i in range(m):
+            s[i] += 1.0 - smin
+    if lmin <= 1e-8:
+        for i in range(m):
+            lam[i] += 1.0 - lmin
+    for i in range(m):
+        if use_soft and soft[i]:
+            lsig[i] = max(rho + mus * sig[i] - lam[i], 1.0)
+        else:
+            lsig[i] = 0.0
+    if init_mode == 1:
+        # alternative start: z = 0 (inside the control box), unit slacks and multipliers on
+        # hard rows, soft rows' multiplier split evenly between the row and its slack
+        for a in range(n):
+            z[a] = 0.0
+        for i in range(m):
+            r = h[i]
+            if use_soft and soft[i]:
+                sig[i] = max(-r, 0.0) + 1.0
+                s[i] = max(r + sig[i], 1.0)
+                lam[i] = 0.5 * rho
+                lsig[i] = 0.5 * rho + mus * sig[i]
+            else:
+                s[i] = max(r, 1.0)
+                lam[i] = 1.0
+
+    zB = np.empty(n)
+    sB = np.empty(m)
+    lB = np.empty(m)
+    gB = np.empty(m)
+    lgB = np.empty(m)
+    best = 1.0e300
+    best_it = 0
+    status = IPM_MAX_ITER
+    next_polish = EARLY_POLISH_TOL
+    zP = np.empty(n)
+    sP = np.empty(m)
+    lP = np.empty(m)
+    gP = np.empty(m)
+    lgP = np.empty(m)
+    it = 0
+    for it in range(max_iter + 1):
+        _ops_gemv(ops, z, bs, Gz)
+        _ops_gemv_t(ops, lam, bs, rz)
+        obj = 0.0
+        dscale = qn
+        for a in range(n):
+            acc = 0.0
+            for b in range(n):
+                acc += P[a, b] * z[b]
+            obj += z[a] * (0.5 * acc + q[a])
+            dscale = max(dscale, abs(acc), abs(rz[a]))
+            rz[a] += acc + q[a]
+        pres = 0.0
+        sres = 0.0
+        gap = 0.0
+        for i in range(m):
+            rp[i] = Gz[i] + s[i] - h[i]
+            gap += s[i] * lam[i]
+            if use_soft and soft[i]:
+                rp[i] -= sig[i]
+                rsg[i] = rho + mus * sig[i] - lam[i] - lsig[i]
+                gap += sig[i] * lsig[i]
+                obj += sig[i] * (rho + 0.5 * mus * sig[i])
+                sres = max(sres, abs(rsg[i]))
+            pres = max(pres, abs(rp[i]))
+        dres = 0.0
+        for a in range(n):
+            dres = max(dres, abs(rz[a]))
+        if not (np.isfinite(gap) and np.isfinite(pres) and np.isfinite(dres)):
+            status = IPM_NUMERICAL
+            break
+        merit = max(pres / (1.0 + hn), dres / (1.0 + dscale), sres / (1.0 + rho), gap)
+        if merit < best:
+            best = merit
+            best_it = it
+            zB[:] = z
+            sB[:] = s
+            lB[:] = lam
+            gB[:] = sig
+            lgB[:] = lsig
+        if merit <= tol:
+            break
+        if merit <= next_polish:
+            # early exit: an active-set polish that certifies itself (KKT signs) is exact
+            zP[:] = z
+            sP[:] = s
+            lP[:] = lam
+            gP[:] = sig
+            lgP[:] = lsig
+            ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zP, sP, lP, gP, lgP)
+            if ok and cert:
+                z[:] = zP
+                s[:] = sP
+                lam[:] = lP
+                sig[:] = gP
+                lsig[:] = lgP
+                return IPM_POLISHED, it, merit
+            next_polish = merit * 1e-3
+        if it == max_iter or (best <= LOOSE_TOL and it - best_it >= STALL_ITERS):
+            break
+        if not use_soft and it >= 2:
+            # rz - Pz - q = G'lam ; certificate value with the box bound on z
+            lsum = 0.0
+            hl = 0.0
+            for i in range(m):
+                lsum += lam[i]
+                hl += h[i] * lam[i]
+            _ops_gemv_t(ops, lam, bs, rhs)
+            cert = hl
+            for a in range(n):
+                cert += abs(rhs[a]) * zb[a]
+            if cert < -1e-9 * lsum * (1.0 + hn):
+                return IPM_INFEASIBLE, it, best
+        mu = gap / (m + ms)
+        for i in range(m):
+            isv[i] = 1.0 / s[i]
+            ilv[i] = 1.0 / lam[i]
+            D[i] = lam[i] * isv[i]
+            if use_soft and soft[i]:
+                isg[i] = 1.0 / sig[i]
+                dsg = lsig[i] * isg[i]
+                ik = 1.0 / (mus + dsg + D[i])
+                ikap[i] = ik
+                ra[i] = (mus + dsg) * ik
+                rb[i] = D[i] * ik
+                Dt[i] = D[i] * ra[i]
+            else:
+                Dt[i] = D[i]
+        _ops_form_normal(P, ops, Dt, Wg, Vg, M)
+        if not _chol(M, n):
+            # tiny regularization and retry once
+            _ops_form_normal(P, ops, Dt, Wg, Vg, M)
+            dmax = 0.0
+            for a in range(n):
+                dmax = max(dmax, M[a, a])
+            for a in range(n):
+                M[a, a] += 1e-12 * dmax
+            if not _chol(M, n):
+                status = IPM_NUMERICAL
+                break
+        # predictor
+        for i in range(m):
+            rc1[i] = s[i] * lam[i]
+            rc2[i] = sig[i] * lsig[i] if (use_soft and soft[i]) else 0.0
+        _newton(
+            P,
+            ops,
+            soft,
+            use_soft,
+            s,
+            lam,
+            sig,
+            lsig,
+            D,
+            isv,
+            ilv,
+            isg,
+            ikap,
+            ra,
+            rb,
+            rz,
+            rp,
+            rsg,
+            rc1,
+            rc2,
+            M,
+            dz_a,
+            dlam_a,
+            ds_a,
+            dsig_a,
+            dlsig_a,
+            xi,
+            tt,
+            Gdz,
+            rhs,
+            ddz,
+            bs,
+            0,
+        )
+        alpha = min(1.0, _max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
+        if use_soft:
+            alpha = min(alpha, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
+        gap_a = 0.0
+        for i in range(m):
+            gap_a += (s[i] + alpha * ds_a[i]) * (lam[i] + alpha * dlam_a[i])
+            if use_soft and soft[i]:
+                gap_a += (sig[i] + alpha * dsig_a[i]) * (lsig[i] + alpha * dlsig_a[i])
+        sigma = (gap_a / gap) ** 3 if gap > 0 else 0.0
+        sigma = min(max(sigma, 0.0), 1.0)
+        # corrector
+        for i in range(m):
+            rc1[i] = s[i] * lam[i] + ds_a[i] * dlam_a[i] - sigma * mu
+            if use_soft and soft[i]:
+                rc2[i] = sig[i] * lsig[i] + dsig_a[i] * dlsig_a[i] - sigma * mu
+        _newton(
+            P,
+            ops,
+            soft,
+            use_soft,
+            s,
+            lam,
+            sig,
+            lsig,
+            D,
+            isv,
+            ilv,
+            isg,
+            ikap,
+            ra,
+            rb,
+            rz,
+            rp,
+            rsg,
+            rc1,
+            rc2,
+            M,
+            dz,
+            dlam,
+            ds,
+            dsig,
+            dlsig,
+            xi,
+            tt,
+            Gdz,
+            rhs,
+            ddz,
+            bs,
+            N_NEWTON_REFINE,
+        )
+        alpha = min(_max_step(s, ds, soft, False), _max_step(lam, dlam, soft, False))
+        if use_soft:
+            alpha = min(alpha, _max_step(sig, dsig, soft, True), _max_step(lsig, dlsig, soft, True))
+        if alpha < SHORT_STEP:
+            # safeguard: a pair far off the central path can block Mehrotra's direction;
+            # try a centring direction (no second-order term, target CENTRING * mu)
+            for i in range(m):
+                rc1[i] = s[i] * lam[i] - CENTRING * mu
+                if use_soft and soft[i]:
+                    rc2[i] = sig[i] * lsig[i] - CENTRING * mu
+            _newton(
+                P,
+                ops,
+                soft,
+                use_soft,
+                s,
+                lam,
+                sig,
+                lsig,
+                D,
+                isv,
+                ilv,
+                isg,
+                ikap,
+                ra,
+                rb,
+                rz,
+                rp,
+                rsg,
+                rc1,
+                rc2,
+                M,
+                dz_a,
+                dlam_a,
+                ds_a,
+                dsig_a,
+                dlsig_a,
+                xi,
+                tt,
+                Gdz,
+                rhs,
+                ddz,
+                bs,
+                N_NEWTON_REFINE,
+            )
+            alpha_c = min(_max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
+            if use_soft:
+                alpha_c = min(
+                    alpha_c, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True)
+                )
+            if alpha_c > alpha:
+                alpha = alpha_c
+                dz[:] = dz_a
+                dlam[:] = dlam_a
+                ds[:] = ds_a
+                dsig[:] = dsig_a
+                dlsig[:] = dlsig_a
+        # fraction to the boundary: 0.99 far from the solution, closer to 1 near it
+        eta = max(0.99, 1.0 - 10.0 * mu / (1.0 + abs(obj) / (m + ms)))
+        eta = min(eta, 0.9999)
+        alpha = min(1.0, eta * alpha)
+        for a in range(n):
+            z[a] += alpha * dz[a]
+        for i in range(m):
+            s[i] += alpha * ds[i]
+            lam[i] += alpha * dlam[i]
+            if use_soft and soft[i]:
+                sig[i] += alpha * dsig[i]
+                lsig[i] += alpha * dlsig[i]
+    if best < 1.0e300:
+        z[:] = zB
+        s[:] = sB
+        lam[:] = lB
+        sig[:] = gB
+        lsig[:] = lgB
+    if best <= tol:
+        status = IPM_CONVERGED
+    elif best <= LOOSE_TOL:
+        status = IPM_LOOSE
+    elif status != IPM_NUMERICAL:
+        status = IPM_MAX_ITER
+    return status, it, best
+
+
+@njit(cache=True)
+def _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz):
+    n = P.shape[0]
+    f = 0.0
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += P[a, b] * z[b]
+        f += z[a] * (0.5 * acc + q[a])
+    _gemv_rows(G, lo, hi, z, Gz)
+    if use_soft:
+        for i in range(G.shape[0]):
+            if soft[i]:
+                v = Gz[i] - h[i]
+                if v > 0.0:
+                    f += v * (rho + 0.5 * mus * v)
+    return f
+
+
+@njit(cache=True)
+def _classify(soft, use_soft, s, lam, sig, lsig, typ):
+    """0 inactive, 1 active, 2 violated soft row (at the final iterate)."""
+    for i in range(s.shape[0]):
+        if use_soft and soft[i] and sig[i] > lsig[i]:
+            typ[i] = 2
+        elif s[i] <= lam[i]:
+            typ[i] = 1
+        else:
+            typ[i] = 0
+
+
+@njit(cache=True)
+def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine):
+    """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method.
+
+    ``Pf`` is the Cholesky factor of ``P`` (positive definite). With ``W = P^-1 G_A'`` the dual
+    Schur complement ``S = G_A W`` is singular when the rows of ``G_A`` are dependent (LICQ
+    failing); it is solved with a tiny diagonal shift and refined, which converges to the
+    minimum-norm ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and
+    insensitive to the multiplier ambiguity. Returns False if ``S`` cannot be factored.
+    """
+    n = Pf.shape[0]
+    _chol_solve(Pf, r, y, n)
+    if k == 0:
+        z[:] = y
+        return True
+    for j in range(k):
+        i = Aidx[j]
+        W[j, :] = 0.0
+        for a in range(lo[i], hi[i]):
+            W[j, a] = G[i, a]
+        _chol_solve(Pf, W[j], W[j], n)
+    dmax = 0.0
+    for j in range(k):
+        i = Aidx[j]
+        for l in range(j + 1):
+            acc = 0.0
+            for a in range(lo[i], hi[i]):
+                acc += G[i, a] * W[l, a]
+            S[j, l] = acc
+            S[l, j] = acc
+        dmax = max(dmax, S[j, j])
+    Sf = S[:k, :k].copy()
+    for j in range(k):
+        Sf[j, j] += RANGE_REG * dmax + 1e-300
+    if not _chol(Sf, k):
+        return False
+    # rhs of the dual system: G_A y - c
+    for j in range(k):
+        i = Aidx[j]
+        acc = 0.0
+        for a in range(lo[i], hi[i]):
+            acc += G[i, a] * y[a]
+        t[j] = acc - c[j]
+    for j in range(k):
+        nu[j] = 0.0
+    for _it in range(n_refine):
+        for j in range(k):
+            acc = t[j]
+            for l in range(k):
+                acc -= S[j, l] * nu[l]
+            dnu[j] = acc
+        _chol_solve(Sf, dnu[:k], dnu[:k], k)
+        for j in range(k):
+            nu[j] += dnu[j]
+    for a in range(n):
+        acc = y[a]
+        for j in range(k):
+            acc -= W[j, a] * nu[j]
+        z[a] = acc
+    return True
+
+
+@njit(cache=True)
+def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
+    """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
+    as their penalty ``rho v + mus/2 v^2``; ``nu`` (per row) gets the minimum-norm multipliers.
+    Returns False if a factorization failed."""
+    n = P.shape[0]
+    m = G.shape[0]
+    qe = q.copy()
+    d = np.zeros(m)
+    k = 0
+    for i in range(m):
+        if typ[i] == 1:
+            k += 1
+        elif typ[i] == 2:
+            d[i] = mus
+            cc = rho - mus * h[i]
+            for a in range(lo[i], hi[i]):
+                qe[a] += cc * G[i, a]
+    Pf = np.empty((n, n))
+    _form_normal(P, G, lo, hi, d, Pf)
+    if not _chol(Pf, n):
+        return False
+    Aidx = np.empty(k, np.int64)
+    c = np.empty(k)
+    j = 0
+    for i in range(m):
+        if typ[i] == 1:
+            Aidx[j] = i
+            c[j] = h[i]
+            j += 1
+    for a in range(n):
+        qe[a] = -qe[a]
+    nuA = np.empty(k)
+    W = np.empty((k, n))
+    S = np.empty((k, k))
+    y = np.empty(n)
+    t = np.empty(k)
+    dnu = np.empty(k)
+    if not _range_solve(Pf, G, lo, hi, Aidx, k, qe, c, zp, nuA, W, S, y, t, dnu, RANGE_REFINE):
+        return False
+    for i in range(m):
+        nu[i] = 0.0
+    for j in range(k):
+        nu[Aidx[j]] = nuA[j]
+    return True
+
+
+@njit(cache=True)
+def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig):
+    """Active-set polish of an interior-point iterate (a few primal-dual active-set rounds).
+
+    Start from the iterate's active set (``s <= lam``; violated soft rows ``sig > lsig``),
+    solve the equality-constrained QP, and move rows that contradict the KKT conditions
+    (violated inactive rows in, negative multipliers out, soft rows with multiplier above
+    ``rho`` to the penalty, penalty rows no longer violated back to equalities) until the
+    set is consistent: then the polished point satisfies the KKT conditions up to rounding
+    (certified). Otherwise the best feasible candidate that is not worse than the iterate
+    is kept (not certified).
+
+    Returns:
+        ``(accepted, certified)``; ``z`` is overwritten when accepted.
+    """
+    n = P.shape[0]
+    m = G.shape[0]
+    typ = np.zeros(m, np.int64)
+    _classify(soft, use_soft, s, lam, sig, lsig, typ)
+    hn = 0.0
+    for i in range(m):
+        hn = max(hn, abs(h[i]))
+    ptol = 1e-10 * (1.0 + hn)
+    zp = np.empty(n)
+    nu = np.zeros(m)
+    Gz = np.empty(m)
+    zbest = np.empty(n)
+    typ_best = np.zeros(m, np.int64)
+    nu_best = np.zeros(m)
+    f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
+    f_best = f_old + 1e-12 * (1.0 + abs(f_old))
+    have_best = False
+    certified = False
+    for _round in range(POLISH_ROUNDS):
+        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
+            break
+        numax = 0.0
+        for i in range(m):
+            if typ[i] == 1:
+                numax = max(numax, abs(nu[i]))
+        ntol = 1e-8 * (1.0 + numax)
+        _gemv_rows(G, lo, hi, zp, Gz)
+        typ_prev = typ.copy()
+        feasible = True
+        changed = False
+        finite = True
+        for i in range(m):
+            v = Gz[i] - h[i]
+            if not np.isfinite(v):
+                finite = False
+                break
+            is_soft = use_soft and soft[i]
+            if typ[i] == 0:
+                if v > ptol:
+                    if not is_soft:
+                        feasible = False
+                    typ[i] = 1
+                    changed = True
+            elif typ[i] == 1:
+                if v > ptol and not is_soft:
+                    feasible = False
+                if nu[i] < -ntol:
+                    typ[i] = 0
+                    changed = True
+                elif is_soft and nu[i] > rho + ntol:
+                    typ[i] = 2
+                    changed = True
+            else:
+                if v < -ptol:
+                    typ[i] = 1
+                    changed = True
+        if not finite:
+            break
+        if feasible:
+            f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
+            # a consistent active set satisfies the KKT conditions: optimal, whatever the
+            # objective of the (possibly slightly infeasible) interior-point iterate
+            if f_new <= f_best or not changed:
+                f_best = f_new
+                zbest[:] = zp
+                nu_best[:] = nu
+                typ_best[:] = typ_prev
+                have_best = True
+                certified = not changed
+        if not changed:
+            break
+    if have_best:
+        z[:] = zbest
+        # interior-point variables consistent with the polished active set, so that the
+        # backward classifies the rows as the polish did; multipliers: the polish's
+        # (minimum-norm) ones
+        _gemv_rows(G, lo, hi, z, Gz)
+        for i in range(m):
+            v = Gz[i] - h[i]
+            is_soft = use_soft and soft[i]
+            if typ_best[i] == 1:
+                s[i] = 0.0
+                lam[i] = max(nu_best[i], 0.0)
+                if is_soft:
+                    sig[i] = 0.0
+                    lsig[i] = max(rho - lam[i], 0.0)
+            elif typ_best[i] == 2:
+                s[i] = 0.0
+                sig[i] = max(v, 0.0)
+                lam[i] = rho + mus * sig[i]
+                lsig[i] = 0.0
+            else:
+                s[i] = max(-v, 1e-300)
+                lam[i] = 0.0
+                if is_soft:
+                    sig[i] = 0.0
+                    lsig[i] = rho
+        return True, certified
+    return False, False
+
+
+@njit(cache=True)
+def ipm_solve(
+    P,
+    q,
+    ops,
+    h,
+    soft,
+    zb,
+    use_soft,
+    rho,
+    mus,
+    tol,
+    max_iter,
+    z,
+    s,
+    lam,
+    sig,
+    lsig,
+    accept_loose=False,
+    init_mode=0,
+):
+    """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
+
+    Returns:
+        ``(status, iterations)``: ``IPM_CONVERGED`` when the merit reached ``tol``, or when it
+        reached ``LOOSE_TOL`` and the polish is certified (or ``TIGHT_LOOSE_TOL`` and accepted);
+        ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below ``LOOSE_TOL`` otherwise.
+    """
+    G, lo, hi = ops.G, ops.lo, ops.hi
+    st, it, _merit = _ipm_core(
+        P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode
+    )
+    if st == IPM_POLISHED:
+        return IPM_CONVERGED, it
+    if st == IPM_CONVERGED or st == IPM_LOOSE:
+        ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig)
+        if st == IPM_LOOSE:
+            if ok and (cert or _merit <= TIGHT_LOOSE_TOL):
+                st = IPM_CONVERGED
+            elif not accept_loose:
+                st = IPM_MAX_ITER
+    return st, it

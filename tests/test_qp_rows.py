@@ -1,0 +1,65 @@
+"""The interior point's grouped row operations (``G z``, ``G' y``, ``P + G'DG`` through the shared
+basis rows of each step) against plain dense numpy on the same QP data."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP
+from cordriver.planning import _numba as nb
+from cordriver.testing.qp import realistic_instances
+
+
+@pytest.mark.parametrize(
+    "config",
+    [OFFICIAL, PAPER, dataclasses.replace(OFFICIAL, corridor_every_step=True, steer_rate_first_step=False)],
+    ids=["official", "paper", "every-step"],
+)
+def test_grouped_rows_equal_dense(config):
+    layer = CorridorQP(config)
+    inst = realistic_instances(3, config, seed=5)
+    B = inst.num_samples
+    offset = layer._state_offset(inst.x0)
+    x0t, reft = (
+        (inst.x0, inst.reference)
+        if offset is None
+        else layer._to_state_origin(inst.x0, inst.reference, None, offset)[:2]
+    )
+    x0, ref = x0t.numpy(), reft.numpy()
+    Qw = np.tile(layer.Q.detach().numpy(), (B, 1))
+    Rw = np.tile(layer.R.detach().numpy(), (B, 1))
+    o = layer._numba_forward(x0, inst.u_prev.numpy(), ref, inst.corridor.numpy(), Qw, Rw, None, None)
+    n, m = config.num_vars, config.num_rows
+    grp, gt, gc, gk, gb = layer._groups
+    rng = np.random.default_rng(0)
+    for b in range(B):
+        P, q, G, h = np.empty((n, n)), np.empty(n), np.empty((m, n)), np.empty(m)
+        coef = np.zeros((m, 3))
+        nb.build_sample(
+            x0[b], inst.u_prev.numpy()[b], ref[b], inst.corridor.numpy()[b], Qw[b], Rw[b], o["xbar"][b],
+            o["Sx"][b], o["Su"][b], o["w"][b], np.empty((config.num_steps + 1, 4)), layer._fpar, o["ipar"],
+            layer._track_steps, layer._knot_w, layer._track_mask, layer._corr_steps, layer._corners,
+            P, q, G, h, coef,
+        )  # fmt: skip
+        np.testing.assert_array_equal(G, o["G"][b])
+        lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
+        nb._row_ranges(G, lo, hi)
+        ops = nb.RowOps(G, lo, hi, o["Su"][b], grp, coef, gt, gc, gk, gb)
+        scratch = np.empty(int(gk.sum()) + 1)
+        z, y = rng.normal(size=n), rng.normal(size=m)
+        y[rng.uniform(size=m) < 0.3] = 0.0  # the kernels skip zero multipliers
+        d = np.exp(rng.normal(0, 3, size=m))
+        d[rng.uniform(size=m) < 0.2] = 0.0
+        out_m, out_n = np.empty(m), np.empty(n)
+        nb._ops_gemv(ops, z, scratch, out_m)
+        np.testing.assert_allclose(out_m, G @ z, rtol=1e-12, atol=1e-12 * np.abs(G).max() * np.abs(z).sum())
+        nb._ops_gemv_t(ops, y, scratch, out_n)
+        np.testing.assert_allclose(out_n, G.T @ y, rtol=1e-12, atol=1e-12 * np.abs(G).max() * np.abs(y).sum())
+        M = np.zeros((n, n))
+        nb._ops_form_normal(P, ops, d, np.empty((scratch.size, 3)), np.empty((3, n)), M)
+        ref_M = P + G.T @ (d[:, None] * G)
+        tril = np.tril_indices(n)
+        np.testing.assert_allclose(M[tril], ref_M[tril], rtol=1e-11, atol=1e-11 * np.abs(ref_M).max())
