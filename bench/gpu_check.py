@@ -61,10 +61,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=20)
     args = ap.parse_args()
     warnings.simplefilter("ignore")
-    from cordriver.planning.testing import realistic_instances
-
     import cordriver
     from cordriver.planning import OFFICIAL, CorridorQP
+    from cordriver.testing.qp import realistic_instances
 
     if torch.cuda.is_available():
         device = torch.device("cuda")
