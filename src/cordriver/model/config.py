@@ -423,8 +423,8 @@ PLANNER_CPU = PlannerConfig(
     agent_encoder="flat",
 )
 """CPU default: D = 64, 2 layers, 4 heads, the nearest 32 agents and 64 map pieces of 10
-points, flat (one MLP per token) agent and polyline encoders (about 0.23 M parameters with
-all heads); sized so that a training step costs about 1 GFLOP at batch 64."""
+points, flat (one MLP per token) agent and polyline encoders (about 0.20 M parameters with
+all heads); sized so that a training step costs about 2.4 GFLOP at batch 64."""
 
 PLANNER_GPU = PlannerConfig(
     dim=256,
