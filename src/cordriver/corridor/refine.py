@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cordriver.corridor.annotate import corridor_from_local
 from cordriver.corridor.mer import MerStatus, max_empty_rectangles
 from cordriver.errors import InputError
 from cordriver.geometry import box_corners
@@ -255,18 +256,7 @@ def refine_corridors(
     res = max_empty_rectangles(flat, offsets=offsets, bounds=bounds, reference=(0.0, 0.0))
     rects = res.rects.reshape(b, n, 4)
     mer_status = res.status.reshape(b, n)
-    cx_l, cy_l = (rects[..., 0] + rects[..., 1]) / 2, (rects[..., 2] + rects[..., 3]) / 2
-    c, s = np.cos(safe[..., 2]), np.sin(safe[..., 2])
-    refined = np.stack(
-        [
-            safe[..., 0] + c * cx_l - s * cy_l,
-            safe[..., 1] + s * cx_l + c * cy_l,
-            safe[..., 2],
-            rects[..., 1] - rects[..., 0],
-            rects[..., 3] - rects[..., 2],
-        ],
-        -1,
-    )
+    refined = corridor_from_local(rects, safe[..., :3])  # each rectangle back from its predicted frame
     status = np.full((b, n), RefineStatus.REFINED, np.int8)
     status[num_points == 0] = RefineStatus.UNCHANGED
     blocked = (mer_status == MerStatus.BLOCKED) | seed_blocked

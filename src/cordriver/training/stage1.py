@@ -84,6 +84,21 @@ def adamw(params, train: TrainConfig, mixed_precision: bool = False) -> torch.op
     return torch.optim.AdamW(params, lr=train.lr, weight_decay=train.weight_decay)
 
 
+def warmup_cosine(opt: torch.optim.Optimizer, module: pl.LightningModule, warmup_fraction: float) -> dict:
+    """Lightning's optimizer config: linear warm-up over ``warmup_fraction`` of the steps, then cosine to 0."""
+    total = max(int(module.trainer.estimated_stepping_batches), 1) if module._trainer is not None else 1
+    warmup = int(warmup_fraction * total)
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(total - warmup, 1)
+        return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
 class Stage1Module(pl.LightningModule):
     """Stage-1 training of a planner (see the module docstring).
 
@@ -162,17 +177,7 @@ class Stage1Module(pl.LightningModule):
         opt = adamw(
             self.parameters(), t, mixed_precision="mixed" in str(getattr(self._trainer, "precision", ""))
         )
-        total = max(int(self.trainer.estimated_stepping_batches), 1) if self._trainer is not None else 1
-        warmup = int(t.warmup_fraction * total)
-
-        def factor(step: int) -> float:
-            if step < warmup:
-                return (step + 1) / warmup
-            progress = (step - warmup) / max(total - warmup, 1)
-            return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return warmup_cosine(opt, self, t.warmup_fraction)
 
 
 @dataclass(frozen=True)

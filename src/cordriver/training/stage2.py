@@ -53,7 +53,7 @@ from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
-from cordriver.training.stage1 import Stage1Module
+from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
 logger = logging.getLogger(__name__)
 
@@ -369,17 +369,7 @@ class Stage2Module(Stage1Module):
         if qp_params:
             groups.append({"params": qp_params, "lr": s2.qp_lr, "weight_decay": 0.0})
         opt = torch.optim.AdamW(groups)
-        total = max(int(self.trainer.estimated_stepping_batches), 1) if self._trainer is not None else 1
-        warmup = int(s2.warmup_fraction * total)
-
-        def factor(step: int) -> float:
-            if step < warmup:
-                return (step + 1) / warmup
-            progress = (step - warmup) / max(total - warmup, 1)
-            return 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        return warmup_cosine(opt, self, s2.warmup_fraction)
 
 
 def load_stage2(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Stage2Module:
