@@ -21,6 +21,7 @@ from cordriver.planning.qp import (
     Status,
     row_layout,
 )
+from cordriver.planning.smooth import SmoothQPConfig, SmoothQPOutput, smooth_corridor_qp
 
 __all__ = [
     "OFFICIAL",
@@ -32,12 +33,15 @@ __all__ = [
     "ExportedQP",
     "LinearModel",
     "Nominal",
+    "SmoothQPConfig",
+    "SmoothQPOutput",
     "Status",
     "constant_control_nominal",
     "linearize",
     "nominal_from_controls",
     "reference_nominal",
     "rollout",
+    "smooth_corridor_qp",
     "row_layout",
     "step",
 ]

@@ -1,0 +1,579 @@
+"""A smoothed corridor QP: the log-barrier (fixed-``mu`` interior-point) solution, differentiated exactly.
+
+The hard layer :class:`~cordriver.planning.qp.CorridorQP` returns the QP's exact solution;
+its derivative is piecewise (it jumps when the active set changes) and the paper's stage 2
+falls back to the reference trajectory when the corridor is infeasible, so the ``L_imi``
+gradient switches on and off from step to step (the paper's conclusion names smoother
+gradients as the open problem). This module solves, for the **same** QP data
+``1/2 z'Pz + q'z  s.t.  G z <= h`` (built here from the written formulation of
+``docs/qp.md``, equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the
+barrier problem::
+
+    min_z  1/2 z'Pz + q'z  -  mu sum_{hard i} log(h_i - G_i z)  +  sum_{soft i} phi_mu(G_i z - h_i)
+
+    phi_mu(r) = min_{sigma > max(0, r)}  rho sigma - mu log(sigma) - mu log(sigma - r)
+
+* hard rows: the control box and steering-rate rows (always jointly strictly feasible, as
+  in the hard layer); soft rows: the speed and corridor rows (those that get a slack in the
+  hard layer's re-solve), each with a slack ``sigma_i`` priced ``rho`` (the hard layer's
+  ``slack_l1_weight``) and its own barrier, eliminated in closed form. ``phi_mu`` is smooth
+  and convex: ``-mu log(-r) + const`` well inside the row, ``rho r + const`` well outside,
+  so the problem is defined, smooth and strictly convex for **every** corridor, including
+  ones the car cannot fit in (no fallback, no status switch).
+* ``mu`` (cost units, the cost being ``sum Q (metres)^2 + sum R u^2``): at the solution every
+  hard row has ``lambda_i s_i = mu`` (its multiplier times its slack). As ``mu -> 0`` the
+  solution tends to the hard QP's when that is feasible (the L1 penalty is exact for
+  multipliers below ``rho``), and to the L1-slack solution when it is not (the hard
+  layer's re-solve adds a small quadratic ``mus/2 sigma^2`` that this one does not).
+
+The solve is a batched damped Newton method (Armijo backtracking, steps kept inside the hard
+rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``.
+The gradient is the implicit-function-theorem derivative of the smooth optimality
+condition ``F(z, theta) = Pz + q + G' w(Gz - h) = 0``: the returned ``z`` is one Newton step
+``z* - H^{-1} F(z*, theta)`` taken at the solution with ``H`` held fixed, whose value is
+``z*`` (``F(z*) = 0``) and whose derivative is ``-H^{-1} dF/dtheta`` exactly.
+
+Example:
+    >>> import torch
+    >>> from cordriver.planning import OFFICIAL, SmoothQPConfig, smooth_corridor_qp
+    >>> x0 = torch.tensor([[0.0, 0.0, 0.0, 5.0]], dtype=torch.float64)
+    >>> ref = torch.stack([torch.linspace(2.5, 15, 6), torch.zeros(6)], -1)[None].double()
+    >>> corridor = torch.tensor([[[2.5 * k + 1.5, 0.0, 0.0, 12.0, 4.0] for k in range(1, 7)]]).double()
+    >>> out = smooth_corridor_qp(OFFICIAL, x0, ref, corridor, smooth=SmoothQPConfig(mu=1e-3))
+    >>> out.trajectory.shape, bool(out.converged[0])
+    (torch.Size([1, 6, 2]), True)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from cordriver.errors import InputError
+from cordriver.planning.dynamics import (
+    Nominal,
+    constant_control_nominal,
+    linearize,
+    nominal_from_controls,
+    reference_nominal,
+)
+from cordriver.planning.qp import CorridorQPConfig, row_layout
+
+__all__ = [
+    "BarrierQPData",
+    "SmoothQPConfig",
+    "SmoothQPOutput",
+    "barrier_objective",
+    "barrier_solve",
+    "smooth_corridor_qp",
+    "smooth_qp_data",
+    "soft_penalty",
+]
+
+_ARMIJO = 1e-4  # sufficient-decrease constant of the line search
+_FRACTION_TO_BOUNDARY = 0.99  # a step stops this fraction of the way to the nearest hard row
+_MAX_HALVINGS = 40
+_CONTINUATION_FACTOR = 10.0  # mu is divided by this per continuation stage
+_STAGE_DECREMENT = 1.0  # Newton decrement at which an intermediate stage ends
+_STAGE_MAX_ITER = 25
+
+
+@dataclass(frozen=True)
+class SmoothQPConfig:
+    """The smoothed layer's settings (the problem structure is a :class:`CorridorQPConfig`).
+
+    Attributes:
+        mu: barrier weight (> 0), in cost units: every hard row ends with multiplier x slack
+            = ``mu``; the total duality gap of the hard rows is ``mu`` x their count. Smaller is
+            closer to the hard QP and less smooth.
+        slack_weight: price ``rho`` per unit violation of a soft (speed / corridor) row
+            (units of cost per metre or per m/s); ``None`` takes the QP config's
+            ``slack_l1_weight`` (1e3).
+        mu_start: first barrier weight of the continuation (``max(mu, mu_start)``; stages divide it
+            by 10 until ``mu``), warm-starting each stage from the previous one.
+        tol: Newton decrement ``sqrt(g' H^-1 g)`` (square root of cost units) at which the final
+            stage stops.
+        max_iter: Newton iterations of the final stage at most (a sample that does not reach
+            ``tol`` reports ``converged=False``).
+    """
+
+    mu: float = 1e-2
+    slack_weight: float | None = None
+    mu_start: float = 100.0
+    tol: float = 1e-8
+    max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mu) and self.mu > 0):
+            raise InputError(f"SmoothQPConfig.mu must be finite and > 0, got {self.mu!r}")
+        if self.slack_weight is not None and not (math.isfinite(self.slack_weight) and self.slack_weight > 0):
+            raise InputError(f"SmoothQPConfig.slack_weight must be None or > 0, got {self.slack_weight!r}")
+        if not (math.isfinite(self.mu_start) and self.mu_start > 0):
+            raise InputError(f"SmoothQPConfig.mu_start must be finite and > 0, got {self.mu_start!r}")
+        if not (self.tol > 0) or int(self.max_iter) < 1:
+            raise InputError(
+                f"SmoothQPConfig: tol > 0 and max_iter >= 1 required, got {self.tol}, {self.max_iter}"
+            )
+
+    def rho(self, qp: CorridorQPConfig) -> float:
+        return float(qp.slack_l1_weight if self.slack_weight is None else self.slack_weight)
+
+
+@dataclass(frozen=True)
+class BarrierQPData:
+    """The corridor QP of a batch as differentiable tensors (float64), in the state-origin coordinates.
+
+    Attributes:
+        P: ``(B, n, n)``; q: ``(B, n)``; G: ``(B, m, n)``; h: ``(B, m)``: ``1/2 z'Pz + q'z``, ``Gz <= h``.
+        soft: ``(m,)`` bool, the speed and corridor rows (barrier with slack); the others are hard.
+        Xc: ``(B, N + 1, 4)`` linear-model states for ``z = 0``; Su: ``(B, N + 1, 4, n)`` their
+            sensitivity to ``z`` (``X = Xc + Su z``).
+        offset: ``(B, 2)`` the move of the state point (``state_origin_m``) to undo on positions.
+        nominal: the :class:`Nominal` of the linearization.
+        z0: ``(B, n)`` a point strictly inside the hard rows (the solver's start).
+    """
+
+    P: torch.Tensor
+    q: torch.Tensor
+    G: torch.Tensor
+    h: torch.Tensor
+    soft: torch.Tensor
+    Xc: torch.Tensor
+    Su: torch.Tensor
+    offset: torch.Tensor
+    nominal: Nominal
+    z0: torch.Tensor
+
+
+@dataclass(frozen=True)
+class SmoothQPOutput:
+    """Result of :func:`smooth_corridor_qp` (float64, ego frame with the rear axle as origin).
+
+    Attributes:
+        trajectory: ``(B, K, 2)`` positions at the keyframes; controls: ``(B, N, 2)``;
+            states: ``(B, N, 4)`` linear-model states at steps 1..N. Differentiable.
+        iterations: ``(B,)`` Newton iterations (all stages).
+        converged: ``(B,)`` bool, the final stage reached ``tol``.
+        max_violation: ``(B,)`` ``max(G z - h, 0)`` over the soft rows (metres / SI).
+        data: the :class:`BarrierQPData` that was solved.
+    """
+
+    trajectory: torch.Tensor
+    controls: torch.Tensor
+    states: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    max_violation: torch.Tensor
+    data: BarrierQPData
+
+
+# ----------------------------------------------------------------------------------------------
+# QP data from the written formulation (docs/qp.md)
+# ----------------------------------------------------------------------------------------------
+def _condense(nominal: Nominal, x0: torch.Tensor, config: CorridorQPConfig):
+    lin = linearize(nominal, config.dt_s, config.vehicle.wheelbase_m)
+    N, n = config.num_steps, config.num_vars
+    Xc = lin.rollout(x0, torch.zeros_like(nominal.controls))  # (B, N + 1, 4)
+    S = [x0.new_zeros(x0.shape[0], 4, n)]
+    for t in range(N):
+        inject = x0.new_zeros(x0.shape[0], 4, n)
+        inject[:, :, 2 * t : 2 * t + 2] = lin.B[:, t]
+        S.append(lin.A[:, t] @ S[-1] + inject)
+    return Xc, torch.stack(S, 1)
+
+
+def _footprint_corners(config: CorridorQPConfig, like: torch.Tensor) -> torch.Tensor:
+    x_rear, x_front, y_right, y_left = config.footprint_extent()
+    return like.new_tensor([[x_front, y_left], [x_rear, y_left], [x_rear, y_right], [x_front, y_right]])
+
+
+def _rotate(v: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def _hard_start(config: CorridorQPConfig, u_prev: torch.Tensor) -> torch.Tensor:
+    """Zero acceleration and a steering that decays geometrically from ``u_prev``'s: strictly
+    inside the box and steering-rate rows (each step moves at most half the rate bound)."""
+    veh = config.vehicle
+    dmax, drate = veh.max_steer_rad, veh.max_steer_rate_radps * config.dt_s
+    alpha = 1.0 - 0.5 * min(1.0, drate / dmax)
+    powers = alpha ** torch.arange(1, config.num_steps + 1, dtype=u_prev.dtype, device=u_prev.device)
+    steer = u_prev[:, 1:2] * powers
+    return torch.stack([torch.zeros_like(steer), steer], -1).reshape(u_prev.shape[0], -1)
+
+
+def smooth_qp_data(
+    config: CorridorQPConfig,
+    x0: torch.Tensor,
+    reference: torch.Tensor,
+    corridor: torch.Tensor,
+    *,
+    u_prev: torch.Tensor | None = None,
+    Q: torch.Tensor | None = None,
+    R: torch.Tensor | None = None,
+    nominal: Nominal | None = None,
+) -> BarrierQPData:
+    """The corridor QP of ``docs/qp.md`` as differentiable torch tensors (float64).
+
+    Args:
+        config: the problem structure (as for :class:`CorridorQP`).
+        x0: ``(B, 4)`` ``[px, py, yaw, v]``, ego frame (rear axle).
+        reference: ``(B, K, 2)`` (or ``(B, K, 4)``) at the tracked steps.
+        corridor: ``(B, Kc, 5)`` ``[cx, cy, yaw, length, width]`` at the corridor steps.
+        u_prev: ``(B, 2)`` current ``[accel, steer]`` (default 0; steering clipped to the box).
+        Q, R: ``(4,)`` / ``(B, 4)`` and ``(2,)`` / ``(B, 2)`` positive diagonals (default the
+            config's ``q_init`` / ``r_init``).
+        nominal: explicit linearization point (rear-axle convention), else the configured one.
+
+    Returns:
+        :class:`BarrierQPData`; gradients flow to ``reference``, ``corridor``, ``Q``, ``R``
+        and ``x0`` (not through the nominal unless ``differentiate_linearization``).
+    """
+    f64 = torch.float64
+    B = x0.shape[0]
+    T, Kc = len(config.track_steps), len(config.corridor_steps)
+    if x0.ndim != 2 or x0.shape[1] != 4:
+        raise InputError(f"smooth_qp_data: x0 must be (B, 4), got {tuple(x0.shape)}")
+    if reference.shape[:2] != (B, T) or reference.shape[-1] not in (2, 4):
+        raise InputError(
+            f"smooth_qp_data: reference must be ({B}, {T}, 2 or 4), got {tuple(reference.shape)}"
+        )
+    if corridor.shape != (B, Kc, 5):
+        raise InputError(f"smooth_qp_data: corridor must be ({B}, {Kc}, 5), got {tuple(corridor.shape)}")
+    if reference.shape[-1] == 2 and any(config.tracked_states[2:]):
+        raise InputError("smooth_qp_data: yaw / speed are tracked, so the reference needs 4 columns")
+    veh = config.vehicle
+    if veh.max_steer_rate_radps <= 0:
+        raise InputError(
+            "smooth_qp_data: the steering-rate bound must be > 0 (the barrier needs an interior)"
+        )
+    x0, reference, corridor = (t.to(f64) for t in (x0, reference, corridor))
+    dev = x0.device
+    u_prev = x0.new_zeros(B, 2) if u_prev is None else u_prev.to(f64)
+    u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-veh.max_steer_rad, veh.max_steer_rad)], -1)
+    Q = x0.new_tensor(config.q_init) if Q is None else Q.to(f64)
+    R = x0.new_tensor(config.r_init) if R is None else R.to(f64)
+    Q, R = Q.expand(B, 4), R.expand(B, 2)
+    N, n = config.num_steps, config.num_vars
+
+    # the state point (official: the LiDAR position) and the reference move with it; corridors do not
+    offset = config.state_origin_m * torch.stack([torch.cos(x0[:, 2]), torch.sin(x0[:, 2])], -1)
+    x0m = x0 + F.pad(offset, (0, 2))
+    refm = reference + F.pad(offset, (0, reference.shape[-1] - 2))[:, None]
+    diff_nom = config.differentiate_linearization
+    if nominal is not None:
+        nom = Nominal(nominal.states.to(f64) + F.pad(offset, (0, 2))[:, None], nominal.controls.to(f64))
+    elif config.nominal == "constant_control":
+        nom = constant_control_nominal(x0m, u_prev, N, config.dt_s, veh.wheelbase_m)
+    else:
+        steps = torch.tensor(config.track_steps, device=dev)
+        nom = reference_nominal(x0m, refm[..., :2], steps, N, config.dt_s, veh)
+    if not diff_nom:
+        nom = nom.detach()
+    Xc, Su = _condense(nom, x0m, config)
+
+    # cost: sum_t w_t sum_c Q_c (X_tc - ref_tc)^2 + sum_t u_t'Ru_t + rate and terminal terms
+    knot_w = [1.0] * (T - 1) + [config.terminal_weight]
+    P = torch.diag_embed(2.0 * R.repeat(1, N))
+    q = x0.new_zeros(B, n)
+    for k, t in enumerate(config.track_steps):
+        for c in range(4):
+            if not config.tracked_states[c]:
+                continue
+            wq = knot_w[k] * Q[:, c]
+            row = Su[:, t, c]  # (B, n)
+            P = P + 2.0 * wq[:, None, None] * row[:, :, None] * row[:, None, :]
+            q = q + 2.0 * (wq * (Xc[:, t, c] - refm[:, k, c]))[:, None] * row
+    for c, wt in ((2, config.terminal_yaw_speed_weights[0]), (3, config.terminal_yaw_speed_weights[1])):
+        if wt:
+            row = Su[:, N, c]
+            P = P + 2.0 * wt * row[:, :, None] * row[:, None, :]
+            q = q + 2.0 * wt * Xc[:, N, c][:, None] * row
+    for c, wr in enumerate(config.control_rate_weight):
+        if wr:
+            D = torch.zeros(N, n, dtype=f64, device=dev)  # rows u_t,c - u_{t-1},c
+            D[torch.arange(N), 2 * torch.arange(N) + c] = 1.0
+            D[torch.arange(1, N), 2 * torch.arange(N - 1) + c] = -1.0
+            P = P + 2.0 * wr * (D.T @ D)
+            q = q - 2.0 * wr * u_prev[:, c][:, None] * D[0]
+
+    # rows, in row_layout order
+    eye = torch.eye(n, dtype=f64, device=dev)
+    accel, steer = eye[0::2], eye[1::2]
+    first = 0 if config.steer_rate_first_step else 1
+    diff = steer[first:] - F.pad(steer, (0, 0, 1, 0))[first:N]
+    drate = veh.max_steer_rate_radps * config.dt_s
+    h_rate = x0.new_full((B, N - first), drate)
+    if first == 0:
+        h_rate_max = h_rate + F.pad(u_prev[:, 1:2], (0, N - 1))
+        h_rate_min = h_rate - F.pad(u_prev[:, 1:2], (0, N - 1))
+    else:
+        h_rate_max = h_rate_min = h_rate
+    G_const = torch.cat([accel, -accel, steer, -steer, diff, -diff]).expand(B, -1, -1)
+    h_const = torch.cat(
+        [
+            x0.new_full((B, 2 * N), veh.max_accel_mps2),
+            x0.new_full((B, 2 * N), veh.max_steer_rad),
+            h_rate_max,
+            h_rate_min,
+        ],
+        1,
+    )
+    speed = Su[:, 1:, 3]
+    G_speed = torch.cat([speed, -speed], 1)
+    h_speed = torch.cat([veh.max_speed_mps - Xc[:, 1:, 3], Xc[:, 1:, 3] - veh.min_speed_mps], 1)
+    cs = list(config.corridor_steps)
+    th = nom.states[:, cs, 2] if config.corner_yaw == "nominal" else x0.new_zeros(B, Kc)  # (B, Kc)
+    corners = _footprint_corners(config, x0)  # (4, 2)
+    Rc = _rotate(corners, th[..., None])  # (B, Kc, 4 corners, 2)
+    dRc = _rotate(torch.stack([-corners[:, 1], corners[:, 0]], -1), th[..., None])
+    psi = corridor[..., 2]
+    cp, sp = torch.cos(psi), torch.sin(psi)
+    normals = torch.stack(  # (B, Kc, 4 half-planes, 2): front, back, left, right
+        [
+            torch.stack([cp, sp], -1),
+            torch.stack([-cp, -sp], -1),
+            torch.stack([-sp, cp], -1),
+            torch.stack([sp, -cp], -1),
+        ],
+        -2,
+    )
+    half = 0.5 * torch.stack([corridor[..., 3], corridor[..., 3], corridor[..., 4], corridor[..., 4]], -1)
+    bound = (normals * corridor[..., None, :2]).sum(-1) + half  # (B, Kc, 4)
+    Xk, Sk = Xc[:, cs], Su[:, cs]  # (B, Kc, 4), (B, Kc, 4, n)
+    corner_pos = Xk[:, :, None, :2] + Rc + dRc * (Xk[:, :, None, 2:3] - th[..., None, None])  # (B, Kc, 4, 2)
+    corner_sens = Sk[:, :, None, :2, :] + dRc[..., None] * Sk[:, :, None, 2:3, :]  # (B, Kc, 4, 2, n)
+    G_corr = torch.einsum("bkjx,bkcxa->bkcja", normals, corner_sens).reshape(B, -1, n)
+    h_corr = (bound[:, :, None, :] - torch.einsum("bkjx,bkcx->bkcj", normals, corner_pos)).reshape(B, -1)
+    G = torch.cat([G_const, G_speed, G_corr], 1)
+    h = torch.cat([h_const, h_speed, h_corr], 1)
+    soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
+    for name, a, b in row_layout(config):
+        if name.startswith("speed") or name == "corridor":
+            soft[a:b] = True
+    return BarrierQPData(P, q, G, h, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
+
+
+# ----------------------------------------------------------------------------------------------
+# the barrier problem and its Newton solve
+# ----------------------------------------------------------------------------------------------
+def _slack_parts(r: torch.Tensor, mu: float, rho: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The optimal slack ``sigma`` of ``phi_mu(r)`` and ``t = sigma - r``, both > 0, without cancellation.
+
+    ``sigma = (a + b + s) / 2 rho``, ``t = (b - a + s) / 2 rho`` with ``a = rho r``, ``b = 2 mu``,
+    ``s = hypot(a, b)``; ``a + s`` and ``s - a`` are rewritten as ``b^2 / (s - a)`` resp.
+    ``b^2 / (s + a)`` where they would cancel.
+    """
+    a = rho * r
+    b = 2.0 * mu
+    s = torch.hypot(a, torch.full_like(a, b))
+    a_plus_s = torch.where(a >= 0, a + s, b * b / (s - a))
+    s_minus_a = torch.where(a <= 0, s - a, b * b / (s + a))
+    return (b + a_plus_s) / (2.0 * rho), (b + s_minus_a) / (2.0 * rho)
+
+
+def soft_penalty(r: torch.Tensor, mu: float, rho: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``phi_mu(r)``, ``phi'`` and ``phi''`` elementwise (see the module docstring).
+
+    ``phi' = mu / t`` (envelope theorem) and ``phi'' = mu / (sigma^2 + t^2)``, with ``sigma`` the
+    optimal slack and ``t = sigma - r``.
+    """
+    sigma, t = _slack_parts(r, mu, rho)
+    phi = rho * sigma - mu * (torch.log(sigma) + torch.log(t))
+    return phi, mu / t, mu / (sigma * sigma + t * t)
+
+
+def barrier_objective(z: torch.Tensor, P, q, G, h, soft: torch.Tensor, mu: float, rho: float) -> torch.Tensor:
+    """``(B,)`` the barrier objective at ``z (B, n)`` (``+inf`` outside the hard rows)."""
+    r = (G @ z[..., None]).squeeze(-1) - h
+    slack = torch.where(soft, -1.0, -r)  # hard rows only: h - Gz
+    hard_term = torch.where(soft, 0.0, -mu * torch.log(slack.clamp_min(1e-300)))
+    hard_term = torch.where((slack > 0) | soft, hard_term, torch.inf)
+    soft_term = torch.where(soft, soft_penalty(torch.where(soft, r, 0.0), mu, rho)[0], 0.0)
+    quad = 0.5 * (z * (P @ z[..., None]).squeeze(-1)).sum(-1) + (q * z).sum(-1)
+    return quad + hard_term.sum(-1) + soft_term.sum(-1)
+
+
+def _grad_weights(z, G, h, soft, mu, rho):
+    """``w = d(barrier)/dr`` and ``d = d^2(barrier)/dr^2`` per row at ``z`` (``r = Gz - h``)."""
+    r = (G @ z[..., None]).squeeze(-1) - h
+    s_hard = torch.where(soft, 1.0, -r)
+    _, w_soft, d_soft = soft_penalty(torch.where(soft, r, 0.0), mu, rho)
+    w = torch.where(soft, w_soft, mu / s_hard)
+    d = torch.where(soft, d_soft, mu / (s_hard * s_hard))
+    return w, d
+
+
+def _optimality(z, P, q, G, h, soft, mu, rho):
+    """``F(z) = Pz + q + G'w`` (the gradient of the barrier objective), ``(B, n)``, and ``d``."""
+    w, d = _grad_weights(z, G, h, soft, mu, rho)
+    F_ = (P @ z[..., None]).squeeze(-1) + q + (G.transpose(-1, -2) @ w[..., None]).squeeze(-1)
+    return F_, d
+
+
+def _newton_stage(z, P, q, G, h, soft, mu, rho, tol, max_iter, active):
+    """Damped Newton on one ``mu`` for the samples in ``active``; returns ``z``, iterations, decrement."""
+    B = z.shape[0]
+    iters = torch.zeros(B, dtype=torch.int64, device=z.device)
+    dec = torch.full((B,), torch.inf, dtype=z.dtype, device=z.device)
+    Gt = G.transpose(-1, -2)
+    for _ in range(max_iter):
+        was_active = active
+        g, d = _optimality(z, P, q, G, h, soft, mu, rho)
+        H = P + Gt @ (d[..., None] * G)
+        L, info = torch.linalg.cholesky_ex(H)
+        dz = -torch.cholesky_solve(g[..., None], L).squeeze(-1)
+        lam2 = -(g * dz).sum(-1)
+        dec = torch.where(active, lam2.clamp_min(0).sqrt(), dec)
+        active = active & (dec > tol) & (info == 0)
+        if not bool(active.any()):
+            break
+        # longest step inside the hard rows
+        Gdz = (G @ dz[..., None]).squeeze(-1)
+        s_hard = -((G @ z[..., None]).squeeze(-1) - h)
+        ratio = torch.where(~soft & (Gdz > 0), s_hard / Gdz.clamp_min(1e-300), torch.inf)
+        step = (_FRACTION_TO_BOUNDARY * ratio.amin(-1)).clamp(max=1.0)
+        f0 = barrier_objective(z, P, q, G, h, soft, mu, rho)
+        accepted = ~active
+        for _ in range(_MAX_HALVINGS):
+            trial = z + step[:, None] * dz
+            ft = barrier_objective(trial, P, q, G, h, soft, mu, rho)
+            ok = ft <= f0 - _ARMIJO * step * lam2 + 1e-13 * f0.abs()  # rounding of the objective
+            # near the solution the decrease is below rounding: take the (feasible) full step
+            ok = ok | ((lam2 < 1e-12) & torch.isfinite(ft))
+            newly = ok & ~accepted
+            z = torch.where(newly[:, None], trial, z)
+            accepted = accepted | ok
+            if bool(accepted.all()):
+                break
+            step = torch.where(accepted, step, 0.5 * step)
+        iters = iters + (was_active & accepted).to(torch.int64)
+        active = active & accepted  # a sample whose line search fails stops (not converged)
+    return z, iters, dec
+
+
+def barrier_solve(
+    P: torch.Tensor,
+    q: torch.Tensor,
+    G: torch.Tensor,
+    h: torch.Tensor,
+    soft: torch.Tensor,
+    z0: torch.Tensor,
+    mu: float,
+    rho: float,
+    *,
+    mu_start: float = 100.0,
+    tol: float = 1e-8,
+    max_iter: int = 100,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Solve the barrier problem of a batch and return its differentiable solution.
+
+    Args:
+        P: ``(B, n, n)`` positive definite; q: ``(B, n)``; G: ``(B, m, n)``; h: ``(B, m)``
+            (float64; any of them may carry autograd history).
+        soft: ``(m,)`` bool, rows with a priced slack; the others get a plain log barrier and
+            ``z0`` must be strictly inside them.
+        z0: ``(B, n)`` start, strictly inside the hard rows.
+        mu, rho: barrier weight and slack price (> 0).
+        mu_start, tol, max_iter: as :class:`SmoothQPConfig`.
+
+    Returns:
+        ``z (B, n)`` (its gradient is the exact implicit derivative of the smooth optimality
+        condition), ``iterations (B,)`` int64 and ``converged (B,)`` bool.
+    """
+    with torch.no_grad():
+        Pd, qd, Gd, hd = P.detach(), q.detach(), G.detach(), h.detach()
+        z = z0.detach().clone()
+        B = z.shape[0]
+        r0 = (Gd @ z[..., None]).squeeze(-1) - hd
+        if bool(((r0 >= 0) & ~soft).any()):
+            raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
+        iters = torch.zeros(B, dtype=torch.int64, device=z.device)
+        stage_mu = max(mu, mu_start)
+        while stage_mu > mu * (1 + 1e-12):
+            active = torch.ones(B, dtype=torch.bool, device=z.device)
+            z, it, _ = _newton_stage(
+                z, Pd, qd, Gd, hd, soft, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active
+            )
+            iters += it
+            stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
+        active = torch.ones(B, dtype=torch.bool, device=z.device)
+        z, it, dec = _newton_stage(z, Pd, qd, Gd, hd, soft, mu, rho, tol, max_iter, active)
+        iters += it
+        converged = dec <= tol
+        _, d = _optimality(z, Pd, qd, Gd, hd, soft, mu, rho)
+        L, _ = torch.linalg.cholesky_ex(Pd + Gd.transpose(-1, -2) @ (d[..., None] * Gd))
+    if not any(t.requires_grad for t in (P, q, G, h)):
+        return z, iters, converged
+    # one Newton step at the solution with H held fixed: value z*, derivative -H^-1 dF/dtheta
+    F_, _ = _optimality(z, P, q, G, h, soft, mu, rho)
+    z_out = z - torch.cholesky_solve(F_[..., None], L).squeeze(-1)
+    # keep the solved value exactly (the correction is at rounding level)
+    return z_out - (z_out.detach() - z), iters, converged
+
+
+def smooth_corridor_qp(
+    config: CorridorQPConfig,
+    x0: torch.Tensor,
+    reference: torch.Tensor,
+    corridor: torch.Tensor,
+    *,
+    u_prev: torch.Tensor | None = None,
+    Q: torch.Tensor | None = None,
+    R: torch.Tensor | None = None,
+    nominal: Nominal | None = None,
+    smooth: SmoothQPConfig | None = None,
+) -> SmoothQPOutput:
+    """The smoothed corridor QP of a batch (inputs as :meth:`CorridorQP.forward`, batched).
+
+    SQP iterations (``config.num_sqp_iters``) re-linearize about the exact rollout of the
+    previous smooth solution, as the hard layer does; the gradient goes through the last QP.
+
+    Returns:
+        :class:`SmoothQPOutput`, float64 on the input device.
+    """
+    smooth = smooth or SmoothQPConfig()
+    rho = smooth.rho(config)
+    veh = config.vehicle
+    iters_total = None
+    data = z = None
+    for _ in range(config.num_sqp_iters + 1):
+        if z is not None:
+            x0m = x0.detach().to(torch.float64) + F.pad(data.offset.detach(), (0, 2))
+            controls = z.detach().reshape(-1, config.num_steps, 2)
+            nom_m = nominal_from_controls(x0m, controls, config.dt_s, veh.wheelbase_m)
+            nominal = Nominal(nom_m.states - F.pad(data.offset.detach(), (0, 2))[:, None], nom_m.controls)
+        data = smooth_qp_data(config, x0, reference, corridor, u_prev=u_prev, Q=Q, R=R, nominal=nominal)
+        z, iters, converged = barrier_solve(
+            data.P,
+            data.q,
+            data.G,
+            data.h,
+            data.soft,
+            data.z0,
+            smooth.mu,
+            rho,
+            mu_start=smooth.mu_start,
+            tol=smooth.tol,
+            max_iter=smooth.max_iter,
+        )
+        iters_total = iters if iters_total is None else iters_total + iters
+    X = data.Xc[:, 1:] + (data.Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
+    X = X - F.pad(data.offset, (0, 2))[:, None]
+    ke = config.knot_every
+    with torch.no_grad():
+        r = (data.G @ z[..., None]).squeeze(-1) - data.h
+        viol = torch.where(data.soft, r, 0.0).amax(-1).clamp_min(0.0)
+    return SmoothQPOutput(
+        trajectory=X[:, ke - 1 :: ke, :2],
+        controls=z.reshape(-1, config.num_steps, 2),
+        states=X,
+        iterations=iters_total,
+        converged=converged,
+        max_violation=viol,
+        data=data,
+    )
