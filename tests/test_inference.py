@@ -166,3 +166,10 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "reuse M0" in printed and "train M0" not in printed
+    # the smooth-gradient stage 2 reuses every stage-1 run and trains only its own stage 2
+    assert main([*args, "--qp-gradient", "smooth"]) == 0
+    printed = capsys.readouterr().out
+    assert "reuse M2:" in printed and "train M2 (" not in printed
+    assert "train M2 + stage 2 T3-1 (smooth gradient)" in printed
+    doc = json.loads((out / "table2.json").read_text())
+    assert doc["budget"]["qp_gradient"] == "smooth" and "smooth gradient" in doc["rows"][3]["description"]

@@ -13,11 +13,13 @@ from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M0, TRAIN_
 from cordriver.model.data import CorridorSource
 from cordriver.model.features import build_features
 from cordriver.planning import Status
+from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
 from cordriver.scene import iter_samples
 from cordriver.sources.synthetic import generate_scene
 from cordriver.training import PlannerDataModule, Stage1Module, fit_stage1
 from cordriver.training.stage2 import (
     TABLE3_PRESETS,
+    TABLE3_SMOOTH_PRESETS,
     Stage2Config,
     Stage2Module,
     load_planner_checkpoint,
@@ -156,9 +158,65 @@ def test_stage2_trains_and_reloads(tmp_path, stage1):
     torch.testing.assert_close(loaded.qp.log_q, module.qp.log_q)
 
 
+@pytest.mark.parametrize("preset", sorted(TABLE3_SMOOTH_PRESETS))
+def test_smooth_gradient_on_infeasible_corridors(stage1, batch, preset):
+    """qp_gradient="smooth": no fallback on infeasible corridors, L_imi and its gradient are the
+    smooth layer's (equal to plain autograd through smooth_corridor_qp), routed by the switches."""
+    config = TABLE3_SMOOTH_PRESETS[preset]
+    module = tiny_corridors(Stage2Module.from_stage1(stage1, config))
+    module.train()
+    terms = module.stage2_terms(batch)
+    assert int(terms["qp_slack"]) == batch.num_samples  # the hard QP: every sample infeasible
+    assert int(terms["qp_fallback"]) == 0
+    params = [p for _, p in trainable(module)]
+    ours = torch.autograd.grad(terms["imi_surrogate"], params, allow_unused=True)
+    g = groups(module, ours)
+    learn = config.learnable
+    assert (g["plan"] > 0) == learn["trajectory"] and (g["corridor"] > 0) == learn["corridor"]
+    assert g["qp"] > 0
+
+    from cordriver.corridor.losses import params_to_corridor
+
+    out = module.model(batch)
+    ref = out.plan_for(batch.command).double()
+    corr = params_to_corridor(out.corridor_for(batch.command)).double()
+    if not learn["trajectory"]:
+        ref = ref.detach()
+    if not learn["corridor"]:
+        corr = corr.detach()
+    x0, u_prev = qp_initial_state(batch, module.qp.config)
+    b = batch.num_samples
+    sm = smooth_corridor_qp(
+        module.qp.config,
+        x0,
+        ref,
+        corr,
+        u_prev=u_prev,
+        Q=module.qp.Q.expand(b, -1),
+        R=module.qp.R.expand(b, -1),
+        smooth=SmoothQPConfig(mu=config.smooth_mu),
+    )
+    assert bool(sm.converged.all())
+    logged = batch.ego_future[..., :2].double()
+    valid = batch.ego_future_valid.double()[..., None]
+    imi = ((sm.trajectory - logged).abs() * valid).sum() / (2 * valid.sum())
+    assert float(terms["imi"]) == pytest.approx(float(imi.detach()), rel=1e-6)
+    direct = torch.autograd.grad(imi, params, allow_unused=True)
+    for a, d in zip(ours, direct, strict=True):
+        if d is None:
+            assert a is None or float(a.abs().max()) == 0
+            continue
+        torch.testing.assert_close(a.double(), d.double(), rtol=1e-5, atol=1e-8)
+
+
 def test_config_errors(stage1):
     with pytest.raises(InputError, match="fallback"):
         Stage2Config(fallback="sometimes")
+    with pytest.raises(InputError, match="qp_gradient"):
+        Stage2Config(qp_gradient="soft")
+    with pytest.raises(InputError, match="smooth_mu"):
+        Stage2Config(smooth_mu=0.0)
+    assert Stage2Config.from_dict({"preset": "T3-7s"}).qp_gradient == "smooth"
     with pytest.raises(InputError, match="unknown preset"):
         Stage2Config(qp="fast")
     assert Stage2Config.from_dict({"preset": "T3-7", "max_epochs": 2}).learnable == {

@@ -47,6 +47,10 @@ class ExperimentBudget:
         lr: stage-1 learning rate (None: the preset's, 1e-3).
         stage2_fallback: :attr:`~cordriver.training.stage2.Stage2Config.fallback` of the stage-2
             runs (``not_solved``: the paper's rule; ``failed``: slack solutions are imitated).
+        qp_gradient: :attr:`~cordriver.training.stage2.Stage2Config.qp_gradient` of the stage-2
+            run of Tables 1 and 2 (``hard``: the paper; ``smooth``: the log-barrier QP). Table 3
+            always has the 8 hard rows and the smoothed rows ``1s``, ``7s``.
+        smooth_mu: barrier weight of the smoothed runs.
         val_fraction, test_fraction: scene-level split fractions; split_seed its seed.
         seed: training seed. num_bootstrap: bootstrap resamples of the intervals.
         protocols: metric protocols (``cordriver`` first: the paper's numbers).
@@ -61,6 +65,8 @@ class ExperimentBudget:
     limit_train_batches: int | None = None
     lr: float | None = None
     stage2_fallback: str = "not_solved"
+    qp_gradient: str = "hard"
+    smooth_mu: float = 1e-2
     val_fraction: float = 0.15
     test_fraction: float = 0.25
     split_seed: int = 0
@@ -77,6 +83,12 @@ class ExperimentBudget:
                 f"ExperimentBudget: need 0 < test_fraction < 1 and 0 <= val_fraction < 1 - test_fraction, got "
                 f"{self.test_fraction}, {self.val_fraction}"
             )
+        if self.qp_gradient not in ("hard", "smooth"):
+            raise InputError(
+                f"ExperimentBudget.qp_gradient must be 'hard' or 'smooth', got {self.qp_gradient!r}"
+            )
+        if not self.smooth_mu > 0:
+            raise InputError(f"ExperimentBudget.smooth_mu must be > 0, got {self.smooth_mu!r}")
         object.__setattr__(self, "protocols", tuple(self.protocols))
 
 
@@ -139,6 +151,10 @@ class TableResult:
 
 def _hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+# budget fields that only stage 2 reads: a stage-1 run's key leaves them out, so stage-2 variants share it
+STAGE2_BUDGET_FIELDS = ("stage2_epochs", "stage2_fallback", "qp_gradient", "smooth_mu")
 
 
 class Experiment:
@@ -206,21 +222,45 @@ class Experiment:
             seed=b.seed,
         )
 
-    def _run_dir(self, name: str, spec: dict) -> Path:
-        key = _hash(
-            {
-                "spec": spec,
-                "data": self.data_id,
-                "split": self.split,
-                "budget": dataclasses.asdict(self.budget),
-            }
-        )
+    def _run_dir(self, name: str, spec: dict, stage: int) -> Path:
+        budget = dataclasses.asdict(self.budget)
+        if stage == 1:
+            budget = {k: v for k, v in budget.items() if k not in STAGE2_BUDGET_FIELDS}
+        key = _hash({"spec": spec, "data": self.data_id, "split": self.split, "budget": budget})
         return self.out / "runs" / f"{name}-{key}"
+
+    def _reuse_or_fit(self, label: str, run: Path, epochs: int, make_module: Callable) -> str:
+        """The checkpoint of ``run`` if it finished before, else train ``make_module()`` into it."""
+        import torch
+
+        from cordriver.training import Stage2Module, fit_stage1
+
+        done = run / "done.json"
+        if done.is_file():
+            self.progress(f"reuse {label}: {run}")
+            return json.loads(done.read_text())["checkpoint"]
+        self.progress(f"train {label} ({epochs} epochs) -> {run}")
+        module = make_module()
+        with torch.random.fork_rng(devices=[]):
+            result = fit_stage1(
+                module,
+                self._datamodule(),
+                run,
+                max_epochs=epochs,
+                accelerator=self.budget.accelerator,
+                limit_train_batches=self.budget.limit_train_batches,
+                enable_progress_bar=False,
+            )
+        if isinstance(module, Stage2Module):
+            (run / "grad_history.json").write_text(json.dumps(module.grad_history))
+        ckpt = result.last_checkpoint
+        done.write_text(json.dumps({"checkpoint": ckpt, "metrics": result.metrics, "wall_s": result.wall_s}))
+        return ckpt
 
     def stage1(self, preset: str) -> str:
         """Checkpoint of a stage-1 preset (``M0``, ``M1``, ``M2``, ``ego-mlp``), trained unless done."""
         from cordriver.model.config import PLANNER_PRESETS, TRAIN_PRESETS, EgoMLPConfig
-        from cordriver.training import Stage1Module, fit_stage1
+        from cordriver.training import Stage1Module
 
         b = self.budget
         if preset == "ego-mlp":
@@ -237,60 +277,41 @@ class Experiment:
         if b.lr is not None:
             train = dataclasses.replace(train, lr=b.lr)
         spec = {"train": train.to_dict(), "model": model.to_dict(), "features": self.feature_config.to_dict()}
-        run = self._run_dir(preset, spec)
-        done = run / "done.json"
-        if done.is_file():
-            self.progress(f"reuse {preset}: {run}")
-            return json.loads(done.read_text())["checkpoint"]
-        self.progress(f"train {preset} ({b.max_epochs} epochs) -> {run}")
-        module = Stage1Module.create(train, model, self.feature_config)
-        result = fit_stage1(
-            module,
-            self._datamodule(),
-            run,
-            max_epochs=b.max_epochs,
-            accelerator=b.accelerator,
-            limit_train_batches=b.limit_train_batches,
-            enable_progress_bar=False,
+        return self._reuse_or_fit(
+            preset,
+            self._run_dir(preset, spec, stage=1),
+            b.max_epochs,
+            lambda: Stage1Module.create(train, model, self.feature_config),
         )
-        ckpt = result.last_checkpoint
-        done.write_text(json.dumps({"checkpoint": ckpt, "metrics": result.metrics, "wall_s": result.wall_s}))
-        return ckpt
 
-    def stage2(self, preset: str, stage1_preset: str = "M2") -> str:
-        """Checkpoint of stage 2 (a :data:`~cordriver.training.stage2.TABLE3_PRESETS` name) from a stage-1 preset."""
-        import torch
+    def stage2(self, preset: str, stage1_preset: str = "M2", qp_gradient: str | None = None) -> str:
+        """Checkpoint of stage 2 from a stage-1 preset.
 
-        from cordriver.training import TABLE3_PRESETS, Stage2Module, fit_stage1, load_stage1
+        ``preset`` is a :data:`~cordriver.training.stage2.TABLE3_PRESETS` or
+        :data:`~cordriver.training.stage2.TABLE3_SMOOTH_PRESETS` name; ``qp_gradient`` (default:
+        the preset's) overrides its gradient option.
+        """
+        from cordriver.training import TABLE3_PRESETS, TABLE3_SMOOTH_PRESETS, Stage2Module, load_stage1
 
         b = self.budget
-        if preset not in TABLE3_PRESETS:
-            raise InputError(f"unknown stage-2 preset {preset!r}; known: {sorted(TABLE3_PRESETS)}")
+        presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
+        if preset not in presets:
+            raise InputError(f"unknown stage-2 preset {preset!r}; known: {sorted(presets)}")
         base = self.stage1(stage1_preset)
         config = dataclasses.replace(
-            TABLE3_PRESETS[preset], max_epochs=b.stage2_epochs, seed=b.seed, fallback=b.stage2_fallback
+            presets[preset],
+            max_epochs=b.stage2_epochs,
+            seed=b.seed,
+            fallback=b.stage2_fallback,
+            qp_gradient=qp_gradient or presets[preset].qp_gradient,
+            smooth_mu=b.smooth_mu,
         )
-        run = self._run_dir(f"{stage1_preset}+{preset}", {"stage2": config.to_dict(), "base": base})
-        done = run / "done.json"
-        if done.is_file():
-            self.progress(f"reuse {stage1_preset} + stage 2 {preset}: {run}")
-            return json.loads(done.read_text())["checkpoint"]
-        self.progress(f"stage 2 {preset} from {stage1_preset} ({b.stage2_epochs} epochs) -> {run}")
-        module = Stage2Module.from_stage1(load_stage1(base), config)
-        with torch.random.fork_rng(devices=[]):
-            result = fit_stage1(
-                module,
-                self._datamodule(),
-                run,
-                max_epochs=b.stage2_epochs,
-                accelerator=b.accelerator,
-                limit_train_batches=b.limit_train_batches,
-                enable_progress_bar=False,
-            )
-        (run / "grad_history.json").write_text(json.dumps(module.grad_history))
-        ckpt = result.last_checkpoint
-        done.write_text(json.dumps({"checkpoint": ckpt, "metrics": result.metrics, "wall_s": result.wall_s}))
-        return ckpt
+        return self._reuse_or_fit(
+            f"{stage1_preset} + stage 2 {preset} ({config.qp_gradient} gradient)",
+            self._run_dir(f"{stage1_preset}+{preset}", {"stage2": config.to_dict(), "base": base}, stage=2),
+            b.stage2_epochs,
+            lambda: Stage2Module.from_stage1(load_stage1(base), config),
+        )
 
     def grad_history(self, checkpoint: str) -> list[dict]:
         path = Path(checkpoint).parent.parent / "grad_history.json"
@@ -373,6 +394,18 @@ def _grad_stats(history: list[dict]) -> dict:
     return out
 
 
+def _train_qp_counts(history: list[dict]) -> dict:
+    """Fractions of the last stage-2 epoch's training samples the hard QP solved / needed slack for /
+    that fell back to the reference (``L_imi`` used the reference), from the gradient history."""
+    if not history or "qp_solved" not in history[0]:
+        return {}
+    last = max(r["epoch"] for r in history)
+    rows = [r for r in history if r["epoch"] == last]
+    sums = {k: sum(r[f"qp_{k}"] for r in rows) for k in ("solved", "slack", "failed", "fallback")}
+    total = sums["solved"] + sums["slack"] + sums["failed"]
+    return {k: v / total for k, v in sums.items()} if total else {}
+
+
 def run_table(name: str, experiment: Experiment) -> TableResult:
     """Train what table ``name`` needs, predict and evaluate every row (see the module docstring)."""
     if name not in TABLES:
@@ -393,7 +426,7 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
         add("ego-mlp", "Ego-status MLP", "AD-MLP style, no scene", ex.predict(ck, "reference"), checkpoint=ck)
         ck = ex.stage1("M0")
         add("M0", "M0", "base planner (reference trajectory)", ex.predict(ck, "reference"), checkpoint=ck)
-        ck = ex.stage2("T3-1")
+        ck = ex.stage2("T3-1", qp_gradient=ex.budget.qp_gradient)
         add(
             "cordriver",
             "CorDriver",
@@ -418,23 +451,32 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
         ):
             ck = ex.stage1(key)
             add(key, label, desc, ex.predict(ck, "reference"), checkpoint=ck)
-        ck = ex.stage2("T3-1")
-        add("M3", "M3", "M2 + Opt (stage 2 T3-1, QP)", ex.predict(ck, "qp"), "qp", checkpoint=ck)
+        ck = ex.stage2("T3-1", qp_gradient=ex.budget.qp_gradient)
+        smooth = " smooth gradient" if ex.budget.qp_gradient == "smooth" else ""
+        add("M3", "M3", f"M2 + Opt (stage 2 T3-1{smooth}, QP)", ex.predict(ck, "qp"), "qp", checkpoint=ck)
     else:
-        from cordriver.training import TABLE3_PRESETS
+        from cordriver.training import TABLE3_PRESETS, TABLE3_SMOOTH_PRESETS
 
-        for key, config in TABLE3_PRESETS.items():
+        for key, config in {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}.items():
             ck = ex.stage2(key)
             history = ex.grad_history(ck)
             grads[key] = history
+            gradient = "hard" if config.qp_gradient == "hard" else f"smooth (mu {ex.budget.smooth_mu:g})"
             add(
                 key,
                 key.split("-")[1],
-                "learnable: " + (", ".join(k for k, v in config.learnable.items() if v) or "none"),
+                "learnable: "
+                + (", ".join(k for k, v in config.learnable.items() if v) or "none")
+                + f"; {gradient} gradient",
                 ex.predict(ck, "qp"),
                 "qp",
                 checkpoint=ck,
-                extra={"learnable": config.learnable, "grad": _grad_stats(history)},
+                extra={
+                    "learnable": config.learnable,
+                    "qp_gradient": gradient,
+                    "grad": _grad_stats(history),
+                    "train_qp": _train_qp_counts(history),
+                },
             )
     return TableResult(
         name=name,
@@ -483,7 +525,13 @@ def table_markdown(result: TableResult, protocol: str) -> str:
     cols = ("1s", "2s", "3s")
     head = first + [f"{m} {c}" for m in ("L2 (m)", "ACR (%)", "CCR (%)") for c in (*cols, "Avg.")]
     if result.name == "table3":
-        head += ["‖g‖ weights mean / var", "‖g‖ corridor mean / var", "‖g‖ trajectory mean / var"]
+        head += [
+            "QP gradient",
+            "train QPs solved / slack / fallback",
+            "‖g‖ weights mean / var",
+            "‖g‖ corridor mean / var",
+            "‖g‖ trajectory mean / var",
+        ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = result.rows[0].summaries.get(protocol) if result.name == "table2" else None
     for i, row in enumerate(result.rows):
@@ -500,6 +548,11 @@ def table_markdown(result: TableResult, protocol: str) -> str:
             cells.append(_avg_cell(s, metric, digits, base if i > 0 else None))
         if result.name == "table3":
             g = row.extra.get("grad", {})
+            tq = row.extra.get("train_qp", {})
+            cells.append(row.extra.get("qp_gradient", "hard"))
+            cells.append(
+                " / ".join(f"{100 * tq[k]:.0f} %" for k in ("solved", "slack", "fallback")) if tq else "-"
+            )
             cells += [
                 f"{g[k]['mean']:.3g} / {g[k]['var']:.2g}" if k in g else "-"
                 for k in ("weights", "corridor", "trajectory")
@@ -523,7 +576,7 @@ def report_markdown(result: TableResult) -> str:
         f"{len(result.split['train'])} train / {len(result.split.get('val', []))} val / {len(result.split['test'])} "
         f"test scenes, {result.num_test_samples} test samples. Budget: planner `{b['size']}`, features "
         f"`{b['features']}`, stage 1 {b['max_epochs']} epochs, stage 2 {b['stage2_epochs']} epochs (fallback "
-        f"`{b['stage2_fallback']}`), batch "
+        f"`{b['stage2_fallback']}`, QP gradient `{b.get('qp_gradient', 'hard')}`), batch "
         f"{b['batch_size']}, seed {b['seed']}; {result.wall_s:.0f} s. Avg. with its 95 % bootstrap interval "
         f"({b['num_bootstrap']} resamples).",
     ]

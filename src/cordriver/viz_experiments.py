@@ -109,7 +109,9 @@ def gradient_curves(result, path: str | Path) -> Path | None:
             continue
         steps = np.array([r["step"] for r in history])
         for ax, name in zip(axes, ("weights", "corridor", "trajectory"), strict=True):
-            ax.plot(steps, [r[name] for r in history], lw=0.9, label=key)
+            ax.plot(
+                steps, [r[name] for r in history], lw=0.9, label=key, ls="--" if key.endswith("s") else "-"
+            )
     for ax, name in zip(axes, ("weights", "corridor", "trajectory"), strict=True):
         ax.set_title(f"‖dL_imi / d {name}‖ per step", fontsize=9)
         ax.set_yscale("log")

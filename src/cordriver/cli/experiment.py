@@ -42,6 +42,8 @@ def run(args) -> int:
             "limit_train_batches": args.limit_train_batches,
             "seed": args.seed,
             "stage2_fallback": args.stage2_fallback,
+            "qp_gradient": args.qp_gradient,
+            "smooth_mu": args.smooth_mu,
             "num_bootstrap": args.bootstrap,
             "protocols": tuple(args.protocol) if args.protocol else None,
         }.items()
@@ -122,6 +124,16 @@ def register(subparsers) -> None:
         choices=("not_solved", "failed"),
         default=None,
         help="stage-2 samples imitated with the reference: not_solved (paper) or only failed (slack imitated)",
+    )
+    p.add_argument(
+        "--qp-gradient",
+        choices=("hard", "smooth"),
+        default=None,
+        help="stage 2 of tables 1-2: the hard QP (paper) or the log-barrier QP's smooth gradient "
+        "(table 3 always has both)",
+    )
+    p.add_argument(
+        "--smooth-mu", type=float, default=None, help="barrier weight of the smooth QP (default 1e-2)"
     )
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")

@@ -14,6 +14,7 @@ from cordriver.training.stage1 import (
 from cordriver.training.stage2 import (
     STAGE2_DEFAULT,
     TABLE3_PRESETS,
+    TABLE3_SMOOTH_PRESETS,
     Stage2Config,
     Stage2Module,
     load_planner_checkpoint,
@@ -25,6 +26,7 @@ __all__ = [
     "PlannerDataModule",
     "STAGE2_DEFAULT",
     "TABLE3_PRESETS",
+    "TABLE3_SMOOTH_PRESETS",
     "Stage1Module",
     "Stage2Config",
     "Stage2Module",

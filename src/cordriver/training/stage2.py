@@ -26,7 +26,21 @@ diagnostic is measured whether or not a component is detached). Logged per step:
 ``grad/weights``, ``grad/corridor``, ``grad/trajectory`` (L2 norms) and the QP status
 counts ``qp/solved``, ``qp/slack``, ``qp/failed``, ``qp/fallback``; at each epoch end the
 mean and variance of each norm over the epoch (``grad/<name>_mean``, ``grad/<name>_var``).
-:attr:`Stage2Module.grad_history` keeps the per-step values for figures.
+:attr:`Stage2Module.grad_history` keeps the per-step values (and the step's QP counts) for figures.
+
+**Smoothed gradient** (``qp_gradient="smooth"``, beyond the paper): ``L_imi`` imitates the
+solution of the log-barrier corridor QP of :mod:`cordriver.planning.smooth` (barrier weight
+``smooth_mu``) for every sample, and its gradient is that problem's exact implicit derivative.
+The smooth problem is defined for every corridor, so there is no fallback (only a sample whose
+Newton solve did not converge uses the reference; ``qp/fallback`` counts those). Why the smooth
+solution and not the hard one in the forward pass: the gradient is then the exact gradient of
+the loss that is minimised and logged (a hard forward with a smooth backward would pair a
+value with the derivative of a different function, and would bring back the fallback switch
+for infeasible corridors, the main source of the oscillation); with ``smooth_mu = 1e-2`` the
+two solutions differ by a few centimetres where the hard QP is feasible. The hard QP still
+runs (without gradient) for the status counts ``qp/solved``, ``qp/slack``, ``qp/failed``, and
+inference (``cordriver predict --mode qp``) uses the hard layer with the learned ``Q, R``.
+:data:`TABLE3_SMOOTH_PRESETS` holds ``T3-1s`` (weights only) and ``T3-7s`` (all free).
 
 Example:
     >>> from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
@@ -53,6 +67,7 @@ from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
+from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
 logger = logging.getLogger(__name__)
@@ -60,6 +75,7 @@ logger = logging.getLogger(__name__)
 TRAINABLE_HEADS = ("plan_head", "corridor_head")  # everything else of the planner is frozen
 QP_PRESETS: dict[str, CorridorQPConfig] = {"official": OFFICIAL, "paper": PAPER}
 GRAD_NAMES = ("weights", "corridor", "trajectory")
+QP_GRADIENTS = ("hard", "smooth")
 
 
 @dataclass(frozen=True)
@@ -85,6 +101,11 @@ class Stage2Config:
         grad_clip_norm: gradient clipping (0: off).
         early_stopping_patience: epochs without a better ``val/loss`` (0: off).
         seed: seed of shuffling (weights come from the stage-1 checkpoint).
+        qp_gradient: ``"hard"`` (the paper: the hard QP, its active-set gradient and the
+            fallback) or ``"smooth"`` (the log-barrier QP of :mod:`cordriver.planning.smooth`
+            in ``L_imi``, its exact gradient, no fallback; see the module docstring).
+        smooth_mu: barrier weight of the smooth option (> 0, cost units; see
+            :class:`~cordriver.planning.smooth.SmoothQPConfig`).
     """
 
     name: str = "T3-1"
@@ -102,6 +123,8 @@ class Stage2Config:
     grad_clip_norm: float = 5.0
     early_stopping_patience: int = 0
     seed: int = 0
+    qp_gradient: str = "hard"
+    smooth_mu: float = 1e-2
 
     def __post_init__(self) -> None:
         if isinstance(self.qp, str):
@@ -112,6 +135,12 @@ class Stage2Config:
             object.__setattr__(self, "qp", CorridorQPConfig.from_dict(self.qp))
         if not isinstance(self.qp, CorridorQPConfig):
             raise InputError(f"Stage2Config.qp must be a CorridorQPConfig, got {type(self.qp).__name__}")
+        if self.qp_gradient not in QP_GRADIENTS:
+            raise InputError(
+                f"Stage2Config.qp_gradient must be one of {QP_GRADIENTS}, got {self.qp_gradient!r}"
+            )
+        if not (math.isfinite(self.smooth_mu) and self.smooth_mu > 0):
+            raise InputError(f"Stage2Config.smooth_mu must be finite and > 0, got {self.smooth_mu!r}")
         if self.fallback not in ("not_solved", "failed"):
             raise InputError(f"Stage2Config.fallback must be 'not_solved' or 'failed', got {self.fallback!r}")
         for name in ("imi_weight", "lr", "qp_lr", "weight_decay", "grad_clip_norm"):
@@ -147,9 +176,10 @@ class Stage2Config:
         if unknown:
             raise InputError(f"Stage2Config: unknown field(s) {unknown}")
         if base is not None:
-            if base not in TABLE3_PRESETS:
-                raise InputError(f"Stage2Config: unknown preset {base!r}; known: {sorted(TABLE3_PRESETS)}")
-            return dataclasses.replace(TABLE3_PRESETS[base], **data)
+            presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
+            if base not in presets:
+                raise InputError(f"Stage2Config: unknown preset {base!r}; known: {sorted(presets)}")
+            return dataclasses.replace(presets[base], **data)
         return Stage2Config(**data)
 
 
@@ -177,6 +207,11 @@ TABLE3_PRESETS: dict[str, Stage2Config] = {
     f"T3-{i}": _table3_row(i, *row) for i, row in enumerate(TABLE3_ROWS)
 }
 STAGE2_DEFAULT = TABLE3_PRESETS["T3-1"]
+# the smoothed-gradient option on the weights-only row and the all-free row
+TABLE3_SMOOTH_PRESETS: dict[str, Stage2Config] = {
+    f"{k}s": dataclasses.replace(TABLE3_PRESETS[k], name=f"{k}s", qp_gradient="smooth")
+    for k in ("T3-1", "T3-7")
+}
 
 
 def qp_initial_state(batch: FeatureBatch, config: CorridorQPConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -267,20 +302,34 @@ class Stage2Module(Stage1Module):
             log_q = self.qp.log_q.detach().clone().requires_grad_(with_grad)
             log_r = self.qp.log_r.detach().clone().requires_grad_(with_grad)
             b = ref_in.shape[0]
-            res = self.qp(
-                x0,
-                ref_in,
-                corr_in,
-                u_prev=u_prev,
-                Q=torch.exp(log_q).expand(b, -1),
-                R=torch.exp(log_r).expand(b, -1),
-            )
-            status = res.info.status
-            if s2.fallback == "not_solved":
-                use_ref = status != Status.SOLVED
+            Qb, Rb = torch.exp(log_q).expand(b, -1), torch.exp(log_r).expand(b, -1)
+            if s2.qp_gradient == "smooth":
+                with torch.no_grad():  # the hard QP only for the status counts
+                    status = self.qp(
+                        x0, ref_in.detach(), corr_in.detach(), u_prev=u_prev, Q=Qb, R=Rb
+                    ).info.status
+                sm = smooth_corridor_qp(
+                    self.qp.config,
+                    x0,
+                    ref_in,
+                    corr_in,
+                    u_prev=u_prev,
+                    Q=Qb,
+                    R=Rb,
+                    smooth=SmoothQPConfig(mu=s2.smooth_mu),
+                )
+                opt = sm.trajectory.to(ref_in.dtype)
+                use_ref = ~sm.converged | ~torch.isfinite(opt.detach()).flatten(1).all(-1)
+                opt = torch.where(use_ref[:, None, None], 0.0, opt)  # no NaN into the gradient
             else:
-                use_ref = status >= Status.FAILED
-            traj = torch.where(use_ref[:, None, None], ref_in, res.trajectory)
+                res = self.qp(x0, ref_in, corr_in, u_prev=u_prev, Q=Qb, R=Rb)
+                status = res.info.status
+                if s2.fallback == "not_solved":
+                    use_ref = status != Status.SOLVED
+                else:
+                    use_ref = status >= Status.FAILED
+                opt = res.trajectory
+            traj = torch.where(use_ref[:, None, None], ref_in, opt)
             logged = batch.ego_future[..., :2].to(torch.float64)
             valid = batch.ego_future_valid.to(torch.float64)[..., None]
             imi = ((traj - logged).abs() * valid).sum() / (2 * valid.sum()).clamp(min=1.0)
@@ -346,6 +395,7 @@ class Stage2Module(Stage1Module):
         self.log_dict(logs, batch_size=b, sync_dist=not training, prog_bar=False)
         if training:
             row = {name: float(terms[f"grad_{name}"]) for name in GRAD_NAMES}
+            row.update({k: float(terms[k]) for k in ("qp_solved", "qp_slack", "qp_failed", "qp_fallback")})
             row["step"] = float(self.global_step)
             row["epoch"] = float(self.current_epoch)
             self._epoch_grads.append(row)
@@ -397,10 +447,12 @@ def load_planner_checkpoint(
 
 __all__ = [
     "GRAD_NAMES",
+    "QP_GRADIENTS",
     "QP_PRESETS",
     "STAGE2_DEFAULT",
     "TABLE3_PRESETS",
     "TABLE3_ROWS",
+    "TABLE3_SMOOTH_PRESETS",
     "Stage2Config",
     "Stage2Module",
     "load_planner_checkpoint",
