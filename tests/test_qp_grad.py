@@ -20,20 +20,22 @@ def _classify_instances(layer, inst):
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     B = inst.num_samples
     x0, ref = _moved(layer, inst)
-    o = layer._numba_forward(
+    res = layer._numba_solve(
         *(t.numpy() for t in (x0, inst.u_prev, ref, inst.corridor)),
         np.tile(layer.Q.detach().numpy(), (B, 1)),
         np.tile(layer.R.detach().numpy(), (B, 1)),
-        None,
-        None,
+        False,
+        False,
+        move=False,
     )
+    o = res.work
     r0 = [a for name, a, _ in qp.rows if name == "corridor"][0]
     nice, degenerate = [], []
     for b in range(B):
-        if o["status"][b] != Status.SOLVED:
+        if res.status[b] != Status.SOLVED:
             continue
         # the layer's active set (that of its certified polished KKT point)
-        act = o["s"][b] <= o["lam"][b]
+        act = o.s[b] <= o.lam[b]
         if not act[r0:].any():
             continue
         if np.linalg.matrix_rank(qp.G[b][act], tol=1e-9) < act.sum():
@@ -179,29 +181,30 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
     layer, inst, _, degenerate, qp = official_cases
     for b in degenerate[:3]:
         x0, ref = _moved(layer, inst)
-        o = layer._numba_forward(
-            *(t[b : b + 1].numpy() for t in (x0, inst.u_prev, ref, inst.corridor)),
+        o = layer._numba_solve(
+            *(np.ascontiguousarray(t[b : b + 1].numpy()) for t in (x0, inst.u_prev, ref, inst.corridor)),
             layer.Q.detach().numpy()[None],
             layer.R.detach().numpy()[None],
-            None,
-            None,
-        )
-        P, G, z, s, lam = (o[k][0] for k in ("P", "G", "U", "s", "lam"))
+            False,
+            False,
+            move=False,
+        ).work
+        P, G, z, s, lam = (a[0] for a in (o.P, o.G, o.U, o.s, o.lam))
         g = np.random.default_rng(b).normal(size=24)
         dz, nu, le = np.zeros(24), np.zeros(G.shape[0]), np.zeros(G.shape[0])
         assert nb.kkt_backward(
             P,
             G,
-            o["lo"][0],
-            o["hi"][0],
+            o.lo[0],
+            o.hi[0],
             layer._soft,
             False,
             1.0,
             z,
-            o["s"][0],
-            o["lam"][0],
-            o["sig"][0],
-            o["lsig"][0],
+            o.s[0],
+            o.lam[0],
+            o.sig[0],
+            o.lsig[0],
             g,
             0.0,
             0,
@@ -209,7 +212,7 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
             nu,
             le,
         )
-        act = o["s"][0] <= o["lam"][0]
+        act = o.s[0] <= o.lam[0]
         GA = G[act]
         assert np.linalg.matrix_rank(GA, tol=1e-9) < act.sum()
         # reference: null-space solve for dz, pseudo-inverse for the minimum-norm nu

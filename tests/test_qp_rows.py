@@ -31,7 +31,9 @@ def test_grouped_rows_equal_dense(config):
     x0, ref = x0t.numpy(), reft.numpy()
     Qw = np.tile(layer.Q.detach().numpy(), (B, 1))
     Rw = np.tile(layer.R.detach().numpy(), (B, 1))
-    o = layer._numba_forward(x0, inst.u_prev.numpy(), ref, inst.corridor.numpy(), Qw, Rw, None, None)
+    o = layer._numba_solve(
+        x0, inst.u_prev.numpy(), ref, inst.corridor.numpy(), Qw, Rw, False, False, move=False
+    ).work
     n, m = config.num_vars, config.num_rows
     grp, gt, gc, gk, gb = layer._groups
     rng = np.random.default_rng(0)
@@ -39,15 +41,15 @@ def test_grouped_rows_equal_dense(config):
         P, q, G, h = np.empty((n, n)), np.empty(n), np.empty((m, n)), np.empty(m)
         coef = np.zeros((m, 3))
         nb.build_sample(
-            x0[b], inst.u_prev.numpy()[b], ref[b], inst.corridor.numpy()[b], Qw[b], Rw[b], o["xbar"][b],
-            o["Sx"][b], o["Su"][b], o["w"][b], np.empty((config.num_steps + 1, 4)), layer._fpar, o["ipar"],
+            x0[b], inst.u_prev.numpy()[b], ref[b], inst.corridor.numpy()[b], Qw[b], Rw[b], o.xbar[b],
+            o.Sx[b], o.Su[b], o.w[b], np.empty((config.num_steps + 1, 4)), layer._fpar, o.ipar,
             layer._track_steps, layer._knot_w, layer._track_mask, layer._corr_steps, layer._corners,
             P, q, G, h, coef,
         )  # fmt: skip
-        np.testing.assert_array_equal(G, o["G"][b])
+        np.testing.assert_array_equal(G, o.G[b])
         lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
         nb._row_ranges(G, lo, hi)
-        ops = nb.RowOps(G, lo, hi, o["Su"][b], grp, coef, gt, gc, gk, gb)
+        ops = nb.RowOps(G, lo, hi, o.Su[b], grp, coef, gt, gc, gk, gb)
         scratch = np.empty(int(gk.sum()) + 1)
         z, y = rng.normal(size=n), rng.normal(size=m)
         y[rng.uniform(size=m) < 0.3] = 0.0  # the kernels skip zero multipliers

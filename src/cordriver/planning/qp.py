@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -348,85 +348,105 @@ class ExportedQP:
 
 
 # ----------------------------------------------------------------------------------------------
-# numba autograd function
+# numba path: the compiled forward's results and the autograd function around them
 # ----------------------------------------------------------------------------------------------
-class _NumbaCorridorQP(torch.autograd.Function):
-    """The numba path as one autograd node: the weights (log-parameters or per-sample
-    diagonals), the move to the state origin, the solve and the KKT backward, all in numpy.
+class _NumbaWork(NamedTuple):
+    """Arrays of a compiled solve that the backward and the export read (float64 numpy, in the
+    moved coordinates of the state origin): the inputs as solved (``x0 (B, 4)``, ``uprev
+    (B, 2)``, ``ref``, ``corr``, weights ``Qw (B, 4)``, ``Rw (B, 2)``), the last
+    linearization point ``xbar (B, N+1, 4)``, ``ubar (B, N, 2)``, the int parameters ``ipar``,
+    ``used_soft (B,)``, the condensed model ``Sx, Su, w, Xc``, the QP ``P, q, G, h`` with the
+    rows' nonzero ranges ``lo, hi``, and the solution ``U (B, n)`` with its slacks and
+    multipliers ``s, lam, sig, lsig (B, m)``."""
 
-    Inputs in the layer's convention (rear axle, any float dtype, CPU); returns ``U (B, n)``,
-    ``X (B, N, 4)`` and the rollout ``(B, N, 4)`` moved back, in float64, then the status,
-    iterations, objective, largest violation and model deviation per sample.
+    x0: np.ndarray
+    uprev: np.ndarray
+    ref: np.ndarray
+    corr: np.ndarray
+    Qw: np.ndarray
+    Rw: np.ndarray
+    xbar: np.ndarray
+    ubar: np.ndarray
+    ipar: np.ndarray
+    used_soft: np.ndarray
+    Sx: np.ndarray
+    Su: np.ndarray
+    w: np.ndarray
+    Xc: np.ndarray
+    P: np.ndarray
+    q: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    U: np.ndarray
+    s: np.ndarray
+    lam: np.ndarray
+    sig: np.ndarray
+    lsig: np.ndarray
+
+
+class _NumbaSolve(NamedTuple):
+    """Result of :meth:`CorridorQP._numba_solve` (``nb.layer_forward``): ``code`` 1 when the
+    input passed the compiled check (else the batch is empty), the outputs in the layer's
+    convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``, ``trajectory (B, K, 2)``,
+    ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``, ``objective``,
+    ``max_violation``, ``deviation``), the :class:`_NumbaWork`, and how the solve was set up
+    (``d``: the state-origin move applied, ``log_weights``: weights given as the layer's
+    log-parameters)."""
+
+    code: int
+    controls: np.ndarray
+    states: np.ndarray
+    trajectory: np.ndarray
+    rollout: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    objective: np.ndarray
+    max_violation: np.ndarray
+    deviation: np.ndarray
+    work: _NumbaWork
+    d: float
+    log_weights: bool
+
+
+def _np64(t: torch.Tensor) -> np.ndarray:
+    """A CPU tensor as a contiguous float64 array (a view when it already is one)."""
+    a = t.detach().numpy() if t.requires_grad else t.numpy()
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _out_tensor(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
+    return torch.from_numpy(a if dtype == torch.float64 else a.astype(np.float32))
+
+
+class _NumbaCorridorQP(torch.autograd.Function):
+    """The numba path as one autograd node around a solve that already ran (``res``, a
+    :class:`_NumbaSolve`; the weights, the move to the state origin and the solve all happen
+    in the compiled forward, the KKT backward and its chain rule in the compiled backward).
+
+    Inputs in the layer's convention (rear axle, CPU); returns ``trajectory (B, K, 2)``,
+    ``controls (B, N, 2)`` and ``states (B, N, 4)`` in the dtype of ``x0``.
     """
 
     @staticmethod
-    def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, log_weights, nominal):
-        c = np.ascontiguousarray
-        x0n, up, refn, corrn = (c(t.detach().numpy(), dtype=np.float64) for t in (x0, uprev, ref, corr))
-        B = x0n.shape[0]
-        qn, rn = (c(t.detach().numpy(), dtype=np.float64) for t in (qw, rw))
-        if log_weights:
-            qn, rn = np.tile(np.exp(qn), (B, 1)), np.tile(np.exp(rn), (B, 1))
-        ns = nc = None
-        if nominal is not None:
-            ns, nc = (
-                c(t.detach().cpu().numpy(), dtype=np.float64) for t in (nominal.states, nominal.controls)
-            )
-        d = layer.config.state_origin_m
-        offset = None
-        if d != 0.0:
-            offset = d * np.stack([np.cos(x0n[:, 2]), np.sin(x0n[:, 2])], -1)
-            x0n = x0n.copy()
-            x0n[:, :2] += offset
-            refn = refn.copy()
-            refn[..., :2] += offset[:, None]
-            if ns is not None:
-                ns = ns.copy()
-                ns[..., :2] += offset[:, None]
-        out = layer._numba_forward(x0n, up, refn, corrn, qn, rn, ns, nc)
-        X, Xr = out["X"], out["Xr"][:, 1:]
-        if offset is not None:  # the backward does not read X or Xr
-            X[..., :2] -= offset[:, None]
-            Xr[..., :2] -= offset[:, None]
-        ctx.layer, ctx.np_in, ctx.saved, ctx.log_weights = (
-            layer,
-            (x0n, up, refn, corrn, qn, rn),
-            out,
-            log_weights,
-        )
-        ctx.d = d
-        ctx.dtypes = tuple(t.dtype for t in (x0, uprev, ref, corr, qw, rw))
-        info = tuple(
-            torch.from_numpy(a)
-            for a in (Xr, out["status"], out["iters"], out["obj"], out["viol"], out["dev"])
-        )
-        ctx.mark_non_differentiable(*info)
-        return (torch.from_numpy(out["U"]), torch.from_numpy(X), *info)
+    def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, res):
+        ctx.layer, ctx.res = layer, res
+        ctx.dtypes = tuple(None if t is None else t.dtype for t in (x0, uprev, ref, corr, qw, rw))
+        dt = x0.dtype
+        return tuple(_out_tensor(a, dt) for a in (res.trajectory, res.controls, res.states))
 
     @staticmethod
-    def backward(ctx, gU, gX, *_info):
+    def backward(ctx, g_traj, g_controls, g_states):
         needs = ctx.needs_input_grad
         if not any(needs[:6]):
-            return (None,) * 9
-        gU_np = None if gU is None else np.ascontiguousarray(gU.numpy(), dtype=np.float64)
-        gX_np = None if gX is None else np.ascontiguousarray(gX.numpy(), dtype=np.float64)
-        gx0, gup, gref, gcorr, gq, gr = ctx.layer._numba_backward(ctx.np_in, ctx.saved, gU_np, gX_np)
-        if ctx.d != 0.0 and needs[0]:
-            # x0 and the reference were moved by o(yaw0), the states back by -o
-            x0n = ctx.np_in[0]
-            g_off = gx0[:, :2] + gref[..., :2].sum(1)
-            if gX_np is not None:
-                g_off = g_off - gX_np.reshape(x0n.shape[0], -1, 4)[..., :2].sum(1)
-            yaw = x0n[:, 2]
-            gx0[:, 2] += ctx.d * (g_off[:, 1] * np.cos(yaw) - g_off[:, 0] * np.sin(yaw))
-        if ctx.log_weights:
-            qn, rn = ctx.np_in[4], ctx.np_in[5]
-            gq, gr = (gq * qn).sum(0), (gr * rn).sum(0)
+            return (None,) * 8
+        grads = ctx.layer._numba_backward(ctx.res, g_traj, g_controls, g_states)
         res = [
             torch.from_numpy(g).to(dt) if need else None
-            for g, need, dt in zip((gx0, gup, gref, gcorr, gq, gr), needs[:6], ctx.dtypes, strict=True)
+            for g, need, dt in zip(grads, needs[:6], ctx.dtypes, strict=True)
         ]
-        return (*res, None, None, None)
+        return (*res, None, None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -500,6 +520,9 @@ class CorridorQP(nn.Module):
         num_groups = config.num_steps + len(config.corridor_steps)
         self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
+        N = config.num_steps
+        self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
+        self._log_weight_views: tuple = ()
         self._torch_struct: dict = {}
 
     # ---------------------------------------------------------------- parameters
@@ -655,38 +678,84 @@ class CorridorQP(nn.Module):
                 )
         return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx
 
-    def _prepare_fast(self, x0, reference, corridor, u_prev):
-        """The inputs as they are when they are batched float32 / float64 CPU tensors of the right
-        shapes that pass the compiled validity check (``u_prev`` then given or zero); otherwise
-        None (the caller runs :meth:`_prepare`, which handles and reports everything else)."""
+    def _log_weights_np(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
+        tensors keep their storage; optimizer steps update them in place)."""
+        lq, lr = self.log_q, self.log_r
+        key = (lq, lq.data_ptr(), lr, lr.data_ptr())
+        cached = self._log_weight_views
+        if cached and all(a is b for a, b in zip(cached[0], key, strict=True)):
+            return cached[1]
+        arrays = (_np64(lq)[None], _np64(lr)[None])
+        if lq.dtype == torch.float64 and lr.dtype == torch.float64:
+            self._log_weight_views = (key, arrays)
+        return arrays
+
+    def _forward_fast(
+        self, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+    ):
+        """The common case in one compiled call: batched float32 / float64 CPU tensors of the
+        right shapes, the layer's weights, no nominal, input that passes the compiled validity
+        check. Returns None otherwise (the caller runs :meth:`_prepare`, which handles and
+        reports everything else)."""
         dtype = x0.dtype
         if (
             x0.ndim != 2
             or dtype not in (torch.float64, torch.float32)
             or x0.device.type != "cpu"
-            or x0.shape[1] != 4
             or reference.dtype != dtype
             or corridor.dtype != dtype
         ):
             return None
         Bsz = x0.shape[0]
-        if reference.shape != (Bsz, self._track_steps.shape[0], 2) or corridor.shape != (
-            Bsz,
-            self._corr_steps.shape[0],
-            5,
+        if (
+            x0.shape[1] != 4
+            or reference.shape != (Bsz, self._track_steps.shape[0], 2)
+            or corridor.shape != (Bsz, self._corr_steps.shape[0], 5)
         ):
             return None
         if u_prev is None:
-            u_prev = x0.new_zeros(Bsz, 2)
+            upn = np.zeros((Bsz, 2))
         elif u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype:
             return None
-        c = np.ascontiguousarray
-        arrays = [c(t.detach().numpy(), dtype=np.float64) for t in (x0, u_prev, reference, corridor)]
-        qn = np.exp(self.log_q.detach().numpy())[None]
-        rn = np.exp(self.log_r.detach().numpy())[None]
-        if nb.inputs_ok(*arrays, qn, rn, float(self.config.vehicle.max_steer_rad)) != 1:
+        else:
+            upn = _np64(u_prev)
+        lq, lr = self._log_weights_np()
+        res = self._numba_solve(_np64(x0), upn, _np64(reference), _np64(corridor), lq, lr, True, True)
+        if res.code != 1:
             return None
-        return x0, reference, corridor, u_prev
+        qw, rw = self.log_q, self.log_r
+        if detach_weights:
+            qw, rw = qw.detach(), rw.detach()
+        ref = reference.detach() if detach_reference else reference
+        corr = corridor.detach() if detach_corridor else corridor
+        if torch.is_grad_enabled() and (
+            x0.requires_grad
+            or ref.requires_grad
+            or corr.requires_grad
+            or qw.requires_grad
+            or rw.requires_grad
+            or (u_prev is not None and u_prev.requires_grad)
+        ):
+            traj, controls, states = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, self, res)
+        else:
+            traj, controls, states = (
+                _out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states)
+            )
+        f = torch.from_numpy
+        info = CorridorQPInfo(
+            f(res.status),
+            f(res.iterations),
+            f(res.objective),
+            f(res.max_violation),
+            f(res.deviation),
+            _out_tensor(res.rollout, dtype),
+        )
+        if logger.isEnabledFor(logging.DEBUG):
+            n_bad = int((res.status != Status.SOLVED).sum())
+            if n_bad:
+                logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, Bsz)
+        return CorridorQPOutput(trajectory=traj, controls=controls, states=states, info=info)
 
     def _pick_backend(self, device, backend):
         b = backend or self.config.backend
@@ -741,36 +810,27 @@ class CorridorQP(nn.Module):
                 input, negative corridor sizes or non-positive weights; the message lists them.
         """
         backend = self._pick_backend(x0.device, backend)
-        fast = None
         if backend == "numba" and Q is None and R is None and nominal is None:
-            fast = self._prepare_fast(x0, reference, corridor, u_prev)
-        if fast is not None:
-            # common case (valid float CPU input, the layer's weights): no torch work before the solve
-            x0, ref, corr, u_prev = fast
-            Q, R = self.log_q, self.log_r
-            if detach_weights:
-                Q, R = Q.detach(), R.detach()
-            if detach_reference:
-                ref = ref.detach()
-            if detach_corridor:
-                corr = corr.detach()
-            unbatched, dtype, bad_idx = False, x0.dtype, None
-        else:
-            unbatched, dtype, x0, ref, corr, u_prev, Q, R, nominal, bad_idx = self._prepare(
-                x0,
-                reference,
-                corridor,
-                u_prev,
-                Q,
-                R,
-                nominal,
-                detach_reference,
-                detach_corridor,
-                detach_weights,
+            out = self._forward_fast(
+                x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
             )
+            if out is not None:
+                return out
+        unbatched, dtype, x0, ref, corr, u_prev, Q, R, nominal, bad_idx = self._prepare(
+            x0,
+            reference,
+            corridor,
+            u_prev,
+            Q,
+            R,
+            nominal,
+            detach_reference,
+            detach_corridor,
+            detach_weights,
+        )
         if backend == "numba":
-            U, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(
-                x0, u_prev, ref, corr, Q, R, nominal, fast is not None
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(
+                x0, u_prev, ref, corr, Q, R, nominal
             )
         else:
             offset = self._state_offset(x0)
@@ -781,21 +841,21 @@ class CorridorQP(nn.Module):
                 back = F.pad(offset, (0, 2))[:, None]
                 X = X - back
                 Xr = Xr - back.detach()
-        N = self.config.num_steps
-        controls = U.reshape(-1, N, 2)
+            controls = U.reshape(-1, self.config.num_steps, 2)
+            ke = self.config.knot_every
+            traj = X[:, ke - 1 :: ke, :2]
         if bad_idx is not None:
-            keep = torch.ones(U.shape[0], dtype=torch.bool, device=U.device)
+            keep = torch.ones(controls.shape[0], dtype=torch.bool, device=controls.device)
             keep[bad_idx] = False
             controls = torch.where(keep[:, None, None], controls, torch.zeros_like(controls))
             X = torch.where(keep[:, None, None], X, torch.zeros_like(X))
+            traj = torch.where(keep[:, None, None], traj, torch.zeros_like(traj))
             status = status.clone()
             status[bad_idx] = Status.INVALID_INPUT
             for t in (obj, viol, dev_m):
                 t[bad_idx] = 0.0
             Xr = Xr.clone()
             Xr[bad_idx] = 0.0
-        ke = self.config.knot_every
-        traj = X[:, ke - 1 :: ke, :2]
         dev = x0.device
         if backend == "numba" and dtype == torch.float64:
             # already float64 on the CPU: the conversions below would return the tensors themselves
@@ -861,74 +921,39 @@ class CorridorQP(nn.Module):
         return x0, ref, nominal
 
     # ---------------------------------------------------------------- numba path
-    def _nominal_mode_arrays(self, Bsz, nom_states, nom_controls):
-        N = self.config.num_steps
+    def _numba_solve(
+        self, x0, uprev, ref, corr, qw, rw, log_weights, check, nom_states=None, nom_controls=None, move=True
+    ) -> _NumbaSolve:
+        """One compiled forward (``nb.layer_forward``) on float64 contiguous arrays in the layer's
+        convention; ``qw, rw``: the log-weights ``(1, 4), (1, 2)`` when ``log_weights``, else
+        per-sample ``(B, 4), (B, 2)``; ``move=False`` skips the state-origin move (inputs already
+        in the moved coordinates, as :meth:`export_qp` gives them)."""
+        cfg = self.config
+        c = np.ascontiguousarray
+        x0, uprev, ref, corr, qw, rw = (c(a, dtype=np.float64) for a in (x0, uprev, ref, corr, qw, rw))
         if nom_states is not None:
-            # copies: the kernels overwrite them with the last linearization point
-            xbar, ubar = (
-                np.array(
-                    t.detach().cpu().numpy() if isinstance(t, torch.Tensor) else t,
-                    dtype=np.float64,
-                    order="C",
-                )
-                for t in (nom_states, nom_controls)
-            )
+            nx, nu = (c(a, dtype=np.float64) for a in (nom_states, nom_controls))
             mode = nb.NOMINAL_GIVEN
         else:
-            xbar = np.empty((Bsz, N + 1, 4))
-            ubar = np.empty((Bsz, N, 2))
-            mode = nb.NOMINAL_CONSTANT if self.config.nominal == "constant_control" else nb.NOMINAL_REFERENCE
-        return xbar, ubar, mode
-
-    def _numba_forward(self, x0, uprev, ref, corr, Qw, Rw, nom_states, nom_controls):
-        cfg = self.config
-        Bsz = x0.shape[0]
-        N, n, m = cfg.num_steps, cfg.num_vars, cfg.num_rows
-        xbar, ubar, mode = self._nominal_mode_arrays(Bsz, nom_states, nom_controls)
-        ipar = self._ipar.copy()
-        ipar[nb.I_NOMINAL] = mode
-        c = np.ascontiguousarray
-        x0, uprev, ref, corr, Qw, Rw = (c(a, dtype=np.float64) for a in (x0, uprev, ref, corr, Qw, Rw))
-        o = {
-            "U": np.zeros((Bsz, n)),
-            "X": np.empty((Bsz, N, 4)),
-            "Sx": np.empty((Bsz, N + 1, 4, 4)),
-            "Su": np.empty((Bsz, N + 1, 4, n)),
-            "w": np.empty((Bsz, N + 1, 4)),
-            "Xc": np.empty((Bsz, N + 1, 4)),
-            "P": np.empty((Bsz, n, n)),
-            "q": np.empty((Bsz, n)),
-            "G": np.empty((Bsz, m, n)),
-            "h": np.empty((Bsz, m)),
-            "lo": np.empty((Bsz, m), np.int64),
-            "hi": np.empty((Bsz, m), np.int64),
-            "s": np.empty((Bsz, m)),
-            "lam": np.empty((Bsz, m)),
-            "sig": np.zeros((Bsz, m)),
-            "lsig": np.zeros((Bsz, m)),
-            "Xr": np.empty((Bsz, N + 1, 4)),
-            "status": np.empty(Bsz, np.int64),
-            "iters": np.empty(Bsz, np.int64),
-            "obj": np.empty(Bsz),
-            "viol": np.empty(Bsz),
-            "dev": np.empty(Bsz),
-            "used_soft": np.empty(Bsz, np.bool_),
-            "xbar": xbar,
-            "ubar": ubar,
-            "ipar": ipar,
-        }
-        fn = nb.forward_batch_parallel if Bsz >= cfg.parallel_min_batch else nb.forward_batch_serial
-        fn(
+            nx, nu = self._no_nominal
+            mode = nb.NOMINAL_CONSTANT if cfg.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+        d = cfg.state_origin_m if move else 0.0
+        r = nb.layer_forward(
             x0,
             uprev,
             ref,
             corr,
-            Qw,
-            Rw,
-            xbar,
-            ubar,
+            qw,
+            rw,
+            log_weights,
+            check,
+            d,
+            cfg.knot_every,
+            nx,
+            nu,
+            mode,
             self._fpar,
-            ipar,
+            self._ipar,
             self._track_steps,
             self._knot_w,
             self._track_mask,
@@ -937,93 +962,87 @@ class CorridorQP(nn.Module):
             self._soft,
             self._zb,
             self._groups,
-            o["U"],
-            o["X"],
-            o["Sx"],
-            o["Su"],
-            o["w"],
-            o["Xc"],
-            o["P"],
-            o["q"],
-            o["G"],
-            o["h"],
-            o["lo"],
-            o["hi"],
-            o["s"],
-            o["lam"],
-            o["sig"],
-            o["lsig"],
-            o["Xr"],
-            o["status"],
-            o["iters"],
-            o["obj"],
-            o["viol"],
-            o["dev"],
-            o["used_soft"],
+            x0.shape[0] >= cfg.parallel_min_batch,
         )
-        return o
+        return _NumbaSolve(*r[:10], _NumbaWork(*r[10]), d, log_weights)
 
-    def _numba_backward(self, np_in, o, gU, gX):
+    def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
+        """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
+        from the gradients of its three outputs (tensors, or None for zero)."""
         cfg = self.config
-        x0, uprev, ref, corr, Qw, Rw = (np.ascontiguousarray(a, dtype=np.float64) for a in np_in)
-        Bsz = x0.shape[0]
-        N, n = cfg.num_steps, cfg.num_vars
-        if gU is None:
-            gU = np.zeros((Bsz, n))
-        if gX is None:
-            gX = np.zeros((Bsz, N, 4))
-        gU = np.ascontiguousarray(gU.reshape(Bsz, n))
-        gX = np.ascontiguousarray(gX.reshape(Bsz, N, 4))
-        g = [np.zeros(a.shape) for a in (x0, uprev, ref, corr, Qw, Rw)]
-        ok = np.empty(Bsz, np.bool_)
-        fn = nb.backward_batch_parallel if Bsz >= cfg.parallel_min_batch else nb.backward_batch_serial
-        fn(
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            o["xbar"],
+        w = res.work
+        outs = (res.trajectory, res.controls, res.states)
+        g = [
+            np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
+            for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
+        ]
+        *grads, ok = nb.layer_backward(
+            *g,
+            cfg.knot_every,
+            res.d,
+            res.log_weights,
+            w.x0,
+            w.uprev,
+            w.ref,
+            w.corr,
+            w.Qw,
+            w.Rw,
+            w.xbar,
+            w.ipar,
+            w.used_soft,
+            res.status,
+            w.Sx,
+            w.Su,
+            w.Xc,
+            w.P,
+            w.G,
+            w.lo,
+            w.hi,
+            w.U,
+            w.s,
+            w.lam,
+            w.sig,
+            w.lsig,
             self._fpar,
-            o["ipar"],
             self._track_steps,
             self._knot_w,
             self._track_mask,
             self._corr_steps,
             self._corners,
             self._soft,
-            o["used_soft"],
-            o["status"],
-            o["Sx"],
-            o["Su"],
-            o["Xc"],
-            o["P"],
-            o["G"],
-            o["lo"],
-            o["hi"],
-            o["U"],
-            o["s"],
-            o["lam"],
-            o["sig"],
-            o["lsig"],
-            gU,
-            gX,
-            *g,
-            ok,
+            w.x0.shape[0] >= cfg.parallel_min_batch,
         )
         if not ok.all():
-            bad = np.flatnonzero(~ok)
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
-                bad[:20].tolist(),
+                np.flatnonzero(~ok)[:20].tolist(),
             )
-            for a in g:
-                a[bad] = 0.0
-        return g
+        if res.log_weights:
+            grads[4], grads[5] = grads[4][0], grads[5][0]
+        return grads
 
-    def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal, log_weights):
-        return _NumbaCorridorQP.apply(x0, u_prev, ref, corr, Q, R, self, log_weights, nominal)
+    def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal):
+        """The numba path on validated float64 tensors (:meth:`_prepare`) with per-sample weights."""
+        ns = nc = None
+        if nominal is not None:
+            ns, nc = nominal.states.detach().cpu().numpy(), nominal.controls.detach().cpu().numpy()
+        res = self._numba_solve(*(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)), False, False, ns, nc)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (x0, u_prev, ref, corr, Q, R)):
+            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, Q, R, self, res)
+        else:
+            traj, controls, X = (torch.from_numpy(a) for a in (res.trajectory, res.controls, res.states))
+        f = torch.from_numpy
+        return (
+            traj,
+            controls,
+            X,
+            f(res.rollout),
+            f(res.status),
+            f(res.iterations),
+            f(res.objective),
+            f(res.max_violation),
+            f(res.deviation),
+        )
 
     # ---------------------------------------------------------------- torch path
     def _struct(self, device) -> tq.TorchStructure:
@@ -1140,16 +1159,15 @@ class CorridorQP(nn.Module):
             x0, ref, nominal = layer._to_state_origin(x0, ref, nominal, offset)
         backend = layer._pick_backend(x0.device, backend)
         if backend == "numba":
-            ns = None if nominal is None else nominal.states
-            nc = None if nominal is None else nominal.controls
-            o = layer._numba_forward(
-                *(t.detach().cpu().numpy() for t in (x0, u_prev, ref, corr, Q, R)), ns, nc
+            ns = None if nominal is None else nominal.states.cpu().numpy()
+            nc = None if nominal is None else nominal.controls.cpu().numpy()
+            res = layer._numba_solve(
+                *(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)), False, False, ns, nc, move=False
             )
             # objective constant: recomputed from the returned objective
-            P, q, G, h = o["P"], o["q"], o["G"], o["h"]
-            U = o["U"]
+            P, q, G, h, U = res.work.P, res.work.q, res.work.G, res.work.h, res.work.U
             quad = np.einsum("ba,bac,bc->b", U, P, U) * 0.5 + np.einsum("ba,ba->b", q, U)
-            const = o["obj"] - quad
+            const = res.objective - quad
         else:
             P, q, G, h, const, *_ = layer._torch_qp(x0, u_prev, ref, corr, Q, R, nominal)
             P, q, G, h, const = (t.cpu().numpy() for t in (P, q, G, h, const))

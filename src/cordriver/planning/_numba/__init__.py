@@ -65,10 +65,13 @@ from cordriver.planning._numba.drivers import (  # noqa: F401
     forward_batch_serial,
     forward_sample,
     inputs_ok,
+    layer_backward,
+    layer_forward,
     solve_generic_batch,
 )
 from cordriver.planning._numba.ipm import (  # noqa: F401
     CENTRING,
+    EARLY_POLISH_ROUNDS,
     EARLY_POLISH_TOL,
     IPM_CONVERGED,
     IPM_INFEASIBLE,
@@ -91,6 +94,7 @@ from cordriver.planning._numba.ipm import (  # noqa: F401
     _newton,
     _range_solve,
     _soft_objective,
+    factor_p,
     ipm_solve,
     polish,
 )
@@ -100,10 +104,12 @@ from cordriver.planning._numba.kkt import (  # noqa: F401
 from cordriver.planning._numba.linalg import (  # noqa: F401
     FM,
     RowOps,
+    _bwd_sub,
     _chol,
     _chol_solve,
     _dense_ops,
     _form_normal,
+    _fwd_sub,
     _gemv_rows,
     _gemv_t_rows,
     _ops_form_normal,

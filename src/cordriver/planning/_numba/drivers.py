@@ -1,5 +1,6 @@
 """Per-sample forward (with SQP) and backward of the compiled QP backend, the batch drivers
-(``prange`` for larger batches), the plain-QP driver and the fused input check.
+(``prange`` for larger batches), the layer's whole forward and backward (``layer_forward``,
+``layer_backward``), the plain-QP driver and the fused input check.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from cordriver.planning._numba.assembly import (
     I_SQP,
     I_YAW_MODE,
     NOMINAL_CONSTANT,
+    NOMINAL_GIVEN,
     NOMINAL_REFERENCE,
     _half_plane,
     build_sample,
@@ -33,7 +35,7 @@ from cordriver.planning._numba.assembly import (
     reference_nominal_sample,
     rollout_sample,
 )
-from cordriver.planning._numba.ipm import IPM_CONVERGED, IPM_LOOSE, ipm_solve
+from cordriver.planning._numba.ipm import IPM_CONVERGED, IPM_LOOSE, factor_p, ipm_solve
 from cordriver.planning._numba.kkt import kkt_backward
 from cordriver.planning._numba.linalg import RowOps, _dense_ops, _row_ranges
 from cordriver.planning.status import Status
@@ -110,6 +112,7 @@ def forward_sample(
     grp, gt, gc, gk, gb = groups
     coef = np.zeros((G.shape[0], 3))
     ops = RowOps(G, lo, hi, Su, grp, coef, gt, gc, gk, gb)
+    Lp = np.empty((n, n))
     status = ST_FAILED
     iters = 0
     used_soft = False
@@ -147,20 +150,61 @@ def forward_sample(
             coef,
         )
         _row_ranges(G, lo, hi)
-        st, it = ipm_solve(P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig)
+        lp_ok = factor_p(P, Lp)
+        st, it = ipm_solve(
+            P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok
+        )
         iters += it
         used_soft = False
         if st == IPM_CONVERGED:
             status = ST_SOLVED
         else:
             st, it = ipm_solve(
-                P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 1
+                P,
+                q,
+                ops,
+                h,
+                soft,
+                zb,
+                True,
+                rho,
+                mus,
+                tol,
+                max_iter,
+                U,
+                s,
+                lam,
+                sig,
+                lsig,
+                Lp,
+                lp_ok,
+                True,
+                1,
             )
             iters += it
             if st != IPM_CONVERGED and st != IPM_LOOSE:
                 # rare stalls of the slack solve: retry from the other start
                 st, it = ipm_solve(
-                    P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, True, 0
+                    P,
+                    q,
+                    ops,
+                    h,
+                    soft,
+                    zb,
+                    True,
+                    rho,
+                    mus,
+                    tol,
+                    max_iter,
+                    U,
+                    s,
+                    lam,
+                    sig,
+                    lsig,
+                    Lp,
+                    lp_ok,
+                    True,
+                    0,
                 )
                 iters += it
             used_soft = True
@@ -834,6 +878,240 @@ def backward_batch_serial(
 
 
 @njit(cache=True)
+def layer_forward(
+    x0,
+    uprev,
+    ref,
+    corr,
+    qw,
+    rw,
+    log_weights,
+    check,
+    d,
+    knot_every,
+    nom_x,
+    nom_u,
+    mode,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    groups,
+    parallel,
+):
+    """The layer's whole compiled forward: weights, the move to the state origin, the solve.
+
+    Inputs in the layer's convention (float64, rear axle): ``x0 (B, 4)``, ``uprev (B, 2)``,
+    ``ref (B, T, D)``, ``corr (B, Kc, 5)``; ``qw, rw``: the log-weights ``(4,), (2,)`` when
+    ``log_weights`` (the layer's own), else per-sample weights ``(B, 4), (B, 2)``; ``d``: the
+    state origin ahead of the rear axle (``x0``, the reference and a given nominal ``nom_x``
+    move by ``d (cos yaw0, sin yaw0)``, the returned positions move back); ``mode``: the
+    nominal (``NOMINAL_*``; ``nom_x (B, N+1, 4)``, ``nom_u (B, N, 2)`` for ``NOMINAL_GIVEN``,
+    else empty). With ``check``, an input that :func:`inputs_ok` does not pass as 1 returns its
+    code with a batch of size 0.
+
+    Returns:
+        ``(code, controls (B, N, 2), states (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4),
+        status, iterations, objective, max_violation, deviation, ws)`` with ``ws`` the arrays
+        of the solve (moved coordinates) that :func:`layer_backward` and the export read:
+        ``(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h,
+        lo, hi, U, s, lam, sig, lsig)``.
+    """
+    Bn = x0.shape[0]
+    N = ipar[I_N]
+    n = 2 * N
+    m = soft.shape[0]
+    Qt = np.empty((Bn, 4))
+    Rt = np.empty((Bn, 2))
+    for b in range(Bn):
+        for j in range(4):
+            Qt[b, j] = np.exp(qw[0, j]) if log_weights else qw[b, j]
+        for j in range(2):
+            Rt[b, j] = np.exp(rw[0, j]) if log_weights else rw[b, j]
+    code = 1
+    if check:
+        code = inputs_ok(x0, uprev, ref, corr, Qt, Rt, fpar[F_DMAX])
+        if code != 1:
+            Bn = 0
+    x0m = x0[:Bn].copy()
+    refm = ref[:Bn].copy()
+    xbar = np.empty((Bn, N + 1, 4))
+    ubar = np.empty((Bn, N, 2))
+    if mode == NOMINAL_GIVEN:
+        xbar[:] = nom_x[:Bn]
+        ubar[:] = nom_u[:Bn]
+    off = np.zeros((Bn, 2))
+    if d != 0.0:
+        for b in range(Bn):
+            off[b, 0] = d * np.cos(x0[b, 2])
+            off[b, 1] = d * np.sin(x0[b, 2])
+            for j in range(2):
+                x0m[b, j] += off[b, j]
+                for k in range(refm.shape[1]):
+                    refm[b, k, j] += off[b, j]
+                if mode == NOMINAL_GIVEN:
+                    for t in range(N + 1):
+                        xbar[b, t, j] += off[b, j]
+    ip = ipar.copy()
+    ip[I_NOMINAL] = mode
+    U = np.zeros((Bn, n))
+    X = np.empty((Bn, N, 4))
+    Sx = np.empty((Bn, N + 1, 4, 4))
+    Su = np.empty((Bn, N + 1, 4, n))
+    w = np.empty((Bn, N + 1, 4))
+    Xc = np.empty((Bn, N + 1, 4))
+    P = np.empty((Bn, n, n))
+    q = np.empty((Bn, n))
+    G = np.empty((Bn, m, n))
+    h = np.empty((Bn, m))
+    lo = np.empty((Bn, m), np.int64)
+    hi = np.empty((Bn, m), np.int64)
+    s = np.empty((Bn, m))
+    lam = np.empty((Bn, m))
+    sig = np.zeros((Bn, m))
+    lsig = np.zeros((Bn, m))
+    Xr = np.empty((Bn, N + 1, 4))
+    status = np.empty(Bn, np.int64)
+    iters = np.empty(Bn, np.int64)
+    obj = np.empty(Bn)
+    viol = np.empty(Bn)
+    dev = np.empty(Bn)
+    used_soft = np.empty(Bn, np.bool_)
+    args = (x0m, uprev[:Bn], refm, corr[:Bn], Qt[:Bn], Rt[:Bn], xbar, ubar, fpar, ip, track_steps, knot_w,
+            track_mask, corr_steps, corners, soft, zb, groups, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam,
+            sig, lsig, Xr, status, iters, obj, viol, dev, used_soft)  # fmt: skip
+    if parallel:
+        forward_batch_parallel(*args)
+    else:
+        forward_batch_serial(*args)
+    K = N // knot_every
+    traj = np.empty((Bn, K, 2))
+    roll = np.empty((Bn, N, 4))
+    for b in range(Bn):
+        for t in range(N):
+            for j in range(4):
+                roll[b, t, j] = Xr[b, t + 1, j]
+            for j in range(2):
+                X[b, t, j] -= off[b, j]
+                roll[b, t, j] -= off[b, j]
+        for k in range(K):
+            for j in range(2):
+                traj[b, k, j] = X[b, (k + 1) * knot_every - 1, j]
+    ws = (x0m, uprev[:Bn], refm, corr[:Bn], Qt, Rt, xbar, ubar, ip, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi,
+          U, s, lam, sig, lsig)  # fmt: skip
+    return code, U.reshape(Bn, N, 2), X, traj, roll, status, iters, obj, viol, dev, ws
+
+
+@njit(cache=True)
+def layer_backward(
+    g_traj,
+    g_controls,
+    g_states,
+    knot_every,
+    d,
+    log_weights,
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ipar,
+    used_soft,
+    status,
+    Sx,
+    Su,
+    Xc,
+    P,
+    G,
+    lo,
+    hi,
+    U,
+    s,
+    lam,
+    sig,
+    lsig,
+    fpar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    parallel,
+):
+    """Adjoint of :func:`layer_forward` (its ``ws`` arrays): gradients of the loss w.r.t.
+    ``x0, uprev, ref, corr`` and the weights (the log-weights ``(4,), (2,)`` when
+    ``log_weights``, else per sample), from the gradients of its three outputs; ``ok (B,)``
+    is False for samples whose KKT system could not be factored (their gradients are 0)."""
+    Bn = x0.shape[0]
+    N = ipar[I_N]
+    n = 2 * N
+    gU = np.empty((Bn, n))
+    gX = np.empty((Bn, N, 4))
+    for b in range(Bn):
+        for t in range(N):
+            gU[b, 2 * t] = g_controls[b, t, 0]
+            gU[b, 2 * t + 1] = g_controls[b, t, 1]
+            for j in range(4):
+                gX[b, t, j] = g_states[b, t, j]
+        for k in range(g_traj.shape[1]):
+            for j in range(2):
+                gX[b, (k + 1) * knot_every - 1, j] += g_traj[b, k, j]
+    gx0 = np.zeros((Bn, 4))
+    gup = np.zeros((Bn, 2))
+    gref = np.zeros(ref.shape)
+    gcorr = np.zeros(corr.shape)
+    gQ = np.zeros((Bn, 4))
+    gR = np.zeros((Bn, 2))
+    ok = np.empty(Bn, np.bool_)
+    args = (x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask, corr_steps, corners,
+            soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig, lsig, gU, gX, gx0, gup, gref, gcorr,
+            gQ, gR, ok)  # fmt: skip
+    if parallel:
+        backward_batch_parallel(*args)
+    else:
+        backward_batch_serial(*args)
+    for b in range(Bn):
+        if not ok[b]:
+            gx0[b] = 0.0
+            gup[b] = 0.0
+            gref[b] = 0.0
+            gcorr[b] = 0.0
+            gQ[b] = 0.0
+            gR[b] = 0.0
+    if d != 0.0:
+        # x0 and the reference were moved by o(yaw0), the states back by -o
+        for b in range(Bn):
+            gox = gx0[b, 0]
+            goy = gx0[b, 1]
+            for k in range(gref.shape[1]):
+                gox += gref[b, k, 0]
+                goy += gref[b, k, 1]
+            for t in range(N):
+                gox -= gX[b, t, 0]
+                goy -= gX[b, t, 1]
+            yaw = x0[b, 2]
+            gx0[b, 2] += d * (goy * np.cos(yaw) - gox * np.sin(yaw))
+    if log_weights:
+        gq = np.zeros((1, 4))
+        gr = np.zeros((1, 2))
+        for b in range(Bn):
+            for j in range(4):
+                gq[0, j] += gQ[b, j] * Qw[b, j]
+            for j in range(2):
+                gr[0, j] += gR[b, j] * Rw[b, j]
+        return gx0, gup, gref, gcorr, gq, gr, ok
+    return gx0, gup, gref, gcorr, gQ, gR, ok
+
+
+@njit(cache=True)
 def solve_generic_batch(
     P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters
 ):
@@ -841,8 +1119,10 @@ def solve_generic_batch(
     Bn, m, n = G.shape
     lo = np.empty(m, np.int64)
     hi = np.empty(m, np.int64)
+    Lp = np.empty((n, n))
     for b in range(Bn):
         _row_ranges(G[b], lo, hi)
+        lp_ok = factor_p(P[b], Lp)
         st, it = ipm_solve(
             P[b],
             q[b],
@@ -860,6 +1140,8 @@ def solve_generic_batch(
             lam[b],
             sig[b],
             lsig[b],
+            Lp,
+            lp_ok,
         )
         status[b] = st
         iters[b] = it

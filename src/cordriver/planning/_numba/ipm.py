@@ -9,9 +9,11 @@ from numba import njit
 
 from cordriver.planning._numba.linalg import (
     FM,
+    _bwd_sub,
     _chol,
     _chol_solve,
     _form_normal,
+    _fwd_sub,
     _gemv_rows,
     _ops_form_normal,
     _ops_gemv,
@@ -37,7 +39,10 @@ IPM_LOOSE = 4
 IPM_POLISHED = 5  # internal: converged through a certified early polish
 
 
-EARLY_POLISH_TOL = 1e-3  # first polish attempt once the merit is below this (then every 1e-3)
+EARLY_POLISH_TOL = 10.0  # polish attempts at every iteration once the merit is below this
+
+
+EARLY_POLISH_ROUNDS = 2  # active-set rounds of an early polish attempt (only certified results count)
 
 
 SHORT_STEP = 0.1  # below this step length the centring direction is tried as well
@@ -58,7 +63,7 @@ TIGHT_LOOSE_TOL = 1e-6  # ... or below this if the polish is merely feasible and
 RANGE_REG = 1e-9  # diagonal shift of the dual Schur complement, relative to its largest entry
 
 
-RANGE_REFINE = 6  # refinement steps of the dual solve
+RANGE_REFINE = 6  # refinement steps of the dual solve (at most; stops once the step is at rounding level)
 
 
 POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
@@ -171,8 +176,10 @@ def _max_step(x, dx, mask, use_mask):
     return alpha
 
 
-@njit(cache=True)
-def _ipm_core(P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode=0):
+@njit(cache=True, fastmath=FM)
+def _ipm_core(
+    P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, Lp, lp_ok, init_mode=0
+):
     """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
 
     With ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
@@ -182,6 +189,8 @@ def _ipm_core(P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, l
     certificate: ``h'l + sum_j |G'l|_j zb_j < 0`` for some ``l >= 0`` proves ``Gz <= h``
     has no solution.
 
+    From a merit of ``EARLY_POLISH_TOL`` on, every iteration tries an early :func:`polish`
+    (``EARLY_POLISH_ROUNDS`` rounds) and returns ``IPM_POLISHED`` when it certifies itself.
     The iteration stops when the merit (largest scaled residual, absolute gap) reaches
     ``tol`` or has not improved for ``STALL_ITERS`` iterations once below ``LOOSE_TOL`` (near the solution the
     normal equations lose accuracy as ``lam/s`` spans 1e+-20); the best iterate is returned.
@@ -300,12 +309,8 @@ def _ipm_core(P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, l
     best = 1.0e300
     best_it = 0
     status = IPM_MAX_ITER
-    next_polish = EARLY_POLISH_TOL
-    zP = np.empty(n)
-    sP = np.empty(m)
-    lP = np.empty(m)
-    gP = np.empty(m)
-    lgP = np.empty(m)
+    typ_now = np.zeros(m, np.int64)
+    typ_fail = np.full(m, -1, np.int64)
     it = 0
     for it in range(max_iter + 1):
         _ops_gemv(ops, z, bs, Gz)
@@ -349,22 +354,41 @@ def _ipm_core(P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, l
             lgB[:] = lsig
         if merit <= tol:
             break
-        if merit <= next_polish:
-            # early exit: an active-set polish that certifies itself (KKT signs) is exact
-            zP[:] = z
-            sP[:] = s
-            lP[:] = lam
-            gP[:] = sig
-            lgP[:] = lsig
-            ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zP, sP, lP, gP, lgP)
-            if ok and cert:
-                z[:] = zP
-                s[:] = sP
-                lam[:] = lP
-                sig[:] = gP
-                lsig[:] = lgP
-                return IPM_POLISHED, it, merit
-            next_polish = merit * 1e-3
+        if merit <= EARLY_POLISH_TOL:
+            # early exit: an active-set polish that certifies itself (KKT signs) is exact; a
+            # failed attempt leaves the iterate as it is. An attempt depends only on the
+            # iterate's row classification: not retried while that is the one that failed
+            _classify(soft, use_soft, s, lam, sig, lsig, typ_now)
+            retry = False
+            for i in range(m):
+                if typ_now[i] != typ_fail[i]:
+                    retry = True
+                    break
+            if retry:
+                ok, _cert = polish(
+                    P,
+                    q,
+                    G,
+                    h,
+                    lo,
+                    hi,
+                    soft,
+                    use_soft,
+                    rho,
+                    mus,
+                    z,
+                    s,
+                    lam,
+                    sig,
+                    lsig,
+                    Lp,
+                    lp_ok,
+                    EARLY_POLISH_ROUNDS,
+                    True,
+                )
+                if ok:
+                    return IPM_POLISHED, it, merit
+                typ_fail[:] = typ_now
         if it == max_iter or (best <= LOOSE_TOL and it - best_it >= STALL_ITERS):
             break
         if not use_soft and it >= 2:
@@ -611,49 +635,64 @@ def _classify(soft, use_soft, s, lam, sig, lsig, typ):
             typ[i] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine):
     """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method.
 
-    ``Pf`` is the Cholesky factor of ``P`` (positive definite). With ``W = P^-1 G_A'`` the dual
-    Schur complement ``S = G_A W`` is singular when the rows of ``G_A`` are dependent (LICQ
-    failing); it is solved with a tiny diagonal shift and refined, which converges to the
-    minimum-norm ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and
-    insensitive to the multiplier ambiguity. Returns False if ``S`` cannot be factored.
+    ``Pf`` is the lower Cholesky factor ``L`` of ``P`` (positive definite). With
+    ``W = L^-1 G_A'`` (``(n, k)``, all active rows solved at once) the dual Schur complement
+    ``S = W'W = G_A P^-1 G_A'`` is singular when the rows of ``G_A`` are dependent (LICQ
+    failing); it is solved with a tiny diagonal shift and refined (at most ``n_refine``
+    steps, fewer once a step is at rounding level), which converges to the minimum-norm
+    ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and insensitive to the
+    multiplier ambiguity. Returns False if ``S`` cannot be factored.
     """
     n = Pf.shape[0]
-    _chol_solve(Pf, r, y, n)
+    _fwd_sub(Pf, r, y, n)  # y = L^-1 r
     if k == 0:
-        z[:] = y
+        _bwd_sub(Pf, y, z, n)
         return True
+    for a in range(n):
+        for j in range(k):
+            W[a, j] = 0.0
     for j in range(k):
         i = Aidx[j]
-        W[j, :] = 0.0
         for a in range(lo[i], hi[i]):
-            W[j, a] = G[i, a]
-        _chol_solve(Pf, W[j], W[j], n)
+            W[a, j] = G[i, a]
+    # forward substitution with the k right-hand sides side by side
+    for i in range(n):
+        for p in range(i):
+            lip = Pf[i, p]
+            for j in range(k):
+                W[i, j] -= lip * W[p, j]
+        inv = 1.0 / Pf[i, i]
+        for j in range(k):
+            W[i, j] *= inv
+    for j in range(k):
+        for l in range(k):
+            S[j, l] = 0.0
+    for a in range(n):
+        for j in range(k):
+            waj = W[a, j]
+            for l in range(j + 1):
+                S[j, l] += waj * W[a, l]
     dmax = 0.0
     for j in range(k):
-        i = Aidx[j]
-        for l in range(j + 1):
-            acc = 0.0
-            for a in range(lo[i], hi[i]):
-                acc += G[i, a] * W[l, a]
-            S[j, l] = acc
-            S[l, j] = acc
+        for l in range(j):
+            S[l, j] = S[j, l]
         dmax = max(dmax, S[j, j])
     Sf = S[:k, :k].copy()
     for j in range(k):
         Sf[j, j] += RANGE_REG * dmax + 1e-300
     if not _chol(Sf, k):
         return False
-    # rhs of the dual system: G_A y - c
+    # rhs of the dual system: G_A P^-1 r - c = W'y - c
     for j in range(k):
-        i = Aidx[j]
-        acc = 0.0
-        for a in range(lo[i], hi[i]):
-            acc += G[i, a] * y[a]
-        t[j] = acc - c[j]
+        t[j] = -c[j]
+    for a in range(n):
+        ya = y[a]
+        for j in range(k):
+            t[j] += W[a, j] * ya
     for j in range(k):
         nu[j] = 0.0
     for _it in range(n_refine):
@@ -663,38 +702,65 @@ def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine)
                 acc -= S[j, l] * nu[l]
             dnu[j] = acc
         _chol_solve(Sf, dnu[:k], dnu[:k], k)
+        dn = 0.0
+        nn = 0.0
         for j in range(k):
             nu[j] += dnu[j]
+            dn = max(dn, abs(dnu[j]))
+            nn = max(nn, abs(nu[j]))
+        if dn <= 1e-15 * nn:
+            break
+    # z = P^-1 (r - G_A' nu) = L^-T (y - W nu)
     for a in range(n):
         acc = y[a]
         for j in range(k):
-            acc -= W[j, a] * nu[j]
+            acc -= W[a, j] * nu[j]
         z[a] = acc
+    _bwd_sub(Pf, z, z, n)
     return True
 
 
 @njit(cache=True)
-def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
+def factor_p(P, Lp):
+    """Lower Cholesky factor of ``P`` into ``Lp`` (the polish's factor while no row is at its
+    penalty); False if ``P`` is not positive definite."""
+    n = P.shape[0]
+    for a in range(n):
+        for b in range(a + 1):
+            Lp[a, b] = P[a, b]
+    return _chol(Lp, n)
+
+
+@njit(cache=True, fastmath=FM)
+def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
     """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
     as their penalty ``rho v + mus/2 v^2``; ``nu`` (per row) gets the minimum-norm multipliers.
+    ``Lp`` is the Cholesky factor of ``P`` (used when ``lp_ok`` and no row has ``typ == 2``).
     Returns False if a factorization failed."""
     n = P.shape[0]
     m = G.shape[0]
     qe = q.copy()
-    d = np.zeros(m)
     k = 0
+    k2 = 0
     for i in range(m):
         if typ[i] == 1:
             k += 1
         elif typ[i] == 2:
-            d[i] = mus
-            cc = rho - mus * h[i]
-            for a in range(lo[i], hi[i]):
-                qe[a] += cc * G[i, a]
-    Pf = np.empty((n, n))
-    _form_normal(P, G, lo, hi, d, Pf)
-    if not _chol(Pf, n):
-        return False
+            k2 += 1
+    if k2 == 0 and lp_ok:
+        Pf = Lp
+    else:
+        d = np.zeros(m)
+        for i in range(m):
+            if typ[i] == 2:
+                d[i] = mus
+                cc = rho - mus * h[i]
+                for a in range(lo[i], hi[i]):
+                    qe[a] += cc * G[i, a]
+        Pf = np.empty((n, n))
+        _form_normal(P, G, lo, hi, d, Pf)
+        if not _chol(Pf, n):
+            return False
     Aidx = np.empty(k, np.int64)
     c = np.empty(k)
     j = 0
@@ -706,7 +772,7 @@ def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
     for a in range(n):
         qe[a] = -qe[a]
     nuA = np.empty(k)
-    W = np.empty((k, n))
+    W = np.empty((n, k))
     S = np.empty((k, k))
     y = np.empty(n)
     t = np.empty(k)
@@ -720,8 +786,28 @@ def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
     return True
 
 
-@njit(cache=True)
-def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig):
+@njit(cache=True, fastmath=FM)
+def polish(
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    soft,
+    use_soft,
+    rho,
+    mus,
+    z,
+    s,
+    lam,
+    sig,
+    lsig,
+    Lp,
+    lp_ok,
+    rounds=POLISH_ROUNDS,
+    early=False,
+):
     """Active-set polish of an interior-point iterate (a few primal-dual active-set rounds).
 
     Start from the iterate's active set (``s <= lam``; violated soft rows ``sig > lsig``),
@@ -730,10 +816,12 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig):
     ``rho`` to the penalty, penalty rows no longer violated back to equalities) until the
     set is consistent: then the polished point satisfies the KKT conditions up to rounding
     (certified). Otherwise the best feasible candidate that is not worse than the iterate
-    is kept (not certified).
+    is kept (not certified). An ``early`` attempt (during the iteration) accepts only a
+    certified point and gives up once a round would have more active rows than variables.
+    ``Lp``: Cholesky factor of ``P`` (see :func:`factor_p`; used when ``lp_ok``).
 
     Returns:
-        ``(accepted, certified)``; ``z`` is overwritten when accepted.
+        ``(accepted, certified)``; ``z, s, lam, sig, lsig`` are overwritten only when accepted.
     """
     n = P.shape[0]
     m = G.shape[0]
@@ -749,12 +837,21 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig):
     zbest = np.empty(n)
     typ_best = np.zeros(m, np.int64)
     nu_best = np.zeros(m)
-    f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
-    f_best = f_old + 1e-12 * (1.0 + abs(f_old))
+    f_best = 0.0
+    if not early:
+        f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
+        f_best = f_old + 1e-12 * (1.0 + abs(f_old))
     have_best = False
     certified = False
-    for _round in range(POLISH_ROUNDS):
-        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu):
+    for _round in range(rounds):
+        if early:
+            k = 0
+            for i in range(m):
+                if typ[i] == 1:
+                    k += 1
+            if k > n:
+                break
+        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
             break
         numax = 0.0
         for i in range(m):
@@ -794,11 +891,16 @@ def polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig):
         if not finite:
             break
         if feasible:
-            f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
             # a consistent active set satisfies the KKT conditions: optimal, whatever the
             # objective of the (possibly slightly infeasible) interior-point iterate
-            if f_new <= f_best or not changed:
-                f_best = f_new
+            if early:
+                take = not changed
+            else:
+                f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
+                take = f_new <= f_best or not changed
+                if take:
+                    f_best = f_new
+            if take:
                 zbest[:] = zp
                 nu_best[:] = nu
                 typ_best[:] = typ_prev
@@ -854,10 +956,14 @@ def ipm_solve(
     lam,
     sig,
     lsig,
+    Lp,
+    lp_ok,
     accept_loose=False,
     init_mode=0,
 ):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
+
+    ``Lp, lp_ok``: :func:`factor_p` of ``P`` (shared by the solves of one QP).
 
     Returns:
         ``(status, iterations)``: ``IPM_CONVERGED`` when the merit reached ``tol``, or when it
@@ -866,12 +972,12 @@ def ipm_solve(
     """
     G, lo, hi = ops.G, ops.lo, ops.hi
     st, it, _merit = _ipm_core(
-        P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, init_mode
+        P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, Lp, lp_ok, init_mode
     )
     if st == IPM_POLISHED:
         return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
-        ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig)
+        ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, Lp, lp_ok)
         if st == IPM_LOOSE:
             if ok and (cert or _merit <= TIGHT_LOOSE_TOL):
                 st = IPM_CONVERGED

@@ -52,7 +52,7 @@ def kkt_backward(
         r[a] = -g[a]
     c = np.zeros(k)
     nuA = np.empty(k)
-    W = np.empty((k, n))
+    W = np.empty((n, k))
     S = np.empty((k, k))
     y = np.empty(n)
     t = np.empty(k)

@@ -12,7 +12,7 @@ from numba import njit
 FM = {"reassoc", "contract", "nsz"}  # fastmath flags that keep NaN / inf semantics
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FM)
 def _chol(M, n):
     """In-place lower Cholesky of the lower triangle of ``M``; False if not positive definite."""
     for j in range(n):
@@ -42,6 +42,28 @@ def _chol_solve(Lf, b, x, n):
         x[i] = acc / Lf[i, i]
     for i in range(n - 1, -1, -1):
         acc = x[i]
+        for k in range(i + 1, n):
+            acc -= Lf[k, i] * x[k]
+        x[i] = acc / Lf[i, i]
+
+
+@njit(cache=True, fastmath=FM)
+def _fwd_sub(Lf, b, x, n, start=0):
+    """Solve ``L x = b`` where ``b[:start] == 0`` (``x`` may alias ``b``)."""
+    for i in range(start):
+        x[i] = 0.0
+    for i in range(start, n):
+        acc = b[i]
+        for k in range(start, i):
+            acc -= Lf[i, k] * x[k]
+        x[i] = acc / Lf[i, i]
+
+
+@njit(cache=True, fastmath=FM)
+def _bwd_sub(Lf, b, x, n):
+    """Solve ``L' x = b`` (``x`` may alias ``b``)."""
+    for i in range(n - 1, -1, -1):
+        acc = b[i]
         for k in range(i + 1, n):
             acc -= Lf[k, i] * x[k]
         x[i] = acc / Lf[i, i]
