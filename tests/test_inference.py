@@ -173,3 +173,25 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert "train M2 + stage 2 T3-1 (smooth gradient)" in printed
     doc = json.loads((out / "table2.json").read_text())
     assert doc["budget"]["qp_gradient"] == "smooth" and "smooth gradient" in doc["rows"][3]["description"]
+    # explicit test scenes and given stage-1 checkpoints: nothing of stage 1 is trained
+    given = [f"{r['key']}={r['checkpoint']}" for r in doc["rows"][:3]]
+    args2 = [
+        *args[:3],
+        "--data",
+        "synthetic:2",
+        "--test-data",
+        "synthetic:1:77",
+        *args[5:-1],
+        str(tmp_path / "r2"),
+    ]
+    for g in given:
+        args2 += ["--stage1-checkpoint", g]
+    assert main(args2) == 0
+    printed = capsys.readouterr().out
+    assert (
+        "use the given M2 checkpoint" in printed and "train M0" not in printed and "train M2 (" not in printed
+    )
+    doc2 = json.loads((tmp_path / "r2" / "table2.json").read_text())
+    assert len(doc2["split"]["train"]) == 2 and len(doc2["split"]["test"]) == 1
+    assert set(doc2["split"]["test"]).isdisjoint(doc2["split"]["train"])
+    assert main([*args2[:-2], "--stage1-checkpoint", "M2=/nonexistent.ckpt"]) == 1

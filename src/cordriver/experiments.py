@@ -166,6 +166,10 @@ class Experiment:
         budget: :class:`ExperimentBudget`.
         data_label: the inputs as given (for the report).
         progress: called with a one-line message at each stage (the CLI prints it).
+        val_scenes, test_scenes: explicit validation / test scenes; with ``test_scenes``
+            ``scenes`` are all training scenes (no seeded split).
+        stage1_checkpoints: preset -> an existing stage-1 checkpoint to use instead of
+            training that preset (it must have been trained on the training scenes).
     """
 
     def __init__(
@@ -175,11 +179,14 @@ class Experiment:
         budget: ExperimentBudget = BUDGET_DEFAULT,
         data_label: Sequence[str] = (),
         progress: Callable[[str], None] | None = None,
+        val_scenes: Sequence = (),
+        test_scenes: Sequence = (),
+        stage1_checkpoints: dict[str, str] | None = None,
     ) -> None:
         from cordriver.model.config import FEATURE_PRESETS
         from cordriver.model.data import scene_fingerprint, split_scenes
 
-        if len(scenes) < 2:
+        if len(scenes) + len(test_scenes) < 2:
             raise InputError(f"an experiment needs at least 2 scenes (train and test), got {len(scenes)}")
         if budget.features not in FEATURE_PRESETS:
             raise InputError(f"unknown feature preset {budget.features!r}; known: {sorted(FEATURE_PRESETS)}")
@@ -188,22 +195,36 @@ class Experiment:
         self.data_label = list(data_label)
         self.progress = progress or (lambda msg: logger.info("%s", msg))
         self.feature_config = FEATURE_PRESETS[budget.features]
-        by_id = {s.scene_id: s for s in scenes}
-        fractions = (
-            1 - budget.val_fraction - budget.test_fraction,
-            budget.val_fraction,
-            budget.test_fraction,
-        )
-        if budget.val_fraction == 0 or len(by_id) < 3:
-            fractions = (1 - budget.test_fraction, 0.0, budget.test_fraction)
-        split = split_scenes(sorted(by_id), fractions, budget.split_seed)
+        self.stage1_checkpoints = dict(stage1_checkpoints or {})
+        for preset, path in self.stage1_checkpoints.items():
+            if not Path(path).is_file():
+                raise InputError(f"stage-1 checkpoint for {preset} not found: {path}")
+        by_id = {s.scene_id: s for s in [*scenes, *val_scenes, *test_scenes]}
+        if test_scenes:
+            split = {
+                "train": [s.scene_id for s in scenes],
+                "val": [s.scene_id for s in val_scenes],
+                "test": [s.scene_id for s in test_scenes],
+            }
+            ids = [i for part in split.values() for i in part]
+            if len(set(ids)) != len(ids):
+                raise InputError("the training, validation and test scenes overlap")
+        else:
+            fractions = (
+                1 - budget.val_fraction - budget.test_fraction,
+                budget.val_fraction,
+                budget.test_fraction,
+            )
+            if budget.val_fraction == 0 or len(by_id) < 3:
+                fractions = (1 - budget.test_fraction, 0.0, budget.test_fraction)
+            split = split_scenes(sorted(by_id), fractions, budget.split_seed)
         self.split = {k: sorted(v) for k, v in split.items()}
         if not self.split["train"] or not self.split["test"]:
             raise InputError(f"the scene split left no training or no test scene: {self.split}")
         self.train_scenes = [by_id[i] for i in self.split["train"]]
         self.val_scenes = [by_id[i] for i in self.split.get("val", [])]
         self.test_scenes = [by_id[i] for i in self.split["test"]]
-        self.data_id = _hash(sorted(scene_fingerprint(s) for s in scenes))
+        self.data_id = _hash(sorted(scene_fingerprint(s) for s in by_id.values()))
         self._samples = None
 
     # -- runs ------------------------------------------------------------------------------
@@ -263,6 +284,9 @@ class Experiment:
         from cordriver.training import Stage1Module
 
         b = self.budget
+        if preset in self.stage1_checkpoints:
+            self.progress(f"use the given {preset} checkpoint: {self.stage1_checkpoints[preset]}")
+            return self.stage1_checkpoints[preset]
         if preset == "ego-mlp":
             train = dataclasses.replace(TRAIN_PRESETS["M0"], name="ego-mlp", model="ego_mlp")
             model = EgoMLPConfig()
@@ -528,9 +552,9 @@ def table_markdown(result: TableResult, protocol: str) -> str:
         head += [
             "QP gradient",
             "train QPs solved / slack / fallback",
-            "‖g‖ weights mean / var",
-            "‖g‖ corridor mean / var",
-            "‖g‖ trajectory mean / var",
+            "‖g‖ weights mean / var (cv)",
+            "‖g‖ corridor mean / var (cv)",
+            "‖g‖ trajectory mean / var (cv)",
         ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     base = result.rows[0].summaries.get(protocol) if result.name == "table2" else None
@@ -554,7 +578,7 @@ def table_markdown(result: TableResult, protocol: str) -> str:
                 " / ".join(f"{100 * tq[k]:.0f} %" for k in ("solved", "slack", "fallback")) if tq else "-"
             )
             cells += [
-                f"{g[k]['mean']:.3g} / {g[k]['var']:.2g}" if k in g else "-"
+                f"{g[k]['mean']:.3g} / {g[k]['var']:.2g} ({g[k]['cv']:.2f})" if k in g else "-"
                 for k in ("weights", "corridor", "trajectory")
             ]
         lines.append("| " + " | ".join(cells) + " |")

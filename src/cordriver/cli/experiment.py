@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
-from cordriver.errors import CordriverError
+from cordriver.errors import CordriverError, InputError
 
 
 def run(args) -> int:
@@ -54,8 +54,30 @@ def run(args) -> int:
     try:
         budget = dataclasses.replace(budget, **overrides)
         scenes, skipped = read_scenes_skipping(data, strict=args.strict)
+        val = read_scenes_skipping(args.val_data, strict=args.strict)[0] if args.val_data else []
+        test = read_scenes_skipping(args.test_data, strict=args.strict)[0] if args.test_data else []
+        if val and not test:
+            raise InputError("--val-data needs --test-data (without them the data is split by scene)")
+        given = {}
+        for item in args.stage1_checkpoint or []:
+            preset, sep, path = item.partition("=")
+            if not sep or not path:
+                raise InputError(f"--stage1-checkpoint expects PRESET=PATH, got {item!r}")
+            given[preset] = path
+        label = (
+            data
+            + ([f"val: {' '.join(args.val_data)}"] if val else [])
+            + ([f"test: {' '.join(args.test_data)}"] if test else [])
+        )
         experiment = Experiment(
-            scenes, out, budget, data_label=data, progress=lambda m: print(f"  {m}", flush=True)
+            scenes,
+            out,
+            budget,
+            data_label=label,
+            progress=lambda m: print(f"  {m}", flush=True),
+            val_scenes=val,
+            test_scenes=test,
+            stage1_checkpoints=given,
         )
     except CordriverError as exc:
         err(f"error: {exc}")
@@ -134,6 +156,19 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--smooth-mu", type=float, default=None, help="barrier weight of the smooth QP (default 1e-2)"
+    )
+    p.add_argument(
+        "--val-data", nargs="+", default=None, help="explicit validation inputs (with --test-data)"
+    )
+    p.add_argument(
+        "--test-data", nargs="+", default=None, help="explicit test inputs: --data is then all training data"
+    )
+    p.add_argument(
+        "--stage1-checkpoint",
+        action="append",
+        metavar="PRESET=PATH",
+        help="use this stage-1 checkpoint for PRESET (M0, M1, M2, ego-mlp) instead of training it; "
+        "it must have been trained on the --data scenes (repeatable)",
     )
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
