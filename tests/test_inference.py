@@ -193,5 +193,6 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     )
     doc2 = json.loads((tmp_path / "r2" / "table2.json").read_text())
     assert len(doc2["split"]["train"]) == 2 and len(doc2["split"]["test"]) == 1
-    assert set(doc2["split"]["test"]).isdisjoint(doc2["split"]["train"])
+    assert set(doc2["split"]["test"]).isdisjoint(doc2["split"]["train"]) and doc2["split_given"]
+    assert "given split: 2 train / 0 val / 1 test scenes" in (tmp_path / "r2" / "table2.md").read_text()
     assert main([*args2[:-2], "--stage1-checkpoint", "M2=/nonexistent.ckpt"]) == 1

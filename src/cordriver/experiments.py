@@ -135,6 +135,7 @@ class TableResult:
     wall_s: float
     predictions: dict = field(default_factory=dict)  # row key -> predictions (for figures)
     grad_history: dict = field(default_factory=dict)  # stage-2 run -> per-step gradient norms
+    split_given: bool = False  # the test (and validation) scenes were given, not split off
 
     def to_dict(self) -> dict:
         return {
@@ -146,6 +147,7 @@ class TableResult:
             "wall_s": self.wall_s,
             "rows": [dataclasses.asdict(r) for r in self.rows],
             "grad_history": self.grad_history,
+            "split_given": self.split_given,
         }
 
 
@@ -219,6 +221,7 @@ class Experiment:
                 fractions = (1 - budget.test_fraction, 0.0, budget.test_fraction)
             split = split_scenes(sorted(by_id), fractions, budget.split_seed)
         self.split = {k: sorted(v) for k, v in split.items()}
+        self.split_given = bool(test_scenes)
         if not self.split["train"] or not self.split["test"]:
             raise InputError(f"the scene split left no training or no test scene: {self.split}")
         self.train_scenes = [by_id[i] for i in self.split["train"]]
@@ -512,6 +515,7 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
         wall_s=time.perf_counter() - t0,
         predictions=preds_by_row,
         grad_history=grads,
+        split_given=ex.split_given,
     )
 
 
@@ -596,8 +600,9 @@ def report_markdown(result: TableResult) -> str:
     out = [
         f"## {title[result.name]}",
         "",
-        f"Data: {', '.join(result.data) or '(scenes given in memory)'}; scene-level split (seed {b['split_seed']}): "
-        f"{len(result.split['train'])} train / {len(result.split.get('val', []))} val / {len(result.split['test'])} "
+        f"Data: {', '.join(result.data) or '(scenes given in memory)'}; "
+        + ("given split: " if result.split_given else f"scene-level split (seed {b['split_seed']}): ")
+        + f"{len(result.split['train'])} train / {len(result.split.get('val', []))} val / {len(result.split['test'])} "
         f"test scenes, {result.num_test_samples} test samples. Budget: planner `{b['size']}`, features "
         f"`{b['features']}`, stage 1 {b['max_epochs']} epochs, stage 2 {b['stage2_epochs']} epochs (fallback "
         f"`{b['stage2_fallback']}`, QP gradient `{b.get('qp_gradient', 'hard')}`), batch "
