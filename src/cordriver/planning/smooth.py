@@ -387,45 +387,58 @@ def soft_penalty(r: torch.Tensor, mu: float, rho: float) -> tuple[torch.Tensor, 
     return phi, mu / t, mu / (sigma * sigma + t * t)
 
 
+def _split(G, h, soft):
+    """The hard and the soft rows apart: ``(Gh, hh, Gs, hs)``."""
+    return G[:, ~soft], h[:, ~soft], G[:, soft], h[:, soft]
+
+
+def _bmv(A, x):
+    return (A @ x[..., None]).squeeze(-1)
+
+
+def _objective(z, P, q, rows, mu, rho):
+    Gh, hh, Gs, hs = rows
+    slack = hh - _bmv(Gh, z)
+    hard = -mu * torch.log(slack.clamp_min(1e-300)).sum(-1)
+    hard = torch.where((slack > 0).all(-1), hard, torch.inf)
+    soft = soft_penalty(_bmv(Gs, z) - hs, mu, rho)[0].sum(-1)
+    return 0.5 * (z * _bmv(P, z)).sum(-1) + (q * z).sum(-1) + hard + soft
+
+
 def barrier_objective(z: torch.Tensor, P, q, G, h, soft: torch.Tensor, mu: float, rho: float) -> torch.Tensor:
     """``(B,)`` the barrier objective at ``z (B, n)`` (``+inf`` outside the hard rows)."""
-    r = (G @ z[..., None]).squeeze(-1) - h
-    slack = torch.where(soft, -1.0, -r)  # hard rows only: h - Gz
-    hard_term = torch.where(soft, 0.0, -mu * torch.log(slack.clamp_min(1e-300)))
-    hard_term = torch.where((slack > 0) | soft, hard_term, torch.inf)
-    soft_term = torch.where(soft, soft_penalty(torch.where(soft, r, 0.0), mu, rho)[0], 0.0)
-    quad = 0.5 * (z * (P @ z[..., None]).squeeze(-1)).sum(-1) + (q * z).sum(-1)
-    return quad + hard_term.sum(-1) + soft_term.sum(-1)
+    return _objective(z, P, q, _split(G, h, soft), mu, rho)
 
 
-def _grad_weights(z, G, h, soft, mu, rho):
-    """``w = d(barrier)/dr`` and ``d = d^2(barrier)/dr^2`` per row at ``z`` (``r = Gz - h``)."""
-    r = (G @ z[..., None]).squeeze(-1) - h
-    s_hard = torch.where(soft, 1.0, -r)
-    _, w_soft, d_soft = soft_penalty(torch.where(soft, r, 0.0), mu, rho)
-    w = torch.where(soft, w_soft, mu / s_hard)
-    d = torch.where(soft, d_soft, mu / (s_hard * s_hard))
-    return w, d
+def _optimality(z, P, q, rows, mu, rho):
+    """``F(z) = Pz + q + G'w`` (the gradient of the barrier objective), ``(B, n)``, and the
+    curvatures ``d`` of the hard and the soft rows (``w``, ``d``: first and second derivative
+    of each row's barrier term in its residual)."""
+    Gh, hh, Gs, hs = rows
+    s_hard = hh - _bmv(Gh, z)
+    _, w_soft, d_soft = soft_penalty(_bmv(Gs, z) - hs, mu, rho)
+    F_ = _bmv(P, z) + q + _bmv(Gh.transpose(-1, -2), mu / s_hard) + _bmv(Gs.transpose(-1, -2), w_soft)
+    return F_, mu / (s_hard * s_hard), d_soft
 
 
-def _optimality(z, P, q, G, h, soft, mu, rho):
-    """``F(z) = Pz + q + G'w`` (the gradient of the barrier objective), ``(B, n)``, and ``d``."""
-    w, d = _grad_weights(z, G, h, soft, mu, rho)
-    F_ = (P @ z[..., None]).squeeze(-1) + q + (G.transpose(-1, -2) @ w[..., None]).squeeze(-1)
-    return F_, d
+def _hessian(P, rows, d_hard, d_soft):
+    Gh, _, Gs, _ = rows
+    return (
+        P + Gh.transpose(-1, -2) @ (d_hard[..., None] * Gh) + Gs.transpose(-1, -2) @ (d_soft[..., None] * Gs)
+    )
 
 
-def _newton_stage(z, P, q, G, h, soft, mu, rho, tol, max_iter, active):
+def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
     """Damped Newton on one ``mu`` for the samples in ``active``; returns ``z``, iterations, decrement."""
+    Gh, hh = rows[0], rows[1]
     B = z.shape[0]
     iters = torch.zeros(B, dtype=torch.int64, device=z.device)
     dec = torch.full((B,), torch.inf, dtype=z.dtype, device=z.device)
-    Gt = G.transpose(-1, -2)
+    f = _objective(z, P, q, rows, mu, rho)
     for _ in range(max_iter):
         was_active = active
-        g, d = _optimality(z, P, q, G, h, soft, mu, rho)
-        H = P + Gt @ (d[..., None] * G)
-        L, info = torch.linalg.cholesky_ex(H)
+        g, d_hard, d_soft = _optimality(z, P, q, rows, mu, rho)
+        L, info = torch.linalg.cholesky_ex(_hessian(P, rows, d_hard, d_soft))
         dz = -torch.cholesky_solve(g[..., None], L).squeeze(-1)
         lam2 = -(g * dz).sum(-1)
         dec = torch.where(active, lam2.clamp_min(0).sqrt(), dec)
@@ -433,20 +446,19 @@ def _newton_stage(z, P, q, G, h, soft, mu, rho, tol, max_iter, active):
         if not bool(active.any()):
             break
         # longest step inside the hard rows
-        Gdz = (G @ dz[..., None]).squeeze(-1)
-        s_hard = -((G @ z[..., None]).squeeze(-1) - h)
-        ratio = torch.where(~soft & (Gdz > 0), s_hard / Gdz.clamp_min(1e-300), torch.inf)
+        Gdz = _bmv(Gh, dz)
+        ratio = torch.where(Gdz > 0, (hh - _bmv(Gh, z)) / Gdz.clamp_min(1e-300), torch.inf)
         step = (_FRACTION_TO_BOUNDARY * ratio.amin(-1)).clamp(max=1.0)
-        f0 = barrier_objective(z, P, q, G, h, soft, mu, rho)
         accepted = ~active
         for _ in range(_MAX_HALVINGS):
             trial = z + step[:, None] * dz
-            ft = barrier_objective(trial, P, q, G, h, soft, mu, rho)
-            ok = ft <= f0 - _ARMIJO * step * lam2 + 1e-13 * f0.abs()  # rounding of the objective
+            ft = _objective(trial, P, q, rows, mu, rho)
+            ok = ft <= f - _ARMIJO * step * lam2 + 1e-13 * f.abs()  # rounding of the objective
             # near the solution the decrease is below rounding: take the (feasible) full step
             ok = ok | ((lam2 < 1e-12) & torch.isfinite(ft))
             newly = ok & ~accepted
             z = torch.where(newly[:, None], trial, z)
+            f = torch.where(newly, ft, f)
             accepted = accepted | ok
             if bool(accepted.all()):
                 break
@@ -486,31 +498,31 @@ def barrier_solve(
         condition), ``iterations (B,)`` int64 and ``converged (B,)`` bool.
     """
     with torch.no_grad():
-        Pd, qd, Gd, hd = P.detach(), q.detach(), G.detach(), h.detach()
+        Pd, qd = P.detach(), q.detach()
+        rows = _split(G.detach(), h.detach(), soft)
         z = z0.detach().clone()
         B = z.shape[0]
-        r0 = (Gd @ z[..., None]).squeeze(-1) - hd
-        if bool(((r0 >= 0) & ~soft).any()):
+        if bool((_bmv(rows[0], z) >= rows[1]).any()):
             raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
         iters = torch.zeros(B, dtype=torch.int64, device=z.device)
         stage_mu = max(mu, mu_start)
         while stage_mu > mu * (1 + 1e-12):
             active = torch.ones(B, dtype=torch.bool, device=z.device)
             z, it, _ = _newton_stage(
-                z, Pd, qd, Gd, hd, soft, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active
+                z, Pd, qd, rows, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active
             )
             iters += it
             stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
         active = torch.ones(B, dtype=torch.bool, device=z.device)
-        z, it, dec = _newton_stage(z, Pd, qd, Gd, hd, soft, mu, rho, tol, max_iter, active)
+        z, it, dec = _newton_stage(z, Pd, qd, rows, mu, rho, tol, max_iter, active)
         iters += it
         converged = dec <= tol
-        _, d = _optimality(z, Pd, qd, Gd, hd, soft, mu, rho)
-        L, _ = torch.linalg.cholesky_ex(Pd + Gd.transpose(-1, -2) @ (d[..., None] * Gd))
+        _, d_hard, d_soft = _optimality(z, Pd, qd, rows, mu, rho)
+        L, _ = torch.linalg.cholesky_ex(_hessian(Pd, rows, d_hard, d_soft))
     if not any(t.requires_grad for t in (P, q, G, h)):
         return z, iters, converged
     # one Newton step at the solution with H held fixed: value z*, derivative -H^-1 dF/dtheta
-    F_, _ = _optimality(z, P, q, G, h, soft, mu, rho)
+    F_, _, _ = _optimality(z, P, q, _split(G, h, soft), mu, rho)
     z_out = z - torch.cholesky_solve(F_[..., None], L).squeeze(-1)
     # keep the solved value exactly (the correction is at rounding level)
     return z_out - (z_out.detach() - z), iters, converged
