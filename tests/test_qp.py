@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 import torch
@@ -22,6 +24,16 @@ def _soft_obj(qp, b, U):
     return 0.5 * U @ qp.P[b] @ U + qp.q[b] @ U + qp.rho * v.sum() + 0.5 * qp.mus * v @ v
 
 
+_REFERENCES: dict = {}  # Clarabel references by QP data (the backends' tests share them)
+
+
+def _reference(*data):
+    key = hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in data)).hexdigest()
+    if key not in _REFERENCES:
+        _REFERENCES[key] = polished_reference(*data)
+    return _REFERENCES[key]
+
+
 def _check_against_clarabel(layer, inst, backend, tol=1e-6):
     """Every sample: status agrees with Clarabel's verdict; hard solutions within tol (relative,
     floor 1); slack solutions' objective within 1e-7 relative of the slack QP's optimum."""
@@ -32,7 +44,7 @@ def _check_against_clarabel(layer, inst, backend, tol=1e-6):
     worst = 0.0
     n_checked = 0
     for b in range(inst.num_samples):
-        verdict, z, _ = polished_reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
+        verdict, z, _ = _reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
         if verdict == "solved":
             assert st[b] == Status.SOLVED, (b, st[b])
             worst = max(worst, _rel(U[b], z))
@@ -40,7 +52,7 @@ def _check_against_clarabel(layer, inst, backend, tol=1e-6):
         elif verdict == "infeasible":
             assert st[b] == Status.SOLVED_WITH_SLACK, (b, st[b])
             Ps, qs, Gs, hs = qp.soft_problem(b)
-            v2, z2, _ = polished_reference(Ps, qs, Gs, hs)
+            v2, z2, _ = _reference(Ps, qs, Gs, hs)
             assert v2 == "solved"
             f_ref = 0.5 * z2 @ Ps @ z2 + qs @ z2
             assert _soft_obj(qp, b, U[b]) <= f_ref + 1e-7 * max(1.0, abs(f_ref)), b

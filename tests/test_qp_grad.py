@@ -292,6 +292,7 @@ def test_generic_qp_backward_closed_form():
             lsig,
             st,
             it,
+            nb.DEFAULT_IPM_PAR,
         )
         assert st[0] == nb.IPM_CONVERGED
         act = s[0] <= lam[0]

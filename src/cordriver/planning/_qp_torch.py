@@ -21,10 +21,6 @@ from cordriver.planning.status import Status
 
 IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER = nb.IPM_CONVERGED, nb.IPM_INFEASIBLE, nb.IPM_MAX_ITER
 IPM_NUMERICAL, IPM_LOOSE = nb.IPM_NUMERICAL, nb.IPM_LOOSE
-LOOSE_TOL = nb.LOOSE_TOL
-TIGHT_LOOSE_TOL = nb.TIGHT_LOOSE_TOL
-STALL_ITERS = nb.STALL_ITERS
-POLISH_ROUNDS = nb.POLISH_ROUNDS
 N_NEWTON_REFINE = nb.N_NEWTON_REFINE
 
 
@@ -335,11 +331,17 @@ def ipm_solve(
     max_iter: int,
     accept_loose: bool = False,
     init_mode: int = 0,
+    ipm_par=None,
 ):
     """Batched twin of :func:`cordriver.planning._numba.ipm.ipm_solve` (interior point + polish).
 
+    ``ipm_par``: the settings vector of the numba twin (``nb.P_*``; default
+    ``nb.DEFAULT_IPM_PAR``; the early polish entries are not used here).
     Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
     """
+    par = nb.DEFAULT_IPM_PAR if ipm_par is None else ipm_par
+    loose_tol, tight_loose_tol = float(par[nb.P_LOOSE_TOL]), float(par[nb.P_TIGHT_LOOSE_TOL])
+    stall_iters, polish_rounds = int(par[nb.P_STALL_ITERS]), int(par[nb.P_POLISH_ROUNDS])
     Bsz, m, n = G.shape
     dev = G.device
     Gt = G.transpose(1, 2)
@@ -402,7 +404,7 @@ def ipm_solve(
         lB = torch.where(imp[:, None], lam, lB)
         gB = torch.where(imp[:, None], sig, gB)
         lgB = torch.where(imp[:, None], lsig, lgB)
-        stop = ((merit <= tol) | ((best <= LOOSE_TOL) & (it - best_it >= STALL_ITERS))) & ~done
+        stop = ((merit <= tol) | ((best <= loose_tol) & (it - best_it >= stall_iters))) & ~done
         iters[stop] = it
         done = done | stop
         if not use_soft and it >= 2:
@@ -471,17 +473,17 @@ def ipm_solve(
     lsig = torch.where(have[:, None], lgB, lsig)
     keep = (status == IPM_INFEASIBLE) | (status == IPM_NUMERICAL)
     conv = (best <= tol) & ~keep
-    loose = (best > tol) & (best <= LOOSE_TOL) & ~keep
+    loose = (best > tol) & (best <= loose_tol) & ~keep
     cand = conv | loose
     if bool(cand.any()):
         zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
-            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, POLISH_ROUNDS
+            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, polish_rounds
         )
         cm = cand[:, None]
         z = torch.where(cm, zp, z)
         s, lam = torch.where(cm, s_p, s), torch.where(cm, lam_p, lam)
         sig, lsig = torch.where(cm, sig_p, sig), torch.where(cm, lsig_p, lsig)
-        loose_ok = loose & ok & (cert | (best <= TIGHT_LOOSE_TOL))
+        loose_ok = loose & ok & (cert | (best <= tight_loose_tol))
         conv = conv | loose_ok
         loose = loose & ~loose_ok
     status = torch.where(conv, IPM_CONVERGED, status)
@@ -510,13 +512,16 @@ class QPFunction(torch.autograd.Function):
     """``z*(P, q, G, h)`` with hard rows, re-solved with slack on ``soft`` rows where needed.
 
     ``forward(P, q, G, h, soft, zb, settings)`` returns ``(z, status, iters, used_soft, sig)``;
-    only ``z`` is differentiable. ``settings = (rho, mus, tol, max_iter, eps_rel, n_refine)``.
+    only ``z`` is differentiable. ``settings = (rho, mus, tol, max_iter, eps_rel, n_refine,
+    ipm_par)`` (``ipm_par``: see :func:`ipm_solve`).
     """
 
     @staticmethod
     def forward(ctx, P, q, G, h, soft, zb, settings):
-        rho, mus, tol, max_iter, eps_rel, n_refine = settings
-        z, s, lam, sig, lsig, st, it = ipm_solve(P, q, G, h, soft, zb, False, rho, mus, tol, max_iter)
+        rho, mus, tol, max_iter, eps_rel, n_refine, ipm_par = settings
+        z, s, lam, sig, lsig, st, it = ipm_solve(
+            P, q, G, h, soft, zb, False, rho, mus, tol, max_iter, ipm_par=ipm_par
+        )
         status = torch.where(st == IPM_CONVERGED, int(Status.SOLVED), int(Status.FAILED))
         used_soft = st != IPM_CONVERGED
         if bool(used_soft.any()):
@@ -535,6 +540,7 @@ class QPFunction(torch.autograd.Function):
                 max_iter,
                 accept_loose=True,
                 init_mode=1,
+                ipm_par=ipm_par,
             )
             retry = (st2 != IPM_CONVERGED) & (st2 != IPM_LOOSE)
             if bool(retry.any()):
@@ -554,6 +560,7 @@ class QPFunction(torch.autograd.Function):
                     max_iter,
                     accept_loose=True,
                     init_mode=0,
+                    ipm_par=ipm_par,
                 )
                 z2, s2, lam2, sig2, lsig2 = (
                     a.index_copy(0, r, b)

@@ -112,6 +112,14 @@ class CorridorQPConfig:
     slack_quad_weight: float = 1.0  # small quadratic on the slack (uniqueness)
     max_iter: int = 60
     tol: float = 1e-9  # relative residual / gap tolerance of the interior point method
+    # interior point / polish settings (docs/qp.md, "Solver"); results do not depend on them
+    # beyond rounding while the polish certifies
+    early_polish_tol: float = 10.0  # numba: try a polish at every iteration from this merit on
+    early_polish_rounds: int = 2  # numba: active-set rounds of such an early attempt
+    polish_rounds: int = 6  # active-set rounds of the polish after the interior point
+    loose_tol: float = 1e-4  # a stalled run with best merit below this: accepted if the polish certifies
+    tight_loose_tol: float = 1e-6  # ... or below this if the polish is feasible and not worse
+    stall_iters: int = 3  # stop once the merit (below loose_tol) has not improved for this many iterations
     grad_eps_rel: float = 1e-9  # proximal regularization of the backward (relative to max diag P)
     grad_refine_iters: int = 8
     on_invalid: Literal["raise", "status"] = "raise"
@@ -152,6 +160,20 @@ class CorridorQPConfig:
             raise InputError("CorridorQPConfig: slack weights must be positive")
         if self.num_sqp_iters < 0 or self.max_iter < 1:
             raise InputError("CorridorQPConfig: num_sqp_iters >= 0 and max_iter >= 1 required")
+        if not all(v > 0 for v in (self.tol, self.loose_tol, self.tight_loose_tol)):
+            raise InputError(
+                f"CorridorQPConfig: tol, loose_tol, tight_loose_tol must be positive, got {self.tol}, "
+                f"{self.loose_tol}, {self.tight_loose_tol}"
+            )
+        if (
+            not self.early_polish_tol >= 0
+            or min(self.early_polish_rounds, self.polish_rounds, self.stall_iters) < 1
+        ):
+            raise InputError(
+                "CorridorQPConfig: early_polish_tol >= 0 and early_polish_rounds, polish_rounds, stall_iters >= 1 "
+                f"required, got {self.early_polish_tol}, {self.early_polish_rounds}, {self.polish_rounds}, "
+                f"{self.stall_iters}"
+            )
         if len(self.terminal_yaw_speed_weights) != 2 or any(
             not (v >= 0 and math.isfinite(v)) for v in self.terminal_yaw_speed_weights
         ):
@@ -511,6 +533,13 @@ class CorridorQP(nn.Module):
         self._ipar[nb.I_MAX_ITER] = config.max_iter
         self._ipar[nb.I_SQP] = config.num_sqp_iters
         self._ipar[nb.I_REFINE] = config.grad_refine_iters
+        self._ipm_par = np.zeros(nb.NUM_P)
+        self._ipm_par[nb.P_EARLY_TOL] = config.early_polish_tol
+        self._ipm_par[nb.P_EARLY_ROUNDS] = config.early_polish_rounds
+        self._ipm_par[nb.P_POLISH_ROUNDS] = config.polish_rounds
+        self._ipm_par[nb.P_LOOSE_TOL] = config.loose_tol
+        self._ipm_par[nb.P_TIGHT_LOOSE_TOL] = config.tight_loose_tol
+        self._ipm_par[nb.P_STALL_ITERS] = config.stall_iters
         m = config.num_rows
         self._soft = np.zeros(m, dtype=np.bool_)
         for name, a, b in row_layout(config):
@@ -962,6 +991,7 @@ class CorridorQP(nn.Module):
             self._soft,
             self._zb,
             self._groups,
+            self._ipm_par,
             x0.shape[0] >= cfg.parallel_min_batch,
         )
         return _NumbaSolve(*r[:10], _NumbaWork(*r[10]), d, log_weights)
@@ -1098,6 +1128,7 @@ class CorridorQP(nn.Module):
             cfg.max_iter,
             cfg.grad_eps_rel,
             cfg.grad_refine_iters,
+            self._ipm_par,
         )
         iters_total = torch.zeros(x0.shape[0], dtype=torch.int64, device=x0.device)
         z = None

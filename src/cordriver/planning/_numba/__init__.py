@@ -71,6 +71,7 @@ from cordriver.planning._numba.drivers import (  # noqa: F401
 )
 from cordriver.planning._numba.ipm import (  # noqa: F401
     CENTRING,
+    DEFAULT_IPM_PAR,
     EARLY_POLISH_ROUNDS,
     EARLY_POLISH_TOL,
     IPM_CONVERGED,
@@ -81,6 +82,13 @@ from cordriver.planning._numba.ipm import (  # noqa: F401
     IPM_POLISHED,
     LOOSE_TOL,
     N_NEWTON_REFINE,
+    NUM_P,
+    P_EARLY_ROUNDS,
+    P_EARLY_TOL,
+    P_LOOSE_TOL,
+    P_POLISH_ROUNDS,
+    P_STALL_ITERS,
+    P_TIGHT_LOOSE_TOL,
     POLISH_ROUNDS,
     RANGE_REFINE,
     RANGE_REG,

@@ -70,6 +70,7 @@ def forward_sample(
     soft,
     zb,
     groups,
+    ipm_par,
     U,
     X,
     Sx,
@@ -152,7 +153,7 @@ def forward_sample(
         _row_ranges(G, lo, hi)
         lp_ok = factor_p(P, Lp)
         st, it = ipm_solve(
-            P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok
+            P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
         )
         iters += it
         used_soft = False
@@ -178,6 +179,7 @@ def forward_sample(
                 lsig,
                 Lp,
                 lp_ok,
+                ipm_par,
                 True,
                 1,
             )
@@ -203,6 +205,7 @@ def forward_sample(
                     lsig,
                     Lp,
                     lp_ok,
+                    ipm_par,
                     True,
                     0,
                 )
@@ -442,6 +445,98 @@ def backward_sample(
     return True
 
 
+@njit(cache=True)
+def _forward_one(
+    b,
+    x0,
+    uprev,
+    ref,
+    corr,
+    Qw,
+    Rw,
+    xbar,
+    ubar,
+    fpar,
+    ipar,
+    track_steps,
+    knot_w,
+    track_mask,
+    corr_steps,
+    corners,
+    soft,
+    zb,
+    groups,
+    ipm_par,
+    U,
+    X,
+    Sx,
+    Su,
+    w,
+    Xc,
+    P,
+    q,
+    G,
+    h,
+    lo,
+    hi,
+    s,
+    lam,
+    sig,
+    lsig,
+    Xr,
+    status,
+    iters,
+    obj,
+    viol,
+    dev,
+    used_soft,
+):
+    st, it, ob, vi, de, us = forward_sample(
+        x0[b],
+        uprev[b],
+        ref[b],
+        corr[b],
+        Qw[b],
+        Rw[b],
+        xbar[b],
+        ubar[b],
+        fpar,
+        ipar,
+        track_steps,
+        knot_w,
+        track_mask,
+        corr_steps,
+        corners,
+        soft,
+        zb,
+        groups,
+        ipm_par,
+        U[b],
+        X[b],
+        Sx[b],
+        Su[b],
+        w[b],
+        Xc[b],
+        P[b],
+        q[b],
+        G[b],
+        h[b],
+        lo[b],
+        hi[b],
+        s[b],
+        lam[b],
+        sig[b],
+        lsig[b],
+        Xr[b],
+    )
+    status[b] = st
+    iters[b] = it
+    obj[b] = ob
+    viol[b] = vi
+    dev[b] = de
+    used_soft[b] = us
+
+
 @njit(cache=True, parallel=True)
 def forward_batch_parallel(
     x0,
@@ -462,6 +557,7 @@ def forward_batch_parallel(
     soft,
     zb,
     groups,
+    ipm_par,
     U,
     X,
     Sx,
@@ -487,15 +583,16 @@ def forward_batch_parallel(
     used_soft,
 ):
     for b in prange(x0.shape[0]):
-        st, it, ob, vi, de, us = forward_sample(
-            x0[b],
-            uprev[b],
-            ref[b],
-            corr[b],
-            Qw[b],
-            Rw[b],
-            xbar[b],
-            ubar[b],
+        _forward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            ubar,
             fpar,
             ipar,
             track_steps,
@@ -506,30 +603,31 @@ def forward_batch_parallel(
             soft,
             zb,
             groups,
-            U[b],
-            X[b],
-            Sx[b],
-            Su[b],
-            w[b],
-            Xc[b],
-            P[b],
-            q[b],
-            G[b],
-            h[b],
-            lo[b],
-            hi[b],
-            s[b],
-            lam[b],
-            sig[b],
-            lsig[b],
-            Xr[b],
+            ipm_par,
+            U,
+            X,
+            Sx,
+            Su,
+            w,
+            Xc,
+            P,
+            q,
+            G,
+            h,
+            lo,
+            hi,
+            s,
+            lam,
+            sig,
+            lsig,
+            Xr,
+            status,
+            iters,
+            obj,
+            viol,
+            dev,
+            used_soft,
         )
-        status[b] = st
-        iters[b] = it
-        obj[b] = ob
-        viol[b] = vi
-        dev[b] = de
-        used_soft[b] = us
 
 
 @njit(cache=True)
@@ -552,6 +650,7 @@ def forward_batch_serial(
     soft,
     zb,
     groups,
+    ipm_par,
     U,
     X,
     Sx,
@@ -577,15 +676,16 @@ def forward_batch_serial(
     used_soft,
 ):
     for b in range(x0.shape[0]):
-        st, it, ob, vi, de, us = forward_sample(
-            x0[b],
-            uprev[b],
-            ref[b],
-            corr[b],
-            Qw[b],
-            Rw[b],
-            xbar[b],
-            ubar[b],
+        _forward_one(
+            b,
+            x0,
+            uprev,
+            ref,
+            corr,
+            Qw,
+            Rw,
+            xbar,
+            ubar,
             fpar,
             ipar,
             track_steps,
@@ -596,30 +696,31 @@ def forward_batch_serial(
             soft,
             zb,
             groups,
-            U[b],
-            X[b],
-            Sx[b],
-            Su[b],
-            w[b],
-            Xc[b],
-            P[b],
-            q[b],
-            G[b],
-            h[b],
-            lo[b],
-            hi[b],
-            s[b],
-            lam[b],
-            sig[b],
-            lsig[b],
-            Xr[b],
+            ipm_par,
+            U,
+            X,
+            Sx,
+            Su,
+            w,
+            Xc,
+            P,
+            q,
+            G,
+            h,
+            lo,
+            hi,
+            s,
+            lam,
+            sig,
+            lsig,
+            Xr,
+            status,
+            iters,
+            obj,
+            viol,
+            dev,
+            used_soft,
         )
-        status[b] = st
-        iters[b] = it
-        obj[b] = ob
-        viol[b] = vi
-        dev[b] = de
-        used_soft[b] = us
 
 
 @njit(cache=True)
@@ -902,6 +1003,7 @@ def layer_forward(
     soft,
     zb,
     groups,
+    ipm_par,
     parallel,
 ):
     """The layer's whole compiled forward: weights, the move to the state origin, the solve.
@@ -983,7 +1085,7 @@ def layer_forward(
     dev = np.empty(Bn)
     used_soft = np.empty(Bn, np.bool_)
     args = (x0m, uprev[:Bn], refm, corr[:Bn], Qt[:Bn], Rt[:Bn], xbar, ubar, fpar, ip, track_steps, knot_w,
-            track_mask, corr_steps, corners, soft, zb, groups, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam,
+            track_mask, corr_steps, corners, soft, zb, groups, ipm_par, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam,
             sig, lsig, Xr, status, iters, obj, viol, dev, used_soft)  # fmt: skip
     if parallel:
         forward_batch_parallel(*args)
@@ -1113,9 +1215,9 @@ def layer_backward(
 
 @njit(cache=True)
 def solve_generic_batch(
-    P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters
+    P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters, ipm_par
 ):
-    """IPM on given QP data (tests and the export path); ``zb (B, n)``."""
+    """IPM on given QP data (tests); ``zb (B, n)``; ``ipm_par``: :func:`ipm_solve`'s settings."""
     Bn, m, n = G.shape
     lo = np.empty(m, np.int64)
     hi = np.empty(m, np.int64)
@@ -1142,6 +1244,7 @@ def solve_generic_batch(
             lsig[b],
             Lp,
             lp_ok,
+            ipm_par,
         )
         status[b] = st
         iters[b] = it

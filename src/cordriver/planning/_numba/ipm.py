@@ -72,6 +72,20 @@ POLISH_ROUNDS = 6  # primal-dual active-set rounds of the polish
 N_NEWTON_REFINE = 1  # refinement steps of each Newton solve
 
 
+# the settings vector ``ipm_par`` of :func:`ipm_solve` (``CorridorQPConfig`` fields; the
+# constants above are their defaults)
+P_EARLY_TOL, P_EARLY_ROUNDS, P_POLISH_ROUNDS, P_LOOSE_TOL, P_TIGHT_LOOSE_TOL, P_STALL_ITERS = range(6)
+
+
+NUM_P = 6
+
+
+DEFAULT_IPM_PAR = np.array(
+    [EARLY_POLISH_TOL, EARLY_POLISH_ROUNDS, POLISH_ROUNDS, LOOSE_TOL, TIGHT_LOOSE_TOL, STALL_ITERS],
+    dtype=np.float64,
+)
+
+
 @njit(cache=True, fastmath=FM)
 def _newton(
     P,
@@ -178,7 +192,26 @@ def _max_step(x, dx, mask, use_mask):
 
 @njit(cache=True, fastmath=FM)
 def _ipm_core(
-    P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, Lp, lp_ok, init_mode=0
+    P,
+    q,
+    ops,
+    h,
+    soft,
+    zb,
+    use_soft,
+    rho,
+    mus,
+    tol,
+    max_iter,
+    z,
+    s,
+    lam,
+    sig,
+    lsig,
+    Lp,
+    lp_ok,
+    ipm_par,
+    init_mode=0,
 ):
     """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
 
@@ -189,15 +222,17 @@ def _ipm_core(
     certificate: ``h'l + sum_j |G'l|_j zb_j < 0`` for some ``l >= 0`` proves ``Gz <= h``
     has no solution.
 
-    From a merit of ``EARLY_POLISH_TOL`` on, every iteration tries an early :func:`polish`
-    (``EARLY_POLISH_ROUNDS`` rounds) and returns ``IPM_POLISHED`` when it certifies itself.
+    ``ipm_par``: the settings (``P_*`` indices, defaults ``DEFAULT_IPM_PAR``). From a merit of
+    ``ipm_par[P_EARLY_TOL]`` on, every iteration tries an early :func:`polish`
+    (``ipm_par[P_EARLY_ROUNDS]`` rounds) and returns ``IPM_POLISHED`` when it certifies itself.
     The iteration stops when the merit (largest scaled residual, absolute gap) reaches
-    ``tol`` or has not improved for ``STALL_ITERS`` iterations once below ``LOOSE_TOL`` (near the solution the
+    ``tol`` or has not improved for ``ipm_par[P_STALL_ITERS]`` iterations once below
+    ``ipm_par[P_LOOSE_TOL]`` (near the solution the
     normal equations lose accuracy as ``lam/s`` spans 1e+-20); the best iterate is returned.
 
     Returns:
         ``(status, iterations, merit)`` with status ``IPM_*`` (``IPM_LOOSE``: best merit
-        between ``tol`` and ``LOOSE_TOL``); ``z, s, lam, sig, lsig`` hold the best iterate.
+        between ``tol`` and the loose tolerance); ``z, s, lam, sig, lsig`` hold the best iterate.
     """
     G, lo, hi = ops.G, ops.lo, ops.hi
     n = P.shape[0]
@@ -309,6 +344,10 @@ def _ipm_core(
     best = 1.0e300
     best_it = 0
     status = IPM_MAX_ITER
+    early_tol = ipm_par[P_EARLY_TOL]
+    early_rounds = int(ipm_par[P_EARLY_ROUNDS])
+    loose_tol = ipm_par[P_LOOSE_TOL]
+    stall_iters = int(ipm_par[P_STALL_ITERS])
     typ_now = np.zeros(m, np.int64)
     typ_fail = np.full(m, -1, np.int64)
     it = 0
@@ -354,7 +393,7 @@ def _ipm_core(
             lgB[:] = lsig
         if merit <= tol:
             break
-        if merit <= EARLY_POLISH_TOL:
+        if merit <= early_tol:
             # early exit: an active-set polish that certifies itself (KKT signs) is exact; a
             # failed attempt leaves the iterate as it is. An attempt depends only on the
             # iterate's row classification: not retried while that is the one that failed
@@ -383,13 +422,13 @@ def _ipm_core(
                     lsig,
                     Lp,
                     lp_ok,
-                    EARLY_POLISH_ROUNDS,
+                    early_rounds,
                     True,
                 )
                 if ok:
                     return IPM_POLISHED, it, merit
                 typ_fail[:] = typ_now
-        if it == max_iter or (best <= LOOSE_TOL and it - best_it >= STALL_ITERS):
+        if it == max_iter or (best <= loose_tol and it - best_it >= stall_iters):
             break
         if not use_soft and it >= 2:
             # rz - Pz - q = G'lam ; certificate value with the box bound on z
@@ -597,7 +636,7 @@ def _ipm_core(
         lsig[:] = lgB
     if best <= tol:
         status = IPM_CONVERGED
-    elif best <= LOOSE_TOL:
+    elif best <= loose_tol:
         status = IPM_LOOSE
     elif status != IPM_NUMERICAL:
         status = IPM_MAX_ITER
@@ -958,28 +997,69 @@ def ipm_solve(
     lsig,
     Lp,
     lp_ok,
+    ipm_par,
     accept_loose=False,
     init_mode=0,
 ):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
 
-    ``Lp, lp_ok``: :func:`factor_p` of ``P`` (shared by the solves of one QP).
+    ``Lp, lp_ok``: :func:`factor_p` of ``P`` (shared by the solves of one QP); ``ipm_par``: the
+    settings (see :func:`_ipm_core`).
 
     Returns:
         ``(status, iterations)``: ``IPM_CONVERGED`` when the merit reached ``tol``, or when it
-        reached ``LOOSE_TOL`` and the polish is certified (or ``TIGHT_LOOSE_TOL`` and accepted);
-        ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below ``LOOSE_TOL`` otherwise.
+        reached the loose tolerance and the polish is certified (or the tight loose tolerance and
+        accepted); ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below the loose
+        tolerance otherwise.
     """
     G, lo, hi = ops.G, ops.lo, ops.hi
     st, it, _merit = _ipm_core(
-        P, q, ops, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, Lp, lp_ok, init_mode
+        P,
+        q,
+        ops,
+        h,
+        soft,
+        zb,
+        use_soft,
+        rho,
+        mus,
+        tol,
+        max_iter,
+        z,
+        s,
+        lam,
+        sig,
+        lsig,
+        Lp,
+        lp_ok,
+        ipm_par,
+        init_mode,
     )
     if st == IPM_POLISHED:
         return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
-        ok, cert = polish(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, s, lam, sig, lsig, Lp, lp_ok)
+        ok, cert = polish(
+            P,
+            q,
+            G,
+            h,
+            lo,
+            hi,
+            soft,
+            use_soft,
+            rho,
+            mus,
+            z,
+            s,
+            lam,
+            sig,
+            lsig,
+            Lp,
+            lp_ok,
+            int(ipm_par[P_POLISH_ROUNDS]),
+        )
         if st == IPM_LOOSE:
-            if ok and (cert or _merit <= TIGHT_LOOSE_TOL):
+            if ok and (cert or _merit <= ipm_par[P_TIGHT_LOOSE_TOL]):
                 st = IPM_CONVERGED
             elif not accept_loose:
                 st = IPM_MAX_ITER
