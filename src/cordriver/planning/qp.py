@@ -372,6 +372,27 @@ class ExportedQP:
 # ----------------------------------------------------------------------------------------------
 # numba path: the compiled forward's results and the autograd function around them
 # ----------------------------------------------------------------------------------------------
+class _PreparedInputs(NamedTuple):
+    """The layer inputs after :meth:`CorridorQP._prepare`: batched, float64, validated.
+
+    ``unbatched``: the caller passed one sample (outputs lose the batch axis); ``dtype``: the
+    dtype of the outputs; ``x0 (B, 4)``, ``reference (B, K, 2 | 4)``, ``corridor (B, Kc, 5)``,
+    ``u_prev (B, 2)``, ``Q (B, 4)``, ``R (B, 2)`` (float64, rear-axle convention); ``nominal``
+    (or None); ``bad_idx``: indices of the samples replaced by safe values (or None).
+    """
+
+    unbatched: bool
+    dtype: torch.dtype
+    x0: torch.Tensor
+    reference: torch.Tensor
+    corridor: torch.Tensor
+    u_prev: torch.Tensor
+    Q: torch.Tensor
+    R: torch.Tensor
+    nominal: Nominal | None
+    bad_idx: torch.Tensor | None
+
+
 class _NumbaWork(NamedTuple):
     """Arrays of a compiled solve that the backward and the export read (float64 numpy, in the
     moved coordinates of the state origin): the inputs as solved (``x0 (B, 4)``, ``uprev
@@ -583,7 +604,7 @@ class CorridorQP(nn.Module):
         detach_corridor,
         detach_weights,
         on_invalid: str | None = None,
-    ):
+    ) -> _PreparedInputs:
         cfg = self.config
         on_invalid = on_invalid or cfg.on_invalid
         unbatched = x0.ndim == 1
@@ -651,7 +672,7 @@ class CorridorQP(nn.Module):
         if fast:
             if fast == 2:
                 u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
-            return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None
+            return _PreparedInputs(unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None)
         with torch.no_grad():
             flat = [
                 x0.reshape(Bsz, -1),
@@ -705,7 +726,7 @@ class CorridorQP(nn.Module):
                     torch.where(keep[..., None], nominal.states, torch.zeros_like(nominal.states)),
                     torch.where(keep[..., None], nominal.controls, torch.zeros_like(nominal.controls)),
                 )
-        return unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx
+        return _PreparedInputs(unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx)
 
     def _log_weights_np(self) -> tuple[np.ndarray, np.ndarray]:
         """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
@@ -845,7 +866,7 @@ class CorridorQP(nn.Module):
             )
             if out is not None:
                 return out
-        unbatched, dtype, x0, ref, corr, u_prev, Q, R, nominal, bad_idx = self._prepare(
+        inp = self._prepare(
             x0,
             reference,
             corridor,
@@ -856,6 +877,16 @@ class CorridorQP(nn.Module):
             detach_reference,
             detach_corridor,
             detach_weights,
+        )
+        unbatched, dtype, bad_idx = inp.unbatched, inp.dtype, inp.bad_idx
+        x0, ref, corr, u_prev, Q, R, nominal = (
+            inp.x0,
+            inp.reference,
+            inp.corridor,
+            inp.u_prev,
+            inp.Q,
+            inp.R,
+            inp.nominal,
         )
         if backend == "numba":
             traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(
@@ -1182,8 +1213,17 @@ class CorridorQP(nn.Module):
         ``on_invalid``.
         """
         layer = self
-        _, _, x0, ref, corr, u_prev, Q, R, nominal, _ = layer._prepare(
+        inp = layer._prepare(
             x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, on_invalid="raise"
+        )
+        x0, ref, corr, u_prev, Q, R, nominal = (
+            inp.x0,
+            inp.reference,
+            inp.corridor,
+            inp.u_prev,
+            inp.Q,
+            inp.R,
+            inp.nominal,
         )
         offset = layer._state_offset(x0)
         if offset is not None:
