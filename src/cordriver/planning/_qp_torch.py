@@ -47,6 +47,36 @@ class TorchStructure:
     terminal_weights: tuple[float, float] = (0.0, 0.0)  # yaw_N^2, v_N^2 (target 0)
 
 
+def structure(config, device: torch.device | str) -> TorchStructure:
+    """The :class:`TorchStructure` of a :class:`~cordriver.planning.qp.CorridorQPConfig` on ``device``."""
+    veh = config.vehicle
+    x_rear, x_front, y_right, y_left = config.footprint_extent()
+    knot_w = [1.0] * (len(config.track_steps) - 1) + [float(config.terminal_weight)]
+    return TorchStructure(
+        N=config.num_steps,
+        dt=config.dt_s,
+        L=veh.wheelbase_m,
+        amax=veh.max_accel_mps2,
+        dmax=veh.max_steer_rad,
+        rate=veh.max_steer_rate_radps,
+        vmin=veh.min_speed_mps,
+        vmax=veh.max_speed_mps,
+        rate_first=config.steer_rate_first_step,
+        yaw_mode=0 if config.corner_yaw == "nominal" else 1,
+        rate_weight=tuple(config.control_rate_weight),
+        track_steps=torch.tensor(config.track_steps, dtype=torch.int64, device=device),
+        knot_w=torch.tensor(knot_w, dtype=torch.float64, device=device),
+        track_comps=tuple(i for i, t in enumerate(config.tracked_states) if t),
+        corr_steps=torch.tensor(config.corridor_steps, dtype=torch.int64, device=device),
+        corners=torch.tensor(
+            [[x_front, y_left], [x_rear, y_left], [x_rear, y_right], [x_front, y_right]],
+            dtype=torch.float64,
+            device=device,
+        ),
+        terminal_weights=tuple(config.terminal_yaw_speed_weights),
+    )
+
+
 def condense(nominal: Nominal, s: TorchStructure):
     """``Sx (B, N+1, 4, 4)``, ``Su (B, N+1, 4, 2N)``, ``w (B, N+1, 4)`` of the affine model."""
     lin = linearize(nominal, s.dt, s.L)

@@ -1109,27 +1109,7 @@ class CorridorQP(nn.Module):
     def _struct(self, device) -> tq.TorchStructure:
         key = str(device)
         if key not in self._torch_struct:
-            cfg = self.config
-            veh = cfg.vehicle
-            self._torch_struct[key] = tq.TorchStructure(
-                N=cfg.num_steps,
-                dt=cfg.dt_s,
-                L=veh.wheelbase_m,
-                amax=veh.max_accel_mps2,
-                dmax=veh.max_steer_rad,
-                rate=veh.max_steer_rate_radps,
-                vmin=veh.min_speed_mps,
-                vmax=veh.max_speed_mps,
-                rate_first=cfg.steer_rate_first_step,
-                yaw_mode=0 if cfg.corner_yaw == "nominal" else 1,
-                rate_weight=tuple(cfg.control_rate_weight),
-                track_steps=torch.tensor(self._track_steps, device=device),
-                knot_w=torch.tensor(self._knot_w, device=device),
-                track_comps=tuple(i for i, t in enumerate(cfg.tracked_states) if t),
-                corr_steps=torch.tensor(self._corr_steps, device=device),
-                corners=torch.tensor(self._corners, device=device),
-                terminal_weights=tuple(cfg.terminal_yaw_speed_weights),
-            )
+            self._torch_struct[key] = tq.structure(self.config, device)
         return self._torch_struct[key]
 
     def _initial_nominal(self, x0, u_prev, ref, nominal) -> Nominal:

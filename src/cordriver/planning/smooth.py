@@ -5,9 +5,8 @@ its derivative is piecewise (it jumps when the active set changes) and the paper
 falls back to the reference trajectory when the corridor is infeasible, so the ``L_imi``
 gradient switches on and off from step to step (the paper's conclusion names smoother
 gradients as the open problem). This module solves, for the **same** QP data
-``1/2 z'Pz + q'z  s.t.  G z <= h`` (built here from the written formulation of
-``docs/qp.md``, equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the
-barrier problem::
+``1/2 z'Pz + q'z  s.t.  G z <= h`` (built by the torch backend's differentiable assembly,
+equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the barrier problem::
 
     min_z  1/2 z'Pz + q'z  -  mu sum_{hard i} log(h_i - G_i z)  +  sum_{soft i} phi_mu(G_i z - h_i)
 
@@ -53,10 +52,10 @@ import torch
 import torch.nn.functional as F
 
 from cordriver.errors import InputError
+from cordriver.planning._qp_torch import build, structure
 from cordriver.planning.dynamics import (
     Nominal,
     constant_control_nominal,
-    linearize,
     nominal_from_controls,
     reference_nominal,
 )
@@ -171,30 +170,8 @@ class SmoothQPOutput:
 
 
 # ----------------------------------------------------------------------------------------------
-# QP data from the written formulation (docs/qp.md)
+# QP data: the torch backend's differentiable assembly
 # ----------------------------------------------------------------------------------------------
-def _condense(nominal: Nominal, x0: torch.Tensor, config: CorridorQPConfig):
-    lin = linearize(nominal, config.dt_s, config.vehicle.wheelbase_m)
-    N, n = config.num_steps, config.num_vars
-    Xc = lin.rollout(x0, torch.zeros_like(nominal.controls))  # (B, N + 1, 4)
-    S = [x0.new_zeros(x0.shape[0], 4, n)]
-    for t in range(N):
-        inject = x0.new_zeros(x0.shape[0], 4, n)
-        inject[:, :, 2 * t : 2 * t + 2] = lin.B[:, t]
-        S.append(lin.A[:, t] @ S[-1] + inject)
-    return Xc, torch.stack(S, 1)
-
-
-def _footprint_corners(config: CorridorQPConfig, like: torch.Tensor) -> torch.Tensor:
-    x_rear, x_front, y_right, y_left = config.footprint_extent()
-    return like.new_tensor([[x_front, y_left], [x_rear, y_left], [x_rear, y_right], [x_front, y_right]])
-
-
-def _rotate(v: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
-    c, s = torch.cos(yaw), torch.sin(yaw)
-    return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
-
-
 def _hard_start(config: CorridorQPConfig, u_prev: torch.Tensor) -> torch.Tensor:
     """Zero acceleration and a steering that decays geometrically from ``u_prev``'s: strictly
     inside the box and steering-rate rows (each step moves at most half the rate bound)."""
@@ -258,7 +235,7 @@ def smooth_qp_data(
     Q = x0.new_tensor(config.q_init) if Q is None else Q.to(f64)
     R = x0.new_tensor(config.r_init) if R is None else R.to(f64)
     Q, R = Q.expand(B, 4), R.expand(B, 2)
-    N, n = config.num_steps, config.num_vars
+    N = config.num_steps
 
     # the state point (official: the LiDAR position) and the reference move with it; corridors do not
     offset = config.state_origin_m * torch.stack([torch.cos(x0[:, 2]), torch.sin(x0[:, 2])], -1)
@@ -274,83 +251,7 @@ def smooth_qp_data(
         nom = reference_nominal(x0m, refm[..., :2], steps, N, config.dt_s, veh)
     if not diff_nom:
         nom = nom.detach()
-    Xc, Su = _condense(nom, x0m, config)
-
-    # cost: sum_t w_t sum_c Q_c (X_tc - ref_tc)^2 + sum_t u_t'Ru_t + rate and terminal terms
-    knot_w = [1.0] * (T - 1) + [config.terminal_weight]
-    P = torch.diag_embed(2.0 * R.repeat(1, N))
-    q = x0.new_zeros(B, n)
-    for k, t in enumerate(config.track_steps):
-        for c in range(4):
-            if not config.tracked_states[c]:
-                continue
-            wq = knot_w[k] * Q[:, c]
-            row = Su[:, t, c]  # (B, n)
-            P = P + 2.0 * wq[:, None, None] * row[:, :, None] * row[:, None, :]
-            q = q + 2.0 * (wq * (Xc[:, t, c] - refm[:, k, c]))[:, None] * row
-    for c, wt in ((2, config.terminal_yaw_speed_weights[0]), (3, config.terminal_yaw_speed_weights[1])):
-        if wt:
-            row = Su[:, N, c]
-            P = P + 2.0 * wt * row[:, :, None] * row[:, None, :]
-            q = q + 2.0 * wt * Xc[:, N, c][:, None] * row
-    for c, wr in enumerate(config.control_rate_weight):
-        if wr:
-            D = torch.zeros(N, n, dtype=f64, device=dev)  # rows u_t,c - u_{t-1},c
-            D[torch.arange(N), 2 * torch.arange(N) + c] = 1.0
-            D[torch.arange(1, N), 2 * torch.arange(N - 1) + c] = -1.0
-            P = P + 2.0 * wr * (D.T @ D)
-            q = q - 2.0 * wr * u_prev[:, c][:, None] * D[0]
-
-    # rows, in row_layout order
-    eye = torch.eye(n, dtype=f64, device=dev)
-    accel, steer = eye[0::2], eye[1::2]
-    first = 0 if config.steer_rate_first_step else 1
-    diff = steer[first:] - F.pad(steer, (0, 0, 1, 0))[first:N]
-    drate = veh.max_steer_rate_radps * config.dt_s
-    h_rate = x0.new_full((B, N - first), drate)
-    if first == 0:
-        h_rate_max = h_rate + F.pad(u_prev[:, 1:2], (0, N - 1))
-        h_rate_min = h_rate - F.pad(u_prev[:, 1:2], (0, N - 1))
-    else:
-        h_rate_max = h_rate_min = h_rate
-    G_const = torch.cat([accel, -accel, steer, -steer, diff, -diff]).expand(B, -1, -1)
-    h_const = torch.cat(
-        [
-            x0.new_full((B, 2 * N), veh.max_accel_mps2),
-            x0.new_full((B, 2 * N), veh.max_steer_rad),
-            h_rate_max,
-            h_rate_min,
-        ],
-        1,
-    )
-    speed = Su[:, 1:, 3]
-    G_speed = torch.cat([speed, -speed], 1)
-    h_speed = torch.cat([veh.max_speed_mps - Xc[:, 1:, 3], Xc[:, 1:, 3] - veh.min_speed_mps], 1)
-    cs = list(config.corridor_steps)
-    th = nom.states[:, cs, 2] if config.corner_yaw == "nominal" else x0.new_zeros(B, Kc)  # (B, Kc)
-    corners = _footprint_corners(config, x0)  # (4, 2)
-    Rc = _rotate(corners, th[..., None])  # (B, Kc, 4 corners, 2)
-    dRc = _rotate(torch.stack([-corners[:, 1], corners[:, 0]], -1), th[..., None])
-    psi = corridor[..., 2]
-    cp, sp = torch.cos(psi), torch.sin(psi)
-    normals = torch.stack(  # (B, Kc, 4 half-planes, 2): front, back, left, right
-        [
-            torch.stack([cp, sp], -1),
-            torch.stack([-cp, -sp], -1),
-            torch.stack([-sp, cp], -1),
-            torch.stack([sp, -cp], -1),
-        ],
-        -2,
-    )
-    half = 0.5 * torch.stack([corridor[..., 3], corridor[..., 3], corridor[..., 4], corridor[..., 4]], -1)
-    bound = (normals * corridor[..., None, :2]).sum(-1) + half  # (B, Kc, 4)
-    Xk, Sk = Xc[:, cs], Su[:, cs]  # (B, Kc, 4), (B, Kc, 4, n)
-    corner_pos = Xk[:, :, None, :2] + Rc + dRc * (Xk[:, :, None, 2:3] - th[..., None, None])  # (B, Kc, 4, 2)
-    corner_sens = Sk[:, :, None, :2, :] + dRc[..., None] * Sk[:, :, None, 2:3, :]  # (B, Kc, 4, 2, n)
-    G_corr = torch.einsum("bkjx,bkcxa->bkcja", normals, corner_sens).reshape(B, -1, n)
-    h_corr = (bound[:, :, None, :] - torch.einsum("bkjx,bkcx->bkcj", normals, corner_pos)).reshape(B, -1)
-    G = torch.cat([G_const, G_speed, G_corr], 1)
-    h = torch.cat([h_const, h_speed, h_corr], 1)
+    P, q, G, h, _const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
         if name.startswith("speed") or name == "corridor":
