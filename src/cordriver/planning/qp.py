@@ -111,6 +111,8 @@ class CorridorQPConfig:
     slack_l1_weight: float = 1e3  # exact L1 penalty of the slack re-solve (per unit violation)
     slack_quad_weight: float = 1.0  # small quadratic on the slack (uniqueness)
     max_iter: int = 60
+    # numba: steps of the dual active-set method tried first on the hard QP (0: interior point only)
+    active_set_max_steps: int = 200
     tol: float = 1e-9  # relative residual / gap tolerance of the interior point method
     # interior point / polish settings (docs/qp.md, "Solver"); results do not depend on them
     # beyond rounding while the polish certifies
@@ -158,6 +160,10 @@ class CorridorQPConfig:
             raise InputError(f"CorridorQPConfig.backend: unknown {self.backend!r}")
         if self.slack_l1_weight <= 0 or self.slack_quad_weight <= 0:
             raise InputError("CorridorQPConfig: slack weights must be positive")
+        if self.active_set_max_steps < 0:
+            raise InputError(
+                f"CorridorQPConfig.active_set_max_steps must be >= 0, got {self.active_set_max_steps}"
+            )
         if self.num_sqp_iters < 0 or self.max_iter < 1:
             raise InputError("CorridorQPConfig: num_sqp_iters >= 0 and max_iter >= 1 required")
         if not all(v > 0 for v in (self.tol, self.loose_tol, self.tight_loose_tol)):
@@ -554,6 +560,7 @@ class CorridorQP(nn.Module):
         self._ipar[nb.I_MAX_ITER] = config.max_iter
         self._ipar[nb.I_SQP] = config.num_sqp_iters
         self._ipar[nb.I_REFINE] = config.grad_refine_iters
+        self._ipar[nb.I_AS_STEPS] = config.active_set_max_steps
         self._ipm_par = np.zeros(nb.NUM_P)
         self._ipm_par[nb.P_EARLY_TOL] = config.early_polish_tol
         self._ipm_par[nb.P_EARLY_ROUNDS] = config.early_polish_rounds

@@ -1,7 +1,7 @@
 """Compiled CPU backend of :class:`~cordriver.planning.qp.CorridorQP` (numba, float64).
 
-One sample at a time: nominal trajectory, affine model, condensation, QP data (``assembly``), a
-primal-dual interior-point method with an active-set polish (``ipm``) on the inequality rows
+One sample at a time: nominal trajectory, affine model, condensation, QP data (``assembly``), a dual
+active-set method for the hard QP (``dual``), a primal-dual interior-point method with an active-set polish (``ipm``) on the inequality rows
 as dense rows or grouped on the shared basis rows of each step (``linalg``), an active-set
 implicit-KKT backward with minimum-norm adjoint (``kkt``), the hand-written adjoint of the QP
 data with respect to the layer inputs and the batch drivers (``drivers``). Everything works
@@ -27,6 +27,7 @@ from cordriver.planning._numba.assembly import (  # noqa: F401
     F_TW1,
     F_VMAX,
     F_VMIN,
+    I_AS_STEPS,
     I_MAX_ITER,
     I_N,
     I_NOMINAL,
@@ -68,6 +69,13 @@ from cordriver.planning._numba.drivers import (  # noqa: F401
     layer_backward,
     layer_forward,
     solve_generic_batch,
+)
+from cordriver.planning._numba.dual import (  # noqa: F401
+    DAS_DEGENERATE,
+    DAS_FAILED,
+    DAS_INFEASIBLE,
+    DAS_OPTIMAL,
+    dual_active_set,
 )
 from cordriver.planning._numba.ipm import (  # noqa: F401
     CENTRING,

@@ -17,10 +17,10 @@ NUM_F = 15
 
 
 # indices into the int parameter vector
-I_N, I_RATE_FIRST, I_YAW_MODE, I_MAX_ITER, I_NOMINAL, I_SQP, I_REFINE = range(7)
+I_N, I_RATE_FIRST, I_YAW_MODE, I_MAX_ITER, I_NOMINAL, I_SQP, I_REFINE, I_AS_STEPS = range(8)
 
 
-NUM_I = 7
+NUM_I = 8
 
 
 NOMINAL_CONSTANT = 0

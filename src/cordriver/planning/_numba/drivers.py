@@ -19,6 +19,7 @@ from cordriver.planning._numba.assembly import (
     F_RW0,
     F_TOL,
     F_TW0,
+    I_AS_STEPS,
     I_MAX_ITER,
     I_N,
     I_NOMINAL,
@@ -35,7 +36,16 @@ from cordriver.planning._numba.assembly import (
     reference_nominal_sample,
     rollout_sample,
 )
-from cordriver.planning._numba.ipm import IPM_CONVERGED, IPM_LOOSE, factor_p, ipm_solve
+from cordriver.planning._numba.dual import DAS_DEGENERATE, DAS_INFEASIBLE, DAS_OPTIMAL, dual_active_set
+from cordriver.planning._numba.ipm import (
+    IPM_CONVERGED,
+    IPM_INFEASIBLE,
+    IPM_LOOSE,
+    P_POLISH_ROUNDS,
+    factor_p,
+    ipm_solve,
+    polish,
+)
 from cordriver.planning._numba.kkt import kkt_backward
 from cordriver.planning._numba.linalg import RowOps, _dense_ops, _row_ranges
 from cordriver.planning.status import Status
@@ -152,10 +162,52 @@ def forward_sample(
         )
         _row_ranges(G, lo, hi)
         lp_ok = factor_p(P, Lp)
-        st, it = ipm_solve(
-            P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
-        )
-        iters += it
+        st = -1
+        if lp_ok and ipar[I_AS_STEPS] > 0:
+            # fast path: the dual active-set method; it reports failure rather than a doubtful
+            # answer, and the interior point below then solves the QP from scratch
+            das, it = dual_active_set(P, q, ops, h, zb, Lp, ipar[I_AS_STEPS], U, s, lam)
+            if das == DAS_OPTIMAL or das == DAS_DEGENERATE:
+                sig[:] = 0.0
+                lsig[:] = 0.0
+                if das == DAS_DEGENERATE:
+                    # rows at zero slack beyond the independent active set: the polish picks the
+                    # active set and its minimum-norm multipliers, as after the interior point
+                    ok, _cert = polish(
+                        P, q, G, h, lo, hi, soft, False, rho, mus, U, s, lam, sig, lsig, Lp, lp_ok,
+                        int(ipm_par[P_POLISH_ROUNDS]), True,
+                    )  # fmt: skip
+                    if ok:
+                        das = DAS_OPTIMAL
+                if das == DAS_OPTIMAL:
+                    st = IPM_CONVERGED
+                    iters += it
+            elif das == DAS_INFEASIBLE:
+                st = IPM_INFEASIBLE
+                iters += it
+        if st < 0:
+            st, it = ipm_solve(
+                P,
+                q,
+                ops,
+                h,
+                soft,
+                zb,
+                False,
+                rho,
+                mus,
+                tol,
+                max_iter,
+                U,
+                s,
+                lam,
+                sig,
+                lsig,
+                Lp,
+                lp_ok,
+                ipm_par,
+            )
+            iters += it
         used_soft = False
         if st == IPM_CONVERGED:
             status = ST_SOLVED

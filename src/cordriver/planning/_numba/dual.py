@@ -1,0 +1,424 @@
+"""Dual active-set method (Goldfarb-Idnani) for the hard QP of the compiled backend.
+
+For the corridor QP (24 variables, strictly convex, a few to a few dozen active rows) a dual
+active-set method reaches the exact optimum in about as many steps as there are active rows,
+each step ``O(n^2)``: start at the unconstrained minimum, add the most violated row, and keep
+the point optimal for the rows added so far (dropping a row whose multiplier would turn
+negative). The factorization is ``J' N_A = [R; 0]`` with ``J = L^-T Q`` (``P = L L'``,
+``N_A = -G_A'``), updated by Givens rotations (Goldfarb and Idnani, Math. Programming 27,
+1983). Rows are never added while linearly dependent on the active ones, so the active set
+is independent and the multipliers are unique.
+
+The row to add is the most violated one in the metric of ``P^-1`` (violation over
+``|L^-1 G_i'|``): on the corridor QP that halves the steps on feasible instances against the
+Euclidean scaling and cuts them 4x on infeasible ones.
+
+The result is accepted only when it verifies (finite, feasible to ``1e-10 (1 + |h|_inf)``,
+stationarity residual at rounding level); an infeasibility verdict only with the same
+certificate the interior point uses. Anything else reports failure and the caller runs the
+interior point (``ipm``), so this is a fast path, never a change of the answer. At a
+degenerate optimum (more rows at zero slack than the independent active set) the caller's
+active-set polish settles the active set as it does after the interior point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from cordriver.planning._numba.linalg import FM, _ops_gemv, _ops_gemv_t
+
+DAS_OPTIMAL = 0
+
+
+DAS_INFEASIBLE = 1
+
+
+DAS_FAILED = 2
+
+
+DAS_DEGENERATE = 3  # optimal, but rows outside the active set are active as well (see _accept)
+
+
+DEPENDENT_TOL = 1e-24  # |d2|^2 <= this * |d|^2: the new row depends on the active rows
+
+
+FEAS_TOL = 1e-11  # rows count as violated above this * (1 + |h|_inf)
+
+
+ACCEPT_FEAS_TOL = 1e-10  # a result is accepted up to this violation * (1 + |h|_inf)
+
+
+STATIONARITY_TOL = 1e-9  # ... and this stationarity residual, relative to the gradient's size
+
+
+REFINE_STEPS = 2  # Newton refinement steps of the final (equality-constrained) KKT system
+
+
+ACTIVE_TOL = 1e-9  # a row outside the active set with slack below this * (1 + |h|_inf) is active too
+
+
+@njit(cache=True, fastmath=FM)
+def _rotate_rows(JT, i, j, c, s):
+    """``JT[i], JT[j] = c JT[i] + s JT[j], -s JT[i] + c JT[j]`` (columns ``i, j`` of ``J``)."""
+    for a in range(JT.shape[1]):
+        x = JT[i, a]
+        y = JT[j, a]
+        JT[i, a] = c * x + s * y
+        JT[j, a] = -s * x + c * y
+
+
+@njit(cache=True, fastmath=FM)
+def _drop(k, nact, act, inA, u, R, JT):
+    """Remove the ``k``-th active row: shift ``act``, ``u`` (which holds ``nact + 1`` entries,
+    the last one the row being added), delete column ``k`` of ``R`` and restore its triangle
+    by rotations that also turn the columns of ``J`` (rows of ``JT``). Returns the new count."""
+    inA[act[k]] = False
+    for j in range(k, nact - 1):
+        act[j] = act[j + 1]
+    for j in range(k, nact):
+        u[j] = u[j + 1]
+    for col in range(k, nact - 1):
+        for row in range(col + 2):
+            R[row, col] = R[row, col + 1]
+    for j in range(k, nact - 1):
+        a = R[j, j]
+        b = R[j + 1, j]
+        hyp = np.hypot(a, b)
+        if hyp == 0.0:
+            continue
+        c = a / hyp
+        s = b / hyp
+        for col in range(j, nact - 1):
+            x = R[j, col]
+            y = R[j + 1, col]
+            R[j, col] = c * x + s * y
+            R[j + 1, col] = -s * x + c * y
+        R[j + 1, j] = 0.0
+        _rotate_rows(JT, j, j + 1, c, s)
+    for row in range(nact):
+        R[row, nact - 1] = 0.0
+    return nact - 1
+
+
+@njit(cache=True, fastmath=FM)
+def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
+    """Solve ``min 1/2 z'Pz + q'z s.t. Gz <= h`` (``ops``: the rows, see ``RowOps``) by the dual
+    active-set method; ``Lp``: the lower Cholesky factor of ``P`` (``P`` positive definite).
+
+    Returns:
+        ``(status, steps)`` with status ``DAS_*``. On ``DAS_OPTIMAL`` ``z`` is the solution and
+        ``s, lam`` the slacks and multipliers in the interior point's convention for the
+        backward (active rows ``s = 0, lam = multiplier``; inactive ``s = h - Gz > 0``,
+        ``lam = 0``); otherwise ``z, s, lam`` are undefined.
+    """
+    G, lo, hi = ops.G, ops.lo, ops.hi
+    n = P.shape[0]
+    m = G.shape[0]
+    nbas = 1
+    for g in range(ops.gk.shape[0]):
+        nbas += ops.gk[g]
+    bs = np.empty(nbas)
+    hn = 0.0
+    for i in range(m):
+        hn = max(hn, abs(h[i]))
+    ftol = FEAS_TOL * (1.0 + hn)
+    # JT = J' = L^-1 (lower triangular; row j of JT is column j of J)
+    JT = np.zeros((n, n))
+    for i in range(n):
+        JT[i, i] = 1.0
+        for k in range(i):
+            lik = Lp[i, k]
+            for a in range(k + 1):
+                JT[i, a] -= lik * JT[k, a]
+        inv = 1.0 / Lp[i, i]
+        for a in range(i + 1):
+            JT[i, a] *= inv
+    # P^-1 = JT' JT (lower triangle), the unconstrained minimum z = -P^-1 q, and the rows'
+    # P^-1 norms |L^-1 G_i'| that scale the choice of the row to add
+    Pinv = np.zeros((n, n))
+    for j in range(n):
+        for a in range(j + 1):
+            ja = JT[j, a]
+            for b in range(a + 1):
+                Pinv[a, b] += ja * JT[j, b]
+    for a in range(n):
+        for b in range(a):
+            Pinv[b, a] = Pinv[a, b]
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += Pinv[a, b] * q[b]
+        z[a] = -acc
+    ginv = _row_scales(ops, Pinv)
+    d = np.empty(n)
+    R = np.zeros((n, n))
+    act = np.empty(n, np.int64)
+    inA = np.zeros(m, np.bool_)
+    u = np.zeros(n + 1)
+    r = np.empty(n)
+    zd = np.empty(n)
+    Gz = np.empty(m)
+    nact = 0
+    steps = 0
+    while True:
+        _ops_gemv(ops, z, bs, Gz)
+        p = -1
+        worst = 0.0
+        for i in range(m):
+            v = Gz[i] - h[i]
+            if not np.isfinite(v):
+                return DAS_FAILED, steps
+            if v > ftol and not inA[i]:
+                sc = v * ginv[i]
+                if sc > worst:
+                    worst = sc
+                    p = i
+        if p < 0:
+            break
+        sp = h[p] - Gz[p]  # slack of the row being added (negative)
+        u[nact] = 0.0
+        while True:
+            steps += 1
+            if steps > max_steps:
+                return DAS_FAILED, steps
+            # d = J' n_p with n_p = -G_p
+            dn = 0.0
+            for j in range(n):
+                acc = 0.0
+                for a in range(lo[p], hi[p]):
+                    acc -= JT[j, a] * G[p, a]
+                d[j] = acc
+                dn += acc * acc
+            d2 = 0.0
+            for j in range(nact, n):
+                d2 += d[j] * d[j]
+            # dual direction r = R^-1 d[:nact]
+            for i in range(nact - 1, -1, -1):
+                acc = d[i]
+                for k in range(i + 1, nact):
+                    acc -= R[i, k] * r[k]
+                r[i] = acc / R[i, i]
+            t1 = np.inf
+            kdrop = -1
+            for j in range(nact):
+                if r[j] > 0.0:
+                    tj = max(u[j], 0.0) / r[j]
+                    if tj < t1:
+                        t1 = tj
+                        kdrop = j
+            if d2 <= DEPENDENT_TOL * dn:
+                if kdrop < 0:
+                    # n_p = N_A r with r <= 0: l = (1 on p, -r on A) >= 0 and G'l = 0
+                    return _certify_infeasible(ops, h, zb, p, act, r, nact, hn, bs, d), steps
+                for j in range(nact):
+                    u[j] -= t1 * r[j]
+                u[nact] += t1
+                nact = _drop(kdrop, nact, act, inA, u, R, JT)
+                continue
+            # primal direction zd = J[:, nact:] d[nact:], full step length t2
+            for a in range(n):
+                zd[a] = 0.0
+            for j in range(nact, n):
+                dj = d[j]
+                for a in range(n):
+                    zd[a] += dj * JT[j, a]
+            t2 = -sp / d2
+            t = min(t1, t2)
+            for a in range(n):
+                z[a] += t * zd[a]
+            for j in range(nact):
+                u[j] -= t * r[j]
+            u[nact] += t
+            if t2 <= t1:
+                # add p: rotate d[nact + 1:] into d[nact], then R gains the column d[:nact + 1]
+                for j in range(n - 1, nact, -1):
+                    a = d[j - 1]
+                    b = d[j]
+                    if b == 0.0:
+                        continue
+                    hyp = np.hypot(a, b)
+                    c = a / hyp
+                    sn = b / hyp
+                    d[j - 1] = hyp
+                    d[j] = 0.0
+                    _rotate_rows(JT, j - 1, j, c, sn)
+                for i in range(nact + 1):
+                    R[i, nact] = d[i]
+                act[nact] = p
+                inA[p] = True
+                nact += 1
+                break
+            nact = _drop(kdrop, nact, act, inA, u, R, JT)
+            acc = h[p]
+            for a in range(lo[p], hi[p]):
+                acc -= G[p, a] * z[a]
+            sp = acc
+    for _r in range(REFINE_STEPS):
+        _refine(P, q, ops, h, JT, R, act, u, nact, z, bs, Gz, d, r)
+    return _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs), steps
+
+
+@njit(cache=True, fastmath=FM)
+def _refine(P, q, ops, h, JT, R, act, u, nact, z, bs, Gz, y, w):
+    """One Newton step on the KKT system of the final active set, ``P dz + G_A' du = -r_d``,
+    ``G_A dz = -r_p``, solved with the method's own factors (``dz = J y``:
+    ``R' y_1 = r_p``, ``y_2 = -(J' r_d)_2``, ``du = R^-1 (y_1 + (J' r_d)_1)``). The updates of
+    the iteration accumulate rounding; this brings ``z`` back to the accuracy of a direct
+    solve. ``y, w``: scratch of size ``n``."""
+    n = P.shape[0]
+    m = h.shape[0]
+    lamv = np.zeros(m)
+    for j in range(nact):
+        lamv[act[j]] = u[j]
+    rd = np.empty(n)
+    _ops_gemv_t(ops, lamv, bs, rd)
+    for a in range(n):
+        acc = rd[a] + q[a]
+        for b in range(n):
+            acc += P[a, b] * z[b]
+        rd[a] = acc
+    _ops_gemv(ops, z, bs, Gz)
+    # w = J' r_d
+    for j in range(n):
+        acc = 0.0
+        for a in range(n):
+            acc += JT[j, a] * rd[a]
+        w[j] = acc
+    # R' y1 = r_p = G_A z - h_A (R' lower triangular; N' = -G_A)
+    for i in range(nact):
+        acc = Gz[act[i]] - h[act[i]]
+        for k in range(i):
+            acc -= R[k, i] * y[k]
+        y[i] = acc / R[i, i]
+    for j in range(nact, n):
+        y[j] = -w[j]
+    # du = R^-1 (y1 + w1), written into w[:nact]
+    for i in range(nact - 1, -1, -1):
+        acc = y[i] + w[i]
+        for k in range(i + 1, nact):
+            acc -= R[i, k] * w[k]
+        w[i] = acc / R[i, i]
+    for j in range(nact):
+        u[j] += w[j]
+    for j in range(n):
+        yj = y[j]
+        for a in range(n):
+            z[a] += yj * JT[j, a]
+
+
+@njit(cache=True, fastmath=FM)
+def _row_scales(ops, Pinv):
+    """``1 / |L^-1 G_i'|`` per row (0 for a zero row): ``G_i P^-1 G_i'`` from ``P^-1`` over the
+    row's nonzero range for dense rows, and through the group's ``k x k`` matrix
+    ``S_g P^-1 S_g'`` for grouped rows."""
+    G, lo, hi, Su, grp, coef = ops.G, ops.lo, ops.hi, ops.Su, ops.grp, ops.coef
+    n = Pinv.shape[0]
+    m = G.shape[0]
+    ng = ops.gt.shape[0]
+    Mg = np.zeros((ng, 3, 3))
+    V = np.empty(n)
+    for g in range(ng):
+        t, c0, kg = ops.gt[g], ops.gc[g], ops.gk[g]
+        span = min(2 * t, n)
+        for k1 in range(kg):
+            for a in range(n):
+                V[a] = 0.0
+            for b in range(span):
+                sb = Su[t, c0 + k1, b]
+                for a in range(n):
+                    V[a] += sb * Pinv[b, a]
+            for k2 in range(k1 + 1):
+                acc = 0.0
+                for a in range(span):
+                    acc += V[a] * Su[t, c0 + k2, a]
+                Mg[g, k1, k2] = acc
+                Mg[g, k2, k1] = acc
+    out = np.empty(m)
+    for i in range(m):
+        g = grp[i]
+        acc = 0.0
+        if g < 0:
+            for a in range(lo[i], hi[i]):
+                ga = G[i, a]
+                for b in range(lo[i], hi[i]):
+                    acc += ga * Pinv[a, b] * G[i, b]
+        else:
+            kg = ops.gk[g]
+            for k1 in range(kg):
+                for k2 in range(kg):
+                    acc += coef[i, k1] * Mg[g, k1, k2] * coef[i, k2]
+        out[i] = 1.0 / np.sqrt(acc) if acc > 0.0 else 0.0
+    return out
+
+
+@njit(cache=True, fastmath=FM)
+def _certify_infeasible(ops, h, zb, p, act, r, nact, hn, bs, lvec):
+    """``DAS_INFEASIBLE`` when ``l`` (1 on row ``p``, ``-r`` on the active rows) proves
+    ``Gz <= h`` empty on the control box ``|z| <= zb`` (``h'l + sum_j |G'l|_j zb_j < 0``, the
+    interior point's test), else ``DAS_FAILED``."""
+    m = h.shape[0]
+    n = zb.shape[0]
+    lrow = np.zeros(m)
+    lrow[p] = 1.0
+    for j in range(nact):
+        lrow[act[j]] = max(-r[j], 0.0)
+    hl = 0.0
+    lsum = 0.0
+    for i in range(m):
+        hl += h[i] * lrow[i]
+        lsum += lrow[i]
+    _ops_gemv_t(ops, lrow, bs, lvec)
+    cert = hl
+    for a in range(n):
+        cert += abs(lvec[a]) * zb[a]
+    if cert < -1e-9 * lsum * (1.0 + hn):
+        return DAS_INFEASIBLE
+    return DAS_FAILED
+
+
+@njit(cache=True, fastmath=FM)
+def _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs):
+    """Verify the final point (feasible, multipliers >= 0, stationarity) and write ``s, lam``.
+
+    ``DAS_DEGENERATE`` when rows outside the active set have zero slack as well (rows that
+    depend on the active ones at a degenerate vertex, or weakly active ones): they get
+    ``s = 0, lam = 0`` so that the caller's active-set polish, which classifies them active,
+    decides the active set and its minimum-norm multipliers as on the interior-point path."""
+    n = P.shape[0]
+    m = h.shape[0]
+    for i in range(m):
+        lam[i] = 0.0
+    for j in range(nact):
+        lam[act[j]] = max(u[j], 0.0)
+    _ops_gemv(ops, z, bs, Gz)
+    ptol = ACCEPT_FEAS_TOL * (1.0 + hn)
+    for i in range(m):
+        v = Gz[i] - h[i]
+        if not (v <= ptol):
+            return DAS_FAILED
+    grad = np.empty(n)
+    _ops_gemv_t(ops, lam, bs, grad)
+    res = 0.0
+    scale = 0.0
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += P[a, b] * z[b]
+        scale = max(scale, abs(acc), abs(q[a]), abs(grad[a]))
+        res = max(res, abs(acc + q[a] + grad[a]))
+    if not (res <= STATIONARITY_TOL * (1.0 + scale)):
+        return DAS_FAILED
+    atol = ACTIVE_TOL * (1.0 + hn)
+    status = DAS_OPTIMAL
+    for i in range(m):
+        if inA[i]:
+            s[i] = 0.0
+        else:
+            sl = h[i] - Gz[i]
+            if sl <= atol:
+                s[i] = 0.0
+                status = DAS_DEGENERATE
+            else:
+                s[i] = sl
+    return status
