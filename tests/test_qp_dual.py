@@ -28,7 +28,9 @@ def _solve_dense(P, q, G, h, zb, max_steps=400):
     Lp = np.empty((n, n))
     assert nb.factor_p(np.ascontiguousarray(P), Lp)
     z, s, lam = np.zeros(n), np.empty(m), np.empty(m)
-    status, steps = nb.dual_active_set(np.ascontiguousarray(P), q.copy(), ops, h.copy(), zb, Lp, max_steps, z, s, lam)
+    status, steps = nb.dual_active_set(
+        np.ascontiguousarray(P), q.copy(), ops, h.copy(), zb, Lp, max_steps, z, s, lam
+    )
     return status, steps, z, s, lam
 
 

@@ -52,7 +52,7 @@ ACCEPT_FEAS_TOL = 1e-10  # a result is accepted up to this violation * (1 + |h|_
 STATIONARITY_TOL = 1e-9  # ... and this stationarity residual, relative to the gradient's size
 
 
-REFINE_STEPS = 2  # Newton refinement steps of the final (equality-constrained) KKT system
+REFINE_STEPS = 1  # Newton refinement steps of the final (equality-constrained) KKT system
 
 
 ACTIVE_TOL = 1e-9  # a row outside the active set with slack below this * (1 + |h|_inf) is active too
@@ -322,11 +322,11 @@ def _row_scales(ops, Pinv):
         t, c0, kg = ops.gt[g], ops.gc[g], ops.gk[g]
         span = min(2 * t, n)
         for k1 in range(kg):
-            for a in range(n):
+            for a in range(span):
                 V[a] = 0.0
             for b in range(span):
                 sb = Su[t, c0 + k1, b]
-                for a in range(n):
+                for a in range(span):
                     V[a] += sb * Pinv[b, a]
             for k2 in range(k1 + 1):
                 acc = 0.0
