@@ -289,7 +289,8 @@ class CorridorQPInfo:
 
     Attributes:
         status: int64 :class:`Status` codes.
-        iterations: interior-point iterations (hard + slack re-solve + SQP iterations).
+        iterations: dual active-set steps (numba, hard QP) plus interior-point iterations (its
+            fallback, the slack re-solve, the torch backend), summed over SQP iterations.
         objective: cost of the returned controls (tracking + control terms, no slack penalty).
         max_violation: ``max(G z - h, 0)`` of the linear model (the slack used, if any), metres / SI.
         model_deviation_m: largest position gap between the exact rollout of the controls and
