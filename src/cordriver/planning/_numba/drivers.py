@@ -61,6 +61,38 @@ ST_FAILED = int(Status.FAILED)
 
 
 @njit(cache=True)
+def _solve_hard(
+    P, q, ops, h, soft, zb, rho, mus, tol, max_iter, as_steps, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
+):
+    """The hard QP: the dual active-set method (``as_steps > 0`` and ``P`` factored), which
+    reports failure rather than a doubtful answer, else the interior point from scratch.
+
+    Returns:
+        ``(status, iterations)`` as :func:`ipm_solve` (``IPM_CONVERGED``, ``IPM_INFEASIBLE``, ...).
+    """
+    if lp_ok and as_steps > 0:
+        das, it = dual_active_set(P, q, ops, h, zb, Lp, as_steps, U, s, lam)
+        if das == DAS_INFEASIBLE:
+            return IPM_INFEASIBLE, it
+        if das == DAS_OPTIMAL or das == DAS_DEGENERATE:
+            sig[:] = 0.0
+            lsig[:] = 0.0
+            if das == DAS_OPTIMAL:
+                return IPM_CONVERGED, it
+            # rows at zero slack beyond the independent active set: the polish picks the active
+            # set and its minimum-norm multipliers, as after the interior point
+            ok, _cert = polish(
+                P, q, ops.G, h, ops.lo, ops.hi, soft, False, rho, mus, U, s, lam, sig, lsig, Lp, lp_ok,
+                int(ipm_par[P_POLISH_ROUNDS]), True,
+            )  # fmt: skip
+            if ok:
+                return IPM_CONVERGED, it
+    return ipm_solve(
+        P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
+    )
+
+
+@njit(cache=True)
 def forward_sample(
     x0,
     uprev,
@@ -162,106 +194,24 @@ def forward_sample(
         )
         _row_ranges(G, lo, hi)
         lp_ok = factor_p(P, Lp)
-        st = -1
-        if lp_ok and ipar[I_AS_STEPS] > 0:
-            # fast path: the dual active-set method; it reports failure rather than a doubtful
-            # answer, and the interior point below then solves the QP from scratch
-            das, it = dual_active_set(P, q, ops, h, zb, Lp, ipar[I_AS_STEPS], U, s, lam)
-            if das == DAS_OPTIMAL or das == DAS_DEGENERATE:
-                sig[:] = 0.0
-                lsig[:] = 0.0
-                if das == DAS_DEGENERATE:
-                    # rows at zero slack beyond the independent active set: the polish picks the
-                    # active set and its minimum-norm multipliers, as after the interior point
-                    ok, _cert = polish(
-                        P, q, G, h, lo, hi, soft, False, rho, mus, U, s, lam, sig, lsig, Lp, lp_ok,
-                        int(ipm_par[P_POLISH_ROUNDS]), True,
-                    )  # fmt: skip
-                    if ok:
-                        das = DAS_OPTIMAL
-                if das == DAS_OPTIMAL:
-                    st = IPM_CONVERGED
-                    iters += it
-            elif das == DAS_INFEASIBLE:
-                st = IPM_INFEASIBLE
-                iters += it
-        if st < 0:
-            st, it = ipm_solve(
-                P,
-                q,
-                ops,
-                h,
-                soft,
-                zb,
-                False,
-                rho,
-                mus,
-                tol,
-                max_iter,
-                U,
-                s,
-                lam,
-                sig,
-                lsig,
-                Lp,
-                lp_ok,
-                ipm_par,
-            )
-            iters += it
+        st, it = _solve_hard(
+            P, q, ops, h, soft, zb, rho, mus, tol, max_iter, ipar[I_AS_STEPS], U, s, lam, sig, lsig, Lp, lp_ok,
+            ipm_par,
+        )  # fmt: skip
+        iters += it
         used_soft = False
         if st == IPM_CONVERGED:
             status = ST_SOLVED
         else:
-            st, it = ipm_solve(
-                P,
-                q,
-                ops,
-                h,
-                soft,
-                zb,
-                True,
-                rho,
-                mus,
-                tol,
-                max_iter,
-                U,
-                s,
-                lam,
-                sig,
-                lsig,
-                Lp,
-                lp_ok,
-                ipm_par,
-                True,
-                1,
-            )
-            iters += it
-            if st != IPM_CONVERGED and st != IPM_LOOSE:
-                # rare stalls of the slack solve: retry from the other start
+            # the slack re-solve; its rare stalls are retried from the other start
+            for init_mode in (1, 0):
                 st, it = ipm_solve(
-                    P,
-                    q,
-                    ops,
-                    h,
-                    soft,
-                    zb,
-                    True,
-                    rho,
-                    mus,
-                    tol,
-                    max_iter,
-                    U,
-                    s,
-                    lam,
-                    sig,
-                    lsig,
-                    Lp,
-                    lp_ok,
-                    ipm_par,
-                    True,
-                    0,
-                )
+                    P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok,
+                    ipm_par, True, init_mode,
+                )  # fmt: skip
                 iters += it
+                if st == IPM_CONVERGED or st == IPM_LOOSE:
+                    break
             used_soft = True
             if st == IPM_CONVERGED or st == IPM_LOOSE:
                 status = ST_SLACK

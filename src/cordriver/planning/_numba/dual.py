@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from cordriver.planning._numba.linalg import FM, _ops_gemv, _ops_gemv_t
+from cordriver.planning._numba.ipm import certifies_infeasible
+from cordriver.planning._numba.linalg import FM, _basis_size, _ops_gemv, _ops_gemv_t
 
 DAS_OPTIMAL = 0
 
@@ -115,10 +116,7 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
     G, lo, hi = ops.G, ops.lo, ops.hi
     n = P.shape[0]
     m = G.shape[0]
-    nbas = 1
-    for g in range(ops.gk.shape[0]):
-        nbas += ops.gk[g]
-    bs = np.empty(nbas)
+    bs = np.empty(_basis_size(ops))
     hn = 0.0
     for i in range(m):
         hn = max(hn, abs(h[i]))
@@ -210,7 +208,13 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
             if d2 <= DEPENDENT_TOL * dn:
                 if kdrop < 0:
                     # n_p = N_A r with r <= 0: l = (1 on p, -r on A) >= 0 and G'l = 0
-                    return _certify_infeasible(ops, h, zb, p, act, r, nact, hn, bs, d), steps
+                    lrow = np.zeros(m)
+                    lrow[p] = 1.0
+                    for j in range(nact):
+                        lrow[act[j]] = max(-r[j], 0.0)
+                    if certifies_infeasible(ops, h, zb, lrow, hn, bs, d):
+                        return DAS_INFEASIBLE, steps
+                    return DAS_FAILED, steps
                 for j in range(nact):
                     u[j] -= t1 * r[j]
                 u[nact] += t1
@@ -350,31 +354,6 @@ def _row_scales(ops, Pinv):
                     acc += coef[i, k1] * Mg[g, k1, k2] * coef[i, k2]
         out[i] = 1.0 / np.sqrt(acc) if acc > 0.0 else 0.0
     return out
-
-
-@njit(cache=True, fastmath=FM)
-def _certify_infeasible(ops, h, zb, p, act, r, nact, hn, bs, lvec):
-    """``DAS_INFEASIBLE`` when ``l`` (1 on row ``p``, ``-r`` on the active rows) proves
-    ``Gz <= h`` empty on the control box ``|z| <= zb`` (``h'l + sum_j |G'l|_j zb_j < 0``, the
-    interior point's test), else ``DAS_FAILED``."""
-    m = h.shape[0]
-    n = zb.shape[0]
-    lrow = np.zeros(m)
-    lrow[p] = 1.0
-    for j in range(nact):
-        lrow[act[j]] = max(-r[j], 0.0)
-    hl = 0.0
-    lsum = 0.0
-    for i in range(m):
-        hl += h[i] * lrow[i]
-        lsum += lrow[i]
-    _ops_gemv_t(ops, lrow, bs, lvec)
-    cert = hl
-    for a in range(n):
-        cert += abs(lvec[a]) * zb[a]
-    if cert < -1e-9 * lsum * (1.0 + hn):
-        return DAS_INFEASIBLE
-    return DAS_FAILED
 
 
 @njit(cache=True, fastmath=FM)

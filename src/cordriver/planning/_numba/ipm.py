@@ -9,6 +9,7 @@ from numba import njit
 
 from cordriver.planning._numba.linalg import (
     FM,
+    _basis_size,
     _bwd_sub,
     _chol,
     _chol_solve,
@@ -177,6 +178,24 @@ def _newton(
         ds[i] = (-rc1[i] - s[i] * dlam[i]) * ilv[i]
 
 
+@njit(cache=True, fastmath=FM)
+def certifies_infeasible(ops, h, zb, l, hn, bs, work):
+    """True when the multipliers ``l >= 0`` prove ``Gz <= h`` empty on the control box
+    ``|z| <= zb``: ``h'l + sum_j |G'l|_j zb_j < -1e-9 sum(l) (1 + hn)`` (``l'Gz <= h'l`` would
+    have to hold for a feasible ``z``, whose left side is at least ``-sum_j |G'l|_j zb_j``).
+    ``bs``: basis scratch, ``work``: scratch of size ``n``."""
+    lsum = 0.0
+    hl = 0.0
+    for i in range(h.shape[0]):
+        lsum += l[i]
+        hl += h[i] * l[i]
+    _ops_gemv_t(ops, l, bs, work)
+    cert = hl
+    for a in range(zb.shape[0]):
+        cert += abs(work[a]) * zb[a]
+    return cert < -1e-9 * lsum * (1.0 + hn)
+
+
 @njit(cache=True)
 def _max_step(x, dx, mask, use_mask):
     alpha = 1.0e300
@@ -237,9 +256,7 @@ def _ipm_core(
     G, lo, hi = ops.G, ops.lo, ops.hi
     n = P.shape[0]
     m = G.shape[0]
-    nbas = 1
-    for g in range(ops.gk.shape[0]):
-        nbas += ops.gk[g]
+    nbas = _basis_size(ops)
     bs = np.empty(nbas)
     Wg = np.empty((nbas, 3))
     Vg = np.empty((3, n))
@@ -430,19 +447,8 @@ def _ipm_core(
                 typ_fail[:] = typ_now
         if it == max_iter or (best <= loose_tol and it - best_it >= stall_iters):
             break
-        if not use_soft and it >= 2:
-            # rz - Pz - q = G'lam ; certificate value with the box bound on z
-            lsum = 0.0
-            hl = 0.0
-            for i in range(m):
-                lsum += lam[i]
-                hl += h[i] * lam[i]
-            _ops_gemv_t(ops, lam, bs, rhs)
-            cert = hl
-            for a in range(n):
-                cert += abs(rhs[a]) * zb[a]
-            if cert < -1e-9 * lsum * (1.0 + hn):
-                return IPM_INFEASIBLE, it, best
+        if not use_soft and it >= 2 and certifies_infeasible(ops, h, zb, lam, hn, bs, rhs):
+            return IPM_INFEASIBLE, it, best
         mu = gap / (m + ms)
         for i in range(m):
             isv[i] = 1.0 / s[i]

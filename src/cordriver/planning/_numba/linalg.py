@@ -154,6 +154,15 @@ def _dense_ops(G, lo, hi):
     return RowOps(G, lo, hi, np.zeros((1, 4, n)), np.full(m, -1, np.int64), np.zeros((m, 3)), e, e, e, e)
 
 
+@njit(cache=True)
+def _basis_size(ops):
+    """Size of the basis scratch of :func:`_ops_gemv` / :func:`_ops_gemv_t` (at least 1)."""
+    nbas = 1
+    for g in range(ops.gk.shape[0]):
+        nbas += ops.gk[g]
+    return nbas
+
+
 @njit(cache=True, fastmath=FM)
 def _ops_gemv(ops, z, Bz, out):
     """``out = G z``; ``Bz`` is scratch of the basis size."""
