@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import os
+import platform
 import sys
 import time
 import warnings
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
-from cordriver.testing.qp import polished_reference, realistic_instances
+from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 
 BATCHES = (1, 8, 64, 512)
 
@@ -67,16 +68,27 @@ def _rel_err(z, ref):
 def build_instances(num: int, seed: int):
     """``num`` realistic instances whose hard QP Clarabel solves, with polished references."""
     layer = CorridorQP(OFFICIAL)
-    pool = realistic_instances(int(num * 1.3) + 8, OFFICIAL, seed=seed)
-    qp = layer.export_qp(*pool.args(), u_prev=pool.u_prev)
-    keep, refs = [], []
-    for b in range(pool.num_samples):
-        verdict, z, _ = polished_reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
-        if verdict == "solved":
-            keep.append(b)
-            refs.append(z)
+    # draws of seed, seed + 1, ... until ``num`` are feasible; the first draw is the one the
+    # earlier versions of this bench used, so the first instances (B = 1, 8) stay the same
+    draws, keep, refs = [], [], []
+    offset = 0
+    for extra in range(20):
+        draw = realistic_instances(int(num * 1.3) + 8, OFFICIAL, seed=seed + extra)
+        draws.append(draw)
+        qp = layer.export_qp(*draw.args(), u_prev=draw.u_prev)
+        for b in range(draw.num_samples):
+            verdict, z, _ = polished_reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
+            if verdict == "solved":
+                keep.append(offset + b)
+                refs.append(z)
+            if len(keep) == num:
+                break
+        offset += draw.num_samples
         if len(keep) == num:
             break
+    if len(keep) < num:
+        raise RuntimeError(f"only {len(keep)} of {offset} instances feasible, {num} needed")
+    pool = Instances(*(torch.cat(ts) for ts in zip(*(d.args() + (d.u_prev,) for d in draws), strict=True)))
     idx = torch.tensor(keep)
     inst = pool[idx]
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
@@ -105,6 +117,43 @@ def method_ours(backend):
             (out.trajectory.sum() + out.controls.square().sum()).backward()
             holder["z"] = out.controls.detach().reshape(B, -1).double().numpy()
             holder["ok"] = (out.info.status == Status.SOLVED).numpy()
+
+        return run, holder
+
+    return make
+
+
+class _DoNothing(torch.autograd.Function):
+    """The layer's inputs and output shapes, no work: what PyTorch alone costs in this loop."""
+
+    @staticmethod
+    def forward(ctx, x0, u_prev, ref, corr, log_q, log_r):
+        B, K = ref.shape[:2]
+        N = OFFICIAL.num_steps
+        return x0.new_zeros(B, K, 2), x0.new_zeros(B, N, 2), x0.new_zeros(B, N, 4)
+
+    @staticmethod
+    def backward(ctx, g_traj, g_controls, g_states):
+        B, K = g_traj.shape[:2]
+        z = g_traj.new_zeros
+        return None, None, z(B, K, 2), z(B, len(OFFICIAL.corridor_steps), 5), z(4).double(), z(2).double()
+
+
+def method_floor():
+    layer = CorridorQP(OFFICIAL)
+
+    def make(inst, qp, B, dtype):
+        sub = inst[:B].to(dtype)
+        holder = {}
+
+        def run():
+            ref = sub.reference.clone().requires_grad_(True)
+            corr = sub.corridor.clone().requires_grad_(True)
+            layer.zero_grad()
+            traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
+            (traj.sum() + controls.square().sum()).backward()
+            holder["z"] = controls.detach().reshape(B, -1).double().numpy()
+            holder["ok"] = np.ones(B, dtype=bool)
 
         return run, holder
 
@@ -198,6 +247,12 @@ METHODS = [
         lambda: method_ours("torch"),
         "whole layer, backward to inputs",
     ),
+    (
+        "floor",
+        "floor: this loop, a do-nothing autograd function",
+        method_floor,
+        "what PyTorch alone costs in the loop (no solve); not a QP method",
+    ),
     ("qpth", "qpth PDIPM batched", lambda: method_qpth("pdipm"), "given P, q, G, h"),
     (
         "official",
@@ -208,6 +263,19 @@ METHODS = [
     ("cvxpylayers", "cvxpylayers (Clarabel)", method_cvxpylayers, "given sqrt(P), q, G, h"),
     ("proxsuite", "proxsuite QPLayer", method_proxsuite, "given P, q, G, h"),
 ]
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere): timings
+    differ by 3-4x between the machines this project runs on."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 def _header(args) -> str:
@@ -228,7 +296,7 @@ def _header(args) -> str:
     )
     return (
         f"# corridor QP benchmark: official size (24 vars, 192 rows); {versions}\n"
-        f"# {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
+        f"# {os.cpu_count()} CPUs ({_cpu_model()}), torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
         f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min); "
         f"{args.repeats} rounds per cell: median (min-max over the rounds)"
     )
@@ -312,7 +380,7 @@ def main(argv=None) -> int:
             row["times"].setdefault(B, []).append(t)
             row["cpu"].setdefault(B, []).append(tc)
             last_per_sample[(name, dtype)] = t / B
-            if rnd == 0:
+            if rnd == 0 and key != "floor":
                 ref = refs32 if (dtype == torch.float32 and key in ("ours", "ours-torch")) else refs
                 row["errs"].append(_rel_err(holder["z"], ref[:B]))
                 bad = int((~holder["ok"]).sum())
@@ -329,11 +397,11 @@ def main(argv=None) -> int:
     print("| --- | --- | " + " | ".join("---" for _ in batches) + " | --- | --- | --- |")
     for (name, dtype), row in rows.items():
         errs = np.concatenate(row["errs"]) if row["errs"] else np.zeros(0)
-        worst = float(errs.max()) if errs.size else float("nan")
-        n_over = int((errs > (1e-5 if dtype == torch.float32 else 1e-6)).sum())
+        worst = f"{errs.max():.1e}" if errs.size else "-"
+        n_over = int((errs > (1e-5 if dtype == torch.float32 else 1e-6)).sum()) if errs.size else "-"
         cells_txt = " | ".join(_cell(row["times"].get(b, []), b) for b in batches)
         print(
-            f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} | {worst:.1e} | {n_over} | "
+            f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} | {worst} | {n_over} | "
             f"{'; '.join(row['notes'])} |"
         )
     print()

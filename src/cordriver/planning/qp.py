@@ -482,7 +482,14 @@ class _NumbaCorridorQP(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, res):
         ctx.layer, ctx.res = layer, res
-        ctx.dtypes = tuple(None if t is None else t.dtype for t in (x0, uprev, ref, corr, qw, rw))
+        ctx.dtypes = (
+            x0.dtype,
+            None if uprev is None else uprev.dtype,
+            ref.dtype,
+            corr.dtype,
+            qw.dtype,
+            rw.dtype,
+        )
         dt = x0.dtype
         return tuple(_out_tensor(a, dt) for a in (res.trajectory, res.controls, res.states))
 
@@ -740,13 +747,12 @@ class CorridorQP(nn.Module):
         """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
         tensors keep their storage; optimizer steps update them in place)."""
         lq, lr = self.log_q, self.log_r
-        key = (lq, lq.data_ptr(), lr, lr.data_ptr())
-        cached = self._log_weight_views
-        if cached and all(a is b for a, b in zip(cached[0], key, strict=True)):
-            return cached[1]
+        c = self._log_weight_views
+        if c and c[0] is lq and c[1] is lr and c[2] == lq.data_ptr() and c[3] == lr.data_ptr():
+            return c[4]
         arrays = (_np64(lq)[None], _np64(lr)[None])
         if lq.dtype == torch.float64 and lr.dtype == torch.float64:
-            self._log_weight_views = (key, arrays)
+            self._log_weight_views = (lq, lr, lq.data_ptr(), lr.data_ptr(), arrays)
         return arrays
 
     def _forward_fast(
