@@ -310,6 +310,32 @@ def _cell(times: list[float], B: int) -> str:
     return f"{np.median(t):.3f} ({t.min():.3f}-{t.max():.3f})"
 
 
+def _single_sample_spread(factories: dict, inst, qp, repeats: int) -> None:
+    """B = 1 on each instance in turn (float64): the table's B = 1 is the first instance only,
+    which is the hardest of the set (37 active-set steps; the median instance takes 7). Prints, per
+    method, the median over rounds (min-max) of the median, 90th percentile and maximum over
+    the instances of each instance's median time."""
+    print()
+    print(
+        f"B = 1 on each of the {inst.num_samples} instances, float64, ms: median over the {repeats} "
+        "rounds (min-max) of each round's statistic over the instances"
+    )
+    print("| method | median instance | 90th percentile | slowest | first (the table's B=1) |")
+    print("| --- | --- | --- | --- | --- |")
+    for key, make in factories.items():
+        stats = []
+        for _rnd in range(repeats):
+            per = []
+            for k in range(inst.num_samples):
+                run, _ = make(inst[k : k + 1], qp, 1, torch.float64)
+                per.append(_median_time(run, 0.01, min_reps=7)[0] * 1e3)
+            per = np.asarray(per)
+            stats.append((np.median(per), np.percentile(per, 90), per.max(), per[0]))
+        stats = np.asarray(stats)
+        cells = " | ".join(f"{np.median(c):.3f} ({c.min():.3f}-{c.max():.3f})" for c in stats.T)
+        print(f"| {key} | {cells} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small budget, B up to 64")
@@ -341,6 +367,7 @@ def main(argv=None) -> int:
     )
     # set up every (method, dtype, B) cell; the first round also measures the errors and skips slow cells
     cells = []  # [key, name, dtype, B, run, holder]
+    makers = {}  # key -> make
     rows = {}  # (name, dtype) -> dict
     for key, name, factory, note in METHODS:
         if key not in wanted:
@@ -350,6 +377,7 @@ def main(argv=None) -> int:
         except ImportError as exc:
             print(f"# skipped {name}: {exc.name or exc} not installed")
             continue
+        makers[key] = make
         for dtype in (torch.float64, torch.float32):
             row = rows[(name, dtype)] = {"times": {}, "cpu": {}, "errs": [], "notes": [note]}
             for B in batches:
@@ -359,6 +387,7 @@ def main(argv=None) -> int:
                     row["notes"].append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
                     continue
                 cells.append([key, name, dtype, B, run, holder])
+    factories = {key: make for key, make in makers.items() if key in ("ours", "floor")}
     skipped: set = set()
     for rnd in range(args.repeats):
         last_per_sample: dict = {}
@@ -411,6 +440,8 @@ def main(argv=None) -> int:
     for (name, dtype), row in rows.items():
         cells_txt = " | ".join(_cell(row["cpu"].get(b, []), b) for b in batches)
         print(f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} |")
+    if factories:
+        _single_sample_spread(factories, inst, qp, args.repeats)
     # ratios of medians against the official configuration, same process
     for dtype in (torch.float64, torch.float32):
         off = rows.get(("official: qpth CVXPY backend", dtype), {}).get("times", {})
