@@ -102,27 +102,6 @@ def build_instances(num: int, seed: int):
 # ----------------------------------------------------------------------------------------------
 # methods: each returns (callable running fwd + bwd on the first B instances, solution getter)
 # ----------------------------------------------------------------------------------------------
-def method_ours(backend):
-    layer = CorridorQP(OFFICIAL)
-
-    def make(inst, qp, B, dtype):
-        sub = inst[:B].to(dtype)
-        holder = {}
-
-        def run():
-            ref = sub.reference.clone().requires_grad_(True)
-            corr = sub.corridor.clone().requires_grad_(True)
-            layer.zero_grad()
-            out = layer(sub.x0, ref, corr, u_prev=sub.u_prev, backend=backend)
-            (out.trajectory.sum() + out.controls.square().sum()).backward()
-            holder["z"] = out.controls.detach().reshape(B, -1).double().numpy()
-            holder["ok"] = (out.info.status == Status.SOLVED).numpy()
-
-        return run, holder
-
-    return make
-
-
 class _DoNothing(torch.autograd.Function):
     """The layer's inputs and output shapes, no work: what PyTorch alone costs in this loop."""
 
@@ -139,7 +118,9 @@ class _DoNothing(torch.autograd.Function):
         return None, None, z(B, K, 2), z(B, len(OFFICIAL.corridor_steps), 5), z(4).double(), z(2).double()
 
 
-def method_floor():
+def method_ours(backend: str | None):
+    """The layer with ``backend`` ("numba" / "torch"); None: the floor, the same loop around
+    :class:`_DoNothing`."""
     layer = CorridorQP(OFFICIAL)
 
     def make(inst, qp, B, dtype):
@@ -150,10 +131,16 @@ def method_floor():
             ref = sub.reference.clone().requires_grad_(True)
             corr = sub.corridor.clone().requires_grad_(True)
             layer.zero_grad()
-            traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
+            if backend is None:
+                traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
+                ok = np.ones(B, dtype=bool)
+            else:
+                out = layer(sub.x0, ref, corr, u_prev=sub.u_prev, backend=backend)
+                traj, controls = out.trajectory, out.controls
+                ok = (out.info.status == Status.SOLVED).numpy()
             (traj.sum() + controls.square().sum()).backward()
             holder["z"] = controls.detach().reshape(B, -1).double().numpy()
-            holder["ok"] = np.ones(B, dtype=bool)
+            holder["ok"] = ok
 
         return run, holder
 
@@ -250,7 +237,7 @@ METHODS = [
     (
         "floor",
         "floor: this loop, a do-nothing autograd function",
-        method_floor,
+        lambda: method_ours(None),
         "what PyTorch alone costs in the loop (no solve); not a QP method",
     ),
     ("qpth", "qpth PDIPM batched", lambda: method_qpth("pdipm"), "given P, q, G, h"),
