@@ -254,7 +254,7 @@ METHODS = [
 
 def _cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``; ``platform.processor()`` elsewhere): timings
-    differ by 3-4x between the machines this project runs on."""
+    differ by 2x and more between the CPUs this project has run on."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:

@@ -349,7 +349,7 @@ def test_stage1_losses_per_preset(batch):
         + m2["agent"]
         + m2["area"]
     )
-    assert float(m2["total"]) == pytest.approx(float(expected), rel=1e-6)
+    assert float(m2["total"].detach()) == pytest.approx(float(expected.detach()), rel=1e-6)
     no_corridor = dataclasses.replace(out, corridor=None)
     with pytest.raises(InputError, match="corridor head"):
         stage1_losses(no_corridor, batch, TRAIN_M2)
