@@ -168,7 +168,8 @@ def test_gradcheck(infeasible):
 def test_mu_to_zero_approaches_the_hard_qp():
     config = OFFICIAL
     inst = realistic_instances(16, config, seed=3)
-    hard = CorridorQP(config)(*inst.args(), u_prev=inst.u_prev)
+    with torch.no_grad():
+        hard = CorridorQP(config)(*inst.args(), u_prev=inst.u_prev)
     ok = hard.info.status == Status.SOLVED
     assert int(ok.sum()) >= 5
     errs = []
