@@ -36,6 +36,7 @@ from cordriver.planning import OFFICIAL, CorridorQP, Status
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 
 BATCHES = (1, 8, 64, 512)
+MAX_DRAWS = 20  # realistic draws tried before giving up on finding enough feasible instances
 
 
 def _version(name: str) -> str:
@@ -70,32 +71,29 @@ def build_instances(num: int, seed: int):
     layer = CorridorQP(OFFICIAL)
     # draws of seed, seed + 1, ... until ``num`` are feasible; the first draw is the one the
     # earlier versions of this bench used, so the first instances (B = 1, 8) stay the same
-    draws, keep, refs = [], [], []
-    offset = 0
-    for extra in range(20):
+    picked, refs = [], []
+    for extra in range(MAX_DRAWS):
         draw = realistic_instances(int(num * 1.3) + 8, OFFICIAL, seed=seed + extra)
-        draws.append(draw)
         qp = layer.export_qp(*draw.args(), u_prev=draw.u_prev)
+        idx = []
         for b in range(draw.num_samples):
+            if len(refs) == num:
+                break
             verdict, z, _ = polished_reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
             if verdict == "solved":
-                keep.append(offset + b)
+                idx.append(b)
                 refs.append(z)
-            if len(keep) == num:
-                break
-        offset += draw.num_samples
-        if len(keep) == num:
+        picked.append(draw[torch.tensor(idx, dtype=torch.long)])
+        if len(refs) == num:
             break
-    if len(keep) < num:
-        raise RuntimeError(f"only {len(keep)} of {offset} instances feasible, {num} needed")
-    pool = Instances(*(torch.cat(ts) for ts in zip(*(d.args() + (d.u_prev,) for d in draws), strict=True)))
-    idx = torch.tensor(keep)
-    inst = pool[idx]
+    else:
+        raise RuntimeError(f"only {len(refs)} feasible instances in {MAX_DRAWS} draws, {num} needed")
+    inst = Instances.cat(picked)
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     # float32 reference: the QP of the float32-rounded inputs, solved in float64
     i32 = inst.to(torch.float32)
     qp32 = layer.export_qp(*(t.double() for t in i32.args()), u_prev=i32.u_prev.double())
-    refs32 = [polished_reference(qp32.P[b], qp32.q[b], qp32.G[b], qp32.h[b])[1] for b in range(len(keep))]
+    refs32 = [polished_reference(qp32.P[b], qp32.q[b], qp32.G[b], qp32.h[b])[1] for b in range(num)]
     return inst, qp, refs, refs32
 
 
@@ -115,7 +113,15 @@ class _DoNothing(torch.autograd.Function):
     def backward(ctx, g_traj, g_controls, g_states):
         B, K = g_traj.shape[:2]
         z = g_traj.new_zeros
-        return None, None, z(B, K, 2), z(B, len(OFFICIAL.corridor_steps), 5), z(4).double(), z(2).double()
+        w = torch.zeros  # the log-weights are float64 parameters
+        return (
+            None,
+            None,
+            z(B, K, 2),
+            z(B, len(OFFICIAL.corridor_steps), 5),
+            w(4, dtype=torch.float64),
+            w(2, dtype=torch.float64),
+        )
 
 
 def method_ours(backend: str | None):
@@ -297,11 +303,11 @@ def _cell(times: list[float], B: int) -> str:
     return f"{np.median(t):.3f} ({t.min():.3f}-{t.max():.3f})"
 
 
-def _single_sample_spread(factories: dict, inst, qp, repeats: int) -> None:
+def _single_sample_spread(makers: dict, inst, qp, repeats: int) -> None:
     """B = 1 on each instance in turn (float64): the table's B = 1 is the first instance only,
-    which is the hardest of the set (37 active-set steps; the median instance takes 7). Prints, per
-    method, the median over rounds (min-max) of the median, 90th percentile and maximum over
-    the instances of each instance's median time."""
+    and one instance's active-set step count is not the set's (in the ``--quick`` set the first
+    is the hardest). Prints, per method, the median over rounds (min-max) of the median, 90th
+    percentile and maximum over the instances of each instance's median time."""
     print()
     print(
         f"B = 1 on each of the {inst.num_samples} instances, float64, ms: median over the {repeats} "
@@ -309,7 +315,7 @@ def _single_sample_spread(factories: dict, inst, qp, repeats: int) -> None:
     )
     print("| method | median instance | 90th percentile | slowest | first (the table's B=1) |")
     print("| --- | --- | --- | --- | --- |")
-    for key, make in factories.items():
+    for key, make in makers.items():
         stats = []
         for _rnd in range(repeats):
             per = []
@@ -354,7 +360,7 @@ def main(argv=None) -> int:
     )
     # set up every (method, dtype, B) cell; the first round also measures the errors and skips slow cells
     cells = []  # [key, name, dtype, B, run, holder]
-    makers = {}  # key -> make
+    single = {}  # key -> make, for the per-instance B = 1 pass (ours and the floor)
     rows = {}  # (name, dtype) -> dict
     for key, name, factory, note in METHODS:
         if key not in wanted:
@@ -364,7 +370,8 @@ def main(argv=None) -> int:
         except ImportError as exc:
             print(f"# skipped {name}: {exc.name or exc} not installed")
             continue
-        makers[key] = make
+        if key in ("ours", "floor"):
+            single[key] = make
         for dtype in (torch.float64, torch.float32):
             row = rows[(name, dtype)] = {"times": {}, "cpu": {}, "errs": [], "notes": [note]}
             for B in batches:
@@ -374,7 +381,6 @@ def main(argv=None) -> int:
                     row["notes"].append(f"B={B} error: {type(exc).__name__}: {str(exc)[:60]}")
                     continue
                 cells.append([key, name, dtype, B, run, holder])
-    factories = {key: make for key, make in makers.items() if key in ("ours", "floor")}
     skipped: set = set()
     for rnd in range(args.repeats):
         last_per_sample: dict = {}
@@ -427,8 +433,8 @@ def main(argv=None) -> int:
     for (name, dtype), row in rows.items():
         cells_txt = " | ".join(_cell(row["cpu"].get(b, []), b) for b in batches)
         print(f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} |")
-    if factories:
-        _single_sample_spread(factories, inst, qp, args.repeats)
+    if single:
+        _single_sample_spread(single, inst, qp, args.repeats)
     # ratios of medians against the official configuration, same process
     for dtype in (torch.float64, torch.float32):
         off = rows.get(("official: qpth CVXPY backend", dtype), {}).get("times", {})

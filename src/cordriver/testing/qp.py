@@ -46,6 +46,13 @@ class Instances:
     def __getitem__(self, idx) -> Instances:
         return Instances(self.x0[idx], self.reference[idx], self.corridor[idx], self.u_prev[idx])
 
+    @staticmethod
+    def cat(parts: list[Instances]) -> Instances:
+        """The batches of ``parts`` one after the other."""
+        return Instances(
+            *(torch.cat([getattr(p, k) for p in parts]) for k in ("x0", "reference", "corridor", "u_prev"))
+        )
+
     def args(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.x0, self.reference, self.corridor
 
