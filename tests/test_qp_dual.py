@@ -9,13 +9,13 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
 from cordriver.planning import _numba as nb
-from cordriver.testing.qp import feasibility_margin, polished_reference, realistic_instances
+from cordriver.testing.qp import feasibility_margin, polished_reference, random_instances, realistic_instances
 
 
 def _solve_dense(P, q, G, h, zb, max_steps=400):
@@ -60,6 +60,7 @@ def _random_qp(rng, n, m, feasible):
     m=st.integers(1, 40),
     feasible=st.booleans(),
 )
+@example(seed=437946, n=8, m=27, feasible=False)  # Clarabel stops "almost solved" on its margin LP at 1e-10
 def test_random_qps_match_clarabel(seed, n, m, feasible):
     rng = np.random.default_rng(seed)
     P, q, G, h, zb = _random_qp(rng, n, m, feasible)
@@ -141,3 +142,118 @@ def test_layer_equals_interior_point_only(config):
 def test_config_validation():
     with pytest.raises(InputError, match="active_set_max_steps"):
         CorridorQPConfig(active_set_max_steps=-1)
+
+
+# a random instance far outside its corridor, at rest, on which the slack re-solve's interior
+# point stalls above its loose tolerance from both starts (found by test_qp_fuzz)
+_STALL_SEED, _STALL_SAMPLE = 27896146 % 100000, 5
+
+
+def _stall_case():
+    inst = random_instances(6, OFFICIAL, seed=_STALL_SEED)[_STALL_SAMPLE : _STALL_SAMPLE + 1]
+    x0 = inst.x0.clone()
+    x0[:, 3] = 0.0
+    return x0, inst
+
+
+def _soft_reference(qp, b):
+    P, q, G, h = qp.soft_problem(b)
+    verdict, z_ref, _ = polished_reference(P, q, G, h)
+    assert verdict == "solved"
+    return z_ref
+
+
+def test_soft_active_set_matches_clarabel():
+    """The slack re-solve by the dual active-set method (the interior point's fallback) on
+    exported infeasible corridor QPs: ``[z, sigma]`` is feasible for the explicit soft QP, its
+    objective is no worse than the polished Clarabel solution's (to 1e-9 relative), it lies
+    within 1e-5 of it, and (at a nondegenerate optimum) the polish certifies the handed-over
+    point as a KKT point."""
+    layer = CorridorQP(OFFICIAL)
+    x0, stall = _stall_case()
+    pool = realistic_instances(40, OFFICIAL, seed=11)
+    rand = random_instances(30, OFFICIAL, seed=5)
+    sets = [(pool.x0, pool), (rand.x0, rand), (x0, stall)]
+    checked = 0
+    for x0s, inst in sets:
+        qp = layer.export_qp(x0s, inst.reference, inst.corridor, u_prev=inst.u_prev)
+        for b in range(inst.num_samples):
+            if feasibility_margin(qp.G[b], qp.h[b]) > 0:
+                continue
+            P, q, G, h = (np.ascontiguousarray(a[b]) for a in (qp.P, qp.q, qp.G, qp.h))
+            n, m = q.shape[0], h.shape[0]
+            Lp = np.empty((n, n))
+            assert nb.factor_p(P, Lp)
+            z, s, lam, sig, lsig = np.empty(n), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+            status, _steps = nb.soft_dual_active_set(
+                P, q, G, h, qp.soft, qp.rho, qp.mus, Lp, 4000, z, s, lam, sig, lsig
+            )
+            assert status in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE)
+            # Clarabel stops on tolerances relative to objectives of 1e3-1e6, and its polish is
+            # not exact here: the point must be feasible, no worse than Clarabel's, and close
+            Pt, qt, Gt, ht = qp.soft_problem(b)
+            z_ref = _soft_reference(qp, b)
+            x = np.concatenate([z, sig[qp.soft]])
+            f, f_ref = (0.5 * v @ Pt @ v + qt @ v for v in (x, z_ref))
+            assert (Gt @ x - ht).max() <= 1e-10 * (1 + np.abs(ht).max())
+            assert f <= f_ref + 1e-9 * (1 + abs(f_ref))
+            assert np.abs(x - z_ref).max() <= 1e-5 * max(1.0, np.abs(z_ref).max())
+            lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
+            nb._row_ranges(G, lo, hi)
+            ok, cert = nb.polish(
+                P, q, G, h, lo, hi, qp.soft, True, qp.rho, qp.mus, z, s, lam, sig, lsig, Lp, True
+            )
+            if status == nb.DAS_OPTIMAL:
+                assert ok and cert
+            checked += 1
+    assert checked >= 5, checked
+
+
+def test_stalled_slack_resolve_falls_back_to_active_set():
+    """On the stall case the interior point alone fails; the layer still returns the slack
+    solution (no worse than Clarabel's, polished) with status SOLVED_WITH_SLACK, and its
+    gradient matches central finite differences."""
+    layer = CorridorQP(OFFICIAL)
+    x0, inst = _stall_case()
+    qp = layer.export_qp(x0, inst.reference, inst.corridor, u_prev=inst.u_prev)
+    P, q, G, h = (np.ascontiguousarray(a) for a in (qp.P, qp.q, qp.G, qp.h))
+    n, m = q.shape[1], h.shape[1]
+    z, s, lam, sig, lsig = (
+        np.zeros((1, n)),
+        np.zeros((1, m)),
+        np.zeros((1, m)),
+        np.zeros((1, m)),
+        np.zeros((1, m)),
+    )
+    st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
+    cfg = OFFICIAL
+    nb.solve_generic_batch(
+        P, q, G, h, qp.soft, layer._zb[None], True, qp.rho, qp.mus, cfg.tol, cfg.max_iter, z, s, lam, sig, lsig,
+        st_, it_, layer._ipm_par,
+    )  # fmt: skip
+    assert st_[0] not in (nb.IPM_CONVERGED, nb.IPM_LOOSE), "the case no longer stalls the interior point"
+    ref = inst.reference.clone().requires_grad_(True)
+    out = layer(x0, ref, inst.corridor, u_prev=inst.u_prev)
+    assert out.info.status.tolist() == [Status.SOLVED_WITH_SLACK]
+    z_ref = _soft_reference(qp, 0)
+    controls = out.controls.detach().reshape(-1).numpy()
+    assert np.abs(controls - z_ref[:n]).max() <= 1e-5 * max(1.0, np.abs(z_ref).max())
+    Pt, qt, Gt, ht = qp.soft_problem(0)
+    sig_ = np.maximum(Gt[:m, :n] @ controls - qp.h[0], 0.0)[qp.soft]  # the optimal slacks given z
+    x = np.concatenate([controls, sig_])
+    f, f_ref = (0.5 * v @ Pt @ v + qt @ v for v in (x, z_ref))
+    assert f <= f_ref + 1e-9 * (1 + abs(f_ref))
+    w = torch.linspace(-1.0, 1.0, out.states.numel(), dtype=torch.float64).reshape(out.states.shape)
+    (out.states * w).sum().backward()
+
+    def loss(r):
+        with torch.no_grad():
+            return float((layer(x0, r, inst.corridor, u_prev=inst.u_prev).states * w).sum())
+
+    eps = 1e-6
+    flat = inst.reference.reshape(-1)
+    for k in range(flat.numel()):
+        e = torch.zeros_like(flat)
+        e[k] = eps
+        fd = (loss((flat + e).reshape(ref.shape)) - loss((flat - e).reshape(ref.shape))) / (2 * eps)
+        assert ref.grad.reshape(-1)[k].item() == pytest.approx(fd, rel=1e-4, abs=1e-5), k

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cordriver.planning import OFFICIAL, CorridorQP, Status
@@ -27,6 +27,9 @@ LAYER = CorridorQP(OFFICIAL)
     rotate=st.sampled_from([0.0, np.pi / 2, np.pi]),
     shift=st.floats(-10.0, 10.0),
     dtype=st.sampled_from([torch.float32, torch.float64]),
+)
+@example(
+    seed=27896146, kind="random", speed_scale=0.0, shrink=0.0, rotate=0.0, shift=0.0, dtype=torch.float32
 )
 def test_fuzz_statuses(seed, kind, speed_scale, shrink, rotate, shift, dtype):
     gen = realistic_instances if kind == "realistic" else random_instances

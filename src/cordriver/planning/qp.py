@@ -441,9 +441,9 @@ class _NumbaSolve(NamedTuple):
     input passed the compiled check (else the batch is empty), the outputs in the layer's
     convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``, ``trajectory (B, K, 2)``,
     ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``, ``objective``,
-    ``max_violation``, ``deviation``), the :class:`_NumbaWork`, and how the solve was set up
-    (``d``: the state-origin move applied, ``log_weights``: weights given as the layer's
-    log-parameters)."""
+    ``max_violation``, ``deviation``), the solve's work buffers ``fw, iw`` (read as a
+    :class:`_NumbaWork` through :attr:`work`), and how the solve was set up (``d``: the
+    state-origin move applied, ``log_weights``: weights given as the layer's log-parameters)."""
 
     code: int
     controls: np.ndarray
@@ -455,14 +455,22 @@ class _NumbaSolve(NamedTuple):
     objective: np.ndarray
     max_violation: np.ndarray
     deviation: np.ndarray
-    work: _NumbaWork
+    fw: np.ndarray
+    iw: np.ndarray
     d: float
     log_weights: bool
+
+    @property
+    def work(self) -> _NumbaWork:
+        """The solve's arrays, views of ``fw, iw``."""
+        return _NumbaWork(*nb.work_views(self.fw, self.iw))
 
 
 def _np64(t: torch.Tensor) -> np.ndarray:
     """A CPU tensor as a contiguous float64 array (a view when it already is one)."""
-    a = t.detach().numpy() if t.requires_grad else t.numpy()
+    a = (
+        t.data.numpy() if t.requires_grad else t.numpy()
+    )  # .data: a view without autograd, cheaper than detach
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
@@ -481,6 +489,7 @@ class _NumbaCorridorQP(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, res):
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None, not zeros
         ctx.layer, ctx.res = layer, res
         ctx.dtypes = (
             x0.dtype,
@@ -499,8 +508,9 @@ class _NumbaCorridorQP(torch.autograd.Function):
         if not any(needs[:6]):
             return (None,) * 8
         grads = ctx.layer._numba_backward(ctx.res, g_traj, g_controls, g_states)
+        f64 = torch.float64
         res = [
-            torch.from_numpy(g).to(dt) if need else None
+            None if not need else torch.from_numpy(g) if dt == f64 else torch.from_numpy(g).to(dt)
             for g, need, dt in zip(grads, needs[:6], ctx.dtypes, strict=True)
         ]
         return (*res, None, None)
@@ -1039,45 +1049,25 @@ class CorridorQP(nn.Module):
             self._ipm_par,
             x0.shape[0] >= cfg.parallel_min_batch,
         )
-        return _NumbaSolve(*r[:10], _NumbaWork(*r[10]), d, log_weights)
+        return _NumbaSolve(*r, d, log_weights)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
         from the gradients of its three outputs (tensors, or None for zero)."""
         cfg = self.config
-        w = res.work
         outs = (res.trajectory, res.controls, res.states)
         g = [
             np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
             for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
         ]
-        *grads, ok = nb.layer_backward(
+        *grads, ok, all_ok = nb.layer_backward(
             *g,
             cfg.knot_every,
             res.d,
             res.log_weights,
-            w.x0,
-            w.uprev,
-            w.ref,
-            w.corr,
-            w.Qw,
-            w.Rw,
-            w.xbar,
-            w.ipar,
-            w.used_soft,
+            res.fw,
+            res.iw,
             res.status,
-            w.Sx,
-            w.Su,
-            w.Xc,
-            w.P,
-            w.G,
-            w.lo,
-            w.hi,
-            w.U,
-            w.s,
-            w.lam,
-            w.sig,
-            w.lsig,
             self._fpar,
             self._track_steps,
             self._knot_w,
@@ -1085,9 +1075,9 @@ class CorridorQP(nn.Module):
             self._corr_steps,
             self._corners,
             self._soft,
-            w.x0.shape[0] >= cfg.parallel_min_batch,
+            res.status.shape[0] >= cfg.parallel_min_batch,
         )
-        if not ok.all():
+        if not all_ok:
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
                 np.flatnonzero(~ok)[:20].tolist(),

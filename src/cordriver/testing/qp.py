@@ -297,7 +297,8 @@ def polished_reference(P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarra
 
 
 def feasibility_margin(G: np.ndarray, h: np.ndarray) -> float:
-    """``max_z min_i (h_i - G_i z) / |G_i|`` (Clarabel LP), -inf below -1e4, NaN if Clarabel fails."""
+    """``max_z min_i (h_i - G_i z) / |G_i|`` (Clarabel LP at 1e-10, else 1e-8), -inf below -1e4,
+    NaN if Clarabel fails at both."""
     n = G.shape[1]
     # rows scaled to unit norm (margin in distance units), t capped at +-1e4: a capped-out
     # infeasible LP means a margin below -1e4
@@ -309,6 +310,10 @@ def feasibility_margin(G: np.ndarray, h: np.ndarray) -> float:
     q = np.zeros(n + 1)
     q[n] = -1.0
     status, x, _ = clarabel_solve(P, q, Gt, ht)
+    if status not in ("solved", "infeasible"):
+        # at 1e-10 Clarabel sometimes stops "almost solved" on this LP; the margin's sign is
+        # all the callers read, and 1e-8 is far below the margins they compare with
+        status, x, _ = clarabel_solve(P, q, Gt, ht, tol=1e-8)
     if status == "infeasible":
         return -np.inf
     return float(x[n]) if status == "solved" else float("nan")

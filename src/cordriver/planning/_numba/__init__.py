@@ -69,6 +69,7 @@ from cordriver.planning._numba.drivers import (  # noqa: F401
     layer_backward,
     layer_forward,
     solve_generic_batch,
+    work_views,
 )
 from cordriver.planning._numba.dual import (  # noqa: F401
     DAS_DEGENERATE,
@@ -76,6 +77,7 @@ from cordriver.planning._numba.dual import (  # noqa: F401
     DAS_INFEASIBLE,
     DAS_OPTIMAL,
     dual_active_set,
+    soft_dual_active_set,
 )
 from cordriver.planning._numba.ipm import (  # noqa: F401
     CENTRING,

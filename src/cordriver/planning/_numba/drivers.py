@@ -36,11 +36,18 @@ from cordriver.planning._numba.assembly import (
     reference_nominal_sample,
     rollout_sample,
 )
-from cordriver.planning._numba.dual import DAS_DEGENERATE, DAS_INFEASIBLE, DAS_OPTIMAL, dual_active_set
+from cordriver.planning._numba.dual import (
+    DAS_DEGENERATE,
+    DAS_INFEASIBLE,
+    DAS_OPTIMAL,
+    dual_active_set,
+    soft_dual_active_set,
+)
 from cordriver.planning._numba.ipm import (
     IPM_CONVERGED,
     IPM_INFEASIBLE,
     IPM_LOOSE,
+    IPM_MAX_ITER,
     P_POLISH_ROUNDS,
     factor_p,
     ipm_solve,
@@ -90,6 +97,36 @@ def _solve_hard(
     return ipm_solve(
         P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
     )
+
+
+@njit(cache=True)
+def _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ipm_par):
+    """The slack re-solve's last resort when both interior-point starts stall: the dual
+    active-set method on its explicit form (:func:`soft_dual_active_set`), whose answer is a
+    verified KKT point (feasible, stationary, multipliers >= 0). The polish then settles the
+    active set and multipliers as after the interior point; where it does not certify its
+    own point (a degenerate optimum whose minimum-norm multipliers break a sign), the active
+    set's point and multipliers are kept. Returns ``(IPM_CONVERGED or IPM_MAX_ITER, steps)``."""
+    m = h.shape[0]
+    z = np.empty(U.shape[0])
+    s2, lam2, sig2, lsig2 = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    max_steps = max(ipar[I_AS_STEPS], 4 * (m + z.shape[0]))
+    das, it = soft_dual_active_set(P, q, ops.G, h, soft, rho, mus, Lp, max_steps, z, s2, lam2, sig2, lsig2)
+    if das != DAS_OPTIMAL and das != DAS_DEGENERATE:
+        return IPM_MAX_ITER, it
+    zp, sp, lp, gp, glp = z.copy(), s2.copy(), lam2.copy(), sig2.copy(), lsig2.copy()
+    ok, cert = polish(
+        P, q, ops.G, h, ops.lo, ops.hi, soft, True, rho, mus, zp, sp, lp, gp, glp, Lp, True,
+        int(ipm_par[P_POLISH_ROUNDS]),
+    )  # fmt: skip
+    if ok and cert:
+        z, s2, lam2, sig2, lsig2 = zp, sp, lp, gp, glp
+    U[:] = z
+    s[:] = s2
+    lam[:] = lam2
+    sig[:] = sig2
+    lsig[:] = lsig2
+    return IPM_CONVERGED, it
 
 
 @njit(cache=True)
@@ -212,6 +249,9 @@ def forward_sample(
                 iters += it
                 if st == IPM_CONVERGED or st == IPM_LOOSE:
                     break
+            if not (st == IPM_CONVERGED or st == IPM_LOOSE) and lp_ok:
+                st, it = _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ipm_par)
+                iters += it
             used_soft = True
             if st == IPM_CONVERGED or st == IPM_LOOSE:
                 status = ST_SLACK
@@ -786,7 +826,7 @@ def _backward_one(
         corr_steps,
         corners,
         soft,
-        used_soft[b],
+        used_soft[b] != 0,
         Sx[b],
         Su[b],
         Xc[b],
@@ -980,6 +1020,65 @@ def backward_batch_serial(
         )
 
 
+WORK_HEADER = 7  # iw[:7] = (B, N, m, T, D, Kc, len(ipar)): the sizes that fix the layout
+
+
+@njit(cache=True)
+def _take(buf, o, shape):
+    """The view ``buf[o : o + prod(shape)]`` in ``shape`` and the next offset."""
+    size = 1
+    for k in shape:
+        size *= k
+    return buf[o : o + size].reshape(shape), o + size
+
+
+@njit(cache=True)
+def work_size(Bn, N, m, T, D, Kc, nip):
+    """Lengths ``(float, int)`` of the two work buffers of :func:`work_views`."""
+    n = 2 * N
+    nf = Bn * (4 + 2 + T * D + Kc * 5 + 4 + 2 + (N + 1) * 4 + N * 2 + (N + 1) * 16 + (N + 1) * 4 * n)
+    nf += Bn * ((N + 1) * 8 + n * n + n + m * n + m + n + 4 * m)
+    return nf, WORK_HEADER + nip + Bn * (1 + 2 * m)
+
+
+@njit(cache=True)
+def work_views(fw, iw):
+    """The arrays of a solve as views of its float buffer ``fw`` and int buffer ``iw`` (one
+    allocation each, so the forward returns and the backward takes two arrays, not 25):
+    ``(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo,
+    hi, U, s, lam, sig, lsig)`` with the shapes of :func:`layer_forward`'s ``ws`` (``used_soft``
+    as 0 / 1). The sizes are read from the header ``iw[:WORK_HEADER]``."""
+    Bn, N, m, T, D, Kc, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6]
+    n = 2 * N
+    x0, o = _take(fw, 0, (Bn, 4))
+    uprev, o = _take(fw, o, (Bn, 2))
+    ref, o = _take(fw, o, (Bn, T, D))
+    corr, o = _take(fw, o, (Bn, Kc, 5))
+    Qw, o = _take(fw, o, (Bn, 4))
+    Rw, o = _take(fw, o, (Bn, 2))
+    xbar, o = _take(fw, o, (Bn, N + 1, 4))
+    ubar, o = _take(fw, o, (Bn, N, 2))
+    Sx, o = _take(fw, o, (Bn, N + 1, 4, 4))
+    Su, o = _take(fw, o, (Bn, N + 1, 4, n))
+    w, o = _take(fw, o, (Bn, N + 1, 4))
+    Xc, o = _take(fw, o, (Bn, N + 1, 4))
+    P, o = _take(fw, o, (Bn, n, n))
+    q, o = _take(fw, o, (Bn, n))
+    G, o = _take(fw, o, (Bn, m, n))
+    h, o = _take(fw, o, (Bn, m))
+    U, o = _take(fw, o, (Bn, n))
+    s, o = _take(fw, o, (Bn, m))
+    lam, o = _take(fw, o, (Bn, m))
+    sig, o = _take(fw, o, (Bn, m))
+    lsig, o = _take(fw, o, (Bn, m))
+    ipar, k = _take(iw, WORK_HEADER, (nip,))
+    used_soft, k = _take(iw, k, (Bn,))
+    lo, k = _take(iw, k, (Bn, m))
+    hi, k = _take(iw, k, (Bn, m))
+    return (x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi,
+            U, s, lam, sig, lsig)  # fmt: skip
+
+
 @njit(cache=True)
 def layer_forward(
     x0,
@@ -1021,14 +1120,12 @@ def layer_forward(
 
     Returns:
         ``(code, controls (B, N, 2), states (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4),
-        status, iterations, objective, max_violation, deviation, ws)`` with ``ws`` the arrays
-        of the solve (moved coordinates) that :func:`layer_backward` and the export read:
-        ``(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h,
-        lo, hi, U, s, lam, sig, lsig)``.
+        status, iterations, objective, max_violation, deviation, fw, iw)`` with ``fw, iw`` the
+        buffers holding the arrays of the solve (moved coordinates) that :func:`layer_backward`
+        and the export read (:func:`work_views`); ``controls`` is a view of ``fw``.
     """
     Bn = x0.shape[0]
     N = ipar[I_N]
-    n = 2 * N
     m = soft.shape[0]
     Qt = np.empty((Bn, 4))
     Rt = np.empty((Bn, 2))
@@ -1042,10 +1139,26 @@ def layer_forward(
         code = inputs_ok(x0, uprev, ref, corr, Qt, Rt, fpar[F_DMAX])
         if code != 1:
             Bn = 0
-    x0m = x0[:Bn].copy()
-    refm = ref[:Bn].copy()
-    xbar = np.empty((Bn, N + 1, 4))
-    ubar = np.empty((Bn, N, 2))
+    nf, ni = work_size(Bn, N, m, ref.shape[1], ref.shape[2], corr.shape[1], ipar.shape[0])
+    fw = np.empty(nf)
+    iw = np.empty(ni, np.int64)
+    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6] = (
+        Bn,
+        N,
+        m,
+        ref.shape[1],
+        ref.shape[2],
+        corr.shape[1],
+        ipar.shape[0],
+    )
+    (x0m, upw, refm, corrw, Qm, Rm, xbar, ubar, ip, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi, U, s, lam, sig,
+     lsig) = work_views(fw, iw)  # fmt: skip
+    x0m[:] = x0[:Bn]
+    upw[:] = uprev[:Bn]
+    refm[:] = ref[:Bn]
+    corrw[:] = corr[:Bn]
+    Qm[:] = Qt[:Bn]
+    Rm[:] = Rt[:Bn]
     if mode == NOMINAL_GIVEN:
         xbar[:] = nom_x[:Bn]
         ubar[:] = nom_u[:Bn]
@@ -1061,32 +1174,19 @@ def layer_forward(
                 if mode == NOMINAL_GIVEN:
                     for t in range(N + 1):
                         xbar[b, t, j] += off[b, j]
-    ip = ipar.copy()
+    ip[:] = ipar
     ip[I_NOMINAL] = mode
-    U = np.zeros((Bn, n))
+    U[:] = 0.0
+    sig[:] = 0.0
+    lsig[:] = 0.0
     X = np.empty((Bn, N, 4))
-    Sx = np.empty((Bn, N + 1, 4, 4))
-    Su = np.empty((Bn, N + 1, 4, n))
-    w = np.empty((Bn, N + 1, 4))
-    Xc = np.empty((Bn, N + 1, 4))
-    P = np.empty((Bn, n, n))
-    q = np.empty((Bn, n))
-    G = np.empty((Bn, m, n))
-    h = np.empty((Bn, m))
-    lo = np.empty((Bn, m), np.int64)
-    hi = np.empty((Bn, m), np.int64)
-    s = np.empty((Bn, m))
-    lam = np.empty((Bn, m))
-    sig = np.zeros((Bn, m))
-    lsig = np.zeros((Bn, m))
     Xr = np.empty((Bn, N + 1, 4))
     status = np.empty(Bn, np.int64)
     iters = np.empty(Bn, np.int64)
     obj = np.empty(Bn)
     viol = np.empty(Bn)
     dev = np.empty(Bn)
-    used_soft = np.empty(Bn, np.bool_)
-    args = (x0m, uprev[:Bn], refm, corr[:Bn], Qt[:Bn], Rt[:Bn], xbar, ubar, fpar, ip, track_steps, knot_w,
+    args = (x0m, upw, refm, corrw, Qm, Rm, xbar, ubar, fpar, ip, track_steps, knot_w,
             track_mask, corr_steps, corners, soft, zb, groups, ipm_par, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam,
             sig, lsig, Xr, status, iters, obj, viol, dev, used_soft)  # fmt: skip
     if parallel:
@@ -1106,9 +1206,7 @@ def layer_forward(
         for k in range(K):
             for j in range(2):
                 traj[b, k, j] = X[b, (k + 1) * knot_every - 1, j]
-    ws = (x0m, uprev[:Bn], refm, corr[:Bn], Qt, Rt, xbar, ubar, ip, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi,
-          U, s, lam, sig, lsig)  # fmt: skip
-    return code, U.reshape(Bn, N, 2), X, traj, roll, status, iters, obj, viol, dev, ws
+    return code, U.reshape(Bn, N, 2), X, traj, roll, status, iters, obj, viol, dev, fw, iw
 
 
 @njit(cache=True)
@@ -1119,28 +1217,9 @@ def layer_backward(
     knot_every,
     d,
     log_weights,
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    ipar,
-    used_soft,
+    fw,
+    iw,
     status,
-    Sx,
-    Su,
-    Xc,
-    P,
-    G,
-    lo,
-    hi,
-    U,
-    s,
-    lam,
-    sig,
-    lsig,
     fpar,
     track_steps,
     knot_w,
@@ -1150,10 +1229,13 @@ def layer_backward(
     soft,
     parallel,
 ):
-    """Adjoint of :func:`layer_forward` (its ``ws`` arrays): gradients of the loss w.r.t.
-    ``x0, uprev, ref, corr`` and the weights (the log-weights ``(4,), (2,)`` when
-    ``log_weights``, else per sample), from the gradients of its three outputs; ``ok (B,)``
-    is False for samples whose KKT system could not be factored (their gradients are 0)."""
+    """Adjoint of :func:`layer_forward` (its work buffers ``fw, iw`` and ``status``): gradients
+    of the loss w.r.t. ``x0, uprev, ref, corr`` and the weights (the log-weights ``(4,), (2,)``
+    when ``log_weights``, else per sample), from the gradients of its three outputs; ``ok (B,)``
+    is False for samples whose KKT system could not be factored (their gradients are 0), and
+    ``all_ok`` says whether every sample's was."""
+    (x0, uprev, ref, corr, Qw, Rw, xbar, _ubar, ipar, used_soft, Sx, Su, _w, Xc, P, _q, G, _h, lo, hi, U, s, lam,
+     sig, lsig) = work_views(fw, iw)  # fmt: skip
     Bn = x0.shape[0]
     N = ipar[I_N]
     n = 2 * N
@@ -1182,8 +1264,10 @@ def layer_backward(
         backward_batch_parallel(*args)
     else:
         backward_batch_serial(*args)
+    all_ok = True
     for b in range(Bn):
         if not ok[b]:
+            all_ok = False
             gx0[b] = 0.0
             gup[b] = 0.0
             gref[b] = 0.0
@@ -1211,8 +1295,8 @@ def layer_backward(
                 gq[0, j] += gQ[b, j] * Qw[b, j]
             for j in range(2):
                 gr[0, j] += gR[b, j] * Rw[b, j]
-        return gx0, gup, gref, gcorr, gq, gr, ok
-    return gx0, gup, gref, gcorr, gQ, gR, ok
+        return gx0, gup, gref, gcorr, gq, gr, ok, all_ok
+    return gx0, gup, gref, gcorr, gQ, gR, ok, all_ok
 
 
 @njit(cache=True)

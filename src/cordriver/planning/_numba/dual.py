@@ -27,7 +27,7 @@ import numpy as np
 from numba import njit
 
 from cordriver.planning._numba.ipm import certifies_infeasible
-from cordriver.planning._numba.linalg import FM, _basis_size, _ops_gemv, _ops_gemv_t
+from cordriver.planning._numba.linalg import FM, _basis_size, _dense_ops, _ops_gemv, _ops_gemv_t, _row_ranges
 
 DAS_OPTIMAL = 0
 
@@ -401,3 +401,73 @@ def _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs):
             else:
                 s[i] = sl
     return status
+
+
+@njit(cache=True)
+def soft_dual_active_set(P, q, G, h, soft, rho, mus, Lp, max_steps, z, s, lam, sig, lsig):
+    """The slack re-solve by the dual active-set method, the fallback when its interior point
+    stalls (on badly scaled instances, e.g. far outside the corridor, it can stall above its
+    loose tolerance). The re-solve is written out as the plain QP in ``[z, sigma]`` (one
+    ``sigma_j`` per soft row ``i_j``: ``G_i z - sigma_j <= h_i``, ``-sigma_j <= 0``, cost
+    ``rho sigma_j + mus/2 sigma_j^2``; positive definite as ``mus > 0``), solved exactly by
+    :func:`dual_active_set`, and its answer is handed over in the interior point's convention
+    (``s, lam`` per row, ``sig, lsig`` per soft row) for the caller's polish to certify.
+    ``Lp``: the lower Cholesky factor of ``P``.
+
+    Returns:
+        ``(status, steps)``: ``DAS_OPTIMAL`` or ``DAS_DEGENERATE`` with ``z, s, lam, sig,
+        lsig`` written, else ``DAS_FAILED`` (nothing written).
+    """
+    n = P.shape[0]
+    m = G.shape[0]
+    idx = np.flatnonzero(soft)
+    k = idx.shape[0]
+    nt = n + k
+    mt = m + k
+    Pt = np.zeros((nt, nt))
+    Lt = np.zeros((nt, nt))
+    qt = np.empty(nt)
+    for a in range(n):
+        qt[a] = q[a]
+        for b in range(n):
+            Pt[a, b] = P[a, b]
+            Lt[a, b] = Lp[a, b]
+    rs = np.sqrt(mus)
+    for j in range(k):
+        Pt[n + j, n + j] = mus
+        Lt[n + j, n + j] = rs
+        qt[n + j] = rho
+    Gt = np.zeros((mt, nt))
+    ht = np.zeros(mt)
+    for i in range(m):
+        for a in range(n):
+            Gt[i, a] = G[i, a]
+        ht[i] = h[i]
+    for j in range(k):
+        Gt[idx[j], n + j] = -1.0
+        Gt[m + j, n + j] = -1.0
+    lo = np.empty(mt, np.int64)
+    hi = np.empty(mt, np.int64)
+    _row_ranges(Gt, lo, hi)
+    zt = np.empty(nt)
+    st_ = np.empty(mt)
+    lt = np.empty(mt)
+    status, steps = dual_active_set(
+        Pt, qt, _dense_ops(Gt, lo, hi), ht, np.full(nt, np.inf), Lt, max_steps, zt, st_, lt
+    )
+    if status != DAS_OPTIMAL and status != DAS_DEGENERATE:
+        return DAS_FAILED, steps
+    for a in range(n):
+        z[a] = zt[a]
+    for i in range(m):
+        s[i] = st_[i]
+        lam[i] = lt[i]
+        sig[i] = 0.0
+        lsig[i] = 0.0
+    for j in range(k):
+        i = idx[j]
+        if st_[m + j] > 0.0:  # the bound sigma >= 0 is inactive: a violated soft row
+            sig[i] = zt[n + j]
+        else:
+            lsig[i] = lt[m + j]
+    return status, steps
