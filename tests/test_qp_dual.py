@@ -218,13 +218,8 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     qp = layer.export_qp(x0, inst.reference, inst.corridor, u_prev=inst.u_prev)
     P, q, G, h = (np.ascontiguousarray(a) for a in (qp.P, qp.q, qp.G, qp.h))
     n, m = q.shape[1], h.shape[1]
-    z, s, lam, sig, lsig = (
-        np.zeros((1, n)),
-        np.zeros((1, m)),
-        np.zeros((1, m)),
-        np.zeros((1, m)),
-        np.zeros((1, m)),
-    )
+    z = np.zeros((1, n))
+    s, lam, sig, lsig = (np.zeros((1, m)) for _ in range(4))
     st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
     cfg = OFFICIAL
     nb.solve_generic_batch(
