@@ -60,6 +60,15 @@ def _median_time(fn, budget_s: float, min_reps: int = 3, max_reps: int = 50) -> 
     return float(np.median(times)), float(np.median(cpu))
 
 
+def _ratios(rows: dict, top: str, bottom: str, dtype, batches, digits: int) -> list[str]:
+    """``"B=b: r x"`` for the ratio of the medians of two rows' times, where both have ``b``."""
+    a = rows.get((top, dtype), {}).get("times", {})
+    b = rows.get((bottom, dtype), {}).get("times", {})
+    return [
+        f"B={k}: {np.median(a[k]) / np.median(b[k]):.{digits}f}x" for k in batches if a.get(k) and b.get(k)
+    ]
+
+
 def _rel_err(z, ref):
     z = np.asarray(z, dtype=np.float64).reshape(len(ref), -1)
     ref = np.stack(ref)
@@ -435,20 +444,27 @@ def main(argv=None) -> int:
         print(f"| {name} | {str(dtype).replace('torch.', '')} | {cells_txt} |")
     if single:
         _single_sample_spread(single, inst, qp, args.repeats)
-    # ratios of medians against the official configuration, same process
-    for dtype in (torch.float64, torch.float32):
-        off = rows.get(("official: qpth CVXPY backend", dtype), {}).get("times", {})
-        ours = rows.get(("ours: CorridorQP numba", dtype), {}).get("times", {})
-        parts = [
-            f"B={b}: {np.median(off[b]) / np.median(ours[b]):.0f}x"
-            for b in batches
-            if off.get(b) and ours.get(b)
-        ]
-        if parts:
-            print(
-                f"# speed-up of ours (numba) over the official configuration, {str(dtype)[6:]}: "
-                + ", ".join(parts)
-            )
+    # ratios of medians in the same process: against the official configuration, and over the
+    # floor (the machine's speed drifts 2x between minutes; the ratio to the floor much less)
+    ours_name = "ours: CorridorQP numba"
+    for label, top, bottom, digits in (
+        (
+            "speed-up of ours (numba) over the official configuration",
+            "official: qpth CVXPY backend",
+            ours_name,
+            0,
+        ),
+        (
+            "ours (numba) over the floor of the same run",
+            ours_name,
+            "floor: this loop, a do-nothing autograd function",
+            1,
+        ),
+    ):
+        for dtype in (torch.float64, torch.float32):
+            parts = _ratios(rows, top, bottom, dtype, batches, digits)
+            if parts:
+                print(f"# {label}, {str(dtype)[6:]}: " + ", ".join(parts))
     return 0
 
 

@@ -57,3 +57,12 @@ def test_floor_and_layer_loops_run(bench):
         assert holder["z"].shape == (3, 2 * OFFICIAL.num_steps)
         assert holder["ok"].shape == (3,)
     assert np.abs(holder["z"]).max() == 0.0  # the floor does no work
+
+
+def test_ratios_of_row_medians(bench):
+    rows = {
+        ("a", torch.float64): {"times": {1: [2.0, 4.0, 3.0], 8: [1.0]}},
+        ("b", torch.float64): {"times": {1: [1.0, 1.0, 1.5], 64: [1.0]}},
+    }
+    assert bench._ratios(rows, "a", "b", torch.float64, (1, 8, 64), 1) == ["B=1: 3.0x"]
+    assert bench._ratios(rows, "a", "missing", torch.float64, (1,), 0) == []
