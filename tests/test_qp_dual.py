@@ -252,3 +252,33 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
         e[k] = eps
         fd = (loss((flat + e).reshape(ref.shape)) - loss((flat - e).reshape(ref.shape))) / (2 * eps)
         assert ref.grad.reshape(-1)[k].item() == pytest.approx(fd, rel=1e-4, abs=1e-5), k
+
+
+def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
+    """The torch backend's slack re-solve stalls on the stall case too; the layer solves
+    such samples again on the numba backend. In a batch with an ordinary sample, that sample
+    keeps the torch backend's answer, the stall case gets the numba backend's answer and
+    gradients (to 1e-9)."""
+    layer = CorridorQP(OFFICIAL)
+    x0s, stall = _stall_case()
+    good = realistic_instances(4, OFFICIAL, seed=2025)[:1]
+    x0 = torch.cat([good.x0, x0s])
+    ref0, corr, up = (
+        torch.cat([getattr(good, k), getattr(stall, k)]) for k in ("reference", "corridor", "u_prev")
+    )
+    with monkeypatch.context() as mp:  # without the retry the torch backend fails the stall case
+        mp.setattr(layer, "_retry_on_numba", lambda idx, inputs, outs: outs)
+        assert layer(x0, ref0, corr, u_prev=up, backend="torch").info.status[1] == Status.FAILED
+    outs, grads = {}, {}
+    for backend in ("torch", "numba"):
+        ref = ref0.clone().requires_grad_(True)
+        out = layer(x0, ref, corr, u_prev=up, backend=backend)
+        w = torch.linspace(-1.0, 1.0, out.states.numel(), dtype=torch.float64).reshape(out.states.shape)
+        (out.states * w).sum().backward()
+        outs[backend], grads[backend] = out, ref.grad
+    assert outs["torch"].info.status[1] == Status.SOLVED_WITH_SLACK
+    assert torch.equal(outs["torch"].info.status, outs["numba"].info.status)
+    only_torch = layer(good.x0, good.reference, good.corridor, u_prev=good.u_prev, backend="torch")
+    assert (outs["torch"].controls[:1] - only_torch.controls).abs().max() <= 1e-9
+    assert (outs["torch"].controls[1] - outs["numba"].controls[1]).abs().max() <= 1e-9
+    assert (grads["torch"][1] - grads["numba"][1]).abs().max() <= 1e-9 * (1 + grads["numba"][1].abs().max())

@@ -917,6 +917,7 @@ class CorridorQP(nn.Module):
                 x0, u_prev, ref, corr, Q, R, nominal
             )
         else:
+            inputs = (x0, u_prev, ref, corr, Q, R, nominal)
             offset = self._state_offset(x0)
             if offset is not None:
                 x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
@@ -928,6 +929,11 @@ class CorridorQP(nn.Module):
             controls = U.reshape(-1, self.config.num_steps, 2)
             ke = self.config.knot_every
             traj = X[:, ke - 1 :: ke, :2]
+            failed = torch.nonzero(status == Status.FAILED).flatten()
+            if failed.numel() and not self.config.differentiate_linearization:
+                traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
+                    failed, inputs, (traj, controls, X, Xr, status, iters, obj, viol, dev_m)
+                )
         if bad_idx is not None:
             keep = torch.ones(controls.shape[0], dtype=torch.bool, device=controls.device)
             keep[bad_idx] = False
@@ -1107,6 +1113,21 @@ class CorridorQP(nn.Module):
             f(res.objective),
             f(res.max_violation),
             f(res.deviation),
+        )
+
+    def _retry_on_numba(self, idx, inputs, outs):
+        """The samples ``idx`` that the torch backend left ``FAILED``, solved again on the numba
+        backend (on the CPU), whose slack re-solve falls back to an exact active set where the
+        interior point stalls. ``inputs``: the validated inputs in the layer's convention;
+        ``outs``: the torch path's ``(traj, controls, X, Xr, status, iters, obj, viol, dev)``,
+        returned with those samples replaced (gradients flow through both solves)."""
+        x0, u_prev, ref, corr, Q, R, nominal = inputs
+        sub = [t[idx].cpu() for t in (x0, u_prev, ref, corr, Q, R)]
+        nom = None if nominal is None else Nominal(nominal.states[idx].cpu(), nominal.controls[idx].cpu())
+        again = self._run_numba(*sub, nom)
+        return tuple(
+            full.index_put((idx,), part.to(device=full.device, dtype=full.dtype))
+            for full, part in zip(outs, again, strict=True)
         )
 
     # ---------------------------------------------------------------- torch path
