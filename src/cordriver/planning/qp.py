@@ -468,9 +468,8 @@ class _NumbaSolve(NamedTuple):
 
 def _np64(t: torch.Tensor) -> np.ndarray:
     """A CPU tensor as a contiguous float64 array (a view when it already is one)."""
-    a = (
-        t.data.numpy() if t.requires_grad else t.numpy()
-    )  # .data: a view without autograd, cheaper than detach
+    # .data: a view without autograd, half the cost of detach()
+    a = t.data.numpy() if t.requires_grad else t.numpy()
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
@@ -929,10 +928,12 @@ class CorridorQP(nn.Module):
             controls = U.reshape(-1, self.config.num_steps, 2)
             ke = self.config.knot_every
             traj = X[:, ke - 1 :: ke, :2]
-            failed = torch.nonzero(status == Status.FAILED).flatten()
-            if failed.numel() and not self.config.differentiate_linearization:
+            failed = status == Status.FAILED
+            if not self.config.differentiate_linearization and bool(failed.any()):
                 traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
-                    failed, inputs, (traj, controls, X, Xr, status, iters, obj, viol, dev_m)
+                    failed.nonzero().squeeze(-1),
+                    inputs,
+                    (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
                 )
         if bad_idx is not None:
             keep = torch.ones(controls.shape[0], dtype=torch.bool, device=controls.device)

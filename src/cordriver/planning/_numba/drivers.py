@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import literal_unroll, njit, prange
 
 from cordriver.planning._numba.assembly import (
     F_AMAX,
@@ -107,25 +107,21 @@ def _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ip
     active set and multipliers as after the interior point; where it does not certify its
     own point (a degenerate optimum whose minimum-norm multipliers break a sign), the active
     set's point and multipliers are kept. Returns ``(IPM_CONVERGED or IPM_MAX_ITER, steps)``."""
-    m = h.shape[0]
-    z = np.empty(U.shape[0])
-    s2, lam2, sig2, lsig2 = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-    max_steps = max(ipar[I_AS_STEPS], 4 * (m + z.shape[0]))
-    das, it = soft_dual_active_set(P, q, ops.G, h, soft, rho, mus, Lp, max_steps, z, s2, lam2, sig2, lsig2)
+    max_steps = max(ipar[I_AS_STEPS], 4 * (h.shape[0] + U.shape[0]))
+    das, it = soft_dual_active_set(P, q, ops.G, h, soft, rho, mus, Lp, max_steps, U, s, lam, sig, lsig)
     if das != DAS_OPTIMAL and das != DAS_DEGENERATE:
         return IPM_MAX_ITER, it
-    zp, sp, lp, gp, glp = z.copy(), s2.copy(), lam2.copy(), sig2.copy(), lsig2.copy()
+    zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()
     ok, cert = polish(
         P, q, ops.G, h, ops.lo, ops.hi, soft, True, rho, mus, zp, sp, lp, gp, glp, Lp, True,
         int(ipm_par[P_POLISH_ROUNDS]),
     )  # fmt: skip
     if ok and cert:
-        z, s2, lam2, sig2, lsig2 = zp, sp, lp, gp, glp
-    U[:] = z
-    s[:] = s2
-    lam[:] = lam2
-    sig[:] = sig2
-    lsig[:] = lsig2
+        U[:] = zp
+        s[:] = sp
+        lam[:] = lp
+        sig[:] = gp
+        lsig[:] = glp
     return IPM_CONVERGED, it
 
 
@@ -1024,6 +1020,35 @@ WORK_HEADER = 7  # iw[:7] = (B, N, m, T, D, Kc, len(ipar)): the sizes that fix t
 
 
 @njit(cache=True)
+def _float_shapes(Bn, N, m, T, D, Kc):
+    """Shapes of the float work arrays in buffer order: ``x0, uprev, ref, corr, Qw, Rw, xbar,
+    ubar, Sx, Su, w, Xc, P, q, G, h, U, s, lam, sig, lsig``."""
+    n = 2 * N
+    return (
+        (Bn, 4), (Bn, 2), (Bn, T, D), (Bn, Kc, 5), (Bn, 4), (Bn, 2), (Bn, N + 1, 4), (Bn, N, 2),
+        (Bn, N + 1, 4, 4), (Bn, N + 1, 4, n), (Bn, N + 1, 4), (Bn, N + 1, 4), (Bn, n, n), (Bn, n),
+        (Bn, m, n), (Bn, m), (Bn, n), (Bn, m), (Bn, m), (Bn, m), (Bn, m),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _int_shapes(Bn, m, nip):
+    """Shapes of the int work arrays after the header: ``ipar, used_soft, lo, hi``."""
+    return ((nip,), (Bn,), (Bn, m), (Bn, m))
+
+
+@njit(cache=True)
+def _size(shapes):
+    total = 0
+    for sh in literal_unroll(shapes):
+        size = 1
+        for k in sh:
+            size *= k
+        total += size
+    return total
+
+
+@njit(cache=True)
 def _take(buf, o, shape):
     """The view ``buf[o : o + prod(shape)]`` in ``shape`` and the next offset."""
     size = 1
@@ -1033,12 +1058,13 @@ def _take(buf, o, shape):
 
 
 @njit(cache=True)
-def work_size(Bn, N, m, T, D, Kc, nip):
-    """Lengths ``(float, int)`` of the two work buffers of :func:`work_views`."""
-    n = 2 * N
-    nf = Bn * (4 + 2 + T * D + Kc * 5 + 4 + 2 + (N + 1) * 4 + N * 2 + (N + 1) * 16 + (N + 1) * 4 * n)
-    nf += Bn * ((N + 1) * 8 + n * n + n + m * n + m + n + 4 * m)
-    return nf, WORK_HEADER + nip + Bn * (1 + 2 * m)
+def work_buffers(Bn, N, m, T, D, Kc, nip):
+    """The float and int work buffers of a solve (uninitialised) with the int header written;
+    :func:`work_views` cuts the arrays out of them."""
+    fw = np.empty(_size(_float_shapes(Bn, N, m, T, D, Kc)))
+    iw = np.empty(WORK_HEADER + _size(_int_shapes(Bn, m, nip)), np.int64)
+    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6] = Bn, N, m, T, D, Kc, nip
+    return fw, iw
 
 
 @njit(cache=True)
@@ -1046,35 +1072,35 @@ def work_views(fw, iw):
     """The arrays of a solve as views of its float buffer ``fw`` and int buffer ``iw`` (one
     allocation each, so the forward returns and the backward takes two arrays, not 25):
     ``(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo,
-    hi, U, s, lam, sig, lsig)`` with the shapes of :func:`layer_forward`'s ``ws`` (``used_soft``
-    as 0 / 1). The sizes are read from the header ``iw[:WORK_HEADER]``."""
-    Bn, N, m, T, D, Kc, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6]
-    n = 2 * N
-    x0, o = _take(fw, 0, (Bn, 4))
-    uprev, o = _take(fw, o, (Bn, 2))
-    ref, o = _take(fw, o, (Bn, T, D))
-    corr, o = _take(fw, o, (Bn, Kc, 5))
-    Qw, o = _take(fw, o, (Bn, 4))
-    Rw, o = _take(fw, o, (Bn, 2))
-    xbar, o = _take(fw, o, (Bn, N + 1, 4))
-    ubar, o = _take(fw, o, (Bn, N, 2))
-    Sx, o = _take(fw, o, (Bn, N + 1, 4, 4))
-    Su, o = _take(fw, o, (Bn, N + 1, 4, n))
-    w, o = _take(fw, o, (Bn, N + 1, 4))
-    Xc, o = _take(fw, o, (Bn, N + 1, 4))
-    P, o = _take(fw, o, (Bn, n, n))
-    q, o = _take(fw, o, (Bn, n))
-    G, o = _take(fw, o, (Bn, m, n))
-    h, o = _take(fw, o, (Bn, m))
-    U, o = _take(fw, o, (Bn, n))
-    s, o = _take(fw, o, (Bn, m))
-    lam, o = _take(fw, o, (Bn, m))
-    sig, o = _take(fw, o, (Bn, m))
-    lsig, o = _take(fw, o, (Bn, m))
-    ipar, k = _take(iw, WORK_HEADER, (nip,))
-    used_soft, k = _take(iw, k, (Bn,))
-    lo, k = _take(iw, k, (Bn, m))
-    hi, k = _take(iw, k, (Bn, m))
+    hi, U, s, lam, sig, lsig)`` with the shapes of :func:`_float_shapes` and :func:`_int_shapes`
+    (``used_soft`` as 0 / 1), read from the header ``iw[:WORK_HEADER]``."""
+    fs = _float_shapes(iw[0], iw[1], iw[2], iw[3], iw[4], iw[5])
+    x0, o = _take(fw, 0, fs[0])
+    uprev, o = _take(fw, o, fs[1])
+    ref, o = _take(fw, o, fs[2])
+    corr, o = _take(fw, o, fs[3])
+    Qw, o = _take(fw, o, fs[4])
+    Rw, o = _take(fw, o, fs[5])
+    xbar, o = _take(fw, o, fs[6])
+    ubar, o = _take(fw, o, fs[7])
+    Sx, o = _take(fw, o, fs[8])
+    Su, o = _take(fw, o, fs[9])
+    w, o = _take(fw, o, fs[10])
+    Xc, o = _take(fw, o, fs[11])
+    P, o = _take(fw, o, fs[12])
+    q, o = _take(fw, o, fs[13])
+    G, o = _take(fw, o, fs[14])
+    h, o = _take(fw, o, fs[15])
+    U, o = _take(fw, o, fs[16])
+    s, o = _take(fw, o, fs[17])
+    lam, o = _take(fw, o, fs[18])
+    sig, o = _take(fw, o, fs[19])
+    lsig, o = _take(fw, o, fs[20])
+    ints = _int_shapes(iw[0], iw[2], iw[6])
+    ipar, k = _take(iw, WORK_HEADER, ints[0])
+    used_soft, k = _take(iw, k, ints[1])
+    lo, k = _take(iw, k, ints[2])
+    hi, k = _take(iw, k, ints[3])
     return (x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi,
             U, s, lam, sig, lsig)  # fmt: skip
 
@@ -1139,18 +1165,7 @@ def layer_forward(
         code = inputs_ok(x0, uprev, ref, corr, Qt, Rt, fpar[F_DMAX])
         if code != 1:
             Bn = 0
-    nf, ni = work_size(Bn, N, m, ref.shape[1], ref.shape[2], corr.shape[1], ipar.shape[0])
-    fw = np.empty(nf)
-    iw = np.empty(ni, np.int64)
-    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6] = (
-        Bn,
-        N,
-        m,
-        ref.shape[1],
-        ref.shape[2],
-        corr.shape[1],
-        ipar.shape[0],
-    )
+    fw, iw = work_buffers(Bn, N, m, ref.shape[1], ref.shape[2], corr.shape[1], ipar.shape[0])
     (x0m, upw, refm, corrw, Qm, Rm, xbar, ubar, ip, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi, U, s, lam, sig,
      lsig) = work_views(fw, iw)  # fmt: skip
     x0m[:] = x0[:Bn]
