@@ -49,8 +49,16 @@ def test_modes(model, batch):
         [batch.ego_status[:, 1].double().clamp(-4, 4), torch.zeros(5, dtype=torch.float64)], -1
     )
     direct = layer(x0, torch.from_numpy(qp.reference), torch.from_numpy(qp.corridor), u_prev=u_prev)
-    np.testing.assert_allclose(qp.trajectory, direct.trajectory.detach().numpy(), atol=1e-9)
     np.testing.assert_array_equal(qp.qp_status, direct.info.status.numpy())
+    # the paper's fallback: the QP's solution where the hard QP is solved, the reference elsewhere
+    solved = qp.qp_status == 0
+    expected = np.where(solved[:, None, None], direct.trajectory.detach().numpy(), qp.reference)
+    np.testing.assert_allclose(qp.trajectory, expected, atol=1e-9)
+    np.testing.assert_array_equal(qp.source, solved.astype(np.int64))
+    slack = plan_in_mode(out, batch, "qp", layer, fallback="slack")
+    usable = qp.qp_status <= 1
+    expected = np.where(usable[:, None, None], direct.trajectory.detach().numpy(), qp.reference)
+    np.testing.assert_allclose(slack.trajectory, expected, atol=1e-9)
 
     refined = plan_in_mode(out, batch, "qp-refined", layer)
     boxes, valid = predicted_agent_boxes(out, batch)

@@ -160,3 +160,52 @@ def test_state_origin_gradient_matches_finite_differences(backend):
         with torch.no_grad():
             fd = (float(val(one.x0 + e)) - float(val(one.x0 - e))) / 2e-6
         assert x0.grad[0, j].item() == pytest.approx(fd, rel=1e-5, abs=1e-6), j
+
+
+# Every initial value of OFFICIAL with the sentence of ../shared/REFERENCE.md Sec. 3 it comes from.
+OFFICIAL_VALUES = [
+    ("dt_s", 0.25, "dt = 0.25 s, 12 steps"),
+    ("num_steps", 12, "dt = 0.25 s, 12 steps"),
+    ("knot_every", 2, "tracking of x, y only at the 0.5 s points"),
+    ("tracked_states", (True, True, False, False), "tracking of x, y only at the 0.5 s points"),
+    ("terminal_weight", 5.0, "terminal weight 5"),
+    ("q_init", (1.0, 1.0, 1.0, 1.0), "tracking of x, y only at the 0.5 s points"),
+    ("r_init", (1.0, 1.0), "control cost = learnable scalar (init 1) times identity"),
+    ("terminal_yaw_speed_weights", (1.0, 1.0), "the last step also"),
+    ("state_origin_m", 0.943713, "x0 = [0.943713, 0, 0, CAN speed]"),
+    ("footprint_offset_m", 0.5, "front 4.084 / 2 + 0.5 m"),
+    ("corner_yaw", "zero", 'with the heading taken as 0 ("small angle")'),
+    ("soft_rows", ("corridor",), "A soft variant adds slack variables on the corridor rows"),
+    ("nominal", "constant_control", "linearization around a constant-control rollout"),
+    ("corridor_every_step", False, "corridor constraints only at the 0.5 s"),
+]
+OFFICIAL_VEHICLE = [
+    ("wheelbase_m", 2.0, "wheelbase 2.0 m"),
+    ("max_accel_mps2", 4.0, "|a| <= 4 m/s^2"),
+    ("max_steer_rad", 1.0, "|steer| <= 1.0 rad"),
+    ("max_steer_rate_radps", 1.0, "|steer change| <= 1.0 rad/s * dt per step"),
+    ("min_speed_mps", -0.1, "speed in"),
+    ("max_speed_mps", 15.0, "[-0.1, 15] m/s"),
+    ("length_m", 4.084, "front 4.084 / 2 + 0.5 m"),
+    ("width_m", 1.85, "width 1.85 m"),
+]
+
+
+@pytest.mark.parametrize(("name", "value", "quote"), OFFICIAL_VALUES + OFFICIAL_VEHICLE)
+def test_official_initial_values_are_the_reference_ones(name, value, quote):
+    """Each initial value of the official QP as REFERENCE.md states it (the quote must be there
+    when ../shared is present, so the table cannot drift from the document)."""
+    from pathlib import Path
+
+    target = OFFICIAL.vehicle if (name, value, quote) in OFFICIAL_VEHICLE else OFFICIAL
+    assert getattr(target, name) == value, name
+    reference = Path(__file__).resolve().parents[2] / "shared" / "REFERENCE.md"
+    if reference.is_file():
+        text = " ".join(reference.read_text().split())
+        assert quote in text, f"REFERENCE.md no longer says {quote!r}"
+
+
+def test_official_layer_starts_with_the_official_weights():
+    layer = CorridorQP(OFFICIAL)
+    assert layer.R.tolist() == [1.0, 1.0]
+    assert layer.Q.tolist() == [1.0, 1.0, 1.0, 1.0]

@@ -46,7 +46,8 @@ class ExperimentBudget:
         batch_size: samples per step. limit_train_batches: cap on steps per epoch (None: all).
         lr: stage-1 learning rate (None: the preset's, 1e-3).
         stage2_fallback: :attr:`~cordriver.training.stage2.Stage2Config.fallback` of the stage-2
-            runs (``not_solved``: the paper's rule; ``failed``: slack solutions are imitated).
+            runs (``reference``: the paper's rule; ``slack``: slack solutions are imitated; the
+            earlier names ``not_solved`` / ``failed`` are read as these).
         qp_gradient: :attr:`~cordriver.training.stage2.Stage2Config.qp_gradient` of the stage-2
             run of Tables 1 and 2 (``hard``: the paper; ``smooth``: the log-barrier QP). Table 3
             always has the 8 hard rows and the smoothed rows ``1s``, ``7s``.
@@ -64,7 +65,7 @@ class ExperimentBudget:
     batch_size: int = 64
     limit_train_batches: int | None = None
     lr: float | None = None
-    stage2_fallback: str = "not_solved"
+    stage2_fallback: str = "reference"
     qp_gradient: str = "hard"
     smooth_mu: float = 1e-2
     val_fraction: float = 0.15
@@ -90,6 +91,12 @@ class ExperimentBudget:
         if not self.smooth_mu > 0:
             raise InputError(f"ExperimentBudget.smooth_mu must be > 0, got {self.smooth_mu!r}")
         object.__setattr__(self, "protocols", tuple(self.protocols))
+        legacy = {"not_solved": "reference", "failed": "slack"}
+        object.__setattr__(self, "stage2_fallback", legacy.get(self.stage2_fallback, self.stage2_fallback))
+        if self.stage2_fallback not in ("reference", "slack"):
+            raise InputError(
+                f"ExperimentBudget.stage2_fallback must be 'reference' or 'slack', got {self.stage2_fallback!r}"
+            )
 
 
 BUDGET_QUICK = ExperimentBudget(
@@ -109,7 +116,10 @@ class Row:
         key: short id (``M0``, ``T3-1``, ``cv``...). label: the row's name in the paper's layout.
         description: what the row is. mode: inference mode. checkpoint: the model ("" for a baseline).
         summaries: protocol -> :meth:`cordriver.metrics.MetricSummary.to_dict`.
-        qp_status: QP status counts (qp modes). extra: anything else (detach flags, gradient stats).
+        qp_status: QP status counts (qp modes). qp_source: which trajectory the QP policy kept
+            (``reference`` / ``qp`` / ``slack`` counts, qp modes). fallback: the QP policy's fallback
+            (``reference``, the paper, or ``slack``; qp modes). extra: anything else (detach flags,
+            gradient stats).
     """
 
     key: str
@@ -119,6 +129,8 @@ class Row:
     checkpoint: str = ""
     summaries: dict = field(default_factory=dict)
     qp_status: dict = field(default_factory=dict)
+    qp_source: dict = field(default_factory=dict)
+    fallback: str = ""
     extra: dict = field(default_factory=dict)
 
 
@@ -250,7 +262,17 @@ class Experiment:
         budget = dataclasses.asdict(self.budget)
         if stage == 1:
             budget = {k: v for k, v in budget.items() if k not in STAGE2_BUDGET_FIELDS}
-        key = _hash({"spec": spec, "data": self.data_id, "split": self.split, "budget": budget})
+        from cordriver import __version__
+
+        key = _hash(
+            {
+                "spec": spec,
+                "data": self.data_id,
+                "split": self.split,
+                "budget": budget,
+                "version": __version__,
+            }
+        )
         return self.out / "runs" / f"{name}-{key}"
 
     def _reuse_or_fit(self, label: str, run: Path, epochs: int, make_module: Callable) -> str:
@@ -353,8 +375,8 @@ class Experiment:
             self._samples = [s for scene in self.test_scenes for s in iter_samples(scene)]
         return self._samples
 
-    def predict(self, checkpoint: str, mode: str) -> dict:
-        """Predictions of a checkpoint on the test scenes in an inference mode."""
+    def predict(self, checkpoint: str, mode: str, fallback: str = "reference") -> dict:
+        """Predictions of a checkpoint on the test scenes in an inference mode (QP ``fallback``)."""
         from cordriver.planning import OFFICIAL, CorridorQP
         from cordriver.training import Stage2Module, load_planner_checkpoint, predict_scenes
 
@@ -362,7 +384,9 @@ class Experiment:
         layer = None
         if mode != "reference":
             layer = module.qp if isinstance(module, Stage2Module) else CorridorQP(OFFICIAL)
-        return predict_scenes(module.model, self.test_scenes, module.feature_config, mode=mode, layer=layer)
+        return predict_scenes(
+            module.model, self.test_scenes, module.feature_config, mode=mode, layer=layer, fallback=fallback
+        )
 
     def baseline(self, name: str) -> dict:
         from cordriver.metrics.baselines import baseline_prediction
@@ -392,15 +416,37 @@ class Experiment:
             out[name] = summarize(r, num_bootstrap=self.budget.num_bootstrap, seed=self.budget.seed).to_dict()
         return out
 
-    def row(self, key: str, label: str, description: str, preds: dict, mode: str = "reference", **kw) -> Row:
+    def row(
+        self,
+        key: str,
+        label: str,
+        description: str,
+        preds: dict,
+        mode: str = "reference",
+        fallback: str = "reference",
+        **kw,
+    ) -> Row:
         from cordriver.planning import Status
+        from cordriver.planning.policy import TrajectorySource
 
-        qp = {}
+        qp, sources = {}, {}
         if mode != "reference":
             st = np.array([int(p["qp_status"]) for p in preds.values()], np.int64)
             qp = {s.name.lower(): int((st == s).sum()) for s in Status}
+            src = np.array([int(p["qp_source"]) for p in preds.values()], np.int64)
+            sources = {s.name.lower(): int((src == s).sum()) for s in TrajectorySource}
         self.progress(f"evaluate {key} ({mode}) on {len(self.test_samples)} test samples")
-        return Row(key, label, description, mode, summaries=self.evaluate(preds), qp_status=qp, **kw)
+        return Row(
+            key,
+            label,
+            description,
+            mode,
+            summaries=self.evaluate(preds),
+            qp_status=qp,
+            qp_source=sources,
+            fallback=fallback if mode != "reference" else "",
+            **kw,
+        )
 
 
 def _grad_stats(history: list[dict]) -> dict:
@@ -447,6 +493,8 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
         preds_by_row[key] = preds
         rows.append(ex.row(key, label, description, preds, mode, **kw))
 
+    slack_note = "; slack fallback: samples the hard QP does not solve keep the slack solution"
+
     if name == "table1":
         add("cv", "Constant velocity", "logged speed along the heading", ex.baseline("constant-velocity"))
         ck = ex.stage1("ego-mlp")
@@ -470,6 +518,15 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
             "qp-refined",
             checkpoint=ck,
         )
+        add(
+            "cordriver-slack",
+            "CorDriver (slack)",
+            "as CorDriver" + slack_note,
+            ex.predict(ck, "qp", fallback="slack"),
+            "qp",
+            fallback="slack",
+            checkpoint=ck,
+        )
     elif name == "table2":
         for key, label, desc in (
             ("M0", "M0", "Base"),
@@ -481,6 +538,15 @@ def run_table(name: str, experiment: Experiment) -> TableResult:
         ck = ex.stage2("T3-1", qp_gradient=ex.budget.qp_gradient)
         smooth = " smooth gradient" if ex.budget.qp_gradient == "smooth" else ""
         add("M3", "M3", f"M2 + Opt (stage 2 T3-1{smooth}, QP)", ex.predict(ck, "qp"), "qp", checkpoint=ck)
+        add(
+            "M3-slack",
+            "M3 (slack)",
+            f"M2 + Opt (stage 2 T3-1{smooth}, QP){slack_note}",
+            ex.predict(ck, "qp", fallback="slack"),
+            "qp",
+            fallback="slack",
+            checkpoint=ck,
+        )
     else:
         from cordriver.training import TABLE3_PRESETS, TABLE3_SMOOTH_PRESETS
 
@@ -618,6 +684,13 @@ def report_markdown(result: TableResult) -> str:
             "QP statuses on the test samples: "
             + "; ".join(
                 f"{r.key}: " + ", ".join(f"{k} {v}" for k, v in r.qp_status.items() if v) for r in qp_rows
+            ),
+            "",
+            "Trajectory kept per sample (QP policy, fallback in brackets): "
+            + "; ".join(
+                f"{r.key} [{r.fallback or 'reference'}]: "
+                + ", ".join(f"{k} {v}" for k, v in r.qp_source.items() if v)
+                for r in qp_rows
             ),
         ]
     return "\n".join(out) + "\n"

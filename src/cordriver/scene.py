@@ -467,37 +467,51 @@ def driving_command(future_xy: np.ndarray, valid: np.ndarray, threshold_m: float
     return DrivingCommand.STRAIGHT
 
 
-def ego_status(scene: Scene, keyframe: int) -> tuple[float, float, float]:
-    """Speed (m/s), acceleration (m/s^2) and yaw rate (rad/s) of the ego at a keyframe.
+EGO_STATUS_RULE = "past-keyframes-v2"
+"""Names the rule of :func:`ego_status`; feature caches record it in their key (a changed rule
+must not reuse features computed under the old one)."""
 
-    Derived from the keyframe poses (0.5 s apart), not from the full-rate velocity field:
-    ScenarioNet's nuScenes conversion differentiates 10 Hz poses whose timing jitters, so
-    its velocities jump by up to 2.7 m/s between steps, and it writes zero at the last step. Speed is the mean over the
-    neighbouring keyframe intervals, acceleration the change between them, yaw rate the
-    mean heading change; one-sided at the ends of the log.
+
+def ego_status(scene: Scene, keyframe: int) -> tuple[float, float, float]:
+    """Speed (m/s), acceleration (m/s^2) and yaw rate (rad/s) of the ego at a keyframe, from
+    t0 and the past only (no model input may see the future).
+
+    From the keyframe poses at t0, t0 - 0.5 s and t0 - 1 s (``docs/features.md``): the mean
+    speeds ``v_b`` over the last interval and ``v_a`` over the one before it, assumed to come
+    from a constant acceleration, give ``a = (v_b - v_a) / ((h_b + h_a) / 2)`` and the speed at
+    t0, ``v_b + a h_b / 2`` (exact for constant acceleration); the yaw rate is extrapolated the
+    same way from the two mean heading rates. With one past keyframe: that interval's mean
+    speed and yaw rate, acceleration 0. At the first keyframe of a log (no past): the log's
+    velocity at t0, acceleration and yaw rate 0. Keyframe poses (0.5 s apart), not the
+    full-rate velocity field: ScenarioNet's nuScenes conversion differentiates 10 Hz poses
+    whose timing jitters, so its velocities jump by up to 2.7 m/s between steps.
     """
     kf = scene.keyframes
     ok = scene.ego.valid
     t = scene.timestamps_s
     here = int(kf[keyframe])
-    prev = int(kf[keyframe - 1]) if keyframe > 0 and ok[kf[keyframe - 1]] else None
-    nxt = int(kf[keyframe + 1]) if keyframe + 1 < len(kf) and ok[kf[keyframe + 1]] else None
+    past = []  # up to two earlier valid keyframe steps, nearest first, consecutive
+    for k in (keyframe - 1, keyframe - 2):
+        if k < 0 or not ok[kf[k]]:
+            break
+        past.append(int(kf[k]))
 
-    def interval(a: int, b: int) -> tuple[float, float]:
+    def interval(a: int, b: int) -> tuple[float, float, float]:
         dt = float(t[b] - t[a])
         d = scene.ego.poses[b, :2] - scene.ego.poses[a, :2]
-        return float(np.hypot(*d) / dt), float(wrap_angle(scene.ego.poses[b, 2] - scene.ego.poses[a, 2]) / dt)
+        yaw = float(wrap_angle(scene.ego.poses[b, 2] - scene.ego.poses[a, 2]))
+        return float(np.hypot(*d) / dt), yaw / dt, dt
 
-    spans = [(a, b) for a, b in ((prev, here), (here, nxt)) if a is not None and b is not None]
-    if not spans:
+    if not past:
         return float(np.hypot(*scene.ego.velocity[here])), 0.0, 0.0
-    rates = [interval(a, b) for a, b in spans]
-    speed = float(np.mean([r[0] for r in rates]))
-    yaw_rate = float(np.mean([r[1] for r in rates]))
-    accel = 0.0
-    if len(rates) == 2:
-        accel = (rates[1][0] - rates[0][0]) / (0.5 * float(t[nxt] - t[prev]))
-    return speed, accel, yaw_rate
+    v_b, r_b, h_b = interval(past[0], here)
+    if len(past) == 1:
+        return v_b, 0.0, r_b
+    v_a, r_a, h_a = interval(past[1], past[0])
+    span = 0.5 * (h_a + h_b)
+    accel = (v_b - v_a) / span
+    yaw_accel = (r_b - r_a) / span
+    return max(0.0, v_b + 0.5 * h_b * accel), accel, r_b + 0.5 * h_b * yaw_accel
 
 
 def make_sample(scene: Scene, keyframe: int, config: SampleConfig = SampleConfig()) -> Sample:
@@ -610,6 +624,7 @@ __all__ = [
     "AgentCategory",
     "AgentTracks",
     "DrivingCommand",
+    "EGO_STATUS_RULE",
     "EgoTrack",
     "KEYFRAME_INTERVAL_S",
     "MapLayer",

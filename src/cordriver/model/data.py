@@ -46,7 +46,7 @@ from cordriver._version import __version__
 from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
 from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
 from cordriver.model.features import FIELDS, FeatureBatch, build_feature_arrays, field_shape
-from cordriver.scene import Sample, SampleConfig, Scene, iter_samples
+from cordriver.scene import EGO_STATUS_RULE, Sample, SampleConfig, Scene, iter_samples
 
 logger = logging.getLogger(__name__)
 
@@ -276,6 +276,7 @@ def cache_key(
         "noise": noise.config_hash() if noise.enabled else "off",
         "corridors": corridor_identity,
         "full_future_only": bool(full_future_only),
+        "ego_status": EGO_STATUS_RULE,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 

@@ -2,12 +2,15 @@
 
 * ``reference``: the planner's trajectory of the logged command (the plan head);
 * ``qp`` (CorDriver): :class:`~cordriver.planning.CorridorQP` tracks that trajectory inside the
-  **predicted** corridor; the layer's slack re-solve is the fallback for infeasible corridors
-  (status ``SOLVED_WITH_SLACK``), and a sample the layer cannot solve at all (``FAILED``,
-  ``INVALID_INPUT``) keeps the reference trajectory;
+  **predicted** corridor;
 * ``qp-refined`` (CorDriver+): the predicted corridor is first refined per step by the exact
   MER against the predicted agent boxes (most likely mode of the motion head) and the curb
   points (:func:`cordriver.corridor.refine.refine_corridors`), then the QP runs in it.
+
+The QP runs through :func:`cordriver.planning.policy.qp_after_planner` (the rule stage 2 and the
+closed-loop planner use): samples the hard QP does not solve keep the reference
+(``fallback="reference"``, the paper's rule and the default); ``fallback="slack"`` keeps the
+slack re-solve instead (a named option; rows made with it are labelled ``slack``).
 
 :func:`plan_in_mode` takes the model's output and its :class:`FeatureBatch`; everything is in
 each sample's ego frame (x forward, y left, metres).
@@ -25,6 +28,7 @@ from cordriver.corridor.refine import REFINE_PAPER, RefineConfig, RefinedCorrido
 from cordriver.errors import InputError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.planner import PlannerOutput
+from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
 
 INFERENCE_MODES = ("reference", "qp", "qp-refined")
 
@@ -41,6 +45,8 @@ class ModePrediction:
         corridor_refined: ``(B, N, 5)`` the refined corridor (``qp-refined``), else None.
         refine_status: ``(B, N)`` int8 :class:`~cordriver.corridor.refine.RefineStatus`, or None.
         qp_status: ``(B,)`` int64 :class:`~cordriver.planning.Status` (qp modes), else None.
+        source: ``(B,)`` int64 :class:`~cordriver.planning.policy.TrajectorySource` (qp modes), else None.
+        fallback: the fallback rule of the qp modes (``"reference"`` or ``"slack"``), else None.
         controls: ``(B, N_qp, 2)`` QP controls (qp modes), else None.
         rollout_states: ``(B, N_qp, 4)`` exact rollout of the controls (qp modes), else None.
     """
@@ -54,6 +60,8 @@ class ModePrediction:
     qp_status: np.ndarray | None = None
     controls: np.ndarray | None = None
     rollout_states: np.ndarray | None = None
+    source: np.ndarray | None = None
+    fallback: str | None = None
 
 
 def predicted_agent_boxes(output: PlannerOutput, batch: FeatureBatch) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +94,12 @@ def refine_output(
     )
 
 
+def qp_start_from_batch(batch: FeatureBatch, vehicle) -> tuple[torch.Tensor, torch.Tensor]:
+    """The QP's ``x0 (B, 4)``, ``u_prev (B, 2)`` from the features' ego status at t0 (float64)."""
+    status = batch.ego_status.detach().double().cpu()
+    return qp_start(status[:, 0], status[:, 1], vehicle)
+
+
 def plan_in_mode(
     output: PlannerOutput,
     batch: FeatureBatch,
@@ -95,6 +109,7 @@ def plan_in_mode(
     x0: torch.Tensor | None = None,
     u_prev: torch.Tensor | None = None,
     refine_config: RefineConfig = REFINE_PAPER,
+    fallback: str = "reference",
 ) -> ModePrediction:
     """The trajectory of ``mode`` for every sample (see the module docstring).
 
@@ -103,19 +118,22 @@ def plan_in_mode(
         batch: its features.
         mode: ``reference``, ``qp`` or ``qp-refined``.
         layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes (a stage-2
-            module's learned one, or a new ``CorridorQP(OFFICIAL)``); it runs with
-            ``on_invalid="status"`` semantics (bad samples keep the reference).
-        x0: ``(B, 4)`` initial states (default ``[0, 0, 0, speed]`` from the ego status).
-        u_prev: ``(B, 2)`` current controls (default ``[clipped accel, 0]``).
+            module's learned one, or a new ``CorridorQP(OFFICIAL)``); bad samples keep the
+            reference (``INVALID_INPUT``).
+        x0: ``(B, 4)`` initial states (default :func:`qp_start_from_batch`).
+        u_prev: ``(B, 2)`` current controls (default :func:`qp_start_from_batch`).
         refine_config: obstacles of the refinement.
+        fallback: ``"reference"`` (default, the paper) or ``"slack"``
+            (:func:`~cordriver.planning.policy.qp_after_planner`).
 
     Raises:
-        InputError: unknown mode, a qp mode without a corridor head or without a layer.
+        InputError: unknown mode or fallback, a qp mode without a corridor head or without a layer.
     """
     if mode not in INFERENCE_MODES:
         raise InputError(f"mode must be one of {INFERENCE_MODES}, got {mode!r}")
-    reference_t = output.plan_for(batch.command).detach()
-    reference = reference_t.double().cpu().numpy()
+    if fallback not in FALLBACKS:
+        raise InputError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+    reference = output.plan_for(batch.command).detach().double().cpu().numpy()
     corridor = None
     if output.corridor is not None:
         corridor = params_to_corridor(output.corridor_for(batch.command)).detach().double().cpu().numpy()
@@ -130,46 +148,38 @@ def plan_in_mode(
     if mode == "qp-refined":
         refined = refine_output(output, batch, refine_config)
         constraint = refined.corridor
-    if x0 is None or u_prev is None:
-        status = batch.ego_status.detach().double().cpu()
-        zeros = torch.zeros_like(status[:, 0])
-        amax = layer.config.vehicle.max_accel_mps2
-        x0 = torch.stack([zeros, zeros, zeros, status[:, 0]], -1) if x0 is None else x0
-        u_prev = torch.stack([status[:, 1].clamp(-amax, amax), zeros], -1) if u_prev is None else u_prev
-    x0 = x0.double().cpu()
-    u_prev = u_prev.double().cpu()
-    ref_in = torch.from_numpy(reference)
-    corr_in = torch.from_numpy(constraint)
-    finite = torch.isfinite(ref_in).flatten(1).all(1) & torch.isfinite(corr_in).flatten(1).all(1)
-    # negative sizes or NaN never reach the layer: those samples keep the reference (INVALID_INPUT)
-    ok = finite & (corr_in[..., 3:] >= 0).flatten(1).all(1) & torch.isfinite(x0).all(1)
-    qp_status = np.full(len(reference), 3, np.int64)
-    trajectory = reference.copy()
-    n_qp = layer.config.num_steps
-    controls = np.zeros((len(reference), n_qp, 2))
-    states = np.zeros((len(reference), n_qp, 4))
-    idx = torch.nonzero(ok).flatten()
-    if len(idx):
-        with torch.no_grad():
-            res = layer(x0[idx], ref_in[idx], corr_in[idx], u_prev=u_prev[idx])
-        st = res.info.status.cpu().numpy().astype(np.int64)
-        sel = idx.numpy()
-        qp_status[sel] = st
-        good = st < 2
-        trajectory[sel[good]] = res.trajectory.double().cpu().numpy()[good]
-        controls[sel] = res.controls.double().cpu().numpy()
-        states[sel] = res.info.rollout_states.double().cpu().numpy()
+    x0_default, u_prev_default = qp_start_from_batch(batch, layer.config.vehicle)
+    x0 = x0_default if x0 is None else x0.double().cpu()
+    u_prev = u_prev_default if u_prev is None else u_prev.double().cpu()
+    with torch.no_grad():
+        pol = qp_after_planner(
+            layer,
+            torch.from_numpy(reference),
+            torch.from_numpy(np.ascontiguousarray(constraint)),
+            x0,
+            u_prev,
+            fallback=fallback,
+        )
     return ModePrediction(
         mode,
-        trajectory,
+        pol.trajectory.double().numpy(),
         reference,
         corridor,
         None if refined is None else refined.corridor,
         None if refined is None else refined.status,
-        qp_status,
-        controls,
-        states,
+        pol.status.numpy(),
+        pol.controls.numpy(),
+        pol.rollout_states.numpy(),
+        pol.source.numpy(),
+        fallback,
     )
 
 
-__all__ = ["INFERENCE_MODES", "ModePrediction", "plan_in_mode", "predicted_agent_boxes", "refine_output"]
+__all__ = [
+    "INFERENCE_MODES",
+    "ModePrediction",
+    "plan_in_mode",
+    "predicted_agent_boxes",
+    "qp_start_from_batch",
+    "refine_output",
+]

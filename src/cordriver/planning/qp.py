@@ -60,6 +60,19 @@ __all__ = [
 ]
 
 
+_ROW_GROUPS = (  # (name, row count) of the groups of ``G z <= h``, in order (row_layout)
+    ("accel_max", lambda c: c.num_steps),
+    ("accel_min", lambda c: c.num_steps),
+    ("steer_max", lambda c: c.num_steps),
+    ("steer_min", lambda c: c.num_steps),
+    ("steer_rate_max", lambda c: c.num_rate_rows),
+    ("steer_rate_min", lambda c: c.num_rate_rows),
+    ("speed_max", lambda c: c.num_steps),
+    ("speed_min", lambda c: c.num_steps),
+    ("corridor", lambda c: 16 * len(c.corridor_steps)),  # (step, corner, half-plane)
+)
+
+
 @dataclass(frozen=True)
 class CorridorQPConfig:
     """Structure of the corridor QP, fixed when the layer is built.
@@ -108,6 +121,9 @@ class CorridorQPConfig:
     num_sqp_iters: int = 0  # re-linearizations about the previous solution's rollout
     corner_yaw: Literal["nominal", "zero"] = "nominal"  # where the corner rotation is linearized
     steer_rate_first_step: bool = True  # bound delta_0 - u_prev steer as well
+    # row groups (names of row_layout) that get a slack in the re-solve; the speed lower bound
+    # stays hard, so no slack solution drives backwards below ``vehicle.min_speed_mps``
+    soft_rows: tuple[str, ...] = ("speed_max", "corridor")
     slack_l1_weight: float = 1e3  # exact L1 penalty of the slack re-solve (per unit violation)
     slack_quad_weight: float = 1.0  # small quadratic on the slack (uniqueness)
     max_iter: int = 60
@@ -158,6 +174,12 @@ class CorridorQPConfig:
             raise InputError(f"CorridorQPConfig.on_invalid: unknown {self.on_invalid!r}")
         if self.backend not in ("auto", "numba", "torch"):
             raise InputError(f"CorridorQPConfig.backend: unknown {self.backend!r}")
+        known_rows = {name for name, _ in _ROW_GROUPS}
+        if not self.soft_rows or not set(self.soft_rows) <= known_rows:
+            raise InputError(
+                f"CorridorQPConfig.soft_rows: a non-empty subset of {sorted(known_rows)} required, got "
+                f"{self.soft_rows}"
+            )
         if self.slack_l1_weight <= 0 or self.slack_quad_weight <= 0:
             raise InputError("CorridorQPConfig: slack weights must be positive")
         if self.active_set_max_steps < 0:
@@ -242,13 +264,22 @@ class CorridorQPConfig:
         d = dict(d)
         if isinstance(d.get("vehicle"), dict):
             d["vehicle"] = VehicleParams(**d["vehicle"])
-        for k in ("tracked_states", "q_init", "r_init", "control_rate_weight", "terminal_yaw_speed_weights"):
+        for k in (
+            "tracked_states",
+            "q_init",
+            "r_init",
+            "control_rate_weight",
+            "terminal_yaw_speed_weights",
+            "soft_rows",
+        ):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
 
 
 OFFICIAL = CorridorQPConfig(
+    r_init=(1.0, 1.0),  # the official control weight starts at 1 (REFERENCE.md Sec. 3)
+    soft_rows=("corridor",),  # the official soft variant adds slack to the corridor rows only
     terminal_yaw_speed_weights=(1.0, 1.0),
     state_origin_m=0.943713,  # nuScenes LIDAR_TOP, ahead of the rear axle (calibrated_sensor)
     footprint_offset_m=0.5,
@@ -256,7 +287,10 @@ OFFICIAL = CorridorQPConfig(
 )
 """Official CorDriver QP: dt 0.25 s x 12 steps (24 variables), corridor rows at the 0.5 s knots,
 with the official code's quirks: terminal yaw and speed weight 1 (target 0), state at the
-LiDAR position, footprint 0.5 m ahead of it, corner rotation linearized at yaw 0."""
+LiDAR position, footprint 0.5 m ahead of it, corner rotation linearized at yaw 0; control
+weight R initialised at 1; the slack re-solve softens the corridor rows only. One departure
+stays: R is a learnable diagonal (accel, steer) where the official code learns one scalar
+(both start at 1, so the first forward pass is the official one)."""
 
 PAPER = CorridorQPConfig(dt_s=0.5, num_steps=6, knot_every=1)
 """The paper's text: dt 0.5 s x 6 steps (12 variables)."""
@@ -264,18 +298,7 @@ PAPER = CorridorQPConfig(dt_s=0.5, num_steps=6, knot_every=1)
 
 def row_layout(config: CorridorQPConfig) -> list[tuple[str, int, int]]:
     """Names and ``[start, stop)`` of the row groups of ``G z <= h``, in order."""
-    N, nr = config.num_steps, config.num_rate_rows
-    sizes = [
-        ("accel_max", N),
-        ("accel_min", N),
-        ("steer_max", N),
-        ("steer_min", N),
-        ("steer_rate_max", nr),
-        ("steer_rate_min", nr),
-        ("speed_max", N),
-        ("speed_min", N),
-        ("corridor", 16 * len(config.corridor_steps)),  # (step, corner, half-plane)
-    ]
+    sizes = [(name, count(config)) for name, count in _ROW_GROUPS]
     out, r = [], 0
     for name, k in sizes:
         out.append((name, r, r + k))
@@ -588,7 +611,7 @@ class CorridorQP(nn.Module):
         m = config.num_rows
         self._soft = np.zeros(m, dtype=np.bool_)
         for name, a, b in row_layout(config):
-            if name.startswith("speed") or name == "corridor":
+            if name in config.soft_rows:
                 self._soft[a:b] = True
         self._zb = np.tile([veh.max_accel_mps2, veh.max_steer_rad], config.num_steps).astype(np.float64)
         num_groups = config.num_steps + len(config.corridor_steps)

@@ -13,8 +13,9 @@ equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the barrier p
     phi_mu(r) = min_{sigma > max(0, r)}  rho sigma - mu log(sigma) - mu log(sigma - r)
 
 * hard rows: the control box and steering-rate rows (always jointly strictly feasible, as
-  in the hard layer); soft rows: the speed and corridor rows (those that get a slack in the
-  hard layer's re-solve), each with a slack ``sigma_i`` priced ``rho`` (the hard layer's
+  in the hard layer) and the rows not in ``config.soft_rows`` (by default the speed lower
+  bound, strictly feasible from the zero-acceleration start while ``v0 > v_min``); soft rows:
+  ``config.soft_rows`` (those that get a slack in the hard layer's re-solve), each with a slack ``sigma_i`` priced ``rho`` (the hard layer's
   ``slack_l1_weight``) and its own barrier, eliminated in closed form. ``phi_mu`` is smooth
   and convex: ``-mu log(-r) + const`` well inside the row, ``rho r + const`` well outside,
   so the problem is defined, smooth and strictly convex for **every** corridor, including
@@ -254,7 +255,7 @@ def smooth_qp_data(
     P, q, G, h, _const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
-        if name.startswith("speed") or name == "corridor":
+        if name in config.soft_rows:
             soft[a:b] = True
     return BarrierQPData(P, q, G, h, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
 

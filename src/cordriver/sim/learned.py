@@ -8,8 +8,10 @@ driving command is taken:
 * ``mode="reference"``: the predicted trajectory (0.5 ... 3 s), with the predicted corridor
   attached when the model has a corridor head;
 * ``mode="qp"``: that trajectory refined by :class:`~cordriver.planning.CorridorQP` (the
-  official preset with the scene's vehicle) under the predicted corridor; the plan carries
-  the QP's controls (``tracker="plan-controls"`` applies them);
+  official preset with the scene's vehicle) under the predicted corridor, through
+  :func:`cordriver.planning.policy.qp_after_planner` (the rule of stage 2 and ``predict``:
+  samples the hard QP does not solve keep the reference unless ``fallback="slack"``); the
+  plan carries the QP's controls (``tracker="plan-controls"`` applies them);
 * ``mode="qp-refined"`` (CorDriver+): as ``qp``, in the predicted corridor refined per step by
   the exact MER against the predicted agent boxes (most likely motion mode) and the curb points
   (:func:`cordriver.model.inference.refine_output`); the plan carries the refined corridor.
@@ -25,9 +27,9 @@ import torch
 from torch import nn
 
 from cordriver.errors import InputError
+from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
 from cordriver.sim.observation import planner_sample
 from cordriver.sim.planner import Plan, PlannerInput
-from cordriver.sim.planners import qp_start
 
 LEARNED_MODES = ("reference", "qp", "qp-refined")
 STEP_S = 0.5  # the model's trajectory points are keyframes 0.5 s apart
@@ -44,6 +46,7 @@ class LearnedPlanner:
             stage-2 module's learned one); its Q and R are used with each scene's vehicle.
         device: where the model runs.
         name: the planner's name in reports.
+        fallback: ``"reference"`` (the paper's rule, default) or ``"slack"`` (the name gets ``/slack``).
     """
 
     def __init__(
@@ -54,14 +57,18 @@ class LearnedPlanner:
         device: str = "cpu",
         name: str = "learned",
         layer=None,
+        fallback: str = "reference",
     ) -> None:
         if mode not in LEARNED_MODES:
             raise InputError(f"LearnedPlanner: mode must be one of {LEARNED_MODES}, got {mode!r}")
+        if fallback not in FALLBACKS:
+            raise InputError(f"LearnedPlanner: fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
         self.model = model.to(device).eval()
         self.feature_config = feature_config
         self.mode = mode
         self.device = device
-        self.name = f"{name}:{mode}"
+        self.name = f"{name}:{mode}" + ("/slack" if fallback == "slack" and mode != "reference" else "")
         self._layers: dict = {}
         self._base_layer = layer
 
@@ -109,14 +116,26 @@ class LearnedPlanner:
             by_vehicle.setdefault(inp.world.vehicle, []).append(i)
         for vehicle, idx in by_vehicle.items():
             layer = self._layer(vehicle)
-            x0, u_prev = qp_start(inputs, idx, vehicle)
-            res = layer(x0, torch.from_numpy(traj[idx]), torch.from_numpy(corridor[idx]), u_prev=u_prev)
-            states = res.info.rollout_states.numpy()
-            controls = res.controls.numpy()
-            status = res.info.status.numpy()
+            x0, u_prev = qp_start(
+                [inputs[i].speed_mps for i in idx],
+                [inputs[i].ego_accel_mps2 for i in idx],
+                vehicle,
+                steer=[float(inputs[i].ego_state[4]) for i in idx],
+            )
+            pol = qp_after_planner(
+                layer,
+                torch.from_numpy(traj[idx]),
+                torch.from_numpy(np.ascontiguousarray(corridor[idx])),
+                x0,
+                u_prev,
+                fallback=self.fallback,
+            )
+            states = pol.rollout_states.numpy()
+            controls = pol.controls.numpy()
+            keep_qp = pol.uses_qp.numpy()
             dt_qp = layer.config.dt_s
             for j, i in enumerate(idx):
-                if status[j] >= 2:  # failed or invalid: keep the reference
+                if not keep_qp[j]:  # not solved (or invalid): keep the reference
                     continue
                 plans[i] = Plan(
                     states[j, :, :3].copy(),

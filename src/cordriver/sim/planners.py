@@ -218,21 +218,24 @@ class IDMPlanner:
 def qp_start(inputs: Sequence[PlannerInput], idx: Sequence[int], vehicle) -> tuple:
     """The QP's start of the planner inputs ``idx``: ``x0 (n, 4)`` and ``u_prev (n, 2)``, float64.
 
-    ``x0 = [0, 0, 0, v]`` in each sample's ego frame (rear axle); ``u_prev`` is the ego's
-    acceleration, clipped to the vehicle's limits, and its current steering angle.
+    :func:`cordriver.planning.policy.qp_start` with the simulated ego's speed, acceleration
+    (clipped to the vehicle's limits) and current steering angle.
     """
-    import torch
+    from cordriver.planning.policy import qp_start as start
 
-    x0 = torch.tensor([[0.0, 0.0, 0.0, inputs[i].speed_mps] for i in idx], dtype=torch.float64)
-    accel = [
-        float(np.clip(inputs[i].ego_accel_mps2, -vehicle.max_accel_mps2, vehicle.max_accel_mps2)) for i in idx
-    ]
-    steer = [float(inputs[i].ego_state[4]) for i in idx]
-    return x0, torch.tensor(list(zip(accel, steer, strict=True)), dtype=torch.float64)
+    return start(
+        [inputs[i].speed_mps for i in idx],
+        [inputs[i].ego_accel_mps2 for i in idx],
+        vehicle,
+        steer=[float(inputs[i].ego_state[4]) for i in idx],
+    )
 
 
 class CorridorPlanner:
     """The IDM plan refined by :class:`~cordriver.planning.CorridorQP` in an online corridor.
+
+    The QP runs through :func:`cordriver.planning.policy.qp_after_planner`: a step whose hard QP
+    is not solved keeps the IDM plan (the paper's fallback).
 
     Args:
         reference: the planner giving the reference (default :class:`IDMPlanner`).
@@ -262,6 +265,7 @@ class CorridorPlanner:
         import torch
 
         from cordriver.corridor import annotate_samples, sample_config
+        from cordriver.planning.policy import qp_after_planner
         from cordriver.sim.observation import planner_sample
 
         refs = self.reference.plan(inputs)
@@ -298,13 +302,16 @@ class CorridorPlanner:
                 ]
             )
             with torch.no_grad():
-                res = layer(x0, torch.from_numpy(ref_xy), torch.from_numpy(corr.corridor[idx]), u_prev=u_prev)
-            states = res.info.rollout_states.numpy()
-            controls = res.controls.numpy()
-            status = res.info.status.numpy()
+                pol = qp_after_planner(
+                    layer, torch.from_numpy(ref_xy), torch.from_numpy(corr.corridor[idx]), x0, u_prev
+                )
+            states = pol.rollout_states.numpy()
+            controls = pol.controls.numpy()
+            status = pol.status.numpy()
+            keep_qp = pol.uses_qp.numpy()
             dt_qp = layer.config.dt_s
             for j, i in enumerate(idx):
-                if status[j] >= 2:  # FAILED / INVALID_INPUT: keep the reference
+                if not keep_qp[j]:  # not solved by the hard QP: keep the reference (the paper's rule)
                     logger.info(
                         "corridor planner: QP status %d at %s step %d",
                         status[j],

@@ -8,8 +8,11 @@ command, in the sample's ego frame: ``trajectory (6, 2)`` and ``corridor (6, 5)`
 ``mode`` (:data:`cordriver.model.inference.INFERENCE_MODES`): ``reference`` (the planner's
 trajectory), ``qp`` (CorDriver: the corridor QP in the predicted corridor) or ``qp-refined``
 (CorDriver+: the QP in the corridor refined against the predicted agents and the curbs). The qp
-modes add ``reference``, ``qp_status`` and, for ``qp-refined``, ``corridor_refined`` and
-``refine_status`` to each entry; ``corridor`` is always the predicted corridor.
+modes add ``reference``, ``qp_status``, ``qp_source`` (:class:`~cordriver.planning.policy.TrajectorySource`:
+0 reference kept, 1 QP, 2 slack) and, for ``qp-refined``, ``corridor_refined`` and
+``refine_status`` to each entry; ``corridor`` is always the predicted corridor. ``fallback``
+(:func:`cordriver.planning.policy.qp_after_planner`): samples the hard QP does not solve keep
+the reference (``"reference"``, the paper's rule, default) or the slack solution (``"slack"``).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ logger = logging.getLogger(__name__)
 
 @torch.no_grad()
 def predict_batch(
-    model: nn.Module, batch: FeatureBatch, mode: str = "reference", layer=None
+    model: nn.Module, batch: FeatureBatch, mode: str = "reference", layer=None, fallback: str = "reference"
 ) -> dict[str, dict[str, np.ndarray]]:
     """``{sample_id: {"trajectory": (N, 2), "corridor"?: (N, 5), ...}}`` for one batch (model in eval mode).
 
@@ -42,6 +45,7 @@ def predict_batch(
         model: the planner. batch: its features.
         mode: ``reference``, ``qp`` or ``qp-refined`` (see the module docstring).
         layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes.
+        fallback: ``"reference"`` or ``"slack"`` (see the module docstring).
     """
     out = model(batch)
     if mode == "reference" and layer is None:
@@ -51,7 +55,7 @@ def predict_batch(
             corridor = params_to_corridor(out.corridor_for(batch.command)).double().cpu().numpy()
         pred = ModePrediction(mode, plan, plan, corridor)
     else:
-        pred = plan_in_mode(out, batch, mode, layer)
+        pred = plan_in_mode(out, batch, mode, layer, fallback=fallback)
     preds = {}
     for i, sid in enumerate(batch.sample_id):
         entry = {"trajectory": pred.trajectory[i]}
@@ -60,6 +64,7 @@ def predict_batch(
         if pred.qp_status is not None:
             entry["reference"] = pred.reference[i]
             entry["qp_status"] = np.asarray(pred.qp_status[i])
+            entry["qp_source"] = np.asarray(pred.source[i])
         if pred.corridor_refined is not None:
             entry["corridor_refined"] = pred.corridor_refined[i]
             entry["refine_status"] = pred.refine_status[i].astype(np.int64)
@@ -77,6 +82,7 @@ def predict_scenes(
     progress: Callable[[int], None] | None = None,
     mode: str = "reference",
     layer=None,
+    fallback: str = "reference",
 ) -> dict[str, dict[str, np.ndarray]]:
     """Predictions for every sample of ``scenes`` (features built in memory, no cache).
 
@@ -90,6 +96,7 @@ def predict_scenes(
         mode: ``reference``, ``qp`` or ``qp-refined``.
         layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes (a new
             ``CorridorQP(OFFICIAL)`` when None).
+        fallback: ``"reference"`` or ``"slack"`` (see the module docstring).
 
     Raises:
         InputError: unknown mode, or a qp mode for a model without a corridor head.
@@ -106,7 +113,7 @@ def predict_scenes(
 
     def flush() -> None:
         batch = build_features(pending, feature_config).to(device)
-        preds.update(predict_batch(model, batch, mode, layer))
+        preds.update(predict_batch(model, batch, mode, layer, fallback))
         if progress:
             progress(len(pending))
         pending.clear()

@@ -10,7 +10,9 @@ where the optimized trajectory is :class:`~cordriver.planning.CorridorQP` (prese
 ``OFFICIAL`` by default) solved from the ego status (``x0 = [0, 0, 0, speed]``,
 ``u_prev = [clipped acceleration, 0]``), the reference trajectory of the logged command
 and its predicted corridor. Samples whose QP fails use the reference trajectory in
-``L_imi`` (the paper's rule; :attr:`Stage2Config.fallback` says what "fails" means).
+``L_imi`` (the paper's rule; :attr:`Stage2Config.fallback` says what "fails" means). The QP
+runs through :func:`cordriver.planning.policy.qp_after_planner`, the same function that
+``cordriver predict`` and the closed-loop learned planner use.
 
 **Detach switches** (Table III): ``detach_weights``, ``detach_corridor``,
 ``detach_reference`` stop the ``L_imi`` gradient to ``Q, R``, to the corridor head and to
@@ -26,7 +28,9 @@ diagnostic is measured whether or not a component is detached). Logged per step:
 ``grad/weights``, ``grad/corridor``, ``grad/trajectory`` (L2 norms) and the QP status
 counts ``qp/solved``, ``qp/slack``, ``qp/failed``, ``qp/fallback``; at each epoch end the
 mean and variance of each norm over the epoch (``grad/<name>_mean``, ``grad/<name>_var``).
-:attr:`Stage2Module.grad_history` keeps the per-step values (and the step's QP counts) for figures.
+:attr:`Stage2Module.grad_history` keeps the per-step values (and the step's QP counts) for figures;
+:attr:`Stage2Module.epoch_history` the per-epoch gap ``L2(QP) - L2(reference)`` (``train/l2_gap_epoch``,
+``val/l2_gap``) and the QP's log-weights, to show how the learned weights close the gap.
 
 **Smoothed gradient** (``qp_gradient="smooth"``, beyond the paper): ``L_imi`` imitates the
 solution of the log-barrier corridor QP of :mod:`cordriver.planning.smooth` (barrier weight
@@ -67,6 +71,7 @@ from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
+from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
 from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
@@ -90,11 +95,13 @@ class Stage2Config:
         imi_weight: weight of ``L_imi`` (paper: 1.0).
         qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``); ``on_invalid``
             is forced to ``"status"`` (a bad prediction never stops training).
-        fallback: which samples use the reference trajectory in ``L_imi``: ``"not_solved"``
-            (any sample the hard QP did not solve: the slack re-solve counts as a failure,
-            as an exception of the official solver did) or ``"failed"`` (only ``FAILED`` and
-            ``INVALID_INPUT``; slack solutions are imitated).
-        lr: AdamW learning rate of the heads; ``qp_lr`` of ``log Q``, ``log R`` (no decay).
+        fallback: which samples use the reference trajectory in ``L_imi``
+            (:data:`cordriver.planning.policy.FALLBACKS`): ``"reference"`` (any sample the
+            hard QP did not solve: the slack re-solve counts as a failure, as an exception of
+            the official solver did; the paper) or ``"slack"`` (only ``FAILED`` and
+            ``INVALID_INPUT``; slack solutions are imitated). The names of earlier versions,
+            ``"not_solved"`` and ``"failed"``, are read as these two.
+        lr: AdamW learning rate of the heads; ``qp_lr`` of the QP's ``log Q``, ``log R`` (no decay).
         weight_decay: AdamW weight decay of the heads.
         max_epochs: epochs (paper: 12).
         warmup_fraction: linear warm-up, then cosine decay (as stage 1).
@@ -114,7 +121,7 @@ class Stage2Config:
     detach_reference: bool = True
     imi_weight: float = 1.0
     qp: CorridorQPConfig = field(default_factory=lambda: OFFICIAL)
-    fallback: str = "not_solved"
+    fallback: str = "reference"
     lr: float = 2e-4
     qp_lr: float = 1e-2
     weight_decay: float = 1e-4
@@ -141,8 +148,10 @@ class Stage2Config:
             )
         if not (math.isfinite(self.smooth_mu) and self.smooth_mu > 0):
             raise InputError(f"Stage2Config.smooth_mu must be finite and > 0, got {self.smooth_mu!r}")
-        if self.fallback not in ("not_solved", "failed"):
-            raise InputError(f"Stage2Config.fallback must be 'not_solved' or 'failed', got {self.fallback!r}")
+        legacy = {"not_solved": "reference", "failed": "slack"}
+        object.__setattr__(self, "fallback", legacy.get(self.fallback, self.fallback))
+        if self.fallback not in FALLBACKS:
+            raise InputError(f"Stage2Config.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         for name in ("imi_weight", "lr", "qp_lr", "weight_decay", "grad_clip_norm"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -215,13 +224,10 @@ TABLE3_SMOOTH_PRESETS: dict[str, Stage2Config] = {
 
 
 def qp_initial_state(batch: FeatureBatch, config: CorridorQPConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x0 = [0, 0, 0, speed]`` ``(B, 4)`` and ``u_prev = [clipped accel, 0]`` ``(B, 2)`` (float64)."""
-    status = batch.ego_status.detach().to(torch.float64)
-    zeros = torch.zeros_like(status[:, 0])
-    x0 = torch.stack([zeros, zeros, zeros, status[:, 0]], -1)
-    amax = config.vehicle.max_accel_mps2
-    u_prev = torch.stack([status[:, 1].clamp(-amax, amax), zeros], -1)
-    return x0, u_prev
+    """``x0 = [0, 0, 0, speed]`` ``(B, 4)`` and ``u_prev = [clipped accel, 0]`` ``(B, 2)`` (float64)
+    from the features' ego status at t0 (:func:`cordriver.planning.policy.qp_start`)."""
+    status = batch.ego_status.detach()
+    return qp_start(status[:, 0], status[:, 1], config.vehicle)
 
 
 class Stage2Module(Stage1Module):
@@ -258,6 +264,8 @@ class Stage2Module(Stage1Module):
         for name, p in self.model.named_parameters():
             p.requires_grad_(name.split(".")[0] in TRAINABLE_HEADS)
         self.grad_history: list[dict[str, float]] = []
+        # per training epoch: mean L2 of the imitated / reference trajectory, their gap, the QP's log-weights
+        self.epoch_history: list[dict[str, float]] = []
         self._epoch_grads: list[dict[str, float]] = []
 
     @staticmethod
@@ -321,15 +329,10 @@ class Stage2Module(Stage1Module):
                 opt = sm.trajectory.to(ref_in.dtype)
                 use_ref = ~sm.converged | ~torch.isfinite(opt.detach()).flatten(1).all(-1)
                 opt = torch.where(use_ref[:, None, None], 0.0, opt)  # no NaN into the gradient
+                traj = torch.where(use_ref[:, None, None], ref_in, opt)
             else:
-                res = self.qp(x0, ref_in, corr_in, u_prev=u_prev, Q=Qb, R=Rb)
-                status = res.info.status
-                if s2.fallback == "not_solved":
-                    use_ref = status != Status.SOLVED
-                else:
-                    use_ref = status >= Status.FAILED
-                opt = res.trajectory
-            traj = torch.where(use_ref[:, None, None], ref_in, opt)
+                pol = qp_after_planner(self.qp, ref_in, corr_in, x0, u_prev, fallback=s2.fallback, Q=Qb, R=Rb)
+                status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
             logged = batch.ego_future[..., :2].to(torch.float64)
             valid = batch.ego_future_valid.to(torch.float64)[..., None]
             imi = ((traj - logged).abs() * valid).sum() / (2 * valid.sum()).clamp(min=1.0)
@@ -392,9 +395,12 @@ class Stage2Module(Stage1Module):
                 logs[f"grad/{k[5:]}"] = v.detach().float()
             else:
                 logs[f"{prefix}/{k}"] = v.detach()
+        # how far the QP moves the trajectory from the reference, in L2 to the log (metres)
+        logs[f"{prefix}/l2_gap"] = (terms["l2"] - terms["l2_reference"]).detach()
         self.log_dict(logs, batch_size=b, sync_dist=not training, prog_bar=False)
         if training:
             row = {name: float(terms[f"grad_{name}"]) for name in GRAD_NAMES}
+            row["l2"], row["l2_reference"] = float(terms["l2"]), float(terms["l2_reference"])
             row.update({k: float(terms[k]) for k in ("qp_solved", "qp_slack", "qp_failed", "qp_fallback")})
             row["step"] = float(self.global_step)
             row["epoch"] = float(self.current_epoch)
@@ -409,6 +415,17 @@ class Stage2Module(Stage1Module):
             values = torch.tensor([r[name] for r in self._epoch_grads], dtype=torch.float64)
             self.log(f"grad/{name}_mean", float(values.mean()))
             self.log(f"grad/{name}_var", float(values.var(unbiased=False)))
+        rows = self._epoch_grads
+        epoch = {
+            "epoch": float(self.current_epoch),
+            "l2": sum(r["l2"] for r in rows) / len(rows),
+            "l2_reference": sum(r["l2_reference"] for r in rows) / len(rows),
+        }
+        epoch["l2_gap"] = epoch["l2"] - epoch["l2_reference"]
+        epoch.update({f"log_q{i}": float(v) for i, v in enumerate(self.qp.log_q.detach().reshape(-1))})
+        epoch.update({f"log_r{i}": float(v) for i, v in enumerate(self.qp.log_r.detach().reshape(-1))})
+        self.epoch_history.append(epoch)
+        self.log("train/l2_gap_epoch", epoch["l2_gap"])
         self._epoch_grads = []
 
     def configure_optimizers(self):
