@@ -161,11 +161,16 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     ]
     assert main(args) == 0
     doc = json.loads((out / "table2.json").read_text())
-    assert [r["key"] for r in doc["rows"]] == ["M0", "M1", "M2", "M3"]
+    assert [r["key"] for r in doc["rows"]] == ["M0", "M1", "M2", "M3", "M3-slack"]
     assert (
         doc["rows"][3]["mode"] == "qp"
         and sum(doc["rows"][3]["qp_status"].values()) == doc["num_test_samples"]
     )
+    m3, m3s = doc["rows"][3], doc["rows"][4]
+    assert m3["fallback"] == "reference" and m3s["fallback"] == "slack" and m3s["qp_status"] == m3["qp_status"]
+    # the paper's fallback keeps the reference for every sample the hard QP did not solve
+    assert m3["qp_source"]["qp"] == m3["qp_status"]["solved"] and m3["qp_source"]["slack"] == 0
+    assert m3s["qp_source"]["slack"] == m3["qp_status"]["solved_with_slack"]
     assert set(doc["split"]["test"]).isdisjoint(doc["split"]["train"])
     md = (out / "table2.md").read_text()
     assert all(f"\n| {k} |" in md for k in ("M0", "M1", "M2", "M3")) and "Protocol `exact`" in md
@@ -204,3 +209,11 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert set(doc2["split"]["test"]).isdisjoint(doc2["split"]["train"]) and doc2["split_given"]
     assert "given split: 2 train / 0 val / 1 test scenes" in (tmp_path / "r2" / "table2.md").read_text()
     assert main([*args2[:-2], "--stage1-checkpoint", "M2=/nonexistent.ckpt"]) == 1
+    # several training seeds: seed 0 is reused, seed 1 trained; the summary has the spread over seeds
+    assert main([*args, "--seeds", "0", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "seed 1" in printed and "train M0" in printed
+    doc = json.loads((out / "table2.json").read_text())
+    assert doc["seeds"] == [0, 1] and [r["budget"]["seed"] for r in doc["runs"]] == [0, 1]
+    md = (out / "table2.md").read_text()
+    assert "2 training seeds (0, 1)" in md and " ± " in md and (out / "table2-seed1.md").is_file()

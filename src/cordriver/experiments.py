@@ -46,7 +46,7 @@ class ExperimentBudget:
         batch_size: samples per step. limit_train_batches: cap on steps per epoch (None: all).
         lr: stage-1 learning rate (None: the preset's, 1e-3).
         stage2_fallback: :attr:`~cordriver.training.stage2.Stage2Config.fallback` of the stage-2
-            runs (``reference``: the paper's rule; ``slack``: slack solutions are imitated; the
+            runs (``reference``: the paper's training rule; ``slack``: slack solutions are imitated; the
             earlier names ``not_solved`` / ``failed`` are read as these).
         qp_gradient: :attr:`~cordriver.training.stage2.Stage2Config.qp_gradient` of the stage-2
             run of Tables 1 and 2 (``hard``: the paper; ``smooth``: the log-barrier QP). Table 3
@@ -696,6 +696,54 @@ def report_markdown(result: TableResult) -> str:
     return "\n".join(out) + "\n"
 
 
+def seeds_markdown(results: Sequence[TableResult], protocol: str) -> str:
+    """One protocol's table over several training seeds: per row and metric the mean of the
+    seeds' Avg. values ``± sd`` over the seeds, and in brackets the widest per-seed 95 %
+    bootstrap interval over samples (lowest low, highest high)."""
+    if not results:
+        raise InputError("seeds_markdown: no results")
+    keys = [r.key for r in results[0].rows]
+    head = ["Row", "fallback"] + [f"{m} Avg." for m in ("L2 (m)", "ACR (%)", "CCR (%)")]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for key in keys:
+        rows = [next(r for r in res.rows if r.key == key) for res in results]
+        cells = [rows[0].label, rows[0].fallback or "-"]
+        for metric, digits in (("l2", 3), ("acr", 2), ("ccr", 2)):
+            vals = np.array([r.summaries[protocol]["values"][metric]["avg"] for r in rows], np.float64)
+            lo = [r.summaries[protocol]["ci_low"][metric]["avg"] for r in rows]
+            hi = [r.summaries[protocol]["ci_high"][metric]["avg"] for r in rows]
+            if not np.isfinite(vals).any():
+                cells.append("-")
+                continue
+            sd = float(np.nanstd(vals, ddof=1)) if np.isfinite(vals).sum() > 1 else float("nan")
+            text = f"{np.nanmean(vals):.{digits}f} ± {sd:.{digits}f}"
+            lo = [v for v in lo if v is not None and np.isfinite(v)]
+            hi = [v for v in hi if v is not None and np.isfinite(v)]
+            if lo and hi:
+                text += f" [{min(lo):.{digits}f}, {max(hi):.{digits}f}]"
+            cells.append(text)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def seeds_report_markdown(results: Sequence[TableResult]) -> str:
+    """The seed summary of every protocol, then each seed's full report."""
+    seeds = [r.budget["seed"] for r in results]
+    first = results[0]
+    out = [
+        f"## {first.name}: {len(results)} training seeds ({', '.join(map(str, seeds))})",
+        "",
+        f"Data: {', '.join(first.data) or '(scenes given in memory)'}; {first.num_test_samples} test samples. "
+        "Each cell: mean of the seeds' Avg. ± standard deviation over the seeds [widest per-seed 95 % "
+        "bootstrap interval over samples].",
+    ]
+    for protocol in first.budget["protocols"]:
+        out += ["", f"Protocol `{protocol}`:", "", seeds_markdown(results, protocol)]
+    for res in results:
+        out += ["", f"### seed {res.budget['seed']}", "", report_markdown(res)]
+    return "\n".join(out) + "\n"
+
+
 __all__ = [
     "BUDGET_DEFAULT",
     "BUDGET_QUICK",
@@ -706,5 +754,7 @@ __all__ = [
     "TableResult",
     "report_markdown",
     "run_table",
+    "seeds_markdown",
+    "seeds_report_markdown",
     "table_markdown",
 ]

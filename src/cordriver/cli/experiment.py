@@ -25,7 +25,14 @@ def run(args) -> int:
 
     from cordriver import viz_experiments
     from cordriver._io import atomic_write_text
-    from cordriver.experiments import BUDGET_DEFAULT, BUDGET_QUICK, Experiment, report_markdown, run_table
+    from cordriver.experiments import (
+        BUDGET_DEFAULT,
+        BUDGET_QUICK,
+        Experiment,
+        report_markdown,
+        run_table,
+        seeds_report_markdown,
+    )
 
     t0 = time.perf_counter()
     if args.threads:
@@ -89,14 +96,26 @@ def run(args) -> int:
         f"{len(experiment.split['test'])} scenes, budget {'quick' if args.quick else 'default'}",
         flush=True,
     )
-    try:
-        result = run_table(args.table, experiment)
-    except CordriverError as exc:
-        err(f"error: {exc}")
-        return 1
-    md = report_markdown(result)
+    seeds = args.seeds or [budget.seed]
+    results = []
+    for seed in seeds:
+        if len(seeds) > 1:
+            print(f"  seed {seed}", flush=True)
+            experiment.budget = dataclasses.replace(budget, seed=seed)
+        try:
+            results.append(run_table(args.table, experiment))
+        except CordriverError as exc:
+            err(f"error: {exc}")
+            return 1
+        if len(seeds) > 1:
+            stem = f"{args.table}-seed{seed}"
+            atomic_write_text(out / f"{stem}.md", report_markdown(results[-1]))
+            atomic_write_text(out / f"{stem}.json", json.dumps(results[-1].to_dict(), indent=1))
+    result = results[0]
+    md = report_markdown(result) if len(seeds) == 1 else seeds_report_markdown(results)
     md_path = atomic_write_text(out / f"{args.table}.md", md)
-    json_path = atomic_write_text(out / f"{args.table}.json", json.dumps(result.to_dict(), indent=1))
+    doc = result.to_dict() if len(seeds) == 1 else {"seeds": seeds, "runs": [r.to_dict() for r in results]}
+    json_path = atomic_write_text(out / f"{args.table}.json", json.dumps(doc, indent=1))
     figures = out / "figures"
     made = [viz_experiments.metric_bars(result, budget.protocols[0], figures / f"{args.table}_metrics.png")]
     qp_row = next((r.key for r in result.rows if r.mode != "reference"), None)
@@ -143,9 +162,10 @@ def register(subparsers) -> None:
     p.add_argument("--stage2-epochs", type=int, default=None, help="stage-2 epochs")
     p.add_argument(
         "--stage2-fallback",
-        choices=("not_solved", "failed"),
+        choices=("reference", "slack"),
         default=None,
-        help="stage-2 samples imitated with the reference: not_solved (paper) or only failed (slack imitated)",
+        help="stage-2 samples the hard QP does not solve: imitated with the reference (paper) or with the "
+        "slack solution",
     )
     p.add_argument(
         "--qp-gradient",
@@ -172,7 +192,14 @@ def register(subparsers) -> None:
     )
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None, help="training seed (weights, dropout, shuffling)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="run the table once per training seed and add the spread over the seeds (overrides --seed)",
+    )
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the intervals")
     p.add_argument(
         "--protocol", action="append", default=None, help="protocol(s) (default cordriver and exact)"

@@ -5,8 +5,10 @@ models with a corridor head, the corridor of the logged driving command, in the 
 format ``cordriver eval`` reads (docs/metrics.md). ``--mode``: ``reference`` (the planner's
 trajectory), ``qp`` (CorDriver: the corridor QP in the predicted corridor; a stage-2
 checkpoint's learned Q and R) or ``qp-refined`` (CorDriver+: the corridor first refined by the
-exact MER against the predicted agents and the curbs). The file records the mode, each
-sample's QP status and both corridors.
+exact MER against the predicted agents and the curbs); ``--fallback`` says what a sample the
+hard QP does not solve gets (``reference``, the paper's training rule and the default, or
+``slack``, the paper's inference rule). The file records
+the mode, the fallback, each sample's QP status and kept trajectory, and both corridors.
 """
 
 from __future__ import annotations
@@ -51,13 +53,14 @@ def run(args) -> int:
             progress=bar.update,
             mode=args.mode,
             layer=layer,
+            fallback=args.fallback,
         )
     except CordriverError as exc:
         bar.close()
         err(f"error: {exc}")
         return 1
     bar.close()
-    meta = prediction_meta(preds, args.mode, str(args.checkpoint), module)
+    meta = prediction_meta(preds, args.mode, str(args.checkpoint), module, args.fallback)
     with atomic_path(args.output) as tmp:
         save_predictions(tmp, preds, meta)
     with_corridor = sum("corridor" in p for p in preds.values())
@@ -74,12 +77,13 @@ def run(args) -> int:
     return 0
 
 
-def prediction_meta(preds: dict, mode: str, checkpoint: str, module) -> dict:
-    """The ``meta`` object of the predictions file: mode, model, status counts."""
+def prediction_meta(preds: dict, mode: str, checkpoint: str, module, fallback: str = "reference") -> dict:
+    """The ``meta`` object of the predictions file: mode, fallback, model, status and source counts."""
     import numpy as np
 
     from cordriver.corridor.refine import RefineStatus
     from cordriver.planning import Status
+    from cordriver.planning.policy import TrajectorySource
 
     name = f"{module.train_config.name} ({module.train_config.model})"
     stage2 = getattr(module, "stage2_config", None)
@@ -89,6 +93,9 @@ def prediction_meta(preds: dict, mode: str, checkpoint: str, module) -> dict:
     if mode != "reference":
         st = np.array([int(p["qp_status"]) for p in preds.values()], np.int64)
         meta["qp_status"] = {s.name.lower(): int((st == s).sum()) for s in Status}
+        meta["fallback"] = fallback
+        src = np.array([int(p["qp_source"]) for p in preds.values()], np.int64)
+        meta["qp_source"] = {s.name.lower(): int((src == s).sum()) for s in TrajectorySource}
     if mode == "qp-refined":
         rs = np.concatenate([p["refine_status"] for p in preds.values()]) if preds else np.zeros(0)
         meta["refine_status"] = {s.name.lower(): int((rs == s).sum()) for s in RefineStatus}
@@ -116,6 +123,13 @@ def register(subparsers) -> None:
         default="reference",
         help="reference: the planner's trajectory; qp: CorDriver (QP in the predicted corridor); "
         "qp-refined: CorDriver+ (QP in the refined corridor)",
+    )
+    p.add_argument(
+        "--fallback",
+        choices=("reference", "slack"),
+        default="reference",
+        help="qp modes: samples the hard QP does not solve keep the planner's trajectory (reference; the "
+        "paper's training rule) or the slack re-solve's solution (slack; the paper's inference rule)",
     )
     p.add_argument("--batch-size", type=int, default=256, help="samples per forward pass")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")

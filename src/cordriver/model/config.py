@@ -257,13 +257,21 @@ NOISE_PRESETS: dict[str, PerceptionNoise] = {"off": NOISE_OFF, "mild": NOISE_MIL
 
 @dataclass(frozen=True)
 class CorridorHeadConfig:
-    """How the corridor head decodes ``(cx, cy, cos, sin, l, w)`` (the official decoder, ego frame).
+    """How the corridor head decodes ``(cx, cy, cos, sin, l, w)`` (ego frame).
 
-    The centre is a sigmoid scaled to ``[-half_range, +half_range]`` and the sizes a sigmoid
-    times the largest size, so that both stay in the perception range and the sizes are
-    positive; cos and sin are unconstrained (the losses take ``atan2``). The official values
-    (LiDAR x in [-15, 15] m, y in [-30, 30] m, width < 18 m, length < 32 m) read in this ego
-    frame (x forward) as the defaults below.
+    ``decoder="official"`` is the official decoder: the centre is a sigmoid scaled to
+    ``[-half_range, +half_range]``, the sizes a sigmoid times the largest size, cos and sin
+    unconstrained (the losses take ``atan2``). The official values (LiDAR x in [-15, 15] m,
+    y in [-30, 30] m, width < 18 m, length < 32 m) read in this ego frame (x forward) as the
+    defaults below. Trained on logs where turns are rare, its turn corridors degenerate: the
+    heading spins from step to step and the width collapses to a few decimetres, so the car
+    cannot fit and the hard QP cannot be solved (docs/learning.md, "Turn corridors").
+
+    ``decoder="anchored"`` (the default; a departure from the official decoder, named here) keeps
+    the centre but (1) parametrises the heading relative to the previous step, the change per
+    keyframe bounded by ``max_yaw_step_rad`` (``tanh``), starting from the ego heading at t0,
+    and (2) bounds the sizes below by ``min_length_m`` / ``min_width_m`` (a corridor always
+    holds the car's footprint): ``size = min + sigmoid * (max - min)``.
     """
 
     num_commands: int = 3  # VAD's commands: right, left, straight
@@ -273,14 +281,31 @@ class CorridorHeadConfig:
     half_range_y_m: float = 15.0  # centre y in [-15, 15] m (official: the LiDAR x range)
     max_length_m: float = 32.0  # official decoder: sigmoid x 32 m
     max_width_m: float = 18.0  # official decoder: sigmoid x 18 m
+    decoder: str = "anchored"  # "official" or "anchored" (see the class docstring)
+    max_yaw_step_rad: float = 0.5  # anchored: largest heading change per 0.5 s keyframe
+    min_length_m: float = 4.6  # anchored: the nuScenes ego's 4.084 m plus a margin
+    min_width_m: float = 2.2  # anchored: the nuScenes ego's 1.85 m plus a margin
 
     def __post_init__(self) -> None:
         for name in ("num_commands", "num_steps", "hidden_dim"):
             if int(getattr(self, name)) < 1:
                 raise InputError(f"CorridorHeadConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("half_range_x_m", "half_range_y_m", "max_length_m", "max_width_m"):
+        for name in ("half_range_x_m", "half_range_y_m", "max_length_m", "max_width_m", "max_yaw_step_rad"):
             if not getattr(self, name) > 0:
                 raise InputError(f"CorridorHeadConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.decoder not in CORRIDOR_DECODERS:
+            raise InputError(
+                f"CorridorHeadConfig.decoder must be one of {CORRIDOR_DECODERS}, got {self.decoder!r}"
+            )
+        if not (0 <= self.min_length_m < self.max_length_m and 0 <= self.min_width_m < self.max_width_m):
+            raise InputError(
+                "CorridorHeadConfig: 0 <= min_length_m < max_length_m and 0 <= min_width_m < max_width_m required, "
+                f"got {self.min_length_m}, {self.max_length_m}, {self.min_width_m}, {self.max_width_m}"
+            )
+
+
+CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored")
+"""Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored``: ours)."""
 
 
 PLAN_PRIORS: tuple[str, ...] = ("none", "constant_velocity")
@@ -402,7 +427,9 @@ class PlannerConfig:
         if self.polyline_points == 1:
             raise InputError("PlannerConfig.polyline_points must be 0 (all) or >= 2, got 1")
         if isinstance(self.corridor, dict):
-            object.__setattr__(self, "corridor", CorridorHeadConfig(**self.corridor))
+            # a stored config without "decoder" predates the anchored decoder: its weights are official
+            stored = {"decoder": "official", **self.corridor}
+            object.__setattr__(self, "corridor", CorridorHeadConfig(**stored))
 
     def to_dict(self) -> dict:
         return asdict(self)

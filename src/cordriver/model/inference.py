@@ -9,8 +9,9 @@
 
 The QP runs through :func:`cordriver.planning.policy.qp_after_planner` (the rule stage 2 and the
 closed-loop planner use): samples the hard QP does not solve keep the reference
-(``fallback="reference"``, the paper's rule and the default); ``fallback="slack"`` keeps the
-slack re-solve instead (a named option; rows made with it are labelled ``slack``).
+(``fallback="reference"``, the default and the paper's training rule); ``fallback="slack"``
+keeps the slack re-solve instead (the paper's inference rule, Sec. V-B; rows made with it are
+labelled ``slack``).
 
 :func:`plan_in_mode` takes the model's output and its :class:`FeatureBatch`; everything is in
 each sample's ego frame (x forward, y left, metres).
@@ -123,7 +124,7 @@ def plan_in_mode(
         x0: ``(B, 4)`` initial states (default :func:`qp_start_from_batch`).
         u_prev: ``(B, 2)`` current controls (default :func:`qp_start_from_batch`).
         refine_config: obstacles of the refinement.
-        fallback: ``"reference"`` (default, the paper) or ``"slack"``
+        fallback: ``"reference"`` (default) or ``"slack"``
             (:func:`~cordriver.planning.policy.qp_after_planner`).
 
     Raises:

@@ -92,17 +92,23 @@ class CorridorHead(nn.Module):
         self.config = config
         out = config.num_commands * config.num_steps * NUM_CORRIDOR_PARAMS
         self.net = mlp(in_dim, config.hidden_dim, out)
+        anchored = config.decoder == "anchored"
+        low = [config.min_length_m, config.min_width_m] if anchored else [0.0, 0.0]
         scale = [
             config.half_range_x_m,
             config.half_range_y_m,
             1.0,
             1.0,
-            config.max_length_m,
-            config.max_width_m,
+            config.max_length_m - low[0],
+            config.max_width_m - low[1],
         ]
         self.register_buffer("scale", torch.tensor(scale), persistent=False)
-        with torch.no_grad():  # start from heading-aligned rectangles (cos 1, sin 0)
-            self.net[-1].bias.view(config.num_commands, config.num_steps, NUM_CORRIDOR_PARAMS)[..., 2] = 1.0
+        self.register_buffer("size_low", torch.tensor(low), persistent=False)
+        if not anchored:
+            with torch.no_grad():  # start from heading-aligned rectangles (cos 1, sin 0)
+                self.net[-1].bias.view(config.num_commands, config.num_steps, NUM_CORRIDOR_PARAMS)[..., 2] = (
+                    1.0
+                )
 
     def forward(self, query: torch.Tensor) -> torch.Tensor:
         """``(B, D)`` -> ``(B, C, N, 6)``."""
@@ -111,7 +117,13 @@ class CorridorHead(nn.Module):
         sig = torch.sigmoid(raw)
         scale = self.scale.to(raw.dtype)
         centre = (2.0 * sig[..., :2] - 1.0) * scale[:2]
-        return torch.cat([centre, raw[..., 2:4], sig[..., 4:] * scale[4:]], -1)
+        size = self.size_low.to(raw.dtype) + sig[..., 4:] * scale[4:]
+        if c.decoder == "official":
+            heading = raw[..., 2:4]
+        else:  # heading relative to the previous step, bounded change per step (from yaw 0 at t0)
+            yaw = (c.max_yaw_step_rad * torch.tanh(raw[..., 2])).cumsum(-1)
+            heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+        return torch.cat([centre, heading, size], -1)
 
 
 class PlanHead(nn.Module):

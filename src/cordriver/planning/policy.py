@@ -6,9 +6,15 @@ sample, which trajectory is used:
 
 * ``SOLVED``: the QP's solution (:attr:`TrajectorySource.QP`);
 * ``SOLVED_WITH_SLACK`` (the predicted corridor cannot hold the car): with
-  ``fallback="reference"`` (the paper's rule, the default) the planner's reference; with
-  ``fallback="slack"`` the slack re-solve's solution (:attr:`TrajectorySource.SLACK`), which
-  is pulled towards the infeasible rectangle (a named option; its rows are labelled ``slack``);
+  ``fallback="reference"`` (the default) the planner's reference, the rule of the paper's
+  training stage ("If the optimization fails during this stage, the reference trajectory is
+  used", Sec. V-A); with ``fallback="slack"`` the slack re-solve's solution
+  (:attr:`TrajectorySource.SLACK`), the rule the paper states for inference ("we employ a
+  soft-constrained variant that relaxes the corridor inequality constraints using slack
+  variables", Sec. V-B). The default departs from the paper's inference text on purpose: a
+  slack solution is dragged towards the infeasible rectangle (metres off the log, mostly by
+  braking), and one rule for training and inference keeps the two consistent. Rows made with
+  ``slack`` are labelled so in every table;
 * ``FAILED``, ``INVALID_INPUT`` (non-finite inputs, negative corridor sizes) and any
   non-finite QP output: the reference.
 
@@ -31,7 +37,8 @@ from cordriver.planning.status import Status
 from cordriver.vehicle import VehicleParams
 
 FALLBACKS = ("reference", "slack")
-"""What a sample the hard QP does not solve gets: the planner's reference (the paper) or the slack solution."""
+"""What a sample the hard QP does not solve gets: the planner's reference (the paper's training rule,
+the default) or the slack solution (the paper's inference rule)."""
 
 
 class TrajectorySource(enum.IntEnum):
@@ -127,7 +134,7 @@ def qp_after_planner(
         reference: ``(B, K, 2)`` the planner's trajectory at the keyframes.
         corridor: ``(B, K, 5)`` ``[cx, cy, yaw, length, width]``, the corridor the QP must respect.
         x0, u_prev: ``(B, 4)``, ``(B, 2)`` from :func:`qp_start`.
-        fallback: ``"reference"`` (default, the paper) or ``"slack"``.
+        fallback: ``"reference"`` (default) or ``"slack"`` (see the module docstring).
         Q, R: optional per-sample weights ``(B, 4)``, ``(B, 2)`` passed to the layer (stage 2
             passes its learnable ones this way to take their gradient).
 

@@ -46,7 +46,8 @@ class LearnedPlanner:
             stage-2 module's learned one); its Q and R are used with each scene's vehicle.
         device: where the model runs.
         name: the planner's name in reports.
-        fallback: ``"reference"`` (the paper's rule, default) or ``"slack"`` (the name gets ``/slack``).
+        fallback: ``"reference"`` (default) or ``"slack"`` (the name gets ``/slack``); see
+            :mod:`cordriver.planning.policy`.
     """
 
     def __init__(

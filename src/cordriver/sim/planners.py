@@ -235,7 +235,7 @@ class CorridorPlanner:
     """The IDM plan refined by :class:`~cordriver.planning.CorridorQP` in an online corridor.
 
     The QP runs through :func:`cordriver.planning.policy.qp_after_planner`: a step whose hard QP
-    is not solved keeps the IDM plan (the paper's fallback).
+    is not solved keeps the IDM plan (``fallback="reference"``).
 
     Args:
         reference: the planner giving the reference (default :class:`IDMPlanner`).
@@ -311,7 +311,7 @@ class CorridorPlanner:
             keep_qp = pol.uses_qp.numpy()
             dt_qp = layer.config.dt_s
             for j, i in enumerate(idx):
-                if not keep_qp[j]:  # not solved by the hard QP: keep the reference (the paper's rule)
+                if not keep_qp[j]:  # not solved by the hard QP: keep the reference
                     logger.info(
                         "corridor planner: QP status %d at %s step %d",
                         status[j],

@@ -12,7 +12,8 @@ modes add ``reference``, ``qp_status``, ``qp_source`` (:class:`~cordriver.planni
 0 reference kept, 1 QP, 2 slack) and, for ``qp-refined``, ``corridor_refined`` and
 ``refine_status`` to each entry; ``corridor`` is always the predicted corridor. ``fallback``
 (:func:`cordriver.planning.policy.qp_after_planner`): samples the hard QP does not solve keep
-the reference (``"reference"``, the paper's rule, default) or the slack solution (``"slack"``).
+the reference (``"reference"``, the default and the paper's training rule) or the slack solution
+(``"slack"``, the paper's inference rule).
 """
 
 from __future__ import annotations
