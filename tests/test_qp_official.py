@@ -175,7 +175,6 @@ OFFICIAL_VALUES = [
     ("state_origin_m", 0.943713, "x0 = [0.943713, 0, 0, CAN speed]"),
     ("footprint_offset_m", 0.5, "front 4.084 / 2 + 0.5 m"),
     ("corner_yaw", "zero", 'with the heading taken as 0 ("small angle")'),
-    ("soft_rows", ("corridor",), "A soft variant adds slack variables on the corridor rows"),
     ("nominal", "constant_control", "linearization around a constant-control rollout"),
     ("corridor_every_step", False, "corridor constraints only at the 0.5 s"),
 ]
@@ -189,6 +188,14 @@ OFFICIAL_VEHICLE = [
     ("length_m", 4.084, "front 4.084 / 2 + 0.5 m"),
     ("width_m", 1.85, "width 1.85 m"),
 ]
+
+
+def test_official_slack_departure_is_named():
+    """The official soft variant relaxes the corridor rows only ("A soft variant adds slack
+    variables on the corridor rows", REFERENCE.md Sec. 3); OFFICIAL also softens the speed upper
+    bound (a named field), never the speed lower bound."""
+    assert OFFICIAL.soft_rows == ("speed_max", "corridor")
+    assert "speed_min" not in OFFICIAL.soft_rows and "speed_min" not in PAPER.soft_rows
 
 
 @pytest.mark.parametrize(("name", "value", "quote"), OFFICIAL_VALUES + OFFICIAL_VEHICLE)

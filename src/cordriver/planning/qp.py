@@ -279,7 +279,6 @@ class CorridorQPConfig:
 
 OFFICIAL = CorridorQPConfig(
     r_init=(1.0, 1.0),  # the official control weight starts at 1 (REFERENCE.md Sec. 3)
-    soft_rows=("corridor",),  # the official soft variant adds slack to the corridor rows only
     terminal_yaw_speed_weights=(1.0, 1.0),
     state_origin_m=0.943713,  # nuScenes LIDAR_TOP, ahead of the rear axle (calibrated_sensor)
     footprint_offset_m=0.5,
@@ -288,9 +287,11 @@ OFFICIAL = CorridorQPConfig(
 """Official CorDriver QP: dt 0.25 s x 12 steps (24 variables), corridor rows at the 0.5 s knots,
 with the official code's quirks: terminal yaw and speed weight 1 (target 0), state at the
 LiDAR position, footprint 0.5 m ahead of it, corner rotation linearized at yaw 0; control
-weight R initialised at 1; the slack re-solve softens the corridor rows only. One departure
-stays: R is a learnable diagonal (accel, steer) where the official code learns one scalar
-(both start at 1, so the first forward pass is the official one)."""
+weight R initialised at 1. Two departures stay, both named fields: R is a learnable diagonal
+(accel, steer) where the official code learns one scalar (both start at 1, so the first forward
+pass is the official one), and the slack re-solve softens the speed upper bound as well as the
+corridor rows (``soft_rows``; the official soft variant relaxes the corridor rows only, so an
+ego above ``v_max + a_max dt`` has no solution there; ``soft_rows=("corridor",)`` restores it)."""
 
 PAPER = CorridorQPConfig(dt_s=0.5, num_steps=6, knot_every=1)
 """The paper's text: dt 0.5 s x 6 steps (12 variables)."""
