@@ -110,7 +110,7 @@ def test_config_validation():
         CorridorConfig(agent_categories=("vehicle", "bus"))
     with pytest.raises(InputError, match="unknown keys"):
         CorridorConfig.from_dict({"delta_obs": 0.5})
-    with pytest.raises(InputError, match="unknown corridor preset"):
+    with pytest.raises(InputError, match="CorridorConfig: unknown preset"):
         CorridorConfig.from_dict({"preset": "nope"})
 
 

@@ -36,6 +36,7 @@ def _configs(args):
         FEATURE_PRESETS,
         PLANNER_PRESETS,
         EgoMLPConfig,
+        PlannerConfig,
         TrainConfig,
     )
 
@@ -52,7 +53,7 @@ def _configs(args):
     if train.model == "planner":
         model = PLANNER_PRESETS[args.size]
         if args.model_config:
-            model = model.from_dict(model.to_dict() | json.loads(args.model_config))
+            model = PlannerConfig.from_dict({"preset": args.size} | json.loads(args.model_config))
     else:
         model = EgoMLPConfig.from_dict(json.loads(args.model_config) if args.model_config else {})
     return train, model, FEATURE_PRESETS[args.features]

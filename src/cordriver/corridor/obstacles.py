@@ -19,11 +19,12 @@ import enum
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import shapely
 
+from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
 from cordriver.geometry import (
     box_corners,
@@ -108,16 +109,7 @@ class CorridorConfig:
 
         A ``"preset"`` key (``"paper"`` or ``"official"``) starts from that preset.
         """
-        data = dict(data)
-        base = PRESETS[_preset_name(data.pop("preset"))] if "preset" in data else CorridorConfig()
-        known = {f.name for f in fields(CorridorConfig)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"CorridorConfig: unknown keys {unknown}; known: {sorted(known)}")
-        merged = base.to_dict() | data
-        merged["t_ego_s"] = tuple(merged["t_ego_s"])
-        merged["agent_categories"] = tuple(merged["agent_categories"])
-        return CorridorConfig(**merged)
+        return config_from_dict(CorridorConfig, data, PRESETS)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -134,12 +126,6 @@ OFFICIAL = CorridorConfig(t_ego_s=(-2.0, 5.0))
 """The official code's values: as the paper, but the lane-selection window is [-2 s, 5 s]."""
 
 PRESETS: dict[str, CorridorConfig] = {"paper": PAPER, "official": OFFICIAL}
-
-
-def _preset_name(name: str) -> str:
-    if name not in PRESETS:
-        raise InputError(f"unknown corridor preset {name!r}; known: {sorted(PRESETS)}")
-    return name
 
 
 def load_config(path: str | os.PathLike) -> CorridorConfig:

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from cordriver.config_dict import config_from_dict
 from cordriver.corridor.loss_config import CorridorLossConfig
 from cordriver.errors import InputError
 from cordriver.scene import MapLayer, SampleConfig
@@ -20,26 +21,6 @@ from cordriver.scene import MapLayer, SampleConfig
 MAP_LAYERS: tuple[str, ...] = tuple(layer.value for layer in MapLayer)
 """Map layer ids: ``map_layer == i`` means ``MAP_LAYERS[i]`` (0 road boundary / curb, 1 lane
 divider, 2 lane centreline, 3 crosswalk), whichever layers a config enables."""
-
-
-def _from_dict(cls, data: dict, presets: dict):
-    """Build a config dataclass from a mapping; a ``"preset"`` key starts from that preset."""
-    data = dict(data)
-    base = cls()
-    if "preset" in data:
-        name = data.pop("preset")
-        if name not in presets:
-            raise InputError(f"{cls.__name__}: unknown preset {name!r}; known: {sorted(presets)}")
-        base = presets[name]
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise InputError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(known)}")
-    merged = asdict(base) | data
-    for f in fields(cls):
-        if isinstance(getattr(base, f.name), tuple):
-            merged[f.name] = tuple(merged[f.name])
-    return cls(**merged)
 
 
 def _hash(obj) -> str:
@@ -123,7 +104,7 @@ class FeatureConfig:
     @staticmethod
     def from_dict(data: dict) -> FeatureConfig:
         """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset."""
-        return _from_dict(FeatureConfig, data, FEATURE_PRESETS)
+        return config_from_dict(FeatureConfig, data, FEATURE_PRESETS)
 
     def config_hash(self) -> str:
         """Short hash of the config, part of the feature cache key."""
@@ -214,7 +195,7 @@ class PerceptionNoise:
 
     @staticmethod
     def from_dict(data: dict) -> PerceptionNoise:
-        return _from_dict(PerceptionNoise, data, NOISE_PRESETS)
+        return config_from_dict(PerceptionNoise, data, NOISE_PRESETS)
 
     def config_hash(self) -> str:
         return _hash(self)
@@ -409,8 +390,13 @@ class PlannerConfig:
 
     @staticmethod
     def from_dict(data: dict) -> PlannerConfig:
-        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset."""
-        return _from_dict(PlannerConfig, data, PLANNER_PRESETS)
+        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset.
+
+        A ``"corridor"`` mapping changes only the keys it names (a deep merge,
+        :func:`cordriver.config_dict.merge_config`): ``{"preset": "gpu", "corridor":
+        {"max_width_m": 20.0}}`` keeps the preset's ``corridor.hidden_dim = 512``.
+        """
+        return config_from_dict(PlannerConfig, data, PLANNER_PRESETS)
 
 
 PLANNER_CPU = PlannerConfig(
@@ -496,7 +482,7 @@ class EgoMLPConfig:
 
     @staticmethod
     def from_dict(data: dict) -> EgoMLPConfig:
-        return _from_dict(EgoMLPConfig, data, {})
+        return config_from_dict(EgoMLPConfig, data, {})
 
 
 @dataclass(frozen=True)
@@ -593,8 +579,13 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(data: dict) -> TrainConfig:
-        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset."""
-        return _from_dict(TrainConfig, data, TRAIN_PRESETS)
+        """Build from a mapping; unknown keys are an error, a ``"preset"`` key starts from that preset.
+
+        A ``"corridor"`` mapping changes only the keys it names (a deep merge,
+        :func:`cordriver.config_dict.merge_config`): ``{"preset": "M1", "corridor":
+        {"cor_weight": 2.0}}`` keeps M1's other corridor weights (0).
+        """
+        return config_from_dict(TrainConfig, data, TRAIN_PRESETS)
 
 
 _NO_CORRIDOR = CorridorLossConfig(cor_weight=0.0, map_weight=0.0, agent_weight=0.0, area_weight=0.0)

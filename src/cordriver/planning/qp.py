@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
 from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
@@ -239,13 +240,10 @@ class CorridorQPConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> CorridorQPConfig:
-        d = dict(d)
-        if isinstance(d.get("vehicle"), dict):
-            d["vehicle"] = VehicleParams(**d["vehicle"])
-        for k in ("tracked_states", "q_init", "r_init", "control_rate_weight", "terminal_yaw_speed_weights"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls(**d)
+        """Build from a mapping over the defaults, or over the preset a ``"preset"`` key names
+        (``"official"``, ``"paper"``); a ``"vehicle"`` mapping changes only the keys it names
+        (:func:`cordriver.config_dict.merge_config`); unknown keys are an error."""
+        return config_from_dict(cls, d, {"official": OFFICIAL, "paper": PAPER})
 
 
 OFFICIAL = CorridorQPConfig(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
 from cordriver.sources.traffic import IDMConfig
 
@@ -143,6 +144,12 @@ class SimConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> SimConfig:
+        """Build from a mapping (e.g. a stored ``to_dict``); ``"lqr"`` and ``"reactive"`` mappings
+        change only the keys they name (:func:`cordriver.config_dict.merge_config`)."""
+        return config_from_dict(SimConfig, data)
 
 
 @dataclass(frozen=True)

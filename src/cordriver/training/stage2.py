@@ -57,11 +57,13 @@ import dataclasses
 import logging
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
+from cordriver.config_dict import config_from_dict, merge_config
 from cordriver.corridor.losses import params_to_corridor
 from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
@@ -88,8 +90,9 @@ class Stage2Config:
         detach_corridor: stop it to the predicted corridor (the corridor head).
         detach_reference: stop it to the reference trajectory (the plan head).
         imi_weight: weight of ``L_imi`` (paper: 1.0).
-        qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``); ``on_invalid``
-            is forced to ``"status"`` (a bad prediction never stops training).
+        qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``; a preset name,
+            or a mapping whose keys are laid over ``OFFICIAL``); ``on_invalid`` is forced to
+            ``"status"`` (a bad prediction never stops training).
         fallback: which samples use the reference trajectory in ``L_imi``: ``"not_solved"``
             (any sample the hard QP did not solve: the slack re-solve counts as a failure,
             as an exception of the official solver did) or ``"failed"`` (only ``FAILED`` and
@@ -131,8 +134,8 @@ class Stage2Config:
             if self.qp.lower() not in QP_PRESETS:
                 raise InputError(f"Stage2Config.qp: unknown preset {self.qp!r}; known: {sorted(QP_PRESETS)}")
             object.__setattr__(self, "qp", QP_PRESETS[self.qp.lower()])
-        elif isinstance(self.qp, dict):
-            object.__setattr__(self, "qp", CorridorQPConfig.from_dict(self.qp))
+        elif isinstance(self.qp, Mapping):  # its keys over OFFICIAL, the field's default
+            object.__setattr__(self, "qp", merge_config(OFFICIAL, self.qp, presets=QP_PRESETS))
         if not isinstance(self.qp, CorridorQPConfig):
             raise InputError(f"Stage2Config.qp must be a CorridorQPConfig, got {type(self.qp).__name__}")
         if self.qp_gradient not in QP_GRADIENTS:
@@ -168,19 +171,15 @@ class Stage2Config:
 
     @staticmethod
     def from_dict(data: dict) -> Stage2Config:
-        """Build from a mapping; a ``"preset"`` key starts from that preset; unknown keys are an error."""
-        data = dict(data)
-        base = data.pop("preset", None)
-        known = {f.name for f in dataclasses.fields(Stage2Config)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"Stage2Config: unknown field(s) {unknown}")
-        if base is not None:
-            presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
-            if base not in presets:
-                raise InputError(f"Stage2Config: unknown preset {base!r}; known: {sorted(presets)}")
-            return dataclasses.replace(presets[base], **data)
-        return Stage2Config(**data)
+        """Build from a mapping; a ``"preset"`` key starts from that preset; unknown keys are an error.
+
+        A ``"qp"`` mapping changes only the keys it names (a deep merge,
+        :func:`cordriver.config_dict.merge_config`): ``{"qp": {"max_iter": 80}}`` keeps the
+        official quirks of the base's QP; ``{"qp": {"preset": "paper", ...}}`` starts from
+        :data:`~cordriver.planning.PAPER`; a string ``"qp"`` names a preset.
+        """
+        presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
+        return config_from_dict(Stage2Config, data, presets, field_presets={"qp": QP_PRESETS})
 
 
 def _table3_row(i: int, weights: bool, corridor: bool, trajectory: bool) -> Stage2Config:
