@@ -43,10 +43,11 @@ def load_batches(batch_size: int, data_dir: str):
 
 def time_steps(model, batch, train_config, repeats: int, warmup: int = 3) -> np.ndarray:
     from cordriver.model.losses import stage1_losses
+    from cordriver.training.optim import parameter_groups
     from cordriver.training.stage1 import adamw
 
     model.train()
-    opt = adamw(model.parameters(), train_config)  # the optimizer Stage1Module trains with
+    opt = adamw(parameter_groups(model, train_config.weight_decay), train_config)  # as Stage1Module
     times = []
     for i in range(warmup + repeats):
         t0 = time.perf_counter()

@@ -2,8 +2,9 @@
 
 :class:`Stage1Module` is the LightningModule: the model of a
 :class:`~cordriver.model.config.TrainConfig` (the planner or the ego-status MLP), the
-preset's losses (:func:`cordriver.model.losses.stage1_losses`), AdamW with a warm-up and a
-cosine decay, and validation L2. :func:`fit_stage1` runs a ``pytorch_lightning.Trainer`` with
+preset's losses (:func:`cordriver.model.losses.stage1_losses`), AdamW (no weight decay on
+biases, norms and embeddings: :mod:`cordriver.training.optim`) with a warm-up and a cosine
+decay, and validation L2. :func:`fit_stage1` runs a ``pytorch_lightning.Trainer`` with
 checkpoints, early stopping, a progress bar and CSV (optionally TensorBoard) logs; the
 accelerator, devices, strategy (``ddp`` included) and precision go to Lightning unchanged.
 
@@ -35,6 +36,7 @@ from cordriver.model.config import EgoMLPConfig, FeatureConfig, PlannerConfig, T
 from cordriver.model.features import FeatureBatch
 from cordriver.model.losses import stage1_losses
 from cordriver.model.planner import Planner, PlannerOutput
+from cordriver.training.optim import parameter_groups
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +76,11 @@ def resolve_model_config(
 def adamw(params, train: TrainConfig, mixed_precision: bool = False) -> torch.optim.AdamW:
     """AdamW of ``train``; the fused implementation (one kernel for all parameters, several
     times faster on a CPU) unless mixed precision is on (Lightning's gradient clipping cannot
-    unscale inside a fused step)."""
+    unscale inside a fused step).
+
+    ``params``: parameters or parameter groups; :class:`Stage1Module` passes
+    :func:`~cordriver.training.optim.parameter_groups` (no decay on biases, norms, embeddings).
+    """
     if not mixed_precision:
         params = list(params)
         try:
@@ -175,7 +181,9 @@ class Stage1Module(pl.LightningModule):
     def configure_optimizers(self):
         t = self.train_config
         opt = adamw(
-            self.parameters(), t, mixed_precision="mixed" in str(getattr(self._trainer, "precision", ""))
+            parameter_groups(self, t.weight_decay),
+            t,
+            mixed_precision="mixed" in str(getattr(self._trainer, "precision", "")),
         )
         return warmup_cosine(opt, self, t.warmup_fraction)
 

@@ -70,6 +70,7 @@ from cordriver.model.features import FeatureBatch
 from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
 from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
+from cordriver.training.optim import parameter_groups
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
 logger = logging.getLogger(__name__)
@@ -98,7 +99,8 @@ class Stage2Config:
             as an exception of the official solver did) or ``"failed"`` (only ``FAILED`` and
             ``INVALID_INPUT``; slack solutions are imitated).
         lr: AdamW learning rate of the heads; ``qp_lr`` of ``log Q``, ``log R`` (no decay).
-        weight_decay: AdamW weight decay of the heads.
+        weight_decay: AdamW weight decay of the heads' weight matrices (not of their biases,
+            norms, embeddings: :mod:`cordriver.training.optim`).
         max_epochs: epochs (paper: 12).
         warmup_fraction: linear warm-up, then cosine decay (as stage 1).
         grad_clip_norm: gradient clipping (0: off).
@@ -412,9 +414,8 @@ class Stage2Module(Stage1Module):
 
     def configure_optimizers(self):
         s2 = self.stage2_config
-        heads = [p for n, p in self.model.named_parameters() if p.requires_grad]
+        groups = parameter_groups(self.model, s2.weight_decay, trainable_only=True, lr=s2.lr)
         qp_params = [p for p in self.qp.parameters() if p.requires_grad]
-        groups = [{"params": heads, "lr": s2.lr, "weight_decay": s2.weight_decay}]
         if qp_params:
             groups.append({"params": qp_params, "lr": s2.qp_lr, "weight_decay": 0.0})
         opt = torch.optim.AdamW(groups)
