@@ -63,3 +63,34 @@ class SlowEchoJob(EchoJob):
             (Path(parts_dir) / f"{key}.started").touch()
         time.sleep(self.seconds)
         return super().run_shard(shard, parts_dir)
+
+
+@dataclass(frozen=True)
+class FlakyRef:
+    """A synthetic scene ref (``key`` ``flaky:<seed>``) whose first load fails, later loads work.
+
+    ``mode="raise"``: a :class:`~cordriver.errors.SourceReadError` (a passing read error);
+    ``mode="die"``: the worker process exits. ``always``: every load fails. The first failure
+    leaves a marker file in ``marker_dir``.
+    """
+
+    seed: int
+    marker_dir: str
+    mode: str = "raise"
+    always: bool = False
+
+    @property
+    def key(self) -> str:
+        return f"flaky:{self.seed}"
+
+    def load(self):
+        from cordriver.errors import SourceReadError
+        from cordriver.sources.synthetic import generate_scene
+
+        marker = Path(self.marker_dir) / f"flaky-{self.seed}.failed"
+        if self.always or not marker.exists():
+            marker.write_text("failed here once\n")
+            if self.mode == "die":
+                os._exit(3)
+            raise SourceReadError(self.key, "transient read error (injected)")
+        return generate_scene(self.seed)

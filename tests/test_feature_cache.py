@@ -11,7 +11,7 @@ import torch
 
 from cordriver.cli.main import main
 from cordriver.errors import InputError, SourceReadError
-from cordriver.model import FEATURES_TINY, FIELDS, NOISE_MILD, build_feature_arrays
+from cordriver.model import FEATURES_TINY, FIELDS, NOISE_MILD, NOISE_OFF, build_feature_arrays
 from cordriver.model.data import (
     CorridorSource,
     FeatureDataset,
@@ -174,3 +174,76 @@ def test_cli_build_and_info(tmp_path, capsys):
     assert main(args + ["--preset", "tiny", "-q"]) == 3  # one input skipped
     assert "skipped" in capsys.readouterr().err
     assert main(args + ["--preset", "tiny", "-q", "--strict", "--overwrite"]) == 1
+
+
+def test_a_scene_failing_once_is_in_the_cache_after_the_next_build(tmp_path):
+    """Issue 24: a passing failure is recorded and retried, never frozen under the cache key."""
+    from _runner_faults import FlakyRef
+
+    inputs = resolve_inputs(["synthetic:1", FlakyRef(1, str(tmp_path))])
+    out = tmp_path / "c"
+    first = build_cache(inputs, out, CFG)
+    assert first.num_scenes == 1 and [r.input for r in first.failed] == ["flaky:1"]
+    manifest = read_manifest(out)
+    assert not manifest["complete"] and [f["input"] for f in manifest["failed"]] == ["flaky:1"]
+    assert "transient" in manifest["failed"][0]["reason"] and len(FeatureDataset(out).scene_ids()) > 0
+    second = build_cache(inputs, out, CFG)
+    assert not second.up_to_date and second.num_scenes == 2 and not second.failed
+    assert [r.input for r in second.reports] == ["flaky:1"]  # only the hole was built again
+    assert read_manifest(out)["complete"] and read_manifest(out)["failed"] == []
+    clean = build_cache(inputs, tmp_path / "clean", CFG)  # the marker is there: no failure
+    assert _files(out) == _files(tmp_path / "clean") and clean.key == second.key
+    assert not any(p.name.startswith(".") for p in out.iterdir())
+    assert build_cache(inputs, out, CFG).up_to_date
+
+
+def test_a_lasting_failure_is_retried_without_rewriting_the_cache(tmp_path):
+    from _runner_faults import FlakyRef
+
+    inputs = resolve_inputs(["synthetic:1", FlakyRef(2, str(tmp_path), always=True)])
+    out = tmp_path / "c"
+    build_cache(inputs, out, CFG)
+    before = _files(out)
+    again = build_cache(inputs, out, CFG)
+    assert not again.up_to_date and [r.input for r in again.failed] == ["flaky:2"]
+    assert _files(out) == before and not any(p.name.startswith(".") for p in out.iterdir())
+    with pytest.raises(SourceReadError, match="flaky:2"):
+        build_cache(inputs, out, CFG, strict=True)
+
+
+def test_a_killed_worker_loses_only_its_scenes_and_the_next_build_adds_them(tmp_path):
+    """One dead worker: the scenes in flight fail (recorded), the others are built, a rerun completes."""
+    from _runner_faults import FlakyRef
+
+    from cordriver.runner import LocalExecutor
+
+    inputs = resolve_inputs(["synthetic:3", FlakyRef(7, str(tmp_path), mode="die")])
+    out = tmp_path / "c"
+    first = build_cache(inputs, out, CFG, executor=LocalExecutor(2, max_in_flight=2))
+    lost = {r.input: r.error for r in first.failed}
+    assert "flaky:7" in lost and len(lost) <= 2  # the dead worker's scene and at most the one beside it
+    assert all("worker process died" in e for e in lost.values())
+    assert first.num_scenes == 4 - len(lost)
+    assert {f["input"] for f in read_manifest(out)["failed"]} == set(lost)
+    second = build_cache(inputs, out, CFG, workers=2)
+    assert second.num_scenes == 4 and not second.failed and {r.input for r in second.reports} == set(lost)
+    build_cache(inputs, tmp_path / "clean", CFG)
+    assert _files(out) == _files(tmp_path / "clean")
+
+
+def test_an_interrupted_build_resumes_from_its_parts(tmp_path):
+    """Parts of a run stopped half-way are reused (shard manifests of the runner)."""
+    from cordriver.model.data import FeatureJob, _BuildSpec, cache_key
+    from cordriver.runner import run_shards
+
+    inputs = resolve_inputs(["synthetic:3"])
+    out = tmp_path / "c"
+    key = cache_key([i.identity for i in inputs], CFG, NOISE_OFF, "none", False)
+    parts = out / f".parts-{key[:16]}"
+    spec = _BuildSpec(CFG, NOISE_OFF, CorridorSource(), False, str(parts))
+    reports = list(run_shards(FeatureJob(spec, key), inputs[:2], parts))  # "interrupted" after two
+    assert all(r.ok for r in reports)
+    summary = build_cache(inputs, out, CFG)
+    assert [r.input for r in summary.reports] == [inputs[2].label] and summary.num_scenes == 3
+    build_cache(inputs, tmp_path / "clean", CFG)
+    assert _files(out) == _files(tmp_path / "clean")

@@ -4,7 +4,9 @@ Cache layout (format ``cordriver.features``, version :data:`CACHE_FORMAT_VERSION
 
 * ``manifest.json``: format, version, the cache ``key``, the :class:`FeatureConfig` and
   :class:`PerceptionNoise`, the corridor source, the inputs' identities, per scene its id,
-  input, first row and sample count, and per field its dtype and shape;
+  input, first row and sample count, per field its dtype and shape, and what is missing:
+  ``failed`` (inputs that could not be built, with the reason; the next build tries them
+  again), ``skipped`` (those and the duplicate scene ids left out) and ``complete``;
 * ``<field>.npy``: one array per :data:`~cordriver.model.features.FIELDS` entry, leading axis
   = samples, sorted by ``(scene_id, keyframe)``; plain ``.npy`` files, opened with
   ``np.load(mmap_mode="r")``;
@@ -14,27 +16,26 @@ The key is a hash of the data identity (the SHA-256 of every input file, or the 
 in-memory scenes, or the synthetic seeds and generator config), the feature config and noise
 hashes, the corridor source (the annotation file's SHA-256, or the annotation config when
 computed on the fly), the sample selection and the format version. The same key always gives
-the same bytes, whatever the number of workers; a build whose key matches the folder's is a
-no-op, and a folder with another key is only replaced with ``overwrite=True``.
+the same bytes, whatever the number of workers; a build whose key matches a complete cache
+in the folder is a no-op, one whose key matches a cache with failed inputs builds those again
+(:func:`build_cache`), and a folder with another key is only replaced with ``overwrite=True``.
+The inputs are built by :func:`cordriver.runner.run_shards` (:class:`FeatureJob`): resumable
+part files, and a dead worker loses only the inputs it had in flight.
 
 :class:`FeatureDataset` reads a cache (memory-mapped) for ``torch.utils.data.DataLoader``.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
-import functools
 import hashlib
 import json
 import logging
-import multiprocessing
 import os
 import shutil
-import sys
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +47,7 @@ from cordriver._version import __version__
 from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
 from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
 from cordriver.model.features import FIELDS, FeatureBatch, build_feature_arrays, field_shape
+from cordriver.runner import SceneReport, Shard
 from cordriver.scene import Sample, SampleConfig, Scene, iter_samples
 
 logger = logging.getLogger(__name__)
@@ -75,6 +77,11 @@ class SceneInput:
 
     identity: str
     ref: object
+
+    @property
+    def key(self) -> str:
+        """What :func:`cordriver.runner.run_shards` tracks the input by: its data identity."""
+        return self.identity
 
     @property
     def label(self) -> str:
@@ -313,18 +320,18 @@ def samples_of(scene: Scene, config: FeatureConfig, full_future_only: bool = Fal
     return list(iter_samples(scene, config.sample_config(), full_future_only))
 
 
-def _part_path(parts_dir: str, identity: str) -> Path:
+def _part_path(parts_dir: str | os.PathLike, identity: str) -> Path:
     return Path(parts_dir) / (hashlib.sha256(identity.encode()).hexdigest()[:24] + ".npz")
 
 
-def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
-    """Build one input's features into its part file (runs in a worker)."""
+def _build_one(item: SceneInput, spec: _BuildSpec, parts_dir: Path) -> SceneReport:
+    """Build one input's features into its part file (runs in a worker); never raises."""
     t0 = time.perf_counter()
     scene_id = ""
     try:
-        result = job.read()
+        result = item.read()
         if not result.ok:
-            return JobReport(job.label, error=result.error)
+            return SceneReport(item.key, error=result.error)
         scene = result.scene
         scene_id = scene.scene_id
         samples = list(iter_samples(scene, _sample_config(spec), spec.full_future_only))
@@ -335,40 +342,41 @@ def _run_job(job: SceneInput, spec: _BuildSpec) -> JobReport:
             corridors = annotate_samples(samples, spec.corridors.corridor_config())
         arrays = build_feature_arrays(samples, spec.config, corridors, spec.noise)
         arrays["sample_id"] = np.array([s.sample_id for s in samples], dtype=str)
-        meta = json.dumps({"scene_id": scene_id, "input": job.label, "identity": job.identity})
+        meta = json.dumps({"scene_id": scene_id, "input": item.label, "identity": item.identity})
         arrays["meta"] = np.array(meta)
-        with atomic_path(_part_path(spec.parts_dir, job.identity)) as tmp, open(tmp, "wb") as fh:
+        with atomic_path(_part_path(parts_dir, item.identity)) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
-        return JobReport(job.label, scene_id, len(samples), build_s=time.perf_counter() - t0)
+        build_s = time.perf_counter() - t0
+        return SceneReport(
+            item.key, scene_id, ok=True, num_samples=len(samples), timings_s={"build": build_s}
+        )
     except CordriverError as exc:
-        return JobReport(job.label, scene_id, error=f"{type(exc).__name__}: {exc}")
+        return SceneReport(item.key, scene_id, error=f"{type(exc).__name__}: {exc}")
     except Exception as exc:  # noqa: BLE001 - one broken input must not end a long run; reported per input
-        logger.exception("features of %s failed", job.label)
-        return JobReport(job.label, scene_id, error=f"unexpected {type(exc).__name__}: {exc}")
+        logger.exception("features of %s failed", item.label)
+        return SceneReport(item.key, scene_id, error=f"unexpected {type(exc).__name__}: {exc}")
 
 
-def _execute(jobs: list[SceneInput], spec: _BuildSpec, workers: int, executor=None) -> Iterator[JobReport]:
-    if executor is not None:  # a cordriver.runner executor (LocalExecutor, RayExecutor)
-        for job, result in executor.map_unordered(functools.partial(_run_job, spec=spec), jobs):
-            if isinstance(result, BaseException):  # a lost worker (or a bug outside _run_job's guard)
-                result = JobReport(job.label, error=f"{type(result).__name__}: {result}")
-            yield result
-        return
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield _run_job(job, spec)
-        return
-    # fork shares the compiled kernels and the loaded annotation file with the workers.
-    ctx = multiprocessing.get_context("fork") if sys.platform.startswith("linux") else None
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(_run_job, job, spec): job for job in jobs}
-        for fut in cf.as_completed(futures):
-            try:
-                yield fut.result()
-            except cf.process.BrokenProcessPool:
-                yield JobReport(
-                    futures[fut].label, error="worker process died while this input was in flight"
-                )
+@dataclass(frozen=True)
+class FeatureJob:
+    """The feature cache's :class:`~cordriver.runner.ShardJob`: each input into one part file.
+
+    A shard's refs are :class:`SceneInput` items (their ``key`` is the data identity, so two
+    inputs with the same label but other content are two items); each is built into
+    ``<parts_dir>/<hash of its identity>.npz`` (written atomically), and the runner records the
+    shard's manifest after them. ``job_hash`` is the cache key: parts of another key are ignored.
+    """
+
+    spec: _BuildSpec
+    key: str
+    name: str = "features"
+
+    @property
+    def job_hash(self) -> str:
+        return self.key
+
+    def run_shard(self, shard: Shard, parts_dir: Path) -> list[SceneReport]:
+        return [_build_one(item, self.spec, Path(parts_dir)) for item in shard.refs]
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
@@ -395,6 +403,49 @@ def read_manifest(path: str | os.PathLike) -> dict:
     return manifest
 
 
+DUPLICATE_PREFIX = "duplicate scene id"
+
+
+def _duplicate_identities(manifest: dict, jobs: Sequence[SceneInput]) -> set[str]:
+    """Identities the manifest left out as duplicate scene ids (by design, not failures)."""
+    by_label = {j.label: j.identity for j in jobs}
+    out = set()
+    for r in manifest.get("skipped", []):
+        if r.get("reason", "").startswith(DUPLICATE_PREFIX):
+            identity = r.get("identity") or by_label.get(r.get("input", ""))
+            if identity:
+                out.add(identity)
+    return out
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """One scene's rows for the merge: from a part file, or from the cache being extended."""
+
+    scene_id: str
+    identity: str
+    label: str
+    num_samples: int
+    part: Path | None = None  # the part file, or None: rows [first, first + n) of the old cache
+    first: int = 0
+
+
+def _old_pieces(manifest: dict, labels: dict[str, str]) -> list[_Piece]:
+    """The scenes of the cache being extended (under their labels of this build)."""
+    return [
+        _Piece(
+            s["scene_id"],
+            s["identity"],
+            labels.get(s["identity"], s["input"]),
+            s["num_samples"],
+            None,
+            s["first"],
+        )
+        for s in manifest["scenes"]
+        if s["identity"] in labels
+    ]
+
+
 def build_cache(
     inputs: Iterable[str | os.PathLike | Scene] | Sequence[SceneInput],
     output: str | os.PathLike,
@@ -411,10 +462,18 @@ def build_cache(
 ) -> CacheSummary:
     """Build the feature cache of ``inputs`` in the folder ``output`` (format: module docstring).
 
-    Every input is turned into features in a worker process (part files under
+    The inputs run as a :class:`FeatureJob` on :func:`cordriver.runner.run_shards`: every
+    input is turned into features in a worker (part files and shard manifests under
     ``output/.parts-<key>/``, kept when a run is interrupted and reused by the next one with
-    the same key); then the parts are merged, in ``(scene_id, identity)`` order, into one
-    ``.npy`` per field, and the manifest is written last.
+    the same key); a worker that dies loses only the inputs it had in flight (reported
+    failed), the others go on; then the parts are merged, in ``(scene_id, identity)`` order,
+    into one ``.npy`` per field, and the manifest is written last.
+
+    An input that failed (unreadable, an error, a lost worker) is listed in the manifest's
+    ``failed`` (and ``skipped``) entries and **tried again by the next build** with the same
+    key: the scenes already in the cache are kept, the retried ones that now succeed are
+    merged in, and the result is byte for byte the cache a build without the failure gives.
+    Only a cache without failures is up to date.
 
     Args:
         inputs: see :func:`resolve_inputs` (or already resolved :class:`SceneInput` items).
@@ -422,22 +481,25 @@ def build_cache(
         config: feature sizes and ranges. noise: perception noise on the inputs (off).
         corridors: where the corridor targets come from (none by default).
         full_future_only: keep only keyframes with a full logged future.
-        workers: processes; 1 builds in this process (ignored when ``executor`` is given).
+        workers: processes of the default :class:`~cordriver.runner.LocalExecutor`; 1 builds
+            in this process (ignored when ``executor`` is given).
         executor: where the inputs are built instead: an executor of :mod:`cordriver.runner`
             (``LocalExecutor``, ``RayExecutor``; its workers must see ``output``).
         overwrite: replace a cache with another key in ``output``.
         strict: raise on the first input that fails instead of skipping it (the bad-input
             policy of :func:`cordriver.sources.read_inputs`).
-        progress: ``progress(None, 0, total)`` once, then ``progress(report, done, total)``.
+        progress: ``progress(None, done, total)`` once, then ``progress(report, done, total)``.
 
     Returns:
-        :class:`CacheSummary`.
+        :class:`CacheSummary` (``reports``: the inputs tried in this call).
 
     Raises:
         InputError: ``output`` holds a cache with another key (and not ``overwrite``), or
             ``workers < 1``; SourceReadError: with ``strict``, the first input that failed;
             CordriverError: every input failed.
     """
+    from cordriver.runner import LocalExecutor, run_shards
+
     wall0 = time.perf_counter()
     if workers < 1:
         raise InputError(f"build_cache: workers must be >= 1, got {workers}")
@@ -446,22 +508,31 @@ def build_cache(
     jobs = items if items and all(isinstance(i, SceneInput) for i in items) else resolve_inputs(items)
     if not jobs:
         raise InputError("build_cache: no inputs")
+    labels = {j.identity: j.label for j in jobs}
     key = cache_key([j.identity for j in jobs], config, noise, corridors.identity(), full_future_only)
+    old: dict = {}
     if (output / MANIFEST).exists():
         try:
             old = read_manifest(output)
         except SourceReadError:
             old = {}
-        if old.get("key") == key:
-            skipped = tuple(JobReport(r["input"], error=r["reason"]) for r in old.get("skipped", []))
-            if strict and skipped:
-                raise SourceReadError(skipped[0].input, skipped[0].error)
-            return CacheSummary(str(output), key, True, len(old["scenes"]), old["num_samples"], skipped, 0.0)
-        if not overwrite:
+        if old.get("key") != key and not overwrite:
             raise InputError(
                 f"{output} holds a feature cache with another key ({old.get('key', '?')[:12]}...); "
                 "pass overwrite=True (--overwrite) to replace it"
             )
+    extending = old.get("key") == key
+    kept_before = {s["identity"] for s in old.get("scenes", [])} if extending else set()
+    duplicates = _duplicate_identities(old, jobs) if extending else set()
+    holes = {j.identity for j in jobs} - kept_before - duplicates  # failed before (or never built)
+    # a retry builds the holes and the duplicates again (which duplicate is kept may change)
+    todo = [j for j in jobs if j.identity not in kept_before]
+    if extending and not holes:
+        skipped = tuple(JobReport(r["input"], error=r["reason"]) for r in old.get("skipped", []))
+        if strict and skipped:
+            raise SourceReadError(skipped[0].input, skipped[0].error)
+        return CacheSummary(str(output), key, True, len(old["scenes"]), old["num_samples"], skipped, 0.0)
+
     output.mkdir(parents=True, exist_ok=True)
     parts_dir = output / f".parts-{key[:16]}"
     parts_dir.mkdir(exist_ok=True)
@@ -469,45 +540,87 @@ def build_cache(
     _annotations(corridors)  # load once before forking
     from cordriver.model._polyline_kernels import clip_runs  # noqa: F401 - compiled before forking
 
-    todo = [j for j in jobs if not _part_path(str(parts_dir), j.identity).exists()]
+    built_before = {j.identity for j in todo if _part_path(parts_dir, j.identity).exists()}
     total = len(jobs)
-    done = total - len(todo)
+    done = total - len(todo) + len(built_before)
     if progress:
         progress(None, done, total)
     reports: list[JobReport] = []
-    for report in _execute(todo, spec, workers, executor):
+    errors: dict[str, str] = {}
+    for rep in run_shards(
+        FeatureJob(spec, key),
+        todo,
+        parts_dir,
+        executor or LocalExecutor(workers),
+        skip_keys=built_before,
+    ):
+        if rep.skipped:
+            continue
+        report = JobReport(
+            labels.get(rep.input, rep.input),
+            rep.scene_id,
+            rep.num_samples,
+            rep.error,
+            rep.timings_s.get("build", 0.0),
+        )
         reports.append(report)
         done += 1
         if report.error:
+            errors[rep.input] = report.error
             if strict:
                 raise SourceReadError(report.input, report.error)
             logger.warning("skipping %s: %s", report.input, report.error)
         if progress:
             progress(report, done, total)
 
-    # Merge the parts in a deterministic order into one .npy per field.
-    parts = []
-    for job in jobs:
-        path = _part_path(str(parts_dir), job.identity)
+    pieces = _old_pieces(old, labels) if extending else []
+    new_parts = 0
+    for job in todo:
+        path = _part_path(parts_dir, job.identity)
         if path.exists():
             with np.load(path) as z:
                 meta = json.loads(str(z["meta"]))
-                parts.append((meta["scene_id"], job.identity, job.label, path, len(z["sample_id"])))
-    if not parts:
+                pieces.append(_Piece(meta["scene_id"], job.identity, job.label, len(z["sample_id"]), path))
+            errors.pop(job.identity, None)  # written (a worker lost after its part was complete)
+            new_parts += job.identity in holes or not extending
+        elif job.identity not in errors:
+            errors[job.identity] = "not built (interrupted?)"
+    if not pieces:
         raise CordriverError(f"build_cache: every input failed ({len(reports)} reports)")
-    parts.sort(key=lambda p: (p[0], p[1]))
-    kept, seen_ids = [], {}
-    for p in parts:
-        if p[0] in seen_ids:
-            reports.append(JobReport(p[2], p[0], error=f"duplicate scene id {p[0]!r}, kept {seen_ids[p[0]]}"))
-            logger.warning("skipping %s: duplicate scene id %s", p[2], p[0])
+    if extending and not new_parts:  # nothing new: the cache on disk is still the right one
+        shutil.rmtree(parts_dir, ignore_errors=True)
+        return CacheSummary(
+            str(output),
+            key,
+            False,
+            len(old["scenes"]),
+            old["num_samples"],
+            tuple(reports),
+            time.perf_counter() - wall0,
+        )
+    pieces.sort(key=lambda p: (p.scene_id, p.identity))
+    kept, seen_ids, skipped = [], {}, []
+    for p in pieces:
+        if p.scene_id in seen_ids:
+            reason = f"{DUPLICATE_PREFIX} {p.scene_id!r}, kept {seen_ids[p.scene_id]}"
+            if p.part is not None:
+                reports.append(JobReport(p.label, p.scene_id, error=reason))
+            logger.warning("skipping %s: duplicate scene id %s", p.label, p.scene_id)
+            skipped.append({"input": p.label, "identity": p.identity, "reason": reason})
             continue
-        seen_ids[p[0]] = p[2]
+        seen_ids[p.scene_id] = p.label
         kept.append(p)
-    num = sum(p[4] for p in kept)
+    failed = [{"input": labels[i], "identity": i, "reason": r} for i, r in errors.items()]
+    skipped += failed
+    num = sum(p.num_samples for p in kept)
     tmp_dir = output / f".tmp-{key[:16]}"
     shutil.rmtree(tmp_dir, ignore_errors=True)
     tmp_dir.mkdir()
+    old_arrays = (
+        {name: np.load(output / f"{name}.npy", mmap_mode="r") for name in [*FIELDS, "sample_id"]}
+        if extending and any(p.part is None for p in kept)
+        else {}
+    )
     outs = {
         name: np.lib.format.open_memmap(
             tmp_dir / f"{name}.npy", mode="w+", dtype=spec_.dtype, shape=field_shape(name, num, config)
@@ -517,18 +630,24 @@ def build_cache(
     ids: list[str] = []
     scenes_meta = []
     row = 0
-    for scene_id, identity, label, path, n in kept:
-        with np.load(path) as z:
+    for p in kept:
+        n = p.num_samples
+        if p.part is None:
             for name in FIELDS:
-                outs[name][row : row + n] = z[name]
-            ids.extend(str(s) for s in z["sample_id"])
+                outs[name][row : row + n] = old_arrays[name][p.first : p.first + n]
+            ids.extend(str(s) for s in old_arrays["sample_id"][p.first : p.first + n])
+        else:
+            with np.load(p.part) as z:
+                for name in FIELDS:
+                    outs[name][row : row + n] = z[name]
+                ids.extend(str(s) for s in z["sample_id"])
         scenes_meta.append(
-            {"scene_id": scene_id, "input": label, "identity": identity, "first": row, "num_samples": n}
+            {"scene_id": p.scene_id, "input": p.label, "identity": p.identity, "first": row, "num_samples": n}
         )
         row += n
     for arr in outs.values():
         arr.flush()
-    del outs
+    del outs, old_arrays
     np.save(tmp_dir / "sample_id.npy", np.array(ids, dtype=str))
     manifest = {
         "format": CACHE_FORMAT,
@@ -541,9 +660,9 @@ def build_cache(
         "full_future_only": bool(full_future_only),
         "num_samples": num,
         "scenes": scenes_meta,
-        "skipped": sorted(
-            ({"input": r.input, "reason": r.error} for r in reports if r.error), key=lambda r: r["input"]
-        ),
+        "complete": not failed,
+        "failed": sorted(failed, key=lambda r: (r["input"], r["identity"])),
+        "skipped": sorted(skipped, key=lambda r: (r["input"], r["identity"])),
         "fields": {
             name: {"dtype": s.dtype, "shape": list(field_shape(name, num, config))}
             for name, s in FIELDS.items()
