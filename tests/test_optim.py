@@ -117,6 +117,11 @@ class _Zoo(nn.Module):
 
 
 def test_module_kinds_and_shared_parameters():
+    """The grouping of PlanTF (``jchengai/planTF``, ``src/models/planTF/lightning_trainer.py``,
+    ``LightningTrainer.configure_optimizers``): names with ``bias`` not decayed; ``weight`` names
+    of Linear / Conv / MultiheadAttention / LSTM / GRU decayed, of BatchNorm / LayerNorm /
+    Embedding not; parameters named neither (``query``, ``bias_k`` has ``bias``) not decayed.
+    Worked out by hand for every parameter of a module holding each kind."""
     zoo = _Zoo()
     decay, plain = split_decay(zoo)
     assert sorted(decay) == sorted(
