@@ -205,7 +205,7 @@ def test_a_lasting_failure_is_retried_without_rewriting_the_cache(tmp_path):
     build_cache(inputs, out, CFG)
     before = _files(out)
     again = build_cache(inputs, out, CFG)
-    assert not again.up_to_date and [r.input for r in again.failed] == ["flaky:2"]
+    assert again.up_to_date and [r.input for r in again.failed] == ["flaky:2"]  # tried, failed again
     assert _files(out) == before and not any(p.name.startswith(".") for p in out.iterdir())
     with pytest.raises(SourceReadError, match="flaky:2"):
         build_cache(inputs, out, CFG, strict=True)

@@ -246,8 +246,10 @@ class CacheSummary:
 
     Attributes:
         path: the cache folder. key: its key. up_to_date: the folder already held this key
-        (nothing was built). num_scenes / num_samples: in the cache. reports: one per input
-        built this time (failures carry ``error``). wall_s: seconds for the whole call.
+        and nothing was added (complete, or the failed inputs failed again when retried).
+        num_scenes / num_samples: in the cache. reports: one per input tried this time
+        (failures carry ``error``; when nothing was tried, the inputs left out when the cache
+        was built). wall_s: seconds for the whole call.
     """
 
     path: str
@@ -473,7 +475,7 @@ def build_cache(
     ``failed`` (and ``skipped``) entries and **tried again by the next build** with the same
     key: the scenes already in the cache are kept, the retried ones that now succeed are
     merged in, and the result is byte for byte the cache a build without the failure gives.
-    Only a cache without failures is up to date.
+    A build finds nothing to do only in a complete cache.
 
     Args:
         inputs: see :func:`resolve_inputs` (or already resolved :class:`SceneInput` items).
@@ -592,7 +594,7 @@ def build_cache(
         return CacheSummary(
             str(output),
             key,
-            False,
+            True,
             len(old["scenes"]),
             old["num_samples"],
             tuple(reports),
