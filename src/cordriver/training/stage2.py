@@ -61,11 +61,13 @@ import dataclasses
 import logging
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
+from cordriver.config_dict import config_from_dict, merge_config
 from cordriver.corridor.losses import params_to_corridor
 from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
@@ -73,6 +75,7 @@ from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
 from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
 from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
+from cordriver.training.optim import parameter_groups
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
 logger = logging.getLogger(__name__)
@@ -93,8 +96,9 @@ class Stage2Config:
         detach_corridor: stop it to the predicted corridor (the corridor head).
         detach_reference: stop it to the reference trajectory (the plan head).
         imi_weight: weight of ``L_imi`` (paper: 1.0).
-        qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``); ``on_invalid``
-            is forced to ``"status"`` (a bad prediction never stops training).
+        qp: the :class:`~cordriver.planning.CorridorQPConfig` (``OFFICIAL``; a preset name,
+            or a mapping whose keys are laid over ``OFFICIAL``); ``on_invalid`` is forced to
+            ``"status"`` (a bad prediction never stops training).
         fallback: which samples use the reference trajectory in ``L_imi``
             (:data:`cordriver.planning.policy.FALLBACKS`): ``"reference"`` (any sample the
             hard QP did not solve: the slack re-solve counts as a failure, as an exception of
@@ -102,7 +106,8 @@ class Stage2Config:
             ``INVALID_INPUT``; slack solutions are imitated). The names of earlier versions,
             ``"not_solved"`` and ``"failed"``, are read as these two.
         lr: AdamW learning rate of the heads; ``qp_lr`` of the QP's ``log Q``, ``log R`` (no decay).
-        weight_decay: AdamW weight decay of the heads.
+        weight_decay: AdamW weight decay of the heads' weight matrices (not of their biases,
+            norms, embeddings: :mod:`cordriver.training.optim`).
         max_epochs: epochs (paper: 12).
         warmup_fraction: linear warm-up, then cosine decay (as stage 1).
         grad_clip_norm: gradient clipping (0: off).
@@ -138,8 +143,8 @@ class Stage2Config:
             if self.qp.lower() not in QP_PRESETS:
                 raise InputError(f"Stage2Config.qp: unknown preset {self.qp!r}; known: {sorted(QP_PRESETS)}")
             object.__setattr__(self, "qp", QP_PRESETS[self.qp.lower()])
-        elif isinstance(self.qp, dict):
-            object.__setattr__(self, "qp", CorridorQPConfig.from_dict(self.qp))
+        elif isinstance(self.qp, Mapping):  # its keys over OFFICIAL, the field's default
+            object.__setattr__(self, "qp", merge_config(OFFICIAL, self.qp, presets=QP_PRESETS))
         if not isinstance(self.qp, CorridorQPConfig):
             raise InputError(f"Stage2Config.qp must be a CorridorQPConfig, got {type(self.qp).__name__}")
         if self.qp_gradient not in QP_GRADIENTS:
@@ -177,19 +182,15 @@ class Stage2Config:
 
     @staticmethod
     def from_dict(data: dict) -> Stage2Config:
-        """Build from a mapping; a ``"preset"`` key starts from that preset; unknown keys are an error."""
-        data = dict(data)
-        base = data.pop("preset", None)
-        known = {f.name for f in dataclasses.fields(Stage2Config)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"Stage2Config: unknown field(s) {unknown}")
-        if base is not None:
-            presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
-            if base not in presets:
-                raise InputError(f"Stage2Config: unknown preset {base!r}; known: {sorted(presets)}")
-            return dataclasses.replace(presets[base], **data)
-        return Stage2Config(**data)
+        """Build from a mapping; a ``"preset"`` key starts from that preset; unknown keys are an error.
+
+        A ``"qp"`` mapping changes only the keys it names (a deep merge,
+        :func:`cordriver.config_dict.merge_config`): ``{"qp": {"max_iter": 80}}`` keeps the
+        official quirks of the base's QP; ``{"qp": {"preset": "paper", ...}}`` starts from
+        :data:`~cordriver.planning.PAPER`; a string ``"qp"`` names a preset.
+        """
+        presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
+        return config_from_dict(Stage2Config, data, presets, field_presets={"qp": QP_PRESETS})
 
 
 def _table3_row(i: int, weights: bool, corridor: bool, trajectory: bool) -> Stage2Config:
@@ -430,9 +431,8 @@ class Stage2Module(Stage1Module):
 
     def configure_optimizers(self):
         s2 = self.stage2_config
-        heads = [p for n, p in self.model.named_parameters() if p.requires_grad]
+        groups = parameter_groups(self.model, s2.weight_decay, trainable_only=True, lr=s2.lr)
         qp_params = [p for p in self.qp.parameters() if p.requires_grad]
-        groups = [{"params": heads, "lr": s2.lr, "weight_decay": s2.weight_decay}]
         if qp_params:
             groups.append({"params": qp_params, "lr": s2.qp_lr, "weight_decay": 0.0})
         opt = torch.optim.AdamW(groups)
