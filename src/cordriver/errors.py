@@ -20,6 +20,16 @@ class SourceReadError(CordriverError):
         super().__init__(f"{self.path}: {reason}")
 
 
+class OutputError(CordriverError):
+    """An output that must not or cannot be written (an input, an existing file, a read-only
+    folder); the message names the path and the reason."""
+
+    def __init__(self, path: object, reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
 class SolverError(CordriverError):
     """A solver input that cannot be solved meaningfully (for example NaN data)."""
 

@@ -1,7 +1,10 @@
-"""Helpers shared by the CLI commands (printing tables, reading inputs under one policy)."""
+"""Helpers shared by the CLI commands: the parser style, the common options, printing tables,
+reading inputs under one policy."""
 
 from __future__ import annotations
 
+import argparse
+import re
 import sys
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
@@ -43,6 +46,131 @@ def read_scenes_skipping(inputs: Iterable, *, strict: bool = False) -> tuple[lis
             failed.append(r)
             err(f"warning: skipped {r.key}: {r.error}")
     return scenes, failed
+
+
+_ROLE = re.compile(r":[a-z]+:`(~?)([^`]+)`")
+_EMPHASIS = re.compile(r"(?<![*\w])\*([^*\s][^*]*?)\*(?![*\w])")
+
+
+def plain_text(text: str | None) -> str | None:
+    """Help text without reStructuredText markup (double backquotes, roles such as
+    :func:`name`, single-star emphasis)."""
+    if text is None:
+        return None
+    text = _ROLE.sub(lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), text)
+    return _EMPHASIS.sub(r"\1", text.replace("``", ""))
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written (plain text, paragraphs kept) and every option's default shown
+    (``argparse.ArgumentDefaultsHelpFormatter``'s rule, without the empty ones: None, False, [])."""
+
+    def _get_help_string(self, action) -> str:
+        text = action.help or ""
+        if "%(default)" in text or "default" in text.lower():
+            return text
+        default = action.default
+        if default in (None, False, argparse.SUPPRESS) or default == [] or default == ():
+            return text
+        if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
+            return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+        return text
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of every sub-command (and of theirs): no prefix matching (``--data`` is never
+    taken for ``--dataroot``), defaults in the help, plain-text help, and ``-v`` accepted after
+    the command as well as before it."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        kwargs["description"] = plain_text(kwargs.get("description"))
+        super().__init__(*args, **kwargs)
+        self.add_argument(
+            "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log at INFO level; tracebacks"
+        )
+
+    def add_argument(self, *args, **kwargs):
+        if isinstance(kwargs.get("help"), str):
+            kwargs["help"] = plain_text(kwargs["help"])
+        return super().add_argument(*args, **kwargs)
+
+
+DATA_HELP = "ScenarioNet files, folders or globs; synthetic:N[:SEED]"
+THREADS_DEFAULT = 1
+
+
+def add_data_arguments(
+    parser, *, required: bool = True, positional: bool = False, help: str = DATA_HELP, default=None
+) -> None:
+    """``--data INPUT...``; with ``positional`` the inputs are also accepted as positionals (the
+    older spelling of annotate, info, viz: ``cordriver info X`` is ``cordriver info --data X``).
+    :func:`data_inputs` merges both."""
+    if positional:
+        parser.add_argument("inputs", nargs="*", metavar="INPUT", help=f"{help} (the same as --data)")
+    parser.add_argument("--data", nargs="+", default=None, metavar="INPUT", help=help)
+    parser.set_defaults(_data_required=required, _data_default=default)
+
+
+def data_inputs(args) -> list[str]:
+    """The inputs given as positionals and with ``--data`` (positionals first).
+
+    Raises:
+        InputError: none given to a command that needs them.
+    """
+    from cordriver.errors import InputError
+
+    inputs = list(getattr(args, "inputs", None) or []) + list(getattr(args, "data", None) or [])
+    if not inputs and getattr(args, "_data_default", None):
+        inputs = list(args._data_default)
+    if not inputs and getattr(args, "_data_required", False):
+        raise InputError("give the data with --data INPUT... (files, folders, globs, synthetic:N)")
+    return inputs
+
+
+def add_threads_argument(parser) -> None:
+    """``--threads N``: torch CPU threads of this process (one documented default for every command)."""
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=THREADS_DEFAULT,
+        help="torch CPU threads of this process (0: torch's default, one per core; 1 suits a shared "
+        "machine and worker processes)",
+    )
+
+
+def apply_threads(args) -> None:
+    """Set torch's thread count from ``--threads`` (0 leaves torch's default)."""
+    n = getattr(args, "threads", 0)
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def add_workers_argument(parser, help: str | None = None) -> None:
+    """``--workers/-j N``: worker processes."""
+    parser.add_argument(
+        "--workers",
+        "-j",
+        type=int,
+        default=None,
+        help=help
+        or "worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
+    )
+
+
+def add_quiet_argument(parser) -> None:
+    """``--quiet/-q``: no progress bars."""
+    parser.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+
+
+def add_overwrite_argument(parser, what: str = "OUTPUT") -> None:
+    """``--overwrite``: replace an existing output (never an input; docs/cli.md)."""
+    parser.add_argument(
+        "--overwrite", action="store_true", help=f"replace an existing {what} (an input is never replaced)"
+    )
 
 
 def add_strict_argument(parser) -> None:
