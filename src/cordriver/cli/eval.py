@@ -7,8 +7,11 @@ each protocol, with bootstrap 95 % intervals over samples, and optionally writte
 The predictions file (``PREDICTIONS``, ``.npz`` or ``.json`` keyed by ``"{scene_id}/{keyframe}"``)
 is described in :mod:`cordriver.metrics.predictions`.
 
-Samples of the data without a prediction count as invalid (``missing_prediction``);
-predictions for unknown ids are reported. ``--baseline`` replaces the file by a built-in
+A sample of the data whose prediction is missing, has a wrong shape or is not finite (NaN,
+inf) counts as a failed sample: a collision at every horizon (ACR and CCR) and the L2 of
+standing still at the t0 pose (docs/metrics.md), reported by count per reason;
+--skip-invalid leaves such samples out instead (also counted). Predictions for samples that
+are not in the data are an error that names a few of them. --baseline replaces the file by a built-in
 predictor: ``logged`` (the logged future), ``constant-velocity`` (logged speed along the
 heading), ``constant-turn-rate`` (logged speed and yaw rate).
 
@@ -26,12 +29,24 @@ import time
 import numpy as np
 
 from cordriver._io import atomic_write_text
-from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    apply_threads,
+    data_inputs,
+    err,
+    format_table,
+    read_scenes_skipping,
+)
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 from cordriver.metrics import NUM_STEPS, OpenLoopBatch, evaluate, summarize
 from cordriver.metrics.baselines import BASELINES, baseline_prediction
 from cordriver.metrics.corridor import corridor_sample_metrics, trajectory_footprints, trajectory_in_corridor
-from cordriver.metrics.predictions import load_predictions
+from cordriver.metrics.predictions import load_predictions_checked
 from cordriver.metrics.protocols import HORIZONS_S, PROTOCOLS, get_protocol
 from cordriver.scene import Sample, iter_samples
 
@@ -47,6 +62,10 @@ DEFAULT_PROTOCOLS = ("exact", "bevplanner", "cordriver")
 
 def _fmt(x: float, digits: int) -> str:
     return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _fmt_counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) or "none"
 
 
 def table_ii(summaries: list) -> str:
@@ -140,7 +159,61 @@ def _corridor_report(samples: list[Sample], preds: dict, batch: OpenLoopBatch, a
 # --------------------------------------------------------------------------------------------
 
 
+def _prediction_arrays(samples: list[Sample], preds: dict, bad: dict[str, str], baseline: str | None):
+    """Trajectories ``(S, 6, 2)`` and yaws ``(S, 6)`` of the samples (NaN where unusable), and the
+    reason each unusable one is unusable: ``missing``, ``wrong_shape`` or ``nonfinite``."""
+    xy = np.full((len(samples), NUM_STEPS, 2), np.nan)
+    yaw = np.full((len(samples), NUM_STEPS), np.nan)
+    reasons: dict[str, str] = {}
+    for i, s in enumerate(samples):
+        if baseline:
+            xy[i], yaw[i] = baseline_prediction(s, baseline)
+        elif s.sample_id in preds:
+            xy[i] = preds[s.sample_id]["trajectory"]
+            yaw[i] = preds[s.sample_id].get("yaw", np.full(NUM_STEPS, np.nan))
+            if not np.isfinite(xy[i]).all() or np.isinf(yaw[i]).any():
+                reasons[s.sample_id] = "nonfinite"
+        elif s.sample_id in bad:
+            reasons[s.sample_id] = "wrong_shape"
+        else:
+            reasons[s.sample_id] = "missing"
+    return xy, yaw, reasons
+
+
+def _reason_counts(r, reasons: dict[str, str]) -> tuple[dict[str, int], dict[str, int]]:
+    """Samples left out and samples counted as failed, by reason (every count positive).
+
+    A left-out sample keeps the protocol's reason (``incomplete_future``) unless its prediction
+    was the problem, then the cause: ``missing_prediction``, ``wrong_shape_prediction`` or
+    ``nonfinite_prediction``.
+    """
+    left: dict[str, int] = {}
+    failed: dict[str, int] = {}
+    flags = r.failed if r.failed is not None else np.zeros(r.num_samples, bool)
+    for sid, valid, why, fail in zip(r.sample_ids, r.valid, r.invalid_reason, flags, strict=True):
+        if valid and not fail:
+            continue
+        key = f"{reasons.get(sid, 'nonfinite')}_prediction"
+        if not valid:
+            key = key if why == "nonfinite_prediction" else why
+            left[key] = left.get(key, 0) + 1
+        else:
+            failed[key] = failed.get(key, 0) + 1
+    return left, failed
+
+
+def _count(reasons: dict[str, str], ids) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for sid in ids:
+        r = reasons.get(sid)
+        if r:
+            out[r] = out.get(r, 0) + 1
+    return out
+
+
 def run(args) -> int:
+    from tqdm import tqdm
+
     if (args.predictions is None) == (args.baseline is None):
         err("error: give either a PREDICTIONS file or --baseline")
         return 2
@@ -149,10 +222,14 @@ def run(args) -> int:
     except KeyError as exc:
         err(f"error: {exc.args[0]}")
         return 2
+    data = data_inputs(args)
+    if args.output:
+        check_output(args.output, inputs=[args.predictions, args.annotations, *data], overwrite=args.overwrite)
+    apply_threads(args)
     t0 = time.perf_counter()
     try:
-        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
-        preds = load_predictions(args.predictions) if args.predictions else {}
+        scenes, skipped = read_scenes_skipping(data, strict=args.strict)
+        preds, bad = load_predictions_checked(args.predictions) if args.predictions else ({}, {})
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
@@ -163,37 +240,32 @@ def run(args) -> int:
             + (f" ({len(skipped)} unreadable inputs skipped)" if skipped else "")
         )
         return 1
-    xy = np.full((len(samples), NUM_STEPS, 2), np.nan)
-    yaw = np.full((len(samples), NUM_STEPS), np.nan)
-    missing = 0
-    for i, s in enumerate(samples):
-        if args.baseline:
-            xy[i], yaw[i] = baseline_prediction(s, args.baseline)
-        elif s.sample_id in preds:
-            xy[i] = preds[s.sample_id]["trajectory"]
-            yaw[i] = preds[s.sample_id].get("yaw", np.full(NUM_STEPS, np.nan))
-        else:
-            missing += 1
     known = {s.sample_id for s in samples}
-    unknown = sorted(set(preds) - known)
+    unknown = sorted((set(preds) | set(bad)) - known)
     if unknown:
-        err(f"warning: {len(unknown)} predictions for samples not in the data, e.g. {unknown[:3]}")
+        err(
+            f"error: {args.predictions}: {len(unknown)} of {len(preds) + len(bad)} predictions are for samples "
+            f"not in the data, e.g. {', '.join(unknown[:3])} (the data has e.g. {', '.join(sorted(known)[:2])})"
+        )
+        return 1
+    xy, yaw, reasons = _prediction_arrays(samples, preds, bad, args.baseline)
+    policy = "skip" if args.skip_invalid else "fail"
+    for sid, r in list(bad.items())[:3]:
+        err(f"warning: {args.predictions}: sample {sid}: {r}")
     batch = OpenLoopBatch.from_samples(samples, xy, yaw)
     t_load = time.perf_counter() - t0
     summaries, per_sample = [], {}
     t1 = time.perf_counter()
-    for p in protocols:
-        r = evaluate(batch, p)
+    bar = tqdm(protocols, unit="protocol", desc="eval", file=sys.stderr, disable=args.quiet)
+    for p in bar:
+        bar.set_postfix_str(p.name, refresh=False)
+        r = evaluate(batch, p, bad_prediction=policy)
         s = summarize(r, num_bootstrap=args.bootstrap, seed=args.seed)
-        invalid = dict(s.invalid)
-        if missing:  # no prediction reads as a non-finite prediction; name it
-            invalid["missing_prediction"] = missing
-            invalid["nonfinite_prediction"] = invalid.get("nonfinite_prediction", 0) - missing
-            invalid = {k: v for k, v in invalid.items() if v}
-        summaries.append(s)
         d = s.to_dict()
-        d["invalid"] = invalid
+        d["invalid"], d["failed"] = _reason_counts(r, reasons)
+        summaries.append(s)
         per_sample[p.name] = (r, d)
+    bar.close()
     t_eval = time.perf_counter() - t1
     label = args.baseline or str(args.predictions)
     print(
@@ -205,8 +277,10 @@ def run(args) -> int:
     for p in protocols:
         _, d = per_sample[p.name]
         gt = d["values"]
+        failed = ", ".join(f"{k} {v}" for k, v in d["failed"].items()) or "none"
         print(
-            f"{p.name}: {d['num_valid']} valid, left out {d['invalid'] or 'none'}; logged trajectory itself: "
+            f"{p.name}: {d['num_valid']} counted ({d['num_failed']} failed: {failed}), left out "
+            f"{_fmt_counts(d['invalid'])}; logged trajectory itself: "
             f"ACR {_fmt(gt['gt_acr']['3s'], 2)} %, CCR {_fmt(gt['gt_ccr']['3s'], 2)} % at 3 s"
         )
     print("numbers from different protocols are not comparable (docs/metrics.md)")
@@ -216,8 +290,10 @@ def run(args) -> int:
         "num_samples": len(samples),
         "num_scenes": len(scenes),
         "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
-        "missing_predictions": missing,
-        "unknown_predictions": len(unknown),
+        "invalid_predictions": policy,
+        "missing_predictions": sum(r == "missing" for r in reasons.values()),
+        "nonfinite_predictions": sum(r == "nonfinite" for r in reasons.values()),
+        "wrong_shape_predictions": sum(r == "wrong_shape" for r in reasons.values()),
         "protocols": {name: d for name, (_, d) in per_sample.items()},
         "timing_s": {"load": t_load, "evaluate": t_eval},
     }
@@ -240,6 +316,7 @@ def run(args) -> int:
             name: {
                 "sample_id": list(r.sample_ids),
                 "valid": r.valid.tolist(),
+                "failed": r.failed.tolist() if r.failed is not None else [False] * r.num_samples,
                 "l2": r.l2.tolist(),
                 "agent_collision": r.agent_collision.tolist(),
                 "curb_collision": r.curb_collision.tolist(),
@@ -253,6 +330,11 @@ def run(args) -> int:
     if args.output:
         out = atomic_write_text(args.output, json.dumps(doc, indent=1))
         print(f"wrote {out}")
+    if any(d["failed"] for _, d in per_sample.values()):
+        err(
+            f"warning: {sum(1 for r in reasons.values())} samples have no usable prediction "
+            f"({_fmt_counts(_count(reasons, reasons))}); they count as failed (docs/metrics.md; --skip-invalid leaves them out)"
+        )
     sys.stdout.flush()
     return 0
 
@@ -264,9 +346,7 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("predictions", nargs="?", help="predictions file (.npz or .json, see docs/metrics.md)")
-    p.add_argument(
-        "--data", nargs="+", required=True, metavar="INPUT", help="ScenarioNet files, folders or globs"
-    )
+    add_data_arguments(p)
     p.add_argument(
         "--protocol",
         action="append",
@@ -280,8 +360,17 @@ def register(subparsers) -> None:
     p.add_argument(
         "--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)"
     )
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap resampling (nothing else is random)")
+    p.add_argument(
+        "--skip-invalid",
+        action="store_true",
+        help="leave samples without a usable prediction (missing, wrong shape, NaN / inf) out of the "
+        "metrics instead of counting them as failed (they are reported either way)",
+    )
     p.add_argument("--per-sample", action="store_true", help="also write per-sample flags into the JSON")
     p.add_argument("-o", "--output", metavar="JSON", help="write the results as JSON")
+    add_overwrite_argument(p)
+    add_threads_argument(p)
+    add_quiet_argument(p)
     add_strict_argument(p)
     p.set_defaults(func=run)

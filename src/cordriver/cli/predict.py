@@ -14,21 +14,34 @@ from __future__ import annotations
 import sys
 import time
 
-from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    apply_threads,
+    data_inputs,
+    err,
+    read_scenes_skipping,
+)
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 
 def run(args) -> int:
     from tqdm import tqdm
 
-    from cordriver._io import atomic_path
     from cordriver.metrics.predictions import save_predictions
     from cordriver.training import Stage2Module, load_planner_checkpoint, predict_scenes
 
     t0 = time.perf_counter()
+    data = data_inputs(args)
+    check_output(args.output, inputs=[args.checkpoint, *data], overwrite=args.overwrite)
+    apply_threads(args)
     try:
         module = load_planner_checkpoint(args.checkpoint, map_location=args.device)
-        scenes, failed = read_scenes_skipping(args.data, strict=args.strict)
+        scenes, failed = read_scenes_skipping(data, strict=args.strict)
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
@@ -40,7 +53,8 @@ def run(args) -> int:
         from cordriver.planning import OFFICIAL, CorridorQP
 
         layer = module.qp if isinstance(module, Stage2Module) else CorridorQP(OFFICIAL)
-    bar = tqdm(unit="sample", desc=f"predict ({args.mode})", file=sys.stderr, disable=args.quiet)
+    total = sum(int(s.ego.valid[s.keyframes].sum()) for s in scenes)  # the samples predict_scenes cuts
+    bar = tqdm(total=total, unit="sample", desc=f"predict ({args.mode})", file=sys.stderr, disable=args.quiet)
     try:
         preds = predict_scenes(
             module.model,
@@ -58,8 +72,7 @@ def run(args) -> int:
         return 1
     bar.close()
     meta = prediction_meta(preds, args.mode, str(args.checkpoint), module)
-    with atomic_path(args.output) as tmp:
-        save_predictions(tmp, preds, meta)
+    save_predictions(args.output, preds, meta)
     with_corridor = sum("corridor" in p for p in preds.values())
     extra = ""
     if "qp_status" in meta:
@@ -102,14 +115,9 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("checkpoint", metavar="CKPT", help="checkpoint written by cordriver train")
-    p.add_argument(
-        "--data",
-        nargs="+",
-        required=True,
-        metavar="INPUT",
-        help="ScenarioNet files, folders, globs; synthetic:N[:SEED]",
-    )
+    add_data_arguments(p)
     p.add_argument("-o", "--output", required=True, metavar="JSON", help="predictions file to write (.json)")
+    add_overwrite_argument(p)
     p.add_argument(
         "--mode",
         choices=("reference", "qp", "qp-refined"),
@@ -117,8 +125,11 @@ def register(subparsers) -> None:
         help="reference: the planner's trajectory; qp: CorDriver (QP in the predicted corridor); "
         "qp-refined: CorDriver+ (QP in the refined corridor)",
     )
-    p.add_argument("--batch-size", type=int, default=256, help="samples per forward pass")
+    p.add_argument(
+        "--batch-size", type=int, default=256, help="samples per forward pass of the planner (and per QP batch)"
+    )
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     add_strict_argument(p)
     p.set_defaults(func=run)

@@ -41,9 +41,14 @@ class OpenLoopResult:
         protocol: the protocol used.
         sample_ids: ``B`` ids.
         valid: ``(B,)`` bool, counted in the aggregate (finite prediction and a full logged
-            future; with ``incomplete_future="mask_steps"`` a finite prediction is enough).
+            future; with ``incomplete_future="mask_steps"`` a finite prediction is enough; with
+            ``bad_prediction="fail"`` a non-finite prediction is counted as a failed sample).
         invalid_reason: ``B`` strings, ``""`` when valid, else ``"incomplete_future"`` or
             ``"nonfinite_prediction"``. Values of invalid samples are 0.
+        failed: ``(B,)`` bool, counted samples whose prediction was not usable (non-finite; the
+            CLI also marks missing and wrong-shape ones so): scored with the worst collision
+            value (1 at every horizon, GT exclusion ignored) and the L2 of standing still at
+            the t0 pose (the logged displacement), see docs/metrics.md.
         l2_step: ``(B, T)`` float64 distance between predicted and logged point per step, metres.
         l2: ``(B, H)`` L2 per horizon as the protocol reduces it, metres.
         pred_agent, gt_agent, pred_curb, gt_curb: ``(B, T)`` bool per-step collision flags of
@@ -72,6 +77,11 @@ class OpenLoopResult:
     curb_collision_raw: np.ndarray
     gt_agent_collision: np.ndarray
     gt_curb_collision: np.ndarray
+    failed: np.ndarray | None = None
+
+    @property
+    def num_failed(self) -> int:
+        return 0 if self.failed is None else int(self.failed.sum())
 
     @property
     def num_samples(self) -> int:
@@ -205,12 +215,19 @@ def _reduce(flags: np.ndarray, how: str) -> np.ndarray:
     return np.stack([f[:, n - 1] for n in HORIZON_STEPS], 1)
 
 
-def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
+BAD_PREDICTION_POLICIES = ("skip", "fail")
+
+
+def evaluate(batch: OpenLoopBatch, protocol: Protocol, bad_prediction: str = "skip") -> OpenLoopResult:
     """Per-sample, per-step and per-horizon metrics of ``batch`` under ``protocol``.
 
     Args:
         batch: predictions, logged futures, agents and road boundaries in the ego frame.
         protocol: a preset from :mod:`cordriver.metrics.protocols` or a variant of one.
+        bad_prediction: a sample whose prediction is not finite is ``"skip"``: left out and
+            counted as ``nonfinite_prediction`` (the official codes never meet one), or
+            ``"fail"``: counted as a failed sample with the worst collision value and the
+            stand-still L2 (``cordriver eval``'s default, so that NaN cannot improve a score).
 
     Returns:
         An :class:`OpenLoopResult`. Samples without a full logged future or with a
@@ -221,11 +238,16 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
         >>> result = evaluate(batch, EXACT)  # doctest: +SKIP
         >>> result.agent_collision[result.valid].mean(0)  # ACR at 1, 2, 3 s  # doctest: +SKIP
     """
+    if bad_prediction not in BAD_PREDICTION_POLICIES:
+        raise ValueError(f"bad_prediction must be one of {BAD_PREDICTION_POLICIES}, got {bad_prediction!r}")
     nb = batch.num_samples
     full = batch.gt_valid.all(1)
     finite_pred = np.isfinite(batch.pred_xy).all((1, 2))
     if batch.pred_yaw is not None:
         finite_pred &= ~np.isinf(batch.pred_yaw).any(1)
+    usable = finite_pred
+    if bad_prediction == "fail":
+        finite_pred = np.ones(nb, bool)  # counted; scored as failed below
     masking = protocol.incomplete_future == "mask_steps"
     # masked: steps without a logged future in a counted sample (UniAD's ignore-filled frames)
     if masking:
@@ -239,7 +261,8 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
             "" if v else ("incomplete_future" if not f else "nonfinite_prediction")
             for v, f in zip(valid, full, strict=True)
         )
-    pred = np.where(valid[:, None, None], batch.pred_xy, 0.0)
+    failed = valid & ~usable
+    pred = np.where((valid & usable)[:, None, None], batch.pred_xy, 0.0)  # failed: stand still at t0
     gt = np.where(valid[:, None, None], np.nan_to_num(batch.gt_xy), 0.0)
     if masking:
         gt = np.where(masked[..., None], 0.0, gt)  # UniAD's GT is zero where its mask is 0
@@ -318,8 +341,11 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
     pa, ga, pc, gc = pa & keep, ga & keep, pc & keep, gc & keep
     # a masked step is filled with the ignore value: both trajectories "collide", nothing counts
     pa, ga, pc, gc = pa | masked, ga | masked, pc | masked, gc | masked
+    if failed.any():  # the worst value: a collision at every step, whatever the GT does
+        pa, pc = pa | failed[:, None], pc | failed[:, None]
     hit_a = pa & ~ga if protocol.exclude_gt_collisions else pa
     hit_c = pc & ~gc if protocol.exclude_gt_collisions else pc
+    hit_a, hit_c = hit_a | failed[:, None], hit_c | failed[:, None]
     red = protocol.collision_reduce
     zero = ~valid
     l2_step[zero] = 0.0
@@ -341,7 +367,8 @@ def evaluate(batch: OpenLoopBatch, protocol: Protocol) -> OpenLoopResult:
         curb_collision_raw=_reduce(pc, red),
         gt_agent_collision=_reduce(ga, red),
         gt_curb_collision=_reduce(gc, red),
+        failed=failed,
     )
 
 
-__all__ = ["OpenLoopResult", "evaluate", "footprint_extents"]
+__all__ = ["BAD_PREDICTION_POLICIES", "OpenLoopResult", "evaluate", "footprint_extents"]

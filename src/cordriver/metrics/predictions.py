@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cordriver._io import atomic_write_text
 from cordriver.errors import SourceReadError
 from cordriver.metrics.batch import NUM_STEPS
 
@@ -48,10 +49,30 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
     Raises:
         SourceReadError: missing or unreadable file, wrong layout or shapes.
     """
+    out, bad = load_predictions_checked(path)
+    if bad:
+        sid, reason = next(iter(bad.items()))
+        raise SourceReadError(path, f"sample {sid}: {reason}")
+    return out
+
+
+def load_predictions_checked(
+    path: str | os.PathLike,
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str]]:
+    """Like :func:`load_predictions`, but an entry with a wrong shape or unreadable values is
+    returned apart instead of failing the file (``cordriver eval`` scores it as a failed sample).
+
+    Returns:
+        ``(predictions, bad)``: the well-formed entries, and sample id -> reason for the others.
+
+    Raises:
+        SourceReadError: missing or unreadable file, wrong layout.
+    """
     path = Path(path)
     if not path.is_file():
         raise SourceReadError(path, "file not found")
     out: dict[str, dict[str, np.ndarray]] = {}
+    bad: dict[str, str] = {}
     try:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -76,23 +97,29 @@ def load_predictions(path: str | os.PathLike) -> dict[str, dict[str, np.ndarray]
                 data = data["predictions"]
             if not isinstance(data, dict):
                 raise SourceReadError(path, "expected a mapping of sample id -> prediction")
+            if data and not any(isinstance(e, dict) and "trajectory" in e for e in data.values()):
+                raise SourceReadError(path, "no entry has a 'trajectory': not a predictions file")
             for sid, entry in data.items():
                 if not isinstance(entry, dict) or "trajectory" not in entry:
-                    raise SourceReadError(path, f"sample {sid}: expected an object with 'trajectory'")
-                out[str(sid)] = {
-                    k: np.asarray(entry[k], np.float64) for k in ENTRY_SHAPES if entry.get(k) is not None
-                }
+                    bad[str(sid)] = "expected an object with 'trajectory'"
+                    continue
+                try:
+                    out[str(sid)] = {
+                        k: np.asarray(entry[k], np.float64) for k in ENTRY_SHAPES if entry.get(k) is not None
+                    }
+                except (TypeError, ValueError) as exc:
+                    bad[str(sid)] = f"values are not numbers ({exc})"
     except (OSError, ValueError) as exc:
         if isinstance(exc, SourceReadError):
             raise
         raise SourceReadError(path, f"cannot read predictions ({exc})") from None
-    for sid, entry in out.items():
+    for sid, entry in list(out.items()):
         for k, a in entry.items():
             if a.shape != ENTRY_SHAPES[k]:
-                raise SourceReadError(
-                    path, f"sample {sid}: {k} has shape {a.shape}, expected {ENTRY_SHAPES[k]}"
-                )
-    return out
+                bad[sid] = f"{k} has shape {a.shape}, expected {ENTRY_SHAPES[k]}"
+                del out[sid]
+                break
+    return out, bad
 
 
 def load_predictions_meta(path: str | os.PathLike) -> dict:
@@ -117,12 +144,13 @@ def load_predictions_meta(path: str | os.PathLike) -> dict:
 def save_predictions(
     path: str | os.PathLike, predictions: dict[str, dict[str, np.ndarray]], meta: dict | None = None
 ) -> None:
-    """Write predictions in the JSON format :func:`load_predictions` reads (``meta``: a JSON-able dict)."""
+    """Write predictions in the JSON format :func:`load_predictions` reads (``meta``: a JSON-able dict),
+    atomically (a temporary file in the same folder, renamed)."""
     body = {sid: {k: np.asarray(v).tolist() for k, v in entry.items()} for sid, entry in predictions.items()}
     doc = {"format": PREDICTIONS_FORMAT, "version": PREDICTIONS_VERSION, "predictions": body}
     if meta:
         doc["meta"] = meta
-    Path(path).write_text(json.dumps(doc))
+    atomic_write_text(path, json.dumps(doc))
 
 
 __all__ = [
@@ -130,6 +158,7 @@ __all__ = [
     "PREDICTIONS_FORMAT",
     "PREDICTIONS_VERSION",
     "load_predictions",
+    "load_predictions_checked",
     "load_predictions_meta",
     "save_predictions",
 ]

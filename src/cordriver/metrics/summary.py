@@ -27,6 +27,7 @@ class MetricSummary:
     Attributes:
         protocol: protocol name.
         num_samples, num_valid: samples given and samples counted.
+        num_failed: counted samples scored as failed (an unusable prediction; docs/metrics.md).
         invalid: reason -> count of samples left out.
         values: metric -> ``(4,)`` float64 at 1 s, 2 s, 3 s and their mean ("Avg."). ``l2`` in
             metres; collision rates (``acr``, ``ccr``; ``*_raw`` without GT exclusion; ``gt_*``
@@ -45,6 +46,7 @@ class MetricSummary:
     ci_high: dict[str, np.ndarray]
     confidence: float
     num_bootstrap: int
+    num_failed: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready dictionary."""
@@ -60,6 +62,7 @@ class MetricSummary:
             "protocol": self.protocol,
             "num_samples": self.num_samples,
             "num_valid": self.num_valid,
+            "num_failed": self.num_failed,
             "invalid": dict(self.invalid),
             "values": row(self.values),
             "ci_low": row(self.ci_low),
@@ -129,6 +132,7 @@ def summarize(
         ci_high=hi,
         confidence=confidence,
         num_bootstrap=num_bootstrap if n else 0,
+        num_failed=result.num_failed,
     )
 
 

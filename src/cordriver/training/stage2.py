@@ -434,15 +434,32 @@ def load_stage2(path: str | os.PathLike, map_location: str | torch.device = "cpu
 def load_planner_checkpoint(
     path: str | os.PathLike, map_location: str | torch.device = "cpu"
 ) -> Stage1Module | Stage2Module:
-    """A stage-1 or stage-2 checkpoint (told apart by its hyper-parameters), in eval mode."""
+    """A stage-1 or stage-2 checkpoint (told apart by its hyper-parameters), in eval mode.
+
+    Raises:
+        SourceReadError: a missing file, or one that is not a ``cordriver train`` checkpoint (empty,
+            truncated, not a torch file, a plain state dict, another project's checkpoint).
+    """
     if not Path(path).is_file():
         raise SourceReadError(path, "checkpoint not found")
-    ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
-    if "stage2" in ckpt.get("hyper_parameters", {}):
-        return load_stage2(path, map_location)
+    try:
+        ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many kinds on a bad file
+        raise SourceReadError(path, f"not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    if not isinstance(hparams, dict) or "state_dict" not in ckpt:
+        keys = sorted(map(str, ckpt))[:4] if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise SourceReadError(
+            path, f"not a cordriver train checkpoint (no hyper_parameters / state_dict; found {keys})"
+        )
     from cordriver.training.stage1 import load_stage1
 
-    return load_stage1(path, map_location)
+    try:
+        if "stage2" in hparams:
+            return load_stage2(path, map_location)
+        return load_stage1(path, map_location)
+    except (KeyError, TypeError, RuntimeError) as exc:  # another version's or project's hyper-parameters
+        raise SourceReadError(path, f"not a loadable cordriver checkpoint ({type(exc).__name__}: {exc})") from None
 
 
 __all__ = [
