@@ -88,7 +88,11 @@ class CommandParser(argparse.ArgumentParser):
         kwargs["description"] = plain_text(kwargs.get("description"))
         super().__init__(*args, **kwargs)
         self.add_argument(
-            "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="log at INFO level; tracebacks"
+            "-v",
+            "--verbose",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="log at INFO level; tracebacks",
         )
 
     def add_argument(self, *args, **kwargs):

@@ -1,10 +1,20 @@
-"""``cordriver annotate INPUT... -o OUT``: corridor annotation of whole datasets."""
+"""``cordriver annotate --data INPUT... -o OUT``: corridor annotation of whole datasets."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from cordriver.cli._common import err
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_threads_argument,
+    add_workers_argument,
+    apply_threads,
+    data_inputs,
+    err,
+)
+from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError
 
@@ -12,16 +22,26 @@ from cordriver.errors import CordriverError
 def run(args) -> int:
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
-    from cordriver.jobs.annotate import annotate_to_file
+    from cordriver.jobs.annotate import annotate_to_file, parts_dir_for, summary_path_for
     from cordriver.sources import expand_inputs
 
+    args.inputs = data_inputs(args)
+    check_output(
+        args.output,
+        inputs=[*args.inputs, args.config, args.dataroot],
+        siblings=[summary_path_for(args.output), parts_dir_for(args.output)],
+        overwrite=args.overwrite,
+        resume=args.resume,
+        resume_flag="--resume",
+    )
+    apply_threads(args)
     try:
         config = load_config(args.config) if args.config else PRESETS[args.preset]
-        executor = executor_from_args(args)
         nuscenes = nuscenes_scenes_from_args(args)  # None unless --source nuscenes
         if nuscenes is None and not args.inputs:
-            err("error: give INPUT files (or --source nuscenes --dataroot DIR)")
-            return 1
+            err("error: give --data INPUT... (or --source nuscenes --dataroot DIR)")
+            return 2
+        executor = executor_from_args(args)
         # Files, folders, globs and synthetic:N become scene refs (nothing is read here); an
         # input that names nothing is reported as a failed input and the others go on.
         inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
@@ -73,22 +93,16 @@ def register(subparsers) -> None:
         description="Annotate corridors for every keyframe of every scene. Exit status: 0 all scenes done, "
         "1 error, 3 some scenes failed (they are listed; the others are written).",
     )
-    p.add_argument(
-        "inputs",
-        nargs="*",
-        metavar="INPUT",
+    add_data_arguments(
+        p,
+        required=False,
+        positional=True,
         help="ScenarioNet files, folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
     )
     p.add_argument(
         "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"
     )
-    p.add_argument(
-        "--workers",
-        "-j",
-        type=int,
-        default=None,
-        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
-    )
+    add_workers_argument(p)
     add_executor_arguments(p)  # --executor local|ray, --ray-address, --ray-memory-mb
     p.add_argument(
         "--scenes-per-shard",
@@ -102,7 +116,7 @@ def register(subparsers) -> None:
         action="store_true",
         help="keep the scenes already in OUTPUT (or left by a killed run) and skip them",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT")
+    add_overwrite_argument(p)
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--config",
@@ -110,7 +124,8 @@ def register(subparsers) -> None:
         help="CorridorConfig as JSON (keys as in docs/corridors.md; may name a preset)",
     )
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="named config (default paper)")
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     from cordriver.cli._nuscenes import add_nuscenes_arguments
 
     add_nuscenes_arguments(p)  # --source nuscenes --dataroot DIR --version V --split S

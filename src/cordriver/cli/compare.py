@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import err, format_table
+from cordriver.cli._common import add_overwrite_argument, err, format_table
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 COLUMNS = (
@@ -27,9 +28,12 @@ def _fmt(value) -> str:
 def run(args) -> int:
     import json
 
+    from cordriver._io import atomic_write_text
     from cordriver.export.compare import compare_corridors
     from cordriver.export.vad import load_corridor_set
 
+    if args.output:
+        check_output(args.output, inputs=[args.a, args.b], overwrite=args.overwrite)
     try:
         a = load_corridor_set(args.a, layout=args.layout)
         b = load_corridor_set(args.b, layout=args.layout)
@@ -46,22 +50,18 @@ def run(args) -> int:
         return 1
     rows = [*result.per_step(), {**result.overall(), "step": "all"}]
     print(format_table(COLUMNS, [[_fmt(r.get(c, "-")) for c in COLUMNS] for r in rows]))
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(
-                {
-                    "a": str(args.a),
-                    "b": str(args.b),
-                    "matched": result.num_matched,
-                    "only_a": len(result.only_a),
-                    "only_b": len(result.only_b),
-                    "per_step": result.per_step(),
-                    "overall": result.overall(),
-                },
-                fh,
-                indent=2,
-            )
-        print(f"wrote {args.json}")
+    if args.output:
+        doc = {
+            "a": str(args.a),
+            "b": str(args.b),
+            "matched": result.num_matched,
+            "only_a": len(result.only_a),
+            "only_b": len(result.only_b),
+            "per_step": result.per_step(),
+            "overall": result.overall(),
+        }
+        atomic_write_text(args.output, json.dumps(doc, indent=2))
+        print(f"wrote {args.output}")
     return 0
 
 
@@ -80,5 +80,13 @@ def register(subparsers) -> None:
         default="official",
         help="gt_corridor layout of .pkl inputs",
     )
-    p.add_argument("--json", default=None, help="also write the statistics as JSON here")
+    p.add_argument(
+        "-o",
+        "--output",
+        "--json",
+        dest="output",
+        metavar="JSON",
+        help="also write the statistics as JSON here",
+    )
+    add_overwrite_argument(p)
     p.set_defaults(func=run)

@@ -224,7 +224,9 @@ def run(args) -> int:
         return 2
     data = data_inputs(args)
     if args.output:
-        check_output(args.output, inputs=[args.predictions, args.annotations, *data], overwrite=args.overwrite)
+        check_output(
+            args.output, inputs=[args.predictions, args.annotations, *data], overwrite=args.overwrite
+        )
     apply_threads(args)
     t0 = time.perf_counter()
     try:
@@ -360,7 +362,9 @@ def register(subparsers) -> None:
     p.add_argument(
         "--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals (0: none)"
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap resampling (nothing else is random)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the bootstrap resampling (nothing else is random)"
+    )
     p.add_argument(
         "--skip-invalid",
         action="store_true",

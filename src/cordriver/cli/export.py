@@ -2,22 +2,16 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import err
+from cordriver.cli._common import add_overwrite_argument, err
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 
 def run_vad(args) -> int:
-    from pathlib import Path
-
     from cordriver.export.vad import export_vad, load_corridor_set, read_infos, write_infos_atomic
 
-    out = Path(args.output)
+    out = check_output(args.output, inputs=[args.infos, args.annotations], overwrite=args.overwrite)
     try:
-        for src in (args.infos, args.annotations):
-            if out.exists() and Path(src).exists() and out.resolve() == Path(src).resolve():
-                raise CordriverError(f"refusing to overwrite the input {src}; choose another output path")
-        if out.exists() and not args.overwrite:
-            raise CordriverError(f"{out} exists; pass --overwrite to replace it")
         infos = read_infos(args.infos)
         corridors = load_corridor_set(args.annotations)
         data, report = export_vad(infos, corridors, layout=args.layout, missing=args.missing)
@@ -63,5 +57,5 @@ def register(subparsers) -> None:
         help="records without annotation: zeros with an all-False mask (default), drop them, or fail",
     )
     v.add_argument("--strict", action="store_true", help="exit with status 3 when records had no annotation")
-    v.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT (never the input)")
+    add_overwrite_argument(v)
     v.set_defaults(func=run_vad)

@@ -35,7 +35,6 @@ COMMAND_MODULES += ("experiment",)  # the paper's tables (issue 11)
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every sub-command registered."""
     from cordriver import __version__
-
     from cordriver.cli._common import CommandParser, HelpFormatter
 
     parser = argparse.ArgumentParser(
@@ -51,7 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Loggers of libraries that print banners and tips at INFO (Lightning: "GPU available", "💡 Tip").
-_CHATTY_LOGGERS = ("lightning", "lightning.pytorch", "lightning.fabric", "pytorch_lightning", "lightning_fabric")
+_CHATTY_LOGGERS = (
+    "lightning",
+    "lightning.pytorch",
+    "lightning.fabric",
+    "pytorch_lightning",
+    "lightning_fabric",
+)
 
 
 def _configure_logging(verbose: bool) -> None:

@@ -126,7 +126,10 @@ def register(subparsers) -> None:
         "qp-refined: CorDriver+ (QP in the refined corridor)",
     )
     p.add_argument(
-        "--batch-size", type=int, default=256, help="samples per forward pass of the planner (and per QP batch)"
+        "--batch-size",
+        type=int,
+        default=256,
+        help="samples per forward pass of the planner (and per QP batch)",
     )
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     add_threads_argument(p)

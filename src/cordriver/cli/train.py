@@ -14,12 +14,25 @@ annotate``), else they are computed on the fly while the cache is built.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
 from cordriver._io import atomic_path
-from cordriver.cli._common import err
-from cordriver.errors import CordriverError
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_threads_argument,
+    add_workers_argument,
+    apply_threads,
+    data_inputs,
+)
+from cordriver.cli._output import check_output, replacing_entries
+from cordriver.errors import CordriverError, InputError
+
+# What a run writes in its folder (the feature cache, DIR/features, is reused by design).
+RUN_ENTRIES = ("checkpoints", "logs", "tensorboard", "train.json")
 
 
 def _devices(text: str):
@@ -58,17 +71,38 @@ def _configs(args):
     return train, model, FEATURE_PRESETS[args.features]
 
 
+def _launched_rank() -> bool:
+    """Whether this process is a DDP rank other than 0 (Lightning's launcher sets LOCAL_RANK,
+    a multi-node launch NODE_RANK): the run folder is rank 0's to check and replace."""
+    return any(int(os.environ.get(k, "0") or 0) > 0 for k in ("LOCAL_RANK", "NODE_RANK"))
+
+
 def run(args) -> int:
+    data = data_inputs(args)
+    if _launched_rank():  # a process Lightning launched for DDP: rank 0 applied the policy
+        apply_threads(args)
+        return _train(args, data, Path(args.output))
+    out = check_output(
+        args.output,
+        kind="folder",
+        entries=RUN_ENTRIES,
+        inputs=[*data, *(args.val_data or []), args.annotations],
+        overwrite=args.overwrite,
+    )
+    if args.cache:
+        check_output(args.cache, kind="folder", inputs=[*data, args.annotations], resume=True)
+    apply_threads(args)
+    with replacing_entries(out, RUN_ENTRIES):  # --overwrite: the old run comes back if this one fails
+        return _train(args, data, out)
+
+
+def _train(args, data: list[str], out: Path) -> int:
     from tqdm import tqdm
 
     from cordriver.model.data import CorridorSource
     from cordriver.model.planner import num_parameters
     from cordriver.training import PlannerDataModule, Stage1Module, fit_stage1
 
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
     try:
         train, model_config, features = _configs(args)
         if args.annotations:
@@ -77,7 +111,6 @@ def run(args) -> int:
             corridors = CorridorSource("compute")
         else:
             corridors = CorridorSource("none")
-        out = Path(args.output)
         cache_root = Path(args.cache) if args.cache else out / "features"
         bar = None
 
@@ -97,7 +130,7 @@ def run(args) -> int:
             bar.update(1)
 
         datamodule = PlannerDataModule(
-            args.data,
+            data,
             cache_root,
             features,
             corridors,
@@ -108,7 +141,7 @@ def run(args) -> int:
             split_seed=train.split_seed,
             seed=train.seed,
             num_workers=train.num_workers,
-            build_workers=args.build_workers,
+            build_workers=args.workers or 1,
             require_corridors=train.uses_corridor and train.corridor.cor_weight > 0,
             progress=progress,
         )
@@ -128,9 +161,10 @@ def run(args) -> int:
         )
         if bar is not None:
             bar.close()
-    except (CordriverError, ValueError) as exc:
-        err(f"error: {exc}")
-        return 1
+    except ValueError as exc:  # a config value (json, TrainConfig checks): one line, exit 1
+        if isinstance(exc, CordriverError):
+            raise
+        raise InputError(str(exc)) from None
     if not result.is_global_zero:
         return 0
     n_train = len(datamodule.train_set) if datamodule.train_set is not None else 0
@@ -141,7 +175,7 @@ def run(args) -> int:
         "model_config": module.model_config.to_dict(),
         "feature_config": features.to_dict(),
         "corridors": corridors.mode,
-        "data": list(args.data),
+        "data": list(data),
         "val_data": list(args.val_data or []),
         "split": datamodule.split_info,
         "num_train_samples": n_train,
@@ -190,13 +224,7 @@ def register(subparsers) -> None:
         description=__doc__.split("\n\n")[1],
     )
     p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="M2", help="loss preset (default M2)")
-    p.add_argument(
-        "--data",
-        nargs="+",
-        required=True,
-        metavar="INPUT",
-        help="ScenarioNet files, folders, globs; synthetic:N[:SEED]",
-    )
+    add_data_arguments(p)
     p.add_argument(
         "--val-data", nargs="+", metavar="INPUT", help="validate on these inputs instead of a split"
     )
@@ -207,7 +235,10 @@ def register(subparsers) -> None:
         default="auto",
         help="without --annotations: compute corridor targets for M1 / M2 only (auto) or always",
     )
-    p.add_argument("-o", "--output", required=True, metavar="DIR", help="run folder (checkpoints, logs)")
+    p.add_argument(
+        "-o", "--output", required=True, metavar="DIR", help="run folder (checkpoints/, logs/, train.json)"
+    )
+    add_overwrite_argument(p, "run in DIR (the old run comes back if the new one fails)")
     p.add_argument("--cache", metavar="DIR", help="feature cache root (default DIR/features); shared by runs")
     p.add_argument(
         "--model", choices=("planner", "ego-mlp"), default="planner", help="network (default planner)"
@@ -215,14 +246,23 @@ def register(subparsers) -> None:
     p.add_argument("--size", choices=sorted(PLANNER_PRESETS), default="cpu", help="planner size preset")
     p.add_argument("--features", choices=sorted(FEATURE_PRESETS), default="default", help="feature preset")
     p.add_argument("--max-epochs", type=int, help="epochs (default: the preset's)")
-    p.add_argument("--batch-size", type=int, help="samples per step and process")
-    p.add_argument("--lr", type=float, help="peak learning rate")
-    p.add_argument("--seed", type=int, help="seed of weights, dropout and shuffling")
-    p.add_argument("--split-seed", type=int, help="seed of the scene-level split")
-    p.add_argument("--val-fraction", type=float, help="scene fraction for validation")
-    p.add_argument("--test-fraction", type=float, help="scene fraction held out for testing")
-    p.add_argument("--num-workers", type=int, help="DataLoader workers")
-    p.add_argument("--build-workers", type=int, default=1, help="processes building the feature cache")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        help="training samples per optimizer step and process (default: the preset's)",
+    )
+    p.add_argument("--lr", type=float, help="peak learning rate (default: the preset's)")
+    p.add_argument(
+        "--seed", type=int, help="seed of the weights, dropout and batch shuffling (default: the preset's)"
+    )
+    p.add_argument("--split-seed", type=int, help="seed of the scene-level split (default: the preset's)")
+    p.add_argument("--val-fraction", type=float, help="scene fraction for validation (default: the preset's)")
+    p.add_argument(
+        "--test-fraction", type=float, help="scene fraction held out for testing (default: the preset's)"
+    )
+    p.add_argument("--num-workers", type=int, help="DataLoader worker processes (default: the preset's)")
+    add_workers_argument(p, "processes building the feature cache (default 1)")
+    p.add_argument("--build-workers", dest="workers", type=int, help="the same as --workers")
     p.add_argument("--config", metavar="JSON", help="TrainConfig fields as JSON (override the preset)")
     p.add_argument(
         "--model-config",
@@ -238,11 +278,6 @@ def register(subparsers) -> None:
     )
     p.add_argument("--tensorboard", action="store_true", help="TensorBoard logs as well (needs tensorboard)")
     p.add_argument("--limit-train-batches", type=float, help="Lightning limit_train_batches (<= 1: fraction)")
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=0,
-        help="torch CPU threads (0: torch's default; 1 is faster on a loaded machine)",
-    )
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     p.set_defaults(func=run)

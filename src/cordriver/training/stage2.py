@@ -459,7 +459,9 @@ def load_planner_checkpoint(
             return load_stage2(path, map_location)
         return load_stage1(path, map_location)
     except (KeyError, TypeError, RuntimeError) as exc:  # another version's or project's hyper-parameters
-        raise SourceReadError(path, f"not a loadable cordriver checkpoint ({type(exc).__name__}: {exc})") from None
+        raise SourceReadError(
+            path, f"not a loadable cordriver checkpoint ({type(exc).__name__}: {exc})"
+        ) from None
 
 
 __all__ = [
