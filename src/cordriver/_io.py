@@ -63,11 +63,12 @@ def read_pickle(path: str | Path) -> object:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary path in ``path``'s folder that replaces ``path`` when the block succeeds.
 
     The temporary name is ``.<name>.<pid>.<random>.tmp`` (unique across processes and
-    threads); it is created by whoever writes it, with the usual permissions. On an error
+    threads; with ``keep_suffix`` it ends in ``path``'s suffix, for writers that pick the
+    format by it); it is created by whoever writes it, with the usual permissions. On an error
     (or ``KeyboardInterrupt``) inside the block the temporary file is removed and the error
     propagates; ``path`` is left as it was.
 
@@ -76,7 +77,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         ...     pyarrow.parquet.write_table(table, tmp)
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    tmp = path.with_name(
+        f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp" + (path.suffix if keep_suffix else "")
+    )
     try:
         yield tmp
         os.replace(tmp, path)

@@ -433,6 +433,17 @@ def _train_qp_counts(history: list[dict]) -> dict:
     return {k: v / total for k, v in sums.items()} if total else {}
 
 
+def table_num_rows(name: str) -> int:
+    """How many rows :func:`run_table` evaluates for table ``name`` (a progress bar's total)."""
+    if name == "table1":
+        return 5
+    if name == "table2":
+        return 4
+    from cordriver.training import TABLE3_PRESETS, TABLE3_SMOOTH_PRESETS
+
+    return len(TABLE3_PRESETS) + len(TABLE3_SMOOTH_PRESETS)
+
+
 def run_table(name: str, experiment: Experiment) -> TableResult:
     """Train what table ``name`` needs, predict and evaluate every row (see the module docstring)."""
     if name not in TABLES:

@@ -161,11 +161,18 @@ def new_figure(size: tuple[float, float] = (7.0, 8.0)):
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
-    """Write ``fig`` to ``path`` (parent folders created) and close it."""
+    """Write ``fig`` to ``path`` (parent folders created) and close it; the file is written
+    atomically (a temporary file in the same folder, renamed), so a failure leaves an older
+    ``path`` as it was. The format follows the suffix (``.png``, ``.pdf``, ``.svg``, ...)."""
+    from cordriver._io import atomic_path
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format=path.suffix.lstrip(".").lower() or "png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -174,17 +174,21 @@ def save_animation(frames: list[np.ndarray], path: str | Path, fps: float) -> Pa
     """Write frames as a GIF (any other suffix: through imageio's ffmpeg plugin, e.g. ``.mp4``)."""
     import imageio.v2 as imageio
 
+    from cordriver._io import atomic_path
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".gif":
-        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
-    else:
-        try:
-            imageio.mimsave(path, frames, fps=fps)
-        except (ImportError, ValueError, RuntimeError) as exc:
-            raise InputError(
-                f"cannot write {path}: {exc} (MP4 needs `pip install imageio-ffmpeg`; .gif works without)"
-            ) from exc
+    # written beside path and renamed: a failure keeps an older file
+    with atomic_path(path, keep_suffix=True) as tmp:
+        if path.suffix.lower() == ".gif":
+            imageio.mimsave(tmp, frames, duration=1000.0 / fps, loop=0)
+        else:
+            try:
+                imageio.mimsave(tmp, frames, fps=fps)
+            except (ImportError, ValueError, RuntimeError) as exc:
+                raise InputError(
+                    f"cannot write {path}: {exc} (MP4 needs `pip install imageio-ffmpeg`; .gif works without)"
+                ) from exc
     return path
 
 

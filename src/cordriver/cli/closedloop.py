@@ -22,15 +22,29 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
-from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    add_workers_argument,
+    apply_threads,
+    data_inputs,
+    err,
+    format_table,
+    read_scenes_skipping,
+)
+from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError, InputError
 
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
+# What a report writes in its folder (the output policy checks these; --resume keeps parts/).
+REPORT_ENTRIES = ("closedloop.json", "closedloop.txt", "parts", "animations")
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -142,6 +156,17 @@ def run(args) -> int:
     from cordriver.sim.report import aggregate
 
     t_start = time.perf_counter()
+    data = data_inputs(args)
+    check_output(
+        args.output,
+        kind="folder",
+        entries=REPORT_ENTRIES,
+        inputs=[*data, args.planner if Path(args.planner).is_file() else None],
+        overwrite=args.overwrite,
+        resume=args.resume,
+        resume_flag="--resume",
+    )
+    apply_threads(args)
     try:
         planner = _planner_factory(args.planner, args.mode, args.device)
         agents = tuple(dict.fromkeys(args.agents))
@@ -149,11 +174,11 @@ def run(args) -> int:
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
         pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
         job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
-        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
+        scenes, skipped = read_scenes_skipping(data, strict=args.strict)
         executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
         err(f"error: {exc}")
-        return 2
+        return 1
     if not scenes:
         err("error: no readable scene in the inputs")
         return 1
@@ -168,7 +193,7 @@ def run(args) -> int:
     samples: list[PDMSResult] = []
     timings: dict[str, float] = {}
     simulated = 0.0
-    bar = JobProgress(f"closedloop {args.planner}", quiet=not sys.stderr.isatty())
+    bar = JobProgress(f"closedloop {args.planner}", quiet=args.quiet)
     failed: dict[str, list[str]] = {}
     resumed = 0
     done = 0
@@ -309,7 +334,7 @@ def run(args) -> int:
     report = {
         "planner": args.planner,
         "agents": list(agents),
-        "inputs": list(args.data),
+        "inputs": list(data),
         "aggregate": agg,
         "scenarios": [r.to_dict() for r in results],
         "pdms_samples": [p.to_dict() for p in samples],
@@ -357,9 +382,7 @@ def register(subparsers) -> None:
         help="closed-loop log replay: nuPlan CLS-NR / CLS-R, NAVSIM PDMS, per scenario and aggregated",
         description=__doc__,
     )
-    p.add_argument(
-        "--data", nargs="+", required=True, help="ScenarioNet files / folders / globs, or synthetic:N[:SEED]"
-    )
+    add_data_arguments(p)
     p.add_argument(
         "--planner",
         default="idm",
@@ -386,14 +409,14 @@ def register(subparsers) -> None:
         help="a speed limit (m/s) for every lane (the data has none)",
     )
     p.add_argument("--no-pdms", action="store_true", help="skip NAVSIM's PDMS")
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
-    )
+    add_workers_argument(p)
     add_executor_arguments(p)  # --executor local|ray, --ray-address, --ray-memory-mb
-    p.add_argument("--batch-size", type=int, default=8, help="scenes simulated together (default 8)")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=8,
+        help="scenes simulated together in one batch by a worker (default 8)",
+    )
     p.add_argument(
         "--scenes-per-shard",
         type=int,
@@ -417,11 +440,16 @@ def register(subparsers) -> None:
         "--stride", type=int, default=2, help="simulation steps per frame (default 2: real time at 5 fps)"
     )
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the bootstrap intervals (nothing else is random)"
+    )
     add_strict_argument(p)
     p.add_argument(
         "-o", "--output", default="closedloop-report", help="output folder (default closedloop-report)"
     )
+    add_overwrite_argument(p, "report in OUTPUT")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     p.set_defaults(func=run)
 
 

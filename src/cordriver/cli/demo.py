@@ -14,18 +14,36 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from cordriver.cli._common import format_table
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_threads_argument,
+    apply_threads,
+    format_table,
+)
+from cordriver.cli._output import check_output
 
 DEFAULT_PROTOCOLS = ("exact", "cordriver")
+# What the demo writes in its folder (the output policy checks these).
+DEMO_ENTRIES = (
+    "predictions.json",
+    "scene.png",
+    "corridor.png",
+    "method",
+    "method_corridors.png",
+    "method_metrics.png",
+)
 
 
 def run(args) -> int:
     import torch
+    from tqdm import tqdm
 
     from cordriver import viz
     from cordriver.cli.eval import table_ii
@@ -39,13 +57,17 @@ def run(args) -> int:
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.viz_corridor import corridor_figure
 
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output(args.output, kind="folder", entries=DEMO_ENTRIES, overwrite=args.overwrite)
+    apply_threads(args)
     t_start = time.perf_counter()
+    steps = tqdm(
+        total=5 if args.no_method else 6, unit="step", desc="demo", file=sys.stderr, disable=args.quiet
+    )
 
     t = time.perf_counter()
     scenes = generate_scenes(args.scenes, seed=args.seed)
     print(f"[1/5] generated {len(scenes)} synthetic scenes in {time.perf_counter() - t:.2f} s")
+    steps.update(1)
     rows = [scene_row(s) for s in scenes]
     header = [h for h in rows[0] if h != "warnings"]
     print(format_table(header, [[r[h] for h in header] for r in rows], align_left=2))
@@ -69,6 +91,7 @@ def run(args) -> int:
         f"[2/5] annotated {len(samples)} samples x 6 steps in {time.perf_counter() - t:.2f} s: {counts}; "
         f"rectangle area median {np.median(areas):.0f} m^2"
     )
+    steps.update(1)
 
     t = time.perf_counter()
     reference = np.stack([baseline_prediction(s, "constant-velocity")[0] for s in samples])
@@ -79,6 +102,7 @@ def run(args) -> int:
     optimized = solved.trajectory.numpy()
     qp_counts = ", ".join(f"{k} {v}" for k, v in solved.info.counts().items() if v)
     print(f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}")
+    steps.update(1)
 
     t = time.perf_counter()
     summaries = []
@@ -88,6 +112,7 @@ def run(args) -> int:
             s = summarize(evaluate(batch, get_protocol(protocol)), num_bootstrap=200)
             summaries.append((name, s))
     print(f"[4/5] evaluated in {time.perf_counter() - t:.2f} s (oracle corridor from the annotation)")
+    steps.update(1)
     for name in ("constant velocity", "+ corridor QP"):
         print(f"  {name}:")
         print("  " + table_ii([s for n, s in summaries if n == name]).replace("\n", "\n  "))
@@ -115,8 +140,11 @@ def run(args) -> int:
     print(
         f"[5/5] drew {sample.sample_id}: {out / 'scene.png'}, {out / 'corridor.png'}; predictions: {out / 'predictions.json'}"
     )
+    steps.update(1)
     if not args.no_method:
         _method(args, out)
+        steps.update(1)
+    steps.close()
     print(
         f"demo finished in {time.perf_counter() - t_start:.1f} s; "
         f"evaluate the predictions again with: cordriver eval {out / 'predictions.json'} "
@@ -129,14 +157,11 @@ def _method(args, out: Path) -> None:
     """Step 6: tiny M2 + short stage 2, the three inference modes, evaluated and drawn."""
     import dataclasses
 
-    import torch
-
     from cordriver import viz_experiments
     from cordriver.experiments import BUDGET_QUICK, Experiment, TableResult, table_markdown
     from cordriver.sources.synthetic import generate_scenes
 
     t = time.perf_counter()
-    torch.set_num_threads(1)
     budget = dataclasses.replace(
         BUDGET_QUICK, max_epochs=args.method_epochs, stage2_epochs=max(1, args.method_epochs // 6)
     )
@@ -192,7 +217,13 @@ def _method(args, out: Path) -> None:
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="run the whole pipeline on generated scenes (no data needed)")
     p.add_argument("--scenes", type=int, default=4, help="number of synthetic scenes (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the synthetic scenes: scene i of steps 1-5 has seed SEED + i, step 6's scenes "
+        "SEED + 100 + i (default 0)",
+    )
     p.add_argument(
         "--protocol",
         dest="protocols",
@@ -204,6 +235,14 @@ def register(subparsers) -> None:
     p.add_argument("--method-scenes", type=int, default=10, help="synthetic scenes of step 6 (default 10)")
     p.add_argument("--method-epochs", type=int, default=12, help="stage-1 epochs of step 6 (default 12)")
     p.add_argument(
-        "-o", "--output-dir", default="cordriver-demo", help="folder for the outputs (default cordriver-demo)"
+        "-o",
+        "--output",
+        "--output-dir",
+        dest="output",
+        default="cordriver-demo",
+        help="folder for the outputs (default cordriver-demo)",
     )
+    add_overwrite_argument(p, "demo outputs in the folder")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     p.set_defaults(func=run)

@@ -14,22 +14,37 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
-from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    apply_threads,
+    err,
+    read_scenes_skipping,
+)
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
 
 
 def run(args) -> int:
-    import torch
-
     from cordriver import viz_experiments
     from cordriver._io import atomic_write_text
     from cordriver.experiments import BUDGET_DEFAULT, BUDGET_QUICK, Experiment, report_markdown, run_table
 
     t0 = time.perf_counter()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    data = args.data or (["synthetic:10"] if args.quick else ["synthetic:40"])
+    # runs/ and the feature caches are reused by design; the table's own files need --overwrite
+    out = check_output(
+        args.output,
+        kind="folder",
+        entries=(f"{args.table}.md", f"{args.table}.json"),
+        inputs=[*data, *(args.val_data or []), *(args.test_data or [])],
+        overwrite=args.overwrite,
+    )
+    apply_threads(args)
+    progress = _Progress(args.table, args.quiet)
     budget = BUDGET_QUICK if args.quick else BUDGET_DEFAULT
     overrides = {
         k: v
@@ -49,8 +64,6 @@ def run(args) -> int:
         }.items()
         if v is not None
     }
-    data = args.data or (["synthetic:10"] if args.quick else ["synthetic:40"])
-    out = Path(args.output_dir)
     try:
         budget = dataclasses.replace(budget, **overrides)
         scenes, skipped = read_scenes_skipping(data, strict=args.strict)
@@ -74,15 +87,15 @@ def run(args) -> int:
             out,
             budget,
             data_label=label,
-            progress=lambda m: print(f"  {m}", flush=True),
+            progress=progress,
             val_scenes=val,
             test_scenes=test,
             stage1_checkpoints=given,
         )
     except CordriverError as exc:
+        progress.close()
         err(f"error: {exc}")
         return 1
-    out.mkdir(parents=True, exist_ok=True)
     print(
         f"{args.table}: {len(scenes)} scenes ({len(skipped)} inputs skipped), split "
         f"{len(experiment.split['train'])} / {len(experiment.split.get('val', []))} / "
@@ -94,6 +107,8 @@ def run(args) -> int:
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
+    finally:
+        progress.close()
     md = report_markdown(result)
     md_path = atomic_write_text(out / f"{args.table}.md", md)
     json_path = atomic_write_text(out / f"{args.table}.json", json.dumps(result.to_dict(), indent=1))
@@ -121,6 +136,27 @@ def run(args) -> int:
     return 0
 
 
+class _Progress:
+    """The experiment's progress: a bar over the table's rows (one step per evaluated row) with
+    the other steps (train, reuse) written above it, on stderr; -q silences both."""
+
+    def __init__(self, table: str, quiet: bool) -> None:
+        from tqdm import tqdm
+
+        from cordriver.experiments import table_num_rows
+
+        self.bar = tqdm(total=table_num_rows(table), unit="row", desc=table, file=sys.stderr, disable=quiet)
+
+    def __call__(self, message: str) -> None:
+        if message.startswith("evaluate "):
+            self.bar.update(1)
+        if not self.bar.disable:
+            self.bar.write(f"  {message}", file=sys.stderr)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "experiment",
@@ -135,7 +171,15 @@ def register(subparsers) -> None:
         metavar="INPUT",
         help="ScenarioNet files, folders, globs; synthetic:N[:SEED] (default synthetic:40, quick synthetic:10)",
     )
-    p.add_argument("-o", "--output-dir", default="report", help="report folder (runs and caches are reused)")
+    p.add_argument(
+        "-o",
+        "--output",
+        "--output-dir",
+        dest="output",
+        default="report",
+        help="report folder (runs and caches in it are reused)",
+    )
+    add_overwrite_argument(p, "TABLE.md / TABLE.json in the report folder")
     p.add_argument("--quick", action="store_true", help="tiny budget: end to end in a few minutes on 2 cores")
     p.add_argument("--size", default=None, help="planner size preset (tiny, cpu, gpu)")
     p.add_argument("--features", default=None, help="feature preset (tiny, default, ...)")
@@ -170,13 +214,25 @@ def register(subparsers) -> None:
         help="use this stage-1 checkpoint for PRESET (M0, M1, M2, ego-mlp) instead of training it; "
         "it must have been trained on the --data scenes (repeatable)",
     )
-    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="training samples per optimizer step (default: the budget's)",
+    )
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the training (weights, dropout, shuffling) and of the bootstrap; the split has "
+        "its own fixed seed (default: the budget's, 0)",
+    )
     p.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the intervals")
     p.add_argument(
         "--protocol", action="append", default=None, help="protocol(s) (default cordriver and exact)"
     )
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0: torch's default)")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     add_strict_argument(p)
     p.set_defaults(func=run)

@@ -3,10 +3,34 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
-from cordriver.cli._common import add_strict_argument, err
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    add_workers_argument,
+    apply_threads,
+    data_inputs,
+    err,
+)
+from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
-from cordriver.errors import CordriverError
+from cordriver.errors import CordriverError, OutputError
+
+
+def _check_cache_folder(args, data: list[str]) -> None:
+    """The output policy for a cache folder: a cache (a manifest or the parts of one) is
+    continued or left as it is by design (another key needs --overwrite, which the build checks);
+    a non-empty folder that is no cache is refused (--overwrite never empties a user's folder)."""
+    out = Path(args.output)
+    if out.is_dir() and any(out.iterdir()):
+        names = {p.name for p in out.iterdir()}
+        if "manifest.json" not in names and not any(n.startswith(".parts-") for n in names):
+            raise OutputError(out, "holds files that are not a feature cache; give an empty or new folder")
+    check_output(out, kind="folder", inputs=[*data, args.annotations, args.dataroot], resume=True)
 
 
 def _config(args):
@@ -23,17 +47,20 @@ def run_build(args) -> int:
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
 
+    data = data_inputs(args)
+    _check_cache_folder(args, data)
+    apply_threads(args)
     try:
         config, noise = _config(args)
         nuscenes = nuscenes_scenes_from_args(args)
-        if nuscenes is None and not args.data:
+        if nuscenes is None and not data:
             err(
                 "error: give --data INPUT (ScenarioNet files / folders / globs, synthetic:N[:SEED]) "
                 "or --source nuscenes --dataroot DIR"
             )
-            return 1
+            return 2
         executor = executor_from_args(args)
-        inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else args.data)
+        inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else data)
         if args.annotations:
             corridors = CorridorSource("file", args.annotations)
         else:
@@ -117,13 +144,7 @@ def register(subparsers) -> None:
         "A DIR that already holds the same key is left as it is. Exit status: 0 done, 1 error, "
         "3 some inputs were skipped (unreadable; listed).",
     )
-    b.add_argument(
-        "--data",
-        nargs="+",
-        default=[],
-        metavar="INPUT",
-        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
-    )
+    add_data_arguments(b, required=False)
     b.add_argument("-o", "--output", required=True, help="cache folder")
     b.add_argument(
         "--annotations", default=None, help="corridor annotation file (cordriver annotate) for the targets"
@@ -148,17 +169,12 @@ def register(subparsers) -> None:
     )
     b.add_argument("--noise-seed", type=int, default=None, help="seed of the perception noise")
     b.add_argument("--full-future-only", action="store_true", help="only keyframes with a full 3 s future")
-    b.add_argument(
-        "--workers",
-        "-j",
-        type=int,
-        default=None,
-        help="worker processes (default 1; with --executor ray: CPUs of the Ray instance started here, default all)",
-    )
+    add_workers_argument(b)
     add_executor_arguments(b)  # --executor local|ray, --ray-address, --ray-memory-mb
-    b.add_argument("--overwrite", action="store_true", help="replace a cache with another key in DIR")
+    add_overwrite_argument(b, "cache with another key in DIR")
     add_strict_argument(b)
-    b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    add_threads_argument(b)
+    add_quiet_argument(b)
     from cordriver.cli._nuscenes import add_nuscenes_arguments
 
     add_nuscenes_arguments(b)

@@ -1,4 +1,4 @@
-"""``cordriver info PATH...``: one row per scene and a total.
+"""``cordriver info --data PATH...`` (or ``cordriver info PATH...``): one row per scene and a total.
 
 ``info`` exists to diagnose data: every input gets a row, an unreadable one with
 ``UNREADABLE: <reason>`` in its warnings column, and the exit status is 1 when any input
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cordriver.cli._common import err, format_table, read_results
+from cordriver.cli._common import add_data_arguments, data_inputs, err, format_table, read_results
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
 
@@ -51,7 +51,7 @@ def failed_row(key: str, reason: str, header: list[str]) -> dict[str, object]:
 def run(args) -> int:
     scenes, results = [], []
     try:
-        for r in read_results(args.paths):
+        for r in read_results(data_inputs(args)):
             results.append(r)
             if r.ok:
                 scenes.append(r.scene)
@@ -105,5 +105,5 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info", help="summarise scenes: keyframes, agents per category, map layers, warnings"
     )
-    p.add_argument("paths", nargs="+", help="ScenarioNet files, folders or globs, or synthetic:N[:SEED]")
+    add_data_arguments(p, positional=True)
     p.set_defaults(func=run)

@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import err, read_scenes
+from cordriver.cli._common import add_overwrite_argument, err, read_scenes
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 
 def run(args) -> int:
+    from cordriver.cli.viz import figure_data
     from cordriver.sim import SceneWorld, SimConfig, make_planner, simulate_scene
     from cordriver.viz_closedloop import animate_rollout
 
+    path = figure_data(args)
+    check_output(args.output, inputs=[path], overwrite=args.overwrite)
     try:
-        scenes = read_scenes([args.path])
+        scenes = read_scenes([path])
         if args.scene:
             scenes = [s for s in scenes if s.scene_id == args.scene]
             if not scenes:
-                err(f"error: no scene {args.scene!r} in {args.path}")
+                err(f"error: no scene {args.scene!r} in {path}")
                 return 1
         world = SceneWorld(scenes[0])
         config = SimConfig(agents=args.agents, tracker=args.tracker, max_duration_s=args.max_duration)
@@ -35,7 +39,9 @@ def register(viz_sub) -> None:
         "closedloop",
         help="animation of a closed-loop rollout: map, agents, ego, plan and corridor at each step",
     )
-    s.add_argument("path", help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    from cordriver.cli.viz import add_figure_data_arguments
+
+    add_figure_data_arguments(s)
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
     s.add_argument("--planner", default="logged", help="logged (default), constant-velocity, idm, corridor")
     s.add_argument(
@@ -49,4 +55,5 @@ def register(viz_sub) -> None:
     s.add_argument(
         "-o", "--output", default="closedloop.gif", help="output .gif (or .mp4 with imageio-ffmpeg)"
     )
+    add_overwrite_argument(s)
     s.set_defaults(func=run)

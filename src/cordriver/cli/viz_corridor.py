@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from cordriver.cli._common import err
+from cordriver.cli._common import add_overwrite_argument, err
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 
@@ -17,6 +18,7 @@ def run(args) -> int:
     from cordriver.scene import make_sample
     from cordriver.viz_corridor import corridor_figure
 
+    check_output(args.output, inputs=[args.annotation, args.data], overwrite=args.overwrite)
     try:
         ann = load_annotations(args.annotation)
         scene_ids = ann.scene_ids()
@@ -28,9 +30,12 @@ def run(args) -> int:
             )
             return 1
         row = ann.index(scene_id, args.keyframe)
-        source = args.input or ann.scene_inputs().get(scene_id, "")
+        source = args.data or ann.scene_inputs().get(scene_id, "")
         if not source or source.startswith("scene:"):
-            err(f"error: the annotation does not record a file for scene {scene_id!r}; give it with --input")
+            err(
+                f"error: {args.annotation} does not record a file for scene {scene_id!r}; "
+                "give the scene data with --data INPUT"
+            )
             return 1
         scenes = [s for s in read_scenes([source]) if s.scene_id == scene_id]
         if not scenes:
@@ -66,10 +71,16 @@ def register(viz_subparsers) -> None:
     p.add_argument("--scene", default=None, help="scene id (needed when the file holds several scenes)")
     p.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
     p.add_argument(
-        "--input", default=None, help="scene file to read, when not the one recorded in the annotation"
+        "--data",
+        "--input",
+        dest="data",
+        default=None,
+        metavar="INPUT",
+        help="scene data to read (a file, or synthetic:N[:SEED]), when not the one recorded in the annotation",
     )
     p.add_argument(
         "--3d", dest="three_d", action="store_true", help="add a 3-D stacked view with time as height"
     )
     p.add_argument("-o", "--output", default="corridor.png", help="output PNG (default corridor.png)")
+    add_overwrite_argument(p)
     p.set_defaults(func=run)
