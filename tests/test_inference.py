@@ -163,11 +163,13 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert all(f"\n| {k} |" in md for k in ("M0", "M1", "M2", "M3")) and "Protocol `exact`" in md
     assert (out / "figures" / "table2_metrics.png").is_file()
     capsys.readouterr()
-    assert main(args) == 0
+    assert main(args) == 1  # table2.md exists: refused without --overwrite
+    assert "table2.md; pass --overwrite" in capsys.readouterr().err
+    assert main([*args, "--overwrite"]) == 0
     printed = capsys.readouterr().out
     assert "reuse M0" in printed and "train M0" not in printed
     # the smooth-gradient stage 2 reuses every stage-1 run and trains only its own stage 2
-    assert main([*args, "--qp-gradient", "smooth"]) == 0
+    assert main([*args, "--qp-gradient", "smooth", "--overwrite"]) == 0
     printed = capsys.readouterr().out
     assert "reuse M2:" in printed and "train M2 (" not in printed
     assert "train M2 + stage 2 T3-1 (smooth gradient)" in printed

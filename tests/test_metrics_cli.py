@@ -51,7 +51,8 @@ def test_prediction_file_roundtrip_and_missing_samples(scene_file, tmp_path, cap
     from cordriver.scene import iter_samples
 
     samples = list(iter_samples(read_scenes([scene_file])[0]))
-    preds = {s.sample_id: {"trajectory": s.ego_future[:, :2] + [1.0, 0.0]} for s in samples[:-3]}
+    dropped = [s.sample_id for s in samples if s.has_full_future][:3]  # counted samples without a prediction
+    preds = {s.sample_id: {"trajectory": s.ego_future[:, :2] + [1.0, 0.0]} for s in samples if s.sample_id not in dropped}
     path = tmp_path / "p.json"
     save_predictions(path, preds)
     assert set(load_predictions(path)) == set(preds)
@@ -59,27 +60,18 @@ def test_prediction_file_roundtrip_and_missing_samples(scene_file, tmp_path, cap
     ids = sorted(preds)
     np.savez(npz, sample_id=np.array(ids), trajectory=np.stack([preds[i]["trajectory"] for i in ids]))
     for f in (path, npz):
-        out = tmp_path / "r.json"
-        assert (
-            main(
-                [
-                    "eval",
-                    str(f),
-                    "--data",
-                    scene_file,
-                    "--protocol",
-                    "bevplanner",
-                    "--bootstrap",
-                    "0",
-                    "-o",
-                    str(out),
-                ]
-            )
-            == 0
-        )
+        out = tmp_path / f"r_{f.suffix[1:]}.json"
+        base = ["eval", str(f), "--data", scene_file, "--protocol", "bevplanner", "--bootstrap", "0", "-q"]
+        assert main([*base, "--skip-invalid", "-o", str(out)]) == 0
         d = json.loads(out.read_text())["protocols"]["bevplanner"]
-        assert d["invalid"].get("missing_prediction") == 3
+        assert d["invalid"].get("missing_prediction") == 3 and d["num_failed"] == 0
         np.testing.assert_allclose(d["values"]["l2"]["1s"], 1.0, atol=1e-5)
+        # by default the three count as failed samples: more collisions, a larger L2
+        assert main([*base, "-o", str(out), "--overwrite"]) == 0
+        d2 = json.loads(out.read_text())["protocols"]["bevplanner"]
+        assert d2["failed"] == {"missing_prediction": 3} and d2["num_failed"] == 3
+        assert d2["num_valid"] == d["num_valid"] + 3
+        assert d2["values"]["acr"]["3s"] >= 100 * 3 / d2["num_valid"] - 1e-9
     capsys.readouterr()
 
 

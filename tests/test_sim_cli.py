@@ -179,5 +179,6 @@ def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
     resumed = json.loads((out / "closedloop.json").read_text())
     assert resumed["resumed_scenes"] == 2
     assert resumed["scenarios"] == first["scenarios"] and resumed["aggregate"] == first["aggregate"]
-    assert main(argv) == 0  # without --resume everything runs again
+    assert main(argv) == 1  # the report exists: refused without --resume / --overwrite
+    assert main([*argv, "--overwrite"]) == 0  # everything runs again
     assert json.loads((out / "closedloop.json").read_text())["resumed_scenes"] == 0

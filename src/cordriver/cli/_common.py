@@ -207,3 +207,14 @@ def format_table(
 def err(message: str) -> None:
     """A message to stderr."""
     print(message, file=sys.stderr)
+
+
+def report_error(exc: BaseException) -> None:
+    """An expected failure as one line ``error: FILE: REASON`` on stderr; with ``-v`` (logging at
+    INFO, set by ``cordriver.cli.main``) the traceback first. Call it inside the ``except`` block."""
+    import logging
+    import traceback
+
+    if logging.getLogger().isEnabledFor(logging.INFO):
+        traceback.print_exc()
+    err(f"error: {exc}")

@@ -13,6 +13,7 @@ from cordriver.cli._common import (
     apply_threads,
     data_inputs,
     err,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
@@ -46,7 +47,7 @@ def run(args) -> int:
         # input that names nothing is reported as a failed input and the others go on.
         inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     progress = JobProgress("annotate", quiet=args.quiet)
     try:
@@ -61,7 +62,7 @@ def run(args) -> int:
             progress=progress,
         )
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     except KeyboardInterrupt:
         err("interrupted: finished scenes are kept; run again with --resume to continue")

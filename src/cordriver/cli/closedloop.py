@@ -37,6 +37,7 @@ from cordriver.cli._common import (
     err,
     format_table,
     read_scenes_skipping,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
@@ -169,6 +170,10 @@ def run(args) -> int:
     apply_threads(args)
     try:
         planner = _planner_factory(args.planner, args.mode, args.device)
+    except InputError as exc:  # an unknown planner, --mode with a built-in one: usage (a bad file: 1)
+        report_error(exc)
+        return 2
+    try:
         agents = tuple(dict.fromkeys(args.agents))
         sim = SimConfig(agents=agents[0], tracker=args.tracker, max_duration_s=args.max_duration)
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
@@ -177,7 +182,7 @@ def run(args) -> int:
         scenes, skipped = read_scenes_skipping(data, strict=args.strict)
         executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     if not scenes:
         err("error: no readable scene in the inputs")
@@ -218,7 +223,7 @@ def run(args) -> int:
             progress=progress,
         )
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     finally:
         bar.close()

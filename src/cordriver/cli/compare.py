@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, err, format_table
+from cordriver.cli._common import add_overwrite_argument, err, format_table, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -39,7 +39,7 @@ def run(args) -> int:
         b = load_corridor_set(args.b, layout=args.layout)
         result = compare_corridors(a, b)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     print(f"A: {args.a} ({a.num_samples} samples)  B: {args.b} ({b.num_samples} samples)")
     print(

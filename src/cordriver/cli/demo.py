@@ -25,6 +25,7 @@ from cordriver.cli._common import (
     add_quiet_argument,
     add_threads_argument,
     apply_threads,
+    err,
     format_table,
 )
 from cordriver.cli._output import check_output
@@ -57,6 +58,11 @@ def run(args) -> int:
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.viz_corridor import corridor_figure
 
+    if args.scenes < 1 or args.method_scenes < 3 or args.method_epochs < 1:
+        err(
+            "error: --scenes must be >= 1, --method-scenes >= 3 (a train / val / test split) and --method-epochs >= 1"
+        )
+        return 2
     out = check_output(args.output, kind="folder", entries=DEMO_ENTRIES, overwrite=args.overwrite)
     apply_threads(args)
     t_start = time.perf_counter()

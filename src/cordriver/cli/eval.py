@@ -40,6 +40,7 @@ from cordriver.cli._common import (
     err,
     format_table,
     read_scenes_skipping,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
@@ -233,7 +234,7 @@ def run(args) -> int:
         scenes, skipped = read_scenes_skipping(data, strict=args.strict)
         preds, bad = load_predictions_checked(args.predictions) if args.predictions else ({}, {})
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     samples = [s for scene in scenes for s in iter_samples(scene)]
     if not samples:
@@ -303,7 +304,7 @@ def run(args) -> int:
         try:
             doc["corridor"] = _corridor_report(samples, preds, batch, args.annotations)
         except CordriverError as exc:
-            err(f"error: {exc}")
+            report_error(exc)
             return 1
         c = doc["corridor"]
         if c.get("num_samples"):

@@ -21,8 +21,8 @@ from cordriver.cli._common import (
     add_strict_argument,
     add_threads_argument,
     apply_threads,
-    err,
     read_scenes_skipping,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
@@ -94,7 +94,7 @@ def run(args) -> int:
         )
     except CordriverError as exc:
         progress.close()
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     print(
         f"{args.table}: {len(scenes)} scenes ({len(skipped)} inputs skipped), split "
@@ -105,7 +105,7 @@ def run(args) -> int:
     try:
         result = run_table(args.table, experiment)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     finally:
         progress.close()
@@ -137,8 +137,8 @@ def run(args) -> int:
 
 
 class _Progress:
-    """The experiment's progress: a bar over the table's rows (one step per evaluated row) with
-    the other steps (train, reuse) written above it, on stderr; -q silences both."""
+    """The experiment's progress: a bar over the table's rows (one step per evaluated row) on
+    stderr (-q silences it), each step (train, reuse, evaluate) a line on stdout."""
 
     def __init__(self, table: str, quiet: bool) -> None:
         from tqdm import tqdm
@@ -150,8 +150,7 @@ class _Progress:
     def __call__(self, message: str) -> None:
         if message.startswith("evaluate "):
             self.bar.update(1)
-        if not self.bar.disable:
-            self.bar.write(f"  {message}", file=sys.stderr)
+        self.bar.write(f"  {message}", file=sys.stdout)
 
     def close(self) -> None:
         self.bar.close()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, err
+from cordriver.cli._common import add_overwrite_argument, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -17,7 +17,7 @@ def run_vad(args) -> int:
         data, report = export_vad(infos, corridors, layout=args.layout, missing=args.missing)
         write_infos_atomic(data, out, protect=[args.infos, args.annotations])
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     for line in report.lines():
         print(line)

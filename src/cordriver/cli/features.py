@@ -15,6 +15,7 @@ from cordriver.cli._common import (
     apply_threads,
     data_inputs,
     err,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
@@ -66,7 +67,7 @@ def run_build(args) -> int:
         else:
             corridors = CorridorSource(args.corridors)
     except (CordriverError, ValueError) as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     progress = JobProgress("features", quiet=args.quiet, verb="warning: skipped")
 
@@ -84,7 +85,7 @@ def run_build(args) -> int:
             progress=progress,
         )
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     except KeyboardInterrupt:
         err("interrupted: finished scenes are kept; run the same command again to continue")
@@ -116,7 +117,7 @@ def run_info(args) -> int:
     try:
         m = read_manifest(args.cache)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     size = sum(int(np.prod(f["shape"])) * np.dtype(f["dtype"]).itemsize for f in m["fields"].values())
     noise = PerceptionNoise.from_dict(m["noise"])

@@ -9,7 +9,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cordriver.cli._common import add_data_arguments, data_inputs, err, format_table, read_results
+from cordriver.cli._common import (
+    add_data_arguments,
+    data_inputs,
+    err,
+    format_table,
+    read_results,
+    report_error,
+)
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
 
@@ -56,7 +63,7 @@ def run(args) -> int:
             if r.ok:
                 scenes.append(r.scene)
     except CordriverError as exc:  # a usage error (a malformed synthetic:N), not a bad file
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     if not results:
         print("no scenes")
@@ -79,9 +86,9 @@ def run(args) -> int:
     table_rows = [[r[h] for h in header] for r in rows] + [[total[h] for h in header]]
     print(format_table(header, table_rows, align_left=2, last_left=True))
     if failed:
-        err(f"{len(failed)} of {len(results)} inputs could not be read:")
         for r in failed:
-            err(f"  {r.key}: {r.error}")
+            err(f"error: {r.key}: {r.error}")
+        err(f"{len(failed)} of {len(results)} inputs could not be read")
         return 1
     return 0
 

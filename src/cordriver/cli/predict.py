@@ -24,6 +24,7 @@ from cordriver.cli._common import (
     data_inputs,
     err,
     read_scenes_skipping,
+    report_error,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
@@ -43,7 +44,7 @@ def run(args) -> int:
         module = load_planner_checkpoint(args.checkpoint, map_location=args.device)
         scenes, failed = read_scenes_skipping(data, strict=args.strict)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     if not scenes:
         err("error: no readable scene in the data")
@@ -68,7 +69,7 @@ def run(args) -> int:
         )
     except CordriverError as exc:
         bar.close()
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     bar.close()
     meta = prediction_meta(preds, args.mode, str(args.checkpoint), module)

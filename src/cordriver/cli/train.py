@@ -44,6 +44,17 @@ def _limit(value: float | None) -> float | int | None:
     return int(value) if value is not None and value > 1 else value
 
 
+def _json_option(flag: str, text: str) -> dict:
+    """A JSON object given on the command line, or an InputError naming the flag."""
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise InputError(f"{flag}: not valid JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise InputError(f"{flag}: expected a JSON object, got {type(value).__name__}")
+    return value
+
+
 def _configs(args):
     from cordriver.model.config import (
         FEATURE_PRESETS,
@@ -60,14 +71,16 @@ def _configs(args):
     if args.max_epochs is not None:
         overrides["max_epochs"] = args.max_epochs
     if args.config:
-        overrides |= json.loads(args.config)
+        overrides |= _json_option("--config", args.config)
     train = TrainConfig.from_dict(overrides)
     if train.model == "planner":
         model = PLANNER_PRESETS[args.size]
         if args.model_config:
-            model = model.from_dict(model.to_dict() | json.loads(args.model_config))
+            model = model.from_dict(model.to_dict() | _json_option("--model-config", args.model_config))
     else:
-        model = EgoMLPConfig.from_dict(json.loads(args.model_config) if args.model_config else {})
+        model = EgoMLPConfig.from_dict(
+            _json_option("--model-config", args.model_config) if args.model_config else {}
+        )
     return train, model, FEATURE_PRESETS[args.features]
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-from cordriver.cli._common import add_overwrite_argument, err, read_scenes
+from cordriver.cli._common import add_overwrite_argument, err, read_scenes, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
 
@@ -54,7 +54,7 @@ def run_scene(args) -> int:
         scene = scenes[0]
         sample = make_sample(scene, args.keyframe)
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     fig, ax = viz.new_figure()
     viz.draw_sample(ax, sample, view_range_m=(-args.range / 3, args.range, -args.range / 2, args.range / 2))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, err, read_scenes
+from cordriver.cli._common import add_overwrite_argument, err, read_scenes, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -28,7 +28,7 @@ def run(args) -> int:
             rollout, world, args.output, fps=args.fps, stride=args.stride, view_m=args.range
         )
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     print(f"wrote {path}")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cordriver.cli._common import add_overwrite_argument, err
+from cordriver.cli._common import add_overwrite_argument, err, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -46,7 +46,7 @@ def run(args) -> int:
         err(f"error: {exc.args[0]}")
         return 1
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     obstacles = sample_obstacles(sample, ann.config)
     corridor, valid, status = ann.corridor[row], ann.valid[row], ann.status[row]
