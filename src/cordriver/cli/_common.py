@@ -61,13 +61,16 @@ def plain_text(text: str | None) -> str | None:
     return _EMPHASIS.sub(r"\1", text.replace("``", ""))
 
 
+_SAYS_DEFAULT = re.compile(r"\(default\b|%\(default\)|\bdefault:", re.IGNORECASE)
+
+
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Descriptions as written (plain text, paragraphs kept) and every option's default shown
     (``argparse.ArgumentDefaultsHelpFormatter``'s rule, without the empty ones: None, False, [])."""
 
     def _get_help_string(self, action) -> str:
         text = action.help or ""
-        if "%(default)" in text or "default" in text.lower():
+        if _SAYS_DEFAULT.search(text):
             return text
         default = action.default
         if default in (None, False, argparse.SUPPRESS) or default == [] or default == ():
@@ -140,14 +143,15 @@ def add_threads_argument(parser) -> None:
         type=int,
         default=THREADS_DEFAULT,
         help="torch CPU threads of this process (0: torch's default, one per core; 1 suits a shared "
-        "machine and worker processes)",
+        "machine and worker processes; no effect where no network runs)",
     )
 
 
-def apply_threads(args) -> None:
-    """Set torch's thread count from ``--threads`` (0 leaves torch's default)."""
+def apply_threads(args, uses_torch: bool = True) -> None:
+    """Set torch's thread count from ``--threads`` (0 leaves torch's default). A command that
+    does not use torch passes ``uses_torch=False``: torch is then not imported for it."""
     n = getattr(args, "threads", 0)
-    if n:
+    if n and (uses_torch or "torch" in sys.modules):
         import torch
 
         torch.set_num_threads(n)
@@ -173,7 +177,7 @@ def add_quiet_argument(parser) -> None:
 def add_overwrite_argument(parser, what: str = "OUTPUT") -> None:
     """``--overwrite``: replace an existing output (never an input; docs/cli.md)."""
     parser.add_argument(
-        "--overwrite", action="store_true", help=f"replace an existing {what} (an input is never replaced)"
+        "--overwrite", action="store_true", help=f"replace an existing {what}; an input is never replaced"
     )
 
 

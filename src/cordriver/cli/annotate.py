@@ -35,7 +35,7 @@ def run(args) -> int:
         resume=args.resume,
         resume_flag="--resume",
     )
-    apply_threads(args)
+    apply_threads(args, uses_torch=False)
     try:
         config = load_config(args.config) if args.config else PRESETS[args.preset]
         nuscenes = nuscenes_scenes_from_args(args)  # None unless --source nuscenes

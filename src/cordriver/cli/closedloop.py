@@ -403,7 +403,12 @@ def register(subparsers) -> None:
     p.add_argument(
         "--agents", nargs="+", choices=tuple(MODES), default=["log"], help="log (CLS-NR) and/or idm (CLS-R)"
     )
-    p.add_argument("--tracker", choices=("lqr", "perfect", "plan-controls"), default="lqr")
+    p.add_argument(
+        "--tracker",
+        choices=("lqr", "perfect", "plan-controls"),
+        default="lqr",
+        help="how the ego follows the plan: LQR tracking, perfect tracking, or the plan's own controls",
+    )
     p.add_argument(
         "--max-duration", type=float, default=None, help="simulate at most this many seconds per scene"
     )

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, err, format_table, report_error
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_threads_argument,
+    apply_threads,
+    err,
+    format_table,
+    report_error,
+)
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -34,6 +41,7 @@ def run(args) -> int:
 
     if args.output:
         check_output(args.output, inputs=[args.a, args.b], overwrite=args.overwrite)
+    apply_threads(args, uses_torch=False)
     try:
         a = load_corridor_set(args.a, layout=args.layout)
         b = load_corridor_set(args.b, layout=args.layout)
@@ -89,4 +97,5 @@ def register(subparsers) -> None:
         help="also write the statistics as JSON here",
     )
     add_overwrite_argument(p)
+    add_threads_argument(p)
     p.set_defaults(func=run)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, report_error
+from cordriver.cli._common import add_overwrite_argument, add_threads_argument, apply_threads, report_error
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -11,6 +11,7 @@ def run_vad(args) -> int:
     from cordriver.export.vad import export_vad, load_corridor_set, read_infos, write_infos_atomic
 
     out = check_output(args.output, inputs=[args.infos, args.annotations], overwrite=args.overwrite)
+    apply_threads(args, uses_torch=False)
     try:
         infos = read_infos(args.infos)
         corridors = load_corridor_set(args.annotations)
@@ -58,4 +59,5 @@ def register(subparsers) -> None:
     )
     v.add_argument("--strict", action="store_true", help="exit with status 3 when records had no annotation")
     add_overwrite_argument(v)
+    add_threads_argument(v)
     v.set_defaults(func=run_vad)

@@ -50,7 +50,7 @@ def run_build(args) -> int:
 
     data = data_inputs(args)
     _check_cache_folder(args, data)
-    apply_threads(args)
+    apply_threads(args, uses_torch=False)
     try:
         config, noise = _config(args)
         nuscenes = nuscenes_scenes_from_args(args)
@@ -182,5 +182,6 @@ def register(subparsers) -> None:
     b.set_defaults(func=run_build, inputs=None)
     i = sub.add_parser("info", help="show a feature cache's manifest")
     i.add_argument("cache", help="cache folder")
+    add_threads_argument(i)
     i.set_defaults(func=run_info)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

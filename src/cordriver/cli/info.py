@@ -11,6 +11,8 @@ from pathlib import Path
 
 from cordriver.cli._common import (
     add_data_arguments,
+    add_threads_argument,
+    apply_threads,
     data_inputs,
     err,
     format_table,
@@ -56,6 +58,7 @@ def failed_row(key: str, reason: str, header: list[str]) -> dict[str, object]:
 
 
 def run(args) -> int:
+    apply_threads(args, uses_torch=False)
     scenes, results = [], []
     try:
         for r in read_results(data_inputs(args)):
@@ -113,4 +116,5 @@ def register(subparsers) -> None:
         "info", help="summarise scenes: keyframes, agents per category, map layers, warnings"
     )
     add_data_arguments(p, positional=True)
+    add_threads_argument(p)
     p.set_defaults(func=run)

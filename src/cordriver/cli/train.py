@@ -251,7 +251,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "-o", "--output", required=True, metavar="DIR", help="run folder (checkpoints/, logs/, train.json)"
     )
-    add_overwrite_argument(p, "run in DIR (the old run comes back if the new one fails)")
+    add_overwrite_argument(p, "run in DIR (the old run is kept if the new one fails)")
     p.add_argument("--cache", metavar="DIR", help="feature cache root (default DIR/features); shared by runs")
     p.add_argument(
         "--model", choices=("planner", "ego-mlp"), default="planner", help="network (default planner)"

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import importlib
 
-from cordriver.cli._common import add_overwrite_argument, err, read_scenes, report_error
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_threads_argument,
+    apply_threads,
+    err,
+    read_scenes,
+    report_error,
+)
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
 
@@ -44,6 +51,7 @@ def run_scene(args) -> int:
 
     path = figure_data(args)
     check_output(args.output, inputs=[path], overwrite=args.overwrite)
+    apply_threads(args, uses_torch=False)
     try:
         scenes = read_scenes([path])
         if args.scene:
@@ -75,6 +83,7 @@ def register(subparsers) -> None:
     s.add_argument("--range", type=float, default=45.0, help="metres shown ahead of the ego (default 45)")
     s.add_argument("-o", "--output", default="scene.png", help="output PNG (default scene.png)")
     add_overwrite_argument(s)
+    add_threads_argument(s)
     s.set_defaults(func=run_scene)
     for name in VIZ_MODULES:
         importlib.import_module(f"cordriver.cli.{name}").register(viz_sub)

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import add_overwrite_argument, err, read_scenes, report_error
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_threads_argument,
+    apply_threads,
+    err,
+    read_scenes,
+    report_error,
+)
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -14,6 +21,7 @@ def run(args) -> int:
 
     path = figure_data(args)
     check_output(args.output, inputs=[path], overwrite=args.overwrite)
+    apply_threads(args)
     try:
         scenes = read_scenes([path])
         if args.scene:
@@ -47,7 +55,12 @@ def register(viz_sub) -> None:
     s.add_argument(
         "--agents", choices=("log", "idm"), default="log", help="log replay or reactive IDM agents"
     )
-    s.add_argument("--tracker", choices=("lqr", "perfect", "plan-controls"), default="lqr")
+    s.add_argument(
+        "--tracker",
+        choices=("lqr", "perfect", "plan-controls"),
+        default="lqr",
+        help="how the ego follows the plan: LQR tracking, perfect tracking, or the plan's own controls",
+    )
     s.add_argument("--max-duration", type=float, default=None, help="simulate at most this many seconds")
     s.add_argument("--fps", type=float, default=5.0, help="frames per second (default 5)")
     s.add_argument("--stride", type=int, default=2, help="simulation steps per frame (default 2)")
@@ -56,4 +69,5 @@ def register(viz_sub) -> None:
         "-o", "--output", default="closedloop.gif", help="output .gif (or .mp4 with imageio-ffmpeg)"
     )
     add_overwrite_argument(s)
+    add_threads_argument(s)
     s.set_defaults(func=run)

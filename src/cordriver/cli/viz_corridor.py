@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from cordriver.cli._common import add_overwrite_argument, err, report_error
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_threads_argument,
+    apply_threads,
+    err,
+    report_error,
+)
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
@@ -19,6 +25,7 @@ def run(args) -> int:
     from cordriver.viz_corridor import corridor_figure
 
     check_output(args.output, inputs=[args.annotation, args.data], overwrite=args.overwrite)
+    apply_threads(args, uses_torch=False)
     try:
         ann = load_annotations(args.annotation)
         scene_ids = ann.scene_ids()
@@ -83,4 +90,5 @@ def register(viz_subparsers) -> None:
     )
     p.add_argument("-o", "--output", default="corridor.png", help="output PNG (default corridor.png)")
     add_overwrite_argument(p)
+    add_threads_argument(p)
     p.set_defaults(func=run)
