@@ -60,11 +60,21 @@ _CHATTY_LOGGERS = (
 
 
 def _configure_logging(verbose: bool) -> None:
+    """INFO with -v, else WARNING. Lightning sets its own logger to INFO when it is imported
+    (later, inside a command), so the level is also put on the root handlers, which every
+    propagated record passes; Lightning's PossibleUserWarning hints are hidden without -v."""
+    import warnings
+
     level = logging.INFO if verbose else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger().setLevel(level)
+    for handler in logging.getLogger().handlers:
+        handler.setLevel(level)
     for name in _CHATTY_LOGGERS:
         logging.getLogger(name).setLevel(level)
+    if not verbose:
+        warnings.filterwarnings("ignore", module=r"(pytorch_)?lightning(_fabric)?(\.|$)")
+        warnings.filterwarnings("ignore", message=r".*(does not have many workers|litmodels|LitLogger).*")
 
 
 def _error_line(exc: BaseException) -> str:

@@ -38,6 +38,9 @@ def run(args) -> int:
             return 1
         row = ann.index(scene_id, args.keyframe)
         source = args.data or ann.scene_inputs().get(scene_id, "")
+        seed = source.removeprefix("scene:synthetic-")
+        if source.startswith("scene:synthetic-") and seed.isdigit():  # a generated scene: make it again
+            source = f"synthetic:1:{int(seed)}"
         if not source or source.startswith("scene:"):
             err(
                 f"error: {args.annotation} does not record a file for scene {scene_id!r}; "
