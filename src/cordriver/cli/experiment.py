@@ -14,15 +14,21 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 
-from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
+from cordriver.cli._common import (
+    add_overwrite_argument,
+    add_quiet_argument,
+    add_strict_argument,
+    add_threads_argument,
+    apply_threads,
+    read_scenes_skipping,
+    report_error,
+)
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
 
 
 def run(args) -> int:
-    import torch
-
     from cordriver import viz_experiments
     from cordriver._io import atomic_write_text
     from cordriver.experiments import (
@@ -35,8 +41,17 @@ def run(args) -> int:
     )
 
     t0 = time.perf_counter()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    data = args.data or (["synthetic:10"] if args.quick else ["synthetic:40"])
+    # runs/ and the feature caches are reused by design; the table's own files need --overwrite
+    out = check_output(
+        args.output,
+        kind="folder",
+        entries=(f"{args.table}.md", f"{args.table}.json"),
+        inputs=[*data, *(args.val_data or []), *(args.test_data or [])],
+        overwrite=args.overwrite,
+    )
+    apply_threads(args)
+    progress = _Progress(args.table, args.quiet)
     budget = BUDGET_QUICK if args.quick else BUDGET_DEFAULT
     overrides = {
         k: v
@@ -56,8 +71,6 @@ def run(args) -> int:
         }.items()
         if v is not None
     }
-    data = args.data or (["synthetic:10"] if args.quick else ["synthetic:40"])
-    out = Path(args.output_dir)
     try:
         budget = dataclasses.replace(budget, **overrides)
         scenes, skipped = read_scenes_skipping(data, strict=args.strict)
@@ -81,15 +94,15 @@ def run(args) -> int:
             out,
             budget,
             data_label=label,
-            progress=lambda m: print(f"  {m}", flush=True),
+            progress=progress,
             val_scenes=val,
             test_scenes=test,
             stage1_checkpoints=given,
         )
     except CordriverError as exc:
-        err(f"error: {exc}")
+        progress.close()
+        report_error(exc)
         return 1
-    out.mkdir(parents=True, exist_ok=True)
     print(
         f"{args.table}: {len(scenes)} scenes ({len(skipped)} inputs skipped), split "
         f"{len(experiment.split['train'])} / {len(experiment.split.get('val', []))} / "
@@ -98,19 +111,21 @@ def run(args) -> int:
     )
     seeds = args.seeds or [budget.seed]
     results = []
-    for seed in seeds:
-        if len(seeds) > 1:
-            print(f"  seed {seed}", flush=True)
-            experiment.budget = dataclasses.replace(budget, seed=seed)
-        try:
+    try:
+        for seed in seeds:
+            if len(seeds) > 1:
+                print(f"  seed {seed}", flush=True)
+                experiment.budget = dataclasses.replace(budget, seed=seed)
             results.append(run_table(args.table, experiment))
-        except CordriverError as exc:
-            err(f"error: {exc}")
-            return 1
-        if len(seeds) > 1:
-            stem = f"{args.table}-seed{seed}"
-            atomic_write_text(out / f"{stem}.md", report_markdown(results[-1]))
-            atomic_write_text(out / f"{stem}.json", json.dumps(results[-1].to_dict(), indent=1))
+            if len(seeds) > 1:
+                stem = f"{args.table}-seed{seed}"
+                atomic_write_text(out / f"{stem}.md", report_markdown(results[-1]))
+                atomic_write_text(out / f"{stem}.json", json.dumps(results[-1].to_dict(), indent=1))
+    except CordriverError as exc:
+        report_error(exc)
+        return 1
+    finally:
+        progress.close()
     result = results[0]
     md = report_markdown(result) if len(seeds) == 1 else seeds_report_markdown(results)
     md_path = atomic_write_text(out / f"{args.table}.md", md)
@@ -140,6 +155,26 @@ def run(args) -> int:
     return 0
 
 
+class _Progress:
+    """The experiment's progress: a bar over the table's rows (one step per evaluated row) on
+    stderr (-q silences it), each step (train, reuse, evaluate) a line on stdout."""
+
+    def __init__(self, table: str, quiet: bool) -> None:
+        from tqdm import tqdm
+
+        from cordriver.experiments import table_num_rows
+
+        self.bar = tqdm(total=table_num_rows(table), unit="row", desc=table, file=sys.stderr, disable=quiet)
+
+    def __call__(self, message: str) -> None:
+        if message.startswith("evaluate "):
+            self.bar.update(1)
+        self.bar.write(f"  {message}", file=sys.stdout)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "experiment",
@@ -154,7 +189,15 @@ def register(subparsers) -> None:
         metavar="INPUT",
         help="ScenarioNet files, folders, globs; synthetic:N[:SEED] (default synthetic:40, quick synthetic:10)",
     )
-    p.add_argument("-o", "--output-dir", default="report", help="report folder (runs and caches are reused)")
+    p.add_argument(
+        "-o",
+        "--output",
+        "--output-dir",
+        dest="output",
+        default="report",
+        help="report folder (runs and caches in it are reused)",
+    )
+    add_overwrite_argument(p, "TABLE.md / TABLE.json in the report folder")
     p.add_argument("--quick", action="store_true", help="tiny budget: end to end in a few minutes on 2 cores")
     p.add_argument("--size", default=None, help="planner size preset (tiny, cpu, gpu)")
     p.add_argument("--features", default=None, help="feature preset (tiny, default, ...)")
@@ -190,9 +233,20 @@ def register(subparsers) -> None:
         help="use this stage-1 checkpoint for PRESET (M0, M1, M2, ego-mlp) instead of training it; "
         "it must have been trained on the --data scenes (repeatable)",
     )
-    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="training samples per optimizer step (default: the budget's)",
+    )
     p.add_argument("--limit-train-batches", type=int, default=None, help="steps per epoch at most")
-    p.add_argument("--seed", type=int, default=None, help="training seed (weights, dropout, shuffling)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the training (weights, dropout, shuffling) and of the bootstrap; the split has "
+        "its own fixed seed (default: the budget's, 0)",
+    )
     p.add_argument(
         "--seeds",
         type=int,
@@ -204,6 +258,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--protocol", action="append", default=None, help="protocol(s) (default cordriver and exact)"
     )
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 0: torch's default)")
+    add_threads_argument(p)
+    add_quiet_argument(p)
     add_strict_argument(p)
     p.set_defaults(func=run)

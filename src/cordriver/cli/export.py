@@ -2,28 +2,23 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import err
+from cordriver.cli._common import add_overwrite_argument, add_threads_argument, apply_threads, report_error
+from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
 
 
 def run_vad(args) -> int:
-    from pathlib import Path
-
     from cordriver.export.vad import export_vad, load_corridor_set, read_infos, write_infos_atomic
 
-    out = Path(args.output)
+    out = check_output(args.output, inputs=[args.infos, args.annotations], overwrite=args.overwrite)
+    apply_threads(args, uses_torch=False)
     try:
-        for src in (args.infos, args.annotations):
-            if out.exists() and Path(src).exists() and out.resolve() == Path(src).resolve():
-                raise CordriverError(f"refusing to overwrite the input {src}; choose another output path")
-        if out.exists() and not args.overwrite:
-            raise CordriverError(f"{out} exists; pass --overwrite to replace it")
         infos = read_infos(args.infos)
         corridors = load_corridor_set(args.annotations)
         data, report = export_vad(infos, corridors, layout=args.layout, missing=args.missing)
         write_infos_atomic(data, out, protect=[args.infos, args.annotations])
     except CordriverError as exc:
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     for line in report.lines():
         print(line)
@@ -63,5 +58,6 @@ def register(subparsers) -> None:
         help="records without annotation: zeros with an all-False mask (default), drop them, or fail",
     )
     v.add_argument("--strict", action="store_true", help="exit with status 3 when records had no annotation")
-    v.add_argument("--overwrite", action="store_true", help="replace an existing OUTPUT (never the input)")
+    add_overwrite_argument(v)
+    add_threads_argument(v)
     v.set_defaults(func=run_vad)

@@ -1,4 +1,4 @@
-"""``cordriver info PATH...``: one row per scene and a total.
+"""``cordriver info --data PATH...`` (or ``cordriver info PATH...``): one row per scene and a total.
 
 ``info`` exists to diagnose data: every input gets a row, an unreadable one with
 ``UNREADABLE: <reason>`` in its warnings column, and the exit status is 1 when any input
@@ -9,7 +9,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cordriver.cli._common import err, format_table, read_results
+from cordriver.cli._common import (
+    add_data_arguments,
+    add_threads_argument,
+    apply_threads,
+    data_inputs,
+    err,
+    format_table,
+    read_results,
+    report_error,
+)
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
 
@@ -49,14 +58,15 @@ def failed_row(key: str, reason: str, header: list[str]) -> dict[str, object]:
 
 
 def run(args) -> int:
+    apply_threads(args, uses_torch=False)
     scenes, results = [], []
     try:
-        for r in read_results(args.paths):
+        for r in read_results(data_inputs(args)):
             results.append(r)
             if r.ok:
                 scenes.append(r.scene)
     except CordriverError as exc:  # a usage error (a malformed synthetic:N), not a bad file
-        err(f"error: {exc}")
+        report_error(exc)
         return 1
     if not results:
         print("no scenes")
@@ -79,9 +89,9 @@ def run(args) -> int:
     table_rows = [[r[h] for h in header] for r in rows] + [[total[h] for h in header]]
     print(format_table(header, table_rows, align_left=2, last_left=True))
     if failed:
-        err(f"{len(failed)} of {len(results)} inputs could not be read:")
         for r in failed:
-            err(f"  {r.key}: {r.error}")
+            err(f"error: {r.key}: {r.error}")
+        err(f"{len(failed)} of {len(results)} inputs could not be read")
         return 1
     return 0
 
@@ -105,5 +115,6 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info", help="summarise scenes: keyframes, agents per category, map layers, warnings"
     )
-    p.add_argument("paths", nargs="+", help="ScenarioNet files, folders or globs, or synthetic:N[:SEED]")
+    add_data_arguments(p, positional=True)
+    add_threads_argument(p)
     p.set_defaults(func=run)
