@@ -137,6 +137,7 @@ class Crosswalk:
     leg_signs: tuple[int, ...] = (1,)  # directions (along ``along``) the sidewalk legs may take
     active: bool = True  # pedestrians cross it (False: they only wait at it)
     leg: Callable[[str, int, float, float, float], np.ndarray] | None = None  # curved roads: see leg_points
+    jaywalk: bool = False  # an unmarked crossing (not in the map) used only by a step-out pedestrian
 
     @property
     def width_m(self) -> float:
@@ -169,6 +170,18 @@ class LaneObstacle:
 
 
 @dataclass
+class RoadGeometry:
+    """The reference line of a road layout: stations ``sigma (U,)``, points, normals, headings, curb offsets."""
+
+    sigma: np.ndarray
+    ref: np.ndarray  # (U, 2)
+    normal: np.ndarray  # (U, 2), to the left
+    theta: np.ndarray  # (U,)
+    d_right: float  # lateral offset of the right curb (negative)
+    d_left: float
+
+
+@dataclass
 class Layout:
     kind: str
     lanes: list[Lane]
@@ -179,6 +192,7 @@ class Layout:
     parking_strips: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (xy (U,2), yaw (U,))
     no_spawn: list[tuple[int, float, float]] = field(default_factory=list)  # (lane, u0, u1) kept empty at t0
     ego: object = None  # RoadEgo or PathEgo
+    road: RoadGeometry | None = None  # road layouts only
 
 
 @dataclass
@@ -247,6 +261,51 @@ def _curvature_profile(kind: str, num: int, start_sigma: float, rng: np.random.G
         pos += 2 * ramp + arc + rng.uniform(20.0, 60.0)
         sign = -sign
     return kappa
+
+
+def road_crossing(
+    road: RoadGeometry, lanes: list[Lane], c: int, sc: float, jaywalk: bool = False
+) -> tuple[Crosswalk, list[LaneObstacle], tuple[int, float, float, float]]:
+    """A crossing of the whole road at station ``sc``: the crosswalk, its lane conflicts, the ego's entry.
+
+    ``c`` is the crossing's index in ``Layout.crosswalks``; the entry is ``(c, stop sigma, exit
+    sigma, d of its a end)`` for ``RoadEgo.crosswalk_sigma``.
+    """
+    sigma, ref, normal, theta = road.sigma, road.ref, road.normal, road.theta
+    d_right, d_left = road.d_right, road.d_left
+    length = sigma[-1]
+    lo, hi = sc - CROSSWALK_WIDTH_M / 2, sc + CROSSWALK_WIDTH_M / 2
+    i_lo, i_hi, i_c = int(round(lo / DU_M)), int(round(hi / DU_M)), int(round(sc / DU_M))
+    poly = np.stack(
+        [
+            ref[i_lo] + d_right * normal[i_lo],
+            ref[i_hi] + d_right * normal[i_hi],
+            ref[i_hi] + d_left * normal[i_hi],
+            ref[i_lo] + d_left * normal[i_lo],
+        ]
+    )
+    t = np.array([np.cos(theta[i_c]), np.sin(theta[i_c])])
+    a = ref[i_c] + (d_right - KERB_OFFSET_M) * normal[i_c]
+    b = ref[i_c] + (d_left + KERB_OFFSET_M) * normal[i_c]
+
+    def leg(end: str, sign: int, shift: float, off: float, span: float) -> np.ndarray:
+        d = d_right - off if end == "a" else d_left + off
+        ss = np.clip(
+            sc + shift + sign * np.linspace(0.0, span, max(int(np.ceil(span)), 1) + 1), 0.0, sigma[-1]
+        )
+        px = np.interp(ss, sigma, ref[:, 0]) + d * np.interp(ss, sigma, normal[:, 0])
+        py = np.interp(ss, sigma, ref[:, 1]) + d * np.interp(ss, sigma, normal[:, 1])
+        return np.stack([px, py], -1)
+
+    crosswalk = Crosswalk(poly, a, b, t, (1, -1), leg=leg, jaywalk=jaywalk)
+    d_a = d_right - KERB_OFFSET_M
+    obstacles = []
+    for li, lane in enumerate(lanes):
+        if lane.forward:
+            obstacles.append(LaneObstacle(li, lo - 0.5, hi, c, lane.d - d_a))
+        else:
+            obstacles.append(LaneObstacle(li, length - hi - 0.5, length - lo, c, lane.d - d_a))
+    return crosswalk, obstacles, (c, lo - 0.5, hi, d_a)
 
 
 def road_layout(
@@ -331,38 +390,12 @@ def road_layout(
     cw_stations: list[float] = []
     if rng.random() < crosswalk_prob:
         cw_stations.append(float(np.clip(ego_start + rng.uniform(35.0, 140.0), 30.0, length - 30.0)))
+    road = RoadGeometry(sigma, ref, normal, theta, d_right, d_left)
     for c, sc in enumerate(cw_stations):
-        lo, hi = sc - CROSSWALK_WIDTH_M / 2, sc + CROSSWALK_WIDTH_M / 2
-        i_lo, i_hi, i_c = int(round(lo / DU_M)), int(round(hi / DU_M)), int(round(sc / DU_M))
-        poly = np.stack(
-            [
-                ref[i_lo] + d_right * normal[i_lo],
-                ref[i_hi] + d_right * normal[i_hi],
-                ref[i_hi] + d_left * normal[i_hi],
-                ref[i_lo] + d_left * normal[i_lo],
-            ]
-        )
-        t = np.array([np.cos(theta[i_c]), np.sin(theta[i_c])])
-        a = ref[i_c] + (d_right - KERB_OFFSET_M) * normal[i_c]
-        b = ref[i_c] + (d_left + KERB_OFFSET_M) * normal[i_c]
-
-        def leg(end: str, sign: int, shift: float, off: float, span: float, sc: float = sc) -> np.ndarray:
-            d = d_right - off if end == "a" else d_left + off
-            ss = np.clip(
-                sc + shift + sign * np.linspace(0.0, span, max(int(np.ceil(span)), 1) + 1), 0.0, sigma[-1]
-            )
-            px = np.interp(ss, sigma, ref[:, 0]) + d * np.interp(ss, sigma, normal[:, 0])
-            py = np.interp(ss, sigma, ref[:, 1]) + d * np.interp(ss, sigma, normal[:, 1])
-            return np.stack([px, py], -1)
-
-        crosswalks.append(Crosswalk(poly, a, b, t, (1, -1), leg=leg))
-        d_a = d_right - KERB_OFFSET_M
-        for li, lane in enumerate(lanes):
-            if lane.forward:
-                obstacles.append(LaneObstacle(li, lo - 0.5, hi, c, lane.d - d_a))
-            else:
-                obstacles.append(LaneObstacle(li, length - hi - 0.5, length - lo, c, lane.d - d_a))
-        cw_sigma.append((c, lo - 0.5, hi, d_a))
+        crosswalk, obs, entry = road_crossing(road, lanes, c, sc)
+        crosswalks.append(crosswalk)
+        obstacles.extend(obs)
+        cw_sigma.append(entry)
 
     # Parking strips along the kerb (kept clear around crosswalks) and sidewalks.
     parking_strips = []
@@ -390,7 +423,15 @@ def road_layout(
     start_lane = int(rng.integers(num_fwd))
     ego = RoadEgo(ref, theta, kappa, vcap_ref, fwd_ids, np.asarray(fwd_d), start_lane, ego_start, cw_sigma)
     layout = Layout(
-        kind, lanes, map_layers, crosswalks, obstacles, sidewalks, parking_strips=parking_strips, ego=ego
+        kind,
+        lanes,
+        map_layers,
+        crosswalks,
+        obstacles,
+        sidewalks,
+        parking_strips=parking_strips,
+        ego=ego,
+        road=road,
     )
     layout.no_spawn = [(o.lane, o.stop_u - 4.0, o.exit_u + 1.0) for o in obstacles]
     return layout
@@ -409,6 +450,7 @@ def intersection_layout(
     arm_m: float,
     ego_approach_m: float,
     v_max: float,
+    manoeuvre_weights: tuple[float, float, float] = (0.4, 0.3, 0.3),
 ) -> Layout:
     """A 4-way intersection; the ego comes from the south on a green light and goes straight, left or right.
 
@@ -537,7 +579,8 @@ def intersection_layout(
     ]
 
     # Ego route.
-    manoeuvre = str(rng.choice(["straight", "left", "right"], p=[0.4, 0.3, 0.3]))
+    w = np.asarray(manoeuvre_weights, np.float64)  # straight, left, right
+    manoeuvre = str(rng.choice(["straight", "left", "right"], p=w / w.sum()))
     k_in = {"straight": int(rng.integers(num_ns)), "left": 0, "right": num_ns - 1}[manoeuvre]
     entry, _ = entries[("north", k_in)]
     start = np.array([entry[0], -ext])

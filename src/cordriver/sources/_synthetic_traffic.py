@@ -22,6 +22,7 @@ from cordriver.sources._synthetic_layout import (
     DU_M,
     EXIT_OFFSET_M,
     KERB_OFFSET_M,
+    LaneObstacle,
     Layout,
     PathEgo,
     RoadEgo,
@@ -49,6 +50,10 @@ PED_CLEAR_M = 2.5  # a vehicle waits until the pedestrian is this far past its p
 PED_ACCEPT_DECEL_MPS2 = 1.5  # pedestrians only step out when everybody can stop with this
 LANE_LATERAL_REACH_M = 1.25  # half the widest agent (buses): lateral reach into a lane
 PED_DU_M = 0.25
+STEP_OUT_OTHERS_DECEL_MPS2 = 4.0  # a step-out pedestrian still waits for cars that could not stop with this
+BLOCK_LATERAL_MARGIN_M = (
+    0.6  # lateral clearance the ego keeps from a blocked lane's obstacle (yaw of the manoeuvre)
+)
 
 # (source category, probability, length range, width range), nuScenes-like sizes
 VEHICLE_TYPES = (
@@ -56,6 +61,43 @@ VEHICLE_TYPES = (
     ("vehicle.truck", 0.09, (5.5, 8.0), (2.2, 2.5)),
     ("vehicle.bus.rigid", 0.03, (10.0, 12.0), (2.5, 2.6)),
 )
+
+
+EVENT_KINDS = ("lead_brake", "pedestrian", "blocked_lane", "junction_turn")
+
+
+@dataclass(frozen=True)
+class EventSpec:
+    """One scripted event the ego must react to (the reactive family); unused fields keep defaults.
+
+    ``lead_brake``: a car placed ``lead_gap_m`` ahead of the ego in its lane brakes at ``onset_s``
+    with ``lead_decel_mps2`` (jerk-limited) to ``lead_final_frac`` of its speed, holds it for
+    ``lead_hold_s``, then drives on. ``pedestrian``: a pedestrian at an unmarked crossing (the
+    layout's ``jaywalk`` crosswalk) steps out at the first instant after ``onset_s`` when the ego
+    would need ``ped_decel_mps2`` to stop in front of it (and every other car could stop).
+    ``blocked_lane``: an obstacle stands in the ego's lane from ``block_sigma`` (station of its
+    rear); the ego notices it ``perceive_s`` of travel (plus 5 m) ahead and changes lanes over
+    ``lc_time_s`` when a gap and the geometry allow it, else stops. ``junction_turn``: no script
+    (the turn is the layout's route); ``onset_s`` is only its nominal time.
+    """
+
+    kind: str
+    onset_s: float
+    lead_gap_m: float = 15.0
+    lead_speed_mps: float = 10.0
+    lead_length_m: float = 4.5
+    lead_decel_mps2: float = 5.0
+    lead_jerk_mps3: float = 15.0
+    lead_final_frac: float = 0.0
+    lead_hold_s: float = 2.0
+    ped_decel_mps2: float = 3.0
+    ped_speed_mps: float = 1.4
+    block_sigma: float = 0.0
+    block_length_m: float = 4.5
+    block_width_m: float = 1.9
+    block_category: str = "vehicle.car"
+    perceive_s: float = 2.5
+    lc_time_s: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -72,6 +114,9 @@ class TrafficParams:
     num_sidewalk_pedestrians: tuple[int, int]
     lane_change_prob: float
     vehicle: VehicleParams
+    ego_accel_range_mps2: tuple[float, float] = (-3.0, 2.0)  # EGO_ACCEL_RANGE_MPS2
+    ego_jerk_mps3: float | None = None  # bound on the change of the ego's acceleration, None: no bound
+    event: EventSpec | None = None
 
 
 @dataclass
@@ -90,6 +135,9 @@ class Traffic:
     boxes: np.ndarray
     velocity: np.ndarray
     valid: np.ndarray
+    event_onset_step: int = -1  # step at which the scripted event began, -1 if it never did
+    event_outcome: str = ""  # what the ego did (brake, yield, lane_change, stop, left, right, straight)
+    event_actor: str = ""  # id of the agent that caused it
 
 
 def _sample_vehicle_types(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -101,6 +149,12 @@ def _sample_vehicle_types(rng: np.random.Generator, n: int) -> tuple[np.ndarray,
     hi_w = np.array([t[3][1] for t in VEHICLE_TYPES])[kind]
     u = rng.random((2, n))
     return kind, lo_l + (hi_l - lo_l) * u[0], lo_w + (hi_w - lo_w) * u[1]
+
+
+def _smoothstep_inverse(frac: float) -> float:
+    """The ``tau`` in [0, 1] where the quintic ``10 t^3 - 15 t^4 + 6 t^5`` reaches ``frac``."""
+    tau = np.linspace(0.0, 1.0, 2001)
+    return float(np.interp(frac, 10 * tau**3 - 15 * tau**4 + 6 * tau**5, tau))
 
 
 class _EgoModel:
@@ -193,6 +247,30 @@ class _RoadEgoModel(_EgoModel):
         self.lc = (self.d, float(self.ego.lane_d[target]), self.sigma, length, target)
         self.schedule.pop(0)
         self.dirs.pop(0)
+
+    def force_lane_change(
+        self, v: float, gap_m: float, need_m: float, lc_time_s: float, lane, front_a, rear_a, v_a, params
+    ) -> bool:
+        """Start a lane change away from an obstacle ``gap_m`` ahead (left first) if it clears it.
+
+        ``need_m`` is the lateral shift that clears the obstacle; the manoeuvre is only started
+        when the quintic has shifted that far by the time the front reaches the obstacle.
+        """
+        if self.lc is not None:
+            return False
+        length = float(np.clip(v * lc_time_s, 15.0, 70.0))
+        for target in (self.pos - 1, self.pos + 1):  # lane_ids run left to right
+            if not 0 <= target < len(self.ego.lane_ids):
+                continue
+            frac = need_m / abs(float(self.ego.lane_d[target]) - self.d)
+            if frac >= 1.0 or gap_m < length * _smoothstep_inverse(frac):
+                continue
+            if self._gap_ok(target, v, lane, front_a, rear_a, v_a, params):
+                self.lc = (self.d, float(self.ego.lane_d[target]), self.sigma, length, target)
+                self.schedule.clear()
+                self.dirs.clear()
+                return True
+        return False
 
     def _gap_ok(self, target: int, v: float, lane, front_a, rear_a, v_a, params) -> bool:
         """Gap acceptance: nobody beside, the new leader far enough, the new follower brakes gently."""
@@ -437,11 +515,12 @@ class _Pedestrians:
     crosswalk: np.ndarray  # (P,) int, -1 for walkers
     direction: np.ndarray  # (P,) +1 crossing a -> b, -1 b -> a
     size: np.ndarray  # (P, 2) length, width
+    step_out: np.ndarray | None = None  # (P,) bool, the event's pedestrian (None: nobody)
 
 
 def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> _Pedestrians:
     paths, s0, speed, hold, width, cw, direction = [], [], [], [], [], [], []
-    active = [i for i, c in enumerate(layout.crosswalks) if c.active]
+    active = [i for i, c in enumerate(layout.crosswalks) if c.active and not c.jaywalk]
     slots = [(i, d) for i in active for d in (1, -1)]
     rng.shuffle(slots)
     num_cross = min(
@@ -468,7 +547,7 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         cw.append(ci)
         direction.append(dirn)
     # Waiting pedestrians at crosswalks nobody may cross now (junction, red for them).
-    idle = [i for i, c in enumerate(layout.crosswalks) if not c.active]
+    idle = [i for i, c in enumerate(layout.crosswalks) if not c.active and not c.jaywalk]
     for ci in idle:
         if rng.random() < 0.5:
             c = layout.crosswalks[ci]
@@ -502,6 +581,23 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         width.append(0.0)
         cw.append(-1)
         direction.append(1)
+    event = p.event
+    num_regular = len(paths)
+    if event is not None and event.kind == "pedestrian":
+        # the step-out pedestrian stands at the right kerb of the unmarked crossing, then crosses it
+        ci = next(i for i, c in enumerate(layout.crosswalks) if c.jaywalk)
+        c = layout.crosswalks[ci]
+        leg_in = c.leg_points("a", 1, 0.0, KERB_OFFSET_M, 0.5)[::-1]
+        far_kerb = c.leg_points("b", 1, 0.0, KERB_OFFSET_M, 0.0)[:1]
+        leg_out = c.leg_points("b", int(rng.choice([-1, 1])), 0.0, EXIT_OFFSET_M, 40.0)
+        hold_s = float(np.hypot(*np.diff(leg_in, axis=0).T).sum())
+        paths.append(np.concatenate([leg_in, far_kerb, leg_out]))
+        s0.append(hold_s - 0.01)
+        speed.append(event.ped_speed_mps)
+        hold.append(hold_s)
+        width.append(float(np.hypot(*(far_kerb[0] - leg_in[-1]))))
+        cw.append(ci)
+        direction.append(1)
     if not paths:
         return _Pedestrians(
             Paths(np.zeros((0, 2, 2)), np.zeros((0, 2)), np.zeros(0), PED_DU_M),
@@ -530,6 +626,7 @@ def _pedestrians(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> 
         np.asarray(cw, np.int64),
         np.asarray(direction, np.int64),
         size,
+        np.arange(n) >= num_regular if n > num_regular else None,
     )
 
 
@@ -544,6 +641,18 @@ def _blocked(peds: _Pedestrians, on_road: np.ndarray, u_p: np.ndarray, c: int, u
     return bool(np.any(sel & (peds.direction * (u_p - u_r) < PED_CLEAR_M)))
 
 
+def _step_out_now(ego_cross, c: int, t: float, ego_front: float, ego_v: float, event: EventSpec) -> bool:
+    """Does the event's pedestrian step out onto crossing ``c`` now (the ego needs its braking to stop)?"""
+    if t < event.onset_s:
+        return False
+    for ce, stop, _, _ in ego_cross:
+        if ce != c:
+            continue
+        dist = stop - ego_front - EGO_IDM.min_gap_m - 1.0
+        return ego_v**2 / (2 * 5.0) <= dist <= ego_v**2 / (2 * event.ped_decel_mps2)
+    return False
+
+
 def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traffic:
     """Run the joint simulation of one scene and return its tracks in the layout frame."""
     veh = p.vehicle
@@ -552,6 +661,40 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     else:
         ego = _PathEgoModel(layout.ego, layout, veh)
     lane, kind, length, width, headway, u, v0, a_max = _place_lane_vehicles(layout, ego, rng, p)
+    event = p.event
+    ev_kind = event.kind if event is not None else ""
+    onset_step, outcome, actor = -1, "", ""
+    lead_j = -1
+    extra_obstacles: list[LaneObstacle] = []
+    if ev_kind == "lead_brake":  # the lead car of the event, directly ahead of the ego in its lane
+        li = layout.ego.lane_ids[layout.ego.start_lane]
+        centre = ego.s + ego.front_m + event.lead_gap_m + event.lead_length_m / 2
+        lane, kind, length, width, headway, u, v0, a_max = (
+            np.append(arr, val)
+            for arr, val in zip(
+                (lane, kind, length, width, headway, u, v0, a_max),
+                (li, 0, event.lead_length_m, 1.85, 1.2, centre, event.lead_speed_mps, 1.5),
+                strict=True,
+            )
+        )
+        lead_j = len(lane) - 1
+        actor = f"vehicle-{lead_j:03d}"
+    block_box = None
+    if ev_kind == "blocked_lane":  # a static obstacle in the ego's lane; lane vehicles queue behind it
+        pos0 = layout.ego.start_lane
+        d_b = float(layout.ego.lane_d[pos0])
+        sb = event.block_sigma
+        extra_obstacles.append(
+            LaneObstacle(layout.ego.lane_ids[pos0], sb - 0.5, sb + event.block_length_m, -1)
+        )
+        road = layout.road
+        sc = sb + event.block_length_m / 2
+        nrm = np.array([np.interp(sc, road.sigma, road.normal[:, k]) for k in range(2)])
+        ctr = np.array([np.interp(sc, road.sigma, road.ref[:, k]) for k in range(2)]) + d_b * nrm
+        block_yaw = float(np.interp(sc, road.sigma, road.theta))
+        block_box = np.array([ctr[0], ctr[1], block_yaw, event.block_length_m, event.block_width_m])
+        block_reach = event.block_width_m / 2 + veh.width_m / 2 + BLOCK_LATERAL_MARGIN_M
+        perceived = False
     lane = lane.astype(np.int64)
     kind = kind.astype(np.int64)
     m = len(lane)
@@ -565,7 +708,7 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     vcap_t = pad_edge([ln.vcap for ln in lanes])
     lane_len = np.array([ln.length for ln in lanes])
 
-    obs = layout.obstacles
+    obs = layout.obstacles + extra_obstacles
     ob_lane = np.array([o.lane for o in obs], np.int64)
     ob_stop = np.array([o.stop_u for o in obs])
     ob_exit = np.array([o.exit_u for o in obs])
@@ -617,6 +760,10 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     ps_hist = np.zeros((t_steps, num_p))
 
     ego_cross = list(ego.crossings())
+    a_lo, a_hi = p.ego_accel_range_mps2
+    a_prev = 0.0  # the ego's realised acceleration of the last step (for the jerk bound)
+    lead_phase, lead_a_prev, lead_v_final, lead_hold_end = 0, 0.0, 0.0, 0.0
+    capped = np.zeros(t_steps, bool)  # the ego's curve speed cap binds (junction turns)
     for step in range(t_steps):
         t = step * dt
         u_hist[step], v_hist[step] = u, v
@@ -661,37 +808,84 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         )
         acc_o = idm_acceleration(v, v0_eff, lane_obstacle_gap(front, active), v, AGENT_IDM, **per_vehicle)
         acc = np.clip(np.minimum.reduce([acc, acc_e, acc_o]), AGENT_MIN_ACCEL_MPS2, a_max)
+        if lead_j >= 0 and t >= event.onset_s - 1e-9:
+            if lead_phase == 0:
+                lead_phase, onset_step = 1, step
+                lead_v_final = event.lead_final_frac * v[lead_j]
+                gap_now = (u[lead_j] - half[lead_j]) - (ego.s + ego.front_m)
+                outcome = "brake" if gap_now < 40.0 else "far"
+            if lead_phase == 1:
+                a_cmd = max(-event.lead_decel_mps2, lead_a_prev - event.lead_jerk_mps3 * dt)
+                acc[lead_j] = min(acc[lead_j], a_cmd)
+                if v[lead_j] + acc[lead_j] * dt <= lead_v_final:
+                    acc[lead_j] = max((lead_v_final - v[lead_j]) / dt, -event.lead_decel_mps2)
+                    lead_phase, lead_hold_end = 2, t + event.lead_hold_s
+            elif lead_phase == 2:
+                acc[lead_j] = min(acc[lead_j], 0.0)
+                if t >= lead_hold_end:
+                    lead_phase = 3
 
         # Ego.
         ego.maybe_change_lane(t, ego_v, lane, front, rear, v, (v0_eff, a_max, headway))
+        g_block = np.inf
+        if block_box is not None:
+            g_block = event.block_sigma - 0.5 - ego_front
+            if not perceived and g_block <= event.perceive_s * ego_v + 5.0:
+                perceived, onset_step, outcome, actor = True, step, "stop", "blocker-000"
+            if (
+                perceived
+                and outcome == "stop"
+                and ego.force_lane_change(
+                    ego_v,
+                    g_block,
+                    block_reach,
+                    event.lc_time_s,
+                    lane,
+                    front,
+                    rear,
+                    v,
+                    (v0_eff, a_max, headway),
+                )
+            ):
+                outcome = "lane_change"
         present, _ = ego.occupancy()
         g_lead, v_lead = ego.leader(lane, rear, v, present)
         e_v0 = min(ego_v0, ego.vcap())
+        capped[step] = ego.vcap() < ego_v0 - 0.05
         a_e = idm_acceleration_scalar(ego_v, e_v0, g_lead, ego_v - v_lead, EGO_IDM)
+        if block_box is not None and perceived and abs(ego.d - d_b) < block_reach and g_block > -10.0:
+            a_e = min(a_e, idm_acceleration_scalar(ego_v, e_v0, max(g_block, 0.01), ego_v, EGO_IDM))
         for c, stop, _, u_r in ego_cross:
             g = stop - ego_front
             if g > -0.5 and _blocked(peds, on_road, u_p, c, u_r):
                 a_e = min(a_e, idm_acceleration_scalar(ego_v, e_v0, g, ego_v, EGO_IDM))
-        a_e = min(max(a_e, EGO_ACCEL_RANGE_MPS2[0]), EGO_ACCEL_RANGE_MPS2[1])
+        a_e = min(max(a_e, a_lo), a_hi)
+        if p.ego_jerk_mps3 is not None:
+            a_e = min(max(a_e, a_prev - p.ego_jerk_mps3 * dt), a_prev + p.ego_jerk_mps3 * dt)
 
         # Pedestrians reaching their waiting point decide whether to cross now.
         nxt = ps + peds.speed * dt
         reach = ~accepted & (nxt >= peds.hold)
         for k in np.flatnonzero(reach):
             c = int(peds.crosswalk[k])
+            stepping_out = peds.step_out is not None and bool(peds.step_out[k])
+            if stepping_out and not _step_out_now(ego_cross, c, t, ego_front, ego_v, event):
+                continue
             ok = True
             sel = ob_cw == c
+            decel = STEP_OUT_OTHERS_DECEL_MPS2 if stepping_out else PED_ACCEPT_DECEL_MPS2
             for o in np.flatnonzero(sel):
                 in_l = lane == ob_lane[o]
                 on_cw = in_l & (front > ob_stop[o]) & (rear < ob_exit[o])
-                cant = (
-                    in_l
-                    & (front <= ob_stop[o])
-                    & (v**2 / (2 * PED_ACCEPT_DECEL_MPS2) > ob_stop[o] - front - 1.0)
-                )
+                cant = in_l & (front <= ob_stop[o]) & (v**2 / (2 * decel) > ob_stop[o] - front - 1.0)
                 if on_cw.any() or cant.any():
                     ok = False
                     break
+            if stepping_out:
+                accepted[k] = ok
+                if ok:
+                    onset_step, outcome, actor = step, "yield", f"pedestrian-{k:03d}"
+                continue
             if ok:
                 for ce, stop, exit_, _ in ego_cross:
                     if ce != c:
@@ -708,7 +902,10 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         u, v = integrate_speed(u, v, acc, dt, rate_t[lane, k_idx])
         ego_v_new = max(ego_v + a_e * dt, 0.0)
         ego.advance(0.5 * (ego_v + ego_v_new), dt)
+        a_prev = (ego_v_new - ego_v) / dt
         ego_v = ego_v_new
+        if lead_j >= 0:
+            lead_a_prev = (v[lead_j] - v_hist[step, lead_j]) / dt
 
     # Poses.
     ego_poses, ego_vel = ego.poses(ego_rec, ego_speed)
@@ -729,6 +926,13 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     veh_valid = (uu >= 0.0) & (uu <= lane_len[lane][:, None])
 
     pb, pcat = _parked(layout, rng, p.parked_fraction)
+    parked_ids = [f"parked-{i:03d}" for i in range(len(pb))]
+    parked_kinds = ["vehicle"] * len(pb)
+    if block_box is not None:
+        pb = np.concatenate([pb, block_box[None]], 0)
+        pcat = [*pcat, event.block_category]
+        parked_ids.append("blocker-000")
+        parked_kinds.append("vehicle" if event.block_category.startswith("vehicle") else "static")
     npk = len(pb)
     parked_boxes = np.broadcast_to(pb[:, None, :], (npk, t_steps, 5))
 
@@ -742,12 +946,8 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
     ped_speed = np.gradient(pss, dt, axis=1) if t_steps > 1 else np.zeros_like(pss)
     ped_vel = ped_speed[..., None] * np.stack([np.cos(pyaw), np.sin(pyaw)], -1)
 
-    ids = (
-        [f"vehicle-{i:03d}" for i in range(m)]
-        + [f"parked-{i:03d}" for i in range(npk)]
-        + [f"pedestrian-{i:03d}" for i in range(num_p)]
-    )
-    kinds = ["vehicle"] * (m + npk) + ["pedestrian"] * num_p
+    ids = [f"vehicle-{i:03d}" for i in range(m)] + parked_ids + [f"pedestrian-{i:03d}" for i in range(num_p)]
+    kinds = ["vehicle"] * m + parked_kinds + ["pedestrian"] * num_p
     src = [VEHICLE_TYPES[k][0] for k in kind] + pcat + ["human.pedestrian.adult"] * num_p
     boxes = (
         np.concatenate([veh_boxes, parked_boxes, ped_boxes], 0)
@@ -760,4 +960,8 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
         else np.zeros((0, t_steps, 2))
     )
     valid = np.concatenate([veh_valid, np.ones((npk, t_steps), bool), np.ones((num_p, t_steps), bool)], 0)
-    return Traffic(ego_poses, ego_vel, ids, kinds, src, boxes, velocity, valid)
+    if ev_kind == "junction_turn":
+        outcome = layout.ego.manoeuvre
+        turning = capped | (np.abs(np.unwrap(ego_poses[:, 2]) - ego_poses[0, 2]) > 0.02)
+        onset_step = int(np.argmax(turning)) if outcome != "straight" and turning.any() else -1
+    return Traffic(ego_poses, ego_vel, ids, kinds, src, boxes, velocity, valid, onset_step, outcome, actor)

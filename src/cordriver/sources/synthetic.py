@@ -26,8 +26,8 @@ import numpy as np
 from cordriver.errors import InputError
 from cordriver.geometry import global_from_local_points, global_from_local_vectors, wrap_angle
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Scene
-from cordriver.sources._synthetic_layout import intersection_layout, road_layout
-from cordriver.sources._synthetic_traffic import TrafficParams, simulate
+from cordriver.sources._synthetic_layout import Layout, intersection_layout, road_layout
+from cordriver.sources._synthetic_traffic import Traffic, TrafficParams, simulate
 from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
 logger = logging.getLogger(__name__)
@@ -179,13 +179,29 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
         >>> scene.source, scene.dt_s
         ('synthetic', 0.1)
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise InputError(f"generate_scene: seed must be a non-negative integer, got {seed!r}")
-    seed = int(seed)
+    seed = _check_seed(seed, "generate_scene")
     rng = np.random.default_rng([FORMAT_VERSION, seed])
     kind = _kind_of(rng, config)
-    num_steps = config.num_steps
-    duration = (num_steps - 1) * config.dt_s
+    layout = _make_layout(kind, rng, config)
+    traffic = simulate(layout, rng, _traffic_params(config))
+    return _to_scene(traffic, layout, rng, config, scene_id_of(seed), kind)
+
+
+def _check_seed(seed: object, where: str) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"{where}: seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def _make_layout(
+    kind: str,
+    rng: np.random.Generator,
+    config: SyntheticConfig,
+    approach_m: float | None = None,
+    manoeuvre_weights: tuple[float, float, float] = (0.4, 0.3, 0.3),
+) -> Layout:
+    """The road layout of one scene; ``approach_m`` fixes the ego's distance to a junction."""
+    duration = (config.num_steps - 1) * config.dt_s
     v_max = max(config.ego_speed_mps[1], config.traffic_speed_mps[1])
     lane_w = float(rng.uniform(*config.lane_width_m))
     lo, hi = config.num_lanes
@@ -193,27 +209,29 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
     if kind == "intersection":
         n_ns = int(rng.integers(max(lo, 1), min(hi, 2) + 1)) if lo <= 2 else lo
         n_ew = int(rng.integers(1, 3))
-        approach = float(rng.uniform(15.0, 60.0))
+        approach = float(rng.uniform(15.0, 60.0)) if approach_m is None else float(approach_m)
         arm = approach + 40.0 + travel + 60.0
-        layout = intersection_layout(rng, n_ns, n_ew, lane_w, arm, approach, v_max)
-    else:
-        num_fwd = int(rng.integers(lo, hi + 1))
-        r = rng.random()
-        num_bwd = num_fwd if r < 0.65 else (max(num_fwd - 1, 1) if r < 0.85 else 0)
-        ego_start = float(rng.uniform(70.0, 100.0))
-        layout = road_layout(
-            kind,
-            rng,
-            num_fwd,
-            num_bwd,
-            lane_w,
-            ego_start + travel + 120.0,
-            ego_start,
-            v_max,
-            config.crosswalk_prob,
-        )
-    params = TrafficParams(
-        num_steps=num_steps,
+        return intersection_layout(rng, n_ns, n_ew, lane_w, arm, approach, v_max, manoeuvre_weights)
+    num_fwd = int(rng.integers(lo, hi + 1))
+    r = rng.random()
+    num_bwd = num_fwd if r < 0.65 else (max(num_fwd - 1, 1) if r < 0.85 else 0)
+    ego_start = float(rng.uniform(70.0, 100.0))
+    return road_layout(
+        kind,
+        rng,
+        num_fwd,
+        num_bwd,
+        lane_w,
+        ego_start + travel + 120.0,
+        ego_start,
+        v_max,
+        config.crosswalk_prob,
+    )
+
+
+def _traffic_params(config: SyntheticConfig, **overrides) -> TrafficParams:
+    return TrafficParams(
+        num_steps=config.num_steps,
         dt_s=config.dt_s,
         vehicle_gap_m=config.vehicle_gap_m,
         traffic_speed_mps=config.traffic_speed_mps,
@@ -223,9 +241,20 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
         num_sidewalk_pedestrians=config.num_sidewalk_pedestrians,
         lane_change_prob=config.lane_change_prob,
         vehicle=config.vehicle,
+        **overrides,
     )
-    traffic = simulate(layout, rng, params)
 
+
+def _to_scene(
+    traffic: Traffic,
+    layout: Layout,
+    rng: np.random.Generator,
+    config: SyntheticConfig,
+    scene_id: str,
+    kind: str,
+) -> Scene:
+    """The simulated traffic as a validated :class:`Scene` (sensor range, global placement)."""
+    num_steps = config.num_steps
     valid = traffic.valid
     if config.visibility_range_m is not None and len(valid):
         dist = np.hypot(*(traffic.boxes[..., :2] - traffic.ego_poses[None, :, :2]).transpose(2, 0, 1))
@@ -273,7 +302,7 @@ def generate_scene(seed: int, config: SyntheticConfig = SYNTHETIC_DEFAULT) -> Sc
     )
     map_layers = MapLayers(**{name: pl.transformed(to_global) for name, pl in layout.map.layers().items()})
     scene = Scene(
-        scene_id=scene_id_of(seed),
+        scene_id=scene_id,
         source=SOURCE_NAME,
         dt_s=config.dt_s,
         timestamps_s=np.arange(num_steps) * config.dt_s,
