@@ -471,10 +471,18 @@ def _place_lane_vehicles(layout: Layout, ego: _EgoModel, rng: np.random.Generato
     return cat
 
 
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from point ``p`` to the segment ``a b``, metres."""
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.hypot(*(p - a - t * ab)))
+
+
 def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
     """Parked vehicles along the parking strips, clear of crosswalks and the map ends."""
     boxes, cats = [], []
     cw_centres = [c.polygon.mean(0) for c in layout.crosswalks]
+    jaywalks = [(c.a, c.b) for c in layout.crosswalks if c.jaywalk]  # a step-out walks straight across
     for strip_xy, strip_yaw in layout.parking_strips:
         # place by arc length along the strip itself (on curves it is shorter or longer than the station)
         xy, arc = resample_polyline(strip_xy, DU_M)
@@ -490,7 +498,10 @@ def _parked(layout: Layout, rng: np.random.Generator, fraction: float):
                 length = 5.0
             i0, i1 = int(round(u / DU_M)), int(round((u + length) / DU_M))
             p = 0.5 * (xy[i0] + xy[i1])  # the box spans the chord between its ends
-            if rng.random() < fraction and all(np.hypot(*(p - q)) > 10.0 for q in cw_centres):
+            clear = all(np.hypot(*(p - q)) > 10.0 for q in cw_centres) and all(
+                _segment_distance(p, a, b) > length / 2 + 1.5 for a, b in jaywalks
+            )
+            if rng.random() < fraction and clear:
                 heading = float(np.arctan2(*(xy[i1] - xy[i0])[::-1]))
                 if np.cos(heading - yaw[i0]) < 0:
                     heading += np.pi
