@@ -140,7 +140,7 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike | Scene]) -> list[SceneInp
         InputError: a malformed ``synthetic:`` input.
     """
     from cordriver.sources import expand_inputs
-    from cordriver.sources.inputs import InMemoryScene, ScenarioNetFile, SyntheticSeed
+    from cordriver.sources.inputs import InMemoryScene, ReactiveSeed, ScenarioNetFile, SyntheticSeed
 
     if isinstance(inputs, (str, os.PathLike, Scene)):
         inputs = [inputs]
@@ -157,6 +157,13 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike | Scene]) -> list[SceneInp
 
             config = ref.config or SYNTHETIC_DEFAULT
             identity = f"synthetic:{ref.seed}:{hashlib.sha256(repr(config).encode()).hexdigest()[:16]}"
+        elif isinstance(ref, ReactiveSeed):
+            from cordriver.sources.synthetic_reactive import REACTIVE_DEFAULT
+
+            config = ref.config or REACTIVE_DEFAULT
+            identity = (
+                f"synthetic-reactive:{ref.seed}:{hashlib.sha256(repr(config).encode()).hexdigest()[:16]}"
+            )
         elif isinstance(ref, InMemoryScene):
             identity = f"scene:{scene_fingerprint(ref.scene)}"
         else:

@@ -1,7 +1,8 @@
 """Data sources: each turns its input into :class:`~cordriver.scene.Scene` objects.
 
 An input is a ScenarioNet file, folder or glob, ``synthetic:N`` (``N`` generated scenes,
-seeds 0..N-1) or ``synthetic:N:SEED``, or an in-memory scene. :func:`read_inputs` is the one
+seeds 0..N-1) or ``synthetic:N:SEED`` (``synthetic-reactive:N[:SEED]``: scenes where the ego
+reacts to an event, :mod:`cordriver.sources.synthetic_reactive`), or an in-memory scene. :func:`read_inputs` is the one
 front end of the commands: one :class:`ReadResult` per scene, the scene or why it could not
 be read (:mod:`cordriver.sources.inputs` describes the bad-input policy); :func:`open_scenes`
 yields the scenes and raises at the first unreadable input.
@@ -20,6 +21,7 @@ from cordriver.errors import InputError
 from cordriver.scene import Scene
 from cordriver.sources.inputs import (
     InMemoryScene,
+    ReactiveSeed,
     ReadResult,
     ScenarioNetFile,
     SceneRef,
@@ -35,6 +37,7 @@ from cordriver.sources.inputs import (
 SOURCES: dict[str, str] = {
     "scenarionet": "cordriver.sources.scenarionet:iter_scenes",
     "synthetic": "cordriver.sources.synthetic:generate_scenes",
+    "synthetic-reactive": "cordriver.sources.synthetic_reactive:generate_reactive_scenes",
     "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
 }
 
@@ -60,6 +63,7 @@ def open_scenes(inputs: str | os.PathLike | Iterable[str | os.PathLike]) -> Iter
 __all__ = [
     "SOURCES",
     "InMemoryScene",
+    "ReactiveSeed",
     "ReadResult",
     "ScenarioNetFile",
     "SceneRef",

@@ -1,7 +1,7 @@
 """The inputs of every command that reads scenes, and one policy for inputs that cannot be read.
 
 An input is a ScenarioNet scenario file, a folder of them (searched for ``*.pkl``), a glob,
-``synthetic:N[:SEED]``, an in-memory :class:`~cordriver.scene.Scene`, or a :class:`SceneRef`.
+``synthetic:N[:SEED]``, ``synthetic-reactive:N[:SEED]`` (the reactive family), an in-memory :class:`~cordriver.scene.Scene`, or a :class:`SceneRef`.
 :func:`expand_inputs` turns inputs into one :class:`SceneRef` per scene without reading any
 file; a ref is small, picklable and loads its scene wherever it is sent (a worker process,
 a cluster node). :func:`read_inputs` loads refs one at a time and yields a
@@ -35,10 +35,12 @@ from cordriver.scene import Scene
 
 if TYPE_CHECKING:
     from cordriver.sources.synthetic import SyntheticConfig
+    from cordriver.sources.synthetic_reactive import ReactiveConfig
 
 logger = logging.getLogger(__name__)
 
 SYNTHETIC_PREFIX = "synthetic"
+REACTIVE_PREFIX = "synthetic-reactive"
 
 
 @runtime_checkable
@@ -93,6 +95,25 @@ class SyntheticSeed:
 
 
 @dataclass(frozen=True)
+class ReactiveSeed:
+    """One generated reactive scene; ``key`` is ``scene:synthetic-reactive-{kind}-NNNNN``."""
+
+    seed: int
+    config: ReactiveConfig | None = None  # None: REACTIVE_DEFAULT
+
+    @property
+    def key(self) -> str:
+        from cordriver.sources.synthetic_reactive import REACTIVE_DEFAULT, reactive_scene_id
+
+        return f"scene:{reactive_scene_id(self.seed, self.config or REACTIVE_DEFAULT)}"
+
+    def load(self) -> Scene:
+        from cordriver.sources.synthetic_reactive import REACTIVE_DEFAULT, generate_reactive_scene
+
+        return generate_reactive_scene(self.seed, self.config or REACTIVE_DEFAULT)
+
+
+@dataclass(frozen=True)
 class InMemoryScene:
     """A scene already in memory (from any reader); ``key`` is ``scene:<scene_id>``."""
 
@@ -140,27 +161,29 @@ class ReadResult:
         return self.scene is not None
 
 
-def parse_synthetic(spec: str) -> tuple[int, int]:
+def parse_synthetic(spec: str, prefix: str = SYNTHETIC_PREFIX) -> tuple[int, int]:
     """``synthetic:N[:SEED]`` -> ``(N, SEED)`` (``synthetic`` alone is 4 scenes from seed 0).
+
+    ``prefix`` is the family: ``synthetic`` or ``synthetic-reactive``.
 
     Raises:
         InputError: not of that form, or ``N < 1``.
     """
     parts = spec.split(":")
     try:
-        if parts[0] != SYNTHETIC_PREFIX or len(parts) > 3:
+        if parts[0] != prefix or len(parts) > 3:
             raise ValueError
         num = int(parts[1]) if len(parts) > 1 and parts[1] else 4
         seed = int(parts[2]) if len(parts) > 2 else 0
     except ValueError:
-        raise InputError(f"bad synthetic input {spec!r}: expected synthetic:N or synthetic:N:SEED") from None
+        raise InputError(f"bad synthetic input {spec!r}: expected {prefix}:N or {prefix}:N:SEED") from None
     if num < 1 or seed < 0:
         raise InputError(f"bad synthetic input {spec!r}: N must be >= 1 and SEED >= 0")
     return num, seed
 
 
-def _is_synthetic(text: str) -> bool:
-    return text == SYNTHETIC_PREFIX or text.startswith(SYNTHETIC_PREFIX + ":")
+def _is_synthetic(text: str, prefix: str = SYNTHETIC_PREFIX) -> bool:
+    return text == prefix or text.startswith(prefix + ":")
 
 
 def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> list[SceneRef]:
@@ -168,7 +191,8 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
 
     Files stay as given (a missing one too: reading it reports "file not found"), folders are
     searched recursively for scenario ``*.pkl`` (ScenarioNet index files excluded), globs are
-    expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds. An fsspec URL (``s3://bucket/scenes/``,
+    expanded; ``synthetic:N[:SEED]`` gives ``N`` seeds (``synthetic-reactive:N[:SEED]`` of the
+    reactive family). An fsspec URL (``s3://bucket/scenes/``,
     ``gs://...``, ``file:///data/x.pkl``, ``memory://...``; the file system's package installed
     and configured as usual) is a file, a folder or a glob too, listed through fsspec (the
     only remote call here) and read through it in the worker. A folder without scenarios or a
@@ -199,6 +223,10 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
         if _is_synthetic(text) and not Path(text).exists():
             num, seed = parse_synthetic(text)
             refs.extend(SyntheticSeed(seed + i) for i in range(num))
+            continue
+        if _is_synthetic(text, REACTIVE_PREFIX) and not Path(text).exists():
+            num, seed = parse_synthetic(text, REACTIVE_PREFIX)
+            refs.extend(ReactiveSeed(seed + i) for i in range(num))
             continue
         path = Path(text)
         if path.is_file():
@@ -258,6 +286,7 @@ def load_ref(ref: SceneRef, *, strict: bool = False) -> ReadResult:
 
 __all__ = [
     "InMemoryScene",
+    "ReactiveSeed",
     "ReadResult",
     "ScenarioNetFile",
     "SceneRef",

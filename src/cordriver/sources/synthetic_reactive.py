@@ -238,7 +238,11 @@ def _attempt(seed: int, attempt: int, kind: str, config: ReactiveConfig):
                 )
             else:
                 size, category = (float(rng.uniform(4.2, 4.9)), float(rng.uniform(1.75, 1.95))), "vehicle.car"
-            sb = float(min(start + front_m + v_est * (onset + perceive) + 5.5, length - 30.0))
+            sb = start + front_m + v_est * (onset + perceive) + 5.5
+            for _, stop, exit_, _ in ego.crosswalk_sigma:  # never on a crosswalk (pedestrians use it)
+                if sb - 6.0 < exit_ and stop < sb + size[0] + 6.0:
+                    sb = exit_ + 6.0
+            sb = float(min(sb, length - 30.0))
             spec = EventSpec(
                 kind,
                 onset,
