@@ -26,12 +26,14 @@ def reference_extrapolation(history, valid, num_future: int, step_s: float = 2e-
         return np.full((num_future, 3), np.nan)
     x1, y1, yaw1 = (float(v) for v in history[-1])
     v1 = math.hypot(x1, y1) / DT  # from the keyframe -1 to the origin (t0)
-    accel = 0.0
+    r1 = math.remainder(-yaw1, 2 * math.pi) / DT
+    accel, yaw_rate = 0.0, r1
     if len(history) >= 2 and valid[-2]:
-        x2, y2, _ = (float(v) for v in history[-2])
+        x2, y2, yaw2 = (float(v) for v in history[-2])
         accel = (v1 - math.hypot(x1 - x2, y1 - y2) / DT) / DT
+        r2 = math.remainder(yaw1 - yaw2, 2 * math.pi) / DT
+        yaw_rate = r1 + (r1 - r2) / 2  # the mean rates are those at -0.25 s and -0.75 s
     speed0 = v1 + accel * DT / 2
-    yaw_rate = math.remainder(-yaw1, 2 * math.pi) / DT
     out = []
     x = y = t = 0.0
     steps = round(DT / step_s)

@@ -6,13 +6,16 @@ constant for the 3 s horizon, and the logged future is compared with it. A sampl
 when the logged ego is more than ``threshold_m`` (1 m) away from the extrapolation at some
 future keyframe. On scenes where a model can do well from ego status alone, few samples depart.
 
-Estimation (keyframes ``-2, -1, 0`` at ``interval_s`` = 0.5 s; poses in the sample's ego frame):
-``v_1 = |p_0 - p_-1| / dt`` is the mean speed over the last interval (the speed at ``-dt/2``),
-``v_2 = |p_-1 - p_-2| / dt`` the one before, ``a = (v_1 - v_2) / dt``, ``v(0) = v_1 + a dt / 2``,
-yaw rate ``w = wrap(yaw_0 - yaw_-1) / dt``. With one past keyframe ``a = 0``; with none the
-sample is not rated (NaN). The extrapolation drives ``v(t) = max(v(0) + a t, 0)`` (it brakes to
-a stop, never reverses) along the heading ``w t``, integrated with ``substeps`` midpoint steps
-per interval.
+Estimation (:func:`past_ego_state`; keyframes ``-2, -1, 0`` at ``interval_s`` = 0.5 s, poses in
+the sample's ego frame): ``v_1 = |p_0 - p_-1| / dt`` is the mean speed over the last interval
+(exact at ``-dt/2`` for a constant acceleration), ``v_2 = |p_-1 - p_-2| / dt`` the one before,
+``a = (v_1 - v_2) / dt`` and ``v(0) = v_1 + a dt / 2``; the yaw rate at t0 comes the same way
+from the two mean heading rates ``r_1 = wrap(yaw_0 - yaw_-1) / dt`` and ``r_2``:
+``w = r_1 + (r_1 - r_2) / 2``. With one past keyframe ``a = 0`` and ``w = r_1``; with none the
+sample is not rated (NaN). These are the formulas of the causal ``scene.ego_status`` of
+issue 27 (item 1), computed here from the sample's own past poses. The extrapolation then
+holds ``a`` and ``w``: ``v(t) = max(v(0) + a t, 0)`` (it brakes to a stop, never reverses) along
+the heading ``w t``, integrated with ``substeps`` midpoint steps per interval.
 
 Example:
     >>> err = extrapolation_error_m(samples)  # (B, 6) metres   # doctest: +SKIP
@@ -30,6 +33,35 @@ from cordriver.geometry import wrap_angle
 from cordriver.scene import KEYFRAME_INTERVAL_S, Sample
 
 DEPARTURE_THRESHOLD_M = 1.0  # issue 27, item 6: "departs ... by more than 1 m"
+
+
+def past_ego_state(history: np.ndarray, history_valid: np.ndarray, interval_s: float = KEYFRAME_INTERVAL_S):
+    """Speed (m/s), acceleration (m/s^2) and yaw rate (rad/s) at t0 from the past keyframes only.
+
+    Args:
+        history: ``(B, H, 3)`` ``[x, y, yaw]`` at keyframes ``-H..-1`` in each sample's ego frame at t0.
+        history_valid: ``(B, H)`` bool.
+        interval_s: time between keyframes, seconds.
+
+    Returns:
+        Three ``(B,)`` arrays; NaN where the keyframe ``-1`` is invalid.
+    """
+    hist = np.asarray(history, np.float64)
+    ok = np.asarray(history_valid, bool)
+    b, h = ok.shape
+    dt = float(interval_s)
+    nan = np.full(b, np.nan)
+    p1 = hist[:, -1] if h >= 1 else np.full((b, 3), np.nan)
+    p2 = hist[:, -2] if h >= 2 else np.full((b, 3), np.nan)
+    ok1 = ok[:, -1] if h >= 1 else np.zeros(b, bool)
+    ok2 = ok1 & (ok[:, -2] if h >= 2 else np.zeros(b, bool))
+    v1 = np.where(ok1, np.hypot(p1[:, 0], p1[:, 1]) / dt, nan)
+    v2 = np.where(ok2, np.hypot(p1[:, 0] - p2[:, 0], p1[:, 1] - p2[:, 1]) / dt, nan)
+    r1 = np.where(ok1, wrap_angle(-p1[:, 2]) / dt, nan)
+    r2 = np.where(ok2, wrap_angle(p1[:, 2] - p2[:, 2]) / dt, nan)
+    accel = np.where(ok2, (v1 - v2) / dt, np.where(ok1, 0.0, nan))
+    yaw_rate = np.where(ok2, r1 + 0.5 * (r1 - r2), r1)
+    return v1 + accel * dt / 2, accel, yaw_rate
 
 
 def constant_acceleration_extrapolation(
@@ -53,21 +85,8 @@ def constant_acceleration_extrapolation(
         ``(B, num_future, 3)`` poses at ``interval_s, 2 interval_s, ...``; NaN rows for samples
         without a valid keyframe at ``-1``.
     """
-    hist = np.asarray(history, np.float64)
-    ok = np.asarray(history_valid, bool)
-    b, h = ok.shape
+    speed0, accel, yaw_rate = past_ego_state(history, history_valid, interval_s)
     dt = float(interval_s)
-    nan = np.full(b, np.nan)
-    p1 = hist[:, -1] if h >= 1 else np.full((b, 3), np.nan)
-    p2 = hist[:, -2] if h >= 2 else np.full((b, 3), np.nan)
-    ok1 = ok[:, -1] if h >= 1 else np.zeros(b, bool)
-    ok2 = ok1 & (ok[:, -2] if h >= 2 else np.zeros(b, bool))
-    v1 = np.where(ok1, np.hypot(p1[:, 0], p1[:, 1]) / dt, nan)
-    v2 = np.where(ok2, np.hypot(p1[:, 0] - p2[:, 0], p1[:, 1] - p2[:, 1]) / dt, nan)
-    accel = np.where(ok2, (v1 - v2) / dt, 0.0)
-    speed0 = v1 + accel * dt / 2
-    yaw_rate = np.where(ok1, wrap_angle(-p1[:, 2]) / dt, nan)
-
     n = num_future * substeps
     h_step = dt / substeps
     t_mid = (np.arange(n) + 0.5) * h_step  # midpoints of the integration steps
@@ -152,4 +171,5 @@ __all__ = [
     "constant_acceleration_extrapolation",
     "departure_shares",
     "extrapolation_error_m",
+    "past_ego_state",
 ]
