@@ -872,6 +872,10 @@ def simulate(layout: Layout, rng: np.random.Generator, p: TrafficParams) -> Traf
                 a_e = min(a_e, idm_acceleration_scalar(ego_v, e_v0, g, ego_v, EGO_IDM))
         a_e = min(max(a_e, a_lo), a_hi)
         if p.ego_jerk_mps3 is not None:
+            # braking fades out before standstill, so stopping needs no jump in a: ramping |a| down
+            # at J per second loses about a^2 / (2 J) + |a| dt of speed, which must not exceed v
+            jerk = p.ego_jerk_mps3
+            a_e = max(a_e, -jerk * (np.sqrt(dt * dt + 2.0 * ego_v / jerk) - dt))
             a_e = min(max(a_e, a_prev - p.ego_jerk_mps3 * dt), a_prev + p.ego_jerk_mps3 * dt)
 
         # Pedestrians reaching their waiting point decide whether to cross now.
