@@ -190,7 +190,7 @@ def test_ego_dynamics_are_bounded(reactive):
 
 
 def test_reactions_begin_after_t0_for_many_samples(reactive):
-    """Measured on seeds 0..23: 0.369 of the samples have t0 < onset <= t0 + 3 s (asserted >= 0.30)."""
+    """Measured on seeds 0..23: 0.375 of the samples have t0 < onset <= t0 + 3 s (asserted >= 0.30)."""
     hits = []
     for scene, event in reactive:
         for s in iter_samples(scene, full_future_only=True):
@@ -205,12 +205,12 @@ def test_large_share_of_samples_departs_from_constant_acceleration(reactive):
         kind_of[scene.scene_id] = event.kind
         samples.extend(iter_samples(scene, full_future_only=True))
     shares = departure_shares(samples, lambda s: kind_of[s.scene_id])
-    assert shares["all"].share >= 0.55, shares["all"]  # measured 0.685
+    assert shares["all"].share >= 0.55, shares["all"]  # measured 0.682
     for kind in EVENT_KINDS:
         assert shares[kind].share >= 0.40, shares[kind]  # measured 0.536 (junction_turn) .. 0.810
     default = [sm for seed in range(8) for sm in iter_samples(generate_scene(seed), full_future_only=True)]
     base = departure_shares(default)["all"].share
-    assert shares["all"].share >= base + 0.25, (shares["all"].share, base)  # measured base 0.29
+    assert shares["all"].share >= base + 0.25, (shares["all"].share, base)  # measured base 0.151
 
 
 def test_input_spec():
@@ -234,6 +234,13 @@ def test_input_spec():
     ):
         with pytest.raises(InputError):
             expand_inputs(bad)
+    from cordriver.model.data import resolve_inputs
+
+    ids = [
+        i.identity
+        for i in resolve_inputs(["synthetic-reactive:2:3", "synthetic-reactive:1:3", "synthetic:1:3"])
+    ]
+    assert len(ids) == 3 and ids[0].startswith("synthetic-reactive:3:") and ids[2].startswith("synthetic:3:")
     scenes = generate_reactive_scenes(2, seed=7)
     assert [s.scene_id for s in scenes] == [reactive_scene_id(7), reactive_scene_id(8)]
 
