@@ -58,8 +58,13 @@ def test_stored_configs_without_a_decoder_load_as_official():
     stored = PLANNER_TINY.to_dict()
     assert stored["corridor"]["decoder"] == "anchored"
     assert PlannerConfig(**stored).corridor.decoder == "anchored"  # round trip keeps it
-    del stored["corridor"]["decoder"]
-    assert PlannerConfig(**stored).corridor.decoder == "official"  # written before the field existed
+    for name in ("decoder", "max_yaw_step_rad", "min_length_m", "min_width_m"):
+        del stored["corridor"][name]  # a config written by version 0.1
+    assert PlannerConfig(**stored).corridor.decoder == "official"
+    assert PlannerConfig.from_dict(stored).corridor.decoder == "official"
+    # an override naming a few corridor fields keeps the preset's decoder
+    partial = PlannerConfig.from_dict({"preset": "tiny", "corridor": {"hidden_dim": 8}})
+    assert partial.corridor.decoder == "anchored" and partial.corridor.hidden_dim == 8
 
 
 def test_decoder_config_errors():

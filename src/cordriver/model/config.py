@@ -285,6 +285,28 @@ class CorridorHeadConfig:
             )
 
 
+# the fields of CorridorHeadConfig in version 0.1, before the decoder existed
+_CORRIDOR_FIELDS_V01 = frozenset(
+    (
+        "num_commands",
+        "num_steps",
+        "hidden_dim",
+        "half_range_x_m",
+        "half_range_y_m",
+        "max_length_m",
+        "max_width_m",
+    )
+)
+
+
+def _with_stored_decoder(corridor: dict) -> dict:
+    """A complete corridor config stored by version 0.1 (every field of then, no ``decoder``) was
+    trained with the official decoder: say so. Partial mappings (overrides) are left as they are."""
+    if "decoder" not in corridor and _CORRIDOR_FIELDS_V01 <= set(corridor):
+        return {**corridor, "decoder": "official"}
+    return corridor
+
+
 CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored")
 """Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored``: ours)."""
 
@@ -408,9 +430,7 @@ class PlannerConfig:
         if self.polyline_points == 1:
             raise InputError("PlannerConfig.polyline_points must be 0 (all) or >= 2, got 1")
         if isinstance(self.corridor, dict):
-            # a stored config without "decoder" predates the anchored decoder: its weights are official
-            stored = {"decoder": "official", **self.corridor}
-            object.__setattr__(self, "corridor", CorridorHeadConfig(**stored))
+            object.__setattr__(self, "corridor", CorridorHeadConfig(**_with_stored_decoder(self.corridor)))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -423,6 +443,9 @@ class PlannerConfig:
         :func:`cordriver.config_dict.merge_config`): ``{"preset": "gpu", "corridor":
         {"max_width_m": 20.0}}`` keeps the preset's ``corridor.hidden_dim = 512``.
         """
+        data = dict(data)
+        if isinstance(data.get("corridor"), dict):
+            data["corridor"] = _with_stored_decoder(data["corridor"])
         return config_from_dict(PlannerConfig, data, PLANNER_PRESETS)
 
 
