@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
+
 from cordriver.cli.main import main
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -39,6 +41,15 @@ def test_demo_runs(tmp_path, capsys):
     for figure in ("scene.png", "corridor.png", "method_corridors.png", "method_metrics.png"):
         assert (tmp_path / "demo" / figure).stat().st_size > 10_000
     assert "[5/5]" in out and "solved" in out
+    # No optimized trajectory drives backwards: no keyframe step reverses the previous one's direction.
+    from cordriver.metrics.predictions import load_predictions
+
+    for sid, p in load_predictions(tmp_path / "demo" / "predictions.json").items():
+        xy = np.vstack([np.zeros((1, 2)), np.asarray(p["trajectory"])])
+        seg = np.diff(xy, axis=0)
+        moving = np.linalg.norm(seg, axis=1) > 0.05
+        for a, b in zip(seg[:-1][moving[:-1] & moving[1:]], seg[1:][moving[:-1] & moving[1:]], strict=True):
+            assert a @ b > -0.5 * np.linalg.norm(a) * np.linalg.norm(b), sid
     # The predictions it writes are read back by the eval command.
     assert (
         main(

@@ -53,7 +53,8 @@ def run(args) -> int:
     from cordriver.metrics import OpenLoopBatch, evaluate, get_protocol, summarize
     from cordriver.metrics.baselines import baseline_prediction
     from cordriver.metrics.predictions import save_predictions
-    from cordriver.planning import OFFICIAL, CorridorQP
+    from cordriver.planning import OFFICIAL, CorridorQP, Status
+    from cordriver.planning.policy import qp_after_planner, qp_start
     from cordriver.scene import iter_samples
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.viz_corridor import corridor_figure
@@ -102,11 +103,13 @@ def run(args) -> int:
     t = time.perf_counter()
     reference = np.stack([baseline_prediction(s, "constant-velocity")[0] for s in samples])
     layer = CorridorQP(OFFICIAL)
-    x0 = torch.tensor([[0.0, 0.0, 0.0, s.speed_mps] for s in samples], dtype=torch.float64)
+    x0, u_prev = qp_start([s.speed_mps for s in samples], [s.accel_mps2 for s in samples], OFFICIAL.vehicle)
     with torch.no_grad():
-        solved = layer(x0, torch.as_tensor(reference), torch.as_tensor(corridor))
-    optimized = solved.trajectory.numpy()
-    qp_counts = ", ".join(f"{k} {v}" for k, v in solved.info.counts().items() if v)
+        pol = qp_after_planner(layer, torch.as_tensor(reference), torch.as_tensor(corridor), x0, u_prev)
+    optimized = pol.trajectory.numpy()
+    statuses = {st.name.lower(): int((pol.status == st).sum()) for st in Status}
+    qp_counts = ", ".join(f"{k} {v}" for k, v in statuses.items() if v)
+    qp_counts += "; kept " + ", ".join(f"{k} {v}" for k, v in pol.counts().items() if v)
     print(f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}")
     steps.update(1)
 
@@ -209,7 +212,12 @@ def _method(args, out: Path) -> None:
         print(f"  protocol {protocol}:")
         print("  " + table_markdown(result, protocol).replace("\n", "\n  "))
     for r in rows[1:]:
-        print(f"  {r.label}: QP " + ", ".join(f"{k} {v}" for k, v in r.qp_status.items() if v))
+        print(
+            f"  {r.label}: QP "
+            + ", ".join(f"{k} {v}" for k, v in r.qp_status.items() if v)
+            + f"; kept (fallback {r.fallback}) "
+            + ", ".join(f"{k} {v}" for k, v in r.qp_source.items() if v)
+        )
     fig = viz_experiments.corridor_samples(
         result, ex.test_samples, ex.test_scenes, "cordriver+", out / "method_corridors.png"
     )
