@@ -49,6 +49,8 @@ def _scenes(source: str) -> list[Scene]:
     if source not in _CACHE:
         if source == "synthetic":
             scenes = generate_scenes(3, seed=4242)
+        elif source == "synthetic-reactive":
+            scenes = [r.scene for r in read_inputs("synthetic-reactive:4:300") if r.ok]
         else:
             folder = require_data_dir(source)
             with warnings.catch_warnings():
@@ -110,7 +112,7 @@ def check_causal(scene: Scene, keyframe: int, seed: int) -> None:
             assert np.array_equal(x, y), f"baseline {name} reads the future"
 
 
-@pytest.mark.parametrize("source", ["synthetic", *REAL_SOURCES])
+@pytest.mark.parametrize("source", ["synthetic", "synthetic-reactive", *REAL_SOURCES])
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_inputs_do_not_see_the_future(source, data):
@@ -121,7 +123,7 @@ def test_inputs_do_not_see_the_future(source, data):
     check_causal(scene, keyframe, data.draw(st.integers(0, 2**32 - 1), label="seed"))
 
 
-@pytest.mark.parametrize("source", ["synthetic", *REAL_SOURCES])
+@pytest.mark.parametrize("source", ["synthetic", "synthetic-reactive", *REAL_SOURCES])
 def test_first_keyframes_do_not_see_the_future(source):
     """The fallbacks of ego_status at the start of a log (no past, one past keyframe)."""
     scene = _scenes(source)[0]
@@ -167,3 +169,18 @@ def test_ego_status_is_exact_under_constant_acceleration(v0, accel, yaw0, yaw_ra
     assert v == pytest.approx(v0, abs=1e-9)
     assert a == pytest.approx(accel, abs=1e-9)
     assert w == pytest.approx(yaw_rate, abs=1e-9)
+
+
+def test_predictability_uses_the_ego_status_rule():
+    """The departure measure's causal past state (metrics.predictability) is the library's ego status."""
+    from cordriver.metrics.predictability import past_ego_state
+    from cordriver.sources.synthetic import SYNTHETIC_QUICK, generate_scene
+
+    scene = generate_scene(5, SYNTHETIC_QUICK)
+    samples = [make_sample(scene, k) for k in range(1, scene.num_keyframes)]
+    speed, accel, yaw_rate = past_ego_state(
+        np.stack([s.ego_history for s in samples]), np.stack([s.ego_history_valid for s in samples])
+    )
+    for i, s in enumerate(samples):
+        ours = [s.speed_mps, s.accel_mps2, s.yaw_rate_radps]
+        np.testing.assert_allclose([speed[i], accel[i], yaw_rate[i]], ours, atol=1e-9, err_msg=s.sample_id)
