@@ -237,7 +237,7 @@ def test_export_matches_solution():
     w = np.array([1, 1, 1, 1, 1, 5.0])
     X = out.states.detach().numpy()[:, 1::2, :2]
     cost = (w[None, :, None] * (X - inst.reference.numpy()) ** 2).sum((1, 2))
-    cost += (0.1 * U**2).sum(-1)
+    cost += (np.tile(OFFICIAL.r_init, OFFICIAL.num_steps) * U**2).sum(-1)
     cost += (out.states.detach().numpy()[:, -1, 2:] ** 2).sum(-1)
     np.testing.assert_allclose(cost, out.info.objective.numpy(), rtol=1e-9, atol=1e-9)
 
