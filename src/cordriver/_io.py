@@ -47,12 +47,28 @@ def open_binary(path: str | os.PathLike):
     return open(path, "rb")
 
 
-def read_pickle(path: str | Path) -> object:
+class _StandInUnpickler(pickle.Unpickler):
+    """An unpickler that resolves some ``(module, name)`` pairs to given stand-in classes."""
+
+    def __init__(self, fh, stand_ins: dict[tuple[str, str], object]) -> None:
+        super().__init__(fh)
+        self._stand_ins = stand_ins
+
+    def find_class(self, module: str, name: str):
+        if (module, name) in self._stand_ins:
+            return self._stand_ins[(module, name)]
+        return super().find_class(module, name)
+
+
+def read_pickle(path: str | Path, stand_ins: dict[tuple[str, str], object] | None = None) -> object:
     """Unpickle ``path`` (a local path or an fsspec URL); a missing, truncated or foreign file
-    raises :class:`SourceReadError`."""
+    raises :class:`SourceReadError`. ``stand_ins`` maps ``(module, class name)`` references of
+    the file (classes of the script that wrote it) to classes that stand in for them."""
     path = path if is_url(path) else Path(path)
     try:
         with open_binary(path) as fh:
+            if stand_ins:
+                return _StandInUnpickler(fh, stand_ins).load()
             return pickle.load(fh)
     except FileNotFoundError:
         raise SourceReadError(path, "file not found") from None

@@ -62,3 +62,26 @@ NUSCENES_EGO = VehicleParams()
 
 CORDRIVER_OFFICIAL_QP = VehicleParams(wheelbase_m=2.0)
 """The official CorDriver QP settings (wheelbase 2.0 m), otherwise the nuScenes ego."""
+
+WAYMO_EGO = VehicleParams(
+    length_m=5.286,  # WOMD's box of the SDC in every Scenario proto / conversion (README of waymo-json)
+    width_m=2.332,  # WOMD's box of the SDC (incl. mirrors and sensors)
+    center_offset_m=0.0,  # WOMD positions are box centres: the reference point is the box centre
+    wheelbase_m=3.089,  # Chrysler Pacifica, Waymo's car in WOMD (nuplan-devkit get_pacifica_parameters)
+)
+"""Waymo Open Motion ego (a Chrysler Pacifica with sensors), reference point at the box centre."""
+
+NUPLAN_EGO = VehicleParams(
+    length_m=5.176,  # front_length 4.049 + rear_length 1.127 (nuplan-devkit get_pacifica_parameters)
+    width_m=2.297,  # 2 x 1.1485 (nuplan-devkit get_pacifica_parameters)
+    center_offset_m=1.461,  # box centre ahead of the rear axle: 5.176 / 2 - 1.127 (nuplan-devkit)
+    wheelbase_m=3.089,  # nuplan-devkit get_pacifica_parameters
+)
+"""nuPlan ego (Chrysler Pacifica) with the reference point at the rear axle, as nuPlan's ego pose."""
+
+VEHICLE_PRESETS: dict[str, VehicleParams] = {
+    "nuscenes": NUSCENES_EGO,
+    "waymo": WAYMO_EGO,
+    "nuplan": NUPLAN_EGO,
+}
+"""Ego presets by dataset name (``Scene.source``); readers pick theirs from here."""

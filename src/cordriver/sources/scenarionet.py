@@ -3,10 +3,19 @@
 Read with plain ``pickle`` + numpy; MetaDrive is not imported. Known quirks of the
 conversions are fixed with a :class:`~cordriver.errors.DataQualityWarning` and a note in
 ``Scene.warnings``; a file that cannot be read raises :class:`~cordriver.errors.SourceReadError`.
+
+Older MetaDrive layouts are first turned into the current one by :func:`normalize_layout`
+(docs/sources.md lists them): MetaDrive's April-2023 files (sizes shaped ``(T, 1)``, integer
+traffic-light codes, ``CROSS_WALK`` polylines, no ``sdc_track_index``), the ``size`` array
+layout, the layout without a ``metadata`` block, the "old format" flat layout and the 2021
+layout (``map``, a ``(T, 10)`` state array, enum members of the writing script, read through
+stand-ins). A scene read from an old layout equals the scene of the same data in the current
+layout, but for a note naming the layout.
 """
 
 from __future__ import annotations
 
+import enum
 import glob
 import logging
 import os
@@ -21,7 +30,7 @@ from cordriver._io import is_url, read_pickle
 from cordriver.errors import DataQualityWarning, SourceReadError
 from cordriver.geometry import wrap_angle
 from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Polylines, Scene
-from cordriver.vehicle import NUSCENES_EGO, VehicleParams
+from cordriver.vehicle import NUSCENES_EGO, VEHICLE_PRESETS, WAYMO_EGO, VehicleParams
 
 logger = logging.getLogger(__name__)
 
@@ -39,7 +48,7 @@ TRACK_TYPES: dict[str, AgentCategory] = {
 }
 
 # Files in ScenarioNet dataset folders that are indexes, not scenarios.
-_INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
+INDEX_FILES = {"dataset_summary.pkl", "dataset_mapping.pkl"}
 
 
 def map_layer_of(feature_id: str, feature_type: str) -> str | None:
@@ -57,7 +66,7 @@ def map_layer_of(feature_id: str, feature_type: str) -> str | None:
         return "lane_divider"
     if t.startswith("LANE"):
         return "lane_centerline"
-    if t == "CROSSWALK":
+    if t in ("CROSSWALK", "CROSS_WALK"):  # CROSS_WALK: MetaDrive's layouts before mid-2023
         return "crosswalk"
     return None
 
@@ -74,7 +83,7 @@ def expand_paths(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            found = sorted(f for f in p.rglob("*.pkl") if f.name not in _INDEX_FILES)
+            found = sorted(f for f in p.rglob("*.pkl") if f.name not in INDEX_FILES)
             if not found:
                 raise SourceReadError(p, "directory contains no scenario .pkl files")
             out.extend(found)
@@ -82,7 +91,7 @@ def expand_paths(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
             out.append(p)
         else:
             matches = sorted(Path(m) for m in glob.glob(str(raw), recursive=True))
-            matches = [m for m in matches if m.is_file() and m.name not in _INDEX_FILES]
+            matches = [m for m in matches if m.is_file() and m.name not in INDEX_FILES]
             if not matches:
                 raise SourceReadError(raw, "no such file, directory or glob match")
             out.extend(matches)
@@ -108,10 +117,160 @@ def expand_url(url: str) -> list[str]:
             found = [p for p in fs.glob(path) if fs.isfile(p)]
     except (OSError, ValueError, ImportError) as exc:
         raise SourceReadError(url, f"cannot be listed ({type(exc).__name__}: {exc})") from None
-    found = sorted(p for p in found if p.rsplit("/", 1)[-1] not in _INDEX_FILES)
+    found = sorted(p for p in found if p.rsplit("/", 1)[-1] not in INDEX_FILES)
     if not found:
         raise SourceReadError(url, "no such file, directory or glob match")
     return [fs.unstrip_protocol(p) for p in found]
+
+
+# Stand-ins for the enum classes that MetaDrive's 2021 Waymo files reference as ``__main__.X``
+# (pickled by value); values after metadrive/utils/waymo_map_utils.py at 65a3707 (2021-10-21).
+_Y2021_STANDINS = {
+    ("__main__", "AgentType"): enum.IntEnum("AgentType", "UNSET VEHICLE PEDESTRIAN CYCLIST OTHER", start=0),
+    ("__main__", "RoadEdgeType"): enum.IntEnum("RoadEdgeType", "UNKNOWN BOUNDARY MEDIAN", start=0),
+    ("__main__", "RoadLineType"): enum.IntEnum(
+        "RoadLineType",
+        "UNKNOWN BROKEN_SINGLE_WHITE SOLID_SINGLE_WHITE SOLID_DOUBLE_WHITE BROKEN_SINGLE_YELLOW "
+        "BROKEN_DOUBLE_YELLOW SOLID_SINGLE_YELLOW SOLID_DOUBLE_YELLOW PASSING_DOUBLE_YELLOW",
+        start=0,
+    ),
+}
+
+# The box WOMD gives Waymo's car (length, width), metres; it identifies Waymo files without a dataset.
+WAYMO_SDC_BOX_M = (WAYMO_EGO.length_m, WAYMO_EGO.width_m)
+
+
+def _layout_of(data: dict) -> str:
+    """``current``, ``y2021``, ``oldflat``, ``nometa`` or ``sizeT3`` (docs/sources.md)."""
+    if "map" in data and "map_features" not in data and "sdc_index" in data:
+        return "y2021"
+    if data.get("version") == "old format":
+        return "oldflat"
+    if "metadata" not in data and "sdc_track_index" in data:
+        return "nometa"
+    tracks = data.get("tracks")
+    if isinstance(tracks, dict) and tracks:
+        state = (
+            next(iter(tracks.values())).get("state")
+            if isinstance(next(iter(tracks.values())), dict)
+            else None
+        )
+        if isinstance(state, dict) and "size" in state and "length" not in state:
+            return "sizeT3"
+    return "current"
+
+
+def _size_state(state: dict) -> dict:
+    """A state with ``size`` ``(T, 3)`` = [length, width, height] as the current three keys."""
+    if "size" not in state or "length" in state:
+        return state
+    size = np.asarray(state["size"], np.float64)
+    out = {k: v for k, v in state.items() if k != "size"}
+    if size.ndim == 2 and size.shape[1] >= 2:
+        out["length"], out["width"] = size[:, 0], size[:, 1]
+        if size.shape[1] >= 3:
+            out["height"] = size[:, 2]
+    return out
+
+
+def _y2021_state(state) -> dict:
+    """The 2021 ``(T, 10)`` state array (x, y, z, length, width, height, heading, vx, vy, valid) as a dict."""
+    arr = np.asarray(state, np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 10:
+        raise ValueError(f"state array has shape {arr.shape}, expected (T, 10)")
+    return {
+        "position": arr[:, 0:3],
+        "length": arr[:, 3],
+        "width": arr[:, 4],
+        "height": arr[:, 5],
+        "heading": arr[:, 6],
+        "velocity": arr[:, 7:9],
+        "valid": arr[:, 9] > 0.5,
+    }
+
+
+def _type_name(value) -> str | None:
+    """A map feature's type as the current layout's string; None for a non-type (a self-reference)."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, enum.Enum):  # the 2021 layout's stand-in members
+        kind = type(value).__name__
+        if kind == "RoadLineType":
+            return "ROAD_LINE_" + value.name if value.name != "UNKNOWN" else "ROAD_LINE_UNKNOWN"
+        if kind == "RoadEdgeType":
+            return "ROAD_EDGE_" + value.name if value.name != "UNKNOWN" else "ROAD_EDGE_UNKNOWN"
+        return value.name
+    return None
+
+
+def _y2021_feature(feat: dict) -> dict:
+    """A 2021 map feature in the current layout's terms (lanes, lines, edges, crosswalks)."""
+    if feat.get("sign") == "cross_walk":
+        return {"type": "CROSSWALK", "polygon": feat.get("polygon")}
+    name = _type_name(feat.get("type"))
+    out = {k: v for k, v in feat.items() if k != "type"}
+    out["type"] = "LANE_SURFACE_STREET" if name == "center_lane" else (name or "")
+    return out
+
+
+def normalize_layout(data: dict, path) -> tuple[dict, str]:
+    """``data`` of any MetaDrive layout in the current one (shallow: arrays are shared), and the layout.
+
+    The current layout passes through unchanged. What each older layout changes is in
+    docs/sources.md; fields this reader does not use (traffic lights, lane topology,
+    summaries) are left as they are.
+
+    Raises:
+        SourceReadError: a layout whose ego or state cannot be found.
+    """
+    layout = _layout_of(data)
+    if layout == "current":
+        return data, layout
+    out = dict(data)
+    tracks_in = data.get("tracks")
+    if not isinstance(tracks_in, dict):
+        return data, layout  # read_scenario reports the missing tracks
+    keys = list(tracks_in)
+    tracks: dict[str, dict] = {}
+    for key, track in tracks_in.items():
+        if not isinstance(track, dict) or "state" not in track:
+            tracks[str(key)] = track
+            continue
+        t = dict(track)
+        if layout == "y2021":
+            try:
+                t["state"] = _y2021_state(track["state"])
+            except ValueError as exc:
+                raise SourceReadError(path, f"2021 layout: track {key!r} {exc}") from None
+            t["type"] = _type_name(track.get("type")) or ""
+        elif isinstance(track["state"], dict):
+            t["state"] = _size_state(track["state"])
+        tracks[str(key)] = t
+    out["tracks"] = tracks
+    if layout in ("y2021", "oldflat", "nometa"):
+        meta = {}
+        if layout == "y2021":
+            index = data.get("sdc_index")
+            if not isinstance(index, int) or not 0 <= index < len(keys):
+                raise SourceReadError(path, f"2021 layout: sdc_index {index!r} is not a track position")
+            meta["sdc_id"] = str(keys[index])
+            out["map_features"] = {
+                str(k): _y2021_feature(f) for k, f in (data.get("map") or {}).items() if isinstance(f, dict)
+            }
+        else:
+            meta["sdc_id"] = str(data.get("sdc_track_index"))  # these layouts store the SDC's key there
+        if data.get("ts") is not None:
+            meta["ts"] = np.asarray(data["ts"], np.float64)
+        out["metadata"] = meta
+    features = out.get("map_features")
+    if isinstance(features, dict):
+        fixed = {}
+        for k, f in features.items():
+            if isinstance(f, dict) and not isinstance(f.get("type"), str):
+                f = {**f, "type": _type_name(f.get("type")) or ""}  # oldflat's self-referencing type
+            fixed[str(k)] = f
+        out["map_features"] = fixed
+    return out, layout
 
 
 def _as_float_array(value, shape_tail: tuple[int, ...], num_steps: int, what: str, path: Path) -> np.ndarray:
@@ -198,7 +357,7 @@ def _read_map(features: dict, path: Path, notes: list[str]) -> MapLayers:
         layer = map_layer_of(fid, feat.get("type", ""))
         if layer is None:
             continue
-        is_polygon = layer == "crosswalk"
+        is_polygon = layer == "crosswalk"  # MetaDrive's CROSS_WALK polylines are outlines too
         geom = feat.get("polygon") if is_polygon and feat.get("polygon") is not None else feat.get("polyline")
         if geom is None:
             continue
@@ -234,9 +393,10 @@ def read_scenario(path: str | os.PathLike) -> Scene:
         SourceReadError: the file is missing, truncated, not a scenario dict, or lacks ``tracks``.
     """
     path = path if is_url(path) else Path(path)  # a URL is read through fsspec
-    data = read_pickle(path)
+    data = read_pickle(path, stand_ins=_Y2021_STANDINS)
     if not isinstance(data, dict):
         raise SourceReadError(path, f"expected a scenario dict, got {type(data).__name__}")
+    data, layout = normalize_layout(data, path)
     tracks = data.get("tracks")
     if not isinstance(tracks, dict) or not tracks:
         raise SourceReadError(path, "missing or empty 'tracks'")
@@ -244,6 +404,8 @@ def read_scenario(path: str | os.PathLike) -> Scene:
     if not isinstance(meta, dict):
         raise SourceReadError(path, f"'metadata' is a {type(meta).__name__}, expected a dict")
     notes: list[str] = []
+    if layout != "current":
+        notes.append(f"older MetaDrive layout {layout!r}: read as the current layout (docs/sources.md)")
 
     sdc_id = str(meta.get("sdc_id", "ego"))
     if sdc_id not in tracks:
@@ -274,11 +436,15 @@ def read_scenario(path: str | os.PathLike) -> Scene:
     if ego_len > 0 and ego_wid > ego_len:
         notes.append(f"ego length {ego_len:.2f} m and width {ego_wid:.2f} m are swapped: fixed")
         ego_len, ego_wid = ego_wid, ego_len
+    if dataset == "unknown" and np.allclose((ego_len, ego_wid), WAYMO_SDC_BOX_M, atol=0.01):
+        dataset = "waymo"
+        notes.append("no dataset name: the ego's 5.286 x 2.332 m box is Waymo's car, read as waymo")
     if dataset == "nuscenes" or ego_len <= 0 or ego_wid <= 0:
         vehicle = NUSCENES_EGO
     else:
-        # Other conversions place the ego at its box centre.
-        vehicle = replace(VehicleParams(), length_m=ego_len, width_m=ego_wid, center_offset_m=0.0)
+        # Other conversions place the ego at its box centre; the dataset's preset gives the rest.
+        preset = VEHICLE_PRESETS.get(dataset, VehicleParams())
+        vehicle = replace(preset, length_m=ego_len, width_m=ego_wid, center_offset_m=0.0)
     ego = EgoTrack(poses=ego_boxes[:, :3].copy(), velocity=ego_vel, valid=ego_valid)
 
     # Agents.
@@ -366,4 +532,12 @@ def load_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[
     return list(iter_scenes(paths))
 
 
-__all__ = ["expand_paths", "iter_scenes", "load_scenes", "map_layer_of", "read_scenario"]
+__all__ = [
+    "INDEX_FILES",
+    "expand_paths",
+    "iter_scenes",
+    "load_scenes",
+    "map_layer_of",
+    "normalize_layout",
+    "read_scenario",
+]
