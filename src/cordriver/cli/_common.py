@@ -9,23 +9,51 @@ from collections.abc import Iterable, Iterator, Sequence
 from cordriver.errors import DataQualityWarning
 from cordriver.scene import Scene
 from cordriver.sources import ReadResult, expand_inputs, load_ref
+from cordriver.sources.inputs import format_names
+
+AUTO_SOURCE = "files"  # --source default: each input's format detected from its name and bytes
 
 
-def read_results(inputs: Iterable, *, strict: bool = False) -> Iterator[ReadResult]:
+def add_source_argument(parser) -> None:
+    """``--source NAME``: the format of every file and folder input (default: detected per file)."""
+    parser.add_argument(
+        "--source",
+        choices=(AUTO_SOURCE, *format_names()),
+        default=AUTO_SOURCE,
+        help="format of the inputs (default files: detected from each file's name and first bytes)",
+    )
+
+
+def source_of(args) -> str | None:
+    """The file format named by ``--source``, or None (detect; also for ``--source nuscenes``)."""
+    source = getattr(args, "source", AUTO_SOURCE)
+    return source if source in format_names() else None
+
+
+def with_source(inputs: Iterable, source: str | None) -> list:
+    """``inputs`` as they are (``source`` None), or as scene refs read as format ``source``."""
+    return list(inputs) if source is None else expand_inputs(list(inputs), source=source)
+
+
+def read_results(
+    inputs: Iterable, *, strict: bool = False, source: str | None = None
+) -> Iterator[ReadResult]:
     """:func:`cordriver.sources.read_inputs`, with quirk warnings kept in ``Scene.warnings``."""
-    for ref in expand_inputs(list(inputs)):
+    for ref in expand_inputs(list(inputs), source=source):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DataQualityWarning)
             result = load_ref(ref, strict=strict)
         yield result
 
 
-def read_scenes(inputs: Iterable) -> list[Scene]:
+def read_scenes(inputs: Iterable, source: str | None = None) -> list[Scene]:
     """Scenes of all inputs; the first unreadable one raises ``SourceReadError``."""
-    return [r.scene for r in read_results(inputs, strict=True)]
+    return [r.scene for r in read_results(inputs, strict=True, source=source)]
 
 
-def read_scenes_skipping(inputs: Iterable, *, strict: bool = False) -> tuple[list[Scene], list[ReadResult]]:
+def read_scenes_skipping(
+    inputs: Iterable, *, strict: bool = False, source: str | None = None
+) -> tuple[list[Scene], list[ReadResult]]:
     """The bad-input policy of the commands that use scenes (``eval``, ``train``, ...).
 
     Unreadable inputs are skipped, each with a ``warning: skipped INPUT: REASON`` line on
@@ -36,7 +64,7 @@ def read_scenes_skipping(inputs: Iterable, *, strict: bool = False) -> tuple[lis
         ``(scenes, failed)``: the scenes read, and a failed :class:`ReadResult` per skipped input.
     """
     scenes, failed = [], []
-    for r in read_results(inputs, strict=strict):
+    for r in read_results(inputs, strict=strict, source=source):
         if r.ok:
             scenes.append(r.scene)
         else:

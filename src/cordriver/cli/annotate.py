@@ -13,6 +13,7 @@ def run(args) -> int:
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
     from cordriver.jobs.annotate import annotate_to_file
+    from cordriver.cli._common import source_of
     from cordriver.sources import expand_inputs
 
     try:
@@ -24,7 +25,7 @@ def run(args) -> int:
             return 1
         # Files, folders, globs and synthetic:N become scene refs (nothing is read here); an
         # input that names nothing is reported as a failed input and the others go on.
-        inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
+        inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs, source=source_of(args))
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1

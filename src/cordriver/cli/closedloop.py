@@ -26,7 +26,14 @@ import sys
 import time
 from pathlib import Path
 
-from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.cli._common import (
+    add_source_argument,
+    add_strict_argument,
+    source_of,
+    err,
+    format_table,
+    read_scenes_skipping,
+)
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError, InputError
 
@@ -149,7 +156,7 @@ def run(args) -> int:
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
         pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
         job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
-        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
+        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict, source=source_of(args))
         executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
         err(f"error: {exc}")
@@ -419,6 +426,7 @@ def register(subparsers) -> None:
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the intervals")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     add_strict_argument(p)
+    add_source_argument(p)
     p.add_argument(
         "-o", "--output", default="closedloop-report", help="output folder (default closedloop-report)"
     )

@@ -26,7 +26,14 @@ import time
 import numpy as np
 
 from cordriver._io import atomic_write_text
-from cordriver.cli._common import add_strict_argument, err, format_table, read_scenes_skipping
+from cordriver.cli._common import (
+    add_source_argument,
+    add_strict_argument,
+    source_of,
+    err,
+    format_table,
+    read_scenes_skipping,
+)
 from cordriver.errors import CordriverError
 from cordriver.metrics import NUM_STEPS, OpenLoopBatch, evaluate, summarize
 from cordriver.metrics.baselines import BASELINES, baseline_prediction
@@ -151,7 +158,7 @@ def run(args) -> int:
         return 2
     t0 = time.perf_counter()
     try:
-        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict)
+        scenes, skipped = read_scenes_skipping(args.data, strict=args.strict, source=source_of(args))
         preds = load_predictions(args.predictions) if args.predictions else {}
     except CordriverError as exc:
         err(f"error: {exc}")
@@ -284,4 +291,5 @@ def register(subparsers) -> None:
     p.add_argument("--per-sample", action="store_true", help="also write per-sample flags into the JSON")
     p.add_argument("-o", "--output", metavar="JSON", help="write the results as JSON")
     add_strict_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

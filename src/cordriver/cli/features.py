@@ -20,6 +20,7 @@ def _config(args):
 
 
 def run_build(args) -> int:
+    from cordriver.cli._common import source_of, with_source
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
 
@@ -33,7 +34,9 @@ def run_build(args) -> int:
             )
             return 1
         executor = executor_from_args(args)
-        inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else args.data)
+        inputs = resolve_inputs(
+            list(nuscenes) if nuscenes is not None else with_source(args.data, source_of(args))
+        )
         if args.annotations:
             corridors = CorridorSource("file", args.annotations)
         else:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cordriver.cli._common import err, format_table, read_results
+from cordriver.cli._common import add_source_argument, err, format_table, read_results, source_of
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
 
@@ -51,7 +51,7 @@ def failed_row(key: str, reason: str, header: list[str]) -> dict[str, object]:
 def run(args) -> int:
     scenes, results = [], []
     try:
-        for r in read_results(args.paths):
+        for r in read_results(args.paths, source=source_of(args)):
             results.append(r)
             if r.ok:
                 scenes.append(r.scene)
@@ -105,5 +105,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info", help="summarise scenes: keyframes, agents per category, map layers, warnings"
     )
-    p.add_argument("paths", nargs="+", help="ScenarioNet files, folders or globs, or synthetic:N[:SEED]")
+    p.add_argument(
+        "paths", nargs="+", help="scene files (any format), folders or globs, or synthetic:N[:SEED]"
+    )
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -14,7 +14,13 @@ from __future__ import annotations
 import sys
 import time
 
-from cordriver.cli._common import add_strict_argument, err, read_scenes_skipping
+from cordriver.cli._common import (
+    add_source_argument,
+    add_strict_argument,
+    source_of,
+    err,
+    read_scenes_skipping,
+)
 from cordriver.errors import CordriverError
 
 
@@ -28,7 +34,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     try:
         module = load_planner_checkpoint(args.checkpoint, map_location=args.device)
-        scenes, failed = read_scenes_skipping(args.data, strict=args.strict)
+        scenes, failed = read_scenes_skipping(args.data, strict=args.strict, source=source_of(args))
     except CordriverError as exc:
         err(f"error: {exc}")
         return 1
@@ -121,4 +127,5 @@ def register(subparsers) -> None:
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     add_strict_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from cordriver._io import atomic_path
-from cordriver.cli._common import err
+from cordriver.cli._common import add_source_argument, err, source_of, with_source
 from cordriver.errors import CordriverError
 
 
@@ -97,11 +97,11 @@ def run(args) -> int:
             bar.update(1)
 
         datamodule = PlannerDataModule(
-            args.data,
+            with_source(args.data, source_of(args)),
             cache_root,
             features,
             corridors,
-            val_data=args.val_data,
+            val_data=with_source(args.val_data, source_of(args)) if args.val_data else None,
             batch_size=train.batch_size,
             val_fraction=train.val_fraction,
             test_fraction=train.test_fraction,
@@ -245,4 +245,5 @@ def register(subparsers) -> None:
         help="torch CPU threads (0: torch's default; 1 is faster on a loaded machine)",
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-from cordriver.cli._common import err, read_scenes
+from cordriver.cli._common import add_source_argument, err, read_scenes, source_of
 from cordriver.errors import CordriverError
 
 # Modules adding more ``viz`` sub-commands through ``register(viz_subparsers)``.
@@ -16,7 +16,7 @@ def run_scene(args) -> int:
     from cordriver.scene import make_sample
 
     try:
-        scenes = read_scenes([args.path])
+        scenes = read_scenes([args.path], source=source_of(args))
         if args.scene:
             scenes = [s for s in scenes if s.scene_id == args.scene]
             if not scenes:
@@ -40,7 +40,8 @@ def register(subparsers) -> None:
     s = viz_sub.add_parser(
         "scene", help="BEV of one sample: map, agents and their futures, ego path and footprint"
     )
-    s.add_argument("path", help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    s.add_argument("path", help="a scene file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    add_source_argument(s)
     s.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
     s.add_argument("--range", type=float, default=45.0, help="metres shown ahead of the ego (default 45)")

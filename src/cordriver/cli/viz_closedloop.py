@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from cordriver.cli._common import err, read_scenes
+from cordriver.cli._common import add_source_argument, err, read_scenes, source_of
 from cordriver.errors import CordriverError
 
 
@@ -11,7 +11,7 @@ def run(args) -> int:
     from cordriver.viz_closedloop import animate_rollout
 
     try:
-        scenes = read_scenes([args.path])
+        scenes = read_scenes([args.path], source=source_of(args))
         if args.scene:
             scenes = [s for s in scenes if s.scene_id == args.scene]
             if not scenes:
@@ -35,7 +35,8 @@ def register(viz_sub) -> None:
         "closedloop",
         help="animation of a closed-loop rollout: map, agents, ego, plan and corridor at each step",
     )
-    s.add_argument("path", help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    s.add_argument("path", help="a scene file (or folder/glob with --scene), or synthetic:N[:SEED]")
+    add_source_argument(s)
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
     s.add_argument("--planner", default="logged", help="logged (default), constant-velocity, idm, corridor")
     s.add_argument(

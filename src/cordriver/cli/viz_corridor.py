@@ -10,7 +10,7 @@ from cordriver.errors import CordriverError
 
 def run(args) -> int:
     from cordriver import viz
-    from cordriver.cli._common import read_scenes
+    from cordriver.cli._common import read_scenes, source_of
     from cordriver.corridor.annotate import annotate_sample, sample_config
     from cordriver.corridor.obstacles import sample_obstacles
     from cordriver.corridor.store import load_annotations
@@ -32,7 +32,7 @@ def run(args) -> int:
         if not source or source.startswith("scene:"):
             err(f"error: the annotation does not record a file for scene {scene_id!r}; give it with --input")
             return 1
-        scenes = [s for s in read_scenes([source]) if s.scene_id == scene_id]
+        scenes = [s for s in read_scenes([source], source=source_of(args)) if s.scene_id == scene_id]
         if not scenes:
             err(f"error: no scene {scene_id!r} in {source}")
             return 1
@@ -72,4 +72,7 @@ def register(viz_subparsers) -> None:
         "--3d", dest="three_d", action="store_true", help="add a 3-D stacked view with time as height"
     )
     p.add_argument("-o", "--output", default="corridor.png", help="output PNG (default corridor.png)")
+    from cordriver.cli._common import add_source_argument
+
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -140,16 +140,17 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike | Scene]) -> list[SceneInp
         InputError: a malformed ``synthetic:`` input.
     """
     from cordriver.sources import expand_inputs
-    from cordriver.sources.inputs import InMemoryScene, ScenarioNetFile, SyntheticSeed
+    from cordriver.sources.inputs import InMemoryScene, ScenarioNetFile, SourceFile, SyntheticSeed
 
     if isinstance(inputs, (str, os.PathLike, Scene)):
         inputs = [inputs]
     out: list[SceneInput] = []
     seen: set[str] = set()
     for ref in expand_inputs(list(inputs)):
-        if isinstance(ref, ScenarioNetFile):
+        if isinstance(ref, (ScenarioNetFile, SourceFile)):
+            record = f"#{ref.index}" if isinstance(ref, SourceFile) and ref.index is not None else ""
             try:
-                identity = f"file:{file_sha256(ref.path)}"
+                identity = f"file:{file_sha256(ref.path)}{record}"
             except OSError as exc:
                 identity = f"unreadable:{ref.key}:{type(exc).__name__}"
         elif isinstance(ref, SyntheticSeed):
