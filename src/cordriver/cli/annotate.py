@@ -10,10 +10,10 @@ from cordriver.errors import CordriverError
 
 
 def run(args) -> int:
+    from cordriver.cli._common import source_of
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
     from cordriver.jobs.annotate import annotate_to_file
-    from cordriver.cli._common import source_of
     from cordriver.sources import expand_inputs
 
     try:

@@ -29,10 +29,10 @@ from pathlib import Path
 from cordriver.cli._common import (
     add_source_argument,
     add_strict_argument,
-    source_of,
     err,
     format_table,
     read_scenes_skipping,
+    source_of,
 )
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
 from cordriver.errors import CordriverError, InputError

@@ -29,10 +29,10 @@ from cordriver._io import atomic_write_text
 from cordriver.cli._common import (
     add_source_argument,
     add_strict_argument,
-    source_of,
     err,
     format_table,
     read_scenes_skipping,
+    source_of,
 )
 from cordriver.errors import CordriverError
 from cordriver.metrics import NUM_STEPS, OpenLoopBatch, evaluate, summarize

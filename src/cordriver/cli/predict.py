@@ -17,9 +17,9 @@ import time
 from cordriver.cli._common import (
     add_source_argument,
     add_strict_argument,
-    source_of,
     err,
     read_scenes_skipping,
+    source_of,
 )
 from cordriver.errors import CordriverError
 
