@@ -51,10 +51,12 @@ def real_annotations(real_scenes):
     return out
 
 
-def test_real_corridors_are_valid(real_annotations):
+def assert_corridors_valid(annotations) -> np.ndarray:
+    """Every corridor of ``[(scene, samples, result)]`` in the region, containing the footprint
+    (OK / EMPTY) and free of sampled obstacle points; returns the counts per status."""
     fp = PAPER  # region
     counts = np.zeros(len(MerStatus), int)
-    for scene, samples, res in real_annotations:
+    for scene, samples, res in annotations:
         assert res.num_samples == len(samples) == scene.num_keyframes
         for i, s in enumerate(samples):
             ob = sample_obstacles(s, PAPER)
@@ -85,14 +87,20 @@ def test_real_corridors_are_valid(real_annotations):
                 assert res.num_points[i, t - 1] == len(pts)
         # The last keyframe has no future: all missing (the official code would repeat a rectangle).
         assert (res.status[-1] == MerStatus.MISSING).all()
+    return counts
+
+
+def test_real_corridors_are_valid(real_annotations):
+    counts = assert_corridors_valid(real_annotations)
     assert counts[MerStatus.OK] > 1500 and counts[MerStatus.MISSING] > 0
 
 
-def test_real_rectangles_are_optimal(real_annotations):
-    """A sample of real rectangles against the O(n^3) enumeration."""
+def assert_rectangles_optimal(annotations, stride: int = 9) -> int:
+    """Every ``stride``-th sample's rectangles at t = 1 and 6 against the O(n^3) enumeration;
+    returns how many were checked."""
     checked = 0
-    for _scene, samples, res in real_annotations:
-        for i in range(0, len(samples), 9):
+    for _scene, samples, res in annotations:
+        for i in range(0, len(samples), stride):
             ob = sample_obstacles(samples[i], PAPER)
             for t in (1, 6):
                 if not ob.step_valid[t - 1]:
@@ -105,7 +113,39 @@ def test_real_rectangles_are_optimal(real_annotations):
                 area = (rect[1] - rect[0]) * (rect[3] - rect[2])
                 assert (got[1] - got[0]) * (got[3] - got[2]) == pytest.approx(area, rel=1e-9)
                 checked += 1
-    assert checked > 50
+    return checked
+
+
+def test_real_rectangles_are_optimal(real_annotations):
+    """A sample of real rectangles against the O(n^3) enumeration."""
+    assert assert_rectangles_optimal(real_annotations) > 50
+
+
+# One scene of each newer source (folder, file): an older ScenarioNet layout, a Waymo Scenario
+# TFRecord, a Waymo JSON file; each with a moving ego.
+SOURCE_SCENES = [
+    ("waymo-scenarionet-more", "layout-variants/y2021_850c48d8bbfa008f.pkl"),
+    ("waymo-proto", "womd_scenario_input.tfrecord"),
+    ("waymo-json", "tfrecord-00004-of-01000_61.json"),
+]
+
+
+@pytest.mark.parametrize(("folder", "name"), SOURCE_SCENES)
+def test_corridors_valid_and_optimal_on_each_source(folder, name):
+    """0 footprints outside their rectangle, no obstacle point inside, MER optimal (brute force)."""
+    from conftest import require_data_dir
+
+    from cordriver.sources import open_scenes
+
+    if folder == "waymo-proto":
+        pytest.importorskip("google.protobuf")
+        pytest.importorskip("google_crc32c")
+    (scene,) = list(open_scenes(require_data_dir(folder) / name))
+    samples = list(iter_samples(scene, sample_config(PAPER)))
+    annotations = [(scene, samples, annotate_scene(scene, PAPER))]
+    counts = assert_corridors_valid(annotations)
+    assert counts[MerStatus.OK] + counts[MerStatus.EMPTY] >= 50 and counts[MerStatus.FALLBACK] == 0
+    assert assert_rectangles_optimal(annotations, stride=3) >= 8
 
 
 # --------------------------------------------------------------------------------------------
