@@ -1,7 +1,9 @@
 """Data sources: each turns its input into :class:`~cordriver.scene.Scene` objects.
 
-An input is a ScenarioNet file, folder or glob, ``synthetic:N`` (``N`` generated scenes,
-seeds 0..N-1) or ``synthetic:N:SEED``, or an in-memory scene. :func:`read_inputs` is the one
+An input is a scene file (ScenarioNet ``*.pkl`` in any MetaDrive layout, Waymo ``Scenario``
+TFRecords, Waymo JSON; :data:`~cordriver.sources.inputs.FILE_FORMATS` lists the formats and how
+each is detected), a folder or glob of them, ``synthetic:N`` (``N`` generated scenes, seeds
+0..N-1) or ``synthetic:N:SEED``, or an in-memory scene. :func:`read_inputs` is the one
 front end of the commands: one :class:`ReadResult` per scene, the scene or why it could not
 be read (:mod:`cordriver.sources.inputs` describes the bad-input policy); :func:`open_scenes`
 yields the scenes and raises at the first unreadable input.
@@ -19,12 +21,16 @@ from collections.abc import Iterable, Iterator
 from cordriver.errors import InputError
 from cordriver.scene import Scene
 from cordriver.sources.inputs import (
+    FILE_FORMATS,
+    FileFormat,
     InMemoryScene,
     ReadResult,
     ScenarioNetFile,
     SceneRef,
+    SourceFile,
     SyntheticSeed,
     UnreadableInput,
+    detect_format,
     expand_inputs,
     load_ref,
     parse_synthetic,
@@ -36,6 +42,8 @@ SOURCES: dict[str, str] = {
     "scenarionet": "cordriver.sources.scenarionet:iter_scenes",
     "synthetic": "cordriver.sources.synthetic:generate_scenes",
     "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
+    "waymo": "cordriver.sources.waymo:iter_scenes",  # Scenario TFRecords (waymo extra)
+    "waymo_json": "cordriver.sources.waymo_json:iter_scenes",  # nocturne / GPUDrive JSON
 }
 
 
@@ -58,13 +66,17 @@ def open_scenes(inputs: str | os.PathLike | Iterable[str | os.PathLike]) -> Iter
 
 
 __all__ = [
+    "FILE_FORMATS",
     "SOURCES",
+    "FileFormat",
     "InMemoryScene",
     "ReadResult",
     "ScenarioNetFile",
     "SceneRef",
+    "SourceFile",
     "SyntheticSeed",
     "UnreadableInput",
+    "detect_format",
     "expand_inputs",
     "get_source",
     "load_ref",
