@@ -33,34 +33,53 @@ MAP_LAYER_NAMES = ("road_boundary", "lane_divider", "lane_centerline", "crosswal
 
 class MapBuilder:
     """Collects ``(K, >=2)`` vertex arrays per map layer; :meth:`build` drops non-finite vertices
-    and lines with fewer than 2 vertices (counted in a note) and returns :class:`MapLayers`."""
+    and then lines with fewer than 2 vertices (counted in a note) and returns :class:`MapLayers`.
+
+    The dropping is done on all of a layer's vertices at once (one concatenation, one
+    finiteness test), not per line: maps have hundreds of features.
+    """
 
     def __init__(self) -> None:
         self._lines: dict[str, list[np.ndarray]] = {k: [] for k in MAP_LAYER_NAMES}
         self._ids: dict[str, list[str]] = {k: [] for k in MAP_LAYER_NAMES}
 
-    def add(self, layer: str, feature_id: str, points: np.ndarray) -> None:
-        self._lines[layer].append(points)
+    def add(self, layer: str, feature_id: str, points) -> None:
+        """Add one line; ``points`` that are not a numeric ``(K, >=2)`` array are ignored."""
+        if not isinstance(points, np.ndarray):
+            try:
+                points = np.asarray(points, np.float64)
+            except (TypeError, ValueError):
+                return
+        if points.ndim != 2 or points.shape[1] < 2 or not len(points):
+            return
+        self._lines[layer].append(points[:, :2])
         self._ids[layer].append(feature_id)
 
     def build(self, notes: list[str]) -> MapLayers:
         dropped = 0
         layers = {}
         for name in MAP_LAYER_NAMES:
-            lines, ids = [], []
-            for pts, fid in zip(self._lines[name], self._ids[name], strict=True):
-                pts = np.asarray(pts, np.float64)
-                if pts.ndim != 2 or pts.shape[1] < 2:
-                    continue
-                pts = pts[:, :2]
-                ok = np.isfinite(pts).all(1)
+            lines = self._lines[name]
+            if not lines:
+                layers[name] = Polylines.empty()
+                continue
+            points = np.concatenate(lines).astype(np.float64, copy=False)
+            counts = np.fromiter((len(p) for p in lines), np.int64, len(lines))
+            ok = np.isfinite(points).all(1)
+            if not ok.all():
                 dropped += int((~ok).sum())
-                pts = pts[ok]
-                if len(pts) < 2:
-                    continue
-                lines.append(pts)
-                ids.append(fid)
-            layers[name] = Polylines.from_list(lines, ids, [name == "crosswalk"] * len(lines))
+                starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+                counts = np.add.reduceat(ok.astype(np.int64), starts)
+            keep = counts >= 2
+            ok &= np.repeat(keep, np.fromiter((len(p) for p in lines), np.int64, len(lines)))
+            kept = counts[keep]
+            ids = tuple(fid for fid, k in zip(self._ids[name], keep, strict=True) if k)
+            layers[name] = Polylines(
+                points[ok],
+                np.concatenate([[0], np.cumsum(kept)]).astype(np.int64),
+                ids,
+                np.full(len(kept), name == "crosswalk", bool),
+            )
         if dropped:
             notes.append(f"map: dropped {dropped} non-finite vertices")
         return MapLayers(**layers)

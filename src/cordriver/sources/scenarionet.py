@@ -29,7 +29,8 @@ import numpy as np
 from cordriver._io import is_url, read_pickle
 from cordriver.errors import DataQualityWarning, SourceReadError
 from cordriver.geometry import wrap_angle
-from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Polylines, Scene
+from cordriver.scene import AgentCategory, AgentTracks, EgoTrack, MapLayers, Scene
+from cordriver.sources._assemble import MapBuilder
 from cordriver.vehicle import NUSCENES_EGO, VEHICLE_PRESETS, WAYMO_EGO, VehicleParams
 
 logger = logging.getLogger(__name__)
@@ -125,7 +126,7 @@ def expand_url(url: str) -> list[str]:
 
 # Stand-ins for the enum classes that MetaDrive's 2021 Waymo files reference as ``__main__.X``
 # (pickled by value); values after metadrive/utils/waymo_map_utils.py at 65a3707 (2021-10-21).
-_Y2021_STANDINS = {
+Y2021_STANDINS = {
     ("__main__", "AgentType"): enum.IntEnum("AgentType", "UNSET VEHICLE PEDESTRIAN CYCLIST OTHER", start=0),
     ("__main__", "RoadEdgeType"): enum.IntEnum("RoadEdgeType", "UNKNOWN BOUNDARY MEDIAN", start=0),
     ("__main__", "RoadLineType"): enum.IntEnum(
@@ -342,15 +343,7 @@ def _read_state(
 
 
 def _read_map(features: dict, path: Path, notes: list[str]) -> MapLayers:
-    lines: dict[str, list[np.ndarray]] = {
-        "road_boundary": [],
-        "lane_divider": [],
-        "lane_centerline": [],
-        "crosswalk": [],
-    }
-    ids: dict[str, list[str]] = {k: [] for k in lines}
-    closed: dict[str, list[bool]] = {k: [] for k in lines}
-    dropped_vertices = 0
+    builder = MapBuilder()
     for fid, feat in features.items():
         if not isinstance(feat, dict):
             continue
@@ -359,26 +352,9 @@ def _read_map(features: dict, path: Path, notes: list[str]) -> MapLayers:
             continue
         is_polygon = layer == "crosswalk"  # MetaDrive's CROSS_WALK polylines are outlines too
         geom = feat.get("polygon") if is_polygon and feat.get("polygon") is not None else feat.get("polyline")
-        if geom is None:
-            continue
-        try:
-            pts = np.asarray(geom, dtype=np.float64)
-        except (TypeError, ValueError):
-            continue
-        if pts.ndim != 2 or pts.shape[1] < 2:
-            continue
-        pts = pts[:, :2]
-        ok = np.isfinite(pts).all(1)
-        dropped_vertices += int((~ok).sum())
-        pts = pts[ok]
-        if len(pts) < 2:
-            continue
-        lines[layer].append(pts)
-        ids[layer].append(str(fid))
-        closed[layer].append(is_polygon)
-    if dropped_vertices:
-        notes.append(f"map: dropped {dropped_vertices} non-finite vertices")
-    return MapLayers(**{k: Polylines.from_list(lines[k], ids[k], closed[k]) for k in lines})
+        if geom is not None:
+            builder.add(layer, str(fid), geom)
+    return builder.build(notes)
 
 
 def read_scenario(path: str | os.PathLike) -> Scene:
@@ -393,7 +369,7 @@ def read_scenario(path: str | os.PathLike) -> Scene:
         SourceReadError: the file is missing, truncated, not a scenario dict, or lacks ``tracks``.
     """
     path = path if is_url(path) else Path(path)  # a URL is read through fsspec
-    data = read_pickle(path, stand_ins=_Y2021_STANDINS)
+    data = read_pickle(path, stand_ins=Y2021_STANDINS)
     if not isinstance(data, dict):
         raise SourceReadError(path, f"expected a scenario dict, got {type(data).__name__}")
     data, layout = normalize_layout(data, path)

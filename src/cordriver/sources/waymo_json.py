@@ -23,6 +23,7 @@ One file per scenario (``name``, ``objects``, ``roads``, ``tl_states``, newer fi
 from __future__ import annotations
 
 import json
+import operator
 import os
 from pathlib import Path
 
@@ -60,7 +61,8 @@ def is_waymo_json(path: str | os.PathLike) -> bool:
     return head.lstrip()[:1] == b"{" and b'"objects"' in head
 
 
-def _loads(raw: bytes):
+def parse_json(raw: bytes):
+    """``json.loads``, through ``orjson`` when it is installed (the same values, 2-3x faster)."""
     try:
         import orjson
     except ImportError:
@@ -68,9 +70,12 @@ def _loads(raw: bytes):
     return orjson.loads(raw)
 
 
+_GET_XY = operator.itemgetter("x", "y")
+
+
 def _xy(points: list, what: str, path: Path) -> np.ndarray:
     try:
-        return np.array([(p["x"], p["y"]) for p in points], np.float64).reshape(-1, 2)
+        return np.array(list(map(_GET_XY, points)), np.float64).reshape(-1, 2)
     except (KeyError, TypeError) as exc:
         raise SourceReadError(path, f"{what}: expected a list of {{x, y}} points ({exc!r})") from None
 
@@ -146,7 +151,7 @@ def read_json(path: str | os.PathLike) -> Scene:
     path = Path(path)
     try:
         with open(path, "rb") as fh:
-            data = _loads(fh.read())
+            data = parse_json(fh.read())
     except FileNotFoundError:
         raise SourceReadError(path, "file not found") from None
     except OSError as exc:
@@ -237,4 +242,4 @@ def iter_scenes(paths):
         yield ref.load()
 
 
-__all__ = ["is_waymo_json", "iter_scenes", "read_json"]
+__all__ = ["is_waymo_json", "iter_scenes", "parse_json", "read_json"]
