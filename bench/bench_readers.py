@@ -1,10 +1,12 @@
 """Reading speed of each scene reader: scenes per second on one core, medians with spread.
 
 For each source, every shared file is read ``--rounds`` times in this process (one thread);
-each round's rate is scenes / seconds over all its files. Printed per source: the median rate,
-the min-max over rounds, and the ratio of the reader's time to the bare parse of the same
-bytes (``pickle.load``, JSON parse, protobuf parse after the TFRecord framing) measured in the
-same rounds, so that a loaded machine shows in both numbers alike.
+each round's rate is scenes / CPU-seconds of this process over all its files (the per-core
+rate: on a shared machine the wall clock also counts the time other jobs hold the core; the
+wall-clock rate is printed beside it). Printed per source: the median rate, the min-max over
+rounds, and the ratio of the reader's CPU time to the bare parse of the same bytes
+(``pickle.load``, JSON parse, protobuf parse after the TFRecord framing) measured in the same
+rounds.
 
     python bench/bench_readers.py [--rounds 7] [--data ../shared/data]
 
@@ -68,11 +70,12 @@ def _sources(data: Path) -> dict[str, tuple[list[Path], object, object]]:
     }
 
 
-def _round(files, fn) -> float:
-    t0 = time.perf_counter()
+def _round(files, fn) -> tuple[float, float]:
+    """(CPU seconds of this process, wall seconds) to call ``fn`` on every file."""
+    c0, w0 = time.process_time(), time.perf_counter()
     for f in files:
         fn(f)
-    return time.perf_counter() - t0
+    return time.process_time() - c0, time.perf_counter() - w0
 
 
 def main(argv=None) -> int:
@@ -85,18 +88,25 @@ def main(argv=None) -> int:
     rows, out = [], {}
     for name, (files, read, parse) in _sources(Path(args.data)).items():
         read(files[0])  # imports, descriptor pool, caches
-        rates, ratios = [], []
+        rates, walls, ratios = [], [], []
         for _ in range(args.rounds):
-            t_read = _round(files, read)
-            t_parse = _round(files, parse)
-            rates.append(len(files) / t_read)
-            ratios.append(t_read / t_parse)
+            cpu_read, wall_read = _round(files, read)
+            cpu_parse, _ = _round(files, parse)
+            rates.append(len(files) / cpu_read)
+            walls.append(len(files) / wall_read)
+            ratios.append(cpu_read / cpu_parse)
         med = statistics.median(rates)
-        out[name] = {"files": len(files), "scenes_per_s": rates, "read_over_parse": ratios}
+        out[name] = {
+            "files": len(files),
+            "scenes_per_cpu_s": rates,
+            "scenes_per_wall_s": walls,
+            "read_over_parse": ratios,
+        }
         target = TARGETS[name]
         rows.append(
-            f"{name:28s} {len(files):3d} files  {med:7.1f} scenes/s  [{min(rates):6.1f} - {max(rates):6.1f}]  "
-            f"read/parse {statistics.median(ratios):4.2f}x  target >= {target:g}: {'ok' if med >= target else 'MISSED'}"
+            f"{name:28s} {len(files):3d} files  {med:7.1f} scenes/CPU-s [{min(rates):6.1f} - {max(rates):6.1f}]  "
+            f"wall {statistics.median(walls):6.1f}/s  read/parse {statistics.median(ratios):4.2f}x  "
+            f"target >= {target:g}: {'ok' if med >= target else 'MISSED'}"
         )
     print(f"one core, {args.rounds} rounds, machine load {os.getloadavg()[0]:.1f} (1-min average)")
     print("\n".join(rows))
