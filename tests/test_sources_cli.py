@@ -20,7 +20,7 @@ CASES = {
         "layout-variants/y2021_850c48d8bbfa008f.pkl",
         None,
     ),
-    "waymo-proto": ("waymo-proto", 2, 1, "womd_scenario_input.tfrecord", None),
+    "waymo-proto": ("waymo-proto", 3, 0, "womd_scenario_input.tfrecord", None),
     "waymo-json": ("waymo-json", 32, 0, "tfrecord-00004-of-01000_61.json", "waymo_json"),
 }
 

@@ -49,12 +49,35 @@ def test_shared_scenarios_read_as_the_readme_says(name):
     assert np.abs(scene.agents.boxes[..., 2]).max() <= np.pi
 
 
-def test_tf_example_record_is_rejected_naming_the_format():
+def test_tf_example_record_reads_as_the_readme_says():
+    """motion_data_one_example: 128 slots (119 vehicles with the SDC, 8 pedestrians, 1 cyclist),
+    the SDC in slot 8 (state/is_sdc), 10 + 1 + 80 steps, the SDC's future path 56 m."""
     folder = require_data_dir("waymo-proto")
-    with pytest.raises(
-        SourceReadError, match=r"motion_data_one_example.tfrecord: record 0 is a WOMD tf.Example"
-    ):
-        waymo.read_record(folder / "motion_data_one_example.tfrecord", 0)
+    scene = _read(folder / "motion_data_one_example.tfrecord")
+    assert scene.scene_id == "a3bb37c25ce56418" and scene.num_steps == 91
+    counts = scene.agents.category_counts()
+    assert (counts["vehicle"], counts["pedestrian"], counts["cyclist"]) == (118, 8, 1)
+    future = scene.ego.poses[10:, :2][scene.ego.valid[10:]]
+    assert np.hypot(*np.diff(future, axis=0).T).sum() == pytest.approx(56.0, abs=1.0)
+    assert 0.0995 < scene.dt_s < 0.1005 and scene.keyframes[:3].tolist() == [0, 5, 10]
+    assert scene.map.lane_centerline.num_lines > 50 and scene.map.road_boundary.num_lines > 10
+    assert any("may have cut the map" in n for n in scene.warnings)
+    payload = tfrecord.read_record(folder / "motion_data_one_example.tfrecord", 0)
+    with pytest.raises(SourceReadError, match="record 0 is a WOMD tf.Example"):
+        waymo.parse_scenario(payload, folder / "motion_data_one_example.tfrecord", 0)
+
+
+def test_tf_example_sdc_slot_matches_is_sdc():
+    """The ego is slot ``state/is_sdc == 1`` (slot 8 here), not the last slot."""
+    folder = require_data_dir("waymo-proto")
+    path = folder / "motion_data_one_example.tfrecord"
+    example = waymo.parse_tf_example(tfrecord.read_record(path, 0))
+    feats = example.features.feature
+    is_sdc = np.asarray(feats["state/is_sdc"].int64_list.value)
+    assert np.flatnonzero(is_sdc == 1).tolist() == [8]
+    x_now = np.asarray(feats["state/current/x"].float_list.value)
+    scene = _read(path)
+    assert scene.ego.poses[10, 0] == pytest.approx(x_now[8])
 
 
 def test_folder_input_gives_one_ref_per_record():

@@ -12,8 +12,15 @@ departure): timestamps from ``timestamps_seconds``; the ego is ``tracks[sdc_trac
 boxes are the per-step ``center_x/y``, ``heading`` (radians), ``length``, ``width``;
 ``valid`` as recorded; lanes -> centre lines, road lines -> dividers, road edges (every
 type) -> curbs, crosswalk polygons -> closed crosswalk outlines; stop signs, speed bumps,
-driveways and traffic lights have no layer. A record in WOMD's flattened ``tf.Example`` form
-(``motion_data_one_example.tfrecord``) is rejected with an error naming that format.
+driveways and traffic lights have no layer.
+
+A record in WOMD's flattened ``tf.Example`` form (``motion_data_one_example.tfrecord``) is
+recognised by its feature names and read by :func:`scene_from_tf_example`: 128 agent slots
+(``state/id`` -1 marks an empty slot) over 10 past, 1 current and 80 future steps, the ego
+where ``state/is_sdc`` is 1, timestamps from ``traffic_light_state/*/timestamp_micros``, and
+the map from ``roadgraph_samples`` (runs of samples with one ``id``; ``type`` codes 0-3 lane
+centres, 5-13 road lines, 14-16 road edges, 18 crosswalks). That map is cut at the form's
+20000 samples: a record whose samples are all valid gets a note that its map may be incomplete.
 """
 
 from __future__ import annotations
@@ -49,6 +56,14 @@ FEATURE_LAYERS: dict[str, str | None] = {
     "driveway": None,
 }
 _TF_EXAMPLE_PREFIXES = ("state/", "roadgraph_samples/", "traffic_light_state/", "scenario/")
+# roadgraph_samples/type (WOMD's tf.Example map codes, as Waymax's MapElementIds) -> layer
+ROADGRAPH_LAYERS: dict[int, str] = {
+    **{k: "lane_centerline" for k in (0, 1, 2, 3)},
+    **{k: "lane_divider" for k in range(5, 14)},
+    **{k: "road_boundary" for k in (14, 15, 16)},
+    18: "crosswalk",
+}
+TF_EXAMPLE_STEPS = (("past", 10), ("current", 1), ("future", 80))
 
 # (message, [(field name, number, type, label, message type or None)]); types and labels are
 # FieldDescriptorProto codes: 1 double, 2 float, 3 int64, 5 int32, 8 bool, 9 string, 11 message;
@@ -118,8 +133,18 @@ _SCHEMA = (
             ("current_time_index", 10, _I32, _OPT, None),
         ],
     ),
-    # tf.train.Example, only to recognise it: Example.features (1) -> Features.feature (1, a map).
-    ("ExampleFeature", []),
+    # tf.train.Example (tensorflow/core/example/feature.proto, example.proto).
+    ("BytesList", [("value", 1, 12, _REP, None)]),
+    ("FloatList", [("value", 1, _F, _REP, None)]),
+    ("Int64List", [("value", 1, _I64, _REP, None)]),
+    (
+        "ExampleFeature",
+        [
+            ("bytes_list", 1, _M, _OPT, "BytesList"),
+            ("float_list", 2, _M, _OPT, "FloatList"),
+            ("int64_list", 3, _M, _OPT, "Int64List"),
+        ],
+    ),
     ("ExampleFeatures", [("feature", 1, _M, _REP, "ExampleFeatures.FeatureEntry")]),
     ("Example", [("features", 1, _M, _OPT, "ExampleFeatures")]),
 )
@@ -163,22 +188,23 @@ def _classes() -> dict[str, type]:
     }
 
 
-def _is_tf_example(payload: bytes) -> bool:
+def parse_tf_example(payload: bytes):
+    """The ``tf.train.Example`` of a record when it is WOMD's flattened form, else None."""
     from google.protobuf.message import DecodeError
 
     try:
         example = _classes()["Example"].FromString(payload)
     except DecodeError:
-        return False
+        return None
     keys = list(example.features.feature.keys())
-    return bool(keys) and any(k.startswith(_TF_EXAMPLE_PREFIXES) for k in keys)
+    return example if keys and any(k.startswith(_TF_EXAMPLE_PREFIXES) for k in keys) else None
 
 
-def parse_scenario(payload: bytes, path: Path, index: int):
-    """The ``Scenario`` message of one record.
+def parse_record(payload: bytes, path: Path, index: int):
+    """The ``Scenario`` message of one record, or its ``tf.Example`` (WOMD's flattened form).
 
     Raises:
-        SourceReadError: the record is WOMD's ``tf.Example`` form, or no ``Scenario``.
+        SourceReadError: neither.
     """
     from google.protobuf.message import DecodeError
 
@@ -188,14 +214,29 @@ def parse_scenario(payload: bytes, path: Path, index: int):
     except DecodeError:
         scenario = None
     if scenario is None or not len(scenario.tracks) or not len(scenario.timestamps_seconds):
-        if _is_tf_example(payload):
-            raise SourceReadError(
-                path,
-                f"record {index} is a WOMD tf.Example (the flattened 'tf_example' form of the motion "
-                "dataset), not a Scenario proto: read the dataset's 'scenario' files instead",
-            )
-        raise SourceReadError(path, f"record {index} is not a Waymo Scenario proto (no tracks or timestamps)")
+        example = parse_tf_example(payload)
+        if example is not None:
+            return example
+        raise SourceReadError(
+            path,
+            f"record {index} is neither a Waymo Scenario proto nor a WOMD tf.Example (no tracks or timestamps)",
+        )
     return scenario
+
+
+def parse_scenario(payload: bytes, path: Path, index: int):
+    """The ``Scenario`` message of one record.
+
+    Raises:
+        SourceReadError: the record is WOMD's ``tf.Example`` form (the error names it), or no ``Scenario``.
+    """
+    message = parse_record(payload, path, index)
+    if not hasattr(message, "tracks"):
+        raise SourceReadError(
+            path,
+            f"record {index} is a WOMD tf.Example (the flattened 'tf_example' form), not a Scenario proto",
+        )
+    return message
 
 
 def _points(polyline) -> np.ndarray:
@@ -270,17 +311,116 @@ def scene_from_scenario(scenario, path: Path, index: int = 0) -> Scene:
     )
 
 
-def read_record(path: str | os.PathLike, index: int = 0) -> Scene:
-    """Scene of record ``index`` of a WOMD ``Scenario`` TFRecord file.
+def _feature(example, key: str, path: Path, index: int) -> np.ndarray:
+    features = example.features.feature
+    if key not in features:
+        raise SourceReadError(path, f"record {index}: tf.Example has no feature {key!r}")
+    f = features[key]
+    for kind in ("float_list", "int64_list", "bytes_list"):
+        if f.HasField(kind):
+            values = getattr(f, kind).value
+            return np.asarray(list(values), object) if kind == "bytes_list" else np.asarray(values)
+    return np.zeros(0)
+
+
+def scene_from_tf_example(example, path: Path, index: int = 0) -> Scene:
+    """A :class:`Scene` from WOMD's flattened ``tf.Example`` (module docstring for the rules).
 
     Raises:
-        SourceReadError: missing file, failed CRC, a cut record, a ``tf.Example`` record,
-            no ``Scenario``, or the ``waymo`` extra not installed.
+        SourceReadError: a feature missing or of the wrong size, or no ``state/is_sdc`` slot.
+    """
+    notes: list[str] = []
+
+    def get(key):
+        return _feature(example, key, path, index)
+
+    slot_ids = get("state/id")
+    num_slots = len(slot_ids)
+    parts = {
+        name: [] for name in ("x", "y", "bbox_yaw", "length", "width", "velocity_x", "velocity_y", "valid")
+    }
+    stamps = []
+    for when, steps in TF_EXAMPLE_STEPS:
+        for name in parts:
+            values = get(f"state/{when}/{name}")
+            if values.size != num_slots * steps:
+                raise SourceReadError(
+                    path,
+                    f"record {index}: state/{when}/{name} has {values.size} values, expected {num_slots} x {steps}",
+                )
+            parts[name].append(values.reshape(num_slots, steps).astype(np.float64))
+        stamps.append(
+            get(f"traffic_light_state/{when}/timestamp_micros").astype(np.float64).reshape(-1)[:steps]
+        )
+    arr = {name: np.concatenate(v, 1) for name, v in parts.items()}
+    timestamps = np.concatenate(stamps) * 1e-6
+    num_steps = arr["x"].shape[1]
+    if len(timestamps) != num_steps or not np.all(np.diff(timestamps) > 0):
+        timestamps = np.arange(num_steps) * 0.1
+        notes.append("tf.Example timestamps missing or not increasing: assumed 0.1 s per step")
+    used = np.flatnonzero(slot_ids >= 0)
+    is_sdc = get("state/is_sdc").reshape(-1)
+    sdc_slots = np.flatnonzero(is_sdc[used] == 1)
+    if len(sdc_slots) != 1:
+        raise SourceReadError(
+            path, f"record {index}: {len(sdc_slots)} slots with state/is_sdc = 1, expected 1"
+        )
+    boxes = np.stack([arr[k][used] for k in ("x", "y", "bbox_yaw", "length", "width")], -1)
+    vel = np.stack([arr["velocity_x"][used], arr["velocity_y"][used]], -1)
+    valid = arr["valid"][used] > 0.5
+    types = get("state/type").reshape(-1)[used].astype(np.int64)
+    cats = [OBJECT_TYPES.get(int(t), (AgentCategory.OTHER, "UNSET")) for t in types]
+
+    xyz = get("roadgraph_samples/xyz").reshape(-1, 3)
+    rg_id = get("roadgraph_samples/id").reshape(-1)
+    rg_type = get("roadgraph_samples/type").reshape(-1)
+    rg_valid = get("roadgraph_samples/valid").reshape(-1) > 0
+    if rg_valid.all():
+        notes.append(
+            f"map: all {len(rg_valid)} roadgraph samples valid: the tf.Example form may have cut the map"
+        )
+    builder = MapBuilder()
+    ok = np.flatnonzero(rg_valid)
+    if len(ok):
+        starts = np.flatnonzero(np.r_[True, (np.diff(rg_id[ok]) != 0) | (np.diff(ok) != 1)])
+        ends = np.r_[starts[1:], len(ok)]
+        for a, b in zip(starts, ends, strict=True):
+            layer = ROADGRAPH_LAYERS.get(int(rg_type[ok[a]]))
+            if layer is not None:
+                builder.add(layer, str(int(rg_id[ok[a]])), xyz[ok[a:b], :2].astype(np.float64))
+    map_layers = builder.build(notes)
+    scene_id = get("scenario/id")
+    return assemble_scene(
+        path=path,
+        scene_id=scene_id[0].decode() if len(scene_id) else f"{path.stem}#{index}",
+        source="waymo",
+        timestamps_s=timestamps,
+        ids=[str(int(i)) for i in slot_ids[used]],
+        categories=[c for c, _ in cats],
+        source_categories=[n for _, n in cats],
+        boxes=boxes,
+        velocity=vel,
+        valid=valid,
+        ego_index=int(sdc_slots[0]),
+        map_layers=map_layers,
+        vehicle=WAYMO_EGO,
+        notes=notes,
+    )
+
+
+def read_record(path: str | os.PathLike, index: int = 0) -> Scene:
+    """Scene of record ``index`` of a WOMD TFRecord file (``Scenario`` protos or ``tf.Example``).
+
+    Raises:
+        SourceReadError: missing file, failed CRC, a cut record, a record of neither form,
+            or the ``waymo`` extra not installed.
     """
     path = Path(path)
     _classes()  # the missing-extra error before any reading
-    payload = tfrecord.read_record(path, index)
-    return scene_from_scenario(parse_scenario(payload, path, index), path, index)
+    message = parse_record(tfrecord.read_record(path, index), path, index)
+    if hasattr(message, "tracks"):
+        return scene_from_scenario(message, path, index)
+    return scene_from_tf_example(message, path, index)
 
 
 def iter_scenes(paths):
@@ -291,4 +431,12 @@ def iter_scenes(paths):
         yield ref.load()
 
 
-__all__ = ["parse_scenario", "read_record", "scene_from_scenario", "iter_scenes"]
+__all__ = [
+    "iter_scenes",
+    "parse_record",
+    "parse_scenario",
+    "parse_tf_example",
+    "read_record",
+    "scene_from_scenario",
+    "scene_from_tf_example",
+]
