@@ -67,6 +67,11 @@ def _sources(data: Path) -> dict[str, tuple[list[Path], object, object]]:
             lambda p: parse_json(p.read_bytes()),
         ),
         "waymo proto": (protos, lambda p: waymo.read_record(p, 0), parse_proto),
+        "waymo tf.Example": (
+            [data / "waymo-proto" / "motion_data_one_example.tfrecord"],
+            lambda p: waymo.read_record(p, 0),
+            lambda p: waymo.parse_tf_example(tfrecord.read_record(p, 0)),
+        ),
     }
 
 

@@ -145,3 +145,13 @@ def test_bad_files_and_detection(tmp_path):
         SourceFile(str(good), "waymo_json"),
     ]
     assert expand_inputs(tmp_path / "other.json") == [SourceFile(str(tmp_path / "other.json"), "waymo_json")]
+
+
+def test_orjson_parses_to_the_same_values_as_json(json_dir):
+    """parse_json uses orjson when installed; the values are json's (a degree and a radian file)."""
+    pytest.importorskip("orjson")
+    from cordriver.sources.waymo_json import parse_json
+
+    for name in ("tfrecord-00000-of-00150_2af8a17d6cee3f8.json", "tfrecord-00358-of-01000_65.json"):
+        raw = (json_dir / name).read_bytes()
+        assert parse_json(raw) == json.loads(raw)

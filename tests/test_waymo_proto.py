@@ -92,6 +92,16 @@ def test_folder_input_gives_one_ref_per_record():
     ]
 
 
+def test_feature_cache_identity_is_per_record():
+    """The feature cache keys a record by its file's hash and its index (``file:<sha>#<index>``)."""
+    from cordriver.model.data import file_sha256, resolve_inputs
+
+    folder = require_data_dir("waymo-proto")
+    items = resolve_inputs([folder])
+    names = sorted(p.name for p in folder.glob("*.tfrecord"))
+    assert [i.identity for i in items] == [f"file:{file_sha256(folder / n)}#0" for n in names]
+
+
 def test_missing_extra_is_one_line_naming_it(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "google.protobuf", None)
     waymo._classes.cache_clear()
