@@ -155,3 +155,17 @@ def test_orjson_parses_to_the_same_values_as_json(json_dir):
     for name in ("tfrecord-00000-of-00150_2af8a17d6cee3f8.json", "tfrecord-00358-of-01000_65.json"):
         raw = (json_dir / name).read_bytes()
         assert parse_json(raw) == json.loads(raw)
+
+
+def test_waymo_preset_reaches_samples(json_dir):
+    """The reader's vehicle (WAYMO_EGO with the data's box) is what samples, and through them
+    annotation footprints, the exact metric protocol and the QP, use."""
+    from cordriver.scene import make_sample
+    from cordriver.vehicle import VEHICLE_PRESETS, WAYMO_EGO
+
+    scene = _read(json_dir / "tfrecord-00004-of-01000_61.json")
+    sample = make_sample(scene, 2)
+    assert sample.vehicle == scene.vehicle and VEHICLE_PRESETS["waymo"] is WAYMO_EGO
+    assert (sample.vehicle.length_m, sample.vehicle.width_m) == pytest.approx((5.286, 2.332), abs=1e-3)
+    assert sample.vehicle.wheelbase_m == WAYMO_EGO.wheelbase_m and sample.vehicle.center_offset_m == 0.0
+    np.testing.assert_allclose(sample.vehicle.footprint_extent(), (-2.643, 2.643, -1.166, 1.166), atol=1e-3)
