@@ -31,6 +31,7 @@ TARGETS = {
     "scenarionet (older layouts)": 20.0,
     "waymo_json": 20.0,
     "waymo proto": 5.0,
+    "waymo tf.Example": 5.0,
 }
 
 
