@@ -1,5 +1,5 @@
-"""Every command on every newer source: info (by folder), annotate, eval --baseline and a short
-closed loop (by file, detected or with --source), on the shared files."""
+"""Every command on every newer source: info (by folder), annotate, viz corridor / scene, eval
+--baseline and a short closed loop (by file, detected or with --source), on the shared files."""
 
 from __future__ import annotations
 
@@ -44,6 +44,11 @@ def test_info_annotate_eval_closedloop(case, tmp_path, capsys):
     assert main(["annotate", scene_file, *src, "-o", str(ann), "--workers", "1", "--quiet"]) == 0
     table = pq.read_table(ann)
     assert table.num_rows > 10 and len(set(table.column("scene_id").to_pylist())) == 1
+
+    # viz corridor re-reads the scene from the input the annotation recorded (PATH#N for a record).
+    assert main(["viz", "corridor", str(ann), "-k", "2", *src, "-o", str(tmp_path / "corridor.png")]) == 0
+    assert main(["viz", "scene", scene_file, *src, "-o", str(tmp_path / "scene.png")]) == 0
+    assert (tmp_path / "corridor.png").stat().st_size > 0 and (tmp_path / "scene.png").stat().st_size > 0
 
     assert main(["eval", "--baseline", "constant-velocity", "--data", scene_file, *src]) == 0
     assert "constant-velocity" in capsys.readouterr().out
