@@ -106,11 +106,19 @@ def test_missing_extra_is_one_line_naming_it(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "google.protobuf", None)
     waymo._classes.cache_clear()
     try:
-        with pytest.raises(SourceReadError, match=r"needs the waymo extra: pip install 'cordriver\[waymo\]'"):
+        with pytest.raises(
+            SourceReadError, match=r"x.tfrecord: .* needs the waymo extra: pip install 'cordriver\[waymo\]'$"
+        ):
             waymo.read_record(tmp_path / "x.tfrecord")
     finally:
         monkeypatch.undo()
         waymo._classes.cache_clear()
+
+
+def test_missing_crc_package_names_the_file_and_extra(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "google_crc32c", None)
+    with pytest.raises(SourceReadError, match=r"^.*y.tfrecord: reading TFRecords needs the waymo extra"):
+        waymo.read_record(tmp_path / "y.tfrecord")
 
 
 def test_corrupt_record_names_file_and_reason(tmp_path):

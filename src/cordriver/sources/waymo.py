@@ -416,7 +416,11 @@ def read_record(path: str | os.PathLike, index: int = 0) -> Scene:
             or the ``waymo`` extra not installed.
     """
     path = Path(path)
-    _classes()  # the missing-extra error before any reading
+    try:  # a missing extra: one line naming this file and the extra, before any reading
+        _classes()
+        tfrecord.masked_crc32c(b"")
+    except SourceReadError as exc:
+        raise SourceReadError(path, exc.reason) from None
     message = parse_record(tfrecord.read_record(path, index), path, index)
     if hasattr(message, "tracks"):
         return scene_from_scenario(message, path, index)
