@@ -6,7 +6,8 @@ An input is a scene file of one of the :data:`FILE_FORMATS` (ScenarioNet ``*.pkl
 Each file's format is detected from its name and its first bytes (:func:`detect_format`), or
 named with ``source=`` (the commands' ``--source NAME``).
 :func:`expand_inputs` turns inputs into one :class:`SceneRef` per scene without reading any
-file; a ref is small, picklable and loads its scene wherever it is sent (a worker process,
+scene (detection reads a file's first bytes; a TFRecord's record headers are read to count its
+scenes); a ref is small, picklable and loads its scene wherever it is sent (a worker process,
 a cluster node). :func:`read_inputs` loads refs one at a time and yields a
 :class:`ReadResult` per scene: the scene, or why it could not be read.
 
@@ -345,9 +346,10 @@ def expand_inputs(
     every format (ScenarioNet ``*.pkl`` but its index files, Waymo ``*.tfrecord*`` and
     ``*.json`` whose first bytes fit); globs are expanded; ``synthetic:N[:SEED]`` gives
     ``N`` seeds. ``source`` names the format of every file and folder input instead (the
-    commands' ``--source NAME``; folders are then searched for that format only). An fsspec URL (``s3://bucket/scenes/``,
-    ``gs://...``, ``file:///data/x.pkl``, ``memory://...``; the file system's package installed
-    and configured as usual) is a file, a folder or a glob too, listed through fsspec (the
+    commands' ``--source NAME``; folders are then searched for that format only). An fsspec
+    URL (``s3://bucket/scenes/``, ``gs://...``, ``file:///data/x.pkl``, ``memory://...``; the
+    file system's package installed and configured as usual; ScenarioNet pickles only) is a
+    file, a folder or a glob too, listed through fsspec (the
     only remote call here) and read through it in the worker. A folder without scenarios or a
     glob without matches becomes an :class:`UnreadableInput` (reported when read).
 
