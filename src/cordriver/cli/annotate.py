@@ -78,7 +78,7 @@ def register(subparsers) -> None:
         "inputs",
         nargs="*",
         metavar="INPUT",
-        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
     )
     p.add_argument(
         "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"

@@ -365,7 +365,10 @@ def register(subparsers) -> None:
         description=__doc__,
     )
     p.add_argument(
-        "--data", nargs="+", required=True, help="ScenarioNet files / folders / globs, or synthetic:N[:SEED]"
+        "--data",
+        nargs="+",
+        required=True,
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON) / folders / globs, or synthetic:N[:SEED]",
     )
     p.add_argument(
         "--planner",

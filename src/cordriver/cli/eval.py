@@ -272,7 +272,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("predictions", nargs="?", help="predictions file (.npz or .json, see docs/metrics.md)")
     p.add_argument(
-        "--data", nargs="+", required=True, metavar="INPUT", help="ScenarioNet files, folders or globs"
+        "--data",
+        nargs="+",
+        required=True,
+        metavar="INPUT",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders or globs",
     )
     p.add_argument(
         "--protocol",

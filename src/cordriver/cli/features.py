@@ -29,7 +29,7 @@ def run_build(args) -> int:
         nuscenes = nuscenes_scenes_from_args(args)
         if nuscenes is None and not args.data:
             err(
-                "error: give --data INPUT (ScenarioNet files / folders / globs, synthetic:N[:SEED]) "
+                "error: give --data INPUT (scene files (ScenarioNet, Waymo TFRecord or JSON) / folders / globs, synthetic:N[:SEED]) "
                 "or --source nuscenes --dataroot DIR"
             )
             return 1
@@ -125,7 +125,7 @@ def register(subparsers) -> None:
         nargs="+",
         default=[],
         metavar="INPUT",
-        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED]",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders or globs; or synthetic:N[:SEED]",
     )
     b.add_argument("-o", "--output", required=True, help="cache folder")
     b.add_argument(

@@ -113,7 +113,7 @@ def register(subparsers) -> None:
         nargs="+",
         required=True,
         metavar="INPUT",
-        help="ScenarioNet files, folders, globs; synthetic:N[:SEED]",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders, globs; synthetic:N[:SEED]",
     )
     p.add_argument("-o", "--output", required=True, metavar="JSON", help="predictions file to write (.json)")
     p.add_argument(

@@ -195,7 +195,7 @@ def register(subparsers) -> None:
         nargs="+",
         required=True,
         metavar="INPUT",
-        help="ScenarioNet files, folders, globs; synthetic:N[:SEED]",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders, globs; synthetic:N[:SEED]",
     )
     p.add_argument(
         "--val-data", nargs="+", metavar="INPUT", help="validate on these inputs instead of a split"
