@@ -167,7 +167,9 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
         and sum(doc["rows"][3]["qp_status"].values()) == doc["num_test_samples"]
     )
     m3, m3s = doc["rows"][3], doc["rows"][4]
-    assert m3["fallback"] == "reference" and m3s["fallback"] == "slack" and m3s["qp_status"] == m3["qp_status"]
+    assert (
+        m3["fallback"] == "reference" and m3s["fallback"] == "slack" and m3s["qp_status"] == m3["qp_status"]
+    )
     # the paper's fallback keeps the reference for every sample the hard QP did not solve
     assert m3["qp_source"]["qp"] == m3["qp_status"]["solved"] and m3["qp_source"]["slack"] == 0
     assert m3s["qp_source"]["slack"] == m3["qp_status"]["solved_with_slack"]

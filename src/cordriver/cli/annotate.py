@@ -21,6 +21,7 @@ from cordriver.errors import CordriverError
 
 
 def run(args) -> int:
+    from cordriver.cli._common import source_of
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.corridor.obstacles import PRESETS, load_config
     from cordriver.jobs.annotate import annotate_to_file, parts_dir_for, summary_path_for
@@ -45,7 +46,7 @@ def run(args) -> int:
         executor = executor_from_args(args)
         # Files, folders, globs and synthetic:N become scene refs (nothing is read here); an
         # input that names nothing is reported as a failed input and the others go on.
-        inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs)
+        inputs = nuscenes if nuscenes is not None else expand_inputs(args.inputs, source=source_of(args))
     except CordriverError as exc:
         report_error(exc)
         return 1
@@ -98,7 +99,7 @@ def register(subparsers) -> None:
         p,
         required=False,
         positional=True,
-        help="ScenarioNet files, folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
+        help="scene files (ScenarioNet, Waymo TFRecord or JSON), folders or globs; or synthetic:N[:SEED] (unreadable ones are reported and skipped)",
     )
     p.add_argument(
         "-o", "--output", required=True, help="output Parquet file (a .summary.json is written beside it)"

@@ -29,6 +29,7 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
+    add_source_argument,
     add_strict_argument,
     add_threads_argument,
     add_workers_argument,
@@ -38,6 +39,7 @@ from cordriver.cli._common import (
     format_table,
     read_scenes_skipping,
     report_error,
+    source_of,
 )
 from cordriver.cli._output import check_output
 from cordriver.cli._runner import JobProgress, add_executor_arguments, close_executor, executor_from_args
@@ -179,7 +181,7 @@ def run(args) -> int:
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
         pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
         job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
-        scenes, skipped = read_scenes_skipping(data, strict=args.strict)
+        scenes, skipped = read_scenes_skipping(data, strict=args.strict, source=source_of(args))
         executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
         report_error(exc)
@@ -454,6 +456,7 @@ def register(subparsers) -> None:
         "--seed", type=int, default=0, help="seed of the bootstrap intervals (nothing else is random)"
     )
     add_strict_argument(p)
+    add_source_argument(p)
     p.add_argument(
         "-o", "--output", default="closedloop-report", help="output folder (default closedloop-report)"
     )

@@ -33,6 +33,7 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
+    add_source_argument,
     add_strict_argument,
     add_threads_argument,
     apply_threads,
@@ -41,6 +42,7 @@ from cordriver.cli._common import (
     format_table,
     read_scenes_skipping,
     report_error,
+    source_of,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
@@ -231,7 +233,7 @@ def run(args) -> int:
     apply_threads(args)
     t0 = time.perf_counter()
     try:
-        scenes, skipped = read_scenes_skipping(data, strict=args.strict)
+        scenes, skipped = read_scenes_skipping(data, strict=args.strict, source=source_of(args))
         preds, bad = load_predictions_checked(args.predictions) if args.predictions else ({}, {})
     except CordriverError as exc:
         report_error(exc)
@@ -378,4 +380,5 @@ def register(subparsers) -> None:
     add_threads_argument(p)
     add_quiet_argument(p)
     add_strict_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

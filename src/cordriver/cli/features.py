@@ -9,6 +9,7 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
+    add_source_argument,
     add_strict_argument,
     add_threads_argument,
     add_workers_argument,
@@ -45,6 +46,7 @@ def _config(args):
 
 
 def run_build(args) -> int:
+    from cordriver.cli._common import source_of, with_source
     from cordriver.cli._nuscenes import nuscenes_scenes_from_args
     from cordriver.model.data import CorridorSource, build_cache, resolve_inputs
 
@@ -56,12 +58,14 @@ def run_build(args) -> int:
         nuscenes = nuscenes_scenes_from_args(args)
         if nuscenes is None and not data:
             err(
-                "error: give --data INPUT (ScenarioNet files / folders / globs, synthetic:N[:SEED]) "
+                "error: give --data INPUT (scene files (ScenarioNet, Waymo TFRecord or JSON) / folders / globs, synthetic:N[:SEED]) "
                 "or --source nuscenes --dataroot DIR"
             )
             return 2
         executor = executor_from_args(args)
-        inputs = resolve_inputs(list(nuscenes) if nuscenes is not None else data)
+        inputs = resolve_inputs(
+            list(nuscenes) if nuscenes is not None else with_source(data, source_of(args))
+        )
         if args.annotations:
             corridors = CorridorSource("file", args.annotations)
         else:
@@ -146,6 +150,7 @@ def register(subparsers) -> None:
         "3 some inputs were skipped (unreadable; listed).",
     )
     add_data_arguments(b, required=False)
+    add_source_argument(b)
     b.add_argument("-o", "--output", required=True, help="cache folder")
     b.add_argument(
         "--annotations", default=None, help="corridor annotation file (cordriver annotate) for the targets"

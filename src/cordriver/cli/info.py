@@ -11,6 +11,7 @@ from pathlib import Path
 
 from cordriver.cli._common import (
     add_data_arguments,
+    add_source_argument,
     add_threads_argument,
     apply_threads,
     data_inputs,
@@ -18,6 +19,7 @@ from cordriver.cli._common import (
     format_table,
     read_results,
     report_error,
+    source_of,
 )
 from cordriver.errors import CordriverError
 from cordriver.scene import AgentCategory, Scene
@@ -61,7 +63,7 @@ def run(args) -> int:
     apply_threads(args, uses_torch=False)
     scenes, results = [], []
     try:
-        for r in read_results(data_inputs(args)):
+        for r in read_results(data_inputs(args), source=source_of(args)):
             results.append(r)
             if r.ok:
                 scenes.append(r.scene)
@@ -117,4 +119,5 @@ def register(subparsers) -> None:
     )
     add_data_arguments(p, positional=True)
     add_threads_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -20,6 +20,7 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
+    add_source_argument,
     add_strict_argument,
     add_threads_argument,
     apply_threads,
@@ -27,6 +28,7 @@ from cordriver.cli._common import (
     err,
     read_scenes_skipping,
     report_error,
+    source_of,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
@@ -44,7 +46,7 @@ def run(args) -> int:
     apply_threads(args)
     try:
         module = load_planner_checkpoint(args.checkpoint, map_location=args.device)
-        scenes, failed = read_scenes_skipping(data, strict=args.strict)
+        scenes, failed = read_scenes_skipping(data, strict=args.strict, source=source_of(args))
     except CordriverError as exc:
         report_error(exc)
         return 1
@@ -150,4 +152,5 @@ def register(subparsers) -> None:
     add_threads_argument(p)
     add_quiet_argument(p)
     add_strict_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

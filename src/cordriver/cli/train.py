@@ -23,10 +23,13 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
+    add_source_argument,
     add_threads_argument,
     add_workers_argument,
     apply_threads,
     data_inputs,
+    source_of,
+    with_source,
 )
 from cordriver.cli._output import check_output, replacing_entries
 from cordriver.errors import CordriverError, InputError
@@ -146,11 +149,11 @@ def _train(args, data: list[str], out: Path) -> int:
             bar.update(1)
 
         datamodule = PlannerDataModule(
-            data,
+            with_source(data, source_of(args)),
             cache_root,
             features,
             corridors,
-            val_data=args.val_data,
+            val_data=with_source(args.val_data, source_of(args)) if args.val_data else None,
             batch_size=train.batch_size,
             val_fraction=train.val_fraction,
             test_fraction=train.test_fraction,
@@ -296,4 +299,5 @@ def register(subparsers) -> None:
     p.add_argument("--limit-train-batches", type=float, help="Lightning limit_train_batches (<= 1: fraction)")
     add_threads_argument(p)
     add_quiet_argument(p)
+    add_source_argument(p)
     p.set_defaults(func=run)

@@ -6,11 +6,13 @@ import importlib
 
 from cordriver.cli._common import (
     add_overwrite_argument,
+    add_source_argument,
     add_threads_argument,
     apply_threads,
     err,
     read_scenes,
     report_error,
+    source_of,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError, InputError
@@ -22,7 +24,7 @@ def add_figure_data_arguments(parser) -> None:
         "path",
         nargs="?",
         metavar="PATH",
-        help="a ScenarioNet file (or folder/glob with --scene), or synthetic:N[:SEED] (the same as --data)",
+        help="a scene file (or folder/glob with --scene), or synthetic:N[:SEED] (the same as --data)",
     )
     parser.add_argument("--data", default=None, metavar="PATH", help="the same as PATH")
 
@@ -53,7 +55,7 @@ def run_scene(args) -> int:
     check_output(args.output, inputs=[path], overwrite=args.overwrite)
     apply_threads(args, uses_torch=False)
     try:
-        scenes = read_scenes([path])
+        scenes = read_scenes([path], source=source_of(args))
         if args.scene:
             scenes = [s for s in scenes if s.scene_id == args.scene]
             if not scenes:
@@ -78,6 +80,7 @@ def register(subparsers) -> None:
         "scene", help="BEV of one sample: map, agents and their futures, ego path and footprint"
     )
     add_figure_data_arguments(s)
+    add_source_argument(s)
     s.add_argument("--keyframe", "-k", type=int, default=0, help="keyframe position in the scene (default 0)")
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
     s.add_argument("--range", type=float, default=45.0, help="metres shown ahead of the ego (default 45)")

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from cordriver.cli._common import (
     add_overwrite_argument,
+    add_source_argument,
     add_threads_argument,
     apply_threads,
     err,
     read_scenes,
     report_error,
+    source_of,
 )
 from cordriver.cli._output import check_output
 from cordriver.errors import CordriverError
@@ -23,7 +25,7 @@ def run(args) -> int:
     check_output(args.output, inputs=[path], overwrite=args.overwrite)
     apply_threads(args)
     try:
-        scenes = read_scenes([path])
+        scenes = read_scenes([path], source=source_of(args))
         if args.scene:
             scenes = [s for s in scenes if s.scene_id == args.scene]
             if not scenes:
@@ -50,6 +52,7 @@ def register(viz_sub) -> None:
     from cordriver.cli.viz import add_figure_data_arguments
 
     add_figure_data_arguments(s)
+    add_source_argument(s)
     s.add_argument("--scene", default=None, help="scene id, when PATH holds several scenes")
     s.add_argument("--planner", default="logged", help="logged (default), constant-velocity, idm, corridor")
     s.add_argument(

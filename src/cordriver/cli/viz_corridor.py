@@ -17,7 +17,7 @@ from cordriver.errors import CordriverError
 
 def run(args) -> int:
     from cordriver import viz
-    from cordriver.cli._common import read_scenes
+    from cordriver.cli._common import read_scenes, source_of
     from cordriver.corridor.annotate import annotate_sample, sample_config
     from cordriver.corridor.obstacles import sample_obstacles
     from cordriver.corridor.store import load_annotations
@@ -47,7 +47,7 @@ def run(args) -> int:
                 "give the scene data with --data INPUT"
             )
             return 1
-        scenes = [s for s in read_scenes([source]) if s.scene_id == scene_id]
+        scenes = [s for s in read_scenes([source], source=source_of(args)) if s.scene_id == scene_id]
         if not scenes:
             err(f"error: no scene {scene_id!r} in {source}")
             return 1
@@ -94,4 +94,7 @@ def register(viz_subparsers) -> None:
     p.add_argument("-o", "--output", default="corridor.png", help="output PNG (default corridor.png)")
     add_overwrite_argument(p)
     add_threads_argument(p)
+    from cordriver.cli._common import add_source_argument
+
+    add_source_argument(p)
     p.set_defaults(func=run)
