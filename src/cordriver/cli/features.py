@@ -9,7 +9,6 @@ from cordriver.cli._common import (
     add_data_arguments,
     add_overwrite_argument,
     add_quiet_argument,
-    add_source_argument,
     add_strict_argument,
     add_threads_argument,
     add_workers_argument,
@@ -150,7 +149,6 @@ def register(subparsers) -> None:
         "3 some inputs were skipped (unreadable; listed).",
     )
     add_data_arguments(b, required=False)
-    add_source_argument(b)
     b.add_argument("-o", "--output", required=True, help="cache folder")
     b.add_argument(
         "--annotations", default=None, help="corridor annotation file (cordriver annotate) for the targets"
