@@ -41,7 +41,13 @@ TARGETS = {
 INPUTS = [name for name in FIELDS if name not in TARGETS]
 
 # every folder of ../shared/data with scenes cordriver reads; each must give a readable scene
-REAL_SOURCES = ["nuscenes-mini-scenarionet", "waymo-scenarionet", "waymo-scenarionet-more"]
+REAL_SOURCES = [
+    "nuscenes-mini-scenarionet",
+    "waymo-scenarionet",
+    "waymo-scenarionet-more",
+    "waymo-proto",
+    "waymo-json",
+]
 _CACHE: dict[str, list[Scene]] = {}
 
 
