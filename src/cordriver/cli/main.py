@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 COMMAND_MODULES += ("train", "predict")  # learning (issue 15)
 COMMAND_MODULES += ("closedloop",)  # closed-loop log replay (issue 14)
 COMMAND_MODULES += ("experiment",)  # the paper's tables (issue 11)
+COMMAND_MODULES += ("report",)  # the static browsable page (issue 26)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,7 +5,7 @@
 Nothing imports this package except :mod:`cordriver.cli`. Needs the ``report`` extra.
 """
 
-from cordriver.report.page import INSTALL_HINT, Report, SampleFigure, SampleInfo, build_report
+from cordriver.report.page import INSTALL_HINT, Report, SampleFigure, SampleInfo, build_report, require_extra
 from cordriver.report.runs import (
     AnnotationRun,
     ClosedLoopRun,
@@ -28,5 +28,6 @@ __all__ = [
     "SampleInfo",
     "build_report",
     "find_runs",
+    "require_extra",
     "run_from_file",
 ]

@@ -58,7 +58,8 @@ class Report:
     assets: dict[str, bytes] = field(default_factory=dict)
 
 
-def _import_deps():
+def require_extra():
+    """jinja2 and plotly, or an :class:`InputError` naming the ``report`` extra."""
     try:
         import jinja2
         import plotly
@@ -109,8 +110,12 @@ def _experiment_chart(run: ExperimentRun) -> str | None:
             s = r["summaries"][protocol]
             v = s["values"][m]["avg"]
             vals.append(v)
-            lo.append(v - s["ci_low"][m]["avg"] if T.is_finite(v) and T.is_finite(s["ci_low"][m]["avg"]) else 0)
-            hi.append(s["ci_high"][m]["avg"] - v if T.is_finite(v) and T.is_finite(s["ci_high"][m]["avg"]) else 0)
+            lo.append(
+                v - s["ci_low"][m]["avg"] if T.is_finite(v) and T.is_finite(s["ci_low"][m]["avg"]) else 0
+            )
+            hi.append(
+                s["ci_high"][m]["avg"] - v if T.is_finite(v) and T.is_finite(s["ci_high"][m]["avg"]) else 0
+            )
         fig.add_trace(
             go.Bar(
                 x=labels,
@@ -133,7 +138,9 @@ def _open_loop_chart(run: OpenLoopRun) -> str | None:
         return None
     fig = go.Figure()
     for protocol in run.data["per_sample"]:
-        fig.add_trace(go.Histogram(x=list(T.per_sample_l2(run, protocol).values()), name=protocol, opacity=0.6))
+        fig.add_trace(
+            go.Histogram(x=list(T.per_sample_l2(run, protocol).values()), name=protocol, opacity=0.6)
+        )
     fig.update_layout(barmode="overlay", title="per-sample L2 avg (m)", xaxis_title="L2 avg (m)")
     return _plot(fig)
 
@@ -156,7 +163,9 @@ def _closed_loop_chart(runs: list[ClosedLoopRun]) -> str:
                 error_y={"type": "data", "array": plus, "arrayminus": minus},
             )
         )
-    fig.update_layout(barmode="group", title="closed-loop scores, mean with 95 % bootstrap interval", yaxis_range=[0, 1.05])
+    fig.update_layout(
+        barmode="group", title="closed-loop scores, mean with 95 % bootstrap interval", yaxis_range=[0, 1.05]
+    )
     return _plot(fig)
 
 
@@ -191,7 +200,7 @@ def build_report(
     Raises:
         InputError: no runs, or the report extra (jinja2, plotly) is not installed.
     """
-    jinja2, _ = _import_deps()
+    jinja2, _ = require_extra()
     import plotly.offline
 
     if not runs:
@@ -232,7 +241,10 @@ def build_report(
         )
     shown = {sid for ol in open_loop for t in ol["per_sample"].values() for sid in t.row_keys}
     for sid in sorted(shown & set(figures)):
-        media[f"fig:{sid}"] = {"src": assets.add(sid.replace("/", "_"), figures[sid].png, ".png"), "caption": figures[sid].caption}
+        media[f"fig:{sid}"] = {
+            "src": assets.add(sid.replace("/", "_"), figures[sid].png, ".png"),
+            "caption": figures[sid].caption,
+        }
 
     cl_runs = [r for r in runs if isinstance(r, ClosedLoopRun)]
     closed_loop = None
@@ -261,7 +273,9 @@ def build_report(
             {
                 "title": f"closed loop: run {j} ({b.data.get('planner')}) minus run 1 ({cl_runs[0].data.get('planner')})",
                 "table": t,
-                "chart": _diff_chart(t, "Δ score", "Δ score per scenario (B - A), largest change first") if t.rows else None,
+                "chart": _diff_chart(t, "Δ score", "Δ score per scenario (B - A), largest change first")
+                if t.rows
+                else None,
             }
         )
     with_ps = [r for r in ol_runs if r.has_per_sample]
@@ -274,7 +288,9 @@ def build_report(
                     {
                         "title": f"open loop ({protocol}): {b.name} minus {a.name}",
                         "table": t,
-                        "chart": _diff_chart(t, "Δ L2 avg", "Δ L2 avg per sample (B - A), largest change first")
+                        "chart": _diff_chart(
+                            t, "Δ L2 avg", "Δ L2 avg per sample (B - A), largest change first"
+                        )
                         if t.rows
                         else None,
                     }
@@ -305,4 +321,4 @@ def build_report(
     return Report(html, dict(assets.files))
 
 
-__all__ = ["INSTALL_HINT", "Report", "SampleFigure", "SampleInfo", "build_report"]
+__all__ = ["INSTALL_HINT", "Report", "SampleFigure", "SampleInfo", "build_report", "require_extra"]

@@ -124,7 +124,11 @@ def experiment_meta(run: ExperimentRun) -> list[tuple[str, str]]:
             f"planner {b.get('size')}, features {b.get('features')}, stage 1 {b.get('max_epochs')} epochs, "
             f"stage 2 {b.get('stage2_epochs')} epochs (fallback {b.get('stage2_fallback')}, QP gradient "
             f"{b.get('qp_gradient', 'hard')}), batch {b.get('batch_size')}"
-            + (f", at most {b['limit_train_batches']} steps per epoch" if b.get("limit_train_batches") else ""),
+            + (
+                f", at most {b['limit_train_batches']} steps per epoch"
+                if b.get("limit_train_batches")
+                else ""
+            ),
         ),
         ("seed", f"training {b.get('seed')}, split {b.get('split_seed')}"),
         (
@@ -151,7 +155,9 @@ def qp_statuses(run: ExperimentRun) -> list[str]:
 
 def open_loop_summary(run: OpenLoopRun) -> Table:
     """Table II layout: one row per protocol, the value and its interval below it in each cell."""
-    header = ["protocol", "valid"] + [f"{m} {c}" for m in ("L2 (m)", "ACR (%)", "CCR (%)") for c in (*HORIZONS, "Avg.")]
+    header = ["protocol", "valid"] + [
+        f"{m} {c}" for m in ("L2 (m)", "ACR (%)", "CCR (%)") for c in (*HORIZONS, "Avg.")
+    ]
     rows = []
     for name, p in run.data["protocols"].items():
         row = [Cell(name, name), Cell(str(p.get("num_valid")), p.get("num_valid"))]
@@ -283,7 +289,12 @@ def closed_loop_aggregate(runs: list[ClosedLoopRun]) -> Table:
             )
             rows.append(
                 [Cell(str(i + 1), i + 1), Cell(str(run.data.get("planner")), str(run.data.get("planner")))]
-                + [Cell(name, name), num(a.get("mean")), Cell(ci, a.get("ci_low")), Cell(str(a["count"]), a["count"])]
+                + [
+                    Cell(name, name),
+                    num(a.get("mean")),
+                    Cell(ci, a.get("ci_low")),
+                    Cell(str(a["count"]), a["count"]),
+                ]
             )
     return Table(("run", "planner", "score", "mean", "95% CI", "n"), rows, [""] * len(rows))
 
@@ -341,7 +352,9 @@ def closed_loop_diff(a: ClosedLoopRun, b: ClosedLoopRun) -> Table:
         if key not in index:
             continue
         na, nb = index[key], s["nuplan"]
-        deltas = {k: nb[k] - na[k] for k, _ in NUPLAN_COLUMNS if is_finite(na.get(k)) and is_finite(nb.get(k))}
+        deltas = {
+            k: nb[k] - na[k] for k, _ in NUPLAN_COLUMNS if is_finite(na.get(k)) and is_finite(nb.get(k))
+        }
         if key[1] == "log" and key[0] in pa and key[0] in pb:
             deltas["pdms"] = pb[key[0]] - pa[key[0]]
         change = (abs(deltas.get("score", 0.0)), sum(abs(v) for v in deltas.values()))
@@ -369,9 +382,7 @@ def open_loop_diff(a: OpenLoopRun, b: OpenLoopRun, protocol: str) -> Table:
     """Per sample valid in both runs: mean L2 of A, of B, B - A, sorted by ``|B - A|`` (largest first)."""
     la, lb = per_sample_l2(a, protocol), per_sample_l2(b, protocol)
     both = sorted((sid for sid in la if sid in lb), key=lambda s: abs(lb[s] - la[s]), reverse=True)
-    rows = [
-        [Cell(s, s), num(la[s]), num(lb[s]), Cell(f"{lb[s] - la[s]:+.3f}", lb[s] - la[s])] for s in both
-    ]
+    rows = [[Cell(s, s), num(la[s]), num(lb[s]), Cell(f"{lb[s] - la[s]:+.3f}", lb[s] - la[s])] for s in both]
     return Table(("sample", "L2 avg A", "L2 avg B", "Δ L2 avg"), rows, list(both))
 
 
