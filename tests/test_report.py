@@ -357,3 +357,21 @@ def test_page_in_chromium(page_file, outputs, tmp_path):
             assert [u for u in requests if not u.startswith(("file:", "data:"))] == []
         finally:
             browser.close()
+
+
+def test_scenario_events_list_what_the_json_records(outputs):
+    """Every collision and every PDMS sample with a sub-score below 1 is listed, with its step."""
+    for run in (
+        r for r in find_runs([outputs / "cl_cv", outputs / "cl_idm"]) if isinstance(r, ClosedLoopRun)
+    ):
+        for s in run.data["scenarios"]:
+            events = T.scenario_events(run, s["scene_id"], s["agents"])
+            steps = [e.split(":")[0] for e in events if "collision with agent" in e]
+            assert steps == [f"step {c['step']}" for c in s["nuplan"]["collisions"]]
+            low = [
+                p["step"]
+                for p in run.data["pdms_samples"]
+                if p["scene_id"] == s["scene_id"] and min(p[k] for k in T.PDMS_SUBSCORES) < 1
+            ]
+            listed = [int(e.split(":")[0].split()[1]) for e in events if "PDMS sample" in e]
+            assert listed == (low if s["agents"] == "log" else [])

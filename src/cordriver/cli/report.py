@@ -223,8 +223,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--max-figures",
         type=int,
-        default=60,
-        help="open-loop samples drawn (default 60: the ones that collided first, then the largest L2)",
+        default=30,
+        help="open-loop samples drawn (default 30: the ones that collided first, then the largest L2)",
     )
     p.add_argument("--no-figures", action="store_true", help="draw no sample figures (faster)")
     p.add_argument("--title", default="cordriver report", help="the page title")

@@ -391,6 +391,7 @@ __all__ = [
     "Cell",
     "is_finite",
     "NUPLAN_COLUMNS",
+    "PDMS_SUBSCORES",
     "Table",
     "closed_loop_aggregate",
     "closed_loop_diff",
