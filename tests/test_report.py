@@ -125,6 +125,9 @@ def test_find_runs_errors_name_the_path(tmp_path):
     bad.write_text("{")
     with pytest.raises(SourceReadError, match="x.json: not JSON"):
         find_runs([bad])
+    bad.write_text(json.dumps({"scenarios": [{"scene_id": "a"}], "aggregate": {}}))
+    with pytest.raises(SourceReadError, match="x.json: unexpected content: a scenario without"):
+        find_runs([bad])
 
 
 def test_experiment_table_is_the_markdown_table(outputs):

@@ -126,6 +126,41 @@ def _animations(path: Path, data: dict) -> dict:
     return out
 
 
+def _check(path: Path, ok: bool, what: str) -> None:
+    if not ok:
+        raise SourceReadError(path, f"unexpected content: {what}")
+
+
+def _validate(path: Path, run: Run) -> Run:
+    """The fields the report reads exist (a file of another version fails here, naming the file)."""
+    if isinstance(run, ClosedLoopRun):
+        for s in run.data["scenarios"]:
+            _check(
+                path,
+                isinstance(s, dict) and {"scene_id", "agents", "nuplan"} <= s.keys(),
+                "a scenario without scene_id, agents or nuplan",
+            )
+        _check(path, all("score" in v for v in run.data["aggregate"].values()), "an aggregate without score")
+    elif isinstance(run, ExperimentRun):
+        protocols = run.data.get("budget", {}).get("protocols")
+        _check(path, bool(protocols), "no budget.protocols")
+        for r in run.data["rows"]:
+            _check(
+                path,
+                isinstance(r, dict) and set(protocols) <= set(r.get("summaries", {})),
+                f"a row without summaries for {protocols}",
+            )
+    elif isinstance(run, OpenLoopRun):
+        for name, p in run.data["protocols"].items():
+            _check(
+                path, {"values", "ci_low", "ci_high"} <= set(p), f"protocol {name} without values / intervals"
+            )
+        for name, ps in (run.data.get("per_sample") or {}).items():
+            keys = {"sample_id", "valid", "l2", "agent_collision", "curb_collision"}
+            _check(path, keys <= set(ps), f"per_sample of {name} without {sorted(keys - set(ps))}")
+    return run
+
+
 def run_from_file(path: str | os.PathLike) -> Run | None:
     """The run a file holds, or ``None`` when it is none of the known outputs.
 
@@ -146,12 +181,12 @@ def run_from_file(path: str | os.PathLike) -> Run | None:
     if data.get("format") == ANNOTATION_FORMAT:
         return AnnotationRun(path.with_name(path.name.removesuffix(".summary.json")), data)
     if "scenarios" in data and "aggregate" in data:
-        return ClosedLoopRun(path, data, _animations(path, data))
+        return _validate(path, ClosedLoopRun(path, data, _animations(path, data)))
     if "table" in data and "rows" in data:
         figures = tuple(sorted((path.parent / "figures").glob(f"{data['table']}_*.png")))
-        return ExperimentRun(path, data, figures)
+        return _validate(path, ExperimentRun(path, data, figures))
     if "protocols" in data and "num_samples" in data:
-        return OpenLoopRun(path, data)
+        return _validate(path, OpenLoopRun(path, data))
     return None
 
 
