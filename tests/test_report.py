@@ -337,6 +337,12 @@ def test_page_in_chromium(page_file, outputs, tmp_path):
             assert set(visible.evaluate_all("rs => rs.map(r => r.dataset.scene)")) == {"synthetic-00001"}
             page.select_option(".filters[data-target=ol0] select[data-attr=scene]", "")
 
+            page.select_option(".filters[data-target=cl] select[data-attr=agents]", "idm")
+            visible = page.locator("#cl-scenarios tbody tr:visible")
+            assert visible.count() == num_scenarios // 2
+            assert set(visible.evaluate_all("rs => rs.map(r => r.dataset.agents)")) == {"idm"}
+            page.select_option(".filters[data-target=cl] select[data-attr=agents]", "")
+
             # a click on an animated scenario shows its GIF (decoded) and what fired
             page.locator("#cl-scenarios tbody tr[data-key='cl:0|synthetic-00000|log']").click()
             img = page.locator("#cl-viewer img.animation")
