@@ -25,6 +25,8 @@ from pathlib import Path
 from cordriver.cli._common import err
 from cordriver.errors import CordriverError, InputError
 
+LARGE_PAGE_BYTES = 25_000_000  # a single file past this gets a hint about folder mode
+
 
 def _inputs(runs) -> set[Path]:
     """Every file and folder the runs were read from (resolved)."""
@@ -202,6 +204,8 @@ def run(args) -> int:
         + ", ".join(f"{v} {k}" for k, v in kinds.items())
         + f"; {len(figures)} sample figures"
     )
+    if not folder and size > LARGE_PAGE_BYTES:
+        err(f"note: {where} is {size / 1e6:.0f} MB; -o DIR writes the same page as a folder of smaller files")
     sys.stdout.flush()
     return 0
 

@@ -86,10 +86,10 @@ class _Assets:
         return self.add(path.stem, path.read_bytes(), path.suffix.lower())
 
 
-def _plot(fig) -> str:
+def _plot(fig, top: int = 40) -> str:
     import plotly.io as pio
 
-    fig.update_layout(margin={"l": 50, "r": 20, "t": 40, "b": 40}, height=340, template="plotly_white")
+    fig.update_layout(margin={"l": 50, "r": 20, "t": top, "b": 40}, height=300 + top, template="plotly_white")
     return pio.to_html(fig, full_html=False, include_plotlyjs=False, config={"displaylogo": False})
 
 
@@ -128,7 +128,7 @@ def _experiment_chart(run: ExperimentRun) -> str | None:
             col=col,
         )
     fig.update_layout(title=f"Avg. with 95 % bootstrap interval, protocol {protocol}")
-    return _plot(fig)
+    return _plot(fig, top=80)
 
 
 def _open_loop_chart(run: OpenLoopRun) -> str | None:
