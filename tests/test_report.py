@@ -26,8 +26,6 @@ from cordriver.cli.main import main  # noqa: E402
 from cordriver.report import ClosedLoopRun, ExperimentRun, OpenLoopRun, build_report, find_runs  # noqa: E402
 from cordriver.report import tables as T  # noqa: E402
 
-CHROMIUM = os.environ.get("CORDRIVER_CHROMIUM", "/usr/bin/chromium")
-
 
 def _write_experiment(out: Path) -> Path:
     """A Table 1 of the two built-in baselines on synthetic scenes, written as ``cordriver experiment`` does."""
@@ -258,20 +256,22 @@ def test_missing_extra_is_one_line(outputs, monkeypatch, capsys):
 
 
 def _browser():
-    """Playwright's sync API and the Chromium path, or a skip (a failure under CORDRIVER_REQUIRE_BROWSER=1)."""
+    """Playwright's sync API and the Chromium executable, or a skip (a failure under CORDRIVER_REQUIRE_BROWSER=1)."""
+    chromium = os.environ.get("CORDRIVER_CHROMIUM", "/usr/bin/chromium")
     required = os.environ.get("CORDRIVER_REQUIRE_BROWSER") == "1"
     reason = None
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         reason = "playwright is not installed (pip install playwright)"
-    if reason is None and not (Path(CHROMIUM).is_file() or shutil.which(CHROMIUM)):
-        reason = f"no Chromium at {CHROMIUM} (apt-get install chromium, or set CORDRIVER_CHROMIUM)"
+    executable = shutil.which(chromium) or (chromium if Path(chromium).is_file() else None)
+    if reason is None and executable is None:
+        reason = f"no Chromium at {chromium} (apt-get install chromium, or set CORDRIVER_CHROMIUM)"
     if reason:
         if required:
             pytest.fail(f"CORDRIVER_REQUIRE_BROWSER=1: {reason}")
         pytest.skip(reason)
-    return sync_playwright
+    return sync_playwright, executable
 
 
 @pytest.fixture(scope="module")
@@ -289,20 +289,21 @@ def _artefacts(tmp_path: Path) -> Path:
 
 def test_page_in_chromium(page_file, outputs, tmp_path):
     """Tables render, sorting and filtering work, a click loads an animation and a figure, no console errors."""
-    sync_playwright = _browser()
+    sync_playwright, executable = _browser()
     runs = find_runs(_inputs(outputs))
     num_scenarios = sum(len(r.data["scenarios"]) for r in runs if isinstance(r, ClosedLoopRun))
     num_samples = next(r for r in runs if isinstance(r, OpenLoopRun)).data["num_samples"]
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=shutil.which(CHROMIUM) or CHROMIUM, args=["--no-sandbox"])
+        browser = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.set_default_timeout(120_000)  # plotly.js alone takes ~10 s to load on a busy 2-core machine
             errors = []
             page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
             page.on("pageerror", lambda e: errors.append(str(e)))
             requests = []
             page.on("request", lambda r: requests.append(r.url))
-            page.goto(page_file.as_uri(), wait_until="load")
+            page.goto(page_file.as_uri(), wait_until="load", timeout=180_000)
 
             # tables render, with every row
             assert page.locator("#exp0-cordriver tbody tr").count() == 2
@@ -384,3 +385,14 @@ def test_scenario_events_list_what_the_json_records(outputs):
             ]
             listed = [int(e.split(":")[0].split()[1]) for e in events if "PDMS sample" in e]
             assert listed == (low if s["agents"] == "log" else [])
+
+
+def test_no_browser_skips_with_the_reason_or_fails_when_required(monkeypatch):
+    pytest.importorskip("playwright", reason="playwright is not installed")
+    monkeypatch.setenv("CORDRIVER_CHROMIUM", "/nonexistent/chromium")
+    monkeypatch.delenv("CORDRIVER_REQUIRE_BROWSER", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="no Chromium at /nonexistent/chromium"):
+        _browser()
+    monkeypatch.setenv("CORDRIVER_REQUIRE_BROWSER", "1")
+    with pytest.raises(pytest.fail.Exception, match="CORDRIVER_REQUIRE_BROWSER=1: no Chromium"):
+        _browser()
