@@ -396,3 +396,49 @@ def test_no_browser_skips_with_the_reason_or_fails_when_required(monkeypatch):
     monkeypatch.setenv("CORDRIVER_REQUIRE_BROWSER", "1")
     with pytest.raises(pytest.fail.Exception, match="CORDRIVER_REQUIRE_BROWSER=1: no Chromium"):
         _browser()
+
+
+def test_predictions_file_with_corridors(outputs, tmp_path, capsys):
+    """A predictions file with corridors (written by ``save_predictions``: the constant-velocity
+    trajectory and, as its corridor, the annotated one) is drawn with its predicted corridor;
+    ``eval --annotations``'s corridor metrics are shown."""
+    from cordriver.corridor import load_annotations
+    from cordriver.metrics.baselines import baseline_prediction
+    from cordriver.metrics.predictions import save_predictions
+    from cordriver.scene import iter_samples
+    from cordriver.sources import read_inputs
+
+    ann = load_annotations(outputs / "ann.parquet")
+    preds = {}
+    for scene in (r.scene for r in read_inputs(["synthetic:2"])):
+        for s in iter_samples(scene):
+            xy, yaw = baseline_prediction(s, "constant-velocity")
+            preds[s.sample_id] = {
+                "trajectory": xy,
+                "yaw": yaw,
+                "corridor": ann.corridor[ann.index(s.scene_id, s.keyframe)],
+            }
+    save_predictions(tmp_path / "preds.json", preds)
+    ev = tmp_path / "eval_preds.json"
+    argv = ["eval", str(tmp_path / "preds.json"), "--data", "synthetic:2", "--protocol", "exact"]
+    assert (
+        main(
+            [
+                *argv,
+                "--per-sample",
+                "--bootstrap",
+                "0",
+                "--annotations",
+                str(outputs / "ann.parquet"),
+                "-o",
+                str(ev),
+            ]
+        )
+        == 0
+    )
+    page = tmp_path / "r.html"
+    capsys.readouterr()
+    assert main(["report", str(ev), "-o", str(page), "--max-figures", "1"]) == 0
+    html = page.read_text()
+    assert "predicted corridor (obstacle points of its first and last valid step), red: prediction: " in html
+    assert "prediction_in_gt_corridor.mean_fraction_inside" in html

@@ -71,12 +71,15 @@ def _sample_extras(runs, max_figures: int):
     """Command and source of each open-loop sample, and up to ``max_figures`` sample figures.
 
     The figures go to the samples that fired first (an agent or curb collision at any horizon
-    under the run's first protocol), then to the largest mean L2; one run after another.
+    under the run's first protocol), then to the largest mean L2; one run after another. A
+    sample's corridor is the predicted one when the predictions file has it, else the
+    ground truth of a given annotation file, else none (the BEV is drawn).
     """
+    import numpy as np
 
     from cordriver.cli._common import read_scenes_skipping
     from cordriver.corridor import load_annotations
-    from cordriver.corridor.obstacles import sample_obstacles
+    from cordriver.corridor.obstacles import PAPER, sample_obstacles
     from cordriver.metrics.baselines import BASELINES, baseline_prediction
     from cordriver.metrics.predictions import load_predictions
     from cordriver.report import AnnotationRun, OpenLoopRun, SampleFigure, SampleInfo
@@ -103,8 +106,13 @@ def _sample_extras(runs, max_figures: int):
             info[sid] = SampleInfo(s.command.name.lower(), sources.get(s.scene_id, "?"))
         label = run.data.get("predictions", "")
         preds = {}
-        if label not in BASELINES and label and Path(label).is_file():
-            preds = load_predictions(label)
+        if label not in BASELINES and label:
+            # as eval recorded it: relative to where eval ran, else beside the eval JSON
+            found = next((p for p in (Path(label), run.path.parent / label) if p.is_file()), None)
+            if found is not None:
+                preds = load_predictions(found)
+            else:
+                err(f"warning: {run.path}: predictions file {label} not found; predictions are not drawn")
         ps = next(iter(run.data["per_sample"].values()))
         order = []
         for i, sid in enumerate(ps["sample_id"]):
@@ -125,13 +133,17 @@ def _sample_extras(runs, max_figures: int):
                 what = f"prediction: {label}"
             else:
                 pred, what = None, "prediction not drawn (predictions file not found)"
-            corridor = None
-            for ann in annotations:
+            corridor, source = None, ""
+            if "corridor" in preds.get(sid, {}):
+                c = preds[sid]["corridor"]
+                corridor, source = (c, np.ones(len(c), bool), None, PAPER), "predicted corridor"
+            for ann in [] if corridor is not None else annotations:
                 try:
                     row = ann.index(s.scene_id, s.keyframe)
                 except KeyError:
                     continue
                 corridor = (ann.corridor[row], ann.valid[row], ann.status[row], ann.config)
+                source = "ground-truth corridor from the annotation file"
                 break
             from cordriver.viz_report import sample_png
 
@@ -141,7 +153,7 @@ def _sample_extras(runs, max_figures: int):
                 except CordriverError:
                     obstacles = None
                 png = sample_png(s, pred, corridor[0], corridor[1], corridor[2], obstacles)
-                caption = f"{sid}: ground-truth corridor from the annotation file, red: {what}"
+                caption = f"{sid}: {source} (obstacle points of its first and last valid step), red: {what}"
             else:
                 png = sample_png(s, pred)
                 caption = f"{sid}: BEV (no annotation file has this sample), red: {what}"

@@ -235,6 +235,7 @@ def build_report(
                 "id": f"ol{k}",
                 "run": run,
                 "summary": T.open_loop_summary(run),
+                "corridor": T.flatten(run.data.get("corridor") or {}),
                 "per_sample": per_sample,
                 "chart": _open_loop_chart(run),
             }

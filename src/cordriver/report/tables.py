@@ -172,6 +172,18 @@ def open_loop_summary(run: OpenLoopRun) -> Table:
     return Table(tuple(header), rows, [""] * len(rows))
 
 
+def flatten(d: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """``(dotted key, text)`` of every leaf of a nested dict (numbers to 4 significant digits)."""
+    out = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += flatten(v, key + ".")
+        else:
+            out.append((key, f"{v:.4g}" if isinstance(v, float) else str(v)))
+    return out
+
+
 def per_sample_table(run: OpenLoopRun, protocol: str, info: dict) -> Table:
     """Per sample: L2 at 1 / 2 / 3 s and their mean, agent and curb collision at 1 / 2 / 3 s.
 
@@ -398,6 +410,7 @@ __all__ = [
     "closed_loop_table",
     "experiment_meta",
     "experiment_tables",
+    "flatten",
     "open_loop_diff",
     "open_loop_summary",
     "pdms_by_scene",
