@@ -352,6 +352,8 @@ def test_page_in_chromium(page_file, outputs, tmp_path):
                 "() => { const i = document.querySelector('#cl-viewer img.animation'); return i && i.complete && i.naturalWidth > 0; }"
             )
             assert page.locator("#cl-viewer h4").count() == 1
+            events = page.locator("#cl-viewer ul.events li").all_inner_texts()
+            assert events and all("(t = " in e for e in events if e.startswith(("step", "log step")))
             # a click on an open-loop row with a figure shows it
             page.locator("#ol0-exact thead th", has_text="L2 avg").click()
             page.locator("#ol0-exact thead th", has_text="L2 avg").click()
@@ -378,12 +380,17 @@ def test_scenario_events_list_what_the_json_records(outputs):
             events = T.scenario_events(run, s["scene_id"], s["agents"])
             steps = [e.split(":")[0] for e in events if "collision with agent" in e]
             assert steps == [f"step {c['step']}" for c in s["nuplan"]["collisions"]]
+            timed = T.scenario_events(run, s["scene_id"], s["agents"], dt_s=0.1)
+            steps = [e.split(":")[0] for e in timed if "collision with agent" in e]
+            assert steps == [
+                f"step {c['step']} (t = {0.1 * c['step']:.1f} s)" for c in s["nuplan"]["collisions"]
+            ]
             low = [
                 p["step"]
                 for p in run.data["pdms_samples"]
                 if p["scene_id"] == s["scene_id"] and min(p[k] for k in T.PDMS_SUBSCORES) < 1
             ]
-            listed = [int(e.split(":")[0].split()[1]) for e in events if "PDMS sample" in e]
+            listed = [int(e.split(":")[0].split()[2]) for e in events if "PDMS sample" in e]
             assert listed == (low if s["agents"] == "log" else [])
 
 

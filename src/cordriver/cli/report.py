@@ -162,6 +162,27 @@ def _sample_extras(runs, max_figures: int):
     return info, figures
 
 
+def _scene_steps(runs) -> dict[str, float]:
+    """Scene id -> step (s) of the closed-loop runs' scenes that have a collision or a PDMS
+    sample, read again from the runs' recorded inputs (unreadable ones are left out)."""
+    from cordriver.cli._common import read_scenes_skipping
+    from cordriver.report import ClosedLoopRun
+
+    out: dict[str, float] = {}
+    for run in [r for r in runs if isinstance(r, ClosedLoopRun)]:
+        wanted = {s["scene_id"] for s in run.data["scenarios"] if s["nuplan"].get("collisions")}
+        wanted |= {p["scene_id"] for p in run.data.get("pdms_samples", [])}
+        if not wanted - out.keys():
+            continue
+        scenes, skipped = read_scenes_skipping(run.data.get("inputs", []))
+        if skipped:
+            err(
+                f"warning: {run.path}: {len(skipped)} of its data inputs not readable here; their events have no time"
+            )
+        out |= {s.scene_id: float(s.dt_s) for s in scenes if s.scene_id in wanted}
+    return out
+
+
 def _write_folder(out: Path, html: str, assets: dict[str, bytes]) -> None:
     """Write ``index.html`` and ``assets/`` in a temporary folder beside ``out``, then move them in."""
     out.mkdir(parents=True, exist_ok=True)
@@ -192,7 +213,12 @@ def run(args) -> int:
         check_output(output, folder, _inputs(runs), args.overwrite)
         info, figures = _sample_extras(runs, 0 if args.no_figures else args.max_figures)
         report = build_report(
-            runs, sample_figures=figures, sample_info=info, embed=not folder, title=args.title
+            runs,
+            sample_figures=figures,
+            sample_info=info,
+            scene_dt_s=_scene_steps(runs),
+            embed=not folder,
+            title=args.title,
         )
     except CordriverError as exc:
         err(f"error: {exc}")

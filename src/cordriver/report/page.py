@@ -185,6 +185,7 @@ def build_report(
     *,
     sample_figures: dict[str, SampleFigure] | None = None,
     sample_info: dict[str, SampleInfo] | None = None,
+    scene_dt_s: dict[str, float] | None = None,
     embed: bool = True,
     title: str = "cordriver report",
 ) -> Report:
@@ -194,6 +195,7 @@ def build_report(
         runs: from :func:`cordriver.report.find_runs`.
         sample_figures: sample id -> its picture (open-loop rows without one say so).
         sample_info: sample id -> command and source (the filters; ``?`` without).
+        scene_dt_s: closed-loop scene id -> its step in seconds (events then show their time).
         embed: one self-contained file (``True``) or a page plus ``assets/`` files.
         title: the page title.
 
@@ -258,7 +260,9 @@ def build_report(
                 media[f"cl:{key}"] = {
                     "src": assets.add_file(anim) if anim is not None else None,
                     "caption": f"run {i + 1} ({run.data.get('planner')}): {s['scene_id']}, agents {s['agents']}",
-                    "events": T.scenario_events(run, s["scene_id"], s["agents"]),
+                    "events": T.scenario_events(
+                        run, s["scene_id"], s["agents"], (scene_dt_s or {}).get(s["scene_id"])
+                    ),
                 }
         closed_loop = {
             "runs": cl_runs,

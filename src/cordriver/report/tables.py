@@ -311,14 +311,20 @@ def closed_loop_aggregate(runs: list[ClosedLoopRun]) -> Table:
     return Table(("run", "planner", "score", "mean", "95% CI", "n"), rows, [""] * len(rows))
 
 
-def scenario_events(run: ClosedLoopRun, scene_id: str, agents: str) -> list[str]:
+def scenario_events(run: ClosedLoopRun, scene_id: str, agents: str, dt_s: float | None = None) -> list[str]:
     """What fired in a scenario, from what ``closedloop.json`` records.
 
     Per-step records exist for collisions (simulation step, agent, kind, fault) and for
-    NAVSIM's PDMS samples (each starts at a step; listed when a sub-score is below 1);
-    the other nuPlan checks are recorded per scenario only (a failed comfort check by name,
-    a zero sub-score by name), so they are listed without a step.
+    NAVSIM's PDMS samples (each is its own 4 s simulation from the logged state at a log
+    step; listed when a sub-score is below 1); the other nuPlan checks are recorded per
+    scenario only (a failed comfort check by name, a zero sub-score by name), so they are
+    listed without a step. With the scene's step ``dt_s`` a step also gets its time, the
+    ``t=`` the animation's frames show in their title.
     """
+
+    def at(step) -> str:
+        return f"step {step}" + (f" (t = {step * dt_s:.1f} s)" if dt_s and isinstance(step, int) else "")
+
     s = next((s for s in run.data["scenarios"] if s["scene_id"] == scene_id and s["agents"] == agents), None)
     if s is None:
         return []
@@ -326,7 +332,7 @@ def scenario_events(run: ClosedLoopRun, scene_id: str, agents: str) -> list[str]
     out = []
     for c in n.get("collisions", []):
         out.append(
-            f"step {c.get('step')}: collision with agent {c.get('agent')} ({c.get('object_class')}, "
+            f"{at(c.get('step'))}: collision with agent {c.get('agent')} ({c.get('object_class')}, "
             f"{c.get('kind')}, {'at fault' if c.get('at_fault') else 'not at fault'}, "
             f"ego delta-v {c.get('ego_delta_v_mps', float('nan')):.1f} m/s)"
         )
@@ -336,7 +342,7 @@ def scenario_events(run: ClosedLoopRun, scene_id: str, agents: str) -> list[str]
                 continue
             low = [f"{k} {p[k]:.2f}" for k in PDMS_SUBSCORES if is_finite(p.get(k)) and p[k] < 1.0]
             if low:
-                out.append(f"step {p['step']}: PDMS sample {p['score']:.2f} ({', '.join(low)})")
+                out.append(f"log {at(p['step'])}: PDMS sample {p['score']:.2f} ({', '.join(low)})")
     failed = [k for k, ok in n.get("comfort_checks", {}).items() if not ok]
     if failed:
         out.append("whole scenario: comfort checks failed: " + ", ".join(failed))
