@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,7 +79,7 @@ class _Assets:
     def add(self, name: str, data: bytes, suffix: str) -> str:
         if self.embed:
             return f"data:{MIME.get(suffix, 'application/octet-stream')};base64,{base64.b64encode(data).decode()}"
-        rel = f"assets/{len(self.files):04d}-{name}{suffix}"
+        rel = f"assets/{len(self.files):04d}-{re.sub(r'[^A-Za-z0-9_.-]', '_', name)[:80]}{suffix}"
         self.files[rel] = data
         return rel
 
@@ -203,6 +204,7 @@ def build_report(
         InputError: no runs, or the report extra (jinja2, plotly) is not installed.
     """
     jinja2, _ = require_extra()
+    import markupsafe  # a dependency of jinja2
     import plotly.offline
 
     if not runs:
@@ -321,7 +323,7 @@ def build_report(
         media_json=json.dumps(media).replace("</", "<\\/"),
         plotly_js=plotly_js if embed else None,
         plotly_src=plotly_src,
-        markup=jinja2.utils.markupsafe.Markup,
+        markup=markupsafe.Markup,
     )
     return Report(html, dict(assets.files))
 
