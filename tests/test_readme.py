@@ -65,3 +65,58 @@ def test_demo_runs(tmp_path, capsys):
         == 0
     )
     assert "exact" in capsys.readouterr().out
+
+
+def main_job_commands() -> list[list[str]]:
+    """The README's "main job" block, one argument list per line (comments dropped)."""
+    import shlex
+
+    section = README.read_text().split("## The main job on your logs", 1)[1].split("\n## ", 1)[0]
+    block = re.findall(r"```bash\n(.*?)```", section, flags=re.S)[0]
+    lines = [line.split("  #", 1)[0].strip() for line in block.strip().splitlines()]
+    return [shlex.split(line)[1:] for line in lines if line]
+
+
+def test_readme_main_job_runs_as_written(tmp_path, capsys, monkeypatch):
+    """Each line of the main-job block runs in order, on tiny data: the real folders become one
+    scene of them, synthetic:200 / synthetic:20 become 2 scenes, training 1 epoch of 1 batch and
+    the closed loop 2 s per scene; every flag and every path between the steps is as written."""
+    from tests.conftest import require_data_dir
+
+    nuscenes = sorted(require_data_dir("nuscenes-mini-scenarionet").glob("*.pkl"))[0]
+    waymo = sorted(require_data_dir("waymo-scenarionet-more").glob("*.pkl"))[0]
+    tiny = {
+        "../shared/data/nuscenes-mini-scenarionet": str(nuscenes),
+        "../shared/data/waymo-scenarionet-more": str(waymo),
+        "synthetic:200": "synthetic:2",
+        "synthetic:20:1000": "synthetic:2:1000",
+    }
+    monkeypatch.chdir(tmp_path)
+    commands = main_job_commands()
+    assert [c[0] for c in commands] == [
+        "info",
+        "annotate",
+        "train",
+        "predict",
+        "eval",
+        "closedloop",
+        "report",
+    ]
+    for argv in commands:
+        argv = [tiny.get(a, a) for a in argv]
+        if argv[0] == "train":
+            argv += [
+                "--max-epochs",
+                "1",
+                "--limit-train-batches",
+                "1",
+                "--size",
+                "tiny",
+                "--features",
+                "tiny",
+            ]
+        if argv[0] == "closedloop":
+            argv += ["--max-duration", "2", "--animate", "0"]
+        assert main(argv) == 0, argv
+        capsys.readouterr()
+    assert (tmp_path / "report.html").stat().st_size > 10_000
