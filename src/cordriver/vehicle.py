@@ -8,7 +8,7 @@ the reference point along the heading.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -62,3 +62,42 @@ NUSCENES_EGO = VehicleParams()
 
 CORDRIVER_OFFICIAL_QP = VehicleParams(wheelbase_m=2.0)
 """The official CorDriver QP settings (wheelbase 2.0 m), otherwise the nuScenes ego."""
+
+AV2_EGO = VehicleParams(
+    length_m=4.877,  # the EGO_VEHICLE box of AV2's scenario-mining annotations (4.877 x 2.0 m)
+    width_m=2.0,  # same box (the Ford Fusion Hybrid is 1.852 m without mirrors)
+    center_offset_m=1.339,  # rear axle to body centre, py123d's estimate for the AV2 Fusion Hybrid
+    wheelbase_m=2.850,  # Ford Fusion Hybrid, second generation (Ford specification, 112.2 in)
+)
+"""Argoverse 2 ego (Ford Fusion Hybrid) with the reference point at the rear axle (the AV2
+ego-vehicle frame origin); control limits as the nuScenes ego."""
+
+AV2_EGO_CENTERED = replace(AV2_EGO, center_offset_m=0.0)
+"""The AV2 ego with its reference point at the box centre: the motion-forecasting ``AV`` track,
+whose position ScenarioNet's AV2 converter also takes as the box centre."""
+
+NGSIM_WHEELBASE_RATIO = (
+    1.1561957064 + 1.4227170936
+) / 4.508  # CommonRoad vehicle model 2 (BMW 320i): (a + b) / l
+NGSIM_MAX_SPEED_MPS = 35.0  # above US 101's 65 mph (29 m/s) limit; NGSIM freeway cars reach 30 m/s
+
+
+def ngsim_car(length_m: float = 4.508, width_m: float = 1.61) -> VehicleParams:
+    """An NGSIM car (CommonRoad NGSIM scenarios) of the track's own size, reference point at its centre.
+
+    NGSIM gives each car's length and width (CommonRoad's ``shape/rectangle``) and its centre
+    position; the wheelbase is not recorded, so it is the length times the wheelbase-to-length
+    ratio of CommonRoad's vehicle model 2 (BMW 320i, 2.579 m / 4.508 m). The defaults are that
+    model's size. The speed bound is raised to :data:`NGSIM_MAX_SPEED_MPS` for freeway traffic.
+    """
+    return VehicleParams(
+        length_m=float(length_m),
+        width_m=float(width_m),
+        center_offset_m=0.0,
+        wheelbase_m=float(length_m) * NGSIM_WHEELBASE_RATIO,
+        max_speed_mps=NGSIM_MAX_SPEED_MPS,
+    )
+
+
+NGSIM_CAR = ngsim_car()
+"""An NGSIM car of CommonRoad vehicle model 2's size (BMW 320i, 4.508 m x 1.61 m)."""

@@ -1,0 +1,75 @@
+"""Map geometry shared by the readers of formats without a road-edge layer (Argoverse 2, CommonRoad).
+
+Neither format draws curbs: AV2 gives drivable-area polygons, CommonRoad gives lanelets (a left
+and a right bound each). The curb layer is then the outline of the union of those areas, one
+closed ring per outer boundary and per hole.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CLOSE_GAP_M = 0.05  # gaps narrower than 2 x this between touching areas are closed (rounding of map vertices)
+
+
+def union_outline(polygons: list[np.ndarray], close_gap_m: float = CLOSE_GAP_M) -> list[np.ndarray]:
+    """The outline of the union of ``polygons`` as closed rings (last vertex not repeated).
+
+    Each polygon is ``(K, 2)`` (a ring, open or closed). Invalid polygons (self-touching
+    bounds) are repaired with a zero buffer; areas that touch within ``close_gap_m`` are merged
+    (a morphological closing), so that the seams between neighbouring areas leave no rings.
+
+    Returns:
+        ``(K_i, 2)`` float64 rings, the exteriors first then the holes, each counter-clockwise
+        for exteriors and clockwise for holes (shapely's orientation).
+    """
+    from shapely import Polygon, union_all
+    from shapely.geometry.polygon import orient
+
+    shapes = []
+    for ring in polygons:
+        ring = np.asarray(ring, np.float64)[:, :2]
+        if len(ring) < 3:
+            continue
+        poly = Polygon(ring)
+        if not poly.is_valid:
+            poly = poly.buffer(0)
+        if not poly.is_empty and poly.area > 0:
+            shapes.append(poly)
+    if not shapes:
+        return []
+    merged = union_all([s.buffer(close_gap_m, join_style="mitre") for s in shapes])
+    merged = merged.buffer(-close_gap_m, join_style="mitre")
+    parts = getattr(merged, "geoms", [merged])
+    exteriors, holes = [], []
+    for part in parts:
+        if part.is_empty or part.geom_type != "Polygon":
+            continue
+        part = orient(part)
+        exteriors.append(np.asarray(part.exterior.coords, np.float64)[:-1])
+        holes.extend(np.asarray(h.coords, np.float64)[:-1] for h in part.interiors)
+    return [r for r in exteriors + holes if len(r) >= 3]
+
+
+def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points equally spaced by arc length along ``points`` ``(K, 2)``, ends kept."""
+    points = np.asarray(points, np.float64)
+    seg = np.hypot(*np.diff(points, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(points[:1], num, axis=0)
+    t = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(t, s, points[:, k]) for k in range(points.shape[1])], -1)
+
+
+def midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The centre line between two lane bounds running the same way, ``(K, 2)``.
+
+    Both bounds are resampled to the larger vertex count by arc length and averaged (AV2's
+    ``compute_midpoint_line`` does the same with its own point count).
+    """
+    num = max(len(left), len(right), 2)
+    return 0.5 * (resample_polyline(left, num) + resample_polyline(right, num))
+
+
+__all__ = ["CLOSE_GAP_M", "midline", "resample_polyline", "union_outline"]
