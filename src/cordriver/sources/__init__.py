@@ -36,6 +36,8 @@ SOURCES: dict[str, str] = {
     "scenarionet": "cordriver.sources.scenarionet:iter_scenes",
     "synthetic": "cordriver.sources.synthetic:generate_scenes",
     "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
+    "argoverse2": "cordriver.sources.argoverse2:iter_scenes",
+    "commonroad": "cordriver.sources.commonroad:iter_scenes",
 }
 
 

@@ -201,6 +201,10 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
             refs.extend(SyntheticSeed(seed + i) for i in range(num))
             continue
         path = Path(text)
+        other = _other_format_refs(path)
+        if other is not None:
+            refs.extend(other)
+            continue
         if path.is_file():
             refs.append(ScenarioNetFile(text))
             continue
@@ -211,6 +215,42 @@ def expand_inputs(inputs: str | os.PathLike | Scene | SceneRef | Iterable) -> li
             refs.extend(ScenarioNetFile(str(p)) for p in expand_paths([text]))
         except SourceReadError as exc:
             refs.append(UnreadableInput(text, exc.reason))
+    return refs
+
+
+# Readers of other formats: "module:function" taking a path and returning its refs (empty when
+# the path holds none of that format); imported only when a path is looked at.
+_FORMAT_FINDERS = (
+    "cordriver.sources.argoverse2:find_inputs",  # AV2 sensor log folders, scenario_*.parquet
+    "cordriver.sources.commonroad:find_inputs",  # CommonRoad *.xml
+)
+
+
+def _other_format_refs(path: Path) -> list[SceneRef] | None:
+    """The refs of a file or folder of another format than ScenarioNet, or None when it holds none.
+
+    A folder holding scenes of such a format gives them all, with any ScenarioNet ``*.pkl``
+    under it as well (a folder of mixed sources).
+    """
+    import importlib
+
+    if not path.exists():
+        return None
+    if path.is_file() and path.suffix == ".pkl":
+        return None
+    refs: list[SceneRef] = []
+    for spec in _FORMAT_FINDERS:
+        module, func = spec.split(":")
+        refs.extend(getattr(importlib.import_module(module), func)(path))
+    if not refs:
+        return None
+    if path.is_dir():
+        from cordriver.sources.scenarionet import expand_paths
+
+        try:
+            refs.extend(ScenarioNetFile(str(p)) for p in expand_paths([path]))
+        except SourceReadError:
+            pass
     return refs
 
 
