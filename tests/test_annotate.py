@@ -52,9 +52,17 @@ def real_annotations(real_scenes):
 
 
 def test_real_corridors_are_valid(real_annotations):
+    counts = check_corridors_valid(real_annotations)
+    assert counts[MerStatus.OK] > 1500 and counts[MerStatus.MISSING] > 0
+
+
+def check_corridors_valid(annotations) -> np.ndarray:
+    """The exact validity oracle on ``(scene, samples, result)`` triples: every rectangle lies in
+    the region, contains the footprint (OK / EMPTY), holds no sampled obstacle point strictly
+    inside; missing futures give MISSING. Returns the status counts. (Used by other sources' tests.)"""
     fp = PAPER  # region
     counts = np.zeros(len(MerStatus), int)
-    for scene, samples, res in real_annotations:
+    for scene, samples, res in annotations:
         assert res.num_samples == len(samples) == scene.num_keyframes
         for i, s in enumerate(samples):
             ob = sample_obstacles(s, PAPER)
@@ -85,14 +93,19 @@ def test_real_corridors_are_valid(real_annotations):
                 assert res.num_points[i, t - 1] == len(pts)
         # The last keyframe has no future: all missing (the official code would repeat a rectangle).
         assert (res.status[-1] == MerStatus.MISSING).all()
-    assert counts[MerStatus.OK] > 1500 and counts[MerStatus.MISSING] > 0
+    return counts
 
 
 def test_real_rectangles_are_optimal(real_annotations):
     """A sample of real rectangles against the O(n^3) enumeration."""
+    assert check_rectangles_optimal(real_annotations, every=9) > 50
+
+
+def check_rectangles_optimal(annotations, every: int) -> int:
+    """Every ``every``-th sample's rectangles at t = 1 and 6 against the O(n^3) enumeration; the count checked."""
     checked = 0
-    for _scene, samples, res in real_annotations:
-        for i in range(0, len(samples), 9):
+    for _scene, samples, res in annotations:
+        for i in range(0, len(samples), every):
             ob = sample_obstacles(samples[i], PAPER)
             for t in (1, 6):
                 if not ob.step_valid[t - 1]:
@@ -105,7 +118,7 @@ def test_real_rectangles_are_optimal(real_annotations):
                 area = (rect[1] - rect[0]) * (rect[3] - rect[2])
                 assert (got[1] - got[0]) * (got[3] - got[2]) == pytest.approx(area, rel=1e-9)
                 checked += 1
-    assert checked > 50
+    return checked
 
 
 # --------------------------------------------------------------------------------------------
