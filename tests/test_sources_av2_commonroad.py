@@ -274,11 +274,9 @@ def test_av2_against_the_av2_package(av2_dir, av2_logs, av2_forecast):
         assert gap.min() < 1e-6  # the same city-frame centre is among our boxes of that frame
     amap = ArgoverseStaticMap.from_json(next((log / "map").glob("log_map_archive_*.json")))
     ours = {i: scene.map.lane_centerline.line(k) for k, i in enumerate(scene.map.lane_centerline.ids)}
-    for lane_id in list(amap.vector_lane_segments)[:40]:
+    for lane_id in amap.vector_lane_segments:
         ref = amap.get_lane_segment_centerline(lane_id)[:, :2]
-        mine = ours[str(lane_id)]
-        gap = np.min(np.linalg.norm(ref[:, None] - mine[None], axis=-1), axis=1)
-        assert gap.max() < 0.15, lane_id  # both midlines of the same two boundaries
+        np.testing.assert_allclose(ours[str(lane_id)], ref, atol=5e-3)  # the same 10 points (to 5 mm)
     sc = scenario_serialization.load_argoverse_scenario_parquet(
         av2_dir / "motion-forecasting" / FORECAST_ID / f"scenario_{FORECAST_ID}.parquet"
     )

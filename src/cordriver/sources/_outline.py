@@ -62,13 +62,13 @@ def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
     return np.stack([np.interp(t, s, points[:, k]) for k in range(points.shape[1])], -1)
 
 
-def midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """The centre line between two lane bounds running the same way, ``(K, 2)``.
+def midline(left: np.ndarray, right: np.ndarray, num_points: int | None = None) -> np.ndarray:
+    """The centre line between two lane bounds running the same way, ``(K, D)``.
 
-    Both bounds are resampled to the larger vertex count by arc length and averaged (AV2's
-    ``compute_midpoint_line`` does the same with its own point count).
+    Both bounds are resampled by arc length to ``num_points`` (default: the larger of their
+    vertex counts) and averaged (AV2's ``compute_midpoint_line`` with its 10 points).
     """
-    num = max(len(left), len(right), 2)
+    num = num_points if num_points is not None else max(len(left), len(right), 2)
     return 0.5 * (resample_polyline(left, num) + resample_polyline(right, num))
 
 

@@ -47,6 +47,7 @@ SOURCE_NAME = "argoverse2"
 POSES_FILE = "city_SE3_egovehicle.feather"
 ANNOTATION_FILES = ("annotations.feather", "annotations_with_ego.feather")
 EGO_CATEGORY = "EGO_VEHICLE"  # the ego's own rows in the scenario-mining annotations
+AV2_CENTERLINE_POINTS = 10  # av2.map.map_api's NUM_CENTERLINE_INTERP_PTS: points of a computed centre line
 FORECAST_DT_S = 0.1  # motion-forecasting scenarios are 10 Hz (110 steps over 11 s)
 
 # Sensor-dataset annotation categories (AV2 taxonomy) -> unified category.
@@ -194,10 +195,11 @@ def _read_table(path: Path, columns: list[str]):
 # --------------------------------------------------------------------------------------------
 
 
-def _xy(points, path: Path, what: str) -> np.ndarray:
+def _xy(points, path: Path, what: str, with_z: bool = False) -> np.ndarray:
+    keys = ("x", "y", "z") if with_z else ("x", "y")
     try:
-        xy = np.array([[p["x"], p["y"]] for p in points], np.float64).reshape(-1, 2)
-    except (KeyError, TypeError, ValueError) as exc:
+        xy = np.array([[p.get(k, 0.0) for k in keys] for p in points], np.float64).reshape(-1, len(keys))
+    except (AttributeError, TypeError, ValueError) as exc:
         raise SourceReadError(path, f"{what}: malformed points ({type(exc).__name__}: {exc})") from None
     return xy[np.isfinite(xy).all(1)]
 
@@ -208,8 +210,9 @@ def read_map(path: str | os.PathLike) -> MapLayers:
     Layers: curbs = the outline of the union of ``drivable_areas`` (AV2 has no road edges);
     dividers = lane boundaries with a painted mark (``*_lane_mark_type`` not ``NONE``), each
     shared boundary once; centre lines = the lane segments' ``centerline`` where given
-    (motion-forecasting maps), else the midline of the two boundaries (sensor maps, as
-    ``av2.map.map_api.ArgoverseStaticMap.get_lane_segment_centerline`` does); crosswalks =
+    (motion-forecasting maps), else the midline of the two boundaries by 3D arc length (sensor
+    maps, as ``av2.map.map_api.ArgoverseStaticMap.get_lane_segment_centerline`` does, with its 10
+    points per lane); crosswalks =
     ``edge1`` followed by ``edge2`` reversed, closed.
 
     Raises:
@@ -234,8 +237,9 @@ def read_map(path: str | os.PathLike) -> MapLayers:
     dividers, divider_ids, seen = [], [], set()
     centres, centre_ids = [], []
     for lane_id, lane in data["lane_segments"].items():
-        left = _xy(lane.get("left_lane_boundary", []), path, f"lane {lane_id} left boundary")
-        right = _xy(lane.get("right_lane_boundary", []), path, f"lane {lane_id} right boundary")
+        left3 = _xy(lane.get("left_lane_boundary", []), path, f"lane {lane_id} left boundary", with_z=True)
+        right3 = _xy(lane.get("right_lane_boundary", []), path, f"lane {lane_id} right boundary", with_z=True)
+        left, right = left3[:, :2], right3[:, :2]
         for side, line in (("left", left), ("right", right)):
             if str(lane.get(f"{side}_lane_mark_type", "NONE")).upper() == "NONE" or len(line) < 2:
                 continue
@@ -249,7 +253,7 @@ def read_map(path: str | os.PathLike) -> MapLayers:
         given = lane.get("centerline")
         centre = _xy(given, path, f"lane {lane_id} centerline") if given else None
         if centre is None and len(left) >= 2 and len(right) >= 2:
-            centre = midline(left, right)
+            centre = midline(left3, right3, AV2_CENTERLINE_POINTS)[:, :2]  # 3D arc lengths, as av2
         if centre is not None and len(centre) >= 2:
             centres.append(centre)
             centre_ids.append(str(lane_id))
