@@ -117,7 +117,9 @@ def test_av2_boxes_match_a_matrix_reference(av2_dir, av2_logs):
 
     log = av2_dir / "sensor" / SENSOR_LOGS[0]
     ann = feather.read_table(log / "annotations_with_ego.feather").to_pylist()
-    poses = {r["timestamp_ns"]: r for r in feather.read_table(log / "city_SE3_egovehicle.feather").to_pylist()}
+    poses = {
+        r["timestamp_ns"]: r for r in feather.read_table(log / "city_SE3_egovehicle.feather").to_pylist()
+    }
     scene = av2_logs[0]
     frame_of = {t: k for k, t in enumerate(sorted({r["timestamp_ns"] for r in ann}))}
     index = {a: i for i, a in enumerate(scene.agents.ids)}
@@ -178,7 +180,10 @@ def test_finite_difference_velocity_against_a_loop():
             nxt = k < 8 and valid[a, k + 1] and valid[a, k]
             want = np.zeros(2)
             if prev and nxt:
-                want = 0.5 * ((xy[a, k] - xy[a, k - 1]) / (t[k] - t[k - 1]) + (xy[a, k + 1] - xy[a, k]) / (t[k + 1] - t[k]))
+                want = 0.5 * (
+                    (xy[a, k] - xy[a, k - 1]) / (t[k] - t[k - 1])
+                    + (xy[a, k + 1] - xy[a, k]) / (t[k + 1] - t[k])
+                )
             elif prev:
                 want = (xy[a, k] - xy[a, k - 1]) / (t[k] - t[k - 1])
             elif nxt:
@@ -209,12 +214,16 @@ def test_av2_curbs_are_the_closed_outline_enclosing_the_ego_path(which, av2_logs
 
 
 def test_av2_map_layers(av2_dir):
-    data = json.loads(next((av2_dir / "sensor" / SENSOR_LOGS[1] / "map").glob("log_map_archive_*.json")).read_text())
+    data = json.loads(
+        next((av2_dir / "sensor" / SENSOR_LOGS[1] / "map").glob("log_map_archive_*.json")).read_text()
+    )
     layers = read_map(next((av2_dir / "sensor" / SENSOR_LOGS[1] / "map").glob("log_map_archive_*.json")))
     assert layers.lane_centerline.num_lines == len(data["lane_segments"]) == 211
     assert layers.crosswalk.num_lines == 14 and layers.crosswalk.closed.all()
     painted = sum(
-        lane[f"{side}_lane_mark_type"] != "NONE" for lane in data["lane_segments"].values() for side in ("left", "right")
+        lane[f"{side}_lane_mark_type"] != "NONE"
+        for lane in data["lane_segments"].values()
+        for side in ("left", "right")
     )
     assert 0 < layers.lane_divider.num_lines <= painted
     # Sensor maps have no centre line: the midline lies half-way between the two boundaries.
@@ -241,7 +250,9 @@ def test_av2_bad_inputs_name_the_file(tmp_path, av2_dir):
     table = pq.read_table(src)
     import pyarrow.compute as pc
 
-    pq.write_table(table.filter(pc.not_equal(table.column("track_id"), "AV")), tmp_path / "scenario_x.parquet")
+    pq.write_table(
+        table.filter(pc.not_equal(table.column("track_id"), "AV")), tmp_path / "scenario_x.parquet"
+    )
     with pytest.raises(SourceReadError, match=r"scenario_x.parquet: no ego track 'AV'"):
         read_forecasting_scenario(tmp_path / "scenario_x.parquet")
     bad_map = tmp_path / "log_map_archive_x.json"
@@ -276,7 +287,7 @@ def test_av2_against_the_av2_package(av2_dir, av2_logs, av2_forecast):
     ours = {i: scene.map.lane_centerline.line(k) for k, i in enumerate(scene.map.lane_centerline.ids)}
     for lane_id in amap.vector_lane_segments:
         ref = amap.get_lane_segment_centerline(lane_id)[:, :2]
-        np.testing.assert_allclose(ours[str(lane_id)], ref, atol=5e-3)  # the same 10 points (to 5 mm)
+        np.testing.assert_allclose(ours[str(lane_id)], ref, atol=1e-6)  # the same 10 points
     sc = scenario_serialization.load_argoverse_scenario_parquet(
         av2_dir / "motion-forecasting" / FORECAST_ID / f"scenario_{FORECAST_ID}.parquet"
     )
@@ -299,7 +310,9 @@ def test_av2_against_the_av2_package(av2_dir, av2_logs, av2_forecast):
 def readme_egos(ngsim_dir: Path) -> dict[str, tuple[str, int, int]]:
     """``file -> (ego id, states, path m)`` from the README's table (written by the data's curator)."""
     out = {}
-    for m in re.finditer(r"\| (USA_\S+\.xml) \|.*\| (\d+) \((\d+) steps, (\d+) m\) \|", (ngsim_dir / "README.md").read_text()):
+    for m in re.finditer(
+        r"\| (USA_\S+\.xml) \|.*\| (\d+) \((\d+) steps, (\d+) m\) \|", (ngsim_dir / "README.md").read_text()
+    ):
         out[m.group(1)] = (m.group(2), int(m.group(3)), int(m.group(4)))
     return out
 
@@ -346,7 +359,8 @@ def test_commonroad_layers_follow_the_lanelets(ngsim_dir, ngsim_scenes):
     first = lanelets[0]
     pts = lambda e: np.array([[float(p.findtext("x")), float(p.findtext("y"))] for p in e.findall("point")])  # noqa: E731
     np.testing.assert_allclose(
-        scene.map.lane_centerline.line(0), 0.5 * (pts(first.find("leftBound")) + pts(first.find("rightBound")))
+        scene.map.lane_centerline.line(0),
+        0.5 * (pts(first.find("leftBound")) + pts(first.find("rightBound"))),
     )
     shared = sum(lan.find(f"adjacent{side}") is not None for lan in lanelets for side in ("Left", "Right"))
     assert 0 < scene.map.lane_divider.num_lines <= shared
@@ -411,7 +425,11 @@ def test_commonroad_against_commonroad_io(ngsim_dir, ngsim_scenes):
 
 @pytest.mark.parametrize("which", ["av2", "commonroad"])
 def test_annotation_oracle_on_one_scene_per_source(which, av2_forecast, ngsim_scenes):
-    scene = av2_forecast if which == "av2" else next(s for s in ngsim_scenes if s.scene_id == "USA_US101-22_3_T-1")
+    scene = (
+        av2_forecast
+        if which == "av2"
+        else next(s for s in ngsim_scenes if s.scene_id == "USA_US101-22_3_T-1")
+    )
     samples = list(iter_samples(scene, sample_config(PAPER)))
     triples = [(scene, samples, annotate_scene(scene, PAPER))]
     counts = check_corridors_valid(triples)
@@ -435,14 +453,48 @@ def test_every_command_on_the_shared_files(which, av2_dir, ngsim_dir, tmp_path, 
     ann = tmp_path / "a.parquet"
     assert main(["annotate", str(data), "-o", str(ann), "-q"]) == 0
     summary = json.loads(Path(f"{ann}.summary.json").read_text())
-    assert summary["num_failed"] == 0 if "num_failed" in summary else True
+    assert summary["num_failed"] == 0 and summary["num_samples"] > 0
+    assert (
+        summary["statuses"]["ok"] > 0
+        and summary["statuses"]["fallback"] == summary["statuses"]["blocked"] == 0
+    )
     out = tmp_path / "e.json"
-    assert main(["eval", "--baseline", "logged", "--data", str(data), "--bootstrap", "0", "-o", str(out)]) == 0
+    assert (
+        main(["eval", "--baseline", "logged", "--data", str(data), "--bootstrap", "0", "-o", str(out)]) == 0
+    )
     doc = json.loads(out.read_text())
     for d in doc["protocols"].values():
         assert d["num_valid"] > 0 and d["values"]["l2"]["avg"] < 1e-6
     loop = tmp_path / "loop"
-    args = ["closedloop", "--data", str(data), "--planner", "logged", "--agents", "log", "--max-duration", "3"]
+    args = [
+        "closedloop",
+        "--data",
+        str(data),
+        "--planner",
+        "logged",
+        "--agents",
+        "log",
+        "--max-duration",
+        "2",
+    ]
     assert main([*args, "--no-pdms", "--animate", "0", "--bootstrap", "0", "-o", str(loop)]) == 0
     res = json.loads((loop / "closedloop.json").read_text())
     assert len(res["scenarios"]) == 1 and not res["failed"]
+
+
+def test_batched_midlines_equal_the_one_lane_reference():
+    """:func:`midlines` (one interpolation for all lanes) against :func:`midline` lane by lane,
+    with duplicate vertices and a zero-length bound among them."""
+    from cordriver.sources._outline import midline, midlines
+
+    rng = np.random.default_rng(3)
+    lefts, rights = [], []
+    for k in range(30):
+        n, m = rng.integers(2, 12, 2)
+        lefts.append(np.cumsum(rng.normal(size=(n, 3)), 0))
+        rights.append(np.cumsum(rng.normal(size=(m, 3)), 0))
+    lefts[3] = np.repeat(lefts[3][:1], 4, 0)  # a bound of zero length
+    rights[5] = np.repeat(rights[5], 2, 0)  # every vertex twice
+    got = midlines(lefts, rights, 10)
+    for k in range(30):
+        np.testing.assert_allclose(got[k], midline(lefts[k], rights[k], 10), atol=1e-9)

@@ -38,7 +38,7 @@ def union_outline(polygons: list[np.ndarray], close_gap_m: float = CLOSE_GAP_M) 
             shapes.append(poly)
     if not shapes:
         return []
-    merged = union_all([s.buffer(close_gap_m, join_style="mitre") for s in shapes])
+    merged = union_all(shapes).buffer(close_gap_m, join_style="mitre")
     merged = merged.buffer(-close_gap_m, join_style="mitre")
     parts = getattr(merged, "geoms", [merged])
     exteriors, holes = [], []
@@ -52,9 +52,9 @@ def union_outline(polygons: list[np.ndarray], close_gap_m: float = CLOSE_GAP_M) 
 
 
 def resample_polyline(points: np.ndarray, num: int) -> np.ndarray:
-    """``num`` points equally spaced by arc length along ``points`` ``(K, 2)``, ends kept."""
+    """``num`` points equally spaced by arc length along ``points`` ``(K, D)``, ends kept."""
     points = np.asarray(points, np.float64)
-    seg = np.hypot(*np.diff(points, axis=0).T)
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     if s[-1] <= 0:
         return np.repeat(points[:1], num, axis=0)
@@ -72,4 +72,34 @@ def midline(left: np.ndarray, right: np.ndarray, num_points: int | None = None) 
     return 0.5 * (resample_polyline(left, num) + resample_polyline(right, num))
 
 
-__all__ = ["CLOSE_GAP_M", "midline", "resample_polyline", "union_outline"]
+def midlines(lefts: list[np.ndarray], rights: list[np.ndarray], num_points: int) -> np.ndarray:
+    """:func:`midline` of many lanes at once, each with ``num_points`` points: ``(L, num_points, D)``.
+
+    The same arc-length resampling, done for all lanes with one interpolation per coordinate
+    (lane ``k``'s normalised arc length is shifted to ``[k, k + 1)``).
+    """
+    return 0.5 * (_resample_many(lefts, num_points) + _resample_many(rights, num_points))
+
+
+def _resample_many(lines: list[np.ndarray], num: int) -> np.ndarray:
+    lengths = np.array([len(line) for line in lines])
+    pts = np.concatenate([np.asarray(line, np.float64) for line in lines])
+    lane = np.repeat(np.arange(len(lines)), lengths)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    seg[lane[1:] != lane[:-1]] = 0.0
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    cum -= np.repeat(cum[starts], lengths)
+    total = np.repeat(cum[starts + lengths - 1], lengths)
+    # A lane of zero length is one point repeated: any increasing fraction over it will do.
+    index = np.arange(len(pts)) - np.repeat(starts, lengths)
+    even = index / np.maximum(np.repeat(lengths, lengths) - 1, 1)
+    frac = np.where(total > 0, np.divide(cum, np.where(total > 0, total, 1.0)), even)
+    span = 1.0 - 1e-9  # lane k occupies [k, k + span]: strictly before lane k + 1
+    key = lane + frac * span
+    target = (np.arange(len(lines))[:, None] + np.linspace(0.0, 1.0, num)[None, :] * span).ravel()
+    out = np.stack([np.interp(target, key, pts[:, d]) for d in range(pts.shape[1])], -1)
+    return out.reshape(len(lines), num, pts.shape[1])
+
+
+__all__ = ["CLOSE_GAP_M", "midline", "midlines", "resample_polyline", "union_outline"]

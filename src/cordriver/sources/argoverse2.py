@@ -40,7 +40,7 @@ from cordriver.scene import (
     Polylines,
     Scene,
 )
-from cordriver.sources._outline import midline, union_outline
+from cordriver.sources._outline import midlines, union_outline
 from cordriver.vehicle import AV2_EGO, AV2_EGO_CENTERED
 
 SOURCE_NAME = "argoverse2"
@@ -236,6 +236,7 @@ def read_map(path: str | os.PathLike) -> MapLayers:
 
     dividers, divider_ids, seen = [], [], set()
     centres, centre_ids = [], []
+    computed: list[tuple[int, np.ndarray, np.ndarray]] = []  # (position, left, right) to midline
     for lane_id, lane in data["lane_segments"].items():
         left3 = _xy(lane.get("left_lane_boundary", []), path, f"lane {lane_id} left boundary", with_z=True)
         right3 = _xy(lane.get("right_lane_boundary", []), path, f"lane {lane_id} right boundary", with_z=True)
@@ -253,10 +254,15 @@ def read_map(path: str | os.PathLike) -> MapLayers:
         given = lane.get("centerline")
         centre = _xy(given, path, f"lane {lane_id} centerline") if given else None
         if centre is None and len(left) >= 2 and len(right) >= 2:
-            centre = midline(left3, right3, AV2_CENTERLINE_POINTS)[:, :2]  # 3D arc lengths, as av2
+            computed.append((len(centres), left3, right3))
+            centre = left  # a placeholder, replaced below
         if centre is not None and len(centre) >= 2:
             centres.append(centre)
             centre_ids.append(str(lane_id))
+    if computed:  # 3D arc lengths, as av2 measures them
+        mids = midlines([c[1] for c in computed], [c[2] for c in computed], AV2_CENTERLINE_POINTS)
+        for (k, _, _), mid in zip(computed, mids, strict=True):
+            centres[k] = mid[:, :2]
 
     crossings, crossing_ids = [], []
     for cid, cross in (data.get("pedestrian_crossings") or {}).items():
