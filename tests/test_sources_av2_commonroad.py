@@ -489,7 +489,7 @@ def test_batched_midlines_equal_the_one_lane_reference():
 
     rng = np.random.default_rng(3)
     lefts, rights = [], []
-    for k in range(30):
+    for _ in range(30):
         n, m = rng.integers(2, 12, 2)
         lefts.append(np.cumsum(rng.normal(size=(n, 3)), 0))
         rights.append(np.cumsum(rng.normal(size=(m, 3)), 0))
