@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+from operator import itemgetter
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -195,13 +196,19 @@ def _read_table(path: Path, columns: list[str]):
 # --------------------------------------------------------------------------------------------
 
 
+_GET_XY = itemgetter("x", "y")
+_GET_XYZ = itemgetter("x", "y", "z")
+
+
 def _xy(points, path: Path, what: str, with_z: bool = False) -> np.ndarray:
-    keys = ("x", "y", "z") if with_z else ("x", "y")
     try:
-        xy = np.array([[p.get(k, 0.0) for k in keys] for p in points], np.float64).reshape(-1, len(keys))
-    except (AttributeError, TypeError, ValueError) as exc:
+        xy = np.array(list(map(_GET_XYZ if with_z else _GET_XY, points)), np.float64).reshape(
+            -1, 3 if with_z else 2
+        )
+    except (KeyError, TypeError, ValueError) as exc:
         raise SourceReadError(path, f"{what}: malformed points ({type(exc).__name__}: {exc})") from None
-    return xy[np.isfinite(xy).all(1)]
+    ok = np.isfinite(xy).all(1)
+    return xy if ok.all() else xy[ok]
 
 
 def read_map(path: str | os.PathLike) -> MapLayers:

@@ -1,0 +1,93 @@
+"""Reading speed of the Argoverse 2 and CommonRoad readers, in scenes per second on one core.
+
+Each round reads every scene of each source once, in one process (one core), and a reference
+scene of the base ScenarioNet reader (a nuScenes-mini pickle) as often, interleaved, so that a
+loaded machine slows both alike: the script prints each source's median scenes/s over the
+rounds with the 25-75 % spread and min-max, and its ratio to the reference reader of the same
+round. Usage:
+
+    PYTHONPATH=src python bench/bench_readers_av2_commonroad.py [--rounds 5] [--data-dir ../shared/data]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from cordriver.errors import DataQualityWarning
+from cordriver.sources.argoverse2 import find_inputs as av2_inputs
+from cordriver.sources.commonroad import find_inputs as commonroad_inputs
+from cordriver.sources.scenarionet import read_scenario
+
+TARGET_SCENES_PER_S = {"argoverse2 sensor": 5.0, "argoverse2 forecasting": 5.0}  # issue 23
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def run(data_dir: Path, rounds: int) -> dict[str, list[tuple[float, float]]]:
+    """``source -> [(scenes/s, reference scenes/s) per round]``."""
+    av2 = av2_inputs(data_dir / "argoverse2")
+    sources = {
+        "argoverse2 sensor": [r for r in av2 if r.kind == "sensor"],
+        "argoverse2 forecasting": [r for r in av2 if r.kind == "forecasting"],
+        "commonroad": commonroad_inputs(data_dir / "commonroad-ngsim"),
+    }
+    reference = sorted((data_dir / "nuscenes-mini-scenarionet").glob("*.pkl"))[0]
+    for refs in sources.values():  # warm-up: imports, file cache
+        refs[0].load()
+    read_scenario(reference)
+    out: dict[str, list[tuple[float, float]]] = {name: [] for name in sources}
+    for _ in range(rounds):
+        for name, refs in sources.items():
+            own = ref_time = 0.0
+            for ref in refs:
+                own += timed(ref.load)
+                ref_time += timed(lambda: read_scenario(reference))
+            out[name].append((len(refs) / own, len(refs) / ref_time))
+    return out
+
+
+def report(results: dict[str, list[tuple[float, float]]]) -> list[str]:
+    """One line per source: median scenes/s, spread, ratio to the reference, the target."""
+    lines = [
+        f"{'source':<24} {'scenes/s':>8} {'25-75 %':>13} {'min-max':>13} {'ref scenes/s':>12} {'ratio':>6}  target"
+    ]
+    for name, rows in results.items():
+        speed = np.array([r[0] for r in rows])
+        ref = np.array([r[1] for r in rows])
+        q25, q75 = np.percentile(speed, [25, 75])
+        target = TARGET_SCENES_PER_S.get(name)
+        verdict = (
+            "-" if target is None else f">= {target:g}: {'met' if np.median(speed) >= target else 'NOT met'}"
+        )
+        lines.append(
+            f"{name:<24} {np.median(speed):8.2f} {q25:6.2f}-{q75:<6.2f} {speed.min():6.2f}-{speed.max():<6.2f}"
+            f" {np.median(ref):12.2f} {np.median(speed / ref):6.2f}  {verdict}"
+        )
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument(
+        "--data-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data"
+    )
+    args = parser.parse_args()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataQualityWarning)
+        results = run(args.data_dir, args.rounds)
+    print(f"{args.rounds} rounds, one process; reference: the ScenarioNet reader on one nuScenes-mini scene")
+    print("\n".join(report(results)))
+
+
+if __name__ == "__main__":
+    main()
