@@ -48,6 +48,20 @@ def ngsim_dir() -> Path:
     return require_data_dir("commonroad-ngsim")
 
 
+def require_extra(module: str, extra: str):
+    """Import ``module`` (an optional extra), or skip; with ``CORDRIVER_REQUIRE_EXTRAS=1`` (CI) fail."""
+    import importlib
+    import os
+
+    try:
+        return importlib.import_module(module)
+    except (ImportError, TypeError) as exc:  # TypeError: commonroad-io >= 2023 under protobuf >= 4
+        message = f"{module} not importable ({exc}): pip install 'cordriver[{extra}]'"
+        if os.environ.get("CORDRIVER_REQUIRE_EXTRAS") == "1":
+            pytest.fail(message + " (CORDRIVER_REQUIRE_EXTRAS=1)")
+        pytest.skip(message)
+
+
 def quiet(fn, *args):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataQualityWarning)
@@ -266,7 +280,7 @@ def test_av2_against_the_av2_package(av2_dir, av2_logs, av2_forecast):
     ``av2.structures.cuboid.CuboidList.from_feather`` + ``Cuboid.transform`` for the boxes;
     ``ArgoverseStaticMap.from_json(...).get_lane_segment_centerline`` for the centre lines;
     ``scenario_serialization.load_argoverse_scenario_parquet`` for the forecasting tracks."""
-    pytest.importorskip("av2", reason="the av2 package (pip install 'cordriver[av2]')")
+    require_extra("av2", "av2")
     from av2.datasets.motion_forecasting import scenario_serialization
     from av2.map.map_api import ArgoverseStaticMap
     from av2.structures.cuboid import CuboidList
@@ -393,7 +407,7 @@ def test_commonroad_against_commonroad_io(ngsim_dir, ngsim_scenes):
     """Cross-check with ``commonroad-io`` (cordriver[commonroad]): ``CommonRoadFileReader(path).open()``;
     obstacle states (``DynamicObstacle.prediction.trajectory.state_list``), shapes, and
     ``Lanelet.center_vertices`` against our agents and centre lines."""
-    pytest.importorskip("commonroad", reason="commonroad-io (pip install 'cordriver[commonroad]')")
+    require_extra("commonroad.common.file_reader", "commonroad")
     from commonroad.common.file_reader import CommonRoadFileReader
 
     for scene in ngsim_scenes[::13]:
@@ -444,7 +458,7 @@ def test_every_command_on_the_shared_files(which, av2_dir, ngsim_dir, tmp_path, 
     data = {
         "av2-forecasting": av2_dir / "motion-forecasting" / FORECAST_ID,
         "av2-sensor": av2_dir / "sensor" / SENSOR_LOGS[2],
-        "commonroad": ngsim_dir / "USA_Peach-4_6_T-1.xml",
+        "commonroad": ngsim_dir / "USA_US101-12_3_T-1.xml",
     }[which]
     folder = av2_dir if which.startswith("av2") else ngsim_dir
     assert main(["info", str(folder)]) == 0
