@@ -331,6 +331,13 @@ def readme_egos(ngsim_dir: Path) -> dict[str, tuple[str, int, int]]:
     return out
 
 
+def test_commonroad_inputs_are_detected_by_content(ngsim_dir, tmp_path):
+    refs = expand_inputs([ngsim_dir])
+    assert len(refs) == 40 and all(type(r).__name__ == "CommonRoadFile" for r in refs)
+    (tmp_path / "a.xml").write_text("<osm/>")  # an XML of another kind is not taken for CommonRoad
+    assert [type(r).__name__ for r in expand_inputs([tmp_path / "a.xml"])] == ["ScenarioNetFile"]
+
+
 def test_commonroad_ego_rule_matches_the_readme(ngsim_dir, ngsim_scenes):
     table = readme_egos(ngsim_dir)
     assert len(table) == len(ngsim_scenes) == 40
@@ -400,7 +407,6 @@ def test_commonroad_bad_inputs_name_the_file(tmp_path):
     empty.write_text("<commonRoad timeStepSize='0.1'/>")
     with pytest.raises(SourceReadError, match="z.xml: no dynamic car to be the ego"):
         read_commonroad(empty)
-    assert expand_inputs([other]) and not hasattr(expand_inputs([other])[0], "kind")  # not CommonRoad
 
 
 def test_commonroad_against_commonroad_io(ngsim_dir, ngsim_scenes):
@@ -460,10 +466,8 @@ def test_every_command_on_the_shared_files(which, av2_dir, ngsim_dir, tmp_path, 
         "av2-sensor": av2_dir / "sensor" / SENSOR_LOGS[2],
         "commonroad": ngsim_dir / "USA_US101-12_3_T-1.xml",
     }[which]
-    folder = av2_dir if which.startswith("av2") else ngsim_dir
-    assert main(["info", str(folder)]) == 0
-    listed = capsys.readouterr().out
-    assert f"total ({4 if which.startswith('av2') else 40})" in listed
+    assert main(["info", str(data)]) == 0
+    assert "total (1)" in capsys.readouterr().out
     ann = tmp_path / "a.parquet"
     assert main(["annotate", str(data), "-o", str(ann), "-q"]) == 0
     summary = json.loads(Path(f"{ann}.summary.json").read_text())
