@@ -26,14 +26,16 @@ from cordriver.sources.scenarionet import read_scenario
 TARGET_SCENES_PER_S = {"argoverse2 sensor": 5.0, "argoverse2 forecasting": 5.0}  # issue 23
 
 
-def timed(fn) -> float:
-    start = time.perf_counter()
+def timed(fn) -> np.ndarray:
+    """Wall and CPU seconds of ``fn()``, ``(2,)``. CPU time of this process is what one core
+    spends on the read, less inflated than wall time on a machine other jobs load."""
+    wall, cpu = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - start
+    return np.array([time.perf_counter() - wall, time.process_time() - cpu])
 
 
-def run(data_dir: Path, rounds: int) -> dict[str, list[tuple[float, float]]]:
-    """``source -> [(scenes/s, reference scenes/s) per round]``."""
+def run(data_dir: Path, rounds: int) -> dict[str, np.ndarray]:
+    """``source -> (rounds, 4)``: scenes/s wall, reference scenes/s wall, the same in CPU time."""
     av2 = av2_inputs(data_dir / "argoverse2")
     sources = {
         "argoverse2 sensor": [r for r in av2 if r.kind == "sensor"],
@@ -44,34 +46,37 @@ def run(data_dir: Path, rounds: int) -> dict[str, list[tuple[float, float]]]:
     for refs in sources.values():  # warm-up: imports, file cache
         refs[0].load()
     read_scenario(reference)
-    out: dict[str, list[tuple[float, float]]] = {name: [] for name in sources}
+    out: dict[str, list] = {name: [] for name in sources}
     for _ in range(rounds):
         for name, refs in sources.items():
-            own = ref_time = 0.0
+            own = np.zeros(2)
+            base = np.zeros(2)
             for ref in refs:
                 own += timed(ref.load)
-                ref_time += timed(lambda: read_scenario(reference))
-            out[name].append((len(refs) / own, len(refs) / ref_time))
-    return out
+                base += timed(lambda: read_scenario(reference))
+            n = len(refs)
+            out[name].append([n / own[0], n / base[0], n / own[1], n / base[1]])
+    return {name: np.array(rows) for name, rows in out.items()}
 
 
-def report(results: dict[str, list[tuple[float, float]]]) -> list[str]:
-    """One line per source: median scenes/s, spread, ratio to the reference, the target."""
+def report(results: dict[str, np.ndarray]) -> list[str]:
+    """Per source and clock: median scenes/s, 25-75 % and min-max over rounds, the reference's, the ratio."""
     lines = [
-        f"{'source':<24} {'scenes/s':>8} {'25-75 %':>13} {'min-max':>13} {'ref scenes/s':>12} {'ratio':>6}  target"
+        f"{'source':<24} {'clock':<5} {'scenes/s':>8} {'25-75 %':>13} {'min-max':>13}"
+        f" {'ref scenes/s':>12} {'ratio':>6}  target"
     ]
-    for name, rows in results.items():
-        speed = np.array([r[0] for r in rows])
-        ref = np.array([r[1] for r in rows])
-        q25, q75 = np.percentile(speed, [25, 75])
-        target = TARGET_SCENES_PER_S.get(name)
-        verdict = (
-            "-" if target is None else f">= {target:g}: {'met' if np.median(speed) >= target else 'NOT met'}"
-        )
-        lines.append(
-            f"{name:<24} {np.median(speed):8.2f} {q25:6.2f}-{q75:<6.2f} {speed.min():6.2f}-{speed.max():<6.2f}"
-            f" {np.median(ref):12.2f} {np.median(speed / ref):6.2f}  {verdict}"
-        )
+    for name, arr in results.items():
+        for clock, k in (("wall", 0), ("cpu", 2)):
+            speed, ref = arr[:, k], arr[:, k + 1]
+            q25, q75 = np.percentile(speed, [25, 75])
+            target = TARGET_SCENES_PER_S.get(name)
+            met = "met" if np.median(speed) >= (target or 0) else "NOT met"
+            verdict = "-" if target is None else f">= {target:g}: {met}"
+            lines.append(
+                f"{name:<24} {clock:<5} {np.median(speed):8.2f} {q25:6.2f}-{q75:<6.2f}"
+                f" {speed.min():6.2f}-{speed.max():<6.2f} {np.median(ref):12.2f}"
+                f" {np.median(speed / ref):6.2f}  {verdict}"
+            )
     return lines
 
 
