@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import json
 import os
-from operator import itemgetter
 import warnings
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
