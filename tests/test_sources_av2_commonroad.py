@@ -345,6 +345,7 @@ def test_commonroad_ego_rule_matches_the_readme(ngsim_dir, ngsim_scenes):
         ego_id, steps, path_m = table[Path(scene.path).name]
         assert int(scene.ego.valid.sum()) == steps and round(scene.ego_distance_m()) == path_m, scene.scene_id
         assert ego_id not in scene.agents.ids
+        assert f"no recorded ego: car {ego_id} ({steps} states, {path_m} m)" in scene.warnings[0]
         assert scene.source == "commonroad" and scene.dt_s == 0.1
 
 

@@ -265,8 +265,8 @@ def choose_ego(obstacles: list[_Obstacle]) -> _Obstacle | None:
 def read_scenario(path: str | os.PathLike) -> Scene:
     """Read one CommonRoad scenario XML into a :class:`Scene` (local map frame, ``timeStepSize`` steps).
 
-    Quirks fixed (noted): interval values (midpoint); obstacles of other shapes (skipped);
-    time steps repeated in one trajectory (the last kept).
+    Notes: the car chosen as the ego (every scene); interval values (midpoint); obstacles of
+    other shapes (skipped); time steps repeated in one trajectory (the last kept).
 
     Raises:
         SourceReadError: missing or malformed XML, not a ``commonRoad`` root, no dynamic car to
@@ -296,6 +296,10 @@ def read_scenario(path: str | os.PathLike) -> Scene:
         raise SourceReadError(
             path, "no dynamic car to be the ego (CommonRoad scenarios have no recorded ego)"
         )
+    notes.append(
+        f"no recorded ego: car {ego_obs.obstacle_id} ({len(ego_obs.states)} states, "
+        f"{path_length_m(ego_obs.states):.0f} m) is the ego (the longest-tracked car)"
+    )
     dynamic = [o for o in obstacles if o.role == "dynamic"]
     num_steps = int(max(o.states[:, 0].max() for o in dynamic)) + 1
     if min(o.states[:, 0].min() for o in obstacles) < 0:
