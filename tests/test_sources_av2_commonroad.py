@@ -334,6 +334,7 @@ def readme_egos(ngsim_dir: Path) -> dict[str, tuple[str, int, int]]:
 def test_commonroad_inputs_are_detected_by_content(ngsim_dir, tmp_path):
     refs = expand_inputs([ngsim_dir])
     assert len(refs) == 40 and all(type(r).__name__ == "CommonRoadFile" for r in refs)
+    assert len(expand_inputs([str(ngsim_dir / "USA_US101-2*.xml")])) == 8  # a glob
     (tmp_path / "a.xml").write_text("<osm/>")  # an XML of another kind is not taken for CommonRoad
     assert [type(r).__name__ for r in expand_inputs([tmp_path / "a.xml"])] == ["ScenarioNetFile"]
 

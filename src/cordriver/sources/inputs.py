@@ -230,12 +230,18 @@ def _other_format_refs(path: Path) -> list[SceneRef] | None:
     """The refs of a file or folder of another format than ScenarioNet, or None when it holds none.
 
     A folder holding scenes of such a format gives them all, with any ScenarioNet ``*.pkl``
-    under it as well (a folder of mixed sources).
+    under it as well (a folder of mixed sources); a glob gives its matches' scenes.
     """
     import importlib
 
     if not path.exists():
-        return None
+        if not glob.has_magic(str(path)):
+            return None
+        matches = [Path(m) for m in sorted(glob.glob(str(path), recursive=True))]
+        found = [r for m in matches if m.suffix != ".pkl" for r in (_other_format_refs(m) or [])]
+        if not found:
+            return None
+        return found + [ScenarioNetFile(str(m)) for m in matches if m.suffix == ".pkl" and m.is_file()]
     if path.is_file() and path.suffix == ".pkl":
         return None
     refs: list[SceneRef] = []
