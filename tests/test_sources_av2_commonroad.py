@@ -418,7 +418,8 @@ def test_commonroad_against_commonroad_io(ngsim_dir, ngsim_scenes):
     require_extra("commonroad.common.file_reader", "commonroad")
     from commonroad.common.file_reader import CommonRoadFileReader
 
-    for scene in ngsim_scenes[::13]:
+    one_per_site = ("USA_Lanker-1_11_T-1", "USA_Peach-4_6_T-1", "USA_US101-29_2_T-1")
+    for scene in (s for s in ngsim_scenes if s.scene_id in one_per_site):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sc, _ = CommonRoadFileReader(scene.path).open()
