@@ -419,7 +419,9 @@ def test_commonroad_against_commonroad_io(ngsim_dir, ngsim_scenes):
     from commonroad.common.file_reader import CommonRoadFileReader
 
     one_per_site = ("USA_Lanker-1_11_T-1", "USA_Peach-4_6_T-1", "USA_US101-29_2_T-1")
-    for scene in (s for s in ngsim_scenes if s.scene_id in one_per_site):
+    chosen = [s for s in ngsim_scenes if s.scene_id in one_per_site]
+    assert len(chosen) == 3
+    for scene in chosen:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sc, _ = CommonRoadFileReader(scene.path).open()
