@@ -521,3 +521,16 @@ def test_batched_midlines_equal_the_one_lane_reference():
     got = midlines(lefts, rights, 10)
     for k in range(30):
         np.testing.assert_allclose(got[k], midline(lefts[k], rights[k], 10), atol=1e-9)
+
+
+def test_vehicle_presets_reach_samples_and_the_simulator(av2_logs, av2_forecast, ngsim_scenes):
+    """The reader's preset is what annotation (``Sample.vehicle`` footprint), the metrics and the
+    closed loop's QP (``SceneWorld.vehicle``) see."""
+    from cordriver.scene import make_sample
+    from cordriver.sim.world import SceneWorld
+
+    cr = ngsim_scenes[0]
+    for scene, preset in ((av2_logs[0], AV2_EGO), (av2_forecast, AV2_EGO_CENTERED), (cr, cr.vehicle)):
+        assert make_sample(scene, 0).vehicle == preset and SceneWorld(scene).vehicle == preset
+    assert AV2_EGO.footprint_extent() == pytest.approx((1.339 - 4.877 / 2, 1.339 + 4.877 / 2, -1.0, 1.0))
+    assert cr.vehicle.max_speed_mps == 35.0 and cr.vehicle.length_m != AV2_EGO.length_m
