@@ -337,3 +337,13 @@ def test_cli_annotate_and_viz_corridor(scenario_files, tmp_path, capsys):
     assert args.func(args) == 0 and png.stat().st_size > 10_000
     args = parser.parse_args(["corridor", str(out), "--keyframe", "99", "-o", str(png)])
     assert args.func(args) == 1
+
+
+def check_corridors_valid(annotations) -> np.ndarray:
+    """:func:`assert_corridors_valid` under the name the AV2 / CommonRoad tests use."""
+    return assert_corridors_valid(annotations)
+
+
+def check_rectangles_optimal(annotations, every: int) -> int:
+    """:func:`assert_rectangles_optimal` with a stride of ``every`` samples (AV2 / CommonRoad tests)."""
+    return assert_rectangles_optimal(annotations, stride=every)

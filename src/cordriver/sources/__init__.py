@@ -47,6 +47,8 @@ SOURCES: dict[str, str] = {
     "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
     "waymo": "cordriver.sources.waymo:iter_scenes",  # Scenario TFRecords (waymo extra)
     "waymo_json": "cordriver.sources.waymo_json:iter_scenes",  # nocturne / GPUDrive JSON
+    "argoverse2": "cordriver.sources.argoverse2:iter_scenes",
+    "commonroad": "cordriver.sources.commonroad:iter_scenes",
 }
 
 

@@ -409,6 +409,10 @@ def expand_inputs(
             refs.extend(ReactiveSeed(seed + i) for i in range(num))
             continue
         path = Path(text)
+        other = _other_format_refs(path) if forced is None else None
+        if other is not None:
+            refs.extend(other)
+            continue
         if path.is_file():
             refs.extend(file_refs(text, forced or detect_format(path)))
             continue
@@ -452,6 +456,48 @@ def _index_files() -> set[str]:
     from cordriver.sources.scenarionet import INDEX_FILES
 
     return INDEX_FILES
+
+
+# Readers of other formats: "module:function" taking a path and returning its refs (empty when
+# the path holds none of that format); imported only when a path is looked at.
+_FORMAT_FINDERS = (
+    "cordriver.sources.argoverse2:find_inputs",  # AV2 sensor log folders, scenario_*.parquet
+    "cordriver.sources.commonroad:find_inputs",  # CommonRoad *.xml
+)
+
+
+def _other_format_refs(path: Path) -> list[SceneRef] | None:
+    """The refs of a file or folder of another format than ScenarioNet, or None when it holds none.
+
+    A folder holding scenes of such a format gives them all, with any ScenarioNet ``*.pkl``
+    under it as well (a folder of mixed sources); a glob gives its matches' scenes.
+    """
+    import importlib
+
+    if not path.exists():
+        if not glob.has_magic(str(path)):
+            return None
+        matches = [Path(m) for m in sorted(glob.glob(str(path), recursive=True))]
+        found = [r for m in matches if m.suffix != ".pkl" for r in (_other_format_refs(m) or [])]
+        if not found:
+            return None
+        return found + [ScenarioNetFile(str(m)) for m in matches if m.suffix == ".pkl" and m.is_file()]
+    if path.is_file() and path.suffix == ".pkl":
+        return None
+    refs: list[SceneRef] = []
+    for spec in _FORMAT_FINDERS:
+        module, func = spec.split(":")
+        refs.extend(getattr(importlib.import_module(module), func)(path))
+    if not refs:
+        return None
+    if path.is_dir():
+        from cordriver.sources.scenarionet import expand_paths
+
+        try:
+            refs.extend(ScenarioNetFile(str(p)) for p in expand_paths([path]))
+        except SourceReadError:
+            pass
+    return refs
 
 
 def read_inputs(
