@@ -47,6 +47,8 @@ REAL_SOURCES = [
     "waymo-scenarionet-more",
     "waymo-proto",
     "waymo-json",
+    "argoverse2",
+    "commonroad-ngsim",
 ]
 _CACHE: dict[str, list[Scene]] = {}
 
