@@ -149,8 +149,16 @@ def test_config_validation():
 _STALL_SEED, _STALL_SAMPLE = 27896146 % 100000, 5
 
 
+# The stall was found under version 0.1's OFFICIAL (R initialised at 0.1, both speed bounds
+# softened in the slack re-solve); with today's OFFICIAL the interior point no longer stalls on
+# it, so the fallback tests keep that configuration: the fallback code does not depend on it.
+STALL_CONFIG = dataclasses.replace(
+    OFFICIAL, r_init=(0.1, 0.1), soft_rows=("speed_max", "speed_min", "corridor")
+)
+
+
 def _stall_case():
-    inst = random_instances(6, OFFICIAL, seed=_STALL_SEED)[_STALL_SAMPLE : _STALL_SAMPLE + 1]
+    inst = random_instances(6, STALL_CONFIG, seed=_STALL_SEED)[_STALL_SAMPLE : _STALL_SAMPLE + 1]
     x0 = inst.x0.clone()
     x0[:, 3] = 0.0
     return x0, inst
@@ -169,7 +177,7 @@ def test_soft_active_set_matches_clarabel():
     objective is no worse than the polished Clarabel solution's (to 1e-9 relative), it lies
     within 1e-5 of it, and (at a nondegenerate optimum) the polish certifies the handed-over
     point as a KKT point."""
-    layer = CorridorQP(OFFICIAL)
+    layer = CorridorQP(STALL_CONFIG)
     x0, stall = _stall_case()
     pool = realistic_instances(40, OFFICIAL, seed=11)
     rand = random_instances(30, OFFICIAL, seed=5)
@@ -213,7 +221,7 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     """On the stall case the interior point alone fails; the layer still returns the slack
     solution (no worse than Clarabel's, polished) with status SOLVED_WITH_SLACK, and its
     gradient matches central finite differences."""
-    layer = CorridorQP(OFFICIAL)
+    layer = CorridorQP(STALL_CONFIG)
     x0, inst = _stall_case()
     qp = layer.export_qp(x0, inst.reference, inst.corridor, u_prev=inst.u_prev)
     P, q, G, h = (np.ascontiguousarray(a) for a in (qp.P, qp.q, qp.G, qp.h))
@@ -221,7 +229,7 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     z = np.zeros((1, n))
     s, lam, sig, lsig = (np.zeros((1, m)) for _ in range(4))
     st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
-    cfg = OFFICIAL
+    cfg = STALL_CONFIG
     nb.solve_generic_batch(
         P, q, G, h, qp.soft, layer._zb[None], True, qp.rho, qp.mus, cfg.tol, cfg.max_iter, z, s, lam, sig, lsig,
         st_, it_, layer._ipm_par,
@@ -259,7 +267,7 @@ def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
     such samples again on the numba backend. In a batch with an ordinary sample, that sample
     keeps the torch backend's answer, the stall case gets the numba backend's answer and
     gradients (to 1e-9)."""
-    layer = CorridorQP(OFFICIAL)
+    layer = CorridorQP(STALL_CONFIG)
     x0s, stall = _stall_case()
     good = realistic_instances(4, OFFICIAL, seed=2025)[:1]
     x0 = torch.cat([good.x0, x0s])
