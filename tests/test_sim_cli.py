@@ -85,7 +85,7 @@ def test_closedloop_refuses_unknown_planners(tmp_path):
                 str(tmp_path),
             ]
         )
-        == 2
+        == 1  # an unreadable checkpoint is bad input (docs/cli.md), an unknown name a usage error
     )
 
 
