@@ -227,3 +227,25 @@ def test_replacing_entries_restores_on_failure_and_replaces_on_success(tmp_path)
         (tmp_path / "a").write_text("new a")
     assert (tmp_path / "a").read_text() == "new a" and not (tmp_path / "d").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]
+
+
+def _sysfs_unwritable() -> bool:
+    import tempfile
+
+    try:
+        fd, p = tempfile.mkstemp(dir="/sys")
+    except OSError:
+        return os.path.isdir("/sys")
+    os.close(fd)
+    os.unlink(p)
+    return False
+
+
+@pytest.mark.skipif(not _sysfs_unwritable(), reason="needs Linux's /sys, where nobody can create a file")
+@pytest.mark.parametrize("name", ["viz scene", "eval", "train", "closedloop"])
+def test_a_folder_nobody_can_write_is_refused_even_where_os_access_says_yes(name, dummy, capsys):
+    """/sys: os.access(W_OK) is True for root, yet creating a file fails; the probe file finds it."""
+    out = "/sys/cordriver-out.json" if name in FILE_COMMANDS else "/sys"
+    rc, errors = _run(_argv(name, dummy, out), capsys)
+    assert rc == 1 and len(errors) == 1
+    assert "cannot write in the folder /sys" in errors[0]

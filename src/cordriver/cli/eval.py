@@ -289,7 +289,7 @@ def run(args) -> int:
     print("numbers from different protocols are not comparable (docs/metrics.md)")
     doc: dict = {
         "predictions": label,
-        "data": list(args.data),
+        "data": list(data),
         "num_samples": len(samples),
         "num_scenes": len(scenes),
         "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
