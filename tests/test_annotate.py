@@ -295,5 +295,5 @@ def test_cli_annotate_and_viz_corridor(scenario_files, tmp_path, capsys):
     png = tmp_path / "c.png"
     args = parser.parse_args(["corridor", str(out), "--keyframe", "3", "-o", str(png), "--3d"])
     assert args.func(args) == 0 and png.stat().st_size > 10_000
-    args = parser.parse_args(["corridor", str(out), "--keyframe", "99", "-o", str(png)])
+    args = parser.parse_args(["corridor", str(out), "--keyframe", "99", "-o", str(tmp_path / "c99.png")])
     assert args.func(args) == 1
