@@ -52,7 +52,11 @@ def test_prediction_file_roundtrip_and_missing_samples(scene_file, tmp_path, cap
 
     samples = list(iter_samples(read_scenes([scene_file])[0]))
     dropped = [s.sample_id for s in samples if s.has_full_future][:3]  # counted samples without a prediction
-    preds = {s.sample_id: {"trajectory": s.ego_future[:, :2] + [1.0, 0.0]} for s in samples if s.sample_id not in dropped}
+    preds = {
+        s.sample_id: {"trajectory": s.ego_future[:, :2] + [1.0, 0.0]}
+        for s in samples
+        if s.sample_id not in dropped
+    }
     path = tmp_path / "p.json"
     save_predictions(path, preds)
     assert set(load_predictions(path)) == set(preds)
