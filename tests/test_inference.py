@@ -122,11 +122,11 @@ def test_predict_cli_modes_and_eval(tmp_path, capsys):
                 "--bootstrap",
                 "10",
                 "-o",
-                str(tmp_path / "e.json"),
+                str(tmp_path / f"e_{mode}.json"),
             ]
         )
         assert rc == 0
-        assert json.loads((tmp_path / "e.json").read_text())["missing_predictions"] == 0
+        assert json.loads((tmp_path / f"e_{mode}.json").read_text())["missing_predictions"] == 0
     out = capsys.readouterr().out
     assert "mode qp-refined" in out and "refined steps" in out
 
