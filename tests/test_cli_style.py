@@ -120,3 +120,14 @@ def test_verbose_after_the_command():
 def test_info_takes_data(capsys):
     assert main(["info", "--data", "synthetic:1"]) == 0
     assert "synthetic-00000" in capsys.readouterr().out
+
+
+def test_annotate_then_viz_corridor_on_synthetic_data(tmp_path, capsys):
+    """The README's sequence on generated scenes: the annotation records scene:synthetic-NNNNN,
+    which viz corridor generates again (no --data needed)."""
+    ann = tmp_path / "ann.parquet"
+    assert main(["annotate", "--data", "synthetic:1:3", "-o", str(ann), "-q"]) == 0
+    png = tmp_path / "c.png"
+    assert main(["viz", "corridor", str(ann), "--keyframe", "2", "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert "differs" not in capsys.readouterr().err  # the regenerated scene is the annotated one
