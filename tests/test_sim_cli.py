@@ -122,7 +122,10 @@ def test_closedloop_runs_a_checkpoint(tmp_path):
     assert main(args + ["--mode", "qp", "--tracker", "plan-controls", "-o", str(out)]) == 0
     report = json.loads((out / "closedloop.json").read_text())
     assert report["scenarios"][0]["nuplan"]["score"] >= 0.0
-    assert main(args + ["--mode", "qp-refined", "--tracker", "plan-controls", "-o", str(out)]) == 0
+    assert (
+        main(args + ["--mode", "qp-refined", "--tracker", "plan-controls", "-o", str(out), "--overwrite"])
+        == 0
+    )
     report = json.loads((out / "closedloop.json").read_text())
     assert report["scenarios"][0]["nuplan"]["score"] >= 0.0
 
