@@ -214,7 +214,7 @@ def test_export_never_overwrites_its_input(pipeline, capsys):
             "--overwrite",
         ]
     )
-    assert code == 1 and "refusing to overwrite the input" in capsys.readouterr().err
+    assert code == 1 and f"is the input {infos}" in capsys.readouterr().err  # --overwrite or not
     assert infos.read_bytes() == before
 
 
