@@ -214,7 +214,7 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert "given split: 2 train / 0 val / 1 test scenes" in (tmp_path / "r2" / "table2.md").read_text()
     assert main([*args2[:-2], "--stage1-checkpoint", "M2=/nonexistent.ckpt"]) == 1
     # several training seeds: seed 0 is reused, seed 1 trained; the summary has the spread over seeds
-    assert main([*args, "--seeds", "0", "1"]) == 0
+    assert main([*args, "--seeds", "0", "1", "--overwrite"]) == 0
     printed = capsys.readouterr().out
     assert "seed 1" in printed and "train M0" in printed
     doc = json.loads((out / "table2.json").read_text())
