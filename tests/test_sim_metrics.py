@@ -21,7 +21,7 @@ from cordriver.sim import (
     pdm_scores,
     waymax_metrics,
 )
-from cordriver.sim.nuplan import comfort_signals, drivable_violation, time_to_collision
+from cordriver.sim.nuplan import drivable_violation, time_to_collision
 from cordriver.vehicle import NUSCENES_EGO
 
 VEH = NUSCENES_EGO
@@ -207,21 +207,6 @@ def test_comfort_violation_and_compliance():
     assert gentle.comfort == 1.0, gentle.comfort_checks
 
 
-def test_centre_acceleration_on_a_circle():
-    """Constant speed on a circle: the centre's longitudinal acceleration is -d w^2 (nuPlan's shift)."""
-    n, v, radius = 60, 5.0, 20.0
-    w = v / radius
-    steer = np.arctan(VEH.wheelbase_m / radius)
-    ego = np.zeros((n, 5))
-    ego[:, 2] = w * DT_S * np.arange(n)
-    ego[:, 3] = v
-    ego[:, 4] = steer
-    sig = comfort_signals(ego, np.zeros(n), DT_S, VEH)
-    assert np.allclose(sig["lon_accel"], -VEH.center_offset_m * w**2, atol=1e-6)
-    assert np.allclose(sig["lat_accel"], 0.0, atol=1e-6)
-    assert np.allclose(sig["yaw_rate"], w, atol=1e-6)
-
-
 def test_progress_ratio_and_making_progress():
     scene = make_scene(ego_poses_at_speed(_const(5.0, 60)))
     world = SceneWorld(scene)
@@ -234,7 +219,9 @@ def test_progress_ratio_and_making_progress():
     still = full.ego.copy()
     still[:, :2] = still[0, :2]
     s = nuplan_scores(dataclasses.replace(full, ego=still), world)
-    assert s.progress == 0.0 and s.making_progress == 0.0 and s.score == 0.0
+    # nuPlan floors the ego's progress at 2 m too: max(0, 2) / expert
+    assert s.progress == pytest.approx(2.0 / s.expert_progress_m, abs=1e-12)
+    assert s.making_progress == 0.0 and s.score == 0.0
 
 
 @pytest.mark.parametrize("speed, expected", [(1.0, 1.0), (5.0, 0.5), (10.0, 0.0)])

@@ -46,7 +46,9 @@ def test_rollout_shapes_and_replanning(synthetic_worlds):
     n = int(round(SHORT / w.dt_s)) + 1
     assert r.ego.shape == (n, 5) and r.agent_boxes.shape == (w.agents.num_agents, n, 5)
     assert r.plan_index.tolist() == list(range(0, n - 1, 5))  # 2 Hz
-    assert np.array_equal(r.ego[0, :3], w.expert_poses[0])
+    warmup = int(round(SimConfig().warmup_s / w.dt_s))  # the start has 0.5 s of logged past
+    assert r.steps[0] == warmup
+    assert np.array_equal(r.ego[0, :3], w.expert_poses[warmup])
 
 
 def test_function_planner_and_bad_plans(synthetic_worlds):
@@ -122,9 +124,11 @@ def test_scenes_of_different_rates_are_refused(synthetic_worlds):
 def test_log_replay_sanity_on_real_scenes(real_scenes, tracker):
     """The logged ego replayed non-reactively: no at-fault collision, on the road, full progress.
 
-    Exceptions found in the data: scene-0553 (the ego stands still for the whole log) and
-    scene-1100 (it creeps 1.1 m) have an expert progress below nuPlan's 2 m floor, so their
-    progress ratio is ego / 2 m (0 and 0.56): nuPlan's rule, not a simulator error.
+    scene-0553 (the ego stands still for the whole log) and scene-1100 (it creeps 1.1 m) have
+    an expert progress below nuPlan's 2 m floor: nuPlan's ratio
+    ``min(1, max(ego, 2) / max(expert, 2))`` (nuplan-devkit
+    ``ego_progress_along_expert_route.py``, ``EgoProgressAlongExpertRouteStatistics.compute``)
+    is then exactly 1 and they make progress.
     """
     config = SimConfig(agents="log", tracker=tracker)
     worlds = [SceneWorld(s) for s in real_scenes]
@@ -132,8 +136,8 @@ def test_log_replay_sanity_on_real_scenes(real_scenes, tracker):
         s = nuplan_scores(r, world)
         assert s.no_at_fault_collisions == 1.0, (s.scene_id, s.collisions)
         assert s.drivable_area_compliance == 1.0, s.scene_id
-        if s.expert_progress_m >= 2.0:
-            assert s.progress >= (1.0 - 1e-9 if tracker == "perfect" else 0.99), (s.scene_id, s.progress)
-        else:
+        assert s.making_progress == 1.0, s.scene_id
+        assert s.progress >= (1.0 - 1e-9 if tracker == "perfect" else 0.99), (s.scene_id, s.progress)
+        if s.expert_progress_m < 2.0:
             assert s.scene_id in ("scene-0553", "scene-1100")
-            assert s.progress == pytest.approx(max(s.ego_progress_m, 0.0) / 2.0, abs=0.05)
+            assert s.progress == 1.0

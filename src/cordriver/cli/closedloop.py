@@ -37,6 +37,26 @@ def _fmt(x: float, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
 
 
+def _speed(ratio: float) -> str:
+    """A real-time factor with three significant digits (``0.253x``, ``45.2x``, ``512x``)."""
+    return f"{ratio:.0f}x" if ratio >= 1000 else f"{ratio:.3g}x"
+
+
+def _process_age_s(fallback_s: float) -> float:
+    """Seconds since this process started (Linux ``/proc``), else ``fallback_s``."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = float(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        import os
+
+        age = uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return fallback_s
+    return max(age, fallback_s)
+
+
 def _versions() -> dict:
     import numpy
     import scipy
@@ -198,6 +218,10 @@ def run(args) -> int:
     finally:
         bar.close()
         close_executor(executor)
+    for o in outputs:  # a mode that failed on a batch: its other modes' results are kept
+        for f in o.failures:
+            if set(f["scenes"]) & wanted:
+                failed.setdefault(f"{f['agents']} agents: {f['reason']}", []).extend(f["scenes"])
     for reason, ids in failed.items():
         err(f"warning: failed: {', '.join(ids)}: {reason}")
     failed_chunks = [{"scenes": ids, "reason": reason} for reason, ids in failed.items()]
@@ -270,17 +294,6 @@ def run(args) -> int:
     pdms_sub = [r for r in sub_lines if r[0] == "PDMS"]
     pdms_table = format_table(["", "NC", "DAC", "TTC", "EP", "C"], pdms_sub) if pdms_sub else ""
 
-    wall = time.perf_counter() - t_start
-    summary = (
-        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
-        f"in {wall:.1f} s wall ({simulated / max(timings.get('simulate', 1e-9), 1e-9):.0f}x real time in the simulator)"
-        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
-        + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
-        + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
-    )
-    text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
-    print(text, end="")
-
     anim_paths = []
     to_animate = (
         list(args.animate_scenes) if args.animate_scenes else [s.scene_id for s in scenes[: args.animate]]
@@ -306,6 +319,21 @@ def run(args) -> int:
                 except CordriverError as exc:
                     err(f"warning: animation not written: {exc}")
 
+    wall = time.perf_counter() - t_start
+    startup = _process_age_s(wall) - wall  # interpreter and imports before this command ran
+    sim_s = max(timings.get("simulate", 0.0), 1e-9)
+    summary = (
+        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
+        f"in {wall:.1f} s wall ({startup:.1f} s start-up before): {_speed(simulated / (wall + startup))} real time "
+        f"end to end (start-up, reading, simulation, scores, PDMS{', animations' if anim_paths else ''}), "
+        f"{_speed(simulated / sim_s)} in the simulator alone"
+        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
+        + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
+        + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
+    )
+    text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
+    print(text, end="")
+
     report = {
         "planner": args.planner,
         "agents": list(agents),
@@ -320,7 +348,7 @@ def run(args) -> int:
             "pdms": None if pdms is None else dataclasses.asdict(pdms),
         },
         "versions": _versions(),
-        "timing_s": {"wall": wall, **timings},
+        "timing_s": {"wall": wall, "startup": startup, **timings},
         "simulated_s": simulated,
         "workers": workers,
         "executor": repr(executor),

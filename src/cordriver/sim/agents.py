@@ -223,6 +223,8 @@ class AgentSimulator:
         log = self._log_state(index)
         boxes, velocity, valid = log.boxes.copy(), log.velocity.copy(), log.valid.copy()
         ids = self.idm_ids
+        if len(ids) == 0:  # no vehicle moves in the log: every agent replays it
+            return AgentsState(boxes, velocity, valid)
         slots = np.arange(len(ids))
         pose = self._pose_at(slots, self.idm_s)
         boxes[ids] = np.concatenate([pose, self.idm_size], -1)

@@ -120,7 +120,12 @@ class SimConfig:
     replan_interval_s: float = 0.5  # planner at 2 Hz
     lqr: LQRConfig = field(default_factory=LQRConfig)
     reactive: ReactiveAgentsConfig = field(default_factory=ReactiveAgentsConfig)
-    start_step: int = 0  # first simulated step of each scene
+    start_step: int = 0  # first simulated step of each scene (at the earliest: see warmup_s)
+    # the rollout starts this long after the ego's first valid step, so that its starting
+    # speed and yaw rate are differences of logged poses at and before the start (nuPlan
+    # starts at the scenario's first step from the logged state; 0: ours does too, with the
+    # log's velocity field there)
+    warmup_s: float = 0.5
     max_duration_s: float | None = None  # cut every scene after this much simulated time
     history_s: float = 5.0  # simulated ego history kept for the planner input (the sample's path window)
     reference_horizon_s: float = 4.0  # tracked reference length; shorter plans continue at constant velocity
@@ -136,6 +141,8 @@ class SimConfig:
             history_s=self.history_s,
             reference_horizon_s=self.reference_horizon_s,
         )
+        if not (math.isfinite(self.warmup_s) and self.warmup_s >= 0):
+            raise InputError(f"SimConfig.warmup_s must be >= 0, got {self.warmup_s!r}")
         if self.start_step < 0:
             raise InputError(f"SimConfig.start_step must be >= 0, got {self.start_step}")
         if self.max_duration_s is not None:
@@ -163,9 +170,13 @@ class NuPlanMetricsConfig:
     """nuPlan closed-loop score (CLS) definitions; see docs/closedloop.md for each one."""
 
     ego_stopped_speed_mps: float = 5e-2  # collision at or below: STOPPED_EGO, not at fault (nuPlan)
-    track_stopped_speed_mps: float = 5e-3  # agent at or below: STOPPED_TRACK (nuPlan is_track_stopped)
+    track_stopped_speed_mps: float = (
+        5e-2  # agent at or below: STOPPED_TRACK (nuPlan idm/utils.py is_track_stopped)
+    )
     behind_angle_deg: float = 150.0  # agent behind the rear axle: ACTIVE_REAR (nuPlan is_agent_behind)
-    ahead_angle_deg: float = 20.0  # agent ahead, for TTC (nuPlan is_agent_ahead)
+    ahead_angle_deg: float = (
+        30.0  # agent ahead, for TTC (nuPlan idm/utils.py is_agent_ahead; NAVSIM's TTC too)
+    )
     max_collisions_vru: int = 0  # collision score max(0, 1 - n / (threshold + 1)) (nuPlan)
     max_collisions_vehicle: int = 0
     max_collisions_object: int = 1  # one object collision scores 0.5
@@ -219,6 +230,10 @@ class PDMSConfig:
     extend: str = "truncate"  # plans shorter than horizon_s: "truncate" or "constant-velocity"
     ttc_offsets_s: tuple[float, ...] = (0.0, 0.3, 0.6, 0.9)  # NAVSIM's TTC projections
     progress_threshold_m: float = 5.0  # best progress below this: EP = 1 (NAVSIM)
+    # EP's normaliser beside the plan itself (NAVSIM: PDM-Closed's simulated trajectory
+    # times its own NC x DAC; this package has no PDM-Closed): "expert-filtered": the logged
+    # expert's progress times the expert's own NC x DAC; "expert": unfiltered
+    progress_reference: str = "expert-filtered"
     weight_ttc: float = 5.0
     weight_progress: float = 5.0
     weight_comfort: float = 2.0
@@ -226,13 +241,63 @@ class PDMSConfig:
 
     def __post_init__(self) -> None:
         _positive("PDMSConfig", horizon_s=self.horizon_s, progress_threshold_m=self.progress_threshold_m)
+        if self.progress_reference not in ("expert-filtered", "expert"):
+            raise InputError(
+                f"PDMSConfig.progress_reference must be 'expert-filtered' or 'expert', got {self.progress_reference!r}"
+            )
         if self.extend not in ("truncate", "constant-velocity"):
             raise InputError(
                 f"PDMSConfig.extend must be 'truncate' or 'constant-velocity', got {self.extend!r}"
             )
 
 
+@dataclass(frozen=True)
+class DrivingScoreConfig:
+    """Bench2Drive's driving score: CARLA leaderboard 2.0 penalties and criteria thresholds.
+
+    Sources: Bench2Drive ``leaderboard/leaderboard/utils/statistics_manager.py``
+    (``PENALTY_VALUE_DICT``), ``leaderboard/leaderboard/scenarios/route_scenario.py``
+    (``_create_test_criteria``) and ``scenario_runner/.../atomic_criteria.py`` (the tests named).
+    """
+
+    penalty_pedestrian: float = 0.50  # COLLISION_PEDESTRIAN
+    penalty_vehicle: float = 0.60  # COLLISION_VEHICLE
+    penalty_static: float = 0.65  # COLLISION_STATIC
+    # never raised on log replay (no signal states, stop signs or CARLA scenarios); kept for reference
+    penalty_red_light: float = 0.70  # TRAFFIC_LIGHT_INFRACTION
+    penalty_stop_sign: float = 0.80  # STOP_INFRACTION
+    penalty_scenario_timeout: float = 0.70  # SCENARIO_TIMEOUT
+    penalty_yield_emergency: float = 0.70  # YIELD_TO_EMERGENCY_VEHICLE
+    collision_min_speed_mps: float = 0.1  # CollisionTest.EPSILON: slower, the collision is not counted
+    collision_radius_m: float = 5.0  # CollisionTest.COLLISION_RADIUS: collisions this close count once
+    collision_same_actor_s: float = 5.0  # CollisionTest.MAX_ID_TIME: the same actor within this counts once
+    completion_percentage: float = 99.0  # RouteCompletionTest.PERCENTAGE_THRESHOLD
+    completion_distance_m: float = 10.0  # RouteCompletionTest.DISTANCE_THRESHOLD
+    route_deviation_m: float = 30.0  # InRouteTest offroad_max (route_scenario.py)
+    blocked_speed_mps: float = 0.1  # ActorBlockedTest min_speed (route_scenario.py)
+    blocked_time_s: float = 60.0  # ActorBlockedTest max_time (Bench2Drive's route_scenario.py)
+    outside_lane_margin_m: float = 0.5  # OutsideRouteLanesTest.ALLOWED_OUT_DISTANCE
+    wrong_lane_angle_deg: float = 120.0  # OutsideRouteLanesTest.MAX_VEHICLE_ANGLE
+    lane_half_width_m: float = 1.8  # our lanes have no width: half of a 3.6 m lane (ours)
+    min_route_m: float = 2.0  # a shorter expert route has nothing to complete (ours; nuPlan's progress floor)
+
+    def __post_init__(self) -> None:
+        _positive(
+            "DrivingScoreConfig",
+            completion_distance_m=self.completion_distance_m,
+            route_deviation_m=self.route_deviation_m,
+            blocked_time_s=self.blocked_time_s,
+            lane_half_width_m=self.lane_half_width_m,
+            min_route_m=self.min_route_m,
+        )
+        for name in ("penalty_pedestrian", "penalty_vehicle", "penalty_static"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise InputError(f"DrivingScoreConfig.{name} must be in [0, 1], got {value!r}")
+
+
 NUPLAN = NuPlanMetricsConfig()
+BENCH2DRIVE = DrivingScoreConfig()
 DEFAULT_LQR = LQRConfig()
 NAVSIM = PDMSConfig()
 CLS_NR = SimConfig(agents="log")
@@ -240,6 +305,7 @@ CLS_R = SimConfig(agents="idm")
 
 __all__ = [
     "AGENT_MODES",
+    "BENCH2DRIVE",
     "CLS_NR",
     "CLS_R",
     "DEFAULT_LQR",
@@ -251,6 +317,7 @@ __all__ = [
     "NUPLAN_TARGET_SPEED_MPS",
     "TRACKERS",
     "ComfortBounds",
+    "DrivingScoreConfig",
     "LQRConfig",
     "NuPlanMetricsConfig",
     "PDMSConfig",

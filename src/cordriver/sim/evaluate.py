@@ -72,19 +72,32 @@ class EvaluationJob:
 
 @dataclass
 class EvaluationOutput:
+    """What :func:`evaluate_scenes` returns.
+
+    ``failures``: one ``{"agents": mode, "scenes": [ids], "reason": "Type: message"}`` per
+    batch whose simulation or scoring raised; the other modes and batches are kept.
+    """
+
     scenarios: list[ScenarioResult]
     pdms: list[PDMSResult]
     timings_s: dict = field(default_factory=dict)
     simulated_s: float = 0.0
+    failures: list[dict] = field(default_factory=list)
 
 
 def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOutput:
-    """Simulate and score ``scenes`` under every agent mode of ``job``."""
+    """Simulate and score ``scenes`` under every agent mode of ``job``.
+
+    A batch that fails under one agent mode (any exception of the simulation or the scores)
+    is recorded in ``failures`` with its reason; the results of the other modes and batches
+    (and the PDMS) are kept.
+    """
     t0 = time.perf_counter()
     worlds = [SceneWorld(s) for s in scenes]
     timings = {"world": time.perf_counter() - t0, "simulate": 0.0, "score": 0.0, "pdms": 0.0}
     planner = job.make_planner()
     out: list[ScenarioResult] = []
+    failures: list[dict] = []
     simulated = 0.0
     for mode in job.agents:
         config = dataclasses.replace(job.sim, agents=mode)
@@ -95,10 +108,10 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
                 by_dt.setdefault(round(w.dt_s, 9), []).append(w)
             for group in by_dt.values():
                 t1 = time.perf_counter()
-                rollouts = simulate(group, planner, config)
-                t2 = time.perf_counter()
-                for w, r in zip(group, rollouts, strict=True):
-                    out.append(
+                try:
+                    rollouts = simulate(group, planner, config)
+                    t2 = time.perf_counter()
+                    results = [
                         ScenarioResult(
                             w.scene.scene_id,
                             w.scene.source,
@@ -107,8 +120,19 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
                             nuplan_scores(r, w, job.metrics),
                             waymax_metrics(r, w).summary(),
                         )
+                        for w, r in zip(group, rollouts, strict=True)
+                    ]
+                except Exception as exc:  # noqa: BLE001 - kept as data: the other modes' results survive
+                    failures.append(
+                        {
+                            "agents": mode,
+                            "scenes": [w.scene.scene_id for w in group],
+                            "reason": f"{type(exc).__name__}: {exc}",
+                        }
                     )
-                    simulated += r.duration_s
+                    continue
+                out += results
+                simulated += sum(r.duration_s for r in rollouts)
                 timings["simulate"] += t2 - t1
                 timings["score"] += time.perf_counter() - t2
     pdms: list[PDMSResult] = []
@@ -118,7 +142,7 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
         timings["pdms"] = time.perf_counter() - t3
     order = {w.scene.scene_id: k for k, w in enumerate(worlds)}
     out.sort(key=lambda r: (job.agents.index(r.agents), order[r.scene_id]))
-    return EvaluationOutput(out, pdms, timings, simulated)
+    return EvaluationOutput(out, pdms, timings, simulated, failures)
 
 
 __all__ = ["EvaluationJob", "EvaluationOutput", "ScenarioResult", "evaluate_scenes"]

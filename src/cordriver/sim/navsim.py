@@ -25,7 +25,7 @@ import numpy as np
 from cordriver.geometry import footprint_boxes
 from cordriver.sim.config import DEFAULT_LQR, NAVSIM, NUPLAN, LQRConfig, NuPlanMetricsConfig, PDMSConfig
 from cordriver.sim.controller import LQRTracker
-from cordriver.sim.ego import step_ego
+from cordriver.sim.ego import steer_from_yaw_rate, step_ego
 from cordriver.sim.nuplan import (
     ObjectClass,
     angle_to,
@@ -152,6 +152,54 @@ def _navsim_comfort(states: np.ndarray, accel: np.ndarray, dt_s: float, bounds) 
     )
 
 
+def _no_collision_and_drivable(
+    world: SceneWorld, step: int, states: np.ndarray, metrics: NuPlanMetricsConfig
+) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """NAVSIM's NC and DAC of ego ``states (n, 5)`` from log ``step`` on, with the footprints and lateral mask.
+
+    NC (``PDMScorer._calculate_no_at_fault_collision``): the first contact with each object
+    decides; an at-fault one scores 0 (vehicle, pedestrian, bicycle) or 0.5 (static object),
+    the worst wins. DAC: 0 if a corner leaves the drivable area at any state.
+    """
+    n = len(states)
+    fp = footprint_boxes(states[:, :3], world.vehicle)
+    ag = world.agents
+    steps_c = np.minimum(step + np.arange(n), world.num_steps - 1)
+    inside = step + np.arange(n) < world.num_steps
+    off_road = drivable_violation(world, fp, 0.0)
+    lateral = not_in_single_lane(world, fp, metrics) | off_road
+    collisions = find_collisions(
+        states,
+        fp,
+        ag.boxes[:, steps_c],
+        ag.velocity[:, steps_c],
+        ag.valid[:, steps_c] & inside[None, :],
+        ag.category,
+        lateral,
+        metrics,
+    )
+    nc = 1.0
+    for c in collisions:
+        if c.at_fault:
+            nc = min(nc, 0.5 if c.object_class == ObjectClass.OBJECT else 0.0)
+    dac = 0.0 if off_road.any() else 1.0
+    return nc, dac, fp, lateral
+
+
+def expert_states(world: SceneWorld, step: int, n: int) -> np.ndarray:
+    """The logged ego ``(n, 5)`` from ``step`` on (speed and steering from central differences; scoring only)."""
+    idx = np.minimum(step + np.arange(n), world.num_steps - 1)
+    poses = world.expert_poses[idx]
+    t = world.scene.timestamps_s[idx]
+    if n > 1 and np.all(np.diff(t) > 0):
+        speed = np.hypot(np.gradient(poses[:, 0], t), np.gradient(poses[:, 1], t))
+        rate = np.gradient(np.unwrap(poses[:, 2]), t)
+    else:
+        speed = rate = np.zeros(n)
+    steer = steer_from_yaw_rate(speed, rate, world.vehicle)
+    return np.concatenate([poses, speed[:, None], steer[:, None]], -1)
+
+
 def score_sample(
     world: SceneWorld,
     step: int,
@@ -165,12 +213,10 @@ def score_sample(
     Args:
         world: the scene; step: the log step the plan starts at.
         states: ``(n, 5)`` simulated ego states every ``dt`` from ``step`` on (state 0 logged).
-        accel: ``(n,)`` longitudinal acceleration at each state.
+        accel: ``(n,)`` longitudinal acceleration stored on each state (applied from the one before).
     """
     dt = world.dt_s
     n = len(states)
-    veh = world.vehicle
-    fp = footprint_boxes(states[:, :3], veh)
     ag = world.agents
     offsets = np.round(np.asarray(config.ttc_offsets_s) / dt).astype(np.int64)
     span = n + int(offsets.max())
@@ -180,19 +226,7 @@ def score_sample(
     boxes = ag.boxes[:, steps_c]
     valid = ag.valid[:, steps_c] & inside[None, :]
 
-    off_road = drivable_violation(world, fp, 0.0)
-    lateral = not_in_single_lane(world, fp, metrics) | off_road
-
-    # no at-fault collision (NAVSIM): the first contact with each object decides; an
-    # at-fault one scores 0 (vehicle, pedestrian, bicycle) or 0.5 (static object), worst wins
-    collisions = find_collisions(
-        states, fp, boxes[:, :n], ag.velocity[:, steps_c[:n]], valid[:, :n], ag.category, lateral, metrics
-    )
-    nc = 1.0
-    for c in collisions:
-        if c.at_fault:
-            nc = min(nc, 0.5 if c.object_class == ObjectClass.OBJECT else 0.0)
-    dac = 0.0 if off_road.any() else 1.0
+    nc, dac, fp, lateral = _no_collision_and_drivable(world, step, states, metrics)
     ddc, _ = driving_direction_score(direction_progress(world, fp[:, :2], metrics), dt, metrics)
 
     # TTC (NAVSIM): the ego footprint moved ahead by v * offset, against the logged boxes at
@@ -219,12 +253,17 @@ def score_sample(
             ttc = 0.0
             break
 
-    # ego progress, normalised by the best of the plan and the expert
+    # ego progress (PDMScorer._aggregate_scores): the plan's raw progress times its NC x DAC,
+    # over the best of that and the reference's progress times the reference's own NC x DAC
+    # (NAVSIM: PDM-Closed's trajectory; here the logged expert, see PDMSConfig.progress_reference)
     s_plan = progress_along_route(world, fp[[0, -1], :2])
     raw = max(0.0, float(s_plan[1] - s_plan[0]))
-    expert_fp = footprint_boxes(world.expert_poses[[step, min(step + n - 1, world.num_steps - 1)]], veh)
-    s_exp = progress_along_route(world, expert_fp[:, :2])
+    expert = expert_states(world, step, n)
+    s_exp = progress_along_route(world, footprint_boxes(expert[[0, -1], :3], world.vehicle)[:, :2])
     raw_expert = max(0.0, float(s_exp[1] - s_exp[0]))
+    if config.progress_reference == "expert-filtered":
+        e_nc, e_dac, _, _ = _no_collision_and_drivable(world, step, expert, metrics)
+        raw_expert *= e_nc * e_dac
     multiplier = nc * dac
     best = max(raw * multiplier, raw_expert)
     if best > config.progress_threshold_m:
@@ -283,4 +322,12 @@ def pdm_scores(
     return out
 
 
-__all__ = ["PDMSResult", "logged_input", "pdm_scores", "score_sample", "scored_steps", "track_plans"]
+__all__ = [
+    "PDMSResult",
+    "expert_states",
+    "logged_input",
+    "pdm_scores",
+    "score_sample",
+    "scored_steps",
+    "track_plans",
+]

@@ -234,7 +234,7 @@ def time_to_collision(
     """nuPlan's TTC per step ``(T,)`` (``inf`` when none within the horizon).
 
     At a step with an at-fault collision, 0. Otherwise, while the ego moves, the ego and the
-    objects ahead of it (within 20 degrees of its heading; also those beside it, not behind,
+    objects ahead of it (within ``ahead_angle_deg`` of its heading; also those beside it, not behind,
     when ``lateral_relevant``) are projected at constant velocity along their headings in
     ``ttc_step_s`` steps up to ``ttc_horizon_s``; the TTC is the first time their boxes overlap.
     Objects already collided with are left out from the step of the collision on.
@@ -291,9 +291,36 @@ def time_to_collision(
 
 
 def progress_along_route(world: SceneWorld, centres: np.ndarray) -> np.ndarray:
-    """Arc length of footprint centres ``(T, 2)`` along the expert's route, metres."""
-    s, _ = world.expert_route.project(centres)
+    """Arc length of footprint centres ``(T, 2)`` along the expert's route, metres.
+
+    The route is continued straight past both ends (along its first and last heading), so
+    that driving backwards from the start, or on past the expert's last pose, counts: nuPlan
+    measures along the route's lane baselines, which extend beyond the expert's poses.
+    """
+    route = world.expert_route
+    centres = np.asarray(centres, np.float64).reshape(-1, 2)
+    s, _ = route.project(centres)
+    s = np.array(s, np.float64)
+    first = np.array([np.cos(route.yaw[0]), np.sin(route.yaw[0])])
+    last = np.array([np.cos(route.yaw[-1]), np.sin(route.yaw[-1])])
+    before = (centres - route.xy[0]) @ first
+    beyond = (centres - route.xy[-1]) @ last
+    at_start = (s <= 1e-9) & (before < 0)
+    at_end = (s >= route.length_m - 1e-9) & (beyond > 0) & ~at_start
+    s[at_start] = before[at_start]
+    s[at_end] = route.length_m + beyond[at_end]
     return s
+
+
+def progress_ratio(ego_m: float, expert_m: float, threshold_m: float) -> float:
+    """nuPlan's ``ego_expert_progress_along_route_ratio``: ``min(1, max(ego, th) / max(expert, th))``.
+
+    0 when the ego moved more than ``th`` backwards; 1 when neither moved ``th``
+    (``EgoProgressAlongExpertRouteStatistics.compute``, score_progress_threshold = 2 m).
+    """
+    if ego_m < -threshold_m:
+        return 0.0
+    return float(min(1.0, max(ego_m, threshold_m) / max(expert_m, threshold_m)))
 
 
 def direction_progress(world: SceneWorld, centres: np.ndarray, config: NuPlanMetricsConfig) -> np.ndarray:
@@ -346,20 +373,26 @@ def savgol(y: np.ndarray, window: int, poly: int, deriv: int = 0, delta: float =
 
 
 def comfort_signals(ego: np.ndarray, accel: np.ndarray, dt_s: float, vehicle) -> dict[str, np.ndarray]:
-    """nuPlan's comfort signals of a simulated ego ``(T, 5)`` with applied accelerations ``(T,)``.
+    """nuPlan's comfort signals of a simulated ego ``(T, 5)`` with stored accelerations ``(T,)``.
 
-    The car's centre acceleration in its own frame, from the rear-axle acceleration ``(a, 0)``
-    shifted by the centre offset ``d`` as nuPlan's ``DynamicCarState`` does:
-    ``a_x = a - d w^2``, ``a_y = d w'`` (no ``v w`` term). Filters as nuPlan's extractors:
-    accelerations Savitzky-Golay (window 8, order 2); yaw rate and yaw acceleration from the
-    unwrapped heading (window 5, order 2 / order 3); jerks the derivative (window 15, order 2)
-    of the filtered acceleration; the jerk magnitude uses ``|a|``.
+    ``accel[t]`` is the rear-axle acceleration stored on state t, as nuPlan's
+    ``KinematicBicycleModel.propagate_state`` stores it: the one applied from t-1 to t. The
+    centre acceleration is nuPlan's ``DynamicCarState.center_acceleration_2d``
+    (``get_acceleration_shifted`` with the displacement ``(d, 0)``): ``a_x = a + d w^2 + d w'``,
+    ``a_y = 0`` (the model's rear-axle acceleration has no lateral part), with the yaw rate
+    ``w = v tan(steer) / L`` of each state and ``w'`` its backward difference (0 on the
+    first state, as nuPlan's logged initial state). Filters as nuPlan's extractors
+    (``metrics/utils/state_extractors.py``): accelerations Savitzky-Golay (window 8, order 2);
+    yaw rate and yaw acceleration from the unwrapped heading (window 5, order 2 / order 3);
+    jerks the derivative (window 15, order 2) of the filtered acceleration; the magnitude
+    is ``|(a, 0)| = |a|``.
     """
     w = ego_yaw_rate(ego, vehicle.wheelbase_m)
-    w_dot = np.gradient(w, dt_s) if len(w) > 1 else np.zeros_like(w)
+    w_dot = np.zeros_like(w)
+    w_dot[1:] = np.diff(w) / dt_s
     d = vehicle.center_offset_m
-    ax = accel - d * w**2
-    ay = d * w_dot
+    ax = accel + d * w**2 + d * w_dot
+    ay = np.zeros_like(ax)
     heading = np.unwrap(ego[:, 2])
     lon = np.round(savgol(ax, 8, 2), 8)
     lat = np.round(savgol(ay, 8, 2), 8)
@@ -491,7 +524,7 @@ def nuplan_scores(rollout: Rollout, world: SceneWorld, config: NuPlanMetricsConf
     s_exp = progress_along_route(world, expert_fp[:, :2])
     ego_prog = float(s_ego[-1] - s_ego[0])
     exp_prog = float(s_exp[-1] - s_exp[0])
-    ratio = min(1.0, max(0.0, ego_prog / max(exp_prog, config.progress_min_m)))
+    ratio = progress_ratio(ego_prog, exp_prog, config.progress_min_m)
     mp = 1.0 if ratio >= config.making_progress_ratio else 0.0
 
     ttc = time_to_collision(
@@ -556,6 +589,7 @@ __all__ = [
     "object_class",
     "overlap_matrix",
     "progress_along_route",
+    "progress_ratio",
     "savgol",
     "speed_limit_score",
     "time_to_collision",

@@ -42,7 +42,11 @@ def _hold(num: int = 1) -> Plan:
 
 
 class LoggedPlanner:
-    """Log replay: the expert's poses at the next log steps, in the ego frame (privileged)."""
+    """Log replay: the expert's poses at the next log steps, in the ego frame (privileged).
+
+    Near the log's end the plan is continued at the log's last velocity to its full horizon
+    (a plan of a pose or two would make the tracker chase the log's last pose).
+    """
 
     name = "logged"
 
@@ -60,8 +64,20 @@ class LoggedPlanner:
             if len(steps) == 0:
                 out.append(_hold())
                 continue
-            poses = local_from_global_poses(w.expert_poses[steps], inp.ego_pose)
-            out.append(Plan(poses, (steps - inp.step) * w.dt_s))
+            glob = w.expert_poses[steps]
+            times = (steps - inp.step) * w.dt_s
+            if len(steps) < n:  # near the log's end: continue at the log's last velocity
+                last = int(steps[-1])
+                prev = last - 1 if last > 0 and w.expert_valid[last - 1] else last
+                dt = float(w.scene.timestamps_s[last] - w.scene.timestamps_s[prev]) if prev != last else 1.0
+                vel = (w.expert_poses[last, :2] - w.expert_poses[prev, :2]) / dt
+                extra = w.dt_s * np.arange(1, n - len(steps) + 1)
+                more = np.repeat(glob[-1:], len(extra), 0)
+                more[:, :2] += extra[:, None] * vel
+                glob = np.concatenate([glob, more])
+                times = np.concatenate([times, times[-1] + extra])
+            poses = local_from_global_poses(glob, inp.ego_pose)
+            out.append(Plan(poses, times))
         return out
 
 

@@ -42,7 +42,9 @@ class Rollout:
         planner: the planner's name; agents: ``"log"`` or ``"idm"``; tracker: the tracker.
         steps: ``(T,)`` int log step of each simulated step; time_s ``(T,)`` since the start.
         ego: ``(T, 5)`` ``[x, y, yaw, v, steer]`` simulated ego (global frame, rear axle).
-        ego_accel: ``(T,)`` longitudinal acceleration applied from step t to t+1 (0 at the end), m/s^2.
+        ego_accel: ``(T,)`` longitudinal acceleration stored on state t as nuPlan's
+            ``KinematicBicycleModel.propagate_state`` does: the one applied from t-1 to t
+            (at t = 0 the logged acceleration, :func:`logged_accel`), m/s^2.
         agent_boxes: ``(A, T, 5)`` agents as simulated (global); agent_velocity ``(A, T, 2)``;
             agent_valid ``(A, T)``; agent_category ``(A,)``.
         plan_index: ``(P,)`` simulated step at which each plan was made.
@@ -75,36 +77,51 @@ class Rollout:
         return float(self.time_s[-1]) if len(self.time_s) else 0.0
 
 
-def logged_state(world: SceneWorld, step: int) -> np.ndarray:
-    """The logged ego state ``[x, y, yaw, v, steer]`` at ``step``.
-
-    Speed and yaw rate come from poses ``STATUS_WINDOW_S`` apart (central where the log allows)
-    rather than the logged velocity field, which jitters in the nuScenes conversion; the
-    steering angle is the one that gives that yaw rate.
-    """
-    poses, t, ok = world.expert_poses, world.scene.timestamps_s, world.expert_valid
+def _past_window(world: SceneWorld, step: int) -> int:
+    """The furthest earlier step within ``STATUS_WINDOW_S`` with the ego valid all the way to ``step``."""
     h = max(1, int(round(STATUS_WINDOW_S / world.dt_s)))
-    lo = step - h if step - h >= 0 and ok[step - h] else step
-    hi = step + h if step + h < world.num_steps and ok[step + h] else step
-    if hi == lo:
-        speed, rate = 0.0, 0.0
+    ok = world.expert_valid
+    lo = step
+    while lo > 0 and step - lo < h and ok[lo - 1]:
+        lo -= 1
+    return lo
+
+
+def logged_state(world: SceneWorld, step: int) -> np.ndarray:
+    """The logged ego state ``[x, y, yaw, v, steer]`` at ``step``, from the log at ``step`` and before.
+
+    Speed and yaw rate are backward differences of the logged poses over ``STATUS_WINDOW_S``
+    (or the valid past there is), never a window reaching past ``step``: the closed-loop
+    start and every planner input of :func:`cordriver.sim.navsim.logged_input` see no
+    future. The logged velocity field is not used where a past pose exists (it jitters in
+    the nuScenes conversion, and converters derive it from neighbouring poses); at a step
+    with no valid past pose, the speed is that field's magnitude at ``step`` and the yaw
+    rate 0. The steering angle is the one that gives the yaw rate.
+    """
+    poses, t = world.expert_poses, world.scene.timestamps_s
+    lo = _past_window(world, step)
+    if lo == step:
+        speed, rate = float(np.hypot(*world.scene.ego.velocity[step])), 0.0
     else:
-        dt = float(t[hi] - t[lo])
-        d = poses[hi, :2] - poses[lo, :2]
+        dt = float(t[step] - t[lo])
+        d = poses[step, :2] - poses[lo, :2]
         speed = float(np.hypot(*d) / dt)
-        rate = float(wrap_angle(poses[hi, 2] - poses[lo, 2]) / dt)
+        rate = float(wrap_angle(poses[step, 2] - poses[lo, 2]) / dt)
     steer = float(steer_from_yaw_rate(speed, rate, world.vehicle))
     return np.array([*poses[step], speed, steer], np.float64)
 
 
 def logged_accel(world: SceneWorld, step: int) -> float:
-    """Logged longitudinal acceleration at ``step``: the change of the pose-derived speed over one second."""
-    h = max(1, int(round(STATUS_WINDOW_S / world.dt_s)))
-    lo, hi = max(step - h, 0), min(step + h, world.num_steps - 1)
-    if hi == lo or not (world.expert_valid[lo] and world.expert_valid[hi]):
+    """Logged longitudinal acceleration at ``step``, from the log at ``step`` and before.
+
+    The change of the backward-difference speed (:func:`logged_state`) between the start of
+    its window and ``step``, over the time between them; 0 without a past window.
+    """
+    lo = _past_window(world, step)
+    if lo == step:
         return 0.0
-    dt = float(world.scene.timestamps_s[hi] - world.scene.timestamps_s[lo])
-    return float((logged_state(world, hi)[3] - logged_state(world, lo)[3]) / dt)
+    dt = float(world.scene.timestamps_s[step] - world.scene.timestamps_s[lo])
+    return float((logged_state(world, step)[3] - logged_state(world, lo)[3]) / dt)
 
 
 def _scene_lengths(worlds: Sequence[SceneWorld], config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -113,7 +130,7 @@ def _scene_lengths(worlds: Sequence[SceneWorld], config: SimConfig) -> tuple[np.
         valid = np.flatnonzero(w.expert_valid)
         if len(valid) == 0:
             raise InputError(f"scene {w.scene.scene_id}: the ego is never valid")
-        first = max(int(valid[0]), config.start_step)
+        first = max(int(valid[0]) + int(round(config.warmup_s / w.dt_s)), config.start_step)
         last = int(valid[-1])
         if config.max_duration_s is not None:
             last = min(last, first + int(round(config.max_duration_s / w.dt_s)))
@@ -191,6 +208,9 @@ def simulate(
     ego = np.zeros((b, t_max, 5))
     accel = np.zeros((b, t_max))
     ego[:, 0] = np.stack([logged_state(w, int(s)) for w, s in zip(worlds, starts, strict=True)])
+    # accel[:, t] is stored on state t as nuPlan does: the one applied from t - 1 to t, and
+    # on the first state the logged acceleration there
+    accel[:, 0] = [logged_accel(w, int(s)) for w, s in zip(worlds, starts, strict=True)]
     agents = AgentSimulator(worlds, starts, config)
     na = agents.num_agents
     agent_boxes = np.zeros((na, t_max, 5))
@@ -237,7 +257,7 @@ def simulate(
                         step=int(starts[i] + t),
                         time_s=t * dt,
                         ego_state=ego[i, t].copy(),
-                        ego_accel_mps2=float(accel[i, t - 1]) if t > 0 else 0.0,
+                        ego_accel_mps2=float(accel[i, t]),
                         ego_history=ego[i, h_idx, :3].copy(),
                         ego_history_valid=h_ok.copy(),
                         agent_boxes=agents.state.boxes[sl].copy(),
@@ -285,9 +305,9 @@ def simulate(
                     r_cmd,
                 )
             nxt[members], applied, _ = step_ego(state[members], a_cmd, r_cmd, dt, v)
-            accel[members, t] = applied
+            accel[members, t + 1] = applied
         if config.tracker == "perfect":
-            accel[:, t] = (nxt[:, 3] - state[:, 3]) / dt
+            accel[:, t + 1] = (nxt[:, 3] - state[:, 3]) / dt
         ego[:, t + 1] = np.where(active[:, None], nxt, state)
 
         ego_boxes = np.empty((b, 5))
@@ -302,7 +322,6 @@ def simulate(
         n = int(lengths[i])
         sl = agents.scene_slice(i)
         acc = accel[i, :n].copy()
-        acc[-1] = 0.0
         log = plan_log[i]
         rollouts.append(
             Rollout(
