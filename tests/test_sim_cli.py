@@ -33,8 +33,11 @@ def test_closedloop_writes_table_json_and_animation(tmp_path, capsys):
     text = (out / "closedloop.txt").read_text()
     assert "CLS-R" in text and "CLS-NR" in text and "PDMS" in text and "synthetic-00000" in text
     report = json.loads((out / "closedloop.json").read_text())
-    assert set(report["aggregate"]) == {"CLS-NR", "CLS-R", "PDMS"}
+    assert set(report["aggregate"]) == {"CLS-NR", "CLS-R", "PDMS", "DS-NR", "DS-R"}
+    assert "SR-NR" in text and "SR-R" in text and "x real time end to end" in text
+    assert set(report["aggregate"]["DS-NR"]) == {"score", "route_completion", "infraction_penalty", "success"}
     assert len(report["scenarios"]) == 4 and report["pdms_samples"]
+    assert all(0.0 <= s["driving"]["score"] <= 1.0 for s in report["scenarios"])
     assert 0.0 <= report["aggregate"]["CLS-R"]["score"]["mean"] <= 1.0
     gifs = list((out / "animations").glob("*.gif"))
     assert len(gifs) == 2 and all(g.stat().st_size > 0 for g in gifs)

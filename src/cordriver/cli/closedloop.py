@@ -2,7 +2,8 @@
 
 Simulates every scene in closed loop by log replay with the chosen planner, once per agent
 mode (``log``: non-reactive, CLS-NR; ``idm``: reactive, CLS-R), scores it with nuPlan's
-closed-loop score and every sub-score, computes NAVSIM's PDMS on the non-reactive samples,
+closed-loop score and every sub-score and with Bench2Drive's driving score and success
+(DS / SR), computes NAVSIM's PDMS on the non-reactive samples,
 and writes into the output folder:
 
 * ``closedloop.txt``: the per-scenario table and the aggregate scores with bootstrap 95 %
@@ -31,6 +32,7 @@ from cordriver.cli._runner import JobProgress, add_executor_arguments, close_exe
 from cordriver.errors import CordriverError, InputError
 
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
+DS_MODES = {"log": ("DS-NR", "SR-NR"), "idm": ("DS-R", "SR-R")}  # Bench2Drive's driving score, success rate
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -147,6 +149,8 @@ def _scenario_rows(scenarios, pdms_by_scene) -> list[list[str]]:
                 str(s.num_at_fault),
                 f"{s.ego_progress_m:.0f}/{s.expert_progress_m:.0f}",
                 "-" if p is None or r.agents != "log" else _fmt(p),
+                "-" if r.driving is None else _fmt(r.driving.score),
+                "-" if r.driving is None else ("yes" if r.driving.success else "no"),
             ]
         )
     return rows
@@ -156,6 +160,7 @@ def run(args) -> int:
     import numpy as np
 
     from cordriver.sim.config import NAVSIM, NUPLAN, PDMSConfig, SimConfig
+    from cordriver.sim.driving_score import DrivingScore
     from cordriver.sim.evaluate import EvaluationJob, ScenarioResult
     from cordriver.sim.navsim import PDMSResult
     from cordriver.sim.nuplan import NuPlanScores
@@ -253,6 +258,8 @@ def run(args) -> int:
         "#fault",
         "prog m",
         "PDMS",
+        "DS",
+        "success",
     ]
     table = format_table(header, _scenario_rows(results, pdms_by_scene), align_left=2)
 
@@ -270,6 +277,22 @@ def run(args) -> int:
                 str(len(rows)),
             ]
         )
+    for mode in agents:
+        drives = [r.driving for r in results if r.agents == mode and r.driving is not None]
+        if not drives:
+            continue
+        a = aggregate(drives, DrivingScore.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
+        ds_name, sr_name = DS_MODES[mode]
+        agg[ds_name] = {k: v.to_dict() for k, v in a.items()}
+        for name, key in ((ds_name, "score"), (sr_name, "success")):
+            lines.append(
+                [
+                    name,
+                    _fmt(a[key].mean),
+                    f"[{_fmt(a[key].ci_low)}, {_fmt(a[key].ci_high)}]",
+                    str(len(drives)),
+                ]
+            )
     if samples:
         a = aggregate(samples, PDMSResult.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
         agg["PDMS"] = {k: v.to_dict() for k, v in a.items()}
@@ -289,7 +312,9 @@ def run(args) -> int:
             + [_fmt(v["mean"], 3) if v["mean"] is not None else "-" for k, v in sub.items() if k != "score"]
         )
     sub_header_nuplan = ["", "NC", "DAC", "DDC", "MP", "EP", "TTC", "SL", "C"]
-    subs = [r for r in sub_lines if r[0] != "PDMS"]
+    ds_sub = [r for r in sub_lines if r[0].startswith("DS-")]
+    ds_table = format_table(["", "RC", "penalty", "SR"], ds_sub) if ds_sub else ""
+    subs = [r for r in sub_lines if r[0] != "PDMS" and not r[0].startswith("DS-")]
     sub_table = format_table(sub_header_nuplan, subs) if subs else ""
     pdms_sub = [r for r in sub_lines if r[0] == "PDMS"]
     pdms_table = format_table(["", "NC", "DAC", "TTC", "EP", "C"], pdms_sub) if pdms_sub else ""
@@ -331,7 +356,9 @@ def run(args) -> int:
         + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
         + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
     )
-    text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
+    text = (
+        "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, ds_table, summary] if x) + "\n"
+    )
     print(text, end="")
 
     report = {
@@ -346,6 +373,7 @@ def run(args) -> int:
             "sim": dataclasses.asdict(sim),
             "nuplan": dataclasses.asdict(metrics),
             "pdms": None if pdms is None else dataclasses.asdict(pdms),
+            "driving_score": dataclasses.asdict(job.driving),
         },
         "versions": _versions(),
         "timing_s": {"wall": wall, "startup": startup, **timings},

@@ -28,7 +28,7 @@ from cordriver.runner import Executor, SceneReport, Shard, completed_shards, run
 from cordriver.sim.evaluate import EvaluationJob, EvaluationOutput, evaluate_scenes
 from cordriver.sources import SceneRef
 
-PART_FORMAT = "cordriver.closedloop-part/1"
+PART_FORMAT = "cordriver.closedloop-part/2"
 
 
 def planner_identity(planner: str | Callable) -> str:
@@ -62,6 +62,7 @@ class ClosedLoopJob:
                 asdict(ev.sim),
                 asdict(ev.metrics),
                 None if ev.pdms is None else asdict(ev.pdms),
+                asdict(ev.driving),
             )
         )
         return hashlib.sha256(text.encode()).hexdigest()[:16]

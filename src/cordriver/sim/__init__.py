@@ -3,7 +3,8 @@
 * :func:`simulate` / :func:`simulate_scene`: the ego (kinematic bicycle, LQR tracker) driven by
   a planner at 2 Hz, agents replayed (``agents="log"``) or reactive (``"idm"``).
 * :func:`nuplan_scores`: CLS and every sub-score of a rollout; :func:`pdm_scores`: NAVSIM's
-  PDMS per sample; :func:`waymax_metrics`: per-step extras.
+  PDMS per sample; :func:`driving_score`: Bench2Drive's driving score and success;
+  :func:`waymax_metrics`: per-step extras.
 * Planners: :func:`make_planner` (``logged``, ``constant-velocity``, ``idm``, ``corridor``), the
   :class:`Planner` protocol and :class:`FunctionPlanner` for any ``Sample -> trajectory`` callable.
 
@@ -12,11 +13,13 @@ Definitions and departures from nuPlan / NAVSIM: docs/closedloop.md.
 
 from cordriver.sim.agents import AgentSimulator
 from cordriver.sim.config import (
+    BENCH2DRIVE,
     CLS_NR,
     CLS_R,
     NAVSIM,
     NUPLAN,
     ComfortBounds,
+    DrivingScoreConfig,
     LQRConfig,
     NuPlanMetricsConfig,
     PDMSConfig,
@@ -24,6 +27,7 @@ from cordriver.sim.config import (
     SimConfig,
 )
 from cordriver.sim.controller import LQRTracker, fit_profiles
+from cordriver.sim.driving_score import DrivingScore, driving_score
 from cordriver.sim.navsim import PDMSResult, pdm_scores
 from cordriver.sim.nuplan import Collision, CollisionType, NuPlanScores, nuplan_scores
 from cordriver.sim.planner import FunctionPlanner, Plan, Planner, PlannerInput
@@ -41,6 +45,7 @@ from cordriver.sim.waymax import WaymaxMetrics, waymax_metrics
 from cordriver.sim.world import SceneWorld
 
 __all__ = [
+    "BENCH2DRIVE",
     "CLS_NR",
     "CLS_R",
     "NAVSIM",
@@ -53,6 +58,8 @@ __all__ = [
     "ComfortBounds",
     "ConstantVelocityPlanner",
     "CorridorPlanner",
+    "DrivingScore",
+    "DrivingScoreConfig",
     "FunctionPlanner",
     "IDMPlanner",
     "LQRConfig",
@@ -72,6 +79,7 @@ __all__ = [
     "WaymaxMetrics",
     "aggregate",
     "bootstrap_mean",
+    "driving_score",
     "expert_rollout",
     "fit_profiles",
     "make_planner",

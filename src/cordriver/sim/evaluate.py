@@ -14,7 +14,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from cordriver.scene import Scene
-from cordriver.sim.config import NAVSIM, NUPLAN, NuPlanMetricsConfig, PDMSConfig, SimConfig
+from cordriver.sim.config import (
+    BENCH2DRIVE,
+    NAVSIM,
+    NUPLAN,
+    DrivingScoreConfig,
+    NuPlanMetricsConfig,
+    PDMSConfig,
+    SimConfig,
+)
+from cordriver.sim.driving_score import DrivingScore, driving_score
 from cordriver.sim.navsim import PDMSResult, pdm_scores
 from cordriver.sim.nuplan import NuPlanScores, nuplan_scores
 from cordriver.sim.planner import Planner
@@ -34,6 +43,7 @@ class ScenarioResult:
     duration_s: float
     nuplan: NuPlanScores
     waymax: dict
+    driving: DrivingScore | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -43,6 +53,7 @@ class ScenarioResult:
             "duration_s": self.duration_s,
             "nuplan": self.nuplan.to_dict(),
             "waymax": self.waymax,
+            "driving": None if self.driving is None else self.driving.to_dict(),
         }
 
 
@@ -55,7 +66,8 @@ class EvaluationJob:
             ``() -> Planner`` (module-level, so that a process pool can pickle it).
         agents: the agent modes, ``"log"`` (CLS-NR) and / or ``"idm"`` (CLS-R).
         sim: the simulation config (its ``agents`` is replaced by each mode).
-        metrics: nuPlan score settings; pdms: NAVSIM settings, or ``None`` to skip PDMS.
+        metrics: nuPlan score settings; pdms: NAVSIM settings, or ``None`` to skip PDMS;
+        driving: Bench2Drive's driving-score settings.
         batch_size: scenes simulated together.
     """
 
@@ -65,6 +77,7 @@ class EvaluationJob:
     metrics: NuPlanMetricsConfig = NUPLAN
     pdms: PDMSConfig | None = NAVSIM
     batch_size: int = 8
+    driving: DrivingScoreConfig = BENCH2DRIVE
 
     def make_planner(self) -> Planner:
         return make_planner(self.planner) if isinstance(self.planner, str) else self.planner()
@@ -119,6 +132,7 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
                             r.duration_s,
                             nuplan_scores(r, w, job.metrics),
                             waymax_metrics(r, w).summary(),
+                            driving_score(r, w, job.driving),
                         )
                         for w, r in zip(group, rollouts, strict=True)
                     ]
