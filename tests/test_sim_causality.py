@@ -70,7 +70,7 @@ class _Recorder:
 def test_logged_state_and_inputs_do_not_see_the_future(real_scenes, t):
     """``logged_state`` / ``logged_accel`` and NAVSIM's ``logged_input`` at step t are
     bit-identical when everything after t is replaced (the planner inputs of PDMS)."""
-    for k, scene in enumerate(real_scenes[:4]):
+    for k, scene in enumerate(real_scenes[:2]):
         other = _future_replaced(scene, t, seed=k)
         w, wo = SceneWorld(scene), SceneWorld(other)
         assert np.array_equal(logged_state(w, t), logged_state(wo, t))

@@ -110,7 +110,8 @@ class PlannerInput:
         step: index of the current step in the scene's log.
         time_s: simulated time since the start of the rollout.
         ego_state: ``(5,)`` ``[x, y, yaw, v, steer]``, global frame.
-        ego_accel_mps2: longitudinal acceleration applied at the previous step.
+        ego_accel_mps2: longitudinal acceleration applied from the previous step to this one
+            (at the start: the logged acceleration there, from the log at and before it).
         ego_history: ``(H, 3)`` simulated poses at steps ``step - H + 1 .. step`` (global),
             ``ego_history_valid (H,)``.
         agent_boxes: ``(A, 5)`` current boxes (global); agent_velocity ``(A, 2)``;
