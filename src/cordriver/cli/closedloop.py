@@ -2,7 +2,8 @@
 
 Simulates every scene in closed loop by log replay with the chosen planner, once per agent
 mode (``log``: non-reactive, CLS-NR; ``idm``: reactive, CLS-R), scores it with nuPlan's
-closed-loop score and every sub-score, computes NAVSIM's PDMS on the non-reactive samples,
+closed-loop score and every sub-score and with Bench2Drive's driving score and success
+(DS / SR), computes NAVSIM's PDMS on the non-reactive samples,
 and writes into the output folder:
 
 * ``closedloop.txt``: the per-scenario table and the aggregate scores with bootstrap 95 %
@@ -48,10 +49,31 @@ from cordriver.errors import CordriverError, InputError
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
 # What a report writes in its folder (the output policy checks these; --resume keeps parts/).
 REPORT_ENTRIES = ("closedloop.json", "closedloop.txt", "parts", "animations")
+DS_MODES = {"log": ("DS-NR", "SR-NR"), "idm": ("DS-R", "SR-R")}  # Bench2Drive's driving score, success rate
 
 
 def _fmt(x: float, digits: int = 3) -> str:
     return f"{x:.{digits}f}"
+
+
+def _speed(ratio: float) -> str:
+    """A real-time factor with three significant digits (``0.253x``, ``45.2x``, ``512x``)."""
+    return f"{ratio:.0f}x" if ratio >= 1000 else f"{ratio:.3g}x"
+
+
+def _process_age_s(fallback_s: float) -> float:
+    """Seconds since this process started (Linux ``/proc``), else ``fallback_s``."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = float(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        import os
+
+        age = uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return fallback_s
+    return max(age, fallback_s)
 
 
 def _versions() -> dict:
@@ -144,6 +166,8 @@ def _scenario_rows(scenarios, pdms_by_scene) -> list[list[str]]:
                 str(s.num_at_fault),
                 f"{s.ego_progress_m:.0f}/{s.expert_progress_m:.0f}",
                 "-" if p is None or r.agents != "log" else _fmt(p),
+                "-" if r.driving is None else _fmt(r.driving.score),
+                "-" if r.driving is None else ("yes" if r.driving.success else "no"),
             ]
         )
     return rows
@@ -153,6 +177,7 @@ def run(args) -> int:
     import numpy as np
 
     from cordriver.sim.config import NAVSIM, NUPLAN, PDMSConfig, SimConfig
+    from cordriver.sim.driving_score import DrivingScore
     from cordriver.sim.evaluate import EvaluationJob, ScenarioResult
     from cordriver.sim.navsim import PDMSResult
     from cordriver.sim.nuplan import NuPlanScores
@@ -230,6 +255,10 @@ def run(args) -> int:
     finally:
         bar.close()
         close_executor(executor)
+    for o in outputs:  # a mode that failed on a batch: its other modes' results are kept
+        for f in o.failures:
+            if set(f["scenes"]) & wanted:
+                failed.setdefault(f"{f['agents']} agents: {f['reason']}", []).extend(f["scenes"])
     for reason, ids in failed.items():
         err(f"warning: failed: {', '.join(ids)}: {reason}")
     failed_chunks = [{"scenes": ids, "reason": reason} for reason, ids in failed.items()]
@@ -261,6 +290,8 @@ def run(args) -> int:
         "#fault",
         "prog m",
         "PDMS",
+        "DS",
+        "success",
     ]
     table = format_table(header, _scenario_rows(results, pdms_by_scene), align_left=2)
 
@@ -278,6 +309,22 @@ def run(args) -> int:
                 str(len(rows)),
             ]
         )
+    for mode in agents:
+        drives = [r.driving for r in results if r.agents == mode and r.driving is not None]
+        if not drives:
+            continue
+        a = aggregate(drives, DrivingScore.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
+        ds_name, sr_name = DS_MODES[mode]
+        agg[ds_name] = {k: v.to_dict() for k, v in a.items()}
+        for name, key in ((ds_name, "score"), (sr_name, "success")):
+            lines.append(
+                [
+                    name,
+                    _fmt(a[key].mean),
+                    f"[{_fmt(a[key].ci_low)}, {_fmt(a[key].ci_high)}]",
+                    str(len(drives)),
+                ]
+            )
     if samples:
         a = aggregate(samples, PDMSResult.SUBSCORES, num_bootstrap=args.bootstrap, seed=args.seed)
         agg["PDMS"] = {k: v.to_dict() for k, v in a.items()}
@@ -297,21 +344,12 @@ def run(args) -> int:
             + [_fmt(v["mean"], 3) if v["mean"] is not None else "-" for k, v in sub.items() if k != "score"]
         )
     sub_header_nuplan = ["", "NC", "DAC", "DDC", "MP", "EP", "TTC", "SL", "C"]
-    subs = [r for r in sub_lines if r[0] != "PDMS"]
+    ds_sub = [r for r in sub_lines if r[0].startswith("DS-")]
+    ds_table = format_table(["", "RC", "penalty", "SR"], ds_sub) if ds_sub else ""
+    subs = [r for r in sub_lines if r[0] != "PDMS" and not r[0].startswith("DS-")]
     sub_table = format_table(sub_header_nuplan, subs) if subs else ""
     pdms_sub = [r for r in sub_lines if r[0] == "PDMS"]
     pdms_table = format_table(["", "NC", "DAC", "TTC", "EP", "C"], pdms_sub) if pdms_sub else ""
-
-    wall = time.perf_counter() - t_start
-    summary = (
-        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
-        f"in {wall:.1f} s wall ({simulated / max(timings.get('simulate', 1e-9), 1e-9):.0f}x real time in the simulator)"
-        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
-        + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
-        + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
-    )
-    text = "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, summary] if x) + "\n"
-    print(text, end="")
 
     anim_paths = []
     to_animate = (
@@ -338,6 +376,23 @@ def run(args) -> int:
                 except CordriverError as exc:
                     err(f"warning: animation not written: {exc}")
 
+    wall = time.perf_counter() - t_start
+    startup = _process_age_s(wall) - wall  # interpreter and imports before this command ran
+    sim_s = max(timings.get("simulate", 0.0), 1e-9)
+    summary = (
+        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
+        f"in {wall:.1f} s wall ({startup:.1f} s start-up before): {_speed(simulated / (wall + startup))} real time "
+        f"end to end (start-up, reading, simulation, scores, PDMS{', animations' if anim_paths else ''}), "
+        f"{_speed(simulated / sim_s)} in the simulator alone"
+        + (f"; {len(skipped)} unreadable inputs skipped" if skipped else "")
+        + (f"; {sum(len(f['scenes']) for f in failed_chunks)} scenes failed" if failed_chunks else "")
+        + (f"; {resumed} scenes resumed from {out_dir / 'parts'}" if resumed else "")
+    )
+    text = (
+        "\n\n".join(x for x in [table, summary_table, sub_table, pdms_table, ds_table, summary] if x) + "\n"
+    )
+    print(text, end="")
+
     report = {
         "planner": args.planner,
         "agents": list(agents),
@@ -350,9 +405,10 @@ def run(args) -> int:
             "sim": dataclasses.asdict(sim),
             "nuplan": dataclasses.asdict(metrics),
             "pdms": None if pdms is None else dataclasses.asdict(pdms),
+            "driving_score": dataclasses.asdict(job.driving),
         },
         "versions": _versions(),
-        "timing_s": {"wall": wall, **timings},
+        "timing_s": {"wall": wall, "startup": startup, **timings},
         "simulated_s": simulated,
         "workers": workers,
         "executor": repr(executor),

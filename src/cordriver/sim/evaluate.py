@@ -14,7 +14,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from cordriver.scene import Scene
-from cordriver.sim.config import NAVSIM, NUPLAN, NuPlanMetricsConfig, PDMSConfig, SimConfig
+from cordriver.sim.config import (
+    BENCH2DRIVE,
+    NAVSIM,
+    NUPLAN,
+    DrivingScoreConfig,
+    NuPlanMetricsConfig,
+    PDMSConfig,
+    SimConfig,
+)
+from cordriver.sim.driving_score import DrivingScore, driving_score
 from cordriver.sim.navsim import PDMSResult, pdm_scores
 from cordriver.sim.nuplan import NuPlanScores, nuplan_scores
 from cordriver.sim.planner import Planner
@@ -34,6 +43,7 @@ class ScenarioResult:
     duration_s: float
     nuplan: NuPlanScores
     waymax: dict
+    driving: DrivingScore | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -43,6 +53,7 @@ class ScenarioResult:
             "duration_s": self.duration_s,
             "nuplan": self.nuplan.to_dict(),
             "waymax": self.waymax,
+            "driving": None if self.driving is None else self.driving.to_dict(),
         }
 
 
@@ -55,7 +66,8 @@ class EvaluationJob:
             ``() -> Planner`` (module-level, so that a process pool can pickle it).
         agents: the agent modes, ``"log"`` (CLS-NR) and / or ``"idm"`` (CLS-R).
         sim: the simulation config (its ``agents`` is replaced by each mode).
-        metrics: nuPlan score settings; pdms: NAVSIM settings, or ``None`` to skip PDMS.
+        metrics: nuPlan score settings; pdms: NAVSIM settings, or ``None`` to skip PDMS;
+        driving: Bench2Drive's driving-score settings.
         batch_size: scenes simulated together.
     """
 
@@ -65,6 +77,7 @@ class EvaluationJob:
     metrics: NuPlanMetricsConfig = NUPLAN
     pdms: PDMSConfig | None = NAVSIM
     batch_size: int = 8
+    driving: DrivingScoreConfig = BENCH2DRIVE
 
     def make_planner(self) -> Planner:
         return make_planner(self.planner) if isinstance(self.planner, str) else self.planner()
@@ -72,19 +85,32 @@ class EvaluationJob:
 
 @dataclass
 class EvaluationOutput:
+    """What :func:`evaluate_scenes` returns.
+
+    ``failures``: one ``{"agents": mode, "scenes": [ids], "reason": "Type: message"}`` per
+    batch whose simulation or scoring raised; the other modes and batches are kept.
+    """
+
     scenarios: list[ScenarioResult]
     pdms: list[PDMSResult]
     timings_s: dict = field(default_factory=dict)
     simulated_s: float = 0.0
+    failures: list[dict] = field(default_factory=list)
 
 
 def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOutput:
-    """Simulate and score ``scenes`` under every agent mode of ``job``."""
+    """Simulate and score ``scenes`` under every agent mode of ``job``.
+
+    A batch that fails under one agent mode (any exception of the simulation or the scores)
+    is recorded in ``failures`` with its reason; the results of the other modes and batches
+    (and the PDMS) are kept.
+    """
     t0 = time.perf_counter()
     worlds = [SceneWorld(s) for s in scenes]
     timings = {"world": time.perf_counter() - t0, "simulate": 0.0, "score": 0.0, "pdms": 0.0}
     planner = job.make_planner()
     out: list[ScenarioResult] = []
+    failures: list[dict] = []
     simulated = 0.0
     for mode in job.agents:
         config = dataclasses.replace(job.sim, agents=mode)
@@ -95,10 +121,10 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
                 by_dt.setdefault(round(w.dt_s, 9), []).append(w)
             for group in by_dt.values():
                 t1 = time.perf_counter()
-                rollouts = simulate(group, planner, config)
-                t2 = time.perf_counter()
-                for w, r in zip(group, rollouts, strict=True):
-                    out.append(
+                try:
+                    rollouts = simulate(group, planner, config)
+                    t2 = time.perf_counter()
+                    results = [
                         ScenarioResult(
                             w.scene.scene_id,
                             w.scene.source,
@@ -106,9 +132,21 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
                             r.duration_s,
                             nuplan_scores(r, w, job.metrics),
                             waymax_metrics(r, w).summary(),
+                            driving_score(r, w, job.driving),
                         )
+                        for w, r in zip(group, rollouts, strict=True)
+                    ]
+                except Exception as exc:  # noqa: BLE001 - kept as data: the other modes' results survive
+                    failures.append(
+                        {
+                            "agents": mode,
+                            "scenes": [w.scene.scene_id for w in group],
+                            "reason": f"{type(exc).__name__}: {exc}",
+                        }
                     )
-                    simulated += r.duration_s
+                    continue
+                out += results
+                simulated += sum(r.duration_s for r in rollouts)
                 timings["simulate"] += t2 - t1
                 timings["score"] += time.perf_counter() - t2
     pdms: list[PDMSResult] = []
@@ -118,7 +156,7 @@ def evaluate_scenes(scenes: Sequence[Scene], job: EvaluationJob) -> EvaluationOu
         timings["pdms"] = time.perf_counter() - t3
     order = {w.scene.scene_id: k for k, w in enumerate(worlds)}
     out.sort(key=lambda r: (job.agents.index(r.agents), order[r.scene_id]))
-    return EvaluationOutput(out, pdms, timings, simulated)
+    return EvaluationOutput(out, pdms, timings, simulated, failures)
 
 
 __all__ = ["EvaluationJob", "EvaluationOutput", "ScenarioResult", "evaluate_scenes"]
