@@ -95,14 +95,14 @@ def _versions() -> dict:
 class CheckpointPlanner:
     """A picklable factory of the closed-loop planner of a ``cordriver train`` checkpoint."""
 
-    def __init__(self, path: str, mode: str, device: str = "cpu") -> None:
-        self.path, self.mode, self.device = path, mode, device
+    def __init__(self, path: str, mode: str, device: str = "cpu", fallback: str = "reference") -> None:
+        self.path, self.mode, self.device, self.fallback = path, mode, device, fallback
 
     @property
     def identity(self) -> str:
         """The checkpoint file, its size and modification time (the closed-loop job hash uses it)."""
         st = Path(self.path).stat()
-        return f"checkpoint:{Path(self.path).resolve()}:{st.st_size}:{st.st_mtime_ns}:{self.mode}"
+        return f"checkpoint:{Path(self.path).resolve()}:{st.st_size}:{st.st_mtime_ns}:{self.mode}:{self.fallback}"
 
     def __call__(self):
         from cordriver.errors import SourceReadError
@@ -124,10 +124,11 @@ class CheckpointPlanner:
             self.device,
             name=Path(self.path).stem,
             layer=getattr(module, "qp", None),
+            fallback=self.fallback,
         )
 
 
-def _planner_factory(name: str, mode: str | None, device: str = "cpu"):
+def _planner_factory(name: str, mode: str | None, device: str = "cpu", fallback: str = "reference"):
     from cordriver.sim.learned import LEARNED_MODES
     from cordriver.sim.planners import PLANNER_NAMES
 
@@ -139,7 +140,7 @@ def _planner_factory(name: str, mode: str | None, device: str = "cpu"):
         mode = mode or "reference"
         if mode not in LEARNED_MODES:
             raise InputError(f"--mode {mode}: choose from {', '.join(LEARNED_MODES)}")
-        factory = CheckpointPlanner(name, mode, device)
+        factory = CheckpointPlanner(name, mode, device, fallback)
         factory()  # fail here, with the reason, rather than in every worker
         return factory
     raise InputError(f"unknown planner {name!r}; choose from {', '.join(PLANNER_NAMES)} or a checkpoint file")
@@ -196,7 +197,7 @@ def run(args) -> int:
     )
     apply_threads(args)
     try:
-        planner = _planner_factory(args.planner, args.mode, args.device)
+        planner = _planner_factory(args.planner, args.mode, args.device, args.fallback)
     except InputError as exc:  # an unknown planner, --mode with a built-in one: usage (a bad file: 1)
         report_error(exc)
         return 2
@@ -456,6 +457,13 @@ def register(subparsers) -> None:
         choices=("reference", "qp", "qp-refined"),
         default=None,
         help="a checkpoint's output (default reference)",
+    )
+    p.add_argument(
+        "--fallback",
+        choices=("reference", "slack"),
+        default="reference",
+        help="a checkpoint's qp modes: a step whose hard QP is not solved keeps the planner's trajectory "
+        "(reference; the paper's training rule) or the slack re-solve's (slack; the paper's inference rule)",
     )
     p.add_argument("--device", default="cpu", help="torch device of a checkpoint's model (default cpu)")
     p.add_argument(
