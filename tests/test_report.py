@@ -150,13 +150,17 @@ def test_closed_loop_table_matches_closedloop_txt(outputs):
     runs = [r for r in find_runs([outputs / "cl_cv"]) if isinstance(r, ClosedLoopRun)]
     t = T.closed_loop_table(runs)
     txt = (outputs / "cl_cv" / "closedloop.txt").read_text().splitlines()
-    printed = {(f[0], f[1]): f[2:11] + [f[13]] for f in (ln.split() for ln in txt[2:]) if len(f) == 14}
+    names = txt[0].replace("prog m", "prog_m").split()  # scene agents score NC ... PDMS DS success
+    rows = [ln.split() for ln in txt[2:]]
+    printed = {(f[0], f[1]): dict(zip(names, f, strict=False)) for f in rows if len(f) == len(names)}
     assert len(printed) == len(t.rows) == 4
     h = list(t.header)
     for row in t.rows:
         key = (row[h.index("scene")].text, row[h.index("agents")].text)
-        cols = ["score", "NC", "DAC", "DDC", "MP", "EP", "TTC", "SL", "C", "PDMS"]
-        assert [row[h.index(c)].text for c in cols] == printed[key]
+        for col in ["score", "NC", "DAC", "DDC", "MP", "EP", "TTC", "SL", "C", "DS", "success"]:
+            assert row[h.index(col)].text == printed[key][col], col
+        if key[1] == "log":
+            assert row[h.index("PDMS")].text == printed[key]["PDMS"]
 
 
 def test_closed_loop_diff_is_b_minus_a_sorted_by_change(outputs):

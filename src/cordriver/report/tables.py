@@ -25,7 +25,7 @@ NUPLAN_COLUMNS = (
 )
 PDMS_SUBSCORES = ("no_at_fault_collisions", "drivable_area_compliance", "ttc", "progress", "comfort")
 AGENT_MODES = {"log": "CLS-NR", "idm": "CLS-R"}
-DRIVING_SCORE_KEY = "driving_score"  # a scenario field written by planners / metrics that have one
+DRIVING_KEY = "driving"  # the scenario's Bench2Drive-style driving score block (cordriver.sim.driving_score)
 HORIZONS = ("1s", "2s", "3s")
 
 
@@ -255,9 +255,9 @@ def pdms_by_scene(run: ClosedLoopRun) -> dict[str, float]:
 def closed_loop_table(runs: list[ClosedLoopRun]) -> Table:
     """Every planner's scenarios: nuPlan score and sub-scores, at-fault count, progress, PDMS
     (non-reactive rows) and the driving score where a run records one."""
-    has_ds = any(DRIVING_SCORE_KEY in s for r in runs for s in r.data["scenarios"])
+    has_ds = any(DRIVING_KEY in s for r in runs for s in r.data["scenarios"])
     header = ("run", "planner", "scene", "agents", "mode") + tuple(t for _, t in NUPLAN_COLUMNS)
-    header += ("#fault", "progress m", "PDMS") + (("driving score",) if has_ds else ())
+    header += ("#fault", "progress m", "PDMS") + (("DS", "success") if has_ds else ())
     rows, keys, attrs = [], [], []
     for i, run in enumerate(runs):
         pdms = pdms_by_scene(run)
@@ -281,7 +281,12 @@ def closed_loop_table(runs: list[ClosedLoopRun]) -> Table:
             )
             row.append(num(pdms.get(s["scene_id"]) if s["agents"] == "log" else None))
             if has_ds:
-                row.append(num(s.get(DRIVING_SCORE_KEY)))
+                ds = s.get(DRIVING_KEY) or {}
+                row.append(num(ds.get("score"), 3))
+                ok = ds.get("success")
+                row.append(
+                    Cell("-" if ok is None else ("yes" if ok else "no"), -1 if ok is None else float(ok))
+                )
             rows.append(row)
             keys.append(scenario_key(i, s["scene_id"], s["agents"]))
             attrs.append({"run": str(i + 1), "scene": s["scene_id"], "agents": s["agents"]})
