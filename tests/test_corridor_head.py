@@ -24,7 +24,7 @@ def test_anchored_corridors_hold_the_car_and_turn_smoothly(seed, scale):
     least the configured minimum size and its heading moves at most max_yaw_step_rad per step,
     starting from the ego heading."""
     torch.manual_seed(seed)
-    config = CorridorHeadConfig(hidden_dim=16)
+    config = CorridorHeadConfig(hidden_dim=16, decoder="anchored")
     head = CorridorHead(8, config)
     rects = params_to_corridor(head(scale * torch.randn(64, 8))).detach().double().numpy()
     assert (rects[..., 3] >= config.min_length_m - 1e-9).all() and (
@@ -55,16 +55,25 @@ def test_official_decoder_is_the_official_one():
 
 
 def test_stored_configs_without_a_decoder_load_as_official():
-    stored = PLANNER_TINY.to_dict()
-    assert stored["corridor"]["decoder"] == "anchored"
+    anchored = dataclasses.replace(
+        PLANNER_TINY, corridor=dataclasses.replace(PLANNER_TINY.corridor, decoder="anchored")
+    )
+    stored = anchored.to_dict()
     assert PlannerConfig(**stored).corridor.decoder == "anchored"  # round trip keeps it
+    assert PlannerConfig.from_dict(stored).corridor.decoder == "anchored"
     for name in ("decoder", "max_yaw_step_rad", "min_length_m", "min_width_m"):
         del stored["corridor"][name]  # a config written by version 0.1
     assert PlannerConfig(**stored).corridor.decoder == "official"
     assert PlannerConfig.from_dict(stored).corridor.decoder == "official"
     # an override naming a few corridor fields keeps the preset's decoder
-    partial = PlannerConfig.from_dict({"preset": "tiny", "corridor": {"hidden_dim": 8}})
+    partial = PlannerConfig.from_dict(
+        {"preset": "tiny", "corridor": {"hidden_dim": 8, "decoder": "anchored"}}
+    )
     assert partial.corridor.decoder == "anchored" and partial.corridor.hidden_dim == 8
+    assert (
+        PlannerConfig.from_dict({"preset": "tiny", "corridor": {"hidden_dim": 8}}).corridor.decoder
+        == "official"
+    )
 
 
 def test_decoder_config_errors():

@@ -248,11 +248,16 @@ class CorridorHeadConfig:
     heading spins from step to step and the width collapses to a few decimetres, so the car
     cannot fit and the hard QP cannot be solved (docs/learning.md, "Turn corridors").
 
-    ``decoder="anchored"`` (the default; a departure from the official decoder, named here) keeps
+    ``decoder="anchored"`` (an option, not the default: see below) keeps
     the centre but (1) parametrises the heading relative to the previous step, the change per
     keyframe bounded by ``max_yaw_step_rad`` (``tanh``), starting from the ego heading at t0,
     and (2) bounds the sizes below by ``min_length_m`` / ``min_width_m`` (a corridor always
-    holds the car's footprint): ``size = min + sigmoid * (max - min)``.
+    holds the car's footprint): ``size = min + sigmoid * (max - min)``. Measured with
+    ``bench/corridor_solvability.py`` (M2 ``cpu``, 20 epochs, seed 0): it stops the spinning
+    (median largest heading step 0.12-0.19 rad against 1.5-1.6 for the official decoder on the
+    turn commands) but no more turn corridors hold the car (0 % either way), and one step of
+    its straight corridors collapsed to the minimum width off the path (0 % solved against
+    97 %), so the official decoder stays the default.
     """
 
     num_commands: int = 3  # VAD's commands: right, left, straight
@@ -262,7 +267,7 @@ class CorridorHeadConfig:
     half_range_y_m: float = 15.0  # centre y in [-15, 15] m (official: the LiDAR x range)
     max_length_m: float = 32.0  # official decoder: sigmoid x 32 m
     max_width_m: float = 18.0  # official decoder: sigmoid x 18 m
-    decoder: str = "anchored"  # "official" or "anchored" (see the class docstring)
+    decoder: str = "official"  # "official" or "anchored" (see the class docstring)
     max_yaw_step_rad: float = 0.5  # anchored: largest heading change per 0.5 s keyframe
     min_length_m: float = 4.6  # anchored: the nuScenes ego's 4.084 m plus a margin
     min_width_m: float = 2.2  # anchored: the nuScenes ego's 1.85 m plus a margin
