@@ -15,6 +15,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import require_data_dir
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -27,7 +28,6 @@ from cordriver.planning import OFFICIAL
 from cordriver.scene import AgentTracks, EgoTrack, MapLayers, Scene, ego_status, make_sample
 from cordriver.sources import read_inputs
 from cordriver.sources.synthetic import generate_scenes
-from tests.conftest import require_data_dir
 
 TARGETS = {
     "ego_future",

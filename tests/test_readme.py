@@ -81,7 +81,7 @@ def test_readme_main_job_runs_as_written(tmp_path, capsys, monkeypatch):
     """Each line of the main-job block runs in order, on tiny data: the real folders become one
     scene of them, synthetic:200 / synthetic:20 become 2 scenes, training 1 epoch of 1 batch and
     the closed loop 2 s per scene; every flag and every path between the steps is as written."""
-    from tests.conftest import require_data_dir
+    from conftest import require_data_dir
 
     nuscenes = sorted(require_data_dir("nuscenes-mini-scenarionet").glob("*.pkl"))[0]
     waymo = sorted(require_data_dir("waymo-scenarionet-more").glob("*.pkl"))[0]
