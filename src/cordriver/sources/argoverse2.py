@@ -41,7 +41,7 @@ from cordriver.scene import (
     Polylines,
     Scene,
 )
-from cordriver.sources._outline import midlines, union_outline
+from cordriver.sources._outline import iter_found_scenes, midlines, union_outline
 from cordriver.vehicle import AV2_EGO, AV2_EGO_CENTERED
 
 SOURCE_NAME = "argoverse2"
@@ -615,14 +615,7 @@ def iter_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> Itera
     Raises:
         SourceReadError: a path that holds no AV2 scene, or a scene that cannot be read.
     """
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    for p in paths:
-        found = find_inputs(p)
-        if not found:
-            raise SourceReadError(p, "no AV2 sensor log or motion-forecasting scenario here")
-        for ref in found:
-            yield ref.load()
+    yield from iter_found_scenes(paths, find_inputs, "no AV2 sensor log or motion-forecasting scenario here")
 
 
 __all__ = [

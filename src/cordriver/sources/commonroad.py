@@ -42,7 +42,7 @@ from cordriver.scene import (
     Polylines,
     Scene,
 )
-from cordriver.sources._outline import midline, union_outline
+from cordriver.sources._outline import iter_found_scenes, midline, union_outline
 from cordriver.vehicle import ngsim_car
 
 SOURCE_NAME = "commonroad"
@@ -369,14 +369,7 @@ def iter_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> Itera
     Raises:
         SourceReadError: a path that holds no CommonRoad XML, or a file that cannot be read.
     """
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    for p in paths:
-        found = find_inputs(p)
-        if not found:
-            raise SourceReadError(p, "no CommonRoad scenario XML here")
-        for ref in found:
-            yield ref.load()
+    yield from iter_found_scenes(paths, find_inputs, "no CommonRoad scenario XML here")
 
 
 __all__ = [
