@@ -162,6 +162,9 @@ def test_experiment_table2_quick_end_to_end(tmp_path, capsys):
     assert main(args) == 0
     doc = json.loads((out / "table2.json").read_text())
     assert [r["key"] for r in doc["rows"]] == ["M0", "M1", "M2", "M3", "M3-slack"]
+    from cordriver.experiments import table_num_rows
+
+    assert table_num_rows("table2") == len(doc["rows"])
     assert (
         doc["rows"][3]["mode"] == "qp"
         and sum(doc["rows"][3]["qp_status"].values()) == doc["num_test_samples"]

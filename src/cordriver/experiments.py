@@ -482,9 +482,9 @@ def _train_qp_counts(history: list[dict]) -> dict:
 def table_num_rows(name: str) -> int:
     """How many rows :func:`run_table` evaluates for table ``name`` (a progress bar's total)."""
     if name == "table1":
-        return 5
+        return 6  # cv, ego MLP, M0, CorDriver, CorDriver+, CorDriver (slack)
     if name == "table2":
-        return 4
+        return 5  # M0, M1, M2, M3, M3 (slack)
     from cordriver.training import TABLE3_PRESETS, TABLE3_SMOOTH_PRESETS
 
     return len(TABLE3_PRESETS) + len(TABLE3_SMOOTH_PRESETS)
