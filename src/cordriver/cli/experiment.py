@@ -51,7 +51,7 @@ def run(args) -> int:
         overwrite=args.overwrite,
     )
     apply_threads(args)
-    progress = _Progress(args.table, args.quiet)
+    progress = _Progress(args.table, args.quiet, runs=len(args.seeds or [None]))
     budget = BUDGET_QUICK if args.quick else BUDGET_DEFAULT
     overrides = {
         k: v
@@ -159,12 +159,13 @@ class _Progress:
     """The experiment's progress: a bar over the table's rows (one step per evaluated row) on
     stderr (-q silences it), each step (train, reuse, evaluate) a line on stdout."""
 
-    def __init__(self, table: str, quiet: bool) -> None:
+    def __init__(self, table: str, quiet: bool, runs: int = 1) -> None:
         from tqdm import tqdm
 
         from cordriver.experiments import table_num_rows
 
-        self.bar = tqdm(total=table_num_rows(table), unit="row", desc=table, file=sys.stderr, disable=quiet)
+        total = runs * table_num_rows(table)  # one table per training seed
+        self.bar = tqdm(total=total, unit="row", desc=table, file=sys.stderr, disable=quiet)
 
     def __call__(self, message: str) -> None:
         if message.startswith("evaluate "):
