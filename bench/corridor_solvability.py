@@ -21,31 +21,16 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
-import os
 import platform
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+from quality_stage1 import cli, real_split  # the same split and in-process CLI (bench/ is on sys.path)
 
-REAL_TEST = ("scene-0553", "scene-1077")
 COMMANDS = ("right", "left", "straight")  # DrivingCommand order
-
-
-def cli(*argv: str) -> str:
-    """Run a cordriver command in this process; return its stdout (fail loudly on an error)."""
-    from cordriver.cli.main import main
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = main(list(argv))
-    if rc != 0:
-        raise SystemExit(f"cordriver {' '.join(argv)} failed with exit code {rc}\n{buf.getvalue()}")
-    return buf.getvalue()
 
 
 def per_command(preds_path: Path, data: list[str]) -> dict:
@@ -104,15 +89,7 @@ def main() -> int:
     import cordriver
 
     torch.set_num_threads(args.threads)
-    data_dir = (
-        Path(args.data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data"))
-        / "nuscenes-mini-scenarionet"
-    )
-    real = sorted(data_dir.glob("*.pkl"))
-    if len(real) != 8:
-        raise SystemExit(f"expected the 8 nuScenes-mini scenes in {data_dir}, found {len(real)}")
-    real_test = [str(p) for p in real if any(s in p.name for s in REAL_TEST)]
-    real_train = [str(p) for p in real if str(p) not in real_test]
+    real_train, real_test = real_split(args.data_dir)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     train = [f"synthetic:{args.train_scenes}:0", *real_train]

@@ -49,6 +49,20 @@ def cli(*argv: str) -> str:
     return buf.getvalue()
 
 
+def real_split(data_dir: str | None) -> tuple[list[str], list[str]]:
+    """The 8 nuScenes-mini scenes as (6 training, 2 test) paths; REAL_TEST are the test ones."""
+    import os
+
+    folder = (
+        Path(data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data")) / "nuscenes-mini-scenarionet"
+    )
+    real = sorted(folder.glob("*.pkl"))
+    if len(real) != 8:
+        raise SystemExit(f"expected the 8 nuScenes-mini scenes in {folder}, found {len(real)}")
+    test = [str(p) for p in real if any(s in p.name for s in REAL_TEST)]
+    return [str(p) for p in real if str(p) not in test], test
+
+
 def corridor_quality(preds_path: Path, data: list[str], annotations: Path) -> dict:
     """IoU with the annotation, logged footprint covered, obstacle overlap of predicted corridors."""
     from cordriver.cli._common import read_scenes
@@ -134,15 +148,7 @@ def main() -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    data_dir = (
-        Path(args.data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data"))
-        / "nuscenes-mini-scenarionet"
-    )
-    real = sorted(data_dir.glob("*.pkl"))
-    if len(real) != 8:
-        raise SystemExit(f"expected the 8 nuScenes-mini scenes in {data_dir}, found {len(real)}")
-    real_test = [str(p) for p in real if any(s in p.name for s in REAL_TEST)]
-    real_train = [str(p) for p in real if str(p) not in real_test]
+    real_train, real_test = real_split(args.data_dir)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     train = [f"synthetic:{args.train_scenes}:0", *real_train]

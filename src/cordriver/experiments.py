@@ -91,12 +91,12 @@ class ExperimentBudget:
         if not self.smooth_mu > 0:
             raise InputError(f"ExperimentBudget.smooth_mu must be > 0, got {self.smooth_mu!r}")
         object.__setattr__(self, "protocols", tuple(self.protocols))
-        legacy = {"not_solved": "reference", "failed": "slack"}
-        object.__setattr__(self, "stage2_fallback", legacy.get(self.stage2_fallback, self.stage2_fallback))
-        if self.stage2_fallback not in ("reference", "slack"):
-            raise InputError(
-                f"ExperimentBudget.stage2_fallback must be 'reference' or 'slack', got {self.stage2_fallback!r}"
-            )
+        from cordriver.planning.policy import fallback_name
+
+        try:
+            object.__setattr__(self, "stage2_fallback", fallback_name(self.stage2_fallback))
+        except InputError as exc:
+            raise InputError(f"ExperimentBudget.stage2_{exc}") from None
 
 
 BUDGET_QUICK = ExperimentBudget(

@@ -96,8 +96,9 @@ def refine_output(
 
 
 def qp_start_from_batch(batch: FeatureBatch, vehicle) -> tuple[torch.Tensor, torch.Tensor]:
-    """The QP's ``x0 (B, 4)``, ``u_prev (B, 2)`` from the features' ego status at t0 (float64)."""
-    status = batch.ego_status.detach().double().cpu()
+    """The QP's ``x0 (B, 4)``, ``u_prev (B, 2)`` from the features' ego status at t0 (float64, on
+    the batch's device)."""
+    status = batch.ego_status.detach()
     return qp_start(status[:, 0], status[:, 1], vehicle)
 
 
@@ -150,8 +151,8 @@ def plan_in_mode(
         refined = refine_output(output, batch, refine_config)
         constraint = refined.corridor
     x0_default, u_prev_default = qp_start_from_batch(batch, layer.config.vehicle)
-    x0 = x0_default if x0 is None else x0.double().cpu()
-    u_prev = u_prev_default if u_prev is None else u_prev.double().cpu()
+    x0 = (x0_default if x0 is None else x0).double().cpu()
+    u_prev = (u_prev_default if u_prev is None else u_prev).double().cpu()
     with torch.no_grad():
         pol = qp_after_planner(
             layer,

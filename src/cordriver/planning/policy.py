@@ -41,6 +41,22 @@ FALLBACKS = ("reference", "slack")
 the default) or the slack solution (the paper's inference rule)."""
 
 
+LEGACY_FALLBACKS = {"not_solved": "reference", "failed": "slack"}
+"""The fallback names of version 0.1 (``Stage2Config.fallback``) and what they are now."""
+
+
+def fallback_name(name: str) -> str:
+    """``name`` with a version-0.1 name mapped to today's (:data:`LEGACY_FALLBACKS`).
+
+    Raises:
+        InputError: neither a fallback nor a legacy name.
+    """
+    name = LEGACY_FALLBACKS.get(name, name)
+    if name not in FALLBACKS:
+        raise InputError(f"fallback must be one of {FALLBACKS}, got {name!r}")
+    return name
+
+
 class TrajectorySource(enum.IntEnum):
     """Which trajectory :func:`qp_after_planner` chose for a sample."""
 
@@ -187,4 +203,13 @@ def qp_after_planner(
     return PolicyOutput(trajectory, status, source, controls, states, res, idx)
 
 
-__all__ = ["FALLBACKS", "PolicyOutput", "TrajectorySource", "qp_after_planner", "qp_start", "valid_inputs"]
+__all__ = [
+    "FALLBACKS",
+    "LEGACY_FALLBACKS",
+    "PolicyOutput",
+    "fallback_name",
+    "TrajectorySource",
+    "qp_after_planner",
+    "qp_start",
+    "valid_inputs",
+]

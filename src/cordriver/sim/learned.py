@@ -27,9 +27,10 @@ import torch
 from torch import nn
 
 from cordriver.errors import InputError
-from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
+from cordriver.planning.policy import FALLBACKS, qp_after_planner
 from cordriver.sim.observation import planner_sample
 from cordriver.sim.planner import Plan, PlannerInput
+from cordriver.sim.planners import qp_start
 
 LEARNED_MODES = ("reference", "qp", "qp-refined")
 STEP_S = 0.5  # the model's trajectory points are keyframes 0.5 s apart
@@ -117,12 +118,7 @@ class LearnedPlanner:
             by_vehicle.setdefault(inp.world.vehicle, []).append(i)
         for vehicle, idx in by_vehicle.items():
             layer = self._layer(vehicle)
-            x0, u_prev = qp_start(
-                [inputs[i].speed_mps for i in idx],
-                [inputs[i].ego_accel_mps2 for i in idx],
-                vehicle,
-                steer=[float(inputs[i].ego_state[4]) for i in idx],
-            )
+            x0, u_prev = qp_start(inputs, idx, vehicle)
             pol = qp_after_planner(
                 layer,
                 torch.from_numpy(traj[idx]),

@@ -71,9 +71,10 @@ from cordriver.config_dict import config_from_dict, merge_config
 from cordriver.corridor.losses import params_to_corridor
 from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
+from cordriver.model.inference import qp_start_from_batch
 from cordriver.model.losses import stage1_losses
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
-from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
+from cordriver.planning.policy import fallback_name, qp_after_planner
 from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
 from cordriver.training.optim import parameter_groups
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
@@ -153,10 +154,10 @@ class Stage2Config:
             )
         if not (math.isfinite(self.smooth_mu) and self.smooth_mu > 0):
             raise InputError(f"Stage2Config.smooth_mu must be finite and > 0, got {self.smooth_mu!r}")
-        legacy = {"not_solved": "reference", "failed": "slack"}
-        object.__setattr__(self, "fallback", legacy.get(self.fallback, self.fallback))
-        if self.fallback not in FALLBACKS:
-            raise InputError(f"Stage2Config.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+        try:
+            object.__setattr__(self, "fallback", fallback_name(self.fallback))
+        except InputError as exc:
+            raise InputError(f"Stage2Config.{exc}") from None
         for name in ("imi_weight", "lr", "qp_lr", "weight_decay", "grad_clip_norm"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -225,10 +226,9 @@ TABLE3_SMOOTH_PRESETS: dict[str, Stage2Config] = {
 
 
 def qp_initial_state(batch: FeatureBatch, config: CorridorQPConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """``x0 = [0, 0, 0, speed]`` ``(B, 4)`` and ``u_prev = [clipped accel, 0]`` ``(B, 2)`` (float64)
-    from the features' ego status at t0 (:func:`cordriver.planning.policy.qp_start`)."""
-    status = batch.ego_status.detach()
-    return qp_start(status[:, 0], status[:, 1], config.vehicle)
+    """``x0 (B, 4)``, ``u_prev (B, 2)`` of the QP from the features' ego status at t0 (float64):
+    :func:`cordriver.model.inference.qp_start_from_batch` with the QP's vehicle."""
+    return qp_start_from_batch(batch, config.vehicle)
 
 
 class Stage2Module(Stage1Module):
