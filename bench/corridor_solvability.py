@@ -1,21 +1,25 @@
 """Turn corridors: the fraction of predicted corridors the hard QP solves, per driving command,
-for the official corridor decoder and the anchored one (``CorridorHeadConfig.decoder``).
+for each corridor decoder (``CorridorHeadConfig.decoder``: official, anchored, footprint).
 
 Protocol (fixed seeds; rerun with the same arguments for the same table):
 
-* train M2 twice (``--model-config {"corridor": {"decoder": ...}}``, everything else equal) on
-  ``synthetic:N_TRAIN:0`` plus 6 of the 8 real nuScenes-mini scenes, validate on
+* train M2 once per decoder (``--model-config {"corridor": {"decoder": ...}}``, everything else
+  equal) on ``synthetic:N_TRAIN:0`` plus 6 of the 8 real nuScenes-mini scenes, validate on
   ``synthetic:N_VAL:5000``;
-* predict in mode ``qp`` (``CorridorQP(OFFICIAL)``, fallback ``reference``) on held-out
-  ``synthetic:N_TEST:10000`` and the 2 other real scenes;
+* predict in mode ``qp`` (``CorridorQP(OFFICIAL)``, fallback ``reference``) and in mode
+  ``reference`` on held-out ``synthetic:N_TEST:10000`` and the 2 other real scenes;
 * per command (right / left / straight, VAD's rule on the logged future): samples, the share
   whose hard QP is ``SOLVED``, the share whose logged footprints lie inside the predicted
   rectangles at every step (``metrics.corridor``), the median predicted width and the median
-  largest heading change between consecutive steps.
+  largest heading change between consecutive steps;
+* per decoder and mode, ``cordriver eval --protocol exact`` over all commands: L2 Avg., ACR Avg.
+  and CCR Avg. (agent and curb collision rates, %), so that a decoder that holds the car is
+  not bought with worse driving.
 
 Usage::
 
-    python bench/corridor_solvability.py -o out/solvability [--epochs 6] [--train-scenes 40]
+    python bench/corridor_solvability.py -o out/solvability [--epochs 6] [--train-scenes 40] \
+        [--decoders official,anchored,footprint]
 """
 
 from __future__ import annotations
@@ -71,6 +75,26 @@ def per_command(preds_path: Path, data: list[str]) -> dict:
     return out
 
 
+def quality(preds_path: Path, data: list[str]) -> dict:
+    """L2 Avg. (m), ACR Avg. and CCR Avg. (%) of one predictions file, ``exact`` protocol."""
+    path = preds_path.with_suffix(".eval.json")
+    if not path.exists():
+        cli(
+            "eval",
+            str(preds_path),
+            "--data",
+            *data,
+            "--protocol",
+            "exact",
+            "--bootstrap",
+            "0",
+            "-o",
+            str(path),
+        )
+    values = json.loads(path.read_text())["protocols"]["exact"]["values"]
+    return {k: values[k]["avg"] for k in ("l2", "acr", "ccr")}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("-o", "--output", default="out/solvability", help="output folder")
@@ -82,6 +106,11 @@ def main() -> int:
     ap.add_argument("--size", default="cpu", help="planner size preset")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument(
+        "--decoders",
+        default="official,anchored,footprint",
+        help="comma-separated CorridorHeadConfig.decoder values",
+    )
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     import torch
@@ -96,8 +125,8 @@ def main() -> int:
     val = [f"synthetic:{args.val_scenes}:5000"]
     tests = {"synthetic (held out)": [f"synthetic:{args.test_scenes}:10000"], "real (2 scenes)": real_test}
     t_start = time.perf_counter()
-    result: dict = {"tests": {}, "args": vars(args)}
-    for decoder in ("official", "anchored"):
+    result: dict = {"tests": {}, "quality": {}, "args": vars(args)}
+    for decoder in args.decoders.split(","):
         run_dir = out / f"M2-{decoder}"
         if not (run_dir / "train.json").exists():
             cli(
@@ -109,10 +138,16 @@ def main() -> int:
         doc = json.loads((run_dir / "train.json").read_text())
         ckpt = doc["result"]["best_checkpoint"] or doc["result"]["last_checkpoint"]
         for name, data in tests.items():
-            preds = run_dir / f"predictions-{'real' if name.startswith('real') else 'synthetic'}.json"
+            tag = "real" if name.startswith("real") else "synthetic"
+            preds = run_dir / f"predictions-{tag}.json"
             if not preds.exists():
                 cli("predict", ckpt, "--data", *data, "--mode", "qp", "-o", str(preds), "-q")
             result["tests"].setdefault(name, {})[decoder] = per_command(preds, data)
+            ref = run_dir / f"predictions-{tag}-reference.json"
+            if not ref.exists():
+                cli("predict", ckpt, "--data", *data, "--mode", "reference", "-o", str(ref), "-q")
+            for mode, path in (("reference", ref), ("qp", preds)):
+                result["quality"].setdefault(name, {})[f"{decoder}/{mode}"] = quality(path, data)
     result["wall_s"] = time.perf_counter() - t_start
     header = (
         f"cordriver {cordriver.__version__}, torch {torch.__version__}, numpy {np.__version__}, python "
@@ -135,6 +170,13 @@ def main() -> int:
                     f"{100 * d['footprint_inside']:.1f} % | {d['median_width_m']:.2f} | "
                     f"{d['median_max_yaw_step_rad']:.2f} |"
                 )
+        lines.append("")
+    for name, rows in result["quality"].items():
+        lines += [f"Quality over all commands, `exact` protocol: {name}", ""]
+        lines += ["| decoder | mode | L2 Avg. (m) | ACR Avg. (%) | CCR Avg. (%) |", "|---|---|---|---|---|"]
+        for key, q in rows.items():
+            decoder, mode = key.split("/")
+            lines.append(f"| {decoder} | {mode} | {q['l2']:.3f} | {q['acr']:.2f} | {q['ccr']:.2f} |")
         lines.append("")
     (out / "solvability.json").write_text(json.dumps(result, indent=1))
     (out / "solvability.md").write_text("\n".join(lines))

@@ -63,7 +63,7 @@ class EgoStatusMLP(nn.Module):
         if self.config.plan_prior == "constant_velocity":
             cv = status[:, :1] * self.prior_times.to(dtype)  # (B, N)
             plan = plan + torch.stack([cv, torch.zeros_like(cv)], -1)[:, None]
-        corridor = None if self.corridor_head is None else self.corridor_head(h)
+        corridor = None if self.corridor_head is None else self.corridor_head(h, plan, batch.ego_dims)
         return PlannerOutput(plan=plan, corridor=corridor)
 
 

@@ -267,10 +267,12 @@ class CorridorHeadConfig:
     half_range_y_m: float = 15.0  # centre y in [-15, 15] m (official: the LiDAR x range)
     max_length_m: float = 32.0  # official decoder: sigmoid x 32 m
     max_width_m: float = 18.0  # official decoder: sigmoid x 18 m
-    decoder: str = "official"  # "official" or "anchored" (see the class docstring)
+    decoder: str = "official"  # "official", "anchored" or "footprint" (see the class docstring)
     max_yaw_step_rad: float = 0.5  # anchored: largest heading change per 0.5 s keyframe
     min_length_m: float = 4.6  # anchored: the nuScenes ego's 4.084 m plus a margin
     min_width_m: float = 2.2  # anchored: the nuScenes ego's 1.85 m plus a margin
+    margin_m: float = 0.25  # footprint: least clearance around the ego footprint at the planned pose
+    min_heading_move_m: float = 0.5  # footprint: a shorter plan displacement keeps the previous heading
 
     def __post_init__(self) -> None:
         for name in ("num_commands", "num_steps", "hidden_dim"):
@@ -279,6 +281,9 @@ class CorridorHeadConfig:
         for name in ("half_range_x_m", "half_range_y_m", "max_length_m", "max_width_m", "max_yaw_step_rad"):
             if not getattr(self, name) > 0:
                 raise InputError(f"CorridorHeadConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("margin_m", "min_heading_move_m"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"CorridorHeadConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.decoder not in CORRIDOR_DECODERS:
             raise InputError(
                 f"CorridorHeadConfig.decoder must be one of {CORRIDOR_DECODERS}, got {self.decoder!r}"
@@ -312,8 +317,9 @@ def _with_stored_decoder(corridor: dict) -> dict:
     return corridor
 
 
-CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored")
-"""Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored``: ours)."""
+CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored", "footprint")
+"""Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored`` and
+``footprint``: ours)."""
 
 
 PLAN_PRIORS: tuple[str, ...] = ("none", "constant_velocity")

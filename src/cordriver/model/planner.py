@@ -46,6 +46,7 @@ from cordriver.errors import InputError
 from cordriver.model.config import CorridorHeadConfig, PlannerConfig
 from cordriver.model.features import FeatureBatch
 from cordriver.scene import KEYFRAME_INTERVAL_S
+from cordriver.vehicle import NUSCENES_EGO
 
 NUM_COMMANDS = 3  # VAD's driving commands: right, left, straight (cordriver.scene.DrivingCommand)
 NUM_AGENT_CATEGORIES = 5  # cordriver.scene.AgentCategory
@@ -83,7 +84,9 @@ class CorridorHead(nn.Module):
     forward, y left, metres) with ``length, width > 0``. Pick the logged command with
     :func:`cordriver.corridor.losses.select_command`; turn the values into ``[cx, cy, yaw, l, w]``
     rectangles with :func:`cordriver.corridor.losses.params_to_corridor`; train with
-    :func:`cordriver.corridor.losses.corridor_losses`.
+    :func:`cordriver.corridor.losses.corridor_losses`. The ``footprint`` decoder also needs each
+    command's planned trajectory (``plan``) and the ego's size (``ego_dims``), see
+    :func:`footprint_corridor`.
     """
 
     def __init__(self, in_dim: int, config: CorridorHeadConfig | None = None) -> None:
@@ -104,17 +107,37 @@ class CorridorHead(nn.Module):
         ]
         self.register_buffer("scale", torch.tensor(scale), persistent=False)
         self.register_buffer("size_low", torch.tensor(low), persistent=False)
-        if not anchored:
+        if config.decoder == "official":
             with torch.no_grad():  # start from heading-aligned rectangles (cos 1, sin 0)
                 self.net[-1].bias.view(config.num_commands, config.num_steps, NUM_CORRIDOR_PARAMS)[..., 2] = (
                     1.0
                 )
 
-    def forward(self, query: torch.Tensor) -> torch.Tensor:
-        """``(B, D)`` -> ``(B, C, N, 6)``."""
+    def forward(
+        self, query: torch.Tensor, plan: torch.Tensor | None = None, ego_dims: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``(B, D)`` -> ``(B, C, N, 6)``.
+
+        Args:
+            query: ``(B, D)`` ego query.
+            plan: ``(B, C, N, 2)`` planned positions per command (ego frame); required by the
+                ``footprint`` decoder, which detaches it (no corridor loss moves the plan).
+            ego_dims: ``(B, 3)`` ``[length, width, center_offset]`` of the ego; None: the
+                nuScenes ego (:data:`cordriver.vehicle.NUSCENES_EGO`).
+        """
         c = self.config
         raw = self.net(query).view(-1, c.num_commands, c.num_steps, NUM_CORRIDOR_PARAMS)
         sig = torch.sigmoid(raw)
+        if c.decoder == "footprint":
+            if plan is None or plan.shape != (*raw.shape[:3], 2):
+                raise InputError(
+                    f"CorridorHead(decoder='footprint') needs the plan {(*raw.shape[:3], 2)}, got "
+                    f"{None if plan is None else tuple(plan.shape)}"
+                )
+            if ego_dims is None:
+                v = NUSCENES_EGO
+                ego_dims = raw.new_tensor([v.length_m, v.width_m, v.center_offset_m]).expand(raw.shape[0], 3)
+            return footprint_corridor(plan.detach().to(raw.dtype), sig, ego_dims.to(raw.dtype), c)
         scale = self.scale.to(raw.dtype)
         centre = (2.0 * sig[..., :2] - 1.0) * scale[:2]
         size = self.size_low.to(raw.dtype) + sig[..., 4:] * scale[4:]
@@ -124,6 +147,66 @@ class CorridorHead(nn.Module):
             yaw = (c.max_yaw_step_rad * torch.tanh(raw[..., 2])).cumsum(-1)
             heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
         return torch.cat([centre, heading, size], -1)
+
+
+def plan_headings(plan: torch.Tensor, min_move_m: float) -> torch.Tensor:
+    """Heading of a planned path at each of its steps: ``(..., N, 2)`` -> ``(..., N)`` radians.
+
+    The path starts at the origin (the ego at t0, heading 0). Step ``t`` takes the direction of
+    ``p[t+1] - p[t-1]`` (the last step ``p[N] - p[N-1]``); where that displacement is shorter than
+    ``min_move_m`` (standing still, where a direction is noise) it keeps the previous heading.
+    """
+    pts = torch.cat([plan.new_zeros(*plan.shape[:-2], 1, 2), plan], -2)  # (..., N + 1, 2)
+    n = plan.shape[-2]
+    ahead = torch.cat([pts[..., 2:, :], pts[..., -1:, :]], -2)  # p[t+1] (p[N] at the last step)
+    behind = torch.cat([pts[..., : n - 1, :], pts[..., n - 1 : n, :]], -2)  # p[t-1] (p[N-1] at the last)
+    d = ahead - behind
+    moved = d.norm(dim=-1) >= min_move_m
+    raw_yaw = torch.atan2(d[..., 1], d[..., 0])
+    out = []
+    prev = plan.new_zeros(plan.shape[:-2])
+    for t in range(n):
+        prev = torch.where(moved[..., t], raw_yaw[..., t], prev)
+        out.append(prev)
+    return torch.stack(out, -1)
+
+
+def footprint_corridor(
+    plan: torch.Tensor, sig: torch.Tensor, ego_dims: torch.Tensor, config: CorridorHeadConfig
+) -> torch.Tensor:
+    """The ``footprint`` decoder: rectangles that hold the ego footprint at each planned pose.
+
+    Each step's rectangle has the heading of the plan there (:func:`plan_headings`, as an
+    annotated corridor has the logged ego heading) and reaches past the footprint at the planned
+    pose by ``margin_m`` plus a learned clearance on each side (front, rear, left, right:
+    ``sigmoid`` of the raw outputs 0, 1, 4, 5 times the room left to ``max_length_m`` /
+    ``max_width_m``). Whatever the network outputs, the footprint at the planned pose lies inside
+    with at least ``margin_m`` to spare, so a corridor can never spin, collapse or slide off the
+    path the QP is asked to follow.
+
+    Args:
+        plan: ``(B, C, N, 2)`` planned positions (ego frame), detached by the caller.
+        sig: ``(B, C, N, 6)`` sigmoid of the head's raw outputs (channels 2 and 3 unused).
+        ego_dims: ``(B, 3)`` ``[length, width, center_offset]``.
+        config: ``margin_m``, ``min_heading_move_m``, ``max_length_m``, ``max_width_m``.
+
+    Returns:
+        ``(B, C, N, 6)`` ``(cx, cy, cos, sin, l, w)``.
+    """
+    yaw = plan_headings(plan, config.min_heading_move_m)
+    length, width, offset = (ego_dims[:, i, None, None] for i in range(3))  # (B, 1, 1)
+    m = config.margin_m
+    room_x = ((config.max_length_m - length) / 2 - m).clamp(min=0.0)
+    room_y = ((config.max_width_m - width) / 2 - m).clamp(min=0.0)
+    front = offset + length / 2 + m + sig[..., 0] * room_x  # rectangle frame, from the planned pose
+    rear = offset - length / 2 - m - sig[..., 1] * room_x
+    left = width / 2 + m + sig[..., 4] * room_y
+    right = -(width / 2 + m + sig[..., 5] * room_y)
+    lx, ly = (front + rear) / 2, (left + right) / 2
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    cx = plan[..., 0] + cos * lx - sin * ly
+    cy = plan[..., 1] + sin * lx + cos * ly
+    return torch.stack([cx, cy, cos, sin, front - rear, left - right], -1)
 
 
 class PlanHead(nn.Module):
@@ -549,7 +632,7 @@ class Planner(nn.Module):
                 logits = torch.cat([logits, logits.new_zeros(b, pad, logits.shape[-1])], 1)
         return PlannerOutput(
             plan=plan,
-            corridor=None if self.corridor_head is None else self.corridor_head(query),
+            corridor=None if self.corridor_head is None else self.corridor_head(query, plan, batch.ego_dims),
             motion=motion,
             motion_logits=logits,
             motion_valid=motion_valid,
@@ -575,7 +658,9 @@ __all__ = [
     "Planner",
     "PlannerOutput",
     "PolylineEncoder",
+    "footprint_corridor",
     "masked_max",
+    "plan_headings",
     "mlp",
     "scatter_valid",
     "num_parameters",
