@@ -35,44 +35,121 @@ import numpy as np
 from quality_stage1 import cli, real_split  # the same split and in-process CLI (bench/ is on sys.path)
 
 COMMANDS = ("right", "left", "straight")  # DrivingCommand order
+LOGGED_MARGINS_M = (0.25, 1.0)  # the ceiling rows: footprint rectangles around the logged path
+
+
+def relinearized_qp():
+    """``CorridorQP(OFFICIAL)`` with the corner rotation linearized at the nominal yaw and 3
+    re-linearizations (``corner_yaw="nominal"``, ``num_sqp_iters=3``): how much of a turn's
+    infeasibility is the official QP's linearization about a straight nominal at yaw 0."""
+    import dataclasses
+
+    from cordriver.planning import OFFICIAL, CorridorQP
+
+    return CorridorQP(dataclasses.replace(OFFICIAL, corner_yaw="nominal", num_sqp_iters=3))
+
+
+_SAMPLES: dict = {}
+
+
+def test_samples(data: list[str]):
+    """The samples with a full future of a test set, their features and the QP's start (cached)."""
+    key = tuple(data)
+    if key not in _SAMPLES:
+        from cordriver.cli._common import read_scenes
+        from cordriver.model.config import FEATURES_DEFAULT
+        from cordriver.model.data import samples_of
+        from cordriver.model.features import build_features
+        from cordriver.model.inference import qp_start_from_batch
+        from cordriver.vehicle import NUSCENES_EGO
+
+        samples = [
+            s for sc in read_scenes(data) for s in samples_of(sc, FEATURES_DEFAULT, full_future_only=True)
+        ]
+        batch = build_features(samples, FEATURES_DEFAULT)
+        _SAMPLES[key] = (samples, batch, *qp_start_from_batch(batch, NUSCENES_EGO))
+    return _SAMPLES[key]
+
+
+def cells(solved, solved_relin, inside, width, yaw_step, command) -> dict:
+    """Per command: samples, shares solved (official QP, re-linearized QP), footprint inside, medians."""
+    out = {}
+    for k, c in enumerate(COMMANDS):
+        m = command == k
+        n = int(m.sum())
+        nan = float("nan")
+        out[c] = {
+            "samples": n,
+            "qp_solved": float(solved[m].mean()) if n else nan,
+            "qp_solved_relinearized": float(solved_relin[m].mean()) if n else nan,
+            "footprint_inside": float(inside[m].mean()) if n else nan,
+            "median_width_m": float(np.median(width[m])) if n else nan,
+            "median_max_yaw_step_rad": float(np.median(yaw_step[m])) if n else nan,
+        }
+    return out
+
+
+def solve(layer, reference: np.ndarray, corridor: np.ndarray, x0, u_prev) -> np.ndarray:
+    """``(B,)`` bool: the hard QP solves the corridor (``Status.SOLVED``)."""
+    import torch
+
+    from cordriver.planning.policy import qp_after_planner
+
+    out = qp_after_planner(layer, torch.as_tensor(reference), torch.as_tensor(corridor), x0, u_prev)
+    return out.status.numpy() == 0
 
 
 def per_command(preds_path: Path, data: list[str]) -> dict:
     """The table cells of one model on one test set."""
-    from cordriver.cli._common import read_scenes
     from cordriver.metrics.corridor import footprint_violation
     from cordriver.metrics.predictions import load_predictions
-    from cordriver.scene import iter_samples
 
     preds = load_predictions(preds_path)
-    rows: dict[str, list] = {c: [] for c in COMMANDS}
-    for scene in read_scenes(data):
-        for s in iter_samples(scene):
-            p = preds.get(s.sample_id)
-            if p is None or not s.has_full_future:
-                continue
-            corr = np.asarray(p["corridor"], np.float64)
-            inside = footprint_violation(corr, s.ego_footprints()) <= 1e-6
-            yaw_steps = np.abs(np.angle(np.exp(1j * np.diff(np.r_[0.0, corr[:, 2]]))))
-            rows[COMMANDS[int(s.command)]].append(
-                (
-                    int(p["qp_status"]) == 0,
-                    bool(inside.all()),
-                    float(np.median(corr[:, 4])),
-                    float(yaw_steps.max()),
-                )
-            )
-    out = {}
-    for c, r in rows.items():
-        a = np.array(r, np.float64).reshape(-1, 4)
-        out[c] = {
-            "samples": len(r),
-            "qp_solved": float(a[:, 0].mean()) if len(r) else float("nan"),
-            "footprint_inside": float(a[:, 1].mean()) if len(r) else float("nan"),
-            "median_width_m": float(np.median(a[:, 2])) if len(r) else float("nan"),
-            "median_max_yaw_step_rad": float(np.median(a[:, 3])) if len(r) else float("nan"),
-        }
-    return out
+    samples, batch, x0, u_prev = test_samples(data)
+    keep = np.array([s.sample_id in preds for s in samples])
+    kept = [s for s, k in zip(samples, keep, strict=True) if k]
+    p = [preds[s.sample_id] for s in kept]
+    corr = np.stack([np.asarray(q["corridor"], np.float64) for q in p])
+    ref = np.stack([np.asarray(q["reference"], np.float64) for q in p])
+    solved = np.array([int(q["qp_status"]) == 0 for q in p])
+    relin = solve(relinearized_qp(), ref, corr, x0[keep], u_prev[keep])
+    inside = np.array(
+        [(footprint_violation(c, s.ego_footprints()) <= 1e-6).all() for c, s in zip(corr, kept, strict=True)]
+    )
+    yaw_step = np.abs(
+        np.angle(np.exp(1j * np.diff(np.concatenate([np.zeros((len(p), 1)), corr[..., 2]], 1))))
+    )
+    command = batch.command.numpy()[keep]
+    return cells(solved, relin, inside, np.median(corr[..., 4], 1), yaw_step.max(1), command)
+
+
+def logged_ceiling(data: list[str], margin_m: float) -> dict:
+    """The same cells for rectangles of the ego footprint plus ``margin_m`` on every side around
+    the logged poses, with the logged path as the reference: what the QP can solve at best."""
+    from cordriver.planning import OFFICIAL, CorridorQP
+
+    samples, batch, x0, u_prev = test_samples(data)
+    fut = batch.ego_future.double().numpy()
+    dims = batch.ego_dims.double().numpy()
+    length, width, offset = (dims[:, i, None] for i in range(3))
+    yaw = fut[..., 2]
+    corr = np.stack(
+        [
+            fut[..., 0] + np.cos(yaw) * offset,
+            fut[..., 1] + np.sin(yaw) * offset,
+            yaw,
+            np.broadcast_to(length + 2 * margin_m, yaw.shape),
+            np.broadcast_to(width + 2 * margin_m, yaw.shape),
+        ],
+        -1,
+    )
+    ref = fut[..., :2]
+    solved = solve(CorridorQP(OFFICIAL), ref, corr, x0, u_prev)
+    relin = solve(relinearized_qp(), ref, corr, x0, u_prev)
+    yaw_step = np.abs(np.angle(np.exp(1j * np.diff(np.concatenate([np.zeros((len(yaw), 1)), yaw], 1)))))
+    return cells(
+        solved, relin, np.ones(len(yaw), bool), corr[..., 4].mean(1), yaw_step.max(1), batch.command.numpy()
+    )
 
 
 def quality(preds_path: Path, data: list[str]) -> dict:
@@ -127,16 +204,21 @@ def main() -> int:
     t_start = time.perf_counter()
     result: dict = {"tests": {}, "quality": {}, "args": vars(args)}
     for decoder in args.decoders.split(","):
-        run_dir = out / f"M2-{decoder}"
+        decoder, _, balance = decoder.partition(":")  # "footprint:1": TrainConfig.command_balance 1
+        config = ["--config", json.dumps({"command_balance": float(balance)})] if balance else []
+        if balance:
+            decoder = f"{decoder}, command_balance {balance}"
+        run_dir = out / f"M2-{decoder}".replace(", command_balance ", "-balance")
         if not (run_dir / "train.json").exists():
             cli(
                 "train", "--preset", "M2", "--size", args.size, "--data", *train, "--val-data", *val,
                 "-o", str(run_dir), "--max-epochs", str(args.epochs), "--seed", str(args.seed),
                 "--cache", str(out / "cache"), "-q",
-                "--model-config", json.dumps({"corridor": {"decoder": decoder}}),
+                "--model-config", json.dumps({"corridor": {"decoder": decoder.split(",")[0]}}), *config,
             )  # fmt: skip
         doc = json.loads((run_dir / "train.json").read_text())
         ckpt = doc["result"]["best_checkpoint"] or doc["result"]["last_checkpoint"]
+        result.setdefault("train_wall_s", {})[decoder] = doc["result"]["wall_s"]
         for name, data in tests.items():
             tag = "real" if name.startswith("real") else "synthetic"
             preds = run_dir / f"predictions-{tag}.json"
@@ -148,25 +230,31 @@ def main() -> int:
                 cli("predict", ckpt, "--data", *data, "--mode", "reference", "-o", str(ref), "-q")
             for mode, path in (("reference", ref), ("qp", preds)):
                 result["quality"].setdefault(name, {})[f"{decoder}/{mode}"] = quality(path, data)
+    for name, data in tests.items():
+        for margin in LOGGED_MARGINS_M:
+            result["tests"][name][f"logged path + {margin} m"] = logged_ceiling(data, margin)
     result["wall_s"] = time.perf_counter() - t_start
     header = (
         f"cordriver {cordriver.__version__}, torch {torch.__version__}, numpy {np.__version__}, python "
         f"{platform.python_version()}; M2 `{args.size}`, {args.epochs} epochs, seed {args.seed}, train "
-        f"synthetic:{args.train_scenes}:0 + 6 nuScenes-mini scenes; {result['wall_s']:.0f} s"
+        f"synthetic:{args.train_scenes}:0 + 6 nuScenes-mini scenes; training "
+        + ", ".join(f"{d} {w:.0f} s" for d, w in result["train_wall_s"].items())
+        + f"; this run {result['wall_s']:.0f} s"
     )
     lines = [header, ""]
     for name, by_decoder in result["tests"].items():
         lines += [f"Test set: {name}", ""]
         lines += [
-            "| decoder | command | samples | hard QP solved | logged footprint inside | median width (m) | "
-            "median max heading step (rad) |",
-            "|---|---|---|---|---|---|---|",
+            "| decoder | command | samples | hard QP solved | solved, re-linearized QP | logged footprint inside | "
+            "median width (m) | median max heading step (rad) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for decoder, cells in by_decoder.items():
             for c in COMMANDS:
                 d = cells[c]
                 lines.append(
                     f"| {decoder} | {c} | {d['samples']} | {100 * d['qp_solved']:.1f} % | "
+                    f"{100 * d['qp_solved_relinearized']:.1f} % | "
                     f"{100 * d['footprint_inside']:.1f} % | {d['median_width_m']:.2f} | "
                     f"{d['median_max_yaw_step_rad']:.2f} |"
                 )

@@ -61,6 +61,12 @@ def test_stored_configs_without_a_decoder_load_as_official():
     stored = anchored.to_dict()
     assert PlannerConfig(**stored).corridor.decoder == "anchored"  # round trip keeps it
     assert PlannerConfig.from_dict(stored).corridor.decoder == "anchored"
+    for name in ("margin_m", "min_heading_move_m"):
+        del stored["corridor"][name]  # a config written by version 0.2 (before the footprint decoder)
+    assert PlannerConfig(**stored).corridor.decoder == "anchored"
+    assert PlannerConfig.from_dict(stored).corridor == anchored.corridor
+    stored["corridor"]["decoder"] = "official"
+    assert PlannerConfig.from_dict(stored).corridor.decoder == "official"
     for name in ("decoder", "max_yaw_step_rad", "min_length_m", "min_width_m"):
         del stored["corridor"][name]  # a config written by version 0.1
     assert PlannerConfig(**stored).corridor.decoder == "official"

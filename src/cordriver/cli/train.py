@@ -163,6 +163,7 @@ def _train(args, data: list[str], out: Path) -> int:
             build_workers=args.workers or 1,
             require_corridors=train.uses_corridor and train.corridor.cor_weight > 0,
             progress=progress,
+            command_balance=train.command_balance,
         )
         module = Stage1Module.create(train, model_config, features)
         result = fit_stage1(

@@ -571,6 +571,12 @@ class TrainConfig:
         seed: seed of weights, dropout and shuffling (``lightning.seed_everything``).
         early_stopping_patience: epochs without a better validation loss before stopping (0: off).
         num_workers: DataLoader workers.
+        command_balance: ``beta`` in [0, 1] of command-balanced sampling: each training sample
+            is drawn (with replacement, as many draws per epoch as samples) with a probability
+            proportional to ``n_c ** -beta``, ``n_c`` the training samples of its logged command,
+            so the three commands get ``n_c ** (1 - beta)`` shares. 0 (the default, VAD's and the
+            official code's plain shuffle): every sample once per epoch; 1: right, left and straight
+            equally often (:func:`cordriver.training.data.command_weights`).
     """
 
     name: str = "M2"
@@ -592,8 +598,11 @@ class TrainConfig:
     seed: int = 0
     early_stopping_patience: int = 5
     num_workers: int = 0
+    command_balance: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.command_balance <= 1.0:
+            raise InputError(f"TrainConfig.command_balance must be in [0, 1], got {self.command_balance}")
         if isinstance(self.corridor, dict):
             object.__setattr__(self, "corridor", CorridorLossConfig(**self.corridor))
         if self.model not in ("planner", "ego_mlp"):

@@ -76,6 +76,7 @@ class PlannerDataModule(pl.LightningDataModule):
         require_corridors: fail in :meth:`setup` when the training set has no corridor target
             (a preset with corridor losses and no annotations).
         progress: passed to :func:`~cordriver.model.data.build_cache`.
+        command_balance: ``TrainConfig.command_balance`` of the training loader (0: plain shuffle).
     """
 
     def __init__(
@@ -96,6 +97,7 @@ class PlannerDataModule(pl.LightningDataModule):
         build_workers: int = 1,
         require_corridors: bool = False,
         progress=None,
+        command_balance: float = 0.0,
     ) -> None:
         super().__init__()
         if not data:
@@ -113,6 +115,7 @@ class PlannerDataModule(pl.LightningDataModule):
         self.split_seed, self.seed = split_seed, seed
         self.num_workers, self.build_workers = num_workers, build_workers
         self.require_corridors = require_corridors
+        self.command_balance = float(command_balance)
         self.progress = progress
         self.train_set: FeatureDataset | None = None
         self.val_set: FeatureDataset | None = None
@@ -199,20 +202,27 @@ class PlannerDataModule(pl.LightningDataModule):
         )
 
     # -- loaders ---------------------------------------------------------------------------
-    def _loader(self, dataset: FeatureDataset, shuffle: bool) -> DataLoader:
+    def _loader(self, dataset: FeatureDataset, shuffle: bool, balance: float = 0.0) -> DataLoader:
         generator = torch.Generator().manual_seed(self.seed) if shuffle else None
+        sampler = None
+        if shuffle and balance > 0:
+            weights = command_weights(np.asarray(dataset.arrays["command"])[dataset.indices], balance)
+            sampler = torch.utils.data.WeightedRandomSampler(
+                torch.from_numpy(weights), len(dataset), replacement=True, generator=generator
+            )
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            shuffle=shuffle and sampler is None,
+            sampler=sampler,
             collate_fn=FeatureDataset.collate,
             num_workers=self.num_workers,
             persistent_workers=self.num_workers > 0,
-            generator=generator,
+            generator=generator if sampler is None else None,
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.train_set, shuffle=True)
+        return self._loader(self.train_set, shuffle=True, balance=self.command_balance)
 
     def val_dataloader(self) -> DataLoader | list:
         return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
@@ -221,4 +231,25 @@ class PlannerDataModule(pl.LightningDataModule):
         return [] if self.test_set is None else self._loader(self.test_set, shuffle=False)
 
 
-__all__ = ["PlannerDataModule", "cache_folder"]
+def command_weights(command: np.ndarray, balance: float) -> np.ndarray:
+    """Per-sample draw probabilities of command-balanced sampling (``TrainConfig.command_balance``).
+
+    Args:
+        command: ``(S,)`` logged command of each training sample.
+        balance: ``beta`` in [0, 1]; a sample of a command with ``n_c`` samples gets weight
+            ``n_c ** -beta`` (0: uniform; 1: every present command has the same total share).
+
+    Returns:
+        ``(S,)`` float64 probabilities summing to 1.
+    """
+    if not 0.0 <= balance <= 1.0:
+        raise InputError(f"command_weights: balance must be in [0, 1], got {balance}")
+    command = np.asarray(command, np.int64)
+    if command.size == 0:
+        return np.zeros(0)
+    _, inverse, counts = np.unique(command, return_inverse=True, return_counts=True)
+    w = counts[inverse].astype(np.float64) ** -balance
+    return w / w.sum()
+
+
+__all__ = ["PlannerDataModule", "cache_folder", "command_weights"]
