@@ -152,6 +152,32 @@ def logged_ceiling(data: list[str], margin_m: float) -> dict:
     )
 
 
+def variant(spec: str) -> tuple[dict, str, str, list[str]]:
+    """``DECODER[~FIELD=VALUE...][:BETA][@PRESET]`` -> (corridor head config mapping, table label,
+    run folder, extra ``train`` arguments).
+
+    ``FIELD=VALUE`` sets another ``CorridorHeadConfig`` field (``footprint~margin_m=0.5``), ``BETA``
+    is ``TrainConfig.command_balance`` (default 0), ``PRESET`` the stage-1 preset (default M2;
+    ``official@M1`` is the diagnosis row: ``L_cor`` only, no safety or area terms).
+    """
+    rest, _, preset = spec.partition("@")
+    rest, _, beta = rest.partition(":")
+    decoder, *fields = rest.split("~")
+    head = {"decoder": decoder} | {k: float(v) for k, v in (f.split("=") for f in fields)}
+    preset = preset or "M2"
+    label, run = (
+        ", ".join([decoder, *(f.replace("=", " ") for f in fields)]),
+        f"{preset}-{'-'.join([decoder, *fields])}",
+    )
+    extra = ["--preset", preset]
+    if beta:
+        extra += ["--config", json.dumps({"command_balance": float(beta)})]
+        label, run = f"{label}, command_balance {beta}", f"{run}-balance{beta}"
+    if preset != "M2":
+        label = f"{label} ({preset})"
+    return head, label, run, extra
+
+
 def quality(preds_path: Path, data: list[str]) -> dict:
     """L2 Avg. (m), ACR Avg. and CCR Avg. (%) of one predictions file, ``exact`` protocol."""
     path = preds_path.with_suffix(".eval.json")
@@ -185,8 +211,9 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
         "--decoders",
-        default="official,anchored,footprint",
-        help="comma-separated CorridorHeadConfig.decoder values",
+        default="official@M1,official,anchored,footprint,footprint~margin_m=0.5,footprint:1",
+        help="comma-separated DECODER[~FIELD=VALUE...][:BETA][@PRESET]: CorridorHeadConfig.decoder "
+        "and other fields, TrainConfig.command_balance (default 0), stage-1 preset (default M2)",
     )
     args = ap.parse_args()
     warnings.simplefilter("ignore")
@@ -203,19 +230,17 @@ def main() -> int:
     tests = {"synthetic (held out)": [f"synthetic:{args.test_scenes}:10000"], "real (2 scenes)": real_test}
     t_start = time.perf_counter()
     result: dict = {"tests": {}, "quality": {}, "args": vars(args)}
-    for decoder in args.decoders.split(","):
-        decoder, _, balance = decoder.partition(":")  # "footprint:1": TrainConfig.command_balance 1
-        config = ["--config", json.dumps({"command_balance": float(balance)})] if balance else []
-        if balance:
-            decoder = f"{decoder}, command_balance {balance}"
-        run_dir = out / f"M2-{decoder}".replace(", command_balance ", "-balance")
+    for spec in args.decoders.split(","):
+        head, label, run_name, extra = variant(spec)
+        run_dir = out / run_name
         if not (run_dir / "train.json").exists():
             cli(
-                "train", "--preset", "M2", "--size", args.size, "--data", *train, "--val-data", *val,
+                "train", "--size", args.size, "--data", *train, "--val-data", *val,
                 "-o", str(run_dir), "--max-epochs", str(args.epochs), "--seed", str(args.seed),
                 "--cache", str(out / "cache"), "-q",
-                "--model-config", json.dumps({"corridor": {"decoder": decoder.split(",")[0]}}), *config,
+                "--model-config", json.dumps({"corridor": head}), *extra,
             )  # fmt: skip
+        decoder = label
         doc = json.loads((run_dir / "train.json").read_text())
         ckpt = doc["result"]["best_checkpoint"] or doc["result"]["last_checkpoint"]
         result.setdefault("train_wall_s", {})[decoder] = doc["result"]["wall_s"]
