@@ -41,6 +41,9 @@ def test_command_weights_ends_and_errors():
     with pytest.raises(InputError, match="command_balance"):
         TrainConfig(command_balance=-0.1)
     assert TrainConfig().command_balance == 0.0  # the default: VAD's plain shuffle
+    stored = TrainConfig().to_dict()
+    del stored["command_balance"]  # a config written by version 0.2 loads with the plain shuffle
+    assert TrainConfig.from_dict(stored) == TrainConfig()
 
 
 def test_balanced_loader_draws_the_commands_equally(tmp_path):

@@ -248,16 +248,28 @@ class CorridorHeadConfig:
     heading spins from step to step and the width collapses to a few decimetres, so the car
     cannot fit and the hard QP cannot be solved (docs/learning.md, "Turn corridors").
 
-    ``decoder="anchored"`` (an option, not the default: see below) keeps
-    the centre but (1) parametrises the heading relative to the previous step, the change per
-    keyframe bounded by ``max_yaw_step_rad`` (``tanh``), starting from the ego heading at t0,
-    and (2) bounds the sizes below by ``min_length_m`` / ``min_width_m`` (a corridor always
-    holds the car's footprint): ``size = min + sigmoid * (max - min)``. Measured with
-    ``bench/corridor_solvability.py`` (M2 ``cpu``, 20 epochs, seed 0): it stops the spinning
-    (median largest heading step 0.12-0.19 rad against 1.5-1.6 for the official decoder on the
-    turn commands) but no more turn corridors hold the car (0 % either way), and one step of
-    its straight corridors collapsed to the minimum width off the path (0 % solved against
-    97 %), so the official decoder stays the default.
+    ``decoder="anchored"`` (an option) keeps the centre but (1) parametrises the heading
+    relative to the previous step, the change per keyframe bounded by ``max_yaw_step_rad``
+    (``tanh``), starting from the ego heading at t0, and (2) bounds the sizes below by
+    ``min_length_m`` / ``min_width_m``: ``size = min + sigmoid * (max - min)``. It stops the
+    spinning but not the sliding: its rectangles still move off the path.
+
+    ``decoder="footprint"`` (an option) builds each step's rectangle around the ego footprint at
+    the command's own planned pose (:func:`cordriver.model.planner.footprint_corridor`): the
+    heading of the plan there, and on each side (front, rear, left, right) ``margin_m`` plus a
+    learned clearance ``sigmoid * room`` up to ``max_length_m`` x ``max_width_m``; the plan is
+    detached. Whatever the network outputs, the planned footprint lies inside with ``margin_m``
+    to spare, so a corridor can neither spin, collapse below the car nor slide off the path the
+    QP is asked to follow; the safety and area losses only choose the clearances. It departs
+    from the paper (whose head predicts the rectangles free of the plan) and needs the plan and
+    the ego size in :meth:`~cordriver.model.planner.CorridorHead.forward`.
+
+    Why the official decoder degenerates (docs/learning.md, "Turn corridors"): with the official
+    reductions the gradient of ``L_cor`` on a rectangle is about a tenth of the safety terms',
+    and nothing in ``L_map`` / ``L_agent`` / ``L_area`` asks a rectangle to contain the car, so on
+    turns (where obstacles enter the annotated rectangle's neighbourhood) they shrink, turn and
+    move it off the path; M1 (``L_cor`` only) has no such collapse. ``official`` stays the default
+    (the paper's head, and every stored checkpoint's); ``footprint`` is the recommended option.
     """
 
     num_commands: int = 3  # VAD's commands: right, left, straight
