@@ -243,7 +243,7 @@ class Experiment:
         self._samples = None
 
     # -- runs ------------------------------------------------------------------------------
-    def _datamodule(self):
+    def _datamodule(self, command_balance: float = 0.0):
         from cordriver.model.data import CorridorSource
         from cordriver.training import PlannerDataModule
 
@@ -256,6 +256,7 @@ class Experiment:
             val_data=self.val_scenes or None,
             batch_size=b.batch_size,
             seed=b.seed,
+            command_balance=command_balance,
         )
 
     def _run_dir(self, name: str, spec: dict, stage: int) -> Path:
@@ -287,10 +288,11 @@ class Experiment:
             return json.loads(done.read_text())["checkpoint"]
         self.progress(f"train {label} ({epochs} epochs) -> {run}")
         module = make_module()
+        balance = module.train_config.command_balance  # TrainConfig.command_balance (stage 2: its stage 1's)
         with torch.random.fork_rng(devices=[]):
             result = fit_stage1(
                 module,
-                self._datamodule(),
+                self._datamodule(balance),
                 run,
                 max_epochs=epochs,
                 accelerator=self.budget.accelerator,
