@@ -9,9 +9,13 @@ Protocol (fixed seeds; rerun with the same arguments for the same table):
 * predict in mode ``qp`` (``CorridorQP(OFFICIAL)``, fallback ``reference``) and in mode
   ``reference`` on held-out ``synthetic:N_TEST:10000`` and the 2 other real scenes;
 * per command (right / left / straight, VAD's rule on the logged future): samples, the share
-  whose hard QP is ``SOLVED``, the share whose logged footprints lie inside the predicted
-  rectangles at every step (``metrics.corridor``), the median predicted width and the median
-  largest heading change between consecutive steps;
+  whose hard QP is ``SOLVED`` (``CorridorQP(OFFICIAL)``, as ``predict`` ran it), the share the
+  re-linearized QP solves for the same reference and corridor (:func:`relinearized_qp`), the
+  share whose logged footprints lie inside the predicted rectangles at every step
+  (``metrics.corridor``), the median predicted width and the median largest heading change
+  between consecutive steps;
+* the ceiling rows ``logged path + M m``: footprint rectangles (the car plus M m on every side)
+  around the logged poses, the logged path as the reference, solved by both QPs;
 * per decoder and mode, ``cordriver eval --protocol exact`` over all commands: L2 Avg., ACR Avg.
   and CCR Avg. (agent and curb collision rates, %), so that a decoder that holds the car is
   not bought with worse driving.
@@ -19,7 +23,10 @@ Protocol (fixed seeds; rerun with the same arguments for the same table):
 Usage::
 
     python bench/corridor_solvability.py -o out/solvability [--epochs 6] [--train-scenes 40] \
-        [--decoders official,anchored,footprint]
+        [--decoders official@M1,official,anchored,footprint,footprint~margin_m=0.5,footprint:1]
+
+Each ``--decoders`` entry is ``DECODER[~FIELD=VALUE...][:BETA][@PRESET]`` (:func:`variant`).
+Finished runs and predictions in ``OUT`` are reused.
 """
 
 from __future__ import annotations
