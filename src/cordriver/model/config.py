@@ -248,16 +248,28 @@ class CorridorHeadConfig:
     heading spins from step to step and the width collapses to a few decimetres, so the car
     cannot fit and the hard QP cannot be solved (docs/learning.md, "Turn corridors").
 
-    ``decoder="anchored"`` (an option, not the default: see below) keeps
-    the centre but (1) parametrises the heading relative to the previous step, the change per
-    keyframe bounded by ``max_yaw_step_rad`` (``tanh``), starting from the ego heading at t0,
-    and (2) bounds the sizes below by ``min_length_m`` / ``min_width_m`` (a corridor always
-    holds the car's footprint): ``size = min + sigmoid * (max - min)``. Measured with
-    ``bench/corridor_solvability.py`` (M2 ``cpu``, 20 epochs, seed 0): it stops the spinning
-    (median largest heading step 0.12-0.19 rad against 1.5-1.6 for the official decoder on the
-    turn commands) but no more turn corridors hold the car (0 % either way), and one step of
-    its straight corridors collapsed to the minimum width off the path (0 % solved against
-    97 %), so the official decoder stays the default.
+    ``decoder="anchored"`` (an option) keeps the centre but (1) parametrises the heading
+    relative to the previous step, the change per keyframe bounded by ``max_yaw_step_rad``
+    (``tanh``), starting from the ego heading at t0, and (2) bounds the sizes below by
+    ``min_length_m`` / ``min_width_m``: ``size = min + sigmoid * (max - min)``. It stops the
+    spinning but not the sliding: its rectangles still move off the path.
+
+    ``decoder="footprint"`` (an option) builds each step's rectangle around the ego footprint at
+    the command's own planned pose (:func:`cordriver.model.planner.footprint_corridor`): the
+    heading of the plan there, and on each side (front, rear, left, right) ``margin_m`` plus a
+    learned clearance ``sigmoid * room`` up to ``max_length_m`` x ``max_width_m``; the plan is
+    detached. Whatever the network outputs, the planned footprint lies inside with ``margin_m``
+    to spare, so a corridor can neither spin, collapse below the car nor slide off the path the
+    QP is asked to follow; the safety and area losses only choose the clearances. It departs
+    from the paper (whose head predicts the rectangles free of the plan) and needs the plan and
+    the ego size in :meth:`~cordriver.model.planner.CorridorHead.forward`.
+
+    Why the official decoder degenerates (docs/learning.md, "Turn corridors"): with the official
+    reductions the gradient of ``L_cor`` on a rectangle is about a tenth of the safety terms',
+    and nothing in ``L_map`` / ``L_agent`` / ``L_area`` asks a rectangle to contain the car, so on
+    turns (where obstacles enter the annotated rectangle's neighbourhood) they shrink, turn and
+    move it off the path; M1 (``L_cor`` only) has no such collapse. ``official`` stays the default
+    (the paper's head, and every stored checkpoint's); ``footprint`` is the recommended option.
     """
 
     num_commands: int = 3  # VAD's commands: right, left, straight
@@ -267,10 +279,12 @@ class CorridorHeadConfig:
     half_range_y_m: float = 15.0  # centre y in [-15, 15] m (official: the LiDAR x range)
     max_length_m: float = 32.0  # official decoder: sigmoid x 32 m
     max_width_m: float = 18.0  # official decoder: sigmoid x 18 m
-    decoder: str = "official"  # "official" or "anchored" (see the class docstring)
+    decoder: str = "official"  # "official", "anchored" or "footprint" (see the class docstring)
     max_yaw_step_rad: float = 0.5  # anchored: largest heading change per 0.5 s keyframe
     min_length_m: float = 4.6  # anchored: the nuScenes ego's 4.084 m plus a margin
     min_width_m: float = 2.2  # anchored: the nuScenes ego's 1.85 m plus a margin
+    margin_m: float = 0.25  # footprint: least clearance around the ego footprint at the planned pose
+    min_heading_move_m: float = 0.5  # footprint: a shorter plan displacement keeps the previous heading
 
     def __post_init__(self) -> None:
         for name in ("num_commands", "num_steps", "hidden_dim"):
@@ -279,6 +293,9 @@ class CorridorHeadConfig:
         for name in ("half_range_x_m", "half_range_y_m", "max_length_m", "max_width_m", "max_yaw_step_rad"):
             if not getattr(self, name) > 0:
                 raise InputError(f"CorridorHeadConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("margin_m", "min_heading_move_m"):
+            if not getattr(self, name) >= 0:
+                raise InputError(f"CorridorHeadConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.decoder not in CORRIDOR_DECODERS:
             raise InputError(
                 f"CorridorHeadConfig.decoder must be one of {CORRIDOR_DECODERS}, got {self.decoder!r}"
@@ -312,8 +329,9 @@ def _with_stored_decoder(corridor: dict) -> dict:
     return corridor
 
 
-CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored")
-"""Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored``: ours)."""
+CORRIDOR_DECODERS: tuple[str, ...] = ("official", "anchored", "footprint")
+"""Decoders of :class:`CorridorHeadConfig` (``official``: the paper's code; ``anchored`` and
+``footprint``: ours)."""
 
 
 PLAN_PRIORS: tuple[str, ...] = ("none", "constant_velocity")
@@ -565,6 +583,12 @@ class TrainConfig:
         seed: seed of weights, dropout and shuffling (``lightning.seed_everything``).
         early_stopping_patience: epochs without a better validation loss before stopping (0: off).
         num_workers: DataLoader workers.
+        command_balance: ``beta`` in [0, 1] of command-balanced sampling: each training sample
+            is drawn (with replacement, as many draws per epoch as samples) with a probability
+            proportional to ``n_c ** -beta``, ``n_c`` the training samples of its logged command,
+            so the three commands get ``n_c ** (1 - beta)`` shares. 0 (the default, VAD's and the
+            official code's plain shuffle): every sample once per epoch; 1: right, left and straight
+            equally often (:func:`cordriver.training.data.command_weights`).
     """
 
     name: str = "M2"
@@ -586,8 +610,11 @@ class TrainConfig:
     seed: int = 0
     early_stopping_patience: int = 5
     num_workers: int = 0
+    command_balance: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.command_balance <= 1.0:
+            raise InputError(f"TrainConfig.command_balance must be in [0, 1], got {self.command_balance}")
         if isinstance(self.corridor, dict):
             object.__setattr__(self, "corridor", CorridorLossConfig(**self.corridor))
         if self.model not in ("planner", "ego_mlp"):
