@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cordriver.errors import DataQualityWarning
-from cordriver.sources.argoverse2 import find_inputs as av2_inputs
-from cordriver.sources.commonroad import find_inputs as commonroad_inputs
+from cordriver.sources import expand_inputs
 from cordriver.sources.scenarionet import read_scenario
 
 TARGET_SCENES_PER_S = {"argoverse2 sensor": 5.0, "argoverse2 forecasting": 5.0}  # issue 23
@@ -36,11 +35,11 @@ def timed(fn) -> np.ndarray:
 
 def run(data_dir: Path, rounds: int) -> dict[str, np.ndarray]:
     """``source -> (rounds, 4)``: scenes/s wall, reference scenes/s wall, the same in CPU time."""
-    av2 = av2_inputs(data_dir / "argoverse2")
+    av2 = expand_inputs([data_dir / "argoverse2"], source="argoverse2")
     sources = {
-        "argoverse2 sensor": [r for r in av2 if r.kind == "sensor"],
-        "argoverse2 forecasting": [r for r in av2 if r.kind == "forecasting"],
-        "commonroad": commonroad_inputs(data_dir / "commonroad-ngsim"),
+        "argoverse2 sensor": [r for r in av2 if Path(r.path).is_dir()],
+        "argoverse2 forecasting": [r for r in av2 if Path(r.path).is_file()],
+        "commonroad": expand_inputs([data_dir / "commonroad-ngsim"], source="commonroad"),
     }
     reference = sorted((data_dir / "nuscenes-mini-scenarionet").glob("*.pkl"))[0]
     for refs in sources.values():  # warm-up: imports, file cache

@@ -50,7 +50,7 @@ def fresh(tmp_path, **kwargs):
 
 
 def test_registered_as_a_source():
-    assert SOURCES["nuscenes"] == "cordriver.sources.nuscenes:iter_scenes"
+    assert SOURCES["nuscenes"].loader == "cordriver.sources.nuscenes:iter_scenes"
 
 
 def test_scenes_keyframes_tokens_and_ego_poses(tiny, scenes):

@@ -19,7 +19,7 @@ from cordriver.corridor.mer import MerStatus
 from cordriver.corridor.obstacles import PAPER
 from cordriver.errors import DataQualityWarning, SourceReadError
 from cordriver.scene import AgentCategory, iter_samples
-from cordriver.sources import expand_inputs, get_source
+from cordriver.sources import expand_inputs, get_source, read_inputs
 from cordriver.sources.argoverse2 import (
     finite_difference_velocity,
     read_forecasting_scenario,
@@ -105,8 +105,9 @@ def ring_contains(rings: list[np.ndarray], points: np.ndarray) -> np.ndarray:
 
 def test_av2_inputs_are_detected_by_content(av2_dir):
     refs = expand_inputs([av2_dir])
-    kinds = sorted(getattr(r, "kind", "") for r in refs)
-    assert kinds == ["forecasting", "sensor", "sensor", "sensor"]
+    assert {(r.source, type(r).__name__) for r in refs} == {("argoverse2", "SourceFile")}
+    kinds = sorted("sensor" if Path(r.path).is_dir() else Path(r.path).suffix for r in refs)
+    assert kinds == [".parquet", "sensor", "sensor", "sensor"]
     one = expand_inputs([av2_dir / "sensor" / SENSOR_LOGS[2] / "annotations.feather"])
     assert [Path(r.path).name for r in one] == [SENSOR_LOGS[2]]
     scenes = list(quiet(lambda: list(get_source("argoverse2")(av2_dir))))
@@ -333,10 +334,14 @@ def readme_egos(ngsim_dir: Path) -> dict[str, tuple[str, int, int]]:
 
 def test_commonroad_inputs_are_detected_by_content(ngsim_dir, tmp_path):
     refs = expand_inputs([ngsim_dir])
-    assert len(refs) == 40 and all(type(r).__name__ == "CommonRoadFile" for r in refs)
+    assert len(refs) == 40 and all(getattr(r, "source", "") == "commonroad" for r in refs)
     assert len(expand_inputs([str(ngsim_dir / "USA_US101-2*.xml")])) == 8  # a glob
     (tmp_path / "a.xml").write_text("<osm/>")  # an XML of another kind is not taken for CommonRoad
-    assert [type(r).__name__ for r in expand_inputs([tmp_path / "a.xml"])] == ["ScenarioNetFile"]
+    (in_folder,) = expand_inputs([tmp_path])  # a folder search skips it
+    assert type(in_folder).__name__ == "UnreadableInput" and "nor other scene files" in in_folder.reason
+    # given by name it goes to the reader its name matches, whose error says what is wrong
+    (result,) = read_inputs([tmp_path / "a.xml"])
+    assert not result.ok and "commonRoad" in result.error
 
 
 def test_commonroad_ego_rule_matches_the_readme(ngsim_dir, ngsim_scenes):

@@ -12,25 +12,40 @@ from collections.abc import Iterable, Iterator, Sequence
 from cordriver.errors import DataQualityWarning
 from cordriver.scene import Scene
 from cordriver.sources import ReadResult, expand_inputs, load_ref
-from cordriver.sources.inputs import format_names
+from cordriver.sources.registry import DATAROOT, FILES, check_source, source_names
 
-AUTO_SOURCE = "files"  # --source default: each input's format detected from its name and bytes
+AUTO_SOURCE = "files"  # --source default: each input's source detected from its name and bytes
 
 
-def add_source_argument(parser) -> None:
-    """``--source NAME``: the format of every file and folder input (default: detected per file)."""
-    parser.add_argument(
-        "--source",
-        choices=(AUTO_SOURCE, *format_names()),
-        default=AUTO_SOURCE,
-        help="format of the inputs (default files: detected from each file's name and first bytes)",
+def source_help(*, dataroot: bool = False) -> str:
+    """The help of ``--source``: the names it takes (file sources; ``nuscenes`` with ``dataroot``)."""
+    names = source_names(FILES, DATAROOT) if dataroot else source_names(FILES)
+    return (
+        f"source of every INPUT: {AUTO_SOURCE} (detected from each file's or folder's name and first bytes) "
+        f"or one of {', '.join(names)}"
     )
 
 
+def add_source_argument(parser) -> None:
+    """``--source NAME``: the source of every file and folder input (default: detected per input).
+
+    Any name is accepted here and checked by :func:`source_of`, so that a wrong name or a
+    missing extra is one line naming it (not argparse's usage text)."""
+    parser.add_argument("--source", default=AUTO_SOURCE, metavar="NAME", help=source_help())
+
+
 def source_of(args) -> str | None:
-    """The file format named by ``--source``, or None (detect; also for ``--source nuscenes``)."""
+    """The file source named by ``--source``, or None (detect; also for ``--source nuscenes``,
+    read by :func:`cordriver.cli._nuscenes.nuscenes_scenes_from_args`).
+
+    Raises:
+        InputError: an unknown name, a source not read from files, or its extra missing (one line).
+    """
     source = getattr(args, "source", AUTO_SOURCE)
-    return source if source in format_names() else None
+    if source == AUTO_SOURCE or (source == "nuscenes" and hasattr(args, "dataroot")):
+        return None  # detected; or the dataroot options of this command read it
+    check_source(source)
+    return source
 
 
 def with_source(inputs: Iterable, source: str | None) -> list:
@@ -132,7 +147,10 @@ class CommandParser(argparse.ArgumentParser):
         return super().add_argument(*args, **kwargs)
 
 
-DATA_HELP = "ScenarioNet files, folders or globs; synthetic:N[:SEED]"
+DATA_HELP = (
+    "scene files or folders of any source (ScenarioNet, Waymo, AV2, CommonRoad; detected) or globs; "
+    "synthetic:N[:SEED]"
+)
 THREADS_DEFAULT = 1
 
 

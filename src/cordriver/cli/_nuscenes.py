@@ -12,14 +12,13 @@ from cordriver.sources.nuscenes import NuScenesReader, NuScenesScene
 def add_nuscenes_arguments(parser) -> None:
     """Add ``--source``, ``--dataroot``, ``--version``, ``--split`` and ``--can-bus`` to an argparse parser."""
     g = parser.add_argument_group("nuScenes dataroot input (with --source nuscenes, instead of INPUT files)")
-    from cordriver.sources.inputs import format_names
+    from cordriver.cli._common import AUTO_SOURCE, source_help
 
     g.add_argument(
         "--source",
-        choices=("files", "nuscenes", *format_names()),
-        default="files",
-        help="files: INPUT are scene files (format detected per file) / synthetic:N (default); "
-        "a format name: read every INPUT as that format; nuscenes: read --dataroot",
+        default=AUTO_SOURCE,
+        metavar="NAME",
+        help=source_help(dataroot=True) + " (nuscenes: read --dataroot instead of INPUT)",
     )
     g.add_argument("--dataroot", default=None, help="nuScenes folder holding <version>/ and maps/expansion/")
     g.add_argument(

@@ -57,7 +57,7 @@ def run_build(args) -> int:
         nuscenes = nuscenes_scenes_from_args(args)
         if nuscenes is None and not data:
             err(
-                "error: give --data INPUT (scene files (ScenarioNet, Waymo TFRecord or JSON) / folders / globs, synthetic:N[:SEED]) "
+                "error: give --data INPUT (scene files or folders of any source / globs, synthetic:N[:SEED]) "
                 "or --source nuscenes --dataroot DIR"
             )
             return 2
@@ -128,6 +128,13 @@ def run_info(args) -> int:
     print(f"key         {m['key']}")
     print(f"format      {m['format']} v{m['format_version']} (cordriver {m['cordriver_version']})")
     print(f"samples     {m['num_samples']} of {len(m['scenes'])} scenes, {size / 2**20:.1f} MiB")
+    by_source: dict[str, list[int]] = {}
+    for s in m["scenes"]:
+        by_source.setdefault(s.get("source") or "?", []).append(s["num_samples"])
+    print(
+        "sources     "
+        + ", ".join(f"{k} {sum(v)} samples of {len(v)} scenes" for k, v in sorted(by_source.items()))
+    )
     print(f"corridors   {m['corridors']['mode']}")
     print(f"noise       {json.dumps(m['noise']) if noise.enabled else 'off'}")
     print(f"config      {json.dumps(m['feature_config'])}")

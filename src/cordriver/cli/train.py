@@ -199,6 +199,9 @@ def _train(args, data: list[str], out: Path) -> int:
         "split": datamodule.split_info,
         "num_train_samples": n_train,
         "num_val_samples": n_val,
+        "train_samples_by_source": (
+            datamodule.train_set.samples_by_source() if datamodule.train_set is not None else {}
+        ),
         "num_parameters": num_parameters(module.model),
         "trainer": {
             "accelerator": args.accelerator,
@@ -225,9 +228,11 @@ def _train(args, data: list[str], out: Path) -> int:
         else "; no validation set"
     )
     rate = result.steps * train.batch_size / result.wall_s if result.wall_s > 0 else 0.0
+    by_source = doc["train_samples_by_source"]
+    mix = "; ".join(f"{k or '?'} {v}" for k, v in by_source.items()) if len(by_source) > 1 else ""
     print(
         f"trained {train.name} ({train.model}, {doc['num_parameters'] / 1e6:.2f} M parameters) on {n_train} samples "
-        f"({n_val} val, split {datamodule.split_info.get('method')}): {result.epochs} epochs, {result.steps} steps "
+        f"{f'[{mix}] ' if mix else ''}({n_val} val, split {datamodule.split_info.get('method')}): {result.epochs} epochs, {result.steps} steps "
         f"in {result.wall_s:.0f} s (about {rate:.0f} samples/s){val}; checkpoint "
         f"{result.best_checkpoint or result.last_checkpoint}"
     )

@@ -4,7 +4,8 @@ Cache layout (format ``cordriver.features``, version :data:`CACHE_FORMAT_VERSION
 
 * ``manifest.json``: format, version, the cache ``key``, the :class:`FeatureConfig` and
   :class:`PerceptionNoise`, the corridor source, the inputs' identities, per scene its id,
-  input, first row and sample count, per field its dtype and shape, and what is missing:
+  input, data source (``Scene.source``, so that a cache of mixed sources can be split by it),
+  first row and sample count, per field its dtype and shape, and what is missing:
   ``failed`` (inputs that could not be built, with the reason; the next build tries them
   again), ``skipped`` (those and the duplicate scene ids left out) and ``complete``;
 * ``<field>.npy``: one array per :data:`~cordriver.model.features.FIELDS` entry, leading axis
@@ -42,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cordriver._io import atomic_path, atomic_write_text, open_binary
+from cordriver._io import atomic_path, atomic_write_text, is_url, open_binary
 from cordriver._version import __version__
 from cordriver.errors import CordriverError, DataQualityWarning, InputError, SourceReadError
 from cordriver.model.config import FEATURES_DEFAULT, NOISE_OFF, FeatureConfig, PerceptionNoise
@@ -98,7 +99,14 @@ class SceneInput:
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes (hex)."""
+    """SHA-256 of a file's bytes (hex); of a scene folder (an AV2 sensor log), of every file
+    under it: their relative paths and hashes, sorted by path."""
+    if not is_url(os.fspath(path)) and Path(path).is_dir():
+        root = Path(path)
+        h = hashlib.sha256()
+        for p in sorted(q for q in root.rglob("*") if q.is_file()):
+            h.update(f"{p.relative_to(root).as_posix()}\0{file_sha256(p)}\n".encode())
+        return h.hexdigest()
     h = hashlib.sha256()
     with open_binary(path) as f:  # a local path or an fsspec URL
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -359,7 +367,9 @@ def _build_one(item: SceneInput, spec: _BuildSpec, parts_dir: Path) -> SceneRepo
             corridors = annotate_samples(samples, spec.corridors.corridor_config())
         arrays = build_feature_arrays(samples, spec.config, corridors, spec.noise)
         arrays["sample_id"] = np.array([s.sample_id for s in samples], dtype=str)
-        meta = json.dumps({"scene_id": scene_id, "input": item.label, "identity": item.identity})
+        meta = json.dumps(
+            {"scene_id": scene_id, "input": item.label, "identity": item.identity, "source": scene.source}
+        )
         arrays["meta"] = np.array(meta)
         with atomic_path(_part_path(parts_dir, item.identity)) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -445,6 +455,7 @@ class _Piece:
     num_samples: int
     part: Path | None = None  # the part file, or None: rows [first, first + n) of the old cache
     first: int = 0
+    source: str = ""  # Scene.source ("" in caches built before it was recorded)
 
 
 def _old_pieces(manifest: dict, labels: dict[str, str]) -> list[_Piece]:
@@ -457,6 +468,7 @@ def _old_pieces(manifest: dict, labels: dict[str, str]) -> list[_Piece]:
             s["num_samples"],
             None,
             s["first"],
+            s.get("source", ""),
         )
         for s in manifest["scenes"]
         if s["identity"] in labels
@@ -597,7 +609,16 @@ def build_cache(
         if path.exists():
             with np.load(path) as z:
                 meta = json.loads(str(z["meta"]))
-                pieces.append(_Piece(meta["scene_id"], job.identity, job.label, len(z["sample_id"]), path))
+                pieces.append(
+                    _Piece(
+                        meta["scene_id"],
+                        job.identity,
+                        job.label,
+                        len(z["sample_id"]),
+                        path,
+                        source=meta.get("source", ""),
+                    )
+                )
             errors.pop(job.identity, None)  # written (a worker lost after its part was complete)
             new_parts += job.identity in holes or not extending
         elif job.identity not in errors:
@@ -659,7 +680,14 @@ def build_cache(
                     outs[name][row : row + n] = z[name]
                 ids.extend(str(s) for s in z["sample_id"])
         scenes_meta.append(
-            {"scene_id": p.scene_id, "input": p.label, "identity": p.identity, "first": row, "num_samples": n}
+            {
+                "scene_id": p.scene_id,
+                "input": p.label,
+                "identity": p.identity,
+                "source": p.source,
+                "first": row,
+                "num_samples": n,
+            }
         )
         row += n
     for arr in outs.values():
@@ -772,6 +800,19 @@ class FeatureDataset(torch.utils.data.Dataset):
         for s in self.manifest["scenes"]:
             per_row[s["first"] : s["first"] + s["num_samples"]] = s["scene_id"]
         return per_row[self.indices]
+
+    def sources(self) -> np.ndarray:
+        """``(len(self),)`` data source (``Scene.source``) of every sample; ``""`` for the scenes
+        of a cache built before the source was recorded."""
+        per_row = np.empty(self.num_cached, dtype=object)
+        for s in self.manifest["scenes"]:
+            per_row[s["first"] : s["first"] + s["num_samples"]] = s.get("source", "")
+        return per_row[self.indices]
+
+    def samples_by_source(self) -> dict[str, int]:
+        """The number of samples of each data source, sorted by source name."""
+        names, counts = np.unique(self.sources().astype(str), return_counts=True)
+        return {str(k): int(v) for k, v in zip(names, counts, strict=True)}
 
     def subset(self, indices: Sequence[int] | np.ndarray) -> FeatureDataset:
         """A dataset of ``self[indices]`` sharing the same memory maps."""

@@ -1,8 +1,9 @@
 """Data sources: each turns its input into :class:`~cordriver.scene.Scene` objects.
 
-An input is a scene file (ScenarioNet ``*.pkl`` in any MetaDrive layout, Waymo ``Scenario``
-TFRecords, Waymo JSON; :data:`~cordriver.sources.inputs.FILE_FORMATS` lists the formats and how
-each is detected), a folder or glob of them, ``synthetic:N`` (``N`` generated scenes, seeds
+:data:`~cordriver.sources.registry.SOURCES` is the one table of sources: each one's name, how
+its inputs are detected, its reader, its loader and its extra. An input is a scene file or
+folder of a file source (ScenarioNet ``*.pkl`` in any MetaDrive layout, Waymo ``Scenario``
+TFRecords, Waymo JSON, Argoverse 2 sensor logs and scenarios, CommonRoad XML), a folder or glob of them, ``synthetic:N`` (``N`` generated scenes, seeds
 0..N-1) or ``synthetic:N:SEED`` (``synthetic-reactive:N[:SEED]``: scenes where the ego
 reacts to an event, :mod:`cordriver.sources.synthetic_reactive`), or an in-memory scene. :func:`read_inputs` is the one
 front end of the commands: one :class:`ReadResult` per scene, the scene or why it could not
@@ -15,15 +16,11 @@ following, leader search) for other simulators.
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Iterable, Iterator
 
-from cordriver.errors import InputError
 from cordriver.scene import Scene
 from cordriver.sources.inputs import (
-    FILE_FORMATS,
-    FileFormat,
     InMemoryScene,
     ReactiveSeed,
     ReadResult,
@@ -32,58 +29,53 @@ from cordriver.sources.inputs import (
     SourceFile,
     SyntheticSeed,
     UnreadableInput,
-    detect_format,
+    detect_source,
     expand_inputs,
     load_ref,
     parse_synthetic,
     read_inputs,
 )
-
-# name -> "module:function"; modules are imported only when used (devkits are optional).
-SOURCES: dict[str, str] = {
-    "scenarionet": "cordriver.sources.scenarionet:iter_scenes",
-    "synthetic": "cordriver.sources.synthetic:generate_scenes",
-    "synthetic-reactive": "cordriver.sources.synthetic_reactive:generate_reactive_scenes",
-    "nuscenes": "cordriver.sources.nuscenes:iter_scenes",
-    "waymo": "cordriver.sources.waymo:iter_scenes",  # Scenario TFRecords (waymo extra)
-    "waymo_json": "cordriver.sources.waymo_json:iter_scenes",  # nocturne / GPUDrive JSON
-    "argoverse2": "cordriver.sources.argoverse2:iter_scenes",
-    "commonroad": "cordriver.sources.commonroad:iter_scenes",
-}
+from cordriver.sources.registry import SOURCES, Source, find_source, loader
 
 
 def get_source(name: str):
-    """The loader function of source ``name`` (imported on first use)."""
-    if name not in SOURCES:
-        raise InputError(f"unknown source {name!r}; known: {', '.join(sorted(SOURCES))}")
-    module, func = SOURCES[name].split(":")
-    return getattr(importlib.import_module(module), func)
+    """The loader function of source ``name``: ``loader(paths)`` yields its scenes (imported on
+    first use).
+
+    Raises:
+        InputError: no such source.
+    """
+    return loader(name)
 
 
-def open_scenes(inputs: str | os.PathLike | Iterable[str | os.PathLike]) -> Iterator[Scene]:
-    """Yield the scenes of every input, in order; the first unreadable input raises.
+def open_scenes(
+    inputs: str | os.PathLike | Iterable[str | os.PathLike], *, source: str | None = None
+) -> Iterator[Scene]:
+    """Yield the scenes of every input (read as ``source`` when given), in order; the first
+    unreadable input raises.
 
     Raises:
         SourceReadError: an input that cannot be read (use :func:`read_inputs` to go on).
+        InputError: ``source`` unknown, not a file source, or its extra missing.
     """
-    for result in read_inputs(inputs, strict=True):
+    for result in read_inputs(inputs, strict=True, source=source):
         yield result.scene
 
 
 __all__ = [
-    "FILE_FORMATS",
     "SOURCES",
-    "FileFormat",
     "InMemoryScene",
     "ReactiveSeed",
     "ReadResult",
     "ScenarioNetFile",
     "SceneRef",
+    "Source",
     "SourceFile",
     "SyntheticSeed",
     "UnreadableInput",
-    "detect_format",
+    "detect_source",
     "expand_inputs",
+    "find_source",
     "get_source",
     "load_ref",
     "open_scenes",

@@ -103,25 +103,3 @@ def _resample_many(lines: list[np.ndarray], num: int) -> np.ndarray:
 
 
 __all__ = ["CLOSE_GAP_M", "midline", "midlines", "resample_polyline", "union_outline"]
-
-
-def iter_found_scenes(paths, find, missing: str):
-    """The scenes of every ref ``find(path)`` gives for each of ``paths``, in order (the
-    ``iter_scenes`` of the readers whose inputs are found per path: AV2, CommonRoad).
-
-    Raises:
-        SourceReadError: a path where ``find`` finds nothing (``missing`` is the reason), or a
-            scene that cannot be read.
-    """
-    import os
-
-    from cordriver.errors import SourceReadError
-
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    for p in paths:
-        found = find(p)
-        if not found:
-            raise SourceReadError(p, missing)
-        for ref in found:
-            yield ref.load()

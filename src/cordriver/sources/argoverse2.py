@@ -24,7 +24,6 @@ import json
 import os
 import warnings
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from operator import itemgetter
 from pathlib import Path
 
@@ -41,7 +40,7 @@ from cordriver.scene import (
     Polylines,
     Scene,
 )
-from cordriver.sources._outline import iter_found_scenes, midlines, union_outline
+from cordriver.sources._outline import midlines, union_outline
 from cordriver.vehicle import AV2_EGO, AV2_EGO_CENTERED
 
 SOURCE_NAME = "argoverse2"
@@ -136,42 +135,33 @@ def forecasting_parquet(path: Path) -> Path | None:
     return None
 
 
-@dataclass(frozen=True)
-class Argoverse2Input:
-    """One AV2 scene: a sensor log folder (``kind="sensor"``) or a scenario parquet (``"forecasting"``)."""
-
-    path: str
-    kind: str
-
-    @property
-    def key(self) -> str:
-        return str(Path(self.path).resolve())
-
-    def load(self) -> Scene:
-        if self.kind == "sensor":
-            return read_sensor_log(self.path)
-        return read_forecasting_scenario(self.path)
-
-
-def find_inputs(path: str | os.PathLike) -> list[Argoverse2Input]:
-    """The AV2 scenes at ``path``: the log or scenario it is, or those found under a folder (sorted)."""
+def is_av2_file(path: Path) -> bool:
+    """A file of an AV2 scene: a ``scenario_*.parquet`` (Parquet magic bytes), or a ``*.feather``
+    table of a sensor log folder (:func:`is_sensor_log` of its folder)."""
     path = Path(path)
-    if path.is_file():
-        if path.suffix == ".feather" and is_sensor_log(path.parent):
-            return [Argoverse2Input(str(path.parent), "sensor")]
-        parquet = forecasting_parquet(path)
-        return [Argoverse2Input(str(parquet), "forecasting")] if parquet else []
-    if not path.is_dir():
-        return []
-    if is_sensor_log(path):
-        return [Argoverse2Input(str(path), "sensor")]
-    out = [
-        Argoverse2Input(str(p.parent), "sensor")
-        for p in sorted(path.rglob(POSES_FILE))
-        if is_sensor_log(p.parent)
-    ]
-    out += [Argoverse2Input(str(p), "forecasting") for p in sorted(path.rglob("scenario_*.parquet"))]
-    return sorted(out, key=lambda r: r.path)
+    if not path.is_file():
+        return False
+    if path.suffix == ".feather":
+        return is_sensor_log(path.parent)
+    if forecasting_parquet(path) is None:
+        return False
+    with open(path, "rb") as fh:
+        return fh.read(4) == b"PAR1"
+
+
+def scene_path(path: str | os.PathLike) -> str:
+    """The scene a file stands for: a sensor log's table stands for its log folder."""
+    p = Path(path)
+    return str(p.parent) if p.suffix == ".feather" and is_sensor_log(p.parent) else str(path)
+
+
+def read_scene(path: str | os.PathLike) -> Scene:
+    """The AV2 scene at ``path``: a sensor log folder (or one of its tables), else a
+    motion-forecasting scenario (its parquet or its folder); the source table's reader."""
+    p = Path(scene_path(path))
+    if p.is_dir() and is_sensor_log(p):
+        return read_sensor_log(p)
+    return read_forecasting_scenario(p)
 
 
 def _read_table(path: Path, columns: list[str]):
@@ -610,24 +600,30 @@ def read_forecasting_scenario(path: str | os.PathLike) -> Scene:
 
 
 def iter_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> Iterator[Scene]:
-    """Yield the AV2 scenes (sensor logs and forecasting scenarios) named by ``paths``, in order.
+    """Yield the AV2 scenes (sensor logs and forecasting scenarios) named by ``paths``, in order
+    (files, folders or globs; the source table's loader).
 
     Raises:
         SourceReadError: a path that holds no AV2 scene, or a scene that cannot be read.
     """
-    yield from iter_found_scenes(paths, find_inputs, "no AV2 sensor log or motion-forecasting scenario here")
+    from cordriver.sources import open_scenes
+
+    yield from open_scenes(paths, source="argoverse2")
 
 
 __all__ = [
-    "Argoverse2Input",
     "FORECAST_SIZES_M",
     "FORECAST_TYPES",
     "SENSOR_CATEGORIES",
-    "find_inputs",
     "finite_difference_velocity",
+    "forecasting_parquet",
+    "is_av2_file",
+    "is_sensor_log",
     "iter_scenes",
     "read_forecasting_scenario",
     "read_map",
+    "read_scene",
     "read_sensor_log",
     "rotation_from_quaternion",
+    "scene_path",
 ]

@@ -42,7 +42,7 @@ from cordriver.scene import (
     Polylines,
     Scene,
 )
-from cordriver.sources._outline import iter_found_scenes, midline, union_outline
+from cordriver.sources._outline import midline, union_outline
 from cordriver.vehicle import ngsim_car
 
 SOURCE_NAME = "commonroad"
@@ -60,20 +60,6 @@ OBSTACLE_TYPES: dict[str, AgentCategory] = {
 EGO_TYPES = ("car",)  # obstacle types eligible as the ego
 
 
-@dataclass(frozen=True)
-class CommonRoadFile:
-    """A CommonRoad scenario XML file; ``key`` is its resolved path."""
-
-    path: str
-
-    @property
-    def key(self) -> str:
-        return str(Path(self.path).resolve())
-
-    def load(self) -> Scene:
-        return read_scenario(self.path)
-
-
 def is_commonroad_xml(path: Path) -> bool:
     """An ``.xml`` file whose root element is ``commonRoad`` (only the first 512 bytes are read)."""
     if path.suffix.lower() != ".xml" or not path.is_file():
@@ -84,16 +70,6 @@ def is_commonroad_xml(path: Path) -> bool:
     except OSError:
         return False
     return b"<commonRoad" in head
-
-
-def find_inputs(path: str | os.PathLike) -> list[CommonRoadFile]:
-    """The CommonRoad scenarios at ``path``: the file itself or the ``*.xml`` files under a folder (sorted)."""
-    path = Path(path)
-    if path.is_file():
-        return [CommonRoadFile(str(path))] if is_commonroad_xml(path) else []
-    if not path.is_dir():
-        return []
-    return [CommonRoadFile(str(p)) for p in sorted(path.rglob("*.xml")) if is_commonroad_xml(p)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -369,14 +345,15 @@ def iter_scenes(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> Itera
     Raises:
         SourceReadError: a path that holds no CommonRoad XML, or a file that cannot be read.
     """
-    yield from iter_found_scenes(paths, find_inputs, "no CommonRoad scenario XML here")
+    from cordriver.sources import open_scenes
+
+    yield from open_scenes(paths, source="commonroad")
 
 
 __all__ = [
-    "CommonRoadFile",
     "OBSTACLE_TYPES",
     "choose_ego",
-    "find_inputs",
+    "is_commonroad_xml",
     "iter_scenes",
     "path_length_m",
     "read_lanelets",

@@ -1,9 +1,10 @@
 """The inputs of every command that reads scenes, and one policy for inputs that cannot be read.
 
-An input is a scene file of one of the :data:`FILE_FORMATS` (ScenarioNet ``*.pkl``, Waymo
-``Scenario`` TFRecords, Waymo JSON, ...), a folder of them (searched recursively), a glob,
+An input is a scene file (or scene folder) of one of the file sources of
+:data:`cordriver.sources.registry.SOURCES` (ScenarioNet ``*.pkl``, Waymo ``Scenario`` TFRecords,
+Waymo JSON, Argoverse 2 logs and scenarios, CommonRoad XML), a folder of them (searched recursively), a glob,
 ``synthetic:N[:SEED]``, ``synthetic-reactive:N[:SEED]`` (the reactive family), an in-memory :class:`~cordriver.scene.Scene`, or a :class:`SceneRef`.
-Each file's format is detected from its name and its first bytes (:func:`detect_format`), or
+Each file's source is detected from its name and its first bytes (:func:`detect_source`), or
 named with ``source=`` (the commands' ``--source NAME``).
 :func:`expand_inputs` turns inputs into one :class:`SceneRef` per scene without reading any
 scene (detection reads a file's first bytes; a TFRecord's record headers are read to count its
@@ -25,9 +26,7 @@ Example:
 
 from __future__ import annotations
 
-import fnmatch
 import glob
-import importlib
 import logging
 import os
 from collections.abc import Iterable, Iterator
@@ -38,6 +37,16 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 from cordriver._io import is_url
 from cordriver.errors import CordriverError, InputError, SourceReadError
 from cordriver.scene import Scene
+from cordriver.sources.registry import (
+    DATAROOT,
+    SOURCES,
+    Source,
+    call,
+    check_source,
+    file_sources,
+    find_source,
+    missing_extra,
+)
 
 if TYPE_CHECKING:
     from cordriver.sources.synthetic import SyntheticConfig
@@ -49,96 +58,19 @@ SYNTHETIC_PREFIX = "synthetic"
 REACTIVE_PREFIX = "synthetic-reactive"
 
 
-@dataclass(frozen=True)
-class FileFormat:
-    """How the inputs find and read one file format (one entry of :data:`FILE_FORMATS`).
-
-    Attributes:
-        source: the format's name (a key of :data:`cordriver.sources.SOURCES`; ``--source NAME``).
-        patterns: ``fnmatch`` patterns of the file names searched for in folders.
-        reader: ``"module:function"`` reading one scene: ``function(path)``, or
-            ``function(path, index)`` for a format with ``records``.
-        sniff: ``"module:function"`` ``(path) -> bool``: whether the file (or, with ``folders``,
-            the folder) holds this format, from a few bytes; ``None``: every matching name does.
-        records: ``"module:function"`` ``(path) -> int``: the number of scenes in a file of a
-            multi-scene format (read from its framing, not its payload); ``None``: one per file.
-        folders: the format's scenes are folders (``sniff`` is asked about each folder searched).
-    """
-
-    source: str
-    patterns: tuple[str, ...]
-    reader: str
-    sniff: str | None = None
-    records: str | None = None
-    folders: bool = False
-
-    def matches_name(self, name: str) -> bool:
-        return any(fnmatch.fnmatch(name, p) for p in self.patterns)
-
-
-def _call(spec: str, *args):
-    module, func = spec.split(":")
-    return getattr(importlib.import_module(module), func)(*args)
-
-
-# Detection order: the first format whose pattern matches a file's name and whose sniff accepts it.
-# A helper adding a format adds one entry here and one in ``cordriver.sources.SOURCES``.
-FILE_FORMATS: tuple[FileFormat, ...] = (
-    FileFormat("scenarionet", ("*.pkl",), "cordriver.sources.scenarionet:read_scenario"),
-    FileFormat(
-        "waymo",
-        ("*.tfrecord", "*.tfrecord-*", "*.tfrecords"),
-        "cordriver.sources.waymo:read_record",
-        sniff="cordriver.sources.tfrecord:is_tfrecord",
-        records="cordriver.sources.tfrecord:count_records",
-    ),
-    FileFormat(
-        "waymo_json",
-        ("*.json",),
-        "cordriver.sources.waymo_json:read_json",
-        sniff="cordriver.sources.waymo_json:is_waymo_json",
-    ),
-)
-
-
-def format_names() -> tuple[str, ...]:
-    """The names of the :data:`FILE_FORMATS` (the choices of ``--source``)."""
-    return tuple(f.source for f in FILE_FORMATS)
-
-
-def file_format(name: str) -> FileFormat:
-    """The :class:`FileFormat` called ``name``.
-
-    Raises:
-        InputError: no such format.
-    """
-    for fmt in FILE_FORMATS:
-        if fmt.source == name:
-            return fmt
-    raise InputError(f"unknown file format {name!r}; known: {', '.join(format_names())}")
-
-
-def _sniffs(fmt: FileFormat, path: Path) -> bool:
-    if fmt.sniff is None:
-        return True
-    try:
-        return bool(_call(fmt.sniff, path))
-    except OSError:
-        return False
-
-
-def detect_format(path: str | os.PathLike) -> FileFormat | None:
-    """The format of one file: the first whose name pattern matches and whose sniff accepts it,
-    else the first whose sniff accepts it whatever its name, else the first whose pattern
+def detect_source(path: str | os.PathLike) -> Source | None:
+    """The file source of one file: the first whose name pattern matches and whose sniff accepts
+    it, else the first whose sniff accepts it whatever its name, else the first whose pattern
     matches (its reader then says what is wrong); ``None`` when nothing fits."""
     path = Path(path)
-    named = [f for f in FILE_FORMATS if f.matches_name(path.name)]
-    for fmt in named:
-        if _sniffs(fmt, path):
-            return fmt
-    for fmt in FILE_FORMATS:
-        if fmt not in named and fmt.sniff is not None and _sniffs(fmt, path):
-            return fmt
+    sources = file_sources()
+    named = [s for s in sources if s.matches_name(path.name)]
+    for src in named:
+        if src.sniffs(path):
+            return src
+    for src in sources:
+        if src not in named and src.sniff is not None and src.sniffs(path):
+            return src
     return named[0] if named else None
 
 
@@ -176,9 +108,10 @@ class ScenarioNetFile:
 
 @dataclass(frozen=True)
 class SourceFile:
-    """One scene of a file of format ``source`` (a :class:`FileFormat` name): the whole file, or
-    record ``index`` of a multi-scene file. ``key`` is the resolved path, with ``#index`` for a
-    record of a multi-scene file (an input of that form reads that record again)."""
+    """One scene of source ``source`` (a :data:`~cordriver.sources.registry.SOURCES` name) at
+    ``path``: a file, a scene folder, or record ``index`` of a multi-scene file. ``key`` is the
+    resolved path, with ``#index`` for a record of a multi-scene file (an input of that form
+    reads that record again)."""
 
     path: str
     source: str
@@ -190,10 +123,11 @@ class SourceFile:
         return base if self.index is None else f"{base}#{self.index}"
 
     def load(self) -> Scene:
-        fmt = file_format(self.source)
-        if fmt.records is None:
-            return _call(fmt.reader, self.path)
-        return _call(fmt.reader, self.path, self.index or 0)
+        src = find_source(self.source)
+        reason = missing_extra(src)
+        if reason is not None:  # one line naming the file and the extra, before any reading
+            raise SourceReadError(self.path, reason)
+        return src.read(self.path, self.index)
 
 
 @dataclass(frozen=True)
@@ -307,44 +241,61 @@ def _is_synthetic(text: str, prefix: str = SYNTHETIC_PREFIX) -> bool:
     return text == prefix or text.startswith(prefix + ":")
 
 
-def file_refs(path: str | os.PathLike, fmt: FileFormat | None) -> list[SceneRef]:
-    """The refs of one file read as ``fmt`` (``None``: the ScenarioNet reader, whose error then
-    says why the file is no scenario); a multi-scene file gives one ref per record."""
+def file_refs(path: str | os.PathLike, src: Source | None) -> list[SceneRef]:
+    """The refs of one file (or scene folder) read as source ``src`` (``None``: the ScenarioNet
+    reader, whose error then says why the file is no scenario); a multi-scene file gives one
+    ref per record."""
     text = os.fspath(path)
-    if fmt is None or fmt.source == "scenarionet":
+    if src is None or src.name == "scenarionet":
         return [ScenarioNetFile(text)]
-    if fmt.records is None:
-        return [SourceFile(text, fmt.source)]
+    if src.records is None:
+        return [SourceFile(src.path_of(text), src.name)]
     try:
-        count = int(_call(fmt.records, Path(text)))
+        count = int(call(src.records, Path(text)))
     except SourceReadError as exc:
         return [UnreadableInput(text, exc.reason)]
     if count == 0:
-        return [UnreadableInput(text, f"no records in this {fmt.source} file")]
-    return [SourceFile(text, fmt.source, i) for i in range(count)]
+        return [UnreadableInput(text, f"no records in this {src.name} file")]
+    return [SourceFile(text, src.name, i) for i in range(count)]
 
 
-def _folder_refs(folder: Path, source: str | None) -> list[SceneRef]:
-    """Scene refs of every file (or scene folder) under ``folder`` in one of the formats, sorted."""
-    formats = [file_format(source)] if source else list(FILE_FORMATS)
-    folder_formats = [f for f in formats if f.folders]
-    found: list[tuple[str, list[SceneRef]]] = []
+def _dataroot_of(folder: Path) -> Source | None:
+    """The dataset-root source (nuScenes) whose root ``folder`` is, or None."""
+    return next((s for s in SOURCES.values() if s.kind == DATAROOT and s.sniffs_folder(folder)), None)
+
+
+def _folder_refs(folder: Path, forced: Source | None) -> list[SceneRef]:
+    """Scene refs of every file or scene folder under ``folder`` of a file source (``forced``
+    only, when given), sorted by path; a dataset root under it is one unreadable input saying
+    how to read it."""
+    sources = [forced] if forced else list(file_sources())
+    found: dict[str, list[SceneRef]] = {}
     for root, dirs, files in os.walk(folder):
         dirs.sort()
         here = Path(root)
-        scene_dir = next((f for f in folder_formats if _sniffs(f, here)), None)
+        scene_dir = next((s for s in sources if s.sniffs_folder(here)), None)
         if scene_dir is not None:
             dirs.clear()
-            found.append((str(here), [SourceFile(str(here), scene_dir.source)]))
+            found[str(here)] = [SourceFile(str(here), scene_dir.name)]
+            continue
+        if forced is None and (root_src := _dataroot_of(here)) is not None:
+            dirs.clear()
+            found[str(here)] = [UnreadableInput(str(here), _dataroot_reason(root_src))]
             continue
         for name in files:
             if name in _index_files():
                 continue
             p = here / name
-            fmt = next((f for f in formats if not f.folders and f.matches_name(name) and _sniffs(f, p)), None)
-            if fmt is not None:
-                found.append((str(p), file_refs(p, fmt)))
-    return [ref for _, refs in sorted(found, key=lambda item: item[0]) for ref in refs]
+            src = next((s for s in sources if s.matches_name(name) and s.sniffs(p)), None)
+            if src is not None:
+                found[str(p)] = file_refs(p, src)
+    return [ref for _, refs in sorted(found.items()) for ref in refs]
+
+
+def _dataroot_reason(src: Source) -> str:
+    return (
+        f"a {src.name} dataset root, not scene files: read it with {src.summary.split('(')[-1].rstrip(')')}"
+    )
 
 
 def _record_input(text: str) -> SourceFile | None:
@@ -352,10 +303,35 @@ def _record_input(text: str) -> SourceFile | None:
     base, sep, index = text.rpartition("#")
     if not sep or not index.isdigit() or not Path(base).is_file():
         return None
-    fmt = detect_format(base)
-    if fmt is None or fmt.records is None:
+    src = detect_source(base)
+    if src is None or src.records is None:
         return None
-    return SourceFile(base, fmt.source, int(index))
+    return SourceFile(base, src.name, int(index))
+
+
+def _path_refs(text: str, forced: Source | None) -> list[SceneRef]:
+    """The refs of an existing file or folder (a scene folder, or a folder searched recursively)."""
+    path = Path(text)
+    if path.is_file():
+        return file_refs(text, forced or detect_source(path))
+    if forced is not None:
+        if forced.sniffs_folder(path):
+            return [SourceFile(text, forced.name)]
+    else:
+        if (src := next((s for s in file_sources() if s.sniffs_folder(path)), None)) is not None:
+            return [SourceFile(text, src.name)]
+        if (root_src := _dataroot_of(path)) is not None:
+            return [UnreadableInput(text, _dataroot_reason(root_src))]
+    found = _folder_refs(path, forced)
+    if found:
+        return found
+    patterns = ", ".join(p for s in ([forced] if forced else file_sources()) for p in s.patterns)
+    what = (
+        f"no {forced.name} scene files ({patterns})"
+        if forced
+        else f"no scenario .pkl files nor other scene files ({patterns})"
+    )
+    return [UnreadableInput(text, f"directory contains {what}")]
 
 
 def expand_inputs(
@@ -363,13 +339,15 @@ def expand_inputs(
 ) -> list[SceneRef]:
     """One :class:`SceneRef` per scene named by ``inputs``, in order; no scene is read.
 
-    Files stay as given (a missing one too: reading it reports "file not found"), their format
-    detected by :func:`detect_format` (a multi-scene file, a TFRecord, gives one ref per
-    record, counted from its framing); folders are searched recursively for the files of
-    every format (ScenarioNet ``*.pkl`` but its index files, Waymo ``*.tfrecord*`` and
-    ``*.json`` whose first bytes fit); globs are expanded; ``synthetic:N[:SEED]`` gives
-    ``N`` seeds (``synthetic-reactive:N[:SEED]`` of the reactive family). ``source`` names the format of every file and folder input instead (the
-    commands' ``--source NAME``; folders are then searched for that format only). An fsspec
+    Files stay as given (a missing one too: reading it reports "file not found"), their source
+    detected by :func:`detect_source` (a multi-scene file, a TFRecord, gives one ref per
+    record, counted from its framing); a scene folder (an AV2 sensor log) is one ref; other
+    folders are searched recursively for the files and scene folders of every file source
+    (ScenarioNet ``*.pkl`` but its index files, Waymo ``*.tfrecord*``, ``*.json``, AV2 and
+    CommonRoad files whose first bytes fit); a nuScenes dataroot is an unreadable input saying
+    to use ``--source nuscenes --dataroot``; globs are expanded (files and folders); ``synthetic:N[:SEED]`` gives
+    ``N`` seeds (``synthetic-reactive:N[:SEED]`` of the reactive family). ``source`` names the source of every file and folder input instead (the
+    commands' ``--source NAME``; folders are then searched for that source only). An fsspec
     URL (``s3://bucket/scenes/``, ``gs://...``, ``file:///data/x.pkl``, ``memory://...``; the
     file system's package installed and configured as usual; ScenarioNet pickles only) is a
     file, a folder or a glob too, listed through fsspec (the
@@ -377,12 +355,13 @@ def expand_inputs(
     glob without matches becomes an :class:`UnreadableInput` (reported when read).
 
     Raises:
-        InputError: a malformed ``synthetic:`` input (a usage error, not a data problem), or an
-            unknown ``source``.
+        InputError: a malformed ``synthetic:`` input (a usage error, not a data problem), or a
+            ``source`` that is unknown, not a file source, or whose extra is missing
+            (:func:`cordriver.sources.registry.check_source`).
     """
     from cordriver.sources.scenarionet import expand_url
 
-    forced = file_format(source) if source else None
+    forced = check_source(source) if source else None
     if isinstance(inputs, (str, os.PathLike, Scene)) or isinstance(inputs, SceneRef):
         inputs = [inputs]
     refs: list[SceneRef] = []
@@ -409,46 +388,22 @@ def expand_inputs(
             refs.extend(ReactiveSeed(seed + i) for i in range(num))
             continue
         path = Path(text)
-        other = _other_format_refs(path) if forced is None else None
-        if other is not None:
-            refs.extend(other)
-            continue
-        if path.is_file():
-            refs.extend(file_refs(text, forced or detect_format(path)))
-            continue
-        if path.is_dir():
-            if forced is None and (
-                fmt := next((f for f in FILE_FORMATS if f.folders and _sniffs(f, path)), None)
-            ):
-                refs.append(SourceFile(text, fmt.source))
-                continue
-            if forced is not None and forced.folders and _sniffs(forced, path):
-                refs.append(SourceFile(text, forced.source))
-                continue
-            found = _folder_refs(path, source)
-            if not found:
-                patterns = ", ".join(p for f in ([forced] if forced else FILE_FORMATS) for p in f.patterns)
-                what = (
-                    f"no {forced.source} scene files ({patterns})"
-                    if forced
-                    else (f"no scenario .pkl files nor other scene files ({patterns})")
-                )
-                found = [UnreadableInput(text, f"directory contains {what}")]
-            refs.extend(found)
+        if path.exists():
+            refs.extend(_path_refs(text, forced))
             continue
         if (record := _record_input(text)) is not None:
             refs.append(record)
             continue
         if not glob.has_magic(text):  # reading it says "file not found"
-            refs.extend(file_refs(text, forced or detect_format(path)))
+            refs.extend(file_refs(text, forced or detect_source(path)))
             continue
-        matches = sorted(Path(m) for m in glob.glob(text, recursive=True))
-        matches = [m for m in matches if m.is_file() and m.name not in _index_files()]
+        matches = sorted(glob.glob(text, recursive=True))
+        matches = [m for m in matches if Path(m).exists() and Path(m).name not in _index_files()]
         if not matches:
             refs.append(UnreadableInput(text, "no such file, directory or glob match"))
             continue
-        for m in matches:
-            refs.extend(file_refs(str(m), forced or detect_format(m)))
+        for m in matches:  # files and folders alike (AV2 sensor logs are folders)
+            refs.extend(_path_refs(m, forced))
     return refs
 
 
@@ -456,48 +411,6 @@ def _index_files() -> set[str]:
     from cordriver.sources.scenarionet import INDEX_FILES
 
     return INDEX_FILES
-
-
-# Readers of other formats: "module:function" taking a path and returning its refs (empty when
-# the path holds none of that format); imported only when a path is looked at.
-_FORMAT_FINDERS = (
-    "cordriver.sources.argoverse2:find_inputs",  # AV2 sensor log folders, scenario_*.parquet
-    "cordriver.sources.commonroad:find_inputs",  # CommonRoad *.xml
-)
-
-
-def _other_format_refs(path: Path) -> list[SceneRef] | None:
-    """The refs of a file or folder of another format than ScenarioNet, or None when it holds none.
-
-    A folder holding scenes of such a format gives them all, with any ScenarioNet ``*.pkl``
-    under it as well (a folder of mixed sources); a glob gives its matches' scenes.
-    """
-    import importlib
-
-    if not path.exists():
-        if not glob.has_magic(str(path)):
-            return None
-        matches = [Path(m) for m in sorted(glob.glob(str(path), recursive=True))]
-        found = [r for m in matches if m.suffix != ".pkl" for r in (_other_format_refs(m) or [])]
-        if not found:
-            return None
-        return found + [ScenarioNetFile(str(m)) for m in matches if m.suffix == ".pkl" and m.is_file()]
-    if path.is_file() and path.suffix == ".pkl":
-        return None
-    refs: list[SceneRef] = []
-    for spec in _FORMAT_FINDERS:
-        module, func = spec.split(":")
-        refs.extend(getattr(importlib.import_module(module), func)(path))
-    if not refs:
-        return None
-    if path.is_dir():
-        from cordriver.sources.scenarionet import expand_paths
-
-        try:
-            refs.extend(ScenarioNetFile(str(p)) for p in expand_paths([path]))
-        except SourceReadError:
-            pass
-    return refs
 
 
 def read_inputs(
@@ -547,8 +460,6 @@ def load_ref(ref: SceneRef, *, strict: bool = False) -> ReadResult:
 
 
 __all__ = [
-    "FILE_FORMATS",
-    "FileFormat",
     "InMemoryScene",
     "ReactiveSeed",
     "ReadResult",
@@ -557,11 +468,9 @@ __all__ = [
     "SourceFile",
     "SyntheticSeed",
     "UnreadableInput",
-    "detect_format",
+    "detect_source",
     "expand_inputs",
-    "file_format",
     "file_refs",
-    "format_names",
     "load_ref",
     "parse_synthetic",
     "read_inputs",

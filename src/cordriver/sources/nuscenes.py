@@ -184,6 +184,11 @@ class NuScenesScene(Scene):
 # --------------------------------------------------------------------------------------------
 
 
+def is_dataroot(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a nuScenes dataroot: a folder with a ``v1.0-*/scene.json`` table."""
+    return any((v / "scene.json").is_file() for v in Path(path).glob("v1.0-*"))
+
+
 def check_dataroot(dataroot: str | os.PathLike, version: str) -> Path:
     """The version's table folder, after checking that every table we read is there.
 
@@ -690,6 +695,7 @@ __all__ = [
     "bev_pose",
     "category_of",
     "check_dataroot",
+    "is_dataroot",
     "iter_scenes",
     "lidar_from_ego_pose",
     "lidar_pose_in_ego",
