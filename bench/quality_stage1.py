@@ -13,9 +13,19 @@ Protocol (rerun with the same arguments to get the same table; the seeds are fix
   (``export.compare.rectangle_iou``), the fraction of steps whose logged footprint it covers,
   and the fraction of steps with an obstacle point inside (``metrics.corridor``).
 
+With ``--sources all`` the training data is synthetic plus every real source of the shared
+data folder, and the test rows are per source (:data:`REAL_SOURCES`): from each source folder
+``--max-per-source`` scenes evenly spaced in path order among those with at least one planning
+sample (a keyframe with the full 3 s future; shorter NGSIM scenes have none), every third of
+them (positions 2, 5, ...) held out for the test, the others trained on (nuScenes-mini keeps
+its 6 / 2 split). Scene ids
+do not repeat across the shared folders, so no test scene is trained on in another format.
+``--runs`` picks the rows to train (default all).
+
 Usage::
 
     python bench/quality_stage1.py -o out/quality [--epochs 6] [--train-scenes 60]
+    python bench/quality_stage1.py -o out/quality-all --sources all --runs M0-mlp,M1 --epochs 3
 
 Writes ``OUT/quality.json`` and ``OUT/quality.md`` (the table), and the runs under ``OUT/``.
 """
@@ -36,6 +46,18 @@ import numpy as np
 
 REAL_TEST = ("scene-0553", "scene-1077")  # two of the eight scenes, fixed for comparability
 
+# --sources all: a test row per shared real source: label -> data folders (each read by detection).
+REAL_SOURCES: dict[str, tuple[str, ...]] = {
+    "nuScenes (ScenarioNet)": ("nuscenes-mini-scenarionet",),
+    "Waymo (ScenarioNet, every layout)": ("waymo-scenarionet", "waymo-scenarionet-more"),
+    "Waymo (Scenario TFRecord)": ("waymo-proto",),
+    "Waymo (JSON)": ("waymo-json",),
+    "Argoverse 2": ("argoverse2",),
+    "CommonRoad NGSIM": ("commonroad-ngsim",),
+}
+# Short names of the rows of `runs` for --runs.
+RUN_KEYS = {"M0-mlp": "ego-status MLP (M0)", "M0": "planner M0", "M1": "planner M1", "M2": "planner M2"}
+
 
 def cli(*argv: str) -> str:
     """Run a cordriver command in this process; return its stdout (fail loudly on an error)."""
@@ -51,16 +73,46 @@ def cli(*argv: str) -> str:
 
 def real_split(data_dir: str | None) -> tuple[list[str], list[str]]:
     """The 8 nuScenes-mini scenes as (6 training, 2 test) paths; REAL_TEST are the test ones."""
-    import os
-
-    folder = (
-        Path(data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data")) / "nuscenes-mini-scenarionet"
-    )
+    folder = data_folder(data_dir) / "nuscenes-mini-scenarionet"
     real = sorted(folder.glob("*.pkl"))
     if len(real) != 8:
         raise SystemExit(f"expected the 8 nuScenes-mini scenes in {folder}, found {len(real)}")
     test = [str(p) for p in real if any(s in p.name for s in REAL_TEST)]
     return [str(p) for p in real if str(p) not in test], test
+
+
+def data_folder(data_dir: str | None) -> Path:
+    import os
+
+    return Path(data_dir or os.environ.get("CORDRIVER_DATA_DIR", "../shared/data"))
+
+
+def source_splits(data_dir: str | None, max_per_source: int) -> dict[str, tuple[list[str], list[str]]]:
+    """``label -> (train inputs, test inputs)`` per :data:`REAL_SOURCES` (module docstring rule);
+    an input is a scene's key (a path, ``PATH#N`` for a TFRecord record, an AV2 log folder)."""
+    from cordriver.sources import expand_inputs, load_ref
+
+    root = data_folder(data_dir)
+    out = {}
+    for label, folders in REAL_SOURCES.items():
+        if folders == ("nuscenes-mini-scenarionet",):
+            out[label] = real_split(data_dir)
+            continue
+        refs = sorted((r for f in folders for r in expand_inputs([root / f])), key=lambda r: r.key)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            keys = [r.key for r in refs if (res := load_ref(r)).ok and len(res.scene.planning_keyframes())]
+        if len(keys) < 2:
+            raise SystemExit(
+                f"{label}: expected at least 2 scenes with a planning sample in {', '.join(folders)}"
+            )
+        n = min(max_per_source, len(keys))
+        keys = [keys[(i * len(keys)) // n] for i in range(n)]  # evenly spaced in path order
+        out[label] = (
+            [k for i, k in enumerate(keys) if i % 3 != 2],
+            [k for i, k in enumerate(keys) if i % 3 == 2],
+        )
+    return out
 
 
 def corridor_quality(preds_path: Path, data: list[str], annotations: Path) -> dict:
@@ -110,7 +162,8 @@ def fmt_row(name: str, d: dict, protocol: str) -> str:
         v, lo, hi = p["values"][metric]["avg"], p["ci_low"][metric]["avg"], p["ci_high"][metric]["avg"]
         cells.append("-" if v is None else f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]")
     l2_3s = p["values"]["l2"]["3s"]
-    return f"| {name} | {protocol} | {cells[0]} | {l2_3s:.3f} | {cells[1]} | {cells[2]} |"
+    l2_3s = "-" if l2_3s is None else f"{l2_3s:.3f}"
+    return f"| {name} | {protocol} | {cells[0]} | {l2_3s} | {cells[1]} | {cells[2]} |"
 
 
 def main() -> int:
@@ -133,6 +186,24 @@ def main() -> int:
     )
     ap.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples of cordriver eval")
     ap.add_argument(
+        "--sources",
+        choices=("nuscenes", "all"),
+        default="nuscenes",
+        help="real data: the nuScenes-mini scenes (6 train / 2 test), or every shared real source "
+        "(test rows per source; no corridor-quality table)",
+    )
+    ap.add_argument(
+        "--max-per-source",
+        type=int,
+        default=6,
+        help="--sources all: scenes taken from each source folder (every third is a test scene)",
+    )
+    ap.add_argument(
+        "--runs",
+        default=",".join(RUN_KEYS),
+        help=f"comma-separated rows to train, of {', '.join(RUN_KEYS)} (and M0-noprior with a plan prior)",
+    )
+    ap.add_argument(
         "--plan-prior",
         default="constant_velocity",
         choices=("constant_velocity", "none"),
@@ -148,19 +219,29 @@ def main() -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    real_train, real_test = real_split(args.data_dir)
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    train = [f"synthetic:{args.train_scenes}:0", *real_train]
     val = [f"synthetic:{args.val_scenes}:5000"]
-    tests = {"real (2 scenes)": real_test, "synthetic (held out)": [f"synthetic:{args.test_scenes}:10000"]}
+    if args.sources == "all":
+        splits = source_splits(args.data_dir, args.max_per_source)
+        train = [f"synthetic:{args.train_scenes}:0", *(k for tr, _ in splits.values() for k in tr)]
+        tests = {label: te for label, (_, te) in splits.items()}
+        tests["synthetic (held out)"] = [f"synthetic:{args.test_scenes}:10000"]
+    else:
+        real_train, real_test = real_split(args.data_dir)
+        train = [f"synthetic:{args.train_scenes}:0", *real_train]
+        tests = {
+            "real (2 scenes)": real_test,
+            "synthetic (held out)": [f"synthetic:{args.test_scenes}:10000"],
+        }
+    slugs = {name: f"t{i}" for i, name in enumerate(tests)}
     common = ["--max-epochs", str(args.epochs), "--seed", str(args.seed), "--cache", str(out / "cache"), "-q"]
     t_start = time.perf_counter()
     timings = {}
 
     # annotations of the test sets (corridor metrics)
     ann = {}
-    for name, data in tests.items():
+    for name, data in tests.items() if args.sources == "nuscenes" else ():
         path = out / f"annotations-{'real' if name.startswith('real') else 'synthetic'}.parquet"
         if not path.exists():
             cli("annotate", *data, "-o", str(path))
@@ -184,6 +265,8 @@ def main() -> int:
             "--model-config",
             json.dumps({"plan_prior": "none"}),
         ]
+    wanted = {RUN_KEYS.get(k, k) for k in args.runs.split(",")}
+    runs = {k: v for k, v in runs.items() if k in wanted or ("noprior" in k and "M0-noprior" in wanted)}
     checkpoints = {}
     for name, extra in runs.items():
         run_dir = out / name.split(" (")[0].replace(" ", "-")
@@ -202,12 +285,17 @@ def main() -> int:
             "steps": doc["result"]["steps"],
             "num_parameters": doc["num_parameters"],
             "num_train_samples": doc["num_train_samples"],
+            "train_samples_by_source": doc.get("train_samples_by_source", {}),
             "total_s": time.perf_counter() - t0,
         }
 
     results: dict = {}
     for test_name, data in tests.items():
-        tag = "real" if test_name.startswith("real") else "synthetic"
+        tag = (
+            ("real" if test_name.startswith("real") else "synthetic")
+            if args.sources == "nuscenes"
+            else slugs[test_name]
+        )
         rows = {}
         ev = ["--protocol", "exact", "--protocol", "cordriver", "--bootstrap", str(args.bootstrap)]
         path = out / f"eval-cv-{tag}.json"
@@ -220,22 +308,54 @@ def main() -> int:
             path = out / f"eval-{slug}-{tag}.json"
             cli("eval", str(preds), "--data", *data, *ev, "-o", str(path))
             rows[name] = {"eval": json.loads(path.read_text())}
-            if "M1" in name or "M2" in name:
+            if ("M1" in name or "M2" in name) and test_name in ann:
                 rows[name]["corridor"] = corridor_quality(preds, data, ann[test_name])
         results[test_name] = rows
 
+    real_desc = (
+        "6 real scenes"
+        if args.sources == "nuscenes"
+        else f"{len(train) - 1} real scenes of {len(REAL_SOURCES)} sources (up to {args.max_per_source} per source, every third held out)"
+    )
+    test_desc = (
+        f"test real {', '.join(REAL_TEST)}"
+        if args.sources == "nuscenes"
+        else "test per source "
+        + ", ".join(f"{k} {len(v)} scenes" for k, v in tests.items() if k in REAL_SOURCES)
+    )
     header = (
-        f"Stage-1 quality (bench/quality_stage1.py): train synthetic:{args.train_scenes}:0 + 6 real scenes, "
+        f"Stage-1 quality (bench/quality_stage1.py --sources {args.sources}): train synthetic:{args.train_scenes}:0 + {real_desc}, "
         f"val synthetic:{args.val_scenes}:5000, {args.epochs} epochs max, planner size {args.size}, "
         f"plan_prior {args.plan_prior}, seed {args.seed}; "
-        f"test real {', '.join(REAL_TEST)} and synthetic:{args.test_scenes}:10000; bootstrap {args.bootstrap} "
+        f"{test_desc} and synthetic:{args.test_scenes}:10000; bootstrap {args.bootstrap} "
         f"(95 % intervals); cordriver {cordriver.__version__}, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
         f"torch threads {torch.get_num_threads()}, "
         f"total {time.perf_counter() - t_start:.0f} s"
     )
     lines = [header, ""]
-    for test_name, rows in results.items():
+    if args.sources == "all":  # one compact table: a row per test source and model, protocol exact
+        lines += [
+            "Protocol `exact` (each sample's own ego footprint); 95 % bootstrap intervals.",
+            "",
+            "| test source | train scenes | test scenes | test samples (counted) | model | L2 Avg. (m) | L2 3 s (m) "
+            "| ACR Avg. (%) | CCR Avg. (%) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for test_name, rows in results.items():
+            if test_name in REAL_SOURCES:
+                scenes = f"{len(splits[test_name][0])} | {len(tests[test_name])}"
+            else:
+                scenes = f"{args.train_scenes} | {args.test_scenes}"
+            first = next(iter(rows.values()))["eval"]
+            n = f"{first['num_samples']} ({first['protocols']['exact']['num_valid']})"
+            for name, r in rows.items():
+                cells = fmt_row(name, r["eval"], "exact").split(" | ")
+                lines.append(
+                    f"| {test_name} | {scenes} | {n} | {cells[0].lstrip('| ')} | " + " | ".join(cells[2:])
+                )
+        lines.append("")
+    for test_name, rows in results.items() if args.sources == "nuscenes" else ():
         n = next(iter(rows.values()))["eval"]["num_samples"]
         lines += [f"**{test_name}** ({n} samples)", ""]
         lines += [
@@ -266,6 +386,12 @@ def main() -> int:
         lines.append(
             f"| {name} | {t['num_parameters']} | {t['num_train_samples']} | {t['epochs']} | {t['steps']} | {t['train_wall_s']:.0f} |"
         )
+    by_source = next(
+        (t["train_samples_by_source"] for t in timings.values() if t["train_samples_by_source"]), {}
+    )
+    if args.sources == "all" and by_source:
+        lines += ["", "| training samples by Scene.source | samples |", "| --- | --- |"]
+        lines += [f"| {k or '?'} | {v} |" for k, v in by_source.items()]
     table = "\n".join(lines)
     (out / "quality.md").write_text(table + "\n")
     (out / "quality.json").write_text(

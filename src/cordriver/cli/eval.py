@@ -63,8 +63,9 @@ DEFAULT_PROTOCOLS = ("exact", "bevplanner", "cordriver")
 # --------------------------------------------------------------------------------------------
 
 
-def _fmt(x: float, digits: int) -> str:
-    return "-" if not np.isfinite(x) else f"{x:.{digits}f}"
+def _fmt(x: float | None, digits: int) -> str:
+    """``x`` with ``digits`` decimals; ``-`` for a value that is undefined (None: no valid sample, or NaN)."""
+    return "-" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
 
 
 def _fmt_counts(counts: dict[str, int]) -> str:

@@ -7,8 +7,11 @@ trajectory), ``qp`` (CorDriver: the corridor QP in the predicted corridor; a sta
 checkpoint's learned Q and R) or ``qp-refined`` (CorDriver+: the corridor first refined by the
 exact MER against the predicted agents and the curbs); ``--fallback`` says what a sample the
 hard QP does not solve gets (``reference``, the paper's training rule and the default, or
-``slack``, the paper's inference rule). The file records
-the mode, the fallback, each sample's QP status and kept trajectory, and both corridors.
+``slack``, the paper's inference rule). ``--qp-vehicle``: the vehicle the QP models, ``scene``
+(each scene's own preset, as annotation and the metrics use it; nuScenes scenes keep the
+official QP's model of the nuScenes car, wheelbase 2.0 m) or ``checkpoint`` (the checkpoint's QP
+vehicle for every scene). The file records the mode, the fallback, the QP's vehicles and
+their sample counts, each sample's QP status and kept trajectory, and both corridors.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def run(args) -> int:
         err("error: no readable scene in the data")
         return 1
     layer = None
+    rule = "layer" if args.qp_vehicle == "checkpoint" else "scene"
     if args.mode != "reference":
         from cordriver.planning import OFFICIAL, CorridorQP
 
@@ -71,6 +75,7 @@ def run(args) -> int:
             mode=args.mode,
             layer=layer,
             fallback=args.fallback,
+            qp_vehicle_rule=rule,
         )
     except CordriverError as exc:
         bar.close()
@@ -78,11 +83,17 @@ def run(args) -> int:
         return 1
     bar.close()
     meta = prediction_meta(preds, args.mode, str(args.checkpoint), module, args.fallback)
+    if layer is not None:
+        meta["qp_vehicle_rule"] = args.qp_vehicle
+        meta["qp_vehicles"] = qp_vehicles(scenes, preds, layer.config.vehicle, rule)
     save_predictions(args.output, preds, meta)
     with_corridor = sum("corridor" in p for p in preds.values())
     extra = ""
     if "qp_status" in meta:
         extra = "; QP " + ", ".join(f"{k} {v}" for k, v in meta["qp_status"].items() if v)
+        extra += f"; QP vehicle ({args.qp_vehicle}): " + ", ".join(
+            f"{_vehicle_text(v['vehicle'])} {v['samples']} samples" for v in meta["qp_vehicles"]
+        )
     if "refine_status" in meta:
         extra += "; refined steps " + ", ".join(f"{k} {v}" for k, v in meta["refine_status"].items() if v)
     print(
@@ -91,6 +102,26 @@ def run(args) -> int:
         f"{meta['model']}{extra}"
     )
     return 0
+
+
+def qp_vehicles(scenes, preds: dict, layer_vehicle, rule: str) -> list[dict]:
+    """The vehicles the QP modelled (:func:`cordriver.model.inference.qp_vehicle`) with their
+    sample counts: ``[{"vehicle": VehicleParams as a dict, "samples": n}, ...]``, most samples first."""
+    import dataclasses
+
+    from cordriver.model.inference import qp_vehicle
+
+    counts: dict = {}
+    for scene in scenes:
+        n = sum(sid.startswith(f"{scene.scene_id}/") for sid in preds)
+        v = qp_vehicle(layer_vehicle, scene.vehicle, rule)
+        counts[v] = counts.get(v, 0) + n
+    ranked = sorted(counts.items(), key=lambda kv: -kv[1])
+    return [{"vehicle": dataclasses.asdict(v), "samples": n} for v, n in ranked if n]
+
+
+def _vehicle_text(v: dict) -> str:
+    return f"{v['length_m']:.3f} x {v['width_m']:.3f} m, wheelbase {v['wheelbase_m']:.3f} m"
 
 
 def prediction_meta(preds: dict, mode: str, checkpoint: str, module, fallback: str = "reference") -> dict:
@@ -141,6 +172,14 @@ def register(subparsers) -> None:
         default="reference",
         help="qp modes: samples the hard QP does not solve keep the planner's trajectory (reference; the "
         "paper's training rule) or the slack re-solve's solution (slack; the paper's inference rule)",
+    )
+    p.add_argument(
+        "--qp-vehicle",
+        choices=("scene", "checkpoint"),
+        default="scene",
+        help="qp modes: the vehicle the QP models: scene (each scene's preset, as annotation and the "
+        "metrics use; nuScenes scenes keep the official QP's wheelbase 2.0 m) or checkpoint (its QP's "
+        "vehicle for every scene)",
     )
     p.add_argument(
         "--batch-size",

@@ -19,6 +19,7 @@ each sample's ego frame (x forward, y left, metres).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,7 @@ from cordriver.errors import InputError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.planner import PlannerOutput
 from cordriver.planning.policy import FALLBACKS, qp_after_planner, qp_start
+from cordriver.vehicle import NUSCENES_EGO, VehicleParams
 
 INFERENCE_MODES = ("reference", "qp", "qp-refined")
 
@@ -100,6 +102,43 @@ def qp_start_from_batch(batch: FeatureBatch, vehicle) -> tuple[torch.Tensor, tor
     the batch's device)."""
     status = batch.ego_status.detach()
     return qp_start(status[:, 0], status[:, 1], vehicle)
+
+
+QP_VEHICLE_RULES = ("scene", "layer")
+
+
+def qp_vehicle(
+    layer_vehicle: VehicleParams, scene_vehicle: VehicleParams, rule: str = "scene"
+) -> VehicleParams:
+    """The vehicle the QP models for a sample of a scene whose ego is ``scene_vehicle``.
+
+    ``rule="scene"`` (the default): the scene's own preset (the reader's: WAYMO_EGO, AV2_EGO,
+    an NGSIM car, ...), as annotation and the metrics use it; a nuScenes scene
+    (:data:`~cordriver.vehicle.NUSCENES_EGO`) keeps ``layer_vehicle``, the official QP's own
+    model of that car (:data:`~cordriver.vehicle.CORDRIVER_OFFICIAL_QP`, wheelbase 2.0 m), so
+    nuScenes rows are those of the official code. ``rule="layer"``: ``layer_vehicle`` for every
+    scene (the checkpoint's QP as it is).
+
+    Raises:
+        InputError: an unknown rule.
+    """
+    if rule not in QP_VEHICLE_RULES:
+        raise InputError(f"qp vehicle rule must be one of {QP_VEHICLE_RULES}, got {rule!r}")
+    if rule == "layer" or scene_vehicle == NUSCENES_EGO:
+        return layer_vehicle
+    return scene_vehicle
+
+
+def layer_for_vehicle(layer, vehicle: VehicleParams):
+    """``layer`` (a :class:`~cordriver.planning.CorridorQP`, its config and learned weights) with
+    the vehicle replaced; ``layer`` itself when its vehicle is already ``vehicle``."""
+    from cordriver.planning import CorridorQP
+
+    if layer.config.vehicle == vehicle:
+        return layer
+    out = CorridorQP(dataclasses.replace(layer.config, vehicle=vehicle))
+    out.load_state_dict(layer.state_dict())
+    return out
 
 
 def plan_in_mode(
@@ -179,9 +218,12 @@ def plan_in_mode(
 
 __all__ = [
     "INFERENCE_MODES",
+    "QP_VEHICLE_RULES",
     "ModePrediction",
+    "layer_for_vehicle",
     "plan_in_mode",
     "predicted_agent_boxes",
     "qp_start_from_batch",
+    "qp_vehicle",
     "refine_output",
 ]

@@ -30,7 +30,14 @@ from cordriver.errors import InputError
 from cordriver.model.config import FeatureConfig
 from cordriver.model.data import samples_of
 from cordriver.model.features import FeatureBatch, build_features
-from cordriver.model.inference import INFERENCE_MODES, ModePrediction, plan_in_mode
+from cordriver.model.inference import (
+    INFERENCE_MODES,
+    QP_VEHICLE_RULES,
+    ModePrediction,
+    layer_for_vehicle,
+    plan_in_mode,
+    qp_vehicle,
+)
 from cordriver.scene import Scene
 
 logger = logging.getLogger(__name__)
@@ -84,8 +91,14 @@ def predict_scenes(
     mode: str = "reference",
     layer=None,
     fallback: str = "reference",
+    qp_vehicle_rule: str = "scene",
 ) -> dict[str, dict[str, np.ndarray]]:
     """Predictions for every sample of ``scenes`` (features built in memory, no cache).
+
+    In the qp modes the QP models each scene's own ego (:func:`~cordriver.model.inference.qp_vehicle`:
+    the reader's preset, the layer's for nuScenes scenes; ``qp_vehicle_rule="layer"`` keeps the
+    layer's for every scene): samples are batched per vehicle, each batch through ``layer``
+    with that vehicle (:func:`~cordriver.model.inference.layer_for_vehicle`, same weights).
 
     Args:
         model: a planner or the ego-status MLP (put in eval mode here).
@@ -98,35 +111,44 @@ def predict_scenes(
         layer: the :class:`~cordriver.planning.CorridorQP` of the qp modes (a new
             ``CorridorQP(OFFICIAL)`` when None).
         fallback: ``"reference"`` or ``"slack"`` (see the module docstring).
+        qp_vehicle_rule: ``"scene"`` or ``"layer"`` (see above).
 
     Raises:
-        InputError: unknown mode, or a qp mode for a model without a corridor head.
+        InputError: unknown mode or vehicle rule, or a qp mode for a model without a corridor head.
     """
     if mode not in INFERENCE_MODES:
         raise InputError(f"mode must be one of {INFERENCE_MODES}, got {mode!r}")
+    if qp_vehicle_rule not in QP_VEHICLE_RULES:
+        raise InputError(f"qp_vehicle_rule must be one of {QP_VEHICLE_RULES}, got {qp_vehicle_rule!r}")
     if mode != "reference" and layer is None:
         from cordriver.planning import OFFICIAL, CorridorQP
 
         layer = CorridorQP(OFFICIAL)
     model = model.to(device).eval()
     preds: dict[str, dict[str, np.ndarray]] = {}
-    pending = []
+    pending: dict = {}  # the QP's vehicle -> samples waiting for a batch
+    layers: dict = {}
+    order: list[str] = []  # sample ids in scene order (batches per vehicle may finish out of order)
 
-    def flush() -> None:
-        batch = build_features(pending, feature_config).to(device)
-        preds.update(predict_batch(model, batch, mode, layer, fallback))
+    def flush(vehicle) -> None:
+        samples = pending.pop(vehicle)
+        batch = build_features(samples, feature_config).to(device)
+        if layer is not None and vehicle not in layers:
+            layers[vehicle] = layer_for_vehicle(layer, vehicle)
+        preds.update(predict_batch(model, batch, mode, layers.get(vehicle), fallback))
         if progress:
-            progress(len(pending))
-        pending.clear()
+            progress(len(samples))
 
     for scene in scenes:
+        vehicle = None if layer is None else qp_vehicle(layer.config.vehicle, scene.vehicle, qp_vehicle_rule)
         for sample in samples_of(scene, feature_config):
-            pending.append(sample)
-            if len(pending) >= batch_size:
-                flush()
-    if pending:
-        flush()
-    return preds
+            order.append(sample.sample_id)
+            pending.setdefault(vehicle, []).append(sample)
+            if len(pending[vehicle]) >= batch_size:
+                flush(vehicle)
+    for vehicle in list(pending):
+        flush(vehicle)
+    return {sid: preds[sid] for sid in order if sid in preds}
 
 
 __all__ = ["predict_batch", "predict_scenes"]
