@@ -144,3 +144,50 @@ def test_a_sensor_log_table_stands_for_its_log():
 
 def test_file_sources_keep_the_detection_order():
     assert [s.name for s in file_sources()][:3] == ["scenarionet", "waymo", "waymo_json"]
+
+
+def test_a_nuscenes_dataroot_on_every_command_with_data(tmp_path, capsys):
+    """``--source nuscenes --dataroot DIR`` on info, eval, closedloop, train and predict (the
+    commands whose inputs are scene refs; annotate and features build read it their own way)."""
+    import json
+
+    from cordriver.sources.nuscenes import NuScenesRef, dataroot_refs
+    from cordriver.testing.nuscenes_mini import write_nuscenes_mini
+
+    tiny = write_nuscenes_mini(tmp_path / "nuscenes")
+    root = ["--source", "nuscenes", "--dataroot", str(tiny.dataroot), "--version", tiny.version]
+    refs = dataroot_refs(tiny.dataroot, tiny.version)
+    assert [r.name for r in refs] == ["scene-0061", "scene-0103"] and all(
+        isinstance(r, NuScenesRef) for r in refs
+    )
+    assert main(["info", *root]) == 0
+    assert "total (2)" in capsys.readouterr().out
+    assert main(["info", *root, "--split", "mini_val"]) == 0
+    assert "total (1)" in capsys.readouterr().out
+    out = tmp_path / "e.json"
+    assert main(["eval", "--baseline", "logged", *root, "--bootstrap", "0", "-o", str(out)]) == 0
+    assert json.loads(out.read_text())["num_samples"] > 0
+    loop = tmp_path / "loop"
+    argv = ["closedloop", *root, "--planner", "logged", "--max-duration", "2", "--no-pdms", "--animate", "0"]
+    assert main([*argv, "--bootstrap", "0", "-o", str(loop)]) == 0
+    assert len(json.loads((loop / "closedloop.json").read_text())["scenarios"]) == 2
+    run = tmp_path / "run"
+    argv = [
+        "train",
+        "--preset",
+        "M0",
+        *root,
+        "--max-epochs",
+        "1",
+        "--val-fraction",
+        "0",
+        "--test-fraction",
+        "0",
+    ]
+    assert main([*argv, "-o", str(run), "--size", "tiny", "--features", "tiny", "-q"]) == 0
+    doc = json.loads((run / "train.json").read_text())
+    assert doc["train_samples_by_source"] == {"nuscenes": doc["num_train_samples"]}
+    preds = tmp_path / "p.json"
+    assert main(["predict", doc["result"]["last_checkpoint"], *root, "-o", str(preds), "-q"]) == 0
+    assert main(["info", "x.pkl", *root]) == 1  # INPUT files as well: one line
+    assert "do not give INPUT files too" in capsys.readouterr().err

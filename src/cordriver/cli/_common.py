@@ -26,11 +26,19 @@ def source_help(*, dataroot: bool = False) -> str:
     )
 
 
-def add_source_argument(parser) -> None:
-    """``--source NAME``: the source of every file and folder input (default: detected per input).
+def add_source_argument(parser, *, dataroot: bool = False) -> None:
+    """``--source NAME``: the source of every file and folder input (default: detected per input);
+    with ``dataroot`` also ``--source nuscenes --dataroot DIR ...`` (the nuScenes options), whose
+    scenes :func:`data_inputs` gives as refs.
 
     Any name is accepted here and checked by :func:`source_of`, so that a wrong name or a
     missing extra is one line naming it (not argparse's usage text)."""
+    if dataroot:
+        from cordriver.cli._nuscenes import add_nuscenes_arguments
+
+        add_nuscenes_arguments(parser)
+        parser.set_defaults(_dataroot_refs=True)
+        return
     parser.add_argument("--source", default=AUTO_SOURCE, metavar="NAME", help=source_help())
 
 
@@ -166,14 +174,20 @@ def add_data_arguments(
     parser.set_defaults(_data_required=required, _data_default=default)
 
 
-def data_inputs(args) -> list[str]:
-    """The inputs given as positionals and with ``--data`` (positionals first).
+def data_inputs(args) -> list:
+    """The inputs given as positionals and with ``--data`` (positionals first); with
+    ``--source nuscenes --dataroot DIR`` (commands of :func:`add_source_argument` with
+    ``dataroot``) a scene ref per scene of the dataroot's split instead.
 
     Raises:
         InputError: none given to a command that needs them.
     """
     from cordriver.errors import InputError
 
+    if getattr(args, "_dataroot_refs", False) and getattr(args, "source", None) == "nuscenes":
+        from cordriver.cli._nuscenes import nuscenes_refs_from_args
+
+        return nuscenes_refs_from_args(args)
     inputs = list(getattr(args, "inputs", None) or []) + list(getattr(args, "data", None) or [])
     if not inputs and getattr(args, "_data_default", None):
         inputs = list(args._data_default)

@@ -39,6 +39,25 @@ def add_nuscenes_arguments(parser) -> None:
     )
 
 
+def nuscenes_refs_from_args(args) -> list:
+    """``--source nuscenes --dataroot DIR [--version V] [--split S] [--can-bus C]`` as scene refs
+    (:class:`cordriver.sources.nuscenes.NuScenesRef`), for the commands whose inputs are refs
+    (``info``, ``eval``, ``train``, ``predict``, ``closedloop``).
+
+    Raises:
+        InputError: no ``--dataroot``, or INPUT files given as well.
+        SourceReadError: missing dataroot, version, table or map expansion.
+    """
+    from cordriver.sources.nuscenes import dataroot_refs
+
+    if not args.dataroot:
+        raise InputError("--source nuscenes needs --dataroot DIR")
+    given = list(getattr(args, "inputs", None) or []) + list(getattr(args, "data", None) or [])
+    if given:
+        raise InputError(f"--source nuscenes reads --dataroot; do not give INPUT files too (got {given})")
+    return dataroot_refs(args.dataroot, args.nuscenes_version, args.split, args.can_bus)
+
+
 def nuscenes_scenes_from_args(args) -> Iterator[NuScenesScene] | None:
     """The scenes named by :func:`add_nuscenes_arguments`' options, or None when ``--source`` is not nuscenes.
 

@@ -397,7 +397,7 @@ def run(args) -> int:
     report = {
         "planner": args.planner,
         "agents": list(agents),
-        "inputs": list(data),
+        "inputs": [str(d) for d in data],
         "aggregate": agg,
         "scenarios": [r.to_dict() for r in results],
         "pdms_samples": [p.to_dict() for p in samples],
@@ -520,7 +520,7 @@ def register(subparsers) -> None:
         "--seed", type=int, default=0, help="seed of the bootstrap intervals (nothing else is random)"
     )
     add_strict_argument(p)
-    add_source_argument(p)
+    add_source_argument(p, dataroot=True)
     p.add_argument(
         "-o", "--output", default="closedloop-report", help="output folder (default closedloop-report)"
     )

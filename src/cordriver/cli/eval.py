@@ -292,7 +292,7 @@ def run(args) -> int:
     print("numbers from different protocols are not comparable (docs/metrics.md)")
     doc: dict = {
         "predictions": label,
-        "data": list(data),
+        "data": [str(d) for d in data],
         "num_samples": len(samples),
         "num_scenes": len(scenes),
         "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
@@ -381,5 +381,5 @@ def register(subparsers) -> None:
     add_threads_argument(p)
     add_quiet_argument(p)
     add_strict_argument(p)
-    add_source_argument(p)
+    add_source_argument(p, dataroot=True)
     p.set_defaults(func=run)

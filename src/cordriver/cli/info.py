@@ -119,5 +119,5 @@ def register(subparsers) -> None:
     )
     add_data_arguments(p, positional=True)
     add_threads_argument(p)
-    add_source_argument(p)
+    add_source_argument(p, dataroot=True)
     p.set_defaults(func=run)

@@ -191,5 +191,5 @@ def register(subparsers) -> None:
     add_threads_argument(p)
     add_quiet_argument(p)
     add_strict_argument(p)
-    add_source_argument(p)
+    add_source_argument(p, dataroot=True)
     p.set_defaults(func=run)

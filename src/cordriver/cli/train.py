@@ -194,7 +194,7 @@ def _train(args, data: list[str], out: Path) -> int:
         "model_config": module.model_config.to_dict(),
         "feature_config": features.to_dict(),
         "corridors": corridors.mode,
-        "data": list(data),
+        "data": [str(d) for d in data],
         "val_data": list(args.val_data or []),
         "split": datamodule.split_info,
         "num_train_samples": n_train,
@@ -304,5 +304,5 @@ def register(subparsers) -> None:
     p.add_argument("--limit-train-batches", type=float, help="Lightning limit_train_batches (<= 1: fraction)")
     add_threads_argument(p)
     add_quiet_argument(p)
-    add_source_argument(p)
+    add_source_argument(p, dataroot=True)
     p.set_defaults(func=run)

@@ -34,6 +34,7 @@ import os
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -668,6 +669,56 @@ def iter_scenes(
     yield from NuScenesReader(dataroot, version, map_config, can_bus).iter_scenes(split)
 
 
+@lru_cache(maxsize=2)
+def _cached_reader(dataroot: str, version: str, can_bus: str | bool | None) -> NuScenesReader:
+    """One reader per dataroot, version and CAN bus rule in each process (the tables are read once)."""
+    return NuScenesReader(dataroot, version, can_bus=can_bus)
+
+
+@dataclass(frozen=True)
+class NuScenesRef:
+    """One scene of a nuScenes dataroot as a scene ref (:class:`cordriver.sources.SceneRef`):
+    small and picklable, it loads its scene wherever it is sent (a worker reads the tables once,
+    :func:`_cached_reader`). ``key`` is ``nuscenes:<dataroot>:<version>:<scene name>``."""
+
+    dataroot: str
+    version: str
+    name: str
+    can_bus: str | bool | None = None
+
+    @property
+    def key(self) -> str:
+        return f"nuscenes:{Path(self.dataroot).resolve()}:{self.version}:{self.name}"
+
+    def __str__(self) -> str:
+        return self.key
+
+    def load(self) -> NuScenesScene:
+        return _cached_reader(self.dataroot, self.version, self.can_bus).read_scene(self.name)
+
+
+def dataroot_refs(
+    dataroot: str | os.PathLike,
+    version: str = "v1.0-trainval",
+    split: str | None = None,
+    can_bus: str | bool | None = None,
+) -> list[NuScenesRef]:
+    """A :class:`NuScenesRef` per scene of a split (None: all scenes), after checking the tables
+    and the map expansions the scenes need.
+
+    Raises:
+        SourceReadError: missing dataroot, version, table or map expansion.
+        InputError: unknown split, or a split without scenes.
+    """
+    root = os.fspath(dataroot)
+    reader = _cached_reader(root, version, can_bus)
+    names = reader.scene_names(split)
+    if not names:
+        raise InputError(f"no scenes of split {split!r} in {reader.tables.table_dir}")
+    reader.check_maps(names)
+    return [NuScenesRef(root, version, n, can_bus) for n in names]
+
+
 def load_scenes(
     dataroot: str | os.PathLike, version: str = "v1.0-trainval", split: str | None = None, **kwargs
 ) -> list[NuScenesScene]:
@@ -685,6 +736,7 @@ __all__ = [
     "LIDAR_CHANNEL",
     "MapConfig",
     "NuScenesReader",
+    "NuScenesRef",
     "NuScenesScene",
     "NuScenesTables",
     "REQUIRED_TABLES",
@@ -695,6 +747,7 @@ __all__ = [
     "bev_pose",
     "category_of",
     "check_dataroot",
+    "dataroot_refs",
     "is_dataroot",
     "iter_scenes",
     "lidar_from_ego_pose",

@@ -237,7 +237,8 @@ def check_source(name: str) -> Source:
     source = SOURCES[name]
     if source.kind == DATAROOT:
         raise InputError(
-            f"--source {name} reads a dataset root with --dataroot DIR (annotate, features build), not INPUT files"
+            f"--source {name} reads a dataset root with --dataroot DIR (info, annotate, eval, features build, "
+            "train, predict, closedloop), not INPUT files"
         )
     if source.kind == GENERATED:
         raise InputError(
