@@ -137,9 +137,16 @@ def test_a_sensor_log_table_stands_for_its_log():
     folder = require_data_dir("argoverse2") / "sensor" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
     (ref,) = expand_inputs([folder / "annotations.feather"])
     assert isinstance(ref, SourceFile) and Path(ref.path) == folder and ref.source == "argoverse2"
-    assert [r.key for r in expand_inputs([str(folder.parent / "*")])] == sorted(
-        str(p.resolve()) for p in folder.parent.iterdir()
-    )
+    logs = sorted(str(p.resolve()) for p in folder.parent.iterdir())
+    assert [r.key for r in expand_inputs([str(folder.parent / "*")])] == logs
+    assert [r.key for r in expand_inputs([str(folder.parent / "**")])] == logs  # folders and files, once
+
+
+def test_a_glob_of_folders_without_scenes_is_one_unreadable_input(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    (ref,) = expand_inputs([str(tmp_path / "*")])
+    assert isinstance(ref, UnreadableInput) and "no scene file or scene folder" in ref.reason
 
 
 def test_file_sources_keep_the_detection_order():

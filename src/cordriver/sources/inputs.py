@@ -293,9 +293,7 @@ def _folder_refs(folder: Path, forced: Source | None) -> list[SceneRef]:
 
 
 def _dataroot_reason(src: Source) -> str:
-    return (
-        f"a {src.name} dataset root, not scene files: read it with {src.summary.split('(')[-1].rstrip(')')}"
-    )
+    return f"a {src.name} dataset root, not scene files: read it with --source {src.name} --dataroot DIR"
 
 
 def _record_input(text: str) -> SourceFile | None:
@@ -402,8 +400,29 @@ def expand_inputs(
         if not matches:
             refs.append(UnreadableInput(text, "no such file, directory or glob match"))
             continue
-        for m in matches:  # files and folders alike (AV2 sensor logs are folders)
-            refs.extend(_path_refs(m, forced))
+        found = _glob_refs(matches, forced)
+        refs.extend(
+            found or [UnreadableInput(text, "no scene file or scene folder among the glob's matches")]
+        )
+    return refs
+
+
+def _glob_refs(matches: list[str], forced: Source | None) -> list[SceneRef]:
+    """The refs of a glob's matches: every file as if named, and the matching folders that are
+    scenes (AV2 sensor logs); other folders and the files inside a matched scene folder are
+    left out (a recursive glob matches them too)."""
+    sources = [forced] if forced else list(file_sources())
+    scene_dirs: dict[str, Source] = {}
+    for m in matches:
+        if Path(m).is_dir() and (src := next((s for s in sources if s.sniffs_folder(Path(m))), None)):
+            scene_dirs[m] = src
+    inside = tuple(Path(d) for d in scene_dirs)
+    refs: list[SceneRef] = []
+    for m in matches:
+        if m in scene_dirs:
+            refs.append(SourceFile(m, scene_dirs[m].name))
+        elif Path(m).is_file() and not any(d in Path(m).parents for d in inside):
+            refs.extend(file_refs(m, forced or detect_source(Path(m))))
     return refs
 
 
