@@ -12,14 +12,13 @@ from cordriver.sources.nuscenes import NuScenesReader, NuScenesScene
 def add_nuscenes_arguments(parser) -> None:
     """Add ``--source``, ``--dataroot``, ``--version``, ``--split`` and ``--can-bus`` to an argparse parser."""
     g = parser.add_argument_group("nuScenes dataroot input (with --source nuscenes, instead of INPUT files)")
-    from cordriver.sources.inputs import format_names
+    from cordriver.cli._common import AUTO_SOURCE, source_help
 
     g.add_argument(
         "--source",
-        choices=("files", "nuscenes", *format_names()),
-        default="files",
-        help="files: INPUT are scene files (format detected per file) / synthetic:N (default); "
-        "a format name: read every INPUT as that format; nuscenes: read --dataroot",
+        default=AUTO_SOURCE,
+        metavar="NAME",
+        help=source_help(dataroot=True) + " (nuscenes: read --dataroot instead of INPUT)",
     )
     g.add_argument("--dataroot", default=None, help="nuScenes folder holding <version>/ and maps/expansion/")
     g.add_argument(
@@ -38,6 +37,25 @@ def add_nuscenes_arguments(parser) -> None:
         default=None,
         help="CAN bus folder (default: <dataroot>/can_bus or <dataroot>/../can_bus if present)",
     )
+
+
+def nuscenes_refs_from_args(args) -> list:
+    """``--source nuscenes --dataroot DIR [--version V] [--split S] [--can-bus C]`` as scene refs
+    (:class:`cordriver.sources.nuscenes.NuScenesRef`), for the commands whose inputs are refs
+    (``info``, ``eval``, ``train``, ``predict``, ``closedloop``).
+
+    Raises:
+        InputError: no ``--dataroot``, or INPUT files given as well.
+        SourceReadError: missing dataroot, version, table or map expansion.
+    """
+    from cordriver.sources.nuscenes import dataroot_refs
+
+    if not args.dataroot:
+        raise InputError("--source nuscenes needs --dataroot DIR")
+    given = list(getattr(args, "inputs", None) or []) + list(getattr(args, "data", None) or [])
+    if given:
+        raise InputError(f"--source nuscenes reads --dataroot; do not give INPUT files too (got {given})")
+    return dataroot_refs(args.dataroot, args.nuscenes_version, args.split, args.can_bus)
 
 
 def nuscenes_scenes_from_args(args) -> Iterator[NuScenesScene] | None:
