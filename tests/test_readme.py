@@ -85,9 +85,15 @@ def test_readme_main_job_runs_as_written(tmp_path, capsys, monkeypatch):
 
     nuscenes = sorted(require_data_dir("nuscenes-mini-scenarionet").glob("*.pkl"))[0]
     waymo = sorted(require_data_dir("waymo-scenarionet-more").glob("*.pkl"))[0]
+    av2 = sorted(p for p in (require_data_dir("argoverse2") / "motion-forecasting").iterdir() if p.is_dir())[
+        0
+    ]
+    ngsim = sorted(require_data_dir("commonroad-ngsim").glob("*.xml"))[0]
     tiny = {
         "../shared/data/nuscenes-mini-scenarionet": str(nuscenes),
         "../shared/data/waymo-scenarionet-more": str(waymo),
+        "../shared/data/argoverse2": str(av2),
+        "../shared/data/commonroad-ngsim": str(ngsim),
         "synthetic:200": "synthetic:2",
         "synthetic:20:1000": "synthetic:2:1000",
     }
