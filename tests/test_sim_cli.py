@@ -179,7 +179,7 @@ def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
     assert main(argv) == 0
     first = json.loads((out / "closedloop.json").read_text())
     manifests = sorted((out / "parts").glob("*.manifest.json"))
-    assert len(manifests) == 3 and len(list((out / "parts").glob("*.pkl"))) == 3
+    assert len(manifests) == 3 and len(list((out / "parts").glob("*.scenarios.parquet"))) == 3
     manifests[1].unlink()  # a shard that was in flight when the job was killed
     assert main([*argv, "--resume"]) == 0
     resumed = json.loads((out / "closedloop.json").read_text())

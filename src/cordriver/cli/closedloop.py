@@ -11,8 +11,13 @@ and writes into the output folder:
 * ``closedloop.json``: the same, every collision and comfort check, the Waymax-style extras,
   each PDMS sample, the configs, versions and timings;
 * ``animations/SCENE_AGENTS.gif``: the first ``--animate`` scenarios (or ``--animate-scenes``);
-* ``parts/``: each shard's results and manifest (:mod:`cordriver.jobs.closedloop`), written as
-  shards finish: after a killed run, ``--resume`` simulates only the scenes not yet done.
+* ``scenarios.parquet`` (a row per scene and agent mode), ``pdms.parquet`` (a row per PDMS
+  sample) and ``closedloop.summary.json``: the merged results (:mod:`cordriver.jobs.closedloop`);
+* ``parts/``: each shard's Parquet results and manifest, written by the workers as shards
+  finish: after a killed run, ``--resume`` simulates only the scenes not yet done.
+
+The scenes are read in the workers (the command itself reads only the scenes it animates), so
+``--executor ray`` ships scene references, not scenes.
 
 Data inputs that cannot be read are skipped with a warning and counted (``skipped_inputs`` in
 the JSON); ``--strict`` stops at the first one.
@@ -38,7 +43,6 @@ from cordriver.cli._common import (
     data_inputs,
     err,
     format_table,
-    read_scenes_skipping,
     report_error,
     source_of,
 )
@@ -48,7 +52,15 @@ from cordriver.errors import CordriverError, InputError
 
 MODES = {"log": "CLS-NR", "idm": "CLS-R"}
 # What a report writes in its folder (the output policy checks these; --resume keeps parts/).
-REPORT_ENTRIES = ("closedloop.json", "closedloop.txt", "parts", "animations")
+REPORT_ENTRIES = (
+    "closedloop.json",
+    "closedloop.txt",
+    "scenarios.parquet",
+    "pdms.parquet",
+    "closedloop.summary.json",
+    "parts",
+    "animations",
+)
 DS_MODES = {"log": ("DS-NR", "SR-NR"), "idm": ("DS-R", "SR-R")}  # Bench2Drive's driving score, success rate
 
 
@@ -179,10 +191,11 @@ def run(args) -> int:
 
     from cordriver.sim.config import NAVSIM, NUPLAN, PDMSConfig, SimConfig
     from cordriver.sim.driving_score import DrivingScore
-    from cordriver.sim.evaluate import EvaluationJob, ScenarioResult
+    from cordriver.sim.evaluate import EvaluationJob
     from cordriver.sim.navsim import PDMSResult
     from cordriver.sim.nuplan import NuPlanScores
     from cordriver.sim.report import aggregate
+    from cordriver.sources import expand_inputs
 
     t_start = time.perf_counter()
     data = data_inputs(args)
@@ -207,44 +220,37 @@ def run(args) -> int:
         metrics = dataclasses.replace(NUPLAN, speed_limit_mps=args.speed_limit)
         pdms: PDMSConfig | None = None if args.no_pdms else NAVSIM
         job = EvaluationJob(planner, agents, sim, metrics, pdms, args.batch_size)
-        scenes, skipped = read_scenes_skipping(data, strict=args.strict, source=source_of(args))
+        refs = expand_inputs(data, source=source_of(args))  # reads no scene: the workers do
         executor = executor_from_args(args)  # local processes (1: this process) or Ray
     except CordriverError as exc:
         report_error(exc)
         return 1
-    if not scenes:
-        err("error: no readable scene in the inputs")
-        return 1
     out_dir = Path(args.output)
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    from cordriver.jobs.closedloop import ClosedLoopJob, evaluate_to_parts
-    from cordriver.sources import InMemoryScene
+    from cordriver.errors import SourceReadError
+    from cordriver.jobs.closedloop import UNREADABLE, ClosedLoopJob, evaluate_to_files
 
     workers = max(1, args.workers or 1)
-    results: list[ScenarioResult] = []
-    samples: list[PDMSResult] = []
-    timings: dict[str, float] = {}
-    simulated = 0.0
     bar = JobProgress(f"closedloop {args.planner}", quiet=args.quiet)
-    failed: dict[str, list[str]] = {}
-    resumed = 0
+    total = len(dict.fromkeys(r.key for r in refs))
+    skipped: list[dict] = []
     done = 0
 
     def progress(report) -> None:
-        nonlocal resumed, done
-        bar(report, done, len(scenes))
+        nonlocal done
+        bar(report, done, total)
         done += 1
-        resumed += report.skipped
-        if report.error:  # reported and counted; the other shards go on
-            failed.setdefault(report.error, []).append(report.scene_id or report.input.removeprefix("scene:"))
+        if report.status_counts.get(UNREADABLE):
+            if args.strict:
+                raise SourceReadError(report.input, report.error)
+            skipped.append({"input": report.input, "reason": report.error})
 
-    wanted = {s.scene_id for s in scenes}
     try:
-        outputs, _ = evaluate_to_parts(
+        res = evaluate_to_files(
             ClosedLoopJob(job),
-            [InMemoryScene(s) for s in scenes],
-            out_dir / "parts",
+            refs,
+            out_dir,
             executor,
             scenes_per_shard=args.scenes_per_shard or args.batch_size,
             resume=args.resume,
@@ -256,22 +262,29 @@ def run(args) -> int:
     finally:
         bar.close()
         close_executor(executor)
-    for o in outputs:  # a mode that failed on a batch: its other modes' results are kept
-        for f in o.failures:
-            if set(f["scenes"]) & wanted:
-                failed.setdefault(f"{f['agents']} agents: {f['reason']}", []).extend(f["scenes"])
+    for s in skipped:
+        err(f"warning: skipped {s['input']}: {s['reason']}")
+    if res.data["num_scenes"] == 0:
+        err("error: no readable scene in the inputs")
+        return 1
+    failed: dict[str, list[str]] = {}
+    for r in res.reports:  # reported and counted; the other shards went on
+        if r.error and not r.status_counts.get(UNREADABLE):
+            failed.setdefault(r.error, []).append(r.scene_id or r.input.removeprefix("scene:"))
+    for f in res.data["mode_failures"]:  # a mode that failed on a batch: its other modes' results are kept
+        failed.setdefault(f"{f['agents']} agents: {f['reason']}", []).extend(f["scenes"])
     for reason, ids in failed.items():
         err(f"warning: failed: {', '.join(ids)}: {reason}")
     failed_chunks = [{"scenes": ids, "reason": reason} for reason, ids in failed.items()]
-    for o in outputs:
-        results += [r for r in o.scenarios if r.scene_id in wanted]
-        samples += [p for p in o.pdms if p.scene_id in wanted]
-        simulated += sum(r.duration_s for r in o.scenarios if r.scene_id in wanted)
-        for k, v in o.timings_s.items():
-            timings[k] = timings.get(k, 0.0) + v
-    order = {s.scene_id: i for i, s in enumerate(scenes)}
-    results.sort(key=lambda r: (agents.index(r.agents), order.get(r.scene_id, 0)))
-    samples.sort(key=lambda p: (order.get(p.scene_id, 0), p.step))
+    resumed = res.data["num_skipped"]
+    simulated = res.data["simulated_s"]
+    timings = {k: v for k, v in res.data["timings_s"].items() if k != "wall"}
+    input_of = res.inputs()  # scene id -> input
+    order = {key: i for i, key in enumerate(dict.fromkeys(r.key for r in refs))}
+    rank = {sid: order.get(key, 0) for sid, key in input_of.items()}
+    results = sorted(res.scenarios(), key=lambda r: (agents.index(r.agents), rank[r.scene_id]))
+    samples = sorted(res.pdms(), key=lambda p: (rank[p.scene_id], p.step))
+    scene_ids = sorted(input_of, key=rank.__getitem__)
 
     pdms_by_scene: dict[str, float] = {}
     for sid in dict.fromkeys(p.scene_id for p in samples):
@@ -353,20 +366,18 @@ def run(args) -> int:
     pdms_table = format_table(["", "NC", "DAC", "TTC", "EP", "C"], pdms_sub) if pdms_sub else ""
 
     anim_paths = []
-    to_animate = (
-        list(args.animate_scenes) if args.animate_scenes else [s.scene_id for s in scenes[: args.animate]]
-    )
+    to_animate = list(args.animate_scenes) if args.animate_scenes else scene_ids[: args.animate]
     if to_animate:
         from cordriver.sim.rollout import simulate_scene
         from cordriver.sim.world import SceneWorld
         from cordriver.viz_closedloop import animate_rollout
 
-        by_id = {s.scene_id: s for s in scenes}
+        ref_of = {r.key: r for r in refs}
         for sid in to_animate:
-            if sid not in by_id:
+            if sid not in input_of:
                 err(f"warning: --animate-scenes: no scene {sid!r}")
                 continue
-            world = SceneWorld(by_id[sid])
+            world = SceneWorld(ref_of[input_of[sid]].load())  # the one scene the driver reads
             for mode in agents:
                 rollout = simulate_scene(world, job.make_planner(), dataclasses.replace(sim, agents=mode))
                 path = out_dir / "animations" / f"{sid}_{mode}.{args.format}"
@@ -381,7 +392,7 @@ def run(args) -> int:
     startup = _process_age_s(wall) - wall  # interpreter and imports before this command ran
     sim_s = max(timings.get("simulate", 0.0), 1e-9)
     summary = (
-        f"{len(scenes)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
+        f"{len(scene_ids)} scenes x {len(agents)} agent modes, {simulated:.0f} simulated s, {len(samples)} PDMS samples "
         f"in {wall:.1f} s wall ({startup:.1f} s start-up before): {_speed(simulated / (wall + startup))} real time "
         f"end to end (start-up, reading, simulation, scores, PDMS{', animations' if anim_paths else ''}), "
         f"{_speed(simulated / sim_s)} in the simulator alone"
@@ -401,7 +412,7 @@ def run(args) -> int:
         "aggregate": agg,
         "scenarios": [r.to_dict() for r in results],
         "pdms_samples": [p.to_dict() for p in samples],
-        "skipped_inputs": [{"input": r.key, "reason": r.error} for r in skipped],
+        "skipped_inputs": skipped,
         "config": {
             "sim": dataclasses.asdict(sim),
             "nuplan": dataclasses.asdict(metrics),
