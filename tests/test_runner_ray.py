@@ -306,6 +306,26 @@ def test_cli_closedloop_with_the_ray_executor(ray_instance, tmp_path):
     assert on_ray["executor"].startswith("RayExecutor") and not on_ray["failed"]
     assert len(on_ray["scenarios"]) == 1 and on_ray["scenarios"] == local["scenarios"]
     assert on_ray["aggregate"] == local["aggregate"]
+    for name in ("scenarios.parquet", "pdms.parquet"):  # the merged results, byte for byte
+        assert same_file(tmp_path / "ray" / name, tmp_path / "local" / name), name
+
+
+def test_closedloop_on_ray_ships_refs_that_only_workers_can_open(ray_instance, tmp_path):
+    """Refs that fail to load in this process (the driver): Ray's workers load and simulate them,
+    and the merged files equal a local run's."""
+    from _closedloop_refs import SHORT, WorkerOnlyRef
+
+    from cordriver.jobs.closedloop import ClosedLoopJob, evaluate_to_files
+    from cordriver.sim.config import SimConfig
+    from cordriver.sim.evaluate import EvaluationJob
+
+    job = ClosedLoopJob(EvaluationJob("idm", ("log", "idm"), SimConfig(max_duration_s=2.0), batch_size=2))
+    refs = [WorkerOnlyRef(s, os.getpid()) for s in range(3)]
+    on_ray = evaluate_to_files(job, refs, tmp_path / "ray", ray_executor(), scenes_per_shard=1)
+    assert on_ray.data["num_failed"] == 0 and on_ray.data["num_scenes"] == 3
+    local = evaluate_to_files(job, [SyntheticSeed(s, SHORT) for s in range(3)], tmp_path / "local")
+    assert [r.to_dict() for r in on_ray.scenarios()] == [r.to_dict() for r in local.scenarios()]
+    assert on_ray.pdms() == local.pdms() and on_ray.pdms()
 
 
 KILL_SCRIPT = """

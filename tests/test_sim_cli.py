@@ -188,3 +188,25 @@ def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
     assert main(argv) == 1  # the report exists: refused without --resume / --overwrite
     assert main([*argv, "--overwrite"]) == 0  # everything runs again
     assert json.loads((out / "closedloop.json").read_text())["resumed_scenes"] == 0
+
+
+def test_closedloop_reads_scenes_only_in_its_workers(tmp_path, monkeypatch):
+    """With 2 workers the command itself loads no scene, but the one it animates."""
+    import os
+
+    from cordriver.sources import SyntheticSeed
+
+    driver, loads, load = os.getpid(), [], SyntheticSeed.load
+
+    def counted(self):
+        if os.getpid() == driver:
+            loads.append(self.key)
+        return load(self)
+
+    monkeypatch.setattr(SyntheticSeed, "load", counted)
+    argv = ["closedloop", "--data", "synthetic:3", "--max-duration", "1", "--no-pdms", "--workers", "2"]
+    argv += ["--scenes-per-shard", "1", "--bootstrap", "10", "--stride", "10"]
+    assert main([*argv, "--animate", "0", "-o", str(tmp_path / "a")]) == 0
+    assert loads == [] and len(json.loads((tmp_path / "a" / "closedloop.json").read_text())["scenarios"]) == 3
+    assert main([*argv, "--animate", "1", "-o", str(tmp_path / "b")]) == 0
+    assert loads == ["scene:synthetic-00000"]
