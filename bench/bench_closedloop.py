@@ -10,7 +10,18 @@ on a shared machine; wall time is printed beside it with the load average. Then:
 cost per scene (CLS with every sub-score, Waymax extras) and per PDMS sample, and the peak
 memory of simulating all synthetic scenes in one batch.
 
+Every speed is printed as a ratio, simulated seconds over CPU seconds of one core (``x real
+time per core``), with three significant digits (never ``0x``). ``--targets`` runs only the
+checks of issue 28's targets on the real scenes with reactive agents, ``--repeat`` times:
+the rule-based planners (>= 100x per core) and the learned planner in CorDriver mode
+(``--mode qp``, >= 30x); its checkpoint is ``--checkpoint PATH`` or, without one, a CPU-size
+model trained here for a few steps on synthetic data (the speed does not depend on how good
+the weights are, only on the model's size and on how often the QP needs its fallback). Then
+``cordriver closedloop`` end to end in a fresh process (``--end-to-end``: interpreter
+start-up, imports, reading, simulation, scores, PDMS, one animation), timed from outside.
+
 Usage: python bench/bench_closedloop.py [--num-synthetic 100] [--repeat 3] [--batch 16] [--memory-only]
+       python bench/bench_closedloop.py --targets [--checkpoint PATH] [--end-to-end] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -22,8 +33,12 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -59,6 +74,16 @@ def _spread(values) -> str:
     return f"{np.median(v):7.3f} ({v.min():.3f}..{v.max():.3f})"
 
 
+def _x(ratio: float) -> str:
+    """A real-time factor with three significant digits (``0.253x``, ``45.2x``, ``512x``), never ``0x``."""
+    return f"{ratio:.0f}x" if ratio >= 1000 else f"{ratio:.3g}x"
+
+
+def _ratios(values) -> str:
+    v = np.asarray(values)
+    return f"{_x(float(np.median(v)))} ({_x(float(v.min()))}..{_x(float(v.max()))})"
+
+
 def bench_set(name: str, worlds: list[SceneWorld], repeat: int, batch: int) -> None:
     sim_s = sum(
         (np.flatnonzero(w.expert_valid)[-1] - np.flatnonzero(w.expert_valid)[0]) * w.dt_s for w in worlds
@@ -66,7 +91,7 @@ def bench_set(name: str, worlds: list[SceneWorld], repeat: int, batch: int) -> N
     per = 20.0 / sim_s  # CPU seconds per 20 s of simulated driving
     print(f"\n== {name}: {len(worlds)} scenes, {sim_s:.0f} simulated s ==")
     print(
-        f"{'planner':18s} {'agents':6s} {'one scene at a time: cpu s / 20 s':>36s} {'batched (B=' + str(batch) + ')':>26s}  ratio  x real time (batched, cpu)  wall s (batched)"
+        f"{'planner':18s} {'agents':6s} {'one scene at a time: cpu s / 20 s':>36s} {'batched (B=' + str(batch) + ')':>26s}  ratio  x real time per core (batched; median, min..max)  wall s (batched)"
     )
     results = {}
     for planner in ("constant-velocity", "idm"):
@@ -89,7 +114,7 @@ def bench_set(name: str, worlds: list[SceneWorld], repeat: int, batch: int) -> N
             results[(planner, agents)] = np.median(batched)
             print(
                 f"{planner:18s} {agents:6s} {_spread(single):>36s} {_spread(batched):>26s}  {np.median(single) / np.median(batched):5.1f}"
-                f"  {20.0 / np.median(batched):8.0f}x  {np.median(walls):8.1f}"
+                f"  {_ratios([20.0 / b for b in batched]):>24s}  {np.median(walls):8.1f}"
             )
     for planner in ("constant-velocity", "idm"):
         print(
@@ -107,6 +132,88 @@ def bench_set(name: str, worlds: list[SceneWorld], repeat: int, batch: int) -> N
     )
 
 
+def _cli(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "cordriver.cli.main", *argv]
+
+
+def _trained_checkpoint(folder: Path) -> Path:
+    """A CPU-size planner (the ``cordriver train`` default) after 3 optimizer steps on 4 synthetic scenes."""
+    run = folder / "run"
+    argv = ["train", "--data", "synthetic:4:9000", "--size", "cpu", "--max-epochs", "1"]
+    argv += ["--limit-train-batches", "3", "--batch-size", "8", "--threads", "1", "--quiet", "-o", str(run)]
+    subprocess.run(_cli(*argv), check=True, stdout=subprocess.DEVNULL)
+    return run / "checkpoints" / "last.ckpt"
+
+
+def bench_targets(worlds: list[SceneWorld], repeat: int, checkpoint: str | None) -> None:
+    """Issue 28's speed targets on the real scenes with reactive agents, per core (CPU time)."""
+    from cordriver.cli.closedloop import CheckpointPlanner
+
+    if checkpoint is None:
+        t0 = time.perf_counter()
+        checkpoint = str(_trained_checkpoint(Path(tempfile.mkdtemp(prefix="bench-closedloop-"))))
+        made = f"trained here in {time.perf_counter() - t0:.0f} s: CPU size, 3 steps on synthetic:4"
+    else:
+        made = "given"
+    cases = [
+        ("constant-velocity", "lqr", 100.0),
+        ("idm", "lqr", 100.0),
+        ("corridor", "plan-controls", 100.0),
+        ("learned, mode qp (CorDriver)", "plan-controls", 30.0),
+    ]
+    print(
+        f"\n== targets: {len(worlds)} real scenes, reactive agents (idm), all in one batch, {repeat} repeats; "
+        f"x real time per core = simulated s / CPU s (one thread); checkpoint {checkpoint} ({made}) =="
+    )
+    print(f"{'planner':30s} {'tracker':14s} {'x real time per core (median, min..max)':>42s}  wall s  target")
+    for name, tracker, target in cases:
+        config = SimConfig(agents="idm", tracker=tracker)
+        ratios, walls = [], []
+        for _ in range(repeat):
+            planner = (
+                CheckpointPlanner(checkpoint, "qp")() if name.startswith("learned") else make_planner(name)
+            )
+            rollouts, cpu, wall = _timed(lambda p=planner, c=config: simulate(worlds, p, c))
+            ratios.append(sum(r.duration_s for r in rollouts) / cpu)
+            walls.append(wall)
+        med = float(np.median(ratios))
+        verdict = "met" if med >= target else "NOT met"
+        print(
+            f"{name:30s} {tracker:14s} {_ratios(ratios):>42s}  {np.median(walls):6.1f}  >= {target:.0f}x: {verdict}"
+        )
+
+
+def bench_end_to_end(data: Path, repeat: int) -> None:
+    """``cordriver closedloop`` in a fresh process, timed from outside (start-up and animation included)."""
+    print(
+        "\n== end to end: cordriver closedloop --planner idm --agents log idm (PDMS on) --animate 1 --threads 1, "
+        f"a fresh process each time, {repeat} repeats =="
+    )
+    walls, cpus, lines = [], [], []
+    simulated = 0.0
+    for _ in range(repeat):
+        out = Path(tempfile.mkdtemp(prefix="bench-closedloop-e2e-")) / "report"
+        argv = _cli("closedloop", "--data", str(data), "--planner", "idm", "--agents", "log", "idm")
+        argv += ["--animate", "1", "--threads", "1", "--quiet", "-o", str(out)]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
+        walls.append(time.perf_counter() - t0)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+        simulated = json.loads((out / "closedloop.json").read_text())["simulated_s"]
+        lines.append((out / "closedloop.txt").read_text().strip().splitlines()[-1])
+    print(f"{simulated:.0f} simulated s per run; the command's own last line (first run): {lines[0]}")
+    print(
+        f"wall s: median {np.median(walls):.1f} (min {min(walls):.1f}, max {max(walls):.1f}) -> "
+        f"{_ratios([simulated / w for w in walls])} real time end to end (wall)"
+    )
+    print(
+        f"CPU s: median {np.median(cpus):.1f} (min {min(cpus):.1f}, max {max(cpus):.1f}) -> "
+        f"{_ratios([simulated / c for c in cpus])} real time end to end per core"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--num-synthetic", type=int, default=100)
@@ -114,6 +221,11 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument(
         "--memory-only", action="store_true", help="only the peak memory of all synthetic scenes in one batch"
+    )
+    ap.add_argument("--targets", action="store_true", help="only issue 28's speed targets on the real scenes")
+    ap.add_argument("--checkpoint", default=None, help="--targets: the learned planner's checkpoint")
+    ap.add_argument(
+        "--end-to-end", action="store_true", help="--targets: also cordriver closedloop end to end"
     )
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -123,6 +235,16 @@ def main() -> None:
         f"torch {torch.__version__}; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start "
         "(shared machine: compare medians; CPU time is per core, one thread)"
     )
+    if args.targets:
+        if not REAL.is_dir():
+            raise SystemExit(f"real scenes not found at {REAL}")
+        real = [SceneWorld(s) for s in open_scenes(REAL)]
+        simulate(real[:2], make_planner("idm"), SimConfig(agents="idm"))  # warm-up
+        bench_targets(real, args.repeat, args.checkpoint)
+        if args.end_to_end:
+            bench_end_to_end(REAL, args.repeat)
+        print(f"load average {os.getloadavg()[0]:.1f} at the end")
+        return
     synthetic = list(open_scenes(f"synthetic:{args.num_synthetic}"))
     t0 = time.perf_counter()
     syn_worlds = [SceneWorld(s) for s in synthetic]
