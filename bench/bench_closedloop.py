@@ -185,33 +185,34 @@ def bench_targets(worlds: list[SceneWorld], repeat: int, checkpoint: str | None)
 
 def bench_end_to_end(data: Path, repeat: int) -> None:
     """``cordriver closedloop`` in a fresh process, timed from outside (start-up and animation included)."""
-    print(
-        "\n== end to end: cordriver closedloop --planner idm --agents log idm (PDMS on) --animate 1 --threads 1, "
-        f"a fresh process each time, {repeat} repeats =="
-    )
-    walls, cpus, lines = [], [], []
-    simulated = 0.0
-    for _ in range(repeat):
-        out = Path(tempfile.mkdtemp(prefix="bench-closedloop-e2e-")) / "report"
-        argv = _cli("closedloop", "--data", str(data), "--planner", "idm", "--agents", "log", "idm")
-        argv += ["--animate", "1", "--threads", "1", "--quiet", "-o", str(out)]
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
-        walls.append(time.perf_counter() - t0)
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
-        simulated = json.loads((out / "closedloop.json").read_text())["simulated_s"]
-        lines.append((out / "closedloop.txt").read_text().strip().splitlines()[-1])
-    print(f"{simulated:.0f} simulated s per run; the command's own last line (first run): {lines[0]}")
-    print(
-        f"wall s: median {np.median(walls):.1f} (min {min(walls):.1f}, max {max(walls):.1f}) -> "
-        f"{_ratios([simulated / w for w in walls])} real time end to end (wall)"
-    )
-    print(
-        f"CPU s: median {np.median(cpus):.1f} (min {min(cpus):.1f}, max {max(cpus):.1f}) -> "
-        f"{_ratios([simulated / c for c in cpus])} real time end to end per core"
-    )
+    for animate in ("1", "0"):
+        print(
+            "\n== end to end: cordriver closedloop --planner idm --agents log idm (PDMS on) "
+            f"--animate {animate} --threads 1, a fresh process each time, {repeat} repeats =="
+        )
+        walls, cpus, lines = [], [], []
+        simulated = 0.0
+        for _ in range(repeat):
+            out = Path(tempfile.mkdtemp(prefix="bench-closedloop-e2e-")) / "report"
+            argv = _cli("closedloop", "--data", str(data), "--planner", "idm", "--agents", "log", "idm")
+            argv += ["--animate", animate, "--threads", "1", "--quiet", "-o", str(out)]
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run(argv, check=True, stdout=subprocess.DEVNULL)
+            walls.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+            simulated = json.loads((out / "closedloop.json").read_text())["simulated_s"]
+            lines.append((out / "closedloop.txt").read_text().strip().splitlines()[-1])
+        print(f"{simulated:.0f} simulated s per run; the command's own last line (first run): {lines[0]}")
+        print(
+            f"wall s: median {np.median(walls):.1f} (min {min(walls):.1f}, max {max(walls):.1f}) -> "
+            f"{_ratios([simulated / w for w in walls])} real time end to end (wall)"
+        )
+        print(
+            f"CPU s: median {np.median(cpus):.1f} (min {min(cpus):.1f}, max {max(cpus):.1f}) -> "
+            f"{_ratios([simulated / c for c in cpus])} real time end to end per core"
+        )
 
 
 def main() -> None:

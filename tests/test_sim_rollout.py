@@ -141,3 +141,29 @@ def test_log_replay_sanity_on_real_scenes(real_scenes, tracker):
         if s.expert_progress_m < 2.0:
             assert s.scene_id in ("scene-0553", "scene-1100")
             assert s.progress == 1.0
+
+
+def test_the_expert_search_of_the_planner_sample_equals_the_per_step_projection(synthetic_worlds):
+    """``SceneWorld.expert_route_s`` (once per scene) against projecting every logged pose at
+    each step, as ``sim.observation._expert_ahead`` did: the same expert poses ahead."""
+    from types import SimpleNamespace
+
+    from cordriver.sim.observation import _expert_ahead
+
+    world = synthetic_worlds[0]
+    valid = np.flatnonzero(world.expert_valid)
+    poses = world.expert_poses[valid]
+    s_ref, _ = world.expert_rear_route.project(poses[:, :2])
+    s_ref = np.maximum.accumulate(s_ref)
+    np.testing.assert_array_equal(world.expert_route_s, s_ref)
+    rng = np.random.default_rng(0)
+    for step in rng.choice(valid, 6, replace=False):
+        pose = world.expert_poses[step] + np.r_[rng.normal(0, 1.5, 2), 0.0]
+        inp = SimpleNamespace(world=world, ego_pose=pose)  # what _expert_ahead reads of a PlannerInput
+        s_ego, _ = world.expert_rear_route.project(pose[None, :2])
+        j = min(int(np.searchsorted(s_ref, s_ego[0] - 1e-6)), len(valid) - 1)
+        idx = j + np.arange(1, 41)
+        want = np.where((idx < len(valid))[:, None], poses[np.minimum(idx, len(valid) - 1)], 0.0)
+        got, ok = _expert_ahead(inp, 40)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(ok, idx < len(valid))

@@ -368,6 +368,9 @@ def run(args) -> int:
     anim_paths = []
     to_animate = list(args.animate_scenes) if args.animate_scenes else scene_ids[: args.animate]
     if to_animate:
+        import warnings
+
+        from cordriver.errors import DataQualityWarning
         from cordriver.sim.rollout import simulate_scene
         from cordriver.sim.world import SceneWorld
         from cordriver.viz_closedloop import animate_rollout
@@ -377,7 +380,10 @@ def run(args) -> int:
             if sid not in input_of:
                 err(f"warning: --animate-scenes: no scene {sid!r}")
                 continue
-            world = SceneWorld(ref_of[input_of[sid]].load())  # the one scene the driver reads
+            with warnings.catch_warnings():  # quirk notes stay in Scene.warnings, as in the workers
+                warnings.simplefilter("ignore", DataQualityWarning)
+                scene = ref_of[input_of[sid]].load()  # the driver reads only the scenes it animates
+            world = SceneWorld(scene)
             for mode in agents:
                 rollout = simulate_scene(world, job.make_planner(), dataclasses.replace(sim, agents=mode))
                 path = out_dir / "animations" / f"{sid}_{mode}.{args.format}"

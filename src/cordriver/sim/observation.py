@@ -35,8 +35,7 @@ def _expert_ahead(inp: PlannerInput, num: int) -> tuple[np.ndarray, np.ndarray]:
     world = inp.world
     valid_steps = np.flatnonzero(world.expert_valid)
     poses = world.expert_poses[valid_steps]
-    s_exp, _ = world.expert_rear_route.project(poses[:, :2])
-    s_exp = np.maximum.accumulate(s_exp)  # a jittery standstill must not send the search back
+    s_exp = world.expert_route_s  # once per scene: a running maximum of the poses' arc lengths
     s_ego, _ = world.expert_rear_route.project(inp.ego_pose[None, :2])
     j = min(int(np.searchsorted(s_exp, s_ego[0] - 1e-6)), len(valid_steps) - 1)
     idx = j + np.arange(1, num + 1)

@@ -390,6 +390,16 @@ class SceneWorld:
         )
 
     @cached_property
+    def expert_route_s(self) -> np.ndarray:
+        """Arc length ``(V,)`` along ``expert_rear_route`` of each valid logged pose, never decreasing.
+
+        The running maximum, so that a jittery standstill never sends a search along the route
+        back; computed once per scene (the planner's sample searches it at every replanning step).
+        """
+        s, _ = self.expert_rear_route.project(self.expert_poses[self.expert_valid, :2])
+        return np.maximum.accumulate(s) if len(s) else s
+
+    @cached_property
     def rings_outline_drivable_area(self) -> bool:
         """Whether the closed road-boundary rings outline the drivable area (even-odd).
 
