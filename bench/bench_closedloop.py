@@ -33,6 +33,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import resource  # noqa: E402
@@ -163,16 +164,20 @@ def bench_targets(worlds: list[SceneWorld], repeat: int, checkpoint: str | None)
     ]
     print(
         f"\n== targets: {len(worlds)} real scenes, reactive agents (idm), all in one batch, {repeat} repeats; "
-        f"x real time per core = simulated s / CPU s (one thread); checkpoint {checkpoint} ({made}) =="
+        f"x real time per core = simulated s / CPU s (one thread), after a 2 s warm-up run "
+        f"of each planner (kernel and model loads); checkpoint {checkpoint} ({made}) =="
     )
     print(f"{'planner':30s} {'tracker':14s} {'x real time per core (median, min..max)':>42s}  wall s  target")
     for name, tracker, target in cases:
         config = SimConfig(agents="idm", tracker=tracker)
         ratios, walls = [], []
+
+        def make(name=name):
+            return CheckpointPlanner(checkpoint, "qp")() if name.startswith("learned") else make_planner(name)
+
+        simulate(worlds[:2], make(), dataclasses.replace(config, max_duration_s=2.0))  # one-off loads
         for _ in range(repeat):
-            planner = (
-                CheckpointPlanner(checkpoint, "qp")() if name.startswith("learned") else make_planner(name)
-            )
+            planner = make()
             rollouts, cpu, wall = _timed(lambda p=planner, c=config: simulate(worlds, p, c))
             ratios.append(sum(r.duration_s for r in rollouts) / cpu)
             walls.append(wall)
@@ -180,6 +185,7 @@ def bench_targets(worlds: list[SceneWorld], repeat: int, checkpoint: str | None)
         verdict = "met" if med >= target else "NOT met"
         print(
             f"{name:30s} {tracker:14s} {_ratios(ratios):>42s}  {np.median(walls):6.1f}  >= {target:.0f}x: {verdict}"
+            f"  (load average {os.getloadavg()[0]:.1f})"
         )
 
 
