@@ -73,6 +73,9 @@ class LearnedPlanner:
         self.name = f"{name}:{mode}" + ("/slack" if fallback == "slack" and mode != "reference" else "")
         self._layers: dict = {}
         self._base_layer = layer
+        # numba's OpenMP threading layer (the QP's parallel batch loop) sets the process's OpenMP
+        # thread count to every core, torch's included; plan() keeps the count found here
+        self._torch_threads = torch.get_num_threads()
 
     def _layer(self, vehicle):
         from cordriver.planning import OFFICIAL, CorridorQP
@@ -87,6 +90,20 @@ class LearnedPlanner:
 
     @torch.no_grad()
     def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        """The plans of a batch of inputs; torch's thread count is the one at construction throughout
+        (a QP step may change it: see ``__init__``), so that the model never runs on more threads
+        than the caller chose (on a shared machine that was 40 times slower per layer norm)."""
+        try:
+            self._keep_threads()
+            return self._plan(inputs)
+        finally:
+            self._keep_threads()
+
+    def _keep_threads(self) -> None:
+        if torch.get_num_threads() != self._torch_threads:
+            torch.set_num_threads(self._torch_threads)
+
+    def _plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
         from cordriver.corridor.losses import params_to_corridor
         from cordriver.model.features import build_features
 
