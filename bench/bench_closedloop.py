@@ -31,6 +31,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: the per-core figure
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")  # the QP's parallel loop too (it shares torch's OpenMP)
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402

@@ -213,8 +213,10 @@ def test_closedloop_reads_scenes_only_in_its_workers(tmp_path, monkeypatch):
 
 
 def test_the_learned_planner_keeps_torch_on_the_threads_it_was_given():
-    """A qp-mode batch of 8 runs the QP's parallel numba loop, whose OpenMP layer may set every
-    core's thread count process-wide; the planner keeps torch's count as it found it."""
+    """A qp-mode batch of 8 runs the QP's parallel numba loop, whose OpenMP layer may set its own
+    thread count (every core) process-wide; the planner runs it on torch's count, so torch's
+    count stays as the caller set it, and numba's is restored afterwards."""
+    import numba
     import torch
 
     from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
@@ -223,13 +225,13 @@ def test_the_learned_planner_keeps_torch_on_the_threads_it_was_given():
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.training.stage1 import Stage1Module
 
-    before = torch.get_num_threads()
+    before, numba_before = torch.get_num_threads(), numba.get_num_threads()
     torch.set_num_threads(1)
     try:
         module = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
         planner = LearnedPlanner(module.model, module.feature_config, "qp")
         worlds = [SceneWorld(s) for s in generate_scenes(8, seed=5)]
         simulate(worlds, planner, SimConfig(agents="log", tracker="plan-controls", max_duration_s=1.0))
-        assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 1 and numba.get_num_threads() == numba_before
     finally:
         torch.set_num_threads(before)

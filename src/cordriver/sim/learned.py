@@ -19,6 +19,7 @@ driving command is taken:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections.abc import Sequence
 
@@ -73,9 +74,6 @@ class LearnedPlanner:
         self.name = f"{name}:{mode}" + ("/slack" if fallback == "slack" and mode != "reference" else "")
         self._layers: dict = {}
         self._base_layer = layer
-        # numba's OpenMP threading layer (the QP's parallel batch loop) sets the process's OpenMP
-        # thread count to every core, torch's included; plan() keeps the count found here
-        self._torch_threads = torch.get_num_threads()
 
     def _layer(self, vehicle):
         from cordriver.planning import OFFICIAL, CorridorQP
@@ -90,18 +88,9 @@ class LearnedPlanner:
 
     @torch.no_grad()
     def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
-        """The plans of a batch of inputs; torch's thread count is the one at construction throughout
-        (a QP step may change it: see ``__init__``), so that the model never runs on more threads
-        than the caller chose (on a shared machine that was 40 times slower per layer norm)."""
-        try:
-            self._keep_threads()
+        """The plans of a batch of inputs, the QP on as many threads as torch has (see :func:`_same_threads`)."""
+        with _same_threads():
             return self._plan(inputs)
-        finally:
-            self._keep_threads()
-
-    def _keep_threads(self) -> None:
-        if torch.get_num_threads() != self._torch_threads:
-            torch.set_num_threads(self._torch_threads)
 
     def _plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
         from cordriver.corridor.losses import params_to_corridor
@@ -159,6 +148,25 @@ class LearnedPlanner:
                     controls_dt_s=dt_qp,
                 )
         return plans
+
+
+@contextlib.contextmanager
+def _same_threads():
+    """Run the QP's numba code on torch's thread count (the caller's ``--threads``), then restore numba's.
+
+    numba's OpenMP threading layer sets the process's OpenMP thread count to its own (every
+    core by default) when a parallel kernel starts, and torch shares that runtime: after the
+    first QP step the model ran on every core, which on a shared machine made a layer norm
+    40 times slower. With numba on torch's count the count never changes.
+    """
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 __all__ = ["LEARNED_MODES", "LearnedPlanner"]
