@@ -212,26 +212,36 @@ def test_closedloop_reads_scenes_only_in_its_workers(tmp_path, monkeypatch):
     assert loads == ["scene:synthetic-00000"]
 
 
+THREADS_SCRIPT = """
+import torch
+torch.set_num_threads(1)
+from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
+from cordriver.sim import SceneWorld, SimConfig, simulate
+from cordriver.sim.learned import LearnedPlanner
+from cordriver.sources.synthetic import generate_scenes
+from cordriver.training.stage1 import Stage1Module
+module = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
+planner = LearnedPlanner(module.model, module.feature_config, "qp")
+seen, model = [], planner.model.forward
+planner.model.forward = lambda batch: (seen.append(torch.get_num_threads()), model(batch))[1]
+worlds = [SceneWorld(s) for s in generate_scenes(8, seed=5)]
+simulate(worlds, planner, SimConfig(agents="log", tracker="plan-controls", max_duration_s=2.0))
+print(sorted(set(seen)), len(seen), torch.get_num_threads())
+"""
+
+
 def test_the_learned_planner_keeps_torch_on_the_threads_it_was_given():
-    """A qp-mode batch of 8 runs the QP's parallel numba loop, whose OpenMP layer may set its own
-    thread count (every core) process-wide; the planner runs it on torch's count, so torch's
-    count stays as the caller set it, and numba's is restored afterwards."""
-    import numba
-    import torch
+    """In a fresh process (numba's threading layer starts in the first QP step and sets the
+    OpenMP thread count, torch's included, to every core): with torch on 1 thread, every model
+    call of a qp-mode rollout and the process after it still have 1 thread."""
+    import os
+    import subprocess
+    import sys
 
-    from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
-    from cordriver.sim import SceneWorld, SimConfig, simulate
-    from cordriver.sim.learned import LearnedPlanner
-    from cordriver.sources.synthetic import generate_scenes
-    from cordriver.training.stage1 import Stage1Module
-
-    before, numba_before = torch.get_num_threads(), numba.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        module = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
-        planner = LearnedPlanner(module.model, module.feature_config, "qp")
-        worlds = [SceneWorld(s) for s in generate_scenes(8, seed=5)]
-        simulate(worlds, planner, SimConfig(agents="log", tracker="plan-controls", max_duration_s=1.0))
-        assert torch.get_num_threads() == 1 and numba.get_num_threads() == numba_before
-    finally:
-        torch.set_num_threads(before)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env.pop("OMP_NUM_THREADS", None)
+    env["NUMBA_NUM_THREADS"] = str(max(2, os.cpu_count() or 2))
+    run = subprocess.run([sys.executable, "-c", THREADS_SCRIPT], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    seen, calls, after = run.stdout.strip().splitlines()[-1].rsplit(" ", 2)
+    assert seen == "[1]" and int(calls) >= 4 and after == "1"

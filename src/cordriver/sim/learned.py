@@ -152,21 +152,27 @@ class LearnedPlanner:
 
 @contextlib.contextmanager
 def _same_threads():
-    """Run the QP's numba code on torch's thread count (the caller's ``--threads``), then restore numba's.
+    """Run the QP's numba code on torch's thread count (the caller's ``--threads``); keep torch's.
 
     numba's OpenMP threading layer sets the process's OpenMP thread count to its own (every
-    core by default) when a parallel kernel starts, and torch shares that runtime: after the
-    first QP step the model ran on every core, which on a shared machine made a layer norm
-    40 times slower. With numba on torch's count the count never changes.
+    core by default) when it starts, and torch shares that runtime: after the first QP step the
+    model ran on every core, which on a shared machine made a layer norm 40 times slower. Here
+    numba runs on torch's count, torch's count is put back if numba's start changed it, and
+    numba's own count is restored on the way out.
     """
     import numba
 
-    before = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    threads = torch.get_num_threads()
+    before = numba.get_num_threads()  # may start numba's threading layer
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     try:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         yield
     finally:
         numba.set_num_threads(before)
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
 
 
 __all__ = ["LEARNED_MODES", "LearnedPlanner"]
