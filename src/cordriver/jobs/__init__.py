@@ -1,7 +1,7 @@
 """Dataset jobs: each describes its work as shards for :mod:`cordriver.runner` and runs on any executor.
 
 * :mod:`cordriver.jobs.annotate`: corridor annotation of whole datasets into one Parquet file.
-* :mod:`cordriver.jobs.closedloop`: closed-loop evaluation in resumable shards (imported on its own:
+* :mod:`cordriver.jobs.closedloop`: closed-loop evaluation in resumable shards, merged into Parquet (imported on its own:
   it needs the simulator).
 """
 

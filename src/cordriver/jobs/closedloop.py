@@ -44,7 +44,7 @@ import pyarrow.parquet as pq
 from cordriver._io import atomic_path, atomic_write_text
 from cordriver._version import __version__
 from cordriver.errors import DataQualityWarning
-from cordriver.runner import Executor, SceneReport, Shard, completed_shards, manifest_path, run_shards
+from cordriver.runner import Executor, LocalExecutor, SceneReport, Shard, completed_shards, manifest_path, run_shards
 from cordriver.sim.driving_score import CarlaCollision, CarlaCollisionEvent, DrivingScore
 from cordriver.sim.evaluate import EvaluationJob, EvaluationOutput, ScenarioResult, evaluate_scenes
 from cordriver.sim.navsim import PDMSResult
@@ -458,6 +458,7 @@ def evaluate_to_files(
         ``executor`` and ``num_shards_this_run``.
     """
     wall0 = time.perf_counter()
+    executor = executor or LocalExecutor(1)
     output = Path(output)
     parts_dir = output / PARTS_DIR
     if not resume and parts_dir.exists():
