@@ -44,7 +44,15 @@ import pyarrow.parquet as pq
 from cordriver._io import atomic_path, atomic_write_text
 from cordriver._version import __version__
 from cordriver.errors import DataQualityWarning
-from cordriver.runner import Executor, LocalExecutor, SceneReport, Shard, completed_shards, manifest_path, run_shards
+from cordriver.runner import (
+    Executor,
+    LocalExecutor,
+    SceneReport,
+    Shard,
+    completed_shards,
+    manifest_path,
+    run_shards,
+)
 from cordriver.sim.driving_score import CarlaCollision, CarlaCollisionEvent, DrivingScore
 from cordriver.sim.evaluate import EvaluationJob, EvaluationOutput, ScenarioResult, evaluate_scenes
 from cordriver.sim.navsim import PDMSResult
