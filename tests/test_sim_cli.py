@@ -179,7 +179,7 @@ def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
     assert main(argv) == 0
     first = json.loads((out / "closedloop.json").read_text())
     manifests = sorted((out / "parts").glob("*.manifest.json"))
-    assert len(manifests) == 3 and len(list((out / "parts").glob("*.pkl"))) == 3
+    assert len(manifests) == 3 and len(list((out / "parts").glob("*.scenarios.parquet"))) == 3
     manifests[1].unlink()  # a shard that was in flight when the job was killed
     assert main([*argv, "--resume"]) == 0
     resumed = json.loads((out / "closedloop.json").read_text())
@@ -188,3 +188,60 @@ def test_closedloop_resume_simulates_only_the_unfinished_shards(tmp_path):
     assert main(argv) == 1  # the report exists: refused without --resume / --overwrite
     assert main([*argv, "--overwrite"]) == 0  # everything runs again
     assert json.loads((out / "closedloop.json").read_text())["resumed_scenes"] == 0
+
+
+def test_closedloop_reads_scenes_only_in_its_workers(tmp_path, monkeypatch):
+    """With 2 workers the command itself loads no scene, but the one it animates."""
+    import os
+
+    from cordriver.sources import SyntheticSeed
+
+    driver, loads, load = os.getpid(), [], SyntheticSeed.load
+
+    def counted(self):
+        if os.getpid() == driver:
+            loads.append(self.key)
+        return load(self)
+
+    monkeypatch.setattr(SyntheticSeed, "load", counted)
+    argv = ["closedloop", "--data", "synthetic:3", "--max-duration", "1", "--no-pdms", "--workers", "2"]
+    argv += ["--scenes-per-shard", "1", "--bootstrap", "10", "--stride", "10"]
+    assert main([*argv, "--animate", "0", "-o", str(tmp_path / "a")]) == 0
+    assert loads == [] and len(json.loads((tmp_path / "a" / "closedloop.json").read_text())["scenarios"]) == 3
+    assert main([*argv, "--animate", "1", "-o", str(tmp_path / "b")]) == 0
+    assert loads == ["scene:synthetic-00000"]
+
+
+THREADS_SCRIPT = """
+import torch
+torch.set_num_threads(1)
+from cordriver.model.config import FEATURES_TINY, PLANNER_TINY, TRAIN_M2
+from cordriver.sim import SceneWorld, SimConfig, simulate
+from cordriver.sim.learned import LearnedPlanner
+from cordriver.sources.synthetic import generate_scenes
+from cordriver.training.stage1 import Stage1Module
+module = Stage1Module.create(TRAIN_M2, PLANNER_TINY, FEATURES_TINY)
+planner = LearnedPlanner(module.model, module.feature_config, "qp")
+seen, model = [], planner.model.forward
+planner.model.forward = lambda batch: (seen.append(torch.get_num_threads()), model(batch))[1]
+worlds = [SceneWorld(s) for s in generate_scenes(8, seed=5)]
+simulate(worlds, planner, SimConfig(agents="log", tracker="plan-controls", max_duration_s=2.0))
+print(sorted(set(seen)), len(seen), torch.get_num_threads())
+"""
+
+
+def test_the_learned_planner_keeps_torch_on_the_threads_it_was_given():
+    """In a fresh process (numba's threading layer starts in the first QP step and sets the
+    OpenMP thread count, torch's included, to every core): with torch on 1 thread, every model
+    call of a qp-mode rollout and the process after it still have 1 thread."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env.pop("OMP_NUM_THREADS", None)
+    env["NUMBA_NUM_THREADS"] = str(max(2, os.cpu_count() or 2))
+    run = subprocess.run([sys.executable, "-c", THREADS_SCRIPT], env=env, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    seen, calls, after = run.stdout.strip().splitlines()[-1].rsplit(" ", 2)
+    assert seen == "[1]" and int(calls) >= 4 and after == "1"
