@@ -167,21 +167,32 @@ class PartScene:
     meta: dict
 
 
-def read_part(path: str | os.PathLike, config_hash: str) -> list[PartScene] | None:
-    """The scenes of a part file, or None if it is unusable (unreadable, another config)."""
+def read_part_table(path: str | os.PathLike) -> tuple[pa.Table, dict] | None:
+    """A Parquet part's table (without its metadata) and its JSON metadata; None when unreadable.
+
+    Shared by the annotation and closed-loop parts: a damaged part is logged and recomputed.
+    """
     try:
         table = pq.read_table(path)
         meta = {k.decode(): json.loads(v) for k, v in (table.schema.metadata or {}).items()}
     except Exception as exc:  # noqa: BLE001 - a damaged part is simply recomputed
         logger.warning("ignoring unreadable part file %s (%s)", path, exc)
         return None
+    return table.replace_schema_metadata(None), meta
+
+
+def read_part(path: str | os.PathLike, config_hash: str) -> list[PartScene] | None:
+    """The scenes of a part file, or None if it is unusable (unreadable, another config)."""
+    got = read_part_table(path)
+    if got is None:
+        return None
+    table, meta = got
     if (
         meta.get("cordriver.format") != PART_FORMAT_NAME
         or meta.get("cordriver.format_version") != FORMAT_VERSION
         or meta.get("cordriver.config_hash") != config_hash
     ):
         return None
-    table = table.replace_schema_metadata(None)
     scenes = meta.get("cordriver.scenes", [])
     if sum(s["num_samples"] for s in scenes) != table.num_rows:
         logger.warning("ignoring part file %s: its row count does not match its scenes", path)

@@ -308,15 +308,12 @@ def _write(cols: dict[str, list], columns: dict[str, pa.DataType], meta: dict, p
 
 def _read(path: Path) -> tuple[pa.Table, dict] | None:
     """A part's table and metadata, or None when it is unreadable or not a part of this format."""
-    try:
-        table = pq.read_table(path)
-        meta = {k.decode(): json.loads(v) for k, v in (table.schema.metadata or {}).items()}
-    except Exception as exc:  # noqa: BLE001 - a damaged part is simply recomputed
-        logger.warning("ignoring unreadable part file %s (%s)", path, exc)
+    from cordriver.corridor.store import read_part_table
+
+    got = read_part_table(path)
+    if got is None or got[1].get("cordriver.format") != PART_FORMAT:
         return None
-    if meta.get("cordriver.format") != PART_FORMAT:
-        return None
-    return table.replace_schema_metadata(None), meta
+    return got
 
 
 @dataclass(frozen=True)
