@@ -225,7 +225,9 @@ def main() -> int:
         for mode, reps in learned.items():
             cells = [aggregate_cells(r) for r in reps]
             row = " | ".join(fmt_cell([c[col] for c in cells]) for col in COLUMNS)
-            print(f"| checkpoint, `{mode}` ({MODES[mode]}), {len(reps)} seeds | {row} |")
+            print(
+                f"| checkpoint, `{mode}` ({MODES[mode]}), {len(reps)} seed{'s' if len(reps) > 1 else ''} | {row} |"
+            )
         print("\nPaired per scene, averaged over the seeds, 95 % bootstrap interval over scenes:\n")
         print("| difference | " + " | ".join(c for c in COLUMNS if c != "PDMS") + " |")
         print("| --- |" + " --- |" * (len(COLUMNS) - 1))
