@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import config as numba_config
 from torch import nn
 
 from cordriver.config_dict import config_from_dict
@@ -143,7 +145,7 @@ class CorridorQPConfig:
     grad_refine_iters: int = 8
     on_invalid: Literal["raise", "status"] = "raise"
     backend: Literal["auto", "numba", "torch"] = "auto"
-    parallel_min_batch: int = 8  # numba: prange over the batch from this size on
+    parallel_min_batch: int = 8  # numba: chunks of the batch on threads from this size on
     differentiate_linearization: bool = False  # torch backend only: gradient through the nominal
     # quirks of the official code (REFERENCE.md Sec. 3); the defaults switch them off
     terminal_yaw_speed_weights: tuple[float, float] = (0.0, 0.0)  # weights of yaw_N^2 and v_N^2 (target 0)
@@ -415,52 +417,17 @@ class _PreparedInputs(NamedTuple):
     bad_idx: torch.Tensor | None
 
 
-class _NumbaWork(NamedTuple):
-    """Arrays of a compiled solve that the backward and the export read (float64 numpy, in the
-    moved coordinates of the state origin): the inputs as solved (``x0 (B, 4)``, ``uprev
-    (B, 2)``, ``ref``, ``corr``, weights ``Qw (B, 4)``, ``Rw (B, 2)``), the last
-    linearization point ``xbar (B, N+1, 4)``, ``ubar (B, N, 2)``, the int parameters ``ipar``,
-    ``used_soft (B,)``, the condensed model ``Sx, Su, w, Xc``, the QP ``P, q, G, h`` with the
-    rows' nonzero ranges ``lo, hi``, and the solution ``U (B, n)`` with its slacks and
-    multipliers ``s, lam, sig, lsig (B, m)``."""
-
-    x0: np.ndarray
-    uprev: np.ndarray
-    ref: np.ndarray
-    corr: np.ndarray
-    Qw: np.ndarray
-    Rw: np.ndarray
-    xbar: np.ndarray
-    ubar: np.ndarray
-    ipar: np.ndarray
-    used_soft: np.ndarray
-    Sx: np.ndarray
-    Su: np.ndarray
-    w: np.ndarray
-    Xc: np.ndarray
-    P: np.ndarray
-    q: np.ndarray
-    G: np.ndarray
-    h: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-    U: np.ndarray
-    s: np.ndarray
-    lam: np.ndarray
-    sig: np.ndarray
-    lsig: np.ndarray
-
-
 class _NumbaSolve(NamedTuple):
-    """Result of :meth:`CorridorQP._numba_solve` (``nb.layer_forward``): ``code`` 1 when the
-    input passed the compiled check (else the batch is empty), the outputs in the layer's
-    convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``, ``trajectory (B, K, 2)``,
-    ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``, ``objective``,
-    ``max_violation``, ``deviation``), the solve's work buffers ``fw, iw`` (read as a
-    :class:`_NumbaWork` through :attr:`work`), and how the solve was set up (``d``: the
+    """Result of :meth:`CorridorQP._numba_solve`: the solve's work buffers ``fw, iw`` (read as a
+    :class:`nb.Work` through :attr:`work`: the inputs as solved, the QP, the solution and its
+    multipliers, in the moved coordinates of the state origin), views of them holding the
+    outputs in the layer's convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``,
+    ``trajectory (B, K, 2)``, ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``,
+    ``objective``, ``max_violation``, ``deviation``), and how the solve was set up (``d``: the
     state-origin move applied, ``log_weights``: weights given as the layer's log-parameters)."""
 
-    code: int
+    fw: np.ndarray
+    iw: np.ndarray
     controls: np.ndarray
     states: np.ndarray
     trajectory: np.ndarray
@@ -470,15 +437,31 @@ class _NumbaSolve(NamedTuple):
     objective: np.ndarray
     max_violation: np.ndarray
     deviation: np.ndarray
-    fw: np.ndarray
-    iw: np.ndarray
     d: float
     log_weights: bool
 
     @property
-    def work(self) -> _NumbaWork:
+    def work(self) -> nb.Work:
         """The solve's arrays, views of ``fw, iw``."""
-        return _NumbaWork(*nb.work_views(self.fw, self.iw))
+        return nb.work_views(self.fw, self.iw)
+
+
+_POOL: list = []  # the thread pool of _run_chunks, made on first use
+
+
+def _run_chunks(fn, batch: int, threads: int, *args) -> list:
+    """``fn(*args, b0, b1)`` over ``threads`` contiguous chunks of ``range(batch)``, the first in
+    this thread and the others on a pool (the compiled kernels release the GIL); the results in
+    chunk order."""
+    k = min(threads, batch)
+    if k <= 1:
+        return [fn(*args, 0, batch)]
+    if not _POOL or _POOL[0]._max_workers < k - 1:
+        _POOL[:] = [ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="cordriver-qp")]
+    bounds = [batch * i // k for i in range(k + 1)]
+    futures = [_POOL[0].submit(fn, *args, bounds[i], bounds[i + 1]) for i in range(1, k)]
+    first = fn(*args, bounds[0], bounds[1])
+    return [first] + [f.result() for f in futures]
 
 
 def _np64(t: torch.Tensor) -> np.ndarray:
@@ -609,6 +592,20 @@ class CorridorQP(nn.Module):
         num_groups = config.num_steps + len(config.corridor_steps)
         self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
+        self._statics = nb.Statics(
+            self._fpar,
+            self._ipar,
+            self._track_steps,
+            self._knot_w,
+            self._track_mask,
+            self._corr_steps,
+            self._corners,
+            self._soft,
+            self._zb,
+            self._groups,
+            self._ipm_par,
+            int(config.knot_every),
+        )
         N = config.num_steps
         self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
         self._log_weight_views: tuple = ()
@@ -810,7 +807,7 @@ class CorridorQP(nn.Module):
             upn = _np64(u_prev)
         lq, lr = self._log_weights_np()
         res = self._numba_solve(_np64(x0), upn, _np64(reference), _np64(corridor), lq, lr, True, True)
-        if res.code != 1:
+        if res is None:
             return None
         qw, rw = self.log_q, self.log_r
         if detach_weights:
@@ -1027,13 +1024,20 @@ class CorridorQP(nn.Module):
         return x0, ref, nominal
 
     # ---------------------------------------------------------------- numba path
+    def _threads(self, batch: int) -> int:
+        """Threads of a compiled call on ``batch`` samples (numba's thread count from
+        ``parallel_min_batch`` samples on)."""
+        return numba_config.NUMBA_NUM_THREADS if batch >= self.config.parallel_min_batch else 1
+
     def _numba_solve(
         self, x0, uprev, ref, corr, qw, rw, log_weights, check, nom_states=None, nom_controls=None, move=True
-    ) -> _NumbaSolve:
-        """One compiled forward (``nb.layer_forward``) on float64 contiguous arrays in the layer's
-        convention; ``qw, rw``: the log-weights ``(1, 4), (1, 2)`` when ``log_weights``, else
-        per-sample ``(B, 4), (B, 2)``; ``move=False`` skips the state-origin move (inputs already
-        in the moved coordinates, as :meth:`export_qp` gives them)."""
+    ) -> _NumbaSolve | None:
+        """One compiled forward on float64 contiguous arrays in the layer's convention
+        (``nb.forward_chunk`` over chunks of the batch, then ``nb.forward_fallback`` where the
+        dual active-set method did not settle a sample); ``qw, rw``: the log-weights ``(1, 4),
+        (1, 2)`` when ``log_weights``, else per-sample ``(B, 4), (B, 2)``; ``move=False`` skips the
+        state-origin move (inputs already in the moved coordinates, as :meth:`export_qp` gives
+        them). With ``check``, None when the input does not pass the compiled check."""
         cfg = self.config
         c = np.ascontiguousarray
         x0, uprev, ref, corr, qw, rw = (c(a, dtype=np.float64) for a in (x0, uprev, ref, corr, qw, rw))
@@ -1043,69 +1047,51 @@ class CorridorQP(nn.Module):
         else:
             nx, nu = self._no_nominal
             mode = nb.NOMINAL_CONSTANT if cfg.nominal == "constant_control" else nb.NOMINAL_REFERENCE
-        d = cfg.state_origin_m if move else 0.0
-        r = nb.layer_forward(
-            x0,
-            uprev,
-            ref,
-            corr,
-            qw,
-            rw,
-            log_weights,
-            check,
-            d,
-            cfg.knot_every,
-            nx,
-            nu,
-            mode,
-            self._fpar,
+        d = float(cfg.state_origin_m) if move else 0.0
+        inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
+        B = x0.shape[0]
+        bufs = nb.work_buffers(
+            B,
+            ref.shape[1],
+            ref.shape[2],
+            corr.shape[1],
             self._ipar,
-            self._track_steps,
-            self._knot_w,
-            self._track_mask,
-            self._corr_steps,
-            self._corners,
-            self._soft,
-            self._zb,
-            self._groups,
-            self._ipm_par,
-            x0.shape[0] >= cfg.parallel_min_batch,
+            mode,
+            self._soft.shape[0],
+            cfg.knot_every,
         )
-        return _NumbaSolve(*r, d, log_weights)
+        threads = self._threads(B)
+        fw, iw = bufs[0], bufs[1]
+        done = _run_chunks(nb.forward_chunk, B, threads, inp, check, self._statics, fw, iw)
+        if any(code != 1 for code, _ in done):
+            return None
+        if any(pending for _, pending in done):
+            _run_chunks(nb.forward_fallback, B, threads, self._statics, fw, iw)
+        return _NumbaSolve(*bufs, d, log_weights)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
         from the gradients of its three outputs (tensors, or None for zero)."""
-        cfg = self.config
         outs = (res.trajectory, res.controls, res.states)
         g = [
             np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
             for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
         ]
-        *grads, ok, all_ok = nb.layer_backward(
-            *g,
-            cfg.knot_every,
-            res.d,
-            res.log_weights,
-            res.fw,
-            res.iw,
-            res.status,
-            self._fpar,
-            self._track_steps,
-            self._knot_w,
-            self._track_mask,
-            self._corr_steps,
-            self._corners,
-            self._soft,
-            res.status.shape[0] >= cfg.parallel_min_batch,
+        B, T, D, Kc = (int(res.iw[k]) for k in (0, 3, 4, 5))
+        z = np.zeros
+        gr = nb.Grads(
+            z((B, 4)), z((B, 2)), z((B, T, D)), z((B, Kc, 5)), z((B, 4)), z((B, 2)), np.empty(B, np.bool_)
         )
-        if not all_ok:
+        _run_chunks(nb.backward_chunk, B, self._threads(B), *g, res.d, self._statics, res.fw, res.iw, gr)
+        if not gr.ok.all():
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
-                np.flatnonzero(~ok)[:20].tolist(),
+                np.flatnonzero(~gr.ok)[:20].tolist(),
             )
+        grads = [gr.x0, gr.uprev, gr.ref, gr.corr, gr.Qw, gr.Rw]
         if res.log_weights:
-            grads[4], grads[5] = grads[4][0], grads[5][0]
+            gq, grw = nb.log_weight_grads(gr.Qw, gr.Rw, res.fw, res.iw)
+            grads[4], grads[5] = gq[0], grw[0]
         return grads
 
     def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal):

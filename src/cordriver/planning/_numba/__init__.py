@@ -4,7 +4,8 @@ One sample at a time: nominal trajectory, affine model, condensation, QP data (`
 active-set method for the hard QP (``dual``), a primal-dual interior-point method with an active-set polish (``ipm``) on the inequality rows
 as dense rows or grouped on the shared basis rows of each step (``linalg``), an active-set
 implicit-KKT backward with minimum-norm adjoint (``kkt``), the hand-written adjoint of the QP
-data with respect to the layer inputs and the batch drivers (``drivers``). Everything works
+data with respect to the layer inputs and the batch entry points over a chunk of the batch
+(``drivers``). Everything works
 in float64 on contiguous arrays; ``qp.py`` does the casting. The math mirrors the torch path
 in ``_qp_torch.py``; tests check that the two agree.
 """
@@ -53,22 +54,25 @@ from cordriver.planning._numba.assembly import (  # noqa: F401
     soft_mask_sample,
 )
 from cordriver.planning._numba.drivers import (  # noqa: F401
+    DAS_NOT_RUN,
     ST_FAILED,
     ST_SLACK,
     ST_SOLVED,
-    _backward_one,
+    STAGE_DONE,
+    Grads,
+    Inputs,
+    Statics,
+    Work,
     _finite2,
     _finite3,
-    backward_batch_parallel,
-    backward_batch_serial,
+    backward_chunk,
     backward_sample,
-    forward_batch_parallel,
-    forward_batch_serial,
-    forward_sample,
+    forward_chunk,
+    forward_fallback,
     inputs_ok,
-    layer_backward,
-    layer_forward,
+    log_weight_grads,
     solve_generic_batch,
+    work_buffers,
     work_views,
 )
 from cordriver.planning._numba.dual import (  # noqa: F401

@@ -1,12 +1,24 @@
-"""Per-sample forward (with SQP) and backward of the compiled QP backend, the batch drivers
-(``prange`` for larger batches), the layer's whole forward and backward (``layer_forward``,
-``layer_backward``), the plain-QP driver and the fused input check.
+"""The layer's compiled forward and backward over a chunk ``[b0, b1)`` of the batch, the
+plain-QP driver and the fused input check.
+
+Each batch loop is written once, serial and ``nogil``: the layer runs the chunks of a large
+batch on a few Python threads (``qp._run_chunks``). The forward is split where the compile time
+is: :func:`forward_chunk` solves every sample whose hard QP the dual active-set method settles
+(the common case: the nominal, the QP data, the active set, the outputs) and marks the others
+(``stage >= 0``); :func:`forward_fallback` finishes those (polish of a degenerate active set,
+the interior point, the slack re-solve). A first call compiles only the entry points it
+reaches, each once (docs/qp.md, "Compile time").
+
+The solve's arrays live in two buffers (:func:`work_buffers`), cut into a :class:`Work` by
+:func:`work_views`; the problem's constant arrays travel as one :class:`Statics`.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
-from numba import literal_unroll, njit, prange
+from numba import njit
 
 from cordriver.planning._numba.assembly import (
     F_AMAX,
@@ -57,8 +69,8 @@ from cordriver.planning._numba.kkt import kkt_backward
 from cordriver.planning._numba.linalg import RowOps, _dense_ops, _row_ranges
 from cordriver.planning.status import Status
 
-# layer status codes (kept in sync with qp.Status)
-ST_SOLVED = int(Status.SOLVED)  # the kernels' status codes: the values of planning.status.Status
+# layer status codes: the values of planning.status.Status
+ST_SOLVED = int(Status.SOLVED)
 
 
 ST_SLACK = int(Status.SOLVED_WITH_SLACK)
@@ -67,54 +79,440 @@ ST_SLACK = int(Status.SOLVED_WITH_SLACK)
 ST_FAILED = int(Status.FAILED)
 
 
-@njit(cache=True)
-def _solve_hard(
-    P, q, ops, h, soft, zb, rho, mus, tol, max_iter, as_steps, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
-):
-    """The hard QP: the dual active-set method (``as_steps > 0`` and ``P`` factored), which
-    reports failure rather than a doubtful answer, else the interior point from scratch.
+DAS_NOT_RUN = -1  # das_code of a sample whose hard QP skipped the dual active-set method
 
-    Returns:
-        ``(status, iterations)`` as :func:`ipm_solve` (``IPM_CONVERGED``, ``IPM_INFEASIBLE``, ...).
-    """
-    if lp_ok and as_steps > 0:
-        das, it = dual_active_set(P, q, ops, h, zb, Lp, as_steps, U, s, lam)
-        if das == DAS_INFEASIBLE:
-            return IPM_INFEASIBLE, it
-        if das == DAS_OPTIMAL or das == DAS_DEGENERATE:
-            sig[:] = 0.0
-            lsig[:] = 0.0
-            if das == DAS_OPTIMAL:
-                return IPM_CONVERGED, it
-            # rows at zero slack beyond the independent active set: the polish picks the active
-            # set and its minimum-norm multipliers, as after the interior point
-            ok, _cert = polish(
-                P, q, ops.G, h, ops.lo, ops.hi, soft, False, rho, mus, U, s, lam, sig, lsig, Lp, lp_ok,
-                int(ipm_par[P_POLISH_ROUNDS]), True,
-            )  # fmt: skip
-            if ok:
-                return IPM_CONVERGED, it
-    return ipm_solve(
-        P, q, ops, h, soft, zb, False, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok, ipm_par
+
+STAGE_DONE = -1  # stage of a finished sample; >= 0: the SQP iteration the fallback resumes
+
+
+class Statics(NamedTuple):
+    """The problem's constant arrays (built once per layer): the float / int parameter vectors
+    ``fpar (NUM_F,)``, ``ipar (NUM_I,)``; the tracked steps, their weights and the tracked state
+    mask; the corridor steps and the footprint corners ``(4, 2)``; the soft-row mask ``(m,)``;
+    the control box ``zb (n,)``; the row groups of :class:`RowOps` (``grp, gt, gc, gk, gb``);
+    the interior-point settings ``ipm_par (NUM_P,)``; internal steps per keyframe."""
+
+    fpar: np.ndarray
+    ipar: np.ndarray
+    track_steps: np.ndarray
+    knot_w: np.ndarray
+    track_mask: np.ndarray
+    corr_steps: np.ndarray
+    corners: np.ndarray
+    soft: np.ndarray
+    zb: np.ndarray
+    groups: tuple
+    ipm_par: np.ndarray
+    knot_every: int
+
+
+class Inputs(NamedTuple):
+    """One forward's inputs in the layer's convention (float64, rear axle): ``x0 (B, 4)``,
+    ``uprev (B, 2)``, ``ref (B, T, D)``, ``corr (B, Kc, 5)``; ``qw, rw`` the log-weights
+    ``(1, 4), (1, 2)`` when ``log_weights``, else per sample; a given nominal ``nom_x (B, N+1, 4)``,
+    ``nom_u (B, N, 2)`` (empty unless ``mode == NOMINAL_GIVEN``); ``d`` the state origin ahead
+    of the rear axle (positions move by ``d (cos yaw0, sin yaw0)``, results move back)."""
+
+    x0: np.ndarray
+    uprev: np.ndarray
+    ref: np.ndarray
+    corr: np.ndarray
+    qw: np.ndarray
+    rw: np.ndarray
+    nom_x: np.ndarray
+    nom_u: np.ndarray
+    log_weights: bool
+    d: float
+    mode: int
+
+
+class Work(NamedTuple):
+    """The arrays of one solve (moved coordinates), views of the buffers of :func:`work_buffers`:
+    the inputs as solved (``x0 .. Rw``, weights not in log form), the last linearization point
+    ``xbar (B, N+1, 4)``, ``ubar (B, N, 2)``, the condensed model ``Sx, Su, w, Xc``, the QP
+    ``P, q, G, h``, the solution ``U (B, n)`` with its slacks and multipliers ``s, lam, sig, lsig
+    (B, m)``; the grouped rows' coefficients ``coef (B, m, 3)``, the factor ``Lp`` of ``P``, the
+    objective constant, the state-origin offset ``off (B, 2)``; the outputs (``X (B, N, 4)``,
+    ``traj (B, K, 2)``, ``roll (B, N, 4)``, ``obj, viol, dev``); the int parameters ``ipar`` of the
+    call, ``used_soft`` (0 / 1), the rows' nonzero ranges ``lo, hi``, ``status``, ``iters``,
+    ``lp_ok``, ``stage`` (:data:`STAGE_DONE` or the SQP iteration the fallback resumes) and the
+    dual active-set result ``das_code, das_iters`` it resumes from."""
+
+    x0: np.ndarray
+    uprev: np.ndarray
+    ref: np.ndarray
+    corr: np.ndarray
+    Qw: np.ndarray
+    Rw: np.ndarray
+    xbar: np.ndarray
+    ubar: np.ndarray
+    Sx: np.ndarray
+    Su: np.ndarray
+    w: np.ndarray
+    Xc: np.ndarray
+    P: np.ndarray
+    q: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    U: np.ndarray
+    s: np.ndarray
+    lam: np.ndarray
+    sig: np.ndarray
+    lsig: np.ndarray
+    coef: np.ndarray
+    Lp: np.ndarray
+    const: np.ndarray
+    off: np.ndarray
+    X: np.ndarray
+    traj: np.ndarray
+    roll: np.ndarray
+    obj: np.ndarray
+    viol: np.ndarray
+    dev: np.ndarray
+    ipar: np.ndarray
+    used_soft: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    status: np.ndarray
+    iters: np.ndarray
+    lp_ok: np.ndarray
+    stage: np.ndarray
+    das_code: np.ndarray
+    das_iters: np.ndarray
+
+
+class Grads(NamedTuple):
+    """Gradients of the loss w.r.t. the inputs of :class:`Inputs` (weights per sample, not in
+    log form) and ``ok (B,)``: False where the KKT system could not be factored (gradient 0)."""
+
+    x0: np.ndarray
+    uprev: np.ndarray
+    ref: np.ndarray
+    corr: np.ndarray
+    Qw: np.ndarray
+    Rw: np.ndarray
+    ok: np.ndarray
+
+
+WORK_HEADER = 8  # iw[:8] = (B, N, m, T, D, Kc, K, len(ipar)): the sizes that fix the layout
+
+
+@njit(cache=True)
+def _float_size(Bn, N, m, T, D, Kc, K):
+    """Length of the float buffer: the arrays of :class:`Work` up to ``dev``."""
+    n = 2 * N
+    per = 4 + 2 + T * D + 5 * Kc + 4 + 2 + 4 * (N + 1) + 2 * N + 16 * (N + 1) + 4 * n * (N + 1) + 8 * (N + 1)
+    per += 2 * n * n + 2 * n + m * n + 5 * m + 3 * m + 1 + 2 + 8 * N + 2 * K + 3
+    return Bn * per
+
+
+@njit(cache=True)
+def work_views(fw, iw):
+    """The :class:`Work` of the float buffer ``fw`` and the int buffer ``iw`` (header
+    ``iw[:WORK_HEADER]``): consecutive C-ordered blocks in the order of the fields."""
+    Bn, N, m, T, D, Kc, K, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7]
+    n = 2 * N
+    o = 0
+    x0 = fw[o : o + Bn * 4].reshape((Bn, 4))
+    o += Bn * 4
+    uprev = fw[o : o + Bn * 2].reshape((Bn, 2))
+    o += Bn * 2
+    ref = fw[o : o + Bn * T * D].reshape((Bn, T, D))
+    o += Bn * T * D
+    corr = fw[o : o + Bn * Kc * 5].reshape((Bn, Kc, 5))
+    o += Bn * Kc * 5
+    Qw = fw[o : o + Bn * 4].reshape((Bn, 4))
+    o += Bn * 4
+    Rw = fw[o : o + Bn * 2].reshape((Bn, 2))
+    o += Bn * 2
+    xbar = fw[o : o + Bn * (N + 1) * 4].reshape((Bn, N + 1, 4))
+    o += Bn * (N + 1) * 4
+    ubar = fw[o : o + Bn * N * 2].reshape((Bn, N, 2))
+    o += Bn * N * 2
+    Sx = fw[o : o + Bn * (N + 1) * 4 * 4].reshape((Bn, N + 1, 4, 4))
+    o += Bn * (N + 1) * 4 * 4
+    Su = fw[o : o + Bn * (N + 1) * 4 * n].reshape((Bn, N + 1, 4, n))
+    o += Bn * (N + 1) * 4 * n
+    w = fw[o : o + Bn * (N + 1) * 4].reshape((Bn, N + 1, 4))
+    o += Bn * (N + 1) * 4
+    Xc = fw[o : o + Bn * (N + 1) * 4].reshape((Bn, N + 1, 4))
+    o += Bn * (N + 1) * 4
+    P = fw[o : o + Bn * n * n].reshape((Bn, n, n))
+    o += Bn * n * n
+    q = fw[o : o + Bn * n].reshape((Bn, n))
+    o += Bn * n
+    G = fw[o : o + Bn * m * n].reshape((Bn, m, n))
+    o += Bn * m * n
+    h = fw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    U = fw[o : o + Bn * n].reshape((Bn, n))
+    o += Bn * n
+    s = fw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    lam = fw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    sig = fw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    lsig = fw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    coef = fw[o : o + Bn * m * 3].reshape((Bn, m, 3))
+    o += Bn * m * 3
+    Lp = fw[o : o + Bn * n * n].reshape((Bn, n, n))
+    o += Bn * n * n
+    const = fw[o : o + Bn]
+    o += Bn
+    off = fw[o : o + Bn * 2].reshape((Bn, 2))
+    o += Bn * 2
+    X = fw[o : o + Bn * N * 4].reshape((Bn, N, 4))
+    o += Bn * N * 4
+    traj = fw[o : o + Bn * K * 2].reshape((Bn, K, 2))
+    o += Bn * K * 2
+    roll = fw[o : o + Bn * N * 4].reshape((Bn, N, 4))
+    o += Bn * N * 4
+    obj = fw[o : o + Bn]
+    o += Bn
+    viol = fw[o : o + Bn]
+    o += Bn
+    dev = fw[o : o + Bn]
+    o += Bn
+    o = WORK_HEADER
+    ipar = iw[o : o + nip]
+    o += nip
+    used_soft = iw[o : o + Bn]
+    o += Bn
+    lo = iw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    hi = iw[o : o + Bn * m].reshape((Bn, m))
+    o += Bn * m
+    status = iw[o : o + Bn]
+    o += Bn
+    iters = iw[o : o + Bn]
+    o += Bn
+    lp_ok = iw[o : o + Bn]
+    o += Bn
+    stage = iw[o : o + Bn]
+    o += Bn
+    das_code = iw[o : o + Bn]
+    o += Bn
+    das_iters = iw[o : o + Bn]
+    o += Bn
+    return Work(
+        x0,
+        uprev,
+        ref,
+        corr,
+        Qw,
+        Rw,
+        xbar,
+        ubar,
+        Sx,
+        Su,
+        w,
+        Xc,
+        P,
+        q,
+        G,
+        h,
+        U,
+        s,
+        lam,
+        sig,
+        lsig,
+        coef,
+        Lp,
+        const,
+        off,
+        X,
+        traj,
+        roll,
+        obj,
+        viol,
+        dev,
+        ipar,
+        used_soft,
+        lo,
+        hi,
+        status,
+        iters,
+        lp_ok,
+        stage,
+        das_code,
+        das_iters,
     )
 
 
 @njit(cache=True)
-def _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ipm_par):
+def work_buffers(Bn, T, D, Kc, ipar, mode, m, knot_every):
+    """The buffers of a solve of ``Bn`` samples (uninitialised, header and the call's ``ipar``
+    with its nominal ``mode`` written) and the views of the outputs: ``(fw, iw, controls
+    (B, N, 2), states (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4), status, iterations,
+    objective, max_violation, deviation)``."""
+    N = ipar[I_N]
+    K = N // knot_every
+    fw = np.empty(_float_size(Bn, N, m, T, D, Kc, K))
+    iw = np.empty(WORK_HEADER + ipar.shape[0] + 7 * Bn + 2 * Bn * m, np.int64)
+    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7] = Bn, N, m, T, D, Kc, K, ipar.shape[0]
+    wk = work_views(fw, iw)
+    wk.ipar[:] = ipar
+    wk.ipar[I_NOMINAL] = mode
+    return (fw, iw, wk.U.reshape(Bn, N, 2), wk.X, wk.traj, wk.roll, wk.status, wk.iters, wk.obj, wk.viol,
+            wk.dev)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------
+# one sample's phases
+# ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _load(inp, st, wk, b):
+    """Sample ``b`` of the inputs into the work arrays: weights, the move to the state origin,
+    the start of the solve."""
+    N = wk.ipar[I_N]
+    for j in range(4):
+        wk.x0[b, j] = inp.x0[b, j]
+        wk.Qw[b, j] = np.exp(inp.qw[0, j]) if inp.log_weights else inp.qw[b, j]
+    for j in range(2):
+        wk.uprev[b, j] = inp.uprev[b, j]
+        wk.Rw[b, j] = np.exp(inp.rw[0, j]) if inp.log_weights else inp.rw[b, j]
+    wk.ref[b] = inp.ref[b]
+    wk.corr[b] = inp.corr[b]
+    given = inp.mode == NOMINAL_GIVEN
+    if given:
+        wk.xbar[b] = inp.nom_x[b]
+        wk.ubar[b] = inp.nom_u[b]
+    wk.off[b, 0] = 0.0
+    wk.off[b, 1] = 0.0
+    if inp.d != 0.0:
+        wk.off[b, 0] = inp.d * np.cos(inp.x0[b, 2])
+        wk.off[b, 1] = inp.d * np.sin(inp.x0[b, 2])
+        for j in range(2):
+            wk.x0[b, j] += wk.off[b, j]
+            for k in range(wk.ref.shape[1]):
+                wk.ref[b, k, j] += wk.off[b, j]
+            if given:
+                for t in range(N + 1):
+                    wk.xbar[b, t, j] += wk.off[b, j]
+    wk.U[b] = 0.0
+    wk.sig[b] = 0.0
+    wk.lsig[b] = 0.0
+    wk.status[b] = ST_FAILED
+    wk.iters[b] = 0
+    wk.used_soft[b] = 0
+    wk.stage[b] = STAGE_DONE
+
+
+@njit(cache=True, inline="always")
+def _ops(st, wk, b):
+    """The rows of sample ``b`` as the solvers apply them (grouped on the basis rows)."""
+    grp, gt, gc, gk, gb = st.groups
+    return RowOps(wk.G[b], wk.lo[b], wk.hi[b], wk.Su[b], grp, wk.coef[b], gt, gc, gk, gb)
+
+
+@njit(cache=True, inline="always")
+def _assemble(st, wk, b, sqp):
+    """The QP of sample ``b`` at SQP iteration ``sqp``: the nominal (the configured one, or the
+    rollout of the previous solution), the condensed model, the QP data, the rows' nonzero
+    ranges and the factor of ``P``."""
+    N = wk.ipar[I_N]
+    fp = st.fpar
+    dt, L = fp[F_DT], fp[F_L]
+    x0, U, xbar, ubar = wk.x0[b], wk.U[b], wk.xbar[b], wk.ubar[b]
+    mode = wk.ipar[I_NOMINAL]
+    if sqp > 0:
+        rollout_sample(x0, U, N, dt, L, xbar)
+        for t in range(N):
+            ubar[t, 0] = U[2 * t]
+            ubar[t, 1] = U[2 * t + 1]
+    elif mode == NOMINAL_CONSTANT:
+        up = wk.uprev[b]
+        Ut = np.empty(2 * N)
+        for t in range(N):
+            Ut[2 * t] = up[0]
+            Ut[2 * t + 1] = up[1]
+            ubar[t, 0] = up[0]
+            ubar[t, 1] = up[1]
+        rollout_sample(x0, Ut, N, dt, L, xbar)
+    elif mode == NOMINAL_REFERENCE:
+        reference_nominal_sample(x0, wk.ref[b], st.track_steps, N, dt, L, fp[F_AMAX], fp[F_DMAX], xbar, ubar)
+    condense_sample(xbar, ubar, N, dt, L, wk.Sx[b], wk.Su[b], wk.w[b])
+    wk.coef[b] = 0.0
+    wk.const[b] = build_sample(
+        x0, wk.uprev[b], wk.ref[b], wk.corr[b], wk.Qw[b], wk.Rw[b], xbar, wk.Sx[b], wk.Su[b], wk.w[b], wk.Xc[b],
+        fp, wk.ipar, st.track_steps, st.knot_w, st.track_mask, st.corr_steps, st.corners, wk.P[b], wk.q[b],
+        wk.G[b], wk.h[b], wk.coef[b],
+    )  # fmt: skip
+    _row_ranges(wk.G[b], wk.lo[b], wk.hi[b])
+    wk.lp_ok[b] = factor_p(wk.P[b], wk.Lp[b])
+
+
+@njit(cache=True, inline="always")
+def _dual_active_set(st, wk, b):
+    """The hard QP by the dual active-set method when it applies (``P`` factored, steps > 0);
+    ``(DAS_* or DAS_NOT_RUN, steps)``, ``sig, lsig`` zeroed on an optimal or degenerate answer."""
+    if not (wk.lp_ok[b] != 0 and wk.ipar[I_AS_STEPS] > 0):
+        return DAS_NOT_RUN, 0
+    das, it = dual_active_set(
+        wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.zb, wk.Lp[b], wk.ipar[I_AS_STEPS], wk.U[b], wk.s[b],
+        wk.lam[b],
+    )  # fmt: skip
+    if das == DAS_OPTIMAL or das == DAS_DEGENERATE:
+        wk.sig[b] = 0.0
+        wk.lsig[b] = 0.0
+    return das, it
+
+
+@njit(cache=True, inline="always")
+def _ipm(st, wk, b, use_soft, accept_loose, init_mode):
+    """:func:`ipm_solve` on sample ``b``; ``(status, iterations)``."""
+    fp = st.fpar
+    return ipm_solve(
+        wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.soft, st.zb, use_soft, fp[F_RHO], fp[F_MUS], fp[F_TOL],
+        wk.ipar[I_MAX_ITER], wk.U[b], wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
+        st.ipm_par, accept_loose, init_mode,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _hard_after_das(st, wk, b, das, das_it):
+    """The rest of the hard QP after the dual active-set method gave ``das``: a degenerate
+    optimum polished (its minimum-norm multipliers), else the interior point from scratch.
+    ``(IPM_* status, iterations)``; the method reports failure rather than a doubtful answer."""
+    if das == DAS_INFEASIBLE:
+        return IPM_INFEASIBLE, das_it
+    if das == DAS_OPTIMAL:
+        return IPM_CONVERGED, das_it
+    if das == DAS_DEGENERATE:
+        fp = st.fpar
+        ok, _cert = polish(
+            wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.lo[b], wk.hi[b], st.soft, False, fp[F_RHO], fp[F_MUS], wk.U[b],
+            wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
+            int(st.ipm_par[P_POLISH_ROUNDS]), True,
+        )  # fmt: skip
+        if ok:
+            return IPM_CONVERGED, das_it
+    return _ipm(st, wk, b, False, False, 0)
+
+
+@njit(cache=True)
+def _soft_exact(st, wk, b):
     """The slack re-solve's last resort when both interior-point starts stall: the dual
     active-set method on its explicit form (:func:`soft_dual_active_set`), whose answer is a
-    verified KKT point (feasible, stationary, multipliers >= 0). The polish then settles the
-    active set and multipliers as after the interior point; where it does not certify its
-    own point (a degenerate optimum whose minimum-norm multipliers break a sign), the active
-    set's point and multipliers are kept. Returns ``(IPM_CONVERGED or IPM_MAX_ITER, steps)``."""
-    max_steps = max(ipar[I_AS_STEPS], 4 * (h.shape[0] + U.shape[0]))
-    das, it = soft_dual_active_set(P, q, ops.G, h, soft, rho, mus, Lp, max_steps, U, s, lam, sig, lsig)
+    verified KKT point. The polish then settles the active set and multipliers as after the
+    interior point; where it does not certify its own point (a degenerate optimum whose
+    minimum-norm multipliers break a sign), the active set's point and multipliers are kept.
+    Returns ``(IPM_CONVERGED or IPM_MAX_ITER, steps)``."""
+    fp = st.fpar
+    P, q, G, h, U, s, lam, sig, lsig, Lp = (
+        wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.U[b], wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b]
+    )  # fmt: skip
+    rho, mus = fp[F_RHO], fp[F_MUS]
+    max_steps = max(wk.ipar[I_AS_STEPS], 4 * (h.shape[0] + U.shape[0]))
+    das, it = soft_dual_active_set(P, q, G, h, st.soft, rho, mus, Lp, max_steps, U, s, lam, sig, lsig)
     if das != DAS_OPTIMAL and das != DAS_DEGENERATE:
         return IPM_MAX_ITER, it
     zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()
     ok, cert = polish(
-        P, q, ops.G, h, ops.lo, ops.hi, soft, True, rho, mus, zp, sp, lp, gp, glp, Lp, True,
-        int(ipm_par[P_POLISH_ROUNDS]),
+        P, q, G, h, wk.lo[b], wk.hi[b], st.soft, True, rho, mus, zp, sp, lp, gp, glp, Lp, True,
+        int(st.ipm_par[P_POLISH_ROUNDS]), False,
     )  # fmt: skip
     if ok and cert:
         U[:] = zp
@@ -125,149 +523,47 @@ def _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ip
     return IPM_CONVERGED, it
 
 
-@njit(cache=True)
-def forward_sample(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    ubar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    zb,
-    groups,
-    ipm_par,
-    U,
-    X,
-    Sx,
-    Su,
-    w,
-    Xc,
-    P,
-    q,
-    G,
-    h,
-    lo,
-    hi,
-    s,
-    lam,
-    sig,
-    lsig,
-    Xr,
-):
-    """Solve one sample; returns ``(status, iterations, objective, max_violation, deviation, used_soft)``.
-
-    ``xbar/ubar`` hold the nominal on entry when ``ipar[I_NOMINAL] == NOMINAL_GIVEN``; on exit
-    they hold the nominal of the last QP (after SQP re-linearization).
-    """
-    N = ipar[I_N]
-    n = 2 * N
-    dt, L = fpar[F_DT], fpar[F_L]
-    rho, mus, tol = fpar[F_RHO], fpar[F_MUS], fpar[F_TOL]
-    max_iter = ipar[I_MAX_ITER]
-    mode = ipar[I_NOMINAL]
-    if mode == NOMINAL_CONSTANT:
-        Ut = np.empty(n)
-        for t in range(N):
-            Ut[2 * t] = uprev[0]
-            Ut[2 * t + 1] = uprev[1]
-            ubar[t, 0] = uprev[0]
-            ubar[t, 1] = uprev[1]
-        rollout_sample(x0, Ut, N, dt, L, xbar)
-    elif mode == NOMINAL_REFERENCE:
-        reference_nominal_sample(x0, ref, track_steps, N, dt, L, fpar[F_AMAX], fpar[F_DMAX], xbar, ubar)
-    grp, gt, gc, gk, gb = groups
-    coef = np.zeros((G.shape[0], 3))
-    ops = RowOps(G, lo, hi, Su, grp, coef, gt, gc, gk, gb)
-    Lp = np.empty((n, n))
-    status = ST_FAILED
-    iters = 0
-    used_soft = False
-    const = 0.0
-    for sqp in range(ipar[I_SQP] + 1):
-        if sqp > 0:
-            rollout_sample(x0, U, N, dt, L, xbar)
-            for t in range(N):
-                ubar[t, 0] = U[2 * t]
-                ubar[t, 1] = U[2 * t + 1]
-        condense_sample(xbar, ubar, N, dt, L, Sx, Su, w)
-        const = build_sample(
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            xbar,
-            Sx,
-            Su,
-            w,
-            Xc,
-            fpar,
-            ipar,
-            track_steps,
-            knot_w,
-            track_mask,
-            corr_steps,
-            corners,
-            P,
-            q,
-            G,
-            h,
-            coef,
-        )
-        _row_ranges(G, lo, hi)
-        lp_ok = factor_p(P, Lp)
-        st, it = _solve_hard(
-            P, q, ops, h, soft, zb, rho, mus, tol, max_iter, ipar[I_AS_STEPS], U, s, lam, sig, lsig, Lp, lp_ok,
-            ipm_par,
-        )  # fmt: skip
-        iters += it
-        used_soft = False
-        if st == IPM_CONVERGED:
-            status = ST_SOLVED
-        else:
-            # the slack re-solve; its rare stalls are retried from the other start
-            for init_mode in (1, 0):
-                st, it = ipm_solve(
-                    P, q, ops, h, soft, zb, True, rho, mus, tol, max_iter, U, s, lam, sig, lsig, Lp, lp_ok,
-                    ipm_par, True, init_mode,
-                )  # fmt: skip
-                iters += it
-                if st == IPM_CONVERGED or st == IPM_LOOSE:
-                    break
-            if not (st == IPM_CONVERGED or st == IPM_LOOSE) and lp_ok:
-                st, it = _soft_exact(P, q, ops, h, soft, rho, mus, U, s, lam, sig, lsig, Lp, ipar, ipm_par)
-                iters += it
-            used_soft = True
-            if st == IPM_CONVERGED or st == IPM_LOOSE:
-                status = ST_SLACK
-            else:
-                status = ST_FAILED
-        if status == ST_FAILED:
+@njit(cache=True, inline="always")
+def _settle(st, wk, b, hard):
+    """Sample ``b``'s status after its hard QP ended in ``hard`` (``IPM_*``): solved, or the
+    slack re-solve (its rare stalls retried from the other start, then solved exactly)."""
+    wk.used_soft[b] = 0
+    if hard == IPM_CONVERGED:
+        wk.status[b] = ST_SOLVED
+        return
+    for init_mode in (1, 0):
+        sst, it = _ipm(st, wk, b, True, True, init_mode)
+        wk.iters[b] += it
+        if sst == IPM_CONVERGED or sst == IPM_LOOSE:
             break
-    # outputs
-    if status == ST_FAILED:
-        # keep a finite control sequence inside the box
+    if not (sst == IPM_CONVERGED or sst == IPM_LOOSE) and wk.lp_ok[b] != 0:
+        sst, it = _soft_exact(st, wk, b)
+        wk.iters[b] += it
+    wk.used_soft[b] = 1
+    wk.status[b] = ST_SLACK if (sst == IPM_CONVERGED or sst == IPM_LOOSE) else ST_FAILED
+
+
+@njit(cache=True)
+def _finish(st, wk, b):
+    """The outputs of sample ``b``: controls kept finite inside the box on failure, the
+    objective, the linear-model states, the largest row violation, the exact rollout and its
+    gap to the linear model, then the positions moved back from the state origin."""
+    N = wk.ipar[I_N]
+    n = 2 * N
+    fp = st.fpar
+    U, P, q, G, h, lo, hi = wk.U[b], wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.lo[b], wk.hi[b]
+    Su, Xc, X = wk.Su[b], wk.Xc[b], wk.X[b]
+    if wk.status[b] == ST_FAILED:
         for t in range(N):
             a = U[2 * t]
-            U[2 * t] = min(max(a if np.isfinite(a) else 0.0, -fpar[F_AMAX]), fpar[F_AMAX])
+            U[2 * t] = min(max(a if np.isfinite(a) else 0.0, -fp[F_AMAX]), fp[F_AMAX])
             d = U[2 * t + 1]
-            U[2 * t + 1] = min(max(d if np.isfinite(d) else 0.0, -fpar[F_DMAX]), fpar[F_DMAX])
-    obj = const
+            U[2 * t + 1] = min(max(d if np.isfinite(d) else 0.0, -fp[F_DMAX]), fp[F_DMAX])
+    obj = wk.const[b]
     for a in range(n):
         acc = 0.0
-        for b in range(n):
-            acc += P[a, b] * U[b]
+        for c in range(n):
+            acc += P[a, c] * U[c]
         obj += U[a] * (0.5 * acc + q[a])
     for t in range(1, N + 1):
         for i in range(4):
@@ -282,157 +578,116 @@ def forward_sample(
         for a in range(lo[i], hi[i]):
             acc += G[i, a] * U[a]
         viol = max(viol, acc)
-    rollout_sample(x0, U, N, dt, L, Xr)
+    Xr = np.empty((N + 1, 4))
+    rollout_sample(wk.x0[b], U, N, fp[F_DT], fp[F_L], Xr)
     dev = 0.0
     for t in range(1, N + 1):
         dx = Xr[t, 0] - X[t - 1, 0]
         dy = Xr[t, 1] - X[t - 1, 1]
         dev = max(dev, np.sqrt(dx * dx + dy * dy))
-    if used_soft and status == ST_SLACK:
+    if wk.used_soft[b] and wk.status[b] == ST_SLACK:
         # the soft solve met the hard rows: the problem was feasible after all
         maxsig = 0.0
         for i in range(m):
-            if soft[i]:
-                maxsig = max(maxsig, sig[i])
+            if st.soft[i]:
+                maxsig = max(maxsig, wk.sig[b, i])
         if viol <= 1e-7 and maxsig <= 1e-7:
-            status = ST_SOLVED
-    return status, iters, obj, viol, dev, used_soft
-
-
-@njit(cache=True)
-def backward_sample(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    used_soft,
-    Sx,
-    Su,
-    Xc,
-    P,
-    G,
-    lo,
-    hi,
-    U,
-    s,
-    lam,
-    sig,
-    lsig,
-    gU,
-    gX,
-    gx0,
-    guprev,
-    gref,
-    gcorr,
-    gQ,
-    gR,
-):
-    """Adjoint of one solved sample: gradients of the loss w.r.t. the layer inputs.
-
-    ``gU (2N,)`` and ``gX (N, 4)`` are the output gradients (controls, linear-model states of
-    steps 1..N). The linearization point is held fixed (see docs/qp.md).
-    """
-    N = ipar[I_N]
-    n = 2 * N
-    mus = fpar[F_MUS]
-    m = G.shape[0]
-    g = np.empty(n)
-    for a in range(n):
-        g[a] = gU[a]
-    gXc = np.zeros((N + 1, 4))
-    for t in range(1, N + 1):
-        for i in range(4):
-            gi = gX[t - 1, i]
-            if gi != 0.0:
-                gXc[t, i] += gi
-                for a in range(2 * t):
-                    g[a] += Su[t, i, a] * gi
-    dz = np.zeros(n)
-    nu = np.zeros(m)
-    lam_eff = np.zeros(m)
-    ok = kkt_backward(
-        P,
-        G,
-        lo,
-        hi,
-        soft,
-        used_soft,
-        mus,
-        U,
-        s,
-        lam,
-        sig,
-        lsig,
-        g,
-        fpar[F_EPS],
-        ipar[I_REFINE],
-        dz,
-        nu,
-        lam_eff,
-    )
-    if not ok:
-        return False
-    # tracking cost
-    T = track_steps.shape[0]
-    D = ref.shape[1]
-    for k in range(T):
-        t = track_steps[k]
-        for c in range(4):
-            if track_mask[c] == 0.0 or c >= D:
-                continue
-            wgt = knot_w[k] * Qw[c]
-            md = 0.0
-            mz = 0.0
-            for a in range(2 * t):
-                md += Su[t, c, a] * dz[a]
-                mz += Su[t, c, a] * U[a]
-            e0 = Xc[t, c] - ref[k, c]
-            gQ[c] += knot_w[k] * 2.0 * md * (mz + e0)
-            gref[k, c] += -2.0 * wgt * md
-            gXc[t, c] += 2.0 * wgt * md
-    for j in range(2):
-        wgt = fpar[F_TW0 + j]
-        if wgt != 0.0:
-            md = 0.0
-            for a in range(n):
-                md += Su[N, 2 + j, a] * dz[a]
-            gXc[N, 2 + j] += 2.0 * wgt * md
+            wk.status[b] = ST_SOLVED
+    wk.obj[b], wk.viol[b], wk.dev[b] = obj, viol, dev
+    off, roll, ke = wk.off[b], wk.roll[b], st.knot_every
     for t in range(N):
-        gR[0] += 2.0 * dz[2 * t] * U[2 * t]
-        gR[1] += 2.0 * dz[2 * t + 1] * U[2 * t + 1]
-    for j in range(2):
-        rw = fpar[F_RW0 + j]
-        if rw != 0.0:
-            guprev[j] += -2.0 * rw * dz[j]
-    # rows: dh_i = -nu_i
-    r = 4 * N
-    t_first = 0 if ipar[I_RATE_FIRST] else 1
-    num_rate = N - t_first
-    if t_first == 0:
-        guprev[1] += -nu[r] + nu[r + num_rate]
-    r += 2 * num_rate
-    for t in range(1, N + 1):
-        gXc[t, 3] += nu[r]  # h = vmax - Xc  -> dL/dXc = -dh = nu
-        r += 1
-    for t in range(1, N + 1):
-        gXc[t, 3] -= nu[r]
-        r += 1
-    yaw_mode = ipar[I_YAW_MODE]
-    for k in range(corr_steps.shape[0]):
-        t = corr_steps[k]
+        for j in range(4):
+            roll[t, j] = Xr[t + 1, j]
+        for j in range(2):
+            X[t, j] -= off[j]
+            roll[t, j] -= off[j]
+    for k in range(wk.traj.shape[1]):
+        for j in range(2):
+            wk.traj[b, k, j] = X[(k + 1) * ke - 1, j]
+
+
+# ----------------------------------------------------------------------------------------------
+# the batch entry points
+# ----------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def forward_chunk(inp, check, st, fw, iw, b0, b1):
+    """The layer's forward on samples ``[b0, b1)`` (:class:`Inputs` ``inp``, :class:`Statics`
+    ``st``, buffers of :func:`work_buffers`): the samples whose every hard QP the dual
+    active-set method solves are finished; the others stop at the SQP iteration that needs
+    more (``stage``, for :func:`forward_fallback`).
+
+    With ``check``, a chunk whose input :func:`inputs_ok` does not pass as 1 is not solved.
+    Returns ``(code, pending)``: that code (1 without ``check``) and the samples left over.
+    """
+    wk = work_views(fw, iw)
+    for b in range(b0, b1):
+        for j in range(4):
+            wk.Qw[b, j] = np.exp(inp.qw[0, j]) if inp.log_weights else inp.qw[b, j]
+        for j in range(2):
+            wk.Rw[b, j] = np.exp(inp.rw[0, j]) if inp.log_weights else inp.rw[b, j]
+    if check:
+        code = inputs_ok(
+            inp.x0[b0:b1], inp.uprev[b0:b1], inp.ref[b0:b1], inp.corr[b0:b1], wk.Qw[b0:b1], wk.Rw[b0:b1],
+            st.fpar[F_DMAX],
+        )  # fmt: skip
+        if code != 1:
+            return code, 0
+    pending = 0
+    for b in range(b0, b1):
+        _load(inp, st, wk, b)
+        for sqp in range(wk.ipar[I_SQP] + 1):
+            _assemble(st, wk, b, sqp)
+            das, it = _dual_active_set(st, wk, b)
+            if das != DAS_OPTIMAL:
+                wk.stage[b] = sqp
+                wk.das_code[b] = das
+                wk.das_iters[b] = it
+                break
+            wk.iters[b] += it
+            wk.used_soft[b] = 0
+            wk.status[b] = ST_SOLVED
+        if wk.stage[b] == STAGE_DONE:
+            _finish(st, wk, b)
+        else:
+            pending += 1
+    return 1, pending
+
+
+@njit(cache=True, nogil=True)
+def forward_fallback(st, fw, iw, b0, b1):
+    """Finish the samples of ``[b0, b1)`` that :func:`forward_chunk` left over: the hard QP
+    beyond the dual active-set method, the slack re-solve, the remaining SQP iterations and the
+    outputs."""
+    wk = work_views(fw, iw)
+    for b in range(b0, b1):
+        sqp0 = wk.stage[b]
+        if sqp0 == STAGE_DONE:
+            continue
+        hard, it = _hard_after_das(st, wk, b, wk.das_code[b], wk.das_iters[b])
+        wk.iters[b] += it
+        _settle(st, wk, b, hard)
+        for sqp in range(sqp0 + 1, wk.ipar[I_SQP] + 1):
+            if wk.status[b] == ST_FAILED:
+                break
+            _assemble(st, wk, b, sqp)
+            das, das_it = _dual_active_set(st, wk, b)
+            hard, it = _hard_after_das(st, wk, b, das, das_it)
+            wk.iters[b] += it
+            _settle(st, wk, b, hard)
+        wk.stage[b] = STAGE_DONE
+        _finish(st, wk, b)
+
+
+@njit(cache=True, inline="always")
+def _corridor_adjoint(st, wk, b, dz, nu, lam_eff, r, gXc, gcorr):
+    """The corridor rows' share of sample ``b``'s adjoint (rows from ``r`` on): gradients to the
+    rectangles ``gcorr (Kc, 5)`` and to the affine states ``gXc``."""
+    U, Su, Xc, xbar, corr, corners = wk.U[b], wk.Su[b], wk.Xc[b], wk.xbar[b], wk.corr[b], st.corners
+    yaw_mode = wk.ipar[I_YAW_MODE]
+    for k in range(st.corr_steps.shape[0]):
+        t = st.corr_steps[k]
         th = xbar[t, 2] if yaw_mode == 0 else 0.0
-        ct, st = np.cos(th), np.sin(th)
+        ct, stt = np.cos(th), np.sin(th)
         sz0 = 0.0
         sz1 = 0.0
         sz2 = 0.0
@@ -449,15 +704,15 @@ def backward_sample(
         rect = corr[k]
         for cc in range(4):
             lx, ly = corners[cc, 0], corners[cc, 1]
-            rcx, rcy = ct * lx - st * ly, st * lx + ct * ly
-            dcx, dcy = -st * lx - ct * ly, ct * lx - st * ly
+            rcx, rcy = ct * lx - stt * ly, stt * lx + ct * ly
+            dcx, dcy = -stt * lx - ct * ly, ct * lx - stt * ly
             ptx = Xc[t, 0] + rcx + dcx * (Xc[t, 2] - th)
             pty = Xc[t, 1] + rcy + dcy * (Xc[t, 2] - th)
             # E z and E dz, E = Su[0:2] + (R'c) Su[2]
             ezx, ezy = sz0 + dcx * sz2, sz1 + dcy * sz2
             edx, edy = sd0 + dcx * sd2, sd1 + dcy * sd2
             for j in range(4):
-                nx, ny, b, dnx, dny = _half_plane(rect, j)
+                nx, ny, _b, dnx, dny = _half_plane(rect, j)
                 gamma = -nu[r]
                 if gamma != 0.0 or lam_eff[r] != 0.0:
                     le = lam_eff[r]
@@ -474,844 +729,152 @@ def backward_sample(
                     gXc[t, 1] += -gamma * ny
                     gXc[t, 2] += -gamma * (nx * dcx + ny * dcy)
                 r += 1
+
+
+@njit(cache=True, inline="always")
+def backward_sample(st, wk, b, gU, gX, gr):
+    """Adjoint of solved sample ``b``: gradients of the loss w.r.t. the layer inputs, added to
+    the rows ``b`` of the :class:`Grads` ``gr``; False when the KKT system could not be factored.
+
+    ``gU (2N,)`` and ``gX (N, 4)`` are the output gradients (controls, linear-model states of
+    steps 1..N). The linearization point is held fixed (see docs/qp.md).
+    """
+    N = wk.ipar[I_N]
+    n = 2 * N
+    fp = st.fpar
+    U, Su, Xc, ref = wk.U[b], wk.Su[b], wk.Xc[b], wk.ref[b]
+    m = wk.G.shape[1]
+    g = np.empty(n)
+    for a in range(n):
+        g[a] = gU[a]
+    gXc = np.zeros((N + 1, 4))
+    for t in range(1, N + 1):
+        for i in range(4):
+            gi = gX[t - 1, i]
+            if gi != 0.0:
+                gXc[t, i] += gi
+                for a in range(2 * t):
+                    g[a] += Su[t, i, a] * gi
+    dz = np.zeros(n)
+    nu = np.zeros(m)
+    lam_eff = np.zeros(m)
+    ok = kkt_backward(
+        wk.P[b], wk.G[b], wk.lo[b], wk.hi[b], st.soft, wk.used_soft[b] != 0, fp[F_MUS], U, wk.s[b], wk.lam[b],
+        wk.sig[b], wk.lsig[b], g, fp[F_EPS], wk.ipar[I_REFINE], dz, nu, lam_eff,
+    )  # fmt: skip
+    if not ok:
+        return False
+    gQ, gR, guprev, gref = gr.Qw[b], gr.Rw[b], gr.uprev[b], gr.ref[b]
+    # tracking cost
+    D = ref.shape[1]
+    for k in range(st.track_steps.shape[0]):
+        t = st.track_steps[k]
+        for c in range(4):
+            if st.track_mask[c] == 0.0 or c >= D:
+                continue
+            wgt = st.knot_w[k] * wk.Qw[b, c]
+            md = 0.0
+            mz = 0.0
+            for a in range(2 * t):
+                md += Su[t, c, a] * dz[a]
+                mz += Su[t, c, a] * U[a]
+            e0 = Xc[t, c] - ref[k, c]
+            gQ[c] += st.knot_w[k] * 2.0 * md * (mz + e0)
+            gref[k, c] += -2.0 * wgt * md
+            gXc[t, c] += 2.0 * wgt * md
+    for j in range(2):
+        wgt = fp[F_TW0 + j]
+        if wgt != 0.0:
+            md = 0.0
+            for a in range(n):
+                md += Su[N, 2 + j, a] * dz[a]
+            gXc[N, 2 + j] += 2.0 * wgt * md
+    for t in range(N):
+        gR[0] += 2.0 * dz[2 * t] * U[2 * t]
+        gR[1] += 2.0 * dz[2 * t + 1] * U[2 * t + 1]
+    for j in range(2):
+        rw = fp[F_RW0 + j]
+        if rw != 0.0:
+            guprev[j] += -2.0 * rw * dz[j]
+    # rows: dh_i = -nu_i
+    r = 4 * N
+    t_first = 0 if wk.ipar[I_RATE_FIRST] else 1
+    num_rate = N - t_first
+    if t_first == 0:
+        guprev[1] += -nu[r] + nu[r + num_rate]
+    r += 2 * num_rate
+    for t in range(1, N + 1):
+        gXc[t, 3] += nu[r]  # h = vmax - Xc  -> dL/dXc = -dh = nu
+        r += 1
+    for t in range(1, N + 1):
+        gXc[t, 3] -= nu[r]
+        r += 1
+    _corridor_adjoint(st, wk, b, dz, nu, lam_eff, r, gXc, gr.corr[b])
+    Sx = wk.Sx[b]
     for t in range(N + 1):
         for j in range(4):
             acc = 0.0
             for i in range(4):
                 acc += Sx[t, i, j] * gXc[t, i]
-            gx0[j] += acc
+            gr.x0[b, j] += acc
     return True
 
 
-@njit(cache=True)
-def _forward_one(
-    b,
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    ubar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    zb,
-    groups,
-    ipm_par,
-    U,
-    X,
-    Sx,
-    Su,
-    w,
-    Xc,
-    P,
-    q,
-    G,
-    h,
-    lo,
-    hi,
-    s,
-    lam,
-    sig,
-    lsig,
-    Xr,
-    status,
-    iters,
-    obj,
-    viol,
-    dev,
-    used_soft,
-):
-    st, it, ob, vi, de, us = forward_sample(
-        x0[b],
-        uprev[b],
-        ref[b],
-        corr[b],
-        Qw[b],
-        Rw[b],
-        xbar[b],
-        ubar[b],
-        fpar,
-        ipar,
-        track_steps,
-        knot_w,
-        track_mask,
-        corr_steps,
-        corners,
-        soft,
-        zb,
-        groups,
-        ipm_par,
-        U[b],
-        X[b],
-        Sx[b],
-        Su[b],
-        w[b],
-        Xc[b],
-        P[b],
-        q[b],
-        G[b],
-        h[b],
-        lo[b],
-        hi[b],
-        s[b],
-        lam[b],
-        sig[b],
-        lsig[b],
-        Xr[b],
-    )
-    status[b] = st
-    iters[b] = it
-    obj[b] = ob
-    viol[b] = vi
-    dev[b] = de
-    used_soft[b] = us
-
-
-@njit(cache=True, parallel=True)
-def forward_batch_parallel(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    ubar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    zb,
-    groups,
-    ipm_par,
-    U,
-    X,
-    Sx,
-    Su,
-    w,
-    Xc,
-    P,
-    q,
-    G,
-    h,
-    lo,
-    hi,
-    s,
-    lam,
-    sig,
-    lsig,
-    Xr,
-    status,
-    iters,
-    obj,
-    viol,
-    dev,
-    used_soft,
-):
-    for b in prange(x0.shape[0]):
-        _forward_one(
-            b,
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            xbar,
-            ubar,
-            fpar,
-            ipar,
-            track_steps,
-            knot_w,
-            track_mask,
-            corr_steps,
-            corners,
-            soft,
-            zb,
-            groups,
-            ipm_par,
-            U,
-            X,
-            Sx,
-            Su,
-            w,
-            Xc,
-            P,
-            q,
-            G,
-            h,
-            lo,
-            hi,
-            s,
-            lam,
-            sig,
-            lsig,
-            Xr,
-            status,
-            iters,
-            obj,
-            viol,
-            dev,
-            used_soft,
-        )
-
-
-@njit(cache=True)
-def forward_batch_serial(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    ubar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    zb,
-    groups,
-    ipm_par,
-    U,
-    X,
-    Sx,
-    Su,
-    w,
-    Xc,
-    P,
-    q,
-    G,
-    h,
-    lo,
-    hi,
-    s,
-    lam,
-    sig,
-    lsig,
-    Xr,
-    status,
-    iters,
-    obj,
-    viol,
-    dev,
-    used_soft,
-):
-    for b in range(x0.shape[0]):
-        _forward_one(
-            b,
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            xbar,
-            ubar,
-            fpar,
-            ipar,
-            track_steps,
-            knot_w,
-            track_mask,
-            corr_steps,
-            corners,
-            soft,
-            zb,
-            groups,
-            ipm_par,
-            U,
-            X,
-            Sx,
-            Su,
-            w,
-            Xc,
-            P,
-            q,
-            G,
-            h,
-            lo,
-            hi,
-            s,
-            lam,
-            sig,
-            lsig,
-            Xr,
-            status,
-            iters,
-            obj,
-            viol,
-            dev,
-            used_soft,
-        )
-
-
-@njit(cache=True)
-def _backward_one(
-    b,
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    used_soft,
-    status,
-    Sx,
-    Su,
-    Xc,
-    P,
-    G,
-    lo,
-    hi,
-    U,
-    s,
-    lam,
-    sig,
-    lsig,
-    gU,
-    gX,
-    gx0,
-    guprev,
-    gref,
-    gcorr,
-    gQ,
-    gR,
-    ok,
-):
-    if status[b] == ST_FAILED:
-        ok[b] = True
-        return
-    ok[b] = backward_sample(
-        x0[b],
-        uprev[b],
-        ref[b],
-        corr[b],
-        Qw[b],
-        Rw[b],
-        xbar[b],
-        fpar,
-        ipar,
-        track_steps,
-        knot_w,
-        track_mask,
-        corr_steps,
-        corners,
-        soft,
-        used_soft[b] != 0,
-        Sx[b],
-        Su[b],
-        Xc[b],
-        P[b],
-        G[b],
-        lo[b],
-        hi[b],
-        U[b],
-        s[b],
-        lam[b],
-        sig[b],
-        lsig[b],
-        gU[b],
-        gX[b],
-        gx0[b],
-        guprev[b],
-        gref[b],
-        gcorr[b],
-        gQ[b],
-        gR[b],
-    )
-
-
-@njit(cache=True, parallel=True)
-def backward_batch_parallel(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    used_soft,
-    status,
-    Sx,
-    Su,
-    Xc,
-    P,
-    G,
-    lo,
-    hi,
-    U,
-    s,
-    lam,
-    sig,
-    lsig,
-    gU,
-    gX,
-    gx0,
-    guprev,
-    gref,
-    gcorr,
-    gQ,
-    gR,
-    ok,
-):
-    for b in prange(x0.shape[0]):
-        _backward_one(
-            b,
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            xbar,
-            fpar,
-            ipar,
-            track_steps,
-            knot_w,
-            track_mask,
-            corr_steps,
-            corners,
-            soft,
-            used_soft,
-            status,
-            Sx,
-            Su,
-            Xc,
-            P,
-            G,
-            lo,
-            hi,
-            U,
-            s,
-            lam,
-            sig,
-            lsig,
-            gU,
-            gX,
-            gx0,
-            guprev,
-            gref,
-            gcorr,
-            gQ,
-            gR,
-            ok,
-        )
-
-
-@njit(cache=True)
-def backward_batch_serial(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    used_soft,
-    status,
-    Sx,
-    Su,
-    Xc,
-    P,
-    G,
-    lo,
-    hi,
-    U,
-    s,
-    lam,
-    sig,
-    lsig,
-    gU,
-    gX,
-    gx0,
-    guprev,
-    gref,
-    gcorr,
-    gQ,
-    gR,
-    ok,
-):
-    for b in range(x0.shape[0]):
-        _backward_one(
-            b,
-            x0,
-            uprev,
-            ref,
-            corr,
-            Qw,
-            Rw,
-            xbar,
-            fpar,
-            ipar,
-            track_steps,
-            knot_w,
-            track_mask,
-            corr_steps,
-            corners,
-            soft,
-            used_soft,
-            status,
-            Sx,
-            Su,
-            Xc,
-            P,
-            G,
-            lo,
-            hi,
-            U,
-            s,
-            lam,
-            sig,
-            lsig,
-            gU,
-            gX,
-            gx0,
-            guprev,
-            gref,
-            gcorr,
-            gQ,
-            gR,
-            ok,
-        )
-
-
-WORK_HEADER = 7  # iw[:7] = (B, N, m, T, D, Kc, len(ipar)): the sizes that fix the layout
-
-
-@njit(cache=True)
-def _float_shapes(Bn, N, m, T, D, Kc):
-    """Shapes of the float work arrays in buffer order: ``x0, uprev, ref, corr, Qw, Rw, xbar,
-    ubar, Sx, Su, w, Xc, P, q, G, h, U, s, lam, sig, lsig``."""
-    n = 2 * N
-    return (
-        (Bn, 4), (Bn, 2), (Bn, T, D), (Bn, Kc, 5), (Bn, 4), (Bn, 2), (Bn, N + 1, 4), (Bn, N, 2),
-        (Bn, N + 1, 4, 4), (Bn, N + 1, 4, n), (Bn, N + 1, 4), (Bn, N + 1, 4), (Bn, n, n), (Bn, n),
-        (Bn, m, n), (Bn, m), (Bn, n), (Bn, m), (Bn, m), (Bn, m), (Bn, m),
-    )  # fmt: skip
-
-
-@njit(cache=True)
-def _int_shapes(Bn, m, nip):
-    """Shapes of the int work arrays after the header: ``ipar, used_soft, lo, hi``."""
-    return ((nip,), (Bn,), (Bn, m), (Bn, m))
-
-
-@njit(cache=True)
-def _size(shapes):
-    total = 0
-    for sh in literal_unroll(shapes):
-        size = 1
-        for k in sh:
-            size *= k
-        total += size
-    return total
-
-
-@njit(cache=True)
-def _take(buf, o, shape):
-    """The view ``buf[o : o + prod(shape)]`` in ``shape`` and the next offset."""
-    size = 1
-    for k in shape:
-        size *= k
-    return buf[o : o + size].reshape(shape), o + size
-
-
-@njit(cache=True)
-def work_buffers(Bn, N, m, T, D, Kc, nip):
-    """The float and int work buffers of a solve (uninitialised) with the int header written;
-    :func:`work_views` cuts the arrays out of them."""
-    fw = np.empty(_size(_float_shapes(Bn, N, m, T, D, Kc)))
-    iw = np.empty(WORK_HEADER + _size(_int_shapes(Bn, m, nip)), np.int64)
-    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6] = Bn, N, m, T, D, Kc, nip
-    return fw, iw
-
-
-@njit(cache=True)
-def work_views(fw, iw):
-    """The arrays of a solve as views of its float buffer ``fw`` and int buffer ``iw`` (one
-    allocation each, so the forward returns and the backward takes two arrays, not 25):
-    ``(x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo,
-    hi, U, s, lam, sig, lsig)`` with the shapes of :func:`_float_shapes` and :func:`_int_shapes`
-    (``used_soft`` as 0 / 1), read from the header ``iw[:WORK_HEADER]``."""
-    fs = _float_shapes(iw[0], iw[1], iw[2], iw[3], iw[4], iw[5])
-    x0, o = _take(fw, 0, fs[0])
-    uprev, o = _take(fw, o, fs[1])
-    ref, o = _take(fw, o, fs[2])
-    corr, o = _take(fw, o, fs[3])
-    Qw, o = _take(fw, o, fs[4])
-    Rw, o = _take(fw, o, fs[5])
-    xbar, o = _take(fw, o, fs[6])
-    ubar, o = _take(fw, o, fs[7])
-    Sx, o = _take(fw, o, fs[8])
-    Su, o = _take(fw, o, fs[9])
-    w, o = _take(fw, o, fs[10])
-    Xc, o = _take(fw, o, fs[11])
-    P, o = _take(fw, o, fs[12])
-    q, o = _take(fw, o, fs[13])
-    G, o = _take(fw, o, fs[14])
-    h, o = _take(fw, o, fs[15])
-    U, o = _take(fw, o, fs[16])
-    s, o = _take(fw, o, fs[17])
-    lam, o = _take(fw, o, fs[18])
-    sig, o = _take(fw, o, fs[19])
-    lsig, o = _take(fw, o, fs[20])
-    ints = _int_shapes(iw[0], iw[2], iw[6])
-    ipar, k = _take(iw, WORK_HEADER, ints[0])
-    used_soft, k = _take(iw, k, ints[1])
-    lo, k = _take(iw, k, ints[2])
-    hi, k = _take(iw, k, ints[3])
-    return (x0, uprev, ref, corr, Qw, Rw, xbar, ubar, ipar, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi,
-            U, s, lam, sig, lsig)  # fmt: skip
-
-
-@njit(cache=True)
-def layer_forward(
-    x0,
-    uprev,
-    ref,
-    corr,
-    qw,
-    rw,
-    log_weights,
-    check,
-    d,
-    knot_every,
-    nom_x,
-    nom_u,
-    mode,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    zb,
-    groups,
-    ipm_par,
-    parallel,
-):
-    """The layer's whole compiled forward: weights, the move to the state origin, the solve.
-
-    Inputs in the layer's convention (float64, rear axle): ``x0 (B, 4)``, ``uprev (B, 2)``,
-    ``ref (B, T, D)``, ``corr (B, Kc, 5)``; ``qw, rw``: the log-weights ``(4,), (2,)`` when
-    ``log_weights`` (the layer's own), else per-sample weights ``(B, 4), (B, 2)``; ``d``: the
-    state origin ahead of the rear axle (``x0``, the reference and a given nominal ``nom_x``
-    move by ``d (cos yaw0, sin yaw0)``, the returned positions move back); ``mode``: the
-    nominal (``NOMINAL_*``; ``nom_x (B, N+1, 4)``, ``nom_u (B, N, 2)`` for ``NOMINAL_GIVEN``,
-    else empty). With ``check``, an input that :func:`inputs_ok` does not pass as 1 returns its
-    code with a batch of size 0.
-
-    Returns:
-        ``(code, controls (B, N, 2), states (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4),
-        status, iterations, objective, max_violation, deviation, fw, iw)`` with ``fw, iw`` the
-        buffers holding the arrays of the solve (moved coordinates) that :func:`layer_backward`
-        and the export read (:func:`work_views`); ``controls`` is a view of ``fw``.
-    """
-    Bn = x0.shape[0]
-    N = ipar[I_N]
-    m = soft.shape[0]
-    Qt = np.empty((Bn, 4))
-    Rt = np.empty((Bn, 2))
-    for b in range(Bn):
-        for j in range(4):
-            Qt[b, j] = np.exp(qw[0, j]) if log_weights else qw[b, j]
-        for j in range(2):
-            Rt[b, j] = np.exp(rw[0, j]) if log_weights else rw[b, j]
-    code = 1
-    if check:
-        code = inputs_ok(x0, uprev, ref, corr, Qt, Rt, fpar[F_DMAX])
-        if code != 1:
-            Bn = 0
-    fw, iw = work_buffers(Bn, N, m, ref.shape[1], ref.shape[2], corr.shape[1], ipar.shape[0])
-    (x0m, upw, refm, corrw, Qm, Rm, xbar, ubar, ip, used_soft, Sx, Su, w, Xc, P, q, G, h, lo, hi, U, s, lam, sig,
-     lsig) = work_views(fw, iw)  # fmt: skip
-    x0m[:] = x0[:Bn]
-    upw[:] = uprev[:Bn]
-    refm[:] = ref[:Bn]
-    corrw[:] = corr[:Bn]
-    Qm[:] = Qt[:Bn]
-    Rm[:] = Rt[:Bn]
-    if mode == NOMINAL_GIVEN:
-        xbar[:] = nom_x[:Bn]
-        ubar[:] = nom_u[:Bn]
-    off = np.zeros((Bn, 2))
-    if d != 0.0:
-        for b in range(Bn):
-            off[b, 0] = d * np.cos(x0[b, 2])
-            off[b, 1] = d * np.sin(x0[b, 2])
-            for j in range(2):
-                x0m[b, j] += off[b, j]
-                for k in range(refm.shape[1]):
-                    refm[b, k, j] += off[b, j]
-                if mode == NOMINAL_GIVEN:
-                    for t in range(N + 1):
-                        xbar[b, t, j] += off[b, j]
-    ip[:] = ipar
-    ip[I_NOMINAL] = mode
-    U[:] = 0.0
-    sig[:] = 0.0
-    lsig[:] = 0.0
-    X = np.empty((Bn, N, 4))
-    Xr = np.empty((Bn, N + 1, 4))
-    status = np.empty(Bn, np.int64)
-    iters = np.empty(Bn, np.int64)
-    obj = np.empty(Bn)
-    viol = np.empty(Bn)
-    dev = np.empty(Bn)
-    args = (x0m, upw, refm, corrw, Qm, Rm, xbar, ubar, fpar, ip, track_steps, knot_w,
-            track_mask, corr_steps, corners, soft, zb, groups, ipm_par, U, X, Sx, Su, w, Xc, P, q, G, h, lo, hi, s, lam,
-            sig, lsig, Xr, status, iters, obj, viol, dev, used_soft)  # fmt: skip
-    if parallel:
-        forward_batch_parallel(*args)
-    else:
-        forward_batch_serial(*args)
-    K = N // knot_every
-    traj = np.empty((Bn, K, 2))
-    roll = np.empty((Bn, N, 4))
-    for b in range(Bn):
+@njit(cache=True, nogil=True)
+def backward_chunk(g_traj, g_controls, g_states, d, st, fw, iw, gr, b0, b1):
+    """Adjoint of the forward on samples ``[b0, b1)`` from the gradients of its three outputs
+    (``(B, K, 2), (B, N, 2), (B, N, 4)``) into the zeroed :class:`Grads` ``gr`` (weights per
+    sample); ``d``: the state-origin move of the forward. A failed sample's gradient is only
+    that of the move back from the state origin."""
+    wk = work_views(fw, iw)
+    N = wk.ipar[I_N]
+    ke = st.knot_every
+    gU = np.empty(2 * N)
+    gX = np.empty((N, 4))
+    for b in range(b0, b1):
+        gr.ok[b] = True
         for t in range(N):
+            gU[2 * t] = g_controls[b, t, 0]
+            gU[2 * t + 1] = g_controls[b, t, 1]
             for j in range(4):
-                roll[b, t, j] = Xr[b, t + 1, j]
-            for j in range(2):
-                X[b, t, j] -= off[b, j]
-                roll[b, t, j] -= off[b, j]
-        for k in range(K):
-            for j in range(2):
-                traj[b, k, j] = X[b, (k + 1) * knot_every - 1, j]
-    return code, U.reshape(Bn, N, 2), X, traj, roll, status, iters, obj, viol, dev, fw, iw
-
-
-@njit(cache=True)
-def layer_backward(
-    g_traj,
-    g_controls,
-    g_states,
-    knot_every,
-    d,
-    log_weights,
-    fw,
-    iw,
-    status,
-    fpar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    soft,
-    parallel,
-):
-    """Adjoint of :func:`layer_forward` (its work buffers ``fw, iw`` and ``status``): gradients
-    of the loss w.r.t. ``x0, uprev, ref, corr`` and the weights (the log-weights ``(4,), (2,)``
-    when ``log_weights``, else per sample), from the gradients of its three outputs; ``ok (B,)``
-    is False for samples whose KKT system could not be factored (their gradients are 0), and
-    ``all_ok`` says whether every sample's was."""
-    (x0, uprev, ref, corr, Qw, Rw, xbar, _ubar, ipar, used_soft, Sx, Su, _w, Xc, P, _q, G, _h, lo, hi, U, s, lam,
-     sig, lsig) = work_views(fw, iw)  # fmt: skip
-    Bn = x0.shape[0]
-    N = ipar[I_N]
-    n = 2 * N
-    gU = np.empty((Bn, n))
-    gX = np.empty((Bn, N, 4))
-    for b in range(Bn):
-        for t in range(N):
-            gU[b, 2 * t] = g_controls[b, t, 0]
-            gU[b, 2 * t + 1] = g_controls[b, t, 1]
-            for j in range(4):
-                gX[b, t, j] = g_states[b, t, j]
+                gX[t, j] = g_states[b, t, j]
         for k in range(g_traj.shape[1]):
             for j in range(2):
-                gX[b, (k + 1) * knot_every - 1, j] += g_traj[b, k, j]
-    gx0 = np.zeros((Bn, 4))
-    gup = np.zeros((Bn, 2))
-    gref = np.zeros(ref.shape)
-    gcorr = np.zeros(corr.shape)
-    gQ = np.zeros((Bn, 4))
-    gR = np.zeros((Bn, 2))
-    ok = np.empty(Bn, np.bool_)
-    args = (x0, uprev, ref, corr, Qw, Rw, xbar, fpar, ipar, track_steps, knot_w, track_mask, corr_steps, corners,
-            soft, used_soft, status, Sx, Su, Xc, P, G, lo, hi, U, s, lam, sig, lsig, gU, gX, gx0, gup, gref, gcorr,
-            gQ, gR, ok)  # fmt: skip
-    if parallel:
-        backward_batch_parallel(*args)
-    else:
-        backward_batch_serial(*args)
-    all_ok = True
-    for b in range(Bn):
-        if not ok[b]:
-            all_ok = False
-            gx0[b] = 0.0
-            gup[b] = 0.0
-            gref[b] = 0.0
-            gcorr[b] = 0.0
-            gQ[b] = 0.0
-            gR[b] = 0.0
-    if d != 0.0:
-        # x0 and the reference were moved by o(yaw0), the states back by -o
-        for b in range(Bn):
-            gox = gx0[b, 0]
-            goy = gx0[b, 1]
-            for k in range(gref.shape[1]):
-                gox += gref[b, k, 0]
-                goy += gref[b, k, 1]
+                gX[(k + 1) * ke - 1, j] += g_traj[b, k, j]
+        if wk.status[b] != ST_FAILED and not backward_sample(st, wk, b, gU, gX, gr):
+            gr.ok[b] = False
+            gr.x0[b] = 0.0
+            gr.uprev[b] = 0.0
+            gr.ref[b] = 0.0
+            gr.corr[b] = 0.0
+            gr.Qw[b] = 0.0
+            gr.Rw[b] = 0.0
+        if d != 0.0:
+            # x0 and the reference were moved by o(yaw0), the states back by -o
+            gox = gr.x0[b, 0]
+            goy = gr.x0[b, 1]
+            for k in range(gr.ref.shape[1]):
+                gox += gr.ref[b, k, 0]
+                goy += gr.ref[b, k, 1]
             for t in range(N):
-                gox -= gX[b, t, 0]
-                goy -= gX[b, t, 1]
-            yaw = x0[b, 2]
-            gx0[b, 2] += d * (goy * np.cos(yaw) - gox * np.sin(yaw))
-    if log_weights:
-        gq = np.zeros((1, 4))
-        gr = np.zeros((1, 2))
-        for b in range(Bn):
-            for j in range(4):
-                gq[0, j] += gQ[b, j] * Qw[b, j]
-            for j in range(2):
-                gr[0, j] += gR[b, j] * Rw[b, j]
-        return gx0, gup, gref, gcorr, gq, gr, ok, all_ok
-    return gx0, gup, gref, gcorr, gQ, gR, ok, all_ok
+                gox -= gX[t, 0]
+                goy -= gX[t, 1]
+            yaw = wk.x0[b, 2]
+            gr.x0[b, 2] += d * (goy * np.cos(yaw) - gox * np.sin(yaw))
+
+
+@njit(cache=True)
+def log_weight_grads(gQ, gR, fw, iw):
+    """Per-sample weight gradients as gradients of the layer's log-weights ``(1, 4), (1, 2)``."""
+    wk = work_views(fw, iw)
+    gq = np.zeros((1, 4))
+    gr = np.zeros((1, 2))
+    for b in range(gQ.shape[0]):
+        for j in range(4):
+            gq[0, j] += gQ[b, j] * wk.Qw[b, j]
+        for j in range(2):
+            gr[0, j] += gR[b, j] * wk.Rw[b, j]
+    return gq, gr
 
 
 @njit(cache=True)
@@ -1327,26 +890,9 @@ def solve_generic_batch(
         _row_ranges(G[b], lo, hi)
         lp_ok = factor_p(P[b], Lp)
         st, it = ipm_solve(
-            P[b],
-            q[b],
-            _dense_ops(G[b], lo, hi),
-            h[b],
-            soft,
-            zb[b],
-            use_soft,
-            rho,
-            mus,
-            tol,
-            max_iter,
-            z[b],
-            s[b],
-            lam[b],
-            sig[b],
-            lsig[b],
-            Lp,
-            lp_ok,
-            ipm_par,
-        )
+            P[b], q[b], _dense_ops(G[b], lo, hi), h[b], soft, zb[b], use_soft, rho, mus, tol, max_iter, z[b], s[b],
+            lam[b], sig[b], lsig[b], Lp, lp_ok, ipm_par, False, 0,
+        )  # fmt: skip
         status[b] = st
         iters[b] = it
 

@@ -1063,6 +1063,7 @@ def ipm_solve(
             Lp,
             lp_ok,
             int(ipm_par[P_POLISH_ROUNDS]),
+            False,
         )
         if st == IPM_LOOSE:
             if ok and (cert or _merit <= ipm_par[P_TIGHT_LOOSE_TOL]):
