@@ -16,6 +16,10 @@ burst of load from other jobs hits them alike); a round's value is the median ov
 calls, and the table shows the median over the rounds with the range (min-max over the
 rounds) next to it. The header prints the library versions and the load average.
 
+First it measures the cold first call: the first forward and backward in a fresh process with
+an empty numba cache (``--no-cold`` skips it). The last lines give the ratio of ours to the
+do-nothing floor of the same run.
+
 Usage: ``python bench/bench_qp.py [--quick] [--repeats 5] [--methods ours,official,...] [--threads N]``.
 """
 
@@ -304,6 +308,61 @@ def _header(args) -> str:
     )
 
 
+COLD_PROBE = r"""
+import json, time
+t0, c0 = time.perf_counter(), time.process_time()
+import torch
+from cordriver.planning import OFFICIAL, CorridorQP
+out = {"import_s": time.perf_counter() - t0}
+layer = CorridorQP(OFFICIAL)
+B = 4
+x0 = torch.zeros(B, 4, dtype=torch.float64)
+x0[:, 3] = 5.0
+t = torch.arange(1, 7, dtype=torch.float64) * 0.5
+
+def step(key, width):
+    ref = torch.stack([5 * t, 0 * t], -1).expand(B, 6, 2).clone().requires_grad_(True)
+    corr = torch.stack([5 * t, 0 * t, 0 * t, torch.full_like(t, 8), torch.full_like(t, width)], -1)
+    corr = corr.expand(B, 6, 5).clone()
+    t1, c1 = time.perf_counter(), time.process_time()
+    res = layer(x0, ref, corr)
+    t2, c2 = time.perf_counter(), time.process_time()
+    res.trajectory.sum().backward()
+    t3, c3 = time.perf_counter(), time.process_time()
+    out[key] = [t2 - t1, t3 - t2, c2 - c1, c3 - c2, res.info.status.tolist()]
+
+step("first", 4.0)  # a wide corridor: the dual active-set path
+step("fallback", 1.0)  # narrower than the car: the slack re-solve (interior point, polish)
+print(json.dumps(out))
+"""
+
+
+def cold_first_call() -> str:
+    """The first forward and backward of ``CorridorQP(OFFICIAL)`` in a fresh process with an
+    empty numba cache (``NUMBA_CACHE_DIR``: a new temporary directory), then the first call
+    that needs the fallback (slack re-solve): what a fresh install or CI pays."""
+    import json
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-c", COLD_PROBE], env=env, capture_output=True, text=True, check=True
+        )
+        total = time.perf_counter() - t0
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    f, fb = r["first"], r["fallback"]
+    return (
+        f"# cold first call (fresh process, empty numba cache, B = 4): forward {f[0]:.1f} s + backward "
+        f"{f[1]:.1f} s = {f[0] + f[1]:.1f} s (process CPU {f[2]:.1f} + {f[3]:.1f} s; statuses {f[4]}); "
+        f"then the first call reaching the slack re-solve: forward {fb[0]:.1f} s + backward {fb[1]:.1f} s "
+        f"(CPU {fb[2]:.1f} + {fb[3]:.1f} s; statuses {fb[4]}); import {r['import_s']:.1f} s; "
+        f"process in all {total:.1f} s"
+    )
+
+
 def _cell(times: list[float], B: int) -> str:
     if not times:
         return "-"
@@ -352,6 +411,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: leave)")
     ap.add_argument("--seed", type=int, default=2025)
     ap.add_argument("--slow-cap-s", type=float, default=25.0, help="skip a run predicted to exceed this")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold first-call measurement")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -362,6 +422,8 @@ def main(argv=None) -> int:
     batches = (1, 8, 64) if args.quick else BATCHES
     budget = 0.3 if args.quick else 1.0
     print(_header(args))
+    if not args.no_cold:
+        print(cold_first_call(), flush=True)
     t0 = time.perf_counter()
     inst, qp, refs, refs32 = build_instances(max(batches), args.seed)
     print(

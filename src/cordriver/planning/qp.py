@@ -592,7 +592,7 @@ class CorridorQP(nn.Module):
         num_groups = config.num_steps + len(config.corridor_steps)
         self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
-        self._statics = nb.Statics(
+        self._sf, self._si = nb.pack_statics(
             self._fpar,
             self._ipar,
             self._track_steps,
@@ -1050,24 +1050,18 @@ class CorridorQP(nn.Module):
         d = float(cfg.state_origin_m) if move else 0.0
         inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
         B = x0.shape[0]
-        bufs = nb.work_buffers(
-            B,
-            ref.shape[1],
-            ref.shape[2],
-            corr.shape[1],
-            self._ipar,
-            mode,
-            self._soft.shape[0],
-            cfg.knot_every,
-        )
+        sf, si = self._sf, self._si
+        fw, iw = nb.work_buffers(B, ref.shape[1], ref.shape[2], corr.shape[1], mode, d, si)
         threads = self._threads(B)
-        fw, iw = bufs[0], bufs[1]
-        done = _run_chunks(nb.forward_chunk, B, threads, inp, check, self._statics, fw, iw)
-        if any(code != 1 for code, _ in done):
-            return None
-        if any(pending for _, pending in done):
-            _run_chunks(nb.forward_fallback, B, threads, self._statics, fw, iw)
-        return _NumbaSolve(*bufs, d, log_weights)
+        done = _run_chunks(nb.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
+        pending = 0
+        for r in done:
+            if r[0] != 1:
+                return None
+            pending += r[1]
+        if pending:
+            _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
+        return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
@@ -1077,21 +1071,31 @@ class CorridorQP(nn.Module):
             np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
             for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
         ]
-        B, T, D, Kc = (int(res.iw[k]) for k in (0, 3, 4, 5))
-        z = np.zeros
-        gr = nb.Grads(
-            z((B, 4)), z((B, 2)), z((B, T, D)), z((B, Kc, 5)), z((B, 4)), z((B, 2)), np.empty(B, np.bool_)
+        gb = np.empty(nb.grad_size(res.iw))
+        B = res.status.shape[0]
+        done = _run_chunks(
+            nb.backward_chunk,
+            B,
+            self._threads(B),
+            *g,
+            self._sf,
+            self._si,
+            res.fw,
+            res.iw,
+            gb,
+            res.log_weights,
         )
-        _run_chunks(nb.backward_chunk, B, self._threads(B), *g, res.d, self._statics, res.fw, res.iw, gr)
-        if not gr.ok.all():
+        *grads, _ = done[0]
+        if not all(r[-1] for r in done):
+            ok = res.work.ok != 0
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
-                np.flatnonzero(~gr.ok)[:20].tolist(),
+                np.flatnonzero(~ok)[:20].tolist(),
             )
-        grads = [gr.x0, gr.uprev, gr.ref, gr.corr, gr.Qw, gr.Rw]
         if res.log_weights:
-            gq, grw = nb.log_weight_grads(gr.Qw, gr.Rw, res.fw, res.iw)
-            grads[4], grads[5] = gq[0], grw[0]
+            if len(done) > 1:
+                grads[4], grads[5] = nb.log_weight_grads(grads[4], grads[5], res.fw, res.iw)
+            grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
     def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal):

@@ -106,6 +106,71 @@ class Statics(NamedTuple):
     knot_every: int
 
 
+def pack_statics(
+    fpar, ipar, track_steps, knot_w, track_mask, corr_steps, corners, soft, zb, groups, ipm_par, knot_every
+):
+    """The arrays of a :class:`Statics` packed into one float and one int array (plain numpy; a
+    compiled call takes two arrays faster than a tuple of twelve): ``(sf, si)``, read back by
+    :func:`statics`."""
+    grp, gt, gc, gk, gb = groups
+    head = [len(fpar), len(ipar), len(track_steps), len(corr_steps), len(soft), len(zb), len(gt), knot_every,
+            len(ipm_par)]  # fmt: skip
+    si = np.concatenate(
+        [np.array(head), ipar, track_steps, corr_steps, soft.astype(np.int64), grp, gt, gc, gk, gb]
+    ).astype(np.int64)
+    sf = np.concatenate([fpar, knot_w, track_mask, corners.reshape(-1), zb, ipm_par]).astype(np.float64)
+    return sf, si
+
+
+STATIC_HEADER = 9  # si[:9]: the lengths of pack_statics' blocks
+
+
+@njit(cache=True)
+def statics(sf, si):
+    """The :class:`Statics` of :func:`pack_statics`' arrays (views, the soft mask a bool copy)."""
+    nf, ni, T, Kc, m, n, ng, ke, npar = si[0], si[1], si[2], si[3], si[4], si[5], si[6], si[7], si[8]
+    o = STATIC_HEADER
+    ipar = si[o : o + ni]
+    o += ni
+    track_steps = si[o : o + T]
+    o += T
+    corr_steps = si[o : o + Kc]
+    o += Kc
+    soft = si[o : o + m] != 0
+    o += m
+    grp = si[o : o + m]
+    o += m
+    gt = si[o : o + ng]
+    gc = si[o + ng : o + 2 * ng]
+    gk = si[o + 2 * ng : o + 3 * ng]
+    gb = si[o + 3 * ng : o + 4 * ng]
+    fpar = sf[0:nf]
+    o = nf
+    knot_w = sf[o : o + T]
+    o += T
+    track_mask = sf[o : o + 4]
+    o += 4
+    corners = sf[o : o + 8].reshape((4, 2))
+    o += 8
+    zb = sf[o : o + n]
+    o += n
+    ipm_par = sf[o : o + npar]
+    return Statics(
+        fpar,
+        ipar,
+        track_steps,
+        knot_w,
+        track_mask,
+        corr_steps,
+        corners,
+        soft,
+        zb,
+        (grp, gt, gc, gk, gb),
+        ipm_par,
+        ke,
+    )
+
+
 class Inputs(NamedTuple):
     """One forward's inputs in the layer's convention (float64, rear axle): ``x0 (B, 4)``,
     ``uprev (B, 2)``, ``ref (B, T, D)``, ``corr (B, Kc, 5)``; ``qw, rw`` the log-weights
@@ -135,8 +200,9 @@ class Work(NamedTuple):
     objective constant, the state-origin offset ``off (B, 2)``; the outputs (``X (B, N, 4)``,
     ``traj (B, K, 2)``, ``roll (B, N, 4)``, ``obj, viol, dev``); the int parameters ``ipar`` of the
     call, ``used_soft`` (0 / 1), the rows' nonzero ranges ``lo, hi``, ``status``, ``iters``,
-    ``lp_ok``, ``stage`` (:data:`STAGE_DONE` or the SQP iteration the fallback resumes) and the
-    dual active-set result ``das_code, das_iters`` it resumes from."""
+    ``lp_ok``, ``stage`` (:data:`STAGE_DONE` or the SQP iteration the fallback resumes), the
+    dual active-set result ``das_code, das_iters`` it resumes from, and the backward's ``ok``;
+    ``dmove (1,)``: the state-origin move ``d`` of the call."""
 
     x0: np.ndarray
     uprev: np.ndarray
@@ -169,6 +235,7 @@ class Work(NamedTuple):
     obj: np.ndarray
     viol: np.ndarray
     dev: np.ndarray
+    dmove: np.ndarray
     ipar: np.ndarray
     used_soft: np.ndarray
     lo: np.ndarray
@@ -179,11 +246,12 @@ class Work(NamedTuple):
     stage: np.ndarray
     das_code: np.ndarray
     das_iters: np.ndarray
+    ok: np.ndarray
 
 
 class Grads(NamedTuple):
     """Gradients of the loss w.r.t. the inputs of :class:`Inputs` (weights per sample, not in
-    log form) and ``ok (B,)``: False where the KKT system could not be factored (gradient 0)."""
+    log form), views of one float buffer (:func:`grad_views`)."""
 
     x0: np.ndarray
     uprev: np.ndarray
@@ -191,7 +259,6 @@ class Grads(NamedTuple):
     corr: np.ndarray
     Qw: np.ndarray
     Rw: np.ndarray
-    ok: np.ndarray
 
 
 WORK_HEADER = 8  # iw[:8] = (B, N, m, T, D, Kc, K, len(ipar)): the sizes that fix the layout
@@ -203,7 +270,7 @@ def _float_size(Bn, N, m, T, D, Kc, K):
     n = 2 * N
     per = 4 + 2 + T * D + 5 * Kc + 4 + 2 + 4 * (N + 1) + 2 * N + 16 * (N + 1) + 4 * n * (N + 1) + 8 * (N + 1)
     per += 2 * n * n + 2 * n + m * n + 5 * m + 3 * m + 1 + 2 + 8 * N + 2 * K + 3
-    return Bn * per
+    return Bn * per + 1
 
 
 @njit(cache=True)
@@ -275,6 +342,7 @@ def work_views(fw, iw):
     o += Bn
     dev = fw[o : o + Bn]
     o += Bn
+    dmove = fw[o : o + 1]
     o = WORK_HEADER
     ipar = iw[o : o + nip]
     o += nip
@@ -296,6 +364,7 @@ def work_views(fw, iw):
     o += Bn
     das_iters = iw[o : o + Bn]
     o += Bn
+    ok = iw[o : o + Bn]
     return Work(
         x0,
         uprev,
@@ -328,6 +397,7 @@ def work_views(fw, iw):
         obj,
         viol,
         dev,
+        dmove,
         ipar,
         used_soft,
         lo,
@@ -338,25 +408,26 @@ def work_views(fw, iw):
         stage,
         das_code,
         das_iters,
+        ok,
     )
 
 
 @njit(cache=True)
-def work_buffers(Bn, T, D, Kc, ipar, mode, m, knot_every):
-    """The buffers of a solve of ``Bn`` samples (uninitialised, header and the call's ``ipar``
-    with its nominal ``mode`` written) and the views of the outputs: ``(fw, iw, controls
-    (B, N, 2), states (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4), status, iterations,
-    objective, max_violation, deviation)``."""
-    N = ipar[I_N]
-    K = N // knot_every
+def work_buffers(Bn, T, D, Kc, mode, d, si):
+    """The buffers ``(fw, iw)`` of a solve of ``Bn`` samples (uninitialised; the header, the
+    call's ``ipar`` with its nominal ``mode`` and the state-origin move ``d`` written);
+    ``si``: the int array of :func:`pack_statics`."""
+    st_ipar = si[STATIC_HEADER : STATIC_HEADER + si[1]]
+    N, m, ke = st_ipar[I_N], si[4], si[7]
+    K = N // ke
     fw = np.empty(_float_size(Bn, N, m, T, D, Kc, K))
-    iw = np.empty(WORK_HEADER + ipar.shape[0] + 7 * Bn + 2 * Bn * m, np.int64)
-    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7] = Bn, N, m, T, D, Kc, K, ipar.shape[0]
+    iw = np.empty(WORK_HEADER + st_ipar.shape[0] + 8 * Bn + 2 * Bn * m, np.int64)
+    iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7] = Bn, N, m, T, D, Kc, K, st_ipar.shape[0]
     wk = work_views(fw, iw)
-    wk.ipar[:] = ipar
+    wk.ipar[:] = st_ipar
     wk.ipar[I_NOMINAL] = mode
-    return (fw, iw, wk.U.reshape(Bn, N, 2), wk.X, wk.traj, wk.roll, wk.status, wk.iters, wk.obj, wk.viol,
-            wk.dev)  # fmt: skip
+    wk.dmove[0] = d
+    return fw, iw
 
 
 # ----------------------------------------------------------------------------------------------
@@ -609,16 +680,28 @@ def _finish(st, wk, b):
 # ----------------------------------------------------------------------------------------------
 # the batch entry points
 # ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _outputs(wk):
+    """The outputs of the whole batch, views of the work buffers: ``controls (B, N, 2), states
+    (B, N, 4), trajectory (B, K, 2), rollout (B, N, 4), status, iterations, objective,
+    max_violation, deviation``."""
+    return (wk.U.reshape((wk.U.shape[0], wk.U.shape[1] // 2, 2)), wk.X, wk.traj, wk.roll, wk.status, wk.iters,
+            wk.obj, wk.viol, wk.dev)  # fmt: skip
+
+
 @njit(cache=True, nogil=True)
-def forward_chunk(inp, check, st, fw, iw, b0, b1):
-    """The layer's forward on samples ``[b0, b1)`` (:class:`Inputs` ``inp``, :class:`Statics`
-    ``st``, buffers of :func:`work_buffers`): the samples whose every hard QP the dual
-    active-set method solves are finished; the others stop at the SQP iteration that needs
-    more (``stage``, for :func:`forward_fallback`).
+def forward_chunk(inp, check, sf, si, fw, iw, b0, b1):
+    """The layer's forward on samples ``[b0, b1)`` (:class:`Inputs` ``inp``, the problem
+    ``sf, si`` of :func:`pack_statics`, buffers of :func:`work_buffers`): the samples whose
+    every hard QP the dual active-set method solves are finished; the others stop at the SQP
+    iteration that needs more (``stage``, for :func:`forward_fallback`).
 
     With ``check``, a chunk whose input :func:`inputs_ok` does not pass as 1 is not solved.
-    Returns ``(code, pending)``: that code (1 without ``check``) and the samples left over.
+    Returns ``(code, pending, *outputs)``: that code (1 without ``check``), the samples left
+    over and the whole batch's outputs (:func:`_outputs`; final once every chunk and the
+    fallback are done).
     """
+    st = statics(sf, si)
     wk = work_views(fw, iw)
     for b in range(b0, b1):
         for j in range(4):
@@ -631,7 +714,7 @@ def forward_chunk(inp, check, st, fw, iw, b0, b1):
             st.fpar[F_DMAX],
         )  # fmt: skip
         if code != 1:
-            return code, 0
+            return (code, 0) + _outputs(wk)
     pending = 0
     for b in range(b0, b1):
         _load(inp, st, wk, b)
@@ -650,14 +733,15 @@ def forward_chunk(inp, check, st, fw, iw, b0, b1):
             _finish(st, wk, b)
         else:
             pending += 1
-    return 1, pending
+    return (1, pending) + _outputs(wk)
 
 
 @njit(cache=True, nogil=True)
-def forward_fallback(st, fw, iw, b0, b1):
+def forward_fallback(sf, si, fw, iw, b0, b1):
     """Finish the samples of ``[b0, b1)`` that :func:`forward_chunk` left over: the hard QP
     beyond the dual active-set method, the slack re-solve, the remaining SQP iterations and the
     outputs."""
+    st = statics(sf, si)
     wk = work_views(fw, iw)
     for b in range(b0, b1):
         sqp0 = wk.stage[b]
@@ -820,19 +904,59 @@ def backward_sample(st, wk, b, gU, gX, gr):
     return True
 
 
+@njit(cache=True)
+def grad_views(gb, iw):
+    """The :class:`Grads` of the float buffer ``gb`` (``grad_size(iw)`` long) of a backward of
+    the solve with int buffer ``iw``."""
+    Bn, T, D, Kc = iw[0], iw[3], iw[4], iw[5]
+    o = 0
+    gx0 = gb[o : o + Bn * 4].reshape((Bn, 4))
+    o += Bn * 4
+    gup = gb[o : o + Bn * 2].reshape((Bn, 2))
+    o += Bn * 2
+    gref = gb[o : o + Bn * T * D].reshape((Bn, T, D))
+    o += Bn * T * D
+    gcorr = gb[o : o + Bn * Kc * 5].reshape((Bn, Kc, 5))
+    o += Bn * Kc * 5
+    gQ = gb[o : o + Bn * 4].reshape((Bn, 4))
+    o += Bn * 4
+    gR = gb[o : o + Bn * 2].reshape((Bn, 2))
+    return Grads(gx0, gup, gref, gcorr, gQ, gR)
+
+
+def grad_size(iw) -> int:
+    """Length of the gradient buffer of :func:`backward_chunk` for the solve with int buffer ``iw``."""
+    return int(iw[0]) * (12 + int(iw[3]) * int(iw[4]) + 5 * int(iw[5]))
+
+
 @njit(cache=True, nogil=True)
-def backward_chunk(g_traj, g_controls, g_states, d, st, fw, iw, gr, b0, b1):
+def backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights, b0, b1):
     """Adjoint of the forward on samples ``[b0, b1)`` from the gradients of its three outputs
-    (``(B, K, 2), (B, N, 2), (B, N, 4)``) into the zeroed :class:`Grads` ``gr`` (weights per
-    sample); ``d``: the state-origin move of the forward. A failed sample's gradient is only
-    that of the move back from the state origin."""
+    (``(B, K, 2), (B, N, 2), (B, N, 4)``) into the gradient buffer ``gb`` (:func:`grad_views`;
+    ``ok`` in the work buffers). A failed sample's gradient is only that of the move back from
+    the state origin; one whose KKT system could not be factored gets 0.
+
+    Returns ``(x0, uprev, ref, corr, Q, R, all_ok)``: the whole batch's gradients (final once
+    every chunk is done), the weights' per sample, or those of the log-weights ``(1, 4),
+    (1, 2)`` when ``log_weights`` and the chunk is the whole batch; ``all_ok`` for the chunk.
+    """
+    st = statics(sf, si)
     wk = work_views(fw, iw)
+    gr = grad_views(gb, iw)
     N = wk.ipar[I_N]
+    d = wk.dmove[0]
     ke = st.knot_every
     gU = np.empty(2 * N)
     gX = np.empty((N, 4))
+    all_ok = True
     for b in range(b0, b1):
-        gr.ok[b] = True
+        gr.x0[b] = 0.0
+        gr.uprev[b] = 0.0
+        gr.ref[b] = 0.0
+        gr.corr[b] = 0.0
+        gr.Qw[b] = 0.0
+        gr.Rw[b] = 0.0
+        wk.ok[b] = 1
         for t in range(N):
             gU[2 * t] = g_controls[b, t, 0]
             gU[2 * t + 1] = g_controls[b, t, 1]
@@ -842,7 +966,8 @@ def backward_chunk(g_traj, g_controls, g_states, d, st, fw, iw, gr, b0, b1):
             for j in range(2):
                 gX[(k + 1) * ke - 1, j] += g_traj[b, k, j]
         if wk.status[b] != ST_FAILED and not backward_sample(st, wk, b, gU, gX, gr):
-            gr.ok[b] = False
+            all_ok = False
+            wk.ok[b] = 0
             gr.x0[b] = 0.0
             gr.uprev[b] = 0.0
             gr.ref[b] = 0.0
@@ -861,12 +986,15 @@ def backward_chunk(g_traj, g_controls, g_states, d, st, fw, iw, gr, b0, b1):
                 goy -= gX[t, 1]
             yaw = wk.x0[b, 2]
             gr.x0[b, 2] += d * (goy * np.cos(yaw) - gox * np.sin(yaw))
+    if log_weights and b0 == 0 and b1 == wk.x0.shape[0]:
+        gq, grw = _log_weight_grads(gr.Qw, gr.Rw, wk)
+        return gr.x0, gr.uprev, gr.ref, gr.corr, gq, grw, all_ok
+    return gr.x0, gr.uprev, gr.ref, gr.corr, gr.Qw, gr.Rw, all_ok
 
 
 @njit(cache=True)
-def log_weight_grads(gQ, gR, fw, iw):
+def _log_weight_grads(gQ, gR, wk):
     """Per-sample weight gradients as gradients of the layer's log-weights ``(1, 4), (1, 2)``."""
-    wk = work_views(fw, iw)
     gq = np.zeros((1, 4))
     gr = np.zeros((1, 2))
     for b in range(gQ.shape[0]):
@@ -875,6 +1003,12 @@ def log_weight_grads(gQ, gR, fw, iw):
         for j in range(2):
             gr[0, j] += gR[b, j] * wk.Rw[b, j]
     return gq, gr
+
+
+@njit(cache=True)
+def log_weight_grads(gQ, gR, fw, iw):
+    """:func:`_log_weight_grads` of a solve's buffers (after a backward over several chunks)."""
+    return _log_weight_grads(gQ, gR, work_views(fw, iw))
 
 
 @njit(cache=True)

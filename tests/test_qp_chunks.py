@@ -1,0 +1,68 @@
+"""The compiled layer's batch loops: the batch cut into chunks on threads gives bit-identical
+outputs and gradients to one chunk over the whole batch, and to one sample at a time, both
+for samples the dual active-set method settles and for those the fallback finishes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, Status
+from cordriver.testing.qp import realistic_instances
+
+
+def _run(layer, inst, **kw):
+    ref = inst.reference.clone().requires_grad_(True)
+    corr = inst.corridor.clone().requires_grad_(True)
+    layer.zero_grad()
+    out = layer(inst.x0, ref, corr, u_prev=inst.u_prev, **kw)
+    (out.trajectory.sum() + out.controls.square().sum() + out.states[..., 3].sum()).backward()
+    info = out.info
+    return [
+        out.controls.detach().numpy(),
+        out.states.detach().numpy(),
+        info.status.numpy(),
+        info.iterations.numpy(),
+        info.objective.numpy(),
+        info.max_violation.numpy(),
+        info.rollout_states.numpy(),
+        ref.grad.numpy(),
+        corr.grad.numpy(),
+        layer.log_q.grad.numpy().copy(),
+        layer.log_r.grad.numpy().copy(),
+    ]
+
+
+def _layers(config):
+    serial = CorridorQP(dataclasses.replace(config, parallel_min_batch=10**9))
+    threaded = CorridorQP(dataclasses.replace(config, parallel_min_batch=1))
+    return serial, threaded
+
+
+def test_chunks_on_threads_equal_one_chunk_and_single_samples():
+    inst = realistic_instances(23, OFFICIAL, seed=7)  # odd size: uneven chunks
+    serial, threaded = _layers(OFFICIAL)
+    one = _run(serial, inst)
+    many = _run(threaded, inst)
+    status = one[2]
+    # both paths are exercised: settled by the active-set method and by the slack re-solve
+    assert (status == Status.SOLVED).any() and (status == Status.SOLVED_WITH_SLACK).any()
+    for a, b in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for k in (0, 5, 22):
+        single = _run(serial, inst[k : k + 1])
+        for a, b in zip(one[:9], single[:9], strict=True):
+            np.testing.assert_array_equal(a[k : k + 1], b)
+
+
+def test_chunks_equal_with_sqp_and_reference_nominal():
+    config = dataclasses.replace(PAPER, num_sqp_iters=2, nominal="reference", state_origin_m=0.5)
+    inst = realistic_instances(9, config, seed=3)
+    serial, threaded = _layers(config)
+    one = _run(serial, inst)
+    many = _run(threaded, inst)
+    for a, b in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert torch.isfinite(torch.from_numpy(one[7])).all()
