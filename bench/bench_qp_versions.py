@@ -8,7 +8,7 @@ workers take turns in every round, so a burst of load from other jobs hits them 
 * **Same outputs**: controls, statuses, iteration counts and the gradients to the reference,
   the corridor and the log-weights of every instance, in one batch of 64 and one at a time;
   the script fails (exit 1) when a control differs by more than ``--tol`` (default 1e-9).
-* **Speed**: forward + backward of the whole layer, B = 1 (ms) and B = 64 (ms per sample),
+* **Speed**: forward + backward of the whole layer, B = 1 (ms), B = 8 and 64 (ms per sample),
   median over ``--repeats`` rounds (min-max) of each round's median, and the ratio
   new / old of the medians.
 
@@ -154,23 +154,23 @@ def main(argv=None) -> int:
         print(f"# max |new - old| {key}: {diff:.1e}")
         if key.endswith("_controls"):
             worst = max(worst, diff)
-    times = {(k, B): [] for k in workers for B in (1, BATCH)}
+    sizes = (1, 8, BATCH)
+    times = {(k, B): [] for k in workers for B in sizes}
     t0 = time.perf_counter()
     for rnd in range(args.repeats):
-        for B in (1, BATCH):
+        for B in sizes:
             for k, w in workers.items():
                 times[(k, B)].append(w.time(B, args.budget))
         print(f"# round {rnd + 1}/{args.repeats} done in {time.perf_counter() - t0:.0f} s", flush=True)
     for w in workers.values():
         w.close()
     print()
-    print("| version | B=1 (ms) | B=64 (ms/sample) |")
-    print("| --- | --- | --- |")
+    print("| version | B=1 (ms) | B=8 (ms/sample) | B=64 (ms/sample) |")
+    print("| --- | --- | --- | --- |")
     for k in workers:
-        print(f"| {k} | {_cell(times[(k, 1)], 1e3)} | {_cell(times[(k, BATCH)], 1e3 / BATCH)} |")
-    ratios = [
-        f"B={B}: {np.median(times[('new', B)]) / np.median(times[('old', B)]):.2f}x" for B in (1, BATCH)
-    ]
+        cells = " | ".join(_cell(times[(k, B)], 1e3 / B) for B in sizes)
+        print(f"| {k} | {cells} |")
+    ratios = [f"B={B}: {np.median(times[('new', B)]) / np.median(times[('old', B)]):.2f}x" for B in sizes]
     print("# new / old (medians): " + ", ".join(ratios))
     ok = worst <= args.tol
     print(f"# controls {'equal' if ok else 'DIFFER'} to {args.tol:g} (worst {worst:.1e})")

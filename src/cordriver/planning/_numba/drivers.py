@@ -66,7 +66,7 @@ from cordriver.planning._numba.ipm import (
     polish,
 )
 from cordriver.planning._numba.kkt import kkt_backward
-from cordriver.planning._numba.linalg import RowOps, _dense_ops, _row_ranges
+from cordriver.planning._numba.linalg import RowOps, _dense_ops, _flag, _int, _row_ranges
 from cordriver.planning.status import Status
 
 # layer status codes: the values of planning.status.Status
@@ -536,9 +536,9 @@ def _ipm(st, wk, b, use_soft, accept_loose, init_mode):
     """:func:`ipm_solve` on sample ``b``; ``(status, iterations)``."""
     fp = st.fpar
     return ipm_solve(
-        wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.soft, st.zb, use_soft, fp[F_RHO], fp[F_MUS], fp[F_TOL],
+        wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.soft, st.zb, _flag(use_soft), fp[F_RHO], fp[F_MUS], fp[F_TOL],
         wk.ipar[I_MAX_ITER], wk.U[b], wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
-        st.ipm_par, accept_loose, init_mode,
+        st.ipm_par, _flag(accept_loose), _int(init_mode),
     )  # fmt: skip
 
 
@@ -554,9 +554,9 @@ def _hard_after_das(st, wk, b, das, das_it):
     if das == DAS_DEGENERATE:
         fp = st.fpar
         ok, _cert = polish(
-            wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.lo[b], wk.hi[b], st.soft, False, fp[F_RHO], fp[F_MUS], wk.U[b],
+            wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.lo[b], wk.hi[b], st.soft, _flag(False), fp[F_RHO], fp[F_MUS], wk.U[b],
             wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
-            int(st.ipm_par[P_POLISH_ROUNDS]), True,
+            int(st.ipm_par[P_POLISH_ROUNDS]), _flag(True),
         )  # fmt: skip
         if ok:
             return IPM_CONVERGED, das_it
@@ -582,8 +582,8 @@ def _soft_exact(st, wk, b):
         return IPM_MAX_ITER, it
     zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()
     ok, cert = polish(
-        P, q, G, h, wk.lo[b], wk.hi[b], st.soft, True, rho, mus, zp, sp, lp, gp, glp, Lp, True,
-        int(st.ipm_par[P_POLISH_ROUNDS]), False,
+        P, q, G, h, wk.lo[b], wk.hi[b], st.soft, _flag(True), rho, mus, zp, sp, lp, gp, glp, Lp, _flag(True),
+        int(st.ipm_par[P_POLISH_ROUNDS]), _flag(False),
     )  # fmt: skip
     if ok and cert:
         U[:] = zp
@@ -747,14 +747,13 @@ def forward_fallback(sf, si, fw, iw, b0, b1):
         sqp0 = wk.stage[b]
         if sqp0 == STAGE_DONE:
             continue
-        hard, it = _hard_after_das(st, wk, b, wk.das_code[b], wk.das_iters[b])
-        wk.iters[b] += it
-        _settle(st, wk, b, hard)
-        for sqp in range(sqp0 + 1, wk.ipar[I_SQP] + 1):
-            if wk.status[b] == ST_FAILED:
-                break
-            _assemble(st, wk, b, sqp)
-            das, das_it = _dual_active_set(st, wk, b)
+        das, das_it = wk.das_code[b], wk.das_iters[b]
+        for sqp in range(sqp0, wk.ipar[I_SQP] + 1):
+            if sqp > sqp0:
+                if wk.status[b] == ST_FAILED:
+                    break
+                _assemble(st, wk, b, sqp)
+                das, das_it = _dual_active_set(st, wk, b)
             hard, it = _hard_after_das(st, wk, b, das, das_it)
             wk.iters[b] += it
             _settle(st, wk, b, hard)
@@ -1025,7 +1024,7 @@ def solve_generic_batch(
         lp_ok = factor_p(P[b], Lp)
         st, it = ipm_solve(
             P[b], q[b], _dense_ops(G[b], lo, hi), h[b], soft, zb[b], use_soft, rho, mus, tol, max_iter, z[b], s[b],
-            lam[b], sig[b], lsig[b], Lp, lp_ok, ipm_par, False, 0,
+            lam[b], sig[b], lsig[b], Lp, lp_ok, ipm_par, _flag(False), _int(0),
         )  # fmt: skip
         status[b] = st
         iters[b] = it

@@ -27,7 +27,15 @@ import numpy as np
 from numba import njit
 
 from cordriver.planning._numba.ipm import certifies_infeasible
-from cordriver.planning._numba.linalg import FM, _basis_size, _dense_ops, _ops_gemv, _ops_gemv_t, _row_ranges
+from cordriver.planning._numba.linalg import (
+    FM,
+    _basis_size,
+    _dense_ops,
+    _int,
+    _ops_gemv,
+    _ops_gemv_t,
+    _row_ranges,
+)
 
 DAS_OPTIMAL = 0
 
@@ -218,7 +226,7 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
                 for j in range(nact):
                     u[j] -= t1 * r[j]
                 u[nact] += t1
-                nact = _drop(kdrop, nact, act, inA, u, R, JT)
+                nact = _drop(_int(kdrop), _int(nact), act, inA, u, R, JT)
                 continue
             # primal direction zd = J[:, nact:] d[nact:], full step length t2
             for a in range(n):
@@ -253,14 +261,14 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
                 inA[p] = True
                 nact += 1
                 break
-            nact = _drop(kdrop, nact, act, inA, u, R, JT)
+            nact = _drop(_int(kdrop), _int(nact), act, inA, u, R, JT)
             acc = h[p]
             for a in range(lo[p], hi[p]):
                 acc -= G[p, a] * z[a]
             sp = acc
     for _r in range(REFINE_STEPS):
-        _refine(P, q, ops, h, JT, R, act, u, nact, z, bs, Gz, d, r)
-    return _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs), steps
+        _refine(P, q, ops, h, JT, R, act, u, _int(nact), z, bs, Gz, d, r)
+    return _accept(P, q, ops, h, hn, act, inA, u, _int(nact), z, s, lam, Gz, bs), steps
 
 
 @njit(cache=True, fastmath=FM)

@@ -13,9 +13,11 @@ from cordriver.planning._numba.linalg import (
     _bwd_sub,
     _chol,
     _chol_solve,
+    _flag,
     _form_normal,
     _fwd_sub,
     _gemv_rows,
+    _int,
     _ops_form_normal,
     _ops_gemv,
     _ops_gemv_t,
@@ -440,7 +442,7 @@ def _ipm_core(
                     Lp,
                     lp_ok,
                     early_rounds,
-                    True,
+                    _flag(True),
                 )
                 if ok:
                     return IPM_POLISHED, it, merit
@@ -513,11 +515,13 @@ def _ipm_core(
             rhs,
             ddz,
             bs,
-            0,
+            _int(0),
         )
-        alpha = min(1.0, _max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
+        alpha = min(1.0, _max_step(s, ds_a, soft, _flag(False)), _max_step(lam, dlam_a, soft, _flag(False)))
         if use_soft:
-            alpha = min(alpha, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True))
+            alpha = min(
+                alpha, _max_step(sig, dsig_a, soft, _flag(True)), _max_step(lsig, dlsig_a, soft, _flag(True))
+            )
         gap_a = 0.0
         for i in range(m):
             gap_a += (s[i] + alpha * ds_a[i]) * (lam[i] + alpha * dlam_a[i])
@@ -563,11 +567,13 @@ def _ipm_core(
             rhs,
             ddz,
             bs,
-            N_NEWTON_REFINE,
+            _int(N_NEWTON_REFINE),
         )
-        alpha = min(_max_step(s, ds, soft, False), _max_step(lam, dlam, soft, False))
+        alpha = min(_max_step(s, ds, soft, _flag(False)), _max_step(lam, dlam, soft, _flag(False)))
         if use_soft:
-            alpha = min(alpha, _max_step(sig, dsig, soft, True), _max_step(lsig, dlsig, soft, True))
+            alpha = min(
+                alpha, _max_step(sig, dsig, soft, _flag(True)), _max_step(lsig, dlsig, soft, _flag(True))
+            )
         if alpha < SHORT_STEP:
             # safeguard: a pair far off the central path can block Mehrotra's direction;
             # try a centring direction (no second-order term, target CENTRING * mu)
@@ -608,12 +614,14 @@ def _ipm_core(
                 rhs,
                 ddz,
                 bs,
-                N_NEWTON_REFINE,
+                _int(N_NEWTON_REFINE),
             )
-            alpha_c = min(_max_step(s, ds_a, soft, False), _max_step(lam, dlam_a, soft, False))
+            alpha_c = min(_max_step(s, ds_a, soft, _flag(False)), _max_step(lam, dlam_a, soft, _flag(False)))
             if use_soft:
                 alpha_c = min(
-                    alpha_c, _max_step(sig, dsig_a, soft, True), _max_step(lsig, dlsig_a, soft, True)
+                    alpha_c,
+                    _max_step(sig, dsig_a, soft, _flag(True)),
+                    _max_step(lsig, dlsig_a, soft, _flag(True)),
                 )
             if alpha_c > alpha:
                 alpha = alpha_c
@@ -822,7 +830,7 @@ def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
     y = np.empty(n)
     t = np.empty(k)
     dnu = np.empty(k)
-    if not _range_solve(Pf, G, lo, hi, Aidx, k, qe, c, zp, nuA, W, S, y, t, dnu, RANGE_REFINE):
+    if not _range_solve(Pf, G, lo, hi, Aidx, _int(k), qe, c, zp, nuA, W, S, y, t, dnu, RANGE_REFINE):
         return False
     for i in range(m):
         nu[i] = 0.0
@@ -1063,7 +1071,7 @@ def ipm_solve(
             Lp,
             lp_ok,
             int(ipm_par[P_POLISH_ROUNDS]),
-            False,
+            _flag(False),
         )
         if st == IPM_LOOSE:
             if ok and (cert or _merit <= ipm_par[P_TIGHT_LOOSE_TOL]):

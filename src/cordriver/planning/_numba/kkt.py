@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 from cordriver.planning._numba.ipm import RANGE_REFINE, _classify, _range_solve
-from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows
+from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows, _int
 
 
 @njit(cache=True)
@@ -57,7 +57,7 @@ def kkt_backward(
     y = np.empty(n)
     t = np.empty(k)
     dnu = np.empty(k)
-    if not _range_solve(Pf, G, lo, hi, Aidx, k, r, c, dz, nuA, W, S, y, t, dnu, RANGE_REFINE):
+    if not _range_solve(Pf, G, lo, hi, Aidx, _int(k), r, c, dz, nuA, W, S, y, t, dnu, RANGE_REFINE):
         return False
     Gdz = np.empty(m)
     _gemv_rows(G, lo, hi, dz, Gdz)

@@ -12,6 +12,20 @@ from numba import njit
 FM = {"reassoc", "contract", "nsz"}  # fastmath flags that keep NaN / inf semantics
 
 
+@njit(cache=True)
+def _flag(x):
+    """``x`` as a run-time bool. Numba compiles a callee once more for each literal argument
+    value (``polish(..., True)`` and ``polish(..., False)`` are two compilations of the whole
+    polish); passed through this (or :func:`_int`), every call site shares one signature."""
+    return bool(x)
+
+
+@njit(cache=True)
+def _int(x):
+    """``x`` as a run-time integer (see :func:`_flag`)."""
+    return x + 0
+
+
 @njit(cache=True, fastmath=FM)
 def _chol(M, n):
     """In-place lower Cholesky of the lower triangle of ``M``; False if not positive definite."""
