@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -446,20 +447,21 @@ class _NumbaSolve(NamedTuple):
         return nb.work_views(self.fw, self.iw)
 
 
-_POOL: list = []  # the thread pool of _run_chunks, made on first use
+_POOL: list = []  # [process id, workers, executor] of _run_chunks' thread pool, made on first use
 
 
 def _run_chunks(fn, batch: int, threads: int, *args) -> list:
     """``fn(*args, b0, b1)`` over ``threads`` contiguous chunks of ``range(batch)``, the first in
     this thread and the others on a pool (the compiled kernels release the GIL); the results in
-    chunk order."""
+    chunk order. A forked child makes its own pool (the parent's threads do not exist there)."""
     k = min(threads, batch)
     if k <= 1:
         return [fn(*args, 0, batch)]
-    if not _POOL or _POOL[0]._max_workers < k - 1:
-        _POOL[:] = [ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="cordriver-qp")]
+    if not _POOL or _POOL[0] != os.getpid() or _POOL[1] < k - 1:
+        pool = ThreadPoolExecutor(max_workers=k - 1, thread_name_prefix="cordriver-qp")
+        _POOL[:] = [os.getpid(), k - 1, pool]
     bounds = [batch * i // k for i in range(k + 1)]
-    futures = [_POOL[0].submit(fn, *args, bounds[i], bounds[i + 1]) for i in range(1, k)]
+    futures = [_POOL[2].submit(fn, *args, bounds[i], bounds[i + 1]) for i in range(1, k)]
     first = fn(*args, bounds[0], bounds[1])
     return [first] + [f.result() for f in futures]
 

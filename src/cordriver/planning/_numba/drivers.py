@@ -10,7 +10,8 @@ the interior point, the slack re-solve). A first call compiles only the entry po
 reaches, each once (docs/qp.md, "Compile time").
 
 The solve's arrays live in two buffers (:func:`work_buffers`), cut into a :class:`Work` by
-:func:`work_views`; the problem's constant arrays travel as one :class:`Statics`.
+:func:`work_views`; the problem's constant arrays travel as two packed arrays
+(:func:`pack_statics`), read back as a :class:`Statics` by :func:`statics`.
 """
 
 from __future__ import annotations
