@@ -7,7 +7,9 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
+from numba import config as numba_config
 
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, Status
 from cordriver.testing.qp import realistic_instances
@@ -39,6 +41,23 @@ def _layers(config):
     serial = CorridorQP(dataclasses.replace(config, parallel_min_batch=10**9))
     threaded = CorridorQP(dataclasses.replace(config, parallel_min_batch=1))
     return serial, threaded
+
+
+@pytest.fixture(autouse=True)
+def two_torch_threads():
+    """The layer runs on torch's thread count: two, so that the threaded runs have chunks."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_the_layer_runs_on_torchs_thread_count():
+    layer = CorridorQP(OFFICIAL)
+    assert layer._threads(64) == min(2, numba_config.NUMBA_NUM_THREADS)
+    assert layer._threads(OFFICIAL.parallel_min_batch - 1) == 1
+    torch.set_num_threads(1)
+    assert layer._threads(64) == 1
 
 
 def test_chunks_on_threads_equal_one_chunk_and_single_samples():

@@ -1027,9 +1027,13 @@ class CorridorQP(nn.Module):
 
     # ---------------------------------------------------------------- numba path
     def _threads(self, batch: int) -> int:
-        """Threads of a compiled call on ``batch`` samples (numba's thread count from
-        ``parallel_min_batch`` samples on)."""
-        return numba_config.NUMBA_NUM_THREADS if batch >= self.config.parallel_min_batch else 1
+        """Threads of a compiled call on ``batch`` samples: torch's thread count (the caller's
+        ``--threads``), at most numba's, from ``parallel_min_batch`` samples on. The kernels are
+        serial numba code on Python threads, so numba's OpenMP layer (which would reset the
+        process's OpenMP thread count, torch's included) never starts."""
+        if batch < self.config.parallel_min_batch:
+            return 1
+        return max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
 
     def _numba_solve(
         self, x0, uprev, ref, corr, qw, rw, log_weights, check, nom_states=None, nom_controls=None, move=True

@@ -19,7 +19,6 @@ driving command is taken:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from collections.abc import Sequence
 
@@ -88,11 +87,7 @@ class LearnedPlanner:
 
     @torch.no_grad()
     def plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
-        """The plans of a batch of inputs, the QP on as many threads as torch has (see :func:`_same_threads`)."""
-        with _same_threads():
-            return self._plan(inputs)
-
-    def _plan(self, inputs: Sequence[PlannerInput]) -> list[Plan]:
+        """The plans of a batch of inputs (the QP runs on as many threads as torch has)."""
         from cordriver.corridor.losses import params_to_corridor
         from cordriver.model.features import build_features
 
@@ -148,31 +143,6 @@ class LearnedPlanner:
                     controls_dt_s=dt_qp,
                 )
         return plans
-
-
-@contextlib.contextmanager
-def _same_threads():
-    """Run the QP's numba code on torch's thread count (the caller's ``--threads``); keep torch's.
-
-    numba's OpenMP threading layer sets the process's OpenMP thread count to its own (every
-    core by default) when it starts, and torch shares that runtime: after the first QP step the
-    model ran on every core, which on a shared machine made a layer norm 40 times slower. Here
-    numba runs on torch's count, torch's count is put back if numba's start changed it, and
-    numba's own count is restored on the way out.
-    """
-    import numba
-
-    threads = torch.get_num_threads()
-    before = numba.get_num_threads()  # may start numba's threading layer
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-    try:
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
-        yield
-    finally:
-        numba.set_num_threads(before)
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
 
 
 __all__ = ["LEARNED_MODES", "LearnedPlanner"]
