@@ -163,7 +163,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--experiment", type=Path, help="a cordriver experiment table2 folder (M3 per seed)")
-    src.add_argument("--checkpoints", nargs="+", help="stage-2 checkpoints, one per training seed")
+    src.add_argument(
+        "--checkpoints", nargs="+", help="stage-2 checkpoints, one per training seed (PATH or SEED=PATH)"
+    )
     src.add_argument("--train", nargs="+", help="train M2 + stage 2 per seed on these inputs first")
     ap.add_argument("--val-data", nargs="+", help="--train: validation inputs")
     ap.add_argument("--test-data", nargs="+", help="--train: test inputs (as cordriver experiment)")
@@ -177,6 +179,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-duration", type=float, default=None, help="seconds simulated per scene at most")
     ap.add_argument("--bootstrap", type=int, default=1000)
+    ap.add_argument("--learned-only", action="store_true", help="skip the rule-based planners")
     args = ap.parse_args()
 
     import torch
@@ -189,8 +192,11 @@ def main() -> int:
         seeds = train_checkpoints(args)
     elif args.experiment:
         seeds = experiment_checkpoints(args.experiment)
-    else:
-        seeds = list(enumerate(args.checkpoints))
+    else:  # PATH (seeds numbered in order) or SEED=PATH
+        seeds = [
+            (int(c.split("=", 1)[0]), c.split("=", 1)[1]) if "=" in c else (i, c)
+            for i, c in enumerate(args.checkpoints)
+        ]
     common = ["--agents", "log", "idm", "--animate", "0", "--workers", str(args.workers)]
     common += ["--bootstrap", str(args.bootstrap)]
     if args.max_duration:
@@ -205,8 +211,9 @@ def main() -> int:
     )
     for label, data in sets.items():
         base = args.output / label.replace(":", "-")
+        rule_based = {} if args.learned_only else RULE_BASED
         runs = {
-            name: run_closedloop(base / name, data, name, extra, common) for name, extra in RULE_BASED.items()
+            name: run_closedloop(base / name, data, name, extra, common) for name, extra in rule_based.items()
         }
         learned = {
             mode: [
@@ -215,7 +222,7 @@ def main() -> int:
             ]
             for mode in MODES
         }
-        n_scenes = len({s["scene_id"] for s in runs["logged"]["scenarios"]})
+        n_scenes = len({s["scene_id"] for s in learned["reference"][0]["scenarios"]})
         print(f"\n## {label}: {n_scenes} scenes, agents log (NR) and idm (R)\n")
         print("| planner | " + " | ".join(COLUMNS) + " |")
         print("| --- |" + " --- |" * len(COLUMNS))
