@@ -90,47 +90,21 @@ DEFAULT_IPM_PAR = np.array(
 
 
 @njit(cache=True, fastmath=FM)
-def _newton(
-    P,
-    ops,
-    soft,
-    use_soft,
-    s,
-    lam,
-    sig,
-    lsig,
-    D,
-    isv,
-    ilv,
-    isg,
-    ikap,
-    ra,
-    rb,
-    rz,
-    rp,
-    rsg,
-    rc1,
-    rc2,
-    Lf,
-    dz,
-    dlam,
-    ds,
-    dsig,
-    dlsig,
-    xi,
-    tt,
-    Gdz,
-    rhs,
-    ddz,
-    bs,
-    n_ref,
-):
-    """Newton direction for the complementarity right-hand sides ``rc1, rc2``.
+def _newton(P, ops, soft, use_soft, v, sc, res, d, wk, n_ref):
+    """Newton direction ``d = (dz, dlam, ds, dsig, dlsig)`` at the iterate
+    ``v = (z, s, lam, sig, lsig)`` for the complementarity right-hand sides ``rc1, rc2`` of
+    ``wk`` (see :func:`_ipm_arrays` for the packed arrays), with ``n_ref`` refinement steps.
 
-    ``isv, ilv, isg`` are ``1/s, 1/lam, 1/sig``; for soft rows ``ikap = 1/(mus + lsig/sig + D)``,
-    ``ra = (mus + lsig/sig) * ikap`` and ``rb = D * ikap`` (the slack is eliminated in a form
-    free of cancellation: D can reach 1e15 while ``G_i dz - dsig_i -> 0`` on violated rows).
+    The scaling ``sc`` holds ``isv, ilv, isg = 1/s, 1/lam, 1/sig``; for soft rows
+    ``ikap = 1/(mus + lsig/sig + D)``, ``ra = (mus + lsig/sig) * ikap`` and ``rb = D * ikap`` (the
+    slack is eliminated in a form free of cancellation: D can reach 1e15 while
+    ``G_i dz - dsig_i -> 0`` on violated rows); ``wk``'s ``M`` is the factored normal matrix.
     """
+    _z, s, lam, sig, lsig = v
+    D, _Dt, isv, ilv, isg, ikap, ra, rb = sc
+    rz, rp, rsg, _Gz = res
+    dz, dlam, ds, dsig, dlsig = d
+    bs, _Wg, _Vg, Lf, rhs, rc1, rc2, xi, tt, Gdz, ddz = wk
     n = P.shape[0]
     m = ops.G.shape[0]
     for i in range(m):
@@ -211,6 +185,329 @@ def _max_step(x, dx, mask, use_mask):
     return alpha
 
 
+@njit(cache=True, inline="always")
+def _ipm_arrays(n, m, nbas):
+    """The scratch of one interior-point run, packed: the residuals ``res = (rz, rp, rsg, Gz)``,
+    the scaling ``sc = (D, Dt, isv, ilv, isg, ikap, ra, rb)`` (see :func:`_newton`), the search
+    direction ``d`` and the predictor's (or centring) direction ``da``, each
+    ``(dz, dlam, ds, dsig, dlsig)``, and the solves' scratch
+    ``wk = (bs, Wg, Vg, M, rhs, rc1, rc2, xi, tt, Gdz, ddz)``."""
+    res = (np.empty(n), np.empty(m), np.zeros(m), np.empty(m))
+    sc = (
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        np.ones(m),
+        np.zeros(m),
+        np.zeros(m),
+        np.zeros(m),
+    )
+    d = (np.empty(n), np.empty(m), np.empty(m), np.zeros(m), np.zeros(m))
+    da = (np.empty(n), np.empty(m), np.empty(m), np.zeros(m), np.zeros(m))
+    wk = (
+        np.empty(nbas),
+        np.empty((nbas, 3)),
+        np.empty((3, n)),
+        np.empty((n, n)),
+        np.empty(n),
+        np.empty(m),
+        np.zeros(m),
+        np.empty(m),
+        np.zeros(m),
+        np.empty(m),
+        np.empty(n),
+    )
+    return res, sc, d, da, wk
+
+
+@njit(cache=True, inline="always")
+def _copy_point(dst, src):
+    """``dst[:] = src`` for the five arrays of an iterate ``(z, s, lam, sig, lsig)``."""
+    dst[0][:] = src[0]
+    dst[1][:] = src[1]
+    dst[2][:] = src[2]
+    dst[3][:] = src[3]
+    dst[4][:] = src[4]
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_start(prob, v, res, sc, wk, init_mode):
+    """Phase 1, the starting point (CVXOPT style): solve ``(P + G'G) z = -q + G'h``, then shift
+    ``s`` and ``lam`` to at least 1 (``init_mode == 1``: ``z = 0`` instead, inside the control
+    box, unit slacks and multipliers on hard rows, soft rows' multiplier split evenly between
+    the row and its slack). False when ``P + G'G`` is not numerically positive definite."""
+    P, q, ops, h, soft, use_soft, rho, mus = prob
+    z, s, lam, sig, lsig = v
+    Gz, D = res[3], sc[0]
+    bs, Wg, Vg, M, rhs = wk[0], wk[1], wk[2], wk[3], wk[4]
+    n = P.shape[0]
+    m = ops.G.shape[0]
+    for i in range(m):
+        D[i] = 1.0
+    _ops_form_normal(P, ops, D, Wg, Vg, M)
+    if not _chol(M, n):
+        return False
+    _ops_gemv_t(ops, h, bs, rhs)
+    for a in range(n):
+        rhs[a] -= q[a]
+    _chol_solve(M, rhs, z, n)
+    _ops_gemv(ops, z, bs, Gz)
+    smin = 1.0e300
+    lmin = 1.0e300
+    for i in range(m):
+        r = h[i] - Gz[i]
+        if use_soft and soft[i]:
+            sig[i] = max(-r, 0.0) + 1.0
+            s[i] = r + sig[i]
+        else:
+            sig[i] = 0.0
+            s[i] = r
+        lam[i] = -r
+        smin = min(smin, s[i])
+        lmin = min(lmin, lam[i])
+    if smin <= 1e-8:
+        for i in range(m):
+            s[i] += 1.0 - smin
+    if lmin <= 1e-8:
+        for i in range(m):
+            lam[i] += 1.0 - lmin
+    for i in range(m):
+        if use_soft and soft[i]:
+            lsig[i] = max(rho + mus * sig[i] - lam[i], 1.0)
+        else:
+            lsig[i] = 0.0
+    if init_mode == 1:
+        for a in range(n):
+            z[a] = 0.0
+        for i in range(m):
+            r = h[i]
+            if use_soft and soft[i]:
+                sig[i] = max(-r, 0.0) + 1.0
+                s[i] = max(r + sig[i], 1.0)
+                lam[i] = 0.5 * rho
+                lsig[i] = 0.5 * rho + mus * sig[i]
+            else:
+                s[i] = max(r, 1.0)
+                lam[i] = 1.0
+    return True
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_residuals(prob, v, res, bs, hn, qn):
+    """Phase 2, the KKT residuals at ``v``: ``rz = Pz + q + G'lam`` (dual), ``rp = Gz + s - sig - h``
+    (primal), ``rsg = rho + mus sig - lam - lsig`` (slack prices) into ``res``.
+
+    Returns:
+        ``(finite, merit, gap, obj)``: the merit is the largest scaled residual or the
+        absolute gap ``s'lam + sig'lsig``; ``obj`` the objective at ``v``.
+    """
+    P, q, ops, h, soft, use_soft, rho, mus = prob
+    z, s, lam, sig, lsig = v
+    rz, rp, rsg, Gz = res
+    n = P.shape[0]
+    m = ops.G.shape[0]
+    _ops_gemv(ops, z, bs, Gz)
+    _ops_gemv_t(ops, lam, bs, rz)
+    obj = 0.0
+    dscale = qn
+    for a in range(n):
+        acc = 0.0
+        for b in range(n):
+            acc += P[a, b] * z[b]
+        obj += z[a] * (0.5 * acc + q[a])
+        dscale = max(dscale, abs(acc), abs(rz[a]))
+        rz[a] += acc + q[a]
+    pres = 0.0
+    sres = 0.0
+    gap = 0.0
+    for i in range(m):
+        rp[i] = Gz[i] + s[i] - h[i]
+        gap += s[i] * lam[i]
+        if use_soft and soft[i]:
+            rp[i] -= sig[i]
+            rsg[i] = rho + mus * sig[i] - lam[i] - lsig[i]
+            gap += sig[i] * lsig[i]
+            obj += sig[i] * (rho + 0.5 * mus * sig[i])
+            sres = max(sres, abs(rsg[i]))
+        pres = max(pres, abs(rp[i]))
+    dres = 0.0
+    for a in range(n):
+        dres = max(dres, abs(rz[a]))
+    finite = np.isfinite(gap) and np.isfinite(pres) and np.isfinite(dres)
+    merit = max(pres / (1.0 + hn), dres / (1.0 + dscale), sres / (1.0 + rho), gap)
+    return finite, merit, gap, obj
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_early_polish(prob, v, Lp, lp_ok, rounds, typ_now, typ_fail):
+    """Phase 3 (once the merit is below the early tolerance): an active-set :func:`polish` of
+    ``rounds`` rounds that certifies itself (KKT signs) is exact, and True ends the run; a
+    failed attempt leaves the iterate as it is. An attempt depends only on the iterate's row
+    classification: it is not retried while that is the one that failed (``typ_fail``)."""
+    P, q, ops, h, soft, use_soft, rho, mus = prob
+    z, s, lam, sig, lsig = v
+    _classify(soft, use_soft, s, lam, sig, lsig, typ_now)
+    retry = False
+    for i in range(typ_now.shape[0]):
+        if typ_now[i] != typ_fail[i]:
+            retry = True
+            break
+    if not retry:
+        return False
+    ok, _cert = polish(
+        P,
+        q,
+        ops.G,
+        h,
+        ops.lo,
+        ops.hi,
+        soft,
+        use_soft,
+        rho,
+        mus,
+        z,
+        s,
+        lam,
+        sig,
+        lsig,
+        Lp,
+        lp_ok,
+        rounds,
+        _flag(True),
+    )
+    if not ok:
+        typ_fail[:] = typ_now
+    return ok
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_scaling(prob, v, sc, wk):
+    """Phase 4, the scaling of the Newton system (``sc``, see :func:`_newton`) and the Cholesky
+    factor of its normal matrix ``P + G' diag(Dt) G`` in ``wk``'s ``M`` (a tiny diagonal shift
+    and one retry when that fails). False when the retry fails too."""
+    P, _q, ops, _h, soft, use_soft, _rho, mus = prob
+    _z, s, lam, sig, lsig = v
+    D, Dt, isv, ilv, isg, ikap, ra, rb = sc
+    Wg, Vg, M = wk[1], wk[2], wk[3]
+    n = P.shape[0]
+    for i in range(ops.G.shape[0]):
+        isv[i] = 1.0 / s[i]
+        ilv[i] = 1.0 / lam[i]
+        D[i] = lam[i] * isv[i]
+        if use_soft and soft[i]:
+            isg[i] = 1.0 / sig[i]
+            dsg = lsig[i] * isg[i]
+            ik = 1.0 / (mus + dsg + D[i])
+            ikap[i] = ik
+            ra[i] = (mus + dsg) * ik
+            rb[i] = D[i] * ik
+            Dt[i] = D[i] * ra[i]
+        else:
+            Dt[i] = D[i]
+    _ops_form_normal(P, ops, Dt, Wg, Vg, M)
+    if _chol(M, n):
+        return True
+    _ops_form_normal(P, ops, Dt, Wg, Vg, M)
+    dmax = 0.0
+    for a in range(n):
+        dmax = max(dmax, M[a, a])
+    for a in range(n):
+        M[a, a] += 1e-12 * dmax
+    return _chol(M, n)
+
+
+@njit(cache=True, inline="always")
+def _ipm_max_step(soft, use_soft, v, d):
+    """The largest step along ``d`` that keeps ``s, lam`` (and the soft rows' ``sig, lsig``)
+    nonnegative (1e300 when nothing bounds it)."""
+    _z, s, lam, sig, lsig = v
+    _dz, dlam, ds, dsig, dlsig = d
+    alpha = min(_max_step(s, ds, soft, _flag(False)), _max_step(lam, dlam, soft, _flag(False)))
+    if use_soft:
+        alpha = min(alpha, _max_step(sig, dsig, soft, _flag(True)), _max_step(lsig, dlsig, soft, _flag(True)))
+    return alpha
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_predictor(prob, v, sc, res, da, wk, gap):
+    """Phase 5, Mehrotra's predictor: the affine-scaling direction ``da`` (complementarity
+    target 0, no refinement) and from its step the centring parameter
+    ``sigma = (gap_affine / gap)^3`` (clipped to ``[0, 1]``), returned."""
+    P, _q, ops, _h, soft, use_soft, _rho, _mus = prob
+    _z, s, lam, sig, lsig = v
+    _dz, dlam_a, ds_a, dsig_a, dlsig_a = da
+    rc1, rc2 = wk[5], wk[6]
+    m = ops.G.shape[0]
+    for i in range(m):
+        rc1[i] = s[i] * lam[i]
+        rc2[i] = sig[i] * lsig[i] if (use_soft and soft[i]) else 0.0
+    _newton(P, ops, soft, use_soft, v, sc, res, da, wk, _int(0))
+    alpha = min(1.0, _ipm_max_step(soft, use_soft, v, da))
+    gap_a = 0.0
+    for i in range(m):
+        gap_a += (s[i] + alpha * ds_a[i]) * (lam[i] + alpha * dlam_a[i])
+        if use_soft and soft[i]:
+            gap_a += (sig[i] + alpha * dsig_a[i]) * (lsig[i] + alpha * dlsig_a[i])
+    sigma = (gap_a / gap) ** 3 if gap > 0 else 0.0
+    return min(max(sigma, 0.0), 1.0)
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_corrector(prob, v, sc, res, d, da, wk, sigma, mu):
+    """Phase 6, the corrector: the combined direction ``d`` (target ``sigma * mu`` plus the
+    predictor's second-order term ``ds_a dlam_a``, refined). Safeguard: a pair far off the
+    central path can block it (step below ``SHORT_STEP``); then a centring direction (no
+    second-order term, target ``CENTRING * mu``) replaces it when it allows a longer step.
+
+    Returns:
+        The largest feasible step length along ``d``.
+    """
+    P, _q, ops, _h, soft, use_soft, _rho, _mus = prob
+    _z, s, lam, sig, lsig = v
+    _dz, dlam_a, ds_a, dsig_a, dlsig_a = da
+    rc1, rc2 = wk[5], wk[6]
+    m = ops.G.shape[0]
+    for i in range(m):
+        rc1[i] = s[i] * lam[i] + ds_a[i] * dlam_a[i] - sigma * mu
+        if use_soft and soft[i]:
+            rc2[i] = sig[i] * lsig[i] + dsig_a[i] * dlsig_a[i] - sigma * mu
+    _newton(P, ops, soft, use_soft, v, sc, res, d, wk, _int(N_NEWTON_REFINE))
+    alpha = _ipm_max_step(soft, use_soft, v, d)
+    if alpha < SHORT_STEP:
+        for i in range(m):
+            rc1[i] = s[i] * lam[i] - CENTRING * mu
+            if use_soft and soft[i]:
+                rc2[i] = sig[i] * lsig[i] - CENTRING * mu
+        _newton(P, ops, soft, use_soft, v, sc, res, da, wk, _int(N_NEWTON_REFINE))
+        alpha_c = _ipm_max_step(soft, use_soft, v, da)
+        if alpha_c > alpha:
+            alpha = alpha_c
+            _copy_point(d, da)
+    return alpha
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _ipm_step(prob, v, d, alpha, mu, obj, ms):
+    """Phase 7, the line search: the step ``eta * alpha`` along ``d`` (fraction to the boundary
+    ``eta``: 0.99 far from the solution, closer to 1 near it), at most 1, applied to ``v``."""
+    P, _q, ops, _h, soft, use_soft, _rho, _mus = prob
+    z, s, lam, sig, lsig = v
+    dz, dlam, ds, dsig, dlsig = d
+    m = ops.G.shape[0]
+    eta = max(0.99, 1.0 - 10.0 * mu / (1.0 + abs(obj) / (m + ms)))
+    eta = min(eta, 0.9999)
+    alpha = min(1.0, eta * alpha)
+    for a in range(P.shape[0]):
+        z[a] += alpha * dz[a]
+    for i in range(m):
+        s[i] += alpha * ds[i]
+        lam[i] += alpha * dlam[i]
+        if use_soft and soft[i]:
+            sig[i] += alpha * dsig[i]
+            lsig[i] += alpha * dlsig[i]
+
+
 @njit(cache=True, fastmath=FM)
 def _ipm_core(
     P,
@@ -250,48 +547,19 @@ def _ipm_core(
     ``tol`` or has not improved for ``ipm_par[P_STALL_ITERS]`` iterations once below
     ``ipm_par[P_LOOSE_TOL]`` (near the solution the
     normal equations lose accuracy as ``lam/s`` spans 1e+-20); the best iterate is returned.
+    The phases (docs/qp.md, "Interior point"): :func:`_ipm_start`, then per iteration
+    :func:`_ipm_residuals`, :func:`_ipm_early_polish`, the infeasibility certificate,
+    :func:`_ipm_scaling`, :func:`_ipm_predictor`, :func:`_ipm_corrector`, :func:`_ipm_step`.
 
     Returns:
         ``(status, iterations, merit)`` with status ``IPM_*`` (``IPM_LOOSE``: best merit
         between ``tol`` and the loose tolerance); ``z, s, lam, sig, lsig`` hold the best iterate.
     """
-    G, lo, hi = ops.G, ops.lo, ops.hi
     n = P.shape[0]
-    m = G.shape[0]
-    nbas = _basis_size(ops)
-    bs = np.empty(nbas)
-    Wg = np.empty((nbas, 3))
-    Vg = np.empty((3, n))
-    M = np.empty((n, n))
-    rz = np.empty(n)
-    rhs = np.empty(n)
-    dz = np.empty(n)
-    dz_a = np.empty(n)
-    Gz = np.empty(m)
-    rp = np.empty(m)
-    rsg = np.zeros(m)
-    D = np.empty(m)
-    Dt = np.empty(m)
-    rc1 = np.empty(m)
-    rc2 = np.zeros(m)
-    dlam = np.empty(m)
-    ds = np.empty(m)
-    dsig = np.zeros(m)
-    dlsig = np.zeros(m)
-    dlam_a = np.empty(m)
-    ds_a = np.empty(m)
-    dsig_a = np.zeros(m)
-    dlsig_a = np.zeros(m)
-    xi = np.empty(m)
-    tt = np.zeros(m)
-    Gdz = np.empty(m)
-    ddz = np.empty(n)
-    isv = np.empty(m)
-    ilv = np.empty(m)
-    isg = np.ones(m)
-    ikap = np.zeros(m)
-    ra = np.zeros(m)
-    rb = np.zeros(m)
+    m = ops.G.shape[0]
+    prob = (P, q, ops, h, soft, use_soft, rho, mus)
+    v = (z, s, lam, sig, lsig)
+    res, sc, d, da, wk = _ipm_arrays(n, m, _basis_size(ops))
     hn = 0.0
     for i in range(m):
         hn = max(hn, abs(h[i]))
@@ -303,63 +571,9 @@ def _ipm_core(
         for i in range(m):
             if soft[i]:
                 ms += 1
-
-    # initial point (CVXOPT style): solve (P + G'G) z = -q + G'h, then shift s and lam
-    for i in range(m):
-        D[i] = 1.0
-    _ops_form_normal(P, ops, D, Wg, Vg, M)
-    if not _chol(M, n):
+    if not _ipm_start(prob, v, res, sc, wk, init_mode):
         return IPM_NUMERICAL, 0, 1.0e300
-    _ops_gemv_t(ops, h, bs, rhs)
-    for a in range(n):
-        rhs[a] -= q[a]
-    _chol_solve(M, rhs, z, n)
-    _ops_gemv(ops, z, bs, Gz)
-    smin = 1.0e300
-    lmin = 1.0e300
-    for i in range(m):
-        r = h[i] - Gz[i]
-        if use_soft and soft[i]:
-            sig[i] = max(-r, 0.0) + 1.0
-            s[i] = r + sig[i]
-        else:
-            sig[i] = 0.0
-            s[i] = r
-        lam[i] = -r
-        smin = min(smin, s[i])
-        lmin = min(lmin, lam[i])
-    if smin <= 1e-8:
-        for i in range(m):
-            s[i] += 1.0 - smin
-    if lmin <= 1e-8:
-        for i in range(m):
-            lam[i] += 1.0 - lmin
-    for i in range(m):
-        if use_soft and soft[i]:
-            lsig[i] = max(rho + mus * sig[i] - lam[i], 1.0)
-        else:
-            lsig[i] = 0.0
-    if init_mode == 1:
-        # alternative start: z = 0 (inside the control box), unit slacks and multipliers on
-        # hard rows, soft rows' multiplier split evenly between the row and its slack
-        for a in range(n):
-            z[a] = 0.0
-        for i in range(m):
-            r = h[i]
-            if use_soft and soft[i]:
-                sig[i] = max(-r, 0.0) + 1.0
-                s[i] = max(r + sig[i], 1.0)
-                lam[i] = 0.5 * rho
-                lsig[i] = 0.5 * rho + mus * sig[i]
-            else:
-                s[i] = max(r, 1.0)
-                lam[i] = 1.0
-
-    zB = np.empty(n)
-    sB = np.empty(m)
-    lB = np.empty(m)
-    gB = np.empty(m)
-    lgB = np.empty(m)
+    vB = (np.empty(n), np.empty(m), np.empty(m), np.empty(m), np.empty(m))
     best = 1.0e300
     best_it = 0
     status = IPM_MAX_ITER
@@ -371,283 +585,31 @@ def _ipm_core(
     typ_fail = np.full(m, -1, np.int64)
     it = 0
     for it in range(max_iter + 1):
-        _ops_gemv(ops, z, bs, Gz)
-        _ops_gemv_t(ops, lam, bs, rz)
-        obj = 0.0
-        dscale = qn
-        for a in range(n):
-            acc = 0.0
-            for b in range(n):
-                acc += P[a, b] * z[b]
-            obj += z[a] * (0.5 * acc + q[a])
-            dscale = max(dscale, abs(acc), abs(rz[a]))
-            rz[a] += acc + q[a]
-        pres = 0.0
-        sres = 0.0
-        gap = 0.0
-        for i in range(m):
-            rp[i] = Gz[i] + s[i] - h[i]
-            gap += s[i] * lam[i]
-            if use_soft and soft[i]:
-                rp[i] -= sig[i]
-                rsg[i] = rho + mus * sig[i] - lam[i] - lsig[i]
-                gap += sig[i] * lsig[i]
-                obj += sig[i] * (rho + 0.5 * mus * sig[i])
-                sres = max(sres, abs(rsg[i]))
-            pres = max(pres, abs(rp[i]))
-        dres = 0.0
-        for a in range(n):
-            dres = max(dres, abs(rz[a]))
-        if not (np.isfinite(gap) and np.isfinite(pres) and np.isfinite(dres)):
+        finite, merit, gap, obj = _ipm_residuals(prob, v, res, wk[0], hn, qn)
+        if not finite:
             status = IPM_NUMERICAL
             break
-        merit = max(pres / (1.0 + hn), dres / (1.0 + dscale), sres / (1.0 + rho), gap)
         if merit < best:
             best = merit
             best_it = it
-            zB[:] = z
-            sB[:] = s
-            lB[:] = lam
-            gB[:] = sig
-            lgB[:] = lsig
+            _copy_point(vB, v)
         if merit <= tol:
             break
-        if merit <= early_tol:
-            # early exit: an active-set polish that certifies itself (KKT signs) is exact; a
-            # failed attempt leaves the iterate as it is. An attempt depends only on the
-            # iterate's row classification: not retried while that is the one that failed
-            _classify(soft, use_soft, s, lam, sig, lsig, typ_now)
-            retry = False
-            for i in range(m):
-                if typ_now[i] != typ_fail[i]:
-                    retry = True
-                    break
-            if retry:
-                ok, _cert = polish(
-                    P,
-                    q,
-                    G,
-                    h,
-                    lo,
-                    hi,
-                    soft,
-                    use_soft,
-                    rho,
-                    mus,
-                    z,
-                    s,
-                    lam,
-                    sig,
-                    lsig,
-                    Lp,
-                    lp_ok,
-                    early_rounds,
-                    _flag(True),
-                )
-                if ok:
-                    return IPM_POLISHED, it, merit
-                typ_fail[:] = typ_now
+        if merit <= early_tol and _ipm_early_polish(prob, v, Lp, lp_ok, early_rounds, typ_now, typ_fail):
+            return IPM_POLISHED, it, merit
         if it == max_iter or (best <= loose_tol and it - best_it >= stall_iters):
             break
-        if not use_soft and it >= 2 and certifies_infeasible(ops, h, zb, lam, hn, bs, rhs):
+        if not use_soft and it >= 2 and certifies_infeasible(ops, h, zb, lam, hn, wk[0], wk[4]):
             return IPM_INFEASIBLE, it, best
         mu = gap / (m + ms)
-        for i in range(m):
-            isv[i] = 1.0 / s[i]
-            ilv[i] = 1.0 / lam[i]
-            D[i] = lam[i] * isv[i]
-            if use_soft and soft[i]:
-                isg[i] = 1.0 / sig[i]
-                dsg = lsig[i] * isg[i]
-                ik = 1.0 / (mus + dsg + D[i])
-                ikap[i] = ik
-                ra[i] = (mus + dsg) * ik
-                rb[i] = D[i] * ik
-                Dt[i] = D[i] * ra[i]
-            else:
-                Dt[i] = D[i]
-        _ops_form_normal(P, ops, Dt, Wg, Vg, M)
-        if not _chol(M, n):
-            # tiny regularization and retry once
-            _ops_form_normal(P, ops, Dt, Wg, Vg, M)
-            dmax = 0.0
-            for a in range(n):
-                dmax = max(dmax, M[a, a])
-            for a in range(n):
-                M[a, a] += 1e-12 * dmax
-            if not _chol(M, n):
-                status = IPM_NUMERICAL
-                break
-        # predictor
-        for i in range(m):
-            rc1[i] = s[i] * lam[i]
-            rc2[i] = sig[i] * lsig[i] if (use_soft and soft[i]) else 0.0
-        _newton(
-            P,
-            ops,
-            soft,
-            use_soft,
-            s,
-            lam,
-            sig,
-            lsig,
-            D,
-            isv,
-            ilv,
-            isg,
-            ikap,
-            ra,
-            rb,
-            rz,
-            rp,
-            rsg,
-            rc1,
-            rc2,
-            M,
-            dz_a,
-            dlam_a,
-            ds_a,
-            dsig_a,
-            dlsig_a,
-            xi,
-            tt,
-            Gdz,
-            rhs,
-            ddz,
-            bs,
-            _int(0),
-        )
-        alpha = min(1.0, _max_step(s, ds_a, soft, _flag(False)), _max_step(lam, dlam_a, soft, _flag(False)))
-        if use_soft:
-            alpha = min(
-                alpha, _max_step(sig, dsig_a, soft, _flag(True)), _max_step(lsig, dlsig_a, soft, _flag(True))
-            )
-        gap_a = 0.0
-        for i in range(m):
-            gap_a += (s[i] + alpha * ds_a[i]) * (lam[i] + alpha * dlam_a[i])
-            if use_soft and soft[i]:
-                gap_a += (sig[i] + alpha * dsig_a[i]) * (lsig[i] + alpha * dlsig_a[i])
-        sigma = (gap_a / gap) ** 3 if gap > 0 else 0.0
-        sigma = min(max(sigma, 0.0), 1.0)
-        # corrector
-        for i in range(m):
-            rc1[i] = s[i] * lam[i] + ds_a[i] * dlam_a[i] - sigma * mu
-            if use_soft and soft[i]:
-                rc2[i] = sig[i] * lsig[i] + dsig_a[i] * dlsig_a[i] - sigma * mu
-        _newton(
-            P,
-            ops,
-            soft,
-            use_soft,
-            s,
-            lam,
-            sig,
-            lsig,
-            D,
-            isv,
-            ilv,
-            isg,
-            ikap,
-            ra,
-            rb,
-            rz,
-            rp,
-            rsg,
-            rc1,
-            rc2,
-            M,
-            dz,
-            dlam,
-            ds,
-            dsig,
-            dlsig,
-            xi,
-            tt,
-            Gdz,
-            rhs,
-            ddz,
-            bs,
-            _int(N_NEWTON_REFINE),
-        )
-        alpha = min(_max_step(s, ds, soft, _flag(False)), _max_step(lam, dlam, soft, _flag(False)))
-        if use_soft:
-            alpha = min(
-                alpha, _max_step(sig, dsig, soft, _flag(True)), _max_step(lsig, dlsig, soft, _flag(True))
-            )
-        if alpha < SHORT_STEP:
-            # safeguard: a pair far off the central path can block Mehrotra's direction;
-            # try a centring direction (no second-order term, target CENTRING * mu)
-            for i in range(m):
-                rc1[i] = s[i] * lam[i] - CENTRING * mu
-                if use_soft and soft[i]:
-                    rc2[i] = sig[i] * lsig[i] - CENTRING * mu
-            _newton(
-                P,
-                ops,
-                soft,
-                use_soft,
-                s,
-                lam,
-                sig,
-                lsig,
-                D,
-                isv,
-                ilv,
-                isg,
-                ikap,
-                ra,
-                rb,
-                rz,
-                rp,
-                rsg,
-                rc1,
-                rc2,
-                M,
-                dz_a,
-                dlam_a,
-                ds_a,
-                dsig_a,
-                dlsig_a,
-                xi,
-                tt,
-                Gdz,
-                rhs,
-                ddz,
-                bs,
-                _int(N_NEWTON_REFINE),
-            )
-            alpha_c = min(_max_step(s, ds_a, soft, _flag(False)), _max_step(lam, dlam_a, soft, _flag(False)))
-            if use_soft:
-                alpha_c = min(
-                    alpha_c,
-                    _max_step(sig, dsig_a, soft, _flag(True)),
-                    _max_step(lsig, dlsig_a, soft, _flag(True)),
-                )
-            if alpha_c > alpha:
-                alpha = alpha_c
-                dz[:] = dz_a
-                dlam[:] = dlam_a
-                ds[:] = ds_a
-                dsig[:] = dsig_a
-                dlsig[:] = dlsig_a
-        # fraction to the boundary: 0.99 far from the solution, closer to 1 near it
-        eta = max(0.99, 1.0 - 10.0 * mu / (1.0 + abs(obj) / (m + ms)))
-        eta = min(eta, 0.9999)
-        alpha = min(1.0, eta * alpha)
-        for a in range(n):
-            z[a] += alpha * dz[a]
-        for i in range(m):
-            s[i] += alpha * ds[i]
-            lam[i] += alpha * dlam[i]
-            if use_soft and soft[i]:
-                sig[i] += alpha * dsig[i]
-                lsig[i] += alpha * dlsig[i]
+        if not _ipm_scaling(prob, v, sc, wk):
+            status = IPM_NUMERICAL
+            break
+        sigma = _ipm_predictor(prob, v, sc, res, da, wk, gap)
+        alpha = _ipm_corrector(prob, v, sc, res, d, da, wk, sigma, mu)
+        _ipm_step(prob, v, d, alpha, mu, obj, ms)
     if best < 1.0e300:
-        z[:] = zB
-        s[:] = sB
-        lam[:] = lB
-        sig[:] = gB
-        lsig[:] = lgB
+        _copy_point(v, vB)
     if best <= tol:
         status = IPM_CONVERGED
     elif best <= loose_tol:
@@ -839,6 +801,79 @@ def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
     return True
 
 
+@njit(cache=True, fastmath=FM, inline="always")
+def _polish_update(h, soft, use_soft, rho, Gz, nu, typ, ptol, ntol):
+    """One active-set update of :func:`polish` from the rows ``Gz`` and multipliers ``nu`` of an
+    equality solve: violated inactive rows in, negative multipliers out, soft rows with a
+    multiplier above ``rho`` to the penalty, penalty rows no longer violated back to
+    equalities (``typ`` in place, see :func:`_classify`).
+
+    Returns:
+        ``(finite, feasible, changed)``: all rows finite, no hard row violated beyond ``ptol``,
+        ``typ`` changed.
+    """
+    feasible = True
+    changed = False
+    finite = True
+    for i in range(typ.shape[0]):
+        v = Gz[i] - h[i]
+        if not np.isfinite(v):
+            finite = False
+            break
+        is_soft = use_soft and soft[i]
+        if typ[i] == 0:
+            if v > ptol:
+                if not is_soft:
+                    feasible = False
+                typ[i] = 1
+                changed = True
+        elif typ[i] == 1:
+            if v > ptol and not is_soft:
+                feasible = False
+            if nu[i] < -ntol:
+                typ[i] = 0
+                changed = True
+            elif is_soft and nu[i] > rho + ntol:
+                typ[i] = 2
+                changed = True
+        else:
+            if v < -ptol:
+                typ[i] = 1
+                changed = True
+    return finite, feasible, changed
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _polish_point(rows, soft, use_soft, rho, mus, v, nu_best, typ_best, Gz):
+    """Interior-point variables ``v = (z, s, lam, sig, lsig)`` consistent with the polished
+    active set ``typ_best`` at the polished ``z``, so that the backward classifies the rows as
+    the polish did; multipliers: the polish's (minimum-norm) ``nu_best``. ``rows``:
+    ``(G, lo, hi, h)``."""
+    G, lo, hi, h = rows
+    z, s, lam, sig, lsig = v
+    _gemv_rows(G, lo, hi, z, Gz)
+    for i in range(G.shape[0]):
+        r = Gz[i] - h[i]
+        is_soft = use_soft and soft[i]
+        if typ_best[i] == 1:
+            s[i] = 0.0
+            lam[i] = max(nu_best[i], 0.0)
+            if is_soft:
+                sig[i] = 0.0
+                lsig[i] = max(rho - lam[i], 0.0)
+        elif typ_best[i] == 2:
+            s[i] = 0.0
+            sig[i] = max(r, 0.0)
+            lam[i] = rho + mus * sig[i]
+            lsig[i] = 0.0
+        else:
+            s[i] = max(-r, 1e-300)
+            lam[i] = 0.0
+            if is_soft:
+                sig[i] = 0.0
+                lsig[i] = rho
+
+
 @njit(cache=True, fastmath=FM)
 def polish(
     P,
@@ -913,34 +948,7 @@ def polish(
         ntol = 1e-8 * (1.0 + numax)
         _gemv_rows(G, lo, hi, zp, Gz)
         typ_prev = typ.copy()
-        feasible = True
-        changed = False
-        finite = True
-        for i in range(m):
-            v = Gz[i] - h[i]
-            if not np.isfinite(v):
-                finite = False
-                break
-            is_soft = use_soft and soft[i]
-            if typ[i] == 0:
-                if v > ptol:
-                    if not is_soft:
-                        feasible = False
-                    typ[i] = 1
-                    changed = True
-            elif typ[i] == 1:
-                if v > ptol and not is_soft:
-                    feasible = False
-                if nu[i] < -ntol:
-                    typ[i] = 0
-                    changed = True
-                elif is_soft and nu[i] > rho + ntol:
-                    typ[i] = 2
-                    changed = True
-            else:
-                if v < -ptol:
-                    typ[i] = 1
-                    changed = True
+        finite, feasible, changed = _polish_update(h, soft, use_soft, rho, Gz, nu, typ, ptol, ntol)
         if not finite:
             break
         if feasible:
@@ -963,30 +971,7 @@ def polish(
             break
     if have_best:
         z[:] = zbest
-        # interior-point variables consistent with the polished active set, so that the
-        # backward classifies the rows as the polish did; multipliers: the polish's
-        # (minimum-norm) ones
-        _gemv_rows(G, lo, hi, z, Gz)
-        for i in range(m):
-            v = Gz[i] - h[i]
-            is_soft = use_soft and soft[i]
-            if typ_best[i] == 1:
-                s[i] = 0.0
-                lam[i] = max(nu_best[i], 0.0)
-                if is_soft:
-                    sig[i] = 0.0
-                    lsig[i] = max(rho - lam[i], 0.0)
-            elif typ_best[i] == 2:
-                s[i] = 0.0
-                sig[i] = max(v, 0.0)
-                lam[i] = rho + mus * sig[i]
-                lsig[i] = 0.0
-            else:
-                s[i] = max(-v, 1e-300)
-                lam[i] = 0.0
-                if is_soft:
-                    sig[i] = 0.0
-                    lsig[i] = rho
+        _polish_point((G, lo, hi, h), soft, use_soft, rho, mus, (z, s, lam, sig, lsig), nu_best, typ_best, Gz)
         return True, certified
     return False, False
 
