@@ -45,7 +45,7 @@ RULE_BASED = {
     "constant-velocity": [],
     "corridor": ["--tracker", "plan-controls"],
 }
-MODES = {"reference": "reference", "qp": "CorDriver", "qp-refined": "CorDriver+"}
+MODES = {"reference": "the planner", "qp": "CorDriver", "qp-refined": "CorDriver+"}
 COLUMNS = ("CLS-NR", "CLS-R", "PDMS", "DS-NR", "SR-NR", "DS-R", "SR-R")
 AGG_KEYS = {
     "CLS-NR": ("CLS-NR", "score"),
