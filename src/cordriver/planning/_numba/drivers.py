@@ -280,19 +280,8 @@ def work_views(fw, iw):
     ``iw[:WORK_HEADER]``): consecutive C-ordered blocks in the order of the fields."""
     Bn, N, m, T, D, Kc, K, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7]
     n = 2 * N
-    o = 0
-    x0 = fw[o : o + Bn * 4].reshape((Bn, 4))
-    o += Bn * 4
-    uprev = fw[o : o + Bn * 2].reshape((Bn, 2))
-    o += Bn * 2
-    ref = fw[o : o + Bn * T * D].reshape((Bn, T, D))
-    o += Bn * T * D
-    corr = fw[o : o + Bn * Kc * 5].reshape((Bn, Kc, 5))
-    o += Bn * Kc * 5
-    Qw = fw[o : o + Bn * 4].reshape((Bn, 4))
-    o += Bn * 4
-    Rw = fw[o : o + Bn * 2].reshape((Bn, 2))
-    o += Bn * 2
+    x0, uprev, ref, corr, Qw, Rw = grad_views(fw, iw)  # the inputs come first, laid out as Grads
+    o = Bn * (12 + T * D + 5 * Kc)
     xbar = fw[o : o + Bn * (N + 1) * 4].reshape((Bn, N + 1, 4))
     o += Bn * (N + 1) * 4
     ubar = fw[o : o + Bn * N * 2].reshape((Bn, N, 2))
