@@ -63,18 +63,18 @@ def test_train_preset_keeps_its_corridor_weights():
 
 def test_stage2_partial_qp_keeps_official_quirks():
     """A partial ``qp`` dict is laid over OFFICIAL (from_dict and the constructor alike)."""
-    expected = dataclasses.replace(OFFICIAL, max_iter=80)
-    assert expected != dataclasses.replace(CorridorQPConfig(), max_iter=80)  # the quirks differ
-    assert Stage2Config.from_dict({"qp": {"max_iter": 80}}).qp == expected
-    assert Stage2Config(qp={"max_iter": 80}).qp == expected
-    row = Stage2Config.from_dict({"preset": "T3-7", "qp": {"max_iter": 80}})
+    expected = dataclasses.replace(OFFICIAL, num_sqp_iters=2)
+    assert expected != dataclasses.replace(CorridorQPConfig(), num_sqp_iters=2)  # the quirks differ
+    assert Stage2Config.from_dict({"qp": {"num_sqp_iters": 2}}).qp == expected
+    assert Stage2Config(qp={"num_sqp_iters": 2}).qp == expected
+    row = Stage2Config.from_dict({"preset": "T3-7", "qp": {"num_sqp_iters": 2}})
     assert row == dataclasses.replace(TABLE3_PRESETS["T3-7"], qp=expected)
     # nested two levels: the vehicle inside the QP keeps its other values
     wide = Stage2Config.from_dict({"qp": {"vehicle": {"width_m": 2.0}}}).qp
     assert wide == dataclasses.replace(OFFICIAL, vehicle=dataclasses.replace(OFFICIAL.vehicle, width_m=2.0))
     # a preset inside the nested mapping, and a preset name
-    assert Stage2Config.from_dict({"qp": {"preset": "paper", "max_iter": 80}}).qp == dataclasses.replace(
-        PAPER, max_iter=80
+    assert Stage2Config.from_dict({"qp": {"preset": "paper", "num_sqp_iters": 2}}).qp == dataclasses.replace(
+        PAPER, num_sqp_iters=2
     )
     assert Stage2Config.from_dict({"qp": "paper"}).qp == PAPER
 
@@ -184,8 +184,8 @@ def test_train_merge_matches_plain_dict_reference(preset, overrides):
 _qp_overrides = st.fixed_dictionaries(
     {},
     optional={
-        "max_iter": st.integers(1, 200),
-        "tol": st.floats(1e-12, 1e-3),
+        "num_sqp_iters": st.integers(0, 3),
+        "slack_l1_weight": st.floats(1.0, 1e4),
         "q_init": st.lists(st.floats(0.1, 10), min_size=4, max_size=4),
         "vehicle": st.fixed_dictionaries(
             {}, optional={"width_m": st.floats(1.0, 3.0), "max_accel_mps2": st.floats(1.0, 8.0)}

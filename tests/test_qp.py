@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cordriver.errors import InputError
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status, row_layout
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, SolverOptions, Status, row_layout
 from cordriver.testing.qp import polished_reference, random_instances, realistic_instances
 
 pytest.importorskip("clarabel")
@@ -199,7 +199,7 @@ def test_non_finite_input_raises_with_sample_indices():
 
 
 def test_non_finite_input_status_mode():
-    layer = CorridorQP(CorridorQPConfig(on_invalid="status"))
+    layer = CorridorQP(CorridorQPConfig(), SolverOptions(on_invalid="status"))
     inst = realistic_instances(4, OFFICIAL, seed=19)
     ref = inst.reference.clone().requires_grad_(True)
     x0 = inst.x0.clone()

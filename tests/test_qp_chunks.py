@@ -11,7 +11,7 @@ import pytest
 import torch
 from numba import config as numba_config
 
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, Status
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status
 from cordriver.testing.qp import realistic_instances
 
 
@@ -38,8 +38,8 @@ def _run(layer, inst, **kw):
 
 
 def _layers(config):
-    serial = CorridorQP(dataclasses.replace(config, parallel_min_batch=10**9))
-    threaded = CorridorQP(dataclasses.replace(config, parallel_min_batch=1))
+    serial = CorridorQP(config, SolverOptions(parallel_min_batch=10**9))
+    threaded = CorridorQP(config, SolverOptions(parallel_min_batch=1))
     return serial, threaded
 
 
@@ -53,11 +53,12 @@ def two_torch_threads():
 
 
 def test_the_layer_runs_on_torchs_thread_count():
-    layer = CorridorQP(OFFICIAL)
-    assert layer._threads(64) == min(2, numba_config.NUMBA_NUM_THREADS)
-    assert layer._threads(OFFICIAL.parallel_min_batch - 1) == 1
+    opts = SolverOptions()
+    assert CorridorQP._threads(opts, 64) == min(2, numba_config.NUMBA_NUM_THREADS)
+    assert CorridorQP._threads(opts, opts.parallel_min_batch - 1) == 1
+    assert CorridorQP._threads(SolverOptions(threads=1), 64) == 1
     torch.set_num_threads(1)
-    assert layer._threads(64) == 1
+    assert CorridorQP._threads(opts, 64) == 1
 
 
 def test_chunks_on_threads_equal_one_chunk_and_single_samples():

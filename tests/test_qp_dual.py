@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cordriver.errors import InputError
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, SolverOptions, Status
 from cordriver.planning import _numba as nb
 from cordriver.testing.qp import feasibility_margin, polished_reference, random_instances, realistic_instances
 
@@ -124,14 +124,15 @@ def test_layer_equals_interior_point_only(config):
     1e-9 and gradients to 1e-6 (relative) as the interior point alone."""
     inst = realistic_instances(48, config, seed=4)
     outs = {}
-    for steps in (config.active_set_max_steps, 0):
-        layer = CorridorQP(dataclasses.replace(config, active_set_max_steps=steps))
+    default_steps = SolverOptions().active_set_max_steps
+    for steps in (default_steps, 0):
+        layer = CorridorQP(config, SolverOptions(active_set_max_steps=steps))
         args = [t.clone().requires_grad_(True) for t in (inst.x0, inst.reference, inst.corridor, inst.u_prev)]
         out = layer(args[0], args[1], args[2], u_prev=args[3])
         w = torch.linspace(-1, 1, out.states.numel(), dtype=torch.float64).reshape(out.states.shape)
         ((out.states * w).sum() + out.controls.square().sum()).backward()
         outs[steps] = (out, [a.grad for a in args] + [layer.log_q.grad, layer.log_r.grad])
-    (fast, g_fast), (ipm, g_ipm) = outs[config.active_set_max_steps], outs[0]
+    (fast, g_fast), (ipm, g_ipm) = outs[default_steps], outs[0]
     assert torch.equal(fast.info.status, ipm.info.status)
     assert (fast.info.status == Status.SOLVED).sum() >= 10
     assert (fast.controls - ipm.controls).abs().max() <= 1e-9
@@ -141,7 +142,7 @@ def test_layer_equals_interior_point_only(config):
 
 def test_config_validation():
     with pytest.raises(InputError, match="active_set_max_steps"):
-        CorridorQPConfig(active_set_max_steps=-1)
+        SolverOptions(active_set_max_steps=-1)
 
 
 # a random instance far outside its corridor, at rest, on which the slack re-solve's interior
@@ -229,10 +230,10 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     z = np.zeros((1, n))
     s, lam, sig, lsig = (np.zeros((1, m)) for _ in range(4))
     st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
-    cfg = STALL_CONFIG
+    opts = layer.solver
     nb.solve_generic_batch(
-        P, q, G, h, qp.soft, layer._zb[None], True, qp.rho, qp.mus, cfg.tol, cfg.max_iter, z, s, lam, sig, lsig,
-        st_, it_, layer._ipm_par,
+        P, q, G, h, qp.soft, layer._zb[None], True, qp.rho, qp.mus, opts.tol, opts.max_iter, z, s, lam, sig, lsig,
+        st_, it_, layer._setup(opts).ipm_par,
     )  # fmt: skip
     assert st_[0] not in (nb.IPM_CONVERGED, nb.IPM_LOOSE), "the case no longer stalls the interior point"
     ref = inst.reference.clone().requires_grad_(True)
@@ -275,7 +276,7 @@ def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
         torch.cat([getattr(good, k), getattr(stall, k)]) for k in ("reference", "corridor", "u_prev")
     )
     with monkeypatch.context() as mp:  # without the retry the torch backend fails the stall case
-        mp.setattr(layer, "_retry_on_numba", lambda idx, inputs, outs: outs)
+        mp.setattr(layer, "_retry_on_numba", lambda setup, idx, inputs, outs: outs)
         assert layer(x0, ref0, corr, u_prev=up, backend="torch").info.status[1] == Status.FAILED
     outs, grads = {}, {}
     for backend in ("torch", "numba"):

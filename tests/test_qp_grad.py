@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, Status
+from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, SolverOptions, Status
 from cordriver.planning import _numba as nb
 from cordriver.planning.dynamics import constant_control_nominal
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
@@ -99,8 +99,7 @@ def test_gradcheck_active_corridor(official_cases, backend):
 
 
 def test_gradcheck_through_the_linearization_torch():
-    cfg = CorridorQPConfig(differentiate_linearization=True)
-    layer = CorridorQP(cfg)
+    layer = CorridorQP(CorridorQPConfig(), SolverOptions(differentiate_linearization=True))
     inst = realistic_instances(60, OFFICIAL, seed=32)
     nice, _, _ = _classify_instances(CorridorQP(OFFICIAL), inst)
     idx = nice[:2]
@@ -393,7 +392,7 @@ def test_weights_are_positive_and_learnable():
 
 
 def test_failed_or_invalid_samples_get_zero_gradient():
-    layer = CorridorQP(CorridorQPConfig(on_invalid="status"))
+    layer = CorridorQP(CorridorQPConfig(), SolverOptions(on_invalid="status"))
     inst = realistic_instances(3, OFFICIAL, seed=37)
     corr = inst.corridor.clone()
     corr[1, 0, 0] = float("nan")

@@ -136,7 +136,7 @@ def layer_for_vehicle(layer, vehicle: VehicleParams):
 
     if layer.config.vehicle == vehicle:
         return layer
-    out = CorridorQP(dataclasses.replace(layer.config, vehicle=vehicle))
+    out = CorridorQP(dataclasses.replace(layer.config, vehicle=vehicle), layer.solver)
     out.load_state_dict(layer.state_dict())
     return out
 

@@ -10,6 +10,7 @@ from cordriver.planning.dynamics import (
     rollout,
     step,
 )
+from cordriver.planning.options import SmoothQPConfig, SolverOptions
 from cordriver.planning.qp import (
     OFFICIAL,
     PAPER,
@@ -21,7 +22,7 @@ from cordriver.planning.qp import (
     Status,
     row_layout,
 )
-from cordriver.planning.smooth import SmoothQPConfig, SmoothQPOutput, smooth_corridor_qp
+from cordriver.planning.smooth import SmoothQPOutput, smooth_corridor_qp
 
 __all__ = [
     "OFFICIAL",
@@ -35,6 +36,7 @@ __all__ = [
     "Nominal",
     "SmoothQPConfig",
     "SmoothQPOutput",
+    "SolverOptions",
     "Status",
     "constant_control_nominal",
     "linearize",

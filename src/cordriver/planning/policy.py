@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import torch
 
 from cordriver.errors import InputError
+from cordriver.planning.options import SolverOptions
 from cordriver.planning.qp import CorridorQP, CorridorQPOutput
 from cordriver.planning.status import Status
 from cordriver.vehicle import VehicleParams
@@ -142,6 +143,7 @@ def qp_after_planner(
     fallback: str = "reference",
     Q: torch.Tensor | None = None,
     R: torch.Tensor | None = None,
+    solver: SolverOptions | None = None,
 ) -> PolicyOutput:
     """Run the QP after a planner and choose each sample's trajectory (see the module docstring).
 
@@ -153,6 +155,8 @@ def qp_after_planner(
         fallback: ``"reference"`` (default) or ``"slack"`` (see the module docstring).
         Q, R: optional per-sample weights ``(B, 4)``, ``(B, 2)`` passed to the layer (stage 2
             passes its learnable ones this way to take their gradient).
+        solver: the call's :class:`~cordriver.planning.options.SolverOptions` (default the
+            layer's); with ``gradient="smooth"`` the statuses are the barrier solve's.
 
     Gradients flow to ``reference``, ``corridor``, ``Q`` and ``R`` as the layer gives them,
     through the samples whose QP solution is chosen (and to ``reference`` elsewhere).
@@ -185,6 +189,7 @@ def qp_after_planner(
         u_prev=u_prev[idx].to(f64),
         Q=None if Q is None else Q[idx],
         R=None if R is None else R[idx],
+        solver=solver,
     )
     st = res.info.status.to(dev).to(torch.int64)
     finite = torch.isfinite(res.trajectory.detach()).flatten(1).all(1).to(dev)

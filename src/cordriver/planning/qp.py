@@ -22,12 +22,15 @@ backends.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
+import warnings
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -46,6 +49,7 @@ from cordriver.planning.dynamics import (
     reference_nominal,
     rollout,
 )
+from cordriver.planning.options import SOLVER_OPTION_NAMES, SolverOptions
 from cordriver.planning.status import Status
 from cordriver.vehicle import CORDRIVER_OFFICIAL_QP, VehicleParams
 
@@ -59,10 +63,15 @@ __all__ = [
     "ExportedQP",
     "OFFICIAL",
     "PAPER",
+    "SolverOptions",
     "Status",
     "row_layout",
+    "without_solver_keys",
 ]
 
+
+SMOOTH_VIOLATION_TOL = 1e-6
+"""``gradient="smooth"``: largest soft-row violation (metres, m/s) of a solution reported ``SOLVED``."""
 
 _ROW_GROUPS = (  # (name, row count) of the groups of ``G z <= h``, in order (row_layout)
     ("accel_max", lambda c: c.num_steps),
@@ -79,7 +88,8 @@ _ROW_GROUPS = (  # (name, row count) of the groups of ``G z <= h``, in order (ro
 
 @dataclass(frozen=True)
 class CorridorQPConfig:
-    """Structure of the corridor QP, fixed when the layer is built.
+    """The corridor QP problem, fixed when the layer is built and stored in checkpoints (how it
+    is solved and differentiated: :class:`~cordriver.planning.options.SolverOptions`).
 
     Defaults are the official CorDriver problem structure (REFERENCE.md Sec. 3): dt 0.25 s,
     12 steps, 24 variables, x/y tracked at the 0.5 s knots with terminal weight 5, corridor
@@ -130,24 +140,6 @@ class CorridorQPConfig:
     soft_rows: tuple[str, ...] = ("speed_max", "corridor")
     slack_l1_weight: float = 1e3  # exact L1 penalty of the slack re-solve (per unit violation)
     slack_quad_weight: float = 1.0  # small quadratic on the slack (uniqueness)
-    max_iter: int = 60
-    # numba: steps of the dual active-set method tried first on the hard QP (0: interior point only)
-    active_set_max_steps: int = 200
-    tol: float = 1e-9  # relative residual / gap tolerance of the interior point method
-    # interior point / polish settings (docs/qp.md, "Solver"); results do not depend on them
-    # beyond rounding while the polish certifies
-    early_polish_tol: float = 10.0  # numba: try a polish at every iteration from this merit on
-    early_polish_rounds: int = 2  # numba: active-set rounds of such an early attempt
-    polish_rounds: int = 6  # active-set rounds of the polish after the interior point
-    loose_tol: float = 1e-4  # a stalled run with best merit below this: accepted if the polish certifies
-    tight_loose_tol: float = 1e-6  # ... or below this if the polish is feasible and not worse
-    stall_iters: int = 3  # stop once the merit (below loose_tol) has not improved for this many iterations
-    grad_eps_rel: float = 1e-9  # proximal regularization of the backward (relative to max diag P)
-    grad_refine_iters: int = 8
-    on_invalid: Literal["raise", "status"] = "raise"
-    backend: Literal["auto", "numba", "torch"] = "auto"
-    parallel_min_batch: int = 8  # numba: chunks of the batch on threads from this size on
-    differentiate_linearization: bool = False  # torch backend only: gradient through the nominal
     # quirks of the official code (REFERENCE.md Sec. 3); the defaults switch them off
     terminal_yaw_speed_weights: tuple[float, float] = (0.0, 0.0)  # weights of yaw_N^2 and v_N^2 (target 0)
     state_origin_m: float = 0.0  # the model's state point, this far ahead of the rear axle (official: LiDAR)
@@ -174,10 +166,6 @@ class CorridorQPConfig:
             raise InputError(f"CorridorQPConfig.nominal: unknown {self.nominal!r}")
         if self.corner_yaw not in ("nominal", "zero"):
             raise InputError(f"CorridorQPConfig.corner_yaw: unknown {self.corner_yaw!r}")
-        if self.on_invalid not in ("raise", "status"):
-            raise InputError(f"CorridorQPConfig.on_invalid: unknown {self.on_invalid!r}")
-        if self.backend not in ("auto", "numba", "torch"):
-            raise InputError(f"CorridorQPConfig.backend: unknown {self.backend!r}")
         known_rows = {name for name, _ in _ROW_GROUPS}
         if not self.soft_rows or not set(self.soft_rows) <= known_rows:
             raise InputError(
@@ -186,26 +174,8 @@ class CorridorQPConfig:
             )
         if self.slack_l1_weight <= 0 or self.slack_quad_weight <= 0:
             raise InputError("CorridorQPConfig: slack weights must be positive")
-        if self.active_set_max_steps < 0:
-            raise InputError(
-                f"CorridorQPConfig.active_set_max_steps must be >= 0, got {self.active_set_max_steps}"
-            )
-        if self.num_sqp_iters < 0 or self.max_iter < 1:
-            raise InputError("CorridorQPConfig: num_sqp_iters >= 0 and max_iter >= 1 required")
-        if not all(v > 0 for v in (self.tol, self.loose_tol, self.tight_loose_tol)):
-            raise InputError(
-                f"CorridorQPConfig: tol, loose_tol, tight_loose_tol must be positive, got {self.tol}, "
-                f"{self.loose_tol}, {self.tight_loose_tol}"
-            )
-        if (
-            not self.early_polish_tol >= 0
-            or min(self.early_polish_rounds, self.polish_rounds, self.stall_iters) < 1
-        ):
-            raise InputError(
-                "CorridorQPConfig: early_polish_tol >= 0 and early_polish_rounds, polish_rounds, stall_iters >= 1 "
-                f"required, got {self.early_polish_tol}, {self.early_polish_rounds}, {self.polish_rounds}, "
-                f"{self.stall_iters}"
-            )
+        if self.num_sqp_iters < 0:
+            raise InputError(f"CorridorQPConfig.num_sqp_iters must be >= 0, got {self.num_sqp_iters}")
         if len(self.terminal_yaw_speed_weights) != 2 or any(
             not (v >= 0 and math.isfinite(v)) for v in self.terminal_yaw_speed_weights
         ):
@@ -267,8 +237,27 @@ class CorridorQPConfig:
     def from_dict(cls, d: dict) -> CorridorQPConfig:
         """Build from a mapping over the defaults, or over the preset a ``"preset"`` key names
         (``"official"``, ``"paper"``); a ``"vehicle"`` mapping changes only the keys it names
-        (:func:`cordriver.config_dict.merge_config`); unknown keys are an error."""
-        return config_from_dict(cls, d, {"official": OFFICIAL, "paper": PAPER})
+        (:func:`cordriver.config_dict.merge_config`); unknown keys are an error. Keys of
+        :class:`SolverOptions`, which version 0.2 stored here, are dropped: one with its old
+        default silently, any other with a warning naming it (pass it in ``SolverOptions``)."""
+        return config_from_dict(cls, without_solver_keys(d), {"official": OFFICIAL, "paper": PAPER})
+
+
+def without_solver_keys(d: Mapping[str, Any]) -> dict:
+    """A stored :class:`CorridorQPConfig` mapping without the :class:`SolverOptions` keys that
+    version 0.2 kept in it: one with its old default is dropped silently, any other with a
+    warning naming it (such a value now goes in ``SolverOptions``)."""
+    moved = {k: v for k, v in d.items() if k in SOLVER_OPTION_NAMES}
+    defaults = SolverOptions()
+    changed = sorted(k for k, v in moved.items() if k == "smooth" or v != getattr(defaults, k))
+    if changed:
+        warnings.warn(
+            f"CorridorQPConfig: {', '.join(f'{k}={moved[k]!r}' for k in changed)}: solver options now "
+            "(cordriver.planning.SolverOptions), ignored in the problem's config",
+            UserWarning,
+            stacklevel=3,
+        )
+    return {k: v for k, v in d.items() if k not in SOLVER_OPTION_NAMES}
 
 
 OFFICIAL = CorridorQPConfig(
@@ -397,13 +386,25 @@ class ExportedQP:
 # ----------------------------------------------------------------------------------------------
 # numba path: the compiled forward's results and the autograd function around them
 # ----------------------------------------------------------------------------------------------
+class _SolverSetup(NamedTuple):
+    """A :class:`SolverOptions` with the compiled kernels' packed statics made from it and the
+    problem (``sf``, ``si``: :func:`nb.pack_statics`; ``ipm_par``: the interior point's settings)."""
+
+    options: SolverOptions
+    sf: np.ndarray
+    si: np.ndarray
+    ipm_par: np.ndarray
+
+
 class _PreparedInputs(NamedTuple):
-    """The layer inputs after :meth:`CorridorQP._prepare`: batched, float64, validated.
+    """The layer inputs of one solve: after :meth:`CorridorQP._prepare` batched, float64 and
+    validated; as given by the caller where they need nothing of that (:meth:`CorridorQP._plain_inputs`).
 
     ``unbatched``: the caller passed one sample (outputs lose the batch axis); ``dtype``: the
     dtype of the outputs; ``x0 (B, 4)``, ``reference (B, K, 2 | 4)``, ``corridor (B, Kc, 5)``,
-    ``u_prev (B, 2)``, ``Q (B, 4)``, ``R (B, 2)`` (float64, rear-axle convention); ``nominal``
-    (or None); ``bad_idx``: indices of the samples replaced by safe values (or None).
+    ``u_prev (B, 2)`` (or None: zero), ``Q (B, 4)``, ``R (B, 2)`` (or None: the layer's
+    log-weights), rear-axle convention; ``nominal`` (or None); ``bad_idx``: indices of the
+    samples replaced by safe values (or None).
     """
 
     unbatched: bool
@@ -425,7 +426,8 @@ class _NumbaSolve(NamedTuple):
     outputs in the layer's convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``,
     ``trajectory (B, K, 2)``, ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``,
     ``objective``, ``max_violation``, ``deviation``), and how the solve was set up (``d``: the
-    state-origin move applied, ``log_weights``: weights given as the layer's log-parameters)."""
+    state-origin move applied, ``log_weights``: weights given as the layer's log-parameters,
+    ``setup``: the solver options and statics, which the backward uses too)."""
 
     fw: np.ndarray
     iw: np.ndarray
@@ -440,6 +442,7 @@ class _NumbaSolve(NamedTuple):
     deviation: np.ndarray
     d: float
     log_weights: bool
+    setup: _SolverSetup
 
     @property
     def work(self) -> nb.Work:
@@ -534,9 +537,15 @@ class CorridorQP(nn.Module):
         (torch.Size([1, 6, 2]), 0)
     """
 
-    def __init__(self, config: CorridorQPConfig = OFFICIAL) -> None:
+    def __init__(self, config: CorridorQPConfig = OFFICIAL, solver: SolverOptions | None = None) -> None:
         super().__init__()
+        if not isinstance(config, CorridorQPConfig):
+            raise InputError(f"CorridorQP: config must be a CorridorQPConfig, got {type(config).__name__}")
+        solver = SolverOptions() if solver is None else solver
+        if not isinstance(solver, SolverOptions):
+            raise InputError(f"CorridorQP: solver must be a SolverOptions, got {type(solver).__name__}")
         self.config = config
+        self.solver = solver
         log_q = torch.log(torch.tensor(config.q_init, dtype=torch.float64))
         log_r = torch.log(torch.tensor(config.r_init, dtype=torch.float64))
         if config.learn_q:
@@ -566,25 +575,13 @@ class CorridorQP(nn.Module):
         self._fpar[nb.F_VMAX] = veh.max_speed_mps
         self._fpar[nb.F_RHO] = config.slack_l1_weight
         self._fpar[nb.F_MUS] = config.slack_quad_weight
-        self._fpar[nb.F_TOL] = config.tol
         self._fpar[nb.F_RW0], self._fpar[nb.F_RW1] = config.control_rate_weight
-        self._fpar[nb.F_EPS] = config.grad_eps_rel
         self._fpar[nb.F_TW0], self._fpar[nb.F_TW1] = config.terminal_yaw_speed_weights
         self._ipar = np.zeros(nb.NUM_I, dtype=np.int64)
         self._ipar[nb.I_N] = config.num_steps
         self._ipar[nb.I_RATE_FIRST] = int(config.steer_rate_first_step)
         self._ipar[nb.I_YAW_MODE] = 0 if config.corner_yaw == "nominal" else 1
-        self._ipar[nb.I_MAX_ITER] = config.max_iter
         self._ipar[nb.I_SQP] = config.num_sqp_iters
-        self._ipar[nb.I_REFINE] = config.grad_refine_iters
-        self._ipar[nb.I_AS_STEPS] = config.active_set_max_steps
-        self._ipm_par = np.zeros(nb.NUM_P)
-        self._ipm_par[nb.P_EARLY_TOL] = config.early_polish_tol
-        self._ipm_par[nb.P_EARLY_ROUNDS] = config.early_polish_rounds
-        self._ipm_par[nb.P_POLISH_ROUNDS] = config.polish_rounds
-        self._ipm_par[nb.P_LOOSE_TOL] = config.loose_tol
-        self._ipm_par[nb.P_TIGHT_LOOSE_TOL] = config.tight_loose_tol
-        self._ipm_par[nb.P_STALL_ITERS] = config.stall_iters
         m = config.num_rows
         self._soft = np.zeros(m, dtype=np.bool_)
         for name, a, b in row_layout(config):
@@ -594,9 +591,34 @@ class CorridorQP(nn.Module):
         num_groups = config.num_steps + len(config.corridor_steps)
         self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
-        self._sf, self._si = nb.pack_statics(
-            self._fpar,
-            self._ipar,
+        N = config.num_steps
+        self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
+        self._log_weight_views: tuple = ()
+        self._torch_struct: dict = {}
+        self._setups: dict[SolverOptions, _SolverSetup] = {}
+        self._setup(solver)
+
+    def _setup(self, solver: SolverOptions) -> _SolverSetup:
+        """The compiled kernels' packed statics for ``solver`` (made once per options)."""
+        setup = self._setups.get(solver)
+        if setup is not None:
+            return setup
+        fpar, ipar = self._fpar.copy(), self._ipar.copy()
+        fpar[nb.F_TOL] = solver.tol
+        fpar[nb.F_EPS] = solver.grad_eps_rel
+        ipar[nb.I_MAX_ITER] = solver.max_iter
+        ipar[nb.I_REFINE] = solver.grad_refine_iters
+        ipar[nb.I_AS_STEPS] = solver.active_set_max_steps
+        ipm_par = np.zeros(nb.NUM_P)
+        ipm_par[nb.P_EARLY_TOL] = solver.early_polish_tol
+        ipm_par[nb.P_EARLY_ROUNDS] = solver.early_polish_rounds
+        ipm_par[nb.P_POLISH_ROUNDS] = solver.polish_rounds
+        ipm_par[nb.P_LOOSE_TOL] = solver.loose_tol
+        ipm_par[nb.P_TIGHT_LOOSE_TOL] = solver.tight_loose_tol
+        ipm_par[nb.P_STALL_ITERS] = solver.stall_iters
+        sf, si = nb.pack_statics(
+            fpar,
+            ipar,
             self._track_steps,
             self._knot_w,
             self._track_mask,
@@ -605,13 +627,12 @@ class CorridorQP(nn.Module):
             self._soft,
             self._zb,
             self._groups,
-            self._ipm_par,
-            int(config.knot_every),
+            ipm_par,
+            int(self.config.knot_every),
         )
-        N = config.num_steps
-        self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
-        self._log_weight_views: tuple = ()
-        self._torch_struct: dict = {}
+        setup = _SolverSetup(solver, sf, si, ipm_par)
+        self._setups[solver] = setup
+        return setup
 
     # ---------------------------------------------------------------- parameters
     @property
@@ -641,10 +662,9 @@ class CorridorQP(nn.Module):
         detach_reference,
         detach_corridor,
         detach_weights,
-        on_invalid: str | None = None,
+        on_invalid: str,
     ) -> _PreparedInputs:
         cfg = self.config
-        on_invalid = on_invalid or cfg.on_invalid
         unbatched = x0.ndim == 1
         if unbatched:
             x0, reference, corridor = x0[None], reference[None], corridor[None]
@@ -778,13 +798,10 @@ class CorridorQP(nn.Module):
             self._log_weight_views = (lq, lr, lq.data_ptr(), lr.data_ptr(), arrays)
         return arrays
 
-    def _forward_fast(
-        self, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
-    ):
-        """The common case in one compiled call: batched float32 / float64 CPU tensors of the
-        right shapes, the layer's weights, no nominal, input that passes the compiled validity
-        check. Returns None otherwise (the caller runs :meth:`_prepare`, which handles and
-        reports everything else)."""
+    def _plain_inputs(self, x0, reference, corridor, u_prev, detach_reference, detach_corridor):
+        """The inputs as given when they need no normalization: batched float32 / float64 CPU
+        tensors of one dtype and the right shapes, the layer's weights, no nominal (their validity
+        is checked in the compiled forward); None otherwise (:meth:`_prepare` normalizes them)."""
         dtype = x0.dtype
         if (
             x0.ndim != 2
@@ -799,58 +816,30 @@ class CorridorQP(nn.Module):
             x0.shape[1] != 4
             or reference.shape != (Bsz, self._track_steps.shape[0], 2)
             or corridor.shape != (Bsz, self._corr_steps.shape[0], 5)
+            or (u_prev is not None and (u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype))
         ):
             return None
-        if u_prev is None:
-            upn = np.zeros((Bsz, 2))
-        elif u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype:
-            return None
-        else:
-            upn = _np64(u_prev)
-        lq, lr = self._log_weights_np()
-        res = self._numba_solve(_np64(x0), upn, _np64(reference), _np64(corridor), lq, lr, True, True)
-        if res is None:
-            return None
-        qw, rw = self.log_q, self.log_r
-        if detach_weights:
-            qw, rw = qw.detach(), rw.detach()
         ref = reference.detach() if detach_reference else reference
         corr = corridor.detach() if detach_corridor else corridor
-        if torch.is_grad_enabled() and (
-            x0.requires_grad
-            or ref.requires_grad
-            or corr.requires_grad
-            or qw.requires_grad
-            or rw.requires_grad
-            or (u_prev is not None and u_prev.requires_grad)
-        ):
-            traj, controls, states = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, self, res)
-        else:
-            traj, controls, states = (
-                _out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states)
-            )
-        f = torch.from_numpy
-        info = CorridorQPInfo(
-            f(res.status),
-            f(res.iterations),
-            f(res.objective),
-            f(res.max_violation),
-            f(res.deviation),
-            _out_tensor(res.rollout, dtype),
-        )
-        if logger.isEnabledFor(logging.DEBUG):
-            n_bad = int((res.status != Status.SOLVED).sum())
-            if n_bad:
-                logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, Bsz)
-        return CorridorQPOutput(trajectory=traj, controls=controls, states=states, info=info)
+        return _PreparedInputs(False, dtype, x0, ref, corr, u_prev, None, None, None, None)
 
-    def _pick_backend(self, device, backend):
-        b = backend or self.config.backend
+    def _options(self, solver: SolverOptions | None, backend: str | None) -> SolverOptions:
+        """The call's options: ``solver`` (or the layer's), with ``backend`` if given."""
+        opts = self.solver if solver is None else solver
+        if not isinstance(opts, SolverOptions):
+            raise InputError(f"CorridorQP: solver must be a SolverOptions, got {type(opts).__name__}")
+        if backend is not None and backend != opts.backend:
+            opts = dataclasses.replace(opts, backend=backend)
+        return opts
+
+    @staticmethod
+    def _pick_backend(device, opts: SolverOptions) -> str:
+        b = opts.backend
         if b == "auto":
-            b = "numba" if device.type == "cpu" and not self.config.differentiate_linearization else "torch"
+            b = "numba" if device.type == "cpu" and not opts.differentiate_linearization else "torch"
         if b == "numba" and device.type != "cpu":
             raise InputError("CorridorQP: the numba backend needs CPU tensors; use backend='torch'")
-        if b == "numba" and self.config.differentiate_linearization:
+        if b == "numba" and opts.differentiate_linearization:
             raise InputError("CorridorQP: differentiate_linearization=True needs backend='torch'")
         return b
 
@@ -869,6 +858,7 @@ class CorridorQP(nn.Module):
         detach_corridor: bool = False,
         detach_weights: bool = False,
         backend: Literal["numba", "torch"] | None = None,
+        solver: SolverOptions | None = None,
     ) -> CorridorQPOutput:
         """Solve the batch of corridor QPs.
 
@@ -887,7 +877,9 @@ class CorridorQP(nn.Module):
                 configured one (SQP iterations still follow).
             detach_reference, detach_corridor, detach_weights: stop the gradient to these
                 inputs (paper Table III).
-            backend: override the configured backend.
+            backend: this call's backend (shorthand for ``solver``'s ``backend``).
+            solver: this call's :class:`SolverOptions` instead of the layer's (``solver=``
+                at construction), e.g. ``SolverOptions(gradient="smooth")``.
 
         Returns:
             :class:`CorridorQPOutput`; tensors in the input dtype on the input device.
@@ -896,13 +888,28 @@ class CorridorQP(nn.Module):
             InputError: bad shapes, or (with ``on_invalid="raise"``) samples with non-finite
                 input, negative corridor sizes or non-positive weights; the message lists them.
         """
-        backend = self._pick_backend(x0.device, backend)
-        if backend == "numba" and Q is None and R is None and nominal is None:
-            out = self._forward_fast(
-                x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+        opts = self._options(solver, backend)
+        backend = self._pick_backend(x0.device, opts)
+        if opts.gradient == "smooth":
+            return self._forward_smooth(
+                opts,
+                x0,
+                reference,
+                corridor,
+                u_prev,
+                Q,
+                R,
+                nominal,
+                detach_reference,
+                detach_corridor,
+                detach_weights,
             )
-            if out is not None:
-                return out
+        setup = self._setup(opts)
+        if backend == "numba" and Q is None and R is None and nominal is None:
+            inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
+            outs = None if inp is None else self._run_numba(setup, inp, detach_weights, check=True)
+            if outs is not None:
+                return self._finish(inp, outs)
         inp = self._prepare(
             x0,
             reference,
@@ -914,8 +921,8 @@ class CorridorQP(nn.Module):
             detach_reference,
             detach_corridor,
             detach_weights,
+            opts.on_invalid,
         )
-        unbatched, dtype, bad_idx = inp.unbatched, inp.dtype, inp.bad_idx
         x0, ref, corr, u_prev, Q, R, nominal = (
             inp.x0,
             inp.reference,
@@ -926,15 +933,15 @@ class CorridorQP(nn.Module):
             inp.nominal,
         )
         if backend == "numba":
-            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(
-                x0, u_prev, ref, corr, Q, R, nominal
-            )
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(setup, inp)
         else:
             inputs = (x0, u_prev, ref, corr, Q, R, nominal)
             offset = self._state_offset(x0)
             if offset is not None:
                 x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
-            U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(x0, u_prev, ref, corr, Q, R, nominal)
+            U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
+                setup, x0, u_prev, ref, corr, Q, R, nominal
+            )
             if offset is not None:
                 back = F.pad(offset, (0, 2))[:, None]
                 X = X - back
@@ -943,12 +950,22 @@ class CorridorQP(nn.Module):
             ke = self.config.knot_every
             traj = X[:, ke - 1 :: ke, :2]
             failed = status == Status.FAILED
-            if not self.config.differentiate_linearization and bool(failed.any()):
+            if not opts.differentiate_linearization and bool(failed.any()):
                 traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
+                    setup,
                     failed.nonzero().squeeze(-1),
                     inputs,
                     (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
                 )
+        return self._finish(inp, (traj, controls, X, Xr, status, iters, obj, viol, dev_m))
+
+    def _finish(self, inp: _PreparedInputs, outs: tuple) -> CorridorQPOutput:
+        """The output of a solve of the prepared inputs ``inp`` (``outs``: ``traj, controls,
+        states, rollout, status, iterations, objective, max_violation, deviation``): samples
+        replaced as invalid get zeros and ``INVALID_INPUT``, tensors go to the input's dtype
+        and device, an unbatched call loses the batch axis."""
+        unbatched, dtype, bad_idx, x0 = inp.unbatched, inp.dtype, inp.bad_idx, inp.x0
+        traj, controls, X, Xr, status, iters, obj, viol, dev_m = outs
         if bad_idx is not None:
             keep = torch.ones(controls.shape[0], dtype=torch.bool, device=controls.device)
             keep[bad_idx] = False
@@ -962,8 +979,8 @@ class CorridorQP(nn.Module):
             Xr = Xr.clone()
             Xr[bad_idx] = 0.0
         dev = x0.device
-        if backend == "numba" and dtype == torch.float64:
-            # already float64 on the CPU: the conversions below would return the tensors themselves
+        if traj.dtype == dtype and traj.device == dev and Xr.dtype == dtype and status.device == dev:
+            # already in place (the compiled path): the conversions below would return the tensors themselves
             info = CorridorQPInfo(status, iters, obj, viol, dev_m, Xr)
             out = CorridorQPOutput(trajectory=traj, controls=controls, states=X, info=info)
         else:
@@ -1008,6 +1025,75 @@ class CorridorQP(nn.Module):
             logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
         return out
 
+    def _forward_smooth(
+        self,
+        opts,
+        x0,
+        reference,
+        corridor,
+        u_prev,
+        Q,
+        R,
+        nominal,
+        detach_reference,
+        detach_corridor,
+        detach_weights,
+    ) -> CorridorQPOutput:
+        """``gradient="smooth"``: the log-barrier QP of :mod:`cordriver.planning.smooth` (torch
+        assembly, float64) with its exact implicit gradient; statuses as :class:`SolverOptions`."""
+        from cordriver.planning.smooth import smooth_corridor_qp
+
+        inp = self._prepare(
+            x0,
+            reference,
+            corridor,
+            u_prev,
+            Q,
+            R,
+            nominal,
+            detach_reference,
+            detach_corridor,
+            detach_weights,
+            opts.on_invalid,
+        )
+        cfg = self.config
+        sm = smooth_corridor_qp(
+            cfg,
+            inp.x0,
+            inp.reference,
+            inp.corridor,
+            u_prev=inp.u_prev,
+            Q=inp.Q,
+            R=inp.R,
+            nominal=inp.nominal,
+            smooth=opts.smooth,
+            differentiate_linearization=opts.differentiate_linearization,
+        )
+        data, z = sm.data, sm.controls.reshape(sm.controls.shape[0], -1)
+        with torch.no_grad():
+            zd = z.detach()
+            obj = (zd * (0.5 * (data.P.detach() @ zd[..., None]).squeeze(-1) + data.q.detach())).sum(-1)
+            obj = obj + data.const.detach()
+            back = F.pad(data.offset.detach(), (0, 2))
+            Xr = rollout(inp.x0.detach() + back, sm.controls.detach(), cfg.dt_s, cfg.vehicle.wheelbase_m)
+            Xr = Xr[:, 1:] - back[:, None]
+            dev_m = torch.linalg.vector_norm(Xr[..., :2] - sm.states.detach()[..., :2], dim=-1).amax(-1)
+            status = torch.full_like(sm.iterations, int(Status.FAILED))
+            status[sm.converged] = int(Status.SOLVED_WITH_SLACK)
+            status[sm.converged & (sm.max_violation <= SMOOTH_VIOLATION_TOL)] = int(Status.SOLVED)
+        outs = (
+            sm.trajectory,
+            sm.controls,
+            sm.states,
+            Xr,
+            status,
+            sm.iterations,
+            obj,
+            sm.max_violation,
+            dev_m,
+        )
+        return self._finish(inp, outs)
+
     # ---------------------------------------------------------------- state origin
     def _state_offset(self, x0: torch.Tensor) -> torch.Tensor | None:
         """``(B, 2)`` offset ``o = d (cos yaw0, sin yaw0)`` of the state point, or None for ``d = 0``."""
@@ -1026,25 +1112,41 @@ class CorridorQP(nn.Module):
         return x0, ref, nominal
 
     # ---------------------------------------------------------------- numba path
-    def _threads(self, batch: int) -> int:
-        """Threads of a compiled call on ``batch`` samples: torch's thread count (the caller's
-        ``--threads``), at most numba's, from ``parallel_min_batch`` samples on. The kernels are
-        serial numba code on Python threads, so numba's OpenMP layer (which would reset the
-        process's OpenMP thread count, torch's included) never starts."""
-        if batch < self.config.parallel_min_batch:
+    @staticmethod
+    def _threads(opts: SolverOptions, batch: int) -> int:
+        """Threads of a compiled call on ``batch`` samples: ``opts.threads`` or torch's thread
+        count (the caller's ``--threads``), at most numba's, from ``parallel_min_batch`` samples
+        on. The kernels are serial numba code on Python threads, so numba's OpenMP layer (which
+        would reset the process's OpenMP thread count, torch's included) never starts."""
+        if batch < opts.parallel_min_batch:
             return 1
-        return max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
+        wanted = torch.get_num_threads() if opts.threads is None else opts.threads
+        return max(1, min(wanted, numba_config.NUMBA_NUM_THREADS))
 
     def _numba_solve(
-        self, x0, uprev, ref, corr, qw, rw, log_weights, check, nom_states=None, nom_controls=None, move=True
+        self,
+        x0,
+        uprev,
+        ref,
+        corr,
+        qw,
+        rw,
+        log_weights,
+        check,
+        nom_states=None,
+        nom_controls=None,
+        move=True,
+        setup=None,
     ) -> _NumbaSolve | None:
         """One compiled forward on float64 contiguous arrays in the layer's convention
         (``nb.forward_chunk`` over chunks of the batch, then ``nb.forward_fallback`` where the
         dual active-set method did not settle a sample); ``qw, rw``: the log-weights ``(1, 4),
         (1, 2)`` when ``log_weights``, else per-sample ``(B, 4), (B, 2)``; ``move=False`` skips the
         state-origin move (inputs already in the moved coordinates, as :meth:`export_qp` gives
-        them). With ``check``, None when the input does not pass the compiled check."""
+        them). With ``check``, None when the input does not pass the compiled check. ``setup``: the
+        solver options and statics (None: the layer's)."""
         cfg = self.config
+        setup = self._setup(self.solver) if setup is None else setup
         c = np.ascontiguousarray
         x0, uprev, ref, corr, qw, rw = (c(a, dtype=np.float64) for a in (x0, uprev, ref, corr, qw, rw))
         if nom_states is not None:
@@ -1056,9 +1158,9 @@ class CorridorQP(nn.Module):
         d = float(cfg.state_origin_m) if move else 0.0
         inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
         B = x0.shape[0]
-        sf, si = self._sf, self._si
+        sf, si = setup.sf, setup.si
         fw, iw = nb.work_buffers(B, ref.shape[1], ref.shape[2], corr.shape[1], mode, d, si)
-        threads = self._threads(B)
+        threads = self._threads(setup.options, B)
         done = _run_chunks(nb.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
         pending = 0
         for r in done:
@@ -1067,7 +1169,7 @@ class CorridorQP(nn.Module):
             pending += r[1]
         if pending:
             _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
-        return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights)
+        return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights, setup)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
@@ -1082,10 +1184,10 @@ class CorridorQP(nn.Module):
         done = _run_chunks(
             nb.backward_chunk,
             B,
-            self._threads(B),
+            self._threads(res.setup.options, B),
             *g,
-            self._sf,
-            self._si,
+            res.setup.sf,
+            res.setup.si,
             res.fw,
             res.iw,
             gb,
@@ -1104,22 +1206,50 @@ class CorridorQP(nn.Module):
             grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
-    def _run_numba(self, x0, u_prev, ref, corr, Q, R, nominal):
-        """The numba path on validated float64 tensors (:meth:`_prepare`) with per-sample weights."""
+    def _run_numba(self, setup, inp: _PreparedInputs, detach_weights: bool = False, check: bool = False):
+        """The compiled solve of ``inp``: ``traj, controls, states`` (differentiable) and ``rollout,
+        status, iterations, objective, max_violation, deviation``, in ``inp.dtype``. Weights: the
+        layer's log-parameters when ``inp.Q`` is None (their exponential is taken in the compiled
+        code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample. With
+        ``check`` the compiled forward validates the input and None is returned where it fails
+        (the caller then prepares it, which finds and reports what is wrong)."""
+        x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
+        if inp.Q is None:
+            qn, rn = self._log_weights_np()
+            qw, rw = (
+                (self.log_q.detach(), self.log_r.detach()) if detach_weights else (self.log_q, self.log_r)
+            )
+        else:
+            qn, rn = _np64(inp.Q), _np64(inp.R)
+            qw, rw = inp.Q, inp.R
+        upn = np.zeros((x0.shape[0], 2)) if u_prev is None else _np64(u_prev)
         ns = nc = None
         if nominal is not None:
             ns, nc = nominal.states.detach().cpu().numpy(), nominal.controls.detach().cpu().numpy()
-        res = self._numba_solve(*(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)), False, False, ns, nc)
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (x0, u_prev, ref, corr, Q, R)):
-            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, Q, R, self, res)
+        res = self._numba_solve(
+            _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, check, ns, nc, setup=setup
+        )
+        if res is None:
+            return None
+        dtype = inp.dtype
+        if torch.is_grad_enabled() and any(
+            t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw)
+        ):
+            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, self, res)
         else:
-            traj, controls, X = (torch.from_numpy(a) for a in (res.trajectory, res.controls, res.states))
+            traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
+        if logger.isEnabledFor(logging.DEBUG):
+            n_bad = int((res.status != Status.SOLVED).sum())
+            if n_bad:
+                logger.debug(
+                    "CorridorQP: %d of %d samples not solved without slack", n_bad, res.status.shape[0]
+                )
         f = torch.from_numpy
         return (
             traj,
             controls,
             X,
-            f(res.rollout),
+            _out_tensor(res.rollout, dtype),
             f(res.status),
             f(res.iterations),
             f(res.objective),
@@ -1127,7 +1257,7 @@ class CorridorQP(nn.Module):
             f(res.deviation),
         )
 
-    def _retry_on_numba(self, idx, inputs, outs):
+    def _retry_on_numba(self, setup, idx, inputs, outs):
         """The samples ``idx`` that the torch backend left ``FAILED``, solved again on the numba
         backend (on the CPU), whose slack re-solve falls back to an exact active set where the
         interior point stalls. ``inputs``: the validated inputs in the layer's convention;
@@ -1136,7 +1266,10 @@ class CorridorQP(nn.Module):
         x0, u_prev, ref, corr, Q, R, nominal = inputs
         sub = [t[idx].cpu() for t in (x0, u_prev, ref, corr, Q, R)]
         nom = None if nominal is None else Nominal(nominal.states[idx].cpu(), nominal.controls[idx].cpu())
-        again = self._run_numba(*sub, nom)
+        sx0, sup, sref, scorr, sq, sr = sub
+        again = self._run_numba(
+            setup, _PreparedInputs(False, torch.float64, sx0, sref, scorr, sup, sq, sr, nom, None)
+        )
         return tuple(
             full.index_put((idx,), part.to(device=full.device, dtype=full.dtype))
             for full, part in zip(outs, again, strict=True)
@@ -1158,11 +1291,11 @@ class CorridorQP(nn.Module):
         steps = torch.tensor(self._track_steps, device=x0.device)
         return reference_nominal(x0, ref[..., :2], steps, cfg.num_steps, cfg.dt_s, cfg.vehicle)
 
-    def _torch_qp(self, x0, u_prev, ref, corr, Q, R, nominal):
+    def _torch_qp(self, setup, x0, u_prev, ref, corr, Q, R, nominal):
         """Final-linearization QP data (differentiable) and its solution."""
-        cfg = self.config
+        cfg, opts = self.config, setup.options
         s = self._struct(x0.device)
-        diff_nom = cfg.differentiate_linearization
+        diff_nom = opts.differentiate_linearization
         with torch.set_grad_enabled(torch.is_grad_enabled() and diff_nom):
             nom = self._initial_nominal(x0, u_prev, ref, nominal)
         if not diff_nom:
@@ -1172,11 +1305,11 @@ class CorridorQP(nn.Module):
         settings = (
             cfg.slack_l1_weight,
             cfg.slack_quad_weight,
-            cfg.tol,
-            cfg.max_iter,
-            cfg.grad_eps_rel,
-            cfg.grad_refine_iters,
-            self._ipm_par,
+            opts.tol,
+            opts.max_iter,
+            opts.grad_eps_rel,
+            opts.grad_refine_iters,
+            setup.ipm_par,
         )
         iters_total = torch.zeros(x0.shape[0], dtype=torch.int64, device=x0.device)
         z = None
@@ -1194,9 +1327,11 @@ class CorridorQP(nn.Module):
             iters_total = iters_total + iters
         return P, q, G, h, const, Su, Xc, z, status, iters_total, nom
 
-    def _run_torch(self, x0, u_prev, ref, corr, Q, R, nominal):
+    def _run_torch(self, setup, x0, u_prev, ref, corr, Q, R, nominal):
         cfg = self.config
-        P, q, G, h, const, Su, Xc, z, status, iters, _ = self._torch_qp(x0, u_prev, ref, corr, Q, R, nominal)
+        P, q, G, h, const, Su, Xc, z, status, iters, _ = self._torch_qp(
+            setup, x0, u_prev, ref, corr, Q, R, nominal
+        )
         X = Xc[:, 1:] + (Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
         with torch.no_grad():
             zd = z.detach()
@@ -1223,16 +1358,17 @@ class CorridorQP(nn.Module):
         R: torch.Tensor | None = None,
         nominal: Nominal | None = None,
         backend: Literal["numba", "torch"] | None = None,
+        solver: SolverOptions | None = None,
     ) -> ExportedQP:
         """Each sample's QP at the final linearization (after any SQP iterations), float64 numpy.
 
         Inputs as :meth:`forward` (batched). Samples with invalid input raise regardless of
-        ``on_invalid``.
+        ``on_invalid``; the QP is the hard one whatever the ``gradient``.
         """
         layer = self
-        inp = layer._prepare(
-            x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, on_invalid="raise"
-        )
+        opts = self._options(solver, backend)
+        setup = self._setup(opts)
+        inp = layer._prepare(x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, "raise")
         x0, ref, corr, u_prev, Q, R, nominal = (
             inp.x0,
             inp.reference,
@@ -1245,19 +1381,25 @@ class CorridorQP(nn.Module):
         offset = layer._state_offset(x0)
         if offset is not None:
             x0, ref, nominal = layer._to_state_origin(x0, ref, nominal, offset)
-        backend = layer._pick_backend(x0.device, backend)
+        backend = layer._pick_backend(x0.device, opts)
         if backend == "numba":
             ns = None if nominal is None else nominal.states.cpu().numpy()
             nc = None if nominal is None else nominal.controls.cpu().numpy()
             res = layer._numba_solve(
-                *(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)), False, False, ns, nc, move=False
+                *(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)),
+                False,
+                False,
+                ns,
+                nc,
+                move=False,
+                setup=setup,
             )
             # objective constant: recomputed from the returned objective
             P, q, G, h, U = res.work.P, res.work.q, res.work.G, res.work.h, res.work.U
             quad = np.einsum("ba,bac,bc->b", U, P, U) * 0.5 + np.einsum("ba,ba->b", q, U)
             const = res.objective - quad
         else:
-            P, q, G, h, const, *_ = layer._torch_qp(x0, u_prev, ref, corr, Q, R, nominal)
+            P, q, G, h, const, *_ = layer._torch_qp(setup, x0, u_prev, ref, corr, Q, R, nominal)
             P, q, G, h, const = (t.cpu().numpy() for t in (P, q, G, h, const))
         return ExportedQP(
             P=np.array(P),

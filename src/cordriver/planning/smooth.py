@@ -46,7 +46,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -60,6 +59,7 @@ from cordriver.planning.dynamics import (
     nominal_from_controls,
     reference_nominal,
 )
+from cordriver.planning.options import SmoothQPConfig
 from cordriver.planning.qp import CorridorQPConfig, row_layout
 
 __all__ = [
@@ -82,52 +82,12 @@ _STAGE_MAX_ITER = 25
 
 
 @dataclass(frozen=True)
-class SmoothQPConfig:
-    """The smoothed layer's settings (the problem structure is a :class:`CorridorQPConfig`).
-
-    Attributes:
-        mu: barrier weight (> 0), in cost units: every hard row ends with multiplier x slack
-            = ``mu``; the total duality gap of the hard rows is ``mu`` x their count. Smaller is
-            closer to the hard QP and less smooth.
-        slack_weight: price ``rho`` per unit violation of a soft (speed / corridor) row
-            (units of cost per metre or per m/s); ``None`` takes the QP config's
-            ``slack_l1_weight`` (1e3).
-        mu_start: first barrier weight of the continuation (``max(mu, mu_start)``; stages divide it
-            by 10 until ``mu``), warm-starting each stage from the previous one.
-        tol: Newton decrement ``sqrt(g' H^-1 g)`` (square root of cost units) at which the final
-            stage stops.
-        max_iter: Newton iterations of the final stage at most (a sample that does not reach
-            ``tol`` reports ``converged=False``).
-    """
-
-    mu: float = 1e-2
-    slack_weight: float | None = None
-    mu_start: float = 100.0
-    tol: float = 1e-8
-    max_iter: int = 100
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.mu) and self.mu > 0):
-            raise InputError(f"SmoothQPConfig.mu must be finite and > 0, got {self.mu!r}")
-        if self.slack_weight is not None and not (math.isfinite(self.slack_weight) and self.slack_weight > 0):
-            raise InputError(f"SmoothQPConfig.slack_weight must be None or > 0, got {self.slack_weight!r}")
-        if not (math.isfinite(self.mu_start) and self.mu_start > 0):
-            raise InputError(f"SmoothQPConfig.mu_start must be finite and > 0, got {self.mu_start!r}")
-        if not (self.tol > 0) or int(self.max_iter) < 1:
-            raise InputError(
-                f"SmoothQPConfig: tol > 0 and max_iter >= 1 required, got {self.tol}, {self.max_iter}"
-            )
-
-    def rho(self, qp: CorridorQPConfig) -> float:
-        return float(qp.slack_l1_weight if self.slack_weight is None else self.slack_weight)
-
-
-@dataclass(frozen=True)
 class BarrierQPData:
     """The corridor QP of a batch as differentiable tensors (float64), in the state-origin coordinates.
 
     Attributes:
-        P: ``(B, n, n)``; q: ``(B, n)``; G: ``(B, m, n)``; h: ``(B, m)``: ``1/2 z'Pz + q'z``, ``Gz <= h``.
+        P: ``(B, n, n)``; q: ``(B, n)``; G: ``(B, m, n)``; h: ``(B, m)``: ``1/2 z'Pz + q'z``, ``Gz <= h``;
+            const: ``(B,)`` the cost's constant (the objective is ``1/2 z'Pz + q'z + const``).
         soft: ``(m,)`` bool, the speed and corridor rows (barrier with slack); the others are hard.
         Xc: ``(B, N + 1, 4)`` linear-model states for ``z = 0``; Su: ``(B, N + 1, 4, n)`` their
             sensitivity to ``z`` (``X = Xc + Su z``).
@@ -140,6 +100,7 @@ class BarrierQPData:
     q: torch.Tensor
     G: torch.Tensor
     h: torch.Tensor
+    const: torch.Tensor
     soft: torch.Tensor
     Xc: torch.Tensor
     Su: torch.Tensor
@@ -194,6 +155,7 @@ def smooth_qp_data(
     Q: torch.Tensor | None = None,
     R: torch.Tensor | None = None,
     nominal: Nominal | None = None,
+    differentiate_linearization: bool = False,
 ) -> BarrierQPData:
     """The corridor QP of ``docs/qp.md`` as differentiable torch tensors (float64).
 
@@ -206,6 +168,8 @@ def smooth_qp_data(
         Q, R: ``(4,)`` / ``(B, 4)`` and ``(2,)`` / ``(B, 2)`` positive diagonals (default the
             config's ``q_init`` / ``r_init``).
         nominal: explicit linearization point (rear-axle convention), else the configured one.
+        differentiate_linearization: the gradient flows through the nominal as well
+            (:class:`~cordriver.planning.options.SolverOptions`).
 
     Returns:
         :class:`BarrierQPData`; gradients flow to ``reference``, ``corridor``, ``Q``, ``R``
@@ -242,7 +206,7 @@ def smooth_qp_data(
     offset = config.state_origin_m * torch.stack([torch.cos(x0[:, 2]), torch.sin(x0[:, 2])], -1)
     x0m = x0 + F.pad(offset, (0, 2))
     refm = reference + F.pad(offset, (0, reference.shape[-1] - 2))[:, None]
-    diff_nom = config.differentiate_linearization
+    diff_nom = differentiate_linearization
     if nominal is not None:
         nom = Nominal(nominal.states.to(f64) + F.pad(offset, (0, 2))[:, None], nominal.controls.to(f64))
     elif config.nominal == "constant_control":
@@ -252,12 +216,12 @@ def smooth_qp_data(
         nom = reference_nominal(x0m, refm[..., :2], steps, N, config.dt_s, veh)
     if not diff_nom:
         nom = nom.detach()
-    P, q, G, h, _const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
+    P, q, G, h, const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
         if name in config.soft_rows:
             soft[a:b] = True
-    return BarrierQPData(P, q, G, h, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
+    return BarrierQPData(P, q, G, h, const, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -441,8 +405,10 @@ def smooth_corridor_qp(
     R: torch.Tensor | None = None,
     nominal: Nominal | None = None,
     smooth: SmoothQPConfig | None = None,
+    differentiate_linearization: bool = False,
 ) -> SmoothQPOutput:
-    """The smoothed corridor QP of a batch (inputs as :meth:`CorridorQP.forward`, batched).
+    """The smoothed corridor QP of a batch (inputs as :meth:`CorridorQP.forward`, batched); the
+    layer runs it for ``CorridorQP(config, SolverOptions(gradient="smooth"))``.
 
     SQP iterations (``config.num_sqp_iters``) re-linearize about the exact rollout of the
     previous smooth solution, as the hard layer does; the gradient goes through the last QP.
@@ -461,7 +427,17 @@ def smooth_corridor_qp(
             controls = z.detach().reshape(-1, config.num_steps, 2)
             nom_m = nominal_from_controls(x0m, controls, config.dt_s, veh.wheelbase_m)
             nominal = Nominal(nom_m.states - F.pad(data.offset.detach(), (0, 2))[:, None], nom_m.controls)
-        data = smooth_qp_data(config, x0, reference, corridor, u_prev=u_prev, Q=Q, R=R, nominal=nominal)
+        data = smooth_qp_data(
+            config,
+            x0,
+            reference,
+            corridor,
+            u_prev=u_prev,
+            Q=Q,
+            R=R,
+            nominal=nominal,
+            differentiate_linearization=differentiate_linearization,
+        )
         z, iters, converged = barrier_solve(
             data.P,
             data.q,

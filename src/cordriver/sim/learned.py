@@ -79,7 +79,8 @@ class LearnedPlanner:
 
         if vehicle not in self._layers:
             base = self._base_layer.config if self._base_layer is not None else OFFICIAL
-            layer = CorridorQP(dataclasses.replace(base, vehicle=vehicle))
+            solver = self._base_layer.solver if self._base_layer is not None else None
+            layer = CorridorQP(dataclasses.replace(base, vehicle=vehicle), solver)
             if self._base_layer is not None:
                 layer.load_state_dict(self._base_layer.state_dict())
             self._layers[vehicle] = layer

@@ -73,9 +73,17 @@ from cordriver.errors import InputError, SourceReadError
 from cordriver.model.features import FeatureBatch
 from cordriver.model.inference import qp_start_from_batch
 from cordriver.model.losses import stage1_losses
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
+from cordriver.planning import (
+    OFFICIAL,
+    PAPER,
+    CorridorQP,
+    CorridorQPConfig,
+    SmoothQPConfig,
+    SolverOptions,
+    Status,
+)
 from cordriver.planning.policy import fallback_name, qp_after_planner
-from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
+from cordriver.planning.qp import without_solver_keys
 from cordriver.training.optim import parameter_groups
 from cordriver.training.stage1 import Stage1Module, warmup_cosine
 
@@ -145,7 +153,8 @@ class Stage2Config:
                 raise InputError(f"Stage2Config.qp: unknown preset {self.qp!r}; known: {sorted(QP_PRESETS)}")
             object.__setattr__(self, "qp", QP_PRESETS[self.qp.lower()])
         elif isinstance(self.qp, Mapping):  # its keys over OFFICIAL, the field's default
-            object.__setattr__(self, "qp", merge_config(OFFICIAL, self.qp, presets=QP_PRESETS))
+            qp = without_solver_keys(self.qp)
+            object.__setattr__(self, "qp", merge_config(OFFICIAL, qp, presets=QP_PRESETS))
         if not isinstance(self.qp, CorridorQPConfig):
             raise InputError(f"Stage2Config.qp must be a CorridorQPConfig, got {type(self.qp).__name__}")
         if self.qp_gradient not in QP_GRADIENTS:
@@ -191,6 +200,8 @@ class Stage2Config:
         :data:`~cordriver.planning.PAPER`; a string ``"qp"`` names a preset.
         """
         presets = {**TABLE3_PRESETS, **TABLE3_SMOOTH_PRESETS}
+        if isinstance(data.get("qp"), Mapping):
+            data = {**data, "qp": without_solver_keys(data["qp"])}
         return config_from_dict(Stage2Config, data, presets, field_presets={"qp": QP_PRESETS})
 
 
@@ -261,7 +272,11 @@ class Stage2Module(Stage1Module):
                 "stage 2 needs a planner with a corridor head (a stage-1 M1 or M2 checkpoint), got "
                 f"preset {self.train_config.name} ({self.train_config.model})"
             )
-        self.qp = CorridorQP(dataclasses.replace(s2.qp, on_invalid="status"))
+        self.qp = CorridorQP(s2.qp, SolverOptions(on_invalid="status"))
+        # the smooth option's solve (same problem, the log-barrier QP and its implicit gradient)
+        self._smooth_solver = SolverOptions(
+            on_invalid="status", gradient="smooth", smooth=SmoothQPConfig(mu=s2.smooth_mu)
+        )
         for name, p in self.model.named_parameters():
             p.requires_grad_(name.split(".")[0] in TRAINABLE_HEADS)
         self.grad_history: list[dict[str, float]] = []
@@ -317,20 +332,20 @@ class Stage2Module(Stage1Module):
                     status = self.qp(
                         x0, ref_in.detach(), corr_in.detach(), u_prev=u_prev, Q=Qb, R=Rb
                     ).info.status
-                sm = smooth_corridor_qp(
-                    self.qp.config,
-                    x0,
+                # every converged barrier solution is imitated (the policy's slack rule on the
+                # smooth statuses: SOLVED or SOLVED_WITH_SLACK); an unconverged one keeps the reference
+                pol = qp_after_planner(
+                    self.qp,
                     ref_in,
                     corr_in,
-                    u_prev=u_prev,
+                    x0,
+                    u_prev,
+                    fallback="slack",
                     Q=Qb,
                     R=Rb,
-                    smooth=SmoothQPConfig(mu=s2.smooth_mu),
+                    solver=self._smooth_solver,
                 )
-                opt = sm.trajectory.to(ref_in.dtype)
-                use_ref = ~sm.converged | ~torch.isfinite(opt.detach()).flatten(1).all(-1)
-                opt = torch.where(use_ref[:, None, None], 0.0, opt)  # no NaN into the gradient
-                traj = torch.where(use_ref[:, None, None], ref_in, opt)
+                use_ref, traj = ~pol.uses_qp, pol.trajectory
             else:
                 pol = qp_after_planner(self.qp, ref_in, corr_in, x0, u_prev, fallback=s2.fallback, Q=Qb, R=Rb)
                 status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
