@@ -49,10 +49,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import config as numba_config
 
 from cordriver.errors import InputError
+from cordriver.planning._numba import barrier as nbb
 from cordriver.planning._qp_torch import build, structure
 from cordriver.planning.dynamics import (
     Nominal,
@@ -60,7 +63,7 @@ from cordriver.planning.dynamics import (
     nominal_from_controls,
     reference_nominal,
 )
-from cordriver.planning.qp import CorridorQPConfig, row_layout
+from cordriver.planning.qp import CorridorQPConfig, _np64, _run_chunks, row_layout
 
 __all__ = [
     "BarrierQPData",
@@ -73,12 +76,16 @@ __all__ = [
     "soft_penalty",
 ]
 
-_ARMIJO = 1e-4  # sufficient-decrease constant of the line search
-_FRACTION_TO_BOUNDARY = 0.99  # a step stops this fraction of the way to the nearest hard row
-_MAX_HALVINGS = 40
-_CONTINUATION_FACTOR = 10.0  # mu is divided by this per continuation stage
-_STAGE_DECREMENT = 1.0  # Newton decrement at which an intermediate stage ends
-_STAGE_MAX_ITER = 25
+# the Newton method's constants, shared with the compiled solve (one definition)
+_ARMIJO = nbb.ARMIJO  # sufficient-decrease constant of the line search
+_FRACTION_TO_BOUNDARY = (
+    nbb.FRACTION_TO_BOUNDARY
+)  # a step stops this fraction of the way to the nearest hard row
+_MAX_HALVINGS = nbb.MAX_HALVINGS
+_CONTINUATION_FACTOR = nbb.CONTINUATION_FACTOR  # mu is divided by this per continuation stage
+_STAGE_DECREMENT = nbb.STAGE_DECREMENT  # Newton decrement at which an intermediate stage ends
+_STAGE_MAX_ITER = nbb.STAGE_MAX_ITER
+BACKENDS = ("auto", "numba", "torch")
 
 
 @dataclass(frozen=True)
@@ -98,6 +105,9 @@ class SmoothQPConfig:
             stage stops.
         max_iter: Newton iterations of the final stage at most (a sample that does not reach
             ``tol`` reports ``converged=False``).
+        backend: the Newton solve's implementation: ``"numba"`` (compiled, CPU float64),
+            ``"torch"`` (batched torch, any device; the reference) or ``"auto"`` (numba for
+            CPU float64 data, else torch). The gradient is torch's in every case.
     """
 
     mu: float = 1e-2
@@ -105,6 +115,7 @@ class SmoothQPConfig:
     mu_start: float = 100.0
     tol: float = 1e-8
     max_iter: int = 100
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu) and self.mu > 0):
@@ -117,6 +128,8 @@ class SmoothQPConfig:
             raise InputError(
                 f"SmoothQPConfig: tol > 0 and max_iter >= 1 required, got {self.tol}, {self.max_iter}"
             )
+        if self.backend not in BACKENDS:
+            raise InputError(f"SmoothQPConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
 
     def rho(self, qp: CorridorQPConfig) -> float:
         return float(qp.slack_l1_weight if self.slack_weight is None else self.slack_weight)
@@ -338,12 +351,12 @@ def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
     dec = torch.full((B,), torch.inf, dtype=z.dtype, device=z.device)
     f = _objective(z, P, q, rows, mu, rho)
     for _ in range(max_iter):
-        was_active = active
         g, d_hard, d_soft = _optimality(z, P, q, rows, mu, rho)
         L, info = torch.linalg.cholesky_ex(_hessian(P, rows, d_hard, d_soft))
         dz = -torch.cholesky_solve(g[..., None], L).squeeze(-1)
         lam2 = -(g * dz).sum(-1)
-        dec = torch.where(active, lam2.clamp_min(0).sqrt(), dec)
+        # a Hessian that cannot be factored (non-finite data) stops the sample, not converged
+        dec = torch.where(active, torch.where(info == 0, lam2.clamp_min(0).sqrt(), torch.inf), dec)
         active = active & (dec > tol) & (info == 0)
         if not bool(active.any()):
             break
@@ -365,9 +378,59 @@ def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
             if bool(accepted.all()):
                 break
             step = torch.where(accepted, step, 0.5 * step)
-        iters = iters + (was_active & accepted).to(torch.int64)
+        iters = iters + (active & accepted).to(torch.int64)  # the steps taken
         active = active & accepted  # a sample whose line search fails stops (not converged)
     return z, iters, dec
+
+
+def _torch_solve(Pd, qd, rows, z0, mu, rho, mu_start, tol, max_iter):
+    """The reference Newton solve in batched torch (no autograd): ``z``, iterations, converged,
+    and the Cholesky factor of the Hessian at ``z``."""
+    z = z0.clone()
+    B = z.shape[0]
+    if bool((_bmv(rows[0], z) >= rows[1]).any()):
+        raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
+    iters = torch.zeros(B, dtype=torch.int64, device=z.device)
+    stage_mu = max(mu, mu_start)
+    while stage_mu > mu * (1 + 1e-12):
+        active = torch.ones(B, dtype=torch.bool, device=z.device)
+        z, it, _ = _newton_stage(z, Pd, qd, rows, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active)
+        iters += it
+        stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
+    active = torch.ones(B, dtype=torch.bool, device=z.device)
+    z, it, dec = _newton_stage(z, Pd, qd, rows, mu, rho, tol, max_iter, active)
+    iters += it
+    _, d_hard, d_soft = _optimality(z, Pd, qd, rows, mu, rho)
+    L, _ = torch.linalg.cholesky_ex(_hessian(Pd, rows, d_hard, d_soft))
+    return z, iters, dec <= tol, L
+
+
+def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads):
+    """The same solve compiled (:func:`cordriver.planning._numba.barrier.barrier_chunk`) on
+    chunks of the batch over ``threads`` threads; CPU float64 tensors in and out."""
+    B, n = qd.shape
+    batch = nbb.BarrierBatch(
+        _np64(Pd),
+        _np64(qd),
+        _np64(Gd),
+        _np64(hd),
+        np.ascontiguousarray(soft.numpy(), dtype=np.bool_),
+        _np64(z0),
+    )
+    out = nbb.BarrierOut(np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
+    _run_chunks(nbb.barrier_chunk, B, threads, batch, par, out)
+    if bool((out.iters == nbb.BAD_START).any()):
+        raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
+    return tuple(torch.from_numpy(a) for a in out)
+
+
+def _use_numba(backend: str, tensors) -> bool:
+    cpu64 = all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
+    if backend == "numba" and not cpu64:
+        raise InputError("barrier_solve: backend='numba' needs CPU float64 tensors")
+    if backend not in BACKENDS:
+        raise InputError(f"barrier_solve: backend must be one of {BACKENDS}, got {backend!r}")
+    return backend == "numba" or (backend == "auto" and cpu64)
 
 
 def barrier_solve(
@@ -383,6 +446,8 @@ def barrier_solve(
     mu_start: float = 100.0,
     tol: float = 1e-8,
     max_iter: int = 100,
+    backend: str = "auto",
+    threads: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Solve the barrier problem of a batch and return its differentiable solution.
 
@@ -393,34 +458,26 @@ def barrier_solve(
             ``z0`` must be strictly inside them.
         z0: ``(B, n)`` start, strictly inside the hard rows.
         mu, rho: barrier weight and slack price (> 0).
-        mu_start, tol, max_iter: as :class:`SmoothQPConfig`.
+        mu_start, tol, max_iter, backend: as :class:`SmoothQPConfig`.
+        threads: threads of the compiled solve (chunks of the batch); ``None``: torch's thread
+            count, at most numba's.
 
     Returns:
         ``z (B, n)`` (its gradient is the exact implicit derivative of the smooth optimality
-        condition), ``iterations (B,)`` int64 and ``converged (B,)`` bool.
+        condition), ``iterations (B,)`` int64 (Newton steps of all stages) and
+        ``converged (B,)`` bool.
     """
     with torch.no_grad():
-        Pd, qd = P.detach(), q.detach()
-        rows = _split(G.detach(), h.detach(), soft)
-        z = z0.detach().clone()
-        B = z.shape[0]
-        if bool((_bmv(rows[0], z) >= rows[1]).any()):
-            raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
-        iters = torch.zeros(B, dtype=torch.int64, device=z.device)
-        stage_mu = max(mu, mu_start)
-        while stage_mu > mu * (1 + 1e-12):
-            active = torch.ones(B, dtype=torch.bool, device=z.device)
-            z, it, _ = _newton_stage(
-                z, Pd, qd, rows, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active
+        Pd, qd, Gd, hd, z0d = (t.detach() for t in (P, q, G, h, z0))
+        if _use_numba(backend, (Pd, qd, Gd, hd, z0d)):
+            if threads is None:
+                threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
+            par = np.array([mu, rho, mu_start, tol, max_iter], dtype=np.float64)
+            z, L, iters, converged = _numba_solve(Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads)
+        else:
+            z, iters, converged, L = _torch_solve(
+                Pd, qd, _split(Gd, hd, soft), z0d, mu, rho, mu_start, tol, max_iter
             )
-            iters += it
-            stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
-        active = torch.ones(B, dtype=torch.bool, device=z.device)
-        z, it, dec = _newton_stage(z, Pd, qd, rows, mu, rho, tol, max_iter, active)
-        iters += it
-        converged = dec <= tol
-        _, d_hard, d_soft = _optimality(z, Pd, qd, rows, mu, rho)
-        L, _ = torch.linalg.cholesky_ex(_hessian(Pd, rows, d_hard, d_soft))
     if not any(t.requires_grad for t in (P, q, G, h)):
         return z, iters, converged
     # one Newton step at the solution with H held fixed: value z*, derivative -H^-1 dF/dtheta
@@ -474,6 +531,8 @@ def smooth_corridor_qp(
             mu_start=smooth.mu_start,
             tol=smooth.tol,
             max_iter=smooth.max_iter,
+            backend=smooth.backend,
+            threads=None if x0.shape[0] >= config.parallel_min_batch else 1,
         )
         iters_total = iters if iters_total is None else iters_total + iters
     X = data.Xc[:, 1:] + (data.Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
