@@ -43,8 +43,10 @@ def _batch(config, num, seed, kind):
 
 
 def _solve_both(data, mu, **kw):
+    """The torch reference and the compiled solve with its grouped rows (the production path)."""
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, mu, RHO)
-    return barrier_solve(*args, backend="torch", **kw), barrier_solve(*args, backend="numba", **kw)
+    ours = barrier_solve(*args, backend="numba", row_structure=data.row_structure, **kw)
+    return barrier_solve(*args, backend="torch", **kw), ours
 
 
 def _assert_same_iterations(it_ref, it, mu):
@@ -80,6 +82,36 @@ def test_numba_equals_torch(name, kind):
         assert torch.equal(c_t, c_n)
 
 
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_row_structure_reproduces_G(name):
+    """The grouped rows (coefficients on the basis rows of ``Su``) are ``G``'s rows to rounding,
+    so the compiled solve uses them (it applies a row densely only where they differ)."""
+    config = CONFIGS[name]
+    inst = _batch(config, 8, seed=10, kind="mixed")
+    data = smooth_qp_data(config, *inst.args(), u_prev=inst.u_prev)
+    Su, coef, (grp, gt, gc, gk, _gb) = data.row_structure
+    G = data.G.detach()
+    assert int((grp >= 0).sum()) == 2 * config.num_steps + 16 * len(config.corridor_steps)
+    for i in range(G.shape[1]):
+        g = grp[i]
+        if g < 0:
+            continue
+        basis = Su[:, gt[g], gc[g] : gc[g] + gk[g]]  # (B, k, n)
+        row = (coef[:, i, : gk[g], None] * basis).sum(1)
+        assert float((row - G[:, i]).abs().max()) <= 1e-14 * max(1.0, float(G[:, i].abs().max()))
+
+
+def test_dense_rows_agree():
+    """The compiled solve without the row groups (every row dense) gives the same result."""
+    inst = _batch(PAPER, 8, seed=9, kind="mixed")
+    data = smooth_qp_data(PAPER, *inst.args(), u_prev=inst.u_prev)
+    args = (data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
+    z_g, it_g, c_g = barrier_solve(*args, backend="numba", row_structure=data.row_structure)
+    z_d, it_d, c_d = barrier_solve(*args, backend="numba")
+    _assert_same_z(z_d, z_g)
+    assert torch.equal(it_g, it_d) and torch.equal(c_g, c_d)
+
+
 def test_max_iter_and_threads():
     """A final stage cut short reports the same (unconverged) result; the chunking over threads
     changes nothing (each sample is solved alone)."""
@@ -90,8 +122,8 @@ def test_max_iter_and_threads():
     _assert_same_z(z_t, z_n)
     assert torch.equal(it_t, it_n) and torch.equal(c_t, c_n)
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
-    one = barrier_solve(*args, backend="numba", threads=1)
-    three = barrier_solve(*args, backend="numba", threads=3)
+    one = barrier_solve(*args, backend="numba", threads=1, row_structure=data.row_structure)
+    three = barrier_solve(*args, backend="numba", threads=3, row_structure=data.row_structure)
     for a, b in zip(one, three, strict=True):
         assert torch.equal(a, b)
 

@@ -55,7 +55,9 @@ import torch.nn.functional as F
 from numba import config as numba_config
 
 from cordriver.errors import InputError
+from cordriver.geometry_torch import global_from_local_vectors
 from cordriver.planning._numba import barrier as nbb
+from cordriver.planning._numba.assembly import row_groups as nb_row_groups
 from cordriver.planning._qp_torch import build, structure
 from cordriver.planning.dynamics import (
     Nominal,
@@ -147,6 +149,11 @@ class BarrierQPData:
         offset: ``(B, 2)`` the move of the state point (``state_origin_m``) to undo on positions.
         nominal: the :class:`Nominal` of the linearization.
         z0: ``(B, n)`` a point strictly inside the hard rows (the solver's start).
+        row_structure: ``(Su, coef, groups)``, the speed and corridor rows of ``G`` as
+            coefficients ``coef (B, m, 3)`` (no gradient) on the basis rows of ``Su`` with the
+            hard layer's row groups (``groups``, numpy, see ``_numba.assembly.row_groups``):
+            the compiled solve applies them through the basis (exact to rounding; a row that
+            does not match ``G`` is applied densely). ``None``: every row dense.
     """
 
     P: torch.Tensor
@@ -159,6 +166,7 @@ class BarrierQPData:
     offset: torch.Tensor
     nominal: Nominal
     z0: torch.Tensor
+    row_structure: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -265,12 +273,48 @@ def smooth_qp_data(
         nom = reference_nominal(x0m, refm[..., :2], steps, N, config.dt_s, veh)
     if not diff_nom:
         nom = nom.detach()
-    P, q, G, h, _const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
+    st = structure(config, dev)
+    P, q, G, h, _const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, st)
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
         if name in config.soft_rows:
             soft[a:b] = True
-    return BarrierQPData(P, q, G, h, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
+    rows = (
+        Su.detach(),
+        _row_coefficients(config, st, corridor.detach(), nom.states.detach()),
+        _row_groups(config),
+    )
+    return BarrierQPData(P, q, G, h, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()), rows)
+
+
+def _row_coefficients(config: CorridorQPConfig, st, corridor: torch.Tensor, nom_states: torch.Tensor):
+    """``(B, m, 3)``: each speed row of ``G`` as ``+-1`` times its step's speed row of ``Su`` and
+    each corridor row as ``(nx, ny, n . R'c)`` times its step's ``(px, py, yaw)`` rows (the
+    half-plane normal and the corner's yaw derivative, as ``_qp_torch.build`` forms them)."""
+    B, N = corridor.shape[0], config.num_steps
+    coef = corridor.new_zeros(B, config.num_rows, 3)
+    r0 = 4 * N + 2 * config.num_rate_rows
+    coef[:, r0 : r0 + N, 0] = 1.0
+    coef[:, r0 + N : r0 + 2 * N, 0] = -1.0
+    th = nom_states[:, st.corr_steps, 2] if st.yaw_mode == 0 else corridor.new_zeros(corridor.shape[:2])
+    dRc = global_from_local_vectors(torch.stack([-st.corners[:, 1], st.corners[:, 0]], -1), th[..., None])
+    c, sn = torch.cos(corridor[..., 2]), torch.sin(corridor[..., 2])
+    nrm = torch.stack(
+        [torch.stack(v, -1) for v in ((c, sn), (-c, -sn), (-sn, c), (sn, -c))], -2
+    )  # (B, Kc, 4, 2)
+    nd = torch.einsum("bkjx,bkcx->bkcj", nrm, dRc)  # (B, Kc, corner, side)
+    corr = torch.stack([nrm[:, :, None, :, 0].expand_as(nd), nrm[:, :, None, :, 1].expand_as(nd), nd], -1)
+    coef[:, r0 + 2 * N :] = corr.reshape(B, -1, 3)
+    return coef
+
+
+def _row_groups(config: CorridorQPConfig) -> tuple[np.ndarray, ...]:
+    """The hard layer's row groups of ``config`` (``_numba.assembly.row_groups``)."""
+    corr_steps = np.asarray(config.corridor_steps, dtype=np.int64)
+    num_groups = config.num_steps + len(corr_steps)
+    groups = (np.empty(config.num_rows, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
+    nb_row_groups(config.num_steps, config.num_rate_rows, corr_steps, *groups)
+    return groups
 
 
 # ----------------------------------------------------------------------------------------------
@@ -405,17 +449,23 @@ def _torch_solve(Pd, qd, rows, z0, mu, rho, mu_start, tol, max_iter):
     return z, iters, dec <= tol, L
 
 
-def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads):
+def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
     """The same solve compiled (:func:`cordriver.planning._numba.barrier.barrier_chunk`) on
     chunks of the batch over ``threads`` threads; CPU float64 tensors in and out."""
     B, n = qd.shape
+    m = hd.shape[1]
+    if row_structure is None:
+        empty = np.zeros(0, np.int64)
+        Su, coef, groups = (
+            np.zeros((B, 1, 4, n)),
+            np.zeros((B, m, 3)),
+            (np.full(m, -1, np.int64),) + (empty,) * 4,
+        )
+    else:
+        Su, coef, groups = _np64(row_structure[0]), _np64(row_structure[1]), row_structure[2]
+    soft_np = np.ascontiguousarray(soft.numpy(), dtype=np.bool_)
     batch = nbb.BarrierBatch(
-        _np64(Pd),
-        _np64(qd),
-        _np64(Gd),
-        _np64(hd),
-        np.ascontiguousarray(soft.numpy(), dtype=np.bool_),
-        _np64(z0),
+        _np64(Pd), _np64(qd), _np64(Gd), _np64(hd), soft_np, _np64(z0), Su, coef, *groups
     )
     out = nbb.BarrierOut(np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
     _run_chunks(nbb.barrier_chunk, B, threads, batch, par, out)
@@ -448,6 +498,7 @@ def barrier_solve(
     max_iter: int = 100,
     backend: str = "auto",
     threads: int | None = None,
+    row_structure: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Solve the barrier problem of a batch and return its differentiable solution.
 
@@ -461,6 +512,8 @@ def barrier_solve(
         mu_start, tol, max_iter, backend: as :class:`SmoothQPConfig`.
         threads: threads of the compiled solve (chunks of the batch); ``None``: torch's thread
             count, at most numba's.
+        row_structure: :attr:`BarrierQPData.row_structure` (the compiled solve's fast row
+            products; ``None``: dense rows). The torch solve does not use it.
 
     Returns:
         ``z (B, n)`` (its gradient is the exact implicit derivative of the smooth optimality
@@ -473,7 +526,9 @@ def barrier_solve(
             if threads is None:
                 threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
             par = np.array([mu, rho, mu_start, tol, max_iter], dtype=np.float64)
-            z, L, iters, converged = _numba_solve(Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads)
+            z, L, iters, converged = _numba_solve(
+                Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads, row_structure
+            )
         else:
             z, iters, converged, L = _torch_solve(
                 Pd, qd, _split(Gd, hd, soft), z0d, mu, rho, mu_start, tol, max_iter
@@ -532,6 +587,7 @@ def smooth_corridor_qp(
             tol=smooth.tol,
             max_iter=smooth.max_iter,
             backend=smooth.backend,
+            row_structure=data.row_structure,
             threads=None if x0.shape[0] >= config.parallel_min_batch else 1,
         )
         iters_total = iters if iters_total is None else iters_total + iters

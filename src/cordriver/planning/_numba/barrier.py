@@ -9,9 +9,13 @@ Cholesky factor of ``P + G' diag(d) G`` (``d = mu / s^2`` on a hard row, ``phi''
 one), the fraction-to-boundary rule on the hard rows and the Armijo backtracking with the same
 acceptance test. It returns the solution, the iterations, the convergence flags and the
 Cholesky factor of the Hessian at the solution (the torch side's implicit gradient uses it).
-The rows are applied on their nonzero column range (:func:`linalg._row_ranges`): a control-box
-row costs one entry, a steering-rate row three. The kernel is serial and ``nogil``; the caller
-runs chunks on threads (``qp._run_chunks``).
+The rows are applied as the hard layer's interior point applies them (:class:`linalg.RowOps`):
+a dense row on its nonzero column range (a control-box row costs one entry, a steering-rate
+row three) and the speed and corridor rows of a step through the step's few basis rows of the
+condensed dynamics (``G' D G`` costs one ``3 x 3`` weight per corridor step instead of 16
+rank-one updates). A grouped row whose coefficients do not reproduce its row of ``G`` (to
+``GROUP_TOL``) is applied densely. The kernel is serial and ``nogil``; the caller runs chunks
+on threads (``qp._run_chunks``).
 """
 
 from __future__ import annotations
@@ -22,7 +26,16 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from cordriver.planning._numba.linalg import FM, _chol, _chol_solve, _form_normal, _row_ranges
+from cordriver.planning._numba.linalg import (
+    FM,
+    RowOps,
+    _chol,
+    _chol_solve,
+    _ops_form_normal,
+    _ops_gemv,
+    _ops_gemv_t,
+    _row_ranges,
+)
 
 ARMIJO = 1e-4  # sufficient-decrease constant of the line search
 FRACTION_TO_BOUNDARY = 0.99  # a step stops this fraction of the way to the nearest hard row
@@ -35,15 +48,19 @@ STAGE_MAX_ITER = 25
 B_MU, B_RHO, B_MU_START, B_TOL, B_MAX_ITER = 0, 1, 2, 3, 4
 NUM_B = 5
 
+GROUP_TOL = 1e-13  # a grouped row is used if coef x basis matches G's row to this (relative)
 BAD_START = -1  # iterations of a sample whose start is not strictly inside the hard rows
 
 
 class BarrierBatch(NamedTuple):
-    """The barrier problems of a batch (float64, C-contiguous).
+    """The barrier problems of a batch (float64 / int64, C-contiguous).
 
     Attributes:
         P: ``(B, n, n)``; q: ``(B, n)``; G: ``(B, m, n)``; h: ``(B, m)``; soft: ``(m,)`` bool
         (rows with a priced slack); z0: ``(B, n)`` start strictly inside the hard rows.
+        Su: ``(B, N + 1, 4, n)`` the condensed dynamics (the basis rows), coef: ``(B, m, 3)``
+        each grouped row's coefficients on them; grp ``(m,)``, gt, gc, gk, gb ``(num_groups,)``
+        the row groups of :class:`linalg.RowOps` (``grp`` all ``-1``: every row dense).
     """
 
     P: np.ndarray
@@ -52,6 +69,13 @@ class BarrierBatch(NamedTuple):
     h: np.ndarray
     soft: np.ndarray
     z0: np.ndarray
+    Su: np.ndarray
+    coef: np.ndarray
+    grp: np.ndarray
+    gt: np.ndarray
+    gc: np.ndarray
+    gk: np.ndarray
+    gb: np.ndarray
 
 
 class BarrierOut(NamedTuple):
@@ -70,38 +94,41 @@ class BarrierOut(NamedTuple):
 
 
 class _Sample(NamedTuple):
-    """One sample's problem (views) and the nonzero column range ``[lo, hi)`` of each row."""
+    """One sample's problem (views) with its rows as :class:`RowOps`."""
 
     P: np.ndarray
     q: np.ndarray
-    G: np.ndarray
     h: np.ndarray
     soft: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
+    ops: RowOps
 
 
 class _Scratch(NamedTuple):
-    """Per-chunk work arrays: ``r, w, d (m,)`` row residuals, first and second derivatives of
-    the row terms; ``g, dz, trial (n,)``; ``M (n, n)`` the Hessian, then its factor."""
+    """Per-chunk work arrays: ``r, w, d, gd (m,)`` row residuals, first and second derivatives
+    of the row terms, ``G dz``; ``g, gw, dz, trial (n,)``; ``M (n, n)`` the Hessian, then its
+    factor; ``bz, tb (nb,)``, ``wb (nb, 3)``, ``v (3, n)`` the basis scratch of the row ops."""
 
     r: np.ndarray
     w: np.ndarray
     d: np.ndarray
+    gd: np.ndarray
     g: np.ndarray
+    gw: np.ndarray
     dz: np.ndarray
     trial: np.ndarray
     M: np.ndarray
+    bz: np.ndarray
+    tb: np.ndarray
+    wb: np.ndarray
+    v: np.ndarray
 
 
 @njit(cache=True, fastmath=FM)
-def _residuals(S, z, r):
+def _residuals(S, W, z, r):
     """``r = G z - h``."""
-    for i in range(S.G.shape[0]):
-        acc = 0.0
-        for a in range(S.lo[i], S.hi[i]):
-            acc += S.G[i, a] * z[a]
-        r[i] = acc - S.h[i]
+    _ops_gemv(S.ops, z, W.bz, r)
+    for i in range(r.shape[0]):
+        r[i] -= S.h[i]
 
 
 @njit(cache=True)
@@ -116,9 +143,10 @@ def _slack_parts(r, mu, rho):
 
 
 @njit(cache=True, fastmath=FM)
-def _objective(S, z, mu, rho, r):
-    """The barrier objective at ``z`` (``inf`` outside the hard rows); ``r`` is scratch."""
-    _residuals(S, z, r)
+def _objective(S, W, z, mu, rho):
+    """The barrier objective at ``z`` (``inf`` outside the hard rows); uses ``W.r``."""
+    r = W.r
+    _residuals(S, W, z, r)
     hard = 0.0
     soft = 0.0
     inside = True
@@ -148,7 +176,7 @@ def _objective(S, z, mu, rho, r):
 @njit(cache=True, fastmath=FM)
 def _gradient_hessian(S, z, mu, rho, W):
     """``W.g = P z + q + G' w`` and ``W.M`` (lower triangle) ``= P + G' diag(d) G``."""
-    _residuals(S, z, W.r)
+    _residuals(S, W, z, W.r)
     for i in range(W.r.shape[0]):
         if S.soft[i]:
             sigma, t = _slack_parts(W.r[i], mu, rho)
@@ -158,33 +186,25 @@ def _gradient_hessian(S, z, mu, rho, W):
             slack = -W.r[i]
             W.w[i] = mu / slack
             W.d[i] = mu / (slack * slack)
+    _ops_gemv_t(S.ops, W.w, W.tb, W.gw)
     n = z.shape[0]
     for a in range(n):
         acc = 0.0
         for b in range(n):
             acc += S.P[a, b] * z[b]
-        W.g[a] = acc + S.q[a]
-    for i in range(W.r.shape[0]):
-        wi = W.w[i]
-        for a in range(S.lo[i], S.hi[i]):
-            W.g[a] += S.G[i, a] * wi
-    _form_normal(S.P, S.G, S.lo, S.hi, W.d, W.M)
+        W.g[a] = acc + S.q[a] + W.gw[a]
+    _ops_form_normal(S.P, S.ops, W.d, W.wb, W.v, W.M)
 
 
 @njit(cache=True, fastmath=FM)
-def _max_step(S, z, dz):
-    """``min(1, FRACTION_TO_BOUNDARY x`` the longest step along ``dz`` inside the hard rows``)``."""
+def _max_step(S, W, z):
+    """``min(1, FRACTION_TO_BOUNDARY x`` the longest step along ``W.dz`` inside the hard rows``)``."""
+    _ops_gemv(S.ops, W.dz, W.bz, W.gd)
+    _residuals(S, W, z, W.r)
     ratio = np.inf
-    for i in range(S.G.shape[0]):
-        if S.soft[i]:
-            continue
-        gdz = 0.0
-        gz = 0.0
-        for a in range(S.lo[i], S.hi[i]):
-            gdz += S.G[i, a] * dz[a]
-            gz += S.G[i, a] * z[a]
-        if gdz > 0.0:
-            ratio = min(ratio, (S.h[i] - gz) / gdz)
+    for i in range(W.r.shape[0]):
+        if not S.soft[i] and W.gd[i] > 0.0:
+            ratio = min(ratio, -W.r[i] / W.gd[i])
     return min(FRACTION_TO_BOUNDARY * ratio, 1.0)
 
 
@@ -192,12 +212,12 @@ def _max_step(S, z, dz):
 def _line_search(S, z, f, lam2, mu, rho, W):
     """Armijo backtracking from the fraction-to-boundary step along ``W.dz``; on acceptance
     ``z`` moves and the new objective is returned with True, else ``(f, False)``."""
-    step = _max_step(S, z, W.dz)
+    step = _max_step(S, W, z)
     n = z.shape[0]
     for _ in range(MAX_HALVINGS):
         for a in range(n):
             W.trial[a] = z[a] + step * W.dz[a]
-        ft = _objective(S, W.trial, mu, rho, W.r)
+        ft = _objective(S, W, W.trial, mu, rho)
         ok = ft <= f - ARMIJO * step * lam2 + 1e-13 * abs(f)  # rounding of the objective
         # near the solution the decrease is below rounding: take the (feasible) full step
         ok = ok or (lam2 < 1e-12 and np.isfinite(ft))
@@ -215,7 +235,7 @@ def _newton_stage(S, z, mu, rho, tol, max_iter, W):
     n = z.shape[0]
     iters = 0
     dec = np.inf
-    f = _objective(S, z, mu, rho, W.r)
+    f = _objective(S, W, z, mu, rho)
     for _ in range(max_iter):
         _gradient_hessian(S, z, mu, rho, W)
         if not _chol(W.M, n):
@@ -250,23 +270,56 @@ def _solve_sample(S, z, par, W):
     return iters + it, dec <= par[B_TOL]
 
 
+@njit(cache=True)
+def _sample_ops(batch, b, lo, hi, grp):
+    """Sample ``b``'s :class:`RowOps`; ``grp`` gets the batch's groups less the rows whose
+    coefficients do not reproduce ``G`` (those are applied densely)."""
+    G, Su, coef = batch.G[b], batch.Su[b], batch.coef[b]
+    _row_ranges(G, lo, hi)
+    for i in range(G.shape[0]):
+        g = batch.grp[i]
+        grp[i] = g
+        if g < 0:
+            continue
+        t, c0, kg = batch.gt[g], batch.gc[g], batch.gk[g]
+        scale = 1.0
+        err = 0.0
+        for a in range(G.shape[1]):
+            acc = 0.0
+            if a < 2 * t:
+                for k in range(kg):
+                    acc += coef[i, k] * Su[t, c0 + k, a]
+            scale = max(scale, abs(G[i, a]))
+            err = max(err, abs(acc - G[i, a]))
+        if not (err <= GROUP_TOL * scale):
+            grp[i] = -1
+    return RowOps(G, lo, hi, Su, grp, coef, batch.gt, batch.gc, batch.gk, batch.gb)
+
+
+@njit(cache=True)
+def _scratch(m, n, nbas):
+    e = np.empty
+    return _Scratch(
+        e(m), e(m), e(m), e(m), e(n), e(n), e(n), e(n), e((n, n)), e(nbas), e(nbas), e((nbas, 3)), e((3, n))
+    )
+
+
 @njit(cache=True, nogil=True)
 def barrier_chunk(batch, par, out, b0, b1):
     """Solve samples ``[b0, b1)`` of ``batch`` (:class:`BarrierBatch`) into ``out``
     (:class:`BarrierOut`); ``par (NUM_B,)``: ``mu, rho, mu_start, tol, max_iter``."""
     m, n = batch.G.shape[1], batch.G.shape[2]
-    W = _Scratch(
-        np.empty(m), np.empty(m), np.empty(m), np.empty(n), np.empty(n), np.empty(n), np.empty((n, n))
-    )
     lo = np.empty(m, np.int64)
     hi = np.empty(m, np.int64)
+    grp = np.empty(m, np.int64)
+    W = _scratch(m, n, 1 + int(batch.gk.sum()))
     mu, rho = par[B_MU], par[B_RHO]
     for b in range(b0, b1):
-        _row_ranges(batch.G[b], lo, hi)
-        S = _Sample(batch.P[b], batch.q[b], batch.G[b], batch.h[b], batch.soft, lo, hi)
+        ops = _sample_ops(batch, b, lo, hi, grp)
+        S = _Sample(batch.P[b], batch.q[b], batch.h[b], batch.soft, ops)
         z = out.z[b]
         z[:] = batch.z0[b]
-        _residuals(S, z, W.r)
+        _residuals(S, W, z, W.r)
         inside = True
         for i in range(m):
             if not S.soft[i] and not (W.r[i] < 0.0):
