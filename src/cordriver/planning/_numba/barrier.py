@@ -197,10 +197,10 @@ def _gradient_hessian(S, z, mu, rho, W):
 
 
 @njit(cache=True, fastmath=FM)
-def _max_step(S, W, z):
-    """``min(1, FRACTION_TO_BOUNDARY x`` the longest step along ``W.dz`` inside the hard rows``)``."""
+def _max_step(S, W):
+    """``min(1, FRACTION_TO_BOUNDARY x`` the longest step along ``W.dz`` inside the hard rows``)``;
+    ``W.r`` holds the residuals at the current point (from :func:`_gradient_hessian`)."""
     _ops_gemv(S.ops, W.dz, W.bz, W.gd)
-    _residuals(S, W, z, W.r)
     ratio = np.inf
     for i in range(W.r.shape[0]):
         if not S.soft[i] and W.gd[i] > 0.0:
@@ -212,7 +212,7 @@ def _max_step(S, W, z):
 def _line_search(S, z, f, lam2, mu, rho, W):
     """Armijo backtracking from the fraction-to-boundary step along ``W.dz``; on acceptance
     ``z`` moves and the new objective is returned with True, else ``(f, False)``."""
-    step = _max_step(S, W, z)
+    step = _max_step(S, W)
     n = z.shape[0]
     for _ in range(MAX_HALVINGS):
         for a in range(n):
@@ -230,8 +230,9 @@ def _line_search(S, z, f, lam2, mu, rho, W):
 
 @njit(cache=True, fastmath=FM)
 def _newton_stage(S, z, mu, rho, tol, max_iter, W):
-    """Damped Newton on one ``mu`` from ``z`` (updated in place); returns the steps taken and
-    the last Newton decrement (``inf`` if the Hessian could not be factored)."""
+    """Damped Newton on one ``mu`` from ``z`` (updated in place); returns the steps taken, the
+    last Newton decrement (``inf`` if the Hessian could not be factored) and whether ``W.M``
+    holds the Cholesky factor at the final ``z`` (the stage ended on the decrement test)."""
     n = z.shape[0]
     iters = 0
     dec = np.inf
@@ -248,25 +249,29 @@ def _newton_stage(S, z, mu, rho, tol, max_iter, W):
             lam2 -= W.g[a] * W.dz[a]
         dec = math.sqrt(lam2) if lam2 > 0.0 else (0.0 if lam2 <= 0.0 else np.nan)
         if not (dec > tol):
-            break
+            return iters, dec, True
         f, accepted = _line_search(S, z, f, lam2, mu, rho, W)
         if not accepted:
             break  # a sample whose line search fails stops (not converged)
         iters += 1
-    return iters, dec
+    return iters, dec, False
 
 
 @njit(cache=True)
 def _solve_sample(S, z, par, W):
-    """The continuation in ``mu`` then the final stage; returns ``(iterations, converged)``."""
+    """The continuation in ``mu`` then the final stage; returns ``(iterations, converged)``
+    with ``W.M`` the Cholesky factor of the Hessian at the solution."""
     mu, rho = par[B_MU], par[B_RHO]
     iters = 0
     stage_mu = max(mu, par[B_MU_START])
     while stage_mu > mu * (1 + 1e-12):
-        it, _ = _newton_stage(S, z, stage_mu, rho, STAGE_DECREMENT, STAGE_MAX_ITER, W)
+        it, _, _ = _newton_stage(S, z, stage_mu, rho, STAGE_DECREMENT, STAGE_MAX_ITER, W)
         iters += it
         stage_mu = max(mu, stage_mu / CONTINUATION_FACTOR)
-    it, dec = _newton_stage(S, z, mu, rho, par[B_TOL], int(par[B_MAX_ITER]), W)
+    it, dec, factored = _newton_stage(S, z, mu, rho, par[B_TOL], int(par[B_MAX_ITER]), W)
+    if not factored:
+        _gradient_hessian(S, z, mu, rho, W)
+        _chol(W.M, z.shape[0])
     return iters + it, dec <= par[B_TOL]
 
 
@@ -313,7 +318,6 @@ def barrier_chunk(batch, par, out, b0, b1):
     hi = np.empty(m, np.int64)
     grp = np.empty(m, np.int64)
     W = _scratch(m, n, 1 + int(batch.gk.sum()))
-    mu, rho = par[B_MU], par[B_RHO]
     for b in range(b0, b1):
         ops = _sample_ops(batch, b, lo, hi, grp)
         S = _Sample(batch.P[b], batch.q[b], batch.h[b], batch.soft, ops)
@@ -332,10 +336,7 @@ def barrier_chunk(batch, par, out, b0, b1):
         iters, conv = _solve_sample(S, z, par, W)
         out.iters[b] = iters
         out.converged[b] = conv
-        # the factor at the solution, for the implicit gradient
-        _gradient_hessian(S, z, mu, rho, W)
-        _chol(W.M, n)
-        L = out.L[b]
+        L = out.L[b]  # the factor at the solution, for the implicit gradient
         for a in range(n):
             for c in range(n):
                 L[a, c] = W.M[a, c] if c <= a else 0.0
