@@ -104,11 +104,15 @@ class _Sample(NamedTuple):
 
 
 class _Scratch(NamedTuple):
-    """Per-chunk work arrays: ``r, w, d, gd (m,)`` row residuals, first and second derivatives
-    of the row terms, ``G dz``; ``g, gw, dz, trial (n,)``; ``M (n, n)`` the Hessian, then its
-    factor; ``bz, tb (nb,)``, ``wb (nb, 3)``, ``v (3, n)`` the basis scratch of the row ops."""
+    """Per-chunk work arrays: ``r, sg, tt (m,)`` the row residuals and, on the soft rows, the
+    slack parts ``sigma, t`` at the last point :func:`_objective` saw; ``w, d, gd (m,)`` first
+    and second derivatives of the row terms, ``G dz``; ``g, gw, dz, trial (n,)``; ``M (n, n)``
+    the Hessian, then its factor; ``bz, tb (nb,)``, ``wb (nb, 3)``, ``v (3, n)`` the basis
+    scratch of the row ops."""
 
     r: np.ndarray
+    sg: np.ndarray
+    tt: np.ndarray
     w: np.ndarray
     d: np.ndarray
     gd: np.ndarray
@@ -144,7 +148,8 @@ def _slack_parts(r, mu, rho):
 
 @njit(cache=True, fastmath=FM)
 def _objective(S, W, z, mu, rho):
-    """The barrier objective at ``z`` (``inf`` outside the hard rows); uses ``W.r``."""
+    """The barrier objective at ``z`` (``inf`` outside the hard rows); leaves the residuals and
+    the slack parts at ``z`` in ``W.r, W.sg, W.tt``."""
     r = W.r
     _residuals(S, W, z, r)
     hard = 0.0
@@ -153,6 +158,8 @@ def _objective(S, W, z, mu, rho):
     for i in range(r.shape[0]):
         if S.soft[i]:
             sigma, t = _slack_parts(r[i], mu, rho)
+            W.sg[i] = sigma
+            W.tt[i] = t
             soft += rho * sigma - mu * (math.log(sigma) + math.log(t))
         else:
             slack = -r[i]
@@ -174,12 +181,12 @@ def _objective(S, W, z, mu, rho):
 
 
 @njit(cache=True, fastmath=FM)
-def _gradient_hessian(S, z, mu, rho, W):
-    """``W.g = P z + q + G' w`` and ``W.M`` (lower triangle) ``= P + G' diag(d) G``."""
-    _residuals(S, W, z, W.r)
+def _derivatives(S, z, mu, W):
+    """``W.g = P z + q + G' w`` and ``W.M`` (lower triangle) ``= P + G' diag(d) G`` from the
+    residuals and slack parts at ``z`` that :func:`_objective` left in ``W``."""
     for i in range(W.r.shape[0]):
         if S.soft[i]:
-            sigma, t = _slack_parts(W.r[i], mu, rho)
+            sigma, t = W.sg[i], W.tt[i]
             W.w[i] = mu / t
             W.d[i] = mu / (sigma * sigma + t * t)
         else:
@@ -197,9 +204,16 @@ def _gradient_hessian(S, z, mu, rho, W):
 
 
 @njit(cache=True, fastmath=FM)
+def _gradient_hessian(S, z, mu, rho, W):
+    """:func:`_derivatives` at any ``z`` (the objective's pass first)."""
+    _objective(S, W, z, mu, rho)
+    _derivatives(S, z, mu, W)
+
+
+@njit(cache=True, fastmath=FM)
 def _max_step(S, W):
     """``min(1, FRACTION_TO_BOUNDARY x`` the longest step along ``W.dz`` inside the hard rows``)``;
-    ``W.r`` holds the residuals at the current point (from :func:`_gradient_hessian`)."""
+    ``W.r`` holds the residuals at the current point."""
     _ops_gemv(S.ops, W.dz, W.bz, W.gd)
     ratio = np.inf
     for i in range(W.r.shape[0]):
@@ -238,7 +252,8 @@ def _newton_stage(S, z, mu, rho, tol, max_iter, W):
     dec = np.inf
     f = _objective(S, W, z, mu, rho)
     for _ in range(max_iter):
-        _gradient_hessian(S, z, mu, rho, W)
+        # W holds the rows at z: from the objective above or the line search's accepted trial
+        _derivatives(S, z, mu, W)
         if not _chol(W.M, n):
             dec = np.inf  # not positive definite (a non-finite row): stops, not converged
             break
@@ -305,7 +320,21 @@ def _sample_ops(batch, b, lo, hi, grp):
 def _scratch(m, n, nbas):
     e = np.empty
     return _Scratch(
-        e(m), e(m), e(m), e(m), e(n), e(n), e(n), e(n), e((n, n)), e(nbas), e(nbas), e((nbas, 3)), e((3, n))
+        e(m),
+        e(m),
+        e(m),
+        e(m),
+        e(m),
+        e(m),
+        e(n),
+        e(n),
+        e(n),
+        e(n),
+        e((n, n)),
+        e(nbas),
+        e(nbas),
+        e((nbas, 3)),
+        e((3, n)),
     )
 
 
