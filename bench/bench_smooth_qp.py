@@ -4,7 +4,8 @@ Three stage-2 training steps of Table III row T3-1 (weights learn) on the same b
 interleaved round by round so that the shared machine's load hits them alike: the hard QP
 (``T3-1``), the smooth QP with the torch Newton solve (``T3-1s``, ``SmoothQPConfig.backend =
 "torch"``) and with the compiled one (``"numba"``, the CPU default). The QP layers alone
-(forward + backward on the planner's outputs) are timed too. Prints median [min-max] over the
+(forward + backward on the planner's outputs) are timed too, and the hard layer's forward
+without gradient that the smooth step runs for its status counts. Prints median [min-max] over the
 repeats and the ratios to the hard step, then the cold first call of the compiled barrier
 kernel (a subprocess with an empty ``NUMBA_CACHE_DIR``: the first ``barrier_solve`` minus a
 second one).
@@ -126,7 +127,7 @@ def main() -> int:
 
         return step
 
-    def make_qp_only(backend=None):
+    def make_qp_only(backend=None, grad=True):
         def step(batch):
             with torch.no_grad():
                 out = hard.model(batch)
@@ -134,6 +135,10 @@ def main() -> int:
             corr = params_to_corridor(out.corridor_for(batch.command)).double().requires_grad_()
             x0, u_prev = qp_initial_state(batch, hard.qp.config)
             t0 = time.perf_counter()
+            if not grad:
+                with torch.no_grad():
+                    hard.qp(x0, ref.detach(), corr.detach(), u_prev=u_prev)
+                return time.perf_counter() - t0
             if backend is None:
                 traj = hard.qp(x0, ref, corr, u_prev=u_prev).trajectory
             else:
@@ -151,6 +156,7 @@ def main() -> int:
     }
     alone = {
         "hard QP": make_qp_only(),
+        "hard QP fwd, no grad": make_qp_only(grad=False),  # the smooth step's status counts
         "smooth QP torch": make_qp_only("torch"),
         "smooth QP numba": make_qp_only("numba"),
     }
