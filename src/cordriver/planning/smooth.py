@@ -27,7 +27,9 @@ equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the barrier p
   layer's re-solve adds a small quadratic ``mus/2 sigma^2`` that this one does not).
 
 The solve is a batched damped Newton method (Armijo backtracking, steps kept inside the hard
-rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``.
+rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``; on CPU
+float64 data it runs compiled (``_numba/barrier.py``, chunks of the batch on threads), the
+batched torch loop below being its reference (``backend="torch"``, and any other device).
 The gradient is the implicit-function-theorem derivative of the smooth optimality
 condition ``F(z, theta) = Pz + q + G' w(Gz - h) = 0``: the returned ``z`` is one Newton step
 ``z* - H^{-1} F(z*, theta)`` taken at the solution with ``H`` held fixed, whose value is

@@ -5,7 +5,8 @@ active-set method for the hard QP (``dual``), a primal-dual interior-point metho
 as dense rows or grouped on the shared basis rows of each step (``linalg``), an active-set
 implicit-KKT backward with minimum-norm adjoint (``kkt``), the hand-written adjoint of the QP
 data with respect to the layer inputs and the batch entry points over a chunk of the batch
-(``drivers``). Everything works
+(``drivers``), and the Newton solve of the smoothed (log-barrier) QP of ``planning.smooth``
+(``barrier``, imported by ``smooth.py`` itself). Everything works
 in float64 on contiguous arrays; ``qp.py`` does the casting. The math mirrors the torch path
 in ``_qp_torch.py``; tests check that the two agree.
 """
