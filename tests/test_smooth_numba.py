@@ -23,6 +23,16 @@ from cordriver.testing.qp import Instances, realistic_instances
 CONFIGS = {"official": OFFICIAL, "paper": PAPER, "extra": EXTRA}
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """The torch reference is many tiny batched ops: on a busy 2-core machine two intra-op
+    threads made this file 12x slower (60 s against 5 s). Restored after each test."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _infeasible(inst: Instances) -> Instances:
     """The same samples with corridors the car cannot fit in, far to the left."""
     corr = inst.corridor.clone()
@@ -122,9 +132,15 @@ def test_max_iter_and_threads():
     _assert_same_z(z_t, z_n)
     assert torch.equal(it_t, it_n) and torch.equal(c_t, c_n)
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
-    one = barrier_solve(*args, backend="numba", threads=1, row_structure=data.row_structure)
-    three = barrier_solve(*args, backend="numba", threads=3, row_structure=data.row_structure)
-    for a, b in zip(one, three, strict=True):
+    threads = torch.get_num_threads()
+    try:
+        runs = []
+        for k in (1, 2):  # the compiled solve runs min(torch's, numba's threads) chunks
+            torch.set_num_threads(k)
+            runs.append(barrier_solve(*args, backend="numba", row_structure=data.row_structure))
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(*runs, strict=True):
         assert torch.equal(a, b)
 
 

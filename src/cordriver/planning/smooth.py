@@ -499,7 +499,6 @@ def barrier_solve(
     tol: float = 1e-8,
     max_iter: int = 100,
     backend: str = "auto",
-    threads: int | None = None,
     row_structure: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Solve the barrier problem of a batch and return its differentiable solution.
@@ -512,8 +511,6 @@ def barrier_solve(
         z0: ``(B, n)`` start, strictly inside the hard rows.
         mu, rho: barrier weight and slack price (> 0).
         mu_start, tol, max_iter, backend: as :class:`SmoothQPConfig`.
-        threads: threads of the compiled solve (chunks of the batch); ``None``: torch's thread
-            count, at most numba's.
         row_structure: :attr:`BarrierQPData.row_structure` (the compiled solve's fast row
             products; ``None``: dense rows). The torch solve does not use it.
 
@@ -525,8 +522,9 @@ def barrier_solve(
     with torch.no_grad():
         Pd, qd, Gd, hd, z0d = (t.detach() for t in (P, q, G, h, z0))
         if _use_numba(backend, (Pd, qd, Gd, hd, z0d)):
-            if threads is None:
-                threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
+            # chunks on torch's thread count, at most numba's (a sample costs ~0.3-0.6 ms, so
+            # even two samples are worth two threads)
+            threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
             par = np.array([mu, rho, mu_start, tol, max_iter], dtype=np.float64)
             z, L, iters, converged = _numba_solve(
                 Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads, row_structure
@@ -590,7 +588,6 @@ def smooth_corridor_qp(
             max_iter=smooth.max_iter,
             backend=smooth.backend,
             row_structure=data.row_structure,
-            threads=None if x0.shape[0] >= config.parallel_min_batch else 1,
         )
         iters_total = iters if iters_total is None else iters_total + iters
     X = data.Xc[:, 1:] + (data.Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
