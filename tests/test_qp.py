@@ -9,7 +9,15 @@ import pytest
 import torch
 
 from cordriver.errors import InputError
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, SolverOptions, Status, row_layout
+from cordriver.planning import (
+    OFFICIAL,
+    PAPER,
+    CorridorQP,
+    CorridorQPConfig,
+    SolverOptions,
+    Status,
+    row_layout,
+)
 from cordriver.testing.qp import polished_reference, random_instances, realistic_instances
 
 pytest.importorskip("clarabel")

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cordriver.errors import InputError
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, SolverOptions, Status
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status
 from cordriver.planning import _numba as nb
 from cordriver.testing.qp import feasibility_margin, polished_reference, random_instances, realistic_instances
 

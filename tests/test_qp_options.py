@@ -65,7 +65,9 @@ def test_a_stored_v021_config_loads_without_a_warning():
 
 def test_a_stored_non_default_solver_key_warns_and_is_dropped():
     stored = {**OFFICIAL.to_dict(), "max_iter": 80, "on_invalid": "status"}
-    with pytest.warns(UserWarning, match=r"max_iter=80.*on_invalid='status'|on_invalid='status'.*max_iter=80"):
+    with pytest.warns(
+        UserWarning, match=r"max_iter=80.*on_invalid='status'|on_invalid='status'.*max_iter=80"
+    ):
         assert CorridorQPConfig.from_dict(stored) == OFFICIAL
     with pytest.warns(UserWarning, match="max_iter=80"):
         assert without_solver_keys({"max_iter": 80, "dt_s": 0.25}) == {"dt_s": 0.25}
@@ -167,7 +169,11 @@ def test_smooth_gradient_option_is_the_smooth_solver():
     hard = CorridorQP(OFFICIAL)
     exported = hard.export_qp(inst.x0, inst.reference, corridor, u_prev=inst.u_prev)
     z = out.controls.detach().reshape(len(viol), -1).numpy()
-    obj = 0.5 * np.einsum("bi,bij,bj->b", z, exported.P, z) + np.einsum("bi,bi->b", exported.q, z) + exported.const
+    obj = (
+        0.5 * np.einsum("bi,bij,bj->b", z, exported.P, z)
+        + np.einsum("bi,bi->b", exported.q, z)
+        + exported.const
+    )
     assert np.allclose(out.info.objective.numpy(), obj, rtol=1e-9, atol=1e-9)
     assert (out.info.model_deviation_m >= 0).all()
 

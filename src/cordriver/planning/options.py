@@ -17,7 +17,9 @@ from typing import Literal
 
 from cordriver.errors import InputError
 
-__all__ = ["SOLVER_OPTION_NAMES", "SmoothQPConfig", "SolverOptions"]
+__all__ = ["SMOOTH_BACKENDS", "SOLVER_OPTION_NAMES", "SmoothQPConfig", "SolverOptions"]
+
+SMOOTH_BACKENDS = ("auto", "numba", "torch")
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,10 @@ class SmoothQPConfig:
             stage stops.
         max_iter: Newton iterations of the final stage at most (a sample that does not reach
             ``tol`` reports ``converged=False``).
+        backend: the Newton solve's implementation: ``"numba"`` (compiled, CPU float64),
+            ``"torch"`` (batched torch, any device; the reference) or ``"auto"`` (numba for
+            CPU float64 data, else torch). The gradient is torch's in every case; the layer
+            uses torch whenever its ``SolverOptions.backend`` is ``"torch"``.
     """
 
     mu: float = 1e-2
@@ -44,6 +50,7 @@ class SmoothQPConfig:
     mu_start: float = 100.0
     tol: float = 1e-8
     max_iter: int = 100
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu) and self.mu > 0):
@@ -56,6 +63,8 @@ class SmoothQPConfig:
             raise InputError(
                 f"SmoothQPConfig: tol > 0 and max_iter >= 1 required, got {self.tol}, {self.max_iter}"
             )
+        if self.backend not in SMOOTH_BACKENDS:
+            raise InputError(f"SmoothQPConfig.backend must be one of {SMOOTH_BACKENDS}, got {self.backend!r}")
 
     def rho(self, qp) -> float:
         """The slack price for the problem ``qp`` (a :class:`CorridorQPConfig`)."""

@@ -518,6 +518,49 @@ class _NumbaCorridorQP(torch.autograd.Function):
         return (*res, None, None)
 
 
+@torch.no_grad()
+def _invalid_samples(inp: _PreparedInputs) -> torch.Tensor | None:
+    """``(B,)`` bool: samples with a non-finite input, a negative corridor size or a non-positive
+    weight; None when there is none (one whole-batch check first: this runs on every call)."""
+    B = inp.x0.shape[0]
+    flat = [t.reshape(B, -1) for t in (inp.x0, inp.reference, inp.corridor, inp.u_prev, inp.Q, inp.R)]
+    if inp.nominal is not None:
+        flat += [inp.nominal.states.reshape(B, -1), inp.nominal.controls.reshape(B, -1)]
+    allv = torch.cat(flat, 1)
+    corridor, Q, R = inp.corridor, inp.Q, inp.R
+    if (
+        bool(torch.isfinite(allv).all())
+        and bool((corridor[..., 3:] >= 0).all())
+        and bool((Q > 0).all())
+        and bool((R > 0).all())
+    ):
+        return None
+    bad = ~torch.isfinite(allv).all(-1)
+    bad |= (corridor[..., 3:] < 0).flatten(1).any(-1)
+    bad |= ~((Q > 0).all(-1) & (R > 0).all(-1))
+    return bad if bool(bad.any()) else None
+
+
+def _replace_invalid(inp: _PreparedInputs, bad: torch.Tensor, bad_idx: torch.Tensor) -> _PreparedInputs:
+    """``inp`` with the ``bad`` samples replaced by safe values (zero state, reference and controls,
+    a 1 km box, unit weights); their outputs are zeroed afterwards (:meth:`CorridorQP._finish`)."""
+    keep = (~bad)[:, None]
+    x0 = torch.where(keep, inp.x0, torch.zeros_like(inp.x0))
+    u_prev = torch.where(keep, inp.u_prev, torch.zeros_like(inp.u_prev))
+    reference = torch.where(keep[..., None], inp.reference, torch.zeros_like(inp.reference))
+    safe_box = torch.tensor([0.0, 0.0, 0.0, 1e3, 1e3], dtype=inp.corridor.dtype, device=inp.corridor.device)
+    corridor = torch.where(keep[..., None], inp.corridor, safe_box)
+    Q = torch.where(keep, inp.Q, torch.ones_like(inp.Q))
+    R = torch.where(keep, inp.R, torch.ones_like(inp.R))
+    nominal = inp.nominal
+    if nominal is not None:
+        nominal = Nominal(
+            torch.where(keep[..., None], nominal.states, torch.zeros_like(nominal.states)),
+            torch.where(keep[..., None], nominal.controls, torch.zeros_like(nominal.controls)),
+        )
+    return _PreparedInputs(inp.unbatched, inp.dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx)
+
+
 # ----------------------------------------------------------------------------------------------
 # the layer
 # ----------------------------------------------------------------------------------------------
@@ -731,60 +774,30 @@ class CorridorQP(nn.Module):
             if fast == 2:
                 u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
             return _PreparedInputs(unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None)
-        with torch.no_grad():
-            flat = [
-                x0.reshape(Bsz, -1),
-                reference.reshape(Bsz, -1),
-                corridor.reshape(Bsz, -1),
-                u_prev.reshape(Bsz, -1),
-                Q,
-                R,
-            ]
-            if nominal is not None:
-                nominal.validate()
-                if nominal.controls.shape[:2] != (Bsz, cfg.num_steps):
-                    raise InputError(
-                        f"nominal: expected controls ({Bsz}, {cfg.num_steps}, 2), got "
-                        f"{tuple(nominal.controls.shape)}"
-                    )
-                nominal = nominal.to(dtype=f64, device=dev)
-                flat += [nominal.states.reshape(Bsz, -1), nominal.controls.reshape(Bsz, -1)]
-            allv = torch.cat(flat, 1)
-            sizes_ok = bool((corridor[..., 3:] >= 0).all()) and bool((Q > 0).all()) and bool((R > 0).all())
-            if bool(torch.isfinite(allv).all()) and sizes_ok:
-                bad = None
-            else:
-                bad = ~torch.isfinite(allv).all(-1)
-                bad |= (corridor[..., 3:] < 0).flatten(1).any(-1)
-                bad |= ~((Q > 0).all(-1) & (R > 0).all(-1))
+        if nominal is not None:
+            nominal.validate()
+            if nominal.controls.shape[:2] != (Bsz, cfg.num_steps):
+                raise InputError(
+                    f"nominal: expected controls ({Bsz}, {cfg.num_steps}, 2), got {tuple(nominal.controls.shape)}"
+                )
+            nominal = nominal.to(dtype=f64, device=dev)
         # a steering state outside the box would make the steering-rate rows infeasible: clip it
         if bool((u_prev[:, 1].abs() > dmax).any()):
             u_prev = torch.stack([u_prev[:, 0], u_prev[:, 1].clamp(-dmax, dmax)], -1)
-        bad_idx = None
-        if bad is not None and bool(bad.any()):
-            bad_idx = bad.nonzero().squeeze(-1)
-            shown = bad_idx[:20].tolist()
-            msg = (
-                f"CorridorQP: {bad_idx.numel()} sample(s) with non-finite input, negative corridor size or "
-                f"non-positive weights: {shown}{' ...' if bad_idx.numel() > 20 else ''}"
-            )
-            if on_invalid == "raise":
-                raise InputError(msg)
-            logger.warning(msg)
-            keep = (~bad)[:, None]
-            x0 = torch.where(keep, x0, torch.zeros_like(x0))
-            u_prev = torch.where(keep, u_prev, torch.zeros_like(u_prev))
-            reference = torch.where(keep[..., None], reference, torch.zeros_like(reference))
-            safe_box = torch.tensor([0.0, 0.0, 0.0, 1e3, 1e3], dtype=f64, device=dev)
-            corridor = torch.where(keep[..., None], corridor, safe_box)
-            Q = torch.where(keep, Q, torch.ones_like(Q))
-            R = torch.where(keep, R, torch.ones_like(R))
-            if nominal is not None:
-                nominal = Nominal(
-                    torch.where(keep[..., None], nominal.states, torch.zeros_like(nominal.states)),
-                    torch.where(keep[..., None], nominal.controls, torch.zeros_like(nominal.controls)),
-                )
-        return _PreparedInputs(unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, bad_idx)
+        inp = _PreparedInputs(unbatched, dtype, x0, reference, corridor, u_prev, Q, R, nominal, None)
+        bad = _invalid_samples(inp)
+        if bad is None:
+            return inp
+        bad_idx = bad.nonzero().squeeze(-1)
+        shown = bad_idx[:20].tolist()
+        msg = (
+            f"CorridorQP: {bad_idx.numel()} sample(s) with non-finite input, negative corridor size or "
+            f"non-positive weights: {shown}{' ...' if bad_idx.numel() > 20 else ''}"
+        )
+        if on_invalid == "raise":
+            raise InputError(msg)
+        logger.warning(msg)
+        return _replace_invalid(inp, bad, bad_idx)
 
     def _log_weights_np(self) -> tuple[np.ndarray, np.ndarray]:
         """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
@@ -1066,7 +1079,9 @@ class CorridorQP(nn.Module):
             Q=inp.Q,
             R=inp.R,
             nominal=inp.nominal,
-            smooth=opts.smooth,
+            smooth=opts.smooth
+            if opts.backend != "torch"
+            else dataclasses.replace(opts.smooth, backend="torch"),
             differentiate_linearization=opts.differentiate_linearization,
         )
         data, z = sm.data, sm.controls.reshape(sm.controls.shape[0], -1)

@@ -27,7 +27,9 @@ equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the barrier p
   layer's re-solve adds a small quadratic ``mus/2 sigma^2`` that this one does not).
 
 The solve is a batched damped Newton method (Armijo backtracking, steps kept inside the hard
-rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``.
+rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``; on CPU
+float64 data it runs compiled (``_numba/barrier.py``, chunks of the batch on threads), the
+batched torch loop below being its reference (``backend="torch"``, and any other device).
 The gradient is the implicit-function-theorem derivative of the smooth optimality
 condition ``F(z, theta) = Pz + q + G' w(Gz - h) = 0``: the returned ``z`` is one Newton step
 ``z* - H^{-1} F(z*, theta)`` taken at the solution with ``H`` held fixed, whose value is
@@ -48,10 +50,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import config as numba_config
 
 from cordriver.errors import InputError
+from cordriver.geometry_torch import global_from_local_vectors
+from cordriver.planning._numba import barrier as nbb
+from cordriver.planning._numba.assembly import row_groups as nb_row_groups
 from cordriver.planning._qp_torch import build, structure
 from cordriver.planning.dynamics import (
     Nominal,
@@ -59,8 +66,9 @@ from cordriver.planning.dynamics import (
     nominal_from_controls,
     reference_nominal,
 )
+from cordriver.planning.options import SMOOTH_BACKENDS as BACKENDS
 from cordriver.planning.options import SmoothQPConfig
-from cordriver.planning.qp import CorridorQPConfig, row_layout
+from cordriver.planning.qp import CorridorQPConfig, _np64, _run_chunks, row_layout
 
 __all__ = [
     "BarrierQPData",
@@ -73,12 +81,15 @@ __all__ = [
     "soft_penalty",
 ]
 
-_ARMIJO = 1e-4  # sufficient-decrease constant of the line search
-_FRACTION_TO_BOUNDARY = 0.99  # a step stops this fraction of the way to the nearest hard row
-_MAX_HALVINGS = 40
-_CONTINUATION_FACTOR = 10.0  # mu is divided by this per continuation stage
-_STAGE_DECREMENT = 1.0  # Newton decrement at which an intermediate stage ends
-_STAGE_MAX_ITER = 25
+# the Newton method's constants, shared with the compiled solve (one definition)
+_ARMIJO = nbb.ARMIJO  # sufficient-decrease constant of the line search
+_FRACTION_TO_BOUNDARY = (
+    nbb.FRACTION_TO_BOUNDARY
+)  # a step stops this fraction of the way to the nearest hard row
+_MAX_HALVINGS = nbb.MAX_HALVINGS
+_CONTINUATION_FACTOR = nbb.CONTINUATION_FACTOR  # mu is divided by this per continuation stage
+_STAGE_DECREMENT = nbb.STAGE_DECREMENT  # Newton decrement at which an intermediate stage ends
+_STAGE_MAX_ITER = nbb.STAGE_MAX_ITER
 
 
 @dataclass(frozen=True)
@@ -94,6 +105,11 @@ class BarrierQPData:
         offset: ``(B, 2)`` the move of the state point (``state_origin_m``) to undo on positions.
         nominal: the :class:`Nominal` of the linearization.
         z0: ``(B, n)`` a point strictly inside the hard rows (the solver's start).
+        row_structure: ``(Su, coef, groups)``, the speed and corridor rows of ``G`` as
+            coefficients ``coef (B, m, 3)`` (no gradient) on the basis rows of ``Su`` with the
+            hard layer's row groups (``groups``, numpy, see ``_numba.assembly.row_groups``):
+            the compiled solve applies them through the basis (exact to rounding; a row that
+            does not match ``G`` is applied densely). ``None``: every row dense.
     """
 
     P: torch.Tensor
@@ -107,6 +123,7 @@ class BarrierQPData:
     offset: torch.Tensor
     nominal: Nominal
     z0: torch.Tensor
+    row_structure: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -216,12 +233,50 @@ def smooth_qp_data(
         nom = reference_nominal(x0m, refm[..., :2], steps, N, config.dt_s, veh)
     if not diff_nom:
         nom = nom.detach()
-    P, q, G, h, const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, structure(config, dev))
+    st = structure(config, dev)
+    P, q, G, h, const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, st)
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
         if name in config.soft_rows:
             soft[a:b] = True
-    return BarrierQPData(P, q, G, h, const, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()))
+    rows = (
+        Su.detach(),
+        _row_coefficients(config, st, corridor.detach(), nom.states.detach()),
+        _row_groups(config),
+    )
+    return BarrierQPData(
+        P, q, G, h, const, soft, Xc, Su, offset, nom, _hard_start(config, u_prev.detach()), rows
+    )
+
+
+def _row_coefficients(config: CorridorQPConfig, st, corridor: torch.Tensor, nom_states: torch.Tensor):
+    """``(B, m, 3)``: each speed row of ``G`` as ``+-1`` times its step's speed row of ``Su`` and
+    each corridor row as ``(nx, ny, n . R'c)`` times its step's ``(px, py, yaw)`` rows (the
+    half-plane normal and the corner's yaw derivative, as ``_qp_torch.build`` forms them)."""
+    B, N = corridor.shape[0], config.num_steps
+    coef = corridor.new_zeros(B, config.num_rows, 3)
+    r0 = 4 * N + 2 * config.num_rate_rows
+    coef[:, r0 : r0 + N, 0] = 1.0
+    coef[:, r0 + N : r0 + 2 * N, 0] = -1.0
+    th = nom_states[:, st.corr_steps, 2] if st.yaw_mode == 0 else corridor.new_zeros(corridor.shape[:2])
+    dRc = global_from_local_vectors(torch.stack([-st.corners[:, 1], st.corners[:, 0]], -1), th[..., None])
+    c, sn = torch.cos(corridor[..., 2]), torch.sin(corridor[..., 2])
+    nrm = torch.stack(
+        [torch.stack(v, -1) for v in ((c, sn), (-c, -sn), (-sn, c), (sn, -c))], -2
+    )  # (B, Kc, 4, 2)
+    nd = torch.einsum("bkjx,bkcx->bkcj", nrm, dRc)  # (B, Kc, corner, side)
+    corr = torch.stack([nrm[:, :, None, :, 0].expand_as(nd), nrm[:, :, None, :, 1].expand_as(nd), nd], -1)
+    coef[:, r0 + 2 * N :] = corr.reshape(B, -1, 3)
+    return coef
+
+
+def _row_groups(config: CorridorQPConfig) -> tuple[np.ndarray, ...]:
+    """The hard layer's row groups of ``config`` (``_numba.assembly.row_groups``)."""
+    corr_steps = np.asarray(config.corridor_steps, dtype=np.int64)
+    num_groups = config.num_steps + len(corr_steps)
+    groups = (np.empty(config.num_rows, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
+    nb_row_groups(config.num_steps, config.num_rate_rows, corr_steps, *groups)
+    return groups
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,12 +357,12 @@ def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
     dec = torch.full((B,), torch.inf, dtype=z.dtype, device=z.device)
     f = _objective(z, P, q, rows, mu, rho)
     for _ in range(max_iter):
-        was_active = active
         g, d_hard, d_soft = _optimality(z, P, q, rows, mu, rho)
         L, info = torch.linalg.cholesky_ex(_hessian(P, rows, d_hard, d_soft))
         dz = -torch.cholesky_solve(g[..., None], L).squeeze(-1)
         lam2 = -(g * dz).sum(-1)
-        dec = torch.where(active, lam2.clamp_min(0).sqrt(), dec)
+        # a Hessian that cannot be factored (non-finite data) stops the sample, not converged
+        dec = torch.where(active, torch.where(info == 0, lam2.clamp_min(0).sqrt(), torch.inf), dec)
         active = active & (dec > tol) & (info == 0)
         if not bool(active.any()):
             break
@@ -329,9 +384,65 @@ def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
             if bool(accepted.all()):
                 break
             step = torch.where(accepted, step, 0.5 * step)
-        iters = iters + (was_active & accepted).to(torch.int64)
+        iters = iters + (active & accepted).to(torch.int64)  # the steps taken
         active = active & accepted  # a sample whose line search fails stops (not converged)
     return z, iters, dec
+
+
+def _torch_solve(Pd, qd, rows, z0, mu, rho, mu_start, tol, max_iter):
+    """The reference Newton solve in batched torch (no autograd): ``z``, iterations, converged,
+    and the Cholesky factor of the Hessian at ``z``."""
+    z = z0.clone()
+    B = z.shape[0]
+    if bool((_bmv(rows[0], z) >= rows[1]).any()):
+        raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
+    iters = torch.zeros(B, dtype=torch.int64, device=z.device)
+    stage_mu = max(mu, mu_start)
+    while stage_mu > mu * (1 + 1e-12):
+        active = torch.ones(B, dtype=torch.bool, device=z.device)
+        z, it, _ = _newton_stage(z, Pd, qd, rows, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active)
+        iters += it
+        stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
+    active = torch.ones(B, dtype=torch.bool, device=z.device)
+    z, it, dec = _newton_stage(z, Pd, qd, rows, mu, rho, tol, max_iter, active)
+    iters += it
+    _, d_hard, d_soft = _optimality(z, Pd, qd, rows, mu, rho)
+    L, _ = torch.linalg.cholesky_ex(_hessian(Pd, rows, d_hard, d_soft))
+    return z, iters, dec <= tol, L
+
+
+def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
+    """The same solve compiled (:func:`cordriver.planning._numba.barrier.barrier_chunk`) on
+    chunks of the batch over ``threads`` threads; CPU float64 tensors in and out."""
+    B, n = qd.shape
+    m = hd.shape[1]
+    if row_structure is None:
+        empty = np.zeros(0, np.int64)
+        Su, coef, groups = (
+            np.zeros((B, 1, 4, n)),
+            np.zeros((B, m, 3)),
+            (np.full(m, -1, np.int64),) + (empty,) * 4,
+        )
+    else:
+        Su, coef, groups = _np64(row_structure[0]), _np64(row_structure[1]), row_structure[2]
+    soft_np = np.ascontiguousarray(soft.numpy(), dtype=np.bool_)
+    batch = nbb.BarrierBatch(
+        _np64(Pd), _np64(qd), _np64(Gd), _np64(hd), soft_np, _np64(z0), Su, coef, *groups
+    )
+    out = nbb.BarrierOut(np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
+    _run_chunks(nbb.barrier_chunk, B, threads, batch, par, out)
+    if bool((out.iters == nbb.BAD_START).any()):
+        raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
+    return tuple(torch.from_numpy(a) for a in out)
+
+
+def _use_numba(backend: str, tensors) -> bool:
+    cpu64 = all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
+    if backend == "numba" and not cpu64:
+        raise InputError("barrier_solve: backend='numba' needs CPU float64 tensors")
+    if backend not in BACKENDS:
+        raise InputError(f"barrier_solve: backend must be one of {BACKENDS}, got {backend!r}")
+    return backend == "numba" or (backend == "auto" and cpu64)
 
 
 def barrier_solve(
@@ -347,6 +458,8 @@ def barrier_solve(
     mu_start: float = 100.0,
     tol: float = 1e-8,
     max_iter: int = 100,
+    backend: str = "auto",
+    row_structure: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Solve the barrier problem of a batch and return its differentiable solution.
 
@@ -357,34 +470,29 @@ def barrier_solve(
             ``z0`` must be strictly inside them.
         z0: ``(B, n)`` start, strictly inside the hard rows.
         mu, rho: barrier weight and slack price (> 0).
-        mu_start, tol, max_iter: as :class:`SmoothQPConfig`.
+        mu_start, tol, max_iter, backend: as :class:`SmoothQPConfig`.
+        row_structure: :attr:`BarrierQPData.row_structure` (the compiled solve's fast row
+            products; ``None``: dense rows). The torch solve does not use it.
 
     Returns:
         ``z (B, n)`` (its gradient is the exact implicit derivative of the smooth optimality
-        condition), ``iterations (B,)`` int64 and ``converged (B,)`` bool.
+        condition), ``iterations (B,)`` int64 (Newton steps of all stages) and
+        ``converged (B,)`` bool.
     """
     with torch.no_grad():
-        Pd, qd = P.detach(), q.detach()
-        rows = _split(G.detach(), h.detach(), soft)
-        z = z0.detach().clone()
-        B = z.shape[0]
-        if bool((_bmv(rows[0], z) >= rows[1]).any()):
-            raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
-        iters = torch.zeros(B, dtype=torch.int64, device=z.device)
-        stage_mu = max(mu, mu_start)
-        while stage_mu > mu * (1 + 1e-12):
-            active = torch.ones(B, dtype=torch.bool, device=z.device)
-            z, it, _ = _newton_stage(
-                z, Pd, qd, rows, stage_mu, rho, _STAGE_DECREMENT, _STAGE_MAX_ITER, active
+        Pd, qd, Gd, hd, z0d = (t.detach() for t in (P, q, G, h, z0))
+        if _use_numba(backend, (Pd, qd, Gd, hd, z0d)):
+            # chunks on torch's thread count, at most numba's (a sample costs ~0.3-0.6 ms, so
+            # even two samples are worth two threads)
+            threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
+            par = np.array([mu, rho, mu_start, tol, max_iter], dtype=np.float64)
+            z, L, iters, converged = _numba_solve(
+                Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads, row_structure
             )
-            iters += it
-            stage_mu = max(mu, stage_mu / _CONTINUATION_FACTOR)
-        active = torch.ones(B, dtype=torch.bool, device=z.device)
-        z, it, dec = _newton_stage(z, Pd, qd, rows, mu, rho, tol, max_iter, active)
-        iters += it
-        converged = dec <= tol
-        _, d_hard, d_soft = _optimality(z, Pd, qd, rows, mu, rho)
-        L, _ = torch.linalg.cholesky_ex(_hessian(Pd, rows, d_hard, d_soft))
+        else:
+            z, iters, converged, L = _torch_solve(
+                Pd, qd, _split(Gd, hd, soft), z0d, mu, rho, mu_start, tol, max_iter
+            )
     if not any(t.requires_grad for t in (P, q, G, h)):
         return z, iters, converged
     # one Newton step at the solution with H held fixed: value z*, derivative -H^-1 dF/dtheta
@@ -450,6 +558,8 @@ def smooth_corridor_qp(
             mu_start=smooth.mu_start,
             tol=smooth.tol,
             max_iter=smooth.max_iter,
+            backend=smooth.backend,
+            row_structure=data.row_structure,
         )
         iters_total = iters if iters_total is None else iters_total + iters
     X = data.Xc[:, 1:] + (data.Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)

@@ -41,9 +41,11 @@ solution and not the hard one in the forward pass: the gradient is then the exac
 the loss that is minimised and logged (a hard forward with a smooth backward would pair a
 value with the derivative of a different function, and would bring back the fallback switch
 for infeasible corridors, the main source of the oscillation); with ``smooth_mu = 1e-2`` the
-two solutions differ by a few centimetres where the hard QP is feasible. The hard QP still
-runs (without gradient) for the status counts ``qp/solved``, ``qp/slack``, ``qp/failed``, and
-inference (``cordriver predict --mode qp``) uses the hard layer with the learned ``Q, R``.
+two solutions differ by a few centimetres where the hard QP is feasible. The counts
+``qp/solved``, ``qp/slack``, ``qp/failed`` are the barrier solve's statuses (converged without /
+with a soft row violated by more than 1e-6, not converged; :class:`~cordriver.planning.SolverOptions`;
+version 0.2 ran the hard QP without gradient for them, 25 ms a batch of 64), and inference
+(``cordriver predict --mode qp``) uses the hard layer with the learned ``Q, R``.
 :data:`TABLE3_SMOOTH_PRESETS` holds ``T3-1s`` (weights only) and ``T3-7s`` (all free).
 
 Example:
@@ -328,12 +330,9 @@ class Stage2Module(Stage1Module):
             b = ref_in.shape[0]
             Qb, Rb = torch.exp(log_q).expand(b, -1), torch.exp(log_r).expand(b, -1)
             if s2.qp_gradient == "smooth":
-                with torch.no_grad():  # the hard QP only for the status counts
-                    status = self.qp(
-                        x0, ref_in.detach(), corr_in.detach(), u_prev=u_prev, Q=Qb, R=Rb
-                    ).info.status
                 # every converged barrier solution is imitated (the policy's slack rule on the
-                # smooth statuses: SOLVED or SOLVED_WITH_SLACK); an unconverged one keeps the reference
+                # smooth statuses: SOLVED or SOLVED_WITH_SLACK); an unconverged one keeps the
+                # reference. The counts are the barrier solve's statuses (SolverOptions.gradient)
                 pol = qp_after_planner(
                     self.qp,
                     ref_in,
@@ -345,7 +344,7 @@ class Stage2Module(Stage1Module):
                     R=Rb,
                     solver=self._smooth_solver,
                 )
-                use_ref, traj = ~pol.uses_qp, pol.trajectory
+                status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
             else:
                 pol = qp_after_planner(self.qp, ref_in, corr_in, x0, u_prev, fallback=s2.fallback, Q=Qb, R=Rb)
                 status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
