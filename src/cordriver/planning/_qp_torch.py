@@ -347,6 +347,112 @@ def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
     return a
 
 
+def _ipm_start(P, q, G, Gt, h, sm, rho, mus, init_mode):
+    """The interior point's start ``(z, s, lam, sig, lsig)`` and the samples whose first factor
+    failed: the minimizer of ``1/2 z'Pz + q'z + 1/2 |Gz - h|^2`` with slacks and multipliers
+    shifted inside (``init_mode`` 0) or the cold start at ``z = 0`` (1), as the numba twin."""
+    L, bad = _chol_factor(P + Gt @ G)
+    z = torch.cholesky_solve((_bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
+    r = h - _bmv(G, z)
+    sig = torch.where(sm, r.neg().clamp_min(0) + 1.0, torch.zeros_like(r))
+    s = r + sig
+    lam = -r
+    smin = s.amin(-1, keepdim=True)
+    s = s + torch.where(smin <= 1e-8, 1.0 - smin, torch.zeros_like(smin))
+    lmin = lam.amin(-1, keepdim=True)
+    lam = lam + torch.where(lmin <= 1e-8, 1.0 - lmin, torch.zeros_like(lmin))
+    lsig = torch.where(sm, (rho + mus * sig - lam).clamp_min(1.0), torch.zeros_like(lam))
+    if init_mode == 1:
+        z = torch.zeros_like(z)
+        sig = torch.where(sm, h.neg().clamp_min(0) + 1.0, torch.zeros_like(h))
+        s = torch.where(sm, (h + sig).clamp_min(1.0), h.clamp_min(1.0))
+        lam = torch.where(sm, torch.full_like(h, 0.5 * rho), torch.ones_like(h))
+        lsig = torch.where(sm, 0.5 * rho + mus * sig, torch.zeros_like(h))
+    return z, s, lam, sig, lsig, bad
+
+
+def _ipm_direction(P, G, Gt, sm, smf, point, residuals, gap, mu, mus, use_soft, active):
+    """One Mehrotra predictor-corrector direction of the interior point (the numba twin's): the
+    factor of the reduced KKT matrix (and the samples where it failed), the corrected step
+    ``(dz, dlam, ds, dsig, dlsig)`` and its longest feasible length; a centring direction where
+    that length is short (below ``SHORT_STEP``, for the ``active`` samples) and the centring one is
+    longer. ``point``: ``(s, lam, sig, lsig)``; ``residuals``: ``(rz, rp, rsg)``."""
+    s, lam, sig, lsig = point
+    rz, rp, rsg = residuals
+    D = lam / s
+    sig_safe = torch.where(sm, sig, torch.ones_like(sig))
+    dsg = torch.where(sm, lsig / sig_safe, torch.zeros_like(sig))
+    kap = mus + dsg + D
+    ra = (mus + dsg) / kap
+    rb = D / kap
+    Dt = torch.where(sm, D * ra, D)
+    L, bad = _chol_factor(P + Gt @ (Dt.unsqueeze(-1) * G))
+
+    rc1 = s * lam
+    rc2 = smf * sig * lsig
+    nargs = (P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg)
+    sargs = (s, lam, sig, lsig, sm, use_soft)
+    dz_a, dlam_a, ds_a, dsig_a, dlsig_a = _newton(*nargs, rc1, rc2, 0)
+    alpha = _step_len(*sargs, ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
+    gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
+        smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
+    ).sum(-1)
+    sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(0.0, 1.0)
+    rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
+    rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
+    dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
+    amax = _step_len(*sargs, ds, dlam, dsig, dlsig)
+    short = (amax < nb.SHORT_STEP) & active
+    if bool(short.any()):
+        # safeguard (numba twin): centring direction where Mehrotra's step is short
+        rc1c = s * lam - nb.CENTRING * mu[:, None]
+        rc2c = smf * (sig * lsig - nb.CENTRING * mu[:, None])
+        cz, cl, cs, cg, clg = _newton(*nargs, rc1c, rc2c, N_NEWTON_REFINE)
+        ac = _step_len(*sargs, cs, cl, cg, clg)
+        take = (short & (ac > amax))[:, None]
+        dz, dlam, ds = torch.where(take, cz, dz), torch.where(take, cl, dlam), torch.where(take, cs, ds)
+        dsig, dlsig = torch.where(take, cg, dsig), torch.where(take, clg, dlsig)
+        amax = torch.where(take[:, 0], ac, amax)
+    return L, bad, (dz, dlam, ds, dsig, dlsig, amax)
+
+
+def _ipm_finish(P, q, G, h, sm, rho, mus, best, best_point, current, status, settings):
+    """The interior point's answer: the best iterate (``best_point``, where ``best`` merit is
+    finite, else ``current``), polished where it converged or came loosely close, and the
+    final statuses (the numba twin's rules). ``settings``: ``(tol, loose_tol, tight_loose_tol,
+    polish_rounds, accept_loose)``. Returns ``(z, s, lam, sig, lsig, status)``."""
+    tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose = settings
+    zB, sB, lB, gB, lgB = best_point
+    z, s, lam, sig, lsig = current
+    have = best < 1e300
+    z = torch.where(have[:, None], zB, z)
+    s = torch.where(have[:, None], sB, s)
+    lam = torch.where(have[:, None], lB, lam)
+    sig = torch.where(have[:, None], gB, sig)
+    lsig = torch.where(have[:, None], lgB, lsig)
+    keep = (status == IPM_INFEASIBLE) | (status == IPM_NUMERICAL)
+    conv = (best <= tol) & ~keep
+    loose = (best > tol) & (best <= loose_tol) & ~keep
+    cand = conv | loose
+    if bool(cand.any()):
+        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
+            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, polish_rounds
+        )
+        cm = cand[:, None]
+        z = torch.where(cm, zp, z)
+        s, lam = torch.where(cm, s_p, s), torch.where(cm, lam_p, lam)
+        sig, lsig = torch.where(cm, sig_p, sig), torch.where(cm, lsig_p, lsig)
+        loose_ok = loose & ok & (cert | (best <= tight_loose_tol))
+        conv = conv | loose_ok
+        loose = loose & ~loose_ok
+    status = torch.where(conv, IPM_CONVERGED, status)
+    status = torch.where(loose, IPM_LOOSE if accept_loose else IPM_MAX_ITER, status)
+    status = torch.where(
+        ~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status
+    )
+    return z, s, lam, sig, lsig, status
+
+
 def ipm_solve(
     P,
     q,
@@ -381,24 +487,7 @@ def ipm_solve(
     hn = h.abs().amax(-1)
     qn = q.abs().amax(-1)
 
-    L, bad = _chol_factor(P + Gt @ G)
-    z = torch.cholesky_solve((_bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
-    r = h - _bmv(G, z)
-    sig = torch.where(sm, r.neg().clamp_min(0) + 1.0, torch.zeros_like(r))
-    s = r + sig
-    lam = -r
-    smin = s.amin(-1, keepdim=True)
-    s = s + torch.where(smin <= 1e-8, 1.0 - smin, torch.zeros_like(smin))
-    lmin = lam.amin(-1, keepdim=True)
-    lam = lam + torch.where(lmin <= 1e-8, 1.0 - lmin, torch.zeros_like(lmin))
-    lsig = torch.where(sm, (rho + mus * sig - lam).clamp_min(1.0), torch.zeros_like(lam))
-    if init_mode == 1:
-        z = torch.zeros_like(z)
-        sig = torch.where(sm, h.neg().clamp_min(0) + 1.0, torch.zeros_like(h))
-        s = torch.where(sm, (h + sig).clamp_min(1.0), h.clamp_min(1.0))
-        lam = torch.where(sm, torch.full_like(h, 0.5 * rho), torch.ones_like(h))
-        lsig = torch.where(sm, 0.5 * rho + mus * sig, torch.zeros_like(h))
-    one = torch.ones_like(sig)
+    z, s, lam, sig, lsig, bad = _ipm_start(P, q, G, Gt, h, sm, rho, mus, init_mode)
     status = torch.full((Bsz,), IPM_MAX_ITER, dtype=torch.int64, device=dev)
     status[bad] = IPM_NUMERICAL
     iters = torch.full((Bsz,), max_iter, dtype=torch.int64, device=dev)
@@ -447,46 +536,14 @@ def ipm_solve(
         if bool(done.all()) or it == max_iter:
             break
         mu = gap / (m + ms)
-        D = lam / s
-        sig_safe = torch.where(sm, sig, one)
-        dsg = torch.where(sm, lsig / sig_safe, torch.zeros_like(sig))
-        kap = mus + dsg + D
-        ra = (mus + dsg) / kap
-        rb = D / kap
-        Dt = torch.where(sm, D * ra, D)
-        L, bad = _chol_factor(P + Gt @ (Dt.unsqueeze(-1) * G))
+        L, bad, step = _ipm_direction(
+            P, G, Gt, sm, smf, (s, lam, sig, lsig), (rz, rp, rsg), gap, mu, mus, use_soft, ~done
+        )
         nb_ = bad & ~done
         status[nb_] = IPM_NUMERICAL
         iters[nb_] = it
         done = done | nb_
-
-        rc1 = s * lam
-        rc2 = smf * sig * lsig
-        nargs = (P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg)
-        sargs = (s, lam, sig, lsig, sm, use_soft)
-        dz_a, dlam_a, ds_a, dsig_a, dlsig_a = _newton(*nargs, rc1, rc2, 0)
-        alpha = _step_len(*sargs, ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
-        gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
-            smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
-        ).sum(-1)
-        sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(
-            0.0, 1.0
-        )
-        rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
-        rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
-        dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
-        amax = _step_len(*sargs, ds, dlam, dsig, dlsig)
-        short = (amax < nb.SHORT_STEP) & ~done
-        if bool(short.any()):
-            # safeguard (numba twin): centring direction where Mehrotra's step is short
-            rc1c = s * lam - nb.CENTRING * mu[:, None]
-            rc2c = smf * (sig * lsig - nb.CENTRING * mu[:, None])
-            cz, cl, cs, cg, clg = _newton(*nargs, rc1c, rc2c, N_NEWTON_REFINE)
-            ac = _step_len(*sargs, cs, cl, cg, clg)
-            take = (short & (ac > amax))[:, None]
-            dz, dlam, ds = torch.where(take, cz, dz), torch.where(take, cl, dlam), torch.where(take, cs, ds)
-            dsig, dlsig = torch.where(take, cg, dsig), torch.where(take, clg, dlsig)
-            amax = torch.where(take[:, 0], ac, amax)
+        dz, dlam, ds, dsig, dlsig, amax = step
         eta = (1.0 - 10.0 * mu / (1.0 + obj.abs() / (m + ms))).clamp(0.99, 0.9999)
         alpha = (eta * amax).clamp(max=1.0)
         alpha = torch.where(done, torch.zeros_like(alpha), alpha)[:, None]
@@ -495,31 +552,9 @@ def ipm_solve(
         lam = lam + alpha * dlam
         sig = sig + alpha * dsig
         lsig = lsig + alpha * dlsig
-    have = best < 1e300
-    z = torch.where(have[:, None], zB, z)
-    s = torch.where(have[:, None], sB, s)
-    lam = torch.where(have[:, None], lB, lam)
-    sig = torch.where(have[:, None], gB, sig)
-    lsig = torch.where(have[:, None], lgB, lsig)
-    keep = (status == IPM_INFEASIBLE) | (status == IPM_NUMERICAL)
-    conv = (best <= tol) & ~keep
-    loose = (best > tol) & (best <= loose_tol) & ~keep
-    cand = conv | loose
-    if bool(cand.any()):
-        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
-            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, polish_rounds
-        )
-        cm = cand[:, None]
-        z = torch.where(cm, zp, z)
-        s, lam = torch.where(cm, s_p, s), torch.where(cm, lam_p, lam)
-        sig, lsig = torch.where(cm, sig_p, sig), torch.where(cm, lsig_p, lsig)
-        loose_ok = loose & ok & (cert | (best <= tight_loose_tol))
-        conv = conv | loose_ok
-        loose = loose & ~loose_ok
-    status = torch.where(conv, IPM_CONVERGED, status)
-    status = torch.where(loose, IPM_LOOSE if accept_loose else IPM_MAX_ITER, status)
-    status = torch.where(
-        ~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status
+    settings = (tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose)
+    z, s, lam, sig, lsig, status = _ipm_finish(
+        P, q, G, h, sm, rho, mus, best, (zB, sB, lB, gB, lgB), (z, s, lam, sig, lsig), status, settings
     )
     return z, s, lam, sig, lsig, status, iters
 
