@@ -115,7 +115,8 @@ class Row:
     Attributes:
         key: short id (``M0``, ``T3-1``, ``cv``...). label: the row's name in the paper's layout.
         description: what the row is. mode: inference mode. checkpoint: the model ("" for a baseline).
-        summaries: protocol -> :meth:`cordriver.metrics.MetricSummary.to_dict`.
+        summaries: protocol -> :meth:`cordriver.metrics.MetricSummary.to_dict`. groups: the same
+            per kind of test scene (``synthetic``, ``real``) when the test set has both.
         qp_status: QP status counts (qp modes). qp_source: which trajectory the QP policy kept
             (``reference`` / ``qp`` / ``slack`` counts, qp modes). fallback: the QP policy's fallback
             (``reference``, the paper, or ``slack``; qp modes). extra: anything else (detach flags,
@@ -128,6 +129,7 @@ class Row:
     mode: str = "reference"
     checkpoint: str = ""
     summaries: dict = field(default_factory=dict)
+    groups: dict = field(default_factory=dict)
     qp_status: dict = field(default_factory=dict)
     qp_source: dict = field(default_factory=dict)
     fallback: str = ""
@@ -399,12 +401,21 @@ class Experiment:
             out[s.sample_id] = {"trajectory": xy, "yaw": yaw}
         return out
 
-    def evaluate(self, preds: dict) -> dict:
-        """protocol -> summary dict (values, intervals, counts) on the test samples."""
+    def test_groups(self) -> dict[str, list]:
+        """The test samples by the kind of their scene, ``synthetic`` and ``real`` (every other
+        source), when the test set has both kinds; else empty (the whole set is the table)."""
+        source = {scene.scene_id: scene.source for scene in self.test_scenes}
+        groups: dict[str, list] = {"synthetic": [], "real": []}
+        for s in self.test_samples:
+            groups["synthetic" if source.get(s.scene_id) == "synthetic" else "real"].append(s)
+        return groups if all(groups.values()) else {}
+
+    def evaluate(self, preds: dict, samples: list | None = None) -> dict:
+        """protocol -> summary dict (values, intervals, counts) on the test samples (or ``samples``)."""
         from cordriver.metrics import NUM_STEPS, OpenLoopBatch, evaluate, summarize
         from cordriver.metrics.protocols import get_protocol
 
-        samples = self.test_samples
+        samples = self.test_samples if samples is None else samples
         xy = np.full((len(samples), NUM_STEPS, 2), np.nan)
         yaw = np.full((len(samples), NUM_STEPS), np.nan)
         for i, s in enumerate(samples):
@@ -444,6 +455,7 @@ class Experiment:
             description,
             mode,
             summaries=self.evaluate(preds),
+            groups={name: self.evaluate(preds, part) for name, part in self.test_groups().items()},
             qp_status=qp,
             qp_source=sources,
             fallback=fallback if mode != "reference" else "",
@@ -690,6 +702,17 @@ def report_markdown(result: TableResult) -> str:
     ]
     for protocol in b["protocols"]:
         out += ["", f"Protocol `{protocol}`:", "", table_markdown(result, protocol)]
+        for g in result.rows[0].groups if all(r.groups for r in result.rows) else ():
+            part = dataclasses.replace(
+                result, rows=[dataclasses.replace(r, summaries=r.groups[g]) for r in result.rows]
+            )
+            n = result.rows[0].groups[g][protocol]["num_samples"]
+            out += [
+                "",
+                f"Protocol `{protocol}`, the {n} test samples of {g} scenes:",
+                "",
+                table_markdown(part, protocol),
+            ]
     qp_rows = [r for r in result.rows if r.qp_status]
     if qp_rows:
         out += [
@@ -709,10 +732,11 @@ def report_markdown(result: TableResult) -> str:
     return "\n".join(out) + "\n"
 
 
-def seeds_markdown(results: Sequence[TableResult], protocol: str) -> str:
+def seeds_markdown(results: Sequence[TableResult], protocol: str, group: str | None = None) -> str:
     """One protocol's table over several training seeds: per row and metric the mean of the
     seeds' Avg. values ``± sd`` over the seeds, and in brackets the widest per-seed 95 %
-    bootstrap interval over samples (lowest low, highest high)."""
+    bootstrap interval over samples (lowest low, highest high); on the test samples of one
+    ``group`` (:attr:`Row.groups`) if given."""
     if not results:
         raise InputError("seeds_markdown: no results")
     keys = [r.key for r in results[0].rows]
@@ -721,10 +745,11 @@ def seeds_markdown(results: Sequence[TableResult], protocol: str) -> str:
     for key in keys:
         rows = [next(r for r in res.rows if r.key == key) for res in results]
         cells = [rows[0].label, rows[0].fallback or "-"]
+        sums = [r.summaries[protocol] if group is None else r.groups[group][protocol] for r in rows]
         for metric, digits in (("l2", 3), ("acr", 2), ("ccr", 2)):
-            vals = np.array([r.summaries[protocol]["values"][metric]["avg"] for r in rows], np.float64)
-            lo = [r.summaries[protocol]["ci_low"][metric]["avg"] for r in rows]
-            hi = [r.summaries[protocol]["ci_high"][metric]["avg"] for r in rows]
+            vals = np.array([s["values"][metric]["avg"] for s in sums], np.float64)
+            lo = [s["ci_low"][metric]["avg"] for s in sums]
+            hi = [s["ci_high"][metric]["avg"] for s in sums]
             if not np.isfinite(vals).any():
                 cells.append("-")
                 continue
@@ -750,8 +775,13 @@ def seeds_report_markdown(results: Sequence[TableResult]) -> str:
         "Each cell: mean of the seeds' Avg. ± standard deviation over the seeds [widest per-seed 95 % "
         "bootstrap interval over samples].",
     ]
+    groups = [g for g in first.rows[0].groups if all(g in r.groups for res in results for r in res.rows)]
     for protocol in first.budget["protocols"]:
         out += ["", f"Protocol `{protocol}`:", "", seeds_markdown(results, protocol)]
+        for g in groups:
+            n = first.rows[0].groups[g][protocol]["num_samples"]
+            out += ["", f"Protocol `{protocol}`, the {n} test samples of {g} scenes:", ""]
+            out.append(seeds_markdown(results, protocol, g))
     for res in results:
         out += ["", f"### seed {res.budget['seed']}", "", report_markdown(res)]
     return "\n".join(out) + "\n"
