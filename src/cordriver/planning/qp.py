@@ -903,22 +903,9 @@ class CorridorQP(nn.Module):
         """
         opts = self._options(solver, backend)
         backend = self._pick_backend(x0.device, opts)
-        if opts.gradient == "smooth":
-            return self._forward_smooth(
-                opts,
-                x0,
-                reference,
-                corridor,
-                u_prev,
-                Q,
-                R,
-                nominal,
-                detach_reference,
-                detach_corridor,
-                detach_weights,
-            )
         setup = self._setup(opts)
-        if backend == "numba" and Q is None and R is None and nominal is None:
+        hard = opts.gradient == "kkt"
+        if hard and backend == "numba" and Q is None and R is None and nominal is None:
             inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
             outs = None if inp is None else self._run_numba(setup, inp, detach_weights, check=True)
             if outs is not None:
@@ -936,6 +923,8 @@ class CorridorQP(nn.Module):
             detach_weights,
             opts.on_invalid,
         )
+        if not hard:
+            return self._finish(inp, self._solve_smooth(opts, inp))
         x0, ref, corr, u_prev, Q, R, nominal = (
             inp.x0,
             inp.reference,
@@ -1038,37 +1027,12 @@ class CorridorQP(nn.Module):
             logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
         return out
 
-    def _forward_smooth(
-        self,
-        opts,
-        x0,
-        reference,
-        corridor,
-        u_prev,
-        Q,
-        R,
-        nominal,
-        detach_reference,
-        detach_corridor,
-        detach_weights,
-    ) -> CorridorQPOutput:
+    def _solve_smooth(self, opts: SolverOptions, inp: _PreparedInputs) -> tuple:
         """``gradient="smooth"``: the log-barrier QP of :mod:`cordriver.planning.smooth` (torch
-        assembly, float64) with its exact implicit gradient; statuses as :class:`SolverOptions`."""
+        assembly, float64) with its exact implicit gradient, as :meth:`_finish`'s ``outs``;
+        statuses as :class:`SolverOptions`."""
         from cordriver.planning.smooth import smooth_corridor_qp
 
-        inp = self._prepare(
-            x0,
-            reference,
-            corridor,
-            u_prev,
-            Q,
-            R,
-            nominal,
-            detach_reference,
-            detach_corridor,
-            detach_weights,
-            opts.on_invalid,
-        )
         cfg = self.config
         sm = smooth_corridor_qp(
             cfg,
@@ -1096,18 +1060,7 @@ class CorridorQP(nn.Module):
             status = torch.full_like(sm.iterations, int(Status.FAILED))
             status[sm.converged] = int(Status.SOLVED_WITH_SLACK)
             status[sm.converged & (sm.max_violation <= SMOOTH_VIOLATION_TOL)] = int(Status.SOLVED)
-        outs = (
-            sm.trajectory,
-            sm.controls,
-            sm.states,
-            Xr,
-            status,
-            sm.iterations,
-            obj,
-            sm.max_violation,
-            dev_m,
-        )
-        return self._finish(inp, outs)
+        return sm.trajectory, sm.controls, sm.states, Xr, status, sm.iterations, obj, sm.max_violation, dev_m
 
     # ---------------------------------------------------------------- state origin
     def _state_offset(self, x0: torch.Tensor) -> torch.Tensor | None:
