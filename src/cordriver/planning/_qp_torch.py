@@ -94,8 +94,9 @@ def condense(nominal: Nominal, s: TorchStructure):
     return torch.stack(Sx, 1), torch.stack(Su, 1), torch.stack(w, 1)
 
 
-def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
-    """QP data ``(P, q, G, h, const, Sx, Su, Xc)`` of a batch; differentiable in every input."""
+def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure, Tw=None):
+    """QP data ``(P, q, G, h, const, Sx, Su, Xc)`` of a batch; differentiable in every input.
+    ``Tw``: ``(B, 2)`` terminal yaw / speed weights (None: the structure's fixed ones)."""
     Sx, Su, w = condense(nominal, s)
     Bsz = x0.shape[0]
     n = 2 * s.N
@@ -109,7 +110,13 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure):
     P = 2.0 * torch.einsum("btc,btca,btcd->bad", W, M, M)
     q = 2.0 * torch.einsum("btc,btc,btca->ba", W, e0, M)
     const = (W * e0 * e0).sum((1, 2))
-    if any(s.terminal_weights):
+    if Tw is not None:
+        MN = Su[:, s.N, 2:4]  # (B, 2, n)
+        eN = Xc[:, s.N, 2:4]
+        P = P + 2.0 * torch.einsum("bc,bca,bcd->bad", Tw, MN, MN)
+        q = q + 2.0 * torch.einsum("bc,bc,bca->ba", Tw, eN, MN)
+        const = const + (Tw * eN * eN).sum(-1)
+    elif any(s.terminal_weights):
         tw = torch.tensor(s.terminal_weights, dtype=dtype, device=dev)
         MN = Su[:, s.N, 2:4]  # (B, 2, n)
         eN = Xc[:, s.N, 2:4]

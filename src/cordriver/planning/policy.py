@@ -144,6 +144,7 @@ def qp_after_planner(
     Q: torch.Tensor | None = None,
     R: torch.Tensor | None = None,
     solver: SolverOptions | None = None,
+    terminal: torch.Tensor | None = None,
 ) -> PolicyOutput:
     """Run the QP after a planner and choose each sample's trajectory (see the module docstring).
 
@@ -157,8 +158,10 @@ def qp_after_planner(
             passes its learnable ones this way to take their gradient).
         solver: the call's :class:`~cordriver.planning.options.SolverOptions` (default the
             layer's); with ``gradient="smooth"`` the statuses are the barrier solve's.
+        terminal: optional terminal yaw / speed weights ``(2,)`` or ``(B, 2)`` passed to the
+            layer (stage 2 passes its learnable ones this way when ``learn_terminal_weights``).
 
-    Gradients flow to ``reference``, ``corridor``, ``Q`` and ``R`` as the layer gives them,
+    Gradients flow to ``reference``, ``corridor``, ``Q``, ``R`` and ``terminal`` as the layer gives them,
     through the samples whose QP solution is chosen (and to ``reference`` elsewhere).
 
     Raises:
@@ -190,6 +193,7 @@ def qp_after_planner(
         Q=None if Q is None else Q[idx],
         R=None if R is None else R[idx],
         solver=solver,
+        terminal=terminal if terminal is None or terminal.ndim == 1 else terminal[idx],
     )
     st = res.info.status.to(dev).to(torch.int64)
     finite = torch.isfinite(res.trajectory.detach()).flatten(1).all(1).to(dev)

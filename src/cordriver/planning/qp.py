@@ -98,9 +98,12 @@ class CorridorQPConfig:
     quirks, which :data:`OFFICIAL` switches on:
 
     * ``terminal_yaw_speed_weights = (w_yaw, w_v)`` adds ``w_yaw yaw_N^2 + w_v v_N^2`` to the
-      cost (target 0, not scaled by Q, not learned). The official code has ``(1, 1)``
-      ("to make Q semi positive definite"): it pulls the terminal heading to the heading of
-      the ego frame (the current one) and the terminal speed towards standstill.
+      cost (target 0, not scaled by Q; fixed unless ``learn_terminal_weights``). The official
+      code has ``(1, 1)`` ("to make Q semi positive definite"): it pulls the terminal heading
+      to the heading of the ego frame (the current one) and the terminal speed towards
+      standstill. ``learn_terminal_weights=True`` (beyond the official code, which fixes them)
+      makes them a learnable parameter of the layer, ``log_terminal`` (their logarithm,
+      initialised from these weights, which must then both be > 0), as ``Q`` and ``R``.
     * ``state_origin_m = d`` puts the model's state point (the point whose position the
       kinematic bicycle propagates, tracks and builds the footprint around) ``d`` ahead of
       the rear axle. The official code starts its state at the LiDAR position,
@@ -129,6 +132,7 @@ class CorridorQPConfig:
     r_init: tuple[float, float] = (0.1, 0.1)  # diag R: accel, steer
     learn_q: bool = True
     learn_r: bool = True
+    learn_terminal_weights: bool = False  # terminal_yaw_speed_weights learnable (log_terminal)
     control_rate_weight: tuple[float, float] = (0.0, 0.0)  # optional cost on u_t - u_{t-1}
     vehicle: VehicleParams = field(default_factory=lambda: CORDRIVER_OFFICIAL_QP)
     nominal: Literal["constant_control", "reference"] = "constant_control"
@@ -182,6 +186,11 @@ class CorridorQPConfig:
             raise InputError(
                 f"CorridorQPConfig.terminal_yaw_speed_weights must be two weights >= 0, got "
                 f"{self.terminal_yaw_speed_weights}"
+            )
+        if self.learn_terminal_weights and not all(v > 0 for v in self.terminal_yaw_speed_weights):
+            raise InputError(
+                "CorridorQPConfig.learn_terminal_weights needs both terminal_yaw_speed_weights > 0 "
+                f"(they are learned as logarithms), got {self.terminal_yaw_speed_weights}"
             )
         if not math.isfinite(self.state_origin_m):
             raise InputError(f"CorridorQPConfig.state_origin_m must be finite, got {self.state_origin_m}")
@@ -427,7 +436,9 @@ class _NumbaSolve(NamedTuple):
     ``trajectory (B, K, 2)``, ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``,
     ``objective``, ``max_violation``, ``deviation``), and how the solve was set up (``d``: the
     state-origin move applied, ``log_weights``: weights given as the layer's log-parameters,
-    ``setup``: the solver options and statics, which the backward uses too)."""
+    ``setup``: the solver options and statics, which the backward uses too; its ``sf`` holds the
+    call's terminal weights), ``terminal_log``: those weights came as the layer's ``log_terminal``
+    (the backward then gives the gradient of their logarithm)."""
 
     fw: np.ndarray
     iw: np.ndarray
@@ -443,6 +454,7 @@ class _NumbaSolve(NamedTuple):
     d: float
     log_weights: bool
     setup: _SolverSetup
+    terminal_log: bool = False  # the terminal weights came as the layer's log_terminal
 
     @property
     def work(self) -> nb.Work:
@@ -485,35 +497,39 @@ class _NumbaCorridorQP(torch.autograd.Function):
     :class:`_NumbaSolve`; the weights, the move to the state origin and the solve all happen
     in the compiled forward, the KKT backward and its chain rule in the compiled backward).
 
-    Inputs in the layer's convention (rear axle, CPU); returns ``trajectory (B, K, 2)``,
-    ``controls (B, N, 2)`` and ``states (B, N, 4)`` in the dtype of ``x0``.
+    Inputs in the layer's convention (rear axle, CPU); ``tw``: the terminal weights of the call
+    (``(2,)`` or ``(B, 2)``, ``log_terminal`` when ``res.terminal_log``; None: the config's
+    fixed ones, no gradient). Returns ``trajectory (B, K, 2)``, ``controls (B, N, 2)`` and
+    ``states (B, N, 4)`` in the dtype of ``x0``.
     """
 
     @staticmethod
-    def forward(ctx, x0, uprev, ref, corr, qw, rw, layer, res):
+    def forward(ctx, x0, uprev, ref, corr, qw, rw, tw, layer, res):
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None, not zeros
         ctx.layer, ctx.res = layer, res
-        ctx.dtypes = (
-            x0.dtype,
-            None if uprev is None else uprev.dtype,
-            ref.dtype,
-            corr.dtype,
-            qw.dtype,
-            rw.dtype,
-        )
+        ctx.dtypes = tuple(None if t is None else t.dtype for t in (x0, uprev, ref, corr, qw, rw, tw))
+        ctx.tw_shape = None if tw is None else tuple(tw.shape)
         dt = x0.dtype
         return tuple(_out_tensor(a, dt) for a in (res.trajectory, res.controls, res.states))
 
     @staticmethod
     def backward(ctx, g_traj, g_controls, g_states):
         needs = ctx.needs_input_grad
-        if not any(needs[:6]):
-            return (None,) * 8
-        grads = ctx.layer._numba_backward(ctx.res, g_traj, g_controls, g_states)
+        if not any(needs[:7]):
+            return (None,) * 9
+        solve = ctx.res
+        grads = ctx.layer._numba_backward(solve, g_traj, g_controls, g_states)
+        if needs[6]:  # the per-sample gradients of the terminal weights, to the shape given
+            gt = grads[6]
+            if solve.terminal_log:  # of log_terminal: times the weights the solve used
+                gt = (gt * solve.setup.sf[[nb.F_TW0, nb.F_TW1]]).sum(0)
+            elif ctx.tw_shape == (2,):
+                gt = gt.sum(0)
+            grads[6] = np.ascontiguousarray(gt)
         f64 = torch.float64
         res = [
             None if not need else torch.from_numpy(g) if dt == f64 else torch.from_numpy(g).to(dt)
-            for g, need, dt in zip(grads, needs[:6], ctx.dtypes, strict=True)
+            for g, need, dt in zip(grads, needs[:7], ctx.dtypes, strict=True)
         ]
         return (*res, None, None)
 
@@ -599,6 +615,11 @@ class CorridorQP(nn.Module):
             self.log_r = nn.Parameter(log_r)
         else:
             self.register_buffer("log_r", log_r)
+        # learn_terminal_weights: the log of terminal_yaw_speed_weights (else fixed in the statics)
+        self.log_terminal: nn.Parameter | None = None
+        if config.learn_terminal_weights:
+            tw = torch.tensor(config.terminal_yaw_speed_weights, dtype=torch.float64)
+            self.log_terminal = nn.Parameter(torch.log(tw))
         veh = config.vehicle
         x_rear, x_front, y_right, y_left = config.footprint_extent()
         self._corners = np.array([[x_front, y_left], [x_rear, y_left], [x_rear, y_right], [x_front, y_right]])
@@ -687,6 +708,69 @@ class CorridorQP(nn.Module):
     def R(self) -> torch.Tensor:
         """``(2,)`` positive diagonal of R (accel, steer)."""
         return torch.exp(self.log_r)
+
+    @property
+    def terminal_weights(self) -> torch.Tensor:
+        """``(2,)`` positive terminal yaw / speed weights: ``exp(log_terminal)`` when learned
+        (``learn_terminal_weights``), else the config's ``terminal_yaw_speed_weights``."""
+        if self.log_terminal is None:
+            return torch.tensor(self.config.terminal_yaw_speed_weights, dtype=torch.float64)
+        return torch.exp(self.log_terminal)
+
+    def _call_terminal(self, terminal, detach_weights: bool, x0: torch.Tensor) -> tuple | None:
+        """The call's terminal weights as ``(tensor, is_log)``: ``terminal`` (``(2,)`` or
+        ``(B, 2)``, validated, float64), else the layer's ``log_terminal`` when learned
+        (``is_log``), else None (the config's fixed weights, in the statics)."""
+        if terminal is None:
+            if self.log_terminal is None:
+                return None
+            return (self.log_terminal.detach() if detach_weights else self.log_terminal), True
+        batch = x0.shape[0] if x0.ndim == 2 else 1
+        if (
+            not isinstance(terminal, torch.Tensor)
+            or not terminal.is_floating_point()
+            or tuple(terminal.shape) not in ((2,), (batch, 2))
+        ):
+            shape = tuple(terminal.shape) if isinstance(terminal, torch.Tensor) else type(terminal).__name__
+            raise InputError(f"terminal: expected floating (2,) or ({batch}, 2) weights, got {shape}")
+        tw = terminal.to(device=x0.device, dtype=torch.float64)
+        with torch.no_grad():
+            if not bool((torch.isfinite(tw) & (tw > 0)).all()):
+                raise InputError(
+                    f"terminal: the terminal yaw / speed weights must be finite and > 0, got {tw}"
+                )
+        return (tw.detach() if detach_weights else tw), False
+
+    @staticmethod
+    def _terminal_tensor(terminal: tuple | None, x0: torch.Tensor) -> torch.Tensor | None:
+        """``(B, 2)`` terminal weights of :meth:`_call_terminal`'s result on ``x0``'s device (for
+        the torch assembly; None: the config's)."""
+        if terminal is None:
+            return None
+        tw, is_log = terminal
+        tw = torch.exp(tw) if is_log else tw
+        return tw.to(x0.device).expand(x0.shape[0], 2)
+
+    @staticmethod
+    def _with_terminal(setup: _SolverSetup, terminal: tuple | None) -> _SolverSetup:
+        """``setup`` with the call's terminal weights written into a copy of its statics (the
+        compiled forward and backward read them there); ``setup`` itself without them."""
+        if terminal is None:
+            return setup
+        tw, is_log = terminal
+        with torch.no_grad():
+            w = torch.exp(tw) if is_log else tw
+            if w.ndim == 2:
+                if not bool((w == w[0]).all()):
+                    raise InputError(
+                        "terminal: per-sample terminal weights that differ between samples need "
+                        "backend='torch' (the compiled backend takes one pair per call)"
+                    )
+                w = w[0]
+            w = w.cpu().numpy()
+        sf = setup.sf.copy()
+        sf[nb.F_TW0], sf[nb.F_TW1] = float(w[0]), float(w[1])
+        return setup._replace(sf=sf)
 
     def extra_repr(self) -> str:
         c = self.config
@@ -872,6 +956,7 @@ class CorridorQP(nn.Module):
         detach_weights: bool = False,
         backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
+        terminal: torch.Tensor | None = None,
     ) -> CorridorQPOutput:
         """Solve the batch of corridor QPs.
 
@@ -889,10 +974,14 @@ class CorridorQP(nn.Module):
             nominal: optional explicit linearization point (:class:`Nominal`), replacing the
                 configured one (SQP iterations still follow).
             detach_reference, detach_corridor, detach_weights: stop the gradient to these
-                inputs (paper Table III).
+                inputs (paper Table III; ``detach_weights``: to the terminal weights as well).
             backend: this call's backend (shorthand for ``solver``'s ``backend``).
             solver: this call's :class:`SolverOptions` instead of the layer's (``solver=``
                 at construction), e.g. ``SolverOptions(gradient="smooth")``.
+            terminal: optional positive terminal yaw / speed weights ``(2,)`` or ``(B, 2)``
+                replacing the layer's (``terminal_yaw_speed_weights``, or ``log_terminal``
+                when learned), with their gradient; on the numba backend one pair per call
+                (rows of a ``(B, 2)`` must be equal).
 
         Returns:
             :class:`CorridorQPOutput`; tensors in the input dtype on the input device.
@@ -903,9 +992,9 @@ class CorridorQP(nn.Module):
         """
         opts = self._options(solver, backend)
         backend = self._pick_backend(x0.device, opts)
+        tw = self._call_terminal(terminal, detach_weights, x0)
         if opts.gradient == "smooth":
-            return self._forward_smooth(
-                opts,
+            inp = self._prepare(
                 x0,
                 reference,
                 corridor,
@@ -916,11 +1005,13 @@ class CorridorQP(nn.Module):
                 detach_reference,
                 detach_corridor,
                 detach_weights,
+                opts.on_invalid,
             )
+            return self._forward_smooth(opts, inp, self._terminal_tensor(tw, inp.x0))
         setup = self._setup(opts)
         if backend == "numba" and Q is None and R is None and nominal is None:
             inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
-            outs = None if inp is None else self._run_numba(setup, inp, detach_weights, check=True)
+            outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
             if outs is not None:
                 return self._finish(inp, outs)
         inp = self._prepare(
@@ -946,14 +1037,14 @@ class CorridorQP(nn.Module):
             inp.nominal,
         )
         if backend == "numba":
-            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(setup, inp)
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(setup, inp, terminal=tw)
         else:
-            inputs = (x0, u_prev, ref, corr, Q, R, nominal)
+            inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
             offset = self._state_offset(x0)
             if offset is not None:
                 x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
             U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
-                setup, x0, u_prev, ref, corr, Q, R, nominal
+                setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
             )
             if offset is not None:
                 back = F.pad(offset, (0, 2))[:, None]
@@ -1038,37 +1129,12 @@ class CorridorQP(nn.Module):
             logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
         return out
 
-    def _forward_smooth(
-        self,
-        opts,
-        x0,
-        reference,
-        corridor,
-        u_prev,
-        Q,
-        R,
-        nominal,
-        detach_reference,
-        detach_corridor,
-        detach_weights,
-    ) -> CorridorQPOutput:
+    def _forward_smooth(self, opts, inp: _PreparedInputs, terminal) -> CorridorQPOutput:
         """``gradient="smooth"``: the log-barrier QP of :mod:`cordriver.planning.smooth` (torch
-        assembly, float64) with its exact implicit gradient; statuses as :class:`SolverOptions`."""
+        assembly, float64) with its exact implicit gradient; statuses as :class:`SolverOptions`.
+        ``inp``: the prepared inputs; ``terminal``: ``(B, 2)`` terminal weights (None: the config's)."""
         from cordriver.planning.smooth import smooth_corridor_qp
 
-        inp = self._prepare(
-            x0,
-            reference,
-            corridor,
-            u_prev,
-            Q,
-            R,
-            nominal,
-            detach_reference,
-            detach_corridor,
-            detach_weights,
-            opts.on_invalid,
-        )
         cfg = self.config
         sm = smooth_corridor_qp(
             cfg,
@@ -1083,6 +1149,7 @@ class CorridorQP(nn.Module):
             if opts.backend != "torch"
             else dataclasses.replace(opts.smooth, backend="torch"),
             differentiate_linearization=opts.differentiate_linearization,
+            terminal=terminal,
         )
         data, z = sm.data, sm.controls.reshape(sm.controls.shape[0], -1)
         with torch.no_grad():
@@ -1187,8 +1254,9 @@ class CorridorQP(nn.Module):
         return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights, setup)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
-        """Gradients ``(x0, uprev, ref, corr, Q, R)`` (float64 numpy) of a :class:`_NumbaSolve`
-        from the gradients of its three outputs (tensors, or None for zero)."""
+        """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
+        of the terminal weights in ``res.setup.sf``) of a :class:`_NumbaSolve` from the gradients
+        of its three outputs (tensors, or None for zero)."""
         outs = (res.trajectory, res.controls, res.states)
         g = [
             np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
@@ -1221,13 +1289,23 @@ class CorridorQP(nn.Module):
             grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
-    def _run_numba(self, setup, inp: _PreparedInputs, detach_weights: bool = False, check: bool = False):
+    def _run_numba(
+        self,
+        setup,
+        inp: _PreparedInputs,
+        detach_weights: bool = False,
+        check: bool = False,
+        terminal: tuple | None = None,
+    ):
         """The compiled solve of ``inp``: ``traj, controls, states`` (differentiable) and ``rollout,
         status, iterations, objective, max_violation, deviation``, in ``inp.dtype``. Weights: the
         layer's log-parameters when ``inp.Q`` is None (their exponential is taken in the compiled
-        code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample. With
-        ``check`` the compiled forward validates the input and None is returned where it fails
-        (the caller then prepares it, which finds and reports what is wrong)."""
+        code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample; the
+        terminal weights of :meth:`_call_terminal` (None: the config's). With ``check`` the
+        compiled forward validates the input and None is returned where it fails (the caller
+        then prepares it, which finds and reports what is wrong)."""
+        setup = self._with_terminal(setup, terminal)
+        tw = None if terminal is None else terminal[0]
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
         if inp.Q is None:
             qn, rn = self._log_weights_np()
@@ -1248,9 +1326,11 @@ class CorridorQP(nn.Module):
             return None
         dtype = inp.dtype
         if torch.is_grad_enabled() and any(
-            t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw)
+            t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw, tw)
         ):
-            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, self, res)
+            if terminal is not None and terminal[1]:
+                res = res._replace(terminal_log=True)
+            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, tw, self, res)
         else:
             traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
         if logger.isEnabledFor(logging.DEBUG):
@@ -1275,15 +1355,21 @@ class CorridorQP(nn.Module):
     def _retry_on_numba(self, setup, idx, inputs, outs):
         """The samples ``idx`` that the torch backend left ``FAILED``, solved again on the numba
         backend (on the CPU), whose slack re-solve falls back to an exact active set where the
-        interior point stalls. ``inputs``: the validated inputs in the layer's convention;
-        ``outs``: the torch path's ``(traj, controls, X, Xr, status, iters, obj, viol, dev)``,
-        returned with those samples replaced (gradients flow through both solves)."""
-        x0, u_prev, ref, corr, Q, R, nominal = inputs
+        interior point stalls. ``inputs``: the validated inputs in the layer's convention and the
+        call's terminal weights (:meth:`_call_terminal`); ``outs``: the torch path's ``(traj,
+        controls, X, Xr, status, iters, obj, viol, dev)``, returned with those samples replaced
+        (gradients flow through both solves)."""
+        x0, u_prev, ref, corr, Q, R, nominal, terminal = inputs
         sub = [t[idx].cpu() for t in (x0, u_prev, ref, corr, Q, R)]
         nom = None if nominal is None else Nominal(nominal.states[idx].cpu(), nominal.controls[idx].cpu())
+        if terminal is not None:
+            tw, is_log = terminal
+            terminal = ((tw[idx] if tw.ndim == 2 else tw).cpu(), is_log)
         sx0, sup, sref, scorr, sq, sr = sub
         again = self._run_numba(
-            setup, _PreparedInputs(False, torch.float64, sx0, sref, scorr, sup, sq, sr, nom, None)
+            setup,
+            _PreparedInputs(False, torch.float64, sx0, sref, scorr, sup, sq, sr, nom, None),
+            terminal=terminal,
         )
         return tuple(
             full.index_put((idx,), part.to(device=full.device, dtype=full.dtype))
@@ -1306,8 +1392,9 @@ class CorridorQP(nn.Module):
         steps = torch.tensor(self._track_steps, device=x0.device)
         return reference_nominal(x0, ref[..., :2], steps, cfg.num_steps, cfg.dt_s, cfg.vehicle)
 
-    def _torch_qp(self, setup, x0, u_prev, ref, corr, Q, R, nominal):
-        """Final-linearization QP data (differentiable) and its solution."""
+    def _torch_qp(self, setup, x0, u_prev, ref, corr, Q, R, nominal, terminal=None):
+        """Final-linearization QP data (differentiable) and its solution; ``terminal``: ``(B, 2)``
+        terminal weights (None: the config's)."""
         cfg, opts = self.config, setup.options
         s = self._struct(x0.device)
         diff_nom = opts.differentiate_linearization
@@ -1337,15 +1424,15 @@ class CorridorQP(nn.Module):
                 )
                 if not diff_nom:
                     nom = nom.detach()
-            P, q, G, h, const, Sx, Su, Xc = tq.build(x0, u_prev, ref, corr, Q, R, nom, s)
+            P, q, G, h, const, Sx, Su, Xc = tq.build(x0, u_prev, ref, corr, Q, R, nom, s, terminal)
             z, status, iters, used_soft = tq.QPFunction.apply(P, q, G, h, soft, zb, settings)
             iters_total = iters_total + iters
         return P, q, G, h, const, Su, Xc, z, status, iters_total, nom
 
-    def _run_torch(self, setup, x0, u_prev, ref, corr, Q, R, nominal):
+    def _run_torch(self, setup, x0, u_prev, ref, corr, Q, R, nominal, terminal=None):
         cfg = self.config
         P, q, G, h, const, Su, Xc, z, status, iters, _ = self._torch_qp(
-            setup, x0, u_prev, ref, corr, Q, R, nominal
+            setup, x0, u_prev, ref, corr, Q, R, nominal, terminal
         )
         X = Xc[:, 1:] + (Su[:, 1:] @ z[:, None, :, None]).squeeze(-1)
         with torch.no_grad():
@@ -1374,15 +1461,18 @@ class CorridorQP(nn.Module):
         nominal: Nominal | None = None,
         backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
+        terminal: torch.Tensor | None = None,
     ) -> ExportedQP:
         """Each sample's QP at the final linearization (after any SQP iterations), float64 numpy.
 
-        Inputs as :meth:`forward` (batched). Samples with invalid input raise regardless of
-        ``on_invalid``; the QP is the hard one whatever the ``gradient``.
+        Inputs as :meth:`forward` (batched; the terminal weights the layer's current ones unless
+        ``terminal``). Samples with invalid input raise regardless of ``on_invalid``; the QP is
+        the hard one whatever the ``gradient``.
         """
         layer = self
         opts = self._options(solver, backend)
-        setup = self._setup(opts)
+        tw = self._call_terminal(terminal, False, x0)
+        setup = self._with_terminal(self._setup(opts), tw)
         inp = layer._prepare(x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, "raise")
         x0, ref, corr, u_prev, Q, R, nominal = (
             inp.x0,
@@ -1414,7 +1504,9 @@ class CorridorQP(nn.Module):
             quad = np.einsum("ba,bac,bc->b", U, P, U) * 0.5 + np.einsum("ba,ba->b", q, U)
             const = res.objective - quad
         else:
-            P, q, G, h, const, *_ = layer._torch_qp(setup, x0, u_prev, ref, corr, Q, R, nominal)
+            P, q, G, h, const, *_ = layer._torch_qp(
+                setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
+            )
             P, q, G, h, const = (t.cpu().numpy() for t in (P, q, G, h, const))
         return ExportedQP(
             P=np.array(P),

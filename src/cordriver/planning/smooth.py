@@ -173,6 +173,7 @@ def smooth_qp_data(
     R: torch.Tensor | None = None,
     nominal: Nominal | None = None,
     differentiate_linearization: bool = False,
+    terminal: torch.Tensor | None = None,
 ) -> BarrierQPData:
     """The corridor QP of ``docs/qp.md`` as differentiable torch tensors (float64).
 
@@ -187,10 +188,12 @@ def smooth_qp_data(
         nominal: explicit linearization point (rear-axle convention), else the configured one.
         differentiate_linearization: the gradient flows through the nominal as well
             (:class:`~cordriver.planning.options.SolverOptions`).
+        terminal: ``(2,)`` / ``(B, 2)`` positive terminal yaw / speed weights (default the
+            config's ``terminal_yaw_speed_weights``).
 
     Returns:
-        :class:`BarrierQPData`; gradients flow to ``reference``, ``corridor``, ``Q``, ``R``
-        and ``x0`` (not through the nominal unless ``differentiate_linearization``).
+        :class:`BarrierQPData`; gradients flow to ``reference``, ``corridor``, ``Q``, ``R``,
+        ``terminal`` and ``x0`` (not through the nominal unless ``differentiate_linearization``).
     """
     f64 = torch.float64
     B = x0.shape[0]
@@ -234,7 +237,8 @@ def smooth_qp_data(
     if not diff_nom:
         nom = nom.detach()
     st = structure(config, dev)
-    P, q, G, h, const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, st)
+    Tw = None if terminal is None else terminal.to(f64).expand(B, 2)
+    P, q, G, h, const, _Sx, Su, Xc = build(x0m, u_prev, refm, corridor, Q, R, nom, st, Tw)
     soft = torch.zeros(config.num_rows, dtype=torch.bool, device=dev)
     for name, a, b in row_layout(config):
         if name in config.soft_rows:
@@ -514,6 +518,7 @@ def smooth_corridor_qp(
     nominal: Nominal | None = None,
     smooth: SmoothQPConfig | None = None,
     differentiate_linearization: bool = False,
+    terminal: torch.Tensor | None = None,
 ) -> SmoothQPOutput:
     """The smoothed corridor QP of a batch (inputs as :meth:`CorridorQP.forward`, batched); the
     layer runs it for ``CorridorQP(config, SolverOptions(gradient="smooth"))``.
@@ -545,6 +550,7 @@ def smooth_corridor_qp(
             R=R,
             nominal=nominal,
             differentiate_linearization=differentiate_linearization,
+            terminal=terminal,
         )
         z, iters, converged = barrier_solve(
             data.P,

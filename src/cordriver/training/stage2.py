@@ -21,7 +21,8 @@ check mark in the paper = the gradient flows). The released official code is ``T
 (weights only), the default.
 
 **Gradient diagnostics.** Each training step solves the QP on detached copies of its inputs,
-takes the ``L_imi`` gradient with respect to the weights (``log Q``, ``log R``), the
+takes the ``L_imi`` gradient with respect to the weights (``log Q``, ``log R`` and, with the
+QP option ``learn_terminal_weights``, the log terminal yaw / speed weights), the
 corridor ``(B, 6, 5)`` and the reference ``(B, 6, 2)`` once, and passes it on to the heads
 only where the switches allow (the same gradients as plain backpropagation, and the
 diagnostic is measured whether or not a component is detached). Logged per step:
@@ -30,7 +31,8 @@ counts ``qp/solved``, ``qp/slack``, ``qp/failed``, ``qp/fallback``; at each epoc
 mean and variance of each norm over the epoch (``grad/<name>_mean``, ``grad/<name>_var``).
 :attr:`Stage2Module.grad_history` keeps the per-step values (and the step's QP counts) for figures;
 :attr:`Stage2Module.epoch_history` the per-epoch gap ``L2(QP) - L2(reference)`` (``train/l2_gap_epoch``,
-``val/l2_gap``) and the QP's log-weights, to show how the learned weights close the gap.
+``val/l2_gap``) and the QP's log-weights (``log_q*``, ``log_r*``, and ``log_terminal0`` (yaw),
+``log_terminal1`` (speed) when they are learned), to show how the learned weights close the gap.
 
 **Smoothed gradient** (``qp_gradient="smooth"``, beyond the paper): ``L_imi`` imitates the
 solution of the log-barrier corridor QP of :mod:`cordriver.planning.smooth` (barrier weight
@@ -116,7 +118,8 @@ class Stage2Config:
             the official solver did; the paper) or ``"slack"`` (only ``FAILED`` and
             ``INVALID_INPUT``; slack solutions are imitated). The names of earlier versions,
             ``"not_solved"`` and ``"failed"``, are read as these two.
-        lr: AdamW learning rate of the heads; ``qp_lr`` of the QP's ``log Q``, ``log R`` (no decay).
+        lr: AdamW learning rate of the heads; ``qp_lr`` of the QP's ``log Q``, ``log R`` (and
+            ``log_terminal`` with ``qp={"learn_terminal_weights": True}``; no decay).
         weight_decay: AdamW weight decay of the heads' weight matrices (not of their biases,
             norms, embeddings: :mod:`cordriver.training.optim`).
         max_epochs: epochs (paper: 12).
@@ -327,6 +330,12 @@ class Stage2Module(Stage1Module):
             corr_in = corr.detach().to(torch.float64).requires_grad_(with_grad)
             log_q = self.qp.log_q.detach().clone().requires_grad_(with_grad)
             log_r = self.qp.log_r.detach().clone().requires_grad_(with_grad)
+            wanted = [ref_in, corr_in, log_q, log_r]
+            terminal = None
+            if self.qp.log_terminal is not None:  # learn_terminal_weights: one (2,) pair per call
+                log_t = self.qp.log_terminal.detach().clone().requires_grad_(with_grad)
+                wanted.append(log_t)
+                terminal = torch.exp(log_t)
             b = ref_in.shape[0]
             Qb, Rb = torch.exp(log_q).expand(b, -1), torch.exp(log_r).expand(b, -1)
             if s2.qp_gradient == "smooth":
@@ -343,10 +352,13 @@ class Stage2Module(Stage1Module):
                     Q=Qb,
                     R=Rb,
                     solver=self._smooth_solver,
+                    terminal=terminal,
                 )
                 status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
             else:
-                pol = qp_after_planner(self.qp, ref_in, corr_in, x0, u_prev, fallback=s2.fallback, Q=Qb, R=Rb)
+                pol = qp_after_planner(
+                    self.qp, ref_in, corr_in, x0, u_prev, fallback=s2.fallback, Q=Qb, R=Rb, terminal=terminal
+                )
                 status, use_ref, traj = pol.status, ~pol.uses_qp, pol.trajectory
             logged = batch.ego_future[..., :2].to(torch.float64)
             valid = batch.ego_future_valid.to(torch.float64)[..., None]
@@ -354,11 +366,11 @@ class Stage2Module(Stage1Module):
             steps = valid[..., 0].sum().clamp(min=1.0)
             l2_opt = ((traj.detach() - logged).norm(dim=-1) * valid[..., 0]).sum() / steps
             l2_ref = ((ref_in.detach() - logged).norm(dim=-1) * valid[..., 0]).sum() / steps
-            grads = (None, None, None, None)
+            grads = (None,) * len(wanted)
             if with_grad:
-                grads = torch.autograd.grad(imi, [ref_in, corr_in, log_q, log_r], allow_unused=True)
+                grads = torch.autograd.grad(imi, wanted, allow_unused=True)
         zero = torch.zeros((), dtype=torch.float64, device=ref.device)
-        g_ref, g_corr, g_q, g_r = (zero if g is None else g for g in grads)
+        g_ref, g_corr, g_q, g_r, *g_t = (zero if g is None else g for g in grads)
         surrogate = imi.detach().to(stage1_total.dtype)
         if with_grad:
             if not s2.detach_reference:
@@ -370,6 +382,9 @@ class Stage2Module(Stage1Module):
                     surrogate = surrogate + (g_q.to(self.qp.log_q.dtype) * self.qp.log_q).sum()
                 if self.qp.log_r.requires_grad:
                     surrogate = surrogate + (g_r.to(self.qp.log_r.dtype) * self.qp.log_r).sum()
+                lt = self.qp.log_terminal
+                if g_t and lt.requires_grad:
+                    surrogate = surrogate + (g_t[0].to(lt.dtype) * lt).sum()
             # the surrogate's value must stay L_imi: subtract the (detached) value of the added terms
             surrogate = surrogate - (surrogate.detach() - imi.detach().to(surrogate.dtype))
         terms["imi"] = imi.detach().to(stage1_total.dtype)
@@ -387,7 +402,10 @@ class Stage2Module(Stage1Module):
         terms.update({k: v.to(stage1_total.dtype) for k, v in counts.items()})
         if with_grad:
             used = torch.tensor(self.qp.config.tracked_states, dtype=torch.bool, device=g_q.device)
-            gw = torch.cat([g_q.reshape(-1)[used] if g_q.numel() == 4 else g_q.reshape(-1), g_r.reshape(-1)])
+            gw = torch.cat(
+                [g_q.reshape(-1)[used] if g_q.numel() == 4 else g_q.reshape(-1), g_r.reshape(-1)]
+                + [g.reshape(-1) for g in g_t]
+            )
             terms["grad_weights"] = torch.linalg.vector_norm(gw.to(torch.float64))
             terms["grad_corridor"] = torch.linalg.vector_norm(g_corr.to(torch.float64))
             terms["grad_trajectory"] = torch.linalg.vector_norm(g_ref.to(torch.float64))
@@ -439,6 +457,8 @@ class Stage2Module(Stage1Module):
         epoch["l2_gap"] = epoch["l2"] - epoch["l2_reference"]
         epoch.update({f"log_q{i}": float(v) for i, v in enumerate(self.qp.log_q.detach().reshape(-1))})
         epoch.update({f"log_r{i}": float(v) for i, v in enumerate(self.qp.log_r.detach().reshape(-1))})
+        if self.qp.log_terminal is not None:  # learn_terminal_weights: 0 yaw, 1 speed
+            epoch.update({f"log_terminal{i}": float(v) for i, v in enumerate(self.qp.log_terminal.detach())})
         self.epoch_history.append(epoch)
         self.log("train/l2_gap_epoch", epoch["l2_gap"])
         self._epoch_grads = []

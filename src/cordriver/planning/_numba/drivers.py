@@ -252,7 +252,8 @@ class Work(NamedTuple):
 
 class Grads(NamedTuple):
     """Gradients of the loss w.r.t. the inputs of :class:`Inputs` (weights per sample, not in
-    log form), views of one float buffer (:func:`grad_views`)."""
+    log form) and w.r.t. the terminal yaw / speed weights ``Tw (B, 2)`` of the statics (per
+    sample), views of one float buffer (:func:`grad_views`)."""
 
     x0: np.ndarray
     uprev: np.ndarray
@@ -260,6 +261,7 @@ class Grads(NamedTuple):
     corr: np.ndarray
     Qw: np.ndarray
     Rw: np.ndarray
+    Tw: np.ndarray
 
 
 WORK_HEADER = 8  # iw[:8] = (B, N, m, T, D, Kc, K, len(ipar)): the sizes that fix the layout
@@ -280,7 +282,7 @@ def work_views(fw, iw):
     ``iw[:WORK_HEADER]``): consecutive C-ordered blocks in the order of the fields."""
     Bn, N, m, T, D, Kc, K, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7]
     n = 2 * N
-    x0, uprev, ref, corr, Qw, Rw = grad_views(fw, iw)  # the inputs come first, laid out as Grads
+    x0, uprev, ref, corr, Qw, Rw = _input_views(fw, iw)  # the inputs come first, laid out as Grads
     o = Bn * (12 + T * D + 5 * Kc)
     xbar = fw[o : o + Bn * (N + 1) * 4].reshape((Bn, N + 1, 4))
     o += Bn * (N + 1) * 4
@@ -859,9 +861,13 @@ def backward_sample(st, wk, b, gU, gX, gr):
         wgt = fp[F_TW0 + j]
         if wgt != 0.0:
             md = 0.0
+            mz = 0.0
             for a in range(n):
                 md += Su[N, 2 + j, a] * dz[a]
+                mz += Su[N, 2 + j, a] * U[a]
             gXc[N, 2 + j] += 2.0 * wgt * md
+            # the weight's own gradient, as Q's above (target 0: e0 = Xc)
+            gr.Tw[b, j] += 2.0 * md * (mz + Xc[N, 2 + j])
     for t in range(N):
         gR[0] += 2.0 * dz[2 * t] * U[2 * t]
         gR[1] += 2.0 * dz[2 * t + 1] * U[2 * t + 1]
@@ -894,9 +900,9 @@ def backward_sample(st, wk, b, gU, gX, gr):
 
 
 @njit(cache=True)
-def grad_views(gb, iw):
-    """The :class:`Grads` of the float buffer ``gb`` (``grad_size(iw)`` long) of a backward of
-    the solve with int buffer ``iw``."""
+def _input_views(gb, iw):
+    """Views ``(x0, uprev, ref, corr, Qw, Rw)`` of the first block of a float buffer (the work
+    buffer's inputs, the gradient buffer's gradients to them)."""
     Bn, T, D, Kc = iw[0], iw[3], iw[4], iw[5]
     o = 0
     gx0 = gb[o : o + Bn * 4].reshape((Bn, 4))
@@ -910,12 +916,23 @@ def grad_views(gb, iw):
     gQ = gb[o : o + Bn * 4].reshape((Bn, 4))
     o += Bn * 4
     gR = gb[o : o + Bn * 2].reshape((Bn, 2))
-    return Grads(gx0, gup, gref, gcorr, gQ, gR)
+    return gx0, gup, gref, gcorr, gQ, gR
+
+
+@njit(cache=True)
+def grad_views(gb, iw):
+    """The :class:`Grads` of the float buffer ``gb`` (``grad_size(iw)`` long) of a backward of
+    the solve with int buffer ``iw``."""
+    Bn, T, D, Kc = iw[0], iw[3], iw[4], iw[5]
+    gx0, gup, gref, gcorr, gQ, gR = _input_views(gb, iw)
+    o = Bn * (12 + T * D + 5 * Kc)
+    gT = gb[o : o + Bn * 2].reshape((Bn, 2))
+    return Grads(gx0, gup, gref, gcorr, gQ, gR, gT)
 
 
 def grad_size(iw) -> int:
     """Length of the gradient buffer of :func:`backward_chunk` for the solve with int buffer ``iw``."""
-    return int(iw[0]) * (12 + int(iw[3]) * int(iw[4]) + 5 * int(iw[5]))
+    return int(iw[0]) * (14 + int(iw[3]) * int(iw[4]) + 5 * int(iw[5]))
 
 
 @njit(cache=True, nogil=True)
@@ -925,9 +942,10 @@ def backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights
     ``ok`` in the work buffers). A failed sample's gradient is only that of the move back from
     the state origin; one whose KKT system could not be factored gets 0.
 
-    Returns ``(x0, uprev, ref, corr, Q, R, all_ok)``: the whole batch's gradients (final once
-    every chunk is done), the weights' per sample, or those of the log-weights ``(1, 4),
-    (1, 2)`` when ``log_weights`` and the chunk is the whole batch; ``all_ok`` for the chunk.
+    Returns ``(x0, uprev, ref, corr, Q, R, Tw, all_ok)``: the whole batch's gradients (final
+    once every chunk is done), the weights' per sample, or those of the log-weights ``(1, 4),
+    (1, 2)`` when ``log_weights`` and the chunk is the whole batch; the terminal weights' (those
+    of the statics ``sf``) per sample; ``all_ok`` for the chunk.
     """
     st = statics(sf, si)
     wk = work_views(fw, iw)
@@ -945,6 +963,7 @@ def backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights
         gr.corr[b] = 0.0
         gr.Qw[b] = 0.0
         gr.Rw[b] = 0.0
+        gr.Tw[b] = 0.0
         wk.ok[b] = 1
         for t in range(N):
             gU[2 * t] = g_controls[b, t, 0]
@@ -963,6 +982,7 @@ def backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights
             gr.corr[b] = 0.0
             gr.Qw[b] = 0.0
             gr.Rw[b] = 0.0
+            gr.Tw[b] = 0.0
         if d != 0.0:
             # x0 and the reference were moved by o(yaw0), the states back by -o
             gox = gr.x0[b, 0]
@@ -977,8 +997,8 @@ def backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights
             gr.x0[b, 2] += d * (goy * np.cos(yaw) - gox * np.sin(yaw))
     if log_weights and b0 == 0 and b1 == wk.x0.shape[0]:
         gq, grw = _log_weight_grads(gr.Qw, gr.Rw, wk)
-        return gr.x0, gr.uprev, gr.ref, gr.corr, gq, grw, all_ok
-    return gr.x0, gr.uprev, gr.ref, gr.corr, gr.Qw, gr.Rw, all_ok
+        return gr.x0, gr.uprev, gr.ref, gr.corr, gq, grw, gr.Tw, all_ok
+    return gr.x0, gr.uprev, gr.ref, gr.corr, gr.Qw, gr.Rw, gr.Tw, all_ok
 
 
 @njit(cache=True)
