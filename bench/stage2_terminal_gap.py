@@ -1,6 +1,6 @@
 """How the gap ``L2(QP) - L2(reference)`` closes per stage-2 epoch, terminal weights learned or fixed.
 
-One stage-1 M2 planner (``--size``, trained on ``--train`` for ``--stage1-epochs``), then stage 2
+One stage-1 M2 planner (``--size``, corridor ``--decoder``, default ``footprint``, trained on ``--train`` for ``--stage1-epochs``), then stage 2
 twice from the same checkpoint: ``Stage2Config`` with the official QP (terminal yaw / speed
 weights fixed at 1) and with ``qp={"learn_terminal_weights": True}`` (the same otherwise: T3-1,
 ``--qp-lr``). Per epoch, on the held-out ``--val`` scenes: the mean L2 of the trajectory ``L_imi``
@@ -59,6 +59,13 @@ def main() -> int:
     ap.add_argument("--train", default="synthetic:40")
     ap.add_argument("--val", default="synthetic:10:5000")
     ap.add_argument("--size", default="tiny", choices=("tiny", "cpu"))
+    ap.add_argument(
+        "--decoder",
+        default="footprint",
+        choices=("official", "anchored", "footprint"),
+        help="corridor decoder (CorridorHeadConfig.decoder; official corridors of a small budget rarely "
+        "hold the car, so the hard QP solves almost nothing and the gap stays 0)",
+    )
     ap.add_argument("--stage1-epochs", type=int, default=8)
     ap.add_argument("--stage2-epochs", type=int, default=4)
     ap.add_argument("--qp-lr", type=float, default=1e-2)
@@ -91,7 +98,11 @@ def main() -> int:
         batch_size=args.batch_size,
     )
     train = dataclasses.replace(TRAIN_M2, max_epochs=args.stage1_epochs)
-    stage1 = Stage1Module.create(train, PLANNER_PRESETS[args.size], features)
+    planner = PLANNER_PRESETS[args.size]
+    planner = dataclasses.replace(
+        planner, corridor=dataclasses.replace(planner.corridor, decoder=args.decoder)
+    )
+    stage1 = Stage1Module.create(train, planner, features)
     fit_stage1(stage1, dm, out / "stage1", enable_progress_bar=False)
     t1 = time.perf_counter()
     dm.setup("fit")
@@ -112,7 +123,7 @@ def main() -> int:
     t2 = time.perf_counter()
     print(
         f"Stage-2 gap per epoch (bench/stage2_terminal_gap.py): stage 1 M2 {args.size} on {args.train}, "
-        f"{args.stage1_epochs} epochs ({len(dm.train_set)} samples); stage 2 T3-1, qp_lr {args.qp_lr}, "
+        f"{args.stage1_epochs} epochs ({len(dm.train_set)} samples), corridor decoder {args.decoder}; stage 2 T3-1, qp_lr {args.qp_lr}, "
         f"{args.stage2_epochs} epochs, batch {args.batch_size}; val {args.val} ({len(dm.val_set)} samples); "
         f"cordriver {cordriver.__version__}, torch {torch.__version__}, {platform.machine()}, "
         f"threads {args.threads}; stage 1 {t1 - t0:.0f} s, stage 2 {t2 - t1:.0f} s"
