@@ -267,15 +267,16 @@ def wide_corridors(module: Stage2Module) -> Stage2Module:
     return module
 
 
-def test_stage2_surrogate_carries_the_terminal_gradient(stage1):
+@pytest.mark.parametrize("qp_gradient", ["hard", "smooth"])
+def test_stage2_surrogate_carries_the_terminal_gradient(stage1, qp_gradient):
     samples = [s for s in iter_samples(generate_scene(3), FEATURES_TINY.sample_config()) if s.has_full_future]
     batch = build_features(samples[:6], FEATURES_TINY)
-    config = Stage2Config(qp={"learn_terminal_weights": True})
+    config = Stage2Config(qp={"learn_terminal_weights": True}, qp_gradient=qp_gradient)
     module = wide_corridors(Stage2Module.from_stage1(stage1, config))
     module.train()
     lt = module.qp.log_terminal
     terms = module.stage2_terms(batch)
-    assert int(terms["qp_solved"]) == batch.num_samples
+    assert int(terms["qp_solved"]) == batch.num_samples and int(terms["qp_fallback"]) == 0
     (ours,) = torch.autograd.grad(terms["imi_surrogate"], [lt])
     assert float(ours.abs().sum()) > 0
     # plain backpropagation through the layer's own parameter
@@ -288,7 +289,10 @@ def test_stage2_surrogate_carries_the_terminal_gradient(stage1):
         ref = out.plan_for(batch.command).double()
         corr = params_to_corridor(out.corridor_for(batch.command)).double()
     x0, u_prev = qp_initial_state(batch, module.qp.config)
-    pol = qp_after_planner(module.qp, ref, corr, x0, u_prev)
+    smooth = qp_gradient == "smooth"
+    pol = qp_after_planner(
+        module.qp, ref, corr, x0, u_prev, fallback="slack", solver=module._smooth_solver if smooth else None
+    )
     logged = batch.ego_future[..., :2].double()
     valid = batch.ego_future_valid.double()[..., None]
     imi = ((pol.trajectory - logged).abs() * valid).sum() / (2 * valid.sum())
@@ -307,8 +311,8 @@ def test_stage2_learns_and_logs_the_terminal_weights(tmp_path, stage1):
     dm = PlannerDataModule(
         ["synthetic:2"], tmp_path / "cache", FEATURES_TINY, CorridorSource("none"), batch_size=8
     )
-    config = Stage2Config(max_epochs=1, qp={"learn_terminal_weights": True}, qp_lr=0.1, fallback="slack")
-    module = Stage2Module.from_stage1(stage1, config)
+    config = Stage2Config(max_epochs=1, qp={"learn_terminal_weights": True}, qp_lr=0.1)
+    module = wide_corridors(Stage2Module.from_stage1(stage1, config))
     opt = module.configure_optimizers()
     opt = opt["optimizer"] if isinstance(opt, dict) else opt[0][0] if isinstance(opt, tuple) else opt
     qp_group = [g for g in opt.param_groups if g["lr"] == config.qp_lr]

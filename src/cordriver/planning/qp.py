@@ -507,7 +507,15 @@ class _NumbaCorridorQP(torch.autograd.Function):
     def forward(ctx, x0, uprev, ref, corr, qw, rw, tw, layer, res):
         ctx.set_materialize_grads(False)  # an unused output's gradient stays None, not zeros
         ctx.layer, ctx.res = layer, res
-        ctx.dtypes = tuple(None if t is None else t.dtype for t in (x0, uprev, ref, corr, qw, rw, tw))
+        ctx.dtypes = (
+            x0.dtype,
+            None if uprev is None else uprev.dtype,
+            ref.dtype,
+            corr.dtype,
+            qw.dtype,
+            rw.dtype,
+            None if tw is None else tw.dtype,
+        )
         ctx.tw_shape = None if tw is None else tuple(tw.shape)
         dt = x0.dtype
         return tuple(_out_tensor(a, dt) for a in (res.trajectory, res.controls, res.states))
