@@ -31,21 +31,20 @@ def test_grouped_rows_equal_dense(config):
     x0, ref = x0t.numpy(), reft.numpy()
     Qw = np.tile(layer.Q.detach().numpy(), (B, 1))
     Rw = np.tile(layer.R.detach().numpy(), (B, 1))
-    o = layer._numba_solve(
+    res = layer._numba_solve(
         x0, inst.u_prev.numpy(), ref, inst.corridor.numpy(), Qw, Rw, False, False, move=False
-    ).work
+    )
+    o = res.work
+    # a second assembly of each sample on a copy of the solve's buffers (same nominal and model)
+    again = nb.work_views(res.fw.copy(), res.iw.copy())
+    statics = nb.statics(res.setup.sf, res.setup.si)
     n, m = config.num_vars, config.num_rows
     grp, gt, gc, gk, gb = layer._groups
     rng = np.random.default_rng(0)
     for b in range(B):
-        P, q, G, h = np.empty((n, n)), np.empty(n), np.empty((m, n)), np.empty(m)
-        coef = np.zeros((m, 3))
-        nb.build_sample(
-            x0[b], inst.u_prev.numpy()[b], ref[b], inst.corridor.numpy()[b], Qw[b], Rw[b], o.xbar[b],
-            o.Sx[b], o.Su[b], o.w[b], np.empty((config.num_steps + 1, 4)), layer._fpar, o.ipar,
-            layer._track_steps, layer._knot_w, layer._track_mask, layer._corr_steps, layer._corners,
-            P, q, G, h, coef,
-        )  # fmt: skip
+        again.coef[b] = 0.0
+        nb.build_sample(statics, again, b, again.xbar[b])
+        P, G, coef = again.P[b], again.G[b], again.coef[b]
         np.testing.assert_array_equal(G, o.G[b])
         lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
         nb._row_ranges(G, lo, hi)

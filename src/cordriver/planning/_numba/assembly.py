@@ -207,53 +207,13 @@ def _half_plane(rect, j):
     return nx, ny, nx * cx + ny * cy + half, dnx, dny
 
 
-@njit(cache=True)
-def build_sample(
-    x0,
-    uprev,
-    ref,
-    corr,
-    Qw,
-    Rw,
-    xbar,
-    Sx,
-    Su,
-    w,
-    Xc,
-    fpar,
-    ipar,
-    track_steps,
-    knot_w,
-    track_mask,
-    corr_steps,
-    corners,
-    P,
-    q,
-    G,
-    h,
-    coef,
-):
-    """QP data of one sample about a condensed affine model; returns the objective constant.
-
-    Row order (see ``qp.row_layout``): accel max/min, steer max/min (N each), steer-rate
-    max/min (N or N-1 each), speed max/min (N each), corridor (knot, corner, half-plane).
-    ``coef (m, 3)`` gets each grouped row's coefficients on its basis rows (``row_groups``).
-    """
-    N = ipar[I_N]
-    n = 2 * N
-    dt = fpar[F_DT]
-    for t in range(N + 1):
-        for i in range(4):
-            acc = w[t, i]
-            for j in range(4):
-                acc += Sx[t, i, j] * x0[j]
-            Xc[t, i] = acc
-    P[:, :] = 0.0
-    q[:] = 0.0
+@njit(cache=True, inline="always")
+def _tracking_cost(Xc, ref, Qw, Su, track_steps, knot_w, track_mask, P, q):
+    """Adds the tracking cost ``sum_k w_k sum_c Q_c (X_{t_k,c} - ref_{k,c})^2`` to ``P, q`` (zeroed
+    before); returns its constant."""
     const = 0.0
-    T = track_steps.shape[0]
     D = ref.shape[1]
-    for k in range(T):
+    for k in range(track_steps.shape[0]):
         t = track_steps[k]
         for c in range(4):
             if track_mask[c] == 0.0 or c >= D:
@@ -267,7 +227,16 @@ def build_sample(
                     q[a] += ma * e0
                     for b in range(2 * t):
                         P[a, b] += ma * Su[t, c, b]
-    # terminal yaw / speed towards 0 (the official code's terminal_yaw_speed_weights)
+    return const
+
+
+@njit(cache=True, inline="always")
+def _terminal_and_control_cost(const, Xc, uprev, Rw, Su, fpar, N, P, q):
+    """Adds the terminal yaw / speed terms (target 0, the official code's
+    ``terminal_yaw_speed_weights``), ``u' R u`` and the control-rate cost
+    ``sum_t (u_t - u_{t-1})' diag(rw) (u_t - u_{t-1})`` (``u_{-1} = uprev``) to ``P, q``, and
+    their constant to ``const``, which it returns."""
+    n = 2 * N
     for j in range(2):
         wgt = fpar[F_TW0 + j]
         if wgt == 0.0:
@@ -283,7 +252,6 @@ def build_sample(
     for t in range(N):
         P[2 * t, 2 * t] += 2.0 * Rw[0]
         P[2 * t + 1, 2 * t + 1] += 2.0 * Rw[1]
-    # control-rate cost sum_t (u_t - u_{t-1})' diag(rw) (u_t - u_{t-1}), u_{-1} = uprev
     for j in range(2):
         rw = fpar[F_RW0 + j]
         if rw == 0.0:
@@ -297,8 +265,15 @@ def build_sample(
                 P[a - 2, a] -= 2.0 * rw
         q[j] -= 2.0 * rw * uprev[j]
         const += rw * uprev[j] * uprev[j]
-    # rows
-    G[:, :] = 0.0
+    return const
+
+
+@njit(cache=True, inline="always")
+def _box_and_speed_rows(Xc, uprev, Su, fpar, ipar, G, h, coef):
+    """The control box, steering-rate and speed rows (in ``qp.row_layout`` order) into ``G, h``
+    (zeroed before); returns the first corridor row."""
+    N = ipar[I_N]
+    n = 2 * N
     r = 0
     amax, dmax = fpar[F_AMAX], fpar[F_DMAX]
     for t in range(N):
@@ -317,7 +292,7 @@ def build_sample(
         G[r + t, 2 * t + 1] = -1.0
         h[r + t] = dmax
     r += N
-    dr = fpar[F_RATE] * dt
+    dr = fpar[F_RATE] * fpar[F_DT]
     t_first = 0 if ipar[I_RATE_FIRST] else 1
     for sgn in (1.0, -1.0):
         for t in range(t_first, N):
@@ -341,7 +316,13 @@ def build_sample(
         h[r] = -vmin + Xc[t, 3]
         coef[r, 0] = -1.0
         r += 1
-    yaw_mode = ipar[I_YAW_MODE]
+    return r
+
+
+@njit(cache=True, inline="always")
+def _corridor_rows(r, Xc, xbar, corr, Su, yaw_mode, corr_steps, corners, G, h, coef):
+    """The corridor rows (knot, corner, half-plane) from row ``r`` on: each footprint corner
+    (rotation linearized at the nominal yaw, or at 0 with ``yaw_mode`` 1) inside each half-plane."""
     for k in range(corr_steps.shape[0]):
         t = corr_steps[k]
         th = xbar[t, 2] if yaw_mode == 0 else 0.0
@@ -360,6 +341,35 @@ def build_sample(
                 h[r] = b - nx * ptx - ny * pty
                 coef[r, 0], coef[r, 1], coef[r, 2] = nx, ny, nd
                 r += 1
+
+
+@njit(cache=True)
+def build_sample(st, wk, b, xbar):
+    """QP data of sample ``b`` (work buffers ``wk``, statics ``st``: ``drivers.Work`` /
+    ``drivers.Statics``) about its condensed affine model and nominal ``xbar``: ``Xc``, ``P``,
+    ``q``, ``G``, ``h``, ``coef``; returns the objective constant.
+
+    Row order (see ``qp.row_layout``): accel max/min, steer max/min (N each), steer-rate
+    max/min (N or N-1 each), speed max/min (N each), corridor (knot, corner, half-plane).
+    ``coef (m, 3)`` gets each grouped row's coefficients on its basis rows (``row_groups``).
+    """
+    ipar, fpar = wk.ipar, st.fpar
+    N = ipar[I_N]
+    x0, Sx, w, Xc, Su = wk.x0[b], wk.Sx[b], wk.w[b], wk.Xc[b], wk.Su[b]
+    P, q, G, h, coef = wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.coef[b]
+    for t in range(N + 1):
+        for i in range(4):
+            acc = w[t, i]
+            for j in range(4):
+                acc += Sx[t, i, j] * x0[j]
+            Xc[t, i] = acc
+    P[:, :] = 0.0
+    q[:] = 0.0
+    const = _tracking_cost(Xc, wk.ref[b], wk.Qw[b], Su, st.track_steps, st.knot_w, st.track_mask, P, q)
+    const = _terminal_and_control_cost(const, Xc, wk.uprev[b], wk.Rw[b], Su, fpar, N, P, q)
+    G[:, :] = 0.0
+    r = _box_and_speed_rows(Xc, wk.uprev[b], Su, fpar, ipar, G, h, coef)
+    _corridor_rows(r, Xc, xbar, wk.corr[b], Su, ipar[I_YAW_MODE], st.corr_steps, st.corners, G, h, coef)
     return const
 
 

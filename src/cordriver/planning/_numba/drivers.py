@@ -498,11 +498,7 @@ def _assemble(st, wk, b, sqp):
         reference_nominal_sample(x0, wk.ref[b], st.track_steps, N, dt, L, fp[F_AMAX], fp[F_DMAX], xbar, ubar)
     condense_sample(xbar, ubar, N, dt, L, wk.Sx[b], wk.Su[b], wk.w[b])
     wk.coef[b] = 0.0
-    wk.const[b] = build_sample(
-        x0, wk.uprev[b], wk.ref[b], wk.corr[b], wk.Qw[b], wk.Rw[b], xbar, wk.Sx[b], wk.Su[b], wk.w[b], wk.Xc[b],
-        fp, wk.ipar, st.track_steps, st.knot_w, st.track_mask, st.corr_steps, st.corners, wk.P[b], wk.q[b],
-        wk.G[b], wk.h[b], wk.coef[b],
-    )  # fmt: skip
+    wk.const[b] = build_sample(st, wk, b, xbar)
     _row_ranges(wk.G[b], wk.lo[b], wk.hi[b])
     wk.lp_ok[b] = factor_p(wk.P[b], wk.Lp[b])
 
