@@ -1001,8 +1001,8 @@ class CorridorQP(nn.Module):
         opts = self._options(solver, backend)
         backend = self._pick_backend(x0.device, opts)
         tw = self._call_terminal(terminal, detach_weights, x0)
-        setup = self._setup(opts)
         hard = opts.gradient == "kkt"
+        setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
         if hard and backend == "numba" and Q is None and R is None and nominal is None:
             inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
             outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
