@@ -280,7 +280,13 @@ def _float_size(Bn, N, m, T, D, Kc, K):
 def work_views(fw, iw):
     """The :class:`Work` of the float buffer ``fw`` and the int buffer ``iw`` (header
     ``iw[:WORK_HEADER]``): consecutive C-ordered blocks in the order of the fields."""
-    Bn, N, m, T, D, Kc, K, nip = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6], iw[7]
+    return Work(*_float_views(fw, iw), *_int_views(iw))
+
+
+@njit(cache=True, inline="always")
+def _float_views(fw, iw):
+    """The float fields of :class:`Work` (``x0`` to ``dmove``), in order, as views of ``fw``."""
+    Bn, N, m, T, D, Kc, K = iw[0], iw[1], iw[2], iw[3], iw[4], iw[5], iw[6]
     n = 2 * N
     x0, uprev, ref, corr, Qw, Rw = _input_views(fw, iw)  # the inputs come first, laid out as Grads
     o = Bn * (12 + T * D + 5 * Kc)
@@ -335,6 +341,16 @@ def work_views(fw, iw):
     dev = fw[o : o + Bn]
     o += Bn
     dmove = fw[o : o + 1]
+    return (
+        x0, uprev, ref, corr, Qw, Rw, xbar, ubar, Sx, Su, w, Xc, P, q, G, h, U, s, lam, sig, lsig, coef, Lp, const,
+        off, X, traj, roll, obj, viol, dev, dmove,
+    )  # fmt: skip
+
+
+@njit(cache=True, inline="always")
+def _int_views(iw):
+    """The int fields of :class:`Work` (``ipar`` to ``ok``), in order, as views of ``iw``."""
+    Bn, m, nip = iw[0], iw[2], iw[7]
     o = WORK_HEADER
     ipar = iw[o : o + nip]
     o += nip
@@ -357,51 +373,7 @@ def work_views(fw, iw):
     das_iters = iw[o : o + Bn]
     o += Bn
     ok = iw[o : o + Bn]
-    return Work(
-        x0,
-        uprev,
-        ref,
-        corr,
-        Qw,
-        Rw,
-        xbar,
-        ubar,
-        Sx,
-        Su,
-        w,
-        Xc,
-        P,
-        q,
-        G,
-        h,
-        U,
-        s,
-        lam,
-        sig,
-        lsig,
-        coef,
-        Lp,
-        const,
-        off,
-        X,
-        traj,
-        roll,
-        obj,
-        viol,
-        dev,
-        dmove,
-        ipar,
-        used_soft,
-        lo,
-        hi,
-        status,
-        iters,
-        lp_ok,
-        stage,
-        das_code,
-        das_iters,
-        ok,
-    )
+    return ipar, used_soft, lo, hi, status, iters, lp_ok, stage, das_code, das_iters, ok
 
 
 @njit(cache=True)
@@ -565,7 +537,7 @@ def _soft_exact(st, wk, b):
     )  # fmt: skip
     rho, mus = fp[F_RHO], fp[F_MUS]
     max_steps = max(wk.ipar[I_AS_STEPS], 4 * (h.shape[0] + U.shape[0]))
-    das, it = soft_dual_active_set(P, q, G, h, st.soft, rho, mus, Lp, max_steps, U, s, lam, sig, lsig)
+    das, it = soft_dual_active_set(P, q, G, h, st.soft, (rho, mus), Lp, max_steps, (U, s, lam, sig, lsig))
     if das != DAS_OPTIMAL and das != DAS_DEGENERATE:
         return IPM_MAX_ITER, it
     zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()

@@ -23,6 +23,8 @@ active-set polish settles the active set as it does after the interior point.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -110,26 +112,35 @@ def _drop(k, nact, act, inA, u, R, JT):
     return nact - 1
 
 
-@njit(cache=True, fastmath=FM)
-def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
-    """Solve ``min 1/2 z'Pz + q'z s.t. Gz <= h`` (``ops``: the rows, see ``RowOps``) by the dual
-    active-set method; ``Lp``: the lower Cholesky factor of ``P`` (``P`` positive definite).
+class _Factors(NamedTuple):
+    """The method's factorization and active set (``n`` variables, ``m`` rows)."""
 
-    Returns:
-        ``(status, steps)`` with status ``DAS_*``. On ``DAS_OPTIMAL`` ``z`` is the solution and
-        ``s, lam`` the slacks and multipliers in the interior point's convention for the
-        backward (active rows ``s = 0, lam = multiplier``; inactive ``s = h - Gz > 0``,
-        ``lam = 0``); otherwise ``z, s, lam`` are undefined.
-    """
-    G, lo, hi = ops.G, ops.lo, ops.hi
+    JT: np.ndarray  # (n, n) J' = (L^-T Q)': row j is column j of J, turned by the rotations
+    R: np.ndarray  # (n, n) upper triangle of J' N_A (columns: the active rows in order)
+    act: np.ndarray  # (n,) int64 the active rows, in the order added
+    inA: np.ndarray  # (m,) bool, True for the active rows
+    u: np.ndarray  # (n + 1,) their multipliers (the last: the row being added)
+
+
+class _Scratch(NamedTuple):
+    """Work vectors of one solve."""
+
+    bs: np.ndarray  # the row operations' basis products (``_basis_size``)
+    d: np.ndarray  # (n,) J' n_p, the new row in the factor's basis
+    r: np.ndarray  # (n,) the dual direction R^-1 d[:nact]
+    zd: np.ndarray  # (n,) the primal direction
+    Gz: np.ndarray  # (m,) G z
+
+
+NONFINITE = -2  # _most_violated's answer when a row's violation is not finite
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _start(P, q, ops, Lp, z):
+    """The unconstrained minimum ``z = -P^-1 q``, ``J' = L^-1`` with nothing active, and the
+    rows' scales ``1 / |L^-1 G_i'|`` that choose the row to add; ``(factors, scratch, scales)``."""
     n = P.shape[0]
-    m = G.shape[0]
-    bs = np.empty(_basis_size(ops))
-    hn = 0.0
-    for i in range(m):
-        hn = max(hn, abs(h[i]))
-    ftol = FEAS_TOL * (1.0 + hn)
-    # JT = J' = L^-1 (lower triangular; row j of JT is column j of J)
+    m = ops.G.shape[0]
     JT = np.zeros((n, n))
     for i in range(n):
         JT[i, i] = 1.0
@@ -140,8 +151,7 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
         inv = 1.0 / Lp[i, i]
         for a in range(i + 1):
             JT[i, a] *= inv
-    # P^-1 = JT' JT (lower triangle), the unconstrained minimum z = -P^-1 q, and the rows'
-    # P^-1 norms |L^-1 G_i'| that scale the choice of the row to add
+    # P^-1 = JT' JT (lower triangle)
     Pinv = np.zeros((n, n))
     for j in range(n):
         for a in range(j + 1):
@@ -157,127 +167,180 @@ def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
             acc += Pinv[a, b] * q[b]
         z[a] = -acc
     ginv = _row_scales(ops, Pinv)
-    d = np.empty(n)
-    R = np.zeros((n, n))
-    act = np.empty(n, np.int64)
-    inA = np.zeros(m, np.bool_)
-    u = np.zeros(n + 1)
-    r = np.empty(n)
-    zd = np.empty(n)
-    Gz = np.empty(m)
+    F = _Factors(JT, np.zeros((n, n)), np.empty(n, np.int64), np.zeros(m, np.bool_), np.zeros(n + 1))
+    sc = _Scratch(np.empty(_basis_size(ops)), np.empty(n), np.empty(n), np.empty(n), np.empty(m))
+    return F, sc, ginv
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _most_violated(ops, h, z, inA, ginv, ftol, sc):
+    """The inactive row violated most in the metric of ``P^-1`` (-1: none above ``ftol``,
+    ``NONFINITE``: a violation is not finite); leaves ``G z`` in ``sc.Gz``."""
+    _ops_gemv(ops, z, sc.bs, sc.Gz)
+    p = -1
+    worst = 0.0
+    for i in range(h.shape[0]):
+        v = sc.Gz[i] - h[i]
+        if not np.isfinite(v):
+            return NONFINITE
+        if v > ftol and not inA[i]:
+            s = v * ginv[i]
+            if s > worst:
+                worst = s
+                p = i
+    return p
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _directions(ops, p, F, sc, nact):
+    """``d = J' n_p`` (``n_p = -G_p'``) and the dual direction ``r = R^-1 d[:nact]``; returns
+    ``(|d|^2, |d[nact:]|^2, t1, kdrop)``: the longest dual step ``t1`` before an active
+    multiplier reaches zero and that row's place (-1: none)."""
+    G, lo, hi = ops.G, ops.lo, ops.hi
+    JT, R, u, d, r = F.JT, F.R, F.u, sc.d, sc.r
+    n = JT.shape[0]
+    dn = 0.0
+    for j in range(n):
+        acc = 0.0
+        for a in range(lo[p], hi[p]):
+            acc -= JT[j, a] * G[p, a]
+        d[j] = acc
+        dn += acc * acc
+    d2 = 0.0
+    for j in range(nact, n):
+        d2 += d[j] * d[j]
+    for i in range(nact - 1, -1, -1):
+        acc = d[i]
+        for k in range(i + 1, nact):
+            acc -= R[i, k] * r[k]
+        r[i] = acc / R[i, i]
+    t1 = np.inf
+    kdrop = -1
+    for j in range(nact):
+        if r[j] > 0.0:
+            tj = max(u[j], 0.0) / r[j]
+            if tj < t1:
+                t1 = tj
+                kdrop = j
+    return dn, d2, t1, kdrop
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _dependent_infeasible(ops, h, zb, hn, p, F, sc, nact):
+    """Row ``p`` depends on the active rows with ``n_p = N_A r``, ``r <= 0``: ``l`` (1 on ``p``,
+    ``-r`` on the active rows) has ``G'l = 0``; True when it certifies ``Gz <= h`` empty."""
+    lrow = np.zeros(h.shape[0])
+    lrow[p] = 1.0
+    for j in range(nact):
+        lrow[F.act[j]] = max(-sc.r[j], 0.0)
+    return certifies_infeasible(ops, h, zb, lrow, hn, sc.bs, sc.d)
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _step(F, sc, nact, t, z):
+    """Move ``t`` along the primal direction ``zd = J[:, nact:] d[nact:]`` and the dual one."""
+    JT, d, zd, u, r = F.JT, sc.d, sc.zd, F.u, sc.r
+    n = JT.shape[0]
+    for a in range(n):
+        zd[a] = 0.0
+    for j in range(nact, n):
+        dj = d[j]
+        for a in range(n):
+            zd[a] += dj * JT[j, a]
+    for a in range(n):
+        z[a] += t * zd[a]
+    for j in range(nact):
+        u[j] -= t * r[j]
+    u[nact] += t
+
+
+@njit(cache=True, fastmath=FM, inline="always")
+def _add(F, d, p, nact):
+    """Add row ``p``: rotate ``d[nact + 1:]`` into ``d[nact]`` (turning ``J``), then ``R`` gains
+    the column ``d[:nact + 1]``. Returns the new count."""
+    for j in range(F.JT.shape[0] - 1, nact, -1):
+        a = d[j - 1]
+        b = d[j]
+        if b == 0.0:
+            continue
+        hyp = np.hypot(a, b)
+        c = a / hyp
+        sn = b / hyp
+        d[j - 1] = hyp
+        d[j] = 0.0
+        _rotate_rows(F.JT, j - 1, j, c, sn)
+    for i in range(nact + 1):
+        F.R[i, nact] = d[i]
+    F.act[nact] = p
+    F.inA[p] = True
+    return nact + 1
+
+
+@njit(cache=True, fastmath=FM)
+def dual_active_set(P, q, ops, h, zb, Lp, max_steps, z, s, lam):
+    """Solve ``min 1/2 z'Pz + q'z s.t. Gz <= h`` (``ops``: the rows, see ``RowOps``) by the dual
+    active-set method; ``Lp``: the lower Cholesky factor of ``P`` (``P`` positive definite).
+
+    Returns:
+        ``(status, steps)`` with status ``DAS_*``. On ``DAS_OPTIMAL`` ``z`` is the solution and
+        ``s, lam`` the slacks and multipliers in the interior point's convention for the
+        backward (active rows ``s = 0, lam = multiplier``; inactive ``s = h - Gz > 0``,
+        ``lam = 0``); otherwise ``z, s, lam`` are undefined.
+    """
+    hn = 0.0
+    for i in range(h.shape[0]):
+        hn = max(hn, abs(h[i]))
+    ftol = FEAS_TOL * (1.0 + hn)
+    F, sc, ginv = _start(P, q, ops, Lp, z)
     nact = 0
     steps = 0
     while True:
-        _ops_gemv(ops, z, bs, Gz)
-        p = -1
-        worst = 0.0
-        for i in range(m):
-            v = Gz[i] - h[i]
-            if not np.isfinite(v):
-                return DAS_FAILED, steps
-            if v > ftol and not inA[i]:
-                sc = v * ginv[i]
-                if sc > worst:
-                    worst = sc
-                    p = i
+        p = _most_violated(ops, h, z, F.inA, ginv, ftol, sc)
+        if p == NONFINITE:
+            return DAS_FAILED, steps
         if p < 0:
             break
-        sp = h[p] - Gz[p]  # slack of the row being added (negative)
-        u[nact] = 0.0
+        sp = h[p] - sc.Gz[p]  # slack of the row being added (negative)
+        F.u[nact] = 0.0
         while True:
             steps += 1
             if steps > max_steps:
                 return DAS_FAILED, steps
-            # d = J' n_p with n_p = -G_p
-            dn = 0.0
-            for j in range(n):
-                acc = 0.0
-                for a in range(lo[p], hi[p]):
-                    acc -= JT[j, a] * G[p, a]
-                d[j] = acc
-                dn += acc * acc
-            d2 = 0.0
-            for j in range(nact, n):
-                d2 += d[j] * d[j]
-            # dual direction r = R^-1 d[:nact]
-            for i in range(nact - 1, -1, -1):
-                acc = d[i]
-                for k in range(i + 1, nact):
-                    acc -= R[i, k] * r[k]
-                r[i] = acc / R[i, i]
-            t1 = np.inf
-            kdrop = -1
-            for j in range(nact):
-                if r[j] > 0.0:
-                    tj = max(u[j], 0.0) / r[j]
-                    if tj < t1:
-                        t1 = tj
-                        kdrop = j
+            dn, d2, t1, kdrop = _directions(ops, p, F, sc, nact)
             if d2 <= DEPENDENT_TOL * dn:
                 if kdrop < 0:
-                    # n_p = N_A r with r <= 0: l = (1 on p, -r on A) >= 0 and G'l = 0
-                    lrow = np.zeros(m)
-                    lrow[p] = 1.0
-                    for j in range(nact):
-                        lrow[act[j]] = max(-r[j], 0.0)
-                    if certifies_infeasible(ops, h, zb, lrow, hn, bs, d):
+                    if _dependent_infeasible(ops, h, zb, hn, p, F, sc, nact):
                         return DAS_INFEASIBLE, steps
                     return DAS_FAILED, steps
                 for j in range(nact):
-                    u[j] -= t1 * r[j]
-                u[nact] += t1
-                nact = _drop(_int(kdrop), _int(nact), act, inA, u, R, JT)
+                    F.u[j] -= t1 * sc.r[j]
+                F.u[nact] += t1
+                nact = _drop(_int(kdrop), _int(nact), F.act, F.inA, F.u, F.R, F.JT)
                 continue
-            # primal direction zd = J[:, nact:] d[nact:], full step length t2
-            for a in range(n):
-                zd[a] = 0.0
-            for j in range(nact, n):
-                dj = d[j]
-                for a in range(n):
-                    zd[a] += dj * JT[j, a]
-            t2 = -sp / d2
-            t = min(t1, t2)
-            for a in range(n):
-                z[a] += t * zd[a]
-            for j in range(nact):
-                u[j] -= t * r[j]
-            u[nact] += t
+            t2 = -sp / d2  # the full step, that makes row p active
+            _step(F, sc, nact, min(t1, t2), z)
             if t2 <= t1:
-                # add p: rotate d[nact + 1:] into d[nact], then R gains the column d[:nact + 1]
-                for j in range(n - 1, nact, -1):
-                    a = d[j - 1]
-                    b = d[j]
-                    if b == 0.0:
-                        continue
-                    hyp = np.hypot(a, b)
-                    c = a / hyp
-                    sn = b / hyp
-                    d[j - 1] = hyp
-                    d[j] = 0.0
-                    _rotate_rows(JT, j - 1, j, c, sn)
-                for i in range(nact + 1):
-                    R[i, nact] = d[i]
-                act[nact] = p
-                inA[p] = True
-                nact += 1
+                nact = _add(F, sc.d, p, nact)
                 break
-            nact = _drop(_int(kdrop), _int(nact), act, inA, u, R, JT)
+            nact = _drop(_int(kdrop), _int(nact), F.act, F.inA, F.u, F.R, F.JT)
             acc = h[p]
-            for a in range(lo[p], hi[p]):
-                acc -= G[p, a] * z[a]
+            for a in range(ops.lo[p], ops.hi[p]):
+                acc -= ops.G[p, a] * z[a]
             sp = acc
     for _r in range(REFINE_STEPS):
-        _refine(P, q, ops, h, JT, R, act, u, _int(nact), z, bs, Gz, d, r)
-    return _accept(P, q, ops, h, hn, act, inA, u, _int(nact), z, s, lam, Gz, bs), steps
+        _refine(P, q, ops, h, F, sc, _int(nact), z)
+    return _accept(P, q, ops, h, hn, F, sc, _int(nact), z, s, lam), steps
 
 
 @njit(cache=True, fastmath=FM)
-def _refine(P, q, ops, h, JT, R, act, u, nact, z, bs, Gz, y, w):
+def _refine(P, q, ops, h, F, sc, nact, z):
     """One Newton step on the KKT system of the final active set, ``P dz + G_A' du = -r_d``,
     ``G_A dz = -r_p``, solved with the method's own factors (``dz = J y``:
     ``R' y_1 = r_p``, ``y_2 = -(J' r_d)_2``, ``du = R^-1 (y_1 + (J' r_d)_1)``). The updates of
     the iteration accumulate rounding; this brings ``z`` back to the accuracy of a direct
-    solve. ``y, w``: scratch of size ``n``."""
+    solve."""
+    JT, R, act, u = F.JT, F.R, F.act, F.u
+    bs, Gz, y, w = sc.bs, sc.Gz, sc.d, sc.r
     n = P.shape[0]
     m = h.shape[0]
     lamv = np.zeros(m)
@@ -365,13 +428,14 @@ def _row_scales(ops, Pinv):
 
 
 @njit(cache=True, fastmath=FM)
-def _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs):
+def _accept(P, q, ops, h, hn, F, sc, nact, z, s, lam):
     """Verify the final point (feasible, multipliers >= 0, stationarity) and write ``s, lam``.
 
     ``DAS_DEGENERATE`` when rows outside the active set have zero slack as well (rows that
     depend on the active ones at a degenerate vertex, or weakly active ones): they get
     ``s = 0, lam = 0`` so that the caller's active-set polish, which classifies them active,
     decides the active set and its minimum-norm multipliers as on the interior-point path."""
+    act, inA, u, Gz, bs = F.act, F.inA, F.u, sc.Gz, sc.bs
     n = P.shape[0]
     m = h.shape[0]
     for i in range(m):
@@ -412,7 +476,7 @@ def _accept(P, q, ops, h, hn, act, inA, u, nact, z, s, lam, Gz, bs):
 
 
 @njit(cache=True)
-def soft_dual_active_set(P, q, G, h, soft, rho, mus, Lp, max_steps, z, s, lam, sig, lsig):
+def soft_dual_active_set(P, q, G, h, soft, penalty, Lp, max_steps, out):
     """The slack re-solve by the dual active-set method, the fallback when its interior point
     stalls (on badly scaled instances, e.g. far outside the corridor, it can stall above its
     loose tolerance). The re-solve is written out as the plain QP in ``[z, sigma]`` (one
@@ -420,12 +484,15 @@ def soft_dual_active_set(P, q, G, h, soft, rho, mus, Lp, max_steps, z, s, lam, s
     ``rho sigma_j + mus/2 sigma_j^2``; positive definite as ``mus > 0``), solved exactly by
     :func:`dual_active_set`, and its answer is handed over in the interior point's convention
     (``s, lam`` per row, ``sig, lsig`` per soft row) for the caller's polish to certify.
-    ``Lp``: the lower Cholesky factor of ``P``.
+    ``penalty``: ``(rho, mus)``; ``Lp``: the lower Cholesky factor of ``P``; ``out``: the
+    arrays ``(z, s, lam, sig, lsig)`` written.
 
     Returns:
         ``(status, steps)``: ``DAS_OPTIMAL`` or ``DAS_DEGENERATE`` with ``z, s, lam, sig,
         lsig`` written, else ``DAS_FAILED`` (nothing written).
     """
+    rho, mus = penalty
+    z, s, lam, sig, lsig = out
     n = P.shape[0]
     m = G.shape[0]
     idx = np.flatnonzero(soft)
