@@ -10,7 +10,9 @@ multipliers. All arithmetic is float64 (the caller casts).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -189,6 +191,79 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure, Tw=
 # ----------------------------------------------------------------------------------------------
 # batched interior point
 # ----------------------------------------------------------------------------------------------
+class QPBatch(NamedTuple):
+    """A batch of QPs ``min 1/2 z'Pz + q'z  s.t.  G z <= h`` (float64), the rows ``sm`` with a
+    priced slack (the numba twin's problem arguments)."""
+
+    P: torch.Tensor  # (B, n, n)
+    q: torch.Tensor  # (B, n)
+    G: torch.Tensor  # (B, m, n)
+    h: torch.Tensor  # (B, m)
+    sm: torch.Tensor  # (B, m) bool: soft rows of this solve
+
+
+class Penalty(NamedTuple):
+    """The slack's price on a soft row: ``rho sigma + mus / 2 sigma^2`` (cost units)."""
+
+    rho: float
+    mus: float
+
+
+class Iterate(NamedTuple):
+    """A primal-dual point of the interior point (all ``(B, m)`` but ``z``): primal ``z (B, n)``,
+    row slack ``s`` and multiplier ``lam``, soft-row slack ``sig`` and its multiplier ``lsig``
+    (zero on the hard rows)."""
+
+    z: torch.Tensor
+    s: torch.Tensor
+    lam: torch.Tensor
+    sig: torch.Tensor
+    lsig: torch.Tensor
+
+
+class IPMSettings(NamedTuple):
+    """The settings of one :func:`ipm_solve`: the slack ``penalty``, the merit tolerance
+    ``tol``, at most ``max_iter`` iterations, and the numba twin's settings vector ``ipm_par``
+    (``nb.P_*``; ``None``: ``nb.DEFAULT_IPM_PAR``; the early polish entries are not used here)."""
+
+    penalty: Penalty
+    tol: float
+    max_iter: int
+    ipm_par: np.ndarray | None = None
+
+
+class _Linearization(NamedTuple):
+    """The reduced Newton system at an iterate, shared by the predictor, corrector and centring
+    solves (numba twin's ``_newton`` arguments): the data ``P (B, n, n)``, ``G (B, m, n)``,
+    ``Gt = G'``; the Cholesky factor ``L`` of ``P + G' diag(Dt) G`` and the elimination
+    coefficients ``D, Dt, ra, rb, kap (B, m)``; the soft mask ``sm`` and the point ``s, lam,
+    sig_safe`` (``sig`` with 1 on the hard rows), ``lsig``; the residuals ``rz (B, n)``, ``rp,
+    rsg (B, m)``."""
+
+    P: torch.Tensor
+    G: torch.Tensor
+    Gt: torch.Tensor
+    L: torch.Tensor
+    D: torch.Tensor
+    Dt: torch.Tensor
+    ra: torch.Tensor
+    rb: torch.Tensor
+    kap: torch.Tensor
+    sm: torch.Tensor
+    s: torch.Tensor
+    lam: torch.Tensor
+    sig_safe: torch.Tensor
+    lsig: torch.Tensor
+    rz: torch.Tensor
+    rp: torch.Tensor
+    rsg: torch.Tensor
+
+
+def _where(mask, a: Iterate, b: Iterate) -> Iterate:
+    """``a`` on the samples of ``mask (B,)``, else ``b``."""
+    return Iterate(*(torch.where(mask[:, None], x, y) for x, y in zip(a, b, strict=True)))
+
+
 def _chol_factor(M):
     L, info = torch.linalg.cholesky_ex(M)
     bad = info != 0
@@ -215,7 +290,9 @@ def _bmv(A, x):
     return (A @ x.unsqueeze(-1)).squeeze(-1)
 
 
-def _soft_objective(P, q, G, h, sm, rho, mus, z):
+def _soft_objective(qp: QPBatch, pen: Penalty, z):
+    P, q, G, h, sm = qp
+    rho, mus = pen
     v = torch.where(sm, (_bmv(G, z) - h).clamp_min(0.0), torch.zeros_like(h))
     return (z * (0.5 * _bmv(P, z) + q)).sum(-1) + (v * (rho + 0.5 * mus * v)).sum(-1)
 
@@ -259,7 +336,9 @@ def range_solve(P_eff, G, act, r, c):
     return z, nu_full, bad | bad2
 
 
-def _eq_solve(P, q, G, h, typ, rho, mus):
+def _eq_solve(qp: QPBatch, pen: Penalty, typ):
+    P, q, G, h, _ = qp
+    rho, mus = pen
     t1 = typ == 1
     t2 = typ == 2
     d = torch.where(t2, torch.full_like(h, mus), torch.zeros_like(h))
@@ -268,11 +347,16 @@ def _eq_solve(P, q, G, h, typ, rho, mus):
     return range_solve(P + Gt @ (d.unsqueeze(-1) * G), G, t1, -qe, h)
 
 
-def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, rounds):
-    """Batched twin of :func:`cordriver.planning._numba.ipm.polish`; returns ``(z, accepted, certified)``."""
+def polish(qp: QPBatch, pen: Penalty, point: Iterate, rounds: int):
+    """Batched twin of :func:`cordriver.planning._numba.ipm.polish`: up to ``rounds`` active-set
+    solves from ``point``; returns ``(point, accepted (B,), certified (B,))``, the point the
+    polished ``z`` with slacks and multipliers consistent with its active set (where accepted)."""
+    _, _, G, h, sm = qp
+    rho, mus = pen
+    z, s, lam, sig, lsig = point
     typ = classify(sm, s, lam, sig, lsig)
     ptol = (1e-10 * (1.0 + h.abs().amax(-1)))[:, None]
-    f_old = _soft_objective(P, q, G, h, sm, rho, mus, z)
+    f_old = _soft_objective(qp, pen, z)
     f_best = f_old + 1e-12 * (1.0 + f_old.abs())
     zbest = z.clone()
     typ_best = typ.clone()
@@ -281,7 +365,7 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, rounds):
     cert = torch.zeros_like(have)
     active = torch.ones_like(have)
     for _ in range(rounds):
-        zp, nu, bad = _eq_solve(P, q, G, h, typ, rho, mus)
+        zp, nu, bad = _eq_solve(qp, pen, typ)
         active = active & ~bad
         v = _bmv(G, zp) - h
         finite = torch.isfinite(v).all(-1)
@@ -295,7 +379,7 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, rounds):
         to2 = (typ == 1) & ~to0 & sm & (nu > rho + ntol)
         to1_from2 = (typ == 2) & (v < -ptol)
         changed = (to1_from0 | to0 | to2 | to1_from2).any(-1)
-        f_new = _soft_objective(P, q, G, h, sm, rho, mus, torch.nan_to_num(zp))
+        f_new = _soft_objective(qp, pen, torch.nan_to_num(zp))
         better = active & feasible & ((f_new <= f_best) | ~changed)
         zbest = torch.where(better[:, None], zp, zbest)
         typ_best = torch.where(better[:, None], typ, typ_best)
@@ -324,11 +408,14 @@ def polish(P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, rounds):
     hv = have[:, None]
     s, lam = torch.where(hv, s_n, s), torch.where(hv, lam_n, lam)
     sig, lsig = torch.where(hv, sig_n, sig), torch.where(hv, lsig_n, lsig)
-    return zf, have, cert & have, s, lam, sig, lsig
+    return Iterate(zf, s, lam, sig, lsig), have, cert & have
 
 
-def _newton(P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg, rc1, rc2, n_ref):
-    """Batched Newton direction (twin of the numba ``_newton``)."""
+def _newton(lin: _Linearization, rc1, rc2, n_ref: int):
+    """Batched Newton direction ``(dz, dlam, ds, dsig, dlsig)`` of the system ``lin`` with the
+    complementarity right-hand sides ``rc1, rc2 (B, m)`` and ``n_ref`` refinement steps (twin of
+    the numba ``_newton``)."""
+    P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg = lin
     base = D * rp - rc1 / s
     other = rsg + rc2 / sig_safe
     xi = torch.where(sm, base * ra + other * rb, base)
@@ -354,10 +441,12 @@ def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
     return a
 
 
-def _ipm_start(P, q, G, Gt, h, sm, rho, mus, init_mode):
-    """The interior point's start ``(z, s, lam, sig, lsig)`` and the samples whose first factor
+def _ipm_start(qp: QPBatch, Gt, pen: Penalty, init_mode: int):
+    """The interior point's start (an :class:`Iterate`) and the samples whose first factor
     failed: the minimizer of ``1/2 z'Pz + q'z + 1/2 |Gz - h|^2`` with slacks and multipliers
     shifted inside (``init_mode`` 0) or the cold start at ``z = 0`` (1), as the numba twin."""
+    P, q, G, h, sm = qp
+    rho, mus = pen
     L, bad = _chol_factor(P + Gt @ G)
     z = torch.cholesky_solve((_bmv(Gt, h) - q).unsqueeze(-1), L).squeeze(-1)
     r = h - _bmv(G, z)
@@ -375,16 +464,17 @@ def _ipm_start(P, q, G, Gt, h, sm, rho, mus, init_mode):
         s = torch.where(sm, (h + sig).clamp_min(1.0), h.clamp_min(1.0))
         lam = torch.where(sm, torch.full_like(h, 0.5 * rho), torch.ones_like(h))
         lsig = torch.where(sm, 0.5 * rho + mus * sig, torch.zeros_like(h))
-    return z, s, lam, sig, lsig, bad
+    return Iterate(z, s, lam, sig, lsig), bad
 
 
-def _ipm_direction(P, G, Gt, sm, smf, point, residuals, gap, mu, mus, use_soft, active):
+def _ipm_direction(qp: QPBatch, Gt, smf, mus, point: Iterate, residuals, gap, mu, use_soft, active):
     """One Mehrotra predictor-corrector direction of the interior point (the numba twin's): the
     factor of the reduced KKT matrix (and the samples where it failed), the corrected step
     ``(dz, dlam, ds, dsig, dlsig)`` and its longest feasible length; a centring direction where
     that length is short (below ``SHORT_STEP``, for the ``active`` samples) and the centring one is
-    longer. ``point``: ``(s, lam, sig, lsig)``; ``residuals``: ``(rz, rp, rsg)``."""
-    s, lam, sig, lsig = point
+    longer. ``residuals``: ``(rz, rp, rsg)``."""
+    P, _, G, _, sm = qp
+    _, s, lam, sig, lsig = point
     rz, rp, rsg = residuals
     D = lam / s
     sig_safe = torch.where(sm, sig, torch.ones_like(sig))
@@ -397,9 +487,9 @@ def _ipm_direction(P, G, Gt, sm, smf, point, residuals, gap, mu, mus, use_soft, 
 
     rc1 = s * lam
     rc2 = smf * sig * lsig
-    nargs = (P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg)
+    lin = _Linearization(P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg)
     sargs = (s, lam, sig, lsig, sm, use_soft)
-    dz_a, dlam_a, ds_a, dsig_a, dlsig_a = _newton(*nargs, rc1, rc2, 0)
+    dz_a, dlam_a, ds_a, dsig_a, dlsig_a = _newton(lin, rc1, rc2, 0)
     alpha = _step_len(*sargs, ds_a, dlam_a, dsig_a, dlsig_a).clamp(max=1.0)[:, None]
     gap_a = ((s + alpha * ds_a) * (lam + alpha * dlam_a)).sum(-1) + (
         smf * (sig + alpha * dsig_a) * (lsig + alpha * dlsig_a)
@@ -407,14 +497,14 @@ def _ipm_direction(P, G, Gt, sm, smf, point, residuals, gap, mu, mus, use_soft, 
     sigma = torch.where(gap > 0, (gap_a / gap.clamp_min(1e-300)) ** 3, torch.zeros_like(gap)).clamp(0.0, 1.0)
     rc1 = s * lam + ds_a * dlam_a - (sigma * mu)[:, None]
     rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
-    dz, dlam, ds, dsig, dlsig = _newton(*nargs, rc1, rc2, N_NEWTON_REFINE)
+    dz, dlam, ds, dsig, dlsig = _newton(lin, rc1, rc2, N_NEWTON_REFINE)
     amax = _step_len(*sargs, ds, dlam, dsig, dlsig)
     short = (amax < nb.SHORT_STEP) & active
     if bool(short.any()):
         # safeguard (numba twin): centring direction where Mehrotra's step is short
         rc1c = s * lam - nb.CENTRING * mu[:, None]
         rc2c = smf * (sig * lsig - nb.CENTRING * mu[:, None])
-        cz, cl, cs, cg, clg = _newton(*nargs, rc1c, rc2c, N_NEWTON_REFINE)
+        cz, cl, cs, cg, clg = _newton(lin, rc1c, rc2c, N_NEWTON_REFINE)
         ac = _step_len(*sargs, cs, cl, cg, clg)
         take = (short & (ac > amax))[:, None]
         dz, dlam, ds = torch.where(take, cz, dz), torch.where(take, cl, dlam), torch.where(take, cs, ds)
@@ -423,27 +513,21 @@ def _ipm_direction(P, G, Gt, sm, smf, point, residuals, gap, mu, mus, use_soft, 
     return L, bad, (dz, dlam, ds, dsig, dlsig, amax)
 
 
-def _ipm_finish(P, q, G, h, sm, rho, mus, best, best_point, current, status, settings):
+def _ipm_finish(qp: QPBatch, pen: Penalty, best, best_point: Iterate, current: Iterate, status, settings):
     """The interior point's answer: the best iterate (``best_point``, where ``best`` merit is
     finite, else ``current``), polished where it converged or came loosely close, and the
     final statuses (the numba twin's rules). ``settings``: ``(tol, loose_tol, tight_loose_tol,
-    polish_rounds, accept_loose)``. Returns ``(z, s, lam, sig, lsig, status)``."""
+    polish_rounds, accept_loose)``. Returns ``(point, status)``."""
     tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose = settings
-    zB, sB, lB, gB, lgB = best_point
-    z, s, lam, sig, lsig = current
     have = best < 1e300
-    z = torch.where(have[:, None], zB, z)
-    s = torch.where(have[:, None], sB, s)
-    lam = torch.where(have[:, None], lB, lam)
-    sig = torch.where(have[:, None], gB, sig)
-    lsig = torch.where(have[:, None], lgB, lsig)
+    z, s, lam, sig, lsig = _where(have, best_point, current)
     keep = (status == IPM_INFEASIBLE) | (status == IPM_NUMERICAL)
     conv = (best <= tol) & ~keep
     loose = (best > tol) & (best <= loose_tol) & ~keep
     cand = conv | loose
     if bool(cand.any()):
-        zp, ok, cert, s_p, lam_p, sig_p, lsig_p = polish(
-            P, q, G, h, sm, rho, mus, z, s, lam, sig, lsig, polish_rounds
+        (zp, s_p, lam_p, sig_p, lsig_p), ok, cert = polish(
+            qp, pen, Iterate(z, s, lam, sig, lsig), polish_rounds
         )
         cm = cand[:, None]
         z = torch.where(cm, zp, z)
@@ -457,7 +541,7 @@ def _ipm_finish(P, q, G, h, sm, rho, mus, best, best_point, current, status, set
     status = torch.where(
         ~keep & ~conv & ~loose, torch.where(status == IPM_NUMERICAL, status, IPM_MAX_ITER), status
     )
-    return z, s, lam, sig, lsig, status
+    return Iterate(z, s, lam, sig, lsig), status
 
 
 def ipm_solve(
@@ -468,20 +552,18 @@ def ipm_solve(
     soft,
     zb,
     use_soft: bool,
-    rho: float,
-    mus: float,
-    tol: float,
-    max_iter: int,
+    settings: IPMSettings,
     accept_loose: bool = False,
     init_mode: int = 0,
-    ipm_par=None,
 ):
     """Batched twin of :func:`cordriver.planning._numba.ipm.ipm_solve` (interior point + polish).
 
-    ``ipm_par``: the settings vector of the numba twin (``nb.P_*``; default
-    ``nb.DEFAULT_IPM_PAR``; the early polish entries are not used here).
-    Returns ``(z, s, lam, sig, lsig, status, iters)``; samples freeze once they stop.
+    ``P (B, n, n)``, ``q (B, n)``, ``G (B, m, n)``, ``h (B, m)``; ``soft (m,)`` bool, the rows
+    priced with a slack when ``use_soft``; ``zb (B, n)`` the box of ``z`` (its infeasibility
+    certificate). Returns ``(z, s, lam, sig, lsig, status, iters)`` (the first five an
+    :class:`Iterate`); samples freeze once they stop.
     """
+    (rho, mus), tol, max_iter, ipm_par = settings
     par = nb.DEFAULT_IPM_PAR if ipm_par is None else ipm_par
     loose_tol, tight_loose_tol = float(par[nb.P_LOOSE_TOL]), float(par[nb.P_TIGHT_LOOSE_TOL])
     stall_iters, polish_rounds = int(par[nb.P_STALL_ITERS]), int(par[nb.P_POLISH_ROUNDS])
@@ -493,15 +575,16 @@ def ipm_solve(
     ms = smf.sum(-1)
     hn = h.abs().amax(-1)
     qn = q.abs().amax(-1)
+    qp, pen = QPBatch(P, q, G, h, sm), settings.penalty
 
-    z, s, lam, sig, lsig, bad = _ipm_start(P, q, G, Gt, h, sm, rho, mus, init_mode)
+    (z, s, lam, sig, lsig), bad = _ipm_start(qp, Gt, pen, init_mode)
     status = torch.full((Bsz,), IPM_MAX_ITER, dtype=torch.int64, device=dev)
     status[bad] = IPM_NUMERICAL
     iters = torch.full((Bsz,), max_iter, dtype=torch.int64, device=dev)
     done = bad.clone()
     best = torch.full((Bsz,), 1e300, dtype=G.dtype, device=dev)
     best_it = torch.zeros(Bsz, dtype=torch.int64, device=dev)
-    zB, sB, lB, gB, lgB = z.clone(), s.clone(), lam.clone(), sig.clone(), lsig.clone()
+    best_point = Iterate(z.clone(), s.clone(), lam.clone(), sig.clone(), lsig.clone())
     for it in range(max_iter + 1):
         Gz = _bmv(G, z)
         Pz = _bmv(P, z)
@@ -525,11 +608,7 @@ def ipm_solve(
         imp = (merit < best) & ~done
         best = torch.where(imp, merit, best)
         best_it = torch.where(imp, torch.full_like(best_it, it), best_it)
-        zB = torch.where(imp[:, None], z, zB)
-        sB = torch.where(imp[:, None], s, sB)
-        lB = torch.where(imp[:, None], lam, lB)
-        gB = torch.where(imp[:, None], sig, gB)
-        lgB = torch.where(imp[:, None], lsig, lgB)
+        best_point = _where(imp, Iterate(z, s, lam, sig, lsig), best_point)
         stop = ((merit <= tol) | ((best <= loose_tol) & (it - best_it >= stall_iters))) & ~done
         iters[stop] = it
         done = done | stop
@@ -544,7 +623,7 @@ def ipm_solve(
             break
         mu = gap / (m + ms)
         L, bad, step = _ipm_direction(
-            P, G, Gt, sm, smf, (s, lam, sig, lsig), (rz, rp, rsg), gap, mu, mus, use_soft, ~done
+            qp, Gt, smf, mus, Iterate(z, s, lam, sig, lsig), (rz, rp, rsg), gap, mu, use_soft, ~done
         )
         nb_ = bad & ~done
         status[nb_] = IPM_NUMERICAL
@@ -559,11 +638,9 @@ def ipm_solve(
         lam = lam + alpha * dlam
         sig = sig + alpha * dsig
         lsig = lsig + alpha * dlsig
-    settings = (tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose)
-    z, s, lam, sig, lsig, status = _ipm_finish(
-        P, q, G, h, sm, rho, mus, best, (zB, sB, lB, gB, lgB), (z, s, lam, sig, lsig), status, settings
-    )
-    return z, s, lam, sig, lsig, status, iters
+    finish = (tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose)
+    point, status = _ipm_finish(qp, pen, best, best_point, Iterate(z, s, lam, sig, lsig), status, finish)
+    return (*point, status, iters)
 
 
 def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float = 0.0, n_refine: int = 0):
@@ -591,48 +668,21 @@ class QPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, P, q, G, h, soft, zb, settings):
         rho, mus, tol, max_iter, eps_rel, n_refine, ipm_par = settings
-        z, s, lam, sig, lsig, st, it = ipm_solve(
-            P, q, G, h, soft, zb, False, rho, mus, tol, max_iter, ipm_par=ipm_par
-        )
+        ipm = IPMSettings(Penalty(rho, mus), tol, max_iter, ipm_par)
+        z, s, lam, sig, lsig, st, it = ipm_solve(P, q, G, h, soft, zb, False, ipm)
         status = torch.where(st == IPM_CONVERGED, int(Status.SOLVED), int(Status.FAILED))
         used_soft = st != IPM_CONVERGED
         if bool(used_soft.any()):
             idx = used_soft.nonzero().squeeze(-1)
             z2, s2, lam2, sig2, lsig2, st2, it2 = ipm_solve(
-                P[idx],
-                q[idx],
-                G[idx],
-                h[idx],
-                soft,
-                zb[idx],
-                True,
-                rho,
-                mus,
-                tol,
-                max_iter,
-                accept_loose=True,
-                init_mode=1,
-                ipm_par=ipm_par,
+                P[idx], q[idx], G[idx], h[idx], soft, zb[idx], True, ipm, accept_loose=True, init_mode=1
             )
             retry = (st2 != IPM_CONVERGED) & (st2 != IPM_LOOSE)
             if bool(retry.any()):
                 r = retry.nonzero().squeeze(-1)
                 ri = idx[r]
                 z3, s3, lam3, sig3, lsig3, st3, it3 = ipm_solve(
-                    P[ri],
-                    q[ri],
-                    G[ri],
-                    h[ri],
-                    soft,
-                    zb[ri],
-                    True,
-                    rho,
-                    mus,
-                    tol,
-                    max_iter,
-                    accept_loose=True,
-                    init_mode=0,
-                    ipm_par=ipm_par,
+                    P[ri], q[ri], G[ri], h[ri], soft, zb[ri], True, ipm, accept_loose=True, init_mode=0
                 )
                 z2, s2, lam2, sig2, lsig2 = (
                     a.index_copy(0, r, b)
