@@ -39,13 +39,14 @@ COLD = """
 import time, torch
 torch.set_num_threads(1)
 from cordriver.planning import OFFICIAL
-from cordriver.planning.smooth import barrier_solve, smooth_qp_data
+from cordriver.planning.smooth import BarrierOptions, barrier_solve, smooth_qp_data
 from cordriver.testing.qp import realistic_instances
 inst = realistic_instances(8, OFFICIAL, seed=0)
 d = smooth_qp_data(OFFICIAL, *inst.args(), u_prev=inst.u_prev)
 args = (d.P, d.q, d.G, d.h, d.soft, d.z0, 1e-2, 1e3)
-t0 = time.perf_counter(); barrier_solve(*args, backend="numba"); t1 = time.perf_counter()
-barrier_solve(*args, backend="numba"); t2 = time.perf_counter()
+opts = BarrierOptions(backend="numba")
+t0 = time.perf_counter(); barrier_solve(*args, options=opts); t1 = time.perf_counter()
+barrier_solve(*args, options=opts); t2 = time.perf_counter()
 print(f"{t1 - t0:.3f} {t2 - t1:.4f}")
 """
 

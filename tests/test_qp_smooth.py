@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status
 from cordriver.planning.smooth import (
+    BarrierOptions,
     SmoothQPConfig,
     barrier_objective,
     barrier_solve,
@@ -237,6 +238,12 @@ def test_config_checks():
     with pytest.raises(InputError, match="slack_weight"):
         SmoothQPConfig(slack_weight=-1.0)
     assert SmoothQPConfig().rho(OFFICIAL) == OFFICIAL.slack_l1_weight
+    # the Newton settings travel to barrier_solve as one record, with the same defaults
+    assert SmoothQPConfig().barrier == BarrierOptions()
+    custom = SmoothQPConfig(mu_start=10.0, tol=1e-6, max_iter=7, backend="torch")
+    assert custom.barrier == BarrierOptions(mu_start=10.0, tol=1e-6, max_iter=7, backend="torch")
+    with pytest.raises(InputError, match="max_iter"):
+        SmoothQPConfig(max_iter=0)
     with pytest.raises(InputError, match="corridor"):
         inst = realistic_instances(2, PAPER, seed=0)
         smooth_qp_data(PAPER, inst.x0, inst.reference, inst.corridor[:, :3])

@@ -1,6 +1,6 @@
 """The compiled barrier solve (``_numba/barrier.py``) against the torch Newton of ``smooth.py``.
 
-The reference is ``barrier_solve(..., backend="torch")`` (batched torch, the same algorithm in
+The reference is ``barrier_solve(..., options=BarrierOptions(backend="torch"))`` (batched torch, the same algorithm in
 tensor form); the compiled path must give the same solution (1e-9 relative), the same Newton
 steps and convergence flags, the same gradient and the same ``smooth_corridor_qp`` outputs.
 """
@@ -17,7 +17,13 @@ from test_qp_smooth import EXTRA, RHO
 
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP
-from cordriver.planning.smooth import SmoothQPConfig, barrier_solve, smooth_corridor_qp, smooth_qp_data
+from cordriver.planning.smooth import (
+    BarrierOptions,
+    SmoothQPConfig,
+    barrier_solve,
+    smooth_corridor_qp,
+    smooth_qp_data,
+)
 from cordriver.testing.qp import Instances, realistic_instances
 
 CONFIGS = {"official": OFFICIAL, "paper": PAPER, "extra": EXTRA}
@@ -55,8 +61,10 @@ def _batch(config, num, seed, kind):
 def _solve_both(data, mu, **kw):
     """The torch reference and the compiled solve with its grouped rows (the production path)."""
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, mu, RHO)
-    ours = barrier_solve(*args, backend="numba", row_structure=data.row_structure, **kw)
-    return barrier_solve(*args, backend="torch", **kw), ours
+    ours = barrier_solve(
+        *args, options=BarrierOptions(backend="numba", **kw), row_structure=data.row_structure
+    )
+    return barrier_solve(*args, options=BarrierOptions(backend="torch", **kw)), ours
 
 
 def _assert_same_iterations(it_ref, it, mu):
@@ -116,8 +124,9 @@ def test_dense_rows_agree():
     inst = _batch(PAPER, 8, seed=9, kind="mixed")
     data = smooth_qp_data(PAPER, *inst.args(), u_prev=inst.u_prev)
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
-    z_g, it_g, c_g = barrier_solve(*args, backend="numba", row_structure=data.row_structure)
-    z_d, it_d, c_d = barrier_solve(*args, backend="numba")
+    numba = BarrierOptions(backend="numba")
+    z_g, it_g, c_g = barrier_solve(*args, options=numba, row_structure=data.row_structure)
+    z_d, it_d, c_d = barrier_solve(*args, options=numba)
     _assert_same_z(z_d, z_g)
     assert torch.equal(it_g, it_d) and torch.equal(c_g, c_d)
 
@@ -137,7 +146,8 @@ def test_max_iter_and_threads():
         runs = []
         for k in (1, 2):  # the compiled solve runs min(torch's, numba's threads) chunks
             torch.set_num_threads(k)
-            runs.append(barrier_solve(*args, backend="numba", row_structure=data.row_structure))
+            numba = BarrierOptions(backend="numba")
+            runs.append(barrier_solve(*args, options=numba, row_structure=data.row_structure))
     finally:
         torch.set_num_threads(threads)
     for a, b in zip(*runs, strict=True):
@@ -161,7 +171,9 @@ def test_non_finite_data_is_not_converged():
     q = data.q.clone()
     q[1, 3] = float("nan")
     args = (data.P, q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
-    (z_t, it_t, c_t), (z_n, it_n, c_n) = (barrier_solve(*args, backend=b) for b in ("torch", "numba"))
+    (z_t, it_t, c_t), (z_n, it_n, c_n) = (
+        barrier_solve(*args, options=BarrierOptions(backend=b)) for b in ("torch", "numba")
+    )
     assert c_t.tolist() == c_n.tolist() == [True, False, True]
     assert torch.equal(it_t, it_n)
     _assert_same_z(z_t[[0, 2]], z_n[[0, 2]])
@@ -173,13 +185,18 @@ def test_bad_start_and_backend_checks():
     z0 = data.z0.clone()
     z0[1, 1] = 10.0  # steering far outside its box
     for backend in ("torch", "numba"):
+        opts = BarrierOptions(backend=backend)
         with pytest.raises(InputError, match="strictly inside"):
-            barrier_solve(data.P, data.q, data.G, data.h, data.soft, z0, 1e-2, RHO, backend=backend)
+            barrier_solve(data.P, data.q, data.G, data.h, data.soft, z0, 1e-2, RHO, options=opts)
     with pytest.raises(InputError, match="float64"):
         f32 = (t.float() for t in (data.P, data.q, data.G, data.h))
-        barrier_solve(*f32, data.soft, data.z0.float(), 1e-2, RHO, backend="numba")
+        barrier_solve(*f32, data.soft, data.z0.float(), 1e-2, RHO, options=BarrierOptions(backend="numba"))
     with pytest.raises(InputError, match="backend"):
-        barrier_solve(data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO, backend="cuda")
+        BarrierOptions(backend="cuda")
+    with pytest.raises(InputError, match="max_iter"):
+        BarrierOptions(max_iter=0)
+    with pytest.raises(InputError, match="mu_start"):
+        BarrierOptions(mu_start=float("inf"))
     with pytest.raises(InputError, match="backend"):
         SmoothQPConfig(backend="jax")
 

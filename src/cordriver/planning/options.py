@@ -17,9 +17,40 @@ from typing import Literal
 
 from cordriver.errors import InputError
 
-__all__ = ["SMOOTH_BACKENDS", "SOLVER_OPTION_NAMES", "SmoothQPConfig", "SolverOptions"]
+__all__ = ["SMOOTH_BACKENDS", "SOLVER_OPTION_NAMES", "BarrierOptions", "SmoothQPConfig", "SolverOptions"]
 
 SMOOTH_BACKENDS = ("auto", "numba", "torch")
+
+
+def _check_newton(owner: str, mu_start: float, tol: float, max_iter: int, backend: str) -> None:
+    """Validate the barrier Newton solve's settings (of :class:`BarrierOptions` or
+    :class:`SmoothQPConfig`, named ``owner`` in the message)."""
+    if not (math.isfinite(mu_start) and mu_start > 0):
+        raise InputError(f"{owner}.mu_start must be finite and > 0, got {mu_start!r}")
+    if not (tol > 0) or int(max_iter) < 1:
+        raise InputError(f"{owner}: tol > 0 and max_iter >= 1 required, got {tol}, {max_iter}")
+    if backend not in SMOOTH_BACKENDS:
+        raise InputError(f"{owner}.backend must be one of {SMOOTH_BACKENDS}, got {backend!r}")
+
+
+@dataclass(frozen=True)
+class BarrierOptions:
+    """The Newton solve's settings of :func:`~cordriver.planning.smooth.barrier_solve`: the
+    fields of :class:`SmoothQPConfig` of the same names and meanings (its :attr:`~SmoothQPConfig.barrier`).
+
+    Attributes:
+        mu_start: first barrier weight of the continuation; tol: Newton decrement of the final
+            stage; max_iter: its Newton iterations at most; backend: ``"auto"``, ``"numba"`` or
+            ``"torch"``.
+    """
+
+    mu_start: float = 100.0
+    tol: float = 1e-8
+    max_iter: int = 100
+    backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        _check_newton("BarrierOptions", self.mu_start, self.tol, self.max_iter, self.backend)
 
 
 @dataclass(frozen=True)
@@ -47,24 +78,22 @@ class SmoothQPConfig:
 
     mu: float = 1e-2
     slack_weight: float | None = None
-    mu_start: float = 100.0
-    tol: float = 1e-8
-    max_iter: int = 100
-    backend: str = "auto"
+    mu_start: float = BarrierOptions.mu_start
+    tol: float = BarrierOptions.tol
+    max_iter: int = BarrierOptions.max_iter
+    backend: str = BarrierOptions.backend
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.mu) and self.mu > 0):
             raise InputError(f"SmoothQPConfig.mu must be finite and > 0, got {self.mu!r}")
         if self.slack_weight is not None and not (math.isfinite(self.slack_weight) and self.slack_weight > 0):
             raise InputError(f"SmoothQPConfig.slack_weight must be None or > 0, got {self.slack_weight!r}")
-        if not (math.isfinite(self.mu_start) and self.mu_start > 0):
-            raise InputError(f"SmoothQPConfig.mu_start must be finite and > 0, got {self.mu_start!r}")
-        if not (self.tol > 0) or int(self.max_iter) < 1:
-            raise InputError(
-                f"SmoothQPConfig: tol > 0 and max_iter >= 1 required, got {self.tol}, {self.max_iter}"
-            )
-        if self.backend not in SMOOTH_BACKENDS:
-            raise InputError(f"SmoothQPConfig.backend must be one of {SMOOTH_BACKENDS}, got {self.backend!r}")
+        _check_newton("SmoothQPConfig", self.mu_start, self.tol, self.max_iter, self.backend)
+
+    @property
+    def barrier(self) -> BarrierOptions:
+        """The Newton solve's settings, for :func:`~cordriver.planning.smooth.barrier_solve`."""
+        return BarrierOptions(self.mu_start, self.tol, self.max_iter, self.backend)
 
     def rho(self, qp) -> float:
         """The slack price for the problem ``qp`` (a :class:`CorridorQPConfig`)."""

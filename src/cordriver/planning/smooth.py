@@ -66,11 +66,11 @@ from cordriver.planning.dynamics import (
     nominal_from_controls,
     reference_nominal,
 )
-from cordriver.planning.options import SMOOTH_BACKENDS as BACKENDS
-from cordriver.planning.options import SmoothQPConfig
+from cordriver.planning.options import BarrierOptions, SmoothQPConfig
 from cordriver.planning.qp import CorridorQPConfig, _np64, _run_chunks, row_layout
 
 __all__ = [
+    "BarrierOptions",
     "BarrierQPData",
     "SmoothQPConfig",
     "SmoothQPOutput",
@@ -393,9 +393,10 @@ def _newton_stage(z, P, q, rows, mu, rho, tol, max_iter, active):
     return z, iters, dec
 
 
-def _torch_solve(Pd, qd, rows, z0, mu, rho, mu_start, tol, max_iter):
+def _torch_solve(Pd, qd, rows, z0, mu, rho, options: BarrierOptions):
     """The reference Newton solve in batched torch (no autograd): ``z``, iterations, converged,
     and the Cholesky factor of the Hessian at ``z``."""
+    mu_start, tol, max_iter = options.mu_start, options.tol, options.max_iter
     z = z0.clone()
     B = z.shape[0]
     if bool((_bmv(rows[0], z) >= rows[1]).any()):
@@ -444,8 +445,6 @@ def _use_numba(backend: str, tensors) -> bool:
     cpu64 = all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
     if backend == "numba" and not cpu64:
         raise InputError("barrier_solve: backend='numba' needs CPU float64 tensors")
-    if backend not in BACKENDS:
-        raise InputError(f"barrier_solve: backend must be one of {BACKENDS}, got {backend!r}")
     return backend == "numba" or (backend == "auto" and cpu64)
 
 
@@ -459,10 +458,7 @@ def barrier_solve(
     mu: float,
     rho: float,
     *,
-    mu_start: float = 100.0,
-    tol: float = 1e-8,
-    max_iter: int = 100,
-    backend: str = "auto",
+    options: BarrierOptions | None = None,
     row_structure: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Solve the barrier problem of a batch and return its differentiable solution.
@@ -474,7 +470,8 @@ def barrier_solve(
             ``z0`` must be strictly inside them.
         z0: ``(B, n)`` start, strictly inside the hard rows.
         mu, rho: barrier weight and slack price (> 0).
-        mu_start, tol, max_iter, backend: as :class:`SmoothQPConfig`.
+        options: :class:`BarrierOptions`, the Newton solve's settings (``None``: the defaults;
+            from a :class:`SmoothQPConfig` ``smooth``: ``smooth.barrier``).
         row_structure: :attr:`BarrierQPData.row_structure` (the compiled solve's fast row
             products; ``None``: dense rows). The torch solve does not use it.
 
@@ -483,20 +480,19 @@ def barrier_solve(
         condition), ``iterations (B,)`` int64 (Newton steps of all stages) and
         ``converged (B,)`` bool.
     """
+    options = BarrierOptions() if options is None else options
     with torch.no_grad():
         Pd, qd, Gd, hd, z0d = (t.detach() for t in (P, q, G, h, z0))
-        if _use_numba(backend, (Pd, qd, Gd, hd, z0d)):
+        if _use_numba(options.backend, (Pd, qd, Gd, hd, z0d)):
             # chunks on torch's thread count, at most numba's (a sample costs ~0.3-0.6 ms, so
             # even two samples are worth two threads)
             threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
-            par = np.array([mu, rho, mu_start, tol, max_iter], dtype=np.float64)
+            par = np.array([mu, rho, options.mu_start, options.tol, options.max_iter], dtype=np.float64)
             z, L, iters, converged = _numba_solve(
                 Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads, row_structure
             )
         else:
-            z, iters, converged, L = _torch_solve(
-                Pd, qd, _split(Gd, hd, soft), z0d, mu, rho, mu_start, tol, max_iter
-            )
+            z, iters, converged, L = _torch_solve(Pd, qd, _split(Gd, hd, soft), z0d, mu, rho, options)
     if not any(t.requires_grad for t in (P, q, G, h)):
         return z, iters, converged
     # one Newton step at the solution with H held fixed: value z*, derivative -H^-1 dF/dtheta
@@ -561,10 +557,7 @@ def smooth_corridor_qp(
             data.z0,
             smooth.mu,
             rho,
-            mu_start=smooth.mu_start,
-            tol=smooth.tol,
-            max_iter=smooth.max_iter,
-            backend=smooth.backend,
+            options=smooth.barrier,
             row_structure=data.row_structure,
         )
         iters_total = iters if iters_total is None else iters_total + iters
