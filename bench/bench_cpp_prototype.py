@@ -65,10 +65,10 @@ m, n = G.shape
 e = np.zeros(0, np.int64)
 ops = RowOps(G, lo, hi, np.zeros((1, 4, n)), np.full(m, -1, np.int64), np.zeros((m, 3)), e, e, e, e)
 z, s, lam = np.empty(n), np.empty(m), np.empty(m)
-t2 = time.perf_counter()
+t2, c2 = time.perf_counter(), time.process_time()
 st, it = dual_active_set(d["P"][0], d["q"][0], ops, d["h"][0], d["zb"][0], d["Lp"][0], int(d["max_steps"]), z, s, lam)
-t3 = time.perf_counter()
-print(t1 - t0, t3 - t2, st, it)
+t3, c3 = time.perf_counter(), time.process_time()
+print(t1 - t0, t3 - t2, c3 - c2, st, it)
 """
 
 FIRST_CPP = r"""
@@ -80,11 +80,11 @@ import das
 t1 = time.perf_counter()
 d = np.load(sys.argv[1])
 a = {k: np.ascontiguousarray(d[k][:1]) for k in ("P", "q", "G", "h", "lo", "hi", "zb", "Lp")}
-t2 = time.perf_counter()
+t2, c2 = time.perf_counter(), time.process_time()
 f = das.load()
 z, s, lam, st, it = das.solve(f, **a, max_steps=int(d["max_steps"]))
-t3 = time.perf_counter()
-print(t1 - t0, t3 - t2, st[0], it[0])
+t3, c3 = time.perf_counter(), time.process_time()
+print(t1 - t0, t3 - t2, c3 - c2, st[0], it[0])
 """
 
 
@@ -231,37 +231,33 @@ def agreement(arrays, grouped, groups, max_steps, solvers, num_ref: int, tol: fl
     return good
 
 
+def fresh(code: str, *argv: str, env=None) -> list[str]:
+    """The printed words of ``code`` run by this interpreter in a fresh process."""
+    cmd = [sys.executable, "-c", code, *argv]
+    return subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout.split()
+
+
 def first_calls(arrays, max_steps):
     """The g++ build, then the first C++ call and the first numba call (empty cache) each in a
     fresh process."""
     seconds = cpp_build.build()
-    print(f"first call: g++ {' '.join(cpp_build.FLAGS)} build {seconds:.2f} s")
-    env = dict(os.environ)
+    print(f"first call: {cpp_build.built_flags()} build {seconds:.2f} s")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "problem.npz"
         np.savez(path, max_steps=max_steps, **{k: v[:1] for k, v in arrays.items()})
-        out = subprocess.run(
-            [sys.executable, "-c", FIRST_CPP, str(path), str(HERE / "cpp_prototype")],
-            check=True, capture_output=True, text=True, env=env,
-        ).stdout.split()  # fmt: skip
+        out = fresh(FIRST_CPP, str(path), str(HERE / "cpp_prototype"))
+        imp, first, cpu = map(float, out[:3])
         print(
-            f"  C++   fresh process: imports {float(out[0]):.2f} s, load + first solve {float(out[1]):.4f} s"
+            f"  C++   fresh process: imports {imp:.2f} s, load + first solve {first:.4f} s (CPU {cpu:.4f} s)"
         )
         cache = Path(tmp) / "numba-cache"
         cache.mkdir()
-        env["NUMBA_CACHE_DIR"] = str(cache)
-        out2 = subprocess.run(
-            [sys.executable, "-c", FIRST_NUMBA, str(path)],
-            check=True,
-            capture_output=True,
-            text=True,
-            env=env,
-        ).stdout.split()
-        print(
-            f"  numba fresh process, empty NUMBA_CACHE_DIR: imports {float(out2[0]):.2f} s, first call (compile + solve) {float(out2[1]):.2f} s"
-        )
-        if out[2:] != out2[2:]:
-            print(f"  first problem: status / steps differ: C++ {out[2:]}, numba {out2[2:]}")
+        out2 = fresh(FIRST_NUMBA, str(path), env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
+        imp, first, cpu = map(float, out2[:3])
+        print(f"  numba fresh process, empty NUMBA_CACHE_DIR: imports {imp:.2f} s,")
+        print(f"        first call (compile + solve) {first:.2f} s (CPU {cpu:.2f} s)")
+        if out[3:] != out2[3:]:
+            print(f"  first problem: status / steps differ: C++ {out[3:]}, numba {out2[3:]}")
 
 
 def steady_state(arrays, grouped, groups, max_steps, solvers, rounds: int):
@@ -324,7 +320,7 @@ def main() -> int:
     ap.add_argument("--num", type=int, default=256)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--reference", type=int, default=16, help="problems checked against Clarabel")
-    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--rounds", type=int, default=7, help="steady-state rounds (0: none)")
     ap.add_argument("--tol", type=float, default=1e-9)
     ap.add_argument("--skip-first-call", action="store_true")
     args = ap.parse_args()
@@ -344,6 +340,7 @@ def main() -> int:
         first_calls(arrays, max_steps)
     elif not das.LIBRARY.exists():
         cpp_build.build()
+    print(f"C++ library: {cpp_build.built_flags()}")
     f_nb, f_ng = numba_batch(), numba_batch(groups)
     t0 = time.perf_counter()
     f_nb(**{k: v[:1] for k, v in arrays.items()}, max_steps=max_steps)
@@ -353,7 +350,8 @@ def main() -> int:
     print(f"(the two numba batch loops compiled in this process in {time.perf_counter() - t0:.2f} s)")
     solvers = (das.load(), das.load(grouped=True), f_nb, f_ng)
     ok = agreement(arrays, grouped, groups, max_steps, solvers, args.reference, args.tol)
-    steady_state(arrays, grouped, groups, max_steps, solvers, args.rounds)
+    if args.rounds > 0:
+        steady_state(arrays, grouped, groups, max_steps, solvers, args.rounds)
     return 0 if ok else 1
 
 
