@@ -16,6 +16,7 @@ C++ and numba get the same arrays.
   (``cordriver.testing.qp.polished_reference``) on ``--reference`` problems. Exit 1 on a status
   mismatch, a step mismatch on an optimal problem or ``z`` above ``--tol`` (steps on
   infeasible problems are reported: their dual iterates grow to 1e18, rounding decides ties).
+  ``--random N``: also on N random QPs of ``tests/test_qp_dual.py`` (other sizes, dense rows).
 * **First call**: the g++ build time (``build.py``), then in fresh processes the first C++
   call (load the library + solve one problem) and the first numba call of
   ``dual_active_set`` with an empty ``NUMBA_CACHE_DIR`` (compile + solve one problem); the
@@ -36,6 +37,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -231,6 +233,51 @@ def agreement(arrays, grouped, groups, max_steps, solvers, num_ref: int, tol: fl
     return good
 
 
+def random_agreement(num: int, seed: int) -> bool:
+    """C++ against numba, dense rows, on ``num`` random strictly convex QPs of
+    ``tests/test_qp_dual.py``'s ``_random_qp`` (a box and random rows, 30 % made infeasible;
+    ``n`` 2-24, up to 60 random rows, one problem per call); True when the statuses agree
+    and the steps on the optimal ones."""
+    sys.path.insert(0, str(HERE.parent / "tests"))
+    from test_qp_dual import _random_qp
+
+    from cordriver.planning import _numba as nb
+
+    f = das.load()
+    rng = np.random.default_rng(seed)
+    counts = {"optimal": 0, "infeasible": 0, "other": 0}
+    same_status = same_steps_opt = 0
+    worst = 0.0
+    for _ in range(num):
+        n, m = int(rng.integers(2, 25)), int(rng.integers(1, 61))
+        P, q, G, h, zb = _random_qp(rng, n, m, bool(rng.random() < 0.7))
+        m = G.shape[0]
+        lo, hi, Lp = np.empty(m, np.int64), np.empty(m, np.int64), np.empty((n, n))
+        nb._row_ranges(G, lo, hi)
+        if not nb.factor_p(P, Lp):
+            raise RuntimeError("random P not positive definite")
+        arrays = {"P": P, "q": q, "G": G, "h": h, "lo": lo, "hi": hi, "zb": zb, "Lp": Lp}
+        arrays = {k: np.ascontiguousarray(v[None]) for k, v in arrays.items()}
+        zc, _, _, stc, itc = das.solve(f, **arrays, max_steps=400)
+        zn, sn, ln = np.empty(n), np.empty(m), np.empty(m)
+        ops = nb._dense_ops(arrays["G"][0], lo, hi)
+        stn, itn = nb.dual_active_set(
+            arrays["P"][0], arrays["q"][0], ops, arrays["h"][0], zb, Lp, 400, zn, sn, ln
+        )
+        opt = stn in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE)
+        counts["optimal" if opt else "infeasible" if stn == nb.DAS_INFEASIBLE else "other"] += 1
+        same_status += int(stc[0] == stn)
+        if opt:
+            same_steps_opt += int(itc[0] == itn)
+            worst = max(worst, rel(zc[0], zn))
+    print(
+        f"random QPs (tests/test_qp_dual.py _random_qp, seed {seed}): {counts}; statuses equal "
+        f"{same_status}/{num}, steps equal on the optimal ones {same_steps_opt}/{counts['optimal']}, "
+        f"max rel |z_cpp - z_numba| {worst:.1e}"
+    )
+    return same_status == num and same_steps_opt == counts["optimal"]
+
+
 def fresh(code: str, *argv: str, env=None) -> list[str]:
     """The printed words of ``code`` run by this interpreter in a fresh process."""
     cmd = [sys.executable, "-c", code, *argv]
@@ -323,10 +370,14 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=7, help="steady-state rounds (0: none)")
     ap.add_argument("--tol", type=float, default=1e-9)
     ap.add_argument("--skip-first-call", action="store_true")
+    ap.add_argument("--random", type=int, default=0, help="also compare on this many random QPs")
     args = ap.parse_args()
 
     import numba
 
+    if shutil.which("g++") is None:
+        print("g++ not found: the C++ prototype cannot be built")
+        return 2
     gxx = subprocess.run(["g++", "--version"], capture_output=True, text=True).stdout.splitlines()[0]
     print(f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}, {gxx}")
     print(
@@ -350,6 +401,8 @@ def main() -> int:
     print(f"(the two numba batch loops compiled in this process in {time.perf_counter() - t0:.2f} s)")
     solvers = (das.load(), das.load(grouped=True), f_nb, f_ng)
     ok = agreement(arrays, grouped, groups, max_steps, solvers, args.reference, args.tol)
+    if args.random:
+        ok &= random_agreement(args.random, args.seed)
     if args.rounds > 0:
         steady_state(arrays, grouped, groups, max_steps, solvers, args.rounds)
     return 0 if ok else 1
