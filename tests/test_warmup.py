@@ -1,0 +1,52 @@
+"""The QP kernels' warm-up (``cordriver.planning.warmup``): it covers what the layer runs."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from cordriver.planning import OFFICIAL, CorridorQP, warmup
+from cordriver.planning._numba import barrier, drivers
+
+
+def test_unknown_entry_point_is_refused():
+    with pytest.raises(ValueError, match="unknown entry points"):
+        warmup.compile_entry_points(["forward_chunk", "nope"])
+
+
+def test_a_failing_process_is_reported(monkeypatch):
+    monkeypatch.setattr(warmup, "GROUPS", (("nope",),))
+    with pytest.raises(RuntimeError, match="nope .exit 1.*unknown entry points"):
+        warmup.warm_up(jobs=2)
+
+
+@pytest.mark.skipif(
+    os.environ.get("CORDRIVER_KERNELS_WARMED") != "1",
+    reason="the suite ran without the warm-up (it runs before a parallel run, pytest -n 2)",
+)
+def test_every_entry_point_the_layer_runs_was_loaded_from_the_cache():
+    # the hard path, the slack re-solve (corridor narrower than the car) and the smoothed solve
+    layer = CorridorQP(OFFICIAL)
+    B = 2
+    t = torch.arange(1, 7, dtype=torch.float64) * 0.5
+    x0 = torch.zeros(B, 4, dtype=torch.float64)
+    x0[:, 3] = 5.0
+    for width in (4.0, 1.0):
+        ref = torch.stack([5 * t, 0 * t], -1).expand(B, 6, 2).clone().requires_grad_(True)
+        corr = torch.stack([5 * t, 0 * t, 0 * t, torch.full_like(t, 8.0), torch.full_like(t, width)], -1)
+        out = layer(x0, ref, corr.expand(B, 6, 5).clone())
+        out.trajectory.sum().backward()
+    warmup.compile_entry_points(["barrier_chunk"])
+    kernels = {
+        "forward_chunk": drivers.forward_chunk,
+        "backward_chunk": drivers.backward_chunk,
+        "forward_fallback": drivers.forward_fallback,
+        "barrier_chunk": barrier.barrier_chunk,
+    }
+    assert set(kernels) == set(warmup.ENTRY_POINTS)
+    for name, fn in kernels.items():
+        assert fn.signatures, name
+        assert not fn.stats.cache_misses, f"{name} was compiled here, not loaded: {fn.stats.cache_misses}"
+        assert fn.stats.cache_hits, name
