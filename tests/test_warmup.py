@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import re
 
 import pytest
 import torch
 
+from cordriver.cli.main import main
 from cordriver.planning import OFFICIAL, CorridorQP, warmup
 from cordriver.planning._numba import barrier, drivers
 
@@ -50,3 +52,22 @@ def test_every_entry_point_the_layer_runs_was_loaded_from_the_cache():
         assert fn.signatures, name
         assert not fn.stats.cache_misses, f"{name} was compiled here, not loaded: {fn.stats.cache_misses}"
         assert fn.stats.cache_hits, name
+
+
+@pytest.mark.skipif(
+    os.environ.get("CORDRIVER_KERNELS_WARMED") != "1",
+    reason="without the suite's warm-up this would compile every kernel (minutes)",
+)
+def test_cli_warmup_reports_each_group(capsys):
+    assert main(["warmup", "-j", "2"]) == 0
+    out = capsys.readouterr().out
+    for group in warmup.GROUPS:
+        assert re.search(rf"  {re.escape('+'.join(group))}: \d+\.\d s", out), out
+    assert "done in" in out
+
+
+def test_cli_warmup_refuses_a_bad_job_count(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["warmup", "-j", "3"])
+    assert exc.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err
