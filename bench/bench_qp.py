@@ -27,9 +27,12 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import json
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
 
@@ -337,29 +340,45 @@ print(json.dumps(out))
 """
 
 
+def _probe(cache: str) -> dict:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+    proc = subprocess.run(
+        [sys.executable, "-c", COLD_PROBE], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def cold_first_call() -> str:
     """The first forward and backward of ``CorridorQP(OFFICIAL)`` in a fresh process with an
     empty numba cache (``NUMBA_CACHE_DIR``: a new temporary directory), then the first call
-    that needs the fallback (slack re-solve): what a fresh install or CI pays."""
-    import json
-    import subprocess
-    import tempfile
-
+    that needs the fallback (slack re-solve): what a fresh install or CI pays. Then the same
+    after ``cordriver warmup`` (``planning.warmup.warm_up``, two processes) into another empty
+    cache: the warm-up's time and the first calls of a fresh process after it."""
     with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
         t0 = time.perf_counter()
-        proc = subprocess.run(
-            [sys.executable, "-c", COLD_PROBE], env=env, capture_output=True, text=True, check=True
-        )
+        r = _probe(cache)
         total = time.perf_counter() - t0
-    r = json.loads(proc.stdout.strip().splitlines()[-1])
     f, fb = r["first"], r["fallback"]
-    return (
+    cold = (
         f"# cold first call (fresh process, empty numba cache, B = 4): forward {f[0]:.1f} s + backward "
         f"{f[1]:.1f} s = {f[0] + f[1]:.1f} s (process CPU {f[2]:.1f} + {f[3]:.1f} s; statuses {f[4]}); "
         f"then the first call reaching the slack re-solve: forward {fb[0]:.1f} s + backward {fb[1]:.1f} s "
         f"(CPU {fb[2]:.1f} + {fb[3]:.1f} s; statuses {fb[4]}); import {r['import_s']:.1f} s; "
         f"process in all {total:.1f} s"
+    )
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "cordriver.cli.main", "warmup"], env=env, capture_output=True, check=True
+        )
+        warm = time.perf_counter() - t0
+        r = _probe(cache)
+    f, fb = r["first"], r["fallback"]
+    return cold + (
+        f"\n# after `cordriver warmup` into an empty cache ({warm:.1f} s, two processes): the first forward "
+        f"{f[0]:.2f} s + backward {f[1]:.2f} s, the first slack re-solve {fb[0]:.2f} s + {fb[1]:.2f} s "
+        f"(fresh process; import {r['import_s']:.1f} s)"
     )
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -21,7 +23,14 @@ def test_unknown_entry_point_is_refused():
 def test_a_failing_process_is_reported(monkeypatch):
     monkeypatch.setattr(warmup, "GROUPS", (("nope",),))
     with pytest.raises(RuntimeError, match="nope .exit 1.*unknown entry points"):
-        warmup.warm_up(jobs=2)
+        warmup.warm_up(jobs=2, force=True)
+
+
+def test_an_empty_cache_holds_nothing(tmp_path):
+    code = "from cordriver.planning import warmup; print(sorted(warmup.cached().items()))"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == str(sorted(dict.fromkeys(warmup.ENTRY_POINTS, False).items()))
 
 
 @pytest.mark.skipif(
@@ -48,8 +57,9 @@ def test_every_entry_point_the_layer_runs_was_loaded_from_the_cache():
         "barrier_chunk": barrier.barrier_chunk,
     }
     assert set(kernels) == set(warmup.ENTRY_POINTS)
+    assert warmup.cached() == dict.fromkeys(warmup.ENTRY_POINTS, True)
     for name, fn in kernels.items():
-        assert fn.signatures, name
+        assert fn.signatures == [warmup.signatures()[name][1]], name
         assert not fn.stats.cache_misses, f"{name} was compiled here, not loaded: {fn.stats.cache_misses}"
         assert fn.stats.cache_hits, name
 
@@ -59,7 +69,9 @@ def test_every_entry_point_the_layer_runs_was_loaded_from_the_cache():
     reason="without the suite's warm-up this would compile every kernel (minutes)",
 )
 def test_cli_warmup_reports_each_group(capsys):
-    assert main(["warmup", "-j", "2"]) == 0
+    assert main(["warmup"]) == 0
+    assert "already holds every kernel" in capsys.readouterr().out
+    assert main(["warmup", "-j", "2", "--force"]) == 0
     out = capsys.readouterr().out
     for group in warmup.GROUPS:
         assert re.search(rf"  {re.escape('+'.join(group))}: \d+\.\d s", out), out

@@ -55,6 +55,7 @@ def run(args) -> int:
     from cordriver.metrics.predictions import save_predictions
     from cordriver.planning import OFFICIAL, CorridorQP, Status
     from cordriver.planning.policy import qp_after_planner, qp_start
+    from cordriver.planning.warmup import start_warm_up
     from cordriver.scene import iter_samples
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.viz_corridor import corridor_figure
@@ -67,6 +68,8 @@ def run(args) -> int:
     out = check_output(args.output, kind="folder", entries=DEMO_ENTRIES, overwrite=args.overwrite)
     apply_threads(args)
     t_start = time.perf_counter()
+    # the QP's kernels compile in two processes beside steps 1-2 (seconds when already cached)
+    warm = start_warm_up(jobs=2)
     steps = tqdm(
         total=5 if args.no_method else 6, unit="step", desc="demo", file=sys.stderr, disable=args.quiet
     )
@@ -101,6 +104,17 @@ def run(args) -> int:
     steps.update(1)
 
     t = time.perf_counter()
+    if not warm.done():
+        print(
+            "      waiting for the QP's kernels, compiling beside steps 1-2 (once: numba caches them) ...",
+            flush=True,
+        )
+    try:
+        warm.wait()
+    except RuntimeError as e:
+        err(f"warning: {e}; the QP compiles them itself")
+    waited = time.perf_counter() - t
+    t = time.perf_counter()
     reference = np.stack([baseline_prediction(s, "constant-velocity")[0] for s in samples])
     layer = CorridorQP(OFFICIAL)
     x0, u_prev = qp_start([s.speed_mps for s in samples], [s.accel_mps2 for s in samples], OFFICIAL.vehicle)
@@ -110,7 +124,10 @@ def run(args) -> int:
     statuses = {st.name.lower(): int((pol.status == st).sum()) for st in Status}
     qp_counts = ", ".join(f"{k} {v}" for k, v in statuses.items() if v)
     qp_counts += "; kept " + ", ".join(f"{k} {v}" for k, v in pol.counts().items() if v)
-    print(f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}")
+    print(
+        f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s "
+        f"(after {waited:.1f} s waiting for its kernels): {qp_counts}"
+    )
     steps.update(1)
 
     t = time.perf_counter()

@@ -3,7 +3,8 @@
 A fresh install compiles them on the first QP call (tens of seconds of one core, more for the
 first slack re-solve); this compiles them in two processes at once
 (:func:`cordriver.planning.warmup.warm_up`), so that every later command loads them in well
-under a second. Run it once after installing or upgrading; it is safe to run again.
+under a second. Run it once after installing or upgrading; run again, it checks the cache and
+returns at once.
 """
 
 from __future__ import annotations
@@ -21,10 +22,13 @@ def run(args) -> int:
     print(f"compiling the corridor QP's kernels into {where} ({args.jobs} processes) ...", flush=True)
     t = time.perf_counter()
     try:
-        times = warm_up(jobs=args.jobs)
+        times = warm_up(jobs=args.jobs, force=args.force)
     except RuntimeError as e:
         err(f"error: {e}")
         return 1
+    if not times:
+        print("the cache already holds every kernel for this version (--force compiles them again)")
+        return 0
     for group, s in times.items():
         print(f"  {group}: {s:.1f} s")
     print(f"done in {time.perf_counter() - t:.1f} s; the first QP call now loads them from the cache")
@@ -41,4 +45,5 @@ def register(subparsers) -> None:
         default=2,
         help="processes compiling at once: 1 or 2 (default 2)",
     )
+    p.add_argument("--force", action="store_true", help="compile even what the cache already holds")
     p.set_defaults(func=run)

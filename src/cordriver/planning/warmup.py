@@ -31,10 +31,58 @@ GROUPS: tuple[tuple[str, ...], ...] = (
 )
 
 
+def _a(ndim: int, dtype=None):
+    """The numba type of a C-contiguous array of ``ndim`` dimensions (float64 by default)."""
+    import numpy as np
+    from numba import typeof
+
+    return typeof(np.empty((1,) * ndim, dtype or np.float64))
+
+
+def signatures() -> dict:
+    """The specialisation the layer calls of each entry point: ``name -> (dispatcher, types)``
+    (``qp.CorridorQP._numba_solve`` / ``_numba_backward``, ``smooth._numba_solve``: C-contiguous
+    float64 / int64 / bool arrays, Python bools, floats and ints)."""
+    import numpy as np
+    from numba import typeof, types
+
+    from cordriver.planning._numba import barrier, drivers
+
+    f1, i1, i64, yes = _a(1), _a(1, np.int64), types.int64, types.boolean
+    inputs = drivers.Inputs(*(np.empty((1,) * k) for k in (2, 2, 3, 3, 2, 2, 3, 3)), False, 0.0, 0)
+    batch = barrier.BarrierBatch(
+        *(np.empty((1,) * k) for k in (3, 2, 3, 2)), np.empty(1, np.bool_), np.empty((1, 1)),
+        np.empty((1, 1, 1, 1)), np.empty((1, 1, 1)), *(np.empty(1, np.int64) for _ in range(5)),
+    )  # fmt: skip
+    out = barrier.BarrierOut(
+        np.empty((1, 1)), np.empty((1, 1, 1)), np.empty(1, np.int64), np.empty(1, np.bool_)
+    )
+    return {
+        "forward_chunk": (drivers.forward_chunk, (typeof(inputs), yes, f1, i1, f1, i1, i64, i64)),
+        "backward_chunk": (drivers.backward_chunk, (_a(3), _a(3), _a(3), f1, i1, f1, i1, f1, yes, i64, i64)),
+        "forward_fallback": (drivers.forward_fallback, (f1, i1, f1, i1, i64, i64)),
+        "barrier_chunk": (barrier.barrier_chunk, (typeof(batch), f1, typeof(out), i64, i64)),
+    }
+
+
+def cached() -> dict[str, bool]:
+    """Whether numba's on-disk cache holds each entry point's specialisation for the current
+    source (its index lists it; nothing is loaded). False where numba's cache is laid out
+    otherwise than this reads it (numba's ``Cache._index_key`` and ``_cache_file``)."""
+    out = {}
+    for name, (fn, sig) in signatures().items():
+        try:
+            key = fn._cache._index_key(sig, fn.targetctx.codegen())
+            out[name] = key in fn._cache._cache_file._load_index()
+        except (AttributeError, TypeError, OSError):
+            out[name] = False
+    return out
+
+
 def _forward_and_backward() -> None:
     """A forward and backward of ``CorridorQP(OFFICIAL)`` on a wide corridor (the dual
-    active-set path): compiles ``forward_chunk``, ``backward_chunk`` and the helpers the
-    layer calls from Python."""
+    active-set path): compiles ``forward_chunk``, ``backward_chunk`` and the small helpers the
+    layer calls from Python (the work buffers, the gradient views)."""
     import torch
 
     from cordriver.planning import OFFICIAL, CorridorQP
@@ -49,49 +97,19 @@ def _forward_and_backward() -> None:
     out.trajectory.sum().backward()
 
 
-def _fallback() -> None:
-    """``forward_fallback`` for the types the layer passes (``qp.CorridorQP._numba_solve``:
-    the packed statics and the work buffers, 1-d C arrays, and the chunk bounds)."""
-    import numpy as np
-    from numba import typeof, types
+def _by_signature(name: str):
+    def compile_it() -> None:
+        fn, sig = signatures()[name]
+        fn.compile(sig)
 
-    from cordriver.planning._numba import drivers
-
-    f1, i1 = typeof(np.empty(1)), typeof(np.empty(1, np.int64))
-    drivers.forward_fallback.compile((f1, i1, f1, i1, types.int64, types.int64))
-
-
-def _barrier() -> None:
-    """A small compiled solve of the smoothed layer's barrier problem (``barrier_chunk``)."""
-    import torch
-
-    from cordriver.planning.options import BarrierOptions
-    from cordriver.planning.smooth import barrier_solve
-
-    n, m = 2, 3
-    P = torch.eye(n, dtype=torch.float64).expand(1, n, n).clone()
-    q = torch.ones(1, n, dtype=torch.float64)
-    G = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]], dtype=torch.float64)
-    h = torch.ones(1, m, dtype=torch.float64)
-    soft = torch.tensor([False, False, True])
-    barrier_solve(
-        P,
-        q,
-        G,
-        h,
-        soft,
-        torch.zeros(1, n, dtype=torch.float64),
-        1e-3,
-        10.0,
-        options=BarrierOptions(backend="numba"),
-    )
+    return compile_it
 
 
 _COMPILERS = {
     "forward_chunk": _forward_and_backward,
     "backward_chunk": _forward_and_backward,
-    "forward_fallback": _fallback,
-    "barrier_chunk": _barrier,
+    "forward_fallback": _by_signature("forward_fallback"),
+    "barrier_chunk": _by_signature("barrier_chunk"),
 }
 
 
@@ -108,32 +126,36 @@ def compile_entry_points(names: Sequence[str]) -> None:
             done.add(fn)
 
 
-def warm_up(jobs: int = 2, timeout_s: float | None = None) -> dict[str, float]:
-    """Compile every entry point into numba's on-disk cache: with ``jobs >= 2`` the groups of
-    :data:`GROUPS` in as many processes at once, else all in one process (a subprocess, so
-    that the caller's process does not hold the compiled code twice).
+class WarmUp:
+    """Compiling processes started by :func:`start_warm_up`; :meth:`wait` collects them."""
 
-    Returns:
-        Wall seconds per group, keyed by the group's names joined with ``+``.
-
-    Raises:
-        RuntimeError: a compiling process failed or ran past ``timeout_s`` (its stderr's last
-            lines in the message).
-    """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
-    groups = GROUPS if jobs >= 2 else (tuple(n for g in GROUPS for n in g),)
-    with tempfile.TemporaryDirectory() as tmp:
-        running = []
+    def __init__(self, groups: Sequence[Sequence[str]]):
+        self._tmp = tempfile.TemporaryDirectory()
+        self._running = []
         for k, group in enumerate(groups):
-            log = open(os.path.join(tmp, f"{k}.err"), "w+")  # noqa: SIM115 (closed below)
+            log = open(os.path.join(self._tmp.name, f"{k}.err"), "w+")  # noqa: SIM115 (closed in wait)
             cmd = [sys.executable, "-m", "cordriver.planning.warmup", *group]
-            running.append(("+".join(group), time.perf_counter(), subprocess.Popen(cmd, stderr=log), log))
+            self._running.append(
+                ("+".join(group), time.perf_counter(), subprocess.Popen(cmd, stderr=log), log)
+            )
+
+    def done(self) -> bool:
+        """True when every process has ended."""
+        return all(proc.poll() is not None for _, _, proc, _ in self._running)
+
+    def wait(self, timeout_s: float | None = None) -> dict[str, float]:
+        """Wait for every process; wall seconds per group (keyed by its names joined with ``+``)
+        since it started.
+
+        Raises:
+            RuntimeError: a process failed or ran past ``timeout_s`` (killed; the last lines of
+                its stderr in the message).
+        """
         times: dict[str, float] = {}
         failed = []
         deadline = None if timeout_s is None else time.perf_counter() + timeout_s
-        while running:
-            for item in list(running):
+        while self._running:
+            for item in list(self._running):
                 key, t0, proc, log = item
                 if proc.poll() is None and (deadline is None or time.perf_counter() < deadline):
                     continue
@@ -146,11 +168,29 @@ def warm_up(jobs: int = 2, timeout_s: float | None = None) -> dict[str, float]:
                     tail = " | ".join(log.read().strip().splitlines()[-3:])
                     failed.append(f"{key} (exit {proc.returncode}): {tail}")
                 log.close()
-                running.remove(item)
+                self._running.remove(item)
             time.sleep(0.05)
-    if failed:
-        raise RuntimeError("compiling the QP kernels failed: " + "; ".join(failed))
-    return times
+        self._tmp.cleanup()
+        if failed:
+            raise RuntimeError("compiling the QP kernels failed: " + "; ".join(failed))
+        return times
+
+
+def start_warm_up(jobs: int = 2, force: bool = False) -> WarmUp:
+    """Start compiling the entry points that numba's on-disk cache lacks (all with ``force``)
+    and return at once: with ``jobs >= 2`` the groups of :data:`GROUPS` in as many processes,
+    else all in one (a subprocess either way: the caller goes on with other work meanwhile).
+    Nothing starts when the cache holds them all."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    have = {} if force else cached()
+    groups = GROUPS if jobs >= 2 else (tuple(n for g in GROUPS for n in g),)
+    return WarmUp([g for g in groups if not all(have.get(n, False) for n in g)])
+
+
+def warm_up(jobs: int = 2, timeout_s: float | None = None, force: bool = False) -> dict[str, float]:
+    """:func:`start_warm_up` and :meth:`WarmUp.wait`: wall seconds per group compiled."""
+    return start_warm_up(jobs, force).wait(timeout_s)
 
 
 if __name__ == "__main__":
