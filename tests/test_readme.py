@@ -20,7 +20,7 @@ def test_readme_has_two_setup_commands_and_demo():
     text = README.read_text()
     setup = text.split("## Set up", 1)[1].split("##", 1)[0]
     commands = re.findall(r"```bash\n(.*?)```", setup, flags=re.S)
-    assert commands[0].split("\n")[:2] == ['pip install -e ".[dev]"', "pytest -q"]
+    assert commands[0].split("\n")[:2] == ['pip install -e ".[dev]"', "pytest -q -n 2"]
     assert "cordriver demo" in commands[1]
 
 
