@@ -462,6 +462,8 @@ class _NumbaSolve(NamedTuple):
         return nb.work_views(self.fw, self.iw)
 
 
+_NO_OPTIONS = object()  # CorridorQP._fast before a call has set it
+
 _POOL: list = []  # [process id, workers, executor] of _run_chunks' thread pool, made on first use
 
 
@@ -540,6 +542,13 @@ class _NumbaCorridorQP(torch.autograd.Function):
             for g, need, dt in zip(grads, needs[:7], ctx.dtypes, strict=True)
         ]
         return (*res, None, None)
+
+
+def _log_unsolved(status) -> None:
+    """Debug log of how many of the ``(B,)`` statuses (array or tensor) are not ``SOLVED``."""
+    n_bad = int((status != Status.SOLVED).sum())
+    if n_bad:
+        logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.shape[0])
 
 
 @torch.no_grad()
@@ -665,6 +674,13 @@ class CorridorQP(nn.Module):
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
         N = config.num_steps
         self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
+        self._mode = nb.NOMINAL_CONSTANT if config.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+        self._d = float(config.state_origin_m)
+        self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
+        self._fast: tuple = (
+            _NO_OPTIONS,
+            None,
+        )  # (options, setup) of the last hard numba call (_forward_plain)
         self._log_weight_views: tuple = ()
         self._torch_struct: dict = {}
         self._setups: dict[SolverOptions, _SolverSetup] = {}
@@ -891,10 +907,9 @@ class CorridorQP(nn.Module):
         logger.warning(msg)
         return _replace_invalid(inp, bad, bad_idx)
 
-    def _log_weights_np(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
-        tensors keep their storage; optimizer steps update them in place)."""
-        lq, lr = self.log_q, self.log_r
+    def _log_weights_np(self, lq: torch.Tensor, lr: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """``(1, 4)``, ``(1, 2)`` float64 views of ``lq, lr`` (the layer's ``log_q``, ``log_r``;
+        cached while the tensors keep their storage; optimizer steps update them in place)."""
         c = self._log_weight_views
         if c and c[0] is lq and c[1] is lr and c[2] == lq.data_ptr() and c[3] == lr.data_ptr():
             return c[4]
@@ -998,16 +1013,37 @@ class CorridorQP(nn.Module):
             InputError: bad shapes, or (with ``on_invalid="raise"``) samples with non-finite
                 input, negative corridor sizes or non-positive weights; the message lists them.
         """
+        opts = self.solver if solver is None else solver
+        fast = self._fast
+        plain = Q is None and R is None and nominal is None
+        if (
+            plain
+            and opts is fast[0]
+            and backend is None
+            and terminal is None
+            and self.log_terminal is None
+            and type(x0) is torch.Tensor
+            and x0.is_cpu
+        ):
+            out = self._forward_plain(
+                fast[1], x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+            )
+            if out is not None:
+                return out
+            plain = False  # not plain or not valid: the plain branch below would find the same
         opts = self._options(solver, backend)
         backend = self._pick_backend(x0.device, opts)
         tw = self._call_terminal(terminal, detach_weights, x0)
         hard = opts.gradient == "kkt"
         setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
-        if hard and backend == "numba" and Q is None and R is None and nominal is None:
-            inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
-            outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
-            if outs is not None:
-                return self._finish(inp, outs)
+        if hard and backend == "numba":
+            if opts is (self.solver if solver is None else solver):
+                self._fast = (opts, setup)  # these options take _forward_plain from now on
+            if plain:
+                inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
+                outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
+                if outs is not None:
+                    return self._finish(inp, outs)
         inp = self._prepare(
             x0,
             reference,
@@ -1058,6 +1094,66 @@ class CorridorQP(nn.Module):
                     (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
                 )
         return self._finish(inp, (traj, controls, X, Xr, status, iters, obj, viol, dev_m))
+
+    def _forward_plain(
+        self, setup, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+    ) -> CorridorQPOutput | None:
+        """The common call (CPU, the hard QP on the numba backend, the layer's weights and terminal
+        weights, no nominal) in one pass: what :meth:`_plain_inputs`, :meth:`_run_numba` with the
+        compiled check and :meth:`_finish` do for it, without their generality (at B = 1 the
+        Python around the compiled calls costs as much as the solve). None where
+        :meth:`_plain_inputs` gives None or the compiled check fails."""
+        dtype = x0.dtype
+        if (
+            x0.ndim != 2
+            or (dtype is not torch.float64 and dtype is not torch.float32)
+            or reference.dtype is not dtype
+            or corridor.dtype is not dtype
+        ):
+            return None
+        B = x0.shape[0]
+        if (
+            x0.shape[1] != 4
+            or reference.shape != (B, self._num_track, 2)
+            or corridor.shape != (B, self._num_corr, 5)
+            or (u_prev is not None and (u_prev.shape != (B, 2) or u_prev.dtype is not dtype))
+        ):
+            return None
+        ref = reference.detach() if detach_reference else reference
+        corr = corridor.detach() if detach_corridor else corridor
+        lq, lr = self.log_q, self.log_r
+        qn, rn = self._log_weights_np(lq, lr)
+        if detach_weights:
+            lq, lr = lq.detach(), lr.detach()
+        upn = np.zeros((B, 2)) if u_prev is None else _np64(u_prev)
+        nx, nu = self._no_nominal
+        inp = nb.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
+        res = self._solve_inputs(setup, inp, True)
+        if res is None:
+            return None
+        if torch.is_grad_enabled() and (
+            x0.requires_grad
+            or ref.requires_grad
+            or corr.requires_grad
+            or lq.requires_grad
+            or lr.requires_grad
+            or (u_prev is not None and u_prev.requires_grad)
+        ):
+            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, lq, lr, None, self, res)
+        else:
+            traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
+        f = torch.from_numpy
+        info = CorridorQPInfo(
+            f(res.status),
+            f(res.iterations),
+            f(res.objective),
+            f(res.max_violation),
+            f(res.deviation),
+            _out_tensor(res.rollout, dtype),
+        )
+        if logger.isEnabledFor(logging.DEBUG):
+            _log_unsolved(res.status)
+        return CorridorQPOutput(traj, controls, X, info)
 
     def _finish(self, inp: _PreparedInputs, outs: tuple) -> CorridorQPOutput:
         """The output of a solve of the prepared inputs ``inp`` (``outs``: ``traj, controls,
@@ -1118,11 +1214,7 @@ class CorridorQP(nn.Module):
                 ),
             )
         if logger.isEnabledFor(logging.DEBUG):
-            n_bad = int((status != Status.SOLVED).sum())
-        else:
-            n_bad = 0
-        if n_bad:
-            logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
+            _log_unsolved(status)
         return out
 
     def _solve_smooth(self, opts: SolverOptions, inp: _PreparedInputs, terminal) -> tuple:
@@ -1222,12 +1314,18 @@ class CorridorQP(nn.Module):
             mode = nb.NOMINAL_GIVEN
         else:
             nx, nu = self._no_nominal
-            mode = nb.NOMINAL_CONSTANT if cfg.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+            mode = self._mode
         d = float(cfg.state_origin_m) if move else 0.0
         inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
-        B = x0.shape[0]
+        return self._solve_inputs(setup, inp, check)
+
+    def _solve_inputs(self, setup: _SolverSetup, inp: nb.Inputs, check: bool) -> _NumbaSolve | None:
+        """:meth:`_numba_solve` on its :class:`nb.Inputs` (contiguous float64 arrays)."""
+        B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
-        fw, iw = nb.work_buffers(B, ref.shape[1], ref.shape[2], corr.shape[1], mode, d, si)
+        fw, iw = nb.work_buffers(
+            B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
+        )
         threads = self._threads(setup.options, B)
         done = _run_chunks(nb.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
         pending = 0
@@ -1237,7 +1335,7 @@ class CorridorQP(nn.Module):
             pending += r[1]
         if pending:
             _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
-        return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights, setup)
+        return _NumbaSolve(fw, iw, *done[0][2:], inp.d, inp.log_weights, setup)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
@@ -1294,7 +1392,7 @@ class CorridorQP(nn.Module):
         tw = None if terminal is None else terminal[0]
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
         if inp.Q is None:
-            qn, rn = self._log_weights_np()
+            qn, rn = self._log_weights_np(self.log_q, self.log_r)
             qw, rw = (
                 (self.log_q.detach(), self.log_r.detach()) if detach_weights else (self.log_q, self.log_r)
             )
@@ -1319,12 +1417,6 @@ class CorridorQP(nn.Module):
             traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, tw, self, res)
         else:
             traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
-        if logger.isEnabledFor(logging.DEBUG):
-            n_bad = int((res.status != Status.SOLVED).sum())
-            if n_bad:
-                logger.debug(
-                    "CorridorQP: %d of %d samples not solved without slack", n_bad, res.status.shape[0]
-                )
         f = torch.from_numpy
         return (
             traj,
