@@ -36,7 +36,7 @@ import warnings
 import numpy as np
 import torch
 
-from cordriver.planning import OFFICIAL, CorridorQP, Status
+from cordriver.planning import OFFICIAL, CorridorQP, SolverOptions, Status
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 
 BATCHES = (1, 8, 64, 512)
@@ -141,6 +141,7 @@ def method_ours(backend: str | None):
     """The layer with ``backend`` ("numba" / "torch"); None: the floor, the same loop around
     :class:`_DoNothing`."""
     layer = CorridorQP(OFFICIAL)
+    solver = None if backend is None else SolverOptions(backend=backend)
 
     def make(inst, qp, B, dtype):
         sub = inst[:B].to(dtype)
@@ -154,7 +155,7 @@ def method_ours(backend: str | None):
                 traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
                 ok = np.ones(B, dtype=bool)
             else:
-                out = layer(sub.x0, ref, corr, u_prev=sub.u_prev, backend=backend)
+                out = layer(sub.x0, ref, corr, u_prev=sub.u_prev, solver=solver)
                 traj, controls = out.trajectory, out.controls
                 ok = (out.info.status == Status.SOLVED).numpy()
             (traj.sum() + controls.square().sum()).backward()

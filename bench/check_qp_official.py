@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Status, row_layout
+from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, SolverOptions, Status, row_layout
 from cordriver.testing.qp import polished_reference, realistic_instances
 from cordriver.testing.qp_official import KNOTS, export_gaps, official_qp, to_official_coordinates
 
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
         ("OFFICIAL torch", OFFICIAL, "torch"),
         ("clean structure CorridorQPConfig() numba", CorridorQPConfig(), "numba"),
     ):
-        out = CorridorQP(cfg)(x0, ref, corr, u_prev=up, Q=Q, R=R, backend=backend)
+        out = CorridorQP(cfg, SolverOptions(backend=backend))(x0, ref, corr, u_prev=up, Q=Q, R=R)
         ok = out.info.status == Status.SOLVED
         agree = torch.from_numpy(solved) & ok
         d = (out.trajectory[torch.from_numpy(solved)] - torch.from_numpy(targets)).norm(dim=-1).amax(-1)

@@ -45,9 +45,12 @@ def timed(fn, device, repeats: int, warmup: int = 3) -> np.ndarray:
 
 
 def fwd_bwd(layer, inst, device, backend):
+    from cordriver.planning import SolverOptions
+
     ref = inst.reference.to(device).requires_grad_()
     corr = inst.corridor.to(device).requires_grad_()
-    out = layer(inst.x0.to(device), ref, corr, u_prev=inst.u_prev.to(device), backend=backend)
+    opts = SolverOptions(backend=backend)
+    out = layer(inst.x0.to(device), ref, corr, u_prev=inst.u_prev.to(device), solver=opts)
     loss = out.trajectory.abs().sum() + out.controls.square().sum()
     grads = torch.autograd.grad(loss, [ref, corr, layer.log_q, layer.log_r])
     return out, grads

@@ -45,7 +45,7 @@ def _reference(*data):
 def _check_against_clarabel(layer, inst, backend, tol=1e-6):
     """Every sample: status agrees with Clarabel's verdict; hard solutions within tol (relative,
     floor 1); slack solutions' objective within 1e-7 relative of the slack QP's optimum."""
-    out = layer(*inst.args(), u_prev=inst.u_prev, backend=backend)
+    out = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend=backend))
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     U = out.controls.detach().reshape(inst.num_samples, -1).numpy()
     st = out.info.status.numpy()
@@ -116,8 +116,8 @@ def test_paper_preset_and_options_against_clarabel():
 def test_backends_agree_forward():
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(48, OFFICIAL, seed=14)
-    a = layer(*inst.args(), u_prev=inst.u_prev, backend="numba")
-    b = layer(*inst.args(), u_prev=inst.u_prev, backend="torch")
+    a = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="numba"))
+    b = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
     assert torch.equal(a.info.status, b.info.status)
     torch.testing.assert_close(a.controls, b.controls, atol=1e-8, rtol=1e-8)
     torch.testing.assert_close(a.info.objective, b.info.objective, atol=1e-7, rtol=1e-9)
@@ -234,7 +234,7 @@ def test_export_matches_solution():
     inst = realistic_instances(6, OFFICIAL, seed=20)
     out = layer(*inst.args(), u_prev=inst.u_prev)
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
-    qpt = layer.export_qp(*inst.args(), u_prev=inst.u_prev, backend="torch")
+    qpt = layer.export_qp(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
     for name in ("P", "q", "G", "h", "const"):
         np.testing.assert_allclose(getattr(qp, name), getattr(qpt, name), atol=1e-9, rtol=1e-11)
     U = out.controls.detach().reshape(6, -1).numpy()

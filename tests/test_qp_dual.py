@@ -277,17 +277,19 @@ def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
     )
     with monkeypatch.context() as mp:  # without the retry the torch backend fails the stall case
         mp.setattr(layer, "_retry_on_numba", lambda setup, idx, inputs, outs: outs)
-        assert layer(x0, ref0, corr, u_prev=up, backend="torch").info.status[1] == Status.FAILED
+        assert layer(x0, ref0, corr, u_prev=up, solver=SolverOptions(backend="torch")).info.status[1] == Status.FAILED
     outs, grads = {}, {}
     for backend in ("torch", "numba"):
         ref = ref0.clone().requires_grad_(True)
-        out = layer(x0, ref, corr, u_prev=up, backend=backend)
+        out = layer(x0, ref, corr, u_prev=up, solver=SolverOptions(backend=backend))
         w = torch.linspace(-1.0, 1.0, out.states.numel(), dtype=torch.float64).reshape(out.states.shape)
         (out.states * w).sum().backward()
         outs[backend], grads[backend] = out, ref.grad
     assert outs["torch"].info.status[1] == Status.SOLVED_WITH_SLACK
     assert torch.equal(outs["torch"].info.status, outs["numba"].info.status)
-    only_torch = layer(good.x0, good.reference, good.corridor, u_prev=good.u_prev, backend="torch")
+    only_torch = layer(
+        good.x0, good.reference, good.corridor, u_prev=good.u_prev, solver=SolverOptions(backend="torch")
+    )
     assert (outs["torch"].controls[:1] - only_torch.controls).abs().max() <= 1e-9
     assert (outs["torch"].controls[1] - outs["numba"].controls[1]).abs().max() <= 1e-9
     assert (grads["torch"][1] - grads["numba"][1]).abs().max() <= 1e-9 * (1 + grads["numba"][1].abs().max())

@@ -82,7 +82,7 @@ def test_gradcheck_active_corridor(official_cases, backend):
     Wout = torch.randn(len(idx), 12, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
 
     def f(x0, ref, corr, up, Q, R):
-        out = layer(x0, ref, corr, u_prev=up, Q=Q, R=R, nominal=nom, backend=backend)
+        out = layer(x0, ref, corr, u_prev=up, Q=Q, R=R, nominal=nom, solver=SolverOptions(backend=backend))
         return out.states, out.controls
 
     args = (
@@ -119,7 +119,7 @@ def test_backends_agree_on_gradients_including_slack_samples():
     for be in ("numba", "torch"):
         ins = [t.clone().requires_grad_(True) for t in (inst.x0, inst.reference, inst.corridor, inst.u_prev)]
         layer.zero_grad()
-        out = layer(*ins[:3], u_prev=ins[3], backend=be)
+        out = layer(*ins[:3], u_prev=ins[3], solver=SolverOptions(backend=be))
         ((out.states * W).sum() + out.controls.square().sum()).backward()
         grads[be] = [t.grad for t in ins] + [layer.log_q.grad.clone(), layer.log_r.grad.clone()]
         status = out.info.status

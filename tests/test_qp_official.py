@@ -14,7 +14,15 @@ import numpy as np
 import pytest
 import torch
 
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, CorridorQPConfig, Status, row_layout
+from cordriver.planning import (
+    OFFICIAL,
+    PAPER,
+    CorridorQP,
+    CorridorQPConfig,
+    SolverOptions,
+    Status,
+    row_layout,
+)
 from cordriver.testing.qp import polished_reference, realistic_instances
 from cordriver.testing.qp_official import (
     FRONT,
@@ -77,7 +85,7 @@ def test_optimal_trajectories_equal_the_official_ones(cases, backend, num):
         u_prev=up[:num],
         Q=torch.ones(num, 4, dtype=torch.float64),
         R=R[:num],
-        backend=backend,
+        solver=SolverOptions(backend=backend),
     )
     n_solved = 0
     for b, (xo, o, off, verdict, z) in enumerate(official[:num]):
@@ -142,14 +150,16 @@ def test_state_origin_gradient_matches_finite_differences(backend):
     cfg = CorridorQPConfig(state_origin_m=0.943713, terminal_yaw_speed_weights=(1.0, 1.0))
     layer = CorridorQP(cfg)
     inst = realistic_instances(12, cfg, seed=43)
-    out = layer(*inst.args(), u_prev=inst.u_prev, backend="numba")
+    out = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="numba"))
     b = int(torch.nonzero(out.info.status == Status.SOLVED)[0])
     one = inst[b : b + 1]
     nom = constant_control_nominal(one.x0, one.u_prev, cfg.num_steps, cfg.dt_s, cfg.vehicle.wheelbase_m)
     w = torch.randn(1, 6, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
 
     def val(x0_):
-        out = layer(x0_, one.reference, one.corridor, u_prev=one.u_prev, nominal=nom, backend=backend)
+        out = layer(
+            x0_, one.reference, one.corridor, u_prev=one.u_prev, nominal=nom, solver=SolverOptions(backend=backend)
+        )
         return (out.trajectory * w).sum() + out.states[..., 2:].sum()
 
     x0 = one.x0.clone().requires_grad_(True)

@@ -115,12 +115,15 @@ def test_per_call_options_equal_layer_options():
     assert layer.solver == SolverOptions()
 
 
-def test_the_backend_shorthand_is_a_solver_option():
+def test_the_backend_is_a_solver_option_only():
     inst = realistic_instances(4, OFFICIAL, seed=3)
     layer = CorridorQP(OFFICIAL)
-    a = layer(*inst.args(), u_prev=inst.u_prev, backend="torch")
-    b = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
+    a = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
+    b = CorridorQP(OFFICIAL, SolverOptions(backend="torch"))(*inst.args(), u_prev=inst.u_prev)
     assert torch.equal(a.controls, b.controls)
+    for call in (layer, layer.export_qp):  # the 0.2 shorthand backend= is gone
+        with pytest.raises(TypeError, match="backend"):
+            call(*inst.args(), u_prev=inst.u_prev, backend="torch")
     with pytest.raises(InputError, match="SolverOptions"):
         layer(*inst.args(), u_prev=inst.u_prev, solver={"backend": "torch"})
 

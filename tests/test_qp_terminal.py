@@ -221,8 +221,9 @@ def test_export_uses_the_current_terminal_weights(instances):
     with torch.no_grad():
         layer.log_terminal.copy_(torch.log(torch.tensor([0.5, 3.0], dtype=torch.float64)))
     for backend in ("numba", "torch"):
-        a = layer.export_qp(*inst.args(), u_prev=inst.u_prev, backend=backend)
-        b = fixed.export_qp(*inst.args(), u_prev=inst.u_prev, backend=backend)
+        opts = SolverOptions(backend=backend)
+        a = layer.export_qp(*inst.args(), u_prev=inst.u_prev, solver=opts)
+        b = fixed.export_qp(*inst.args(), u_prev=inst.u_prev, solver=opts)
         torch.testing.assert_close(torch.from_numpy(a.P), torch.from_numpy(b.P), rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(torch.from_numpy(a.q), torch.from_numpy(b.q), rtol=1e-12, atol=1e-12)
 

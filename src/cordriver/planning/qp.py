@@ -788,7 +788,7 @@ class CorridorQP(nn.Module):
                 if not bool((w == w[0]).all()):
                     raise InputError(
                         "terminal: per-sample terminal weights that differ between samples need "
-                        "backend='torch' (the compiled backend takes one pair per call)"
+                        "SolverOptions(backend='torch') (the compiled backend takes one pair per call)"
                     )
                 w = w[0]
             w = w.cpu().numpy()
@@ -943,13 +943,11 @@ class CorridorQP(nn.Module):
         corr = corridor.detach() if detach_corridor else corridor
         return _PreparedInputs(False, dtype, x0, ref, corr, u_prev, None, None, None, None)
 
-    def _options(self, solver: SolverOptions | None, backend: str | None) -> SolverOptions:
-        """The call's options: ``solver`` (or the layer's), with ``backend`` if given."""
+    def _options(self, solver: SolverOptions | None) -> SolverOptions:
+        """The call's options: ``solver``, or the layer's."""
         opts = self.solver if solver is None else solver
         if not isinstance(opts, SolverOptions):
             raise InputError(f"CorridorQP: solver must be a SolverOptions, got {type(opts).__name__}")
-        if backend is not None and backend != opts.backend:
-            opts = dataclasses.replace(opts, backend=backend)
         return opts
 
     @staticmethod
@@ -958,9 +956,13 @@ class CorridorQP(nn.Module):
         if b == "auto":
             b = "numba" if device.type == "cpu" and not opts.differentiate_linearization else "torch"
         if b == "numba" and device.type != "cpu":
-            raise InputError("CorridorQP: the numba backend needs CPU tensors; use backend='torch'")
+            raise InputError(
+                "CorridorQP: the numba backend needs CPU tensors; use SolverOptions(backend='torch')"
+            )
         if b == "numba" and opts.differentiate_linearization:
-            raise InputError("CorridorQP: differentiate_linearization=True needs backend='torch'")
+            raise InputError(
+                "CorridorQP: differentiate_linearization=True needs SolverOptions(backend='torch')"
+            )
         return b
 
     # ---------------------------------------------------------------- forward
@@ -977,7 +979,6 @@ class CorridorQP(nn.Module):
         detach_reference: bool = False,
         detach_corridor: bool = False,
         detach_weights: bool = False,
-        backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
         terminal: torch.Tensor | None = None,
     ) -> CorridorQPOutput:
@@ -998,9 +999,9 @@ class CorridorQP(nn.Module):
                 configured one (SQP iterations still follow).
             detach_reference, detach_corridor, detach_weights: stop the gradient to these
                 inputs (paper Table III; ``detach_weights``: to the terminal weights as well).
-            backend: this call's backend (shorthand for ``solver``'s ``backend``).
             solver: this call's :class:`SolverOptions` instead of the layer's (``solver=``
-                at construction), e.g. ``SolverOptions(gradient="smooth")``.
+                at construction), e.g. ``SolverOptions(gradient="smooth")`` or
+                ``SolverOptions(backend="torch")``.
             terminal: optional positive terminal yaw / speed weights ``(2,)`` or ``(B, 2)``
                 replacing the layer's (``terminal_yaw_speed_weights``, or ``log_terminal``
                 when learned), with their gradient; on the numba backend one pair per call
@@ -1019,7 +1020,6 @@ class CorridorQP(nn.Module):
         if (
             plain
             and opts is fast[0]
-            and backend is None
             and terminal is None
             and self.log_terminal is None
             and type(x0) is torch.Tensor
@@ -1031,14 +1031,13 @@ class CorridorQP(nn.Module):
             if out is not None:
                 return out
             plain = False  # not plain or not valid: the plain branch below would find the same
-        opts = self._options(solver, backend)
+        opts = self._options(solver)
         backend = self._pick_backend(x0.device, opts)
         tw = self._call_terminal(terminal, detach_weights, x0)
         hard = opts.gradient == "kkt"
         setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
         if hard and backend == "numba":
-            if opts is (self.solver if solver is None else solver):
-                self._fast = (opts, setup)  # these options take _forward_plain from now on
+            self._fast = (opts, setup)  # these options take _forward_plain from now on
             if plain:
                 inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
                 outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
@@ -1059,41 +1058,38 @@ class CorridorQP(nn.Module):
         )
         if not hard:
             return self._finish(inp, self._solve_smooth(opts, inp, self._terminal_tensor(tw, inp.x0)))
-        x0, ref, corr, u_prev, Q, R, nominal = (
-            inp.x0,
-            inp.reference,
-            inp.corridor,
-            inp.u_prev,
-            inp.Q,
-            inp.R,
-            inp.nominal,
-        )
         if backend == "numba":
-            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(setup, inp, terminal=tw)
-        else:
-            inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
-            offset = self._state_offset(x0)
-            if offset is not None:
-                x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
-            U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
-                setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
+            return self._finish(inp, self._run_numba(setup, inp, terminal=tw))
+        return self._finish(inp, self._forward_torch(setup, opts, inp, tw))
+
+    def _forward_torch(self, setup: _SolverSetup, opts: SolverOptions, inp: _PreparedInputs, tw) -> tuple:
+        """The torch backend's solve of the prepared inputs ``inp`` as :meth:`_finish`'s ``outs``;
+        the samples it leaves ``FAILED`` solved again on the numba backend (:meth:`_retry_on_numba`).
+        ``tw``: the call's terminal weights (:meth:`_call_terminal`)."""
+        x0, ref, corr, u_prev, Q, R, nominal = inp[2:9]
+        inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
+        offset = self._state_offset(x0)
+        if offset is not None:
+            x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
+        U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
+            setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
+        )
+        if offset is not None:
+            back = F.pad(offset, (0, 2))[:, None]
+            X = X - back
+            Xr = Xr - back.detach()
+        controls = U.reshape(-1, self.config.num_steps, 2)
+        ke = self.config.knot_every
+        traj = X[:, ke - 1 :: ke, :2]
+        failed = status == Status.FAILED
+        if not opts.differentiate_linearization and bool(failed.any()):
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
+                setup,
+                failed.nonzero().squeeze(-1),
+                inputs,
+                (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
             )
-            if offset is not None:
-                back = F.pad(offset, (0, 2))[:, None]
-                X = X - back
-                Xr = Xr - back.detach()
-            controls = U.reshape(-1, self.config.num_steps, 2)
-            ke = self.config.knot_every
-            traj = X[:, ke - 1 :: ke, :2]
-            failed = status == Status.FAILED
-            if not opts.differentiate_linearization and bool(failed.any()):
-                traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
-                    setup,
-                    failed.nonzero().squeeze(-1),
-                    inputs,
-                    (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
-                )
-        return self._finish(inp, (traj, controls, X, Xr, status, iters, obj, viol, dev_m))
+        return traj, controls, X, Xr, status, iters, obj, viol, dev_m
 
     def _forward_plain(
         self, setup, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
@@ -1537,7 +1533,6 @@ class CorridorQP(nn.Module):
         Q: torch.Tensor | None = None,
         R: torch.Tensor | None = None,
         nominal: Nominal | None = None,
-        backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
         terminal: torch.Tensor | None = None,
     ) -> ExportedQP:
@@ -1548,7 +1543,7 @@ class CorridorQP(nn.Module):
         the hard one whatever the ``gradient``.
         """
         layer = self
-        opts = self._options(solver, backend)
+        opts = self._options(solver)
         tw = self._call_terminal(terminal, False, x0)
         setup = self._with_terminal(self._setup(opts), tw)
         inp = layer._prepare(x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, "raise")
