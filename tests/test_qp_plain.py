@@ -1,0 +1,130 @@
+"""The layer's one-pass common call (``CorridorQP._forward_plain``: CPU, the hard QP on the numba
+backend, the layer's weights, no nominal) against the general code it stands in for: the plain
+branch (``_plain_inputs``, ``_run_numba`` with the compiled check, ``_finish``) and the
+``_prepare`` path. Outputs, statuses and gradients are bit-identical; inputs it does not take
+go the general way with the same results and errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cordriver.errors import InputError
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status
+from cordriver.testing.qp import realistic_instances
+
+FLAGS = [
+    {},
+    {"detach_reference": True},
+    {"detach_corridor": True, "detach_weights": True},
+]
+
+
+def _inputs(inst, dtype, grad_x0):
+    x0 = inst.x0.to(dtype).clone().requires_grad_(grad_x0)
+    ref = inst.reference.to(dtype).clone().requires_grad_(True)
+    corr = inst.corridor.to(dtype).clone().requires_grad_(True)
+    up = inst.u_prev.to(dtype).clone().requires_grad_(grad_x0)
+    return x0, ref, corr, up
+
+
+def _result(layer, out, tensors):
+    """Outputs, info and the gradients of a loss on all three outputs (None where none)."""
+    loss = out.trajectory.sum() + out.controls.square().sum() + out.states[..., 3].sum()
+    wrt = [t for t in (*tensors, layer.log_q, layer.log_r) if t.requires_grad]
+    grads = torch.autograd.grad(loss, wrt, allow_unused=True) if loss.requires_grad else ()
+    info = out.info
+    arrays = [
+        out.trajectory,
+        out.controls,
+        out.states,
+        *(getattr(info, k) for k in info.__dataclass_fields__),
+    ]
+    return [a.detach().numpy() for a in arrays], [None if g is None else g.numpy() for g in grads]
+
+
+def _plain_branch(layer, x0, ref, corr, up, flags):
+    """The general code's plain branch, as ``forward`` ran it before ``_forward_plain``."""
+    inp = layer._plain_inputs(
+        x0, ref, corr, up, flags.get("detach_reference", False), flags.get("detach_corridor", False)
+    )
+    outs = layer._run_numba(layer._setup(layer.solver), inp, flags.get("detach_weights", False), True, None)
+    return layer._finish(inp, outs)
+
+
+def _assert_same(a, b):
+    (outs_a, grads_a), (outs_b, grads_b) = a, b
+    assert len(outs_a) == len(outs_b) and len(grads_a) == len(grads_b)
+    for x, y in zip(outs_a + grads_a, outs_b + grads_b, strict=True):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert x.dtype == y.dtype and x.shape == y.shape
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("config", [OFFICIAL, PAPER], ids=["official", "paper"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_plain_call_equals_the_general_code(config, dtype):
+    inst = realistic_instances(5, config, seed=4)
+    layer = CorridorQP(config)
+    layer(inst.x0, inst.reference, inst.corridor, u_prev=inst.u_prev)  # sets the options of the plain call
+    taken = []
+    plain = layer._forward_plain
+    layer._forward_plain = lambda *a: taken.append(1) or plain(*a)
+    for batch in (1, 5):
+        sub = inst[:batch]
+        for flags in FLAGS:
+            for grad_x0, with_up in ((False, True), (True, True), (False, False)):
+                x0, ref, corr, up = _inputs(sub, dtype, grad_x0)
+                up = up if with_up else None
+                wrt = (x0, ref, corr) if up is None else (x0, ref, corr, up)
+                fast = _result(layer, layer(x0, ref, corr, u_prev=up, **flags), wrt)
+                _assert_same(fast, _result(layer, _plain_branch(layer, x0, ref, corr, up, flags), wrt))
+    assert len(taken) == 2 * len(FLAGS) * 3
+    x0, ref, corr, up = _inputs(inst, dtype, False)
+    with torch.no_grad():
+        _assert_same(
+            _result(layer, layer(x0, ref, corr, u_prev=up), ()),
+            _result(layer, _plain_branch(layer, x0, ref, corr, up, {}), ()),
+        )
+    # the _prepare path (per-sample weights exp(log_q), exp(log_r) from torch): the same solution
+    general = CorridorQP(config)
+    general._forward_plain = lambda *a: None
+    for got, want in zip(
+        _result(general, general(x0, ref, corr, u_prev=up), (ref, corr))[0],
+        _result(layer, layer(x0, ref, corr, u_prev=up), (ref, corr))[0],
+        strict=True,
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
+def test_calls_the_plain_call_does_not_take_go_the_general_way():
+    inst = realistic_instances(3, OFFICIAL, seed=5)
+    layer = CorridorQP(OFFICIAL)
+    args = (inst.x0, inst.reference, inst.corridor)
+    layer(*args, u_prev=inst.u_prev)
+    bad = inst.corridor.clone()
+    bad[1, 2, 3] = float("nan")
+    with pytest.raises(InputError, match=r"1 sample\(s\) with non-finite input.*\[1\]"):
+        layer(inst.x0, inst.reference, bad, u_prev=inst.u_prev)
+    out = layer(inst.x0, inst.reference, bad, u_prev=inst.u_prev, solver=SolverOptions(on_invalid="status"))
+    assert out.info.status[1] == Status.INVALID_INPUT and bool((out.controls[1] == 0).all())
+    unbatched = layer(inst.x0[0], inst.reference[0], inst.corridor[0], u_prev=inst.u_prev[0])
+    batched = layer(inst.x0[:1], inst.reference[:1], inst.corridor[:1], u_prev=inst.u_prev[:1])
+    assert torch.equal(unbatched.controls, batched.controls[0])
+    with pytest.raises(InputError, match="corridor: expected"):
+        layer(inst.x0, inst.reference, inst.corridor[:, :3], u_prev=inst.u_prev)
+    # other options objects: each call takes the options it names, then the layer's again
+    torch_opts = SolverOptions(backend="torch")
+    a = layer(*args, u_prev=inst.u_prev, solver=torch_opts)
+    b = CorridorQP(OFFICIAL, torch_opts)(*args, u_prev=inst.u_prev)
+    assert torch.equal(a.controls, b.controls)
+    tight = SolverOptions(active_set_max_steps=0)
+    c = layer(*args, u_prev=inst.u_prev, solver=tight)
+    assert layer._fast[0] is tight
+    d = layer(*args, u_prev=inst.u_prev)
+    assert layer._fast[0] is layer.solver
+    e = CorridorQP(OFFICIAL, tight)(*args, u_prev=inst.u_prev)
+    assert torch.equal(c.controls, e.controls) and torch.equal(c.info.iterations, e.info.iterations)
+    assert not torch.equal(c.info.iterations, d.info.iterations)
