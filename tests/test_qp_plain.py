@@ -1,10 +1,12 @@
 """The layer's one-pass common call (``CorridorQP._forward_plain``: CPU, the hard QP on the numba
-backend, the layer's weights, no nominal) against the general code it stands in for: the plain
-branch (``_plain_inputs``, ``_run_numba`` with the compiled check, ``_finish``) and the
-``_prepare`` path. Outputs, statuses and gradients are bit-identical; inputs it does not take
-go the general way with the same results and errors."""
+backend, the layer's weights, no nominal) against the general code it stands in for: the
+general numba solve (``_run_numba`` and ``_finish`` on the inputs as given), with bit-identical
+outputs, statuses and gradients, and the ``_prepare`` path; inputs it does not take go the
+general way with the same results and errors."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ import torch
 
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status
+from cordriver.planning.qp import _PreparedInputs
 from cordriver.testing.qp import realistic_instances
 
 FLAGS = [
@@ -44,13 +47,27 @@ def _result(layer, out, tensors):
     return [a.detach().numpy() for a in arrays], [None if g is None else g.numpy() for g in grads]
 
 
-def _plain_branch(layer, x0, ref, corr, up, flags):
-    """The general code's plain branch, as ``forward`` ran it before ``_forward_plain``."""
-    inp = layer._plain_inputs(
-        x0, ref, corr, up, flags.get("detach_reference", False), flags.get("detach_corridor", False)
-    )
-    outs = layer._run_numba(layer._setup(layer.solver), inp, flags.get("detach_weights", False), True, None)
-    return layer._finish(inp, outs)
+def _plain_branch(layer, x0, ref, corr, up, flags, terminal=None):
+    """The general numba code (``_run_numba``, ``_finish``) on the inputs as given, as ``forward``
+    ran them before ``_forward_plain``."""
+    dr, dc, dw = (flags.get(k, False) for k in ("detach_reference", "detach_corridor", "detach_weights"))
+    ref, corr = (ref.detach() if dr else ref), (corr.detach() if dc else corr)
+    inp = _PreparedInputs(False, x0.dtype, x0, ref, corr, up, None, None, None, None)
+    tw = layer._call_terminal(terminal, dw, x0)
+    return layer._finish(inp, layer._run_numba(layer._setup(layer.solver), inp, dw, tw))
+
+
+def _count_plain(layer) -> list:
+    """Records, per call of ``layer._forward_plain``, whether it gave the output."""
+    taken, plain = [], layer._forward_plain
+
+    def counted(*args):
+        out = plain(*args)
+        taken.append(out is not None)
+        return out
+
+    layer._forward_plain = counted
+    return taken
 
 
 def _assert_same(a, b):
@@ -69,9 +86,7 @@ def test_the_plain_call_equals_the_general_code(config, dtype):
     inst = realistic_instances(5, config, seed=4)
     layer = CorridorQP(config)
     layer(inst.x0, inst.reference, inst.corridor, u_prev=inst.u_prev)  # sets the options of the plain call
-    taken = []
-    plain = layer._forward_plain
-    layer._forward_plain = lambda *a: taken.append(1) or plain(*a)
+    taken = _count_plain(layer)
     for batch in (1, 5):
         sub = inst[:batch]
         for flags in FLAGS:
@@ -81,7 +96,7 @@ def test_the_plain_call_equals_the_general_code(config, dtype):
                 wrt = (x0, ref, corr) if up is None else (x0, ref, corr, up)
                 fast = _result(layer, layer(x0, ref, corr, u_prev=up, **flags), wrt)
                 _assert_same(fast, _result(layer, _plain_branch(layer, x0, ref, corr, up, flags), wrt))
-    assert len(taken) == 2 * len(FLAGS) * 3
+    assert taken == [True] * (2 * len(FLAGS) * 3)
     x0, ref, corr, up = _inputs(inst, dtype, False)
     with torch.no_grad():
         _assert_same(
@@ -128,3 +143,25 @@ def test_calls_the_plain_call_does_not_take_go_the_general_way():
     e = CorridorQP(OFFICIAL, tight)(*args, u_prev=inst.u_prev)
     assert torch.equal(c.controls, e.controls) and torch.equal(c.info.iterations, e.info.iterations)
     assert not torch.equal(c.info.iterations, d.info.iterations)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_the_plain_call_with_terminal_weights_equals_the_general_code(dtype):
+    """Learned terminal weights (``log_terminal``) and per-call ones (``terminal=``) take the plain
+    call through the general path's options; their gradients as well."""
+    inst = realistic_instances(4, OFFICIAL, seed=6)
+    learned = CorridorQP(dataclasses.replace(OFFICIAL, learn_terminal_weights=True))
+    with torch.no_grad():  # not 1: the gradient of log w differs from that of w
+        learned.log_terminal.copy_(torch.log(torch.tensor([0.5, 3.0], dtype=torch.float64)))
+    fixed = CorridorQP(OFFICIAL)
+    for layer, per_call in ((learned, False), (fixed, True), (learned, True)):
+        taken = _count_plain(layer)
+        for flags in FLAGS:
+            x0, ref, corr, up = _inputs(inst, dtype, False)
+            terminal = torch.tensor([0.5, 2.0], dtype=torch.float64, requires_grad=True) if per_call else None
+            weights = terminal if per_call else layer.log_terminal
+            wrt = (ref, corr, weights)
+            out = layer(x0, ref, corr, u_prev=up, terminal=terminal, **flags)
+            branch = _plain_branch(layer, x0, ref, corr, up, flags, terminal)
+            _assert_same(_result(layer, out, wrt), _result(layer, branch, wrt))
+        assert taken == [True] * len(FLAGS)

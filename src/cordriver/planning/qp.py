@@ -406,8 +406,8 @@ class _SolverSetup(NamedTuple):
 
 
 class _PreparedInputs(NamedTuple):
-    """The layer inputs of one solve: after :meth:`CorridorQP._prepare` batched, float64 and
-    validated; as given by the caller where they need nothing of that (:meth:`CorridorQP._plain_inputs`).
+    """The layer inputs of one solve, after :meth:`CorridorQP._prepare`: batched, float64 and
+    validated.
 
     ``unbatched``: the caller passed one sample (outputs lose the batch axis); ``dtype``: the
     dtype of the outputs; ``x0 (B, 4)``, ``reference (B, K, 2 | 4)``, ``corridor (B, Kc, 5)``,
@@ -918,31 +918,6 @@ class CorridorQP(nn.Module):
             self._log_weight_views = (lq, lr, lq.data_ptr(), lr.data_ptr(), arrays)
         return arrays
 
-    def _plain_inputs(self, x0, reference, corridor, u_prev, detach_reference, detach_corridor):
-        """The inputs as given when they need no normalization: batched float32 / float64 CPU
-        tensors of one dtype and the right shapes, the layer's weights, no nominal (their validity
-        is checked in the compiled forward); None otherwise (:meth:`_prepare` normalizes them)."""
-        dtype = x0.dtype
-        if (
-            x0.ndim != 2
-            or dtype not in (torch.float64, torch.float32)
-            or x0.device.type != "cpu"
-            or reference.dtype != dtype
-            or corridor.dtype != dtype
-        ):
-            return None
-        Bsz = x0.shape[0]
-        if (
-            x0.shape[1] != 4
-            or reference.shape != (Bsz, self._track_steps.shape[0], 2)
-            or corridor.shape != (Bsz, self._corr_steps.shape[0], 5)
-            or (u_prev is not None and (u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype))
-        ):
-            return None
-        ref = reference.detach() if detach_reference else reference
-        corr = corridor.detach() if detach_corridor else corridor
-        return _PreparedInputs(False, dtype, x0, ref, corr, u_prev, None, None, None, None)
-
     def _options(self, solver: SolverOptions | None) -> SolverOptions:
         """The call's options: ``solver``, or the layer's."""
         opts = self.solver if solver is None else solver
@@ -1026,11 +1001,19 @@ class CorridorQP(nn.Module):
             and x0.is_cpu
         ):
             out = self._forward_plain(
-                fast[1], x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+                fast[1],
+                None,
+                x0,
+                reference,
+                corridor,
+                u_prev,
+                detach_reference,
+                detach_corridor,
+                detach_weights,
             )
             if out is not None:
                 return out
-            plain = False  # not plain or not valid: the plain branch below would find the same
+            plain = False  # not plain or not valid: the plain call below would find the same
         opts = self._options(solver)
         backend = self._pick_backend(x0.device, opts)
         tw = self._call_terminal(terminal, detach_weights, x0)
@@ -1039,10 +1022,19 @@ class CorridorQP(nn.Module):
         if hard and backend == "numba":
             self._fast = (opts, setup)  # these options take _forward_plain from now on
             if plain:
-                inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
-                outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
-                if outs is not None:
-                    return self._finish(inp, outs)
+                out = self._forward_plain(
+                    setup,
+                    tw,
+                    x0,
+                    reference,
+                    corridor,
+                    u_prev,
+                    detach_reference,
+                    detach_corridor,
+                    detach_weights,
+                )
+                if out is not None:
+                    return out
         inp = self._prepare(
             x0,
             reference,
@@ -1092,13 +1084,15 @@ class CorridorQP(nn.Module):
         return traj, controls, X, Xr, status, iters, obj, viol, dev_m
 
     def _forward_plain(
-        self, setup, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+        self, setup, tw, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
     ) -> CorridorQPOutput | None:
-        """The common call (CPU, the hard QP on the numba backend, the layer's weights and terminal
-        weights, no nominal) in one pass: what :meth:`_plain_inputs`, :meth:`_run_numba` with the
-        compiled check and :meth:`_finish` do for it, without their generality (at B = 1 the
-        Python around the compiled calls costs as much as the solve). None where
-        :meth:`_plain_inputs` gives None or the compiled check fails."""
+        """The common call in one pass (the hard QP on the numba backend, the layer's weights, no
+        nominal; ``tw``: the call's terminal weights, :meth:`_call_terminal`): what :meth:`_prepare`,
+        :meth:`_run_numba` and :meth:`_finish` do for it, without their generality (at B = 1 the
+        Python around the compiled calls costs as much as the solve). For batched float32 /
+        float64 CPU tensors of one dtype and the right shapes (a 2-column reference), whose
+        validity the compiled forward checks; None for any other input or where that check fails
+        (:meth:`_prepare` then normalizes the input and finds what is wrong)."""
         dtype = x0.dtype
         if (
             x0.ndim != 2
@@ -1124,9 +1118,10 @@ class CorridorQP(nn.Module):
         upn = np.zeros((B, 2)) if u_prev is None else _np64(u_prev)
         nx, nu = self._no_nominal
         inp = nb.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
-        res = self._solve_inputs(setup, inp, True)
+        res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
         if res is None:
             return None
+        tw_t = None if tw is None else tw[0]
         if torch.is_grad_enabled() and (
             x0.requires_grad
             or ref.requires_grad
@@ -1134,8 +1129,11 @@ class CorridorQP(nn.Module):
             or lq.requires_grad
             or lr.requires_grad
             or (u_prev is not None and u_prev.requires_grad)
+            or (tw_t is not None and tw_t.requires_grad)
         ):
-            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, lq, lr, None, self, res)
+            if tw is not None and tw[1]:
+                res = res._replace(terminal_log=True)
+            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, lq, lr, tw_t, self, res)
         else:
             traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
         f = torch.from_numpy
@@ -1374,16 +1372,13 @@ class CorridorQP(nn.Module):
         setup,
         inp: _PreparedInputs,
         detach_weights: bool = False,
-        check: bool = False,
         terminal: tuple | None = None,
     ):
         """The compiled solve of ``inp``: ``traj, controls, states`` (differentiable) and ``rollout,
         status, iterations, objective, max_violation, deviation``, in ``inp.dtype``. Weights: the
         layer's log-parameters when ``inp.Q`` is None (their exponential is taken in the compiled
         code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample; the
-        terminal weights of :meth:`_call_terminal` (None: the config's). With ``check`` the
-        compiled forward validates the input and None is returned where it fails (the caller
-        then prepares it, which finds and reports what is wrong)."""
+        terminal weights of :meth:`_call_terminal` (None: the config's)."""
         setup = self._with_terminal(setup, terminal)
         tw = None if terminal is None else terminal[0]
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
@@ -1400,10 +1395,8 @@ class CorridorQP(nn.Module):
         if nominal is not None:
             ns, nc = nominal.states.detach().cpu().numpy(), nominal.controls.detach().cpu().numpy()
         res = self._numba_solve(
-            _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, check, ns, nc, setup=setup
+            _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, False, ns, nc, setup=setup
         )
-        if res is None:
-            return None
         dtype = inp.dtype
         if torch.is_grad_enabled() and any(
             t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw, tw)
