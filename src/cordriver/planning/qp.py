@@ -677,10 +677,8 @@ class CorridorQP(nn.Module):
         self._mode = nb.NOMINAL_CONSTANT if config.nominal == "constant_control" else nb.NOMINAL_REFERENCE
         self._d = float(config.state_origin_m)
         self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
-        self._fast: tuple = (
-            _NO_OPTIONS,
-            None,
-        )  # (options, setup) of the last hard numba call (_forward_plain)
+        # (options, setup) of the last hard numba call: those options take _forward_plain directly
+        self._fast: tuple = (_NO_OPTIONS, None)
         self._log_weight_views: tuple = ()
         self._torch_struct: dict = {}
         self._setups: dict[SolverOptions, _SolverSetup] = {}
@@ -992,6 +990,7 @@ class CorridorQP(nn.Module):
         opts = self.solver if solver is None else solver
         fast = self._fast
         plain = Q is None and R is None and nominal is None
+        args = (x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights)
         if (
             plain
             and opts is fast[0]
@@ -1000,17 +999,7 @@ class CorridorQP(nn.Module):
             and type(x0) is torch.Tensor
             and x0.is_cpu
         ):
-            out = self._forward_plain(
-                fast[1],
-                None,
-                x0,
-                reference,
-                corridor,
-                u_prev,
-                detach_reference,
-                detach_corridor,
-                detach_weights,
-            )
+            out = self._forward_plain(fast[1], None, *args)
             if out is not None:
                 return out
             plain = False  # not plain or not valid: the plain call below would find the same
@@ -1020,19 +1009,9 @@ class CorridorQP(nn.Module):
         hard = opts.gradient == "kkt"
         setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
         if hard and backend == "numba":
-            self._fast = (opts, setup)  # these options take _forward_plain from now on
+            self._fast = (opts, setup)
             if plain:
-                out = self._forward_plain(
-                    setup,
-                    tw,
-                    x0,
-                    reference,
-                    corridor,
-                    u_prev,
-                    detach_reference,
-                    detach_corridor,
-                    detach_weights,
-                )
+                out = self._forward_plain(setup, tw, *args)
                 if out is not None:
                     return out
         inp = self._prepare(
@@ -1121,33 +1100,12 @@ class CorridorQP(nn.Module):
         res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
         if res is None:
             return None
-        tw_t = None if tw is None else tw[0]
-        if torch.is_grad_enabled() and (
-            x0.requires_grad
-            or ref.requires_grad
-            or corr.requires_grad
-            or lq.requires_grad
-            or lr.requires_grad
-            or (u_prev is not None and u_prev.requires_grad)
-            or (tw_t is not None and tw_t.requires_grad)
-        ):
-            if tw is not None and tw[1]:
-                res = res._replace(terminal_log=True)
-            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, lq, lr, tw_t, self, res)
-        else:
-            traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
-        f = torch.from_numpy
-        info = CorridorQPInfo(
-            f(res.status),
-            f(res.iterations),
-            f(res.objective),
-            f(res.max_violation),
-            f(res.deviation),
-            _out_tensor(res.rollout, dtype),
+        traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._numba_outputs(
+            res, dtype, x0, u_prev, ref, corr, lq, lr, tw
         )
         if logger.isEnabledFor(logging.DEBUG):
             _log_unsolved(res.status)
-        return CorridorQPOutput(traj, controls, X, info)
+        return CorridorQPOutput(traj, controls, X, CorridorQPInfo(status, iters, obj, viol, dev_m, Xr))
 
     def _finish(self, inp: _PreparedInputs, outs: tuple) -> CorridorQPOutput:
         """The output of a solve of the prepared inputs ``inp`` (``outs``: ``traj, controls,
@@ -1380,7 +1338,6 @@ class CorridorQP(nn.Module):
         code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample; the
         terminal weights of :meth:`_call_terminal` (None: the config's)."""
         setup = self._with_terminal(setup, terminal)
-        tw = None if terminal is None else terminal[0]
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
         if inp.Q is None:
             qn, rn = self._log_weights_np(self.log_q, self.log_r)
@@ -1397,9 +1354,22 @@ class CorridorQP(nn.Module):
         res = self._numba_solve(
             _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, False, ns, nc, setup=setup
         )
-        dtype = inp.dtype
-        if torch.is_grad_enabled() and any(
-            t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw, tw)
+        return self._numba_outputs(res, inp.dtype, x0, u_prev, ref, corr, qw, rw, terminal)
+
+    def _numba_outputs(self, res: _NumbaSolve, dtype, x0, u_prev, ref, corr, qw, rw, terminal) -> tuple:
+        """The solve ``res`` of the inputs ``x0 .. rw`` (tensors, ``u_prev`` or None; the weights as
+        given to the solve) and the terminal weights of :meth:`_call_terminal` as :meth:`_finish`'s
+        ``outs`` in ``dtype``: ``traj, controls, states`` (one autograd node where a gradient is
+        wanted), ``rollout, status, iterations, objective, max_violation, deviation``."""
+        tw = None if terminal is None else terminal[0]
+        if torch.is_grad_enabled() and (
+            x0.requires_grad
+            or ref.requires_grad
+            or corr.requires_grad
+            or qw.requires_grad
+            or rw.requires_grad
+            or (u_prev is not None and u_prev.requires_grad)
+            or (tw is not None and tw.requires_grad)
         ):
             if terminal is not None and terminal[1]:
                 res = res._replace(terminal_log=True)
