@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--calls", type=int, default=300, help="calls per round")
     args = ap.parse_args(argv)
-    inst = build_instances(max(args.batch, 8), 2025)[0]
+    inst = build_instances(max(args.batch, 64), 2025)[0]  # bench_qp.py's --quick set
     sub = inst[: args.batch].to(getattr(torch, args.dtype))
     layer = CorridorQP(OFFICIAL)
 
