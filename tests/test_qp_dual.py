@@ -277,7 +277,10 @@ def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
     )
     with monkeypatch.context() as mp:  # without the retry the torch backend fails the stall case
         mp.setattr(layer, "_retry_on_numba", lambda setup, idx, inputs, outs: outs)
-        assert layer(x0, ref0, corr, u_prev=up, solver=SolverOptions(backend="torch")).info.status[1] == Status.FAILED
+        assert (
+            layer(x0, ref0, corr, u_prev=up, solver=SolverOptions(backend="torch")).info.status[1]
+            == Status.FAILED
+        )
     outs, grads = {}, {}
     for backend in ("torch", "numba"):
         ref = ref0.clone().requires_grad_(True)

@@ -158,7 +158,12 @@ def test_state_origin_gradient_matches_finite_differences(backend):
 
     def val(x0_):
         out = layer(
-            x0_, one.reference, one.corridor, u_prev=one.u_prev, nominal=nom, solver=SolverOptions(backend=backend)
+            x0_,
+            one.reference,
+            one.corridor,
+            u_prev=one.u_prev,
+            nominal=nom,
+            solver=SolverOptions(backend=backend),
         )
         return (out.trajectory * w).sum() + out.states[..., 2:].sum()
 
