@@ -406,8 +406,8 @@ class _SolverSetup(NamedTuple):
 
 
 class _PreparedInputs(NamedTuple):
-    """The layer inputs of one solve: after :meth:`CorridorQP._prepare` batched, float64 and
-    validated; as given by the caller where they need nothing of that (:meth:`CorridorQP._plain_inputs`).
+    """The layer inputs of one solve, after :meth:`CorridorQP._prepare`: batched, float64 and
+    validated.
 
     ``unbatched``: the caller passed one sample (outputs lose the batch axis); ``dtype``: the
     dtype of the outputs; ``x0 (B, 4)``, ``reference (B, K, 2 | 4)``, ``corridor (B, Kc, 5)``,
@@ -461,6 +461,8 @@ class _NumbaSolve(NamedTuple):
         """The solve's arrays, views of ``fw, iw``."""
         return nb.work_views(self.fw, self.iw)
 
+
+_NO_OPTIONS = object()  # CorridorQP._fast before a call has set it
 
 _POOL: list = []  # [process id, workers, executor] of _run_chunks' thread pool, made on first use
 
@@ -540,6 +542,13 @@ class _NumbaCorridorQP(torch.autograd.Function):
             for g, need, dt in zip(grads, needs[:7], ctx.dtypes, strict=True)
         ]
         return (*res, None, None)
+
+
+def _log_unsolved(status) -> None:
+    """Debug log of how many of the ``(B,)`` statuses (array or tensor) are not ``SOLVED``."""
+    n_bad = int((status != Status.SOLVED).sum())
+    if n_bad:
+        logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.shape[0])
 
 
 @torch.no_grad()
@@ -665,6 +674,11 @@ class CorridorQP(nn.Module):
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
         N = config.num_steps
         self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
+        self._mode = nb.NOMINAL_CONSTANT if config.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+        self._d = float(config.state_origin_m)
+        self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
+        # (options, setup) of the last hard numba call: those options take _forward_plain directly
+        self._fast: tuple = (_NO_OPTIONS, None)
         self._log_weight_views: tuple = ()
         self._torch_struct: dict = {}
         self._setups: dict[SolverOptions, _SolverSetup] = {}
@@ -772,7 +786,7 @@ class CorridorQP(nn.Module):
                 if not bool((w == w[0]).all()):
                     raise InputError(
                         "terminal: per-sample terminal weights that differ between samples need "
-                        "backend='torch' (the compiled backend takes one pair per call)"
+                        "SolverOptions(backend='torch') (the compiled backend takes one pair per call)"
                     )
                 w = w[0]
             w = w.cpu().numpy()
@@ -891,10 +905,9 @@ class CorridorQP(nn.Module):
         logger.warning(msg)
         return _replace_invalid(inp, bad, bad_idx)
 
-    def _log_weights_np(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(1, 4)``, ``(1, 2)`` float64 views of ``log_q``, ``log_r`` (cached while the
-        tensors keep their storage; optimizer steps update them in place)."""
-        lq, lr = self.log_q, self.log_r
+    def _log_weights_np(self, lq: torch.Tensor, lr: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """``(1, 4)``, ``(1, 2)`` float64 views of ``lq, lr`` (the layer's ``log_q``, ``log_r``;
+        cached while the tensors keep their storage; optimizer steps update them in place)."""
         c = self._log_weight_views
         if c and c[0] is lq and c[1] is lr and c[2] == lq.data_ptr() and c[3] == lr.data_ptr():
             return c[4]
@@ -903,38 +916,11 @@ class CorridorQP(nn.Module):
             self._log_weight_views = (lq, lr, lq.data_ptr(), lr.data_ptr(), arrays)
         return arrays
 
-    def _plain_inputs(self, x0, reference, corridor, u_prev, detach_reference, detach_corridor):
-        """The inputs as given when they need no normalization: batched float32 / float64 CPU
-        tensors of one dtype and the right shapes, the layer's weights, no nominal (their validity
-        is checked in the compiled forward); None otherwise (:meth:`_prepare` normalizes them)."""
-        dtype = x0.dtype
-        if (
-            x0.ndim != 2
-            or dtype not in (torch.float64, torch.float32)
-            or x0.device.type != "cpu"
-            or reference.dtype != dtype
-            or corridor.dtype != dtype
-        ):
-            return None
-        Bsz = x0.shape[0]
-        if (
-            x0.shape[1] != 4
-            or reference.shape != (Bsz, self._track_steps.shape[0], 2)
-            or corridor.shape != (Bsz, self._corr_steps.shape[0], 5)
-            or (u_prev is not None and (u_prev.shape != (Bsz, 2) or u_prev.dtype != dtype))
-        ):
-            return None
-        ref = reference.detach() if detach_reference else reference
-        corr = corridor.detach() if detach_corridor else corridor
-        return _PreparedInputs(False, dtype, x0, ref, corr, u_prev, None, None, None, None)
-
-    def _options(self, solver: SolverOptions | None, backend: str | None) -> SolverOptions:
-        """The call's options: ``solver`` (or the layer's), with ``backend`` if given."""
+    def _options(self, solver: SolverOptions | None) -> SolverOptions:
+        """The call's options: ``solver``, or the layer's."""
         opts = self.solver if solver is None else solver
         if not isinstance(opts, SolverOptions):
             raise InputError(f"CorridorQP: solver must be a SolverOptions, got {type(opts).__name__}")
-        if backend is not None and backend != opts.backend:
-            opts = dataclasses.replace(opts, backend=backend)
         return opts
 
     @staticmethod
@@ -943,9 +929,13 @@ class CorridorQP(nn.Module):
         if b == "auto":
             b = "numba" if device.type == "cpu" and not opts.differentiate_linearization else "torch"
         if b == "numba" and device.type != "cpu":
-            raise InputError("CorridorQP: the numba backend needs CPU tensors; use backend='torch'")
+            raise InputError(
+                "CorridorQP: the numba backend needs CPU tensors; use SolverOptions(backend='torch')"
+            )
         if b == "numba" and opts.differentiate_linearization:
-            raise InputError("CorridorQP: differentiate_linearization=True needs backend='torch'")
+            raise InputError(
+                "CorridorQP: differentiate_linearization=True needs SolverOptions(backend='torch')"
+            )
         return b
 
     # ---------------------------------------------------------------- forward
@@ -962,7 +952,6 @@ class CorridorQP(nn.Module):
         detach_reference: bool = False,
         detach_corridor: bool = False,
         detach_weights: bool = False,
-        backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
         terminal: torch.Tensor | None = None,
     ) -> CorridorQPOutput:
@@ -983,9 +972,9 @@ class CorridorQP(nn.Module):
                 configured one (SQP iterations still follow).
             detach_reference, detach_corridor, detach_weights: stop the gradient to these
                 inputs (paper Table III; ``detach_weights``: to the terminal weights as well).
-            backend: this call's backend (shorthand for ``solver``'s ``backend``).
             solver: this call's :class:`SolverOptions` instead of the layer's (``solver=``
-                at construction), e.g. ``SolverOptions(gradient="smooth")``.
+                at construction), e.g. ``SolverOptions(gradient="smooth")`` or
+                ``SolverOptions(backend="torch")``.
             terminal: optional positive terminal yaw / speed weights ``(2,)`` or ``(B, 2)``
                 replacing the layer's (``terminal_yaw_speed_weights``, or ``log_terminal``
                 when learned), with their gradient; on the numba backend one pair per call
@@ -998,16 +987,33 @@ class CorridorQP(nn.Module):
             InputError: bad shapes, or (with ``on_invalid="raise"``) samples with non-finite
                 input, negative corridor sizes or non-positive weights; the message lists them.
         """
-        opts = self._options(solver, backend)
+        opts = self.solver if solver is None else solver
+        fast = self._fast
+        plain = Q is None and R is None and nominal is None
+        args = (x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights)
+        if (
+            plain
+            and opts is fast[0]
+            and terminal is None
+            and self.log_terminal is None
+            and type(x0) is torch.Tensor
+            and x0.is_cpu
+        ):
+            out = self._forward_plain(fast[1], None, *args)
+            if out is not None:
+                return out
+            plain = False  # not plain or not valid: the plain call below would find the same
+        opts = self._options(solver)
         backend = self._pick_backend(x0.device, opts)
         tw = self._call_terminal(terminal, detach_weights, x0)
         hard = opts.gradient == "kkt"
         setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
-        if hard and backend == "numba" and Q is None and R is None and nominal is None:
-            inp = self._plain_inputs(x0, reference, corridor, u_prev, detach_reference, detach_corridor)
-            outs = None if inp is None else self._run_numba(setup, inp, detach_weights, True, tw)
-            if outs is not None:
-                return self._finish(inp, outs)
+        if hard and backend == "numba":
+            self._fast = (opts, setup)
+            if plain:
+                out = self._forward_plain(setup, tw, *args)
+                if out is not None:
+                    return out
         inp = self._prepare(
             x0,
             reference,
@@ -1023,41 +1029,83 @@ class CorridorQP(nn.Module):
         )
         if not hard:
             return self._finish(inp, self._solve_smooth(opts, inp, self._terminal_tensor(tw, inp.x0)))
-        x0, ref, corr, u_prev, Q, R, nominal = (
-            inp.x0,
-            inp.reference,
-            inp.corridor,
-            inp.u_prev,
-            inp.Q,
-            inp.R,
-            inp.nominal,
-        )
         if backend == "numba":
-            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._run_numba(setup, inp, terminal=tw)
-        else:
-            inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
-            offset = self._state_offset(x0)
-            if offset is not None:
-                x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
-            U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
-                setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
+            return self._finish(inp, self._run_numba(setup, inp, terminal=tw))
+        return self._finish(inp, self._forward_torch(setup, opts, inp, tw))
+
+    def _forward_torch(self, setup: _SolverSetup, opts: SolverOptions, inp: _PreparedInputs, tw) -> tuple:
+        """The torch backend's solve of the prepared inputs ``inp`` as :meth:`_finish`'s ``outs``;
+        the samples it leaves ``FAILED`` solved again on the numba backend (:meth:`_retry_on_numba`).
+        ``tw``: the call's terminal weights (:meth:`_call_terminal`)."""
+        x0, ref, corr, u_prev, Q, R, nominal = inp[2:9]
+        inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
+        offset = self._state_offset(x0)
+        if offset is not None:
+            x0, ref, nominal = self._to_state_origin(x0, ref, nominal, offset)
+        U, X, status, iters, obj, viol, dev_m, Xr = self._run_torch(
+            setup, x0, u_prev, ref, corr, Q, R, nominal, self._terminal_tensor(tw, x0)
+        )
+        if offset is not None:
+            back = F.pad(offset, (0, 2))[:, None]
+            X = X - back
+            Xr = Xr - back.detach()
+        controls = U.reshape(-1, self.config.num_steps, 2)
+        ke = self.config.knot_every
+        traj = X[:, ke - 1 :: ke, :2]
+        failed = status == Status.FAILED
+        if not opts.differentiate_linearization and bool(failed.any()):
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
+                setup,
+                failed.nonzero().squeeze(-1),
+                inputs,
+                (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
             )
-            if offset is not None:
-                back = F.pad(offset, (0, 2))[:, None]
-                X = X - back
-                Xr = Xr - back.detach()
-            controls = U.reshape(-1, self.config.num_steps, 2)
-            ke = self.config.knot_every
-            traj = X[:, ke - 1 :: ke, :2]
-            failed = status == Status.FAILED
-            if not opts.differentiate_linearization and bool(failed.any()):
-                traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
-                    setup,
-                    failed.nonzero().squeeze(-1),
-                    inputs,
-                    (traj, controls, X, Xr, status, iters, obj, viol, dev_m),
-                )
-        return self._finish(inp, (traj, controls, X, Xr, status, iters, obj, viol, dev_m))
+        return traj, controls, X, Xr, status, iters, obj, viol, dev_m
+
+    def _forward_plain(
+        self, setup, tw, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
+    ) -> CorridorQPOutput | None:
+        """The common call in one pass (the hard QP on the numba backend, the layer's weights, no
+        nominal; ``tw``: the call's terminal weights, :meth:`_call_terminal`): what :meth:`_prepare`,
+        :meth:`_run_numba` and :meth:`_finish` do for it, without their generality (at B = 1 the
+        Python around the compiled calls costs as much as the solve). For batched float32 /
+        float64 CPU tensors of one dtype and the right shapes (a 2-column reference), whose
+        validity the compiled forward checks; None for any other input or where that check fails
+        (:meth:`_prepare` then normalizes the input and finds what is wrong)."""
+        dtype = x0.dtype
+        if (
+            x0.ndim != 2
+            or (dtype is not torch.float64 and dtype is not torch.float32)
+            or reference.dtype is not dtype
+            or corridor.dtype is not dtype
+        ):
+            return None
+        B = x0.shape[0]
+        if (
+            x0.shape[1] != 4
+            or reference.shape != (B, self._num_track, 2)
+            or corridor.shape != (B, self._num_corr, 5)
+            or (u_prev is not None and (u_prev.shape != (B, 2) or u_prev.dtype is not dtype))
+        ):
+            return None
+        ref = reference.detach() if detach_reference else reference
+        corr = corridor.detach() if detach_corridor else corridor
+        lq, lr = self.log_q, self.log_r
+        qn, rn = self._log_weights_np(lq, lr)
+        if detach_weights:
+            lq, lr = lq.detach(), lr.detach()
+        upn = np.zeros((B, 2)) if u_prev is None else _np64(u_prev)
+        nx, nu = self._no_nominal
+        inp = nb.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
+        res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
+        if res is None:
+            return None
+        traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._numba_outputs(
+            res, dtype, x0, u_prev, ref, corr, lq, lr, tw
+        )
+        if logger.isEnabledFor(logging.DEBUG):
+            _log_unsolved(res.status)
+        return CorridorQPOutput(traj, controls, X, CorridorQPInfo(status, iters, obj, viol, dev_m, Xr))
 
     def _finish(self, inp: _PreparedInputs, outs: tuple) -> CorridorQPOutput:
         """The output of a solve of the prepared inputs ``inp`` (``outs``: ``traj, controls,
@@ -1118,11 +1166,7 @@ class CorridorQP(nn.Module):
                 ),
             )
         if logger.isEnabledFor(logging.DEBUG):
-            n_bad = int((status != Status.SOLVED).sum())
-        else:
-            n_bad = 0
-        if n_bad:
-            logger.debug("CorridorQP: %d of %d samples not solved without slack", n_bad, status.numel())
+            _log_unsolved(status)
         return out
 
     def _solve_smooth(self, opts: SolverOptions, inp: _PreparedInputs, terminal) -> tuple:
@@ -1222,12 +1266,18 @@ class CorridorQP(nn.Module):
             mode = nb.NOMINAL_GIVEN
         else:
             nx, nu = self._no_nominal
-            mode = nb.NOMINAL_CONSTANT if cfg.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+            mode = self._mode
         d = float(cfg.state_origin_m) if move else 0.0
         inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
-        B = x0.shape[0]
+        return self._solve_inputs(setup, inp, check)
+
+    def _solve_inputs(self, setup: _SolverSetup, inp: nb.Inputs, check: bool) -> _NumbaSolve | None:
+        """:meth:`_numba_solve` on its :class:`nb.Inputs` (contiguous float64 arrays)."""
+        B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
-        fw, iw = nb.work_buffers(B, ref.shape[1], ref.shape[2], corr.shape[1], mode, d, si)
+        fw, iw = nb.work_buffers(
+            B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
+        )
         threads = self._threads(setup.options, B)
         done = _run_chunks(nb.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
         pending = 0
@@ -1237,7 +1287,7 @@ class CorridorQP(nn.Module):
             pending += r[1]
         if pending:
             _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
-        return _NumbaSolve(fw, iw, *done[0][2:], d, log_weights, setup)
+        return _NumbaSolve(fw, iw, *done[0][2:], inp.d, inp.log_weights, setup)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
@@ -1280,21 +1330,17 @@ class CorridorQP(nn.Module):
         setup,
         inp: _PreparedInputs,
         detach_weights: bool = False,
-        check: bool = False,
         terminal: tuple | None = None,
     ):
         """The compiled solve of ``inp``: ``traj, controls, states`` (differentiable) and ``rollout,
         status, iterations, objective, max_violation, deviation``, in ``inp.dtype``. Weights: the
         layer's log-parameters when ``inp.Q`` is None (their exponential is taken in the compiled
         code; ``detach_weights`` stops their gradient), else ``inp.Q, inp.R`` per sample; the
-        terminal weights of :meth:`_call_terminal` (None: the config's). With ``check`` the
-        compiled forward validates the input and None is returned where it fails (the caller
-        then prepares it, which finds and reports what is wrong)."""
+        terminal weights of :meth:`_call_terminal` (None: the config's)."""
         setup = self._with_terminal(setup, terminal)
-        tw = None if terminal is None else terminal[0]
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
         if inp.Q is None:
-            qn, rn = self._log_weights_np()
+            qn, rn = self._log_weights_np(self.log_q, self.log_r)
             qw, rw = (
                 (self.log_q.detach(), self.log_r.detach()) if detach_weights else (self.log_q, self.log_r)
             )
@@ -1306,25 +1352,30 @@ class CorridorQP(nn.Module):
         if nominal is not None:
             ns, nc = nominal.states.detach().cpu().numpy(), nominal.controls.detach().cpu().numpy()
         res = self._numba_solve(
-            _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, check, ns, nc, setup=setup
+            _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, False, ns, nc, setup=setup
         )
-        if res is None:
-            return None
-        dtype = inp.dtype
-        if torch.is_grad_enabled() and any(
-            t is not None and t.requires_grad for t in (x0, u_prev, ref, corr, qw, rw, tw)
+        return self._numba_outputs(res, inp.dtype, x0, u_prev, ref, corr, qw, rw, terminal)
+
+    def _numba_outputs(self, res: _NumbaSolve, dtype, x0, u_prev, ref, corr, qw, rw, terminal) -> tuple:
+        """The solve ``res`` of the inputs ``x0 .. rw`` (tensors, ``u_prev`` or None; the weights as
+        given to the solve) and the terminal weights of :meth:`_call_terminal` as :meth:`_finish`'s
+        ``outs`` in ``dtype``: ``traj, controls, states`` (one autograd node where a gradient is
+        wanted), ``rollout, status, iterations, objective, max_violation, deviation``."""
+        tw = None if terminal is None else terminal[0]
+        if torch.is_grad_enabled() and (
+            x0.requires_grad
+            or ref.requires_grad
+            or corr.requires_grad
+            or qw.requires_grad
+            or rw.requires_grad
+            or (u_prev is not None and u_prev.requires_grad)
+            or (tw is not None and tw.requires_grad)
         ):
             if terminal is not None and terminal[1]:
                 res = res._replace(terminal_log=True)
             traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, tw, self, res)
         else:
             traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
-        if logger.isEnabledFor(logging.DEBUG):
-            n_bad = int((res.status != Status.SOLVED).sum())
-            if n_bad:
-                logger.debug(
-                    "CorridorQP: %d of %d samples not solved without slack", n_bad, res.status.shape[0]
-                )
         f = torch.from_numpy
         return (
             traj,
@@ -1445,7 +1496,6 @@ class CorridorQP(nn.Module):
         Q: torch.Tensor | None = None,
         R: torch.Tensor | None = None,
         nominal: Nominal | None = None,
-        backend: Literal["numba", "torch"] | None = None,
         solver: SolverOptions | None = None,
         terminal: torch.Tensor | None = None,
     ) -> ExportedQP:
@@ -1456,7 +1506,7 @@ class CorridorQP(nn.Module):
         the hard one whatever the ``gradient``.
         """
         layer = self
-        opts = self._options(solver, backend)
+        opts = self._options(solver)
         tw = self._call_terminal(terminal, False, x0)
         setup = self._with_terminal(self._setup(opts), tw)
         inp = layer._prepare(x0, reference, corridor, u_prev, Q, R, nominal, False, False, False, "raise")
