@@ -20,10 +20,9 @@ def test_unknown_entry_point_is_refused():
         warmup.compile_entry_points(["forward_chunk", "nope"])
 
 
-def test_a_failing_process_is_reported(monkeypatch):
-    monkeypatch.setattr(warmup, "GROUPS", (("nope",),))
+def test_a_failing_process_is_reported():
     with pytest.raises(RuntimeError, match="nope .exit 1.*unknown entry points"):
-        warmup.warm_up(jobs=2, force=True)
+        warmup.WarmUp([("nope",)]).wait()
 
 
 def test_an_empty_cache_holds_nothing(tmp_path):
@@ -83,3 +82,11 @@ def test_cli_warmup_refuses_a_bad_job_count(capsys):
         main(["warmup", "-j", "3"])
     assert exc.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_only_the_named_entry_points_start():
+    with pytest.raises(ValueError, match="unknown entry points"):
+        warmup.start_warm_up(names=("nope",))
+    warm = warmup.start_warm_up(force=True, names=("barrier_chunk",))
+    assert set(warm.wait(names=("barrier_chunk",))) == {"barrier_chunk"}
+    assert warm.done() and warm.wait() == {}

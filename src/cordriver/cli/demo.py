@@ -68,8 +68,9 @@ def run(args) -> int:
     out = check_output(args.output, kind="folder", entries=DEMO_ENTRIES, overwrite=args.overwrite)
     apply_threads(args)
     t_start = time.perf_counter()
-    # the QP's kernels compile in two processes beside steps 1-2 (seconds when already cached)
-    warm = start_warm_up(jobs=2)
+    # the QP kernels the demo runs compile in two processes beside steps 1-2 (nothing to do
+    # when numba's cache holds them): the forward and backward, and the slack re-solve's
+    warm = start_warm_up(jobs=2, names=("forward_chunk", "backward_chunk", "forward_fallback"))
     steps = tqdm(
         total=5 if args.no_method else 6, unit="step", desc="demo", file=sys.stderr, disable=args.quiet
     )
@@ -104,13 +105,13 @@ def run(args) -> int:
     steps.update(1)
 
     t = time.perf_counter()
-    if not warm.done():
+    if not warm.done(names=("forward_chunk",)):
         print(
             "      waiting for the QP's kernels, compiling beside steps 1-2 (once: numba caches them) ...",
             flush=True,
         )
     try:
-        warm.wait()
+        warm.wait(names=("forward_chunk",))
     except RuntimeError as e:
         err(f"warning: {e}; the QP compiles them itself")
     waited = time.perf_counter() - t
@@ -167,6 +168,10 @@ def run(args) -> int:
         f"[5/5] drew {sample.sample_id}: {out / 'scene.png'}, {out / 'corridor.png'}; predictions: {out / 'predictions.json'}"
     )
     steps.update(1)
+    try:  # the slack re-solve's kernel, still compiling beside steps 3-5 on a fresh install
+        warm.wait()
+    except RuntimeError as e:
+        err(f"warning: {e}; the QP compiles it itself")
     if not args.no_method:
         _method(args, out)
         steps.update(1)

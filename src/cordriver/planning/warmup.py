@@ -23,11 +23,12 @@ from collections.abc import Sequence
 
 ENTRY_POINTS = ("forward_chunk", "backward_chunk", "forward_fallback", "barrier_chunk")
 
-# Two processes on two cores: the fallback (the interior point, its polish and the slack
-# re-solve) costs about what the forward and the smoothed solve cost together (docs/qp.md).
+# Two processes on two cores, about even (docs/qp.md, "Compiling ahead"; idle machine, CPU s):
+# the fallback (interior point, polish, slack re-solve; ~35) and the smoothed solve (~13)
+# beside the forward (~29) and backward (~10).
 GROUPS: tuple[tuple[str, ...], ...] = (
-    ("forward_fallback",),
-    ("forward_chunk", "backward_chunk", "barrier_chunk"),
+    ("forward_fallback", "barrier_chunk"),
+    ("forward_chunk", "backward_chunk"),
 )
 
 
@@ -135,57 +136,66 @@ class WarmUp:
         for k, group in enumerate(groups):
             log = open(os.path.join(self._tmp.name, f"{k}.err"), "w+")  # noqa: SIM115 (closed in wait)
             cmd = [sys.executable, "-m", "cordriver.planning.warmup", *group]
-            self._running.append(
-                ("+".join(group), time.perf_counter(), subprocess.Popen(cmd, stderr=log), log)
-            )
+            self._running.append((tuple(group), time.perf_counter(), subprocess.Popen(cmd, stderr=log), log))
 
-    def done(self) -> bool:
-        """True when every process has ended."""
-        return all(proc.poll() is not None for _, _, proc, _ in self._running)
+    def done(self, names: Sequence[str] | None = None) -> bool:
+        """True when every process compiling any of ``names`` (None: every process) has ended."""
+        return all(
+            proc.poll() is not None
+            for group, _, proc, _ in self._running
+            if names is None or set(group) & set(names)
+        )
 
-    def wait(self, timeout_s: float | None = None) -> dict[str, float]:
-        """Wait for every process; wall seconds per group (keyed by its names joined with ``+``)
-        since it started.
+    def wait(self, timeout_s: float | None = None, names: Sequence[str] | None = None) -> dict[str, float]:
+        """Wait for the processes compiling any of ``names`` (None: all of them); wall seconds
+        per group collected (keyed by its names joined with ``+``) since it started.
 
         Raises:
             RuntimeError: a process failed or ran past ``timeout_s`` (killed; the last lines of
                 its stderr in the message).
         """
+        wanted = [item for item in self._running if names is None or set(item[0]) & set(names)]
         times: dict[str, float] = {}
         failed = []
         deadline = None if timeout_s is None else time.perf_counter() + timeout_s
-        while self._running:
-            for item in list(self._running):
-                key, t0, proc, log = item
+        while wanted:
+            for item in list(wanted):
+                group, t0, proc, log = item
                 if proc.poll() is None and (deadline is None or time.perf_counter() < deadline):
                     continue
                 if proc.poll() is None:
                     proc.kill()
                     proc.wait()
-                times[key] = time.perf_counter() - t0
+                times["+".join(group)] = time.perf_counter() - t0
                 if proc.returncode != 0:
                     log.seek(0)
                     tail = " | ".join(log.read().strip().splitlines()[-3:])
-                    failed.append(f"{key} (exit {proc.returncode}): {tail}")
+                    failed.append(f"{'+'.join(group)} (exit {proc.returncode}): {tail}")
                 log.close()
+                wanted.remove(item)
                 self._running.remove(item)
             time.sleep(0.05)
-        self._tmp.cleanup()
+        if not self._running:
+            self._tmp.cleanup()
         if failed:
             raise RuntimeError("compiling the QP kernels failed: " + "; ".join(failed))
         return times
 
 
-def start_warm_up(jobs: int = 2, force: bool = False) -> WarmUp:
-    """Start compiling the entry points that numba's on-disk cache lacks (all with ``force``)
-    and return at once: with ``jobs >= 2`` the groups of :data:`GROUPS` in as many processes,
-    else all in one (a subprocess either way: the caller goes on with other work meanwhile).
-    Nothing starts when the cache holds them all."""
+def start_warm_up(jobs: int = 2, force: bool = False, names: Sequence[str] = ENTRY_POINTS) -> WarmUp:
+    """Start compiling those of the entry points ``names`` that numba's on-disk cache lacks
+    (all of them with ``force``) and return at once: with ``jobs >= 2`` in the processes of
+    :data:`GROUPS`, else all in one (a subprocess either way: the caller goes on with other
+    work meanwhile). Nothing starts when the cache holds them all."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    unknown = sorted(set(names) - set(ENTRY_POINTS))
+    if unknown:
+        raise ValueError(f"unknown entry points {unknown}; expected some of {list(ENTRY_POINTS)}")
     have = {} if force else cached()
     groups = GROUPS if jobs >= 2 else (tuple(n for g in GROUPS for n in g),)
-    return WarmUp([g for g in groups if not all(have.get(n, False) for n in g)])
+    groups = [tuple(n for n in g if n in names and not have.get(n, False)) for g in groups]
+    return WarmUp([g for g in groups if g])
 
 
 def warm_up(jobs: int = 2, timeout_s: float | None = None, force: bool = False) -> dict[str, float]:
