@@ -210,7 +210,10 @@ def test_soft_active_set_matches_clarabel():
             lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
             nb._row_ranges(G, lo, hi)
             ok, cert = nb.polish(
-                P, q, G, h, lo, hi, qp.soft, True, qp.rho, qp.mus, z, s, lam, sig, lsig, Lp, True
+                nb.Problem(P, q, nb._dense_ops(G, lo, hi), h, qp.soft, np.full(n, np.inf)),
+                nb.Settings(True, qp.rho, qp.mus, 0.0, 0, nb.DEFAULT_IPM_PAR),
+                nb.Iterate(z, s, lam, sig, lsig),
+                nb.Factor(Lp, True),
             )
             if status == nb.DAS_OPTIMAL:
                 assert ok and cert
@@ -232,9 +235,12 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
     opts = layer.solver
     nb.solve_generic_batch(
-        P, q, G, h, qp.soft, layer._zb[None], True, qp.rho, qp.mus, opts.tol, opts.max_iter, z, s, lam, sig, lsig,
-        st_, it_, layer._setup(opts).ipm_par,
-    )  # fmt: skip
+        (P, q, G, h, qp.soft, layer._zb[None]),
+        nb.Settings(True, qp.rho, qp.mus, opts.tol, opts.max_iter, layer._setup(opts).ipm_par),
+        nb.Iterate(z, s, lam, sig, lsig),
+        st_,
+        it_,
+    )
     assert st_[0] not in (nb.IPM_CONVERGED, nb.IPM_LOOSE), "the case no longer stalls the interior point"
     ref = inst.reference.clone().requires_grad_(True)
     out = layer(x0, ref, inst.corridor, u_prev=inst.u_prev)

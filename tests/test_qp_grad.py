@@ -192,21 +192,12 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
         g = np.random.default_rng(b).normal(size=24)
         dz, nu, le = np.zeros(24), np.zeros(G.shape[0]), np.zeros(G.shape[0])
         assert nb.kkt_backward(
-            P,
-            G,
-            o.lo[0],
-            o.hi[0],
-            layer._soft,
-            False,
-            1.0,
-            z,
-            o.s[0],
-            o.lam[0],
-            o.sig[0],
-            o.lsig[0],
+            nb.Problem(
+                P, o.q[0], nb._dense_ops(G, o.lo[0], o.hi[0]), o.h[0], layer._soft, np.full(24, np.inf)
+            ),
+            nb.Settings(False, 0.0, 1.0, 0.0, 0, nb.DEFAULT_IPM_PAR),
+            nb.Iterate(z, o.s[0], o.lam[0], o.sig[0], o.lsig[0]),
             g,
-            0.0,
-            0,
             dz,
             nu,
             le,
@@ -273,25 +264,11 @@ def test_generic_qp_backward_closed_form():
         )
         st, it = np.zeros(1, np.int64), np.zeros(1, np.int64)
         nb.solve_generic_batch(
-            P[None],
-            q[None],
-            G[None],
-            h[None],
-            np.zeros(m, np.bool_),
-            np.full((1, n), 1e3),
-            False,
-            1e3,
-            1.0,
-            1e-10,
-            80,
-            z,
-            s,
-            lam,
-            sig,
-            lsig,
+            (P[None], q[None], G[None], h[None], np.zeros(m, np.bool_), np.full((1, n), 1e3)),
+            nb.Settings(False, 1e3, 1.0, 1e-10, 80, nb.DEFAULT_IPM_PAR),
+            nb.Iterate(z, s, lam, sig, lsig),
             st,
             it,
-            nb.DEFAULT_IPM_PAR,
         )
         assert st[0] == nb.IPM_CONVERGED
         act = s[0] <= lam[0]
@@ -306,21 +283,10 @@ def test_generic_qp_backward_closed_form():
             g[j] = 1.0
             dz, nu, le = np.zeros(n), np.zeros(m), np.zeros(m)
             nb.kkt_backward(
-                P,
-                G,
-                lo,
-                hi,
-                np.zeros(m, np.bool_),
-                False,
-                1.0,
-                z[0],
-                s[0],
-                lam[0],
-                sig[0],
-                lsig[0],
+                nb.Problem(P, q, nb._dense_ops(G, lo, hi), h, np.zeros(m, np.bool_), np.full(n, 1e3)),
+                nb.Settings(False, 1e3, 1.0, 1e-10, 80, nb.DEFAULT_IPM_PAR),
+                nb.Iterate(z[0], s[0], lam[0], sig[0], lsig[0]),
                 g,
-                0.0,
-                0,
                 dz,
                 nu,
                 le,

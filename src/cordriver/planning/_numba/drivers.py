@@ -25,7 +25,6 @@ from cordriver.planning._numba.assembly import (
     F_AMAX,
     F_DMAX,
     F_DT,
-    F_EPS,
     F_L,
     F_MUS,
     F_RHO,
@@ -37,7 +36,6 @@ from cordriver.planning._numba.assembly import (
     I_N,
     I_NOMINAL,
     I_RATE_FIRST,
-    I_REFINE,
     I_SQP,
     I_YAW_MODE,
     NOMINAL_CONSTANT,
@@ -62,6 +60,10 @@ from cordriver.planning._numba.ipm import (
     IPM_LOOSE,
     IPM_MAX_ITER,
     P_POLISH_ROUNDS,
+    Factor,
+    Iterate,
+    Problem,
+    Settings,
     factor_p,
     ipm_solve,
     polish,
@@ -471,6 +473,31 @@ def _ops(st, wk, b):
 
 
 @njit(cache=True, inline="always")
+def _problem(st, wk, b):
+    """Sample ``b``'s QP as the solvers take it (:class:`Problem`)."""
+    return Problem(wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.soft, st.zb)
+
+
+@njit(cache=True, inline="always")
+def _settings(st, wk, use_soft):
+    """The :class:`Settings` of the layer's solves, with the soft rows' slack or without."""
+    fp = st.fpar
+    return Settings(_flag(use_soft), fp[F_RHO], fp[F_MUS], fp[F_TOL], wk.ipar[I_MAX_ITER], st.ipm_par)
+
+
+@njit(cache=True, inline="always")
+def _iterate(wk, b):
+    """Sample ``b``'s solution arrays as an :class:`Iterate`."""
+    return Iterate(wk.U[b], wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b])
+
+
+@njit(cache=True, inline="always")
+def _factor(wk, b):
+    """Sample ``b``'s factor of ``P`` as a :class:`Factor`."""
+    return Factor(wk.Lp[b], wk.lp_ok[b] != 0)
+
+
+@njit(cache=True, inline="always")
 def _assemble(st, wk, b, sqp):
     """The QP of sample ``b`` at SQP iteration ``sqp``: the nominal (the configured one, or the
     rollout of the previous solution), the condensed model, the QP data, the rows' nonzero
@@ -522,11 +549,9 @@ def _dual_active_set(st, wk, b):
 @njit(cache=True, inline="always")
 def _ipm(st, wk, b, use_soft, accept_loose, init_mode):
     """:func:`ipm_solve` on sample ``b``; ``(status, iterations)``."""
-    fp = st.fpar
     return ipm_solve(
-        wk.P[b], wk.q[b], _ops(st, wk, b), wk.h[b], st.soft, st.zb, _flag(use_soft), fp[F_RHO], fp[F_MUS], fp[F_TOL],
-        wk.ipar[I_MAX_ITER], wk.U[b], wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
-        st.ipm_par, _flag(accept_loose), _int(init_mode),
+        _problem(st, wk, b), _settings(st, wk, use_soft), _iterate(wk, b), _factor(wk, b), _flag(accept_loose),
+        _int(init_mode),
     )  # fmt: skip
 
 
@@ -540,10 +565,8 @@ def _hard_after_das(st, wk, b, das, das_it):
     if das == DAS_OPTIMAL:
         return IPM_CONVERGED, das_it
     if das == DAS_DEGENERATE:
-        fp = st.fpar
         ok, _cert = polish(
-            wk.P[b], wk.q[b], wk.G[b], wk.h[b], wk.lo[b], wk.hi[b], st.soft, _flag(False), fp[F_RHO], fp[F_MUS], wk.U[b],
-            wk.s[b], wk.lam[b], wk.sig[b], wk.lsig[b], wk.Lp[b], wk.lp_ok[b] != 0,
+            _problem(st, wk, b), _settings(st, wk, False), _iterate(wk, b), _factor(wk, b),
             int(st.ipm_par[P_POLISH_ROUNDS]), _flag(True),
         )  # fmt: skip
         if ok:
@@ -570,7 +593,7 @@ def _soft_exact(st, wk, b):
         return IPM_MAX_ITER, it
     zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()
     ok, cert = polish(
-        P, q, G, h, wk.lo[b], wk.hi[b], st.soft, _flag(True), rho, mus, zp, sp, lp, gp, glp, Lp, _flag(True),
+        _problem(st, wk, b), _settings(st, wk, True), Iterate(zp, sp, lp, gp, glp), Factor(Lp, _flag(True)),
         int(st.ipm_par[P_POLISH_ROUNDS]), _flag(False),
     )  # fmt: skip
     if ok and cert:
@@ -830,9 +853,8 @@ def backward_sample(st, wk, b, gU, gX, gr):
     nu = np.zeros(m)
     lam_eff = np.zeros(m)
     ok = kkt_backward(
-        wk.P[b], wk.G[b], wk.lo[b], wk.hi[b], st.soft, wk.used_soft[b] != 0, fp[F_MUS], U, wk.s[b], wk.lam[b],
-        wk.sig[b], wk.lsig[b], g, fp[F_EPS], wk.ipar[I_REFINE], dz, nu, lam_eff,
-    )  # fmt: skip
+        _problem(st, wk, b), _settings(st, wk, wk.used_soft[b] != 0), _iterate(wk, b), g, dz, nu, lam_eff
+    )
     if not ok:
         return False
     gQ, gR, guprev, gref = gr.Qw[b], gr.Rw[b], gr.uprev[b], gr.ref[b]
@@ -1017,10 +1039,12 @@ def log_weight_grads(gQ, gR, fw, iw):
 
 
 @njit(cache=True)
-def solve_generic_batch(
-    P, q, G, h, soft, zb, use_soft, rho, mus, tol, max_iter, z, s, lam, sig, lsig, status, iters, ipm_par
-):
-    """IPM on given QP data (tests); ``zb (B, n)``; ``ipm_par``: :func:`ipm_solve`'s settings."""
+def solve_generic_batch(qp, cfg, v, status, iters):
+    """:func:`ipm_solve` on given QP data (tests): ``qp = (P, q, G, h, soft, zb)`` with ``P (B,
+    n, n)``, ``q (B, n)``, ``G (B, m, n)``, ``h (B, m)``, ``soft (m,)``, ``zb (B, n)``; ``cfg``:
+    the :class:`Settings`; ``v``: the :class:`Iterate` of the batch (``(B, n)``, ``(B, m)``,
+    overwritten); the statuses and iteration counts into ``status, iters (B,)``."""
+    P, q, G, h, soft, zb = qp
     Bn, m, n = G.shape
     lo = np.empty(m, np.int64)
     hi = np.empty(m, np.int64)
@@ -1029,8 +1053,8 @@ def solve_generic_batch(
         _row_ranges(G[b], lo, hi)
         lp_ok = factor_p(P[b], Lp)
         st, it = ipm_solve(
-            P[b], q[b], _dense_ops(G[b], lo, hi), h[b], soft, zb[b], use_soft, rho, mus, tol, max_iter, z[b], s[b],
-            lam[b], sig[b], lsig[b], Lp, lp_ok, ipm_par, _flag(False), _int(0),
+            Problem(P[b], q[b], _dense_ops(G[b], lo, hi), h[b], soft, zb[b]), cfg,
+            Iterate(v.z[b], v.s[b], v.lam[b], v.sig[b], v.lsig[b]), Factor(Lp, lp_ok), _flag(False), _int(0),
         )  # fmt: skip
         status[b] = st
         iters[b] = it

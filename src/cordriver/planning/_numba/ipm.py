@@ -4,11 +4,14 @@ compiled QP backend.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from cordriver.planning._numba.linalg import (
     FM,
+    RowOps,
     _basis_size,
     _bwd_sub,
     _chol,
@@ -87,6 +90,63 @@ DEFAULT_IPM_PAR = np.array(
     [EARLY_POLISH_TOL, EARLY_POLISH_ROUNDS, POLISH_ROUNDS, LOOSE_TOL, TIGHT_LOOSE_TOL, STALL_ITERS],
     dtype=np.float64,
 )
+
+
+class Problem(NamedTuple):
+    """One QP ``min 1/2 z'Pz + q'z s.t. Gz <= h`` as the solvers take it: ``P (n, n)``,
+    ``q (n,)``, the rows ``ops`` (:class:`RowOps`; ``ops.G, ops.lo, ops.hi`` the dense rows and
+    their nonzero ranges), ``h (m,)``, the soft-row mask ``soft (m,)`` and the control box
+    ``zb (n,)`` (``|z| <= zb`` on the feasible set)."""
+
+    P: np.ndarray
+    q: np.ndarray
+    ops: RowOps
+    h: np.ndarray
+    soft: np.ndarray
+    zb: np.ndarray
+
+
+class Settings(NamedTuple):
+    """How a QP is solved: ``use_soft`` (the soft rows get their priced slack), the slack's
+    price ``rho * sig + mus/2 * sig^2``, the interior point's tolerance and iteration limit, its
+    settings vector ``ipm_par (NUM_P,)`` (``P_*`` indices)."""
+
+    use_soft: bool
+    rho: float
+    mus: float
+    tol: float
+    max_iter: int
+    ipm_par: np.ndarray
+
+
+class Iterate(NamedTuple):
+    """A primal-dual point, each ``(m,)`` but ``z (n,)``: the controls, the rows' slacks and
+    multipliers, the soft rows' slacks ``sig`` and their multipliers ``lsig``."""
+
+    z: np.ndarray
+    s: np.ndarray
+    lam: np.ndarray
+    sig: np.ndarray
+    lsig: np.ndarray
+
+
+class Factor(NamedTuple):
+    """The lower Cholesky factor ``L (n, n)`` of ``P`` (:func:`factor_p`) and whether it
+    exists (``ok``), shared by the solves of one QP."""
+
+    L: np.ndarray
+    ok: bool
+
+
+class RangeWork(NamedTuple):
+    """Scratch of :func:`_range_solve` for ``k`` active rows: ``W (n, k)``, ``S (k, k)``,
+    ``y (n,)``, ``t (k,)``, ``dnu (k,)``."""
+
+    W: np.ndarray
+    S: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    dnu: np.ndarray
 
 
 @njit(cache=True, fastmath=FM)
@@ -340,14 +400,12 @@ def _ipm_residuals(prob, v, res, bs, hn, qn):
 
 
 @njit(cache=True, fastmath=FM, inline="always")
-def _ipm_early_polish(prob, v, Lp, lp_ok, rounds, typ_now, typ_fail):
+def _ipm_early_polish(qp, cfg, v, fac, rounds, typ_now, typ_fail):
     """Phase 3 (once the merit is below the early tolerance): an active-set :func:`polish` of
     ``rounds`` rounds that certifies itself (KKT signs) is exact, and True ends the run; a
     failed attempt leaves the iterate as it is. An attempt depends only on the iterate's row
     classification: it is not retried while that is the one that failed (``typ_fail``)."""
-    P, q, ops, h, soft, use_soft, rho, mus = prob
-    z, s, lam, sig, lsig = v
-    _classify(soft, use_soft, s, lam, sig, lsig, typ_now)
+    _classify(qp.soft, cfg.use_soft, v.s, v.lam, v.sig, v.lsig, typ_now)
     retry = False
     for i in range(typ_now.shape[0]):
         if typ_now[i] != typ_fail[i]:
@@ -355,27 +413,7 @@ def _ipm_early_polish(prob, v, Lp, lp_ok, rounds, typ_now, typ_fail):
             break
     if not retry:
         return False
-    ok, _cert = polish(
-        P,
-        q,
-        ops.G,
-        h,
-        ops.lo,
-        ops.hi,
-        soft,
-        use_soft,
-        rho,
-        mus,
-        z,
-        s,
-        lam,
-        sig,
-        lsig,
-        Lp,
-        lp_ok,
-        rounds,
-        _flag(True),
-    )
+    ok, _cert = polish(qp, cfg, v, fac, rounds, _flag(True))
     if not ok:
         typ_fail[:] = typ_now
     return ok
@@ -509,31 +547,12 @@ def _ipm_step(prob, v, d, alpha, mu, obj, ms):
 
 
 @njit(cache=True, fastmath=FM)
-def _ipm_core(
-    P,
-    q,
-    ops,
-    h,
-    soft,
-    zb,
-    use_soft,
-    rho,
-    mus,
-    tol,
-    max_iter,
-    z,
-    s,
-    lam,
-    sig,
-    lsig,
-    Lp,
-    lp_ok,
-    ipm_par,
-    init_mode=0,
-):
+def _ipm_core(qp, cfg, v, fac, init_mode=0):
     """Primal-dual interior point (Mehrotra) for ``min 1/2 z'Pz + q'z s.t. Gz <= h``.
 
-    With ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
+    ``qp``: the :class:`Problem`, ``cfg``: the :class:`Settings`, ``v``: the :class:`Iterate`
+    (overwritten), ``fac``: the :class:`Factor` of ``P`` (for the early polish). With
+    ``use_soft``, rows with ``soft[i]`` get a slack ``sig_i >= 0`` (``G_i z - sig_i <= h_i``)
     priced ``rho * sig_i + mus/2 * sig_i^2``; the slack is eliminated row by row in the
     normal equations so the cost per iteration does not grow. ``zb`` bounds ``|z|`` on the
     feasible set (the control box) and turns the multipliers into a rigorous infeasibility
@@ -553,12 +572,13 @@ def _ipm_core(
 
     Returns:
         ``(status, iterations, merit)`` with status ``IPM_*`` (``IPM_LOOSE``: best merit
-        between ``tol`` and the loose tolerance); ``z, s, lam, sig, lsig`` hold the best iterate.
+        between ``tol`` and the loose tolerance); ``v`` holds the best iterate.
     """
+    P, q, ops, h, soft, zb = qp
+    use_soft, rho, mus, tol, max_iter, ipm_par = cfg
     n = P.shape[0]
     m = ops.G.shape[0]
     prob = (P, q, ops, h, soft, use_soft, rho, mus)
-    v = (z, s, lam, sig, lsig)
     res, sc, d, da, wk = _ipm_arrays(n, m, _basis_size(ops))
     hn = 0.0
     for i in range(m):
@@ -595,11 +615,11 @@ def _ipm_core(
             _copy_point(vB, v)
         if merit <= tol:
             break
-        if merit <= early_tol and _ipm_early_polish(prob, v, Lp, lp_ok, early_rounds, typ_now, typ_fail):
+        if merit <= early_tol and _ipm_early_polish(qp, cfg, v, fac, early_rounds, typ_now, typ_fail):
             return IPM_POLISHED, it, merit
         if it == max_iter or (best <= loose_tol and it - best_it >= stall_iters):
             break
-        if not use_soft and it >= 2 and certifies_infeasible(ops, h, zb, lam, hn, wk[0], wk[4]):
+        if not use_soft and it >= 2 and certifies_infeasible(ops, h, zb, v.lam, hn, wk[0], wk[4]):
             return IPM_INFEASIBLE, it, best
         mu = gap / (m + ms)
         if not _ipm_scaling(prob, v, sc, wk):
@@ -620,7 +640,11 @@ def _ipm_core(
 
 
 @njit(cache=True)
-def _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz):
+def _soft_objective(qp, cfg, z, Gz):
+    """The objective at ``z`` with the soft rows' penalty (``Gz`` gets the rows ``G z``)."""
+    P, q, h, soft = qp.P, qp.q, qp.h, qp.soft
+    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
+    use_soft, rho, mus = cfg.use_soft, cfg.rho, cfg.mus
     n = P.shape[0]
     f = 0.0
     for a in range(n):
@@ -650,9 +674,16 @@ def _classify(soft, use_soft, s, lam, sig, lsig, typ):
             typ[i] = 0
 
 
+@njit(cache=True, inline="always")
+def _range_work(n, k):
+    """The :class:`RangeWork` of :func:`_range_solve` for ``n`` variables and ``k`` active rows."""
+    return RangeWork(np.empty((n, k)), np.empty((k, k)), np.empty(n), np.empty(k), np.empty(k))
+
+
 @njit(cache=True, fastmath=FM)
-def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine):
-    """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method.
+def _range_solve(Pf, ops, Aidx, k, r, c, z, nu, rw, n_refine):
+    """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method (the active rows
+    ``G_A``: rows ``Aidx[:k]`` of ``ops.G``; ``rw``: the :class:`RangeWork` scratch).
 
     ``Pf`` is the lower Cholesky factor ``L`` of ``P`` (positive definite). With
     ``W = L^-1 G_A'`` (``(n, k)``, all active rows solved at once) the dual Schur complement
@@ -662,6 +693,8 @@ def _range_solve(Pf, G, lo, hi, Aidx, k, r, c, z, nu, W, S, y, t, dnu, n_refine)
     ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and insensitive to the
     multiplier ambiguity. Returns False if ``S`` cannot be factored.
     """
+    G, lo, hi = ops.G, ops.lo, ops.hi
+    W, S, y, t, dnu = rw
     n = Pf.shape[0]
     _fwd_sub(Pf, r, y, n)  # y = L^-1 r
     if k == 0:
@@ -747,11 +780,15 @@ def factor_p(P, Lp):
 
 
 @njit(cache=True, fastmath=FM)
-def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
+def _eq_solve(qp, cfg, typ, zp, nu, fac):
     """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
-    as their penalty ``rho v + mus/2 v^2``; ``nu`` (per row) gets the minimum-norm multipliers.
-    ``Lp`` is the Cholesky factor of ``P`` (used when ``lp_ok`` and no row has ``typ == 2``).
-    Returns False if a factorization failed."""
+    as their penalty ``rho v + mus/2 v^2``; ``zp`` gets the solution, ``nu`` (per row) the
+    minimum-norm multipliers. ``fac``: the :class:`Factor` of ``P`` (used when it exists and no
+    row has ``typ == 2``). Returns False if a factorization failed."""
+    P, q, h = qp.P, qp.q, qp.h
+    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
+    rho, mus = cfg.rho, cfg.mus
+    Lp, lp_ok = fac
     n = P.shape[0]
     m = G.shape[0]
     qe = q.copy()
@@ -787,12 +824,7 @@ def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
     for a in range(n):
         qe[a] = -qe[a]
     nuA = np.empty(k)
-    W = np.empty((n, k))
-    S = np.empty((k, k))
-    y = np.empty(n)
-    t = np.empty(k)
-    dnu = np.empty(k)
-    if not _range_solve(Pf, G, lo, hi, Aidx, _int(k), qe, c, zp, nuA, W, S, y, t, dnu, RANGE_REFINE):
+    if not _range_solve(Pf, qp.ops, Aidx, _int(k), qe, c, zp, nuA, _range_work(n, k), RANGE_REFINE):
         return False
     for i in range(m):
         nu[i] = 0.0
@@ -844,12 +876,12 @@ def _polish_update(h, soft, use_soft, rho, Gz, nu, typ, ptol, ntol):
 
 
 @njit(cache=True, fastmath=FM, inline="always")
-def _polish_point(rows, soft, use_soft, rho, mus, v, nu_best, typ_best, Gz):
+def _polish_point(qp, cfg, v, nu_best, typ_best, Gz):
     """Interior-point variables ``v = (z, s, lam, sig, lsig)`` consistent with the polished
     active set ``typ_best`` at the polished ``z``, so that the backward classifies the rows as
-    the polish did; multipliers: the polish's (minimum-norm) ``nu_best``. ``rows``:
-    ``(G, lo, hi, h)``."""
-    G, lo, hi, h = rows
+    the polish did; multipliers: the polish's (minimum-norm) ``nu_best``."""
+    G, lo, hi, h, soft = qp.ops.G, qp.ops.lo, qp.ops.hi, qp.h, qp.soft
+    use_soft, rho, mus = cfg.use_soft, cfg.rho, cfg.mus
     z, s, lam, sig, lsig = v
     _gemv_rows(G, lo, hi, z, Gz)
     for i in range(G.shape[0]):
@@ -875,27 +907,7 @@ def _polish_point(rows, soft, use_soft, rho, mus, v, nu_best, typ_best, Gz):
 
 
 @njit(cache=True, fastmath=FM)
-def polish(
-    P,
-    q,
-    G,
-    h,
-    lo,
-    hi,
-    soft,
-    use_soft,
-    rho,
-    mus,
-    z,
-    s,
-    lam,
-    sig,
-    lsig,
-    Lp,
-    lp_ok,
-    rounds=POLISH_ROUNDS,
-    early=False,
-):
+def polish(qp, cfg, v, fac, rounds=POLISH_ROUNDS, early=False):
     """Active-set polish of an interior-point iterate (a few primal-dual active-set rounds).
 
     Start from the iterate's active set (``s <= lam``; violated soft rows ``sig > lsig``),
@@ -906,12 +918,17 @@ def polish(
     (certified). Otherwise the best feasible candidate that is not worse than the iterate
     is kept (not certified). An ``early`` attempt (during the iteration) accepts only a
     certified point and gives up once a round would have more active rows than variables.
-    ``Lp``: Cholesky factor of ``P`` (see :func:`factor_p`; used when ``lp_ok``).
+    ``qp``: the :class:`Problem`, ``cfg``: the :class:`Settings` (``use_soft, rho, mus``),
+    ``v``: the :class:`Iterate`, ``fac``: the :class:`Factor` of ``P`` (see :func:`factor_p`).
 
     Returns:
-        ``(accepted, certified)``; ``z, s, lam, sig, lsig`` are overwritten only when accepted.
+        ``(accepted, certified)``; ``v`` is overwritten only when accepted.
     """
-    n = P.shape[0]
+    h, soft, use_soft = qp.h, qp.soft, cfg.use_soft
+    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
+    rho = cfg.rho
+    z, s, lam, sig, lsig = v
+    n = qp.P.shape[0]
     m = G.shape[0]
     typ = np.zeros(m, np.int64)
     _classify(soft, use_soft, s, lam, sig, lsig, typ)
@@ -927,7 +944,7 @@ def polish(
     nu_best = np.zeros(m)
     f_best = 0.0
     if not early:
-        f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
+        f_old = _soft_objective(qp, cfg, z, Gz)
         f_best = f_old + 1e-12 * (1.0 + abs(f_old))
     have_best = False
     certified = False
@@ -939,7 +956,7 @@ def polish(
                     k += 1
             if k > n:
                 break
-        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, Lp, lp_ok):
+        if not _eq_solve(qp, cfg, typ, zp, nu, fac):
             break
         numax = 0.0
         for i in range(m):
@@ -957,7 +974,7 @@ def polish(
             if early:
                 take = not changed
             else:
-                f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
+                f_new = _soft_objective(qp, cfg, zp, Gz)
                 take = f_new <= f_best or not changed
                 if take:
                     f_best = f_new
@@ -971,39 +988,18 @@ def polish(
             break
     if have_best:
         z[:] = zbest
-        _polish_point((G, lo, hi, h), soft, use_soft, rho, mus, (z, s, lam, sig, lsig), nu_best, typ_best, Gz)
+        _polish_point(qp, cfg, v, nu_best, typ_best, Gz)
         return True, certified
     return False, False
 
 
 @njit(cache=True)
-def ipm_solve(
-    P,
-    q,
-    ops,
-    h,
-    soft,
-    zb,
-    use_soft,
-    rho,
-    mus,
-    tol,
-    max_iter,
-    z,
-    s,
-    lam,
-    sig,
-    lsig,
-    Lp,
-    lp_ok,
-    ipm_par,
-    accept_loose=False,
-    init_mode=0,
-):
+def ipm_solve(qp, cfg, v, fac, accept_loose=False, init_mode=0):
     """Interior point (:func:`_ipm_core`) followed by an active-set :func:`polish`.
 
-    ``Lp, lp_ok``: :func:`factor_p` of ``P`` (shared by the solves of one QP); ``ipm_par``: the
-    settings (see :func:`_ipm_core`).
+    ``qp``: the :class:`Problem`, ``cfg``: the :class:`Settings` (``ipm_par``: see
+    :func:`_ipm_core`), ``v``: the :class:`Iterate` (overwritten with the solution), ``fac``:
+    the :class:`Factor` of ``P`` (:func:`factor_p`, shared by the solves of one QP).
 
     Returns:
         ``(status, iterations)``: ``IPM_CONVERGED`` when the merit reached ``tol``, or when it
@@ -1011,55 +1007,13 @@ def ipm_solve(
         accepted); ``IPM_LOOSE`` (only with ``accept_loose``) for a best merit below the loose
         tolerance otherwise.
     """
-    G, lo, hi = ops.G, ops.lo, ops.hi
-    st, it, _merit = _ipm_core(
-        P,
-        q,
-        ops,
-        h,
-        soft,
-        zb,
-        use_soft,
-        rho,
-        mus,
-        tol,
-        max_iter,
-        z,
-        s,
-        lam,
-        sig,
-        lsig,
-        Lp,
-        lp_ok,
-        ipm_par,
-        init_mode,
-    )
+    st, it, _merit = _ipm_core(qp, cfg, v, fac, init_mode)
     if st == IPM_POLISHED:
         return IPM_CONVERGED, it
     if st == IPM_CONVERGED or st == IPM_LOOSE:
-        ok, cert = polish(
-            P,
-            q,
-            G,
-            h,
-            lo,
-            hi,
-            soft,
-            use_soft,
-            rho,
-            mus,
-            z,
-            s,
-            lam,
-            sig,
-            lsig,
-            Lp,
-            lp_ok,
-            int(ipm_par[P_POLISH_ROUNDS]),
-            _flag(False),
-        )
+        ok, cert = polish(qp, cfg, v, fac, int(cfg.ipm_par[P_POLISH_ROUNDS]), _flag(False))
         if st == IPM_LOOSE:
-            if ok and (cert or _merit <= ipm_par[P_TIGHT_LOOSE_TOL]):
+            if ok and (cert or _merit <= cfg.ipm_par[P_TIGHT_LOOSE_TOL]):
                 st = IPM_CONVERGED
             elif not accept_loose:
                 st = IPM_MAX_ITER

@@ -5,18 +5,16 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from cordriver.planning._numba.ipm import RANGE_REFINE, _classify, _range_solve
+from cordriver.planning._numba.ipm import RANGE_REFINE, _classify, _range_solve, _range_work
 from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows, _int
 
 
 @njit(cache=True)
-def kkt_backward(
-    P, G, lo, hi, soft, use_soft, mus, z, s, lam, sig, lsig, g, eps_rel, n_refine, dz, nu, lam_eff
-):
+def kkt_backward(qp, cfg, v, g, dz, nu, lam_eff):
     """Implicit-KKT adjoint at a solution (OptNet), active-set form with minimum-norm adjoint.
 
     Rows are classified at the final iterate: *violated* (soft row with ``sig > lsig``; locally
-    the penalty ``rho*v + mus/2*v^2`` of ``v = G_i z - h_i``), *active* (``s <= lam``) or
+    the penalty ``rho*e + mus/2*e^2`` of the excess ``e = G_i z - h_i``), *active* (``s <= lam``) or
     inactive. With ``A`` the active rows and ``P_eff = P + mus * sum_violated g_i g_i'`` this
     solves ``[P_eff G_A'; G_A 0] [dz; nu_A] = [-g; 0]`` by the range-space method
     (:func:`_range_solve`): ``dz`` is unique; when the active rows are linearly dependent
@@ -25,7 +23,16 @@ def kkt_backward(
 
     The gradients of the loss are then ``dP = (dz z' + z dz')/2``, ``dq = dz``,
     ``dG_i = lam_eff_i dz + nu_i z`` and ``dh_i = -nu_i``.
+
+    ``qp``: the :class:`~cordriver.planning._numba.ipm.Problem` (``P``, the rows ``ops``, ``soft``),
+    ``cfg``: its :class:`~cordriver.planning._numba.ipm.Settings` (``use_soft``, ``mus``), ``v``:
+    the solution's :class:`~cordriver.planning._numba.ipm.Iterate`, ``g (n,)``: the loss
+    gradient w.r.t. ``z``; ``dz (n,)``, ``nu, lam_eff (m,)`` are written. False when the
+    system could not be factored.
     """
+    P, soft, use_soft, mus = qp.P, qp.soft, cfg.use_soft, cfg.mus
+    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
+    _z, s, lam, sig, lsig = v
     n = P.shape[0]
     m = G.shape[0]
     typ = np.zeros(m, np.int64)
@@ -52,12 +59,7 @@ def kkt_backward(
         r[a] = -g[a]
     c = np.zeros(k)
     nuA = np.empty(k)
-    W = np.empty((n, k))
-    S = np.empty((k, k))
-    y = np.empty(n)
-    t = np.empty(k)
-    dnu = np.empty(k)
-    if not _range_solve(Pf, G, lo, hi, Aidx, _int(k), r, c, dz, nuA, W, S, y, t, dnu, RANGE_REFINE):
+    if not _range_solve(Pf, qp.ops, Aidx, _int(k), r, c, dz, nuA, _range_work(n, k), RANGE_REFINE):
         return False
     Gdz = np.empty(m)
     _gemv_rows(G, lo, hi, dz, Gdz)
