@@ -681,9 +681,10 @@ def _range_work(n, k):
 
 
 @njit(cache=True, fastmath=FM)
-def _range_solve(Pf, ops, Aidx, k, r, c, z, nu, rw, n_refine):
+def _range_solve(Pf, G, lo, hi, Aidx, r, c, z, nu, rw, n_refine):
     """Solve ``[P G_A'; G_A 0] [z; nu] = [r; c]`` by the range-space method (the active rows
-    ``G_A``: rows ``Aidx[:k]`` of ``ops.G``; ``rw``: the :class:`RangeWork` scratch).
+    ``G_A``: rows ``Aidx`` of ``G``, nonzero on ``lo:hi``; ``rw``: the :class:`RangeWork`
+    scratch).
 
     ``Pf`` is the lower Cholesky factor ``L`` of ``P`` (positive definite). With
     ``W = L^-1 G_A'`` (``(n, k)``, all active rows solved at once) the dual Schur complement
@@ -693,9 +694,9 @@ def _range_solve(Pf, ops, Aidx, k, r, c, z, nu, rw, n_refine):
     ``nu`` (all iterates lie in the range of ``G_A``). ``z`` is unique and insensitive to the
     multiplier ambiguity. Returns False if ``S`` cannot be factored.
     """
-    G, lo, hi = ops.G, ops.lo, ops.hi
     W, S, y, t, dnu = rw
     n = Pf.shape[0]
+    k = Aidx.shape[0]
     _fwd_sub(Pf, r, y, n)  # y = L^-1 r
     if k == 0:
         _bwd_sub(Pf, y, z, n)
@@ -824,7 +825,7 @@ def _eq_solve(qp, cfg, typ, zp, nu, fac):
     for a in range(n):
         qe[a] = -qe[a]
     nuA = np.empty(k)
-    if not _range_solve(Pf, qp.ops, Aidx, _int(k), qe, c, zp, nuA, _range_work(n, k), RANGE_REFINE):
+    if not _range_solve(Pf, G, lo, hi, Aidx, qe, c, zp, nuA, _range_work(n, k), RANGE_REFINE):
         return False
     for i in range(m):
         nu[i] = 0.0

@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 from cordriver.planning._numba.ipm import RANGE_REFINE, _classify, _range_solve, _range_work
-from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows, _int
+from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows
 
 
 @njit(cache=True)
@@ -59,7 +59,7 @@ def kkt_backward(qp, cfg, v, g, dz, nu, lam_eff):
         r[a] = -g[a]
     c = np.zeros(k)
     nuA = np.empty(k)
-    if not _range_solve(Pf, qp.ops, Aidx, _int(k), r, c, dz, nuA, _range_work(n, k), RANGE_REFINE):
+    if not _range_solve(Pf, G, lo, hi, Aidx, r, c, dz, nuA, _range_work(n, k), RANGE_REFINE):
         return False
     Gdz = np.empty(m)
     _gemv_rows(G, lo, hi, dz, Gdz)
