@@ -640,11 +640,8 @@ def _ipm_core(qp, cfg, v, fac, init_mode=0):
 
 
 @njit(cache=True)
-def _soft_objective(qp, cfg, z, Gz):
+def _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz):
     """The objective at ``z`` with the soft rows' penalty (``Gz`` gets the rows ``G z``)."""
-    P, q, h, soft = qp.P, qp.q, qp.h, qp.soft
-    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
-    use_soft, rho, mus = cfg.use_soft, cfg.rho, cfg.mus
     n = P.shape[0]
     f = 0.0
     for a in range(n):
@@ -781,14 +778,11 @@ def factor_p(P, Lp):
 
 
 @njit(cache=True, fastmath=FM)
-def _eq_solve(qp, cfg, typ, zp, nu, fac):
+def _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, fac):
     """Equality-constrained QP of an active set: rows ``typ == 1`` as equalities, ``typ == 2``
     as their penalty ``rho v + mus/2 v^2``; ``zp`` gets the solution, ``nu`` (per row) the
     minimum-norm multipliers. ``fac``: the :class:`Factor` of ``P`` (used when it exists and no
     row has ``typ == 2``). Returns False if a factorization failed."""
-    P, q, h = qp.P, qp.q, qp.h
-    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
-    rho, mus = cfg.rho, cfg.mus
     Lp, lp_ok = fac
     n = P.shape[0]
     m = G.shape[0]
@@ -925,11 +919,11 @@ def polish(qp, cfg, v, fac, rounds=POLISH_ROUNDS, early=False):
     Returns:
         ``(accepted, certified)``; ``v`` is overwritten only when accepted.
     """
-    h, soft, use_soft = qp.h, qp.soft, cfg.use_soft
+    P, q, h, soft = qp.P, qp.q, qp.h, qp.soft
     G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
-    rho = cfg.rho
+    use_soft, rho, mus = cfg.use_soft, cfg.rho, cfg.mus
     z, s, lam, sig, lsig = v
-    n = qp.P.shape[0]
+    n = P.shape[0]
     m = G.shape[0]
     typ = np.zeros(m, np.int64)
     _classify(soft, use_soft, s, lam, sig, lsig, typ)
@@ -945,7 +939,7 @@ def polish(qp, cfg, v, fac, rounds=POLISH_ROUNDS, early=False):
     nu_best = np.zeros(m)
     f_best = 0.0
     if not early:
-        f_old = _soft_objective(qp, cfg, z, Gz)
+        f_old = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, z, Gz)
         f_best = f_old + 1e-12 * (1.0 + abs(f_old))
     have_best = False
     certified = False
@@ -957,7 +951,7 @@ def polish(qp, cfg, v, fac, rounds=POLISH_ROUNDS, early=False):
                     k += 1
             if k > n:
                 break
-        if not _eq_solve(qp, cfg, typ, zp, nu, fac):
+        if not _eq_solve(P, q, G, h, lo, hi, typ, rho, mus, zp, nu, fac):
             break
         numax = 0.0
         for i in range(m):
@@ -975,7 +969,7 @@ def polish(qp, cfg, v, fac, rounds=POLISH_ROUNDS, early=False):
             if early:
                 take = not changed
             else:
-                f_new = _soft_objective(qp, cfg, zp, Gz)
+                f_new = _soft_objective(P, q, G, h, lo, hi, soft, use_soft, rho, mus, zp, Gz)
                 take = f_new <= f_best or not changed
                 if take:
                     f_best = f_new
