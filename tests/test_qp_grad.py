@@ -192,10 +192,13 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
         g = np.random.default_rng(b).normal(size=24)
         dz, nu, le = np.zeros(24), np.zeros(G.shape[0]), np.zeros(G.shape[0])
         assert nb.kkt_backward(
-            nb.Problem(
-                P, o.q[0], nb._dense_ops(G, o.lo[0], o.hi[0]), o.h[0], layer._soft, np.full(24, np.inf)
-            ),
-            nb.Settings(False, 0.0, 1.0, 0.0, 0, nb.DEFAULT_IPM_PAR),
+            P,
+            G,
+            o.lo[0],
+            o.hi[0],
+            layer._soft,
+            False,
+            1.0,
             nb.Iterate(z, o.s[0], o.lam[0], o.sig[0], o.lsig[0]),
             g,
             dz,
@@ -283,8 +286,13 @@ def test_generic_qp_backward_closed_form():
             g[j] = 1.0
             dz, nu, le = np.zeros(n), np.zeros(m), np.zeros(m)
             nb.kkt_backward(
-                nb.Problem(P, q, nb._dense_ops(G, lo, hi), h, np.zeros(m, np.bool_), np.full(n, 1e3)),
-                nb.Settings(False, 1e3, 1.0, 1e-10, 80, nb.DEFAULT_IPM_PAR),
+                P,
+                G,
+                lo,
+                hi,
+                np.zeros(m, np.bool_),
+                False,
+                1.0,
                 nb.Iterate(z[0], s[0], lam[0], sig[0], lsig[0]),
                 g,
                 dz,

@@ -853,8 +853,9 @@ def backward_sample(st, wk, b, gU, gX, gr):
     nu = np.zeros(m)
     lam_eff = np.zeros(m)
     ok = kkt_backward(
-        _problem(st, wk, b), _settings(st, wk, wk.used_soft[b] != 0), _iterate(wk, b), g, dz, nu, lam_eff
-    )
+        wk.P[b], wk.G[b], wk.lo[b], wk.hi[b], st.soft, wk.used_soft[b] != 0, fp[F_MUS], _iterate(wk, b), g, dz, nu,
+        lam_eff,
+    )  # fmt: skip
     if not ok:
         return False
     gQ, gR, guprev, gref = gr.Qw[b], gr.Rw[b], gr.uprev[b], gr.ref[b]

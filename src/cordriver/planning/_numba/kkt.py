@@ -10,7 +10,7 @@ from cordriver.planning._numba.linalg import _chol, _form_normal, _gemv_rows
 
 
 @njit(cache=True)
-def kkt_backward(qp, cfg, v, g, dz, nu, lam_eff):
+def kkt_backward(P, G, lo, hi, soft, use_soft, mus, v, g, dz, nu, lam_eff):
     """Implicit-KKT adjoint at a solution (OptNet), active-set form with minimum-norm adjoint.
 
     Rows are classified at the final iterate: *violated* (soft row with ``sig > lsig``; locally
@@ -24,14 +24,12 @@ def kkt_backward(qp, cfg, v, g, dz, nu, lam_eff):
     The gradients of the loss are then ``dP = (dz z' + z dz')/2``, ``dq = dz``,
     ``dG_i = lam_eff_i dz + nu_i z`` and ``dh_i = -nu_i``.
 
-    ``qp``: the :class:`~cordriver.planning._numba.ipm.Problem` (``P``, the rows ``ops``, ``soft``),
-    ``cfg``: its :class:`~cordriver.planning._numba.ipm.Settings` (``use_soft``, ``mus``), ``v``:
-    the solution's :class:`~cordriver.planning._numba.ipm.Iterate`, ``g (n,)``: the loss
-    gradient w.r.t. ``z``; ``dz (n,)``, ``nu, lam_eff (m,)`` are written. False when the
-    system could not be factored.
+    ``G, lo, hi``: the dense rows and their nonzero ranges; ``v``: the solution's
+    :class:`~cordriver.planning._numba.ipm.Iterate`; ``g (n,)``: the loss gradient w.r.t. ``z``;
+    ``dz (n,)``, ``nu, lam_eff (m,)`` are written. False when the system could not be factored.
+    (The flat arrays rather than a :class:`~cordriver.planning._numba.ipm.Problem`: a shorter
+    first compile of the backward.)
     """
-    P, soft, use_soft, mus = qp.P, qp.soft, cfg.use_soft, cfg.mus
-    G, lo, hi = qp.ops.G, qp.ops.lo, qp.ops.hi
     _z, s, lam, sig, lsig = v
     n = P.shape[0]
     m = G.shape[0]
