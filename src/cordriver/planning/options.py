@@ -127,8 +127,10 @@ class SolverOptions:
         early_polish_tol, early_polish_rounds, polish_rounds, loose_tol, tight_loose_tol,
             stall_iters: the interior point's polish and stall rules (docs/qp.md, "Solver");
             results do not depend on them beyond rounding while the polish certifies.
-        grad_eps_rel: proximal regularization of the KKT backward (relative to max diag P);
-            ``grad_refine_iters``: its iterative-refinement steps.
+        grad_eps_rel: proximal regularization of the torch backend's KKT backward (relative to
+            max diag P); ``grad_refine_iters``: its iterative-refinement steps. The compiled
+            backward does not use them: it solves the active set's system by the range-space
+            method with a fixed refinement (``_numba.ipm.RANGE_REFINE``).
     """
 
     gradient: Literal["kkt", "smooth"] = "kkt"
