@@ -59,7 +59,13 @@ def pytest_configure(config):
     workers = getattr(config.option, "numprocesses", None)
     if hasattr(config, "workerinput") or not workers or os.environ.get("CORDRIVER_TEST_WARMUP") == "0":
         return
+    import warnings
+
     from cordriver.planning.warmup import warm_up
 
-    warm_up(jobs=2)
+    try:
+        warm_up(jobs=2)
+    except RuntimeError as e:  # the workers then compile what they need themselves
+        warnings.warn(f"the QP kernels' warm-up failed: {e}", stacklevel=1)
+        return
     os.environ["CORDRIVER_KERNELS_WARMED"] = "1"  # the workers inherit it (tests/test_warmup.py)

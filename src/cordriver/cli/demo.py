@@ -69,8 +69,9 @@ def run(args) -> int:
     apply_threads(args)
     t_start = time.perf_counter()
     # the QP kernels the demo runs compile in two processes beside steps 1-2 (nothing to do
-    # when numba's cache holds them): the forward and backward, and the slack re-solve's
-    warm = start_warm_up(jobs=2, names=("forward_chunk", "backward_chunk", "forward_fallback"))
+    # when numba's cache holds them): the forward and backward, and for step 6 the slack re-solve's
+    needed = ("forward_chunk", "backward_chunk") + (() if args.no_method else ("forward_fallback",))
+    warm = start_warm_up(jobs=2, names=needed)
     steps = tqdm(
         total=5 if args.no_method else 6, unit="step", desc="demo", file=sys.stderr, disable=args.quiet
     )

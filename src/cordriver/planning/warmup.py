@@ -15,6 +15,7 @@ Nothing else changes: the cache holds what the first call would have compiled.
 from __future__ import annotations
 
 import os
+import pickle
 import subprocess
 import sys
 import tempfile
@@ -75,8 +76,8 @@ def cached() -> dict[str, bool]:
         try:
             key = fn._cache._index_key(sig, fn.targetctx.codegen())
             out[name] = key in fn._cache._cache_file._load_index()
-        except (AttributeError, TypeError, OSError):
-            out[name] = False
+        except (AttributeError, TypeError, ValueError, OSError, EOFError, pickle.UnpicklingError):
+            out[name] = False  # not readable as expected: count it as missing (compiled again)
     return out
 
 
