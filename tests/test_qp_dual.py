@@ -195,7 +195,7 @@ def test_soft_active_set_matches_clarabel():
             assert nb.factor_p(P, Lp)
             z, s, lam, sig, lsig = np.empty(n), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
             status, _steps = nb.soft_dual_active_set(
-                P, q, G, h, qp.soft, (qp.rho, qp.mus), Lp, 4000, (z, s, lam, sig, lsig)
+                P, q, G, h, qp.soft, (qp.rho, qp.mus), Lp, 4000, nb.Iterate(z, s, lam, sig, lsig)
             )
             assert status in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE)
             # Clarabel stops on tolerances relative to objectives of 1e3-1e6, and its polish is

@@ -11,8 +11,10 @@ import pytest
 import torch
 
 from cordriver.cli.main import main
-from cordriver.planning import OFFICIAL, CorridorQP, warmup
+from cordriver.planning import warmup
 from cordriver.planning._numba import barrier, drivers
+from cordriver.planning.options import BarrierOptions
+from cordriver.planning.smooth import barrier_solve
 
 
 def test_unknown_entry_point_is_refused():
@@ -38,17 +40,15 @@ def test_an_empty_cache_holds_nothing(tmp_path):
 )
 def test_every_entry_point_the_layer_runs_was_loaded_from_the_cache():
     # the hard path, the slack re-solve (corridor narrower than the car) and the smoothed solve
-    layer = CorridorQP(OFFICIAL)
-    B = 2
-    t = torch.arange(1, 7, dtype=torch.float64) * 0.5
-    x0 = torch.zeros(B, 4, dtype=torch.float64)
-    x0[:, 3] = 5.0
-    for width in (4.0, 1.0):
-        ref = torch.stack([5 * t, 0 * t], -1).expand(B, 6, 2).clone().requires_grad_(True)
-        corr = torch.stack([5 * t, 0 * t, 0 * t, torch.full_like(t, 8.0), torch.full_like(t, width)], -1)
-        out = layer(x0, ref, corr.expand(B, 6, 5).clone())
-        out.trajectory.sum().backward()
-    warmup.compile_entry_points(["barrier_chunk"])
+    warmup.forward_and_backward(4.0)
+    warmup.forward_and_backward(1.0)
+    n = 2
+    G = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]], dtype=torch.float64)
+    one = torch.ones(1, n, dtype=torch.float64)
+    barrier_solve(
+        torch.eye(n, dtype=torch.float64)[None], one, G, torch.ones(1, 3, dtype=torch.float64),
+        torch.tensor([False, False, True]), 0 * one, 1e-3, 10.0, options=BarrierOptions(backend="numba"),
+    )  # fmt: skip
     kernels = {
         "forward_chunk": drivers.forward_chunk,
         "backward_chunk": drivers.backward_chunk,

@@ -3,13 +3,13 @@
 A fresh install compiles the compiled backend's four entry points on first use, one after
 the other and each in full (``forward_chunk``, then ``backward_chunk``, ``forward_fallback``
 at the first slack re-solve, ``barrier_chunk`` at the first smoothed solve): tens of seconds
-of one core (docs/qp.md, "First call"). :func:`warm_up` compiles them at once, each group in
-its own process, into numba's on-disk cache (``NUMBA_CACHE_DIR``, else the package's
-``__pycache__``), where every later process loads them in well under a second. The
-specialisations are exactly the layer's: a small forward and backward through
-:class:`~cordriver.planning.qp.CorridorQP` for the first two, the types the layer passes for
-the fallback (``forward_fallback.compile``), a small solve of the smoothed layer for the last.
-Nothing else changes: the cache holds what the first call would have compiled.
+of one core (docs/qp.md, "Compile time"). :func:`warm_up` compiles them at once, each group
+of :data:`GROUPS` in its own process, into numba's on-disk cache (``NUMBA_CACHE_DIR``, else the
+package's ``__pycache__``), where every later process loads them in well under a second. The
+specialisations are exactly the layer's (:func:`signatures`): a small forward and backward
+through :class:`~cordriver.planning.qp.CorridorQP` for the first two (which also compiles the
+helpers the layer calls from Python), ``compile(signature)`` for the other two. Nothing else
+changes: the cache holds what the first call would have compiled.
 """
 
 from __future__ import annotations
@@ -81,10 +81,17 @@ def cached() -> dict[str, bool]:
     return out
 
 
-def _forward_and_backward() -> None:
-    """A forward and backward of ``CorridorQP(OFFICIAL)`` on a wide corridor (the dual
-    active-set path): compiles ``forward_chunk``, ``backward_chunk`` and the small helpers the
-    layer calls from Python (the work buffers, the gradient views)."""
+def _check_names(names: Sequence[str]) -> None:
+    unknown = sorted(set(names) - set(ENTRY_POINTS))
+    if unknown:
+        raise ValueError(f"unknown entry points {unknown}; expected some of {list(ENTRY_POINTS)}")
+
+
+def forward_and_backward(width: float = 4.0) -> None:
+    """A forward and backward of ``CorridorQP(OFFICIAL)`` on two samples driving straight at
+    5 m/s through rectangles ``width`` m wide: 4 m (the default) takes the dual active-set path
+    and compiles ``forward_chunk``, ``backward_chunk`` and the small helpers the layer calls
+    from Python; 1 m, narrower than the car, the slack re-solve (``forward_fallback``)."""
     import torch
 
     from cordriver.planning import OFFICIAL, CorridorQP
@@ -94,38 +101,20 @@ def _forward_and_backward() -> None:
     x0 = torch.zeros(B, 4, dtype=torch.float64)
     x0[:, 3] = 5.0
     ref = torch.stack([5 * t, 0 * t], -1).expand(B, 6, 2).clone().requires_grad_(True)
-    corr = torch.stack([5 * t, 0 * t, 0 * t, torch.full_like(t, 8.0), torch.full_like(t, 4.0)], -1)
+    corr = torch.stack([5 * t, 0 * t, 0 * t, torch.full_like(t, 8.0), torch.full_like(t, width)], -1)
     out = CorridorQP(OFFICIAL)(x0, ref, corr.expand(B, 6, 5).clone())
     out.trajectory.sum().backward()
 
 
-def _by_signature(name: str):
-    def compile_it() -> None:
-        fn, sig = signatures()[name]
-        fn.compile(sig)
-
-    return compile_it
-
-
-_COMPILERS = {
-    "forward_chunk": _forward_and_backward,
-    "backward_chunk": _forward_and_backward,
-    "forward_fallback": _by_signature("forward_fallback"),
-    "barrier_chunk": _by_signature("barrier_chunk"),
-}
-
-
 def compile_entry_points(names: Sequence[str]) -> None:
     """Compile the named entry points (of :data:`ENTRY_POINTS`) in this process."""
-    unknown = sorted(set(names) - set(ENTRY_POINTS))
-    if unknown:
-        raise ValueError(f"unknown entry points {unknown}; expected some of {list(ENTRY_POINTS)}")
-    done = set()
-    for name in names:
-        fn = _COMPILERS[name]
-        if fn not in done:
-            fn()
-            done.add(fn)
+    _check_names(names)
+    if {"forward_chunk", "backward_chunk"} & set(names):
+        forward_and_backward()
+    sigs = signatures()
+    for name in {"forward_fallback", "barrier_chunk"} & set(names):
+        fn, sig = sigs[name]
+        fn.compile(sig)
 
 
 class WarmUp:
@@ -190,9 +179,7 @@ def start_warm_up(jobs: int = 2, force: bool = False, names: Sequence[str] = ENT
     work meanwhile). Nothing starts when the cache holds them all."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    unknown = sorted(set(names) - set(ENTRY_POINTS))
-    if unknown:
-        raise ValueError(f"unknown entry points {unknown}; expected some of {list(ENTRY_POINTS)}")
+    _check_names(names)
     have = {} if force else cached()
     groups = GROUPS if jobs >= 2 else (tuple(n for g in GROUPS for n in g),)
     groups = [tuple(n for n in g if n in names and not have.get(n, False)) for g in groups]

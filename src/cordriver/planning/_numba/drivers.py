@@ -560,7 +560,9 @@ def _soft_exact(st, wk, b):
     )  # fmt: skip
     rho, mus = fp[F_RHO], fp[F_MUS]
     max_steps = max(wk.ipar[I_AS_STEPS], 4 * (h.shape[0] + U.shape[0]))
-    das, it = soft_dual_active_set(P, q, G, h, st.soft, (rho, mus), Lp, max_steps, (U, s, lam, sig, lsig))
+    das, it = soft_dual_active_set(
+        P, q, G, h, st.soft, (rho, mus), Lp, max_steps, Iterate(U, s, lam, sig, lsig)
+    )
     if das != DAS_OPTIMAL and das != DAS_DEGENERATE:
         return IPM_MAX_ITER, it
     zp, sp, lp, gp, glp = U.copy(), s.copy(), lam.copy(), sig.copy(), lsig.copy()

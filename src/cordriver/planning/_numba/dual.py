@@ -485,7 +485,7 @@ def soft_dual_active_set(P, q, G, h, soft, penalty, Lp, max_steps, out):
     :func:`dual_active_set`, and its answer is handed over in the interior point's convention
     (``s, lam`` per row, ``sig, lsig`` per soft row) for the caller's polish to certify.
     ``penalty``: ``(rho, mus)``; ``Lp``: the lower Cholesky factor of ``P``; ``out``: the
-    arrays ``(z, s, lam, sig, lsig)`` written.
+    :class:`ipm.Iterate` written.
 
     Returns:
         ``(status, steps)``: ``DAS_OPTIMAL`` or ``DAS_DEGENERATE`` with ``z, s, lam, sig,
