@@ -1,0 +1,17 @@
+"""Builds the compiled QP core ``cordriver.planning._core`` (C++17, pybind11; sources in
+``csrc/``). Everything else about the package is in ``pyproject.toml``. ``pip install -e .``
+builds it in place; ``python setup.py build_ext --inplace`` rebuilds it after an edit."""
+
+from pybind11.setup_helpers import Pybind11Extension
+from setuptools import setup
+
+CORE = Pybind11Extension(
+    "cordriver.planning._core",
+    sources=["csrc/core_module.cpp"]
+    + [f"csrc/bind_{part}.cpp" for part in ("forward", "fallback", "backward", "barrier")],
+    include_dirs=["csrc"],
+    cxx_std=17,
+    extra_compile_args=["-O2"],
+)
+
+setup(ext_modules=[CORE])
