@@ -2,8 +2,10 @@
 ``csrc/``). Everything else about the package is in ``pyproject.toml``. ``pip install -e .``
 builds it in place; ``python setup.py build_ext --inplace`` rebuilds it after an edit."""
 
-from pybind11.setup_helpers import Pybind11Extension
+from pybind11.setup_helpers import ParallelCompile, Pybind11Extension
 from setuptools import setup
+
+ParallelCompile("CORDRIVER_BUILD_JOBS").install()  # the binding files compile side by side
 
 CORE = Pybind11Extension(
     "cordriver.planning._core",

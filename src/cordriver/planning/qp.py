@@ -40,6 +40,7 @@ from torch import nn
 
 from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
+from cordriver.planning import _layout as lay
 from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
 from cordriver.planning.dynamics import (
@@ -397,7 +398,7 @@ class ExportedQP:
 # ----------------------------------------------------------------------------------------------
 class _SolverSetup(NamedTuple):
     """A :class:`SolverOptions` with the compiled kernels' packed statics made from it and the
-    problem (``sf``, ``si``: :func:`nb.pack_statics`; ``ipm_par``: the interior point's settings)."""
+    problem (``sf``, ``si``: :func:`lay.pack_statics`; ``ipm_par``: the interior point's settings)."""
 
     options: SolverOptions
     sf: np.ndarray
@@ -430,7 +431,7 @@ class _PreparedInputs(NamedTuple):
 
 class _NumbaSolve(NamedTuple):
     """Result of :meth:`CorridorQP._numba_solve`: the solve's work buffers ``fw, iw`` (read as a
-    :class:`nb.Work` through :attr:`work`: the inputs as solved, the QP, the solution and its
+    :class:`lay.Work` through :attr:`work`: the inputs as solved, the QP, the solution and its
     multipliers, in the moved coordinates of the state origin), views of them holding the
     outputs in the layer's convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``,
     ``trajectory (B, K, 2)``, ``rollout (B, N, 4)``, per-sample ``status``, ``iterations``,
@@ -457,9 +458,9 @@ class _NumbaSolve(NamedTuple):
     terminal_log: bool = False  # the terminal weights came as the layer's log_terminal
 
     @property
-    def work(self) -> nb.Work:
+    def work(self) -> lay.Work:
         """The solve's arrays, views of ``fw, iw``."""
-        return nb.work_views(self.fw, self.iw)
+        return lay.work_views(self.fw, self.iw)
 
 
 _NO_OPTIONS = object()  # CorridorQP._fast before a call has set it
@@ -532,7 +533,7 @@ class _NumbaCorridorQP(torch.autograd.Function):
         if needs[6]:  # the per-sample gradients of the terminal weights, to the shape given
             gt = grads[6]
             if solve.terminal_log:  # of log_terminal: times the weights the solve used
-                gt = (gt * solve.setup.sf[[nb.F_TW0, nb.F_TW1]]).sum(0)
+                gt = (gt * solve.setup.sf[[lay.F_TW0, lay.F_TW1]]).sum(0)
             elif ctx.tw_shape == (2,):
                 gt = gt.sum(0)
             grads[6] = np.ascontiguousarray(gt)
@@ -646,23 +647,23 @@ class CorridorQP(nn.Module):
         kw[-1] = config.terminal_weight
         self._knot_w = kw
         self._track_mask = np.array([1.0 if t else 0.0 for t in config.tracked_states])
-        self._fpar = np.zeros(nb.NUM_F)
-        self._fpar[nb.F_DT] = config.dt_s
-        self._fpar[nb.F_L] = veh.wheelbase_m
-        self._fpar[nb.F_AMAX] = veh.max_accel_mps2
-        self._fpar[nb.F_DMAX] = veh.max_steer_rad
-        self._fpar[nb.F_RATE] = veh.max_steer_rate_radps
-        self._fpar[nb.F_VMIN] = veh.min_speed_mps
-        self._fpar[nb.F_VMAX] = veh.max_speed_mps
-        self._fpar[nb.F_RHO] = config.slack_l1_weight
-        self._fpar[nb.F_MUS] = config.slack_quad_weight
-        self._fpar[nb.F_RW0], self._fpar[nb.F_RW1] = config.control_rate_weight
-        self._fpar[nb.F_TW0], self._fpar[nb.F_TW1] = config.terminal_yaw_speed_weights
-        self._ipar = np.zeros(nb.NUM_I, dtype=np.int64)
-        self._ipar[nb.I_N] = config.num_steps
-        self._ipar[nb.I_RATE_FIRST] = int(config.steer_rate_first_step)
-        self._ipar[nb.I_YAW_MODE] = 0 if config.corner_yaw == "nominal" else 1
-        self._ipar[nb.I_SQP] = config.num_sqp_iters
+        self._fpar = np.zeros(lay.NUM_F)
+        self._fpar[lay.F_DT] = config.dt_s
+        self._fpar[lay.F_L] = veh.wheelbase_m
+        self._fpar[lay.F_AMAX] = veh.max_accel_mps2
+        self._fpar[lay.F_DMAX] = veh.max_steer_rad
+        self._fpar[lay.F_RATE] = veh.max_steer_rate_radps
+        self._fpar[lay.F_VMIN] = veh.min_speed_mps
+        self._fpar[lay.F_VMAX] = veh.max_speed_mps
+        self._fpar[lay.F_RHO] = config.slack_l1_weight
+        self._fpar[lay.F_MUS] = config.slack_quad_weight
+        self._fpar[lay.F_RW0], self._fpar[lay.F_RW1] = config.control_rate_weight
+        self._fpar[lay.F_TW0], self._fpar[lay.F_TW1] = config.terminal_yaw_speed_weights
+        self._ipar = np.zeros(lay.NUM_I, dtype=np.int64)
+        self._ipar[lay.I_N] = config.num_steps
+        self._ipar[lay.I_RATE_FIRST] = int(config.steer_rate_first_step)
+        self._ipar[lay.I_YAW_MODE] = 0 if config.corner_yaw == "nominal" else 1
+        self._ipar[lay.I_SQP] = config.num_sqp_iters
         m = config.num_rows
         self._soft = np.zeros(m, dtype=np.bool_)
         for name, a, b in row_layout(config):
@@ -674,7 +675,7 @@ class CorridorQP(nn.Module):
         nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
         N = config.num_steps
         self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
-        self._mode = nb.NOMINAL_CONSTANT if config.nominal == "constant_control" else nb.NOMINAL_REFERENCE
+        self._mode = lay.NOMINAL_CONSTANT if config.nominal == "constant_control" else lay.NOMINAL_REFERENCE
         self._d = float(config.state_origin_m)
         self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
         # (options, setup) of the last hard numba call: those options take _forward_plain directly
@@ -690,19 +691,19 @@ class CorridorQP(nn.Module):
         if setup is not None:
             return setup
         fpar, ipar = self._fpar.copy(), self._ipar.copy()
-        fpar[nb.F_TOL] = solver.tol
-        fpar[nb.F_EPS] = solver.grad_eps_rel
-        ipar[nb.I_MAX_ITER] = solver.max_iter
-        ipar[nb.I_REFINE] = solver.grad_refine_iters
-        ipar[nb.I_AS_STEPS] = solver.active_set_max_steps
-        ipm_par = np.zeros(nb.NUM_P)
-        ipm_par[nb.P_EARLY_TOL] = solver.early_polish_tol
-        ipm_par[nb.P_EARLY_ROUNDS] = solver.early_polish_rounds
-        ipm_par[nb.P_POLISH_ROUNDS] = solver.polish_rounds
-        ipm_par[nb.P_LOOSE_TOL] = solver.loose_tol
-        ipm_par[nb.P_TIGHT_LOOSE_TOL] = solver.tight_loose_tol
-        ipm_par[nb.P_STALL_ITERS] = solver.stall_iters
-        sf, si = nb.pack_statics(
+        fpar[lay.F_TOL] = solver.tol
+        fpar[lay.F_EPS] = solver.grad_eps_rel
+        ipar[lay.I_MAX_ITER] = solver.max_iter
+        ipar[lay.I_REFINE] = solver.grad_refine_iters
+        ipar[lay.I_AS_STEPS] = solver.active_set_max_steps
+        ipm_par = np.zeros(lay.NUM_P)
+        ipm_par[lay.P_EARLY_TOL] = solver.early_polish_tol
+        ipm_par[lay.P_EARLY_ROUNDS] = solver.early_polish_rounds
+        ipm_par[lay.P_POLISH_ROUNDS] = solver.polish_rounds
+        ipm_par[lay.P_LOOSE_TOL] = solver.loose_tol
+        ipm_par[lay.P_TIGHT_LOOSE_TOL] = solver.tight_loose_tol
+        ipm_par[lay.P_STALL_ITERS] = solver.stall_iters
+        sf, si = lay.pack_statics(
             fpar,
             ipar,
             self._track_steps,
@@ -791,7 +792,7 @@ class CorridorQP(nn.Module):
                 w = w[0]
             w = w.cpu().numpy()
         sf = setup.sf.copy()
-        sf[nb.F_TW0], sf[nb.F_TW1] = float(w[0]), float(w[1])
+        sf[lay.F_TW0], sf[lay.F_TW1] = float(w[0]), float(w[1])
         return setup._replace(sf=sf)
 
     def extra_repr(self) -> str:
@@ -1263,7 +1264,7 @@ class CorridorQP(nn.Module):
         x0, uprev, ref, corr, qw, rw = (c(a, dtype=np.float64) for a in (x0, uprev, ref, corr, qw, rw))
         if nom_states is not None:
             nx, nu = (c(a, dtype=np.float64) for a in (nom_states, nom_controls))
-            mode = nb.NOMINAL_GIVEN
+            mode = lay.NOMINAL_GIVEN
         else:
             nx, nu = self._no_nominal
             mode = self._mode
@@ -1298,7 +1299,7 @@ class CorridorQP(nn.Module):
             np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
             for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
         ]
-        gb = np.empty(nb.grad_size(res.iw))
+        gb = np.empty(lay.grad_size(res.iw))
         B = res.status.shape[0]
         done = _run_chunks(
             nb.backward_chunk,
