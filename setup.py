@@ -2,6 +2,8 @@
 ``csrc/``). Everything else about the package is in ``pyproject.toml``. ``pip install -e .``
 builds it in place; ``python setup.py build_ext --inplace`` rebuilds it after an edit."""
 
+from glob import glob
+
 from pybind11.setup_helpers import ParallelCompile, Pybind11Extension
 from setuptools import setup
 
@@ -12,6 +14,7 @@ CORE = Pybind11Extension(
     sources=["csrc/core_module.cpp"]
     + [f"csrc/bind_{part}.cpp" for part in ("forward", "fallback", "backward", "barrier")],
     include_dirs=["csrc"],
+    depends=sorted(glob("csrc/**/*.hpp", recursive=True)),  # a header edit rebuilds the module
     cxx_std=17,
     extra_compile_args=["-O2"],
 )
