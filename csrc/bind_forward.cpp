@@ -1,4 +1,199 @@
-// Python bindings of the compiled core's forward entry points (registered by core_module.cpp).
-#include "bindings.hpp"
+// Python bindings of the compiled core's forward entry points (registered by core_module.cpp):
+// work_buffers, forward_chunk, inputs_ok, outputs, row_groups. Every array is checked (dtype,
+// C order, shape against the buffers' header) before the core reads it; nothing is converted.
+#include <string>
+#include <vector>
 
-void bind_forward(py::module_& m) { (void)m; }
+#include "bindings.hpp"
+#include "cordriver_qp/assembly.hpp"
+#include "cordriver_qp/forward.hpp"
+#include "cordriver_qp/work.hpp"
+
+using namespace cordriver_qp;
+
+namespace {
+
+void need(bool ok, const std::string& what) {
+    if (!ok) throw py::value_error(what);
+}
+
+template <class A>
+std::vector<i64> shape_of(const A& a) {
+    return std::vector<i64>(a.shape(), a.shape() + a.ndim());
+}
+
+// a's shape is want (entries -1: any size); throws ValueError naming the array otherwise.
+template <class A>
+void need_shape(const A& a, const char* name, const std::vector<i64>& want) {
+    bool ok = a.ndim() == static_cast<py::ssize_t>(want.size());
+    for (size_t i = 0; ok && i < want.size(); ++i) ok = want[i] < 0 || a.shape(i) == want[i];
+    if (ok) return;
+    std::string got, exp;
+    for (auto v : shape_of(a)) got += std::to_string(v) + ",";
+    for (auto v : want) exp += (v < 0 ? std::string("*") : std::to_string(v)) + ",";
+    throw py::value_error(std::string(name) + ": shape (" + got + ") where (" + exp + ") is needed");
+}
+
+double* ptr(const ArrD& a) { return const_cast<double*>(a.data()); }
+i64* ptr(const ArrI& a) { return const_cast<i64*>(a.data()); }
+
+MatD mat(const ArrD& a) { return {ptr(a), a.shape(0), a.shape(1)}; }
+Ten3D ten3(const ArrD& a) { return {ptr(a), a.shape(0), a.shape(1), a.shape(2)}; }
+
+// si (and sf, when given) form a consistent pack_statics pair whose indices stay in range.
+void check_statics(const ArrI& si, const ArrD* sf) {
+    need(si.ndim() == 1 && si.size() >= STATIC_HEADER, "si: a 1-D array with the statics header");
+    const i64* s = si.data();
+    const i64 nf = s[0], ni = s[1], T = s[2], Kc = s[3], m = s[4], n = s[5], ng = s[6], ke = s[7], npar = s[8];
+    need(nf == NUM_F && ni == NUM_I && T >= 0 && Kc >= 0 && m >= 0 && n >= 0 && ng >= 0 && ke >= 1 && npar >= 0,
+         "si: bad header");
+    need(si.size() == STATIC_HEADER + ni + T + Kc + 2 * m + 4 * ng, "si: length does not match its header");
+    if (sf != nullptr)
+        need(sf->ndim() == 1 && sf->size() == nf + T + 4 + 8 + n + npar, "sf: length does not match si");
+    const i64 N = s[STATIC_HEADER + I_N];
+    need(N >= 1 && n == 2 * N && N % ke == 0, "si: N, n and knot_every disagree");
+    const i64* tr = s + STATIC_HEADER + ni;
+    for (i64 k = 0; k < T + Kc; ++k) need(tr[k] >= 0 && tr[k] <= N, "si: a tracked or corridor step out of range");
+    const i64* grp = tr + T + Kc + m;
+    const i64 *gt = grp + m, *gc = gt + ng, *gk = gc + ng, *gb = gk + ng;
+    i64 nbas = 1;
+    for (i64 g = 0; g < ng; ++g) nbas += gk[g] < 0 ? 0 : gk[g];
+    for (i64 i = 0; i < m; ++i) need(grp[i] >= -1 && grp[i] < ng, "si: a row group out of range");
+    for (i64 g = 0; g < ng; ++g)
+        need(gt[g] >= 0 && gt[g] <= N && gc[g] >= 0 && gk[g] >= 0 && gk[g] <= 3 && gc[g] + gk[g] <= 4 && gb[g] >= 0 &&
+                 gb[g] + gk[g] <= nbas,
+             "si: a group's basis rows out of range");
+}
+
+// fw, iw are a solve's buffers (header consistent, lengths right); returns the header.
+WorkShape check_work(const ArrD& fw, const ArrI& iw) {
+    need(fw.ndim() == 1 && iw.ndim() == 1 && iw.size() >= WORK_HEADER, "fw, iw: 1-D buffers with a header");
+    const i64* h = iw.data();
+    const WorkShape ws{h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]};
+    need(ws.B >= 0 && ws.N >= 1 && ws.m >= 0 && ws.T >= 0 && ws.D >= 0 && ws.Kc >= 0 && ws.K >= 0 && ws.ni >= NUM_I &&
+             ws.D >= 2,
+         "iw: bad header");
+    need(fw.size() == ws.float_len() && iw.size() == ws.int_len(), "fw, iw: lengths do not match the header");
+    need(h[WORK_HEADER + I_N] == ws.N, "iw: ipar's N is not the header's");
+    return ws;
+}
+
+// The statics and the buffers describe the same problem.
+void check_match(const ArrI& si, const WorkShape& ws) {
+    const i64* s = si.data();
+    const i64 N = s[STATIC_HEADER + I_N];
+    need(N == ws.N && s[4] == ws.m && s[2] == ws.T && s[3] == ws.Kc && N / s[7] == ws.K && s[1] == ws.ni,
+         "sf, si and fw, iw: different problems");
+}
+
+py::tuple work_buffers_py(i64 B, i64 T, i64 D, i64 Kc, i64 mode, double d, const ArrI& si) {
+    check_statics(si, nullptr);
+    need(B >= 0 && T == si.data()[2] && Kc == si.data()[3] && D >= 2, "work_buffers: sizes do not match si");
+    const WorkShape ws = work_shape(B, T, D, Kc, si.data());
+    ArrD fw(ws.float_len());
+    ArrI iw(ws.int_len());
+    init_work_buffers(ws, mode, d, si.data(), fw.mutable_data(), iw.mutable_data());
+    return py::make_tuple(fw, iw);
+}
+
+// The layer's inputs as the core reads them, after checking them against the buffers.
+Inputs make_inputs(const std::vector<const ArrD*>& a, bool log_weights, double d, i64 mode, const WorkShape& ws) {
+    const i64 B = ws.B, W = log_weights ? 1 : B;
+    need_shape(*a[0], "x0", {B, 4});
+    need_shape(*a[1], "uprev", {B, 2});
+    need_shape(*a[2], "ref", {B, ws.T, ws.D});
+    need_shape(*a[3], "corr", {B, ws.Kc, 5});
+    need_shape(*a[4], "qw", {W, 4});
+    need_shape(*a[5], "rw", {W, 2});
+    need(mode == NOMINAL_CONSTANT || mode == NOMINAL_REFERENCE || mode == NOMINAL_GIVEN, "mode: unknown nominal");
+    const bool given = mode == NOMINAL_GIVEN;
+    need_shape(*a[6], "nom_x", {given ? B : -1, ws.N + 1, 4});
+    need_shape(*a[7], "nom_u", {given ? B : -1, ws.N, 2});
+    return Inputs{mat(*a[0]),  mat(*a[1]),  ten3(*a[2]), ten3(*a[3]), mat(*a[4]), mat(*a[5]),
+                  ten3(*a[6]), ten3(*a[7]), log_weights, d,           mode};
+}
+
+py::tuple forward_chunk_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, const ArrD& corr, const ArrD& qw,
+                        const ArrD& rw, const ArrD& nom_x, const ArrD& nom_u, bool log_weights, double d, i64 mode,
+                        bool check, const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, i64 b0, i64 b1) {
+    check_statics(si, &sf);
+    const WorkShape ws = check_work(fw, iw);
+    check_match(si, ws);
+    need(0 <= b0 && b0 <= b1 && b1 <= ws.B, "b0, b1: not a chunk of the batch");
+    const Inputs inp = make_inputs({&x0, &uprev, &ref, &corr, &qw, &rw, &nom_x, &nom_u}, log_weights, d, mode, ws);
+    const Statics st = statics(ptr(sf), ptr(si));
+    const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
+    i64 code = 0, pending = 0;
+    {
+        py::gil_scoped_release release;
+        code = forward_chunk(inp, check, st, wk, b0, b1, &pending);
+    }
+    return py::make_tuple(code, pending);
+}
+
+i64 inputs_ok_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, const ArrD& corr, const ArrD& Qw,
+                 const ArrD& Rw, double dmax) {
+    need_shape(x0, "x0", {-1, -1});
+    need_shape(uprev, "uprev", {-1, -1});
+    need_shape(ref, "ref", {-1, -1, -1});
+    need_shape(corr, "corr", {-1, -1, -1});
+    need_shape(Qw, "Qw", {-1, -1});
+    need_shape(Rw, "Rw", {-1, -1});
+    need(uprev.shape(1) >= 2 && corr.shape(2) >= 5, "uprev, corr: too few columns");
+    return inputs_ok(mat(x0), mat(uprev), ten3(ref), ten3(corr), mat(Qw), mat(Rw), dmax);
+}
+
+// A view of n doubles (or ints) at p with the given shape, kept alive by base (no copy).
+template <class T>
+py::array_t<T> view(T* p, std::vector<py::ssize_t> shape, const py::handle& base) {
+    return py::array_t<T>(std::move(shape), p, base);
+}
+
+py::tuple outputs_py(ArrD& fw, ArrI& iw) {
+    const WorkShape ws = check_work(fw, iw);
+    const Work w = work_views(fw.mutable_data(), iw.mutable_data());
+    const py::ssize_t B = ws.B, N = ws.N, K = ws.K;
+    return py::make_tuple(view(w.U.p, {B, N, 2}, fw), view(w.X.p, {B, N, 4}, fw), view(w.traj.p, {B, K, 2}, fw),
+                          view(w.roll.p, {B, N, 4}, fw), view(w.status.p, {B}, iw), view(w.iters.p, {B}, iw),
+                          view(w.obj.p, {B}, fw), view(w.viol.p, {B}, fw), view(w.dev.p, {B}, fw));
+}
+
+void row_groups_py(i64 N, i64 num_rate, const ArrI& corr_steps, ArrI& grp, ArrI& gt, ArrI& gc, ArrI& gk,
+                   ArrI& gb) {
+    const i64 Kc = corr_steps.size();
+    need(N >= 1 && num_rate >= 0 && corr_steps.ndim() == 1, "row_groups: bad sizes");
+    need_shape(grp, "grp", {4 * N + 2 * num_rate + 2 * N + 16 * Kc});
+    for (auto* a : {&gt, &gc, &gk, &gb}) need_shape(*a, "gt, gc, gk, gb", {N + Kc});
+    auto vec = [](ArrI& a) { return VecI{a.mutable_data(), a.size()}; };
+    row_groups(N, num_rate, VecI{ptr(corr_steps), Kc}, vec(grp), vec(gt), vec(gc), vec(gk), vec(gb));
+}
+
+}  // namespace
+
+void bind_forward(py::module_& m) {
+    m.def("work_buffers", &work_buffers_py, py::arg("B"), py::arg("T"), py::arg("D"), py::arg("Kc"), py::arg("mode"),
+          py::arg("d"), py::arg("si").noconvert(),
+          "The buffers (fw, iw) of a solve of B samples (numba drivers.work_buffers): uninitialised but "
+          "for the header, the call's ipar with its nominal mode and the state-origin move d.");
+    m.def("forward_chunk", &forward_chunk_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
+          py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("qw").noconvert(),
+          py::arg("rw").noconvert(), py::arg("nom_x").noconvert(), py::arg("nom_u").noconvert(),
+          py::arg("log_weights"), py::arg("d"), py::arg("mode"), py::arg("check"), py::arg("sf").noconvert(),
+          py::arg("si").noconvert(), py::arg("fw").noconvert(), py::arg("iw").noconvert(), py::arg("b0"),
+          py::arg("b1"),
+          "The layer's forward on samples [b0, b1) (numba drivers.forward_chunk), without the GIL: "
+          "(code, pending), code as inputs_ok (1 without check), pending the samples left for the fallback.");
+    m.def("inputs_ok", &inputs_ok_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
+          py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("Qw").noconvert(),
+          py::arg("Rw").noconvert(), py::arg("dmax"),
+          "Fused input check (numba drivers.inputs_ok) of C-contiguous float64 arrays: 0 bad, 1 good, "
+          "2 good but some |uprev[:, 1]| > dmax.");
+    m.def("outputs", &outputs_py, py::arg("fw").noconvert(), py::arg("iw").noconvert(),
+          "The batch's outputs as views of the buffers (numba drivers._outputs): controls (B, N, 2), states "
+          "(B, N, 4), trajectory (B, K, 2), rollout (B, N, 4), status, iters, objective, max_violation, "
+          "deviation.");
+    m.def("row_groups", &row_groups_py, py::arg("N"), py::arg("num_rate"), py::arg("corr_steps").noconvert(),
+          py::arg("grp").noconvert(), py::arg("gt").noconvert(), py::arg("gc").noconvert(),
+          py::arg("gk").noconvert(), py::arg("gb").noconvert(),
+          "The rows' group structure into grp, gt, gc, gk, gb (numba assembly.row_groups).");
+}
