@@ -168,6 +168,45 @@ void row_groups_py(i64 N, i64 num_rate, const ArrI& corr_steps, ArrI& grp, ArrI&
     row_groups(N, num_rate, VecI{ptr(corr_steps), Kc}, vec(grp), vec(gt), vec(gc), vec(gk), vec(gb));
 }
 
+void soft_mask_py(i64 N, i64 num_rate, i64 num_corr_rows, ArrI& soft) {
+    need(N >= 1 && num_rate >= 0 && num_corr_rows >= 0, "soft_mask_sample: bad sizes");
+    need_shape(soft, "soft", {4 * N + 2 * num_rate + 2 * N + num_corr_rows});
+    soft_mask_sample(N, num_rate, num_corr_rows, VecI{soft.mutable_data(), soft.size()});
+}
+
+// An output array of a tuple: float64, C order, writeable, of length n (no conversion: the
+// core writes into the caller's array).
+VecD out_vec(const py::handle& h, i64 n, const char* name) {
+    if (!ArrD::check_(h)) throw py::type_error(std::string(name) + ": a C-contiguous float64 array is needed");
+    auto a = py::reinterpret_borrow<ArrD>(h);
+    need_shape(a, name, {n});
+    return {a.mutable_data(), n};
+}
+
+py::tuple soft_das_py(const ArrD& P, const ArrD& q, const ArrD& G, const ArrD& h, const ArrI& soft,
+                      const py::tuple& penalty, const ArrD& Lp, i64 max_steps, const py::tuple& out) {
+    need_shape(P, "P", {-1, -1});
+    const i64 n = P.shape(0);
+    need_shape(P, "P", {n, n});
+    need_shape(Lp, "Lp", {n, n});
+    need_shape(q, "q", {n});
+    need_shape(G, "G", {-1, n});
+    const i64 m = G.shape(0);
+    need_shape(h, "h", {m});
+    need_shape(soft, "soft", {m});
+    need(penalty.size() == 2 && out.size() == 5, "penalty: (rho, mus); out: (z, s, lam, sig, lsig)");
+    const double rho = penalty[0].cast<double>(), mus = penalty[1].cast<double>();
+    const Iterate it{out_vec(out[0], n, "z"), out_vec(out[1], m, "s"), out_vec(out[2], m, "lam"),
+                     out_vec(out[3], m, "sig"), out_vec(out[4], m, "lsig")};
+    i64 status = 0, steps = 0;
+    {
+        py::gil_scoped_release release;
+        status = soft_dual_active_set(mat(P), VecD{ptr(q), n}, mat(G), VecD{ptr(h), m}, VecI{ptr(soft), m}, rho,
+                                      mus, mat(Lp), max_steps, it, &steps);
+    }
+    return py::make_tuple(status, steps);
+}
+
 }  // namespace
 
 void bind_forward(py::module_& m) {
@@ -196,4 +235,12 @@ void bind_forward(py::module_& m) {
           py::arg("grp").noconvert(), py::arg("gt").noconvert(), py::arg("gc").noconvert(),
           py::arg("gk").noconvert(), py::arg("gb").noconvert(),
           "The rows' group structure into grp, gt, gc, gk, gb (numba assembly.row_groups).");
+    m.def("soft_mask_sample", &soft_mask_py, py::arg("N"), py::arg("num_rate"), py::arg("num_corr_rows"),
+          py::arg("soft").noconvert(),
+          "The speed and corridor rows' mask (0 / 1) into soft (numba assembly.soft_mask_sample).");
+    m.def("soft_dual_active_set", &soft_das_py, py::arg("P").noconvert(), py::arg("q").noconvert(),
+          py::arg("G").noconvert(), py::arg("h").noconvert(), py::arg("soft").noconvert(), py::arg("penalty"),
+          py::arg("Lp").noconvert(), py::arg("max_steps"), py::arg("out"),
+          "The slack re-solve by the dual active set (numba dual.soft_dual_active_set): soft the 0 / 1 row "
+          "mask, penalty (rho, mus), out the (z, s, lam, sig, lsig) arrays written; (status, steps).");
 }

@@ -84,19 +84,19 @@ def _buffers(name, inp):
 
 
 def _run(name, inp, check=True, chunks=None):
-    """numba's forward_chunk on the whole batch, the core's on ``chunks`` (default: two) of it;
-    ``(numba work, core work, numba (code, pending), core (code, pending summed))``."""
+    """numba's forward_chunk and the core's on the same ``chunks`` of the batch (default: two
+    unequal ones), each on its copy of the buffers; ``(numba work, core work, numba's and the
+    core's (code, pending) per chunk, (core fw, core iw, numba's last result))``."""
     setup = _layer(name)._setup(_layer(name).solver)
     (fw, iw), (fw2, iw2) = _buffers(name, inp)
     B = inp.x0.shape[0]
-    res = nb.forward_chunk(inp, check, setup.sf, setup.si, fw, iw, 0, B)
     cuts = chunks if chunks is not None else [0, B // 3, B]
-    code, pending = 1, 0
+    rn, rc = [], []
     for b0, b1 in zip(cuts[:-1], cuts[1:], strict=True):
-        c, p = _core.forward_chunk(*inp, check, setup.sf, setup.si, fw2, iw2, b0, b1)
-        code = c if c != 1 else code
-        pending += p
-    return nb.work_views(fw, iw), nb.work_views(fw2, iw2), (res[0], res[1]), (code, pending), (fw2, iw2, res)
+        res = nb.forward_chunk(inp, check, setup.sf, setup.si, fw, iw, b0, b1)
+        rn.append((res[0], res[1]))
+        rc.append(_core.forward_chunk(*inp, check, setup.sf, setup.si, fw2, iw2, b0, b1))
+    return nb.work_views(fw, iw), nb.work_views(fw2, iw2), rn, rc, (fw2, iw2, res)
 
 
 def _compare(wn, wc) -> float:
@@ -144,10 +144,10 @@ def _compare(wn, wc) -> float:
 def test_forward_chunk_matches_numba(name, kind, given, log_weights):
     inp = _inputs(name, 36, seed=3, kind=kind, given=given, log_weights=log_weights)
     wn, wc, rn, rc, _ = _run(name, inp)
-    assert rc == rn and rn[0] == 1
+    assert rc == rn and all(code == 1 for code, _ in rn)
     _compare(wn, wc)
     pending = wn.stage >= 0
-    assert pending.sum() == rn[1] > 0  # some samples go to the fallback ...
+    assert pending.sum() == sum(p for _, p in rn) > 0  # some samples go to the fallback ...
     assert np.isin(wn.das_code[pending], [nb.DAS_INFEASIBLE, nb.DAS_DEGENERATE, nb.DAS_FAILED]).all()
     if kind == "realistic":
         assert (~pending).sum() > 0  # ... and some are finished here
@@ -200,15 +200,15 @@ def test_forward_chunk_property(seed, kind, speed_scale, shrink, rotate, shift):
 def _bad(inp, what):
     x0, up, ref, corr, qw, rw = (a.copy() for a in inp[:6])
     if what == "nan":
-        ref[1, 2, 0] = np.nan
+        ref[5, 2, 0] = np.nan
     elif what == "inf":
-        x0[0, 3] = np.inf
+        x0[6, 3] = np.inf
     elif what == "size":
-        corr[2, 1, 4] = -0.5
+        corr[7, 1, 4] = -0.5
     elif what == "weight":
-        qw[3, 1] = 0.0
+        qw[4, 1] = 0.0
     elif what == "steer":
-        up[1, 1] = -(OFFICIAL.vehicle.max_steer_rad + 0.1)  # beyond the steering limit: code 2
+        up[5, 1] = -(OFFICIAL.vehicle.max_steer_rad + 0.1)  # beyond the steering limit: code 2
     return inp._replace(x0=x0, uprev=up, ref=ref, corr=corr, qw=qw, rw=rw)
 
 
@@ -221,11 +221,16 @@ def test_inputs_ok_and_checked_forward(what):
     assert code == {"steer": 2, "none": 1}.get(what, 0)
     assert _core.inputs_ok(*args) == code
     wn, wc, rn, rc, _ = _run("official", inp, chunks=[0, 8])
-    assert rc == (code, 0 if code != 1 else rn[1]) and rn[0] == code
+    assert rc == rn and rn[0][0] == code
+    assert code == 1 or (rn[0][1] == 0 and (wn.status == -7).all())  # a failed check solves nothing
+    _compare(wn, wc)
+    # the check is the chunk's own: the chunk without the bad sample is solved
+    wn, wc, rn, rc, _ = _run("official", inp, chunks=[0, 4, 8])
+    assert rc == rn and rn[1][0] == code and rn[0][0] == 1
     _compare(wn, wc)
     # unchecked, the core solves what numba solves
     wn, wc, rn, rc, _ = _run("official", inp, check=False, chunks=[0, 8])
-    assert rc == rn and rn[0] == 1
+    assert rc == rn and rn[0][0] == 1
     if what != "nan" and what != "inf":
         _compare(wn, wc)
 
@@ -261,6 +266,11 @@ def test_row_groups_and_work_buffers_match_numba(name):
     _core.row_groups(N, nr, cs, *got)
     for a, b in zip(want, got, strict=True):
         np.testing.assert_array_equal(b, a)
+    soft_nb, soft_c = np.zeros(m, np.bool_), np.full(m, -9, np.int64)
+    nb.soft_mask_sample(N, nr, 16 * len(cs), soft_nb)
+    _core.soft_mask_sample(N, nr, 16 * len(cs), soft_c)
+    np.testing.assert_array_equal(soft_c, soft_nb.astype(np.int64))
+    assert 0 < soft_c.sum() < m
     si = layer._setup(layer.solver).si
     for mode, d in ((nb.NOMINAL_CONSTANT, 0.0), (nb.NOMINAL_GIVEN, 0.7)):
         fw, iw = nb.work_buffers(5, len(config.track_steps), 2, len(cs), mode, d, si)
@@ -290,3 +300,37 @@ def test_bindings_refuse_wrong_arrays():
         _core.forward_chunk(*inp, True, setup.sf, setup.si, fw[:-1].copy(), iw, 0, 4)
     with pytest.raises(ValueError, match="nom_x"):
         _core.forward_chunk(*inp[:10], nb.NOMINAL_GIVEN, True, setup.sf, setup.si, fw, iw, 0, 4)
+
+
+@pytest.mark.parametrize(
+    "name, kind", [("official", "realistic"), ("official", "random"), ("default", "random")]
+)
+def test_soft_dual_active_set_matches_numba(name, kind):
+    """The slack re-solve's explicit form (the fallback's last resort) on the hard QPs that the
+    dual active set found infeasible: status, steps and the written iterate as numba's."""
+    setup = _layer(name)._setup(_layer(name).solver)
+    stat = nb.statics(setup.sf, setup.si)
+    wn, _, _, _, _ = _run(name, _inputs(name, 24, seed=2, kind=kind))
+    rho, mus = stat.fpar[nb.F_RHO], stat.fpar[nb.F_MUS]
+    m, n = wn.G.shape[1:]
+    max_steps = max(int(wn.ipar[nb.I_AS_STEPS]), 4 * (m + n))
+    soft = stat.soft.astype(np.int64)
+    idx = np.flatnonzero((wn.stage >= 0) & (wn.das_code == nb.DAS_INFEASIBLE))
+    assert idx.size >= 3
+    statuses = []
+    for b in idx:
+        args = (wn.P[b], wn.q[b], wn.G[b], wn.h[b])
+        want = nb.Iterate(*(np.full(k, np.nan) for k in (n, m, m, m, m)))
+        got = nb.Iterate(*(np.full(k, np.nan) for k in (n, m, m, m, m)))
+        rn = nb.soft_dual_active_set(*args, stat.soft, (rho, mus), wn.Lp[b], max_steps, want)
+        rc = _core.soft_dual_active_set(*args, soft, (rho, mus), wn.Lp[b], max_steps, got)
+        assert rc == rn, b
+        statuses.append(rn[0])
+        for a, c in zip(want, got, strict=True):
+            mag = max(1.0, float(np.nanmax(np.abs(a)))) if np.isfinite(a).any() else 1.0
+            np.testing.assert_allclose(c, a, rtol=1e-10, atol=1e-10 * mag, equal_nan=True)
+    assert nb.DAS_OPTIMAL in statuses or nb.DAS_DEGENERATE in statuses  # some answers were written
+    with pytest.raises(TypeError):  # an output of another dtype is refused, not copied
+        _core.soft_dual_active_set(
+            *args, soft, (rho, mus), wn.Lp[b], max_steps, got._replace(z=np.zeros(n, np.float32))
+        )
