@@ -334,3 +334,24 @@ def test_soft_dual_active_set_matches_numba(name, kind):
         _core.soft_dual_active_set(
             *args, soft, (rho, mus), wn.Lp[b], max_steps, got._replace(z=np.zeros(n, np.float32))
         )
+
+
+def test_chunks_on_threads_equal_one_call():
+    """Chunks run on two Python threads at once (the GIL released, no shared state) give the
+    buffers of one call over the whole batch, bit for bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    inp = _inputs("official", 40, seed=4)
+    setup = _layer("official")._setup(_layer("official").solver)
+    (fw, iw), (fw2, iw2) = _buffers("official", inp)
+    one = _core.forward_chunk(*inp, True, setup.sf, setup.si, fw, iw, 0, 40)
+    with ThreadPoolExecutor(2) as ex:
+        parts = list(
+            ex.map(
+                lambda c: _core.forward_chunk(*inp, True, setup.sf, setup.si, fw2, iw2, *c),
+                [(0, 20), (20, 40)],
+            )
+        )
+    assert one == (1, sum(p for _, p in parts)) and one[1] > 0
+    np.testing.assert_array_equal(iw2, iw)
+    np.testing.assert_array_equal(fw2, fw)  # NaN where neither wrote
