@@ -1,4 +1,139 @@
-// Python bindings of the compiled core's backward entry points (registered by core_module.cpp).
-#include "bindings.hpp"
+// Python bindings of the compiled core's backward entry points (registered by core_module.cpp):
+// backward_chunk, log_weight_grads, grad_size (the ports of numba drivers.backward_chunk,
+// log_weight_grads, grad_size). Every array is taken as it is (no conversion: a wrong dtype,
+// layout or size is an error) and the GIL is released around the compute.
+#include <stdexcept>
+#include <string>
+#include <vector>
 
-void bind_backward(py::module_& m) { (void)m; }
+#include "bindings.hpp"
+#include "cordriver_qp/backward.hpp"
+
+using namespace cordriver_qp;
+
+namespace {
+
+[[noreturn]] void fail(const std::string& what) { throw std::invalid_argument("backward: " + what); }
+
+// The array's shape as a string "(a, b, ...)", for messages.
+std::string shape_of(const py::array& a) {
+    std::string s = "(";
+    for (py::ssize_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
+    return s + ")";
+}
+
+// A (n0, n1, n2) float64 array as a view (read only by the caller).
+Ten3D ten3_of(const ArrD& a, i64 n0, i64 n1, i64 n2, const char* name) {
+    if (a.ndim() != 3 || a.shape(0) != n0 || a.shape(1) != n1 || a.shape(2) != n2)
+        fail(std::string(name) + " must have shape (" + std::to_string(n0) + ", " + std::to_string(n1) + ", " +
+             std::to_string(n2) + "), got " + shape_of(a));
+    return {const_cast<double*>(a.data()), n0, n1, n2};
+}
+
+// A (n0, n1) float64 array as a view (read only by the caller).
+MatD mat_of(const ArrD& a, i64 n0, i64 n1, const char* name) {
+    if (a.ndim() != 2 || a.shape(0) != n0 || a.shape(1) != n1)
+        fail(std::string(name) + " must have shape (" + std::to_string(n0) + ", " + std::to_string(n1) + "), got " +
+             shape_of(a));
+    return {const_cast<double*>(a.data()), n0, n1};
+}
+
+void check_size(const py::array& a, i64 want, const char* name) {
+    if (a.ndim() != 1 || a.size() != want)
+        fail(std::string(name) + " must be 1-d of length " + std::to_string(want) + ", got " + shape_of(a));
+}
+
+// Checks that the packed statics (sf, si) and a solve's buffers (fw, iw) fit together: the
+// lengths pack_statics / work_buffers give them and the sizes both state.
+void check_layout(const ArrD& sf, const ArrI& si, const ArrD& fw, const ArrI& iw) {
+    if (si.ndim() != 1 || si.size() < STATIC_HEADER) fail("si is not a packed int statics array");
+    if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
+    const i64* h = si.data();
+    const i64* w = iw.data();
+    const i64 nf = h[0], ni = h[1], T = h[2], Kc = h[3], m = h[4], n = h[5], ng = h[6], ke = h[7], npar = h[8];
+    for (i64 k = 0; k < STATIC_HEADER; ++k)
+        if (h[k] < 0) fail("si's header has a negative length");
+    if (nf < NUM_F || ni < NUM_I || npar < NUM_P || ke < 1) fail("si's header does not describe these statics");
+    check_size(si, STATIC_HEADER + ni + T + Kc + 2 * m + 4 * ng, "si");
+    check_size(sf, nf + T + 4 + 8 + n + npar, "sf");
+    const i64 B = w[0], N = w[1], mw = w[2], Tw = w[3], D = w[4], Kw = w[5], K = w[6];
+    for (i64 k = 0; k < WORK_HEADER; ++k)
+        if (w[k] < 0) fail("iw's header has a negative size");
+    if (mw != m || Tw != T || Kw != Kc || 2 * N != n || w[7] != ni || D < 2)
+        fail("the work buffers were not made for these statics");
+    if (K * ke > N) fail("iw's keyframe count does not fit its horizon");
+    check_size(iw, int_size(B, m, ni), "iw");
+    check_size(fw, float_size(B, N, m, T, D, Kc, K), "fw");
+}
+
+// backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights, b0, b1).
+py::tuple backward_chunk_py(const ArrD& g_traj, const ArrD& g_controls, const ArrD& g_states, const ArrD& sf,
+                            const ArrI& si, ArrD& fw, ArrI& iw, ArrD& gb, bool log_weights, i64 b0, i64 b1) {
+    check_layout(sf, si, fw, iw);
+    const i64* w = iw.data();
+    const i64 B = w[0], N = w[1], K = w[6];
+    check_size(gb, grad_size(w), "gb");
+    if (b0 < 0 || b1 < b0 || b1 > B) fail("the chunk [b0, b1) is not inside the batch");
+    const Ten3D gt = ten3_of(g_traj, B, K, 2, "g_traj");
+    const Ten3D gc = ten3_of(g_controls, B, N, 2, "g_controls");
+    const Ten3D gs = ten3_of(g_states, B, N, 4, "g_states");
+    double* fwp = fw.mutable_data();
+    i64* iwp = iw.mutable_data();
+    double* gbp = gb.mutable_data();
+    const bool whole = log_weights && b0 == 0 && b1 == B;
+    ArrD gq(std::vector<py::ssize_t>{1, 4}), grw(std::vector<py::ssize_t>{1, 2});
+    bool all_ok;
+    {
+        py::gil_scoped_release release;
+        all_ok = backward_chunk(gt, gc, gs, const_cast<double*>(sf.data()), const_cast<i64*>(si.data()), fwp, iwp,
+                                gbp, b0, b1);
+        if (whole) {
+            const Grads gr = grad_views(gbp, iwp);
+            log_weight_grads(gr.Qw, gr.Rw, work_views(fwp, iwp), MatD{gq.mutable_data(), 1, 4},
+                             MatD{grw.mutable_data(), 1, 2});
+        }
+    }
+    if (!whole) return py::make_tuple(all_ok, py::none(), py::none());
+    return py::make_tuple(all_ok, gq, grw);
+}
+
+// log_weight_grads(gQ, gR, fw, iw) -> (gq (1, 4), grw (1, 2)).
+py::tuple log_weight_grads_py(const ArrD& gQ, const ArrD& gR, ArrD& fw, ArrI& iw) {
+    if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
+    const i64* w = iw.data();
+    check_size(iw, int_size(w[0], w[2], w[7]), "iw");
+    check_size(fw, float_size(w[0], w[1], w[2], w[3], w[4], w[5], w[6]), "fw");
+    const i64 B = w[0];
+    const MatD q = mat_of(gQ, B, 4, "gQ"), r = mat_of(gR, B, 2, "gR");
+    ArrD gq(std::vector<py::ssize_t>{1, 4}), grw(std::vector<py::ssize_t>{1, 2});
+    double* fwp = const_cast<double*>(fw.data());
+    i64* iwp = const_cast<i64*>(w);
+    {
+        py::gil_scoped_release release;
+        log_weight_grads(q, r, work_views(fwp, iwp), MatD{gq.mutable_data(), 1, 4}, MatD{grw.mutable_data(), 1, 2});
+    }
+    return py::make_tuple(gq, grw);
+}
+
+}  // namespace
+
+void bind_backward(py::module_& m) {
+    m.def("backward_chunk", &backward_chunk_py, py::arg("g_traj").noconvert(), py::arg("g_controls").noconvert(),
+          py::arg("g_states").noconvert(), py::arg("sf").noconvert(), py::arg("si").noconvert(),
+          py::arg("fw").noconvert(), py::arg("iw").noconvert(), py::arg("gb").noconvert(), py::arg("log_weights"),
+          py::arg("b0"), py::arg("b1"),
+          "Adjoint of the forward on samples [b0, b1) into the gradient buffer gb (numba "
+          "drivers.backward_chunk): (all_ok, gq (1, 4), grw (1, 2)), the log-weights' gradients "
+          "when log_weights and the chunk is the whole batch, else (all_ok, None, None).");
+    m.def("log_weight_grads", &log_weight_grads_py, py::arg("gQ").noconvert(), py::arg("gR").noconvert(),
+          py::arg("fw").noconvert(), py::arg("iw").noconvert(),
+          "Per-sample weight gradients gQ (B, 4), gR (B, 2) as those of the log-weights (1, 4), "
+          "(1, 2) (numba drivers.log_weight_grads).");
+    m.def(
+        "grad_size",
+        [](const ArrI& iw) {
+            if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
+            return grad_size(iw.data());
+        },
+        py::arg("iw").noconvert(), "Length of backward_chunk's gradient buffer (numba drivers.grad_size).");
+}
