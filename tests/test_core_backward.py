@@ -154,9 +154,10 @@ def _numba_backward(solve: Solve, g, chunks: int, fw=None):
 
 def _numba_spread(solve: Solve, g, chunks: int, trials: int = 2):
     """How far numba's own gradients move when ``P`` and ``G`` move by one ulp (entries times
-    ``1 + k 2^-52``, ``k`` in -1, 0, 1): per field the largest change over ``trials``. Where the
-    active rows are linearly dependent the multipliers are fixed only up to the regularised
-    refinement of the range-space solve, and this is the rounding noise of those gradients."""
+    ``1 + k 2^-52``, ``k`` in -1, 0, 1): per field the largest change over ``trials``: the
+    rounding noise of those gradients. It is large where the KKT system is ill-conditioned:
+    linearly dependent active rows (the multipliers are fixed only up to the regularised
+    refinement of the range-space solve) or the slack re-solve's penalty curvature."""
     base, lw0 = _numba_backward(solve, g, chunks)
     spread = {name: np.zeros_like(getattr(base, name)) for name in base._fields}
     if lw0 is not None:
@@ -401,7 +402,7 @@ def test_entry_points_reject_wrong_arrays():
         _core.log_weight_grads(np.zeros((B + 1, 4)), np.zeros((B + 1, 2)), solve.fw, solve.iw)
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     seed=st.integers(0, 2**31 - 1),
     name=st.sampled_from(["official", "default"]),
