@@ -152,7 +152,7 @@ def _numba_backward(solve: Solve, g, chunks: int, fw=None):
     return nb.grad_views(gb, iw), lw
 
 
-def _numba_spread(solve: Solve, g, chunks: int, trials: int = 2):
+def _numba_spread(solve: Solve, g, chunks: int, trials: int = 4):
     """How far numba's own gradients move when ``P`` and ``G`` move by one ulp (entries times
     ``1 + k 2^-52``, ``k`` in -1, 0, 1): per field the largest change over ``trials``: the
     rounding noise of those gradients. It is large where the KKT system is ill-conditioned:
@@ -186,7 +186,7 @@ def _assert_same(solve: Solve, a, b, spread) -> dict[str, float]:
     that under one-ulp changes of ``P`` and ``G`` (``spread``, of :func:`_numba_spread`:
     dependent active rows, the slack re-solve's penalty curvature), to ``SPREAD_FACTOR`` times
     that. Returns the largest difference seen relative to the field's largest entry, and the
-    number of entries that needed the spread."""
+    number of entries that needed the spread and their largest ratio to it."""
     (fw_a, iw_a, gb_a), ok_a, lw_a = a
     (fw_b, iw_b, gb_b), ok_b, lw_b = b
     assert ok_a == ok_b
@@ -195,7 +195,7 @@ def _assert_same(solve: Solve, a, b, spread) -> dict[str, float]:
     np.testing.assert_array_equal(fw_b, solve.fw)
     assert np.isfinite(gb_a).all() and np.isfinite(gb_b).all()
     assert (lw_a is None) == (lw_b is None)
-    worst = {"scaled": 0.0, "beyond_atol": 0}
+    worst = {"scaled": 0.0, "beyond_atol": 0, "spread_ratio": 0.0}
     ga, gbv = nb.grad_views(gb_a, iw_a), nb.grad_views(gb_b, iw_b)
     pairs = [(name, getattr(ga, name), getattr(gbv, name)) for name in ga._fields]
     if lw_a is not None:
@@ -209,7 +209,10 @@ def _assert_same(solve: Solve, a, b, spread) -> dict[str, float]:
         bad = diff > np.maximum(tol, SPREAD_FACTOR * sample_spread)
         assert not bad.any(), (name, np.argwhere(bad)[:5], diff[bad][:5], tol[bad][:5], x[bad][:5])
         worst["scaled"] = max(worst["scaled"], float(diff.max(initial=0.0)) / scale)
-        worst["beyond_atol"] += int((diff > tol).sum())
+        beyond = diff > tol
+        worst["beyond_atol"] += int(beyond.sum())
+        ratio = diff[beyond] / np.broadcast_to(sample_spread, x.shape)[beyond]
+        worst["spread_ratio"] = max(worst["spread_ratio"], float(ratio.max(initial=0.0)))
     return worst
 
 
