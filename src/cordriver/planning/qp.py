@@ -40,6 +40,7 @@ from torch import nn
 
 from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
+from cordriver.planning import _core
 from cordriver.planning import _layout as lay
 from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
@@ -672,7 +673,7 @@ class CorridorQP(nn.Module):
         self._zb = np.tile([veh.max_accel_mps2, veh.max_steer_rad], config.num_steps).astype(np.float64)
         num_groups = config.num_steps + len(config.corridor_steps)
         self._groups = (np.empty(m, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
-        nb.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
+        _core.row_groups(config.num_steps, config.num_rate_rows, self._corr_steps, *self._groups)
         N = config.num_steps
         self._no_nominal = (np.empty((0, N + 1, 4)), np.empty((0, N, 2)))
         self._mode = lay.NOMINAL_CONSTANT if config.nominal == "constant_control" else lay.NOMINAL_REFERENCE
@@ -868,14 +869,9 @@ class CorridorQP(nn.Module):
         # views (0: something is off, run the per-sample check; 1: valid; 2: valid, clip u_prev)
         fast = 0
         if nominal is None and dev.type == "cpu":
-            fast = nb.inputs_ok(
-                x0.detach().numpy(),
-                u_prev.detach().numpy(),
-                reference.detach().numpy(),
-                corridor.detach().numpy(),
-                Q.detach().numpy(),
-                R.detach().numpy(),
-                float(dmax),
+            c = np.ascontiguousarray
+            fast = _core.inputs_ok(
+                *(c(t.detach().numpy()) for t in (x0, u_prev, reference, corridor, Q, R)), float(dmax)
             )
         if fast:
             if fast == 2:
@@ -1097,7 +1093,7 @@ class CorridorQP(nn.Module):
             lq, lr = lq.detach(), lr.detach()
         upn = np.zeros((B, 2)) if u_prev is None else _np64(u_prev)
         nx, nu = self._no_nominal
-        inp = nb.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
+        inp = lay.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
         res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
         if res is None:
             return None
@@ -1269,26 +1265,26 @@ class CorridorQP(nn.Module):
             nx, nu = self._no_nominal
             mode = self._mode
         d = float(cfg.state_origin_m) if move else 0.0
-        inp = nb.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
+        inp = lay.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
         return self._solve_inputs(setup, inp, check)
 
-    def _solve_inputs(self, setup: _SolverSetup, inp: nb.Inputs, check: bool) -> _NumbaSolve | None:
-        """:meth:`_numba_solve` on its :class:`nb.Inputs` (contiguous float64 arrays)."""
+    def _solve_inputs(self, setup: _SolverSetup, inp: lay.Inputs, check: bool) -> _NumbaSolve | None:
+        """:meth:`_numba_solve` on its :class:`lay.Inputs` (contiguous float64 arrays)."""
         B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
-        fw, iw = nb.work_buffers(
+        fw, iw = _core.work_buffers(
             B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
         )
         threads = self._threads(setup.options, B)
-        done = _run_chunks(nb.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
+        done = _run_chunks(_core.forward_chunk, B, threads, *inp, check, sf, si, fw, iw)
         pending = 0
-        for r in done:
-            if r[0] != 1:
+        for code, left in done:
+            if code != 1:
                 return None
-            pending += r[1]
+            pending += left
         if pending:
             _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
-        return _NumbaSolve(fw, iw, *done[0][2:], inp.d, inp.log_weights, setup)
+        return _NumbaSolve(fw, iw, *_core.outputs(fw, iw), inp.d, inp.log_weights, setup)
 
     def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
@@ -1302,7 +1298,7 @@ class CorridorQP(nn.Module):
         gb = np.empty(lay.grad_size(res.iw))
         B = res.status.shape[0]
         done = _run_chunks(
-            nb.backward_chunk,
+            _core.backward_chunk,
             B,
             self._threads(res.setup.options, B),
             *g,
@@ -1313,8 +1309,8 @@ class CorridorQP(nn.Module):
             gb,
             res.log_weights,
         )
-        *grads, _ = done[0]
-        if not all(r[-1] for r in done):
+        grads = list(lay.grad_views(gb, res.iw))
+        if not all(all_ok for all_ok, _, _ in done):
             ok = res.work.ok != 0
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
@@ -1322,7 +1318,9 @@ class CorridorQP(nn.Module):
             )
         if res.log_weights:
             if len(done) > 1:
-                grads[4], grads[5] = nb.log_weight_grads(grads[4], grads[5], res.fw, res.iw)
+                grads[4], grads[5] = _core.log_weight_grads(grads[4], grads[5], res.fw, res.iw)
+            else:  # one chunk: the core gave the log-weights' gradients already
+                grads[4], grads[5] = done[0][1], done[0][2]
             grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
