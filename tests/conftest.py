@@ -50,22 +50,3 @@ def real_scenes(nuscenes_mini_dir):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataQualityWarning)
         return load_scenes(nuscenes_mini_dir)
-
-
-def pytest_configure(config):
-    """A parallel run (``-n 2``) first compiles the QP kernels into numba's cache, two processes
-    at once (``cordriver.planning.warmup``): otherwise every worker compiles each of them on
-    its first use, one after the other. ``CORDRIVER_TEST_WARMUP=0`` skips it."""
-    workers = getattr(config.option, "numprocesses", None)
-    if hasattr(config, "workerinput") or not workers or os.environ.get("CORDRIVER_TEST_WARMUP") == "0":
-        return
-    import warnings
-
-    from cordriver.planning.warmup import warm_up
-
-    try:
-        warm_up(jobs=2)
-    except RuntimeError as e:  # the workers then compile what they need themselves
-        warnings.warn(f"the QP kernels' warm-up failed: {e}", stacklevel=1)
-        return
-    os.environ["CORDRIVER_KERNELS_WARMED"] = "1"  # the workers inherit it (tests/test_warmup.py)

@@ -55,7 +55,6 @@ def run(args) -> int:
     from cordriver.metrics.predictions import save_predictions
     from cordriver.planning import OFFICIAL, CorridorQP, Status
     from cordriver.planning.policy import qp_after_planner, qp_start
-    from cordriver.planning.warmup import start_warm_up
     from cordriver.scene import iter_samples
     from cordriver.sources.synthetic import generate_scenes
     from cordriver.viz_corridor import corridor_figure
@@ -68,10 +67,6 @@ def run(args) -> int:
     out = check_output(args.output, kind="folder", entries=DEMO_ENTRIES, overwrite=args.overwrite)
     apply_threads(args)
     t_start = time.perf_counter()
-    # the QP kernels the demo runs compile in two processes beside steps 1-2 (nothing to do
-    # when numba's cache holds them): the forward and backward, and for step 6 the slack re-solve's
-    needed = ("forward_chunk", "backward_chunk") + (() if args.no_method else ("forward_fallback",))
-    warm = start_warm_up(jobs=2, names=needed)
     steps = tqdm(
         total=5 if args.no_method else 6, unit="step", desc="demo", file=sys.stderr, disable=args.quiet
     )
@@ -106,17 +101,6 @@ def run(args) -> int:
     steps.update(1)
 
     t = time.perf_counter()
-    if not warm.done(names=("forward_chunk",)):
-        print(
-            "      waiting for the QP's kernels, compiling beside steps 1-2 (once: numba caches them) ...",
-            flush=True,
-        )
-    try:
-        warm.wait(names=("forward_chunk",))
-    except RuntimeError as e:
-        err(f"warning: {e}; the QP compiles them itself")
-    waited = time.perf_counter() - t
-    t = time.perf_counter()
     reference = np.stack([baseline_prediction(s, "constant-velocity")[0] for s in samples])
     layer = CorridorQP(OFFICIAL)
     x0, u_prev = qp_start([s.speed_mps for s in samples], [s.accel_mps2 for s in samples], OFFICIAL.vehicle)
@@ -127,8 +111,7 @@ def run(args) -> int:
     qp_counts = ", ".join(f"{k} {v}" for k, v in statuses.items() if v)
     qp_counts += "; kept " + ", ".join(f"{k} {v}" for k, v in pol.counts().items() if v)
     print(
-        f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s "
-        f"(after {waited:.1f} s waiting for its kernels): {qp_counts}"
+        f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}"
     )
     steps.update(1)
 
@@ -169,10 +152,6 @@ def run(args) -> int:
         f"[5/5] drew {sample.sample_id}: {out / 'scene.png'}, {out / 'corridor.png'}; predictions: {out / 'predictions.json'}"
     )
     steps.update(1)
-    try:  # the slack re-solve's kernel, still compiling beside steps 3-5 on a fresh install
-        warm.wait()
-    except RuntimeError as e:
-        err(f"warning: {e}; the QP compiles it itself")
     if not args.no_method:
         _method(args, out)
         steps.update(1)

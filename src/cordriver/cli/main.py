@@ -31,7 +31,6 @@ COMMAND_MODULES += ("train", "predict")  # learning (issue 15)
 COMMAND_MODULES += ("closedloop",)  # closed-loop log replay (issue 14)
 COMMAND_MODULES += ("experiment",)  # the paper's tables (issue 11)
 COMMAND_MODULES += ("report",)  # the static browsable page (issue 26)
-COMMAND_MODULES += ("warmup",)  # compile the QP kernels ahead of use (issue 25)
 
 
 def build_parser() -> argparse.ArgumentParser:
