@@ -30,11 +30,13 @@ import importlib.metadata
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -349,37 +351,41 @@ def _probe(cache: str) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _build_time() -> float:
+    """Wall time of compiling the C++ core from scratch (``setup.py build_ext`` on a copy of
+    ``csrc/`` and ``setup.py`` in a temporary directory): what ``pip install`` adds once."""
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copytree(root / "csrc", Path(tmp) / "csrc")
+        shutil.copy(root / "setup.py", tmp)
+        t0 = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "setup.py", "-q", "build_ext", "--build-lib", "lib", "--build-temp", "tmp"],
+            cwd=tmp,
+            capture_output=True,
+            check=True,
+        )
+        return time.perf_counter() - t0
+
+
 def cold_first_call() -> str:
     """The first forward and backward of ``CorridorQP(OFFICIAL)`` in a fresh process with an
-    empty numba cache (``NUMBA_CACHE_DIR``: a new temporary directory), then the first call
-    that needs the fallback (slack re-solve): what a fresh install or CI pays. Then the same
-    after ``cordriver warmup`` (``planning.warmup.warm_up``, two processes) into another empty
-    cache: the warm-up's time and the first calls of a fresh process after it."""
+    empty numba cache (``NUMBA_CACHE_DIR``: a new temporary directory, so nothing compiled
+    earlier helps), then the first call that needs the fallback (slack re-solve): what a fresh
+    install or CI pays on its first call. Then the one-off cost moved to the install: the C++
+    core's build from scratch."""
     with tempfile.TemporaryDirectory() as cache:
         t0 = time.perf_counter()
         r = _probe(cache)
         total = time.perf_counter() - t0
     f, fb = r["first"], r["fallback"]
-    cold = (
-        f"# cold first call (fresh process, empty numba cache, B = 4): forward {f[0]:.1f} s + backward "
-        f"{f[1]:.1f} s = {f[0] + f[1]:.1f} s (process CPU {f[2]:.1f} + {f[3]:.1f} s; statuses {f[4]}); "
-        f"then the first call reaching the slack re-solve: forward {fb[0]:.1f} s + backward {fb[1]:.1f} s "
-        f"(CPU {fb[2]:.1f} + {fb[3]:.1f} s; statuses {fb[4]}); import {r['import_s']:.1f} s; "
+    return (
+        f"# cold first call (fresh process, empty numba cache, B = 4): forward {f[0]:.3f} s + backward "
+        f"{f[1]:.3f} s = {f[0] + f[1]:.3f} s (process CPU {f[2]:.3f} + {f[3]:.3f} s; statuses {f[4]}); "
+        f"then the first call reaching the slack re-solve: forward {fb[0]:.3f} s + backward {fb[1]:.3f} s "
+        f"(CPU {fb[2]:.3f} + {fb[3]:.3f} s; statuses {fb[4]}); import {r['import_s']:.1f} s; "
         f"process in all {total:.1f} s"
-    )
-    with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
-        t0 = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-m", "cordriver.cli.main", "warmup"], env=env, capture_output=True, check=True
-        )
-        warm = time.perf_counter() - t0
-        r = _probe(cache)
-    f, fb = r["first"], r["fallback"]
-    return cold + (
-        f"\n# after `cordriver warmup` into an empty cache ({warm:.1f} s, two processes): the first forward "
-        f"{f[0]:.2f} s + backward {f[1]:.2f} s, the first slack re-solve {fb[0]:.2f} s + {fb[1]:.2f} s "
-        f"(fresh process; import {r['import_s']:.1f} s)"
+        f"\n# the C++ core's build from scratch (once, at install): {_build_time():.1f} s"
     )
 
 
