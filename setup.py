@@ -12,7 +12,7 @@ ParallelCompile("CORDRIVER_BUILD_JOBS").install()  # the binding files compile s
 CORE = Pybind11Extension(
     "cordriver.planning._core",
     sources=["csrc/core_module.cpp"]
-    + [f"csrc/bind_{part}.cpp" for part in ("forward", "fallback", "backward", "barrier")],
+    + [f"csrc/bind_{part}.cpp" for part in ("forward", "fallback", "backward", "barrier", "testing")],
     include_dirs=["csrc"],
     depends=sorted(glob("csrc/**/*.hpp", recursive=True)),  # a header edit rebuilds the module
     cxx_std=17,

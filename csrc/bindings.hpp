@@ -17,3 +17,4 @@ void bind_forward(py::module_& m);
 void bind_fallback(py::module_& m);
 void bind_backward(py::module_& m);
 void bind_barrier(py::module_& m);
+void bind_testing(py::module_& m);

@@ -69,4 +69,5 @@ PYBIND11_MODULE(_core, m) {
     bind_fallback(m);
     bind_backward(m);
     bind_barrier(m);
+    bind_testing(m);
 }

@@ -1,4 +1,5 @@
-"""Kinematic bicycle model: exact rollout, linearization, nominal trajectories, numba twins."""
+"""Kinematic bicycle model: exact rollout, linearization, nominal trajectories, the compiled core's
+twins (``csrc/cordriver_qp/assembly.hpp``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cordriver.planning import _numba as nb
+from cordriver.planning import _core
 from cordriver.planning import _qp_torch as tq
 from cordriver.planning.dynamics import (
     Nominal,
@@ -117,7 +118,7 @@ def test_reference_nominal_on_a_straight_reference():
     assert torch.all(nom.controls == 0)
 
 
-def test_numba_twins_match_torch():
+def test_core_twins_match_torch():
     cfg = CORDRIVER_OFFICIAL_QP
     x0, u, nom = _random_nominal(B=4, N=12, seed=2)
     struct_N = 12
@@ -146,12 +147,12 @@ def test_numba_twins_match_torch():
         Sx = np.empty((13, 4, 4))
         Su = np.empty((13, 4, 24))
         w = np.empty((13, 4))
-        nb.condense_sample(nom.states[b].numpy(), nom.controls[b].numpy(), struct_N, DT, L, Sx, Su, w)
+        _core.condense_sample(nom.states[b].numpy(), nom.controls[b].numpy(), struct_N, DT, L, Sx, Su, w)
         np.testing.assert_allclose(Sx, Sx_t[b].numpy(), atol=1e-12)
         np.testing.assert_allclose(Su, Su_t[b].numpy(), atol=1e-12)
         np.testing.assert_allclose(w, w_t[b].numpy(), atol=1e-12)
         X = np.empty((13, 4))
-        nb.rollout_sample(x0[b].numpy(), u[b].reshape(-1).numpy(), 12, DT, L, X)
+        _core.rollout_sample(x0[b].numpy(), u[b].reshape(-1).numpy(), 12, DT, L, X)
         np.testing.assert_allclose(X, nom.states[b].numpy(), atol=1e-12)
     # reference nominal, curved reference with a stop
     steps = torch.tensor([2, 4, 6, 8, 10, 12])
@@ -163,7 +164,7 @@ def test_numba_twins_match_torch():
     for b in range(2):
         xbar = np.empty((13, 4))
         ubar = np.empty((12, 2))
-        nb.reference_nominal_sample(
+        _core.reference_nominal_sample(
             x0r[b].numpy(),
             ref[b].numpy(),
             steps.numpy(),

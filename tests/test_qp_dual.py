@@ -1,4 +1,4 @@
-"""The dual active-set method of the numba backend (``planning/_numba/dual.py``) against Clarabel
+"""The dual active-set method of the compiled core (``csrc/cordriver_qp/dual.hpp``) against Clarabel
 on random strictly convex QPs and on the corridor QP, and the layer with it against the layer
 with the interior point alone (``active_set_max_steps=0``)."""
 
@@ -13,24 +13,20 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cordriver.errors import InputError
-from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status
+from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status, _core
 from cordriver.planning import _numba as nb
 from cordriver.testing.qp import feasibility_margin, polished_reference, random_instances, realistic_instances
 
 
 def _solve_dense(P, q, G, h, zb, max_steps=400):
-    """``dual_active_set`` on dense rows; returns ``(status, steps, z, s, lam)``."""
+    """The core's ``dual_active_set`` on dense rows (the binding makes their ranges and dense
+    row operations); returns ``(status, steps, z, s, lam)``."""
     n, m = q.shape[0], h.shape[0]
-    G = np.ascontiguousarray(G, dtype=np.float64)
-    lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
-    nb._row_ranges(G, lo, hi)
-    ops = nb._dense_ops(G, lo, hi)
+    P, q, G, h, zb = (np.array(a, np.float64) for a in (P, q, G, h, zb))  # contiguous copies
     Lp = np.empty((n, n))
-    assert nb.factor_p(np.ascontiguousarray(P), Lp)
+    assert _core.factor_p(P, Lp)
     z, s, lam = np.zeros(n), np.empty(m), np.empty(m)
-    status, steps = nb.dual_active_set(
-        np.ascontiguousarray(P), q.copy(), ops, h.copy(), zb, Lp, max_steps, z, s, lam
-    )
+    status, steps = _core.dual_active_set(P, q, G, h, zb, Lp, max_steps, z, s, lam)
     return status, steps, z, s, lam
 
 
@@ -66,30 +62,30 @@ def test_random_qps_match_clarabel(seed, n, m, feasible):
     P, q, G, h, zb = _random_qp(rng, n, m, feasible)
     status, _steps, z, s, lam = _solve_dense(P, q, G, h, zb)
     verdict, z_ref, _ = polished_reference(P, q, G, h)
-    if status in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE):
+    if status in (_core.DAS_OPTIMAL, _core.DAS_DEGENERATE):
         assert verdict == "solved"
         assert np.abs(z - z_ref).max() <= 1e-7 * max(1.0, np.abs(z_ref).max())
         # the returned slacks and multipliers form a KKT point
         assert (lam >= 0).all() and (s >= 0).all()
         assert np.abs(P @ z + q + G.T @ lam).max() <= 1e-8 * (1 + np.abs(q).max() + np.abs(P @ z).max())
         assert np.abs(np.minimum(s, lam)).max() <= 1e-9 * (1 + np.abs(h).max())
-    elif status == nb.DAS_INFEASIBLE:
+    elif status == _core.DAS_INFEASIBLE:
         # the certificate is rigorous: Clarabel must not find a point
         assert verdict != "solved"
         assert feasibility_margin(G, h) < 0
     else:
-        assert status == nb.DAS_FAILED
+        assert status == _core.DAS_FAILED
     if not feasible:
-        assert status == nb.DAS_INFEASIBLE
+        assert status == _core.DAS_INFEASIBLE
 
 
 def test_step_limit_reports_failure():
     rng = np.random.default_rng(3)
     P, q, G, h, zb = _random_qp(rng, 8, 30, True)
     status, steps, *_ = _solve_dense(P, q, G, h, zb)
-    assert status in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE) and steps >= 2
+    assert status in (_core.DAS_OPTIMAL, _core.DAS_DEGENERATE) and steps >= 2
     status, steps, *_ = _solve_dense(P, q, G, h, zb, max_steps=1)
-    assert status == nb.DAS_FAILED and steps == 2
+    assert status == _core.DAS_FAILED and steps == 2
 
 
 @pytest.mark.parametrize("config", [OFFICIAL, PAPER], ids=["official", "paper"])
@@ -103,8 +99,8 @@ def test_corridor_qps_match_clarabel(config):
     for b in range(inst.num_samples):
         status, _steps, z, _s, _lam = _solve_dense(qp.P[b], qp.q[b], qp.G[b], qp.h[b], layer._zb)
         verdict, z_ref, _ = polished_reference(qp.P[b], qp.q[b], qp.G[b], qp.h[b])
-        assert status != nb.DAS_FAILED
-        if status == nb.DAS_INFEASIBLE:
+        assert status != _core.DAS_FAILED
+        if status == _core.DAS_INFEASIBLE:
             assert verdict == "infeasible"
             counts["infeasible"] += 1
         else:
@@ -192,12 +188,12 @@ def test_soft_active_set_matches_clarabel():
             P, q, G, h = (np.ascontiguousarray(a[b]) for a in (qp.P, qp.q, qp.G, qp.h))
             n, m = q.shape[0], h.shape[0]
             Lp = np.empty((n, n))
-            assert nb.factor_p(P, Lp)
+            assert _core.factor_p(P, Lp)
             z, s, lam, sig, lsig = np.empty(n), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
-            status, _steps = nb.soft_dual_active_set(
-                P, q, G, h, qp.soft, (qp.rho, qp.mus), Lp, 4000, nb.Iterate(z, s, lam, sig, lsig)
+            status, _steps = _core.soft_dual_active_set(
+                P, q, G, h, qp.soft.astype(np.int64), (qp.rho, qp.mus), Lp, 4000, (z, s, lam, sig, lsig)
             )
-            assert status in (nb.DAS_OPTIMAL, nb.DAS_DEGENERATE)
+            assert status in (_core.DAS_OPTIMAL, _core.DAS_DEGENERATE)
             # Clarabel stops on tolerances relative to objectives of 1e3-1e6, and its polish is
             # not exact here: the point must be feasible, no worse than Clarabel's, and close
             Pt, qt, Gt, ht = qp.soft_problem(b)
@@ -208,14 +204,14 @@ def test_soft_active_set_matches_clarabel():
             assert f <= f_ref + 1e-9 * (1 + abs(f_ref))
             assert np.abs(x - z_ref).max() <= 1e-5 * max(1.0, np.abs(z_ref).max())
             lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
-            nb._row_ranges(G, lo, hi)
+            _core.row_ranges(G, lo, hi)
             ok, cert = nb.polish(
                 nb.Problem(P, q, nb._dense_ops(G, lo, hi), h, qp.soft, np.full(n, np.inf)),
                 nb.Settings(True, qp.rho, qp.mus, 0.0, 0, nb.DEFAULT_IPM_PAR),
                 nb.Iterate(z, s, lam, sig, lsig),
                 nb.Factor(Lp, True),
             )
-            if status == nb.DAS_OPTIMAL:
+            if status == _core.DAS_OPTIMAL:
                 assert ok and cert
             checked += 1
     assert checked >= 5, checked

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, SolverOptions, Status
+from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, SolverOptions, Status, _core
 from cordriver.planning import _numba as nb
 from cordriver.planning.dynamics import constant_control_nominal
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
@@ -191,15 +191,15 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
         P, G, z, s, lam = (a[0] for a in (o.P, o.G, o.U, o.s, o.lam))
         g = np.random.default_rng(b).normal(size=24)
         dz, nu, le = np.zeros(24), np.zeros(G.shape[0]), np.zeros(G.shape[0])
-        assert nb.kkt_backward(
+        assert _core.kkt_backward(
             P,
             G,
             o.lo[0],
             o.hi[0],
-            layer._soft,
+            layer._soft.astype(np.int64),
             False,
             1.0,
-            nb.Iterate(z, o.s[0], o.lam[0], o.sig[0], o.lsig[0]),
+            (z, o.s[0], o.lam[0], o.sig[0], o.lsig[0]),
             g,
             dz,
             nu,
@@ -280,20 +280,20 @@ def test_generic_qp_backward_closed_form():
         Z = vt[act.sum() :].T
         J = -Z @ np.linalg.solve(Z.T @ P @ Z, Z.T)
         lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
-        nb._row_ranges(G, lo, hi)
+        _core.row_ranges(G, lo, hi)
         for j in range(n):
             g = np.zeros(n)
             g[j] = 1.0
             dz, nu, le = np.zeros(n), np.zeros(m), np.zeros(m)
-            nb.kkt_backward(
+            assert _core.kkt_backward(
                 P,
                 G,
                 lo,
                 hi,
-                np.zeros(m, np.bool_),
+                np.zeros(m, np.int64),
                 False,
                 1.0,
-                nb.Iterate(z[0], s[0], lam[0], sig[0], lsig[0]),
+                (z[0], s[0], lam[0], sig[0], lsig[0]),
                 g,
                 dz,
                 nu,
