@@ -25,6 +25,8 @@ def _solve_dense(P, q, G, h, zb, max_steps=400):
     P, q, G, h, zb = (np.array(a, np.float64) for a in (P, q, G, h, zb))  # contiguous copies
     Lp = np.empty((n, n))
     assert _core.factor_p(P, Lp)
+    L = np.tril(Lp)
+    np.testing.assert_allclose(L @ L.T, P, rtol=1e-12, atol=1e-12 * np.abs(P).max())
     z, s, lam = np.zeros(n), np.empty(m), np.empty(m)
     status, steps = _core.dual_active_set(P, q, G, h, zb, Lp, max_steps, z, s, lam)
     return status, steps, z, s, lam
