@@ -1,4 +1,108 @@
 // Python bindings of the compiled core's barrier entry points (registered by core_module.cpp).
-#include "bindings.hpp"
+#include <string>
 
-void bind_barrier(py::module_& m) { (void)m; }
+#include "bindings.hpp"
+#include "cordriver_qp/barrier.hpp"
+
+using namespace cordriver_qp;
+
+namespace {
+
+using ArrB = py::array_t<bool, py::array::c_style>;
+
+// The shape of a, checked against the expected one (-1: any extent).
+void check_shape(const py::array& a, const char* name, std::initializer_list<i64> shape) {
+    bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
+    i64 k = 0;
+    for (i64 e : shape) {
+        if (ok && e >= 0 && a.shape(k) != e) ok = false;
+        ++k;
+    }
+    if (!ok) {
+        std::string want = "(";
+        for (i64 e : shape) want += (e >= 0 ? std::to_string(e) : std::string("?")) + ",";
+        throw py::value_error(std::string("barrier_chunk: ") + name + " must have shape " + want + ")");
+    }
+}
+
+// An input's data (read only by the core; the views are of non-const elements) and an output's.
+double* fin(const ArrD& a) { return const_cast<double*>(a.data()); }
+i64* iin(const ArrI& a) { return const_cast<i64*>(a.data()); }
+double* fout(ArrD& a) { return a.mutable_data(); }
+
+// The row groups must index inside Su, coef and the basis scratch (numba does not check).
+void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& gk, const VecI& gb, i64 n_t) {
+    const i64 ng = gt.size();
+    i64 nbas = 0;
+    for (i64 g = 0; g < ng; ++g) nbas += gk[g];
+    for (i64 i = 0; i < grp.size(); ++i)
+        if (grp[i] >= ng) throw py::value_error("barrier_chunk: grp names a group that does not exist");
+    for (i64 g = 0; g < ng; ++g)
+        if (gt[g] < 0 || gt[g] >= n_t || gc[g] < 0 || gk[g] < 0 || gk[g] > 3 || gc[g] + gk[g] > 4 || gb[g] < 0 ||
+            gb[g] + gk[g] > nbas + 1)
+            throw py::value_error("barrier_chunk: a row group indexes outside Su or the basis");
+}
+
+// numba barrier.barrier_chunk(BarrierBatch(P, ..., gb), par, BarrierOut(z, L, iters, converged), b0, b1).
+void barrier_chunk_py(ArrD& P, ArrD& q, ArrD& G, ArrD& h, ArrB& soft, ArrD& z0, ArrD& Su, ArrD& coef, ArrI& grp,
+                      ArrI& gt, ArrI& gc, ArrI& gk, ArrI& gb, ArrD& par, ArrD& z, ArrD& L, ArrI& iters,
+                      ArrB& converged, i64 b0, i64 b1) {
+    check_shape(G, "G", {-1, -1, -1});
+    const i64 B = G.shape(0), m = G.shape(1), n = G.shape(2);
+    check_shape(P, "P", {B, n, n});
+    check_shape(q, "q", {B, n});
+    check_shape(h, "h", {B, m});
+    check_shape(soft, "soft", {m});
+    check_shape(z0, "z0", {B, n});
+    check_shape(Su, "Su", {B, -1, 4, n});
+    check_shape(coef, "coef", {B, m, 3});
+    check_shape(grp, "grp", {m});
+    check_shape(gt, "gt", {-1});
+    const i64 ng = gt.shape(0);
+    check_shape(gc, "gc", {ng});
+    check_shape(gk, "gk", {ng});
+    check_shape(gb, "gb", {ng});
+    check_shape(par, "par", {barrier::NUM_B});
+    check_shape(z, "z", {B, n});
+    check_shape(L, "L", {B, n, n});
+    check_shape(iters, "iters", {B});
+    check_shape(converged, "converged", {B});
+    if (!(0 <= b0 && b0 <= b1 && b1 <= B)) throw py::value_error("barrier_chunk: need 0 <= b0 <= b1 <= B");
+    const i64 nt = Su.shape(1);
+    Owned<i64> soft_i(m);  // the mask as the core's 0 / 1 integers
+    const bool* sb = soft.data();
+    for (i64 i = 0; i < m; ++i) soft_i.data[i] = sb[i] ? 1 : 0;
+    const barrier::BarrierBatch batch{
+        {fin(P), B, n, n},       {fin(q), B, n},  {fin(G), B, m, n},     {fin(h), B, m},
+        soft_i.vec(),             {fin(z0), B, n}, {fin(Su), B, nt, 4, n}, {fin(coef), B, m, 3},
+        {iin(grp), m},           {iin(gt), ng},   {iin(gc), ng},          {iin(gk), ng},
+        {iin(gb), ng}};
+    check_groups(batch.grp, batch.gt, batch.gc, batch.gk, batch.gb, nt);
+    const barrier::BarrierOut out{{fout(z), B, n}, {fout(L), B, n, n}, {iters.mutable_data(), B},
+                                  {converged.mutable_data(), B}};
+    const VecD pv{fin(par), barrier::NUM_B};
+    py::gil_scoped_release release;
+    barrier::barrier_chunk(batch, pv, out, b0, b1);
+}
+
+}  // namespace
+
+void bind_barrier(py::module_& m) {
+    static_assert(sizeof(bool) == 1, "numpy bool arrays are read as C++ bool");
+    m.attr("BARRIER_BAD_START") = barrier::BAD_START;
+    m.attr("BARRIER_NUM_B") = static_cast<i64>(barrier::NUM_B);
+    m.def("barrier_chunk", &barrier_chunk_py, py::arg("P").noconvert(), py::arg("q").noconvert(),
+          py::arg("G").noconvert(), py::arg("h").noconvert(), py::arg("soft").noconvert(),
+          py::arg("z0").noconvert(), py::arg("Su").noconvert(), py::arg("coef").noconvert(),
+          py::arg("grp").noconvert(), py::arg("gt").noconvert(), py::arg("gc").noconvert(),
+          py::arg("gk").noconvert(), py::arg("gb").noconvert(), py::arg("par").noconvert(),
+          py::arg("z").noconvert(), py::arg("L").noconvert(), py::arg("iters").noconvert(),
+          py::arg("converged").noconvert(), py::arg("b0"), py::arg("b1"),
+          "Solve samples [b0, b1) of the barrier problems (numba barrier.barrier_chunk with the\n"
+          "BarrierBatch and BarrierOut fields flattened): P (B, n, n), q (B, n), G (B, m, n), h (B, m)\n"
+          "float64; soft (m,) numpy bool; z0 (B, n); Su (B, N + 1, 4, n); coef (B, m, 3); grp (m,),\n"
+          "gt, gc, gk, gb (groups,) int64; par (5,) = mu, rho, mu_start, tol, max_iter. Writes z (B, n),\n"
+          "L (B, n, n) float64, iters (B,) int64 (BARRIER_BAD_START for an infeasible start) and\n"
+          "converged (B,) numpy bool. C-contiguous arrays of exactly these dtypes (no conversion);\n"
+          "releases the GIL.");
+}
