@@ -258,23 +258,28 @@ def test_equals_interpreted_source(name, grouped):
 
 
 def test_interpreted_paths_bad_start_soft_none_and_all_soft():
-    """Soft rows none (every row hard: the samples whose start is outside a corridor row are
-    BAD_START) and all (no hard row: every step starts at 1); a start outside the box."""
-    config = OFFICIAL
-    batch = _batch(config, 4, seed=22, kind="feasible", grouped=True, tight=0.0)
+    """A start outside the box (BAD_START); soft rows none (every row hard, started from the
+    soft solve's solution: the samples where that is strictly inside every row are solved, the
+    others are BAD_START) and all (no hard row: every step starts at 1)."""
+    batch = _batch(OFFICIAL, 4, seed=22, kind="mixed", grouped=True, tight=0.0)
     z0 = batch.z0.copy()
     z0[1, 1] = 10.0  # steering far outside its box
+    inner = _solve(_cpp, batch, _par(1e-1)).z
     ref_fn = Interpreted()
-    for variant in (
-        batch._replace(z0=z0),
-        batch._replace(soft=np.zeros_like(batch.soft)),
-        batch._replace(soft=np.ones_like(batch.soft)),
+    for label, variant in (
+        ("box", batch._replace(z0=z0)),
+        ("none", batch._replace(soft=np.zeros_like(batch.soft), z0=inner)),
+        ("all", batch._replace(soft=np.ones_like(batch.soft))),
     ):
         ref = _solve(ref_fn, variant, _par(1e-2))
         _assert_identical(ref, _solve(_cpp, variant, _par(1e-2)))
-        if variant.z0 is z0:
-            assert ref.iters[1] == nbb.BAD_START and (ref.iters[[0, 2, 3]] > 0).all()
-    assert (ref.iters > 0).all() and ref.converged.all()  # all soft: no start is bad
+        bad = ref.iters == nbb.BAD_START
+        if label == "box":
+            assert bad.tolist() == [False, True, False, False]
+        elif label == "none":
+            assert bad.any() and not bad.all() and ref.converged[~bad].all(), ref.iters
+        else:
+            assert not bad.any() and ref.converged.all()
 
 
 def test_interpreted_paths_dense_fallback_and_non_finite():
@@ -290,10 +295,13 @@ def test_interpreted_paths_dense_fallback_and_non_finite():
     P = batch.P.copy()
     P[2, 0, 0] = np.inf
     ref_fn = Interpreted()
+    outs = []
     for variant in (batch._replace(coef=coef), batch._replace(q=q, P=P)):
         with np.errstate(invalid="ignore"):  # the interpreted NaN arithmetic
             ref = _solve(ref_fn, variant, _par(1e-2))
-        _assert_identical(ref, _solve(_cpp, variant, _par(1e-2)))
+        outs.append(_solve(_cpp, variant, _par(1e-2)))
+        _assert_identical(ref, outs[-1])
+    _assert_close(_solve(_cpp, batch, _par(1e-2)), outs[0])
     assert ref_fn.dense_fallbacks == len(rows[::7])
     assert ref_fn.failed_factors > 0
     assert ref.converged.tolist() == [True, False, False]
