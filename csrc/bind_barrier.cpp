@@ -91,6 +91,13 @@ void bind_barrier(py::module_& m) {
     static_assert(sizeof(bool) == 1, "numpy bool arrays are read as C++ bool");
     m.attr("BARRIER_BAD_START") = barrier::BAD_START;
     m.attr("BARRIER_NUM_B") = static_cast<i64>(barrier::NUM_B);
+    // the Newton's constants, shared with the torch twin in cordriver.planning.smooth
+    m.attr("BARRIER_ARMIJO") = barrier::ARMIJO;
+    m.attr("BARRIER_FRACTION_TO_BOUNDARY") = barrier::FRACTION_TO_BOUNDARY;
+    m.attr("BARRIER_MAX_HALVINGS") = barrier::MAX_HALVINGS;
+    m.attr("BARRIER_CONTINUATION_FACTOR") = barrier::CONTINUATION_FACTOR;
+    m.attr("BARRIER_STAGE_DECREMENT") = barrier::STAGE_DECREMENT;
+    m.attr("BARRIER_STAGE_MAX_ITER") = barrier::STAGE_MAX_ITER;
     m.def("barrier_chunk", &barrier_chunk_py, py::arg("P").noconvert(), py::arg("q").noconvert(),
           py::arg("G").noconvert(), py::arg("h").noconvert(), py::arg("soft").noconvert(),
           py::arg("z0").noconvert(), py::arg("Su").noconvert(), py::arg("coef").noconvert(),

@@ -57,8 +57,7 @@ from numba import config as numba_config
 
 from cordriver.errors import InputError
 from cordriver.geometry_torch import global_from_local_vectors
-from cordriver.planning._numba import barrier as nbb
-from cordriver.planning._numba.assembly import row_groups as nb_row_groups
+from cordriver.planning import _core
 from cordriver.planning._qp_torch import build, structure
 from cordriver.planning.dynamics import (
     Nominal,
@@ -82,14 +81,12 @@ __all__ = [
 ]
 
 # the Newton method's constants, shared with the compiled solve (one definition)
-_ARMIJO = nbb.ARMIJO  # sufficient-decrease constant of the line search
-_FRACTION_TO_BOUNDARY = (
-    nbb.FRACTION_TO_BOUNDARY
-)  # a step stops this fraction of the way to the nearest hard row
-_MAX_HALVINGS = nbb.MAX_HALVINGS
-_CONTINUATION_FACTOR = nbb.CONTINUATION_FACTOR  # mu is divided by this per continuation stage
-_STAGE_DECREMENT = nbb.STAGE_DECREMENT  # Newton decrement at which an intermediate stage ends
-_STAGE_MAX_ITER = nbb.STAGE_MAX_ITER
+_ARMIJO = _core.BARRIER_ARMIJO  # sufficient-decrease constant of the line search
+_FRACTION_TO_BOUNDARY = _core.BARRIER_FRACTION_TO_BOUNDARY  # a step stops this fraction of the way to the nearest hard row
+_MAX_HALVINGS = _core.BARRIER_MAX_HALVINGS
+_CONTINUATION_FACTOR = _core.BARRIER_CONTINUATION_FACTOR  # mu is divided by this per continuation stage
+_STAGE_DECREMENT = _core.BARRIER_STAGE_DECREMENT  # Newton decrement at which an intermediate stage ends
+_STAGE_MAX_ITER = _core.BARRIER_STAGE_MAX_ITER
 
 
 @dataclass(frozen=True)
@@ -279,7 +276,7 @@ def _row_groups(config: CorridorQPConfig) -> tuple[np.ndarray, ...]:
     corr_steps = np.asarray(config.corridor_steps, dtype=np.int64)
     num_groups = config.num_steps + len(corr_steps)
     groups = (np.empty(config.num_rows, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
-    nb_row_groups(config.num_steps, config.num_rate_rows, corr_steps, *groups)
+    _core.row_groups(config.num_steps, config.num_rate_rows, corr_steps, *groups)
     return groups
 
 
@@ -431,12 +428,10 @@ def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
     else:
         Su, coef, groups = _np64(row_structure[0]), _np64(row_structure[1]), row_structure[2]
     soft_np = np.ascontiguousarray(soft.numpy(), dtype=np.bool_)
-    batch = nbb.BarrierBatch(
-        _np64(Pd), _np64(qd), _np64(Gd), _np64(hd), soft_np, _np64(z0), Su, coef, *groups
-    )
-    out = nbb.BarrierOut(np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
-    _run_chunks(nbb.barrier_chunk, B, threads, batch, par, out)
-    if bool((out.iters == nbb.BAD_START).any()):
+    batch = (_np64(Pd), _np64(qd), _np64(Gd), _np64(hd), soft_np, _np64(z0), Su, coef, *groups)
+    out = (np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
+    _run_chunks(_core.barrier_chunk, B, threads, *batch, par, *out)
+    if bool((out[2] == _core.BARRIER_BAD_START).any()):
         raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
     return tuple(torch.from_numpy(a) for a in out)
 
