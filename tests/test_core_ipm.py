@@ -186,14 +186,15 @@ def test_interior_point_matches_numba_on_corridor_qps():
 
 
 def test_interior_point_matches_numba_on_random_dense_qps():
-    """solve_generic_batch on random dense QPs (feasible and not, with and without soft rows),
+    """solve_generic_batch on random dense QPs (feasible and not, with and without soft rows;
+    ``P`` positive definite, or only semidefinite so that the polish has no factor of ``P``),
     and the control box (zb) that makes the infeasibility certificate."""
     rng = np.random.default_rng(0)
     report = dict(samples=0, iter_mismatch=0, ulp_mismatch=0, z_s_sig=0.0, lam_certificate=0.0)
     statuses = set()
-    for n, m, B in ((4, 6, 20), (8, 20, 30), (12, 40, 20)):
-        A = rng.normal(size=(B, n, n))
-        P = np.ascontiguousarray(A @ A.transpose(0, 2, 1) + 0.5 * np.eye(n))
+    for n, m, B, rank in ((4, 6, 20, 4), (8, 20, 30, 8), (12, 40, 20, 12), (8, 24, 20, 5)):
+        A = rng.normal(size=(B, n, rank))
+        P = np.ascontiguousarray(A @ A.transpose(0, 2, 1) + (0.5 if rank == n else 0.0) * np.eye(n))
         q = rng.normal(size=(B, n)) * 5
         G = rng.normal(size=(B, m, n))
         G[:, : m // 4, n // 2 :] = 0.0  # rows with a nonzero range shorter than n
