@@ -86,21 +86,29 @@ def _ulp_changes(P, q, G, h, soft, zb, cfg, iters):
     return int((_generic(nb, P, np.nextafter(q, np.inf), G, h, soft, zb, cfg)[2] != iters).sum())
 
 
-def _same_multipliers(G, soft, lam_a, lam_b, lsig_a, lsig_b, report):
-    """The multipliers of one sample agree to rounding relative to their magnitude, or (a
-    degenerate optimum) differ by a vector that ``G'`` maps to rounding level, with
-    ``lam + lsig`` equal on the soft rows; the report gets the largest difference of the first
-    kind and the count of the second."""
+def _multiplier_agreement(G, soft, lam_a, lam_b, lsig_a, lsig_b):
+    """How the multipliers of one sample agree: ``("close", d)`` to rounding relative to their
+    magnitude (``d`` the largest difference), ``("null", d)`` differing by a vector that ``G'``
+    maps to rounding level with ``lam + lsig`` equal on the soft rows (a degenerate optimum),
+    else ``("differ", d)``."""
     scale = 1.0 + max(np.abs(lam_a).max(), np.abs(lsig_a).max())
     d = max(np.abs(lam_a - lam_b).max(), np.abs(lsig_a - lsig_b).max()) / scale
     if d <= TOL:
-        report["lam_lsig"] = max(report.get("lam_lsig", 0.0), d)
-        return
+        return "close", d
     null = np.abs(G.T @ (lam_a - lam_b)).max() / (scale * (1.0 + np.abs(G).max()))
     pair = np.abs((lam_a + lsig_a - lam_b - lsig_b)[soft]).max(initial=0.0) / scale
-    assert null <= TOL and pair <= TOL, (null, pair)
-    assert d <= NULL_TOL, d
-    report["null_space"] = report.get("null_space", 0) + 1
+    return ("null" if null <= TOL and pair <= TOL and d <= NULL_TOL else "differ"), d
+
+
+def _same_multipliers(G, soft, lam_a, lam_b, lsig_a, lsig_b, report):
+    """Asserts :func:`_multiplier_agreement` is not "differ"; the report gets the largest
+    difference of the close ones and the count of the null-space ones."""
+    kind, d = _multiplier_agreement(G, soft, lam_a, lam_b, lsig_a, lsig_b)
+    assert kind != "differ", d
+    if kind == "close":
+        report["lam_lsig"] = max(report.get("lam_lsig", 0.0), d)
+    else:
+        report["null_space"] = report.get("null_space", 0) + 1
 
 
 def _compare_generic(G, h, zb, soft, a, b, report):
@@ -286,10 +294,8 @@ def _divergent(wa, wb, soft):
             div |= rel[name] > TOL
     for k in range(B):
         slack_rows = soft & (wa.used_soft[k] != 0)
-        try:
-            _same_multipliers(wa.G[k], slack_rows, wa.lam[k], wb.lam[k], wa.lsig[k], wb.lsig[k], {})
-        except AssertionError:
-            div[k] = True
+        kind, _d = _multiplier_agreement(wa.G[k], slack_rows, wa.lam[k], wb.lam[k], wa.lsig[k], wb.lsig[k])
+        div[k] |= kind == "differ"
     return div, rel
 
 
