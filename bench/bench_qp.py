@@ -143,7 +143,7 @@ class _DoNothing(torch.autograd.Function):
 
 
 def method_ours(backend: str | None):
-    """The layer with ``backend`` ("numba" / "torch"); None: the floor, the same loop around
+    """The layer with ``backend`` ("compiled" / "torch"); None: the floor, the same loop around
     :class:`_DoNothing`."""
     layer = CorridorQP(OFFICIAL)
     solver = None if backend is None else SolverOptions(backend=backend)
@@ -252,7 +252,7 @@ def method_proxsuite():
 
 
 METHODS = [
-    ("ours", "ours: CorridorQP numba", lambda: method_ours("numba"), "whole layer, backward to inputs"),
+    ("ours", "ours: CorridorQP numba", lambda: method_ours("compiled"), "whole layer, backward to inputs"),
     (
         "ours-torch",
         "ours: CorridorQP torch (CPU)",
@@ -298,7 +298,7 @@ def _header(args) -> str:
         f"{k} {v}"
         for k, v in (
             ("torch", torch.__version__),
-            ("numba", numba.__version__),
+            ("compiled", numba.__version__),
             ("numpy", np.__version__),
             ("clarabel", _version("clarabel")),
             ("qpth", _version("qpth")),

@@ -3,7 +3,7 @@
 Three stage-2 training steps of Table III row T3-1 (weights learn) on the same batch of 64,
 interleaved round by round so that the shared machine's load hits them alike: the hard QP
 (``T3-1``), the smooth QP with the torch Newton solve (``T3-1s``, ``SmoothQPConfig.backend =
-"torch"``) and with the compiled one (``"numba"``, the CPU default). The QP layers alone
+"torch"``) and with the compiled one (``"compiled"``, the CPU default). The QP layers alone
 (forward + backward on the planner's outputs) are timed too, and the hard layer's forward
 without gradient that the smooth step runs for its status counts. Prints median [min-max] over the
 repeats and the ratios to the hard step, then the cold first call of the compiled barrier
@@ -44,7 +44,7 @@ from cordriver.testing.qp import realistic_instances
 inst = realistic_instances(8, OFFICIAL, seed=0)
 d = smooth_qp_data(OFFICIAL, *inst.args(), u_prev=inst.u_prev)
 args = (d.P, d.q, d.G, d.h, d.soft, d.z0, 1e-2, 1e3)
-opts = BarrierOptions(backend="numba")
+opts = BarrierOptions(backend="compiled")
 t0 = time.perf_counter(); barrier_solve(*args, options=opts); t1 = time.perf_counter()
 barrier_solve(*args, options=opts); t2 = time.perf_counter()
 print(f"{t1 - t0:.3f} {t2 - t1:.4f}")
@@ -154,13 +154,13 @@ def main() -> int:
     steps = {
         "stage 2, hard QP": make_step(hard),
         "stage 2, smooth torch": make_step(smooth, "torch"),
-        "stage 2, smooth numba": make_step(smooth, "numba"),
+        "stage 2, smooth numba": make_step(smooth, "compiled"),
     }
     alone = {
         "hard QP": make_qp_only(),
         "hard QP fwd, no grad": make_qp_only(grad=False),  # the smooth step's status counts
         "smooth QP torch": make_qp_only("torch"),
-        "smooth QP numba": make_qp_only("numba"),
+        "smooth QP numba": make_qp_only("compiled"),
     }
     for dname, batch in batches.items():
         times = {k: [] for k in (*steps, *alone)}

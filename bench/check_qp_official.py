@@ -68,9 +68,9 @@ def main(argv=None) -> int:
         print(_summary(f"export_qp vs official {k} (relative)", np.array(gaps[k]), ""))
     targets = np.stack([t for (v, t) in refs if v == "solved"])
     for label, cfg, backend in (
-        ("OFFICIAL numba", OFFICIAL, "numba"),
+        ("OFFICIAL numba", OFFICIAL, "compiled"),
         ("OFFICIAL torch", OFFICIAL, "torch"),
-        ("clean structure CorridorQPConfig() numba", CorridorQPConfig(), "numba"),
+        ("clean structure CorridorQPConfig() numba", CorridorQPConfig(), "compiled"),
     ):
         out = CorridorQP(cfg, SolverOptions(backend=backend))(x0, ref, corr, u_prev=up, Q=Q, R=R)
         ok = out.info.status == Status.SOLVED

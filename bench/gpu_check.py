@@ -87,7 +87,7 @@ def main() -> int:
     # 1. agreement
     inst = realistic_instances(args.check_batch, OFFICIAL, seed=0)
     out_d, g_d = fwd_bwd(layer, inst, device, "torch")
-    out_c, g_c = fwd_bwd(cpu_layer, inst, torch.device("cpu"), "numba")
+    out_c, g_c = fwd_bwd(cpu_layer, inst, torch.device("cpu"), "compiled")
     same_status = bool((out_d.info.status.cpu() == out_c.info.status).all())
     rows = [("controls", out_d.controls, out_c.controls), ("trajectory", out_d.trajectory, out_c.trajectory)]
     rows += [

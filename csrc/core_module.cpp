@@ -4,6 +4,9 @@
 #include "bindings.hpp"
 #include <utility>
 
+#include "cordriver_qp/dual.hpp"
+#include "cordriver_qp/ipm.hpp"
+#include "cordriver_qp/shared.hpp"
 #include "cordriver_qp/work.hpp"
 
 using namespace cordriver_qp;
@@ -63,6 +66,20 @@ PYBIND11_MODULE(_core, m) {
         {"DAS_NOT_RUN", DAS_NOT_RUN}, {"STAGE_DONE", STAGE_DONE}, {"STATIC_HEADER", STATIC_HEADER},
         {"WORK_HEADER", WORK_HEADER}};
     for (const auto& [name, value] : constants) m.attr(name) = value;
+    // the solvers' codes and defaults (ipm.hpp, dual.hpp, shared.hpp), shared with the torch twin
+    const std::pair<const char*, i64> codes[] = {
+        {"IPM_CONVERGED", IPM_CONVERGED}, {"IPM_INFEASIBLE", IPM_INFEASIBLE}, {"IPM_MAX_ITER", IPM_MAX_ITER},
+        {"IPM_NUMERICAL", IPM_NUMERICAL}, {"IPM_LOOSE", IPM_LOOSE}, {"DAS_OPTIMAL", DAS_OPTIMAL},
+        {"DAS_INFEASIBLE", DAS_INFEASIBLE}, {"DAS_FAILED", DAS_FAILED}, {"DAS_DEGENERATE", DAS_DEGENERATE},
+        {"N_NEWTON_REFINE", N_NEWTON_REFINE}, {"RANGE_REFINE", RANGE_REFINE}};
+    for (const auto& [name, value] : codes) m.attr(name) = value;
+    m.attr("RANGE_REG") = RANGE_REG;
+    m.attr("SHORT_STEP") = SHORT_STEP;
+    m.attr("CENTRING") = CENTRING;
+    // the interior point's settings vector ipm_par of the defaults (P_* order)
+    m.attr("DEFAULT_IPM_PAR") = py::make_tuple(EARLY_POLISH_TOL, static_cast<double>(EARLY_POLISH_ROUNDS),
+                                               static_cast<double>(POLISH_ROUNDS), LOOSE_TOL, TIGHT_LOOSE_TOL,
+                                               static_cast<double>(STALL_ITERS));
     m.def("work_layout", &work_layout, "Offset and size of each work_views field in its buffer.");
     m.def("int_size", &int_size, "Length of a solve's int buffer for B samples, m rows, ni int parameters.");
     bind_forward(m);

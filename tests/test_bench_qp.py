@@ -51,7 +51,7 @@ def test_build_instances_gives_the_number_asked_for(bench):
 
 def test_floor_and_layer_loops_run(bench):
     inst, qp, _, _ = bench.build_instances(4, seed=2025)
-    for backend in ("numba", None):
+    for backend in ("compiled", None):
         run, holder = bench.method_ours(backend)(inst, qp, 3, torch.float64)
         run()
         assert holder["z"].shape == (3, 2 * OFFICIAL.num_steps)

@@ -69,7 +69,7 @@ def _check_against_clarabel(layer, inst, backend, tol=1e-6):
     return n_checked, worst, out
 
 
-@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
 def test_official_realistic_against_clarabel(backend):
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(160, OFFICIAL, seed=11)
@@ -83,7 +83,7 @@ def test_official_realistic_against_clarabel(backend):
     assert np.mean(np.array(active) > 0) > 0.4
 
 
-@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
 def test_official_random_against_clarabel(backend):
     layer = CorridorQP(OFFICIAL)
     _check_against_clarabel(layer, random_instances(120, OFFICIAL, seed=12), backend)
@@ -110,13 +110,13 @@ def test_paper_preset_and_options_against_clarabel():
             )
             ref[..., 3] = 8.0
             inst = type(inst)(inst.x0, ref, inst.corridor, inst.u_prev)
-        _check_against_clarabel(layer, inst, "numba")
+        _check_against_clarabel(layer, inst, "compiled")
 
 
 def test_backends_agree_forward():
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(48, OFFICIAL, seed=14)
-    a = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="numba"))
+    a = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="compiled"))
     b = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
     assert torch.equal(a.info.status, b.info.status)
     torch.testing.assert_close(a.controls, b.controls, atol=1e-8, rtol=1e-8)

@@ -75,7 +75,7 @@ def test_export_equals_the_official_qp(cases):
         assert max(gaps.values()) <= 1e-12, (b, gaps)
 
 
-@pytest.mark.parametrize(("backend", "num"), [("numba", NUM), ("torch", 6)])
+@pytest.mark.parametrize(("backend", "num"), [("compiled", NUM), ("torch", 6)])
 def test_optimal_trajectories_equal_the_official_ones(cases, backend, num):
     (x0, ref, corr, up, R), official = cases
     out = CorridorQP(OFFICIAL)(
@@ -141,7 +141,7 @@ def test_state_origin_keeps_the_call_semantics():
         torch.testing.assert_close(out.info.rollout_states[:, 1::2, :2], ref, atol=1e-9, rtol=0)
 
 
-@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
 def test_state_origin_gradient_matches_finite_differences(backend):
     """The moved origin depends on x0's yaw: gradients w.r.t. x0 through the offset, at a fixed
     linearization point (the affine model does not depend on the nominal's position)."""
@@ -150,7 +150,7 @@ def test_state_origin_gradient_matches_finite_differences(backend):
     cfg = CorridorQPConfig(state_origin_m=0.943713, terminal_yaw_speed_weights=(1.0, 1.0))
     layer = CorridorQP(cfg)
     inst = realistic_instances(12, cfg, seed=43)
-    out = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="numba"))
+    out = layer(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="compiled"))
     b = int(torch.nonzero(out.info.status == Status.SOLVED)[0])
     one = inst[b : b + 1]
     nom = constant_control_nominal(one.x0, one.u_prev, cfg.num_steps, cfg.dt_s, cfg.vehicle.wheelbase_m)

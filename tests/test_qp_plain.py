@@ -1,6 +1,6 @@
 """The layer's one-pass common call (``CorridorQP._forward_plain``: CPU, the hard QP on the numba
 backend, the layer's weights, no nominal) against the general code it stands in for: the
-general numba solve (``_run_numba`` and ``_finish`` on the inputs as given), with bit-identical
+general numba solve (``_run_compiled`` and ``_finish`` on the inputs as given), with bit-identical
 outputs, statuses and gradients, and the ``_prepare`` path; inputs it does not take go the
 general way with the same results and errors."""
 
@@ -48,13 +48,13 @@ def _result(layer, out, tensors):
 
 
 def _plain_branch(layer, x0, ref, corr, up, flags, terminal=None):
-    """The general numba code (``_run_numba``, ``_finish``) on the inputs as given, as ``forward``
+    """The general numba code (``_run_compiled``, ``_finish``) on the inputs as given, as ``forward``
     ran them before ``_forward_plain``."""
     dr, dc, dw = (flags.get(k, False) for k in ("detach_reference", "detach_corridor", "detach_weights"))
     ref, corr = (ref.detach() if dr else ref), (corr.detach() if dc else corr)
     inp = _PreparedInputs(False, x0.dtype, x0, ref, corr, up, None, None, None, None)
     tw = layer._call_terminal(terminal, dw, x0)
-    return layer._finish(inp, layer._run_numba(layer._setup(layer.solver), inp, dw, tw))
+    return layer._finish(inp, layer._run_compiled(layer._setup(layer.solver), inp, dw, tw))
 
 
 def _count_plain(layer) -> list:

@@ -118,7 +118,7 @@ def _outputs_and_grads(layer, inst, weights, **kw):
     return [out.controls, out.states, out.info.status, out.info.iterations, *grads]
 
 
-@pytest.mark.parametrize("solver", [KKT, TORCH, SMOOTH], ids=["numba", "torch", "smooth"])
+@pytest.mark.parametrize("solver", [KKT, TORCH, SMOOTH], ids=["compiled", "torch", "smooth"])
 def test_learned_or_per_call_weights_equal_to_the_fixed_ones_change_nothing(instances, solver):
     """OFFICIAL's weights are 1 = exp(0): the learned layer, the fixed one and the fixed one given
     ``terminal=(1, 1)`` per call solve the same QP, bit for bit."""
@@ -137,7 +137,7 @@ def test_learned_or_per_call_weights_equal_to_the_fixed_ones_change_nothing(inst
 # the gradient to the terminal weights
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "solver, samples", [(KKT, 6), (TORCH, 3), (SMOOTH, 6)], ids=["numba", "torch", "smooth"]
+    "solver, samples", [(KKT, 6), (TORCH, 3), (SMOOTH, 6)], ids=["compiled", "torch", "smooth"]
 )
 def test_terminal_gradient_matches_central_differences(instances, solver, samples):
     inst = instances[:samples]
@@ -220,7 +220,7 @@ def test_export_uses_the_current_terminal_weights(instances):
     fixed = CorridorQP(dataclasses.replace(OFFICIAL, terminal_yaw_speed_weights=(0.5, 3.0)))
     with torch.no_grad():
         layer.log_terminal.copy_(torch.log(torch.tensor([0.5, 3.0], dtype=torch.float64)))
-    for backend in ("numba", "torch"):
+    for backend in ("compiled", "torch"):
         opts = SolverOptions(backend=backend)
         a = layer.export_qp(*inst.args(), u_prev=inst.u_prev, solver=opts)
         b = fixed.export_qp(*inst.args(), u_prev=inst.u_prev, solver=opts)

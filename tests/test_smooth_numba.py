@@ -62,7 +62,7 @@ def _solve_both(data, mu, **kw):
     """The torch reference and the compiled solve with its grouped rows (the production path)."""
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, mu, RHO)
     ours = barrier_solve(
-        *args, options=BarrierOptions(backend="numba", **kw), row_structure=data.row_structure
+        *args, options=BarrierOptions(backend="compiled", **kw), row_structure=data.row_structure
     )
     return barrier_solve(*args, options=BarrierOptions(backend="torch", **kw)), ours
 
@@ -124,7 +124,7 @@ def test_dense_rows_agree():
     inst = _batch(PAPER, 8, seed=9, kind="mixed")
     data = smooth_qp_data(PAPER, *inst.args(), u_prev=inst.u_prev)
     args = (data.P, data.q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
-    numba = BarrierOptions(backend="numba")
+    numba = BarrierOptions(backend="compiled")
     z_g, it_g, c_g = barrier_solve(*args, options=numba, row_structure=data.row_structure)
     z_d, it_d, c_d = barrier_solve(*args, options=numba)
     _assert_same_z(z_d, z_g)
@@ -146,7 +146,7 @@ def test_max_iter_and_threads():
         runs = []
         for k in (1, 2):  # the compiled solve runs min(torch's, numba's threads) chunks
             torch.set_num_threads(k)
-            numba = BarrierOptions(backend="numba")
+            numba = BarrierOptions(backend="compiled")
             runs.append(barrier_solve(*args, options=numba, row_structure=data.row_structure))
     finally:
         torch.set_num_threads(threads)
@@ -172,7 +172,7 @@ def test_non_finite_data_is_not_converged():
     q[1, 3] = float("nan")
     args = (data.P, q, data.G, data.h, data.soft, data.z0, 1e-2, RHO)
     (z_t, it_t, c_t), (z_n, it_n, c_n) = (
-        barrier_solve(*args, options=BarrierOptions(backend=b)) for b in ("torch", "numba")
+        barrier_solve(*args, options=BarrierOptions(backend=b)) for b in ("torch", "compiled")
     )
     assert c_t.tolist() == c_n.tolist() == [True, False, True]
     assert torch.equal(it_t, it_n)
@@ -184,13 +184,13 @@ def test_bad_start_and_backend_checks():
     data = smooth_qp_data(PAPER, *inst.args(), u_prev=inst.u_prev)
     z0 = data.z0.clone()
     z0[1, 1] = 10.0  # steering far outside its box
-    for backend in ("torch", "numba"):
+    for backend in ("torch", "compiled"):
         opts = BarrierOptions(backend=backend)
         with pytest.raises(InputError, match="strictly inside"):
             barrier_solve(data.P, data.q, data.G, data.h, data.soft, z0, 1e-2, RHO, options=opts)
     with pytest.raises(InputError, match="float64"):
         f32 = (t.float() for t in (data.P, data.q, data.G, data.h))
-        barrier_solve(*f32, data.soft, data.z0.float(), 1e-2, RHO, options=BarrierOptions(backend="numba"))
+        barrier_solve(*f32, data.soft, data.z0.float(), 1e-2, RHO, options=BarrierOptions(backend="compiled"))
     with pytest.raises(InputError, match="backend"):
         BarrierOptions(backend="cuda")
     with pytest.raises(InputError, match="max_iter"):
@@ -245,21 +245,21 @@ def test_smooth_corridor_qp_and_gradient_unchanged(name):
     config = dataclasses.replace(CONFIGS[name], num_sqp_iters=1) if name == "extra" else CONFIGS[name]
     inst = _batch(config, 10, seed=16, kind="mixed")
     outs, grads = {}, {}
-    for backend in ("torch", "numba"):
+    for backend in ("torch", "compiled"):
         out, leaves = _run(config, inst, backend)
         w = torch.linspace(0.5, 1.5, out.trajectory.numel(), dtype=torch.float64).reshape(
             out.trajectory.shape
         )
         loss = (w * out.trajectory).sum() + out.controls.square().sum()
         outs[backend], grads[backend] = out, torch.autograd.grad(loss, leaves)
-    a, b = outs["torch"], outs["numba"]
+    a, b = outs["torch"], outs["compiled"]
     for field in ("trajectory", "controls", "states"):
         _assert_same_z(getattr(a, field).detach().flatten(1), getattr(b, field).detach().flatten(1))
     assert torch.equal(a.iterations, b.iterations) and torch.equal(a.converged, b.converged)
     assert torch.allclose(a.max_violation, b.max_violation, rtol=1e-9, atol=1e-12)
     # the gradient holds H^-1 with the curvature mu / s^2 of rows whose slack s is ~ mu / rho
     # (1e-5 here): the 1e-12 rounding gap of the two solutions moves it by ~1e-7 of itself
-    for ga, gb in zip(grads["torch"], grads["numba"], strict=True):
+    for ga, gb in zip(grads["torch"], grads["compiled"], strict=True):
         assert float((ga - gb).abs().max()) <= 1e-6 * max(1.0, float(ga.abs().max()))
 
 
@@ -278,9 +278,9 @@ def test_numba_gradcheck(kind):
             u_prev=inst.u_prev,
             Q=q.expand(1, 4),
             R=r.expand(1, 2),
-            smooth=SmoothQPConfig(mu=0.1, tol=1e-11, backend="numba"),
+            smooth=SmoothQPConfig(mu=0.1, tol=1e-11, backend="compiled"),
         )
         return out.trajectory
 
-    _, leaves = _run(config, inst, "numba", mu=0.1)
+    _, leaves = _run(config, inst, "compiled", mu=0.1)
     assert torch.autograd.gradcheck(fn, leaves, eps=1e-6, atol=1e-5, rtol=1e-4)

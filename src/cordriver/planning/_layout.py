@@ -45,6 +45,7 @@ NOMINAL_CONSTANT, NOMINAL_REFERENCE, NOMINAL_GIVEN = (
 ST_SOLVED, ST_SLACK, ST_FAILED = _core.ST_SOLVED, _core.ST_SLACK, _core.ST_FAILED
 DAS_NOT_RUN, STAGE_DONE = _core.DAS_NOT_RUN, _core.STAGE_DONE
 STATIC_HEADER, WORK_HEADER = _core.STATIC_HEADER, _core.WORK_HEADER
+DEFAULT_IPM_PAR = np.array(_core.DEFAULT_IPM_PAR)  # the interior point's default settings (P_* order)
 
 
 def pack_statics(

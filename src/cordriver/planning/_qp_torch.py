@@ -2,7 +2,7 @@
 
 The QP data is built with differentiable torch operations (autograd carries the gradient
 from ``P, q, G, h`` back to the layer inputs); the QP itself is solved by a batched
-primal-dual interior-point method with the same algorithm as the numba backend, wrapped in
+primal-dual interior-point method with the same algorithm as the compiled backend, wrapped in
 :class:`QPFunction` whose backward is the active-set implicit-KKT adjoint with minimum-norm
 multipliers. All arithmetic is float64 (the caller casts).
 """
@@ -17,13 +17,14 @@ import torch
 import torch.nn.functional as F
 
 from cordriver.geometry_torch import global_from_local_vectors
-from cordriver.planning import _numba as nb
+from cordriver.planning import _core
+from cordriver.planning import _layout as lay
 from cordriver.planning.dynamics import Nominal, linearize
 from cordriver.planning.status import Status
 
-IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER = nb.IPM_CONVERGED, nb.IPM_INFEASIBLE, nb.IPM_MAX_ITER
-IPM_NUMERICAL, IPM_LOOSE = nb.IPM_NUMERICAL, nb.IPM_LOOSE
-N_NEWTON_REFINE = nb.N_NEWTON_REFINE
+IPM_CONVERGED, IPM_INFEASIBLE, IPM_MAX_ITER = _core.IPM_CONVERGED, _core.IPM_INFEASIBLE, _core.IPM_MAX_ITER
+IPM_NUMERICAL, IPM_LOOSE = _core.IPM_NUMERICAL, _core.IPM_LOOSE
+N_NEWTON_REFINE = _core.N_NEWTON_REFINE
 
 
 @dataclass(frozen=True)
@@ -193,7 +194,7 @@ def build(x0, uprev, ref, corr, Qw, Rw, nominal: Nominal, s: TorchStructure, Tw=
 # ----------------------------------------------------------------------------------------------
 class QPBatch(NamedTuple):
     """A batch of QPs ``min 1/2 z'Pz + q'z  s.t.  G z <= h`` (float64), the rows ``sm`` with a
-    priced slack (the numba twin's problem arguments)."""
+    priced slack (the C++ twin's problem arguments)."""
 
     P: torch.Tensor  # (B, n, n)
     q: torch.Tensor  # (B, n)
@@ -223,8 +224,8 @@ class Iterate(NamedTuple):
 
 class IPMSettings(NamedTuple):
     """The settings of one :func:`ipm_solve`: the slack ``penalty``, the merit tolerance
-    ``tol``, at most ``max_iter`` iterations, and the numba twin's settings vector ``ipm_par``
-    (``nb.P_*``; ``None``: ``nb.DEFAULT_IPM_PAR``; the early polish entries are not used here)."""
+    ``tol``, at most ``max_iter`` iterations, and the C++ twin's settings vector ``ipm_par``
+    (``P_*`` of ``planning._layout``; ``None``: ``DEFAULT_IPM_PAR``; the early polish entries are not used here)."""
 
     penalty: Penalty
     tol: float
@@ -234,7 +235,7 @@ class IPMSettings(NamedTuple):
 
 class _Linearization(NamedTuple):
     """The reduced Newton system at an iterate, shared by the predictor, corrector and centring
-    solves (numba twin's ``_newton`` arguments): the data ``P (B, n, n)``, ``G (B, m, n)``,
+    solves (C++ twin's ``_newton`` arguments): the data ``P (B, n, n)``, ``G (B, m, n)``,
     ``Gt = G'``; the Cholesky factor ``L`` of ``P + G' diag(Dt) G`` and the elimination
     coefficients ``D, Dt, ra, rb, kap (B, m)``; the soft mask ``sm`` and the point ``s, lam,
     sig_safe`` (``sig`` with 1 on the hard rows), ``lsig``; the residuals ``rz (B, n)``, ``rp,
@@ -298,14 +299,14 @@ def _soft_objective(qp: QPBatch, pen: Penalty, z):
 
 
 def classify(sm, s, lam, sig, lsig):
-    """Row types at an iterate: 0 inactive, 1 active, 2 violated soft row (as the numba twin)."""
+    """Row types at an iterate: 0 inactive, 1 active, 2 violated soft row (as the C++ twin)."""
     typ2 = sm & (sig > lsig)
     typ1 = ~typ2 & (s <= lam)
     return torch.where(typ2, 2, torch.where(typ1, 1, 0))
 
 
 def range_solve(P_eff, G, act, r, c):
-    """Batched twin of :func:`cordriver.planning._numba.ipm._range_solve`.
+    """Batched twin of the core's ``range_solve`` (``csrc/cordriver_qp/shared.hpp``).
 
     Solves ``[P_eff G_A'; G_A 0] [z; nu] = [r; c_A]`` with ``A = act (B, m)``; returns
     ``(z, nu (B, m), bad)`` with the minimum-norm ``nu`` on the active rows and 0 elsewhere.
@@ -324,11 +325,11 @@ def range_solve(P_eff, G, act, r, c):
     W = torch.cholesky_solve(GA.transpose(1, 2), Pf)  # (B, n, k)
     S = GA @ W
     dmax = S.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(1e-300)
-    shift = nb.RANGE_REG * dmax[:, None] + (~valid).to(S.dtype)
+    shift = _core.RANGE_REG * dmax[:, None] + (~valid).to(S.dtype)
     Sf, bad2 = _chol_factor(S + torch.diag_embed(shift))
     t = _bmv(GA, y) - cA
     nu = torch.zeros_like(t)
-    for _ in range(nb.RANGE_REFINE):
+    for _ in range(_core.RANGE_REFINE):
         nu = nu + torch.cholesky_solve((t - _bmv(S, nu)).unsqueeze(-1), Sf).squeeze(-1)
     nu = nu * valid
     z = y - _bmv(W, nu)
@@ -348,7 +349,7 @@ def _eq_solve(qp: QPBatch, pen: Penalty, typ):
 
 
 def polish(qp: QPBatch, pen: Penalty, point: Iterate, rounds: int):
-    """Batched twin of :func:`cordriver.planning._numba.ipm.polish`: up to ``rounds`` active-set
+    """Batched twin of the core's ``polish`` (``ipm.hpp``): up to ``rounds`` active-set
     solves from ``point``; returns ``(point, accepted (B,), certified (B,))``, the point the
     polished ``z`` with slacks and multipliers consistent with its active set (where accepted)."""
     _, _, G, h, sm = qp
@@ -394,7 +395,7 @@ def polish(qp: QPBatch, pen: Penalty, point: Iterate, rounds: int):
         active = active & changed
         if not bool(active.any()):
             break
-    # interior-point variables consistent with the polished active set (see the numba twin)
+    # interior-point variables consistent with the polished active set (see the C++ twin)
     zf = torch.where(have[:, None], zbest, z)
     v = _bmv(G, zf) - h
     zero = torch.zeros_like(h)
@@ -414,7 +415,7 @@ def polish(qp: QPBatch, pen: Penalty, point: Iterate, rounds: int):
 def _newton(lin: _Linearization, rc1, rc2, n_ref: int):
     """Batched Newton direction ``(dz, dlam, ds, dsig, dlsig)`` of the system ``lin`` with the
     complementarity right-hand sides ``rc1, rc2 (B, m)`` and ``n_ref`` refinement steps (twin of
-    the numba ``_newton``)."""
+    the core's ``newton``)."""
     P, G, Gt, L, D, Dt, ra, rb, kap, sm, s, lam, sig_safe, lsig, rz, rp, rsg = lin
     base = D * rp - rc1 / s
     other = rsg + rc2 / sig_safe
@@ -444,7 +445,7 @@ def _step_len(s, lam, sig, lsig, sm, use_soft, ds, dlam, dsig, dlsig):
 def _ipm_start(qp: QPBatch, Gt, pen: Penalty, init_mode: int):
     """The interior point's start (an :class:`Iterate`) and the samples whose first factor
     failed: the minimizer of ``1/2 z'Pz + q'z + 1/2 |Gz - h|^2`` with slacks and multipliers
-    shifted inside (``init_mode`` 0) or the cold start at ``z = 0`` (1), as the numba twin."""
+    shifted inside (``init_mode`` 0) or the cold start at ``z = 0`` (1), as the C++ twin."""
     P, q, G, h, sm = qp
     rho, mus = pen
     L, bad = _chol_factor(P + Gt @ G)
@@ -468,7 +469,7 @@ def _ipm_start(qp: QPBatch, Gt, pen: Penalty, init_mode: int):
 
 
 def _ipm_direction(qp: QPBatch, Gt, smf, mus, point: Iterate, residuals, gap, mu, use_soft, active):
-    """One Mehrotra predictor-corrector direction of the interior point (the numba twin's): the
+    """One Mehrotra predictor-corrector direction of the interior point (the C++ twin's): the
     factor of the reduced KKT matrix (and the samples where it failed), the corrected step
     ``(dz, dlam, ds, dsig, dlsig)`` and its longest feasible length; a centring direction where
     that length is short (below ``SHORT_STEP``, for the ``active`` samples) and the centring one is
@@ -499,11 +500,11 @@ def _ipm_direction(qp: QPBatch, Gt, smf, mus, point: Iterate, residuals, gap, mu
     rc2 = smf * (sig * lsig + dsig_a * dlsig_a - (sigma * mu)[:, None])
     dz, dlam, ds, dsig, dlsig = _newton(lin, rc1, rc2, N_NEWTON_REFINE)
     amax = _step_len(*sargs, ds, dlam, dsig, dlsig)
-    short = (amax < nb.SHORT_STEP) & active
+    short = (amax < _core.SHORT_STEP) & active
     if bool(short.any()):
-        # safeguard (numba twin): centring direction where Mehrotra's step is short
-        rc1c = s * lam - nb.CENTRING * mu[:, None]
-        rc2c = smf * (sig * lsig - nb.CENTRING * mu[:, None])
+        # safeguard (C++ twin): centring direction where Mehrotra's step is short
+        rc1c = s * lam - _core.CENTRING * mu[:, None]
+        rc2c = smf * (sig * lsig - _core.CENTRING * mu[:, None])
         cz, cl, cs, cg, clg = _newton(lin, rc1c, rc2c, N_NEWTON_REFINE)
         ac = _step_len(*sargs, cs, cl, cg, clg)
         take = (short & (ac > amax))[:, None]
@@ -516,7 +517,7 @@ def _ipm_direction(qp: QPBatch, Gt, smf, mus, point: Iterate, residuals, gap, mu
 def _ipm_finish(qp: QPBatch, pen: Penalty, best, best_point: Iterate, current: Iterate, status, settings):
     """The interior point's answer: the best iterate (``best_point``, where ``best`` merit is
     finite, else ``current``), polished where it converged or came loosely close, and the
-    final statuses (the numba twin's rules). ``settings``: ``(tol, loose_tol, tight_loose_tol,
+    final statuses (the C++ twin's rules). ``settings``: ``(tol, loose_tol, tight_loose_tol,
     polish_rounds, accept_loose)``. Returns ``(point, status)``."""
     tol, loose_tol, tight_loose_tol, polish_rounds, accept_loose = settings
     have = best < 1e300
@@ -556,7 +557,7 @@ def ipm_solve(
     accept_loose: bool = False,
     init_mode: int = 0,
 ):
-    """Batched twin of :func:`cordriver.planning._numba.ipm.ipm_solve` (interior point + polish).
+    """Batched twin of the core's ``ipm_solve`` (``ipm.hpp``) (interior point + polish).
 
     ``P (B, n, n)``, ``q (B, n)``, ``G (B, m, n)``, ``h (B, m)``; ``soft (m,)`` bool, the rows
     priced with a slack when ``use_soft``; ``zb (B, n)`` the box of ``z`` (its infeasibility
@@ -564,9 +565,9 @@ def ipm_solve(
     :class:`Iterate`); samples freeze once they stop.
     """
     (rho, mus), tol, max_iter, ipm_par = settings
-    par = nb.DEFAULT_IPM_PAR if ipm_par is None else ipm_par
-    loose_tol, tight_loose_tol = float(par[nb.P_LOOSE_TOL]), float(par[nb.P_TIGHT_LOOSE_TOL])
-    stall_iters, polish_rounds = int(par[nb.P_STALL_ITERS]), int(par[nb.P_POLISH_ROUNDS])
+    par = lay.DEFAULT_IPM_PAR if ipm_par is None else ipm_par
+    loose_tol, tight_loose_tol = float(par[lay.P_LOOSE_TOL]), float(par[lay.P_TIGHT_LOOSE_TOL])
+    stall_iters, polish_rounds = int(par[lay.P_STALL_ITERS]), int(par[lay.P_POLISH_ROUNDS])
     Bsz, m, n = G.shape
     dev = G.device
     Gt = G.transpose(1, 2)
@@ -644,7 +645,7 @@ def ipm_solve(
 
 
 def kkt_adjoint(P, G, soft_used, mus, z, s, lam, sig, lsig, g, eps_rel: float = 0.0, n_refine: int = 0):
-    """Batched twin of :func:`cordriver.planning._numba.kkt.kkt_backward`; returns ``(dz, nu, lam_eff)``."""
+    """Batched twin of the core's ``kkt_backward`` (``kkt.hpp``); returns ``(dz, nu, lam_eff)``."""
     typ = classify(soft_used, s, lam, sig, lsig)
     t1 = typ == 1
     t2 = typ == 2

@@ -12,6 +12,7 @@ problem of :mod:`cordriver.planning.smooth` instead (a different, smoothed solut
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Literal
 
@@ -19,7 +20,19 @@ from cordriver.errors import InputError
 
 __all__ = ["SMOOTH_BACKENDS", "SOLVER_OPTION_NAMES", "BarrierOptions", "SmoothQPConfig", "SolverOptions"]
 
-SMOOTH_BACKENDS = ("auto", "numba", "torch")
+SMOOTH_BACKENDS = ("auto", "compiled", "torch")
+
+
+def _renamed_backend(owner: object) -> None:
+    """``backend="numba"`` (before 0.5, when the compiled core was numba code) read as
+    ``"compiled"``, with a deprecation warning: stored scripts and configs keep working."""
+    if getattr(owner, "backend", None) == "numba":
+        warnings.warn(
+            f'{type(owner).__name__}(backend="numba") is now backend="compiled" (the core is C++ since 0.5)',
+            DeprecationWarning,
+            stacklevel=4,
+        )
+        object.__setattr__(owner, "backend", "compiled")
 
 
 def _check_newton(owner: str, mu_start: float, tol: float, max_iter: int, backend: str) -> None:
@@ -40,7 +53,7 @@ class BarrierOptions:
 
     Attributes:
         mu_start: first barrier weight of the continuation; tol: Newton decrement of the final
-            stage; max_iter: its Newton iterations at most; backend: ``"auto"``, ``"numba"`` or
+            stage; max_iter: its Newton iterations at most; backend: ``"auto"``, ``"compiled"`` or
             ``"torch"``.
     """
 
@@ -50,6 +63,7 @@ class BarrierOptions:
     backend: str = "auto"
 
     def __post_init__(self) -> None:
+        _renamed_backend(self)
         _check_newton("BarrierOptions", self.mu_start, self.tol, self.max_iter, self.backend)
 
 
@@ -70,8 +84,8 @@ class SmoothQPConfig:
             stage stops.
         max_iter: Newton iterations of the final stage at most (a sample that does not reach
             ``tol`` reports ``converged=False``).
-        backend: the Newton solve's implementation: ``"numba"`` (compiled, CPU float64),
-            ``"torch"`` (batched torch, any device; the reference) or ``"auto"`` (numba for
+        backend: the Newton solve's implementation: ``"compiled"`` (the C++ core, CPU float64),
+            ``"torch"`` (batched torch, any device; the reference) or ``"auto"`` (compiled for
             CPU float64 data, else torch). The gradient is torch's in every case; the layer
             uses torch whenever its ``SolverOptions.backend`` is ``"torch"``.
     """
@@ -113,29 +127,30 @@ class SolverOptions:
             no soft row violated by more than ``1e-6``), ``SOLVED_WITH_SLACK`` (converged,
             violated; ``max_violation`` says by how much) or ``FAILED`` (not converged).
         smooth: :class:`SmoothQPConfig` of the smooth gradient.
-        backend: ``"auto"`` (numba on the CPU, torch elsewhere), ``"numba"`` or ``"torch"``.
+        backend: ``"auto"`` (the compiled C++ core on the CPU, torch elsewhere),
+            ``"compiled"`` or ``"torch"`` (``"numba"``, the name before 0.5, reads as ``"compiled"``).
         on_invalid: a sample with non-finite input, negative corridor size or non-positive
             weight: ``"raise"`` an :class:`~cordriver.errors.InputError`, or ``"status"``
             (zeros and :attr:`~cordriver.planning.status.Status.INVALID_INPUT`).
         differentiate_linearization: torch backend only: the gradient also flows through the
             nominal trajectory the dynamics are linearized about.
-        threads: threads of a compiled call (None: torch's thread count, at most numba's);
+        threads: threads of a compiled call (None: torch's thread count, at most the CPUs this process may use);
             ``parallel_min_batch``: chunks of the batch on threads from this size on.
         max_iter: interior-point iterations at most; ``tol``: its relative residual / gap
             tolerance. ``active_set_max_steps``: steps of the dual active-set method tried first
-            on the hard QP (numba; 0: interior point only).
+            on the hard QP (compiled backend; 0: interior point only).
         early_polish_tol, early_polish_rounds, polish_rounds, loose_tol, tight_loose_tol,
             stall_iters: the interior point's polish and stall rules (docs/qp.md, "Solver");
             results do not depend on them beyond rounding while the polish certifies.
         grad_eps_rel: proximal regularization of the torch backend's KKT backward (relative to
             max diag P); ``grad_refine_iters``: its iterative-refinement steps. The compiled
             backward does not use them: it solves the active set's system by the range-space
-            method with a fixed refinement (``_numba.ipm.RANGE_REFINE``).
+            method with a fixed refinement (``RANGE_REFINE`` of ``csrc/cordriver_qp/shared.hpp``).
     """
 
     gradient: Literal["kkt", "smooth"] = "kkt"
     smooth: SmoothQPConfig = field(default_factory=SmoothQPConfig)
-    backend: Literal["auto", "numba", "torch"] = "auto"
+    backend: Literal["auto", "compiled", "torch"] = "auto"
     on_invalid: Literal["raise", "status"] = "raise"
     differentiate_linearization: bool = False
     threads: int | None = None
@@ -153,9 +168,10 @@ class SolverOptions:
     grad_refine_iters: int = 8
 
     def __post_init__(self) -> None:
+        _renamed_backend(self)
         choices = {
             "gradient": ("kkt", "smooth"),
-            "backend": ("auto", "numba", "torch"),
+            "backend": ("auto", "compiled", "torch"),
             "on_invalid": ("raise", "status"),
         }
         for name, allowed in choices.items():

@@ -35,14 +35,12 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import torch
 import torch.nn.functional as F
-from numba import config as numba_config
 from torch import nn
 
 from cordriver.config_dict import config_from_dict
 from cordriver.errors import InputError
 from cordriver.planning import _core
 from cordriver.planning import _layout as lay
-from cordriver.planning import _numba as nb
 from cordriver.planning import _qp_torch as tq
 from cordriver.planning.dynamics import (
     Nominal,
@@ -307,7 +305,7 @@ class CorridorQPInfo:
 
     Attributes:
         status: int64 :class:`Status` codes.
-        iterations: dual active-set steps (numba, hard QP) plus interior-point iterations (its
+        iterations: dual active-set steps (compiled backend, hard QP) plus interior-point iterations (its
             fallback, the slack re-solve, the torch backend), summed over SQP iterations.
         objective: cost of the returned controls (tracking + control terms, no slack penalty).
         max_violation: ``max(G z - h, 0)`` of the linear model (the slack used, if any), metres / SI.
@@ -395,7 +393,7 @@ class ExportedQP:
 
 
 # ----------------------------------------------------------------------------------------------
-# numba path: the compiled forward's results and the autograd function around them
+# compiled path: the C++ core's forward results and the autograd function around them
 # ----------------------------------------------------------------------------------------------
 class _SolverSetup(NamedTuple):
     """A :class:`SolverOptions` with the compiled kernels' packed statics made from it and the
@@ -430,8 +428,8 @@ class _PreparedInputs(NamedTuple):
     bad_idx: torch.Tensor | None
 
 
-class _NumbaSolve(NamedTuple):
-    """Result of :meth:`CorridorQP._numba_solve`: the solve's work buffers ``fw, iw`` (read as a
+class _CompiledSolve(NamedTuple):
+    """Result of :meth:`CorridorQP._compiled_solve`: the solve's work buffers ``fw, iw`` (read as a
     :class:`lay.Work` through :attr:`work`: the inputs as solved, the QP, the solution and its
     multipliers, in the moved coordinates of the state origin), views of them holding the
     outputs in the layer's convention (float64: ``controls (B, N, 2)``, ``states (B, N, 4)``,
@@ -469,6 +467,11 @@ _NO_OPTIONS = object()  # CorridorQP._fast before a call has set it
 _POOL: list = []  # [process id, workers, executor] of _run_chunks' thread pool, made on first use
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the platform has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
 def _run_chunks(fn, batch: int, threads: int, *args) -> list:
     """``fn(*args, b0, b1)`` over ``threads`` contiguous chunks of ``range(batch)``, the first in
     this thread and the others on a pool (the compiled kernels release the GIL); the results in
@@ -496,9 +499,9 @@ def _out_tensor(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
     return torch.from_numpy(a if dtype == torch.float64 else a.astype(np.float32))
 
 
-class _NumbaCorridorQP(torch.autograd.Function):
-    """The numba path as one autograd node around a solve that already ran (``res``, a
-    :class:`_NumbaSolve`; the weights, the move to the state origin and the solve all happen
+class _CompiledCorridorQP(torch.autograd.Function):
+    """The compiled path as one autograd node around a solve that already ran (``res``, a
+    :class:`_CompiledSolve`; the weights, the move to the state origin and the solve all happen
     in the compiled forward, the KKT backward and its chain rule in the compiled backward).
 
     Inputs in the layer's convention (rear axle, CPU); ``tw``: the terminal weights of the call
@@ -530,7 +533,7 @@ class _NumbaCorridorQP(torch.autograd.Function):
         if not any(needs[:7]):
             return (None,) * 9
         solve = ctx.res
-        grads = ctx.layer._numba_backward(solve, g_traj, g_controls, g_states)
+        grads = ctx.layer._compiled_backward(solve, g_traj, g_controls, g_states)
         if needs[6]:  # the per-sample gradients of the terminal weights, to the shape given
             gt = grads[6]
             if solve.terminal_log:  # of log_terminal: times the weights the solve used
@@ -679,7 +682,7 @@ class CorridorQP(nn.Module):
         self._mode = lay.NOMINAL_CONSTANT if config.nominal == "constant_control" else lay.NOMINAL_REFERENCE
         self._d = float(config.state_origin_m)
         self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
-        # (options, setup) of the last hard numba call: those options take _forward_plain directly
+        # (options, setup) of the last hard compiled call: those options take _forward_plain directly
         self._fast: tuple = (_NO_OPTIONS, None)
         self._log_weight_views: tuple = ()
         self._torch_struct: dict = {}
@@ -924,12 +927,12 @@ class CorridorQP(nn.Module):
     def _pick_backend(device, opts: SolverOptions) -> str:
         b = opts.backend
         if b == "auto":
-            b = "numba" if device.type == "cpu" and not opts.differentiate_linearization else "torch"
-        if b == "numba" and device.type != "cpu":
+            b = "compiled" if device.type == "cpu" and not opts.differentiate_linearization else "torch"
+        if b == "compiled" and device.type != "cpu":
             raise InputError(
-                "CorridorQP: the numba backend needs CPU tensors; use SolverOptions(backend='torch')"
+                "CorridorQP: the compiled backend needs CPU tensors; use SolverOptions(backend='torch')"
             )
-        if b == "numba" and opts.differentiate_linearization:
+        if b == "compiled" and opts.differentiate_linearization:
             raise InputError(
                 "CorridorQP: differentiate_linearization=True needs SolverOptions(backend='torch')"
             )
@@ -974,7 +977,7 @@ class CorridorQP(nn.Module):
                 ``SolverOptions(backend="torch")``.
             terminal: optional positive terminal yaw / speed weights ``(2,)`` or ``(B, 2)``
                 replacing the layer's (``terminal_yaw_speed_weights``, or ``log_terminal``
-                when learned), with their gradient; on the numba backend one pair per call
+                when learned), with their gradient; on the compiled backend one pair per call
                 (rows of a ``(B, 2)`` must be equal).
 
         Returns:
@@ -1005,7 +1008,7 @@ class CorridorQP(nn.Module):
         tw = self._call_terminal(terminal, detach_weights, x0)
         hard = opts.gradient == "kkt"
         setup = self._setup(opts) if hard else None  # the compiled statics: the hard QP only
-        if hard and backend == "numba":
+        if hard and backend == "compiled":
             self._fast = (opts, setup)
             if plain:
                 out = self._forward_plain(setup, tw, *args)
@@ -1026,13 +1029,13 @@ class CorridorQP(nn.Module):
         )
         if not hard:
             return self._finish(inp, self._solve_smooth(opts, inp, self._terminal_tensor(tw, inp.x0)))
-        if backend == "numba":
-            return self._finish(inp, self._run_numba(setup, inp, terminal=tw))
+        if backend == "compiled":
+            return self._finish(inp, self._run_compiled(setup, inp, terminal=tw))
         return self._finish(inp, self._forward_torch(setup, opts, inp, tw))
 
     def _forward_torch(self, setup: _SolverSetup, opts: SolverOptions, inp: _PreparedInputs, tw) -> tuple:
         """The torch backend's solve of the prepared inputs ``inp`` as :meth:`_finish`'s ``outs``;
-        the samples it leaves ``FAILED`` solved again on the numba backend (:meth:`_retry_on_numba`).
+        the samples it leaves ``FAILED`` solved again on the compiled backend (:meth:`_retry_compiled`).
         ``tw``: the call's terminal weights (:meth:`_call_terminal`)."""
         x0, ref, corr, u_prev, Q, R, nominal = inp[2:9]
         inputs = (x0, u_prev, ref, corr, Q, R, nominal, tw)
@@ -1051,7 +1054,7 @@ class CorridorQP(nn.Module):
         traj = X[:, ke - 1 :: ke, :2]
         failed = status == Status.FAILED
         if not opts.differentiate_linearization and bool(failed.any()):
-            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_on_numba(
+            traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._retry_compiled(
                 setup,
                 failed.nonzero().squeeze(-1),
                 inputs,
@@ -1062,9 +1065,9 @@ class CorridorQP(nn.Module):
     def _forward_plain(
         self, setup, tw, x0, reference, corridor, u_prev, detach_reference, detach_corridor, detach_weights
     ) -> CorridorQPOutput | None:
-        """The common call in one pass (the hard QP on the numba backend, the layer's weights, no
+        """The common call in one pass (the hard QP on the compiled backend, the layer's weights, no
         nominal; ``tw``: the call's terminal weights, :meth:`_call_terminal`): what :meth:`_prepare`,
-        :meth:`_run_numba` and :meth:`_finish` do for it, without their generality (at B = 1 the
+        :meth:`_run_compiled` and :meth:`_finish` do for it, without their generality (at B = 1 the
         Python around the compiled calls costs as much as the solve). For batched float32 /
         float64 CPU tensors of one dtype and the right shapes (a 2-column reference), whose
         validity the compiled forward checks; None for any other input or where that check fails
@@ -1097,7 +1100,7 @@ class CorridorQP(nn.Module):
         res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
         if res is None:
             return None
-        traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._numba_outputs(
+        traj, controls, X, Xr, status, iters, obj, viol, dev_m = self._compiled_outputs(
             res, dtype, x0, u_prev, ref, corr, lq, lr, tw
         )
         if logger.isEnabledFor(logging.DEBUG):
@@ -1220,19 +1223,19 @@ class CorridorQP(nn.Module):
             nominal = Nominal(nominal.states + F.pad(offset, (0, 2))[:, None], nominal.controls)
         return x0, ref, nominal
 
-    # ---------------------------------------------------------------- numba path
+    # ---------------------------------------------------------------- compiled path
     @staticmethod
     def _threads(opts: SolverOptions, batch: int) -> int:
         """Threads of a compiled call on ``batch`` samples: ``opts.threads`` or torch's thread
-        count (the caller's ``--threads``), at most numba's, from ``parallel_min_batch`` samples
-        on. The kernels are serial numba code on Python threads, so numba's OpenMP layer (which
-        would reset the process's OpenMP thread count, torch's included) never starts."""
+        count (the caller's ``--threads``), at most the CPUs this process may use, from
+        ``parallel_min_batch`` samples on (the core's kernels are serial and release the GIL;
+        the chunks run on Python threads, :func:`_run_chunks`)."""
         if batch < opts.parallel_min_batch:
             return 1
         wanted = torch.get_num_threads() if opts.threads is None else opts.threads
-        return max(1, min(wanted, numba_config.NUMBA_NUM_THREADS))
+        return max(1, min(wanted, usable_cpus()))
 
-    def _numba_solve(
+    def _compiled_solve(
         self,
         x0,
         uprev,
@@ -1246,9 +1249,9 @@ class CorridorQP(nn.Module):
         nom_controls=None,
         move=True,
         setup=None,
-    ) -> _NumbaSolve | None:
+    ) -> _CompiledSolve | None:
         """One compiled forward on float64 contiguous arrays in the layer's convention
-        (``nb.forward_chunk`` over chunks of the batch, then ``nb.forward_fallback`` where the
+        (``_core.forward_chunk`` over chunks of the batch, then ``_core.forward_fallback`` where the
         dual active-set method did not settle a sample); ``qw, rw``: the log-weights ``(1, 4),
         (1, 2)`` when ``log_weights``, else per-sample ``(B, 4), (B, 2)``; ``move=False`` skips the
         state-origin move (inputs already in the moved coordinates, as :meth:`export_qp` gives
@@ -1268,8 +1271,8 @@ class CorridorQP(nn.Module):
         inp = lay.Inputs(x0, uprev, ref, corr, qw, rw, nx, nu, bool(log_weights), d, int(mode))
         return self._solve_inputs(setup, inp, check)
 
-    def _solve_inputs(self, setup: _SolverSetup, inp: lay.Inputs, check: bool) -> _NumbaSolve | None:
-        """:meth:`_numba_solve` on its :class:`lay.Inputs` (contiguous float64 arrays)."""
+    def _solve_inputs(self, setup: _SolverSetup, inp: lay.Inputs, check: bool) -> _CompiledSolve | None:
+        """:meth:`_compiled_solve` on its :class:`lay.Inputs` (contiguous float64 arrays)."""
         B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
         fw, iw = _core.work_buffers(
@@ -1283,12 +1286,12 @@ class CorridorQP(nn.Module):
                 return None
             pending += left
         if pending:
-            _run_chunks(nb.forward_fallback, B, threads, sf, si, fw, iw)
-        return _NumbaSolve(fw, iw, *_core.outputs(fw, iw), inp.d, inp.log_weights, setup)
+            _run_chunks(_core.forward_fallback, B, threads, sf, si, fw, iw)
+        return _CompiledSolve(fw, iw, *_core.outputs(fw, iw), inp.d, inp.log_weights, setup)
 
-    def _numba_backward(self, res: _NumbaSolve, g_traj, g_controls, g_states):
+    def _compiled_backward(self, res: _CompiledSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
-        of the terminal weights in ``res.setup.sf``) of a :class:`_NumbaSolve` from the gradients
+        of the terminal weights in ``res.setup.sf``) of a :class:`_CompiledSolve` from the gradients
         of its three outputs (tensors, or None for zero)."""
         outs = (res.trajectory, res.controls, res.states)
         g = [
@@ -1324,7 +1327,7 @@ class CorridorQP(nn.Module):
             grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
-    def _run_numba(
+    def _run_compiled(
         self,
         setup,
         inp: _PreparedInputs,
@@ -1350,12 +1353,12 @@ class CorridorQP(nn.Module):
         ns = nc = None
         if nominal is not None:
             ns, nc = nominal.states.detach().cpu().numpy(), nominal.controls.detach().cpu().numpy()
-        res = self._numba_solve(
+        res = self._compiled_solve(
             _np64(x0), upn, _np64(ref), _np64(corr), qn, rn, inp.Q is None, False, ns, nc, setup=setup
         )
-        return self._numba_outputs(res, inp.dtype, x0, u_prev, ref, corr, qw, rw, terminal)
+        return self._compiled_outputs(res, inp.dtype, x0, u_prev, ref, corr, qw, rw, terminal)
 
-    def _numba_outputs(self, res: _NumbaSolve, dtype, x0, u_prev, ref, corr, qw, rw, terminal) -> tuple:
+    def _compiled_outputs(self, res: _CompiledSolve, dtype, x0, u_prev, ref, corr, qw, rw, terminal) -> tuple:
         """The solve ``res`` of the inputs ``x0 .. rw`` (tensors, ``u_prev`` or None; the weights as
         given to the solve) and the terminal weights of :meth:`_call_terminal` as :meth:`_finish`'s
         ``outs`` in ``dtype``: ``traj, controls, states`` (one autograd node where a gradient is
@@ -1372,7 +1375,7 @@ class CorridorQP(nn.Module):
         ):
             if terminal is not None and terminal[1]:
                 res = res._replace(terminal_log=True)
-            traj, controls, X = _NumbaCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, tw, self, res)
+            traj, controls, X = _CompiledCorridorQP.apply(x0, u_prev, ref, corr, qw, rw, tw, self, res)
         else:
             traj, controls, X = (_out_tensor(a, dtype) for a in (res.trajectory, res.controls, res.states))
         f = torch.from_numpy
@@ -1388,8 +1391,8 @@ class CorridorQP(nn.Module):
             f(res.deviation),
         )
 
-    def _retry_on_numba(self, setup, idx, inputs, outs):
-        """The samples ``idx`` that the torch backend left ``FAILED``, solved again on the numba
+    def _retry_compiled(self, setup, idx, inputs, outs):
+        """The samples ``idx`` that the torch backend left ``FAILED``, solved again on the compiled
         backend (on the CPU), whose slack re-solve falls back to an exact active set where the
         interior point stalls. ``inputs``: the validated inputs in the layer's convention and the
         call's terminal weights (:meth:`_call_terminal`); ``outs``: the torch path's ``(traj,
@@ -1402,7 +1405,7 @@ class CorridorQP(nn.Module):
             tw, is_log = terminal
             terminal = ((tw[idx] if tw.ndim == 2 else tw).cpu(), is_log)
         sx0, sup, sref, scorr, sq, sr = sub
-        again = self._run_numba(
+        again = self._run_compiled(
             setup,
             _PreparedInputs(False, torch.float64, sx0, sref, scorr, sup, sq, sr, nom, None),
             terminal=terminal,
@@ -1522,10 +1525,10 @@ class CorridorQP(nn.Module):
         if offset is not None:
             x0, ref, nominal = layer._to_state_origin(x0, ref, nominal, offset)
         backend = layer._pick_backend(x0.device, opts)
-        if backend == "numba":
+        if backend == "compiled":
             ns = None if nominal is None else nominal.states.cpu().numpy()
             nc = None if nominal is None else nominal.controls.cpu().numpy()
-            res = layer._numba_solve(
+            res = layer._compiled_solve(
                 *(_np64(t) for t in (x0, u_prev, ref, corr, Q, R)),
                 False,
                 False,

@@ -28,7 +28,7 @@ equal to :meth:`CorridorQP.export_qp` to rounding, see the tests), the barrier p
 
 The solve is a batched damped Newton method (Armijo backtracking, steps kept inside the hard
 rows) with a short continuation in ``mu``, in float64, to a Newton decrement of ``tol``; on CPU
-float64 data it runs compiled (``_numba/barrier.py``, chunks of the batch on threads), the
+float64 data it runs compiled (the C++ core's ``barrier.hpp``, chunks of the batch on threads), the
 batched torch loop below being its reference (``backend="torch"``, and any other device).
 The gradient is the implicit-function-theorem derivative of the smooth optimality
 condition ``F(z, theta) = Pz + q + G' w(Gz - h) = 0``: the returned ``z`` is one Newton step
@@ -53,7 +53,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
-from numba import config as numba_config
 
 from cordriver.errors import InputError
 from cordriver.geometry_torch import global_from_local_vectors
@@ -66,7 +65,7 @@ from cordriver.planning.dynamics import (
     reference_nominal,
 )
 from cordriver.planning.options import BarrierOptions, SmoothQPConfig
-from cordriver.planning.qp import CorridorQPConfig, _np64, _run_chunks, row_layout
+from cordriver.planning.qp import CorridorQPConfig, _np64, _run_chunks, row_layout, usable_cpus
 
 __all__ = [
     "BarrierOptions",
@@ -82,7 +81,9 @@ __all__ = [
 
 # the Newton method's constants, shared with the compiled solve (one definition)
 _ARMIJO = _core.BARRIER_ARMIJO  # sufficient-decrease constant of the line search
-_FRACTION_TO_BOUNDARY = _core.BARRIER_FRACTION_TO_BOUNDARY  # a step stops this fraction of the way to the nearest hard row
+_FRACTION_TO_BOUNDARY = (
+    _core.BARRIER_FRACTION_TO_BOUNDARY
+)  # a step stops this fraction of the way to the nearest hard row
 _MAX_HALVINGS = _core.BARRIER_MAX_HALVINGS
 _CONTINUATION_FACTOR = _core.BARRIER_CONTINUATION_FACTOR  # mu is divided by this per continuation stage
 _STAGE_DECREMENT = _core.BARRIER_STAGE_DECREMENT  # Newton decrement at which an intermediate stage ends
@@ -104,7 +105,7 @@ class BarrierQPData:
         z0: ``(B, n)`` a point strictly inside the hard rows (the solver's start).
         row_structure: ``(Su, coef, groups)``, the speed and corridor rows of ``G`` as
             coefficients ``coef (B, m, 3)`` (no gradient) on the basis rows of ``Su`` with the
-            hard layer's row groups (``groups``, numpy, see ``_numba.assembly.row_groups``):
+            hard layer's row groups (``groups``, numpy, see the core's ``row_groups``):
             the compiled solve applies them through the basis (exact to rounding; a row that
             does not match ``G`` is applied densely). ``None``: every row dense.
     """
@@ -272,7 +273,7 @@ def _row_coefficients(config: CorridorQPConfig, st, corridor: torch.Tensor, nom_
 
 
 def _row_groups(config: CorridorQPConfig) -> tuple[np.ndarray, ...]:
-    """The hard layer's row groups of ``config`` (``_numba.assembly.row_groups``)."""
+    """The hard layer's row groups of ``config`` (the core's ``row_groups``, ``assembly.hpp``)."""
     corr_steps = np.asarray(config.corridor_steps, dtype=np.int64)
     num_groups = config.num_steps + len(corr_steps)
     groups = (np.empty(config.num_rows, np.int64),) + tuple(np.empty(num_groups, np.int64) for _ in range(4))
@@ -413,8 +414,8 @@ def _torch_solve(Pd, qd, rows, z0, mu, rho, options: BarrierOptions):
     return z, iters, dec <= tol, L
 
 
-def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
-    """The same solve compiled (:func:`cordriver.planning._numba.barrier.barrier_chunk`) on
+def _compiled_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
+    """The same solve compiled (the C++ core's ``barrier_chunk``) on
     chunks of the batch over ``threads`` threads; CPU float64 tensors in and out."""
     B, n = qd.shape
     m = hd.shape[1]
@@ -436,11 +437,11 @@ def _numba_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
     return tuple(torch.from_numpy(a) for a in out)
 
 
-def _use_numba(backend: str, tensors) -> bool:
+def _use_compiled(backend: str, tensors) -> bool:
     cpu64 = all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
-    if backend == "numba" and not cpu64:
-        raise InputError("barrier_solve: backend='numba' needs CPU float64 tensors")
-    return backend == "numba" or (backend == "auto" and cpu64)
+    if backend == "compiled" and not cpu64:
+        raise InputError("barrier_solve: backend='compiled' needs CPU float64 tensors")
+    return backend == "compiled" or (backend == "auto" and cpu64)
 
 
 def barrier_solve(
@@ -478,12 +479,12 @@ def barrier_solve(
     options = BarrierOptions() if options is None else options
     with torch.no_grad():
         Pd, qd, Gd, hd, z0d = (t.detach() for t in (P, q, G, h, z0))
-        if _use_numba(options.backend, (Pd, qd, Gd, hd, z0d)):
-            # chunks on torch's thread count, at most numba's (a sample costs ~0.3-0.6 ms, so
+        if _use_compiled(options.backend, (Pd, qd, Gd, hd, z0d)):
+            # chunks on torch's thread count, at most the usable CPUs (a sample costs ~0.3-0.6 ms, so
             # even two samples are worth two threads)
-            threads = max(1, min(torch.get_num_threads(), numba_config.NUMBA_NUM_THREADS))
+            threads = max(1, min(torch.get_num_threads(), usable_cpus()))
             par = np.array([mu, rho, options.mu_start, options.tol, options.max_iter], dtype=np.float64)
-            z, L, iters, converged = _numba_solve(
+            z, L, iters, converged = _compiled_solve(
                 Pd, qd, Gd, hd, soft.cpu(), z0d, par, threads, row_structure
             )
         else:
