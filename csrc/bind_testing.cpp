@@ -10,6 +10,7 @@
 #include "bindings.hpp"
 #include "cordriver_qp/assembly.hpp"
 #include "cordriver_qp/dual.hpp"
+#include "cordriver_qp/ipm.hpp"
 #include "cordriver_qp/kkt.hpp"
 #include "cordriver_qp/linalg.hpp"
 #include "cordriver_qp/shared.hpp"
@@ -291,14 +292,49 @@ bool kkt_backward_py(const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& h
                         dzv, nuv, lev);
 }
 
+// polish(qp, cfg, v, fac, rounds, early) with the tuples of numba's call on dense rows:
+// qp = (P, q, G, h, soft, zb), cfg = (use_soft, rho, mus, tol, max_iter, ipm_par),
+// v = (z, s, lam, sig, lsig), fac = (L, ok); soft a 0 / 1 mask. Returns (accepted, certified).
+py::tuple polish_py(const py::tuple& qp, const py::tuple& cfg, const py::tuple& v, const py::tuple& fac, i64 rounds,
+                    bool early) {
+    need(qp.size() == 6 && cfg.size() == 6 && v.size() == 5 && fac.size() == 2,
+         "qp: 6 arrays, cfg: 6 settings, v: 5 arrays, fac: (L, ok)");
+    const ArrD P = item<ArrD>(qp, 0, "P"), q = item<ArrD>(qp, 1, "q"), G = item<ArrD>(qp, 2, "G");
+    const ArrD h = item<ArrD>(qp, 3, "h"), zb = item<ArrD>(qp, 5, "zb");
+    const ArrI soft = item<ArrI>(qp, 4, "soft");
+    const ArrD par = item<ArrD>(cfg, 5, "ipm_par"), L = item<ArrD>(fac, 0, "L");
+    ArrD z = item<ArrD>(v, 0, "z"), s = item<ArrD>(v, 1, "s"), lam = item<ArrD>(v, 2, "lam");
+    ArrD sig = item<ArrD>(v, 3, "sig"), lsig = item<ArrD>(v, 4, "lsig");
+    const i64 n = square(P, "P");
+    need_shape(G, "G", {-1, n});
+    const i64 m = G.shape(0);
+    for (const ArrD* a : std::initializer_list<const ArrD*>{&q, &zb, &z}) need_shape(*a, "q, zb, z", {n});
+    for (const ArrD* a : std::initializer_list<const ArrD*>{&h, &s, &lam, &sig, &lsig})
+        need_shape(*a, "h, s, lam, sig, lsig", {m});
+    need_shape(soft, "soft", {m});
+    need_shape(par, "ipm_par", {NUM_P});
+    need_shape(L, "L", {n, n});
+    need(rounds >= 0, "rounds: a number of rounds");
+    const Settings set{cfg[0].cast<bool>(), cfg[1].cast<double>(), cfg[2].cast<double>(), cfg[3].cast<double>(),
+                       cfg[4].cast<i64>(), vec_in(par)};
+    const Factor f{mat_in(L), fac[1].cast<bool>()};
+    const Iterate it{vec_out(z), vec_out(s), vec_out(lam), vec_out(sig), vec_out(lsig)};
+    std::pair<bool, bool> res;
+    {
+        py::gil_scoped_release release;
+        Owned<i64> lo(m), hi(m), neg(m);
+        neg.vec().fill(-1);
+        row_ranges(mat_in(G), lo.vec(), hi.vec());
+        const Problem pr{mat_in(P), vec_in(q), dense_ops(mat_in(G), lo.vec(), hi.vec(), neg.vec()), vec_in(h),
+                         vec_in(soft), vec_in(zb)};
+        res = polish(pr, set, it, f, rounds, early);
+    }
+    return py::make_tuple(res.first, res.second);
+}
+
 }  // namespace
 
 void bind_testing(py::module_& m) {
-    const std::pair<const char*, i64> constants[] = {{"DAS_OPTIMAL", DAS_OPTIMAL},
-                                                     {"DAS_INFEASIBLE", DAS_INFEASIBLE},
-                                                     {"DAS_FAILED", DAS_FAILED},
-                                                     {"DAS_DEGENERATE", DAS_DEGENERATE}};
-    for (const auto& [name, value] : constants) m.attr(name) = value;
     m.def("factor_p", &factor_p_py, py::arg("P").noconvert(), py::arg("Lp").noconvert(),
           "The lower Cholesky factor of P into Lp (numba factor_p); False if P is not positive definite.");
     m.def("row_ranges", &row_ranges_py, py::arg("G").noconvert(), py::arg("lo").noconvert(),
@@ -342,4 +378,9 @@ void bind_testing(py::module_& m) {
           py::arg("nu").noconvert(), py::arg("lam_eff").noconvert(),
           "The implicit-KKT adjoint at the solution v = (z, s, lam, sig, lsig) (numba kkt.kkt_backward): dz, "
           "nu, lam_eff written for the loss gradient g; soft a 0 / 1 mask; False if the system failed.");
+    m.def("polish", &polish_py, py::arg("qp"), py::arg("cfg"), py::arg("v"), py::arg("fac"),
+          py::arg("rounds") = POLISH_ROUNDS, py::arg("early") = false,
+          "The active-set polish of the iterate v on dense rows (numba ipm.polish): qp = (P, q, G, h, soft, zb), "
+          "cfg = (use_soft, rho, mus, tol, max_iter, ipm_par), v = (z, s, lam, sig, lsig), fac = (L, ok) "
+          "(factor_p); (accepted, certified), v overwritten when accepted.");
 }

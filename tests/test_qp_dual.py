@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 
 from cordriver.errors import InputError
 from cordriver.planning import OFFICIAL, PAPER, CorridorQP, SolverOptions, Status, _core
-from cordriver.planning import _numba as nb
 from cordriver.testing.qp import feasibility_margin, polished_reference, random_instances, realistic_instances
 
 
@@ -205,13 +204,11 @@ def test_soft_active_set_matches_clarabel():
             assert (Gt @ x - ht).max() <= 1e-10 * (1 + np.abs(ht).max())
             assert f <= f_ref + 1e-9 * (1 + abs(f_ref))
             assert np.abs(x - z_ref).max() <= 1e-5 * max(1.0, np.abs(z_ref).max())
-            lo, hi = np.empty(m, np.int64), np.empty(m, np.int64)
-            _core.row_ranges(G, lo, hi)
-            ok, cert = nb.polish(
-                nb.Problem(P, q, nb._dense_ops(G, lo, hi), h, qp.soft, np.full(n, np.inf)),
-                nb.Settings(True, qp.rho, qp.mus, 0.0, 0, nb.DEFAULT_IPM_PAR),
-                nb.Iterate(z, s, lam, sig, lsig),
-                nb.Factor(Lp, True),
+            ok, cert = _core.polish(  # on dense rows (the binding makes their ranges)
+                (P, q, G, h, qp.soft.astype(np.int64), np.full(n, np.inf)),
+                (True, qp.rho, qp.mus, 0.0, 0, np.array(_core.DEFAULT_IPM_PAR)),
+                (z, s, lam, sig, lsig),
+                (Lp, True),
             )
             if status == _core.DAS_OPTIMAL:
                 assert ok and cert
@@ -232,14 +229,16 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
     s, lam, sig, lsig = (np.zeros((1, m)) for _ in range(4))
     st_, it_ = np.zeros(1, np.int64), np.zeros(1, np.int64)
     opts = layer.solver
-    nb.solve_generic_batch(
-        (P, q, G, h, qp.soft, layer._zb[None]),
-        nb.Settings(True, qp.rho, qp.mus, opts.tol, opts.max_iter, layer._setup(opts).ipm_par),
-        nb.Iterate(z, s, lam, sig, lsig),
+    _core.solve_generic_batch(
+        (P, q, G, h, qp.soft.astype(np.int64), layer._zb[None]),
+        (True, qp.rho, qp.mus, opts.tol, opts.max_iter, layer._setup(opts).ipm_par),
+        (z, s, lam, sig, lsig),
         st_,
         it_,
     )
-    assert st_[0] not in (nb.IPM_CONVERGED, nb.IPM_LOOSE), "the case no longer stalls the interior point"
+    assert st_[0] not in (_core.IPM_CONVERGED, _core.IPM_LOOSE), (
+        "the case no longer stalls the interior point"
+    )
     ref = inst.reference.clone().requires_grad_(True)
     out = layer(x0, ref, inst.corridor, u_prev=inst.u_prev)
     assert out.info.status.tolist() == [Status.SOLVED_WITH_SLACK]
@@ -267,10 +266,10 @@ def test_stalled_slack_resolve_falls_back_to_active_set():
         assert ref.grad.reshape(-1)[k].item() == pytest.approx(fd, rel=1e-4, abs=1e-5), k
 
 
-def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
+def test_torch_backend_retries_failed_samples_on_compiled(monkeypatch):
     """The torch backend's slack re-solve stalls on the stall case too; the layer solves
-    such samples again on the numba backend. In a batch with an ordinary sample, that sample
-    keeps the torch backend's answer, the stall case gets the numba backend's answer and
+    such samples again on the compiled backend. In a batch with an ordinary sample, that sample
+    keeps the torch backend's answer, the stall case gets the compiled backend's answer and
     gradients (to 1e-9)."""
     layer = CorridorQP(STALL_CONFIG)
     x0s, stall = _stall_case()
@@ -280,23 +279,25 @@ def test_torch_backend_retries_failed_samples_on_numba(monkeypatch):
         torch.cat([getattr(good, k), getattr(stall, k)]) for k in ("reference", "corridor", "u_prev")
     )
     with monkeypatch.context() as mp:  # without the retry the torch backend fails the stall case
-        mp.setattr(layer, "_retry_on_numba", lambda setup, idx, inputs, outs: outs)
+        mp.setattr(layer, "_retry_compiled", lambda setup, idx, inputs, outs: outs)
         assert (
             layer(x0, ref0, corr, u_prev=up, solver=SolverOptions(backend="torch")).info.status[1]
             == Status.FAILED
         )
     outs, grads = {}, {}
-    for backend in ("torch", "numba"):
+    for backend in ("torch", "compiled"):
         ref = ref0.clone().requires_grad_(True)
         out = layer(x0, ref, corr, u_prev=up, solver=SolverOptions(backend=backend))
         w = torch.linspace(-1.0, 1.0, out.states.numel(), dtype=torch.float64).reshape(out.states.shape)
         (out.states * w).sum().backward()
         outs[backend], grads[backend] = out, ref.grad
     assert outs["torch"].info.status[1] == Status.SOLVED_WITH_SLACK
-    assert torch.equal(outs["torch"].info.status, outs["numba"].info.status)
+    assert torch.equal(outs["torch"].info.status, outs["compiled"].info.status)
     only_torch = layer(
         good.x0, good.reference, good.corridor, u_prev=good.u_prev, solver=SolverOptions(backend="torch")
     )
     assert (outs["torch"].controls[:1] - only_torch.controls).abs().max() <= 1e-9
-    assert (outs["torch"].controls[1] - outs["numba"].controls[1]).abs().max() <= 1e-9
-    assert (grads["torch"][1] - grads["numba"][1]).abs().max() <= 1e-9 * (1 + grads["numba"][1].abs().max())
+    assert (outs["torch"].controls[1] - outs["compiled"].controls[1]).abs().max() <= 1e-9
+    assert (grads["torch"][1] - grads["compiled"][1]).abs().max() <= 1e-9 * (
+        1 + grads["compiled"][1].abs().max()
+    )

@@ -8,7 +8,6 @@ import pytest
 import torch
 
 from cordriver.planning import OFFICIAL, CorridorQP, CorridorQPConfig, Nominal, SolverOptions, Status, _core
-from cordriver.planning import _numba as nb
 from cordriver.planning.dynamics import constant_control_nominal
 from cordriver.testing.qp import Instances, polished_reference, realistic_instances
 
@@ -20,7 +19,7 @@ def _classify_instances(layer, inst):
     qp = layer.export_qp(*inst.args(), u_prev=inst.u_prev)
     B = inst.num_samples
     x0, ref = _moved(layer, inst)
-    res = layer._numba_solve(
+    res = layer._compiled_solve(
         *(t.numpy() for t in (x0, inst.u_prev, ref, inst.corridor)),
         np.tile(layer.Q.detach().numpy(), (B, 1)),
         np.tile(layer.R.detach().numpy(), (B, 1)),
@@ -74,7 +73,7 @@ def _fixed_nominal(inst, idx, cfg=OFFICIAL):
     return Nominal(nom.states.detach(), nom.controls.detach())
 
 
-@pytest.mark.parametrize("backend", ["numba", "torch"])
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
 def test_gradcheck_active_corridor(official_cases, backend):
     layer, inst, nice, _, _ = official_cases
     idx = nice[:2]
@@ -116,7 +115,7 @@ def test_backends_agree_on_gradients_including_slack_samples():
     inst = realistic_instances(64, OFFICIAL, seed=33)
     W = torch.randn(64, 12, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     grads = {}
-    for be in ("numba", "torch"):
+    for be in ("compiled", "torch"):
         ins = [t.clone().requires_grad_(True) for t in (inst.x0, inst.reference, inst.corridor, inst.u_prev)]
         layer.zero_grad()
         out = layer(*ins[:3], u_prev=ins[3], solver=SolverOptions(backend=be))
@@ -124,7 +123,7 @@ def test_backends_agree_on_gradients_including_slack_samples():
         grads[be] = [t.grad for t in ins] + [layer.log_q.grad.clone(), layer.log_r.grad.clone()]
         status = out.info.status
     assert (status == Status.SOLVED_WITH_SLACK).any()
-    for a, b in zip(grads["numba"], grads["torch"], strict=True):
+    for a, b in zip(grads["compiled"], grads["torch"], strict=True):
         torch.testing.assert_close(a, b, atol=1e-7, rtol=1e-6)
 
 
@@ -180,7 +179,7 @@ def test_degenerate_case_minimum_norm_multipliers(official_cases):
     layer, inst, _, degenerate, qp = official_cases
     for b in degenerate[:3]:
         x0, ref = _moved(layer, inst)
-        o = layer._numba_solve(
+        o = layer._compiled_solve(
             *(np.ascontiguousarray(t[b : b + 1].numpy()) for t in (x0, inst.u_prev, ref, inst.corridor)),
             layer.Q.detach().numpy()[None],
             layer.R.detach().numpy()[None],
@@ -266,14 +265,14 @@ def test_generic_qp_backward_closed_form():
             np.zeros((1, m)),
         )
         st, it = np.zeros(1, np.int64), np.zeros(1, np.int64)
-        nb.solve_generic_batch(
-            (P[None], q[None], G[None], h[None], np.zeros(m, np.bool_), np.full((1, n), 1e3)),
-            nb.Settings(False, 1e3, 1.0, 1e-10, 80, nb.DEFAULT_IPM_PAR),
-            nb.Iterate(z, s, lam, sig, lsig),
+        _core.solve_generic_batch(
+            (P[None], q[None], G[None], h[None], np.zeros(m, np.int64), np.full((1, n), 1e3)),
+            (False, 1e3, 1.0, 1e-10, 80, np.array(_core.DEFAULT_IPM_PAR)),
+            (z, s, lam, sig, lsig),
             st,
             it,
         )
-        assert st[0] == nb.IPM_CONVERGED
+        assert st[0] == _core.IPM_CONVERGED
         act = s[0] <= lam[0]
         assert act.any()
         _, _, vt = np.linalg.svd(G[act])

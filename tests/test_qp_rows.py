@@ -33,7 +33,7 @@ def test_grouped_rows_equal_dense(config):
     x0, ref = x0t.numpy(), reft.numpy()
     Qw = np.tile(layer.Q.detach().numpy(), (B, 1))
     Rw = np.tile(layer.R.detach().numpy(), (B, 1))
-    res = layer._numba_solve(
+    res = layer._compiled_solve(
         x0, inst.u_prev.numpy(), ref, inst.corridor.numpy(), Qw, Rw, False, False, move=False
     )
     o = res.work
