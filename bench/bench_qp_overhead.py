@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_qp import _DoNothing, build_instances  # noqa: E402
 
 from cordriver.planning import OFFICIAL, CorridorQP  # noqa: E402
-from cordriver.planning import _numba as nb  # noqa: E402
+from cordriver.planning import _core  # noqa: E402
 
 KERNELS = ("work_buffers", "forward_chunk", "forward_fallback", "backward_chunk")
 
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
             fn()
         return (time.thread_time() - t) / args.calls * 1e6
 
-    real = {k: getattr(nb, k) for k in KERNELS}
+    real = {k: getattr(_core, k) for k in KERNELS}
     spent: dict[str, list[int]] = {k: [] for k in KERNELS}
 
     def timed(name):
@@ -93,16 +93,16 @@ def main(argv=None) -> int:
             t_ours.append(per_call(ours))
             t_floor.append(per_call(floor))
             for k in KERNELS:
-                setattr(nb, k, stub(k))
+                setattr(_core, k, stub(k))
             t_stub.append(per_call(ours))
             for k in KERNELS:
-                setattr(nb, k, timed(k))
+                setattr(_core, k, timed(k))
             per_call(ours)
             for k in KERNELS:
-                setattr(nb, k, real[k])
+                setattr(_core, k, real[k])
     finally:
         for k in KERNELS:
-            setattr(nb, k, real[k])
+            setattr(_core, k, real[k])
 
     def cell(ts):
         return f"{min(ts):.1f} ({np.median(ts):.1f})"

@@ -184,7 +184,7 @@ def test_per_sample_terminal_gradient_matches_central_differences(instances):
     torch.testing.assert_close(g_pair, g.sum(0), rtol=1e-12, atol=1e-12)
 
 
-def test_numba_gradients_match_torch_autograd_with_learned_weights(instances):
+def test_compiled_gradients_match_torch_autograd_with_learned_weights(instances):
     """Away from the initial values (the statics copy carries the current weights into the
     forward and the backward): every gradient of the numba layer against the torch backend's."""
     inst = instances[:3]

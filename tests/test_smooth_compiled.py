@@ -1,4 +1,4 @@
-"""The compiled barrier solve (``_numba/barrier.py``) against the torch Newton of ``smooth.py``.
+"""The compiled barrier solve (the C++ core's ``barrier.hpp``) against the torch Newton of ``smooth.py``.
 
 The reference is ``barrier_solve(..., options=BarrierOptions(backend="torch"))`` (batched torch, the same algorithm in
 tensor form); the compiled path must give the same solution (1e-9 relative), the same Newton
@@ -86,7 +86,7 @@ def _assert_same_z(z_ref, z, rel=1e-9):
 
 @pytest.mark.parametrize("kind", ["feasible", "infeasible", "mixed"])
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_numba_equals_torch(name, kind):
+def test_compiled_equals_torch(name, kind):
     config = CONFIGS[name]
     inst = _batch(config, 12, seed=11, kind=kind)
     data = smooth_qp_data(config, *inst.args(), u_prev=inst.u_prev)
@@ -209,7 +209,7 @@ def test_bad_start_and_backend_checks():
     shrink=st.floats(0.05, 1.0),
     name=st.sampled_from(list(CONFIGS)),
 )
-def test_property_numba_equals_torch(seed, tight, mu, shrink, name):
+def test_property_compiled_equals_torch(seed, tight, mu, shrink, name):
     config = CONFIGS[name]
     inst = realistic_instances(4, config, seed=seed, tight_fraction=tight)
     corr = inst.corridor.clone()
@@ -264,7 +264,7 @@ def test_smooth_corridor_qp_and_gradient_unchanged(name):
 
 
 @pytest.mark.parametrize("kind", ["feasible", "infeasible"])
-def test_numba_gradcheck(kind):
+def test_compiled_gradcheck(kind):
     """Finite differences of the compiled solve's output (the implicit gradient's reference)."""
     config = OFFICIAL
     inst = _batch(config, 1, seed=17, kind=kind)
