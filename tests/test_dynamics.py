@@ -148,12 +148,12 @@ def test_core_twins_match_torch():
         Su = np.empty((13, 4, 24))
         w = np.empty((13, 4))
         _core.condense_sample(nom.states[b].numpy(), nom.controls[b].numpy(), struct_N, DT, L, Sx, Su, w)
-        np.testing.assert_allclose(Sx, Sx_t[b].numpy(), atol=1e-12)
-        np.testing.assert_allclose(Su, Su_t[b].numpy(), atol=1e-12)
-        np.testing.assert_allclose(w, w_t[b].numpy(), atol=1e-12)
+        np.testing.assert_allclose(Sx, Sx_t[b].numpy(), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(Su, Su_t[b].numpy(), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(w, w_t[b].numpy(), rtol=1e-10, atol=1e-12)
         X = np.empty((13, 4))
         _core.rollout_sample(x0[b].numpy(), u[b].reshape(-1).numpy(), 12, DT, L, X)
-        np.testing.assert_allclose(X, nom.states[b].numpy(), atol=1e-12)
+        np.testing.assert_allclose(X, nom.states[b].numpy(), rtol=1e-10, atol=1e-12)
     # reference nominal, curved reference with a stop
     steps = torch.tensor([2, 4, 6, 8, 10, 12])
     t = torch.arange(1, 7, dtype=torch.float64)
@@ -176,8 +176,8 @@ def test_core_twins_match_torch():
             xbar,
             ubar,
         )
-        np.testing.assert_allclose(xbar, nom_t.states[b].numpy(), atol=1e-12)
-        np.testing.assert_allclose(ubar, nom_t.controls[b].numpy(), atol=1e-12)
+        np.testing.assert_allclose(xbar, nom_t.states[b].numpy(), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ubar, nom_t.controls[b].numpy(), rtol=1e-10, atol=1e-12)
 
 
 def test_nominal_validate_rejects_bad_shapes():
