@@ -22,7 +22,7 @@ from cordriver.planning import (
     Status,
     smooth_corridor_qp,
 )
-from cordriver.planning.options import SOLVER_OPTION_NAMES
+from cordriver.planning.options import SOLVER_OPTION_NAMES, BarrierOptions
 from cordriver.planning.policy import qp_after_planner
 from cordriver.planning.qp import without_solver_keys
 from cordriver.testing.qp import realistic_instances
@@ -204,3 +204,19 @@ def test_policy_passes_the_call_options():
     sm = smooth_corridor_qp(OFFICIAL, inst.x0, inst.reference, corridor, u_prev=inst.u_prev)
     assert torch.equal(pol.uses_qp, sm.converged)
     assert torch.equal(pol.trajectory[sm.converged], sm.trajectory[sm.converged])
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: SolverOptions(backend="numba"),
+        lambda: BarrierOptions(backend="numba"),
+        lambda: SmoothQPConfig(backend="numba"),
+    ],
+    ids=["SolverOptions", "BarrierOptions", "SmoothQPConfig"],
+)
+def test_numba_backend_name_reads_as_compiled(make):
+    """``backend="numba"``, the compiled backend's name before 0.5, still works, with a warning."""
+    with pytest.warns(DeprecationWarning, match='backend="compiled"'):
+        opts = make()
+    assert opts.backend == "compiled"
