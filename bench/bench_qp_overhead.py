@@ -23,8 +23,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_qp import _DoNothing, build_instances  # noqa: E402
 
-from cordriver.planning import OFFICIAL, CorridorQP  # noqa: E402
-from cordriver.planning import _core  # noqa: E402
+from cordriver.planning import (  # noqa: E402
+    OFFICIAL,
+    CorridorQP,
+    _core,  # noqa: E402
+)
 
 KERNELS = ("work_buffers", "forward_chunk", "forward_fallback", "backward_chunk")
 

@@ -110,9 +110,7 @@ def run(args) -> int:
     statuses = {st.name.lower(): int((pol.status == st).sum()) for st in Status}
     qp_counts = ", ".join(f"{k} {v}" for k, v in statuses.items() if v)
     qp_counts += "; kept " + ", ".join(f"{k} {v}" for k, v in pol.counts().items() if v)
-    print(
-        f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}"
-    )
+    print(f"[3/5] corridor QP on {len(samples)} samples in {time.perf_counter() - t:.2f} s: {qp_counts}")
     steps.update(1)
 
     t = time.perf_counter()

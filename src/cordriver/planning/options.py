@@ -98,6 +98,7 @@ class SmoothQPConfig:
     backend: str = BarrierOptions.backend
 
     def __post_init__(self) -> None:
+        _renamed_backend(self)
         if not (math.isfinite(self.mu) and self.mu > 0):
             raise InputError(f"SmoothQPConfig.mu must be finite and > 0, got {self.mu!r}")
         if self.slack_weight is not None and not (math.isfinite(self.slack_weight) and self.slack_weight > 0):
