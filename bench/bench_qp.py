@@ -5,7 +5,7 @@ problem size (24 variables, 192 rows), float64 and float32, all in one process, 
 method's largest error against Clarabel (polished, see ``cordriver.testing.qp``) on the
 instances it solved. Methods whose package is missing are skipped with a note.
 
-* ours (numba / torch): the whole layer -- QP data from (x0, reference, corridor), solve,
+* ours (compiled / torch): the whole layer -- QP data from (x0, reference, corridor), solve,
   slack fallback, backward to the reference, corridor and weights.
 * the others get the exported ``(P, q, G, h)`` and differentiate ``w'z`` back to them:
   qpth PDIPM batched, qpth with its CVXPY backend (the official configuration, one cvxpy
@@ -252,7 +252,7 @@ def method_proxsuite():
 
 
 METHODS = [
-    ("ours", "ours: CorridorQP numba", lambda: method_ours("compiled"), "whole layer, backward to inputs"),
+    ("ours", "ours: CorridorQP compiled", lambda: method_ours("compiled"), "whole layer, backward to inputs"),
     (
         "ours-torch",
         "ours: CorridorQP torch (CPU)",
@@ -291,14 +291,14 @@ def _cpu_model() -> str:
 
 
 def _header(args) -> str:
-    import numba
+    from cordriver.planning import _core
 
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     versions = ", ".join(
         f"{k} {v}"
         for k, v in (
             ("torch", torch.__version__),
-            ("compiled", numba.__version__),
+            ("core", _core.COMPILER),
             ("numpy", np.__version__),
             ("clarabel", _version("clarabel")),
             ("qpth", _version("qpth")),
@@ -308,7 +308,7 @@ def _header(args) -> str:
     )
     return (
         f"# corridor QP benchmark: official size (24 vars, 192 rows); {versions}\n"
-        f"# {os.cpu_count()} CPUs ({_cpu_model()}), torch threads {torch.get_num_threads()}, numba threads {numba.get_num_threads()}, "
+        f"# {os.cpu_count()} CPUs ({_cpu_model()}), torch threads {torch.get_num_threads()}, "
         f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min); "
         f"{args.repeats} rounds per cell: median (min-max over the rounds)"
     )
@@ -534,16 +534,16 @@ def main(argv=None) -> int:
         _single_sample_spread(single, inst, qp, args.repeats)
     # ratios of medians in the same process: against the official configuration, and over the
     # floor (the machine's speed drifts 2x between minutes; the ratio to the floor much less)
-    ours_name = "ours: CorridorQP numba"
+    ours_name = "ours: CorridorQP compiled"
     for label, top, bottom, digits in (
         (
-            "speed-up of ours (numba) over the official configuration",
+            "speed-up of ours (compiled) over the official configuration",
             "official: qpth CVXPY backend",
             ours_name,
             0,
         ),
         (
-            "ours (numba) over the floor of the same run",
+            "ours (compiled) over the floor of the same run",
             ours_name,
             "floor: this loop, a do-nothing autograd function",
             1,

@@ -89,12 +89,12 @@ def main() -> int:
     ap.add_argument("--data-dir", default=os.environ.get("CORDRIVER_DATA_DIR", "../shared/data"))
     args = ap.parse_args()
     warnings.simplefilter("ignore")
-    import numba
     from bench_stage2 import load_batches
 
     import cordriver
     from cordriver.corridor.losses import params_to_corridor
     from cordriver.model.config import FEATURES_DEFAULT, PLANNER_CPU, TRAIN_M2
+    from cordriver.planning import _core
     from cordriver.planning.smooth import SmoothQPConfig, smooth_corridor_qp
     from cordriver.training.stage1 import Stage1Module
     from cordriver.training.stage2 import (
@@ -106,7 +106,7 @@ def main() -> int:
 
     torch.set_num_threads(args.threads)
     print(
-        f"# bench_smooth_qp: cordriver {cordriver.__version__}, torch {torch.__version__}, numba {numba.__version__}, "
+        f"# bench_smooth_qp: cordriver {cordriver.__version__}, torch {torch.__version__}, core {_core.COMPILER}, "
         f"python {platform.python_version()}; {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
         f"torch threads {torch.get_num_threads()}; load average at start {os.getloadavg()[0]:.1f}"
     )
@@ -154,13 +154,13 @@ def main() -> int:
     steps = {
         "stage 2, hard QP": make_step(hard),
         "stage 2, smooth torch": make_step(smooth, "torch"),
-        "stage 2, smooth numba": make_step(smooth, "compiled"),
+        "stage 2, smooth compiled": make_step(smooth, "compiled"),
     }
     alone = {
         "hard QP": make_qp_only(),
         "hard QP fwd, no grad": make_qp_only(grad=False),  # the smooth step's status counts
         "smooth QP torch": make_qp_only("torch"),
-        "smooth QP numba": make_qp_only("compiled"),
+        "smooth QP compiled": make_qp_only("compiled"),
     }
     for dname, batch in batches.items():
         times = {k: [] for k in (*steps, *alone)}
@@ -182,7 +182,7 @@ def main() -> int:
             print(f"{dname:>9s}  {k:24s} {fmt(t)}  x{np.median(t) / ref:5.2f} of the hard one")
     first, warm = cold_first_call()
     print(
-        f"# compiled barrier kernel, cold cache (fresh process, empty NUMBA_CACHE_DIR): first call {first:.1f} s "
+        f"# compiled barrier kernel, cold cache (fresh process, empty NUMBA_CACHE_DIR): first call {first:.3f} s "
         f"(compile ~ {first - warm:.1f} s), warm call {1e3 * warm:.1f} ms (8 samples)"
     )
     print(

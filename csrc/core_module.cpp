@@ -80,6 +80,13 @@ PYBIND11_MODULE(_core, m) {
     m.attr("DEFAULT_IPM_PAR") = py::make_tuple(EARLY_POLISH_TOL, static_cast<double>(EARLY_POLISH_ROUNDS),
                                                static_cast<double>(POLISH_ROUNDS), LOOSE_TOL, TIGHT_LOOSE_TOL,
                                                static_cast<double>(STALL_ITERS));
+#if defined(__clang__)
+    m.attr("COMPILER") = "clang " __clang_version__;
+#elif defined(__GNUC__)
+    m.attr("COMPILER") = "g++ " __VERSION__;
+#else
+    m.attr("COMPILER") = "unknown compiler";
+#endif
     m.def("work_layout", &work_layout, "Offset and size of each work_views field in its buffer.");
     m.def("int_size", &int_size, "Length of a solve's int buffer for B samples, m rows, ni int parameters.");
     bind_forward(m);
