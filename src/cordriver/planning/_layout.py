@@ -9,6 +9,7 @@ sides cannot disagree; the views cut the buffers in the order ``work.hpp`` does,
 
 from __future__ import annotations
 
+from math import prod
 from typing import NamedTuple
 
 import numpy as np
@@ -163,7 +164,7 @@ def _cut(buf: np.ndarray, shapes, start: int = 0) -> list[np.ndarray]:
     """Consecutive C-ordered blocks of ``buf`` from ``start``, one per shape."""
     out, o = [], start
     for shape in shapes:
-        size = int(np.prod(shape))
+        size = prod(shape)  # math.prod: a tenth of np.prod's cost on a tuple
         out.append(buf[o : o + size].reshape(shape))
         o += size
     return out
@@ -176,7 +177,7 @@ def _input_shapes(B: int, T: int, D: int, Kc: int) -> list[tuple]:
 def work_views(fw: np.ndarray, iw: np.ndarray) -> Work:
     """The :class:`Work` of a solve's float buffer ``fw`` and int buffer ``iw`` (header
     ``iw[:WORK_HEADER] = (B, N, m, T, D, Kc, K, len(ipar))``)."""
-    B, N, m, T, D, Kc, K, nip = (int(v) for v in iw[:WORK_HEADER])
+    B, N, m, T, D, Kc, K, nip = iw[:WORK_HEADER].tolist()
     n = 2 * N
     floats = _input_shapes(B, T, D, Kc) + [
         (B, N + 1, 4), (B, N, 2), (B, N + 1, 4, 4), (B, N + 1, 4, n), (B, N + 1, 4), (B, N + 1, 4),
@@ -190,10 +191,11 @@ def work_views(fw: np.ndarray, iw: np.ndarray) -> Work:
 def grad_views(gb: np.ndarray, iw: np.ndarray) -> Grads:
     """The :class:`Grads` of the gradient buffer ``gb`` (:func:`grad_size` long) of the solve
     with int buffer ``iw``."""
-    B, T, D, Kc = int(iw[0]), int(iw[3]), int(iw[4]), int(iw[5])
+    B, _, _, T, D, Kc = iw[:6].tolist()
     return Grads(*_cut(gb, _input_shapes(B, T, D, Kc) + [(B, 2)]))
 
 
 def grad_size(iw: np.ndarray) -> int:
     """Length of the gradient buffer of the solve with int buffer ``iw``."""
-    return int(iw[0]) * (14 + int(iw[3]) * int(iw[4]) + 5 * int(iw[5]))
+    B, _, _, T, D, Kc = iw[:6].tolist()
+    return B * (14 + T * D + 5 * Kc)
