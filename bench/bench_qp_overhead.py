@@ -29,7 +29,14 @@ from cordriver.planning import (  # noqa: E402
     _core,  # noqa: E402
 )
 
-KERNELS = ("work_buffers", "forward_chunk", "forward_fallback", "backward_chunk")
+KERNELS = (
+    "forward_batch",
+    "backward_batch",
+    "work_buffers",
+    "forward_chunk",
+    "forward_fallback",
+    "backward_chunk",
+)
 
 
 def main(argv=None) -> int:

@@ -1,7 +1,8 @@
 // Python bindings of the compiled core's backward entry points (registered by core_module.cpp):
-// backward_chunk, log_weight_grads, grad_size (the ports of numba drivers.backward_chunk,
+// backward_chunk, backward_batch, log_weight_grads, grad_size (the ports of numba drivers.backward_chunk,
 // log_weight_grads, grad_size). Every array is taken as it is (no conversion: a wrong dtype,
 // layout or size is an error) and the GIL is released around the compute.
+#include <algorithm>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -97,6 +98,46 @@ py::tuple backward_chunk_py(const ArrD& g_traj, const ArrD& g_controls, const Ar
     return py::make_tuple(all_ok, gq, grw);
 }
 
+// An output gradient as backward_chunk takes it: g itself, or zeros of shape (n0, n1, n2) for None.
+ArrD grad_or_zeros(const py::object& g, i64 n0, i64 n1, i64 n2, const char* name) {
+    if (g.is_none()) {
+        ArrD z(std::vector<py::ssize_t>{n0, n1, n2});
+        std::fill(z.mutable_data(), z.mutable_data() + z.size(), 0.0);
+        return z;
+    }
+    if (!ArrD::check_(g)) fail(std::string(name) + " must be a C-contiguous float64 array or None");
+    return py::reinterpret_borrow<ArrD>(g);
+}
+
+// backward_batch(g_traj, g_controls, g_states, sf, si, fw, iw, log_weights): backward_chunk on the
+// whole batch into a new gradient buffer (a gradient None: zero), in one call; returns all_ok, the
+// views of grad_views (x0, uprev, ref, corr, Qw, Rw, Tw), then the log-weights' gradients gq (1, 4),
+// grw (1, 2) when log_weights (else None, None).
+py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_controls, const py::object& g_states,
+                            const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, bool log_weights) {
+    check_layout(sf, si, fw, iw);
+    const i64* w = iw.data();
+    const i64 B = w[0], N = w[1], T = w[3], D = w[4], Kc = w[5], K = w[6];
+    const ArrD gt_a = grad_or_zeros(g_traj, B, K, 2, "g_traj");
+    const ArrD gc_a = grad_or_zeros(g_controls, B, N, 2, "g_controls");
+    const ArrD gs_a = grad_or_zeros(g_states, B, N, 4, "g_states");
+    ArrD gb(grad_size(w));
+    const py::tuple r = backward_chunk_py(gt_a, gc_a, gs_a, sf, si, fw, iw, gb, log_weights, 0, B);
+    const py::ssize_t sizes[7][3] = {{B, 4, 0}, {B, 2, 0}, {B, T, D}, {B, Kc, 5}, {B, 4, 0}, {B, 2, 0}, {B, 2, 0}};
+    py::tuple out(10);
+    out[0] = r[0];
+    double* p = gb.mutable_data();
+    for (int k = 0; k < 7; ++k) {
+        const py::ssize_t* sh = sizes[k];
+        std::vector<py::ssize_t> shape(sh, sh + (sh[2] ? 3 : 2));
+        out[1 + k] = ArrD(shape, p, gb);
+        p += sh[0] * sh[1] * (sh[2] ? sh[2] : 1);
+    }
+    out[8] = r[1];
+    out[9] = r[2];
+    return out;
+}
+
 // log_weight_grads(gQ, gR, fw, iw) -> (gq (1, 4), grw (1, 2)).
 py::tuple log_weight_grads_py(const ArrD& gQ, const ArrD& gR, ArrD& fw, ArrI& iw) {
     if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
@@ -125,6 +166,12 @@ void bind_backward(py::module_& m) {
           "Adjoint of the forward on samples [b0, b1) into the gradient buffer gb (numba "
           "drivers.backward_chunk): (all_ok, gq (1, 4), grw (1, 2)), the log-weights' gradients "
           "when log_weights and the chunk is the whole batch, else (all_ok, None, None).");
+    m.def("backward_batch", &backward_batch_py, py::arg("g_traj"), py::arg("g_controls"), py::arg("g_states"),
+          py::arg("sf").noconvert(), py::arg("si").noconvert(), py::arg("fw").noconvert(), py::arg("iw").noconvert(),
+          py::arg("log_weights"),
+          "backward_chunk on the whole batch into a new gradient buffer, in one call (a gradient None: zero): "
+          "(all_ok, x0, uprev, ref, corr, Qw, Rw, Tw, gq, grw), the gradient views as grad_views cuts them "
+          "and the log-weights' gradients (1, 4), (1, 2) when log_weights, else None, None.");
     m.def("log_weight_grads", &log_weight_grads_py, py::arg("gQ").noconvert(), py::arg("gR").noconvert(),
           py::arg("fw").noconvert(), py::arg("iw").noconvert(),
           "Per-sample weight gradients gQ (B, 4), gR (B, 2) as those of the log-weights (1, 4), "

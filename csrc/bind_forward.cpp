@@ -1,11 +1,12 @@
 // Python bindings of the compiled core's forward entry points (registered by core_module.cpp):
-// work_buffers, forward_chunk, inputs_ok, outputs, row_groups. Every array is checked (dtype,
+// work_buffers, forward_chunk, forward_batch, inputs_ok, outputs, row_groups. Every array is checked (dtype,
 // C order, shape against the buffers' header) before the core reads it; nothing is converted.
 #include <string>
 #include <vector>
 
 #include "bindings.hpp"
 #include "cordriver_qp/assembly.hpp"
+#include "cordriver_qp/fallback.hpp"
 #include "cordriver_qp/forward.hpp"
 #include "cordriver_qp/work.hpp"
 
@@ -149,13 +150,51 @@ py::array_t<T> view(T* p, std::vector<py::ssize_t> shape, const py::handle& base
     return py::array_t<T>(std::move(shape), p, base);
 }
 
+// The batch's outputs as views of the buffers, in outputs_py's order after fw, iw themselves.
+py::tuple buffers_and_outputs(const WorkShape& ws, const ArrD& fw, const ArrI& iw) {
+    const Work w = work_views(const_cast<double*>(fw.data()), const_cast<i64*>(iw.data()));
+    const py::ssize_t B = ws.B, N = ws.N, K = ws.K;
+    return py::make_tuple(fw, iw, view(w.U.p, {B, N, 2}, fw), view(w.X.p, {B, N, 4}, fw),
+                          view(w.traj.p, {B, K, 2}, fw), view(w.roll.p, {B, N, 4}, fw), view(w.status.p, {B}, iw),
+                          view(w.iters.p, {B}, iw), view(w.obj.p, {B}, fw), view(w.viol.p, {B}, fw),
+                          view(w.dev.p, {B}, fw));
+}
+
 py::tuple outputs_py(ArrD& fw, ArrI& iw) {
     const WorkShape ws = check_work(fw, iw);
-    const Work w = work_views(fw.mutable_data(), iw.mutable_data());
-    const py::ssize_t B = ws.B, N = ws.N, K = ws.K;
-    return py::make_tuple(view(w.U.p, {B, N, 2}, fw), view(w.X.p, {B, N, 4}, fw), view(w.traj.p, {B, K, 2}, fw),
-                          view(w.roll.p, {B, N, 4}, fw), view(w.status.p, {B}, iw), view(w.iters.p, {B}, iw),
-                          view(w.obj.p, {B}, fw), view(w.viol.p, {B}, fw), view(w.dev.p, {B}, fw));
+    const py::tuple all = buffers_and_outputs(ws, fw, iw);
+    py::tuple out(all.size() - 2);
+    for (size_t i = 2; i < all.size(); ++i) out[i - 2] = all[i];
+    return out;
+}
+
+// work_buffers, forward_chunk on the whole batch and forward_fallback where samples are left, in
+// one call (the layer's single-threaded path: one crossing instead of four); None where the
+// check fails, else (fw, iw) and the outputs' views as outputs_py gives them.
+py::object forward_batch_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, const ArrD& corr, const ArrD& qw,
+                            const ArrD& rw, const ArrD& nom_x, const ArrD& nom_u, bool log_weights, double d,
+                            i64 mode, bool check, const ArrD& sf, const ArrI& si) {
+    check_statics(si, &sf);
+    need_shape(ref, "ref", {-1, -1, -1});
+    need_shape(corr, "corr", {-1, -1, -1});
+    const i64 B = x0.ndim() == 2 ? x0.shape(0) : -1;
+    need(B >= 0 && ref.shape(1) == si.data()[2] && corr.shape(1) == si.data()[3] && ref.shape(2) >= 2,
+         "forward_batch: sizes do not match si");
+    const WorkShape ws = work_shape(B, ref.shape(1), ref.shape(2), corr.shape(1), si.data());
+    ArrD fw(ws.float_len());
+    ArrI iw(ws.int_len());
+    init_work_buffers(ws, mode, d, si.data(), fw.mutable_data(), iw.mutable_data());
+    const Inputs inp = make_inputs({&x0, &uprev, &ref, &corr, &qw, &rw, &nom_x, &nom_u}, log_weights, d, mode, ws);
+    const Statics st = statics(ptr(sf), ptr(si));
+    const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
+    i64 code = 0, pending = 0;
+    {
+        py::gil_scoped_release release;
+        code = forward_chunk(inp, check, st, wk, 0, B, &pending);
+        if (code == 1 && pending > 0) forward_fallback(st, wk, 0, B);
+    }
+    if (code != 1) return py::none();
+    return buffers_and_outputs(ws, fw, iw);
 }
 
 void row_groups_py(i64 N, i64 num_rate, const ArrI& corr_steps, ArrI& grp, ArrI& gt, ArrI& gc, ArrI& gk,
@@ -222,6 +261,14 @@ void bind_forward(py::module_& m) {
           py::arg("b1"),
           "The layer's forward on samples [b0, b1) (numba drivers.forward_chunk), without the GIL: "
           "(code, pending), code as inputs_ok (1 without check), pending the samples left for the fallback.");
+    m.def("forward_batch", &forward_batch_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
+          py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("qw").noconvert(),
+          py::arg("rw").noconvert(), py::arg("nom_x").noconvert(), py::arg("nom_u").noconvert(),
+          py::arg("log_weights"), py::arg("d"), py::arg("mode"), py::arg("check"), py::arg("sf").noconvert(),
+          py::arg("si").noconvert(),
+          "work_buffers, forward_chunk on the whole batch and forward_fallback where it left samples, in one "
+          "call without the GIL: None where the check fails, else (fw, iw, controls, states, trajectory, "
+          "rollout, status, iters, objective, max_violation, deviation) as outputs gives them.");
     m.def("inputs_ok", &inputs_ok_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
           py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("Qw").noconvert(),
           py::arg("Rw").noconvert(), py::arg("dmax"),

@@ -86,3 +86,22 @@ def test_chunks_equal_with_sqp_and_reference_nominal():
     for a, b in zip(one, many, strict=True):
         np.testing.assert_array_equal(a, b)
     assert torch.isfinite(torch.from_numpy(one[7])).all()
+
+
+def test_one_call_path_equals_chunks_with_unused_outputs():
+    """The serial path's single compiled calls (``_core.forward_batch`` / ``backward_batch``,
+    which take a missing output gradient as zero) against the chunked kernels, where the loss
+    uses one output only (the others' gradients stay None)."""
+    inst = realistic_instances(11, OFFICIAL, seed=5)
+    serial, threaded = _layers(OFFICIAL)
+    grads = []
+    for layer in (serial, threaded):
+        ref = inst.reference.clone().requires_grad_(True)
+        corr = inst.corridor.clone().requires_grad_(True)
+        layer.zero_grad()
+        out = layer(inst.x0, ref, corr, u_prev=inst.u_prev)
+        out.trajectory.square().sum().backward()
+        grads.append([ref.grad.numpy(), corr.grad.numpy(), layer.log_q.grad.numpy().copy()])
+    for a, b in zip(*grads, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(grads[0][0]).max() > 0

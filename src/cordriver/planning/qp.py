@@ -1272,13 +1272,17 @@ class CorridorQP(nn.Module):
         return self._solve_inputs(setup, inp, check)
 
     def _solve_inputs(self, setup: _SolverSetup, inp: lay.Inputs, check: bool) -> _CompiledSolve | None:
-        """:meth:`_compiled_solve` on its :class:`lay.Inputs` (contiguous float64 arrays)."""
+        """:meth:`_compiled_solve` on its :class:`lay.Inputs` (contiguous float64 arrays): on one
+        thread in one compiled call (``_core.forward_batch``), else in chunks on a few."""
         B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
+        threads = self._threads(setup.options, B)
+        if threads <= 1 or B <= 1:
+            out = _core.forward_batch(*inp, check, sf, si)
+            return None if out is None else _CompiledSolve(*out, inp.d, inp.log_weights, setup)
         fw, iw = _core.work_buffers(
             B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
         )
-        threads = self._threads(setup.options, B)
         done = _run_chunks(_core.forward_chunk, B, threads, *inp, check, sf, si, fw, iw)
         pending = 0
         for code, left in done:
@@ -1292,27 +1296,27 @@ class CorridorQP(nn.Module):
     def _compiled_backward(self, res: _CompiledSolve, g_traj, g_controls, g_states):
         """Gradients ``(x0, uprev, ref, corr, Q, R, Tw)`` (float64 numpy; ``Tw (B, 2)`` per sample,
         of the terminal weights in ``res.setup.sf``) of a :class:`_CompiledSolve` from the gradients
-        of its three outputs (tensors, or None for zero)."""
-        outs = (res.trajectory, res.controls, res.states)
+        of its three outputs (tensors, or None for zero); on one thread in one compiled call
+        (``_core.backward_batch``), else in chunks on a few."""
         g = [
-            np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
-            for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
+            None if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
+            for t in (g_traj, g_controls, g_states)
         ]
-        gb = np.empty(lay.grad_size(res.iw))
-        B = res.status.shape[0]
-        done = _run_chunks(
-            _core.backward_chunk,
-            B,
-            self._threads(res.setup.options, B),
-            *g,
-            res.setup.sf,
-            res.setup.si,
-            res.fw,
-            res.iw,
-            gb,
-            res.log_weights,
-        )
-        grads = list(lay.grad_views(gb, res.iw))
+        setup, B = res.setup, res.status.shape[0]
+        threads = self._threads(setup.options, B)
+        if threads <= 1 or B <= 1:
+            all_ok, *grads, gq, grw = _core.backward_batch(
+                *g, setup.sf, setup.si, res.fw, res.iw, res.log_weights
+            )
+            done = [(all_ok, gq, grw)]
+        else:
+            outs = (res.trajectory, res.controls, res.states)
+            g = [np.zeros(o.shape) if a is None else a for a, o in zip(g, outs, strict=True)]
+            gb = np.empty(lay.grad_size(res.iw))
+            done = _run_chunks(
+                _core.backward_chunk, B, threads, *g, setup.sf, setup.si, res.fw, res.iw, gb, res.log_weights
+            )
+            grads = list(lay.grad_views(gb, res.iw))
         if not all(all_ok for all_ok, _, _ in done):
             ok = res.work.ok != 0
             logger.warning(
