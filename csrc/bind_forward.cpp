@@ -1,6 +1,7 @@
 // Python bindings of the compiled core's forward entry points (registered by core_module.cpp):
 // work_buffers, forward_chunk, forward_batch, inputs_ok, outputs, row_groups. Every array is checked (dtype,
 // C order, shape against the buffers' header) before the core reads it; nothing is converted.
+#include <array>
 #include <string>
 #include <vector>
 
@@ -14,7 +15,8 @@ using namespace cordriver_qp;
 
 namespace {
 
-void need(bool ok, const std::string& what) {
+// (a const char*: a std::string argument would be built, on the heap, for every check that passes)
+void need(bool ok, const char* what) {
     if (!ok) throw py::value_error(what);
 }
 
@@ -25,9 +27,13 @@ std::vector<i64> shape_of(const A& a) {
 
 // a's shape is want (entries -1: any size); throws ValueError naming the array otherwise.
 template <class A>
-void need_shape(const A& a, const char* name, const std::vector<i64>& want) {
+void need_shape(const A& a, const char* name, std::initializer_list<i64> want) {
     bool ok = a.ndim() == static_cast<py::ssize_t>(want.size());
-    for (size_t i = 0; ok && i < want.size(); ++i) ok = want[i] < 0 || a.shape(i) == want[i];
+    py::ssize_t d = 0;
+    for (const i64 w : want) {
+        ok = ok && (w < 0 || a.shape(d) == w);
+        ++d;
+    }
     if (ok) return;
     std::string got, exp;
     for (auto v : shape_of(a)) got += std::to_string(v) + ",";
@@ -98,7 +104,7 @@ py::tuple work_buffers_py(i64 B, i64 T, i64 D, i64 Kc, i64 mode, double d, const
 }
 
 // The layer's inputs as the core reads them, after checking them against the buffers.
-Inputs make_inputs(const std::vector<const ArrD*>& a, bool log_weights, double d, i64 mode, const WorkShape& ws) {
+Inputs make_inputs(const std::array<const ArrD*, 8>& a, bool log_weights, double d, i64 mode, const WorkShape& ws) {
     const i64 B = ws.B, W = log_weights ? 1 : B;
     need_shape(*a[0], "x0", {B, 4});
     need_shape(*a[1], "uprev", {B, 2});

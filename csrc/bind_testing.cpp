@@ -20,7 +20,8 @@ using namespace cordriver_qp;
 
 namespace {
 
-void need(bool ok, const std::string& what) {
+// (a const char*: a std::string argument would be built, on the heap, for every check that passes)
+void need(bool ok, const char* what) {
     if (!ok) throw py::value_error(what);
 }
 
