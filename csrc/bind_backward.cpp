@@ -98,33 +98,36 @@ py::tuple backward_chunk_py(const ArrD& g_traj, const ArrD& g_controls, const Ar
     return py::make_tuple(all_ok, gq, grw);
 }
 
-// An output gradient as backward_chunk takes it: g itself, or zeros of shape (n0, n1, n2) for None.
-ArrD grad_or_zeros(const py::object& g, i64 n0, i64 n1, i64 n2, const char* name) {
+// An output gradient as backward_chunk takes it: g as a C-contiguous float64 array (converted
+// when it is not one, as np.ascontiguousarray(g, dtype=np.float64) would), or zeros of shape
+// (n0, n1, n2) for None.
+ArrD grad_or_zeros(const py::object& g, i64 n0, i64 n1, i64 n2) {
     if (g.is_none()) {
         ArrD z(std::vector<py::ssize_t>{n0, n1, n2});
         std::fill(z.mutable_data(), z.mutable_data() + z.size(), 0.0);
         return z;
     }
-    if (!ArrD::check_(g)) fail(std::string(name) + " must be a C-contiguous float64 array or None");
-    return py::reinterpret_borrow<ArrD>(g);
+    ArrD a = py::array_t<double, py::array::c_style | py::array::forcecast>::ensure(g);
+    if (!a) throw py::error_already_set();
+    return a;
 }
 
 // backward_batch(g_traj, g_controls, g_states, sf, si, fw, iw, log_weights): backward_chunk on the
-// whole batch into a new gradient buffer (a gradient None: zero), in one call; returns all_ok, the
-// views of grad_views (x0, uprev, ref, corr, Qw, Rw, Tw), then the log-weights' gradients gq (1, 4),
-// grw (1, 2) when log_weights (else None, None).
+// whole batch into a new gradient buffer (a gradient None: zero), in one call; returns all_ok and
+// the views of grad_views (x0, uprev, ref, corr, Qw, Rw, Tw), Qw and Rw replaced by the
+// log-weights' gradients (4,), (2,) when log_weights.
 py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_controls, const py::object& g_states,
                             const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, bool log_weights) {
     check_layout(sf, si, fw, iw);
     const i64* w = iw.data();
     const i64 B = w[0], N = w[1], T = w[3], D = w[4], Kc = w[5], K = w[6];
-    const ArrD gt_a = grad_or_zeros(g_traj, B, K, 2, "g_traj");
-    const ArrD gc_a = grad_or_zeros(g_controls, B, N, 2, "g_controls");
-    const ArrD gs_a = grad_or_zeros(g_states, B, N, 4, "g_states");
+    const ArrD gt_a = grad_or_zeros(g_traj, B, K, 2);
+    const ArrD gc_a = grad_or_zeros(g_controls, B, N, 2);
+    const ArrD gs_a = grad_or_zeros(g_states, B, N, 4);
     ArrD gb(grad_size(w));
     const py::tuple r = backward_chunk_py(gt_a, gc_a, gs_a, sf, si, fw, iw, gb, log_weights, 0, B);
     const py::ssize_t sizes[7][3] = {{B, 4, 0}, {B, 2, 0}, {B, T, D}, {B, Kc, 5}, {B, 4, 0}, {B, 2, 0}, {B, 2, 0}};
-    py::tuple out(10);
+    py::tuple out(8);
     out[0] = r[0];
     double* p = gb.mutable_data();
     for (int k = 0; k < 7; ++k) {
@@ -133,8 +136,10 @@ py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_contro
         out[1 + k] = ArrD(shape, p, gb);
         p += sh[0] * sh[1] * (sh[2] ? sh[2] : 1);
     }
-    out[8] = r[1];
-    out[9] = r[2];
+    if (log_weights) {  // r[1], r[2]: (1, 4), (1, 2)
+        out[5] = ArrD(std::vector<py::ssize_t>{4}, r[1].cast<ArrD>().data(), r[1]);
+        out[6] = ArrD(std::vector<py::ssize_t>{2}, r[2].cast<ArrD>().data(), r[2]);
+    }
     return out;
 }
 
@@ -169,9 +174,10 @@ void bind_backward(py::module_& m) {
     m.def("backward_batch", &backward_batch_py, py::arg("g_traj"), py::arg("g_controls"), py::arg("g_states"),
           py::arg("sf").noconvert(), py::arg("si").noconvert(), py::arg("fw").noconvert(), py::arg("iw").noconvert(),
           py::arg("log_weights"),
-          "backward_chunk on the whole batch into a new gradient buffer, in one call (a gradient None: zero): "
-          "(all_ok, x0, uprev, ref, corr, Qw, Rw, Tw, gq, grw), the gradient views as grad_views cuts them "
-          "and the log-weights' gradients (1, 4), (1, 2) when log_weights, else None, None.");
+          "backward_chunk on the whole batch into a new gradient buffer, in one call (a gradient None: zero, "
+          "else converted to C-contiguous float64 where it is not): (all_ok, x0, uprev, ref, corr, Qw, Rw, Tw), "
+          "the gradient views as grad_views cuts them, Qw and Rw the log-weights' gradients (4,), (2,) when "
+          "log_weights.");
     m.def("log_weight_grads", &log_weight_grads_py, py::arg("gQ").noconvert(), py::arg("gR").noconvert(),
           py::arg("fw").noconvert(), py::arg("iw").noconvert(),
           "Per-sample weight gradients gQ (B, 4), gR (B, 2) as those of the log-weights (1, 4), "

@@ -496,7 +496,7 @@ def _np64(t: torch.Tensor) -> np.ndarray:
 
 
 def _out_tensor(a: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
-    return torch.from_numpy(a if dtype == torch.float64 else a.astype(np.float32))
+    return torch.from_numpy(a if dtype is torch.float64 else a.astype(np.float32))
 
 
 class _CompiledCorridorQP(torch.autograd.Function):
@@ -525,7 +525,7 @@ class _CompiledCorridorQP(torch.autograd.Function):
         )
         ctx.tw_shape = None if tw is None else tuple(tw.shape)
         dt = x0.dtype
-        return tuple(_out_tensor(a, dt) for a in (res.trajectory, res.controls, res.states))
+        return _out_tensor(res.trajectory, dt), _out_tensor(res.controls, dt), _out_tensor(res.states, dt)
 
     @staticmethod
     def backward(ctx, g_traj, g_controls, g_states):
@@ -541,12 +541,12 @@ class _CompiledCorridorQP(torch.autograd.Function):
             elif ctx.tw_shape == (2,):
                 gt = gt.sum(0)
             grads[6] = np.ascontiguousarray(gt)
-        f64 = torch.float64
-        res = [
-            None if not need else torch.from_numpy(g) if dt == f64 else torch.from_numpy(g).to(dt)
-            for g, need, dt in zip(grads, needs[:7], ctx.dtypes, strict=True)
-        ]
-        return (*res, None, None)
+        out = [None] * 9
+        for i, dt in enumerate(ctx.dtypes):
+            if needs[i]:
+                g = torch.from_numpy(grads[i])
+                out[i] = g if dt is torch.float64 else g.to(dt)
+        return tuple(out)
 
 
 def _log_unsolved(status) -> None:
@@ -1298,37 +1298,32 @@ class CorridorQP(nn.Module):
         of the terminal weights in ``res.setup.sf``) of a :class:`_CompiledSolve` from the gradients
         of its three outputs (tensors, or None for zero); on one thread in one compiled call
         (``_core.backward_batch``), else in chunks on a few."""
-        g = [
-            None if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
-            for t in (g_traj, g_controls, g_states)
-        ]
         setup, B = res.setup, res.status.shape[0]
         threads = self._threads(setup.options, B)
-        if threads <= 1 or B <= 1:
-            all_ok, *grads, gq, grw = _core.backward_batch(
-                *g, setup.sf, setup.si, res.fw, res.iw, res.log_weights
-            )
-            done = [(all_ok, gq, grw)]
+        if threads <= 1 or B <= 1:  # backward_batch takes None as zero and converts to float64
+            g = [None if t is None else t.numpy() for t in (g_traj, g_controls, g_states)]
+            all_ok, *grads = _core.backward_batch(*g, setup.sf, setup.si, res.fw, res.iw, res.log_weights)
         else:
             outs = (res.trajectory, res.controls, res.states)
-            g = [np.zeros(o.shape) if a is None else a for a, o in zip(g, outs, strict=True)]
+            g = [
+                np.zeros(o.shape) if t is None else np.ascontiguousarray(t.numpy(), dtype=np.float64)
+                for t, o in zip((g_traj, g_controls, g_states), outs, strict=True)
+            ]
             gb = np.empty(lay.grad_size(res.iw))
             done = _run_chunks(
                 _core.backward_chunk, B, threads, *g, setup.sf, setup.si, res.fw, res.iw, gb, res.log_weights
             )
+            all_ok = all(ok for ok, _, _ in done)
             grads = list(lay.grad_views(gb, res.iw))
-        if not all(all_ok for all_ok, _, _ in done):
+            if res.log_weights:
+                gq, grw = _core.log_weight_grads(grads[4], grads[5], res.fw, res.iw)
+                grads[4], grads[5] = gq[0], grw[0]
+        if not all_ok:
             ok = res.work.ok != 0
             logger.warning(
                 "CorridorQP backward: KKT system not factorizable for samples %s; zero gradient",
                 np.flatnonzero(~ok)[:20].tolist(),
             )
-        if res.log_weights:
-            if len(done) > 1:
-                grads[4], grads[5] = _core.log_weight_grads(grads[4], grads[5], res.fw, res.iw)
-            else:  # one chunk: the core gave the log-weights' gradients already
-                grads[4], grads[5] = done[0][1], done[0][2]
-            grads[4], grads[5] = grads[4][0], grads[5][0]
         return grads
 
     def _run_compiled(
