@@ -267,14 +267,15 @@ void bind_forward(py::module_& m) {
           py::arg("b1"),
           "The layer's forward on samples [b0, b1) (numba drivers.forward_chunk), without the GIL: "
           "(code, pending), code as inputs_ok (1 without check), pending the samples left for the fallback.");
-    m.def("forward_batch", &forward_batch_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
-          py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("qw").noconvert(),
+    m.def("forward_batch", &forward_batch_py, py::arg("x0"), py::arg("uprev"), py::arg("ref"), py::arg("corr"),
+          py::arg("qw").noconvert(),
           py::arg("rw").noconvert(), py::arg("nom_x").noconvert(), py::arg("nom_u").noconvert(),
           py::arg("log_weights"), py::arg("d"), py::arg("mode"), py::arg("check"), py::arg("sf").noconvert(),
           py::arg("si").noconvert(),
           "work_buffers, forward_chunk on the whole batch and forward_fallback where it left samples, in one "
-          "call without the GIL: None where the check fails, else (fw, iw, controls, states, trajectory, "
-          "rollout, status, iters, objective, max_violation, deviation) as outputs gives them.");
+          "call without the GIL (x0, uprev, ref, corr are made C-contiguous float64 where they are not): None "
+          "where the check fails, else (fw, iw, controls, states, trajectory, rollout, status, iters, "
+          "objective, max_violation, deviation) as outputs gives them.");
     m.def("inputs_ok", &inputs_ok_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
           py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("Qw").noconvert(),
           py::arg("Rw").noconvert(), py::arg("dmax"),

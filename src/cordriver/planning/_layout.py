@@ -69,7 +69,8 @@ def pack_statics(
 
 
 class Inputs(NamedTuple):
-    """One forward's inputs in the layer's convention (float64 C-contiguous, rear axle): ``x0
+    """One forward's inputs in the layer's convention (float64 C-contiguous, but ``x0 .. corr`` may
+    be float32 or strided until the solve converts them; rear axle): ``x0
     (B, 4)``, ``uprev (B, 2)``, ``ref (B, T, D)``, ``corr (B, Kc, 5)``; ``qw, rw`` the log-weights
     ``(1, 4), (1, 2)`` when ``log_weights``, else per sample; a given nominal ``nom_x (B, N+1,
     4)``, ``nom_u (B, N, 2)`` (empty unless ``mode == NOMINAL_GIVEN``); ``d`` the state origin

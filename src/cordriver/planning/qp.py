@@ -1085,7 +1085,11 @@ class CorridorQP(nn.Module):
             x0.shape[1] != 4
             or reference.shape != (B, self._num_track, 2)
             or corridor.shape != (B, self._num_corr, 5)
-            or (u_prev is not None and (u_prev.shape != (B, 2) or u_prev.dtype is not dtype))
+            or (
+                u_prev is not None
+                and (u_prev.shape != (B, 2) or u_prev.dtype is not dtype or not u_prev.is_cpu)
+            )
+            or not (reference.is_cpu and corridor.is_cpu)
         ):
             return None
         ref = reference.detach() if detach_reference else reference
@@ -1094,9 +1098,11 @@ class CorridorQP(nn.Module):
         qn, rn = self._log_weights_np(lq, lr)
         if detach_weights:
             lq, lr = lq.detach(), lr.detach()
-        upn = np.zeros((B, 2)) if u_prev is None else _np64(u_prev)
+        # numpy views as they are (float32, strided): _solve_inputs makes them float64 C-contiguous
+        upn = np.zeros((B, 2)) if u_prev is None else u_prev.numpy(force=True)
         nx, nu = self._no_nominal
-        inp = lay.Inputs(_np64(x0), upn, _np64(ref), _np64(corr), qn, rn, nx, nu, True, self._d, self._mode)
+        xn, refn, corrn = x0.numpy(force=True), ref.numpy(force=True), corr.numpy(force=True)
+        inp = lay.Inputs(xn, upn, refn, corrn, qn, rn, nx, nu, True, self._d, self._mode)
         res = self._solve_inputs(setup if tw is None else self._with_terminal(setup, tw), inp, True)
         if res is None:
             return None
@@ -1272,14 +1278,20 @@ class CorridorQP(nn.Module):
         return self._solve_inputs(setup, inp, check)
 
     def _solve_inputs(self, setup: _SolverSetup, inp: lay.Inputs, check: bool) -> _CompiledSolve | None:
-        """:meth:`_compiled_solve` on its :class:`lay.Inputs` (contiguous float64 arrays): on one
-        thread in one compiled call (``_core.forward_batch``), else in chunks on a few."""
+        """:meth:`_compiled_solve` on its :class:`lay.Inputs` (``x0 .. corr`` may still be float32
+        or strided: they are made float64 C-contiguous once, by ``_core.forward_batch`` or here): on
+        one thread in one compiled call (``forward_batch``), else in chunks on a few."""
         B = inp.x0.shape[0]
         sf, si = setup.sf, setup.si
         threads = self._threads(setup.options, B)
         if threads <= 1 or B <= 1:
             out = _core.forward_batch(*inp, check, sf, si)
             return None if out is None else _CompiledSolve(*out, inp.d, inp.log_weights, setup)
+        c = np.ascontiguousarray
+        inp = inp._replace(
+            x0=c(inp.x0, np.float64), uprev=c(inp.uprev, np.float64), ref=c(inp.ref, np.float64)
+        )
+        inp = inp._replace(corr=c(inp.corr, np.float64))
         fw, iw = _core.work_buffers(
             B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
         )
