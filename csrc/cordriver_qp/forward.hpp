@@ -301,6 +301,10 @@ inline void init_work_buffers(const WorkShape& ws, i64 mode, double d, const i64
     for (i64 i = 0; i < ws.ni; ++i) wk.ipar[i] = si[STATIC_HEADER + i];
     wk.ipar[I_NOMINAL] = mode;
     wk.dmove[0] = d;
+    // a sample no forward_chunk has run reads as failed and finished: the fallback and the
+    // backward skip it instead of reading its uninitialised rows
+    wk.status.fill(ST_FAILED);
+    wk.stage.fill(STAGE_DONE);
 }
 
 }  // namespace cordriver_qp
