@@ -182,8 +182,8 @@ def main() -> int:
             print(f"{dname:>9s}  {k:24s} {fmt(t)}  x{np.median(t) / ref:5.2f} of the hard one")
     first, warm = cold_first_call()
     print(
-        f"# compiled barrier kernel, cold cache (fresh process, empty NUMBA_CACHE_DIR): first call {first:.3f} s "
-        f"(compile ~ {first - warm:.1f} s), warm call {1e3 * warm:.1f} ms (8 samples)"
+        f"# compiled barrier kernel in a fresh process (empty NUMBA_CACHE_DIR: nothing compiled earlier helps): "
+        f"first call {1e3 * first:.1f} ms, warm call {1e3 * warm:.1f} ms (8 samples)"
     )
     print(
         f"# target: stage-2 step with the smooth QP <= 1.5x the hard one; load average at end {os.getloadavg()[0]:.1f}"
