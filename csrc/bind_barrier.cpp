@@ -43,10 +43,29 @@ void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& g
             throw py::value_error("barrier_chunk: a row group indexes outside Su or the basis");
 }
 
-// numba barrier.barrier_chunk(BarrierBatch(P, ..., gb), par, BarrierOut(z, L, iters, converged), b0, b1).
-void barrier_chunk_py(ArrD& P, ArrD& q, ArrD& G, ArrD& h, ArrB& soft, ArrD& z0, ArrD& Su, ArrD& coef, ArrI& grp,
-                      ArrI& gt, ArrI& gc, ArrI& gk, ArrI& gb, ArrD& par, ArrD& z, ArrD& L, ArrI& iters,
-                      ArrB& converged, i64 b0, i64 b1) {
+// h as an array of A (C-contiguous, exact dtype), never converted.
+template <class A>
+A take(py::handle h, const char* name) {
+    if (!A::check_(h))
+        throw py::type_error(std::string("barrier_chunk: ") + name + ": expected a C-contiguous array of the exact dtype");
+    return py::reinterpret_borrow<A>(h);
+}
+
+// barrier_chunk(batch, par, out, b0, b1) with batch = (P, q, G, h, soft, z0, Su, coef, grp, gt, gc, gk,
+// gb) and out = (z, L, iters, converged), as numba's BarrierBatch and BarrierOut.
+void barrier_chunk_py(const py::tuple& batch_arrays, ArrD& par, const py::tuple& out_arrays, i64 b0, i64 b1) {
+    if (batch_arrays.size() != 13 || out_arrays.size() != 4)
+        throw py::value_error("barrier_chunk: batch is 13 arrays (P .. gb), out 4 (z, L, iters, converged)");
+    const py::tuple& bt = batch_arrays;
+    ArrD P = take<ArrD>(bt[0], "P"), q = take<ArrD>(bt[1], "q"), G = take<ArrD>(bt[2], "G");
+    ArrD h = take<ArrD>(bt[3], "h"), z0 = take<ArrD>(bt[5], "z0"), Su = take<ArrD>(bt[6], "Su");
+    ArrD coef = take<ArrD>(bt[7], "coef");
+    ArrB soft = take<ArrB>(bt[4], "soft");
+    ArrI grp = take<ArrI>(bt[8], "grp"), gt = take<ArrI>(bt[9], "gt"), gc = take<ArrI>(bt[10], "gc");
+    ArrI gk = take<ArrI>(bt[11], "gk"), gb = take<ArrI>(bt[12], "gb");
+    ArrD z = take<ArrD>(out_arrays[0], "z"), L = take<ArrD>(out_arrays[1], "L");
+    ArrI iters = take<ArrI>(out_arrays[2], "iters");
+    ArrB converged = take<ArrB>(out_arrays[3], "converged");
     check_shape(G, "G", {-1, -1, -1});
     const i64 B = G.shape(0), m = G.shape(1), n = G.shape(2);
     check_shape(P, "P", {B, n, n});
@@ -98,18 +117,13 @@ void bind_barrier(py::module_& m) {
     m.attr("BARRIER_CONTINUATION_FACTOR") = barrier::CONTINUATION_FACTOR;
     m.attr("BARRIER_STAGE_DECREMENT") = barrier::STAGE_DECREMENT;
     m.attr("BARRIER_STAGE_MAX_ITER") = barrier::STAGE_MAX_ITER;
-    m.def("barrier_chunk", &barrier_chunk_py, py::arg("P").noconvert(), py::arg("q").noconvert(),
-          py::arg("G").noconvert(), py::arg("h").noconvert(), py::arg("soft").noconvert(),
-          py::arg("z0").noconvert(), py::arg("Su").noconvert(), py::arg("coef").noconvert(),
-          py::arg("grp").noconvert(), py::arg("gt").noconvert(), py::arg("gc").noconvert(),
-          py::arg("gk").noconvert(), py::arg("gb").noconvert(), py::arg("par").noconvert(),
-          py::arg("z").noconvert(), py::arg("L").noconvert(), py::arg("iters").noconvert(),
-          py::arg("converged").noconvert(), py::arg("b0"), py::arg("b1"),
-          "Solve samples [b0, b1) of the barrier problems (numba barrier.barrier_chunk with the\n"
-          "BarrierBatch and BarrierOut fields flattened): P (B, n, n), q (B, n), G (B, m, n), h (B, m)\n"
-          "float64; soft (m,) numpy bool; z0 (B, n); Su (B, N + 1, 4, n); coef (B, m, 3); grp (m,),\n"
-          "gt, gc, gk, gb (groups,) int64; par (5,) = mu, rho, mu_start, tol, max_iter. Writes z (B, n),\n"
-          "L (B, n, n) float64, iters (B,) int64 (BARRIER_BAD_START for an infeasible start) and\n"
-          "converged (B,) numpy bool. C-contiguous arrays of exactly these dtypes (no conversion);\n"
+    m.def("barrier_chunk", &barrier_chunk_py, py::arg("batch"), py::arg("par").noconvert(), py::arg("out"),
+          py::arg("b0"), py::arg("b1"),
+          "Solve samples [b0, b1) of the barrier problems (numba barrier.barrier_chunk): batch = (P (B, n, n),\n"
+          "q (B, n), G (B, m, n), h (B, m) float64; soft (m,) numpy bool; z0 (B, n); Su (B, N + 1, 4, n);\n"
+          "coef (B, m, 3); grp (m,), gt, gc, gk, gb (groups,) int64); par (5,) = mu, rho, mu_start, tol,\n"
+          "max_iter; out = (z (B, n), L (B, n, n) float64, iters (B,) int64 (BARRIER_BAD_START for an\n"
+          "infeasible start), converged (B,) numpy bool), written. C-contiguous arrays of exactly these\n"
+          "dtypes (no conversion: TypeError); shapes and row groups are checked first (ValueError);\n"
           "releases the GIL.");
 }

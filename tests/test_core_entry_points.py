@@ -297,7 +297,7 @@ def _barrier(batch, par, chunks=1) -> Out:
     B = batch.q.shape[0]
     cuts = [B * i // chunks for i in range(chunks + 1)]
     for b0, b1 in zip(cuts[:-1], cuts[1:], strict=True):
-        _core.barrier_chunk(*batch, par, *out, b0, b1)
+        _core.barrier_chunk(batch, par, out, b0, b1)
     return out
 
 
@@ -305,29 +305,29 @@ def test_barrier_chunk_refuses_wrong_arrays():
     batch = _barrier_batch(OFFICIAL, 2, seed=35, mixed=False)
     out = _out(batch)
     with pytest.raises(TypeError):  # soft as int64: no silent conversion
-        _core.barrier_chunk(*batch._replace(soft=batch.soft.astype(np.int64)), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(soft=batch.soft.astype(np.int64)), _par(), out, 0, 2)
     with pytest.raises(TypeError):  # a non-contiguous array
-        _core.barrier_chunk(*batch._replace(q=np.repeat(batch.q, 2, axis=1)[:, ::2]), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(q=np.repeat(batch.q, 2, axis=1)[:, ::2]), _par(), out, 0, 2)
     with pytest.raises(TypeError):  # an int32 group array
-        _core.barrier_chunk(*batch._replace(gk=batch.gk.astype(np.int32)), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(gk=batch.gk.astype(np.int32)), _par(), out, 0, 2)
     with pytest.raises(TypeError):  # an output of another dtype
-        _core.barrier_chunk(*batch, _par(), *out._replace(converged=np.ones(2, np.int64)), 0, 2)
+        _core.barrier_chunk(batch, _par(), out._replace(converged=np.ones(2, np.int64)), 0, 2)
     with pytest.raises(ValueError, match="shape"):
-        _core.barrier_chunk(*batch._replace(h=batch.h[:, :-1].copy()), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(h=batch.h[:, :-1].copy()), _par(), out, 0, 2)
     with pytest.raises(ValueError, match="par"):
-        _core.barrier_chunk(*batch, _par()[:4].copy(), *out, 0, 2)
+        _core.barrier_chunk(batch, _par()[:4].copy(), out, 0, 2)
     with pytest.raises(ValueError, match="b0"):
-        _core.barrier_chunk(*batch, _par(), *out, 0, 3)
+        _core.barrier_chunk(batch, _par(), out, 0, 3)
     bad = batch.gt.copy()
     bad[0] = 99
     with pytest.raises(ValueError, match="group"):
-        _core.barrier_chunk(*batch._replace(gt=bad), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(gt=bad), _par(), out, 0, 2)
     bad = batch.grp.copy()
     bad[bad >= 0] = len(batch.gt)
     with pytest.raises(ValueError, match="group"):
-        _core.barrier_chunk(*batch._replace(grp=bad), _par(), *out, 0, 2)
+        _core.barrier_chunk(batch._replace(grp=bad), _par(), out, 0, 2)
     assert np.isnan(out.z).all() and np.isnan(out.L).all() and (out.iters == -7).all()  # nothing written
-    _core.barrier_chunk(*batch, _par(), *out, 0, 2)
+    _core.barrier_chunk(batch, _par(), out, 0, 2)
     assert out.converged.all() and np.isfinite(out.z).all()
 
 
@@ -374,7 +374,7 @@ def test_barrier_chunks_on_threads_equal_one_call():
     batch = _barrier_batch(OFFICIAL, 8, seed=34)
     one = _barrier(batch, _par())
     out = _out(batch)
-    _run_chunks(_core.barrier_chunk, 8, 3, *batch, _par(), *out)
+    _run_chunks(_core.barrier_chunk, 8, 3, batch, _par(), out)
     for a, b in zip(one, out, strict=True):
         np.testing.assert_array_equal(a, b)
     assert (one.iters > 0).all() and np.isfinite(one.z).all() and np.isfinite(one.L).all()  # all written

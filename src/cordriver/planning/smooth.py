@@ -431,7 +431,7 @@ def _compiled_solve(Pd, qd, Gd, hd, soft, z0, par, threads, row_structure):
     soft_np = np.ascontiguousarray(soft.numpy(), dtype=np.bool_)
     batch = (_np64(Pd), _np64(qd), _np64(Gd), _np64(hd), soft_np, _np64(z0), Su, coef, *groups)
     out = (np.empty((B, n)), np.empty((B, n, n)), np.empty(B, np.int64), np.empty(B, np.bool_))
-    _run_chunks(_core.barrier_chunk, B, threads, *batch, par, *out)
+    _run_chunks(_core.barrier_chunk, B, threads, batch, par, out)
     if bool((out[2] == _core.BARRIER_BAD_START).any()):
         raise InputError("barrier_solve: z0 is not strictly inside the hard rows")
     return tuple(torch.from_numpy(a) for a in out)
