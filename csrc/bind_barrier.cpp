@@ -5,30 +5,14 @@
 #include "cordriver_qp/barrier.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
 
-using ArrB = py::array_t<bool, py::array::c_style>;
-
-// The shape of a, checked against the expected one (-1: any extent).
-void check_shape(const py::array& a, const char* name, std::initializer_list<i64> shape) {
-    bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
-    i64 k = 0;
-    for (i64 e : shape) {
-        if (ok && e >= 0 && a.shape(k) != e) ok = false;
-        ++k;
-    }
-    if (!ok) {
-        std::string want = "(";
-        for (i64 e : shape) want += (e >= 0 ? std::to_string(e) : std::string("?")) + ",";
-        throw py::value_error(std::string("barrier_chunk: ") + name + " must have shape " + want + ")");
-    }
-}
-
 // An input's data (read only by the core; the views are of non-const elements) and an output's.
-double* fin(const ArrD& a) { return const_cast<double*>(a.data()); }
-i64* iin(const ArrI& a) { return const_cast<i64*>(a.data()); }
-double* fout(ArrD& a) { return a.mutable_data(); }
+double* fin(const ArrD& a) { return in(a); }
+i64* iin(const ArrI& a) { return in(a); }
+double* fout(ArrD& a) { return out(a); }
 
 // The row groups must index inside Su, coef and the basis scratch (numba does not check).
 void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& gk, const VecI& gb, i64 n_t) {
@@ -43,49 +27,41 @@ void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& g
             throw py::value_error("barrier_chunk: a row group indexes outside Su or the basis");
 }
 
-// h as an array of A (C-contiguous, exact dtype), never converted.
-template <class A>
-A take(py::handle h, const char* name) {
-    if (!A::check_(h))
-        throw py::type_error(std::string("barrier_chunk: ") + name + ": expected a C-contiguous array of the exact dtype");
-    return py::reinterpret_borrow<A>(h);
-}
-
 // barrier_chunk(batch, par, out, b0, b1) with batch = (P, q, G, h, soft, z0, Su, coef, grp, gt, gc, gk,
 // gb) and out = (z, L, iters, converged), as numba's BarrierBatch and BarrierOut.
 void barrier_chunk_py(const py::tuple& batch_arrays, ArrD& par, const py::tuple& out_arrays, i64 b0, i64 b1) {
     if (batch_arrays.size() != 13 || out_arrays.size() != 4)
         throw py::value_error("barrier_chunk: batch is 13 arrays (P .. gb), out 4 (z, L, iters, converged)");
     const py::tuple& bt = batch_arrays;
-    ArrD P = take<ArrD>(bt[0], "P"), q = take<ArrD>(bt[1], "q"), G = take<ArrD>(bt[2], "G");
-    ArrD h = take<ArrD>(bt[3], "h"), z0 = take<ArrD>(bt[5], "z0"), Su = take<ArrD>(bt[6], "Su");
-    ArrD coef = take<ArrD>(bt[7], "coef");
-    ArrB soft = take<ArrB>(bt[4], "soft");
-    ArrI grp = take<ArrI>(bt[8], "grp"), gt = take<ArrI>(bt[9], "gt"), gc = take<ArrI>(bt[10], "gc");
-    ArrI gk = take<ArrI>(bt[11], "gk"), gb = take<ArrI>(bt[12], "gb");
-    ArrD z = take<ArrD>(out_arrays[0], "z"), L = take<ArrD>(out_arrays[1], "L");
-    ArrI iters = take<ArrI>(out_arrays[2], "iters");
-    ArrB converged = take<ArrB>(out_arrays[3], "converged");
-    check_shape(G, "G", {-1, -1, -1});
+    ArrD P = strict<ArrD>(bt[0], "P"), q = strict<ArrD>(bt[1], "q"), G = strict<ArrD>(bt[2], "G");
+    ArrD h = strict<ArrD>(bt[3], "h"), z0 = strict<ArrD>(bt[5], "z0"), Su = strict<ArrD>(bt[6], "Su");
+    ArrD coef = strict<ArrD>(bt[7], "coef");
+    ArrB soft = strict<ArrB>(bt[4], "soft");
+    ArrI grp = strict<ArrI>(bt[8], "grp"), gt = strict<ArrI>(bt[9], "gt"), gc = strict<ArrI>(bt[10], "gc");
+    ArrI gk = strict<ArrI>(bt[11], "gk"), gb = strict<ArrI>(bt[12], "gb");
+    ArrD z = strict<ArrD>(out_arrays[0], "z"), L = strict<ArrD>(out_arrays[1], "L");
+    ArrI iters = strict<ArrI>(out_arrays[2], "iters");
+    ArrB converged = strict<ArrB>(out_arrays[3], "converged");
+    need_shape(G, "G", {-1, -1, -1});
     const i64 B = G.shape(0), m = G.shape(1), n = G.shape(2);
-    check_shape(P, "P", {B, n, n});
-    check_shape(q, "q", {B, n});
-    check_shape(h, "h", {B, m});
-    check_shape(soft, "soft", {m});
-    check_shape(z0, "z0", {B, n});
-    check_shape(Su, "Su", {B, -1, 4, n});
-    check_shape(coef, "coef", {B, m, 3});
-    check_shape(grp, "grp", {m});
-    check_shape(gt, "gt", {-1});
+    need_shape(P, "P", {B, n, n});
+    need_shape(q, "q", {B, n});
+    need_shape(h, "h", {B, m});
+    need_shape(soft, "soft", {m});
+    need_shape(z0, "z0", {B, n});
+    need_shape(Su, "Su", {B, -1, 4, n});
+    need_shape(coef, "coef", {B, m, 3});
+    need_shape(grp, "grp", {m});
+    need_shape(gt, "gt", {-1});
     const i64 ng = gt.shape(0);
-    check_shape(gc, "gc", {ng});
-    check_shape(gk, "gk", {ng});
-    check_shape(gb, "gb", {ng});
-    check_shape(par, "par", {barrier::NUM_B});
-    check_shape(z, "z", {B, n});
-    check_shape(L, "L", {B, n, n});
-    check_shape(iters, "iters", {B});
-    check_shape(converged, "converged", {B});
+    need_shape(gc, "gc", {ng});
+    need_shape(gk, "gk", {ng});
+    need_shape(gb, "gb", {ng});
+    need_shape(par, "par", {barrier::NUM_B});
+    need_shape(z, "z", {B, n});
+    need_shape(L, "L", {B, n, n});
+    need_shape(iters, "iters", {B});
+    need_shape(converged, "converged", {B});
     if (!(0 <= b0 && b0 <= b1 && b1 <= B)) throw py::value_error("barrier_chunk: need 0 <= b0 <= b1 <= B");
     const i64 nt = Su.shape(1);
     Owned<i64> soft_i(m);  // the mask as the core's 0 / 1 integers

@@ -6,34 +6,17 @@
 #include "cordriver_qp/fallback.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
 
-// h as an array of A (C-contiguous, exact dtype, ndim dimensions), never converted.
+// h as an array of A with ndim dimensions (strict: C-contiguous, exact dtype, not converted).
 template <class A>
-A strict(py::handle h, const char* name, py::ssize_t ndim) {
-    if (!A::check_(h)) throw py::type_error(std::string(name) + ": expected a C-contiguous array of the exact dtype");
-    A a = py::reinterpret_borrow<A>(h);
+A strict_nd(py::handle h, const char* name, py::ssize_t ndim) {
+    A a = strict<A>(h, name);
     if (a.ndim() != ndim) throw py::value_error(std::string(name) + ": wrong number of dimensions");
     return a;
 }
-
-void need(bool ok, const char* what) {
-    if (!ok) throw py::value_error(what);
-}
-
-// Views of the arrays: inputs read through data() (a read-only array is fine; the core never
-// writes them), outputs through mutable_data() (a read-only array is an error).
-template <class T>
-T* in(const py::array_t<T, py::array::c_style>& a) {
-    return const_cast<T*>(a.data());
-}
-VecD vec_in(const ArrD& a) { return {in(a), a.shape(0)}; }
-VecI vec_in(const ArrI& a) { return {in(a), a.shape(0)}; }
-MatD mat_in(const ArrD& a) { return {in(a), a.shape(0), a.shape(1)}; }
-Ten3D ten3_in(const ArrD& a) { return {in(a), a.shape(0), a.shape(1), a.shape(2)}; }
-VecI vec_out(ArrI& a) { return {a.mutable_data(), a.shape(0)}; }
-MatD mat_out(ArrD& a) { return {a.mutable_data(), a.shape(0), a.shape(1)}; }
 
 // solve_generic_batch(qp, cfg, v, status, iters) with the tuples of numba's call:
 // qp = (P, q, G, h, soft, zb), cfg = (use_soft, rho, mus, tol, max_iter, ipm_par),
@@ -41,12 +24,12 @@ MatD mat_out(ArrD& a) { return {a.mutable_data(), a.shape(0), a.shape(1)}; }
 void py_solve_generic_batch(const py::tuple& qp, const py::tuple& cfg, const py::tuple& v, ArrI& status,
                             ArrI& iters) {
     need(qp.size() == 6 && cfg.size() == 6 && v.size() == 5, "qp: 6 arrays, cfg: 6 settings, v: 5 arrays");
-    ArrD P = strict<ArrD>(qp[0], "P", 3), q = strict<ArrD>(qp[1], "q", 2), G = strict<ArrD>(qp[2], "G", 3);
-    ArrD h = strict<ArrD>(qp[3], "h", 2), zb = strict<ArrD>(qp[5], "zb", 2);
-    ArrI soft = strict<ArrI>(qp[4], "soft", 1);
-    ArrD par = strict<ArrD>(cfg[5], "ipm_par", 1);
-    ArrD z = strict<ArrD>(v[0], "z", 2), s = strict<ArrD>(v[1], "s", 2), lam = strict<ArrD>(v[2], "lam", 2);
-    ArrD sig = strict<ArrD>(v[3], "sig", 2), lsig = strict<ArrD>(v[4], "lsig", 2);
+    ArrD P = strict_nd<ArrD>(qp[0], "P", 3), q = strict_nd<ArrD>(qp[1], "q", 2), G = strict_nd<ArrD>(qp[2], "G", 3);
+    ArrD h = strict_nd<ArrD>(qp[3], "h", 2), zb = strict_nd<ArrD>(qp[5], "zb", 2);
+    ArrI soft = strict_nd<ArrI>(qp[4], "soft", 1);
+    ArrD par = strict_nd<ArrD>(cfg[5], "ipm_par", 1);
+    ArrD z = strict_nd<ArrD>(v[0], "z", 2), s = strict_nd<ArrD>(v[1], "s", 2), lam = strict_nd<ArrD>(v[2], "lam", 2);
+    ArrD sig = strict_nd<ArrD>(v[3], "sig", 2), lsig = strict_nd<ArrD>(v[4], "lsig", 2);
     const py::ssize_t B = G.shape(0), m = G.shape(1), n = G.shape(2);
     need(P.shape(0) == B && P.shape(1) == n && P.shape(2) == n, "P: (B, n, n)");
     need(q.shape(0) == B && q.shape(1) == n && zb.shape(0) == B && zb.shape(1) == n && z.shape(0) == B &&

@@ -17,48 +17,14 @@
 #include "cordriver_qp/work.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
-
-void need(bool ok, const std::string& what) {
-    if (!ok) throw py::value_error(what);
-}
-
-// a has shape want (entries -1: any size); ValueError naming the array otherwise.
-template <class A>
-void need_shape(const A& a, const char* name, std::initializer_list<i64> want) {
-    bool ok = a.ndim() == static_cast<py::ssize_t>(want.size());
-    py::ssize_t d = 0;
-    for (const i64 w : want) {
-        ok = ok && (w < 0 || a.shape(d) == w);
-        ++d;
-    }
-    if (ok) return;
-    std::string got, exp;
-    for (py::ssize_t k = 0; k < a.ndim(); ++k) got += std::to_string(a.shape(k)) + ",";
-    for (const i64 w : want) exp += (w < 0 ? std::string("*") : std::to_string(w)) + ",";
-    throw py::value_error(std::string(name) + ": shape (" + got + ") where (" + exp + ") is needed");
-}
-
-// Views: inputs through data() (never written), outputs through mutable_data() (a read-only
-// array is an error).
-double* in(const ArrD& a) { return const_cast<double*>(a.data()); }
-i64* in(const ArrI& a) { return const_cast<i64*>(a.data()); }
-VecD vec_in(const ArrD& a) { return {in(a), static_cast<i64>(a.size())}; }
-VecI vec_in(const ArrI& a) { return {in(a), static_cast<i64>(a.size())}; }
-MatD mat_in(const ArrD& a) { return {in(a), a.shape(0), a.shape(1)}; }
-Ten3D ten3_in(const ArrD& a) { return {in(a), a.shape(0), a.shape(1), a.shape(2)}; }
-VecD vec_out(ArrD& a) { return {a.mutable_data(), static_cast<i64>(a.size())}; }
-VecI vec_out(ArrI& a) { return {a.mutable_data(), static_cast<i64>(a.size())}; }
-MatD mat_out(ArrD& a) { return {a.mutable_data(), a.shape(0), a.shape(1)}; }
-Ten3D ten3_out(ArrD& a) { return {a.mutable_data(), a.shape(0), a.shape(1), a.shape(2)}; }
 
 // Element k of a tuple as an array of A, not converted (TypeError otherwise).
 template <class A>
 A item(const py::tuple& t, size_t k, const char* name) {
-    if (!A::check_(t[k]))
-        throw py::type_error(std::string(name) + ": a C-contiguous array of the exact dtype is needed");
-    return py::reinterpret_borrow<A>(t[k]);
+    return strict<A>(t[k], name);
 }
 
 // The (square) size of P, checked (n, n) like its factor.
