@@ -5,30 +5,14 @@
 #include "cordriver_qp/barrier.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
 
-using ArrB = py::array_t<bool, py::array::c_style>;
-
-// The shape of a, checked against the expected one (-1: any extent).
-void check_shape(const py::array& a, const char* name, std::initializer_list<i64> shape) {
-    bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
-    i64 k = 0;
-    for (i64 e : shape) {
-        if (ok && e >= 0 && a.shape(k) != e) ok = false;
-        ++k;
-    }
-    if (!ok) {
-        std::string want = "(";
-        for (i64 e : shape) want += (e >= 0 ? std::to_string(e) : std::string("?")) + ",";
-        throw py::value_error(std::string("barrier_chunk: ") + name + " must have shape " + want + ")");
-    }
-}
-
 // An input's data (read only by the core; the views are of non-const elements) and an output's.
-double* fin(const ArrD& a) { return const_cast<double*>(a.data()); }
-i64* iin(const ArrI& a) { return const_cast<i64*>(a.data()); }
-double* fout(ArrD& a) { return a.mutable_data(); }
+double* fin(const ArrD& a) { return in(a); }
+i64* iin(const ArrI& a) { return in(a); }
+double* fout(ArrD& a) { return out(a); }
 
 // The row groups must index inside Su, coef and the basis scratch (numba does not check).
 void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& gk, const VecI& gb, i64 n_t) {
@@ -43,30 +27,41 @@ void check_groups(const VecI& grp, const VecI& gt, const VecI& gc, const VecI& g
             throw py::value_error("barrier_chunk: a row group indexes outside Su or the basis");
 }
 
-// numba barrier.barrier_chunk(BarrierBatch(P, ..., gb), par, BarrierOut(z, L, iters, converged), b0, b1).
-void barrier_chunk_py(ArrD& P, ArrD& q, ArrD& G, ArrD& h, ArrB& soft, ArrD& z0, ArrD& Su, ArrD& coef, ArrI& grp,
-                      ArrI& gt, ArrI& gc, ArrI& gk, ArrI& gb, ArrD& par, ArrD& z, ArrD& L, ArrI& iters,
-                      ArrB& converged, i64 b0, i64 b1) {
-    check_shape(G, "G", {-1, -1, -1});
+// barrier_chunk(batch, par, out, b0, b1) with batch = (P, q, G, h, soft, z0, Su, coef, grp, gt, gc, gk,
+// gb) and out = (z, L, iters, converged), as numba's BarrierBatch and BarrierOut.
+void barrier_chunk_py(const py::tuple& batch_arrays, ArrD& par, const py::tuple& out_arrays, i64 b0, i64 b1) {
+    if (batch_arrays.size() != 13 || out_arrays.size() != 4)
+        throw py::value_error("barrier_chunk: batch is 13 arrays (P .. gb), out 4 (z, L, iters, converged)");
+    const py::tuple& bt = batch_arrays;
+    ArrD P = strict<ArrD>(bt[0], "P"), q = strict<ArrD>(bt[1], "q"), G = strict<ArrD>(bt[2], "G");
+    ArrD h = strict<ArrD>(bt[3], "h"), z0 = strict<ArrD>(bt[5], "z0"), Su = strict<ArrD>(bt[6], "Su");
+    ArrD coef = strict<ArrD>(bt[7], "coef");
+    ArrB soft = strict<ArrB>(bt[4], "soft");
+    ArrI grp = strict<ArrI>(bt[8], "grp"), gt = strict<ArrI>(bt[9], "gt"), gc = strict<ArrI>(bt[10], "gc");
+    ArrI gk = strict<ArrI>(bt[11], "gk"), gb = strict<ArrI>(bt[12], "gb");
+    ArrD z = strict<ArrD>(out_arrays[0], "z"), L = strict<ArrD>(out_arrays[1], "L");
+    ArrI iters = strict<ArrI>(out_arrays[2], "iters");
+    ArrB converged = strict<ArrB>(out_arrays[3], "converged");
+    need_shape(G, "G", {-1, -1, -1});
     const i64 B = G.shape(0), m = G.shape(1), n = G.shape(2);
-    check_shape(P, "P", {B, n, n});
-    check_shape(q, "q", {B, n});
-    check_shape(h, "h", {B, m});
-    check_shape(soft, "soft", {m});
-    check_shape(z0, "z0", {B, n});
-    check_shape(Su, "Su", {B, -1, 4, n});
-    check_shape(coef, "coef", {B, m, 3});
-    check_shape(grp, "grp", {m});
-    check_shape(gt, "gt", {-1});
+    need_shape(P, "P", {B, n, n});
+    need_shape(q, "q", {B, n});
+    need_shape(h, "h", {B, m});
+    need_shape(soft, "soft", {m});
+    need_shape(z0, "z0", {B, n});
+    need_shape(Su, "Su", {B, -1, 4, n});
+    need_shape(coef, "coef", {B, m, 3});
+    need_shape(grp, "grp", {m});
+    need_shape(gt, "gt", {-1});
     const i64 ng = gt.shape(0);
-    check_shape(gc, "gc", {ng});
-    check_shape(gk, "gk", {ng});
-    check_shape(gb, "gb", {ng});
-    check_shape(par, "par", {barrier::NUM_B});
-    check_shape(z, "z", {B, n});
-    check_shape(L, "L", {B, n, n});
-    check_shape(iters, "iters", {B});
-    check_shape(converged, "converged", {B});
+    need_shape(gc, "gc", {ng});
+    need_shape(gk, "gk", {ng});
+    need_shape(gb, "gb", {ng});
+    need_shape(par, "par", {barrier::NUM_B});
+    need_shape(z, "z", {B, n});
+    need_shape(L, "L", {B, n, n});
+    need_shape(iters, "iters", {B});
+    need_shape(converged, "converged", {B});
     if (!(0 <= b0 && b0 <= b1 && b1 <= B)) throw py::value_error("barrier_chunk: need 0 <= b0 <= b1 <= B");
     const i64 nt = Su.shape(1);
     Owned<i64> soft_i(m);  // the mask as the core's 0 / 1 integers
@@ -98,18 +93,13 @@ void bind_barrier(py::module_& m) {
     m.attr("BARRIER_CONTINUATION_FACTOR") = barrier::CONTINUATION_FACTOR;
     m.attr("BARRIER_STAGE_DECREMENT") = barrier::STAGE_DECREMENT;
     m.attr("BARRIER_STAGE_MAX_ITER") = barrier::STAGE_MAX_ITER;
-    m.def("barrier_chunk", &barrier_chunk_py, py::arg("P").noconvert(), py::arg("q").noconvert(),
-          py::arg("G").noconvert(), py::arg("h").noconvert(), py::arg("soft").noconvert(),
-          py::arg("z0").noconvert(), py::arg("Su").noconvert(), py::arg("coef").noconvert(),
-          py::arg("grp").noconvert(), py::arg("gt").noconvert(), py::arg("gc").noconvert(),
-          py::arg("gk").noconvert(), py::arg("gb").noconvert(), py::arg("par").noconvert(),
-          py::arg("z").noconvert(), py::arg("L").noconvert(), py::arg("iters").noconvert(),
-          py::arg("converged").noconvert(), py::arg("b0"), py::arg("b1"),
-          "Solve samples [b0, b1) of the barrier problems (numba barrier.barrier_chunk with the\n"
-          "BarrierBatch and BarrierOut fields flattened): P (B, n, n), q (B, n), G (B, m, n), h (B, m)\n"
-          "float64; soft (m,) numpy bool; z0 (B, n); Su (B, N + 1, 4, n); coef (B, m, 3); grp (m,),\n"
-          "gt, gc, gk, gb (groups,) int64; par (5,) = mu, rho, mu_start, tol, max_iter. Writes z (B, n),\n"
-          "L (B, n, n) float64, iters (B,) int64 (BARRIER_BAD_START for an infeasible start) and\n"
-          "converged (B,) numpy bool. C-contiguous arrays of exactly these dtypes (no conversion);\n"
+    m.def("barrier_chunk", &barrier_chunk_py, py::arg("batch"), py::arg("par").noconvert(), py::arg("out"),
+          py::arg("b0"), py::arg("b1"),
+          "Solve samples [b0, b1) of the barrier problems (numba barrier.barrier_chunk): batch = (P (B, n, n),\n"
+          "q (B, n), G (B, m, n), h (B, m) float64; soft (m,) numpy bool; z0 (B, n); Su (B, N + 1, 4, n);\n"
+          "coef (B, m, 3); grp (m,), gt, gc, gk, gb (groups,) int64); par (5,) = mu, rho, mu_start, tol,\n"
+          "max_iter; out = (z (B, n), L (B, n, n) float64, iters (B,) int64 (BARRIER_BAD_START for an\n"
+          "infeasible start), converged (B,) numpy bool), written. C-contiguous arrays of exactly these\n"
+          "dtypes (no conversion: TypeError); shapes and row groups are checked first (ValueError);\n"
           "releases the GIL.");
 }
