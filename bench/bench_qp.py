@@ -380,10 +380,10 @@ def cold_first_call() -> str:
         total = time.perf_counter() - t0
     f, fb = r["first"], r["fallback"]
     return (
-        f"# cold first call (fresh process, empty numba cache, B = 4): forward {f[0]:.3f} s + backward "
-        f"{f[1]:.3f} s = {f[0] + f[1]:.3f} s (process CPU {f[2]:.3f} + {f[3]:.3f} s; statuses {f[4]}); "
-        f"then the first call reaching the slack re-solve: forward {fb[0]:.3f} s + backward {fb[1]:.3f} s "
-        f"(CPU {fb[2]:.3f} + {fb[3]:.3f} s; statuses {fb[4]}); import {r['import_s']:.1f} s; "
+        f"# cold first call (fresh process, empty numba cache, B = 4): forward {1e3 * f[0]:.1f} ms + backward "
+        f"{1e3 * f[1]:.1f} ms (process CPU {1e3 * f[2]:.1f} + {1e3 * f[3]:.1f} ms; statuses {f[4]}); then the first "
+        f"call reaching the slack re-solve: forward {1e3 * fb[0]:.1f} ms + backward {1e3 * fb[1]:.1f} ms (CPU "
+        f"{1e3 * fb[2]:.1f} + {1e3 * fb[3]:.1f} ms; statuses {fb[4]}); import {r['import_s']:.1f} s; "
         f"process in all {total:.1f} s"
         f"\n# the C++ core's build from scratch (once, at install): {_build_time():.1f} s"
     )
