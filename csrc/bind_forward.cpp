@@ -103,6 +103,34 @@ py::tuple work_buffers_py(i64 B, i64 T, i64 D, i64 Kc, i64 mode, double d, const
     return py::make_tuple(fw, iw);
 }
 
+// The arrays and scalars of an Inputs tuple (planning._layout.Inputs: x0, uprev, ref, corr, qw, rw,
+// nom_x, nom_u, log_weights, d, mode). Its arrays are taken as they are (TypeError unless
+// C-contiguous float64), but with `convert_states` the first four are made so where they are not
+// (forward_batch's plain call hands over numpy views of the caller's tensors).
+struct InputArrays {
+    std::array<ArrD, 8> a;
+    bool log_weights;
+    double d;
+    i64 mode;
+    std::array<const ArrD*, 8> pointers() const {
+        return {&a[0], &a[1], &a[2], &a[3], &a[4], &a[5], &a[6], &a[7]};
+    }
+};
+
+InputArrays unpack_inputs(const py::tuple& t, bool convert_states) {
+    if (t.size() != 11) throw py::value_error("inputs: (x0, uprev, ref, corr, qw, rw, nom_x, nom_u, log_weights, d, mode)");
+    static const char* names[8] = {"x0", "uprev", "ref", "corr", "qw", "rw", "nom_x", "nom_u"};
+    InputArrays in_arrays;
+    for (size_t k = 0; k < 8; ++k)
+        in_arrays.a[k] = convert_states && k < 4 ? ArrD::ensure(t[k]) : cordriver_bind::strict<ArrD>(t[k], names[k]);
+    for (size_t k = 0; k < 4; ++k)
+        if (!in_arrays.a[k]) throw py::type_error(std::string(names[k]) + ": not convertible to a float64 array");
+    in_arrays.log_weights = t[8].cast<bool>();
+    in_arrays.d = t[9].cast<double>();
+    in_arrays.mode = t[10].cast<i64>();
+    return in_arrays;
+}
+
 // The layer's inputs as the core reads them, after checking them against the buffers.
 Inputs make_inputs(const std::array<const ArrD*, 8>& a, bool log_weights, double d, i64 mode, const WorkShape& ws) {
     const i64 B = ws.B, W = log_weights ? 1 : B;
@@ -120,14 +148,14 @@ Inputs make_inputs(const std::array<const ArrD*, 8>& a, bool log_weights, double
                   ten3(*a[6]), ten3(*a[7]), log_weights, d,           mode};
 }
 
-py::tuple forward_chunk_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, const ArrD& corr, const ArrD& qw,
-                        const ArrD& rw, const ArrD& nom_x, const ArrD& nom_u, bool log_weights, double d, i64 mode,
-                        bool check, const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, i64 b0, i64 b1) {
+py::tuple forward_chunk_py(const py::tuple& inputs, bool check, const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw,
+                           i64 b0, i64 b1) {
+    const InputArrays ia = unpack_inputs(inputs, false);
     check_statics(si, &sf);
     const WorkShape ws = check_work(fw, iw);
     check_match(si, ws);
     need(0 <= b0 && b0 <= b1 && b1 <= ws.B, "b0, b1: not a chunk of the batch");
-    const Inputs inp = make_inputs({&x0, &uprev, &ref, &corr, &qw, &rw, &nom_x, &nom_u}, log_weights, d, mode, ws);
+    const Inputs inp = make_inputs(ia.pointers(), ia.log_weights, ia.d, ia.mode, ws);
     const Statics st = statics(ptr(sf), ptr(si));
     const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
     i64 code = 0, pending = 0;
@@ -177,9 +205,11 @@ py::tuple outputs_py(ArrD& fw, ArrI& iw) {
 // work_buffers, forward_chunk on the whole batch and forward_fallback where samples are left, in
 // one call (the layer's single-threaded path: one crossing instead of four); None where the
 // check fails, else (fw, iw) and the outputs' views as outputs_py gives them.
-py::object forward_batch_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, const ArrD& corr, const ArrD& qw,
-                            const ArrD& rw, const ArrD& nom_x, const ArrD& nom_u, bool log_weights, double d,
-                            i64 mode, bool check, const ArrD& sf, const ArrI& si) {
+py::object forward_batch_py(const py::tuple& inputs, bool check, const ArrD& sf, const ArrI& si) {
+    const InputArrays ia = unpack_inputs(inputs, true);
+    const ArrD &x0 = ia.a[0], &ref = ia.a[2], &corr = ia.a[3];
+    const i64 mode = ia.mode;
+    const double d = ia.d;
     check_statics(si, &sf);
     need_shape(ref, "ref", {-1, -1, -1});
     need_shape(corr, "corr", {-1, -1, -1});
@@ -190,7 +220,7 @@ py::object forward_batch_py(const ArrD& x0, const ArrD& uprev, const ArrD& ref, 
     ArrD fw(ws.float_len());
     ArrI iw(ws.int_len());
     init_work_buffers(ws, mode, d, si.data(), fw.mutable_data(), iw.mutable_data());
-    const Inputs inp = make_inputs({&x0, &uprev, &ref, &corr, &qw, &rw, &nom_x, &nom_u}, log_weights, d, mode, ws);
+    const Inputs inp = make_inputs(ia.pointers(), ia.log_weights, d, mode, ws);
     const Statics st = statics(ptr(sf), ptr(si));
     const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
     i64 code = 0, pending = 0;
@@ -259,23 +289,18 @@ void bind_forward(py::module_& m) {
           py::arg("d"), py::arg("si").noconvert(),
           "The buffers (fw, iw) of a solve of B samples (numba drivers.work_buffers): uninitialised but "
           "for the header, the call's ipar with its nominal mode and the state-origin move d.");
-    m.def("forward_chunk", &forward_chunk_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
-          py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("qw").noconvert(),
-          py::arg("rw").noconvert(), py::arg("nom_x").noconvert(), py::arg("nom_u").noconvert(),
-          py::arg("log_weights"), py::arg("d"), py::arg("mode"), py::arg("check"), py::arg("sf").noconvert(),
+    m.def("forward_chunk", &forward_chunk_py, py::arg("inputs"), py::arg("check"), py::arg("sf").noconvert(),
           py::arg("si").noconvert(), py::arg("fw").noconvert(), py::arg("iw").noconvert(), py::arg("b0"),
           py::arg("b1"),
-          "The layer's forward on samples [b0, b1) (numba drivers.forward_chunk), without the GIL: "
-          "(code, pending), code as inputs_ok (1 without check), pending the samples left for the fallback.");
-    m.def("forward_batch", &forward_batch_py, py::arg("x0"), py::arg("uprev"), py::arg("ref"), py::arg("corr"),
-          py::arg("qw").noconvert(),
-          py::arg("rw").noconvert(), py::arg("nom_x").noconvert(), py::arg("nom_u").noconvert(),
-          py::arg("log_weights"), py::arg("d"), py::arg("mode"), py::arg("check"), py::arg("sf").noconvert(),
+          "The layer's forward on samples [b0, b1) (numba drivers.forward_chunk), without the GIL; inputs: "
+          "planning._layout.Inputs. Returns (code, pending), code as inputs_ok (1 without check), pending the "
+          "samples left for the fallback.");
+    m.def("forward_batch", &forward_batch_py, py::arg("inputs"), py::arg("check"), py::arg("sf").noconvert(),
           py::arg("si").noconvert(),
           "work_buffers, forward_chunk on the whole batch and forward_fallback where it left samples, in one "
-          "call without the GIL (x0, uprev, ref, corr are made C-contiguous float64 where they are not): None "
-          "where the check fails, else (fw, iw, controls, states, trajectory, rollout, status, iters, "
-          "objective, max_violation, deviation) as outputs gives them.");
+          "call without the GIL (inputs: planning._layout.Inputs; its x0, uprev, ref, corr are made C-contiguous "
+          "float64 where they are not): None where the check fails, else (fw, iw, controls, states, trajectory, "
+          "rollout, status, iters, objective, max_violation, deviation) as outputs gives them.");
     m.def("inputs_ok", &inputs_ok_py, py::arg("x0").noconvert(), py::arg("uprev").noconvert(),
           py::arg("ref").noconvert(), py::arg("corr").noconvert(), py::arg("Qw").noconvert(),
           py::arg("Rw").noconvert(), py::arg("dmax"),

@@ -88,7 +88,7 @@ def _buffers(name, inp, solver=None):
 def _forward(name, inp, solver=None, check=False):
     """``forward_chunk`` over the whole batch: ``(setup, fw, iw, code, pending)``."""
     setup, fw, iw = _buffers(name, inp, solver)
-    code, pending = _core.forward_chunk(*inp, check, setup.sf, setup.si, fw, iw, 0, inp.x0.shape[0])
+    code, pending = _core.forward_chunk(inp, check, setup.sf, setup.si, fw, iw, 0, inp.x0.shape[0])
     return setup, fw, iw, code, pending
 
 
@@ -103,26 +103,26 @@ def test_forward_chunk_refuses_wrong_arrays():
     sf, si = setup.sf, setup.si
     other = CorridorQP(PAPER)._setup(SolverOptions())  # statics of another problem (6 steps)
     cases = [
-        (TypeError, None, (inp.x0.astype(np.float32), *inp[1:], True, sf, si, fw, iw, 0, 4)),
-        (TypeError, None, (np.asfortranarray(inp.x0), *inp[1:], True, sf, si, fw, iw, 0, 4)),
-        (TypeError, None, (*inp, True, sf, si.astype(np.float64), fw, iw, 0, 4)),
-        (TypeError, None, (*inp, True, sf, si, fw, iw.astype(np.int32), 0, 4)),
-        (ValueError, "ref", (*inp[:2], inp.ref[:, :-1].copy(), *inp[3:], True, sf, si, fw, iw, 0, 4)),
-        (ValueError, "corr", (*inp[:3], inp.corr[:3].copy(), *inp[4:], True, sf, si, fw, iw, 0, 4)),
-        (ValueError, "chunk", (*inp, True, sf, si, fw, iw, 0, 5)),
-        (ValueError, "chunk", (*inp, True, sf, si, fw, iw, 3, 2)),
-        (ValueError, "lengths", (*inp, True, sf, si, fw[:-1].copy(), iw, 0, 4)),
-        (ValueError, "nom_x", (*inp[:10], lay.NOMINAL_GIVEN, True, sf, si, fw, iw, 0, 4)),
-        (ValueError, "mode", (*inp[:10], 7, True, sf, si, fw, iw, 0, 4)),
-        (ValueError, "different problems", (*inp, True, other.sf, other.si, fw, iw, 0, 4)),
-        (ValueError, "sf", (*inp, True, sf[:-1].copy(), si, fw, iw, 0, 4)),
+        (TypeError, None, (inp._replace(x0=inp.x0.astype(np.float32)), True, sf, si, fw, iw, 0, 4)),
+        (TypeError, None, (inp._replace(x0=np.asfortranarray(inp.x0)), True, sf, si, fw, iw, 0, 4)),
+        (TypeError, None, (inp, True, sf, si.astype(np.float64), fw, iw, 0, 4)),
+        (TypeError, None, (inp, True, sf, si, fw, iw.astype(np.int32), 0, 4)),
+        (ValueError, "ref", (inp._replace(ref=inp.ref[:, :-1].copy()), True, sf, si, fw, iw, 0, 4)),
+        (ValueError, "corr", (inp._replace(corr=inp.corr[:3].copy()), True, sf, si, fw, iw, 0, 4)),
+        (ValueError, "chunk", (inp, True, sf, si, fw, iw, 0, 5)),
+        (ValueError, "chunk", (inp, True, sf, si, fw, iw, 3, 2)),
+        (ValueError, "lengths", (inp, True, sf, si, fw[:-1].copy(), iw, 0, 4)),
+        (ValueError, "nom_x", (inp._replace(mode=lay.NOMINAL_GIVEN), True, sf, si, fw, iw, 0, 4)),
+        (ValueError, "mode", (inp._replace(mode=7), True, sf, si, fw, iw, 0, 4)),
+        (ValueError, "different problems", (inp, True, other.sf, other.si, fw, iw, 0, 4)),
+        (ValueError, "sf", (inp, True, sf[:-1].copy(), si, fw, iw, 0, 4)),
     ]
     for err, match, args in cases:
         with pytest.raises(err, match=match):
             _core.forward_chunk(*args)
     np.testing.assert_array_equal(fw, fw0)  # NaN where it was
     np.testing.assert_array_equal(iw, iw0)
-    assert _core.forward_chunk(*inp, True, sf, si, fw, iw, 0, 4)[0] == 1  # the right call runs
+    assert _core.forward_chunk(inp, True, sf, si, fw, iw, 0, 4)[0] == 1  # the right call runs
 
 
 def test_fallback_outputs_and_buffers_refuse_wrong_arrays():
@@ -345,17 +345,16 @@ def test_forward_chunks_on_threads_equal_one_call():
         setup, fw, iw = _buffers("official", inp)
         args = (setup.sf, setup.si, fw, iw)
         if mode == "one":
-            fwd = [_core.forward_chunk(*inp, False, *args, 0, B)]
+            fwd = [_core.forward_chunk(inp, False, *args, 0, B)]
             fb = [_core.forward_fallback(*args, 0, B)]
         elif mode == "serial":
             cuts = [0, 10, 21, B]
             fwd = [
-                _core.forward_chunk(*inp, False, *args, a, b)
-                for a, b in zip(cuts[:-1], cuts[1:], strict=True)
+                _core.forward_chunk(inp, False, *args, a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)
             ]
             fb = [_core.forward_fallback(*args, a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
         else:
-            fwd = _run_chunks(_core.forward_chunk, B, 3, *inp, False, *args)
+            fwd = _run_chunks(_core.forward_chunk, B, 3, inp, False, *args)
             fb = _run_chunks(_core.forward_fallback, B, 3, *args)
             assert len(fwd) == len(fb) == 3
         pending = sum(p for _, p in fwd)
@@ -443,15 +442,15 @@ def test_inputs_ok_and_checked_forward(what):
             one = [a[b : b + 1] for a in (inp.x0, inp.uprev, inp.ref, inp.corr, inp.qw, inp.rw)]
             assert _core.inputs_ok(*one, dmax) == want
     setup, fw, iw = _buffers("official", inp)
-    got = _core.forward_chunk(*inp, True, setup.sf, setup.si, fw, iw, 0, 8)
+    got = _core.forward_chunk(inp, True, setup.sf, setup.si, fw, iw, 0, 8)
     assert got[0] == code
     if code != 1:  # a failed check solves nothing
         assert got[1] == 0 and (lay.work_views(fw, iw).status == -7).all()
         assert np.isnan(lay.work_views(fw, iw).U).all()
     # the check is the chunk's own: the chunk without the bad sample is solved
     setup, fw, iw = _buffers("official", inp)
-    first = _core.forward_chunk(*inp, True, setup.sf, setup.si, fw, iw, 0, 4)
-    second = _core.forward_chunk(*inp, True, setup.sf, setup.si, fw, iw, 4, 8)
+    first = _core.forward_chunk(inp, True, setup.sf, setup.si, fw, iw, 0, 4)
+    second = _core.forward_chunk(inp, True, setup.sf, setup.si, fw, iw, 4, 8)
     assert first[0] == 1 and second[0] == code
     stage = lay.work_views(fw, iw).stage
     assert (stage[:4] != -7).all() and (code == 1 or (stage[4:] == -7).all())

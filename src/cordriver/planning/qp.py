@@ -1285,7 +1285,7 @@ class CorridorQP(nn.Module):
         sf, si = setup.sf, setup.si
         threads = self._threads(setup.options, B)
         if threads <= 1 or B <= 1:
-            out = _core.forward_batch(*inp, check, sf, si)
+            out = _core.forward_batch(inp, check, sf, si)
             return None if out is None else _CompiledSolve(*out, inp.d, inp.log_weights, setup)
         c = np.ascontiguousarray
         inp = inp._replace(
@@ -1295,7 +1295,7 @@ class CorridorQP(nn.Module):
         fw, iw = _core.work_buffers(
             B, inp.ref.shape[1], inp.ref.shape[2], inp.corr.shape[1], inp.mode, inp.d, si
         )
-        done = _run_chunks(_core.forward_chunk, B, threads, *inp, check, sf, si, fw, iw)
+        done = _run_chunks(_core.forward_chunk, B, threads, inp, check, sf, si, fw, iw)
         pending = 0
         for code, left in done:
             if code != 1:
