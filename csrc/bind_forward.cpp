@@ -12,40 +12,14 @@
 #include "cordriver_qp/work.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
 
-// (a const char*: a std::string argument would be built, on the heap, for every check that passes)
-void need(bool ok, const char* what) {
-    if (!ok) throw py::value_error(what);
-}
-
-template <class A>
-std::vector<i64> shape_of(const A& a) {
-    return std::vector<i64>(a.shape(), a.shape() + a.ndim());
-}
-
-// a's shape is want (entries -1: any size); throws ValueError naming the array otherwise.
-template <class A>
-void need_shape(const A& a, const char* name, std::initializer_list<i64> want) {
-    bool ok = a.ndim() == static_cast<py::ssize_t>(want.size());
-    py::ssize_t d = 0;
-    for (const i64 w : want) {
-        ok = ok && (w < 0 || a.shape(d) == w);
-        ++d;
-    }
-    if (ok) return;
-    std::string got, exp;
-    for (auto v : shape_of(a)) got += std::to_string(v) + ",";
-    for (auto v : want) exp += (v < 0 ? std::string("*") : std::to_string(v)) + ",";
-    throw py::value_error(std::string(name) + ": shape (" + got + ") where (" + exp + ") is needed");
-}
-
-double* ptr(const ArrD& a) { return const_cast<double*>(a.data()); }
-i64* ptr(const ArrI& a) { return const_cast<i64*>(a.data()); }
-
-MatD mat(const ArrD& a) { return {ptr(a), a.shape(0), a.shape(1)}; }
-Ten3D ten3(const ArrD& a) { return {ptr(a), a.shape(0), a.shape(1), a.shape(2)}; }
+double* ptr(const ArrD& a) { return in(a); }
+i64* ptr(const ArrI& a) { return in(a); }
+MatD mat(const ArrD& a) { return mat_in(a); }
+Ten3D ten3(const ArrD& a) { return ten3_in(a); }
 
 // si (and sf, when given) form a consistent pack_statics pair whose indices stay in range.
 void check_statics(const ArrI& si, const ArrD* sf) {
@@ -122,7 +96,7 @@ InputArrays unpack_inputs(const py::tuple& t, bool convert_states) {
     static const char* names[8] = {"x0", "uprev", "ref", "corr", "qw", "rw", "nom_x", "nom_u"};
     InputArrays in_arrays;
     for (size_t k = 0; k < 8; ++k)
-        in_arrays.a[k] = convert_states && k < 4 ? ArrD::ensure(t[k]) : cordriver_bind::strict<ArrD>(t[k], names[k]);
+        in_arrays.a[k] = convert_states && k < 4 ? ArrD::ensure(t[k]) : strict<ArrD>(t[k], names[k]);
     for (size_t k = 0; k < 4; ++k)
         if (!in_arrays.a[k]) throw py::type_error(std::string(names[k]) + ": not convertible to a float64 array");
     in_arrays.log_weights = t[8].cast<bool>();
