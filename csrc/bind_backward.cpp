@@ -7,6 +7,7 @@
 #include <string>
 #include <vector>
 
+#include "bind_buffers.hpp"
 #include "bindings.hpp"
 #include "cordriver_qp/backward.hpp"
 
@@ -44,37 +45,13 @@ void check_size(const py::array& a, i64 want, const char* name) {
         fail(std::string(name) + " must be 1-d of length " + std::to_string(want) + ", got " + shape_of(a));
 }
 
-// Checks that the packed statics (sf, si) and a solve's buffers (fw, iw) fit together: the
-// lengths pack_statics / work_buffers give them and the sizes both state.
-void check_layout(const ArrD& sf, const ArrI& si, const ArrD& fw, const ArrI& iw) {
-    if (si.ndim() != 1 || si.size() < STATIC_HEADER) fail("si is not a packed int statics array");
-    if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
-    const i64* h = si.data();
-    const i64* w = iw.data();
-    const i64 nf = h[0], ni = h[1], T = h[2], Kc = h[3], m = h[4], n = h[5], ng = h[6], ke = h[7], npar = h[8];
-    for (i64 k = 0; k < STATIC_HEADER; ++k)
-        if (h[k] < 0) fail("si's header has a negative length");
-    if (nf < NUM_F || ni < NUM_I || npar < NUM_P || ke < 1) fail("si's header does not describe these statics");
-    check_size(si, STATIC_HEADER + ni + T + Kc + 2 * m + 4 * ng, "si");
-    check_size(sf, nf + T + 4 + 8 + n + npar, "sf");
-    const i64 B = w[0], N = w[1], mw = w[2], Tw = w[3], D = w[4], Kw = w[5], K = w[6];
-    for (i64 k = 0; k < WORK_HEADER; ++k)
-        if (w[k] < 0) fail("iw's header has a negative size");
-    if (mw != m || Tw != T || Kw != Kc || 2 * N != n || w[7] != ni || D < 2)
-        fail("the work buffers were not made for these statics");
-    if (K * ke > N) fail("iw's keyframe count does not fit its horizon");
-    check_size(iw, int_size(B, m, ni), "iw");
-    check_size(fw, float_size(B, N, m, T, D, Kc, K), "fw");
-}
-
 // backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights, b0, b1).
 py::tuple backward_chunk_py(const ArrD& g_traj, const ArrD& g_controls, const ArrD& g_states, const ArrD& sf,
                             const ArrI& si, ArrD& fw, ArrI& iw, ArrD& gb, bool log_weights, i64 b0, i64 b1) {
-    check_layout(sf, si, fw, iw);
+    const WorkShape ws = cordriver_bind::check_solve(sf, si, fw, iw, b0, b1);
     const i64* w = iw.data();
-    const i64 B = w[0], N = w[1], K = w[6];
+    const i64 B = ws.B, N = ws.N, K = ws.K;
     check_size(gb, grad_size(w), "gb");
-    if (b0 < 0 || b1 < b0 || b1 > B) fail("the chunk [b0, b1) is not inside the batch");
     const Ten3D gt = ten3_of(g_traj, B, K, 2, "g_traj");
     const Ten3D gc = ten3_of(g_controls, B, N, 2, "g_controls");
     const Ten3D gs = ten3_of(g_states, B, N, 4, "g_states");
@@ -118,7 +95,7 @@ ArrD grad_or_zeros(const py::object& g, i64 n0, i64 n1, i64 n2) {
 // log-weights' gradients (4,), (2,) when log_weights.
 py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_controls, const py::object& g_states,
                             const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, bool log_weights) {
-    check_layout(sf, si, fw, iw);
+    cordriver_bind::check_work(fw, iw);  // the header read here; backward_chunk_py checks the rest
     const i64* w = iw.data();
     const i64 B = w[0], N = w[1], T = w[3], D = w[4], Kc = w[5], K = w[6];
     const ArrD gt_a = grad_or_zeros(g_traj, B, K, 2);

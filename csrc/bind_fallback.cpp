@@ -2,6 +2,7 @@
 // forward_fallback over the layer's buffers and solve_generic_batch on given dense QPs.
 #include <string>
 
+#include "bind_buffers.hpp"
 #include "bindings.hpp"
 #include "cordriver_qp/fallback.hpp"
 
@@ -50,29 +51,10 @@ void py_solve_generic_batch(const py::tuple& qp, const py::tuple& cfg, const py:
     solve_generic_batch(batch, set, it, st, its);
 }
 
-// si, sf: a consistent pack_statics pair (header lengths); fw, iw: a solve's buffers whose
-// header agrees with si and whose lengths match it; 0 <= b0 <= b1 <= B.
-void check_fallback_args(const ArrD& sf, const ArrI& si, const ArrD& fw, const ArrI& iw, i64 b0, i64 b1) {
-    need(si.ndim() == 1 && si.size() >= STATIC_HEADER && sf.ndim() == 1, "sf, si: 1-D statics");
-    const i64* s = si.data();
-    const i64 nf = s[0], ni = s[1], T = s[2], Kc = s[3], m = s[4], n = s[5], ng = s[6], npar = s[8];
-    need(nf == NUM_F && ni == NUM_I && npar == NUM_P && T >= 0 && Kc >= 0 && m >= 0 && ng >= 0 &&
-             si.size() == STATIC_HEADER + ni + T + Kc + 2 * m + 4 * ng && sf.size() == nf + T + 4 + 8 + n + npar,
-         "sf, si: lengths do not match the statics header");
-    need(fw.ndim() == 1 && iw.ndim() == 1 && iw.size() >= WORK_HEADER, "fw, iw: 1-D buffers with a header");
-    const i64* h = iw.data();
-    const i64 B = h[0], N = h[1];
-    need(B >= 0 && N >= 1 && h[2] == m && n == 2 * N && h[3] == T && h[5] == Kc && h[7] >= NUM_I,
-         "iw: header does not match the statics");
-    need(fw.size() == float_size(B, N, h[2], h[3], h[4], h[5], h[6]) && iw.size() == int_size(B, h[2], h[7]),
-         "fw, iw: lengths do not match the header");
-    need(0 <= b0 && b0 <= b1 && b1 <= B, "b0, b1: a range of the batch");
-}
-
 // forward_fallback(sf, si, fw, iw, b0, b1) over the buffers of forward_chunk; returns the paths
 // taken as a tuple (see FallbackPaths).
 py::tuple py_forward_fallback(ArrD& sf, ArrI& si, ArrD& fw, ArrI& iw, i64 b0, i64 b1) {
-    check_fallback_args(sf, si, fw, iw, b0, b1);
+    check_solve(sf, si, fw, iw, b0, b1);
     const Statics st = statics(in(sf), in(si));
     const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
     FallbackPaths p;

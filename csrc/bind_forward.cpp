@@ -5,6 +5,7 @@
 #include <string>
 #include <vector>
 
+#include "bind_buffers.hpp"
 #include "bindings.hpp"
 #include "cordriver_qp/assembly.hpp"
 #include "cordriver_qp/fallback.hpp"
@@ -20,52 +21,6 @@ double* ptr(const ArrD& a) { return in(a); }
 i64* ptr(const ArrI& a) { return in(a); }
 MatD mat(const ArrD& a) { return mat_in(a); }
 Ten3D ten3(const ArrD& a) { return ten3_in(a); }
-
-// si (and sf, when given) form a consistent pack_statics pair whose indices stay in range.
-void check_statics(const ArrI& si, const ArrD* sf) {
-    need(si.ndim() == 1 && si.size() >= STATIC_HEADER, "si: a 1-D array with the statics header");
-    const i64* s = si.data();
-    const i64 nf = s[0], ni = s[1], T = s[2], Kc = s[3], m = s[4], n = s[5], ng = s[6], ke = s[7], npar = s[8];
-    need(nf == NUM_F && ni == NUM_I && T >= 0 && Kc >= 0 && m >= 0 && n >= 0 && ng >= 0 && ke >= 1 && npar >= 0,
-         "si: bad header");
-    need(si.size() == STATIC_HEADER + ni + T + Kc + 2 * m + 4 * ng, "si: length does not match its header");
-    if (sf != nullptr)
-        need(sf->ndim() == 1 && sf->size() == nf + T + 4 + 8 + n + npar, "sf: length does not match si");
-    const i64 N = s[STATIC_HEADER + I_N];
-    need(N >= 1 && n == 2 * N && N % ke == 0, "si: N, n and knot_every disagree");
-    const i64* tr = s + STATIC_HEADER + ni;
-    for (i64 k = 0; k < T + Kc; ++k) need(tr[k] >= 0 && tr[k] <= N, "si: a tracked or corridor step out of range");
-    const i64* grp = tr + T + Kc + m;
-    const i64 *gt = grp + m, *gc = gt + ng, *gk = gc + ng, *gb = gk + ng;
-    i64 nbas = 1;
-    for (i64 g = 0; g < ng; ++g) nbas += gk[g] < 0 ? 0 : gk[g];
-    for (i64 i = 0; i < m; ++i) need(grp[i] >= -1 && grp[i] < ng, "si: a row group out of range");
-    for (i64 g = 0; g < ng; ++g)
-        need(gt[g] >= 0 && gt[g] <= N && gc[g] >= 0 && gk[g] >= 0 && gk[g] <= 3 && gc[g] + gk[g] <= 4 && gb[g] >= 0 &&
-                 gb[g] + gk[g] <= nbas,
-             "si: a group's basis rows out of range");
-}
-
-// fw, iw are a solve's buffers (header consistent, lengths right); returns the header.
-WorkShape check_work(const ArrD& fw, const ArrI& iw) {
-    need(fw.ndim() == 1 && iw.ndim() == 1 && iw.size() >= WORK_HEADER, "fw, iw: 1-D buffers with a header");
-    const i64* h = iw.data();
-    const WorkShape ws{h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]};
-    need(ws.B >= 0 && ws.N >= 1 && ws.m >= 0 && ws.T >= 0 && ws.D >= 0 && ws.Kc >= 0 && ws.K >= 0 && ws.ni >= NUM_I &&
-             ws.D >= 2,
-         "iw: bad header");
-    need(fw.size() == ws.float_len() && iw.size() == ws.int_len(), "fw, iw: lengths do not match the header");
-    need(h[WORK_HEADER + I_N] == ws.N, "iw: ipar's N is not the header's");
-    return ws;
-}
-
-// The statics and the buffers describe the same problem.
-void check_match(const ArrI& si, const WorkShape& ws) {
-    const i64* s = si.data();
-    const i64 N = s[STATIC_HEADER + I_N];
-    need(N == ws.N && s[4] == ws.m && s[2] == ws.T && s[3] == ws.Kc && N / s[7] == ws.K && s[1] == ws.ni,
-         "sf, si and fw, iw: different problems");
-}
 
 py::tuple work_buffers_py(i64 B, i64 T, i64 D, i64 Kc, i64 mode, double d, const ArrI& si) {
     check_statics(si, nullptr);
@@ -125,10 +80,7 @@ Inputs make_inputs(const std::array<const ArrD*, 8>& a, bool log_weights, double
 py::tuple forward_chunk_py(const py::tuple& inputs, bool check, const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw,
                            i64 b0, i64 b1) {
     const InputArrays ia = unpack_inputs(inputs, false);
-    check_statics(si, &sf);
-    const WorkShape ws = check_work(fw, iw);
-    check_match(si, ws);
-    need(0 <= b0 && b0 <= b1 && b1 <= ws.B, "b0, b1: not a chunk of the batch");
+    const WorkShape ws = check_solve(sf, si, fw, iw, b0, b1);
     const Inputs inp = make_inputs(ia.pointers(), ia.log_weights, ia.d, ia.mode, ws);
     const Statics st = statics(ptr(sf), ptr(si));
     const Work wk = work_views(fw.mutable_data(), iw.mutable_data());
