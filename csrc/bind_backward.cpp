@@ -3,7 +3,6 @@
 // log_weight_grads, grad_size). Every array is taken as it is (no conversion: a wrong dtype,
 // layout or size is an error) and the GIL is released around the compute.
 #include <algorithm>
-#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -12,49 +11,20 @@
 #include "cordriver_qp/backward.hpp"
 
 using namespace cordriver_qp;
+using namespace cordriver_bind;
 
 namespace {
-
-[[noreturn]] void fail(const std::string& what) { throw std::invalid_argument("backward: " + what); }
-
-// The array's shape as a string "(a, b, ...)", for messages.
-std::string shape_of(const py::array& a) {
-    std::string s = "(";
-    for (py::ssize_t i = 0; i < a.ndim(); ++i) s += (i ? ", " : "") + std::to_string(a.shape(i));
-    return s + ")";
-}
-
-// A (n0, n1, n2) float64 array as a view (read only by the caller).
-Ten3D ten3_of(const ArrD& a, i64 n0, i64 n1, i64 n2, const char* name) {
-    if (a.ndim() != 3 || a.shape(0) != n0 || a.shape(1) != n1 || a.shape(2) != n2)
-        fail(std::string(name) + " must have shape (" + std::to_string(n0) + ", " + std::to_string(n1) + ", " +
-             std::to_string(n2) + "), got " + shape_of(a));
-    return {const_cast<double*>(a.data()), n0, n1, n2};
-}
-
-// A (n0, n1) float64 array as a view (read only by the caller).
-MatD mat_of(const ArrD& a, i64 n0, i64 n1, const char* name) {
-    if (a.ndim() != 2 || a.shape(0) != n0 || a.shape(1) != n1)
-        fail(std::string(name) + " must have shape (" + std::to_string(n0) + ", " + std::to_string(n1) + "), got " +
-             shape_of(a));
-    return {const_cast<double*>(a.data()), n0, n1};
-}
-
-void check_size(const py::array& a, i64 want, const char* name) {
-    if (a.ndim() != 1 || a.size() != want)
-        fail(std::string(name) + " must be 1-d of length " + std::to_string(want) + ", got " + shape_of(a));
-}
 
 // backward_chunk(g_traj, g_controls, g_states, sf, si, fw, iw, gb, log_weights, b0, b1).
 py::tuple backward_chunk_py(const ArrD& g_traj, const ArrD& g_controls, const ArrD& g_states, const ArrD& sf,
                             const ArrI& si, ArrD& fw, ArrI& iw, ArrD& gb, bool log_weights, i64 b0, i64 b1) {
-    const WorkShape ws = cordriver_bind::check_solve(sf, si, fw, iw, b0, b1);
-    const i64* w = iw.data();
+    const WorkShape ws = check_solve(sf, si, fw, iw, b0, b1);
     const i64 B = ws.B, N = ws.N, K = ws.K;
-    check_size(gb, grad_size(w), "gb");
-    const Ten3D gt = ten3_of(g_traj, B, K, 2, "g_traj");
-    const Ten3D gc = ten3_of(g_controls, B, N, 2, "g_controls");
-    const Ten3D gs = ten3_of(g_states, B, N, 4, "g_states");
+    need_shape(gb, "gb", {grad_size(iw.data())});
+    need_shape(g_traj, "g_traj", {B, K, 2});
+    need_shape(g_controls, "g_controls", {B, N, 2});
+    need_shape(g_states, "g_states", {B, N, 4});
+    const Ten3D gt = ten3_in(g_traj), gc = ten3_in(g_controls), gs = ten3_in(g_states);
     double* fwp = fw.mutable_data();
     i64* iwp = iw.mutable_data();
     double* gbp = gb.mutable_data();
@@ -95,7 +65,7 @@ ArrD grad_or_zeros(const py::object& g, i64 n0, i64 n1, i64 n2) {
 // log-weights' gradients (4,), (2,) when log_weights.
 py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_controls, const py::object& g_states,
                             const ArrD& sf, const ArrI& si, ArrD& fw, ArrI& iw, bool log_weights) {
-    cordriver_bind::check_work(fw, iw);  // the header read here; backward_chunk_py checks the rest
+    check_work(fw, iw);  // the header read here; backward_chunk_py checks the rest
     const i64* w = iw.data();
     const i64 B = w[0], N = w[1], T = w[3], D = w[4], Kc = w[5], K = w[6];
     const ArrD gt_a = grad_or_zeros(g_traj, B, K, 2);
@@ -122,12 +92,11 @@ py::tuple backward_batch_py(const py::object& g_traj, const py::object& g_contro
 
 // log_weight_grads(gQ, gR, fw, iw) -> (gq (1, 4), grw (1, 2)).
 py::tuple log_weight_grads_py(const ArrD& gQ, const ArrD& gR, ArrD& fw, ArrI& iw) {
-    if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
+    const i64 B = check_work(fw, iw).B;
     const i64* w = iw.data();
-    check_size(iw, int_size(w[0], w[2], w[7]), "iw");
-    check_size(fw, float_size(w[0], w[1], w[2], w[3], w[4], w[5], w[6]), "fw");
-    const i64 B = w[0];
-    const MatD q = mat_of(gQ, B, 4, "gQ"), r = mat_of(gR, B, 2, "gR");
+    need_shape(gQ, "gQ", {B, 4});
+    need_shape(gR, "gR", {B, 2});
+    const MatD q = mat_in(gQ), r = mat_in(gR);
     ArrD gq(std::vector<py::ssize_t>{1, 4}), grw(std::vector<py::ssize_t>{1, 2});
     double* fwp = const_cast<double*>(fw.data());
     i64* iwp = const_cast<i64*>(w);
@@ -162,7 +131,7 @@ void bind_backward(py::module_& m) {
     m.def(
         "grad_size",
         [](const ArrI& iw) {
-            if (iw.ndim() != 1 || iw.size() < WORK_HEADER) fail("iw is not a solve's int buffer");
+            need(iw.ndim() == 1 && iw.size() >= WORK_HEADER, "iw: a solve's int buffer with its header");
             return grad_size(iw.data());
         },
         py::arg("iw").noconvert(), "Length of backward_chunk's gradient buffer (numba drivers.grad_size).");
