@@ -682,6 +682,7 @@ class CorridorQP(nn.Module):
         self._mode = lay.NOMINAL_CONSTANT if config.nominal == "constant_control" else lay.NOMINAL_REFERENCE
         self._d = float(config.state_origin_m)
         self._num_track, self._num_corr = len(config.track_steps), len(config.corridor_steps)
+        self._tracks_yaw_or_speed = any(config.tracked_states[2:])
         # (options, setup) of the last hard compiled call: those options take _forward_plain directly
         self._fast: tuple = (_NO_OPTIONS, None)
         self._log_weight_views: tuple = ()
@@ -1083,6 +1084,7 @@ class CorridorQP(nn.Module):
         B = x0.shape[0]
         if (
             x0.shape[1] != 4
+            or self._tracks_yaw_or_speed  # a 2-column reference is refused by _prepare then
             or reference.shape != (B, self._num_track, 2)
             or corridor.shape != (B, self._num_corr, 5)
             or (
