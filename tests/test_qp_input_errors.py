@@ -169,4 +169,66 @@ def test_sqp_iterations_on_the_torch_backend_match_the_compiled_ones():
     # and the re-linearization moved the answer: one SQP iteration fewer gives other controls
     one = CorridorQP(dataclasses.replace(cfg, num_sqp_iters=1))
     c = one(*inst.args(), u_prev=inst.u_prev, solver=SolverOptions(backend="torch"))
-    assert float((c.controls - b.controls).abs().max()) > 1e-9
+    assert float((c.controls - b.controls).detach().abs().max()) > 1e-9
+
+
+BAD_OPTIONS = [
+    ({"backend": "numpy"}, "SolverOptions.backend: one of"),
+    ({"gradient": "finite"}, "SolverOptions.gradient: one of"),
+    ({"on_invalid": "skip"}, "SolverOptions.on_invalid: one of"),
+    ({"smooth": {"mu": 1e-3}}, "smooth"),
+    ({"threads": 0}, "threads must be None or >= 1"),
+    ({"active_set_max_steps": -1}, "SolverOptions"),
+    ({"max_iter": 0}, "SolverOptions"),
+    ({"parallel_min_batch": 0}, "SolverOptions"),
+    ({"tol": 0.0}, "SolverOptions"),
+    ({"loose_tol": -1.0}, "SolverOptions"),
+    ({"early_polish_tol": -1.0}, "early_polish_tol >= 0"),
+    ({"polish_rounds": 0}, "early_polish_tol >= 0"),
+    ({"stall_iters": 0}, "early_polish_tol >= 0"),
+    ({"grad_eps_rel": -1.0}, "grad_eps_rel and grad_refine_iters must be >= 0"),
+    ({"grad_refine_iters": -1}, "grad_eps_rel and grad_refine_iters must be >= 0"),
+]
+
+
+@pytest.mark.parametrize(("fields", "message"), BAD_OPTIONS, ids=[str(f) for f, _ in BAD_OPTIONS])
+def test_bad_solver_options_are_refused_by_name(fields, message):
+    with pytest.raises(InputError, match=message):
+        SolverOptions(**fields)
+
+
+def test_bad_nominals_are_refused_by_name():
+    layer = CorridorQP(OFFICIAL)
+    inst = realistic_instances(2, OFFICIAL, seed=7)
+    f = torch.float64
+    for states, controls, message in [
+        (
+            torch.zeros(2, 13, 3, dtype=f),
+            torch.zeros(2, 12, 2, dtype=f),
+            r"Nominal.states: expected \(B, N\+1, 4\)",
+        ),
+        (
+            torch.zeros(2, 13, 4, dtype=f),
+            torch.zeros(2, 12, 3, dtype=f),
+            r"Nominal.controls: expected \(B, N, 2\)",
+        ),
+        (torch.zeros(2, 12, 4, dtype=f), torch.zeros(2, 12, 2, dtype=f), "Nominal"),
+        (
+            torch.zeros(2, 11, 4, dtype=f),
+            torch.zeros(2, 10, 2, dtype=f),
+            r"nominal: expected controls \(2, 12, 2\)",
+        ),
+    ]:
+        with pytest.raises(InputError, match=message):
+            layer(*inst.args(), nominal=Nominal(states, controls))
+
+
+def test_qp_after_planner_refusals():
+    from cordriver.planning.policy import qp_after_planner
+
+    layer = CorridorQP(OFFICIAL)
+    inst = realistic_instances(3, OFFICIAL, seed=8)
+    with pytest.raises(InputError, match="fallback must be one of"):
+        qp_after_planner(layer, inst.reference, inst.corridor, inst.x0, inst.u_prev, fallback="zero")
+    with pytest.raises(InputError, match="batch sizes differ"):
+        qp_after_planner(layer, inst.reference, inst.corridor[:2], inst.x0, inst.u_prev)
