@@ -235,8 +235,18 @@ void reference_nominal_py(const ArrD& x0, const ArrD& ref, const ArrI& track_ste
     reference_nominal_sample(vec_in(x0), mat_in(ref), vec_in(track_steps), N, dt, L, amax, dmax, xv, uv);
 }
 
-bool kkt_backward_py(const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& hi, const ArrI& soft, bool use_soft,
-                     double mus, const py::tuple& v, const ArrD& g, ArrD& dz, ArrD& nu, ArrD& lam_eff) {
+// kkt_backward's arrays, checked: the problem's P, G, lo, hi, soft, the point v, the loss
+// gradient g and the outputs.
+struct KktArgs {
+    MatD P, G;
+    VecI lo, hi, soft;
+    Iterate v;
+    VecD g;
+    KktAdjoint out;
+};
+
+KktArgs kkt_args(const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& hi, const ArrI& soft, const py::tuple& v,
+                 const ArrD& g, ArrD& dz, ArrD& nu, ArrD& lam_eff) {
     const i64 n = square(P, "P");
     need_shape(G, "G", {-1, n});
     const i64 m = G.shape(0);
@@ -252,10 +262,30 @@ bool kkt_backward_py(const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& h
     need_shape(nu, "nu", {m});
     need_shape(lam_eff, "lam_eff", {m});
     const Iterate it{vec_in(z), vec_in(s), vec_in(lam), vec_in(sig), vec_in(lsig)};
-    const VecD dzv = vec_out(dz), nuv = vec_out(nu), lev = vec_out(lam_eff);
+    return KktArgs{mat_in(P),  mat_in(G), vec_in(lo), vec_in(hi),
+                   vec_in(soft), it,       vec_in(g),  KktAdjoint{vec_out(dz), vec_out(nu), vec_out(lam_eff)}};
+}
+
+bool kkt_backward_py(const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& hi, const ArrI& soft, bool use_soft,
+                     double mus, const py::tuple& v, const ArrD& g, ArrD& dz, ArrD& nu, ArrD& lam_eff) {
+    const KktArgs a = kkt_args(P, G, lo, hi, soft, v, g, dz, nu, lam_eff);
     py::gil_scoped_release release;
-    return kkt_backward(mat_in(P), mat_in(G), vec_in(lo), vec_in(hi), vec_in(soft), use_soft, mus, it, vec_in(g),
-                        dzv, nuv, lev);
+    return kkt_backward(a.P, Factor{MatD{}, false}, a.G, a.lo, a.hi, a.soft, use_soft, mus, a.v, a.g, a.out);
+}
+
+// kkt_backward with the factor fac = (L, ok) of P (factor_p), as the layer's backward calls it;
+// out = (dz, nu, lam_eff).
+bool kkt_backward_factored_py(const py::tuple& fac, const ArrD& P, const ArrD& G, const ArrI& lo, const ArrI& hi,
+                              const ArrI& soft, bool use_soft, double mus, const py::tuple& v, const ArrD& g,
+                              const py::tuple& out) {
+    need(fac.size() == 2 && out.size() == 3, "fac: (L, ok); out: (dz, nu, lam_eff)");
+    ArrD dz = item<ArrD>(out, 0, "dz"), nu = item<ArrD>(out, 1, "nu"), lam_eff = item<ArrD>(out, 2, "lam_eff");
+    const KktArgs a = kkt_args(P, G, lo, hi, soft, v, g, dz, nu, lam_eff);
+    const ArrD L = item<ArrD>(fac, 0, "L");
+    need_shape(L, "L", {a.P.rows(), a.P.rows()});
+    const Factor f{mat_in(L), fac[1].cast<bool>()};
+    py::gil_scoped_release release;
+    return kkt_backward(a.P, f, a.G, a.lo, a.hi, a.soft, use_soft, mus, a.v, a.g, a.out);
 }
 
 // polish(qp, cfg, v, fac, rounds, early) with the tuples of numba's call on dense rows:
@@ -344,6 +374,11 @@ void bind_testing(py::module_& m) {
           py::arg("nu").noconvert(), py::arg("lam_eff").noconvert(),
           "The implicit-KKT adjoint at the solution v = (z, s, lam, sig, lsig) (numba kkt.kkt_backward): dz, "
           "nu, lam_eff written for the loss gradient g; soft a 0 / 1 mask; False if the system failed.");
+    m.def("kkt_backward_factored", &kkt_backward_factored_py, py::arg("fac"), py::arg("P").noconvert(),
+          py::arg("G").noconvert(), py::arg("lo").noconvert(), py::arg("hi").noconvert(), py::arg("soft").noconvert(),
+          py::arg("use_soft"), py::arg("mus"), py::arg("v"), py::arg("g").noconvert(), py::arg("out"),
+          "kkt_backward with the factor fac = (L, ok) of P (factor_p), as the layer's backward calls it: L stands "
+          "for the factor of P_eff when ok and no soft row is violated; out = (dz, nu, lam_eff) written.");
     m.def("polish", &polish_py, py::arg("qp"), py::arg("cfg"), py::arg("v"), py::arg("fac"),
           py::arg("rounds") = POLISH_ROUNDS, py::arg("early") = false,
           "The active-set polish of the iterate v on dense rows (numba ipm.polish): qp = (P, q, G, h, soft, zb), "

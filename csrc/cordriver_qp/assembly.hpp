@@ -341,6 +341,8 @@ inline void corridor_rows(i64 r, const MatD& Xc, const MatD& xbar, const Corrido
         const i64 t = geo.corr_steps[k];
         const double th = geo.yaw_mode == 0 ? xbar(t, 2) : 0.0;
         const double ct = std::cos(th), st = std::sin(th);
+        HalfPlane hps[4];  // the rectangle's four sides, once per step (not once per corner)
+        for (i64 j = 0; j < 4; ++j) hps[j] = half_plane(geo.corr[k], j);
         for (i64 cc = 0; cc < 4; ++cc) {
             const double lx = geo.corners(cc, 0), ly = geo.corners(cc, 1);
             const double rcx = ct * lx - st * ly, rcy = st * lx + ct * ly;   // R c
@@ -348,7 +350,7 @@ inline void corridor_rows(i64 r, const MatD& Xc, const MatD& xbar, const Corrido
             const double ptx = Xc(t, 0) + rcx + dcx * (Xc(t, 2) - th);
             const double pty = Xc(t, 1) + rcy + dcy * (Xc(t, 2) - th);
             for (i64 j = 0; j < 4; ++j) {
-                const HalfPlane hp = half_plane(geo.corr[k], j);
+                const HalfPlane& hp = hps[j];
                 const double nd = hp.nx * dcx + hp.ny * dcy;
                 for (i64 a = 0; a < 2 * t; ++a) G(r, a) = hp.nx * Su(t, 0, a) + hp.ny * Su(t, 1, a) + nd * Su(t, 2, a);
                 h[r] = hp.b - hp.nx * ptx - hp.ny * pty;

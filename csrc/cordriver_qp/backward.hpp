@@ -39,6 +39,8 @@ inline void corridor_adjoint(const Statics& st, const Work& wk, i64 b, const Vec
             sd2 += Su(t, 2, a) * dz[a];
         }
         const VecD rect = corr[k];
+        HalfPlane hps[4];  // the rectangle's four sides, once per step (not once per corner)
+        for (i64 j = 0; j < 4; ++j) hps[j] = half_plane(rect, j);
         for (i64 cc = 0; cc < 4; ++cc) {
             const double lx = corners(cc, 0), ly = corners(cc, 1);
             const double rcx = ct * lx - stt * ly, rcy = stt * lx + ct * ly;
@@ -49,7 +51,7 @@ inline void corridor_adjoint(const Statics& st, const Work& wk, i64 b, const Vec
             const double ezx = sz0 + dcx * sz2, ezy = sz1 + dcy * sz2;
             const double edx = sd0 + dcx * sd2, edy = sd1 + dcy * sd2;
             for (i64 j = 0; j < 4; ++j) {
-                const HalfPlane hp = half_plane(rect, j);
+                const HalfPlane& hp = hps[j];
                 const double gamma = -nu[r];
                 if (gamma != 0.0 || lam_eff[r] != 0.0) {
                     const double le = lam_eff[r];
@@ -148,8 +150,9 @@ inline bool backward_sample(const Statics& st, const Work& wk, i64 b, const VecD
             }
         }
     }
-    const bool ok = kkt_backward(wk.P[b], wk.G[b], wk.lo[b], wk.hi[b], st.soft, wk.used_soft[b] != 0,
-                                 st.fpar[F_MUS], sample_iterate(wk, b), g, dz, nu, lam_eff);
+    const Factor fac{wk.Lp[b], wk.lp_ok[b] != 0};
+    const bool ok = kkt_backward(wk.P[b], fac, wk.G[b], wk.lo[b], wk.hi[b], st.soft, wk.used_soft[b] != 0,
+                                 st.fpar[F_MUS], sample_iterate(wk, b), g, KktAdjoint{dz, nu, lam_eff});
     if (!ok) return false;
     cost_adjoint(st, wk, b, dz, gXc, gr);
     const VecD guprev = gr.uprev[b];

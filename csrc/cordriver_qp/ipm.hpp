@@ -52,12 +52,6 @@ struct Settings {
     VecD ipm_par;
 };
 
-// The lower Cholesky factor L (n, n) of P (factor_p) and whether it exists (numba ipm.Factor).
-struct Factor {
-    MatD L;
-    bool ok;
-};
-
 // A search direction (dz, dlam, ds, dsig, dlsig): the shape of an Iterate.
 using Direction = Iterate;
 

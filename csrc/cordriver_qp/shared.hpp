@@ -17,6 +17,12 @@ namespace cordriver_qp {
 constexpr double RANGE_REG = 1e-9;  // diagonal shift of the dual Schur complement, relative to its largest entry
 constexpr i64 RANGE_REFINE = 6;     // refinement steps of the dual solve (at most)
 
+// The lower Cholesky factor L (n, n) of P (factor_p) and whether it exists (numba ipm.Factor).
+struct Factor {
+    MatD L;
+    bool ok;
+};
+
 // Lower Cholesky factor of P into Lp; false if P is not positive definite (numba factor_p).
 inline bool factor_p(const MatD& P, const MatD& Lp) {
     const i64 n = P.rows();
