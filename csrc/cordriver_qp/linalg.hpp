@@ -140,25 +140,49 @@ inline RowOps dense_ops(const MatD& G, const VecI& lo, const VecI& hi, const Vec
                   VecI{}, VecI{}, VecI{}, VecI{}};
 }
 
-// out = G z; Bz is scratch of the basis size.
-inline void ops_gemv(const RowOps& ops, const VecD& z, const VecD& Bz, const VecD& out) {
+// The basis products Bz[gb[g] + k] = Su[gt[g], gc[g] + k, :span] z[:span] of every group; a
+// group's (at most 3) sums run side by side, each in its own order, for the pipeline.
+inline void ops_basis(const RowOps& ops, const VecD& z, const VecD& Bz) {
+    const i64 n1 = ops.Su.n1, n2 = ops.Su.n2;
     for (i64 g = 0; g < ops.num_groups(); ++g) {
-        const i64 t = ops.gt[g], c0 = ops.gc[g], base = ops.gb[g];
+        const i64 t = ops.gt[g], c0 = ops.gc[g], base = ops.gb[g], kg = ops.gk[g];
         const i64 span = std::min<i64>(2 * t, z.size());
-        for (i64 k = 0; k < ops.gk[g]; ++k) {
+        const double* s0 = ops.Su.p + (t * n1 + c0) * n2;
+        if (kg == 3) {
+            double a0 = 0.0, a1 = 0.0, a2 = 0.0;
+            for (i64 a = 0; a < span; ++a) {
+                const double za = z[a];
+                a0 += s0[a] * za;
+                a1 += s0[n2 + a] * za;
+                a2 += s0[2 * n2 + a] * za;
+            }
+            Bz[base] = a0, Bz[base + 1] = a1, Bz[base + 2] = a2;
+            continue;
+        }
+        for (i64 k = 0; k < kg; ++k) {
             double acc = 0.0;
-            for (i64 a = 0; a < span; ++a) acc += ops.Su(t, c0 + k, a) * z[a];
+            for (i64 a = 0; a < span; ++a) acc += s0[k * n2 + a] * z[a];
             Bz[base + k] = acc;
         }
     }
+}
+
+// out = G z; Bz is scratch of the basis size.
+inline void ops_gemv(const RowOps& ops, const VecD& z, const VecD& Bz, const VecD& out) {
+    ops_basis(ops, z, Bz);
     for (i64 i = 0; i < ops.m(); ++i) {
         const i64 g = ops.grp[i];
         double acc = 0.0;
         if (g < 0) {
             for (i64 a = ops.lo[i]; a < ops.hi[i]; ++a) acc += ops.G(i, a) * z[a];
         } else {
-            const i64 base = ops.gb[g];
-            for (i64 k = 0; k < ops.gk[g]; ++k) acc += ops.coef(i, k) * Bz[base + k];
+            // a group has at most 3 basis rows (coef (m, 3))
+            const double* c = ops.coef.p + 3 * i;
+            const double* bz = Bz.p + ops.gb[g];
+            const i64 kg = ops.gk[g];
+            if (kg > 0) acc += c[0] * bz[0];
+            if (kg > 1) acc += c[1] * bz[1];
+            if (kg > 2) acc += c[2] * bz[2];
         }
         out[i] = acc;
     }

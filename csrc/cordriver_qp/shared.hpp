@@ -60,6 +60,34 @@ inline void classify(const VecI& soft, bool use_soft, const VecD& s, const VecD&
     }
 }
 
+// Columns [j0, j0 + B) of W replaced by L^-1 W (Pf = L lower), their B sums side by side in
+// registers, each in the order of fwd_sub; rows before p0 are zero in these columns and stay so.
+template <int B>
+inline void fwd_sub_block(const MatD& Pf, const MatD& W, i64 j0, i64 p0) {
+    const i64 n = Pf.rows();
+    for (i64 i = p0; i < n; ++i) {
+        double acc[B];
+#pragma GCC unroll 8
+        for (int b = 0; b < B; ++b) acc[b] = W(i, j0 + b);
+        for (i64 p = p0; p < i; ++p) {
+            const double lip = Pf(i, p);
+            const double* wp = &W(p, j0);
+#pragma GCC unroll 8
+            for (int b = 0; b < B; ++b) acc[b] -= lip * wp[b];
+        }
+        const double inv = 1.0 / Pf(i, i);
+#pragma GCC unroll 8
+        for (int b = 0; b < B; ++b) W(i, j0 + b) = acc[b] * inv;
+    }
+}
+
+// Columns [j0, j0 + B) of W: the first row any of them is nonzero in, from the rows' ranges.
+inline i64 first_nonzero_row(const VecI& lo, const VecI& Aidx, i64 j0, i64 B) {
+    i64 p0 = lo[Aidx[j0]];
+    for (i64 j = j0 + 1; j < j0 + B; ++j) p0 = std::min(p0, lo[Aidx[j]]);
+    return p0;
+}
+
 // The range-space dual system of range_solve: W = L^-1 G_A' (n, k) and S = W'W (k, k).
 inline void range_schur(const MatD& Pf, const MatD& G, const VecI& lo, const VecI& hi, const VecI& Aidx,
                         const MatD& W, const MatD& S) {
@@ -69,15 +97,12 @@ inline void range_schur(const MatD& Pf, const MatD& G, const VecI& lo, const Vec
         const i64 i = Aidx[j];
         for (i64 a = lo[i]; a < hi[i]; ++a) W(a, j) = G(i, a);
     }
-    // forward substitution with the k right-hand sides side by side
-    for (i64 i = 0; i < n; ++i) {
-        for (i64 p = 0; p < i; ++p) {
-            const double lip = Pf(i, p);
-            for (i64 j = 0; j < k; ++j) W(i, j) -= lip * W(p, j);
-        }
-        const double inv = 1.0 / Pf(i, i);
-        for (i64 j = 0; j < k; ++j) W(i, j) *= inv;
-    }
+    // forward substitution, the right-hand sides in blocks of 8, 4, 2, 1 columns
+    i64 j0 = 0;
+    for (; j0 + 8 <= k; j0 += 8) fwd_sub_block<8>(Pf, W, j0, std::min(n, first_nonzero_row(lo, Aidx, j0, 8)));
+    if (j0 + 4 <= k) fwd_sub_block<4>(Pf, W, j0, std::min(n, first_nonzero_row(lo, Aidx, j0, 4))), j0 += 4;
+    if (j0 + 2 <= k) fwd_sub_block<2>(Pf, W, j0, std::min(n, first_nonzero_row(lo, Aidx, j0, 2))), j0 += 2;
+    if (j0 < k) fwd_sub_block<1>(Pf, W, j0, std::min(n, first_nonzero_row(lo, Aidx, j0, 1)));
     S.fill(0.0);
     for (i64 a = 0; a < n; ++a)
         for (i64 j = 0; j < k; ++j) {
