@@ -53,6 +53,15 @@ struct DasStore {
     DasScratch scratch() const { return {bs_.vec(), d_.vec(), r_.vec(), zd_.vec(), Gz_.vec()}; }
 };
 
+// sqrt(a^2 + b^2) for a Givens rotation: the plain formula where a^2 + b^2 can neither
+// overflow nor lose precision to underflow, std::hypot elsewhere (glibc's hypot, correct to
+// < 1 ulp, took 5-7 % of a B = 1 solve; the two differ by an ulp at most).
+inline double givens_norm(double a, double b) {
+    const double big = std::max(std::abs(a), std::abs(b));
+    if (big > 1e-150 && big < 1e150) return std::sqrt(a * a + b * b);
+    return std::hypot(a, b);
+}
+
 // JT[i], JT[j] = c JT[i] + s JT[j], -s JT[i] + c JT[j] (numba dual._rotate_rows).
 inline void rotate_rows(const MatD& JT, i64 i, i64 j, double c, double s) {
     for (i64 a = 0; a < JT.cols(); ++a) {
@@ -72,7 +81,7 @@ inline i64 das_drop(i64 k, i64 nact, const DasFactors& F) {
         for (i64 row = 0; row < col + 2; ++row) R(row, col) = R(row, col + 1);
     for (i64 j = k; j < nact - 1; ++j) {
         const double a = R(j, j), b = R(j + 1, j);
-        const double hyp = std::hypot(a, b);
+        const double hyp = givens_norm(a, b);
         if (hyp == 0.0) continue;
         const double c = a / hyp, s = b / hyp;
         for (i64 col = j; col < nact - 1; ++col) {
@@ -265,7 +274,7 @@ inline i64 das_add(const DasFactors& F, const VecD& d, i64 p, i64 nact) {
     for (i64 j = F.JT.rows() - 1; j > nact; --j) {
         const double a = d[j - 1], b = d[j];
         if (b == 0.0) continue;
-        const double hyp = std::hypot(a, b);
+        const double hyp = givens_norm(a, b);
         const double c = a / hyp, sn = b / hyp;
         d[j - 1] = hyp;
         d[j] = 0.0;
