@@ -114,7 +114,7 @@ def test_left_out_counts_are_never_negative(samples, tmp_path, capsys):
         assert all(v > 0 for v in d["invalid"].values()) and all(v > 0 for v in d["failed"].values())
         assert d["invalid"] == {"incomplete_future": len(samples) - len(_full(samples))}
         assert d["num_valid"] + sum(d["invalid"].values()) == doc["num_samples"]
-    printed = capsys.readouterr().out
+    printed = capsys.readouterr().out.replace(str(tmp_path), "<tmp>")  # pytest-of-root/pytest-6/...
     assert "-6" not in printed and "left out incomplete_future" in printed
 
 
