@@ -163,11 +163,9 @@ inline void das_start(const VecD& q, const RowOps& ops, const MatD& Lp, const Da
         }
     for (i64 a = 0; a < n; ++a)
         for (i64 b = 0; b < a; ++b) Pinv(b, a) = Pinv(a, b);
-    for (i64 a = 0; a < n; ++a) {
-        double acc = 0.0;
-        for (i64 b = 0; b < n; ++b) acc += Pinv(a, b) * q[b];
-        z[a] = -acc;
-    }
+    z.fill(0.0);
+    rows_dot<false>(Pinv, q.p, 0, n, z.p);
+    for (i64 a = 0; a < n; ++a) z[a] = -z[a];
     row_scales(ops, Pinv, ginv);
 }
 
@@ -206,13 +204,10 @@ inline DasDirections das_directions(const RowOps& ops, i64 p, const DasFactors& 
     const MatD &JT = F.JT, &R = F.R;
     const VecD &u = F.u, &d = sc.d, &r = sc.r;
     const i64 n = JT.rows();
+    d.fill(0.0);
+    rows_dot<true>(JT, &ops.G(p, 0), ops.lo[p], ops.hi[p], d.p);  // d[j] = -sum_a JT(j, a) G(p, a)
     double dn = 0.0;
-    for (i64 j = 0; j < n; ++j) {
-        double acc = 0.0;
-        for (i64 a = ops.lo[p]; a < ops.hi[p]; ++a) acc -= JT(j, a) * ops.G(p, a);
-        d[j] = acc;
-        dn += acc * acc;
-    }
+    for (i64 j = 0; j < n; ++j) dn += d[j] * d[j];
     double d2 = 0.0;
     for (i64 j = nact; j < n; ++j) d2 += d[j] * d[j];
     for (i64 i = nact - 1; i >= 0; --i) {
@@ -296,18 +291,12 @@ inline void das_refine(const DasProblem& pr, const DasFactors& F, const DasScrat
     const VecD lamv = lamv_.vec(), rd = rd_.vec();
     for (i64 j = 0; j < nact; ++j) lamv[F.act[j]] = F.u[j];
     ops_gemv_t(pr.ops, lamv, bs, rd);
-    for (i64 a = 0; a < n; ++a) {
-        double acc = rd[a] + pr.q[a];
-        for (i64 b = 0; b < n; ++b) acc += P(a, b) * z[b];
-        rd[a] = acc;
-    }
+    for (i64 a = 0; a < n; ++a) rd[a] += pr.q[a];
+    rows_dot<false>(P, z.p, 0, n, rd.p);  // rd = G_A' u + q + P z
     ops_gemv(pr.ops, z, bs, Gz);
     // w = J' r_d
-    for (i64 j = 0; j < n; ++j) {
-        double acc = 0.0;
-        for (i64 a = 0; a < n; ++a) acc += JT(j, a) * rd[a];
-        w[j] = acc;
-    }
+    w.fill(0.0);
+    rows_dot<false>(JT, rd.p, 0, n, w.p);
     // R' y1 = r_p = G_A z - h_A (R' lower triangular; N' = -G_A)
     for (i64 i = 0; i < nact; ++i) {
         double acc = Gz[F.act[i]] - pr.h[F.act[i]];
@@ -344,13 +333,13 @@ inline i64 das_accept(const DasProblem& pr, double hn, const DasFactors& F, cons
         const double v = sc.Gz[i] - h[i];
         if (!(v <= ptol)) return DAS_FAILED;
     }
-    Owned<double> grad_(n);
-    const VecD grad = grad_.vec();
+    Owned<double> grad_(n), pz_(n, true);
+    const VecD grad = grad_.vec(), pz = pz_.vec();
     ops_gemv_t(pr.ops, lam, sc.bs, grad);
+    rows_dot<false>(P, z.p, 0, n, pz.p);
     double res = 0.0, scale = 0.0;
     for (i64 a = 0; a < n; ++a) {
-        double acc = 0.0;
-        for (i64 b = 0; b < n; ++b) acc += P(a, b) * z[b];
+        const double acc = pz[a];
         scale = std::max({scale, std::abs(acc), std::abs(pr.q[a]), std::abs(grad[a])});
         res = std::max(res, std::abs(acc + pr.q[a] + grad[a]));
     }

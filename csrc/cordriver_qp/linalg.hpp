@@ -42,6 +42,40 @@ inline void chol_solve(const MatD& Lf, const VecD& b, const VecD& x, i64 n) {
     }
 }
 
+// out[j] (its value on entry the start of the sum) plus (or, with Sub, minus) the products
+// M(j, a) x[a] for a in [a0, a1), for every row j of M: four rows' sums side by side, each
+// in its own order (a ascending), so the bits are those of one row at a time while the
+// independent sums fill the pipeline (a single sum waits on the adder's latency).
+template <bool Sub>
+inline void rows_dot(const MatD& M, const double* x, i64 a0, i64 a1, double* out) {
+    const i64 rows = M.rows(), ld = M.cols();
+    i64 j = 0;
+    for (; j + 4 <= rows; j += 4) {
+        const double *m0 = M.p + j * ld, *m1 = m0 + ld, *m2 = m1 + ld, *m3 = m2 + ld;
+        double c0 = out[j], c1 = out[j + 1], c2 = out[j + 2], c3 = out[j + 3];
+        for (i64 a = a0; a < a1; ++a) {
+            const double xa = x[a];
+            if (Sub) {
+                c0 -= m0[a] * xa, c1 -= m1[a] * xa, c2 -= m2[a] * xa, c3 -= m3[a] * xa;
+            } else {
+                c0 += m0[a] * xa, c1 += m1[a] * xa, c2 += m2[a] * xa, c3 += m3[a] * xa;
+            }
+        }
+        out[j] = c0, out[j + 1] = c1, out[j + 2] = c2, out[j + 3] = c3;
+    }
+    for (; j < rows; ++j) {
+        const double* mj = M.p + j * ld;
+        double c = out[j];
+        for (i64 a = a0; a < a1; ++a) {
+            if (Sub)
+                c -= mj[a] * x[a];
+            else
+                c += mj[a] * x[a];
+        }
+        out[j] = c;
+    }
+}
+
 // Solve L x = b where b[:start] == 0 (x may alias b).
 inline void fwd_sub(const MatD& Lf, const VecD& b, const VecD& x, i64 n, i64 start = 0) {
     for (i64 i = 0; i < start; ++i) x[i] = 0.0;
