@@ -5,9 +5,13 @@ the compiled calls replaced by stubs that return a result computed once (the Pyt
 them, with warm caches).
 
 Usage: ``python bench/bench_qp_overhead.py [--batch 1] [--dtype float64] [--rounds 15]``.
-Prints microseconds per call: the minimum (median) over the rounds of the thread's CPU time
-per call in rounds of ``--calls`` calls; the compiled calls in wall time per layer call (the
-median call times the calls per layer call).
+Prints microseconds per call: the median (min-max) over the rounds of the thread's CPU time
+per call in rounds of ``--calls`` calls; the compiled calls in the same clock per layer call
+(the median call times the calls per layer call). The split (ratio, Python over the floor, the
+rest) is of the medians, all in thread CPU time (before 0.5.1 it mixed the compiled calls'
+median wall time with the rounds' minimum CPU time, which could print a negative rest). "The
+rest" is mostly the Python and torch code running slower after the compiled calls, whose code
+(about 65 KB run per call) evicts theirs from the 32 KB instruction cache (docs/qp.md).
 """
 
 from __future__ import annotations
@@ -74,7 +78,7 @@ def main(argv=None) -> int:
     spent: dict[str, list[int]] = {k: [] for k in KERNELS}
 
     def timed(name):
-        fn, pc, acc = real[name], time.perf_counter_ns, spent[name]
+        fn, pc, acc = real[name], time.thread_time_ns, spent[name]  # the loop's clock
 
         def call(*a):
             t = pc()
@@ -115,22 +119,23 @@ def main(argv=None) -> int:
             setattr(_core, k, real[k])
 
     def cell(ts):
-        return f"{min(ts):.1f} ({np.median(ts):.1f})"
+        return f"{np.median(ts):.1f} ({min(ts):.1f}-{max(ts):.1f})"
 
     layer_calls = args.calls * args.rounds  # median x count: a robust sum over the timed calls
     compiled = {k: float(np.median(v)) / 1e3 * len(v) / layer_calls for k, v in spent.items() if v}
     total = sum(compiled.values())
     print(f"# CorridorQP(OFFICIAL), B = {args.batch}, {args.dtype}, forward + backward, us per call")
     print(f"# floor (do-nothing autograd function): {cell(t_floor)}")
-    print(f"# layer: {cell(t_ours)}, {min(t_ours) / min(t_floor):.2f}x the floor")
+    med = {k: float(np.median(v)) for k, v in (("ours", t_ours), ("floor", t_floor), ("stub", t_stub))}
+    print(f"# layer: {cell(t_ours)}, {med['ours'] / med['floor']:.2f}x the floor")
     print("# compiled calls, timed in place: " + ", ".join(f"{k} {v:.1f}" for k, v in compiled.items()))
     print(
         f"# layer with the compiled calls stubbed: {cell(t_stub)}; Python around them "
-        f"{min(t_stub) - min(t_floor):.1f} over the floor"
+        f"{med['stub'] - med['floor']:.1f} over the floor"
     )
     print(
         f"# the rest (the Python and torch code running slower after the compiled calls): "
-        f"{min(t_ours) - min(t_stub) - total:.1f}"
+        f"{med['ours'] - med['stub'] - total:.1f}"
     )
     return 0
 
