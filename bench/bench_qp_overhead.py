@@ -78,12 +78,12 @@ def main(argv=None) -> int:
     spent: dict[str, list[int]] = {k: [] for k in KERNELS}
 
     def timed(name):
-        fn, pc, acc = real[name], time.thread_time_ns, spent[name]  # the loop's clock
+        fn, clock, acc = real[name], time.thread_time_ns, spent[name]  # the loop's clock
 
         def call(*a):
-            t = pc()
+            t = clock()
             r = fn(*a)
-            acc.append(pc() - t)
+            acc.append(clock() - t)
             return r
 
         return call

@@ -50,3 +50,19 @@ def real_scenes(nuscenes_mini_dir):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DataQualityWarning)
         return load_scenes(nuscenes_mini_dir)
+
+
+def compiled_solve(layer, inst):
+    """The compiled forward of ``inst`` (a ``cordriver.testing.qp`` instance set) by ``layer``
+    with the layer's weights given per sample: its ``_CompiledSolve`` (work buffers, statics),
+    for the tests that call the core's kernels on a real solve's buffers."""
+    import numpy as np
+
+    B = inst.num_samples
+    return layer._compiled_solve(
+        *(np.ascontiguousarray(t.numpy()) for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
+        np.tile(layer.Q.detach().numpy(), (B, 1)),
+        np.tile(layer.R.detach().numpy(), (B, 1)),
+        False,
+        False,
+    )

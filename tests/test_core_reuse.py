@@ -6,6 +6,7 @@ from the forward (``kkt_backward_factored``, as the layer's backward calls it) a
 from __future__ import annotations
 
 import numpy as np
+from conftest import compiled_solve
 
 from cordriver.planning import OFFICIAL, CorridorQP, _core
 from cordriver.testing.qp import realistic_instances
@@ -14,14 +15,7 @@ from cordriver.testing.qp import realistic_instances
 def _solved_work(num: int, seed: int):
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(num, OFFICIAL, seed=seed)
-    B = inst.num_samples
-    res = layer._compiled_solve(
-        *(np.ascontiguousarray(t.numpy()) for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
-        np.tile(layer.Q.detach().numpy(), (B, 1)),
-        np.tile(layer.R.detach().numpy(), (B, 1)),
-        False,
-        False,
-    )
+    res = compiled_solve(layer, inst)
     return layer, res.work, float(res.setup.sf[_core.F_MUS])
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import compiled_solve
 
 from cordriver.planning import OFFICIAL, CorridorQP, _core
 from cordriver.testing.qp import realistic_instances
@@ -82,13 +83,7 @@ def test_build_sample_checks_its_buffers():
     layer = CorridorQP(OFFICIAL)
     inst = realistic_instances(2, OFFICIAL, seed=1)
     B = inst.num_samples
-    res = layer._compiled_solve(
-        *(t.numpy() for t in (inst.x0, inst.u_prev, inst.reference, inst.corridor)),
-        np.tile(layer.Q.detach().numpy(), (B, 1)),
-        np.tile(layer.R.detach().numpy(), (B, 1)),
-        False,
-        False,
-    )
+    res = compiled_solve(layer, inst)
     sf, si = res.setup.sf, res.setup.si
     fw, iw = res.fw.copy(), res.iw.copy()
     _core.build_sample(fw, iw, sf, si, B - 1)

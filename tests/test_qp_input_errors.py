@@ -97,8 +97,12 @@ def _call_errors(B: int):
     ]
 
 
+CALL_ERRORS = [name for name, _, _ in _call_errors(1)]
+
+
 @pytest.mark.parametrize("B", [1, 3])
-def test_bad_call_arguments_are_refused_by_name(B):
+@pytest.mark.parametrize("name", CALL_ERRORS)
+def test_bad_call_arguments_are_refused_by_name(B, name):
     """The same refusals whether the call could take the one-pass common path (no Q, R,
     nominal; the compiled backend) or not (the torch backend goes the general way)."""
     layer = CorridorQP(OFFICIAL)
@@ -107,13 +111,12 @@ def test_bad_call_arguments_are_refused_by_name(B):
         "reference": torch.zeros(B, 6, 2, dtype=torch.float64),
         "corridor": torch.zeros(B, 6, 5, dtype=torch.float64),
     }
-    for name, override, message in _call_errors(B):
-        args = {**good, **override}
-        x0, ref, corr = args.pop("x0"), args.pop("reference"), args.pop("corridor")
-        for solver in (None, SolverOptions(backend="torch")):
-            with pytest.raises(InputError, match=message):
-                layer(x0, ref, corr, solver=solver, **args)
-            assert name  # the table's label, shown by pytest on failure
+    ((override, message),) = [(o, msg) for n, o, msg in _call_errors(B) if n == name]
+    args = {**good, **override}
+    x0, ref, corr = args.pop("x0"), args.pop("reference"), args.pop("corridor")
+    for solver in (None, SolverOptions(backend="torch")):
+        with pytest.raises(InputError, match=message):
+            layer(x0, ref, corr, solver=solver, **args)
 
 
 def test_a_tracked_yaw_needs_a_four_column_reference():
@@ -128,8 +131,12 @@ def test_backend_refusals():
     inst = realistic_instances(1, OFFICIAL, seed=4)
     with pytest.raises(InputError, match="differentiate_linearization=True needs SolverOptions"):
         layer(*inst.args(), solver=SolverOptions(backend="compiled", differentiate_linearization=True))
-    if not torch.cuda.is_available():
-        return
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_compiled_backend_refuses_cuda_tensors():
+    layer = CorridorQP(OFFICIAL)
+    inst = realistic_instances(1, OFFICIAL, seed=4)
     cuda = [t.cuda() for t in inst.args()]
     with pytest.raises(InputError, match="the compiled backend needs CPU tensors"):
         layer(*cuda, solver=SolverOptions(backend="compiled"))

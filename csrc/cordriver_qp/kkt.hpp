@@ -47,17 +47,17 @@ inline bool kkt_backward(const MatD& P, const Factor& fac, const MatD& G, const 
     classify(soft, use_soft, v.s, v.lam, v.sig, v.lsig, typ);
     Owned<double> d_buf(m, true);
     const VecD d = d_buf.vec();
-    i64 k = 0;
+    i64 k = 0, violated = 0;
     for (i64 i = 0; i < m; ++i) {
-        if (typ[i] == 2)
+        if (typ[i] == 2) {
             d[i] = mus;
-        else if (typ[i] == 1)
+            violated += 1;
+        } else if (typ[i] == 1) {
             k += 1;
+        }
     }
-    i64 k2 = 0;
-    for (i64 i = 0; i < m; ++i) k2 += typ[i] == 2;
-    const bool reuse = k2 == 0 && factor_matches(P, fac);
-    Owned<double> Pf_buf(reuse ? 0 : n * n);
+    const bool reuse = violated == 0 && factor_matches(P, fac);
+    Owned<double> Pf_buf(reuse ? 0 : n * n, true);
     MatD Pf = fac.L;
     if (!reuse) {
         Pf = Pf_buf.mat(n, n);
