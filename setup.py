@@ -2,6 +2,7 @@
 ``csrc/``). Everything else about the package is in ``pyproject.toml``. ``pip install -e .``
 builds it in place; ``python setup.py build_ext --inplace`` rebuilds it after an edit."""
 
+import os
 from glob import glob
 
 from pybind11.setup_helpers import ParallelCompile, Pybind11Extension
@@ -20,7 +21,8 @@ CORE = Pybind11Extension(
     # triangular solves with several right-hand sides, axpy updates) run on vector registers,
     # 10-15 % off a small solve; sums keep their order (no -ffast-math), so results are the
     # same bits. -O3 vectorizes alike but grows the code, and the B = 1 call got no faster.
-    extra_compile_args=["-O2", "-fvect-cost-model=dynamic"],
+    # CORDRIVER_CXXFLAGS replaces these flags (bench/bench_core_builds.py times builds against each other)
+    extra_compile_args=os.environ.get("CORDRIVER_CXXFLAGS", "-O2 -fvect-cost-model=dynamic").split(),
 )
 
 setup(ext_modules=[CORE])

@@ -165,3 +165,48 @@ def test_the_plain_call_with_terminal_weights_equals_the_general_code(dtype):
             branch = _plain_branch(layer, x0, ref, corr, up, flags, terminal)
             _assert_same(_result(layer, out, wrt), _result(layer, branch, wrt))
         assert taken == [True] * len(FLAGS)
+
+
+@pytest.mark.parametrize("learn", [True, False], ids=["parameters", "buffers"])
+def test_the_plain_call_reads_the_current_weights(learn):
+    """The common call reads ``log_q`` / ``log_r`` from the module's own dicts (not through
+    ``nn.Module.__getattr__``): after a deep copy, ``load_state_dict``, an in-place optimizer
+    step and a reassigned parameter it solves with the weights ``layer.log_q`` / ``log_r`` show,
+    and its gradient reaches those tensors."""
+    config = dataclasses.replace(OFFICIAL, learn_q=learn, learn_r=learn)
+    inst = realistic_instances(2, config, seed=6)
+    args = (inst.x0, inst.reference, inst.corridor)
+
+    def controls_and_grad(layer):
+        out = layer(*args, u_prev=inst.u_prev)
+        if learn:
+            layer.zero_grad()
+            out.controls.square().sum().backward()
+            return out.controls.detach(), layer.log_q.grad.clone()
+        return out.controls, None
+
+    def reference(layer):  # the general path, which reads layer.log_q / log_r by name
+        general = CorridorQP(config)
+        general.load_state_dict(layer.state_dict())
+        general._forward_plain = lambda *a: None
+        return controls_and_grad(general)
+
+    layer = CorridorQP(config)
+    other = CorridorQP(config)
+    with torch.no_grad():
+        other.log_q.add_(torch.tensor([0.5, -0.3, 0.0, 0.2], dtype=torch.float64))
+        other.log_r.sub_(0.4)
+    copied = __import__("copy").deepcopy(other)
+    assert copied._log_weights()[0] is copied.log_q and copied._log_weights()[0] is not other.log_q
+    layer.load_state_dict(other.state_dict())
+    with torch.no_grad():
+        layer.log_r.add_(0.1)  # an optimizer step: in place
+    if learn:
+        layer.log_q = torch.nn.Parameter(layer.log_q.detach() + 0.05)
+    for lay_ in (layer, copied):
+        got, want = controls_and_grad(lay_), reference(lay_)
+        torch.testing.assert_close(got[0], want[0], rtol=1e-6, atol=1e-9)
+        if learn:
+            torch.testing.assert_close(got[1], want[1], rtol=1e-5, atol=1e-8)
+    base = controls_and_grad(CorridorQP(config))[0]
+    assert (base - controls_and_grad(layer)[0]).abs().max() > 1e-3  # the weights did change the solve

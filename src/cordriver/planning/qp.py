@@ -637,6 +637,12 @@ class CorridorQP(nn.Module):
             self.log_r = nn.Parameter(log_r)
         else:
             self.register_buffer("log_r", log_r)
+        # the dicts that hold log_q and log_r: read there, the common call skips nn.Module's
+        # __getattr__ (about 1 us a name); Module.to() and load_state_dict keep these dicts
+        self._log_weight_dicts = (
+            self._parameters if config.learn_q else self._buffers,
+            self._parameters if config.learn_r else self._buffers,
+        )
         # learn_terminal_weights: the log of terminal_yaw_speed_weights (else fixed in the statics)
         self.log_terminal: nn.Parameter | None = None
         if config.learn_terminal_weights:
@@ -906,6 +912,11 @@ class CorridorQP(nn.Module):
         logger.warning(msg)
         return _replace_invalid(inp, bad, bad_idx)
 
+    def _log_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The layer's ``log_q``, ``log_r`` (parameters or buffers), read from their dicts."""
+        dq, dr = self._log_weight_dicts
+        return dq["log_q"], dr["log_r"]
+
     def _log_weights_np(self, lq: torch.Tensor, lr: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """``(1, 4)``, ``(1, 2)`` float64 views of ``lq, lr`` (the layer's ``log_q``, ``log_r``;
         cached while the tensors keep their storage; optimizer steps update them in place)."""
@@ -1096,7 +1107,7 @@ class CorridorQP(nn.Module):
             return None
         ref = reference.detach() if detach_reference else reference
         corr = corridor.detach() if detach_corridor else corridor
-        lq, lr = self.log_q, self.log_r
+        lq, lr = self._log_weights()
         qn, rn = self._log_weights_np(lq, lr)
         if detach_weights:
             lq, lr = lq.detach(), lr.detach()
@@ -1355,10 +1366,9 @@ class CorridorQP(nn.Module):
         setup = self._with_terminal(setup, terminal)
         x0, u_prev, ref, corr, nominal = inp.x0, inp.u_prev, inp.reference, inp.corridor, inp.nominal
         if inp.Q is None:
-            qn, rn = self._log_weights_np(self.log_q, self.log_r)
-            qw, rw = (
-                (self.log_q.detach(), self.log_r.detach()) if detach_weights else (self.log_q, self.log_r)
-            )
+            lq, lr = self._log_weights()
+            qn, rn = self._log_weights_np(lq, lr)
+            qw, rw = (lq.detach(), lr.detach()) if detach_weights else (lq, lr)
         else:
             qn, rn = _np64(inp.Q), _np64(inp.R)
             qw, rw = inp.Q, inp.R
