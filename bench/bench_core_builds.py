@@ -34,7 +34,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from bench_qp import _DoNothing, build_instances  # noqa: E402
+from bench_qp import build_instances, layer_and_floor_calls  # noqa: E402
 
 import cordriver  # noqa: E402
 from cordriver.planning import OFFICIAL, CorridorQP, _core  # noqa: E402
@@ -110,20 +110,7 @@ def main(argv=None) -> int:
             )
     layer = CorridorQP(OFFICIAL)
 
-    def ours():
-        ref = inst.reference.clone().requires_grad_(True)
-        corr = inst.corridor.clone().requires_grad_(True)
-        layer.zero_grad()
-        out = layer(inst.x0, ref, corr, u_prev=inst.u_prev)
-        (out.trajectory.sum() + out.controls.square().sum()).backward()
-        return out.controls.detach().numpy().copy()
-
-    def floor():
-        ref = inst.reference.clone().requires_grad_(True)
-        corr = inst.corridor.clone().requires_grad_(True)
-        layer.zero_grad()
-        traj, controls, _ = _DoNothing.apply(inst.x0, inst.u_prev, ref, corr, layer.log_q, layer.log_r)
-        (traj.sum() + controls.square().sum()).backward()
+    ours, floor = layer_and_floor_calls(layer, inst)
 
     def per_call(fn) -> float:
         t = time.thread_time()
@@ -135,7 +122,7 @@ def main(argv=None) -> int:
     try:
         for name, core in cores.items():
             use(core)
-            controls[name] = ours()
+            controls[name] = ours().detach().numpy().copy()
             for _ in range(args.calls):
                 ours()
         ratios = {name: [] for name in cores}

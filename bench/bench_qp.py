@@ -142,6 +142,29 @@ class _DoNothing(torch.autograd.Function):
         )
 
 
+def layer_and_floor_calls(layer, sub):
+    """``(ours, floor)``: forward + backward of ``layer`` (its default options) on the instances
+    ``sub`` with fresh reference and corridor leaves, and the same loop around
+    :class:`_DoNothing`; ``ours`` returns the controls (for the overhead and build benches)."""
+
+    def ours():
+        ref = sub.reference.clone().requires_grad_(True)
+        corr = sub.corridor.clone().requires_grad_(True)
+        layer.zero_grad()
+        out = layer(sub.x0, ref, corr, u_prev=sub.u_prev)
+        (out.trajectory.sum() + out.controls.square().sum()).backward()
+        return out.controls
+
+    def floor():
+        ref = sub.reference.clone().requires_grad_(True)
+        corr = sub.corridor.clone().requires_grad_(True)
+        layer.zero_grad()
+        traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
+        (traj.sum() + controls.square().sum()).backward()
+
+    return ours, floor
+
+
 def method_ours(backend: str | None):
     """The layer with ``backend`` ("compiled" / "torch"); None: the floor, the same loop around
     :class:`_DoNothing`."""

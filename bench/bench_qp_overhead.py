@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_qp import _DoNothing, build_instances  # noqa: E402
+from bench_qp import build_instances, layer_and_floor_calls  # noqa: E402
 
 from cordriver.planning import (  # noqa: E402
     OFFICIAL,
@@ -54,19 +54,7 @@ def main(argv=None) -> int:
     sub = inst[: args.batch].to(getattr(torch, args.dtype))
     layer = CorridorQP(OFFICIAL)
 
-    def ours():
-        ref = sub.reference.clone().requires_grad_(True)
-        corr = sub.corridor.clone().requires_grad_(True)
-        layer.zero_grad()
-        out = layer(sub.x0, ref, corr, u_prev=sub.u_prev)
-        (out.trajectory.sum() + out.controls.square().sum()).backward()
-
-    def floor():
-        ref = sub.reference.clone().requires_grad_(True)
-        corr = sub.corridor.clone().requires_grad_(True)
-        layer.zero_grad()
-        traj, controls, _ = _DoNothing.apply(sub.x0, sub.u_prev, ref, corr, layer.log_q, layer.log_r)
-        (traj.sum() + controls.square().sum()).backward()
+    ours, floor = layer_and_floor_calls(layer, sub)
 
     def per_call(fn) -> float:
         t = time.thread_time()
