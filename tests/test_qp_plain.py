@@ -6,6 +6,7 @@ general way with the same results and errors."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -196,7 +197,7 @@ def test_the_plain_call_reads_the_current_weights(learn):
     with torch.no_grad():
         other.log_q.add_(torch.tensor([0.5, -0.3, 0.0, 0.2], dtype=torch.float64))
         other.log_r.sub_(0.4)
-    copied = __import__("copy").deepcopy(other)
+    copied = copy.deepcopy(other)
     assert copied._log_weights()[0] is copied.log_q and copied._log_weights()[0] is not other.log_q
     layer.load_state_dict(other.state_dict())
     with torch.no_grad():

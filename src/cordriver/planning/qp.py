@@ -637,12 +637,6 @@ class CorridorQP(nn.Module):
             self.log_r = nn.Parameter(log_r)
         else:
             self.register_buffer("log_r", log_r)
-        # the dicts that hold log_q and log_r: read there, the common call skips nn.Module's
-        # __getattr__ (about 1 us a name); Module.to() and load_state_dict keep these dicts
-        self._log_weight_dicts = (
-            self._parameters if config.learn_q else self._buffers,
-            self._parameters if config.learn_r else self._buffers,
-        )
         # learn_terminal_weights: the log of terminal_yaw_speed_weights (else fixed in the statics)
         self.log_terminal: nn.Parameter | None = None
         if config.learn_terminal_weights:
@@ -913,9 +907,10 @@ class CorridorQP(nn.Module):
         return _replace_invalid(inp, bad, bad_idx)
 
     def _log_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The layer's ``log_q``, ``log_r`` (parameters or buffers), read from their dicts."""
-        dq, dr = self._log_weight_dicts
-        return dq["log_q"], dr["log_r"]
+        """The layer's ``log_q``, ``log_r`` (parameters or buffers), read from the module's own
+        dicts: ``nn.Module.__getattr__`` costs about 1 us a name on every common call."""
+        p, b = self._parameters, self._buffers
+        return (p["log_q"] if "log_q" in p else b["log_q"]), (p["log_r"] if "log_r" in p else b["log_r"])
 
     def _log_weights_np(self, lq: torch.Tensor, lr: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
         """``(1, 4)``, ``(1, 2)`` float64 views of ``lq, lr`` (the layer's ``log_q``, ``log_r``;
